@@ -1,0 +1,337 @@
+//! The message types of the flowbound stack: one type per topic.
+//!
+//! Every stage consumes and produces these and nothing else, so the offline
+//! simulation (all stages in one process, in lockstep) and the multi-process
+//! stack (one process per stage, over shared memory) run the same stage code on
+//! the same bytes. Each type is `#[repr(C)]`, `Copy`, has a fixed size (arrays
+//! sized by [`JOINTS`], no pointers), and names its service beside it
+//! ([`Topic::SERVICE`]).
+//!
+//! Units are SI throughout: m, rad, s, m³/s, Pa. Conversions to l/min, degrees
+//! or bar happen only at the edges (config, reports, CSV).
+//!
+//! Every message opens with a [`Header`] that carries the control tick it
+//! belongs to and the timestamp of the sensor frame it derives from, so latency
+//! can be measured at any stage.
+#![deny(missing_docs)]
+
+/// Number of joints (and actuators) of the boom: slew, lift, dipper, tilt.
+///
+/// This is the fixed capacity of every per-joint array in the messages.
+pub const JOINTS: usize = 4;
+
+/// A topic of the stack: the message type and the service it travels on.
+pub trait Topic: Copy + Default {
+    /// The iceoryx2 service name (relative; each run adds its own prefix).
+    const SERVICE: &'static str;
+
+    /// The message header.
+    fn header(&self) -> &Header;
+
+    /// Mutable access to the header.
+    fn header_mut(&mut self) -> &mut Header;
+
+    /// `true` when every floating-point field is finite. A receiver treats a
+    /// message that fails this as missing: a NaN never travels toward a valve.
+    fn is_finite(&self) -> bool;
+}
+
+/// Bookkeeping carried by every message.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Header {
+    /// Per-publisher sequence number, starting at 1 (0 means "never written").
+    pub seq: u64,
+    /// The control tick this message belongs to (the sensor frame's tick).
+    pub tick: u64,
+    /// CLOCK_MONOTONIC time of publication, ns (0 in the offline simulation).
+    pub published_ns: u64,
+    /// CLOCK_MONOTONIC time at which the originating sensor frame was
+    /// published, ns: end-to-end latency is `now - source_frame_ns`.
+    pub source_frame_ns: u64,
+}
+
+impl Header {
+    /// A header for a message derived from `source`: same tick and source
+    /// frame time, with the given sequence number.
+    pub fn derived(source: &Header, seq: u64) -> Self {
+        Header {
+            seq,
+            tick: source.tick,
+            published_ns: 0,
+            source_frame_ns: source.source_frame_ns,
+        }
+    }
+}
+
+fn all_finite(values: &[f64]) -> bool {
+    values.iter().all(|v| v.is_finite())
+}
+
+/// Raw sensor data from the plant (simulator or real I/O): what the boom's
+/// sensors report, quantized as they report it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SensorFrame {
+    /// Header; `tick` counts plant periods from 0.
+    pub header: Header,
+    /// Absolute encoder counts per joint (14-bit: 0..16383).
+    pub encoder_counts: [u32; JOINTS],
+    /// Raw A-side (cap end) pressure per actuator, in sensor counts.
+    pub pressure_a_raw: [u16; JOINTS],
+    /// Raw B-side (rod end) pressure per actuator, in sensor counts.
+    pub pressure_b_raw: [u16; JOINTS],
+    /// 1 when the frame holds fresh data from the machine; 0 when the plant
+    /// could not read its sensors this period (the frame must not be used).
+    pub valid: u32,
+    /// 1 when `pump_flow_m3s` is a measurement (simulator, or a flow meter).
+    pub pump_flow_valid: u32,
+    /// Flow delivered by the supply unit during the last period, m³/s.
+    pub pump_flow_m3s: f64,
+}
+
+impl Topic for SensorFrame {
+    const SERVICE: &'static str = "flowbound/sensor_frame";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.pump_flow_m3s.is_finite()
+    }
+}
+
+/// Joint-space state estimated from a sensor frame.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct JointState {
+    /// Header, derived from the sensor frame.
+    pub header: Header,
+    /// Joint angles, rad.
+    pub q: [f64; JOINTS],
+    /// Estimated joint velocities (filtered difference), rad/s.
+    pub qd: [f64; JOINTS],
+    /// A-side pressure per actuator, Pa.
+    pub pressure_a_pa: [f64; JOINTS],
+    /// B-side pressure per actuator, Pa.
+    pub pressure_b_pa: [f64; JOINTS],
+    /// Tool tip position (forward kinematics of `q`), m.
+    pub tcp: [f64; 3],
+    /// Flow delivered by the supply unit, m³/s (copied from the frame).
+    pub pump_flow_m3s: f64,
+    /// 1 when derived from a valid frame.
+    pub valid: u32,
+    /// Padding to a multiple of 8 bytes; always 0.
+    pub reserved: u32,
+}
+
+impl Topic for JointState {
+    const SERVICE: &'static str = "flowbound/joint_state";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        all_finite(&self.q)
+            && all_finite(&self.qd)
+            && all_finite(&self.pressure_a_pa)
+            && all_finite(&self.pressure_b_pa)
+            && all_finite(&self.tcp)
+            && self.pump_flow_m3s.is_finite()
+    }
+}
+
+/// Joint velocities the inverse kinematics requires to follow the path at
+/// full speed (`s_dot = 1`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VelocityDemand {
+    /// Header, derived from the joint state.
+    pub header: Header,
+    /// Required joint velocities at `s_dot = 1`, rad/s.
+    pub qd_req: [f64; JOINTS],
+    /// Path position `f(s)` the demand was computed for, m.
+    pub tcp_ref: [f64; 3],
+    /// Measured tool tip position used, m.
+    pub tcp: [f64; 3],
+    /// Path parameter the demand was computed at, s (path time).
+    pub s: f64,
+}
+
+impl Topic for VelocityDemand {
+    const SERVICE: &'static str = "flowbound/velocity_demand";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        all_finite(&self.qd_req)
+            && all_finite(&self.tcp_ref)
+            && all_finite(&self.tcp)
+            && self.s.is_finite()
+    }
+}
+
+/// The path parameter and its rate, published by the flow stage.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PathProgress {
+    /// Header, derived from the demand it answers.
+    pub header: Header,
+    /// Path parameter after this cycle's integration, s (path time).
+    pub s: f64,
+    /// Scaling factor applied this cycle, in [0, 1].
+    pub s_dot: f64,
+    /// 1 once `s` has reached the end of the path.
+    pub complete: u32,
+    /// Padding; always 0.
+    pub reserved: u32,
+}
+
+impl Topic for PathProgress {
+    const SERVICE: &'static str = "flowbound/path_progress";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.s.is_finite() && self.s_dot.is_finite()
+    }
+}
+
+/// Flow-limited joint velocities and the flows behind them.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct VelocityCommand {
+    /// Header, derived from the demand.
+    pub header: Header,
+    /// Limited joint velocities `s_dot · qd_req`, rad/s.
+    pub qd_cmd: [f64; JOINTS],
+    /// Pump-side flow each actuator needs at `s_dot = 1`, m³/s; signed:
+    /// + feeds the A side (extension, positive rotation), − the B side.
+    pub flow_req_m3s: [f64; JOINTS],
+    /// Sum of `|flow_req_m3s|`, m³/s.
+    pub flow_req_total_m3s: f64,
+    /// Total flow after scaling, `s_dot · flow_req_total`, m³/s.
+    pub flow_cmd_total_m3s: f64,
+    /// The pump limit the scaling enforced this cycle, m³/s.
+    pub pump_limit_m3s: f64,
+    /// Scaling factor, in [0, 1].
+    pub s_dot: f64,
+    /// Path parameter the demand was computed at, s.
+    pub s: f64,
+}
+
+impl Topic for VelocityCommand {
+    const SERVICE: &'static str = "flowbound/velocity_command";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        all_finite(&self.qd_cmd)
+            && all_finite(&self.flow_req_m3s)
+            && self.flow_req_total_m3s.is_finite()
+            && self.flow_cmd_total_m3s.is_finite()
+            && self.pump_limit_m3s.is_finite()
+            && self.s_dot.is_finite()
+            && self.s.is_finite()
+    }
+}
+
+/// Spool commands for the valve sections, the last stage's output.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ValveCommand {
+    /// Header, derived from the velocity command.
+    pub header: Header,
+    /// Spool command per section in [-1, 1]; + opens toward the A side.
+    pub spool: [f64; JOINTS],
+    /// 1 when the stage had valid inputs; 0 means the spools are neutral
+    /// because an input was missing, late or invalid.
+    pub valid: u32,
+    /// Padding; always 0.
+    pub reserved: u32,
+}
+
+impl ValveCommand {
+    /// All spools neutral, marked as a safe-state command.
+    pub fn neutral(header: Header) -> Self {
+        ValveCommand {
+            header,
+            spool: [0.0; JOINTS],
+            valid: 0,
+            reserved: 0,
+        }
+    }
+}
+
+impl Topic for ValveCommand {
+    const SERVICE: &'static str = "flowbound/valve_command";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        all_finite(&self.spool)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_are_multiples_of_eight() {
+        for size in [
+            size_of::<SensorFrame>(),
+            size_of::<JointState>(),
+            size_of::<VelocityDemand>(),
+            size_of::<PathProgress>(),
+            size_of::<VelocityCommand>(),
+            size_of::<ValveCommand>(),
+        ] {
+            assert_eq!(size % 8, 0, "size {size}");
+        }
+    }
+
+    #[test]
+    fn nan_is_detected() {
+        let mut cmd = ValveCommand::default();
+        assert!(cmd.is_finite());
+        cmd.spool[2] = f64::NAN;
+        assert!(!cmd.is_finite());
+        let mut js = JointState::default();
+        js.tcp[1] = f64::INFINITY;
+        assert!(!js.is_finite());
+    }
+
+    #[test]
+    fn service_names_are_distinct() {
+        let names = [
+            SensorFrame::SERVICE,
+            JointState::SERVICE,
+            VelocityDemand::SERVICE,
+            PathProgress::SERVICE,
+            VelocityCommand::SERVICE,
+            ValveCommand::SERVICE,
+        ];
+        for (i, a) in names.iter().enumerate() {
+            for b in &names[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+    }
+}

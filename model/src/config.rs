@@ -1,0 +1,720 @@
+//! The configuration: parsed once into typed structs, validated at start-up.
+//!
+//! Units in the file are the ones engineers read off data sheets (degrees,
+//! l/min, bar, mm, cm³) and every key says its unit; [`Config::boom`] turns the
+//! whole file into SI once, so no stage converts anything in its loop.
+//!
+//! Unknown keys, missing keys, wrong types, non-finite or out-of-range numbers
+//! and geometry that cannot be built are all [`ConfigError`]s that name the
+//! file, the key (with its line where it can be found) and the problem.
+
+use serde::Deserialize;
+use std::fmt;
+use std::path::Path;
+
+use crate::hydraulics::{Actuator, Cylinder, Motor};
+use crate::kinematics::Geometry;
+use crate::schedule::PumpSchedule;
+use crate::trajectory::SquarePath;
+use crate::units::{bar_to_pa, cm3_to_m3, deg_to_rad, lpm_to_m3s, mm_to_m};
+use crate::JOINTS;
+
+/// The default configuration: the RamBooms X88-series boom, embedded so that
+/// every command runs with no arguments.
+pub const DEFAULT_TOML: &str = include_str!("../../config/x88.toml");
+/// The name reported for the embedded default in error messages.
+pub const DEFAULT_NAME: &str = "<embedded config/x88.toml>";
+
+/// Joint names in order; also the keys under `[joints]`.
+pub const JOINT_NAMES: [&str; JOINTS] = ["slew", "lift", "dipper", "tilt"];
+
+/// A configuration error: which file, which key, where, and what is wrong.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    /// The file the configuration came from.
+    pub file: String,
+    /// Dotted key path, e.g. `joints.lift.cylinder.rod_mm` (empty for syntax errors).
+    pub key: String,
+    /// 1-based line of the key, where it could be located.
+    pub line: Option<usize>,
+    /// What is wrong.
+    pub problem: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "invalid configuration {}", self.file)?;
+        if let Some(line) = self.line {
+            write!(f, ":{line}")?;
+        }
+        if !self.key.is_empty() {
+            write!(f, ": key `{}`", self.key)?;
+        }
+        write!(f, ": {}", self.problem)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// The whole configuration file.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Loop rate.
+    pub control: ControlConfig,
+    /// Base and link lengths.
+    pub geometry: GeometryConfig,
+    /// The four joints with their actuators and valve sections.
+    pub joints: JointsConfig,
+    /// Valve sections, common to all.
+    pub valves: ValvesConfig,
+    /// Supply unit and the algorithm's flow limit.
+    pub pump: PumpConfig,
+    /// Inverse kinematics parameters.
+    pub ik: IkConfig,
+    /// Valve controller gains.
+    pub valve_control: ValveControlConfig,
+    /// Sensor resolution and filtering.
+    pub sensors: SensorsConfig,
+    /// Simulated plant parameters (ignored by real I/O).
+    pub plant: PlantConfig,
+    /// The square path.
+    pub trajectory: TrajectoryConfig,
+}
+
+/// `[control]`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControlConfig {
+    /// Control rate, Hz (1000 for the real-time stack).
+    pub rate_hz: f64,
+}
+
+/// `[geometry]`: the planar chain in the boom's vertical plane.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GeometryConfig {
+    /// Height of the lift pivot above the slew bearing, m.
+    pub base_height_m: f64,
+    /// Radial offset of the lift pivot from the slew axis, m.
+    pub base_radial_m: f64,
+    /// Lift pivot to dipper pivot, m.
+    pub boom_m: f64,
+    /// Dipper pivot to tool pivot, m.
+    pub dipper_m: f64,
+    /// Tool pivot to tool tip (TCP), m.
+    pub tool_m: f64,
+}
+
+/// `[joints]`: one table per joint, in kinematic order.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct JointsConfig {
+    /// Slew (rotation about the vertical axis), driven by a motor.
+    pub slew: JointConfig,
+    /// Lift (boom), driven by two parallel cylinders.
+    pub lift: JointConfig,
+    /// Dipper (stick).
+    pub dipper: JointConfig,
+    /// Tool tilt (the hammer).
+    pub tilt: JointConfig,
+}
+
+impl JointsConfig {
+    /// The joints in kinematic order.
+    pub fn as_array(&self) -> [&JointConfig; JOINTS] {
+        [&self.slew, &self.lift, &self.dipper, &self.tilt]
+    }
+}
+
+/// One joint: limits, home pose, its valve section and its actuator.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct JointConfig {
+    /// Lower joint limit, degrees.
+    pub min_deg: f64,
+    /// Upper joint limit, degrees.
+    pub max_deg: f64,
+    /// Home pose, degrees: where the simulated boom rests and the seed of the
+    /// start-pose solution.
+    pub home_deg: f64,
+    /// Valve section flow at full spool toward the A side, l/min.
+    pub valve_a_limit_lpm: f64,
+    /// Valve section flow at full spool toward the B side, l/min.
+    pub valve_b_limit_lpm: f64,
+    /// Hydraulic motor (exactly one of `motor` and `cylinder`).
+    pub motor: Option<MotorConfig>,
+    /// Cylinder in a closed chain (exactly one of `motor` and `cylinder`).
+    pub cylinder: Option<CylinderConfig>,
+}
+
+/// A slew motor with gearing, eq. (5).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MotorConfig {
+    /// Displacement, cm³ per revolution.
+    pub displacement_cm3: f64,
+    /// Transmission ratio R_t (joint turns per motor turn), e.g. 0.01 for 1:100.
+    pub gear_ratio: f64,
+    /// Volumetric efficiency, (0, 1].
+    pub volumetric_efficiency: f64,
+}
+
+/// A cylinder (or set of identical parallel cylinders) in a closed chain.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CylinderConfig {
+    /// Bore (piston) diameter, mm.
+    pub bore_mm: f64,
+    /// Rod diameter, mm.
+    pub rod_mm: f64,
+    /// Number of identical cylinders in parallel on one valve section.
+    pub count: u32,
+    /// Closed-chain length L1 (joint to one cylinder mount), m.
+    pub l1_m: f64,
+    /// Closed-chain length L2 (joint to the other mount), m.
+    pub l2_m: f64,
+    /// Fully retracted pin-to-pin length x0, m.
+    pub x0_m: f64,
+    /// Stroke, m.
+    pub stroke_m: f64,
+    /// Closed-chain angle at joint angle 0, degrees: `q_cc = offset + sign·q`.
+    pub qcc_offset_deg: f64,
+    /// +1 or −1: `q_cc = offset + sign·q`.
+    pub qcc_sign: f64,
+}
+
+/// `[valves]`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ValvesConfig {
+    /// Spool dead-zone per direction as a fraction of the command, [0, 0.9].
+    pub dead_zone: f64,
+    /// First-order spool time constant, s.
+    pub spool_time_constant_s: f64,
+}
+
+/// `[pump]`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PumpConfig {
+    /// Flow the supply unit delivers, l/min.
+    pub supply_lpm: f64,
+    /// Flow limit the scaling algorithm enforces, l/min.
+    pub limit_lpm: f64,
+    /// Optional time-varying limit: `[[t_s, lpm], ...]`, strictly increasing
+    /// times, linearly interpolated, held constant outside. Replaces `limit_lpm`.
+    #[serde(default)]
+    pub limit_schedule: Option<Vec<[f64; 2]>>,
+    /// Load-sensing margin above the highest load pressure, bar.
+    pub ls_margin_bar: f64,
+    /// Relief (maximum) pressure, bar.
+    pub max_pressure_bar: f64,
+}
+
+/// `[ik]`: weighted pseudo-inverse and closed-loop resolved-rate control.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct IkConfig {
+    /// w in eq. (10): the extra weight at a joint limit (≥ 0).
+    pub limit_weight: f64,
+    /// λ in eq. (10): slope of the sigmoid, 1/rad (> 0).
+    pub limit_slope_per_rad: f64,
+    /// K_p of the resolved-rate loop: TCP velocity per metre of error, 1/s.
+    pub position_gain_per_s: f64,
+}
+
+/// `[valve_control]`: P control plus velocity feed-forward.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ValveControlConfig {
+    /// Joint position gain: rad/s of correction per rad of error, 1/s.
+    pub position_gain_per_s: f64,
+    /// Anti-windup: the joint reference stays within this of the measurement, degrees.
+    pub max_position_error_deg: f64,
+    /// Below this normalized flow the dead-zone inversion blends linearly to
+    /// zero, so the spool does not chatter across the dead-zone at rest.
+    pub dead_zone_blend: f64,
+}
+
+/// `[sensors]`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SensorsConfig {
+    /// Absolute encoder resolution, bits per turn (14 for WV58MR).
+    pub encoder_bits: u32,
+    /// Pressure ADC resolution, bits.
+    pub pressure_bits: u32,
+    /// Pressure transducer full scale, bar.
+    pub pressure_full_scale_bar: f64,
+    /// Cut-off of the velocity estimate's low-pass filter, Hz.
+    pub velocity_filter_hz: f64,
+}
+
+/// `[plant]`: the simulator's physical parameters.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PlantConfig {
+    /// Boom mass (centre at mid-link), kg.
+    pub boom_mass_kg: f64,
+    /// Dipper mass (centre at mid-link), kg.
+    pub dipper_mass_kg: f64,
+    /// Tool (hammer) mass (centre at mid-link), kg.
+    pub tool_mass_kg: f64,
+    /// Pressure drop across each valve's pressure compensator, bar.
+    pub compensator_dp_bar: f64,
+    /// Friction and back-pressure added to every load pressure, bar.
+    pub friction_pressure_bar: f64,
+}
+
+/// `[trajectory]`: a closed polygon of quintic rest-to-rest segments.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrajectoryConfig {
+    /// The corners `[x, y, z]`, m, in the base frame (y away from the base,
+    /// z up). The path starts at the first and returns to it.
+    pub corners_m: Vec<[f64; 3]>,
+    /// Travel time of each segment at `s_dot = 1`, s.
+    pub segment_time_s: f64,
+    /// Rest after each segment, s.
+    pub rest_time_s: f64,
+}
+
+/// The configuration turned into SI, ready for the stages.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Boom {
+    /// Control period, s.
+    pub dt_s: f64,
+    /// Kinematic geometry.
+    pub geometry: Geometry,
+    /// Actuator per joint.
+    pub actuators: [Actuator; JOINTS],
+    /// Lower joint limits, rad.
+    pub q_min: [f64; JOINTS],
+    /// Upper joint limits, rad.
+    pub q_max: [f64; JOINTS],
+    /// Home pose, rad.
+    pub q_home: [f64; JOINTS],
+    /// Valve flow at full spool, A side, m³/s.
+    pub valve_a_limit_m3s: [f64; JOINTS],
+    /// Valve flow at full spool, B side, m³/s.
+    pub valve_b_limit_m3s: [f64; JOINTS],
+    /// The pump flow limit over time.
+    pub pump_limit: PumpSchedule,
+    /// Supply flow, m³/s.
+    pub supply_m3s: f64,
+    /// LS margin, Pa.
+    pub ls_margin_pa: f64,
+    /// Relief pressure, Pa.
+    pub max_pressure_pa: f64,
+    /// The path.
+    pub path: SquarePath,
+}
+
+/// Where a configuration comes from, for error messages.
+fn err(file: &str, key: impl Into<String>, problem: impl Into<String>) -> ConfigError {
+    ConfigError { file: file.to_string(), key: key.into(), line: None, problem: problem.into() }
+}
+
+/// 1-based line of a byte offset.
+fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+}
+
+/// Best-effort line of a dotted key in the TOML text: the `leaf =` line inside
+/// the `[parent]` table, or the `[key]` header for tables.
+fn find_key_line(text: &str, key: &str) -> Option<usize> {
+    let (parent, leaf) = match key.rsplit_once('.') {
+        Some((p, l)) => (p, l),
+        None => ("", key),
+    };
+    let leaf = leaf.split('[').next().unwrap_or(leaf);
+    let mut table = String::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = raw.trim();
+        if let Some(h) = line.strip_prefix('[') {
+            table = h.trim_start_matches('[').split(']').next().unwrap_or("").trim().to_string();
+            if table == key {
+                return Some(i + 1);
+            }
+            continue;
+        }
+        if table == parent {
+            if let Some((k, _)) = line.split_once('=') {
+                if k.trim() == leaf {
+                    return Some(i + 1);
+                }
+            }
+        }
+    }
+    None
+}
+
+impl Config {
+    /// The embedded default configuration (the X88 boom).
+    pub fn embedded_default() -> Self {
+        // The embedded file is validated by a unit test; failing here is a build defect.
+        Self::from_toml_str(DEFAULT_TOML, DEFAULT_NAME).expect("embedded configuration is valid")
+    }
+
+    /// Reads and validates a configuration file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let name = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| err(&name, "", format!("cannot read the file: {e}")))?;
+        Self::from_toml_str(&text, &name)
+    }
+
+    /// Parses and validates configuration text; `file` names it in errors.
+    pub fn from_toml_str(text: &str, file: &str) -> Result<Self, ConfigError> {
+        let de = toml::Deserializer::parse(text).map_err(|e| ConfigError {
+            file: file.to_string(),
+            key: String::new(),
+            line: e.span().map(|s| line_of(text, s.start)),
+            problem: e.message().to_string(),
+        })?;
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            ConfigError {
+                file: file.to_string(),
+                key: if path == "." { String::new() } else { path },
+                line: inner.span().map(|s| line_of(text, s.start)),
+                problem: inner.message().to_string(),
+            }
+        })?;
+        config.validate(file).map_err(|mut e| {
+            e.line = find_key_line(text, &e.key);
+            e
+        })?;
+        Ok(config)
+    }
+
+    /// Checks every value; the first problem found is returned.
+    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let e = |key: &str, problem: String| err(file, key, problem);
+        let finite = |key: &str, v: f64| -> Result<(), ConfigError> {
+            if v.is_finite() { Ok(()) } else { Err(e(key, format!("must be a finite number, got {v}"))) }
+        };
+        let positive = |key: &str, v: f64| -> Result<(), ConfigError> {
+            finite(key, v)?;
+            if v > 0.0 { Ok(()) } else { Err(e(key, format!("must be > 0, got {v}"))) }
+        };
+        let non_negative = |key: &str, v: f64| -> Result<(), ConfigError> {
+            finite(key, v)?;
+            if v >= 0.0 { Ok(()) } else { Err(e(key, format!("must be ≥ 0, got {v}"))) }
+        };
+
+        positive("control.rate_hz", self.control.rate_hz)?;
+        if self.control.rate_hz > 100_000.0 {
+            return Err(e("control.rate_hz", format!("{} Hz is above the supported 100 kHz", self.control.rate_hz)));
+        }
+        let g = &self.geometry;
+        non_negative("geometry.base_height_m", g.base_height_m)?;
+        non_negative("geometry.base_radial_m", g.base_radial_m)?;
+        positive("geometry.boom_m", g.boom_m)?;
+        positive("geometry.dipper_m", g.dipper_m)?;
+        positive("geometry.tool_m", g.tool_m)?;
+
+        for (name, j) in JOINT_NAMES.iter().zip(self.joints.as_array()) {
+            let k = |leaf: &str| format!("joints.{name}.{leaf}");
+            finite(&k("min_deg"), j.min_deg)?;
+            finite(&k("max_deg"), j.max_deg)?;
+            finite(&k("home_deg"), j.home_deg)?;
+            if j.min_deg >= j.max_deg {
+                return Err(e(&k("max_deg"), format!("must be above min_deg ({} ≥ {})", j.min_deg, j.max_deg)));
+            }
+            if j.min_deg < -180.0 || j.max_deg > 180.0 {
+                return Err(e(&k("min_deg"), "joint limits must lie within ±180°".into()));
+            }
+            if j.home_deg < j.min_deg || j.home_deg > j.max_deg {
+                return Err(e(&k("home_deg"), format!("{} is outside [{}, {}]", j.home_deg, j.min_deg, j.max_deg)));
+            }
+            positive(&k("valve_a_limit_lpm"), j.valve_a_limit_lpm)?;
+            positive(&k("valve_b_limit_lpm"), j.valve_b_limit_lpm)?;
+            match (&j.motor, &j.cylinder) {
+                (Some(_), Some(_)) | (None, None) => {
+                    return Err(e(&format!("joints.{name}"), "needs exactly one of `motor` and `cylinder`".into()));
+                }
+                (Some(m), None) => {
+                    let k = |leaf: &str| format!("joints.{name}.motor.{leaf}");
+                    positive(&k("displacement_cm3"), m.displacement_cm3)?;
+                    positive(&k("gear_ratio"), m.gear_ratio)?;
+                    positive(&k("volumetric_efficiency"), m.volumetric_efficiency)?;
+                    if m.volumetric_efficiency > 1.0 {
+                        return Err(e(&k("volumetric_efficiency"), format!("must be ≤ 1, got {}", m.volumetric_efficiency)));
+                    }
+                }
+                (None, Some(c)) => {
+                    let k = |leaf: &str| format!("joints.{name}.cylinder.{leaf}");
+                    positive(&k("bore_mm"), c.bore_mm)?;
+                    positive(&k("rod_mm"), c.rod_mm)?;
+                    if c.rod_mm >= c.bore_mm {
+                        return Err(e(&k("rod_mm"), format!("rod ({} mm) must be thinner than the bore ({} mm)", c.rod_mm, c.bore_mm)));
+                    }
+                    if c.count == 0 {
+                        return Err(e(&k("count"), "must be at least 1".into()));
+                    }
+                    positive(&k("l1_m"), c.l1_m)?;
+                    positive(&k("l2_m"), c.l2_m)?;
+                    positive(&k("x0_m"), c.x0_m)?;
+                    positive(&k("stroke_m"), c.stroke_m)?;
+                    finite(&k("qcc_offset_deg"), c.qcc_offset_deg)?;
+                    if c.qcc_sign != 1.0 && c.qcc_sign != -1.0 {
+                        return Err(e(&k("qcc_sign"), format!("must be 1 or -1, got {}", c.qcc_sign)));
+                    }
+                    let lo = (c.l1_m - c.l2_m).abs();
+                    let hi = c.l1_m + c.l2_m;
+                    let (len_min, len_max) = (c.x0_m, c.x0_m + c.stroke_m);
+                    if len_min <= lo || len_max >= hi {
+                        return Err(e(
+                            &k("stroke_m"),
+                            format!(
+                                "cylinder length {len_min:.3}…{len_max:.3} m does not fit strictly between |L1−L2| = {lo:.3} and L1+L2 = {hi:.3} m"
+                            ),
+                        ));
+                    }
+                    let cyl = Cylinder::from_config(c);
+                    // 1 mm of tolerance: limits are given in degrees with few decimals.
+                    const TOL_M: f64 = 1.0e-3;
+                    for (leaf, deg) in [("min_deg", j.min_deg), ("max_deg", j.max_deg)] {
+                        let qcc = cyl.qcc(deg_to_rad(deg));
+                        let len = cyl.length(deg_to_rad(deg));
+                        if !(qcc > 0.0 && qcc < std::f64::consts::PI) {
+                            return Err(e(&format!("joints.{name}.{leaf}"), format!(
+                                "closed-chain angle {:.1}° at this limit is outside (0°, 180°)", qcc.to_degrees())));
+                        }
+                        if len < len_min - TOL_M || len > len_max + TOL_M {
+                            return Err(e(&format!("joints.{name}.{leaf}"), format!(
+                                "{deg}° needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m")));
+                        }
+                    }
+                }
+            }
+        }
+
+        let v = &self.valves;
+        finite("valves.dead_zone", v.dead_zone)?;
+        if !(0.0..=0.9).contains(&v.dead_zone) {
+            return Err(e("valves.dead_zone", format!("must be in [0, 0.9], got {}", v.dead_zone)));
+        }
+        positive("valves.spool_time_constant_s", v.spool_time_constant_s)?;
+
+        let p = &self.pump;
+        positive("pump.supply_lpm", p.supply_lpm)?;
+        positive("pump.limit_lpm", p.limit_lpm)?;
+        positive("pump.ls_margin_bar", p.ls_margin_bar)?;
+        positive("pump.max_pressure_bar", p.max_pressure_bar)?;
+        if let Some(points) = &p.limit_schedule {
+            if points.is_empty() {
+                return Err(e("pump.limit_schedule", "needs at least one [t_s, lpm] point".into()));
+            }
+            for (i, [t, lpm]) in points.iter().enumerate() {
+                let key = format!("pump.limit_schedule[{i}]");
+                finite(&key, *t)?;
+                if !(lpm.is_finite() && *lpm >= 0.0) {
+                    return Err(e("pump.limit_schedule", format!("point {i}: flow must be finite and ≥ 0, got {lpm}")));
+                }
+                if i > 0 && *t <= points[i - 1][0] {
+                    return Err(e("pump.limit_schedule", format!("point {i}: times must increase strictly ({t} after {})", points[i - 1][0])));
+                }
+            }
+        }
+
+        non_negative("ik.limit_weight", self.ik.limit_weight)?;
+        positive("ik.limit_slope_per_rad", self.ik.limit_slope_per_rad)?;
+        non_negative("ik.position_gain_per_s", self.ik.position_gain_per_s)?;
+
+        let vc = &self.valve_control;
+        non_negative("valve_control.position_gain_per_s", vc.position_gain_per_s)?;
+        positive("valve_control.max_position_error_deg", vc.max_position_error_deg)?;
+        positive("valve_control.dead_zone_blend", vc.dead_zone_blend)?;
+        if vc.dead_zone_blend >= 1.0 {
+            return Err(e("valve_control.dead_zone_blend", format!("must be < 1, got {}", vc.dead_zone_blend)));
+        }
+
+        let s = &self.sensors;
+        if !(8..=24).contains(&s.encoder_bits) {
+            return Err(e("sensors.encoder_bits", format!("must be in 8..=24, got {}", s.encoder_bits)));
+        }
+        if !(8..=16).contains(&s.pressure_bits) {
+            return Err(e("sensors.pressure_bits", format!("must be in 8..=16, got {}", s.pressure_bits)));
+        }
+        positive("sensors.pressure_full_scale_bar", s.pressure_full_scale_bar)?;
+        positive("sensors.velocity_filter_hz", s.velocity_filter_hz)?;
+        if s.velocity_filter_hz >= self.control.rate_hz / 2.0 {
+            return Err(e("sensors.velocity_filter_hz", format!("must be below half the control rate ({} Hz)", self.control.rate_hz / 2.0)));
+        }
+
+        let pl = &self.plant;
+        non_negative("plant.boom_mass_kg", pl.boom_mass_kg)?;
+        non_negative("plant.dipper_mass_kg", pl.dipper_mass_kg)?;
+        non_negative("plant.tool_mass_kg", pl.tool_mass_kg)?;
+        positive("plant.compensator_dp_bar", pl.compensator_dp_bar)?;
+        non_negative("plant.friction_pressure_bar", pl.friction_pressure_bar)?;
+
+        let t = &self.trajectory;
+        if t.corners_m.len() < 2 {
+            return Err(e("trajectory.corners_m", format!("needs at least 2 corners, got {}", t.corners_m.len())));
+        }
+        for (i, c) in t.corners_m.iter().enumerate() {
+            if !c.iter().all(|v| v.is_finite()) {
+                return Err(e("trajectory.corners_m", format!("corner {i} has a non-finite coordinate")));
+            }
+        }
+        positive("trajectory.segment_time_s", t.segment_time_s)?;
+        non_negative("trajectory.rest_time_s", t.rest_time_s)?;
+        Ok(())
+    }
+
+    /// The configuration in SI units, ready for the stages.
+    pub fn boom(&self) -> Boom {
+        let joints = self.joints.as_array();
+        let actuators = joints.map(|j| match (&j.motor, &j.cylinder) {
+            (Some(m), _) => Actuator::Motor(Motor {
+                displacement_m3: cm3_to_m3(m.displacement_cm3),
+                gear_ratio: m.gear_ratio,
+                volumetric_efficiency: m.volumetric_efficiency,
+            }),
+            (None, Some(c)) => Actuator::Cylinder(Cylinder::from_config(c)),
+            (None, None) => unreachable!("validated: every joint has an actuator"),
+        });
+        let pump_limit = match &self.pump.limit_schedule {
+            Some(points) => PumpSchedule::from_points_lpm(points),
+            None => PumpSchedule::constant_lpm(self.pump.limit_lpm),
+        };
+        Boom {
+            dt_s: 1.0 / self.control.rate_hz,
+            geometry: Geometry {
+                base_height_m: self.geometry.base_height_m,
+                base_radial_m: self.geometry.base_radial_m,
+                links_m: [self.geometry.boom_m, self.geometry.dipper_m, self.geometry.tool_m],
+            },
+            actuators,
+            q_min: joints.map(|j| deg_to_rad(j.min_deg)),
+            q_max: joints.map(|j| deg_to_rad(j.max_deg)),
+            q_home: joints.map(|j| deg_to_rad(j.home_deg)),
+            valve_a_limit_m3s: joints.map(|j| lpm_to_m3s(j.valve_a_limit_lpm)),
+            valve_b_limit_m3s: joints.map(|j| lpm_to_m3s(j.valve_b_limit_lpm)),
+            pump_limit,
+            supply_m3s: lpm_to_m3s(self.pump.supply_lpm),
+            ls_margin_pa: bar_to_pa(self.pump.ls_margin_bar),
+            max_pressure_pa: bar_to_pa(self.pump.max_pressure_bar),
+            path: SquarePath::new(
+                &self.trajectory.corners_m,
+                self.trajectory.segment_time_s,
+                self.trajectory.rest_time_s,
+            ),
+        }
+    }
+}
+
+impl Cylinder {
+    /// SI cylinder parameters from the file's units.
+    pub fn from_config(c: &CylinderConfig) -> Self {
+        let bore = mm_to_m(c.bore_mm);
+        let rod = mm_to_m(c.rod_mm);
+        let area_a = std::f64::consts::FRAC_PI_4 * bore * bore;
+        let area_b = std::f64::consts::FRAC_PI_4 * (bore * bore - rod * rod);
+        Cylinder {
+            area_a_m2: area_a,
+            area_b_m2: area_b,
+            count: c.count as f64,
+            l1_m: c.l1_m,
+            l2_m: c.l2_m,
+            x0_m: c.x0_m,
+            stroke_m: c.stroke_m,
+            qcc_offset_rad: deg_to_rad(c.qcc_offset_deg),
+            qcc_sign: c.qcc_sign,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with(replace: &str, by: &str) -> Result<Config, ConfigError> {
+        assert!(DEFAULT_TOML.contains(replace), "test edits a line that exists: {replace}");
+        Config::from_toml_str(&DEFAULT_TOML.replacen(replace, by, 1), "test.toml")
+    }
+
+    #[test]
+    fn embedded_default_is_valid() {
+        let c = Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME).unwrap();
+        let boom = c.boom();
+        assert_eq!(boom.dt_s, 1.0e-3);
+        assert!((boom.path.end_s() - 18.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let e = with("rate_hz = 1000.0", "rate_hz = 1000.0\nrate_khz = 1.0").unwrap_err();
+        assert_eq!(e.key, "control.rate_khz");
+        assert_eq!(e.file, "test.toml");
+        assert!(e.line.is_some());
+        assert!(e.problem.contains("unknown field"), "{}", e.problem);
+    }
+
+    #[test]
+    fn missing_key_is_named() {
+        let e = with("rate_hz = 1000.0", "").unwrap_err();
+        assert!(e.key.starts_with("control"), "{e}");
+        assert!(e.problem.contains("missing field `rate_hz`"), "{e}");
+    }
+
+    #[test]
+    fn rod_not_thinner_than_bore() {
+        let e = with("rod_mm = 70.0", "rod_mm = 130.0").unwrap_err();
+        assert_eq!(e.key, "joints.lift.cylinder.rod_mm");
+        assert!(e.line.is_some());
+        assert!(e.to_string().contains("test.toml"));
+    }
+
+    #[test]
+    fn negative_area_and_non_finite() {
+        let e = with("bore_mm = 125.0", "bore_mm = -125.0").unwrap_err();
+        assert_eq!(e.key, "joints.lift.cylinder.bore_mm");
+        let e = with("rate_hz = 1000.0", "rate_hz = nan").unwrap_err();
+        assert_eq!(e.key, "control.rate_hz");
+        let e = with("rate_hz = 1000.0", "rate_hz = 0.0").unwrap_err();
+        assert_eq!(e.key, "control.rate_hz");
+    }
+
+    #[test]
+    fn stroke_must_fit_the_chain() {
+        let e = with("stroke_m = 1.00", "stroke_m = 1.40").unwrap_err();
+        assert_eq!(e.key, "joints.lift.cylinder.stroke_m");
+    }
+
+    #[test]
+    fn joint_limit_outside_stroke() {
+        let e = with("min_deg = -35.0", "min_deg = -45.0").unwrap_err();
+        assert_eq!(e.key, "joints.lift.min_deg");
+        assert!(e.problem.contains("outside the stroke"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_and_syntax_errors_have_lines() {
+        let e = with("rate_hz = 1000.0", "rate_hz = \"fast\"").unwrap_err();
+        assert_eq!(e.key, "control.rate_hz");
+        assert!(e.line.is_some());
+        let e = with("[control]", "[control").unwrap_err();
+        assert!(e.line.is_some());
+    }
+
+    #[test]
+    fn schedule_must_increase() {
+        let e = with("limit_lpm = 120.0", "limit_lpm = 120.0\nlimit_schedule = [[0.0, 120.0], [0.0, 90.0]]").unwrap_err();
+        assert_eq!(e.key, "pump.limit_schedule");
+    }
+
+    #[test]
+    fn finds_lines_of_nested_keys() {
+        let text = "[a]\nx = 1\n[a.b]\nx = 2\ny = 3\n";
+        assert_eq!(find_key_line(text, "a.x"), Some(2));
+        assert_eq!(find_key_line(text, "a.b.x"), Some(4));
+        assert_eq!(find_key_line(text, "a.b"), Some(3));
+        assert_eq!(find_key_line(text, "a.b.z"), None);
+    }
+}
