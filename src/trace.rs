@@ -1,0 +1,195 @@
+//! The per-cycle trace: one row per control cycle, built from the messages of
+//! that cycle, written as CSV (design.md §5).
+//!
+//! The offline simulation and the multi-process stack both build rows with
+//! [`TraceRow::from_messages`] and write them with [`write_header`] and
+//! [`TraceRow::write_csv`], so their files can be compared value for value.
+
+use std::io::{self, Write};
+
+use flowbound_messages::{JointState, VelocityCommand, VelocityDemand, ValveCommand, JOINTS};
+use flowbound_model::units::m3s_to_lpm;
+
+/// One control cycle. Angles rad, joint velocities rad/s, positions m, flows l/min.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TraceRow {
+    /// Control tick.
+    pub tick: u64,
+    /// Time of the sensor frame, s.
+    pub t_s: f64,
+    /// Path parameter the cycle's demand was computed at, s.
+    pub s: f64,
+    /// Scaling factor applied.
+    pub s_dot: f64,
+    /// Measured joint angles.
+    pub q: [f64; JOINTS],
+    /// Required joint velocities at `s_dot = 1`.
+    pub qd_req: [f64; JOINTS],
+    /// Commanded (limited) joint velocities.
+    pub qd_cmd: [f64; JOINTS],
+    /// Signed pump-side flow per actuator at `s_dot = 1`, l/min (+ A side).
+    pub flow_req_lpm: [f64; JOINTS],
+    /// Total required flow, l/min.
+    pub flow_req_total_lpm: f64,
+    /// Total flow after scaling, l/min.
+    pub flow_cmd_total_lpm: f64,
+    /// Pump limit enforced, l/min.
+    pub pump_limit_lpm: f64,
+    /// Flow the plant delivered in the period that produced this frame, l/min.
+    pub pump_flow_lpm: f64,
+    /// Measured tool tip.
+    pub tcp: [f64; 3],
+    /// Path position.
+    pub reference: [f64; 3],
+    /// Tracking error |tcp − ref|, mm.
+    pub err_mm: f64,
+    /// Spool commands sent for the next tick.
+    pub spool: [f64; JOINTS],
+}
+
+impl TraceRow {
+    /// The row of one cycle, from the messages that cycle produced.
+    pub fn from_messages(
+        dt_s: f64,
+        state: &JointState,
+        demand: &VelocityDemand,
+        command: &VelocityCommand,
+        valve: &ValveCommand,
+    ) -> Self {
+        let tick = state.header.tick;
+        let err: f64 = (0..3).map(|i| (state.tcp[i] - demand.tcp_ref[i]).powi(2)).sum::<f64>().sqrt();
+        TraceRow {
+            tick,
+            t_s: tick as f64 * dt_s,
+            s: demand.s,
+            s_dot: command.s_dot,
+            q: state.q,
+            qd_req: demand.qd_req,
+            qd_cmd: command.qd_cmd,
+            flow_req_lpm: command.flow_req_m3s.map(m3s_to_lpm),
+            flow_req_total_lpm: m3s_to_lpm(command.flow_req_total_m3s),
+            flow_cmd_total_lpm: m3s_to_lpm(command.flow_cmd_total_m3s),
+            pump_limit_lpm: m3s_to_lpm(command.pump_limit_m3s),
+            pump_flow_lpm: m3s_to_lpm(state.pump_flow_m3s),
+            tcp: state.tcp,
+            reference: demand.tcp_ref,
+            err_mm: err * 1000.0,
+            spool: valve.spool,
+        }
+    }
+
+    /// Writes the row as one CSV line. `{:?}` on f64 prints the shortest text
+    /// that parses back to the same bits, so a trace read back is exact.
+    pub fn write_csv<W: Write>(&self, w: &mut W) -> io::Result<()> {
+        write!(w, "{},{:?},{:?},{:?}", self.tick, self.t_s, self.s, self.s_dot)?;
+        for group in [&self.q, &self.qd_req, &self.qd_cmd, &self.flow_req_lpm] {
+            for v in group {
+                write!(w, ",{v:?}")?;
+            }
+        }
+        write!(
+            w,
+            ",{:?},{:?},{:?},{:?}",
+            self.flow_req_total_lpm, self.flow_cmd_total_lpm, self.pump_limit_lpm, self.pump_flow_lpm
+        )?;
+        for v in self.tcp.iter().chain(&self.reference) {
+            write!(w, ",{v:?}")?;
+        }
+        write!(w, ",{:?}", self.err_mm)?;
+        for v in &self.spool {
+            write!(w, ",{v:?}")?;
+        }
+        writeln!(w)
+    }
+}
+
+/// The CSV header line matching [`TraceRow::write_csv`].
+pub fn header() -> String {
+    let mut cols: Vec<String> = vec!["tick".into(), "t_s".into(), "s".into(), "s_dot".into()];
+    for prefix in ["q", "qd_req", "qd_cmd", "flow_req"] {
+        cols.extend((1..=JOINTS).map(|i| format!("{prefix}_{i}")));
+    }
+    cols.extend(
+        [
+            "flow_req_total_lpm", "flow_cmd_total_lpm", "pump_limit_lpm", "pump_flow_lpm",
+            "tcp_x", "tcp_y", "tcp_z", "ref_x", "ref_y", "ref_z", "err_mm",
+        ]
+        .map(String::from),
+    );
+    cols.extend((1..=JOINTS).map(|i| format!("spool_{i}")));
+    cols.join(",")
+}
+
+/// Writes the header line.
+pub fn write_header<W: Write>(w: &mut W) -> io::Result<()> {
+    writeln!(w, "{}", header())
+}
+
+/// Reads a trace written by [`TraceRow::write_csv`] back (for tests and tools).
+pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
+    let mut lines = text.lines();
+    let head = lines.next().ok_or("empty trace")?;
+    if head != header() {
+        return Err("unexpected trace header".into());
+    }
+    let mut rows = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let f: Vec<&str> = line.split(',').collect();
+        let num = |i: usize| -> Result<f64, String> {
+            f.get(i).ok_or(format!("row {n}: missing column {i}"))?.parse::<f64>().map_err(|e| format!("row {n}: column {i}: {e}"))
+        };
+        let arr = |start: usize| -> Result<[f64; JOINTS], String> {
+            let mut a = [0.0; JOINTS];
+            for (k, v) in a.iter_mut().enumerate() {
+                *v = num(start + k)?;
+            }
+            Ok(a)
+        };
+        let j = JOINTS;
+        let b = 4 + 4 * j;
+        rows.push(TraceRow {
+            tick: f[0].parse().map_err(|e| format!("row {n}: tick: {e}"))?,
+            t_s: num(1)?,
+            s: num(2)?,
+            s_dot: num(3)?,
+            q: arr(4)?,
+            qd_req: arr(4 + j)?,
+            qd_cmd: arr(4 + 2 * j)?,
+            flow_req_lpm: arr(4 + 3 * j)?,
+            flow_req_total_lpm: num(b)?,
+            flow_cmd_total_lpm: num(b + 1)?,
+            pump_limit_lpm: num(b + 2)?,
+            pump_flow_lpm: num(b + 3)?,
+            tcp: [num(b + 4)?, num(b + 5)?, num(b + 6)?],
+            reference: [num(b + 7)?, num(b + 8)?, num(b + 9)?],
+            err_mm: num(b + 10)?,
+            spool: arr(b + 11)?,
+        });
+    }
+    Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_round_trip_is_exact() {
+        let row = TraceRow {
+            tick: 7,
+            t_s: 0.007,
+            s: 0.1 + 0.2,
+            s_dot: 1.0 / 3.0,
+            q: [0.1, -0.2, 1e-17, std::f64::consts::PI],
+            flow_req_lpm: [-12.5, 130.0, 0.0, -0.0],
+            err_mm: 72.999999,
+            ..Default::default()
+        };
+        let mut buf = Vec::new();
+        write_header(&mut buf).unwrap();
+        row.write_csv(&mut buf).unwrap();
+        let back = parse_csv(std::str::from_utf8(&buf).unwrap()).unwrap();
+        assert_eq!(back, vec![row]);
+        assert!(header().contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm"));
+    }
+}
