@@ -2,7 +2,9 @@
 //!
 //! This crate is the `flowbound` command and the glue that is not a stage:
 //!
+//! - [`plots`]: PNG figures of a run, like the paper's Figs. 6–7.
 //! - [`trace`]: the per-cycle trace rows and their CSV format.
 #![deny(missing_docs)]
 
+pub mod plots;
 pub mod trace;
