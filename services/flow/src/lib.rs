@@ -1,1 +1,250 @@
-//! stub
+//! The flow stage: Algorithm 1 of the paper, with individual A/B valve limits
+//! and the global pump limit, and the integration of the path parameter `s`.
+//!
+//! Each cycle it takes the joint velocities the inverse kinematics requires at
+//! full path speed, computes the pump-side flow each actuator needs (eqs.
+//! (2)–(5)), finds the largest `s_dot ∈ [0, 1]` for which every valve side and
+//! the pump stay within their limits, publishes `s_dot · qd_req` and advances
+//! `s` by `s_dot · dt`.
+//!
+//! # Correction to the paper (Algorithm 1, last step)
+//!
+//! The paper prints `s_dot ← min(s_dot, Q_p / (s_dot Q_r), 1)`. With `Q_r` the
+//! total demand at `s_dot = 1`, the scaled total is `s_dot · Q_r`, so the
+//! printed form lets the total exceed `Q_p` whenever a valve limit has already
+//! cut `s_dot` below 1: `s_dot = 0.5`, `Q_r = 300`, `Q_p = 120` gives
+//! `min(0.5, 0.8, 1) = 0.5` and a total of 150 l/min. This implementation uses
+//! `s_dot ← min(s_dot, Q_p / Q_r, 1)` (0.4, total 120 l/min). Divisions are
+//! guarded: an actuator with no flow imposes no limit, and `Q_r ≈ 0` (rests,
+//! segment ends) leaves `s_dot = 1`.
+#![deny(missing_docs)]
+
+use flowbound_messages::{Header, JointState, PathProgress, VelocityCommand, VelocityDemand, JOINTS};
+use flowbound_model::config::Boom;
+use flowbound_model::hydraulics::{pump_flows, Actuator};
+use flowbound_model::schedule::PumpSchedule;
+
+/// Flows below this (m³/s, about 6e-7 l/min) count as no flow: they impose no
+/// limit, so the divisions in Algorithm 1 never divide by ~0.
+pub const FLOW_EPSILON_M3S: f64 = 1.0e-11;
+
+/// The result of Algorithm 1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scaling {
+    /// The scaling factor, in [0, 1].
+    pub s_dot: f64,
+    /// Total required flow `Q_r` at `s_dot = 1`, m³/s.
+    pub required_total_m3s: f64,
+}
+
+/// Algorithm 1 (corrected) for any number of actuators.
+///
+/// `flows` are the signed pump-side flows at `s_dot = 1` (+ A side, − B side);
+/// `a_limits`/`b_limits` the valve-side limits and `pump_limit` the global
+/// limit, all m³/s and ≥ 0. Allocation-free, O(n).
+pub fn scale(flows: &[f64], a_limits: &[f64], b_limits: &[f64], pump_limit: f64) -> Scaling {
+    debug_assert!(flows.len() == a_limits.len() && flows.len() == b_limits.len());
+    let mut s_dot: f64 = 1.0;
+    let mut required = 0.0;
+    for ((&q, &a_lim), &b_lim) in flows.iter().zip(a_limits).zip(b_limits) {
+        let magnitude = q.abs();
+        if magnitude > FLOW_EPSILON_M3S {
+            let limit = if q > 0.0 { a_lim } else { b_lim };
+            s_dot = s_dot.min(limit / magnitude);
+        }
+        required += magnitude;
+    }
+    if required > FLOW_EPSILON_M3S {
+        // Corrected last step: Q_p / Q_r, not Q_p / (s_dot · Q_r).
+        s_dot = s_dot.min(pump_limit / required);
+    }
+    Scaling { s_dot: s_dot.clamp(0.0, 1.0), required_total_m3s: required }
+}
+
+/// Whether the stage scales (the paper's algorithm) or passes the demand
+/// through unchanged (the reference run without the algorithm).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Algorithm 1 sets `s_dot`.
+    Scaled,
+    /// `s_dot = 1` always; flows are still computed and reported.
+    Unscaled,
+}
+
+/// The flow stage's state and parameters.
+#[derive(Debug, Clone)]
+pub struct FlowStage {
+    actuators: [Actuator; JOINTS],
+    a_limits: [f64; JOINTS],
+    b_limits: [f64; JOINTS],
+    pump_limit: PumpSchedule,
+    dt_s: f64,
+    end_s: f64,
+    mode: Mode,
+    s: f64,
+    seq: u64,
+}
+
+impl FlowStage {
+    /// A stage at the start of the path.
+    pub fn new(boom: &Boom, mode: Mode) -> Self {
+        FlowStage {
+            actuators: boom.actuators,
+            a_limits: boom.valve_a_limit_m3s,
+            b_limits: boom.valve_b_limit_m3s,
+            pump_limit: boom.pump_limit.clone(),
+            dt_s: boom.dt_s,
+            end_s: boom.path.end_s(),
+            mode,
+            s: 0.0,
+            seq: 0,
+        }
+    }
+
+    /// The current path parameter.
+    pub fn s(&self) -> f64 {
+        self.s
+    }
+
+    /// One cycle: `state` and `demand` of the same tick in, the limited
+    /// velocities and the path progress out. Pure apart from the stage's own
+    /// `s`; no allocation.
+    pub fn step(
+        &mut self,
+        state: &JointState,
+        demand: &VelocityDemand,
+        command: &mut VelocityCommand,
+        progress: &mut PathProgress,
+    ) {
+        self.seq += 1;
+        let t_s = demand.header.tick as f64 * self.dt_s;
+        let pump_limit = self.pump_limit.at(t_s);
+        let flows = pump_flows(&self.actuators, &state.q, &demand.qd_req);
+        let scaling = scale(&flows, &self.a_limits, &self.b_limits, pump_limit);
+        let s_dot = match self.mode {
+            Mode::Scaled => scaling.s_dot,
+            Mode::Unscaled => 1.0,
+        };
+        *command = VelocityCommand {
+            header: Header::derived(&demand.header, self.seq),
+            qd_cmd: demand.qd_req.map(|v| v * s_dot),
+            flow_req_m3s: flows,
+            flow_req_total_m3s: scaling.required_total_m3s,
+            flow_cmd_total_m3s: scaling.required_total_m3s * s_dot,
+            pump_limit_m3s: pump_limit,
+            s_dot,
+            s: demand.s,
+        };
+        // Integrate from the s the demand was computed at, so the path advances
+        // exactly by what was commanded.
+        self.s = (demand.s + s_dot * self.dt_s).min(self.end_s);
+        *progress = PathProgress {
+            header: Header::derived(&demand.header, self.seq),
+            s: self.s,
+            s_dot,
+            complete: (self.s >= self.end_s) as u32,
+            reserved: 0,
+        };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::units::{lpm_to_m3s, m3s_to_lpm};
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn paper_counter_example() {
+        // One valve halves s_dot; the total demand is 300 l/min against 120.
+        let flows = [lpm_to_m3s(200.0), lpm_to_m3s(100.0)];
+        let a = [lpm_to_m3s(100.0), lpm_to_m3s(500.0)];
+        let b = [lpm_to_m3s(500.0); 2];
+        let qp = lpm_to_m3s(120.0);
+        let qr = lpm_to_m3s(300.0);
+        // The printed last step:
+        let valve_s: f64 = 0.5;
+        let printed = valve_s.min(qp / (valve_s * qr)).min(1.0);
+        assert!((m3s_to_lpm(printed * qr) - 150.0).abs() < 1e-9, "the paper's form exceeds Q_p");
+        // Ours:
+        let ours = scale(&flows, &a, &b, qp);
+        assert!((ours.s_dot - 0.4).abs() < 1e-12);
+        assert!((m3s_to_lpm(ours.s_dot * ours.required_total_m3s) - 120.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn no_flow_means_full_speed() {
+        let s = scale(&[0.0, 0.0, 1e-14], &[1.0; 3], &[1.0; 3], 0.0);
+        assert_eq!(s.s_dot, 1.0);
+        let s = scale(&[], &[], &[], 1.0);
+        assert_eq!(s.s_dot, 1.0);
+    }
+
+    #[test]
+    fn b_side_limit_applies_to_retraction() {
+        let s = scale(&[-2.0e-3], &[10.0], &[1.0e-3], 1.0);
+        assert!((s.s_dot - 0.5).abs() < 1e-12);
+        let s = scale(&[2.0e-3], &[10.0], &[1.0e-3], 1.0);
+        assert_eq!(s.s_dot, 1.0);
+    }
+
+    /// The property of design.md: after scaling every valve side is within its
+    /// limit, the total within Q_p, s_dot ∈ [0, 1], and s_dot is maximal.
+    #[test]
+    fn property_limits_hold_and_scaling_is_maximal() {
+        let boom = flowbound_model::Config::embedded_default().boom();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+        let rel = 1e-9;
+        for case in 0..100_000 {
+            let q: [f64; JOINTS] = std::array::from_fn(|i| rng.random_range(boom.q_min[i]..boom.q_max[i]));
+            let qd: [f64; JOINTS] = std::array::from_fn(|_| {
+                if rng.random_bool(0.1) { 0.0 } else { rng.random_range(-1.0..1.0) }
+            });
+            let a: [f64; JOINTS] = std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
+            let b: [f64; JOINTS] = std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
+            let qp = lpm_to_m3s(rng.random_range(0.0..300.0));
+            let flows = pump_flows(&boom.actuators, &q, &qd);
+            let s = scale(&flows, &a, &b, qp);
+            assert!((0.0..=1.0).contains(&s.s_dot), "case {case}");
+            let mut tight = s.s_dot == 1.0;
+            let mut total = 0.0;
+            for i in 0..JOINTS {
+                let limit = if flows[i] > 0.0 { a[i] } else { b[i] };
+                let scaled = (flows[i] * s.s_dot).abs();
+                total += scaled;
+                if flows[i].abs() > FLOW_EPSILON_M3S {
+                    assert!(scaled <= limit * (1.0 + rel) + 1e-15, "case {case}: valve {i} {scaled} > {limit}");
+                    tight |= (scaled - limit).abs() <= limit * rel + 1e-15;
+                }
+            }
+            assert!(total <= qp * (1.0 + rel) + 1e-15, "case {case}: total {total} > {qp}");
+            if s.required_total_m3s > FLOW_EPSILON_M3S {
+                tight |= (total - qp).abs() <= qp * rel + 1e-15;
+            }
+            assert!(tight, "case {case}: s_dot {} is not maximal", s.s_dot);
+        }
+    }
+
+    #[test]
+    fn step_integrates_s_and_clamps_at_the_end() {
+        let boom = flowbound_model::Config::embedded_default().boom();
+        let mut stage = FlowStage::new(&boom, Mode::Scaled);
+        let state = JointState { q: boom.q_home, ..Default::default() };
+        let mut demand = VelocityDemand { qd_req: [0.0, 0.5, 0.0, 0.0], s: 1.0, ..Default::default() };
+        let (mut cmd, mut prog) = (VelocityCommand::default(), PathProgress::default());
+        stage.step(&state, &demand, &mut cmd, &mut prog);
+        assert!(cmd.s_dot < 1.0);
+        assert!(cmd.flow_cmd_total_m3s <= boom.pump_limit.at(0.0) * (1.0 + 1e-12));
+        assert!((prog.s - (1.0 + cmd.s_dot * boom.dt_s)).abs() < 1e-15);
+        assert_eq!(cmd.qd_cmd[1], 0.5 * cmd.s_dot);
+        demand.s = boom.path.end_s();
+        demand.qd_req = [0.0; JOINTS];
+        stage.step(&state, &demand, &mut cmd, &mut prog);
+        assert_eq!(prog.s, boom.path.end_s());
+        assert_eq!(prog.complete, 1);
+        let mut unscaled = FlowStage::new(&boom, Mode::Unscaled);
+        demand.qd_req = [0.0, 0.5, 0.0, 0.0];
+        unscaled.step(&state, &demand, &mut cmd, &mut prog);
+        assert_eq!(cmd.s_dot, 1.0);
+    }
+}

@@ -1,1 +1,238 @@
-//! stub
+//! The inverse-kinematics stage: closed-loop resolved-rate control with the
+//! weighted pseudo-inverse of eq. (1) and the direction-aware joint-limit
+//! weights of eq. (10).
+//!
+//! Each cycle it evaluates the path at the latest `s` from the flow stage and
+//! asks for the TCP velocity `f'(s) + K_p (f(s) − p_measured)` — the path
+//! velocity at full speed plus a correction toward the path — and turns it
+//! into joint velocities. The flow stage then scales the whole vector by
+//! `s_dot`, as Algorithm 1 does.
+//!
+//! # Correction to the paper (eq. (10), upper-limit term)
+//!
+//! The paper prints `W_i = 1 + w/(1 + e^{λ(q − q_min)}) + w/(1 + e^{λ(q − q_max)})`.
+//! The second term is ≈ w far below `q_max` and falls toward 0 beyond it: it
+//! penalizes the joint everywhere except at its upper limit. For example with
+//! w = 50, λ = 40/rad, the printed term is 50 in the middle of the range and
+//! 25 at `q_max`. The correct term is `w/(1 + e^{−λ(q − q_max)})`: ≈ 0 in the
+//! middle, w/2 at the limit, → w beyond it. The lower-limit term is right.
+//!
+//! As the paper describes, a weight applies only to a joint moving toward the
+//! limit it is nearer to; the direction is taken from the unweighted solution
+//! of the same cycle, so the stage stays a pure function of its inputs.
+#![deny(missing_docs)]
+
+use flowbound_messages::{Header, JointState, PathProgress, VelocityDemand, JOINTS};
+use flowbound_model::config::{Boom, IkConfig};
+use flowbound_model::kinematics::{Geometry, Jacobian};
+use flowbound_model::trajectory::SquarePath;
+use glam::DVec3;
+use nalgebra::{Matrix3, SVector, Vector3};
+
+/// Damping used only when `J W⁻¹ Jᵀ` is singular (a singular pose), m².
+const SINGULAR_DAMPING: f64 = 1.0e-6;
+
+/// Eq. (10), corrected and direction-aware: the weight of one joint.
+///
+/// `moving` is the sign of the joint's intended velocity. The lower term
+/// applies when the joint is in the lower half of its range and moving down,
+/// the upper term when in the upper half and moving up; otherwise 1.
+pub fn limit_weight(q: f64, moving: f64, q_min: f64, q_max: f64, w: f64, lambda: f64) -> f64 {
+    let nearer_lower = q - q_min < q_max - q;
+    if nearer_lower && moving < 0.0 {
+        1.0 + w / (1.0 + (lambda * (q - q_min)).exp())
+    } else if !nearer_lower && moving > 0.0 {
+        1.0 + w / (1.0 + (-lambda * (q - q_max)).exp())
+    } else {
+        1.0
+    }
+}
+
+/// Eq. (1): `qd = W⁻¹ Jᵀ (J W⁻¹ Jᵀ)⁻¹ v` for a diagonal `W`.
+///
+/// When `J W⁻¹ Jᵀ` cannot be inverted (a singular pose) a tiny damping term
+/// is added, which gives the least-squares answer instead of a blow-up.
+pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; JOINTS], v: DVec3) -> [f64; JOINTS] {
+    let w_inv = SVector::<f64, JOINTS>::from_fn(|i, _| 1.0 / weights[i]);
+    let jw = Jacobian::from_fn(|r, c| jac[(r, c)] * w_inv[c]);
+    let a: Matrix3<f64> = jw * jac.transpose();
+    let rhs = Vector3::new(v.x, v.y, v.z);
+    let y = a
+        .cholesky()
+        .map(|ch| ch.solve(&rhs))
+        .or_else(|| (a + Matrix3::identity() * SINGULAR_DAMPING).cholesky().map(|ch| ch.solve(&rhs)))
+        .unwrap_or_else(Vector3::zeros);
+    let qd = jw.transpose() * y;
+    std::array::from_fn(|i| qd[i])
+}
+
+/// The inverse-kinematics stage.
+#[derive(Debug, Clone)]
+pub struct IkStage {
+    geometry: Geometry,
+    path: SquarePath,
+    q_min: [f64; JOINTS],
+    q_max: [f64; JOINTS],
+    params: IkConfig,
+    seq: u64,
+}
+
+impl IkStage {
+    /// A stage for `boom` with the `[ik]` parameters.
+    pub fn new(boom: &Boom, params: &IkConfig) -> Self {
+        IkStage {
+            geometry: boom.geometry,
+            path: boom.path.clone(),
+            q_min: boom.q_min,
+            q_max: boom.q_max,
+            params: params.clone(),
+            seq: 0,
+        }
+    }
+
+    /// The joint velocities that move the TCP at `v` from pose `q`, with the
+    /// joint-limit weights.
+    pub fn joint_velocities(&self, q: &[f64; JOINTS], v: DVec3) -> [f64; JOINTS] {
+        let jac = self.geometry.jacobian(q);
+        let free = weighted_pinv_solve(&jac, &[1.0; JOINTS], v);
+        let weights: [f64; JOINTS] = std::array::from_fn(|i| {
+            limit_weight(
+                q[i],
+                free[i],
+                self.q_min[i],
+                self.q_max[i],
+                self.params.limit_weight,
+                self.params.limit_slope_per_rad,
+            )
+        });
+        weighted_pinv_solve(&jac, &weights, v)
+    }
+
+    /// One cycle: the joint state and the latest path progress in, the
+    /// velocity demand out. No allocation.
+    pub fn step(&mut self, state: &JointState, progress: &PathProgress, demand: &mut VelocityDemand) {
+        self.seq += 1;
+        let sample = self.path.sample(progress.s);
+        let tcp = DVec3::from_array(state.tcp);
+        let v = sample.velocity + (sample.position - tcp) * self.params.position_gain_per_s;
+        *demand = VelocityDemand {
+            header: Header::derived(&state.header, self.seq),
+            qd_req: self.joint_velocities(&state.q, v),
+            tcp_ref: sample.position.to_array(),
+            tcp: state.tcp,
+            s: progress.s,
+        };
+    }
+}
+
+/// Solves the pose at which the TCP is at `target`, starting from `seed`, by
+/// iterating the same weighted pseudo-inverse (used to place the simulated
+/// boom at the start of the path). Returns the pose and the remaining error, m.
+pub fn solve_pose(stage: &IkStage, seed: [f64; JOINTS], target: DVec3) -> ([f64; JOINTS], f64) {
+    let mut q = seed;
+    for _ in 0..200 {
+        let err = target - stage.geometry.forward(&q);
+        if err.length() < 1e-10 {
+            break;
+        }
+        let dq = stage.joint_velocities(&q, err);
+        for i in 0..JOINTS {
+            q[i] = (q[i] + dq[i]).clamp(stage.q_min[i], stage.q_max[i]);
+        }
+    }
+    let err = (target - stage.geometry.forward(&q)).length();
+    (q, err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::Config;
+    use rand::{Rng, SeedableRng};
+
+    fn stage() -> (IkStage, Boom) {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        (IkStage::new(&boom, &c.ik), boom)
+    }
+
+    #[test]
+    fn upper_limit_weight_is_corrected() {
+        let (w, l) = (50.0, 40.0);
+        let (lo, hi) = (-1.0, 1.0);
+        // Mid-range: no penalty either way.
+        assert!((limit_weight(0.0, 1.0, lo, hi, w, l) - 1.0).abs() < 1e-9);
+        assert!((limit_weight(0.0, -1.0, lo, hi, w, l) - 1.0).abs() < 1e-9);
+        // At the upper limit moving up: 1 + w/2; beyond it → 1 + w.
+        assert!((limit_weight(hi, 1.0, lo, hi, w, l) - (1.0 + w / 2.0)).abs() < 1e-9);
+        assert!(limit_weight(hi + 0.5, 1.0, lo, hi, w, l) > 1.0 + 0.99 * w);
+        // The paper's printed term would be ≈ w in mid-range:
+        let printed = w / (1.0 + (l * (0.0 - hi)).exp());
+        assert!(printed > 0.99 * w);
+        // Moving away from the nearer limit: no penalty.
+        assert_eq!(limit_weight(hi, -1.0, lo, hi, w, l), 1.0);
+        assert_eq!(limit_weight(lo, 1.0, lo, hi, w, l), 1.0);
+        assert!((limit_weight(lo, -1.0, lo, hi, w, l) - (1.0 + w / 2.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn pseudo_inverse_achieves_the_velocity() {
+        let (ik, boom) = stage();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..2000 {
+            let q: [f64; JOINTS] =
+                std::array::from_fn(|i| rng.random_range(boom.q_min[i] + 0.05..boom.q_max[i] - 0.05));
+            let v = DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let weights: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(1.0..50.0));
+            let jac = boom.geometry.jacobian(&q);
+            let qd = weighted_pinv_solve(&jac, &weights, v);
+            let achieved = jac * SVector::<f64, JOINTS>::from_column_slice(&qd);
+            for r in 0..3 {
+                assert!((achieved[r] - v[r]).abs() < 1e-8, "q={q:?}");
+            }
+            // It is the weighted minimum-norm solution: W-orthogonal to the
+            // null space of J (n_j = (−1)^j det of J without column j).
+            let null: [f64; JOINTS] = std::array::from_fn(|j| {
+                let cols: Vec<usize> = (0..JOINTS).filter(|&c| c != j).collect();
+                let m = Matrix3::from_fn(|r, c| jac[(r, cols[c])]);
+                if j % 2 == 0 { m.determinant() } else { -m.determinant() }
+            });
+            let jn = jac * SVector::<f64, JOINTS>::from_column_slice(&null);
+            assert!(jn.norm() < 1e-9);
+            let inner: f64 = (0..JOINTS).map(|i| weights[i] * qd[i] * null[i]).sum();
+            let scale: f64 = (0..JOINTS).map(|i| (weights[i] * qd[i] * null[i]).abs()).sum::<f64>() + 1e-12;
+            assert!(inner.abs() / scale < 1e-8, "not the weighted minimum-norm solution");
+        }
+        let _ = ik;
+    }
+
+    #[test]
+    fn heavier_weight_moves_a_joint_less() {
+        let (ik, boom) = stage();
+        let q = boom.q_home;
+        let jac = boom.geometry.jacobian(&q);
+        let v = DVec3::new(0.0, 0.0, 0.5);
+        let light = weighted_pinv_solve(&jac, &[1.0; JOINTS], v);
+        let heavy = weighted_pinv_solve(&jac, &[1.0, 1.0, 1.0, 30.0], v);
+        assert!(heavy[3].abs() < light[3].abs());
+        let _ = ik;
+    }
+
+    #[test]
+    fn step_follows_the_path_and_corrects_errors() {
+        let (mut ik, boom) = stage();
+        let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
+        assert!(err < 1e-6, "start pose error {err}");
+        let tcp = boom.geometry.forward(&q);
+        let state = JointState { q, tcp: tcp.to_array(), valid: 1, ..Default::default() };
+        let progress = PathProgress { s: 2.0, ..Default::default() };
+        let mut demand = VelocityDemand::default();
+        ik.step(&state, &progress, &mut demand);
+        let sample = boom.path.sample(2.0);
+        assert_eq!(demand.tcp_ref, sample.position.to_array());
+        let jac = boom.geometry.jacobian(&q);
+        let v = jac * SVector::<f64, JOINTS>::from_column_slice(&demand.qd_req);
+        let expected = sample.velocity + (sample.position - tcp) * 2.0;
+        assert!((DVec3::new(v[0], v[1], v[2]) - expected).length() < 1e-9);
+    }
+}

@@ -1,1 +1,298 @@
-//! stub
+//! The plant: the simulated boom (the default first process of the stack).
+//!
+//! Per valve section and step: dead-zone on the command, first-order spool
+//! lag, demanded flow `Q_dem = Q_max(direction)·|spool|`, and delivered flow
+//! `Q = Q_dem · min(1, sqrt(max(p_s − p_L, 0) / Δp_c))` with `p_L` the load
+//! pressure of the fed chamber, from the gravity load in the current pose.
+//! That is a pre-compensated load-sensing valve like the PVG: when the total
+//! demand fits the pump, `p_s = max p_L + margin` and every section gets its
+//! demand; when it does not, the pump saturates and `p_s` is solved from
+//! `Σ Q_i(p_s) = Q_pump` (monotone: bisection), so the least-loaded actuator
+//! takes the most flow and the most-loaded starves — the effect that ruins
+//! tracking without flow-bounded scaling.
+//!
+//! Cylinder velocity follows from delivered flow and area; joints are
+//! integrated and stop at their limits. Sensors are quantized like the real
+//! ones (14-bit encoders, 12-bit pressures). Everything is deterministic.
+#![deny(missing_docs)]
+
+use flowbound_messages::{Header, SensorFrame, ValveCommand, JOINTS};
+use flowbound_model::config::{Boom, Config};
+use flowbound_model::hydraulics::Actuator;
+use flowbound_model::kinematics::Geometry;
+use flowbound_model::sensors::{Encoder, PressureSensor};
+use flowbound_model::units::bar_to_pa;
+
+/// Standard gravity, m/s².
+const GRAVITY: f64 = 9.80665;
+/// Bisection iterations for the pump pressure: 2^-60 of the bracket.
+const PRESSURE_ITERATIONS: usize = 60;
+
+/// Flow division among pre-compensated sections of a saturating pump.
+///
+/// `demand` are the flows the spools ask for (≥ 0), `load` the load pressures
+/// of the fed chambers (Pa), `supply` the pump's flow, `margin` the LS margin,
+/// `compensator` the compensator Δp, `max_pressure` the relief. Returns the
+/// pump pressure and writes the delivered flows. Allocation-free.
+pub fn divide_flow(
+    demand: &[f64; JOINTS],
+    load: &[f64; JOINTS],
+    supply: f64,
+    margin: f64,
+    compensator: f64,
+    max_pressure: f64,
+    delivered: &mut [f64; JOINTS],
+) -> f64 {
+    let flows_at = |p_s: f64, out: &mut [f64; JOINTS]| -> f64 {
+        let mut total = 0.0;
+        for i in 0..JOINTS {
+            let ratio = ((p_s - load[i]).max(0.0) / compensator).sqrt().min(1.0);
+            out[i] = demand[i] * ratio;
+            total += out[i];
+        }
+        total
+    };
+    let max_load = (0..JOINTS).filter(|&i| demand[i] > 0.0).map(|i| load[i]).fold(0.0, f64::max);
+    let unsaturated = (max_load + margin).min(max_pressure);
+    if flows_at(unsaturated, delivered) <= supply {
+        return unsaturated;
+    }
+    let (mut lo, mut hi) = (0.0, unsaturated);
+    for _ in 0..PRESSURE_ITERATIONS {
+        let mid = 0.5 * (lo + hi);
+        if flows_at(mid, delivered) > supply { hi = mid } else { lo = mid }
+    }
+    // `lo` never delivers more than the supply.
+    flows_at(lo, delivered);
+    lo
+}
+
+/// The simulated boom.
+#[derive(Debug, Clone)]
+pub struct PlantSim {
+    geometry: Geometry,
+    actuators: [Actuator; JOINTS],
+    q_min: [f64; JOINTS],
+    q_max: [f64; JOINTS],
+    a_limits: [f64; JOINTS],
+    b_limits: [f64; JOINTS],
+    masses: [f64; 3],
+    dead_zone: f64,
+    spool_alpha: f64,
+    supply: f64,
+    margin: f64,
+    compensator: f64,
+    friction: f64,
+    max_pressure: f64,
+    dt_s: f64,
+    encoder: Encoder,
+    pressure_sensor: PressureSensor,
+    q: [f64; JOINTS],
+    spool: [f64; JOINTS],
+    delivered: [f64; JOINTS],
+    pump_pressure_pa: f64,
+    tick: u64,
+    seq: u64,
+}
+
+impl PlantSim {
+    /// A boom at rest at pose `q0`.
+    pub fn new(config: &Config, boom: &Boom, q0: [f64; JOINTS]) -> Self {
+        let (encoder, pressure_sensor) = PressureSensor::from_config(&config.sensors);
+        PlantSim {
+            geometry: boom.geometry,
+            actuators: boom.actuators,
+            q_min: boom.q_min,
+            q_max: boom.q_max,
+            a_limits: boom.valve_a_limit_m3s,
+            b_limits: boom.valve_b_limit_m3s,
+            masses: [config.plant.boom_mass_kg, config.plant.dipper_mass_kg, config.plant.tool_mass_kg],
+            dead_zone: config.valves.dead_zone,
+            spool_alpha: 1.0 - (-boom.dt_s / config.valves.spool_time_constant_s).exp(),
+            supply: boom.supply_m3s,
+            margin: boom.ls_margin_pa,
+            compensator: bar_to_pa(config.plant.compensator_dp_bar),
+            friction: bar_to_pa(config.plant.friction_pressure_bar),
+            max_pressure: boom.max_pressure_pa,
+            dt_s: boom.dt_s,
+            encoder,
+            pressure_sensor,
+            q: q0,
+            spool: [0.0; JOINTS],
+            delivered: [0.0; JOINTS],
+            pump_pressure_pa: 0.0,
+            tick: 0,
+            seq: 0,
+        }
+    }
+
+    /// The true joint angles (not quantized).
+    pub fn q(&self) -> [f64; JOINTS] {
+        self.q
+    }
+
+    /// The spool openings after dead-zone and lag, in [−1, 1].
+    pub fn spool_openings(&self) -> [f64; JOINTS] {
+        self.spool
+    }
+
+    /// Signed flows delivered in the last step, m³/s.
+    pub fn delivered_flows(&self) -> [f64; JOINTS] {
+        self.delivered
+    }
+
+    /// Pump pressure in the last step, Pa.
+    pub fn pump_pressure_pa(&self) -> f64 {
+        self.pump_pressure_pa
+    }
+
+    /// Gravity force each actuator must push to hold the pose (cylinders, N;
+    /// + pushes toward extension) — 0 for the slew motor.
+    pub fn holding_forces(&self) -> [f64; JOINTS] {
+        let pts = self.geometry.planar_points(&self.q);
+        let mut forces = [0.0; JOINTS];
+        // Joint j (1..=3) carries links j-1.. ; link i spans pts[i]..pts[i+1].
+        for j in 1..JOINTS {
+            let pivot_r = pts[j - 1].0;
+            let torque: f64 = (j - 1..3)
+                .map(|i| GRAVITY * self.masses[i] * (0.5 * (pts[i].0 + pts[i + 1].0) - pivot_r))
+                .sum();
+            if let Actuator::Cylinder(c) = &self.actuators[j] {
+                let ratio = c.velocity_ratio(self.q[j]);
+                forces[j] = if ratio.abs() > 1e-9 { torque / ratio } else { 0.0 };
+            }
+        }
+        forces
+    }
+
+    /// Chamber pressures from the holding forces (A, B), Pa.
+    fn chamber_pressures(&self, forces: &[f64; JOINTS]) -> ([f64; JOINTS], [f64; JOINTS]) {
+        let mut pa = [self.friction; JOINTS];
+        let mut pb = [self.friction; JOINTS];
+        for i in 0..JOINTS {
+            if let Actuator::Cylinder(c) = &self.actuators[i] {
+                let f = forces[i];
+                // The holding chamber carries the load; the other sees back-pressure.
+                pa[i] += f.max(0.0) / (c.area_a_m2 * c.count);
+                pb[i] += (-f).max(0.0) / (c.area_b_m2 * c.count);
+            }
+        }
+        (pa, pb)
+    }
+
+    /// The sensor frame for the current state.
+    pub fn frame(&self) -> SensorFrame {
+        let forces = self.holding_forces();
+        let (pa, pb) = self.chamber_pressures(&forces);
+        SensorFrame {
+            header: Header { seq: self.seq, tick: self.tick, published_ns: 0, source_frame_ns: 0 },
+            encoder_counts: self.q.map(|q| self.encoder.counts(q)),
+            pressure_a_raw: pa.map(|p| self.pressure_sensor.raw(p)),
+            pressure_b_raw: pb.map(|p| self.pressure_sensor.raw(p)),
+            valid: 1,
+            pump_flow_valid: 1,
+            pump_flow_m3s: self.delivered.iter().map(|f| f.abs()).sum(),
+        }
+    }
+
+    /// Advances one period with `command` on the valves (a non-finite or
+    /// invalid command means neutral spools) and returns the next frame.
+    pub fn step(&mut self, command: &ValveCommand) -> SensorFrame {
+        let usable = command.valid != 0 && command.spool.iter().all(|s| s.is_finite());
+        let forces = self.holding_forces();
+        let (pa, pb) = self.chamber_pressures(&forces);
+        let mut demand = [0.0; JOINTS];
+        let mut load = [0.0; JOINTS];
+        for i in 0..JOINTS {
+            let u = if usable { command.spool[i].clamp(-1.0, 1.0) } else { 0.0 };
+            let opening = (u.abs() - self.dead_zone).max(0.0) / (1.0 - self.dead_zone) * u.signum();
+            self.spool[i] += (opening - self.spool[i]) * self.spool_alpha;
+            let s = self.spool[i];
+            demand[i] = s.abs() * if s >= 0.0 { self.a_limits[i] } else { self.b_limits[i] };
+            load[i] = if s >= 0.0 { pa[i] } else { pb[i] };
+        }
+        let mut magnitude = [0.0; JOINTS];
+        self.pump_pressure_pa =
+            divide_flow(&demand, &load, self.supply, self.margin, self.compensator, self.max_pressure, &mut magnitude);
+        for i in 0..JOINTS {
+            let flow = magnitude[i] * self.spool[i].signum();
+            self.delivered[i] = flow;
+            let qd = self.actuators[i].joint_velocity(self.q[i], flow);
+            self.q[i] = (self.q[i] + qd * self.dt_s).clamp(self.q_min[i], self.q_max[i]);
+        }
+        self.tick += 1;
+        self.seq += 1;
+        self.frame()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::units::lpm_to_m3s;
+
+    #[test]
+    fn flow_division_starves_the_most_loaded() {
+        let demand = [lpm_to_m3s(60.0), lpm_to_m3s(130.0), lpm_to_m3s(100.0), lpm_to_m3s(40.0)];
+        let load = [bar_to_pa(30.0), bar_to_pa(150.0), bar_to_pa(90.0), bar_to_pa(50.0)];
+        let supply = lpm_to_m3s(180.0);
+        let mut q = [0.0; JOINTS];
+        let p_s = divide_flow(&demand, &load, supply, bar_to_pa(20.0), bar_to_pa(20.0), bar_to_pa(210.0), &mut q);
+        let total: f64 = q.iter().sum();
+        assert!(total <= supply * (1.0 + 1e-12));
+        assert!(total >= supply * (1.0 - 1e-9), "a saturated pump delivers all it has");
+        let fraction: [f64; JOINTS] = std::array::from_fn(|i| q[i] / demand[i]);
+        // The most loaded section (1) gets the smallest fraction of its demand;
+        // fractions fall with load.
+        assert!(fraction[1] < fraction[2] && fraction[2] < fraction[3] && fraction[3] <= fraction[0]);
+        assert!(p_s < bar_to_pa(170.0));
+    }
+
+    #[test]
+    fn demand_within_supply_is_met() {
+        let demand = [lpm_to_m3s(20.0), lpm_to_m3s(50.0), 0.0, lpm_to_m3s(10.0)];
+        let load = [bar_to_pa(30.0), bar_to_pa(150.0), bar_to_pa(300.0), bar_to_pa(50.0)];
+        let mut q = [0.0; JOINTS];
+        let p_s = divide_flow(&demand, &load, lpm_to_m3s(180.0), bar_to_pa(20.0), bar_to_pa(20.0), bar_to_pa(210.0), &mut q);
+        assert_eq!(q, demand);
+        assert!((p_s - bar_to_pa(170.0)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn neutral_holds_and_spool_lags() {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let mut plant = PlantSim::new(&c, &boom, boom.q_home);
+        for _ in 0..100 {
+            plant.step(&ValveCommand::neutral(Header::default()));
+        }
+        assert_eq!(plant.q(), boom.q_home);
+        let open = ValveCommand { spool: [0.0, 1.0, 0.0, 0.0], valid: 1, ..Default::default() };
+        plant.step(&open);
+        let first = plant.spool_openings()[1];
+        assert!(first > 0.0 && first < 0.05, "first-order lag: {first}");
+        for _ in 0..80 {
+            plant.step(&open);
+        }
+        // After one time constant: 1 − 1/e of the way.
+        let after = plant.spool_openings()[1];
+        assert!((after - (1.0 - (-1.0f64).exp())).abs() < 0.02, "{after}");
+        assert!(plant.q()[1] > boom.q_home[1]);
+        // A NaN command is neutral.
+        let nan = ValveCommand { spool: [f64::NAN; JOINTS], valid: 1, ..Default::default() };
+        for _ in 0..2000 {
+            plant.step(&nan);
+        }
+        assert!(plant.spool_openings()[1].abs() < 1e-9);
+    }
+
+    #[test]
+    fn lift_is_the_most_loaded() {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let plant = PlantSim::new(&c, &boom, boom.q_home);
+        let f = plant.holding_forces();
+        let (pa, _) = plant.chamber_pressures(&f);
+        assert!(pa[1] > pa[2] && pa[1] > pa[3], "{pa:?}");
+    }
+}

@@ -1,1 +1,161 @@
-//! stub
+//! The valve stage: P control plus velocity feed-forward with dead-zone
+//! inversion, from limited joint velocities to spool commands in [−1, 1].
+//!
+//! Per joint, the reference position is the integral of the commanded joint
+//! velocity (held within a band around the measurement, so it cannot wind up
+//! while the boom is starved of flow). The velocity asked of the actuator is
+//! the command plus `K_p` times the position error; its pump-side flow over
+//! the valve section's maximum flow for that direction is the normalized
+//! feed-forward, which the dead-zone inversion maps past the spool's
+//! dead-zone. The result is saturated to [−1, 1].
+//!
+//! If an input is missing, late or not finite, the caller sends
+//! [`ValveCommand::neutral`] and calls [`ValveStage::reset`]; the stage never
+//! produces a command from a bad input.
+#![deny(missing_docs)]
+
+use flowbound_messages::{Header, JointState, ValveCommand, VelocityCommand, JOINTS};
+use flowbound_model::config::{Boom, ValveControlConfig};
+use flowbound_model::hydraulics::Actuator;
+use flowbound_model::units::deg_to_rad;
+
+/// Dead-zone inversion: maps a normalized flow demand `u ∈ [−1, 1]` to the
+/// spool command that produces it through a valve with dead-zone `dz`.
+///
+/// Above `blend` the map is `sign(u)·(dz + (1 − dz)|u|)`; below it the command
+/// falls linearly to 0 so that a joint at rest does not chatter across the
+/// dead-zone. Output saturated to [−1, 1].
+pub fn invert_dead_zone(u: f64, dead_zone: f64, blend: f64) -> f64 {
+    let m = u.abs();
+    let out = if m >= blend {
+        dead_zone + (1.0 - dead_zone) * m
+    } else {
+        m / blend * (dead_zone + (1.0 - dead_zone) * blend)
+    };
+    (out * u.signum()).clamp(-1.0, 1.0)
+}
+
+/// The valve stage.
+#[derive(Debug, Clone)]
+pub struct ValveStage {
+    actuators: [Actuator; JOINTS],
+    a_limits: [f64; JOINTS],
+    b_limits: [f64; JOINTS],
+    dead_zone: f64,
+    dt_s: f64,
+    gain: f64,
+    max_error: f64,
+    blend: f64,
+    q_ref: Option<[f64; JOINTS]>,
+    seq: u64,
+}
+
+impl ValveStage {
+    /// A stage for `boom` with the `[valve_control]` gains and the valves' dead-zone.
+    pub fn new(boom: &Boom, control: &ValveControlConfig, dead_zone: f64) -> Self {
+        ValveStage {
+            actuators: boom.actuators,
+            a_limits: boom.valve_a_limit_m3s,
+            b_limits: boom.valve_b_limit_m3s,
+            dead_zone,
+            dt_s: boom.dt_s,
+            gain: control.position_gain_per_s,
+            max_error: deg_to_rad(control.max_position_error_deg),
+            blend: control.dead_zone_blend,
+            q_ref: None,
+            seq: 0,
+        }
+    }
+
+    /// Forgets the joint reference; the next valid cycle starts from the
+    /// measured pose. Called whenever the stage went neutral.
+    pub fn reset(&mut self) {
+        self.q_ref = None;
+    }
+
+    /// One cycle: the joint state and velocity command of the same tick in,
+    /// spool commands out. No allocation.
+    pub fn step(&mut self, state: &JointState, command: &VelocityCommand, out: &mut ValveCommand) {
+        self.seq += 1;
+        let q_ref = self.q_ref.get_or_insert(state.q);
+        let mut spool = [0.0; JOINTS];
+        for i in 0..JOINTS {
+            let q = state.q[i];
+            let qd = command.qd_cmd[i] + self.gain * (q_ref[i] - q);
+            let flow = self.actuators[i].pump_flow(q, qd);
+            let max_flow = if flow >= 0.0 { self.a_limits[i] } else { self.b_limits[i] };
+            spool[i] = invert_dead_zone(flow / max_flow, self.dead_zone, self.blend);
+            // Advance the reference over the coming period; keep it near the
+            // measurement so a starved joint does not wind it up.
+            q_ref[i] = (q_ref[i] + command.qd_cmd[i] * self.dt_s).clamp(q - self.max_error, q + self.max_error);
+        }
+        *out = ValveCommand { header: Header::derived(&command.header, self.seq), spool, valid: 1, reserved: 0 };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::Config;
+
+    #[test]
+    fn dead_zone_inversion_is_continuous_and_saturated() {
+        let (dz, b) = (0.3, 0.02);
+        assert_eq!(invert_dead_zone(0.0, dz, b), 0.0);
+        assert!((invert_dead_zone(0.5, dz, b) - 0.65).abs() < 1e-12);
+        assert!((invert_dead_zone(-0.5, dz, b) + 0.65).abs() < 1e-12);
+        assert_eq!(invert_dead_zone(3.0, dz, b), 1.0);
+        assert_eq!(invert_dead_zone(-3.0, dz, b), -1.0);
+        let below = invert_dead_zone(b - 1e-12, dz, b);
+        let above = invert_dead_zone(b, dz, b);
+        assert!((below - above).abs() < 1e-9);
+        // Through the plant's dead-zone the inversion gives back the demand.
+        for u in [0.05, 0.3, 0.77, 1.0] {
+            let cmd = invert_dead_zone(u, dz, b);
+            let opening = (cmd - dz) / (1.0 - dz);
+            assert!((opening - u).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn feed_forward_matches_the_valve_and_stays_bounded() {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let mut stage = ValveStage::new(&boom, &c.valve_control, c.valves.dead_zone);
+        let state = JointState { q: boom.q_home, valid: 1, ..Default::default() };
+        // Lift up at a speed needing half its A-side valve flow.
+        let per_rad = boom.actuators[1].pump_flow(boom.q_home[1], 1.0);
+        let qd = 0.5 * boom.valve_a_limit_m3s[1] / per_rad;
+        let cmd = VelocityCommand { qd_cmd: [0.0, qd, 0.0, 0.0], ..Default::default() };
+        let mut out = ValveCommand::default();
+        stage.step(&state, &cmd, &mut out);
+        assert!((out.spool[1] - (0.3 + 0.7 * 0.5)).abs() < 1e-9, "{:?}", out.spool);
+        assert_eq!(out.spool[0], 0.0);
+        assert_eq!(out.valid, 1);
+        // Huge demands saturate.
+        let cmd = VelocityCommand { qd_cmd: [5.0, -5.0, 5.0, -5.0], ..Default::default() };
+        stage.step(&state, &cmd, &mut out);
+        assert!(out.spool.iter().all(|s| s.abs() <= 1.0));
+        assert_eq!(out.spool[0], 1.0);
+        assert_eq!(out.spool[1], -1.0);
+    }
+
+    #[test]
+    fn position_error_is_corrected_and_bounded() {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let mut stage = ValveStage::new(&boom, &c.valve_control, c.valves.dead_zone);
+        let mut state = JointState { q: boom.q_home, valid: 1, ..Default::default() };
+        let cmd = VelocityCommand::default();
+        let mut out = ValveCommand::default();
+        stage.step(&state, &cmd, &mut out);
+        // The boom sagged by 0.01 rad on the lift: the stage pushes it back up.
+        state.q[1] -= 0.01;
+        stage.step(&state, &cmd, &mut out);
+        assert!(out.spool[1] > 0.0);
+        // After a reset the reference is the new pose: no correction.
+        stage.reset();
+        stage.step(&state, &cmd, &mut out);
+        assert_eq!(out.spool[1], 0.0);
+    }
+}
