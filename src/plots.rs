@@ -1,1 +1,1144 @@
-//! Plots of a trace (in progress).
+//! PNG figures of a run, drawn from its per-cycle trace ([`TraceRow`]).
+//!
+//! [`plot_run`] draws one run like the paper's Figs. 6–7: total flow against
+//! the pump limit, TCP speed, the scaling factor, the TCP path in the y–z plane
+//! and the tracking error. [`plot_comparison`] draws a scaled and an unscaled
+//! run side by side, like Figs. 9–10.
+//!
+//! Text is rendered with the DejaVu Sans font compiled into the binary
+//! (`assets/DejaVuSans.ttf`, through plotters' `ab_glyph` feature), so drawing
+//! needs no system fontconfig or freetype and looks the same on every machine.
+//!
+//! Traces are 1 ms per row, so a run is tens of thousands of rows. Curves are
+//! decimated before drawing to at most a few thousand points: quantities whose
+//! extremes matter (flows, tracking error) keep the minimum and maximum of
+//! every bucket, so a peak over the pump limit is never hidden; smooth ones
+//! (speed, scaling) keep one sample per bucket. Non-finite values break a
+//! curve instead of being drawn.
+
+use std::error::Error as StdError;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::{FontStyle, register_font};
+
+use crate::trace::TraceRow;
+
+/// The font every text of the figures is drawn with.
+const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+/// The family name the font is registered under (plotters' default family).
+const FONT: &str = "sans-serif";
+
+/// Figure size, px.
+const WIDTH: u32 = 1000;
+const HEIGHT: u32 = 500;
+/// Supersampling: figures are drawn at `SS` times the size and box-filtered
+/// down. This antialiases lines and hides plotters' `ab_glyph` glyph placement
+/// (it drops each glyph's left bearing and truncates odd half sizes, so small
+/// text looks unevenly spaced at 1×). All sizes below are final pixels.
+const SS: u32 = 2;
+/// Width of the legend column at the right of every figure, px.
+const LEGEND_W: u32 = 240;
+/// Curves are decimated to at most this many buckets.
+const MAX_BUCKETS: usize = 2000;
+/// Half-width of the central difference for speeds, rows (±10 ms at 1 ms):
+/// suppresses encoder quantization noise.
+const SPEED_HALF_WINDOW: usize = 10;
+
+const TITLE_SIZE: u32 = 22;
+const LABEL_SIZE: u32 = 15;
+const DESC_SIZE: u32 = 17;
+const LEGEND_SIZE: u32 = 16;
+const NOTE_SIZE: u32 = 13;
+/// Most tick labels on a time plot's axes.
+const X_LABELS: usize = 12;
+const Y_LABELS: usize = 8;
+
+/// Final pixels to drawing pixels.
+const fn px(v: u32) -> u32 {
+    v * SS
+}
+
+/// Final pixels to drawing pixels, for coordinates.
+const fn pxi(v: i32) -> i32 {
+    v * SS as i32
+}
+
+const BLUE_C: RGBColor = RGBColor(31, 119, 180);
+const LIGHT_BLUE_C: RGBColor = RGBColor(140, 190, 230);
+const ORANGE_C: RGBColor = RGBColor(255, 127, 14);
+const GREEN_C: RGBColor = RGBColor(44, 160, 44);
+const RED_C: RGBColor = RGBColor(214, 39, 40);
+const LIGHT_RED_C: RGBColor = RGBColor(245, 160, 150);
+const DARK_C: RGBColor = RGBColor(30, 30, 30);
+const GRAY_C: RGBColor = RGBColor(110, 110, 110);
+
+/// Why a figure could not be drawn.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    /// A trace to plot has no rows.
+    #[error("cannot plot {what}: the trace has no rows")]
+    Empty {
+        /// Which trace was empty ("run", "scaled run", "unscaled run").
+        what: &'static str,
+    },
+    /// The path end given for normalizing `s` is not a positive finite number.
+    #[error("cannot plot the run: path end end_s = {end_s} s is not a positive finite number")]
+    InvalidEnd {
+        /// The value given.
+        end_s: f64,
+    },
+    /// The output directory could not be created.
+    #[error("cannot create plot directory {}: {source}", path.display())]
+    Io {
+        /// The directory.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The embedded font could not be registered with plotters.
+    #[error("cannot register the plot font: {0}")]
+    Font(String),
+    /// Drawing or writing one figure failed (plotting backend error, or
+    /// nothing finite to draw).
+    #[error("cannot draw {}: {message}", path.display())]
+    Draw {
+        /// The PNG file being drawn.
+        path: PathBuf,
+        /// The backend's message.
+        message: String,
+    },
+}
+
+/// Writes the figures of one run into `dir` (created if missing) and returns
+/// their paths, in this order:
+///
+/// 1. `flow.png`: total flow required at full speed (`s_dot = 1`), commanded
+///    after scaling, delivered by the pump, and the pump limit, l/min.
+/// 2. `tcp_speed.png`: measured TCP speed and reference speed, m/s, each from
+///    a central difference over ±10 rows of the positions.
+/// 3. `scaling.png`: `s_dot` and normalized path parameter `s / end_s`.
+/// 4. `path_yz.png`: measured TCP path against the reference path in the y–z
+///    plane, with equal axis scaling.
+/// 5. `error.png`: tracking error, mm.
+///
+/// Every figure is titled with `label`. `end_s` is the path parameter at the
+/// end of the path, s. Errors if `rows` is empty, `end_s` is not positive, or
+/// a file cannot be written.
+pub fn plot_run(
+    dir: &Path,
+    label: &str,
+    rows: &[TraceRow],
+    end_s: f64,
+) -> Result<Vec<PathBuf>, PlotError> {
+    if rows.is_empty() {
+        return Err(PlotError::Empty { what: "run" });
+    }
+    if !(end_s.is_finite() && end_s > 0.0) {
+        return Err(PlotError::InvalidEnd { end_s });
+    }
+    prepare(dir)?;
+    let mut out = Vec::with_capacity(5);
+
+    // 1. Flow.
+    let path = dir.join("flow.png");
+    let curves = vec![
+        flow_curve(rows, "required (s_dot = 1)", RED_C, 2, |r| {
+            r.flow_req_total_lpm
+        }),
+        // Delivered before commanded, so the commanded curve is on top.
+        flow_curve(rows, "delivered by pump", GREEN_C, 2, |r| r.pump_flow_lpm),
+        flow_curve(rows, "commanded", BLUE_C, 2, |r| r.flow_cmd_total_lpm),
+        limit_curve(rows),
+    ];
+    time_plot(
+        &path,
+        &format!("{label}: total flow"),
+        "total flow (l/min)",
+        &curves,
+        YScale::FromZero,
+    )?;
+    out.push(path);
+
+    // 2. TCP speed.
+    let path = dir.join("tcp_speed.png");
+    let tcp_v = speeds(rows, |r| r.tcp);
+    let ref_v = speeds(rows, |r| r.reference);
+    let curves = vec![
+        Curve::new("TCP (measured)", BLUE_C, 2, Line::Solid, stride(&tcp_v))
+            .note(peak_note(&tcp_v, "m/s", 3)),
+        Curve::new("reference", DARK_C, 2, Line::Dashed, stride(&ref_v))
+            .note(peak_note(&ref_v, "m/s", 3)),
+    ];
+    time_plot(
+        &path,
+        &format!("{label}: TCP speed"),
+        "TCP speed (m/s)",
+        &curves,
+        YScale::FromZero,
+    )?;
+    out.push(path);
+
+    // 3. Scaling.
+    let path = dir.join("scaling.png");
+    let s_dot: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.s_dot)).collect();
+    let s_norm: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.s / end_s)).collect();
+    let min_s_dot = s_dot
+        .iter()
+        .map(|p| p.1)
+        .filter(|v| v.is_finite())
+        .reduce(f64::min);
+    let curves = vec![
+        Curve::new(
+            "scaling factor s_dot",
+            BLUE_C,
+            2,
+            Line::Solid,
+            minmax(&s_dot),
+        )
+        .note(min_s_dot.map(|v| format!("min {v:.3}"))),
+        Curve::new(
+            "path progress s / end_s",
+            ORANGE_C,
+            2,
+            Line::Solid,
+            stride(&s_norm),
+        )
+        .note(Some(format!("end_s = {end_s:.2} s"))),
+    ];
+    time_plot(
+        &path,
+        &format!("{label}: trajectory scaling"),
+        "s_dot, s / end_s (–)",
+        &curves,
+        YScale::Unit,
+    )?;
+    out.push(path);
+
+    // 4. Path in the y–z plane.
+    let path = dir.join("path_yz.png");
+    let curves = vec![
+        Curve::new(
+            "reference",
+            DARK_C,
+            2,
+            Line::Dashed,
+            yz_path(rows, |r| r.reference),
+        ),
+        Curve::new(
+            "TCP (measured)",
+            BLUE_C,
+            2,
+            Line::Solid,
+            yz_path(rows, |r| r.tcp),
+        ),
+    ];
+    yz_plot(
+        &path,
+        &format!("{label}: TCP path in the y–z plane"),
+        &curves,
+    )?;
+    out.push(path);
+
+    // 5. Tracking error.
+    let path = dir.join("error.png");
+    let err: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.err_mm)).collect();
+    let curves = vec![
+        Curve::new(
+            "tracking error |tcp − ref|",
+            RED_C,
+            2,
+            Line::Solid,
+            minmax(&err),
+        )
+        .note(peak_note(&err, "mm", 1)),
+    ];
+    time_plot(
+        &path,
+        &format!("{label}: tracking error"),
+        "tracking error (mm)",
+        &curves,
+        YScale::FromZero,
+    )?;
+    out.push(path);
+
+    Ok(out)
+}
+
+/// Writes the figures comparing a scaled and an unscaled run of the same path
+/// into `dir` (created if missing) and returns their paths, in this order:
+///
+/// 1. `comparison_path_yz.png`: reference, scaled and unscaled TCP paths in the
+///    y–z plane (like the paper's Fig. 9).
+/// 2. `comparison_error.png`: both tracking errors over time (like Fig. 10).
+/// 3. `comparison_flow.png`: required and commanded total flow of both runs
+///    against the pump limit.
+///
+/// Errors if either trace is empty or a file cannot be written.
+pub fn plot_comparison(
+    dir: &Path,
+    scaled: &[TraceRow],
+    unscaled: &[TraceRow],
+) -> Result<Vec<PathBuf>, PlotError> {
+    if scaled.is_empty() {
+        return Err(PlotError::Empty { what: "scaled run" });
+    }
+    if unscaled.is_empty() {
+        return Err(PlotError::Empty {
+            what: "unscaled run",
+        });
+    }
+    prepare(dir)?;
+    let mut out = Vec::with_capacity(3);
+
+    let path = dir.join("comparison_path_yz.png");
+    let curves = vec![
+        Curve::new(
+            "reference",
+            DARK_C,
+            2,
+            Line::Dashed,
+            yz_path(scaled, |r| r.reference),
+        ),
+        Curve::new(
+            "unscaled TCP",
+            RED_C,
+            2,
+            Line::Solid,
+            yz_path(unscaled, |r| r.tcp),
+        ),
+        Curve::new(
+            "scaled TCP",
+            BLUE_C,
+            2,
+            Line::Solid,
+            yz_path(scaled, |r| r.tcp),
+        ),
+    ];
+    yz_plot(
+        &path,
+        "Scaled vs unscaled: TCP path in the y–z plane",
+        &curves,
+    )?;
+    out.push(path);
+
+    let path = dir.join("comparison_error.png");
+    let err_s: Vec<(f64, f64)> = scaled.iter().map(|r| (r.t_s, r.err_mm)).collect();
+    let err_u: Vec<(f64, f64)> = unscaled.iter().map(|r| (r.t_s, r.err_mm)).collect();
+    let curves = vec![
+        Curve::new("unscaled", RED_C, 2, Line::Solid, minmax(&err_u))
+            .note(peak_note(&err_u, "mm", 1)),
+        Curve::new("scaled", BLUE_C, 2, Line::Solid, minmax(&err_s))
+            .note(peak_note(&err_s, "mm", 1)),
+    ];
+    time_plot(
+        &path,
+        "Scaled vs unscaled: tracking error",
+        "tracking error (mm)",
+        &curves,
+        YScale::FromZero,
+    )?;
+    out.push(path);
+
+    let path = dir.join("comparison_flow.png");
+    let curves = vec![
+        flow_curve(unscaled, "unscaled: required", LIGHT_RED_C, 3, |r| {
+            r.flow_req_total_lpm
+        }),
+        flow_curve(unscaled, "unscaled: commanded", RED_C, 2, |r| {
+            r.flow_cmd_total_lpm
+        }),
+        flow_curve(
+            scaled,
+            "scaled: required (s_dot = 1)",
+            LIGHT_BLUE_C,
+            3,
+            |r| r.flow_req_total_lpm,
+        ),
+        flow_curve(scaled, "scaled: commanded", BLUE_C, 2, |r| {
+            r.flow_cmd_total_lpm
+        }),
+        limit_curve(scaled),
+    ];
+    time_plot(
+        &path,
+        "Scaled vs unscaled: total flow",
+        "total flow (l/min)",
+        &curves,
+        YScale::FromZero,
+    )?;
+    out.push(path);
+
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------
+// Data preparation.
+
+/// A curve's points, split where a non-finite value interrupts it.
+type Segments = Vec<Vec<(f64, f64)>>;
+
+/// How a curve is stroked.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Line {
+    Solid,
+    Dashed,
+}
+
+/// One curve of a figure, with its legend entry.
+struct Curve {
+    label: String,
+    note: Option<String>,
+    color: RGBColor,
+    width: u32,
+    line: Line,
+    segments: Segments,
+}
+
+impl Curve {
+    fn new(label: &str, color: RGBColor, width: u32, line: Line, segments: Segments) -> Self {
+        Curve {
+            label: label.to_string(),
+            note: None,
+            color,
+            width,
+            line,
+            segments,
+        }
+    }
+
+    /// A second, smaller legend line under the label.
+    fn note(mut self, note: Option<String>) -> Self {
+        self.note = note;
+        self
+    }
+
+    fn style(&self) -> ShapeStyle {
+        self.color.stroke_width(px(self.width))
+    }
+}
+
+/// A total-flow curve over time, min/max decimated, its peak in the legend.
+fn flow_curve(
+    rows: &[TraceRow],
+    label: &str,
+    color: RGBColor,
+    width: u32,
+    value: impl Fn(&TraceRow) -> f64,
+) -> Curve {
+    let pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, value(r))).collect();
+    Curve::new(label, color, width, Line::Solid, minmax(&pts)).note(peak_note(&pts, "l/min", 1))
+}
+
+/// The pump limit over time, dashed.
+fn limit_curve(rows: &[TraceRow]) -> Curve {
+    let pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.pump_limit_lpm)).collect();
+    let lim = pts
+        .iter()
+        .map(|p| p.1)
+        .filter(|v| v.is_finite())
+        .reduce(f64::max);
+    Curve::new("pump limit", DARK_C, 2, Line::Dashed, minmax(&pts))
+        .note(lim.map(|v| format!("{v:.1} l/min")))
+}
+
+/// "peak X unit" of the finite values, if any.
+fn peak_note(pts: &[(f64, f64)], unit: &str, decimals: usize) -> Option<String> {
+    pts.iter()
+        .map(|p| p.1)
+        .filter(|v| v.is_finite())
+        .reduce(f64::max)
+        .map(|v| format!("peak {v:.decimals$} {unit}"))
+}
+
+/// Rows per decimation bucket for `n` points.
+fn bucket_len(n: usize) -> usize {
+    n.div_ceil(MAX_BUCKETS).max(1)
+}
+
+/// Decimates keeping, per bucket, the minimum and maximum sample in their
+/// original order: extremes survive exactly. Non-finite points split segments.
+fn minmax(pts: &[(f64, f64)]) -> Segments {
+    let k = bucket_len(pts.len());
+    let mut segs: Segments = Vec::new();
+    let mut cur: Vec<(f64, f64)> = Vec::new();
+    let mut bucket: Option<(usize, usize)> = None; // indices of min and max
+    let mut count = 0;
+    let flush = |cur: &mut Vec<(f64, f64)>, bucket: &mut Option<(usize, usize)>| {
+        if let Some((lo, hi)) = bucket.take() {
+            let (a, b) = if lo <= hi { (lo, hi) } else { (hi, lo) };
+            cur.push(pts[a]);
+            if b != a {
+                cur.push(pts[b]);
+            }
+        }
+    };
+    for (i, &(x, y)) in pts.iter().enumerate() {
+        if !(x.is_finite() && y.is_finite()) {
+            flush(&mut cur, &mut bucket);
+            count = 0;
+            if !cur.is_empty() {
+                segs.push(std::mem::take(&mut cur));
+            }
+            continue;
+        }
+        bucket = Some(match bucket {
+            None => (i, i),
+            Some((lo, hi)) => (
+                if y < pts[lo].1 { i } else { lo },
+                if y > pts[hi].1 { i } else { hi },
+            ),
+        });
+        count += 1;
+        if count == k {
+            flush(&mut cur, &mut bucket);
+            count = 0;
+        }
+    }
+    flush(&mut cur, &mut bucket);
+    if !cur.is_empty() {
+        segs.push(cur);
+    }
+    segs
+}
+
+/// Decimates keeping the first sample of every bucket and the last sample.
+/// Non-finite points split segments.
+fn stride(pts: &[(f64, f64)]) -> Segments {
+    let k = bucket_len(pts.len());
+    let mut segs: Segments = Vec::new();
+    let mut cur: Vec<(f64, f64)> = Vec::new();
+    let mut count = 0;
+    let mut last_skipped: Option<(f64, f64)> = None;
+    for &(x, y) in pts {
+        if !(x.is_finite() && y.is_finite()) {
+            if let Some(p) = last_skipped.take() {
+                cur.push(p);
+            }
+            count = 0;
+            if !cur.is_empty() {
+                segs.push(std::mem::take(&mut cur));
+            }
+            continue;
+        }
+        if count == 0 {
+            cur.push((x, y));
+            last_skipped = None;
+        } else {
+            last_skipped = Some((x, y));
+        }
+        count = (count + 1) % k;
+    }
+    if let Some(p) = last_skipped {
+        cur.push(p);
+    }
+    if !cur.is_empty() {
+        segs.push(cur);
+    }
+    segs
+}
+
+/// The (y, z) coordinates of a position over the rows, decimated.
+fn yz_path(rows: &[TraceRow], pos: impl Fn(&TraceRow) -> [f64; 3]) -> Segments {
+    let pts: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| {
+            let p = pos(r);
+            (p[1], p[2])
+        })
+        .collect();
+    stride(&pts)
+}
+
+/// Speed of a position over the rows, (t, |dp/dt|), from a central difference
+/// over ±[`SPEED_HALF_WINDOW`] rows (one-sided, shorter, at the ends). NaN where
+/// the time span is zero or a value is not finite.
+fn speeds(rows: &[TraceRow], pos: impl Fn(&TraceRow) -> [f64; 3]) -> Vec<(f64, f64)> {
+    let n = rows.len();
+    (0..n)
+        .map(|i| {
+            let lo = i.saturating_sub(SPEED_HALF_WINDOW);
+            let hi = (i + SPEED_HALF_WINDOW).min(n - 1);
+            let dt = rows[hi].t_s - rows[lo].t_s;
+            let (a, b) = (pos(&rows[lo]), pos(&rows[hi]));
+            let d = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
+            let v = if dt > 0.0 && dt.is_finite() {
+                d / dt
+            } else {
+                f64::NAN
+            };
+            (rows[i].t_s, v)
+        })
+        .collect()
+}
+
+/// Smallest and largest x and y over all curves' points, if any.
+fn bounds(curves: &[Curve]) -> Option<((f64, f64), (f64, f64))> {
+    let mut it = curves.iter().flat_map(|c| c.segments.iter().flatten());
+    let &(x0, y0) = it.next()?;
+    Some(
+        it.fold(((x0, x0), (y0, y0)), |((xl, xh), (yl, yh)), &(x, y)| {
+            ((xl.min(x), xh.max(x)), (yl.min(y), yh.max(y)))
+        }),
+    )
+}
+
+/// Widens a degenerate range so plotters gets `lo < hi`.
+fn nonempty(lo: f64, hi: f64, min_span: f64) -> (f64, f64) {
+    if hi - lo >= min_span {
+        (lo, hi)
+    } else {
+        let mid = 0.5 * (lo + hi);
+        (mid - 0.5 * min_span, mid + 0.5 * min_span)
+    }
+}
+
+/// How the y range of a time plot is chosen.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum YScale {
+    /// From 0 (or the data minimum, if negative) to a little above the maximum.
+    FromZero,
+    /// At least [0, 1], widened if the data leave it.
+    Unit,
+}
+
+/// The y range of a time plot for data in `[lo, hi]`.
+fn y_range(scale: YScale, lo: f64, hi: f64) -> (f64, f64) {
+    let (lo, hi) = match scale {
+        YScale::FromZero => (lo.min(0.0), hi.max(0.0)),
+        YScale::Unit => (lo.min(0.0), hi.max(1.0)),
+    };
+    let span = hi - lo;
+    if span > 0.0 {
+        (lo, hi + 0.06 * span)
+    } else {
+        // An all-zero curve: a unit span rather than a degenerate one.
+        (lo, lo + 1.0)
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Drawing.
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+type DrawResult<T> = Result<T, Box<dyn StdError>>;
+
+/// Registers the embedded font once per process.
+fn ensure_font() -> Result<(), PlotError> {
+    static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            register_font(FONT, FontStyle::Normal, FONT_BYTES)
+                .map_err(|_| "assets/DejaVuSans.ttf is not a valid TrueType font".to_string())
+        })
+        .clone()
+        .map_err(PlotError::Font)
+}
+
+/// Registers the font and creates the output directory.
+fn prepare(dir: &Path) -> Result<(), PlotError> {
+    ensure_font()?;
+    std::fs::create_dir_all(dir).map_err(|source| PlotError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })
+}
+
+/// Runs one figure's drawing at `SS`× into memory, box-filters it down to
+/// `WIDTH`×`HEIGHT` and writes the PNG, naming the file in any error.
+fn figure(path: &Path, draw: impl FnOnce(&Area) -> DrawResult<()>) -> Result<(), PlotError> {
+    let fail = |e: Box<dyn StdError>| PlotError::Draw {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let (w, h) = (px(WIDTH), px(HEIGHT));
+    let mut big = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut big, (w, h)).into_drawing_area();
+        draw(&root).map_err(fail)?;
+        root.present().map_err(|e| fail(e.into()))?;
+    }
+    let small = downsample(&big, w as usize, SS as usize);
+    let mut out = BitMapBackend::new(path, (WIDTH, HEIGHT));
+    out.blit_bitmap((0, 0), (WIDTH, HEIGHT), &small)
+        .map_err(|e| fail(e.into()))?;
+    out.present().map_err(|e| fail(e.into()))
+}
+
+/// Averages `k`×`k` blocks of an RGB image `w` pixels wide.
+fn downsample(src: &[u8], w: usize, k: usize) -> Vec<u8> {
+    let (sw, sh) = (w / k, src.len() / 3 / w / k);
+    let mut dst = vec![0u8; sw * sh * 3];
+    let n = (k * k) as u32;
+    for y in 0..sh {
+        for x in 0..sw {
+            let mut acc = [0u32; 3];
+            for dy in 0..k {
+                let row = ((y * k + dy) * w + x * k) * 3;
+                for px in src[row..row + 3 * k].chunks_exact(3) {
+                    for (a, &v) in acc.iter_mut().zip(px) {
+                        *a += u32::from(v);
+                    }
+                }
+            }
+            let o = (y * sw + x) * 3;
+            for (d, a) in dst[o..o + 3].iter_mut().zip(acc) {
+                *d = ((a + n / 2) / n) as u8;
+            }
+        }
+    }
+    dst
+}
+
+/// Title at the top; returns the chart area (left) and legend area (right).
+fn layout<'a>(root: &Area<'a>, title: &str) -> DrawResult<(Area<'a>, Area<'a>)> {
+    let body = root
+        .margin(px(6), 0, 0, 0)
+        .titled(title, (FONT, px(TITLE_SIZE)).into_font().color(&BLACK))?;
+    Ok(body.split_horizontally(px(WIDTH - LEGEND_W)))
+}
+
+/// Draws the legend entries top-down in the legend column.
+fn legend(area: &Area, curves: &[Curve]) -> DrawResult<()> {
+    let x0 = pxi(10);
+    let mut y = pxi(40);
+    let text = (FONT, px(LEGEND_SIZE))
+        .into_font()
+        .color(&BLACK)
+        .pos(Pos::new(HPos::Left, VPos::Center));
+    let note = (FONT, px(NOTE_SIZE))
+        .into_font()
+        .color(&GRAY_C)
+        .pos(Pos::new(HPos::Left, VPos::Center));
+    for c in curves {
+        match c.line {
+            Line::Solid => area.draw(&PathElement::new(
+                vec![(x0, y), (x0 + pxi(32), y)],
+                c.style(),
+            ))?,
+            Line::Dashed => {
+                for (a, b) in [(0, 9), (13, 22), (26, 32)] {
+                    area.draw(&PathElement::new(
+                        vec![(x0 + pxi(a), y), (x0 + pxi(b), y)],
+                        c.style(),
+                    ))?;
+                }
+            }
+        }
+        area.draw(&Text::new(c.label.clone(), (x0 + pxi(40), y), text.clone()))?;
+        y += pxi(20);
+        if let Some(n) = &c.note {
+            area.draw(&Text::new(n.clone(), (x0 + pxi(40), y), note.clone()))?;
+            y += pxi(18);
+        }
+        y += pxi(10);
+    }
+    Ok(())
+}
+
+/// Draws every curve's segments into the chart.
+fn draw_curves(
+    chart: &mut ChartContext<'_, BitMapBackend<'_>, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    curves: &[Curve],
+) -> DrawResult<()> {
+    for c in curves {
+        for seg in &c.segments {
+            match c.line {
+                Line::Solid => {
+                    chart.draw_series(LineSeries::new(seg.iter().copied(), c.style()))?;
+                }
+                Line::Dashed => {
+                    chart.draw_series(DashedLineSeries::new(
+                        seg.iter().copied(),
+                        px(9),
+                        px(5),
+                        c.style(),
+                    ))?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Tick label formatter for an axis spanning `span` with at most `labels`
+/// labels: as many decimals as the tick step needs, the same on every label.
+/// plotters picks steps of 1, 2 or 5 × 10^k, the smallest giving no more than
+/// `labels` ticks; this finds the same step.
+fn ticks(span: f64, labels: usize) -> impl Fn(&f64) -> String {
+    let raw = span / labels.saturating_sub(1).max(1) as f64;
+    let decimals = if raw.is_finite() && raw > 0.0 {
+        let mag = 10f64.powf(raw.log10().floor());
+        let step = [1.0, 2.0, 5.0, 10.0]
+            .iter()
+            .map(|m| m * mag)
+            .find(|&st| st >= raw * (1.0 - 1e-9))
+            .unwrap_or(10.0 * mag);
+        (-(step.log10() + 1e-9).floor()).clamp(0.0, 9.0) as usize
+    } else {
+        1
+    };
+    move |v: &f64| {
+        let s = format!("{v:.decimals$}");
+        // "-0.0" reads badly.
+        match s.strip_prefix('-') {
+            Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+            _ => s,
+        }
+    }
+}
+
+/// A figure of curves over time.
+fn time_plot(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    curves: &[Curve],
+    scale: YScale,
+) -> Result<(), PlotError> {
+    let Some(((x_lo, x_hi), (y_lo, y_hi))) = bounds(curves) else {
+        return Err(PlotError::Draw {
+            path: path.to_path_buf(),
+            message: "no finite values to plot".into(),
+        });
+    };
+    let (x_lo, x_hi) = nonempty(x_lo, x_hi, 1e-3);
+    let (y_lo, y_hi) = y_range(scale, y_lo, y_hi);
+    figure(path, |root| {
+        let (chart_area, legend_area) = layout(root, title)?;
+        let mut chart = ChartBuilder::on(&chart_area)
+            .margin(px(12))
+            .x_label_area_size(px(48))
+            .y_label_area_size(px(72))
+            .build_cartesian_2d(x_lo..x_hi, y_lo..y_hi)?;
+        let (fx, fy) = (ticks(x_hi - x_lo, X_LABELS), ticks(y_hi - y_lo, Y_LABELS));
+        chart
+            .configure_mesh()
+            .x_desc("time (s)")
+            .y_desc(y_desc)
+            .x_labels(X_LABELS)
+            .y_labels(Y_LABELS)
+            .x_label_formatter(&fx)
+            .y_label_formatter(&fy)
+            .label_style((FONT, px(LABEL_SIZE)))
+            .axis_desc_style((FONT, px(DESC_SIZE)))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .light_line_style(RGBColor(242, 242, 242))
+            .draw()?;
+        draw_curves(&mut chart, curves)?;
+        legend(&legend_area, curves)
+    })
+}
+
+/// A figure of paths in the y–z plane, with equal scaling on both axes.
+fn yz_plot(path: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> {
+    let Some(((y_lo, y_hi), (z_lo, z_hi))) = bounds(curves) else {
+        return Err(PlotError::Draw {
+            path: path.to_path_buf(),
+            message: "no finite positions to plot".into(),
+        });
+    };
+    figure(path, |root| {
+        let (chart_area, legend_area) = layout(root, title)?;
+        let build = |y: std::ops::Range<f64>, z: std::ops::Range<f64>| {
+            ChartBuilder::on(&chart_area)
+                .margin(px(12))
+                .x_label_area_size(px(48))
+                .y_label_area_size(px(72))
+                .build_cartesian_2d(y, z)
+        };
+        // Building a chart without a caption draws nothing: measure the
+        // plotting area first, then widen the ranges to one metre per pixel
+        // ratio on both axes.
+        let (w, h) = build(0.0..1.0, 0.0..1.0)?.plotting_area().dim_in_pixel();
+        let (w, h) = (f64::from(w.max(1)), f64::from(h.max(1)));
+        let span = (y_hi - y_lo).max(z_hi - z_lo).max(1e-3);
+        let pad = 0.06 * span;
+        let m_per_px = ((y_hi - y_lo + 2.0 * pad) / w).max((z_hi - z_lo + 2.0 * pad) / h);
+        let (yc, zc) = (0.5 * (y_lo + y_hi), 0.5 * (z_lo + z_hi));
+        let (hy, hz) = (0.5 * m_per_px * w, 0.5 * m_per_px * h);
+        let mut chart = build(yc - hy..yc + hy, zc - hz..zc + hz)?;
+        // About one label per 70 px, and the same step on both axes.
+        let (nx, ny) = (
+            (w / f64::from(px(70))) as usize,
+            (h / f64::from(px(70))) as usize,
+        );
+        let (nx, ny) = (nx.max(2), ny.max(2));
+        let step_y = 2.0 * hy / nx.saturating_sub(1).max(1) as f64;
+        let step_z = 2.0 * hz / ny.saturating_sub(1).max(1) as f64;
+        let (nx, ny) = if step_y > step_z {
+            (nx, ((2.0 * hz / step_y) as usize + 1).max(2))
+        } else {
+            (((2.0 * hy / step_z) as usize + 1).max(2), ny)
+        };
+        let f = ticks(2.0 * hy, nx);
+        chart
+            .configure_mesh()
+            .x_desc("y (m)")
+            .y_desc("z (m)")
+            .x_labels(nx)
+            .y_labels(ny)
+            .x_label_formatter(&f)
+            .y_label_formatter(&f)
+            .label_style((FONT, px(LABEL_SIZE)))
+            .axis_desc_style((FONT, px(DESC_SIZE)))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .light_line_style(RGBColor(242, 242, 242))
+            .draw()?;
+        draw_curves(&mut chart, curves)?;
+        // Mark where each path starts.
+        for c in curves {
+            if let Some(&p) = c.segments.first().and_then(|s| s.first()) {
+                chart.draw_series(std::iter::once(Circle::new(p, px(4), c.color.filled())))?;
+            }
+        }
+        legend(&legend_area, curves)?;
+        let note = (FONT, px(NOTE_SIZE))
+            .into_font()
+            .color(&GRAY_C)
+            .pos(Pos::new(HPos::Left, VPos::Center));
+        let (_, lh) = legend_area.dim_in_pixel();
+        legend_area.draw(&Text::new(
+            "dots mark the start",
+            (pxi(50), lh as i32 - pxi(50)),
+            note.clone(),
+        ))?;
+        legend_area.draw(&Text::new(
+            "equal scale on y and z",
+            (pxi(50), lh as i32 - pxi(30)),
+            note,
+        ))?;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+
+    /// A fresh directory under the system temp dir, removed on drop unless
+    /// `FLOWBOUND_KEEP_PLOTS` is set (to look at the figures).
+    struct TempDir(PathBuf);
+
+    impl TempDir {
+        fn new(name: &str) -> Self {
+            let nanos = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos())
+                .unwrap_or(0);
+            let dir = std::env::temp_dir().join(format!(
+                "flowbound-plots-{name}-{}-{nanos}",
+                std::process::id()
+            ));
+            std::fs::create_dir_all(&dir).unwrap();
+            TempDir(dir)
+        }
+    }
+
+    impl Drop for TempDir {
+        fn drop(&mut self) {
+            if std::env::var_os("FLOWBOUND_KEEP_PLOTS").is_some() {
+                eprintln!("plots kept in {}", self.0.display());
+            } else {
+                let _ = std::fs::remove_dir_all(&self.0);
+            }
+        }
+    }
+
+    /// The reference point on a 1 m square in the y–z plane at fraction
+    /// `u` in [0, 1] of the way round.
+    fn square(u: f64) -> [f64; 3] {
+        let (y0, z0) = (3.0, 1.0);
+        let e = 4.0 * u.clamp(0.0, 1.0);
+        let (k, f) = ((e.floor() as usize).min(3), e - e.floor().min(3.0));
+        let (y, z) = match k {
+            0 => (f, 0.0),
+            1 => (1.0, f),
+            2 => (1.0 - f, 1.0),
+            _ => (0.0, 1.0 - f),
+        };
+        [0.5, y0 + y, z0 + z]
+    }
+
+    /// `n` rows at 1 ms of a point going round the square, the TCP lagging a
+    /// little and quantized to 1 mm; the flow demand peaks over the limit.
+    fn trace(n: usize, scaled: bool) -> Vec<TraceRow> {
+        let end_s = n as f64 * 1e-3;
+        (0..n)
+            .map(|i| {
+                let t = i as f64 * 1e-3;
+                let u = t / end_s;
+                let req = 250.0 * (std::f64::consts::PI * 4.0 * u).sin().powi(2);
+                let s_dot = if scaled && req > 120.0 {
+                    120.0 / req
+                } else {
+                    1.0
+                };
+                let reference = square(u);
+                let lag = if scaled { 0.01 } else { 0.04 };
+                // Averaging two lagged points cuts the corners.
+                let (a, b) = (square(u - lag), square(u - 2.0 * lag));
+                let tcp = [0, 1, 2].map(|k| (500.0 * (a[k] + b[k])).round() / 1000.0);
+                let err: f64 = (0..3)
+                    .map(|k| (tcp[k] - reference[k]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                TraceRow {
+                    tick: i as u64,
+                    t_s: t,
+                    s: t,
+                    s_dot,
+                    flow_req_total_lpm: req,
+                    flow_cmd_total_lpm: req * s_dot,
+                    pump_limit_lpm: 120.0,
+                    pump_flow_lpm: (req * s_dot).min(118.0),
+                    tcp,
+                    reference,
+                    err_mm: err * 1000.0,
+                    ..Default::default()
+                }
+            })
+            .collect()
+    }
+
+    fn assert_pngs(paths: &[PathBuf], dir: &Path, names: &[&str]) {
+        assert_eq!(paths.len(), names.len());
+        for (p, name) in paths.iter().zip(names) {
+            assert_eq!(p, &dir.join(name));
+            let bytes = std::fs::read(p).unwrap();
+            assert!(bytes.len() > 1000, "{} is too small", p.display());
+            assert_eq!(bytes[..8], PNG_SIGNATURE, "{} is not a PNG", p.display());
+        }
+    }
+
+    #[test]
+    fn plot_run_writes_five_pngs() {
+        let dir = TempDir::new("run");
+        let rows = trace(24_000, true);
+        let t = std::time::Instant::now();
+        let paths = plot_run(&dir.0, "synthetic run", &rows, 24.0).unwrap();
+        eprintln!("plot_run: {:?}", t.elapsed());
+        assert_pngs(
+            &paths,
+            &dir.0,
+            &[
+                "flow.png",
+                "tcp_speed.png",
+                "scaling.png",
+                "path_yz.png",
+                "error.png",
+            ],
+        );
+    }
+
+    #[test]
+    fn plot_comparison_writes_three_pngs() {
+        let dir = TempDir::new("comparison");
+        let paths = plot_comparison(&dir.0, &trace(5000, true), &trace(3500, false)).unwrap();
+        assert_pngs(
+            &paths,
+            &dir.0,
+            &[
+                "comparison_path_yz.png",
+                "comparison_error.png",
+                "comparison_flow.png",
+            ],
+        );
+    }
+
+    #[test]
+    fn empty_input_is_an_error() {
+        let dir = TempDir::new("empty");
+        let rows = trace(100, true);
+        assert!(matches!(
+            plot_run(&dir.0, "x", &[], 1.0),
+            Err(PlotError::Empty { .. })
+        ));
+        assert!(matches!(
+            plot_comparison(&dir.0, &[], &rows),
+            Err(PlotError::Empty { .. })
+        ));
+        assert!(matches!(
+            plot_comparison(&dir.0, &rows, &[]),
+            Err(PlotError::Empty { .. })
+        ));
+        assert!(matches!(
+            plot_run(&dir.0, "x", &rows, 0.0),
+            Err(PlotError::InvalidEnd { .. })
+        ));
+        assert!(matches!(
+            plot_run(&dir.0, "x", &rows, f64::NAN),
+            Err(PlotError::InvalidEnd { .. })
+        ));
+    }
+
+    #[test]
+    fn degenerate_input_does_not_panic() {
+        let dir = TempDir::new("degenerate");
+        // One row, all zeros: nothing to differentiate, zero spans everywhere.
+        let one = [TraceRow::default()];
+        let _ = plot_run(&dir.0, "one row", &one, 1.0);
+        let _ = plot_comparison(&dir.0, &one, &one);
+        // Non-finite values in the middle of a trace break curves, not drawing.
+        let mut rows = trace(500, false);
+        rows[200].flow_req_total_lpm = f64::NAN;
+        rows[250].tcp = [f64::INFINITY; 3];
+        rows[300].err_mm = f64::NAN;
+        plot_run(&dir.0, "with gaps", &rows, 0.5).unwrap();
+        // All non-finite: an error naming the file, not a panic.
+        let bad: Vec<TraceRow> = (0..10)
+            .map(|_| TraceRow {
+                t_s: f64::NAN,
+                ..Default::default()
+            })
+            .collect();
+        match plot_run(&dir.0, "bad", &bad, 1.0) {
+            Err(PlotError::Draw { path, .. }) => assert!(path.ends_with("flow.png")),
+            other => panic!("expected a draw error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn minmax_keeps_extremes_and_splits_at_gaps() {
+        let mut pts: Vec<(f64, f64)> = (0..20_000).map(|i| (i as f64, (i % 97) as f64)).collect();
+        pts[12_345].1 = 1000.0;
+        let segs = minmax(&pts);
+        assert_eq!(segs.len(), 1);
+        assert!(segs[0].len() <= 2 * MAX_BUCKETS);
+        assert!(segs[0].contains(&(12_345.0, 1000.0)));
+        assert!(segs[0].windows(2).all(|w| w[0].0 < w[1].0));
+        pts[500].1 = f64::NAN;
+        assert_eq!(minmax(&pts).len(), 2);
+        let s = stride(&pts);
+        assert_eq!(s.len(), 2);
+        assert_eq!(s[1].last(), Some(&(19_999.0, (19_999 % 97) as f64)));
+    }
+
+    #[test]
+    fn speed_is_central_difference() {
+        // 0.3 m/s along y, positions quantized to 1 mm: at most 1 mm / 20 ms off.
+        let rows: Vec<TraceRow> = (0..200)
+            .map(|i| {
+                let t = i as f64 * 1e-3;
+                let y = (0.3 * t * 1000.0).round() / 1000.0;
+                TraceRow {
+                    t_s: t,
+                    tcp: [0.0, y, 0.0],
+                    ..Default::default()
+                }
+            })
+            .collect();
+        let v = speeds(&rows, |r| r.tcp);
+        for &(_, s) in &v[10..190] {
+            assert!((s - 0.3).abs() <= 0.05 + 1e-9, "speed {s}");
+        }
+        assert!(speeds(&rows[..1], |r| r.tcp)[0].1.is_nan());
+    }
+}

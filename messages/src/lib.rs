@@ -15,6 +15,8 @@
 //! can be measured at any stage.
 #![deny(missing_docs)]
 
+use iceoryx2::prelude::ZeroCopySend;
+
 /// Number of joints (and actuators) of the boom: slew, lift, dipper, tilt.
 ///
 /// This is the fixed capacity of every per-joint array in the messages.
@@ -38,7 +40,8 @@ pub trait Topic: Copy + Default {
 
 /// Bookkeeping carried by every message.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("flowbound.Header.v1")]
 pub struct Header {
     /// Per-publisher sequence number, starting at 1 (0 means "never written").
     pub seq: u64,
@@ -71,7 +74,8 @@ fn all_finite(values: &[f64]) -> bool {
 /// Raw sensor data from the plant (simulator or real I/O): what the boom's
 /// sensors report, quantized as they report it.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.SensorFrame.v1")]
 pub struct SensorFrame {
     /// Header; `tick` counts plant periods from 0.
     pub header: Header,
@@ -105,7 +109,8 @@ impl Topic for SensorFrame {
 
 /// Joint-space state estimated from a sensor frame.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.JointState.v1")]
 pub struct JointState {
     /// Header, derived from the sensor frame.
     pub header: Header,
@@ -148,7 +153,8 @@ impl Topic for JointState {
 /// Joint velocities the inverse kinematics requires to follow the path at
 /// full speed (`s_dot = 1`).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.VelocityDemand.v1")]
 pub struct VelocityDemand {
     /// Header, derived from the joint state.
     pub header: Header,
@@ -180,7 +186,8 @@ impl Topic for VelocityDemand {
 
 /// The path parameter and its rate, published by the flow stage.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.PathProgress.v1")]
 pub struct PathProgress {
     /// Header, derived from the demand it answers.
     pub header: Header,
@@ -209,7 +216,8 @@ impl Topic for PathProgress {
 
 /// Flow-limited joint velocities and the flows behind them.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.VelocityCommand.v1")]
 pub struct VelocityCommand {
     /// Header, derived from the demand.
     pub header: Header,
@@ -251,7 +259,8 @@ impl Topic for VelocityCommand {
 
 /// Spool commands for the valve sections, the last stage's output.
 #[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.ValveCommand.v1")]
 pub struct ValveCommand {
     /// Header, derived from the velocity command.
     pub header: Header,

@@ -55,6 +55,8 @@ pub struct PathSample {
     pub velocity: DVec3,
     /// Segment index (0-based); during the rest after segment k, k.
     pub segment: usize,
+    /// `false` during the rest after a segment (and past the end).
+    pub moving: bool,
 }
 
 /// A closed polygon of rest-to-rest quintic segments.
@@ -112,11 +114,11 @@ impl SquarePath {
         let a = self.corners[segment];
         let b = self.corners[(segment + 1) % n];
         if local >= self.segment_time_s {
-            return PathSample { position: b, velocity: DVec3::ZERO, segment };
+            return PathSample { position: b, velocity: DVec3::ZERO, segment, moving: false };
         }
         let u = self.blend.position(local);
         let du = self.blend.velocity(local);
-        PathSample { position: a + (b - a) * u, velocity: (b - a) * du, segment }
+        PathSample { position: a + (b - a) * u, velocity: (b - a) * du, segment, moving: true }
     }
 }
 

@@ -1,0 +1,86 @@
+//! Writing a simulation's results: `trace.csv`, `summary.json`, the plots, and
+//! the side-by-side table printed at the end.
+
+use std::fmt::Write as _;
+use std::fs::{self, File};
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use crate::simulate::{Run, Summary};
+use crate::trace;
+
+/// Errors writing results.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// A file could not be written.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: io::Error,
+    },
+    /// A plot could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] crate::plots::PlotError),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io { path: path.to_path_buf(), source }
+}
+
+/// Writes `rows` as `path` in the trace CSV format.
+pub fn write_trace(path: &Path, rows: &[trace::TraceRow]) -> Result<(), ReportError> {
+    let file = File::create(path).map_err(io_err(path))?;
+    let mut w = BufWriter::new(file);
+    trace::write_header(&mut w).map_err(io_err(path))?;
+    for row in rows {
+        row.write_csv(&mut w).map_err(io_err(path))?;
+    }
+    w.flush().map_err(io_err(path))
+}
+
+/// Writes one run into `dir` (created if needed): `trace.csv`,
+/// `summary.json` and the PNG plots. Returns the files written.
+pub fn write_run(dir: &Path, run: &Run, end_s: f64) -> Result<Vec<PathBuf>, ReportError> {
+    fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let trace_path = dir.join("trace.csv");
+    write_trace(&trace_path, &run.rows)?;
+    let summary_path = dir.join("summary.json");
+    let json = serde_json::to_string_pretty(&run.summary).expect("summary serializes");
+    fs::write(&summary_path, json + "\n").map_err(io_err(&summary_path))?;
+    let mut files = vec![trace_path, summary_path];
+    files.extend(crate::plots::plot_run(dir, &run.summary.mode, &run.rows, end_s)?);
+    Ok(files)
+}
+
+/// The side-by-side table of runs, one column per run.
+pub fn side_by_side(summaries: &[&Summary]) -> String {
+    let mut out = String::new();
+    let _ = write!(out, "{:<34}", "");
+    for s in summaries {
+        let _ = write!(out, "{:>12}", s.mode);
+    }
+    out.push('\n');
+    let mut line = |label: &str, f: &dyn Fn(&Summary) -> String| {
+        let _ = write!(out, "{label:<34}");
+        for s in summaries {
+            let _ = write!(out, "{:>12}", f(s));
+        }
+        out.push('\n');
+    };
+    line("completion time (s)", &|s| {
+        if s.completed { format!("{:.3}", s.completion_time_s) } else { "incomplete".into() }
+    });
+    line("peak required flow (l/min)", &|s| format!("{:.1}", s.peak_required_lpm));
+    line("peak commanded flow (l/min)", &|s| format!("{:.1}", s.peak_commanded_lpm));
+    line("peak delivered pump flow (l/min)", &|s| format!("{:.1}", s.peak_pump_lpm));
+    line("max tracking error (mm)", &|s| format!("{:.1}", s.max_err_mm));
+    let n = summaries.iter().map(|s| s.segments.len()).max().unwrap_or(0);
+    for k in 0..n {
+        line(&format!("mean s_dot, segment {}", k + 1), &|s| {
+            s.segments.get(k).map(|g| format!("{:.3}", g.mean_s_dot)).unwrap_or_default()
+        });
+    }
+    out
+}
