@@ -1,1 +1,97 @@
-fn main(){}
+//! Benchmarks of the hot-path steps and the whole offline run.
+//!
+//! `cargo bench --bench steps` prints, for each case, the median over 31
+//! samples (and the min–max spread) of the time per call. These machines are
+//! shared and noisy: read medians, compare ratios within one run.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use flowbound::simulate::{run, Lockstep};
+use flowbound_flow::{scale, FlowStage, Mode};
+use flowbound_ik::IkStage;
+use flowbound_messages::{JointState, PathProgress, VelocityCommand, VelocityDemand};
+use flowbound_model::Config;
+
+const SAMPLES: usize = 31;
+
+/// Median, min and max ns per call of `f`, with `iters` calls per sample.
+fn measure(iters: u64, mut f: impl FnMut()) -> (f64, f64, f64) {
+    for _ in 0..iters.min(10_000) {
+        f();
+    }
+    let mut per_call: Vec<f64> = (0..SAMPLES)
+        .map(|_| {
+            let start = Instant::now();
+            for _ in 0..iters {
+                f();
+            }
+            start.elapsed().as_nanos() as f64 / iters as f64
+        })
+        .collect();
+    per_call.sort_by(f64::total_cmp);
+    (per_call[SAMPLES / 2], per_call[0], per_call[SAMPLES - 1])
+}
+
+fn report(name: &str, (median, min, max): (f64, f64, f64)) -> f64 {
+    println!("{name:<40} median {median:>12.1} ns   [{min:.1} … {max:.1}]");
+    median
+}
+
+fn main() {
+    let config = Config::embedded_default();
+    let boom = config.boom();
+
+    // One ik + flow step at a pose on the path, mid-segment 2.
+    let mut sim = Lockstep::new(&config, Mode::Scaled).unwrap();
+    for _ in 0..6500 {
+        sim.step();
+    }
+    let q = sim.plant().q();
+    let state = JointState { q, tcp: boom.geometry.forward(&q).to_array(), valid: 1, ..Default::default() };
+    let progress = PathProgress { s: 6.5, ..Default::default() };
+    let mut ik = IkStage::new(&boom, &config.ik);
+    let mut flow = FlowStage::new(&boom, Mode::Scaled);
+    let (mut demand, mut command, mut out_progress) =
+        (VelocityDemand::default(), VelocityCommand::default(), PathProgress::default());
+    report(
+        "ik + flow step (4 joints)",
+        measure(200_000, || {
+            ik.step(black_box(&state), black_box(&progress), &mut demand);
+            flow.step(&state, &demand, &mut command, &mut out_progress);
+            black_box(&command);
+        }),
+    );
+
+    // Algorithm 1 alone: cost should grow linearly with the actuator count.
+    let mut per_actuator = Vec::new();
+    for n in [4usize, 16, 64] {
+        let flows: Vec<f64> = (0..n).map(|i| ((i as f64 * 0.7).sin()) * 2.0e-3).collect();
+        let a = vec![1.5e-3; n];
+        let b = vec![1.2e-3; n];
+        let t = report(
+            &format!("algorithm 1, {n} actuators"),
+            measure(1_000_000, || {
+                black_box(scale(black_box(&flows), black_box(&a), black_box(&b), black_box(2.0e-3)));
+            }),
+        );
+        per_actuator.push((n, t / n as f64));
+    }
+    for (n, t) in &per_actuator {
+        println!("{:<40} {t:>19.2} ns per actuator", format!("  algorithm 1, {n} actuators"));
+    }
+
+    // The whole simulate run (scaled), against real time.
+    let mut cycles = 0usize;
+    let (median, min, max) = measure(3, || {
+        let r = run(&config, Mode::Scaled).unwrap();
+        cycles = r.rows.len();
+        black_box(r);
+    });
+    report("simulate --mode scaled (whole run)", (median, min, max));
+    let simulated_s = cycles as f64 * boom.dt_s;
+    println!(
+        "{:<40} {:>19.0}× real time ({cycles} cycles, {simulated_s:.3} s simulated)",
+        "  simulate speed", simulated_s / (median * 1e-9)
+    );
+}
