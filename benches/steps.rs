@@ -7,8 +7,8 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use flowbound::simulate::{run, Lockstep};
-use flowbound_flow::{scale, FlowStage, Mode};
+use flowbound::simulate::{Lockstep, run};
+use flowbound_flow::{FlowStage, Mode, scale};
 use flowbound_ik::IkStage;
 use flowbound_messages::{JointState, PathProgress, VelocityCommand, VelocityDemand};
 use flowbound_model::Config;
@@ -48,12 +48,23 @@ fn main() {
         sim.step();
     }
     let q = sim.plant().q();
-    let state = JointState { q, tcp: boom.geometry.forward(&q).to_array(), valid: 1, ..Default::default() };
-    let progress = PathProgress { s: 6.5, ..Default::default() };
+    let state = JointState {
+        q,
+        tcp: boom.geometry.forward(&q).to_array(),
+        valid: 1,
+        ..Default::default()
+    };
+    let progress = PathProgress {
+        s: 6.5,
+        ..Default::default()
+    };
     let mut ik = IkStage::new(&boom, &config.ik);
     let mut flow = FlowStage::new(&boom, Mode::Scaled);
-    let (mut demand, mut command, mut out_progress) =
-        (VelocityDemand::default(), VelocityCommand::default(), PathProgress::default());
+    let (mut demand, mut command, mut out_progress) = (
+        VelocityDemand::default(),
+        VelocityCommand::default(),
+        PathProgress::default(),
+    );
     report(
         "ik + flow step (4 joints)",
         measure(200_000, || {
@@ -72,13 +83,21 @@ fn main() {
         let t = report(
             &format!("algorithm 1, {n} actuators"),
             measure(1_000_000, || {
-                black_box(scale(black_box(&flows), black_box(&a), black_box(&b), black_box(2.0e-3)));
+                black_box(scale(
+                    black_box(&flows),
+                    black_box(&a),
+                    black_box(&b),
+                    black_box(2.0e-3),
+                ));
             }),
         );
         per_actuator.push((n, t / n as f64));
     }
     for (n, t) in &per_actuator {
-        println!("{:<40} {t:>19.2} ns per actuator", format!("  algorithm 1, {n} actuators"));
+        println!(
+            "{:<40} {t:>19.2} ns per actuator",
+            format!("  algorithm 1, {n} actuators")
+        );
     }
 
     // The whole simulate run (scaled), against real time.
@@ -92,6 +111,7 @@ fn main() {
     let simulated_s = cycles as f64 * boom.dt_s;
     println!(
         "{:<40} {:>19.0}× real time ({cycles} cycles, {simulated_s:.3} s simulated)",
-        "  simulate speed", simulated_s / (median * 1e-9)
+        "  simulate speed",
+        simulated_s / (median * 1e-9)
     );
 }

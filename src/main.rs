@@ -24,6 +24,8 @@ struct Cli {
 enum Command {
     /// Run the five stages in lockstep in one process (no IPC), deterministic.
     Simulate(SimulateArgs),
+    /// Run the five-process real-time stack over iceoryx2 (the main job).
+    Launch(LaunchArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
     CheckConfig {
         /// The file to check.
@@ -53,6 +55,32 @@ struct SimulateArgs {
     out: Option<PathBuf>,
 }
 
+#[derive(clap::Args)]
+struct LaunchArgs {
+    /// Configuration file (default: the embedded X88 boom).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run folder (default: a new folder under runs/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// SCHED_FIFO priorities per stage and mlockall (warns and continues where refused).
+    #[arg(long)]
+    rt: bool,
+    /// Run this long, s, holding the end of the path after it completes
+    /// (default: stop when the path completes).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Run without flow scaling (the reference run).
+    #[arg(long)]
+    unscaled: bool,
+    /// No status line.
+    #[arg(long)]
+    quiet: bool,
+    /// Fault injection for tests: STAGE:SPEC, e.g. `ik:nan@2000`.
+    #[arg(long, hide = true)]
+    fault: Option<String>,
+}
+
 /// Loads `--config FILE` or the embedded default.
 fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
     match path {
@@ -63,7 +91,10 @@ fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
 
 /// A fresh folder name under `runs/`.
 fn default_out(kind: &str) -> PathBuf {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
     PathBuf::from("runs").join(format!("{kind}-{secs}-{}", std::process::id()))
 }
 
@@ -83,22 +114,73 @@ fn simulate(args: &SimulateArgs, config: &Config) -> anyhow::Result<()> {
         runs.push(run);
     }
     if let [a, b] = runs.as_slice() {
-        let (scaled, unscaled) = if a.summary.mode == "scaled" { (a, b) } else { (b, a) };
+        let (scaled, unscaled) = if a.summary.mode == "scaled" {
+            (a, b)
+        } else {
+            (b, a)
+        };
         flowbound::plots::plot_comparison(&out, &scaled.rows, &unscaled.rows)?;
     }
     let summaries: Vec<_> = runs.iter().map(|r| &r.summary).collect();
     println!("{}", report::side_by_side(&summaries));
     println!("results in {}", out.display());
     if runs.iter().any(|r| !r.summary.completed) {
-        anyhow::bail!("a run did not complete the path within {}× its nominal time", simulate::TIMEOUT_FACTOR);
+        anyhow::bail!(
+            "a run did not complete the path within {}× its nominal time",
+            simulate::TIMEOUT_FACTOR
+        );
     }
     Ok(())
+}
+
+fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Result<bool> {
+    use flowbound::stack::launch::{LaunchOptions, histogram_table, launch};
+    use flowbound::stack::stages::Stage;
+    let fault = match &args.fault {
+        None => None,
+        Some(spec) => {
+            let (name, what) = spec.split_once(':').context("--fault wants STAGE:SPEC")?;
+            let stage = Stage::ALL
+                .into_iter()
+                .find(|s| s.name() == name)
+                .context("--fault: unknown stage")?;
+            Some((stage, what.to_string()))
+        }
+    };
+    let opts = LaunchOptions {
+        out: args.out.clone().unwrap_or_else(|| default_out("launch")),
+        rt: args.rt || config.stack.realtime,
+        duration_s: args.duration,
+        unscaled: args.unscaled,
+        bin_dir: None,
+        fault,
+        progress: !args.quiet,
+    };
+    flowbound::stack::signals::install();
+    let report = launch(config, config_text, &opts)?;
+    println!("{}", histogram_table(&report));
+    println!(
+        "cycles {}  missed deadlines {}  completed {}  completion time {:.3} s  peak commanded flow {:.1} l/min  max tracking error {:.1} mm",
+        report.cycles,
+        report.missed_deadlines,
+        report.completed,
+        report.completion_time_s,
+        report.peak_commanded_lpm,
+        report.max_err_mm
+    );
+    println!("results in {}", opts.out.display());
+    if let Some(f) = &report.failure {
+        eprintln!("flowbound: launch failed: {f}");
+        return Ok(false);
+    }
+    Ok(true)
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let config_path = match &cli.command {
         Command::Simulate(a) => a.config.as_deref(),
+        Command::Launch(a) => a.config.as_deref(),
         Command::CheckConfig { file } => Some(file.as_path()),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
@@ -114,6 +196,18 @@ fn main() -> ExitCode {
     };
     let result = match &cli.command {
         Command::Simulate(args) => simulate(args, &config),
+        Command::Launch(args) => {
+            // Validated above; the stages read the same text from the run folder.
+            let text = match config_path {
+                Some(p) => std::fs::read_to_string(p).unwrap_or_default(),
+                None => DEFAULT_TOML.to_string(),
+            };
+            match launch(args, &config, &text) {
+                Ok(true) => Ok(()),
+                Ok(false) => return ExitCode::from(1),
+                Err(e) => Err(e),
+            }
+        }
         Command::CheckConfig { file } => {
             println!("{}: valid", file.display());
             Ok(())

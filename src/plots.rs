@@ -11,10 +11,10 @@
 //!
 //! Traces are 1 ms per row, so a run is tens of thousands of rows. Curves are
 //! decimated before drawing to at most a few thousand points: quantities whose
-//! extremes matter (flows, tracking error) keep the minimum and maximum of
-//! every bucket, so a peak over the pump limit is never hidden; smooth ones
-//! (speed, scaling) keep one sample per bucket. Non-finite values break a
-//! curve instead of being drawn.
+//! extremes matter (flows, tracking error, `s_dot`) keep the minimum and
+//! maximum of every bucket, so a peak over the pump limit is never hidden;
+//! the others (speeds, path progress, paths) keep the mean of every bucket.
+//! Non-finite values break a curve instead of being drawn.
 
 use std::error::Error as StdError;
 use std::path::{Path, PathBuf};
@@ -170,9 +170,9 @@ pub fn plot_run(
     let tcp_v = speeds(rows, |r| r.tcp);
     let ref_v = speeds(rows, |r| r.reference);
     let curves = vec![
-        Curve::new("TCP (measured)", BLUE_C, 2, Line::Solid, stride(&tcp_v))
+        Curve::new("TCP (measured)", BLUE_C, 2, Line::Solid, mean(&tcp_v))
             .note(peak_note(&tcp_v, "m/s", 3)),
-        Curve::new("reference", DARK_C, 2, Line::Dashed, stride(&ref_v))
+        Curve::new("reference", DARK_C, 2, Line::Dashed, mean(&ref_v))
             .note(peak_note(&ref_v, "m/s", 3)),
     ];
     time_plot(
@@ -207,7 +207,7 @@ pub fn plot_run(
             ORANGE_C,
             2,
             Line::Solid,
-            stride(&s_norm),
+            mean(&s_norm),
         )
         .note(Some(format!("end_s = {end_s:.2} s"))),
     ];
@@ -277,7 +277,7 @@ pub fn plot_run(
 ///    y–z plane (like the paper's Fig. 9).
 /// 2. `comparison_error.png`: both tracking errors over time (like Fig. 10).
 /// 3. `comparison_flow.png`: required and commanded total flow of both runs
-///    against the pump limit.
+///    against the pump limit (the scaled run's `pump_limit_lpm`).
 ///
 /// Errors if either trace is empty or a file cannot be written.
 pub fn plot_comparison(
@@ -417,10 +417,6 @@ impl Curve {
         self.note = note;
         self
     }
-
-    fn style(&self) -> ShapeStyle {
-        self.color.stroke_width(px(self.width))
-    }
 }
 
 /// A total-flow curve over time, min/max decimated, its peak in the legend.
@@ -507,39 +503,51 @@ fn minmax(pts: &[(f64, f64)]) -> Segments {
     segs
 }
 
-/// Decimates keeping the first sample of every bucket and the last sample.
-/// Non-finite points split segments.
-fn stride(pts: &[(f64, f64)]) -> Segments {
+/// Decimates to the mean of every bucket, plus each segment's exact first and
+/// last point. Averaging (rather than picking one sample per bucket) cannot
+/// alias with the regular pattern that encoder quantization leaves in
+/// differentiated positions. Non-finite points split segments.
+fn mean(pts: &[(f64, f64)]) -> Segments {
     let k = bucket_len(pts.len());
     let mut segs: Segments = Vec::new();
     let mut cur: Vec<(f64, f64)> = Vec::new();
-    let mut count = 0;
-    let mut last_skipped: Option<(f64, f64)> = None;
+    let (mut sx, mut sy, mut count) = (0.0, 0.0, 0usize);
+    let mut last: Option<(f64, f64)> = None;
+    let close = |cur: &mut Vec<(f64, f64)>,
+                 segs: &mut Segments,
+                 sx: f64,
+                 sy: f64,
+                 count: usize,
+                 last: Option<(f64, f64)>| {
+        if count > 0 {
+            cur.push((sx / count as f64, sy / count as f64));
+        }
+        if let Some(p) = last {
+            cur.push(p);
+        }
+        if !cur.is_empty() {
+            segs.push(std::mem::take(cur));
+        }
+    };
     for &(x, y) in pts {
         if !(x.is_finite() && y.is_finite()) {
-            if let Some(p) = last_skipped.take() {
-                cur.push(p);
-            }
-            count = 0;
-            if !cur.is_empty() {
-                segs.push(std::mem::take(&mut cur));
-            }
+            close(&mut cur, &mut segs, sx, sy, count, last.take());
+            (sx, sy, count) = (0.0, 0.0, 0);
             continue;
         }
-        if count == 0 {
+        if last.is_none() {
             cur.push((x, y));
-            last_skipped = None;
-        } else {
-            last_skipped = Some((x, y));
         }
-        count = (count + 1) % k;
+        last = Some((x, y));
+        sx += x;
+        sy += y;
+        count += 1;
+        if count == k {
+            cur.push((sx / k as f64, sy / k as f64));
+            (sx, sy, count) = (0.0, 0.0, 0);
+        }
     }
-    if let Some(p) = last_skipped {
-        cur.push(p);
-    }
-    if !cur.is_empty() {
-        segs.push(cur);
-    }
+    close(&mut cur, &mut segs, sx, sy, count, last);
     segs
 }
 
@@ -552,18 +560,20 @@ fn yz_path(rows: &[TraceRow], pos: impl Fn(&TraceRow) -> [f64; 3]) -> Segments {
             (p[1], p[2])
         })
         .collect();
-    stride(&pts)
+    mean(&pts)
 }
 
 /// Speed of a position over the rows, (t, |dp/dt|), from a central difference
-/// over ±[`SPEED_HALF_WINDOW`] rows (one-sided, shorter, at the ends). NaN where
+/// over ±[`SPEED_HALF_WINDOW`] rows. Near the ends the window keeps its width
+/// and shifts inwards, so the quantization noise does not grow there. NaN where
 /// the time span is zero or a value is not finite.
 fn speeds(rows: &[TraceRow], pos: impl Fn(&TraceRow) -> [f64; 3]) -> Vec<(f64, f64)> {
     let n = rows.len();
+    let width = (2 * SPEED_HALF_WINDOW).min(n.saturating_sub(1));
     (0..n)
         .map(|i| {
-            let lo = i.saturating_sub(SPEED_HALF_WINDOW);
-            let hi = (i + SPEED_HALF_WINDOW).min(n - 1);
+            let lo = i.saturating_sub(SPEED_HALF_WINDOW).min(n - 1 - width);
+            let hi = lo + width;
             let dt = rows[hi].t_s - rows[lo].t_s;
             let (a, b) = (pos(&rows[lo]), pos(&rows[hi]));
             let d = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
@@ -716,20 +726,11 @@ fn legend(area: &Area, curves: &[Curve]) -> DrawResult<()> {
         .color(&GRAY_C)
         .pos(Pos::new(HPos::Left, VPos::Center));
     for c in curves {
-        match c.line {
-            Line::Solid => area.draw(&PathElement::new(
-                vec![(x0, y), (x0 + pxi(32), y)],
-                c.style(),
-            ))?,
-            Line::Dashed => {
-                for (a, b) in [(0, 9), (13, 22), (26, 32)] {
-                    area.draw(&PathElement::new(
-                        vec![(x0 + pxi(a), y), (x0 + pxi(b), y)],
-                        c.style(),
-                    ))?;
-                }
-            }
-        }
+        let sample = [
+            (f64::from(x0), f64::from(y)),
+            (f64::from(x0 + pxi(32)), f64::from(y)),
+        ];
+        stroke(area, &sample, c)?;
         area.draw(&Text::new(c.label.clone(), (x0 + pxi(40), y), text.clone()))?;
         y += pxi(20);
         if let Some(n) = &c.note {
@@ -741,29 +742,121 @@ fn legend(area: &Area, curves: &[Curve]) -> DrawResult<()> {
     Ok(())
 }
 
-/// Draws every curve's segments into the chart.
+/// Draws every curve's segments into the chart's plotting area. `root` is the
+/// whole figure (backend coordinates).
 fn draw_curves(
-    chart: &mut ChartContext<'_, BitMapBackend<'_>, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    root: &Area,
+    chart: &ChartContext<'_, BitMapBackend<'_>, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
     curves: &[Curve],
 ) -> DrawResult<()> {
     for c in curves {
         for seg in &c.segments {
-            match c.line {
-                Line::Solid => {
-                    chart.draw_series(LineSeries::new(seg.iter().copied(), c.style()))?;
+            let pixels: Vec<(f64, f64)> = seg
+                .iter()
+                .map(|p| {
+                    let (x, y) = chart.backend_coord(p);
+                    (f64::from(x), f64::from(y))
+                })
+                .collect();
+            stroke(root, &pixels, c)?;
+        }
+    }
+    Ok(())
+}
+
+/// Dash and gap length of dashed curves, final px.
+const DASH: (f64, f64) = (9.0, 5.0);
+
+/// Strokes a polyline given in `area` pixels with the curve's width, colour
+/// and dash pattern.
+///
+/// plotters fills a wide polyline as one polygon with mitred joins, which
+/// sprays spikes and holes where a noisy curve reverses sharply (min/max
+/// decimated flow and error curves do that all the time). Instead this draws
+/// the 1-px polyline repeatedly, offset over a round brush: no joins at all.
+fn stroke(area: &Area, pts: &[(f64, f64)], curve: &Curve) -> DrawResult<()> {
+    let pieces = match curve.line {
+        Line::Solid => vec![pts.to_vec()],
+        Line::Dashed => dashes(pts, f64::from(px(1)) * DASH.0, f64::from(px(1)) * DASH.1),
+    };
+    let w = px(curve.width).max(1) as i32;
+    let half = f64::from(w) / 2.0;
+    let offsets: Vec<(i32, i32)> = (0..w)
+        .flat_map(|i| (0..w).map(move |j| (i, j)))
+        .filter(|&(i, j)| {
+            let (cx, cy) = (f64::from(i) + 0.5 - half, f64::from(j) + 0.5 - half);
+            cx * cx + cy * cy <= half * half
+        })
+        .map(|(i, j)| (i - w / 2, j - w / 2))
+        .collect();
+    let style = curve.color.stroke_width(1);
+    for piece in &pieces {
+        let mut line: Vec<(i32, i32)> = Vec::with_capacity(piece.len());
+        for &(x, y) in piece {
+            let p = (x.round() as i32, y.round() as i32);
+            if line.last() != Some(&p) {
+                line.push(p);
+            }
+        }
+        if line.len() == 1 {
+            line.push(line[0]);
+        }
+        for &(dx, dy) in &offsets {
+            area.draw(&PathElement::new(
+                line.iter()
+                    .map(|&(x, y)| (x + dx, y + dy))
+                    .collect::<Vec<_>>(),
+                style,
+            ))?;
+        }
+    }
+    Ok(())
+}
+
+/// The "on" pieces of a polyline cut into dashes of length `on` with gaps of
+/// length `off` (pixels), the pattern running on across vertices.
+fn dashes(pts: &[(f64, f64)], on: f64, off: f64) -> Vec<Vec<(f64, f64)>> {
+    let period = on + off;
+    let mut pieces = Vec::new();
+    let mut cur: Vec<(f64, f64)> = Vec::new();
+    let mut phase = 0.0; // distance into the current period
+    for w in pts.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        let len = ((b.0 - a.0).powi(2) + (b.1 - a.1).powi(2)).sqrt();
+        let at = |d: f64| {
+            let f = if len > 0.0 { d / len } else { 0.0 };
+            (a.0 + f * (b.0 - a.0), a.1 + f * (b.1 - a.1))
+        };
+        let mut d = 0.0;
+        while d < len {
+            let (boundary, drawing) = if phase < on {
+                (on, true)
+            } else {
+                (period, false)
+            };
+            let step = (boundary - phase).min(len - d);
+            if drawing {
+                if cur.is_empty() {
+                    cur.push(at(d));
                 }
-                Line::Dashed => {
-                    chart.draw_series(DashedLineSeries::new(
-                        seg.iter().copied(),
-                        px(9),
-                        px(5),
-                        c.style(),
-                    ))?;
+                cur.push(at(d + step));
+            }
+            d += step;
+            phase += step;
+            if phase >= boundary - 1e-9 {
+                if drawing && !cur.is_empty() {
+                    pieces.push(std::mem::take(&mut cur));
+                }
+                if phase >= period - 1e-9 {
+                    phase = 0.0;
                 }
             }
         }
     }
-    Ok(())
+    if !cur.is_empty() {
+        pieces.push(cur);
+    }
+    pieces
 }
 
 /// Tick label formatter for an axis spanning `span` with at most `labels`
@@ -830,7 +923,7 @@ fn time_plot(
             .bold_line_style(RGBColor(215, 215, 215))
             .light_line_style(RGBColor(242, 242, 242))
             .draw()?;
-        draw_curves(&mut chart, curves)?;
+        draw_curves(root, &chart, curves)?;
         legend(&legend_area, curves)
     })
 }
@@ -890,7 +983,7 @@ fn yz_plot(path: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> 
             .bold_line_style(RGBColor(215, 215, 215))
             .light_line_style(RGBColor(242, 242, 242))
             .draw()?;
-        draw_curves(&mut chart, curves)?;
+        draw_curves(root, &chart, curves)?;
         // Mark where each path starts.
         for c in curves {
             if let Some(&p) = c.segments.first().and_then(|s| s.first()) {
@@ -1106,7 +1199,7 @@ mod tests {
     }
 
     #[test]
-    fn minmax_keeps_extremes_and_splits_at_gaps() {
+    fn decimation_keeps_extremes_and_splits_at_gaps() {
         let mut pts: Vec<(f64, f64)> = (0..20_000).map(|i| (i as f64, (i % 97) as f64)).collect();
         pts[12_345].1 = 1000.0;
         let segs = minmax(&pts);
@@ -1116,9 +1209,36 @@ mod tests {
         assert!(segs[0].windows(2).all(|w| w[0].0 < w[1].0));
         pts[500].1 = f64::NAN;
         assert_eq!(minmax(&pts).len(), 2);
-        let s = stride(&pts);
+        let s = mean(&pts);
         assert_eq!(s.len(), 2);
+        assert_eq!(s[1].first(), Some(&(501.0, (501 % 97) as f64)));
         assert_eq!(s[1].last(), Some(&(19_999.0, (19_999 % 97) as f64)));
+        // A pattern with the bucket's period: sampling would alias it to a
+        // constant at one phase; the mean is its average.
+        let saw: Vec<(f64, f64)> = (0..20_000).map(|i| (i as f64, (i % 10) as f64)).collect();
+        assert_eq!(bucket_len(saw.len()), 10);
+        let m = mean(&saw);
+        assert!(
+            m[0][1..m[0].len() - 1]
+                .iter()
+                .all(|p| (p.1 - 4.5).abs() < 1e-12)
+        );
+    }
+
+    #[test]
+    fn dashes_follow_the_pattern_across_vertices() {
+        // 100 px along x then 40 px down: 140 px, 10 periods of 9 + 5.
+        let pieces = dashes(&[(0.0, 0.0), (100.0, 0.0), (100.0, 40.0)], 9.0, 5.0);
+        assert_eq!(pieces.len(), 10);
+        for p in &pieces {
+            let len: f64 = p
+                .windows(2)
+                .map(|w| ((w[1].0 - w[0].0).powi(2) + (w[1].1 - w[0].1).powi(2)).sqrt())
+                .sum();
+            assert!((len - 9.0).abs() < 1e-6, "dash of {len} px");
+        }
+        // The dash over the corner bends with the path.
+        assert!(pieces.iter().any(|p| p.contains(&(100.0, 0.0))));
     }
 
     #[test]
@@ -1136,7 +1256,7 @@ mod tests {
             })
             .collect();
         let v = speeds(&rows, |r| r.tcp);
-        for &(_, s) in &v[10..190] {
+        for &(_, s) in &v {
             assert!((s - 0.3).abs() <= 0.05 + 1e-9, "speed {s}");
         }
         assert!(speeds(&rows[..1], |r| r.tcp)[0].1.is_nan());

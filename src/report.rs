@@ -26,7 +26,10 @@ pub enum ReportError {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> ReportError + '_ {
-    move |source| ReportError::Io { path: path.to_path_buf(), source }
+    move |source| ReportError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Writes `rows` as `path` in the trace CSV format.
@@ -50,7 +53,12 @@ pub fn write_run(dir: &Path, run: &Run, end_s: f64) -> Result<Vec<PathBuf>, Repo
     let json = serde_json::to_string_pretty(&run.summary).expect("summary serializes");
     fs::write(&summary_path, json + "\n").map_err(io_err(&summary_path))?;
     let mut files = vec![trace_path, summary_path];
-    files.extend(crate::plots::plot_run(dir, &run.summary.mode, &run.rows, end_s)?);
+    files.extend(crate::plots::plot_run(
+        dir,
+        &run.summary.mode,
+        &run.rows,
+        end_s,
+    )?);
     Ok(files)
 }
 
@@ -70,16 +78,35 @@ pub fn side_by_side(summaries: &[&Summary]) -> String {
         out.push('\n');
     };
     line("completion time (s)", &|s| {
-        if s.completed { format!("{:.3}", s.completion_time_s) } else { "incomplete".into() }
+        if s.completed {
+            format!("{:.3}", s.completion_time_s)
+        } else {
+            "incomplete".into()
+        }
     });
-    line("peak required flow (l/min)", &|s| format!("{:.1}", s.peak_required_lpm));
-    line("peak commanded flow (l/min)", &|s| format!("{:.1}", s.peak_commanded_lpm));
-    line("peak delivered pump flow (l/min)", &|s| format!("{:.1}", s.peak_pump_lpm));
-    line("max tracking error (mm)", &|s| format!("{:.1}", s.max_err_mm));
-    let n = summaries.iter().map(|s| s.segments.len()).max().unwrap_or(0);
+    line("peak required flow (l/min)", &|s| {
+        format!("{:.1}", s.peak_required_lpm)
+    });
+    line("peak commanded flow (l/min)", &|s| {
+        format!("{:.1}", s.peak_commanded_lpm)
+    });
+    line("peak delivered pump flow (l/min)", &|s| {
+        format!("{:.1}", s.peak_pump_lpm)
+    });
+    line("max tracking error (mm)", &|s| {
+        format!("{:.1}", s.max_err_mm)
+    });
+    let n = summaries
+        .iter()
+        .map(|s| s.segments.len())
+        .max()
+        .unwrap_or(0);
     for k in 0..n {
         line(&format!("mean s_dot, segment {}", k + 1), &|s| {
-            s.segments.get(k).map(|g| format!("{:.3}", g.mean_s_dot)).unwrap_or_default()
+            s.segments
+                .get(k)
+                .map(|g| format!("{:.3}", g.mean_s_dot))
+                .unwrap_or_default()
         });
     }
     out

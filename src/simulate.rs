@@ -8,8 +8,10 @@
 //! value.
 
 use flowbound_flow::{FlowStage, Mode};
-use flowbound_ik::{solve_pose, IkStage};
-use flowbound_messages::{JointState, PathProgress, SensorFrame, ValveCommand, VelocityCommand, VelocityDemand, JOINTS};
+use flowbound_ik::{IkStage, solve_pose};
+use flowbound_messages::{
+    JOINTS, JointState, PathProgress, SensorFrame, ValveCommand, VelocityCommand, VelocityDemand,
+};
 use flowbound_model::config::{Boom, Config};
 use flowbound_plant::PlantSim;
 use flowbound_sensing::SensingStage;
@@ -25,7 +27,9 @@ pub const TIMEOUT_FACTOR: f64 = 4.0;
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// The path's first corner cannot be reached from the home pose.
-    #[error("the path start {start:?} m cannot be reached from the home pose (remaining error {error_mm:.1} mm)")]
+    #[error(
+        "the path start {start:?} m cannot be reached from the home pose (remaining error {error_mm:.1} mm)"
+    )]
     UnreachableStart {
         /// The first corner.
         start: [f64; 3],
@@ -40,7 +44,10 @@ pub fn start_pose(config: &Config, boom: &Boom) -> Result<[f64; JOINTS], SimErro
     let ik = IkStage::new(boom, &config.ik);
     let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
     if err > 1e-4 {
-        return Err(SimError::UnreachableStart { start: boom.path.start().to_array(), error_mm: err * 1e3 });
+        return Err(SimError::UnreachableStart {
+            start: boom.path.start().to_array(),
+            error_mm: err * 1e3,
+        });
     }
     Ok(q)
 }
@@ -100,9 +107,21 @@ impl Lockstep {
     pub fn step(&mut self) -> (TraceRow, bool) {
         self.sensing.step(&self.frame, &mut self.state);
         self.ik.step(&self.state, &self.progress, &mut self.demand);
-        self.flow.step(&self.state, &self.demand, &mut self.command, &mut self.progress);
-        self.valve.step(&self.state, &self.command, &mut self.valve_cmd);
-        let row = TraceRow::from_messages(self.boom.dt_s, &self.state, &self.demand, &self.command, &self.valve_cmd);
+        self.flow.step(
+            &self.state,
+            &self.demand,
+            &mut self.command,
+            &mut self.progress,
+        );
+        self.valve
+            .step(&self.state, &self.command, &mut self.valve_cmd);
+        let row = TraceRow::from_messages(
+            self.boom.dt_s,
+            &self.state,
+            &self.demand,
+            &self.command,
+            &self.valve_cmd,
+        );
         self.frame = self.plant.step(&self.valve_cmd);
         (row, self.progress.complete != 0)
     }
@@ -191,7 +210,11 @@ pub fn summarize(boom: &Boom, mode: Mode, rows: &[TraceRow], completed: bool) ->
         segments: (0..n)
             .map(|k| SegmentSummary {
                 segment: k + 1,
-                mean_s_dot: if count[k] > 0 { sum[k] / count[k] as f64 } else { f64::NAN },
+                mean_s_dot: if count[k] > 0 {
+                    sum[k] / count[k] as f64
+                } else {
+                    f64::NAN
+                },
                 duration_s: count[k] as f64 * boom.dt_s,
                 max_err_mm: err[k],
             })

@@ -7,7 +7,7 @@
 
 use std::io::{self, Write};
 
-use flowbound_messages::{JointState, VelocityCommand, VelocityDemand, ValveCommand, JOINTS};
+use flowbound_messages::{JOINTS, JointState, ValveCommand, VelocityCommand, VelocityDemand};
 use flowbound_model::units::m3s_to_lpm;
 
 /// One control cycle. Angles rad, joint velocities rad/s, positions m, flows l/min.
@@ -57,7 +57,10 @@ impl TraceRow {
         valve: &ValveCommand,
     ) -> Self {
         let tick = state.header.tick;
-        let err: f64 = (0..3).map(|i| (state.tcp[i] - demand.tcp_ref[i]).powi(2)).sum::<f64>().sqrt();
+        let err: f64 = (0..3)
+            .map(|i| (state.tcp[i] - demand.tcp_ref[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         TraceRow {
             tick,
             t_s: tick as f64 * dt_s,
@@ -81,7 +84,11 @@ impl TraceRow {
     /// Writes the row as one CSV line. `{:?}` on f64 prints the shortest text
     /// that parses back to the same bits, so a trace read back is exact.
     pub fn write_csv<W: Write>(&self, w: &mut W) -> io::Result<()> {
-        write!(w, "{},{:?},{:?},{:?}", self.tick, self.t_s, self.s, self.s_dot)?;
+        write!(
+            w,
+            "{},{:?},{:?},{:?}",
+            self.tick, self.t_s, self.s, self.s_dot
+        )?;
         for group in [&self.q, &self.qd_req, &self.qd_cmd, &self.flow_req_lpm] {
             for v in group {
                 write!(w, ",{v:?}")?;
@@ -90,7 +97,10 @@ impl TraceRow {
         write!(
             w,
             ",{:?},{:?},{:?},{:?}",
-            self.flow_req_total_lpm, self.flow_cmd_total_lpm, self.pump_limit_lpm, self.pump_flow_lpm
+            self.flow_req_total_lpm,
+            self.flow_cmd_total_lpm,
+            self.pump_limit_lpm,
+            self.pump_flow_lpm
         )?;
         for v in self.tcp.iter().chain(&self.reference) {
             write!(w, ",{v:?}")?;
@@ -111,8 +121,17 @@ pub fn header() -> String {
     }
     cols.extend(
         [
-            "flow_req_total_lpm", "flow_cmd_total_lpm", "pump_limit_lpm", "pump_flow_lpm",
-            "tcp_x", "tcp_y", "tcp_z", "ref_x", "ref_y", "ref_z", "err_mm",
+            "flow_req_total_lpm",
+            "flow_cmd_total_lpm",
+            "pump_limit_lpm",
+            "pump_flow_lpm",
+            "tcp_x",
+            "tcp_y",
+            "tcp_z",
+            "ref_x",
+            "ref_y",
+            "ref_z",
+            "err_mm",
         ]
         .map(String::from),
     );
@@ -136,7 +155,10 @@ pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
     for (n, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
         let num = |i: usize| -> Result<f64, String> {
-            f.get(i).ok_or(format!("row {n}: missing column {i}"))?.parse::<f64>().map_err(|e| format!("row {n}: column {i}: {e}"))
+            f.get(i)
+                .ok_or(format!("row {n}: missing column {i}"))?
+                .parse::<f64>()
+                .map_err(|e| format!("row {n}: column {i}: {e}"))
         };
         let arr = |start: usize| -> Result<[f64; JOINTS], String> {
             let mut a = [0.0; JOINTS];
@@ -190,6 +212,8 @@ mod tests {
         row.write_csv(&mut buf).unwrap();
         let back = parse_csv(std::str::from_utf8(&buf).unwrap()).unwrap();
         assert_eq!(back, vec![row]);
-        assert!(header().contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm"));
+        assert!(
+            header().contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm")
+        );
     }
 }

@@ -3,7 +3,7 @@
 
 mod common;
 
-use flowbound::simulate::{run, Lockstep, Run};
+use flowbound::simulate::{Lockstep, Run, run};
 use flowbound_flow::Mode;
 use flowbound_model::Config;
 use std::sync::OnceLock;
@@ -12,7 +12,10 @@ fn runs() -> &'static (Run, Run) {
     static RUNS: OnceLock<(Run, Run)> = OnceLock::new();
     RUNS.get_or_init(|| {
         let c = Config::embedded_default();
-        (run(&c, Mode::Scaled).unwrap(), run(&c, Mode::Unscaled).unwrap())
+        (
+            run(&c, Mode::Scaled).unwrap(),
+            run(&c, Mode::Unscaled).unwrap(),
+        )
     })
 }
 
@@ -21,17 +24,30 @@ fn unscaled_completes_in_nominal_time_and_demands_too_much() {
     let (_, unscaled) = runs();
     let s = &unscaled.summary;
     assert!(s.completed);
-    assert!((s.completion_time_s - 18.0).abs() <= 0.001 + 1e-9, "{}", s.completion_time_s);
+    assert!(
+        (s.completion_time_s - 18.0).abs() <= 0.001 + 1e-9,
+        "{}",
+        s.completion_time_s
+    );
     assert!(s.peak_required_lpm >= 240.0, "{}", s.peak_required_lpm);
     // The pump saturates: flow is divided.
-    assert!(s.peak_pump_lpm >= 180.0 * (1.0 - 1e-9), "{}", s.peak_pump_lpm);
+    assert!(
+        s.peak_pump_lpm >= 180.0 * (1.0 - 1e-9),
+        "{}",
+        s.peak_pump_lpm
+    );
 }
 
 #[test]
 fn scaled_holds_the_limit_on_every_row_and_takes_longer() {
     let (scaled, _) = runs();
     for r in &scaled.rows {
-        assert!(r.flow_cmd_total_lpm <= r.pump_limit_lpm * (1.0 + 1e-9), "t={} {}", r.t_s, r.flow_cmd_total_lpm);
+        assert!(
+            r.flow_cmd_total_lpm <= r.pump_limit_lpm * (1.0 + 1e-9),
+            "t={} {}",
+            r.t_s,
+            r.flow_cmd_total_lpm
+        );
         assert!((0.0..=1.0).contains(&r.s_dot));
     }
     let s = &scaled.summary;
@@ -65,7 +81,9 @@ fn required_flow_is_scaled_consistently() {
     for r in &scaled.rows {
         let sum: f64 = r.flow_req_lpm.iter().map(|f| f.abs()).sum();
         assert!((sum - r.flow_req_total_lpm).abs() <= 1e-9 * (1.0 + sum));
-        assert!((r.flow_cmd_total_lpm - r.s_dot * r.flow_req_total_lpm).abs() <= 1e-9 * (1.0 + sum));
+        assert!(
+            (r.flow_cmd_total_lpm - r.s_dot * r.flow_req_total_lpm).abs() <= 1e-9 * (1.0 + sum)
+        );
         for i in 0..4 {
             assert!((r.qd_cmd[i] - r.s_dot * r.qd_req[i]).abs() <= 1e-12);
         }
@@ -94,7 +112,11 @@ fn no_allocation_in_the_lockstep_cycle() {
     for _ in 0..5000 {
         std::hint::black_box(sim.step());
     }
-    assert_eq!(flowbound_alloc_count() - before, 0, "the stage steps allocated");
+    assert_eq!(
+        flowbound_alloc_count() - before,
+        0,
+        "the stage steps allocated"
+    );
 }
 
 // A counting global allocator for this test binary: counts allocations made on

@@ -41,7 +41,7 @@
 //!
 //! # Example
 //!
-//! ```no_run
+//! ```
 //! use flowbound_ipc::{IpcConfig, IpcNode};
 //! use flowbound_messages::SensorFrame;
 //! use std::time::Duration;
@@ -87,11 +87,21 @@ pub const MAX_SUBSCRIBERS: usize = 8;
 pub const MAX_PUBLISHERS: usize = 2;
 /// Most nodes that may open one service at a time.
 pub const MAX_NODES: usize = 16;
-/// Samples a subscriber buffers before the oldest is overwritten (safe
-/// overflow). Readers want only the newest value, so this is small.
+/// Samples a [`Receiver`] buffers before the oldest is overwritten (safe
+/// overflow). Stages want only the newest value, so this is small.
 pub const SUBSCRIBER_BUFFER: usize = 4;
-/// Samples a late subscriber receives on connection: the last one.
-pub const HISTORY_SIZE: usize = 1;
+/// Largest buffer a [`Receiver`] may ask for ([`Receiver::with_buffer`]): the
+/// services' `subscriber_max_buffer_size`, one second of messages at 1 kHz,
+/// for a recorder that must see every message. (It sizes each publisher's
+/// data segment: `MAX_SUBSCRIBERS × (MAX_BUFFER + 2) + 1` samples, about
+/// 2 MB for the largest topic; the buffer of an ordinary receiver stays
+/// [`SUBSCRIBER_BUFFER`].)
+pub const MAX_BUFFER: usize = 1024;
+/// Samples kept for late subscribers: none. A receiver sees only messages
+/// published after it was created (iceoryx2 0.10 would hand history over
+/// only at the publisher's next send anyway, together with the new sample),
+/// and a stale message from before a restart is never delivered.
+pub const HISTORY_SIZE: usize = 0;
 /// Samples a subscriber may hold at once (a [`Receiver`] holds one at a time).
 pub const SUBSCRIBER_MAX_BORROWED: usize = 2;
 /// Samples a publisher may have loaned at once (a [`Sender`] loans one).
@@ -340,16 +350,17 @@ fn remove_matching(dir: &Path, prefix: &str, recurse: bool) -> std::io::Result<u
             Err(e) => return Err(e),
         }
         // Node details live in a directory per node id below the node
-        // directory; drop it once it is empty. `remove_dir` fails harmlessly
-        // on a directory that still holds another run's files.
-        if recurse {
-            let mut parent = file.parent();
-            while let Some(p) = parent {
-                if p == dir || !p.starts_with(dir) || std::fs::remove_dir(p).is_err() {
-                    break;
-                }
-                parent = p.parent();
-            }
+        // directory (`<root>/nodes/<node id>/`); drop it once it is empty.
+        // Only that level: the top-level `nodes`/`services` directories are
+        // shared by all runs and stay. `remove_dir` fails harmlessly on a
+        // directory that still holds files.
+        let node_dir = file.parent().filter(|p| {
+            recurse
+                && p.parent()
+                    .is_some_and(|pp| pp != dir && pp.starts_with(dir))
+        });
+        if let Some(node_dir) = node_dir {
+            let _ = std::fs::remove_dir(node_dir);
         }
     }
     Ok(removed)
@@ -390,6 +401,12 @@ pub fn monotonic_ns() -> u64 {
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
+
+/// The publish-subscribe and event services of one topic.
+type ServicePair<T> = (
+    publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    event::PortFactory<ipc::Service>,
+);
 
 /// One process's (or one thread's) membership in the run: an iceoryx2 node
 /// built from the run's explicit [`Config`], with signal handling disabled.
@@ -439,13 +456,7 @@ impl IpcNode {
 
     fn services<T: Topic + ZeroCopySend + Debug + 'static>(
         &self,
-    ) -> Result<
-        (
-            publish_subscribe::PortFactory<ipc::Service, T, ()>,
-            event::PortFactory<ipc::Service>,
-        ),
-        IpcError,
-    > {
+    ) -> Result<ServicePair<T>, IpcError> {
         let open_err = |detail: String| IpcError::ServiceOpen {
             service: T::SERVICE.to_string(),
             detail,
@@ -458,7 +469,7 @@ impl IpcNode {
             .max_publishers(MAX_PUBLISHERS)
             .max_subscribers(MAX_SUBSCRIBERS)
             .max_nodes(MAX_NODES)
-            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+            .subscriber_max_buffer_size(MAX_BUFFER)
             .subscriber_max_borrowed_samples(SUBSCRIBER_MAX_BORROWED)
             .history_size(HISTORY_SIZE)
             .enable_safe_overflow(true)
@@ -481,9 +492,12 @@ impl IpcNode {
 /// The writing side of topic `T`: a publisher plus an event notifier on the
 /// service [`Topic::SERVICE`].
 ///
-/// [`Sender::send`] does not allocate: it loans a sample in shared memory,
-/// writes the message into it, publishes it and notifies the listeners.
-/// (iceoryx2 allocates only when the set of connected ports changes.)
+/// [`Sender::send`] loans a sample in shared memory, writes the message into
+/// it, publishes it and notifies the listeners. It adds no heap allocation of
+/// its own; iceoryx2 0.10 itself allocates one small temporary per loan (an
+/// `Rc` of 48 bytes for the loaned sample's bookkeeping, freed when the
+/// sample is sent; every publish path of 0.10 has it), and allocates when the
+/// set of connected ports changes. `tests/no_alloc.rs` pins this down.
 pub struct Sender<T: Topic + ZeroCopySend + Debug + 'static> {
     publisher: Publisher<ipc::Service, T, ()>,
     notifier: Notifier<ipc::Service>,
@@ -541,9 +555,7 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Sender<T> {
             .map_err(|e| send_err("loan", &e))?;
         let sample = sample.write_payload(*msg);
         sample.send().map_err(|e| send_err("send", &e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| send_err("notify", &e))?;
+        self.notifier.notify().map_err(|e| send_err("notify", &e))?;
         self.sent += 1;
         Ok(())
     }
@@ -578,17 +590,32 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Debug for Receiver<T> {
 }
 
 impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
-    /// Opens (or creates) the services of `T` and creates the ports.
+    /// Opens (or creates) the services of `T` and creates the ports, with a
+    /// buffer of [`SUBSCRIBER_BUFFER`] samples (latest-value use).
     pub fn new(node: &IpcNode) -> Result<Self, IpcError> {
-        let (pubsub, events) = node.services::<T>()?;
+        Self::with_buffer(node, SUBSCRIBER_BUFFER)
+    }
+
+    /// As [`Receiver::new`] with a buffer of `buffer` samples (1 to
+    /// [`MAX_BUFFER`]): a recorder that takes every message in order with
+    /// [`Receiver::next`] / [`Receiver::wait_one`] uses a large one. When the
+    /// buffer is full the oldest sample is overwritten.
+    pub fn with_buffer(node: &IpcNode, buffer: usize) -> Result<Self, IpcError> {
         let port_err = |port: &'static str, detail: String| IpcError::PortCreation {
             service: T::SERVICE,
             port,
             detail,
         };
+        if buffer == 0 || buffer > MAX_BUFFER {
+            return Err(port_err(
+                "subscriber",
+                format!("buffer of {buffer} samples, supported 1..={MAX_BUFFER}"),
+            ));
+        }
+        let (pubsub, events) = node.services::<T>()?;
         let subscriber = pubsub
             .subscriber_builder()
-            .buffer_size(SUBSCRIBER_BUFFER)
+            .buffer_size(buffer)
             .create()
             .map_err(|e| port_err("subscriber", format!("{e:?}")))?;
         let listener = events
@@ -665,8 +692,18 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
     }
 
     fn wait_impl(&mut self, deadline: Option<Instant>) -> Result<Option<T>, IpcError> {
+        self.wait_for(deadline, Self::latest)
+    }
+
+    /// Polls `take` (which consumes events before looking at samples, so no
+    /// wake-up is lost), sleeping in `ppoll` between tries.
+    fn wait_for(
+        &mut self,
+        deadline: Option<Instant>,
+        mut take: impl FnMut(&mut Self) -> Result<Option<T>, IpcError>,
+    ) -> Result<Option<T>, IpcError> {
         loop {
-            if let Some(msg) = self.latest()? {
+            if let Some(msg) = take(self)? {
                 return Ok(Some(msg));
             }
             let remaining = match deadline {
@@ -684,6 +721,36 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
             poll(&mut fds, remaining)?;
             // Readable or timed out: loop, consume events, look for samples.
         }
+    }
+
+    /// Takes the oldest pending message, or `None` when none is pending
+    /// (queue semantics, for a recorder; stages use [`Receiver::latest`]).
+    /// Never blocks. Consumes the pending notifications.
+    #[allow(clippy::should_implement_trait)]
+    pub fn next(&mut self) -> Result<Option<T>, IpcError> {
+        self.consume_events()?;
+        let msg = self
+            .subscriber
+            .receive()
+            .map_err(|e| Self::recv_err("receive", &e))?
+            .map(|sample| *sample.payload());
+        if msg.is_some() {
+            self.received += 1;
+        }
+        Ok(msg)
+    }
+
+    /// Blocks until a message is pending or `timeout` has passed; returns the
+    /// oldest pending message (as [`Receiver::next`]), or `None` on timeout.
+    /// Same resolution and signal behaviour as [`Receiver::wait`].
+    pub fn wait_one(&mut self, timeout: Duration) -> Result<Option<T>, IpcError> {
+        let deadline = Instant::now().checked_add(timeout);
+        self.wait_for(deadline, Self::next)
+    }
+
+    /// As [`Receiver::wait_one`], until an absolute CLOCK_MONOTONIC deadline.
+    pub fn wait_one_until(&mut self, deadline: Instant) -> Result<Option<T>, IpcError> {
+        self.wait_for(Some(deadline), Self::next)
     }
 
     /// Messages taken so far (returned or skipped).

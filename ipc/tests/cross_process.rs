@@ -55,16 +55,18 @@ fn publisher_child(config: &IpcConfig) {
     let mut tx = node.sender::<SensorFrame>().unwrap();
     let mut ack = node.receiver::<ValveCommand>().unwrap();
     for seq in 1..=MESSAGES {
-        let mut frame = SensorFrame::default();
-        frame.header = Header {
-            seq,
-            tick: seq - 1,
-            published_ns: flowbound_ipc::monotonic_ns(),
-            source_frame_ns: flowbound_ipc::monotonic_ns(),
+        let frame = SensorFrame {
+            header: Header {
+                seq,
+                tick: seq - 1,
+                published_ns: flowbound_ipc::monotonic_ns(),
+                source_frame_ns: flowbound_ipc::monotonic_ns(),
+            },
+            encoder_counts: [seq as u32, 2, 3, 4],
+            pump_flow_m3s: seq as f64 * 1e-4,
+            valid: 1,
+            ..SensorFrame::default()
         };
-        frame.encoder_counts = [seq as u32, 2, 3, 4];
-        frame.pump_flow_m3s = seq as f64 * 1e-4;
-        frame.valid = 1;
         tx.send(&frame).unwrap();
         // Wait for the acknowledgement of this very frame.
         loop {
@@ -113,9 +115,7 @@ fn child_process_publishes_100_messages() {
 #[test]
 fn crashed_child_leaves_files_that_cleanup_removes() {
     let prefix = TestPrefix::new("crash");
-    let status = spawn_child("crash", &prefix.config.prefix)
-        .wait()
-        .unwrap();
+    let status = spawn_child("crash", &prefix.config.prefix).wait().unwrap();
     assert!(!status.success());
     let left = list_shm(&prefix.config.prefix).unwrap();
     assert!(left.len() > 1, "a crash leaves resources behind: {left:?}");
@@ -136,9 +136,7 @@ fn crashed_child_leaves_files_that_cleanup_removes() {
 #[test]
 fn remove_shm_after_crash_removes_everything() {
     let prefix = TestPrefix::new("crash2");
-    let status = spawn_child("crash", &prefix.config.prefix)
-        .wait()
-        .unwrap();
+    let status = spawn_child("crash", &prefix.config.prefix).wait().unwrap();
     assert!(!status.success());
     let left = list_shm(&prefix.config.prefix).unwrap();
     eprintln!("after crash: {left:#?}");

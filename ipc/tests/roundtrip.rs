@@ -49,7 +49,10 @@ fn roundtrip<T: Topic + ZeroCopySend + Debug + PartialEq + 'static>() {
 
         let one: T = patterned(1);
         tx.send(&one).unwrap();
-        let got = rx.wait(Duration::from_millis(500)).unwrap().expect("message");
+        let got = rx
+            .wait(Duration::from_millis(500))
+            .unwrap()
+            .expect("message");
         assert_eq!(bytes_of(&got), bytes_of(&one), "{}", T::SERVICE);
         assert_eq!(got, one);
         assert_eq!(rx.latest().unwrap(), None, "taken only once");
@@ -206,14 +209,23 @@ fn config_never_reads_a_file_and_prefixes_are_unique() {
     assert_ne!(a, b);
     for p in [&a, &b] {
         assert!(p.len() <= 32, "{p}");
-        assert!(p.bytes().all(|c| c.is_ascii_alphanumeric() || c == b'_'), "{p}");
+        assert!(
+            p.bytes().all(|c| c.is_ascii_alphanumeric() || c == b'_'),
+            "{p}"
+        );
         assert!(!b.starts_with(a.as_str()) && !a.starts_with(b.as_str()));
     }
-    let cfg = flowbound_ipc::IpcConfig::new(a.clone()).iceoryx_config().unwrap();
+    let cfg = flowbound_ipc::IpcConfig::new(a.clone())
+        .iceoryx_config()
+        .unwrap();
     assert_eq!(cfg.global.prefix.as_str(), a);
     assert!(!cfg.global.node.cleanup_dead_nodes_on_creation);
     assert!(flowbound_ipc::IpcConfig::new("").iceoryx_config().is_err());
-    assert!(flowbound_ipc::IpcConfig::new("a/b").iceoryx_config().is_err());
+    assert!(
+        flowbound_ipc::IpcConfig::new("a/b")
+            .iceoryx_config()
+            .is_err()
+    );
     assert!(flowbound_ipc::remove_shm("").is_err());
 }
 

@@ -12,12 +12,12 @@ use serde::Deserialize;
 use std::fmt;
 use std::path::Path;
 
+use crate::JOINTS;
 use crate::hydraulics::{Actuator, Cylinder, Motor};
 use crate::kinematics::Geometry;
 use crate::schedule::PumpSchedule;
 use crate::trajectory::SquarePath;
 use crate::units::{bar_to_pa, cm3_to_m3, deg_to_rad, lpm_to_m3s, mm_to_m};
-use crate::JOINTS;
 
 /// The default configuration: the RamBooms X88-series boom, embedded so that
 /// every command runs with no arguments.
@@ -80,6 +80,40 @@ pub struct Config {
     pub plant: PlantConfig,
     /// The square path.
     pub trajectory: TrajectoryConfig,
+    /// The multi-process stack (optional; defaults shown in `config/x88.toml`).
+    #[serde(default)]
+    pub stack: StackConfig,
+}
+
+/// `[stack]`: deadlines and real-time settings of the multi-process stack.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StackConfig {
+    /// A downstream stage whose input has not arrived this many control
+    /// periods after the previous one treats it as missing (the valve stage
+    /// then commands neutral spools).
+    pub input_deadline_periods: f64,
+    /// The plant's own watchdog: with no valid valve command for this many
+    /// periods it puts the spools to neutral.
+    pub command_timeout_periods: u32,
+    /// Run with SCHED_FIFO, mlockall (also `flowbound launch --rt`).
+    pub realtime: bool,
+    /// SCHED_FIFO priorities: plant (the clock, highest), sensing, ik, flow, valve.
+    pub priorities: [i32; 5],
+    /// Optional CPU per stage in the same order; empty for no pinning.
+    pub cpus: Vec<usize>,
+}
+
+impl Default for StackConfig {
+    fn default() -> Self {
+        StackConfig {
+            input_deadline_periods: 1.5,
+            command_timeout_periods: 2,
+            realtime: false,
+            priorities: [80, 79, 78, 77, 76],
+            cpus: Vec::new(),
+        }
+    }
 }
 
 /// `[control]`.
@@ -313,12 +347,21 @@ pub struct Boom {
 
 /// Where a configuration comes from, for error messages.
 fn err(file: &str, key: impl Into<String>, problem: impl Into<String>) -> ConfigError {
-    ConfigError { file: file.to_string(), key: key.into(), line: None, problem: problem.into() }
+    ConfigError {
+        file: file.to_string(),
+        key: key.into(),
+        line: None,
+        problem: problem.into(),
+    }
 }
 
 /// 1-based line of a byte offset.
 fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+    text[..offset.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// Best-effort line of a dotted key in the TOML text: the `leaf =` line inside
@@ -333,7 +376,13 @@ fn find_key_line(text: &str, key: &str) -> Option<usize> {
     for (i, raw) in text.lines().enumerate() {
         let line = raw.trim();
         if let Some(h) = line.strip_prefix('[') {
-            table = h.trim_start_matches('[').split(']').next().unwrap_or("").trim().to_string();
+            table = h
+                .trim_start_matches('[')
+                .split(']')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_string();
             if table == key {
                 return Some(i + 1);
             }
@@ -394,20 +443,35 @@ impl Config {
     pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
         let e = |key: &str, problem: String| err(file, key, problem);
         let finite = |key: &str, v: f64| -> Result<(), ConfigError> {
-            if v.is_finite() { Ok(()) } else { Err(e(key, format!("must be a finite number, got {v}"))) }
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(e(key, format!("must be a finite number, got {v}")))
+            }
         };
         let positive = |key: &str, v: f64| -> Result<(), ConfigError> {
             finite(key, v)?;
-            if v > 0.0 { Ok(()) } else { Err(e(key, format!("must be > 0, got {v}"))) }
+            if v > 0.0 {
+                Ok(())
+            } else {
+                Err(e(key, format!("must be > 0, got {v}")))
+            }
         };
         let non_negative = |key: &str, v: f64| -> Result<(), ConfigError> {
             finite(key, v)?;
-            if v >= 0.0 { Ok(()) } else { Err(e(key, format!("must be ≥ 0, got {v}"))) }
+            if v >= 0.0 {
+                Ok(())
+            } else {
+                Err(e(key, format!("must be ≥ 0, got {v}")))
+            }
         };
 
         positive("control.rate_hz", self.control.rate_hz)?;
         if self.control.rate_hz > 100_000.0 {
-            return Err(e("control.rate_hz", format!("{} Hz is above the supported 100 kHz", self.control.rate_hz)));
+            return Err(e(
+                "control.rate_hz",
+                format!("{} Hz is above the supported 100 kHz", self.control.rate_hz),
+            ));
         }
         let g = &self.geometry;
         non_negative("geometry.base_height_m", g.base_height_m)?;
@@ -422,19 +486,31 @@ impl Config {
             finite(&k("max_deg"), j.max_deg)?;
             finite(&k("home_deg"), j.home_deg)?;
             if j.min_deg >= j.max_deg {
-                return Err(e(&k("max_deg"), format!("must be above min_deg ({} ≥ {})", j.min_deg, j.max_deg)));
+                return Err(e(
+                    &k("max_deg"),
+                    format!("must be above min_deg ({} ≥ {})", j.min_deg, j.max_deg),
+                ));
             }
             if j.min_deg < -180.0 || j.max_deg > 180.0 {
-                return Err(e(&k("min_deg"), "joint limits must lie within ±180°".into()));
+                return Err(e(
+                    &k("min_deg"),
+                    "joint limits must lie within ±180°".into(),
+                ));
             }
             if j.home_deg < j.min_deg || j.home_deg > j.max_deg {
-                return Err(e(&k("home_deg"), format!("{} is outside [{}, {}]", j.home_deg, j.min_deg, j.max_deg)));
+                return Err(e(
+                    &k("home_deg"),
+                    format!("{} is outside [{}, {}]", j.home_deg, j.min_deg, j.max_deg),
+                ));
             }
             positive(&k("valve_a_limit_lpm"), j.valve_a_limit_lpm)?;
             positive(&k("valve_b_limit_lpm"), j.valve_b_limit_lpm)?;
             match (&j.motor, &j.cylinder) {
                 (Some(_), Some(_)) | (None, None) => {
-                    return Err(e(&format!("joints.{name}"), "needs exactly one of `motor` and `cylinder`".into()));
+                    return Err(e(
+                        &format!("joints.{name}"),
+                        "needs exactly one of `motor` and `cylinder`".into(),
+                    ));
                 }
                 (Some(m), None) => {
                     let k = |leaf: &str| format!("joints.{name}.motor.{leaf}");
@@ -442,7 +518,10 @@ impl Config {
                     positive(&k("gear_ratio"), m.gear_ratio)?;
                     positive(&k("volumetric_efficiency"), m.volumetric_efficiency)?;
                     if m.volumetric_efficiency > 1.0 {
-                        return Err(e(&k("volumetric_efficiency"), format!("must be ≤ 1, got {}", m.volumetric_efficiency)));
+                        return Err(e(
+                            &k("volumetric_efficiency"),
+                            format!("must be ≤ 1, got {}", m.volumetric_efficiency),
+                        ));
                     }
                 }
                 (None, Some(c)) => {
@@ -450,7 +529,13 @@ impl Config {
                     positive(&k("bore_mm"), c.bore_mm)?;
                     positive(&k("rod_mm"), c.rod_mm)?;
                     if c.rod_mm >= c.bore_mm {
-                        return Err(e(&k("rod_mm"), format!("rod ({} mm) must be thinner than the bore ({} mm)", c.rod_mm, c.bore_mm)));
+                        return Err(e(
+                            &k("rod_mm"),
+                            format!(
+                                "rod ({} mm) must be thinner than the bore ({} mm)",
+                                c.rod_mm, c.bore_mm
+                            ),
+                        ));
                     }
                     if c.count == 0 {
                         return Err(e(&k("count"), "must be at least 1".into()));
@@ -461,7 +546,10 @@ impl Config {
                     positive(&k("stroke_m"), c.stroke_m)?;
                     finite(&k("qcc_offset_deg"), c.qcc_offset_deg)?;
                     if c.qcc_sign != 1.0 && c.qcc_sign != -1.0 {
-                        return Err(e(&k("qcc_sign"), format!("must be 1 or -1, got {}", c.qcc_sign)));
+                        return Err(e(
+                            &k("qcc_sign"),
+                            format!("must be 1 or -1, got {}", c.qcc_sign),
+                        ));
                     }
                     let lo = (c.l1_m - c.l2_m).abs();
                     let hi = c.l1_m + c.l2_m;
@@ -481,12 +569,21 @@ impl Config {
                         let qcc = cyl.qcc(deg_to_rad(deg));
                         let len = cyl.length(deg_to_rad(deg));
                         if !(qcc > 0.0 && qcc < std::f64::consts::PI) {
-                            return Err(e(&format!("joints.{name}.{leaf}"), format!(
-                                "closed-chain angle {:.1}° at this limit is outside (0°, 180°)", qcc.to_degrees())));
+                            return Err(e(
+                                &format!("joints.{name}.{leaf}"),
+                                format!(
+                                    "closed-chain angle {:.1}° at this limit is outside (0°, 180°)",
+                                    qcc.to_degrees()
+                                ),
+                            ));
                         }
                         if len < len_min - TOL_M || len > len_max + TOL_M {
-                            return Err(e(&format!("joints.{name}.{leaf}"), format!(
-                                "{deg}° needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m")));
+                            return Err(e(
+                                &format!("joints.{name}.{leaf}"),
+                                format!(
+                                    "{deg}° needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m"
+                                ),
+                            ));
                         }
                     }
                 }
@@ -496,7 +593,10 @@ impl Config {
         let v = &self.valves;
         finite("valves.dead_zone", v.dead_zone)?;
         if !(0.0..=0.9).contains(&v.dead_zone) {
-            return Err(e("valves.dead_zone", format!("must be in [0, 0.9], got {}", v.dead_zone)));
+            return Err(e(
+                "valves.dead_zone",
+                format!("must be in [0, 0.9], got {}", v.dead_zone),
+            ));
         }
         positive("valves.spool_time_constant_s", v.spool_time_constant_s)?;
 
@@ -507,16 +607,28 @@ impl Config {
         positive("pump.max_pressure_bar", p.max_pressure_bar)?;
         if let Some(points) = &p.limit_schedule {
             if points.is_empty() {
-                return Err(e("pump.limit_schedule", "needs at least one [t_s, lpm] point".into()));
+                return Err(e(
+                    "pump.limit_schedule",
+                    "needs at least one [t_s, lpm] point".into(),
+                ));
             }
             for (i, [t, lpm]) in points.iter().enumerate() {
                 let key = format!("pump.limit_schedule[{i}]");
                 finite(&key, *t)?;
                 if !(lpm.is_finite() && *lpm >= 0.0) {
-                    return Err(e("pump.limit_schedule", format!("point {i}: flow must be finite and ≥ 0, got {lpm}")));
+                    return Err(e(
+                        "pump.limit_schedule",
+                        format!("point {i}: flow must be finite and ≥ 0, got {lpm}"),
+                    ));
                 }
                 if i > 0 && *t <= points[i - 1][0] {
-                    return Err(e("pump.limit_schedule", format!("point {i}: times must increase strictly ({t} after {})", points[i - 1][0])));
+                    return Err(e(
+                        "pump.limit_schedule",
+                        format!(
+                            "point {i}: times must increase strictly ({t} after {})",
+                            points[i - 1][0]
+                        ),
+                    ));
                 }
             }
         }
@@ -527,23 +639,41 @@ impl Config {
 
         let vc = &self.valve_control;
         non_negative("valve_control.position_gain_per_s", vc.position_gain_per_s)?;
-        positive("valve_control.max_position_error_deg", vc.max_position_error_deg)?;
+        positive(
+            "valve_control.max_position_error_deg",
+            vc.max_position_error_deg,
+        )?;
         positive("valve_control.dead_zone_blend", vc.dead_zone_blend)?;
         if vc.dead_zone_blend >= 1.0 {
-            return Err(e("valve_control.dead_zone_blend", format!("must be < 1, got {}", vc.dead_zone_blend)));
+            return Err(e(
+                "valve_control.dead_zone_blend",
+                format!("must be < 1, got {}", vc.dead_zone_blend),
+            ));
         }
 
         let s = &self.sensors;
         if !(8..=24).contains(&s.encoder_bits) {
-            return Err(e("sensors.encoder_bits", format!("must be in 8..=24, got {}", s.encoder_bits)));
+            return Err(e(
+                "sensors.encoder_bits",
+                format!("must be in 8..=24, got {}", s.encoder_bits),
+            ));
         }
         if !(8..=16).contains(&s.pressure_bits) {
-            return Err(e("sensors.pressure_bits", format!("must be in 8..=16, got {}", s.pressure_bits)));
+            return Err(e(
+                "sensors.pressure_bits",
+                format!("must be in 8..=16, got {}", s.pressure_bits),
+            ));
         }
         positive("sensors.pressure_full_scale_bar", s.pressure_full_scale_bar)?;
         positive("sensors.velocity_filter_hz", s.velocity_filter_hz)?;
         if s.velocity_filter_hz >= self.control.rate_hz / 2.0 {
-            return Err(e("sensors.velocity_filter_hz", format!("must be below half the control rate ({} Hz)", self.control.rate_hz / 2.0)));
+            return Err(e(
+                "sensors.velocity_filter_hz",
+                format!(
+                    "must be below half the control rate ({} Hz)",
+                    self.control.rate_hz / 2.0
+                ),
+            ));
         }
 
         let pl = &self.plant;
@@ -555,15 +685,51 @@ impl Config {
 
         let t = &self.trajectory;
         if t.corners_m.len() < 2 {
-            return Err(e("trajectory.corners_m", format!("needs at least 2 corners, got {}", t.corners_m.len())));
+            return Err(e(
+                "trajectory.corners_m",
+                format!("needs at least 2 corners, got {}", t.corners_m.len()),
+            ));
         }
         for (i, c) in t.corners_m.iter().enumerate() {
             if !c.iter().all(|v| v.is_finite()) {
-                return Err(e("trajectory.corners_m", format!("corner {i} has a non-finite coordinate")));
+                return Err(e(
+                    "trajectory.corners_m",
+                    format!("corner {i} has a non-finite coordinate"),
+                ));
             }
         }
         positive("trajectory.segment_time_s", t.segment_time_s)?;
         non_negative("trajectory.rest_time_s", t.rest_time_s)?;
+
+        let st = &self.stack;
+        positive("stack.input_deadline_periods", st.input_deadline_periods)?;
+        if st.input_deadline_periods < 1.0 {
+            return Err(e(
+                "stack.input_deadline_periods",
+                format!(
+                    "must be at least 1 period, got {}",
+                    st.input_deadline_periods
+                ),
+            ));
+        }
+        if st.command_timeout_periods == 0 {
+            return Err(e(
+                "stack.command_timeout_periods",
+                "must be at least 1".into(),
+            ));
+        }
+        if let Some(p) = st.priorities.iter().find(|p| !(1..=99).contains(*p)) {
+            return Err(e(
+                "stack.priorities",
+                format!("SCHED_FIFO priorities are 1..=99, got {p}"),
+            ));
+        }
+        if !st.cpus.is_empty() && st.cpus.len() != 5 {
+            return Err(e(
+                "stack.cpus",
+                format!("needs one CPU per stage (5) or none, got {}", st.cpus.len()),
+            ));
+        }
         Ok(())
     }
 
@@ -588,7 +754,11 @@ impl Config {
             geometry: Geometry {
                 base_height_m: self.geometry.base_height_m,
                 base_radial_m: self.geometry.base_radial_m,
-                links_m: [self.geometry.boom_m, self.geometry.dipper_m, self.geometry.tool_m],
+                links_m: [
+                    self.geometry.boom_m,
+                    self.geometry.dipper_m,
+                    self.geometry.tool_m,
+                ],
             },
             actuators,
             q_min: joints.map(|j| deg_to_rad(j.min_deg)),
@@ -635,7 +805,10 @@ mod tests {
     use super::*;
 
     fn with(replace: &str, by: &str) -> Result<Config, ConfigError> {
-        assert!(DEFAULT_TOML.contains(replace), "test edits a line that exists: {replace}");
+        assert!(
+            DEFAULT_TOML.contains(replace),
+            "test edits a line that exists: {replace}"
+        );
         Config::from_toml_str(&DEFAULT_TOML.replacen(replace, by, 1), "test.toml")
     }
 
@@ -705,7 +878,11 @@ mod tests {
 
     #[test]
     fn schedule_must_increase() {
-        let e = with("limit_lpm = 120.0", "limit_lpm = 120.0\nlimit_schedule = [[0.0, 120.0], [0.0, 90.0]]").unwrap_err();
+        let e = with(
+            "limit_lpm = 120.0",
+            "limit_lpm = 120.0\nlimit_schedule = [[0.0, 120.0], [0.0, 90.0]]",
+        )
+        .unwrap_err();
         assert_eq!(e.key, "pump.limit_schedule");
     }
 

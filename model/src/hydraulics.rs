@@ -61,13 +61,21 @@ impl Cylinder {
     /// Signed pump-side flow for piston velocity `x_dot`, eq. (4), all
     /// parallel cylinders together, m³/s.
     pub fn flow_for_velocity(&self, x_dot: f64) -> f64 {
-        let area = if x_dot >= 0.0 { self.area_a_m2 } else { self.area_b_m2 };
+        let area = if x_dot >= 0.0 {
+            self.area_a_m2
+        } else {
+            self.area_b_m2
+        };
         area * x_dot * self.count
     }
 
     /// Piston velocity produced by a signed pump-side flow, m/s.
     pub fn velocity_for_flow(&self, flow: f64) -> f64 {
-        let area = if flow >= 0.0 { self.area_a_m2 } else { self.area_b_m2 };
+        let area = if flow >= 0.0 {
+            self.area_a_m2
+        } else {
+            self.area_b_m2
+        };
         flow / (area * self.count)
     }
 }
@@ -117,7 +125,11 @@ impl Actuator {
         match self {
             Actuator::Cylinder(c) => {
                 let ratio = c.velocity_ratio(q);
-                if ratio.abs() < 1e-9 { 0.0 } else { c.velocity_for_flow(flow) / ratio }
+                if ratio.abs() < 1e-9 {
+                    0.0
+                } else {
+                    c.velocity_for_flow(flow) / ratio
+                }
             }
             Actuator::Motor(m) => flow / m.flow_per_rad(),
         }
@@ -133,7 +145,11 @@ impl Actuator {
 }
 
 /// Signed pump-side flow of every actuator, m³/s.
-pub fn pump_flows(actuators: &[Actuator; JOINTS], q: &[f64; JOINTS], qd: &[f64; JOINTS]) -> [f64; JOINTS] {
+pub fn pump_flows(
+    actuators: &[Actuator; JOINTS],
+    q: &[f64; JOINTS],
+    qd: &[f64; JOINTS],
+) -> [f64; JOINTS] {
     std::array::from_fn(|i| actuators[i].pump_flow(q[i], qd[i]))
 }
 
@@ -167,12 +183,18 @@ mod tests {
     #[test]
     fn velocity_matches_numerical_derivative() {
         for sign in [-1.0, 1.0] {
-            let c = Cylinder { qcc_sign: sign, ..lift() };
+            let c = Cylinder {
+                qcc_sign: sign,
+                ..lift()
+            };
             let h = 1e-6;
             let mut q = -0.6;
             while q < 0.6 {
                 let numeric = (c.position(q + h) - c.position(q - h)) / (2.0 * h);
-                assert!((c.velocity(q, 1.0) - numeric).abs() < 1e-7, "q={q} sign={sign}");
+                assert!(
+                    (c.velocity(q, 1.0) - numeric).abs() < 1e-7,
+                    "q={q} sign={sign}"
+                );
                 q += 0.01;
             }
         }
@@ -197,7 +219,11 @@ mod tests {
 
     #[test]
     fn motor_flow_is_eq5() {
-        let m = Motor { displacement_m3: 200e-6, gear_ratio: 0.01, volumetric_efficiency: 0.95 };
+        let m = Motor {
+            displacement_m3: 200e-6,
+            gear_ratio: 0.01,
+            volumetric_efficiency: 0.95,
+        };
         let act = Actuator::Motor(m);
         let flow = act.pump_flow(0.0, 0.1);
         let expected = 0.1 * 200e-6 / (2.0 * std::f64::consts::PI * 0.01 * 0.95);

@@ -45,7 +45,10 @@ impl Geometry {
         let mut pts = [(self.base_radial_m, self.base_height_m); 4];
         for i in 0..3 {
             let (r, z) = pts[i];
-            pts[i + 1] = (r + self.links_m[i] * phi[i].cos(), z + self.links_m[i] * phi[i].sin());
+            pts[i + 1] = (
+                r + self.links_m[i] * phi[i].cos(),
+                z + self.links_m[i] * phi[i].sin(),
+            );
         }
         pts
     }
@@ -86,7 +89,11 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn x88() -> Geometry {
-        Geometry { base_height_m: 1.2, base_radial_m: 0.4, links_m: [3.4, 2.3, 1.5] }
+        Geometry {
+            base_height_m: 1.2,
+            base_radial_m: 0.4,
+            links_m: [3.4, 2.3, 1.5],
+        }
     }
 
     #[test]
@@ -111,7 +118,10 @@ mod tests {
                 qm[j] -= h;
                 let d = (g.forward(&qp) - g.forward(&qm)) / (2.0 * h);
                 for row in 0..3 {
-                    assert!((jac[(row, j)] - d[row]).abs() < 1e-6, "q={q:?} j={j} row={row}");
+                    assert!(
+                        (jac[(row, j)] - d[row]).abs() < 1e-6,
+                        "q={q:?} j={j} row={row}"
+                    );
                 }
             }
         }

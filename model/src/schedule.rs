@@ -13,12 +13,16 @@ pub struct PumpSchedule {
 impl PumpSchedule {
     /// A constant limit.
     pub fn constant_lpm(lpm: f64) -> Self {
-        PumpSchedule { points: vec![(0.0, lpm_to_m3s(lpm))] }
+        PumpSchedule {
+            points: vec![(0.0, lpm_to_m3s(lpm))],
+        }
     }
 
     /// A piecewise-linear limit from `[t_s, lpm]` points (validated by the config).
     pub fn from_points_lpm(points: &[[f64; 2]]) -> Self {
-        PumpSchedule { points: points.iter().map(|[t, l]| (*t, lpm_to_m3s(*l))).collect() }
+        PumpSchedule {
+            points: points.iter().map(|[t, l]| (*t, lpm_to_m3s(*l))).collect(),
+        }
     }
 
     /// The limit at time `t_s`, m³/s. Allocation-free.

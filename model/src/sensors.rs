@@ -15,7 +15,9 @@ pub struct Encoder {
 impl Encoder {
     /// An encoder of `bits` resolution.
     pub fn new(bits: u32) -> Self {
-        Encoder { counts_per_turn: 1 << bits }
+        Encoder {
+            counts_per_turn: 1 << bits,
+        }
     }
 
     /// One count, rad.
@@ -46,12 +48,18 @@ pub struct PressureSensor {
 impl PressureSensor {
     /// A transducer of `full_scale_pa` read by a `bits` ADC.
     pub fn new(full_scale_pa: f64, bits: u32) -> Self {
-        PressureSensor { full_scale_pa, max_raw: ((1u32 << bits) - 1) as u16 }
+        PressureSensor {
+            full_scale_pa,
+            max_raw: ((1u32 << bits) - 1) as u16,
+        }
     }
 
     /// Both sensors from the configuration.
     pub fn from_config(c: &SensorsConfig) -> (Encoder, PressureSensor) {
-        (Encoder::new(c.encoder_bits), PressureSensor::new(bar_to_pa(c.pressure_full_scale_bar), c.pressure_bits))
+        (
+            Encoder::new(c.encoder_bits),
+            PressureSensor::new(bar_to_pa(c.pressure_full_scale_bar), c.pressure_bits),
+        )
     }
 
     /// The raw reading at pressure `p_pa` (clamped to the range).
@@ -77,7 +85,10 @@ mod tests {
         let mut q = -3.0;
         while q < 3.0 {
             let back = e.angle(e.counts(q));
-            assert!((back - q).abs() <= e.resolution_rad() / 2.0 + 1e-12, "q={q}");
+            assert!(
+                (back - q).abs() <= e.resolution_rad() / 2.0 + 1e-12,
+                "q={q}"
+            );
             q += 0.000_37;
         }
         assert!(e.counts(PI - 1e-9) < 16384);

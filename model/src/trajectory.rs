@@ -23,15 +23,26 @@ impl Quintic {
         let row = |t: f64| -> [[f64; 6]; 3] {
             [
                 [1.0, t, t * t, t.powi(3), t.powi(4), t.powi(5)],
-                [0.0, 1.0, 2.0 * t, 3.0 * t * t, 4.0 * t.powi(3), 5.0 * t.powi(4)],
+                [
+                    0.0,
+                    1.0,
+                    2.0 * t,
+                    3.0 * t * t,
+                    4.0 * t.powi(3),
+                    5.0 * t.powi(4),
+                ],
                 [0.0, 0.0, 2.0, 6.0 * t, 12.0 * t * t, 20.0 * t.powi(3)],
             ]
         };
         let (r0, rf) = (row(t0), row(tf));
         let m = SMatrix::<f64, 6, 6>::from_fn(|i, j| if i < 3 { r0[i][j] } else { rf[i - 3][j] });
-        let b = SVector::<f64, 6>::from_column_slice(&[start[0], start[1], start[2], end[0], end[1], end[2]]);
+        let b = SVector::<f64, 6>::from_column_slice(&[
+            start[0], start[1], start[2], end[0], end[1], end[2],
+        ]);
         let a = m.lu().solve(&b)?;
-        Some(Quintic { coeffs: std::array::from_fn(|i| a[i]) })
+        Some(Quintic {
+            coeffs: std::array::from_fn(|i| a[i]),
+        })
     }
 
     /// Position at `t`.
@@ -114,11 +125,21 @@ impl SquarePath {
         let a = self.corners[segment];
         let b = self.corners[(segment + 1) % n];
         if local >= self.segment_time_s {
-            return PathSample { position: b, velocity: DVec3::ZERO, segment, moving: false };
+            return PathSample {
+                position: b,
+                velocity: DVec3::ZERO,
+                segment,
+                moving: false,
+            };
         }
         let u = self.blend.position(local);
         let du = self.blend.velocity(local);
-        PathSample { position: a + (b - a) * u, velocity: (b - a) * du, segment, moving: true }
+        PathSample {
+            position: a + (b - a) * u,
+            velocity: (b - a) * du,
+            segment,
+            moving: true,
+        }
     }
 }
 
@@ -153,7 +174,12 @@ mod tests {
 
     #[test]
     fn square_path_visits_corners_with_rests() {
-        let corners = [[0.0, 4.0, 0.0], [0.0, 5.0, 0.0], [0.0, 5.0, 1.0], [0.0, 4.0, 1.0]];
+        let corners = [
+            [0.0, 4.0, 0.0],
+            [0.0, 5.0, 0.0],
+            [0.0, 5.0, 1.0],
+            [0.0, 4.0, 1.0],
+        ];
         let p = SquarePath::new(&corners, 4.0, 0.5);
         assert_eq!(p.end_s(), 18.0);
         assert_eq!(p.sample(0.0).position, DVec3::new(0.0, 4.0, 0.0));

@@ -22,7 +22,8 @@ impl TempDir {
     pub fn new(tag: &str) -> Self {
         static COUNTER: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
         let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let p = std::env::temp_dir().join(format!("flowbound-test-{tag}-{}-{n}", std::process::id()));
+        let p =
+            std::env::temp_dir().join(format!("flowbound-test-{tag}-{}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&p);
         std::fs::create_dir_all(&p).unwrap();
         TempDir(p)
@@ -45,4 +46,51 @@ pub fn default_config_with(replace: &str, by: &str) -> String {
     let text = flowbound_model::config::DEFAULT_TOML;
     assert!(text.contains(replace), "the default config has `{replace}`");
     text.replacen(replace, by, 1)
+}
+
+/// Pids of running processes whose command line contains every one of `parts`.
+pub fn find_processes(parts: &[&str]) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmdline) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+        if parts.iter().all(|p| cmdline.contains(p)) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+/// Waits up to `secs` for `f` to return `Some`.
+pub fn wait_for<T>(secs: f64, mut f: impl FnMut() -> Option<T>) -> Option<T> {
+    let start = std::time::Instant::now();
+    while start.elapsed().as_secs_f64() < secs {
+        if let Some(v) = f() {
+            return Some(v);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    None
+}
+
+/// The run's `report.json`.
+pub fn report(dir: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("report.json")).expect("report.json written");
+    serde_json::from_str(&text).unwrap()
+}
+
+/// Files in /dev/shm and /tmp/iceoryx2 left for `prefix`.
+pub fn shm_left(prefix: &str) -> Vec<std::path::PathBuf> {
+    flowbound_ipc::list_shm(prefix).unwrap_or_default()
+}
+
+/// One test at a time for the tests that time real loops on this 2-core machine.
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }

@@ -19,9 +19,11 @@
 //! segment ends) leaves `s_dot = 1`.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JointState, PathProgress, VelocityCommand, VelocityDemand, JOINTS};
+use flowbound_messages::{
+    Header, JOINTS, JointState, PathProgress, VelocityCommand, VelocityDemand,
+};
 use flowbound_model::config::Boom;
-use flowbound_model::hydraulics::{pump_flows, Actuator};
+use flowbound_model::hydraulics::{Actuator, pump_flows};
 use flowbound_model::schedule::PumpSchedule;
 
 /// Flows below this (m³/s, about 6e-7 l/min) count as no flow: they impose no
@@ -58,7 +60,10 @@ pub fn scale(flows: &[f64], a_limits: &[f64], b_limits: &[f64], pump_limit: f64)
         // Corrected last step: Q_p / Q_r, not Q_p / (s_dot · Q_r).
         s_dot = s_dot.min(pump_limit / required);
     }
-    Scaling { s_dot: s_dot.clamp(0.0, 1.0), required_total_m3s: required }
+    Scaling {
+        s_dot: s_dot.clamp(0.0, 1.0),
+        required_total_m3s: required,
+    }
 }
 
 /// Whether the stage scales (the paper's algorithm) or passes the demand
@@ -165,7 +170,10 @@ mod tests {
         // The printed last step:
         let valve_s: f64 = 0.5;
         let printed = valve_s.min(qp / (valve_s * qr)).min(1.0);
-        assert!((m3s_to_lpm(printed * qr) - 150.0).abs() < 1e-9, "the paper's form exceeds Q_p");
+        assert!(
+            (m3s_to_lpm(printed * qr) - 150.0).abs() < 1e-9,
+            "the paper's form exceeds Q_p"
+        );
         // Ours:
         let ours = scale(&flows, &a, &b, qp);
         assert!((ours.s_dot - 0.4).abs() < 1e-12);
@@ -196,12 +204,19 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
         let rel = 1e-9;
         for case in 0..100_000 {
-            let q: [f64; JOINTS] = std::array::from_fn(|i| rng.random_range(boom.q_min[i]..boom.q_max[i]));
+            let q: [f64; JOINTS] =
+                std::array::from_fn(|i| rng.random_range(boom.q_min[i]..boom.q_max[i]));
             let qd: [f64; JOINTS] = std::array::from_fn(|_| {
-                if rng.random_bool(0.1) { 0.0 } else { rng.random_range(-1.0..1.0) }
+                if rng.random_bool(0.1) {
+                    0.0
+                } else {
+                    rng.random_range(-1.0..1.0)
+                }
             });
-            let a: [f64; JOINTS] = std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
-            let b: [f64; JOINTS] = std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
+            let a: [f64; JOINTS] =
+                std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
+            let b: [f64; JOINTS] =
+                std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
             let qp = lpm_to_m3s(rng.random_range(0.0..300.0));
             let flows = pump_flows(&boom.actuators, &q, &qd);
             let s = scale(&flows, &a, &b, qp);
@@ -213,11 +228,17 @@ mod tests {
                 let scaled = (flows[i] * s.s_dot).abs();
                 total += scaled;
                 if flows[i].abs() > FLOW_EPSILON_M3S {
-                    assert!(scaled <= limit * (1.0 + rel) + 1e-15, "case {case}: valve {i} {scaled} > {limit}");
+                    assert!(
+                        scaled <= limit * (1.0 + rel) + 1e-15,
+                        "case {case}: valve {i} {scaled} > {limit}"
+                    );
                     tight |= (scaled - limit).abs() <= limit * rel + 1e-15;
                 }
             }
-            assert!(total <= qp * (1.0 + rel) + 1e-15, "case {case}: total {total} > {qp}");
+            assert!(
+                total <= qp * (1.0 + rel) + 1e-15,
+                "case {case}: total {total} > {qp}"
+            );
             if s.required_total_m3s > FLOW_EPSILON_M3S {
                 tight |= (total - qp).abs() <= qp * rel + 1e-15;
             }
@@ -229,8 +250,15 @@ mod tests {
     fn step_integrates_s_and_clamps_at_the_end() {
         let boom = flowbound_model::Config::embedded_default().boom();
         let mut stage = FlowStage::new(&boom, Mode::Scaled);
-        let state = JointState { q: boom.q_home, ..Default::default() };
-        let mut demand = VelocityDemand { qd_req: [0.0, 0.5, 0.0, 0.0], s: 1.0, ..Default::default() };
+        let state = JointState {
+            q: boom.q_home,
+            ..Default::default()
+        };
+        let mut demand = VelocityDemand {
+            qd_req: [0.0, 0.5, 0.0, 0.0],
+            s: 1.0,
+            ..Default::default()
+        };
         let (mut cmd, mut prog) = (VelocityCommand::default(), PathProgress::default());
         stage.step(&state, &demand, &mut cmd, &mut prog);
         assert!(cmd.s_dot < 1.0);

@@ -22,7 +22,7 @@
 //! of the same cycle, so the stage stays a pure function of its inputs.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JointState, PathProgress, VelocityDemand, JOINTS};
+use flowbound_messages::{Header, JOINTS, JointState, PathProgress, VelocityDemand};
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::{Geometry, Jacobian};
 use flowbound_model::trajectory::SquarePath;
@@ -60,7 +60,11 @@ pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; JOINTS], v: DVec3) ->
     let y = a
         .cholesky()
         .map(|ch| ch.solve(&rhs))
-        .or_else(|| (a + Matrix3::identity() * SINGULAR_DAMPING).cholesky().map(|ch| ch.solve(&rhs)))
+        .or_else(|| {
+            (a + Matrix3::identity() * SINGULAR_DAMPING)
+                .cholesky()
+                .map(|ch| ch.solve(&rhs))
+        })
         .unwrap_or_else(Vector3::zeros);
     let qd = jw.transpose() * y;
     std::array::from_fn(|i| qd[i])
@@ -110,7 +114,12 @@ impl IkStage {
 
     /// One cycle: the joint state and the latest path progress in, the
     /// velocity demand out. No allocation.
-    pub fn step(&mut self, state: &JointState, progress: &PathProgress, demand: &mut VelocityDemand) {
+    pub fn step(
+        &mut self,
+        state: &JointState,
+        progress: &PathProgress,
+        demand: &mut VelocityDemand,
+    ) {
         self.seq += 1;
         let sample = self.path.sample(progress.s);
         let tcp = DVec3::from_array(state.tcp);
@@ -180,9 +189,14 @@ mod tests {
         let (ik, boom) = stage();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..2000 {
-            let q: [f64; JOINTS] =
-                std::array::from_fn(|i| rng.random_range(boom.q_min[i] + 0.05..boom.q_max[i] - 0.05));
-            let v = DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let q: [f64; JOINTS] = std::array::from_fn(|i| {
+                rng.random_range(boom.q_min[i] + 0.05..boom.q_max[i] - 0.05)
+            });
+            let v = DVec3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
             let weights: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(1.0..50.0));
             let jac = boom.geometry.jacobian(&q);
             let qd = weighted_pinv_solve(&jac, &weights, v);
@@ -195,13 +209,23 @@ mod tests {
             let null: [f64; JOINTS] = std::array::from_fn(|j| {
                 let cols: Vec<usize> = (0..JOINTS).filter(|&c| c != j).collect();
                 let m = Matrix3::from_fn(|r, c| jac[(r, cols[c])]);
-                if j % 2 == 0 { m.determinant() } else { -m.determinant() }
+                if j % 2 == 0 {
+                    m.determinant()
+                } else {
+                    -m.determinant()
+                }
             });
             let jn = jac * SVector::<f64, JOINTS>::from_column_slice(&null);
             assert!(jn.norm() < 1e-9);
             let inner: f64 = (0..JOINTS).map(|i| weights[i] * qd[i] * null[i]).sum();
-            let scale: f64 = (0..JOINTS).map(|i| (weights[i] * qd[i] * null[i]).abs()).sum::<f64>() + 1e-12;
-            assert!(inner.abs() / scale < 1e-8, "not the weighted minimum-norm solution");
+            let scale: f64 = (0..JOINTS)
+                .map(|i| (weights[i] * qd[i] * null[i]).abs())
+                .sum::<f64>()
+                + 1e-12;
+            assert!(
+                inner.abs() / scale < 1e-8,
+                "not the weighted minimum-norm solution"
+            );
         }
         let _ = ik;
     }
@@ -224,8 +248,16 @@ mod tests {
         let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
         assert!(err < 1e-6, "start pose error {err}");
         let tcp = boom.geometry.forward(&q);
-        let state = JointState { q, tcp: tcp.to_array(), valid: 1, ..Default::default() };
-        let progress = PathProgress { s: 2.0, ..Default::default() };
+        let state = JointState {
+            q,
+            tcp: tcp.to_array(),
+            valid: 1,
+            ..Default::default()
+        };
+        let progress = PathProgress {
+            s: 2.0,
+            ..Default::default()
+        };
         let mut demand = VelocityDemand::default();
         ik.step(&state, &progress, &mut demand);
         let sample = boom.path.sample(2.0);

@@ -16,7 +16,7 @@
 //! ones (14-bit encoders, 12-bit pressures). Everything is deterministic.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, SensorFrame, ValveCommand, JOINTS};
+use flowbound_messages::{Header, JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::config::{Boom, Config};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::kinematics::Geometry;
@@ -52,7 +52,10 @@ pub fn divide_flow(
         }
         total
     };
-    let max_load = (0..JOINTS).filter(|&i| demand[i] > 0.0).map(|i| load[i]).fold(0.0, f64::max);
+    let max_load = (0..JOINTS)
+        .filter(|&i| demand[i] > 0.0)
+        .map(|i| load[i])
+        .fold(0.0, f64::max);
     let unsaturated = (max_load + margin).min(max_pressure);
     if flows_at(unsaturated, delivered) <= supply {
         return unsaturated;
@@ -60,7 +63,11 @@ pub fn divide_flow(
     let (mut lo, mut hi) = (0.0, unsaturated);
     for _ in 0..PRESSURE_ITERATIONS {
         let mid = 0.5 * (lo + hi);
-        if flows_at(mid, delivered) > supply { hi = mid } else { lo = mid }
+        if flows_at(mid, delivered) > supply {
+            hi = mid
+        } else {
+            lo = mid
+        }
     }
     // `lo` never delivers more than the supply.
     flows_at(lo, delivered);
@@ -106,7 +113,11 @@ impl PlantSim {
             q_max: boom.q_max,
             a_limits: boom.valve_a_limit_m3s,
             b_limits: boom.valve_b_limit_m3s,
-            masses: [config.plant.boom_mass_kg, config.plant.dipper_mass_kg, config.plant.tool_mass_kg],
+            masses: [
+                config.plant.boom_mass_kg,
+                config.plant.dipper_mass_kg,
+                config.plant.tool_mass_kg,
+            ],
             dead_zone: config.valves.dead_zone,
             spool_alpha: 1.0 - (-boom.dt_s / config.valves.spool_time_constant_s).exp(),
             supply: boom.supply_m3s,
@@ -159,7 +170,11 @@ impl PlantSim {
                 .sum();
             if let Actuator::Cylinder(c) = &self.actuators[j] {
                 let ratio = c.velocity_ratio(self.q[j]);
-                forces[j] = if ratio.abs() > 1e-9 { torque / ratio } else { 0.0 };
+                forces[j] = if ratio.abs() > 1e-9 {
+                    torque / ratio
+                } else {
+                    0.0
+                };
             }
         }
         forces
@@ -185,7 +200,12 @@ impl PlantSim {
         let forces = self.holding_forces();
         let (pa, pb) = self.chamber_pressures(&forces);
         SensorFrame {
-            header: Header { seq: self.seq, tick: self.tick, published_ns: 0, source_frame_ns: 0 },
+            header: Header {
+                seq: self.seq,
+                tick: self.tick,
+                published_ns: 0,
+                source_frame_ns: 0,
+            },
             encoder_counts: self.q.map(|q| self.encoder.counts(q)),
             pressure_a_raw: pa.map(|p| self.pressure_sensor.raw(p)),
             pressure_b_raw: pb.map(|p| self.pressure_sensor.raw(p)),
@@ -204,16 +224,32 @@ impl PlantSim {
         let mut demand = [0.0; JOINTS];
         let mut load = [0.0; JOINTS];
         for i in 0..JOINTS {
-            let u = if usable { command.spool[i].clamp(-1.0, 1.0) } else { 0.0 };
+            let u = if usable {
+                command.spool[i].clamp(-1.0, 1.0)
+            } else {
+                0.0
+            };
             let opening = (u.abs() - self.dead_zone).max(0.0) / (1.0 - self.dead_zone) * u.signum();
             self.spool[i] += (opening - self.spool[i]) * self.spool_alpha;
             let s = self.spool[i];
-            demand[i] = s.abs() * if s >= 0.0 { self.a_limits[i] } else { self.b_limits[i] };
+            demand[i] = s.abs()
+                * if s >= 0.0 {
+                    self.a_limits[i]
+                } else {
+                    self.b_limits[i]
+                };
             load[i] = if s >= 0.0 { pa[i] } else { pb[i] };
         }
         let mut magnitude = [0.0; JOINTS];
-        self.pump_pressure_pa =
-            divide_flow(&demand, &load, self.supply, self.margin, self.compensator, self.max_pressure, &mut magnitude);
+        self.pump_pressure_pa = divide_flow(
+            &demand,
+            &load,
+            self.supply,
+            self.margin,
+            self.compensator,
+            self.max_pressure,
+            &mut magnitude,
+        );
         for i in 0..JOINTS {
             let flow = magnitude[i] * self.spool[i].signum();
             self.delivered[i] = flow;
@@ -233,27 +269,63 @@ mod tests {
 
     #[test]
     fn flow_division_starves_the_most_loaded() {
-        let demand = [lpm_to_m3s(60.0), lpm_to_m3s(130.0), lpm_to_m3s(100.0), lpm_to_m3s(40.0)];
-        let load = [bar_to_pa(30.0), bar_to_pa(150.0), bar_to_pa(90.0), bar_to_pa(50.0)];
+        let demand = [
+            lpm_to_m3s(60.0),
+            lpm_to_m3s(130.0),
+            lpm_to_m3s(100.0),
+            lpm_to_m3s(40.0),
+        ];
+        let load = [
+            bar_to_pa(30.0),
+            bar_to_pa(150.0),
+            bar_to_pa(90.0),
+            bar_to_pa(50.0),
+        ];
         let supply = lpm_to_m3s(180.0);
         let mut q = [0.0; JOINTS];
-        let p_s = divide_flow(&demand, &load, supply, bar_to_pa(20.0), bar_to_pa(20.0), bar_to_pa(210.0), &mut q);
+        let p_s = divide_flow(
+            &demand,
+            &load,
+            supply,
+            bar_to_pa(20.0),
+            bar_to_pa(20.0),
+            bar_to_pa(210.0),
+            &mut q,
+        );
         let total: f64 = q.iter().sum();
         assert!(total <= supply * (1.0 + 1e-12));
-        assert!(total >= supply * (1.0 - 1e-9), "a saturated pump delivers all it has");
+        assert!(
+            total >= supply * (1.0 - 1e-9),
+            "a saturated pump delivers all it has"
+        );
         let fraction: [f64; JOINTS] = std::array::from_fn(|i| q[i] / demand[i]);
         // The most loaded section (1) gets the smallest fraction of its demand;
         // fractions fall with load.
-        assert!(fraction[1] < fraction[2] && fraction[2] < fraction[3] && fraction[3] <= fraction[0]);
+        assert!(
+            fraction[1] < fraction[2] && fraction[2] < fraction[3] && fraction[3] <= fraction[0]
+        );
         assert!(p_s < bar_to_pa(170.0));
     }
 
     #[test]
     fn demand_within_supply_is_met() {
         let demand = [lpm_to_m3s(20.0), lpm_to_m3s(50.0), 0.0, lpm_to_m3s(10.0)];
-        let load = [bar_to_pa(30.0), bar_to_pa(150.0), bar_to_pa(300.0), bar_to_pa(50.0)];
+        let load = [
+            bar_to_pa(30.0),
+            bar_to_pa(150.0),
+            bar_to_pa(300.0),
+            bar_to_pa(50.0),
+        ];
         let mut q = [0.0; JOINTS];
-        let p_s = divide_flow(&demand, &load, lpm_to_m3s(180.0), bar_to_pa(20.0), bar_to_pa(20.0), bar_to_pa(210.0), &mut q);
+        let p_s = divide_flow(
+            &demand,
+            &load,
+            lpm_to_m3s(180.0),
+            bar_to_pa(20.0),
+            bar_to_pa(20.0),
+            bar_to_pa(210.0),
+            &mut q,
+        );
         assert_eq!(q, demand);
         assert!((p_s - bar_to_pa(170.0)).abs() < 1e-6);
     }
@@ -267,7 +339,11 @@ mod tests {
             plant.step(&ValveCommand::neutral(Header::default()));
         }
         assert_eq!(plant.q(), boom.q_home);
-        let open = ValveCommand { spool: [0.0, 1.0, 0.0, 0.0], valid: 1, ..Default::default() };
+        let open = ValveCommand {
+            spool: [0.0, 1.0, 0.0, 0.0],
+            valid: 1,
+            ..Default::default()
+        };
         plant.step(&open);
         let first = plant.spool_openings()[1];
         assert!(first > 0.0 && first < 0.05, "first-order lag: {first}");
@@ -279,7 +355,11 @@ mod tests {
         assert!((after - (1.0 - (-1.0f64).exp())).abs() < 0.02, "{after}");
         assert!(plant.q()[1] > boom.q_home[1]);
         // A NaN command is neutral.
-        let nan = ValveCommand { spool: [f64::NAN; JOINTS], valid: 1, ..Default::default() };
+        let nan = ValveCommand {
+            spool: [f64::NAN; JOINTS],
+            valid: 1,
+            ..Default::default()
+        };
         for _ in 0..2000 {
             plant.step(&nan);
         }

@@ -7,7 +7,7 @@
 //! unfiltered.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JointState, SensorFrame, JOINTS};
+use flowbound_messages::{Header, JOINTS, JointState, SensorFrame};
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::kinematics::Geometry;
 use flowbound_model::sensors::{Encoder, PressureSensor};
@@ -34,7 +34,8 @@ impl SensingStage {
             encoder,
             pressure,
             dt_s: boom.dt_s,
-            alpha: 1.0 - (-2.0 * std::f64::consts::PI * sensors.velocity_filter_hz * boom.dt_s).exp(),
+            alpha: 1.0
+                - (-2.0 * std::f64::consts::PI * sensors.velocity_filter_hz * boom.dt_s).exp(),
             previous: None,
             qd: [0.0; JOINTS],
             seq: 0,
@@ -54,7 +55,11 @@ impl SensingStage {
         let header = Header::derived(&frame.header, self.seq);
         if frame.valid == 0 || !frame.pump_flow_m3s.is_finite() {
             self.reset();
-            *out = JointState { header, valid: 0, ..Default::default() };
+            *out = JointState {
+                header,
+                valid: 0,
+                ..Default::default()
+            };
             return;
         }
         let q: [f64; JOINTS] = std::array::from_fn(|i| self.encoder.angle(frame.encoder_counts[i]));
@@ -72,7 +77,11 @@ impl SensingStage {
             pressure_a_pa: frame.pressure_a_raw.map(|r| self.pressure.pressure(r)),
             pressure_b_pa: frame.pressure_b_raw.map(|r| self.pressure.pressure(r)),
             tcp: self.geometry.forward(&q).to_array(),
-            pump_flow_m3s: if frame.pump_flow_valid != 0 { frame.pump_flow_m3s } else { 0.0 },
+            pump_flow_m3s: if frame.pump_flow_valid != 0 {
+                frame.pump_flow_m3s
+            } else {
+                0.0
+            },
             valid: 1,
             reserved: 0,
         };
@@ -93,9 +102,19 @@ mod tests {
         let mut out = JointState::default();
         let qd = 0.1;
         for k in 0..2000u64 {
-            let q: [f64; JOINTS] = std::array::from_fn(|i| boom.q_home[i] + if i == 1 { qd * k as f64 * boom.dt_s } else { 0.0 });
+            let q: [f64; JOINTS] = std::array::from_fn(|i| {
+                boom.q_home[i]
+                    + if i == 1 {
+                        qd * k as f64 * boom.dt_s
+                    } else {
+                        0.0
+                    }
+            });
             let frame = SensorFrame {
-                header: Header { tick: k, ..Default::default() },
+                header: Header {
+                    tick: k,
+                    ..Default::default()
+                },
                 encoder_counts: q.map(|a| enc.counts(a)),
                 valid: 1,
                 ..Default::default()

@@ -14,7 +14,7 @@
 //! produces a command from a bad input.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JointState, ValveCommand, VelocityCommand, JOINTS};
+use flowbound_messages::{Header, JOINTS, JointState, ValveCommand, VelocityCommand};
 use flowbound_model::config::{Boom, ValveControlConfig};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::units::deg_to_rad;
@@ -83,13 +83,23 @@ impl ValveStage {
             let q = state.q[i];
             let qd = command.qd_cmd[i] + self.gain * (q_ref[i] - q);
             let flow = self.actuators[i].pump_flow(q, qd);
-            let max_flow = if flow >= 0.0 { self.a_limits[i] } else { self.b_limits[i] };
+            let max_flow = if flow >= 0.0 {
+                self.a_limits[i]
+            } else {
+                self.b_limits[i]
+            };
             spool[i] = invert_dead_zone(flow / max_flow, self.dead_zone, self.blend);
             // Advance the reference over the coming period; keep it near the
             // measurement so a starved joint does not wind it up.
-            q_ref[i] = (q_ref[i] + command.qd_cmd[i] * self.dt_s).clamp(q - self.max_error, q + self.max_error);
+            q_ref[i] = (q_ref[i] + command.qd_cmd[i] * self.dt_s)
+                .clamp(q - self.max_error, q + self.max_error);
         }
-        *out = ValveCommand { header: Header::derived(&command.header, self.seq), spool, valid: 1, reserved: 0 };
+        *out = ValveCommand {
+            header: Header::derived(&command.header, self.seq),
+            spool,
+            valid: 1,
+            reserved: 0,
+        };
     }
 }
 
@@ -122,18 +132,32 @@ mod tests {
         let c = Config::embedded_default();
         let boom = c.boom();
         let mut stage = ValveStage::new(&boom, &c.valve_control, c.valves.dead_zone);
-        let state = JointState { q: boom.q_home, valid: 1, ..Default::default() };
+        let state = JointState {
+            q: boom.q_home,
+            valid: 1,
+            ..Default::default()
+        };
         // Lift up at a speed needing half its A-side valve flow.
         let per_rad = boom.actuators[1].pump_flow(boom.q_home[1], 1.0);
         let qd = 0.5 * boom.valve_a_limit_m3s[1] / per_rad;
-        let cmd = VelocityCommand { qd_cmd: [0.0, qd, 0.0, 0.0], ..Default::default() };
+        let cmd = VelocityCommand {
+            qd_cmd: [0.0, qd, 0.0, 0.0],
+            ..Default::default()
+        };
         let mut out = ValveCommand::default();
         stage.step(&state, &cmd, &mut out);
-        assert!((out.spool[1] - (0.3 + 0.7 * 0.5)).abs() < 1e-9, "{:?}", out.spool);
+        assert!(
+            (out.spool[1] - (0.3 + 0.7 * 0.5)).abs() < 1e-9,
+            "{:?}",
+            out.spool
+        );
         assert_eq!(out.spool[0], 0.0);
         assert_eq!(out.valid, 1);
         // Huge demands saturate.
-        let cmd = VelocityCommand { qd_cmd: [5.0, -5.0, 5.0, -5.0], ..Default::default() };
+        let cmd = VelocityCommand {
+            qd_cmd: [5.0, -5.0, 5.0, -5.0],
+            ..Default::default()
+        };
         stage.step(&state, &cmd, &mut out);
         assert!(out.spool.iter().all(|s| s.abs() <= 1.0));
         assert_eq!(out.spool[0], 1.0);
@@ -145,7 +169,11 @@ mod tests {
         let c = Config::embedded_default();
         let boom = c.boom();
         let mut stage = ValveStage::new(&boom, &c.valve_control, c.valves.dead_zone);
-        let mut state = JointState { q: boom.q_home, valid: 1, ..Default::default() };
+        let mut state = JointState {
+            q: boom.q_home,
+            valid: 1,
+            ..Default::default()
+        };
         let cmd = VelocityCommand::default();
         let mut out = ValveCommand::default();
         stage.step(&state, &cmd, &mut out);

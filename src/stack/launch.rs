@@ -1,0 +1,619 @@
+//! `flowbound launch`: starts the five stage processes under a fresh iceoryx2
+//! prefix, starts the clock once every stage is connected, records the trace,
+//! shows progress, stops everything cleanly (at the end of the path, after
+//! `--duration`, on Ctrl-C, or when a stage dies), removes the shared memory it
+//! created and writes the report.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
+use flowbound_messages::{
+    JointState, PathProgress, SensorFrame, ValveCommand, VelocityCommand, VelocityDemand,
+};
+use flowbound_model::config::{Boom, Config};
+use serde::Serialize;
+
+use super::hist::HistogramSummary;
+use super::signals;
+use super::stages::{Stage, StageReport, ready_path};
+use crate::trace::{self, TraceRow};
+
+/// How a launch is run.
+#[derive(Debug, Clone)]
+pub struct LaunchOptions {
+    /// The run folder.
+    pub out: PathBuf,
+    /// SCHED_FIFO + mlockall for every stage.
+    pub rt: bool,
+    /// Stop after this long (s); default: when the path completes.
+    pub duration_s: Option<f64>,
+    /// Run without scaling (the reference run).
+    pub unscaled: bool,
+    /// Where the stage binaries are (default: beside the running executable).
+    pub bin_dir: Option<PathBuf>,
+    /// Hidden, for fault tests: (stage, spec) passed as `--fault spec`.
+    pub fault: Option<(Stage, String)>,
+    /// Show a status line while running.
+    pub progress: bool,
+}
+
+/// Errors that stop a launch before or while it runs.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    /// A file of the run folder could not be written or read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// IPC set-up failed.
+    #[error("{0}")]
+    Ipc(#[from] flowbound_ipc::IpcError),
+    /// A stage binary could not be started or did not get ready.
+    #[error("{0}")]
+    Start(String),
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LaunchReport {
+    /// Plant cycles (ticks).
+    pub cycles: u64,
+    /// Valve commands not there when the next tick started.
+    pub missed_deadlines: u64,
+    /// The first tick whose command missed its deadline, if any: the trace
+    /// equals `flowbound simulate`'s before it.
+    pub first_missed_tick: Option<u64>,
+    /// Whether the path completed.
+    pub completed: bool,
+    /// When it did (path-completion tick + 1 period), s; 0 if not.
+    pub completion_time_s: f64,
+    /// Trace rows recorded.
+    pub trace_rows: u64,
+    /// Largest commanded total flow, l/min.
+    pub peak_commanded_lpm: f64,
+    /// Largest tracking error, mm.
+    pub max_err_mm: f64,
+    /// Every histogram by name.
+    pub histograms: BTreeMap<String, HistogramSummary>,
+    /// Per-stage counters.
+    pub stages: BTreeMap<String, StageReport>,
+    /// Why the run failed, if it did (e.g. a stage died).
+    pub failure: Option<String>,
+    /// The iceoryx2 prefix used (removed at the end).
+    pub prefix: String,
+    /// Shared-memory files left behind for the prefix after clean-up (0 expected).
+    pub shm_left: usize,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LaunchError + '_ {
+    move |source| LaunchError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Rows waiting for their last message, by tick.
+#[derive(Default)]
+struct Partial {
+    state: Option<JointState>,
+    demand: Option<VelocityDemand>,
+    command: Option<VelocityCommand>,
+    valve: Option<ValveCommand>,
+    progress: Option<PathProgress>,
+}
+
+/// Records every message of the run in tick order.
+struct Recorder {
+    _node: IpcNode,
+    frames: Receiver<SensorFrame>,
+    states: Receiver<JointState>,
+    demands: Receiver<VelocityDemand>,
+    commands: Receiver<VelocityCommand>,
+    valves: Receiver<ValveCommand>,
+    progress: Receiver<PathProgress>,
+    pending: BTreeMap<u64, Partial>,
+    frame_times: BTreeMap<u64, u64>,
+    trace: BufWriter<File>,
+    valve_log: BufWriter<File>,
+    dt_s: f64,
+    rows: u64,
+    next_tick: u64,
+    complete_tick: Option<u64>,
+    last_row: Option<TraceRow>,
+    peak_cmd_lpm: f64,
+    max_err_mm: f64,
+    late_commands: u64,
+}
+
+/// Capacity of the recorder's subscriber queues: a second of messages.
+const RECORDER_BUFFER: usize = 1024;
+
+impl Recorder {
+    fn new(ipc: &IpcConfig, out: &Path, dt_s: f64) -> Result<Self, LaunchError> {
+        let node = IpcNode::new(ipc, "launcher")?;
+        let trace_path = out.join("trace.csv");
+        let mut trace = BufWriter::new(File::create(&trace_path).map_err(io(&trace_path))?);
+        trace::write_header(&mut trace).map_err(io(&trace_path))?;
+        let valve_path = out.join("valve_commands.csv");
+        let mut valve_log = BufWriter::new(File::create(&valve_path).map_err(io(&valve_path))?);
+        writeln!(
+            valve_log,
+            "tick,seq,published_ns,valid,spool_1,spool_2,spool_3,spool_4"
+        )
+        .map_err(io(&valve_path))?;
+        Ok(Recorder {
+            frames: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            states: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            demands: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            commands: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            valves: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            progress: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            _node: node,
+            pending: BTreeMap::new(),
+            frame_times: BTreeMap::new(),
+            trace,
+            valve_log,
+            dt_s,
+            rows: 0,
+            next_tick: 0,
+            complete_tick: None,
+            last_row: None,
+            peak_cmd_lpm: 0.0,
+            max_err_mm: 0.0,
+            late_commands: 0,
+        })
+    }
+
+    /// Waits up to `timeout` for traffic, then takes in everything queued.
+    fn poll(&mut self, timeout: Duration, record_past_completion: bool) -> Result<(), LaunchError> {
+        match self.valves.wait_one(timeout) {
+            Ok(Some(v)) => self.take_valve(v)?,
+            Ok(None) => {}
+            Err(e) if e.is_interrupted() => {}
+            Err(e) => return Err(e.into()),
+        }
+        while let Some(f) = self.frames.next()? {
+            self.frame_times
+                .insert(f.header.tick, f.header.published_ns);
+        }
+        while let Some(m) = self.states.next()? {
+            self.pending.entry(m.header.tick).or_default().state = Some(m);
+        }
+        while let Some(m) = self.demands.next()? {
+            self.pending.entry(m.header.tick).or_default().demand = Some(m);
+        }
+        while let Some(m) = self.commands.next()? {
+            self.pending.entry(m.header.tick).or_default().command = Some(m);
+        }
+        while let Some(m) = self.progress.next()? {
+            self.pending.entry(m.header.tick).or_default().progress = Some(m);
+        }
+        while let Some(v) = self.valves.next()? {
+            self.take_valve(v)?;
+        }
+        self.emit(record_past_completion)
+    }
+
+    fn take_valve(&mut self, v: ValveCommand) -> Result<(), LaunchError> {
+        let p = Path::new("valve_commands.csv");
+        write!(
+            self.valve_log,
+            "{},{},{},{}",
+            v.header.tick, v.header.seq, v.header.published_ns, v.valid
+        )
+        .map_err(io(p))?;
+        for s in v.spool {
+            write!(self.valve_log, ",{s:?}").map_err(io(p))?;
+        }
+        writeln!(self.valve_log).map_err(io(p))?;
+        if v.valid != 0 {
+            self.pending.entry(v.header.tick).or_default().valve = Some(v);
+        }
+        Ok(())
+    }
+
+    /// Writes complete rows in tick order; a tick that never completes (a
+    /// missed message) is skipped once later ticks have completed.
+    fn emit(&mut self, record_past_completion: bool) -> Result<(), LaunchError> {
+        let p = Path::new("trace.csv");
+        loop {
+            let Some((&tick, part)) = self.pending.iter().next() else {
+                break;
+            };
+            let complete = part.state.is_some()
+                && part.demand.is_some()
+                && part.command.is_some()
+                && part.valve.is_some()
+                && part.progress.is_some();
+            if !complete {
+                // Give up on a tick only when two later ticks are complete.
+                let later_complete = self
+                    .pending
+                    .range(tick + 1..)
+                    .filter(|(_, q)| q.state.is_some() && q.valve.is_some() && q.progress.is_some())
+                    .count();
+                if later_complete < 2 {
+                    break;
+                }
+                self.pending.remove(&tick);
+                continue;
+            }
+            let part = self.pending.remove(&tick).expect("present");
+            let (st, de, co, va, pr) = (
+                part.state.unwrap(),
+                part.demand.unwrap(),
+                part.command.unwrap(),
+                part.valve.unwrap(),
+                part.progress.unwrap(),
+            );
+            if let Some(next_frame) = self.frame_times.get(&(tick + 1)) {
+                if va.header.published_ns > *next_frame {
+                    self.late_commands += 1;
+                }
+            }
+            self.frame_times.retain(|t, _| *t + 2 > tick);
+            if self.complete_tick.is_some() && !record_past_completion {
+                continue;
+            }
+            let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &va);
+            row.write_csv(&mut self.trace).map_err(io(p))?;
+            self.rows += 1;
+            self.next_tick = tick + 1;
+            self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
+            self.max_err_mm = self.max_err_mm.max(row.err_mm);
+            self.last_row = Some(row);
+            if pr.complete != 0 && self.complete_tick.is_none() {
+                self.complete_tick = Some(tick);
+            }
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), LaunchError> {
+        self.trace.flush().map_err(io(Path::new("trace.csv")))?;
+        self.valve_log
+            .flush()
+            .map_err(io(Path::new("valve_commands.csv")))
+    }
+}
+
+/// A started stage process.
+struct Proc {
+    stage: Stage,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+fn describe(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exited with code {c}"),
+        (None, Some(sig)) => format!("was killed by signal {sig} ({})", signal_name(sig)),
+        _ => "ended".into(),
+    }
+}
+
+fn signal_name(sig: i32) -> &'static str {
+    match sig {
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGTERM => "SIGTERM",
+        libc::SIGINT => "SIGINT",
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGBUS => "SIGBUS",
+        _ => "signal",
+    }
+}
+
+fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
+    if let Some(d) = &opts.bin_dir {
+        return Ok(d.clone());
+    }
+    let exe = std::env::current_exe()
+        .map_err(|e| LaunchError::Start(format!("cannot find own executable: {e}")))?;
+    // Test binaries live in target/<profile>/deps; the stage binaries one up.
+    let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
+    if dir.join("flowbound-plant").exists() {
+        Ok(dir)
+    } else {
+        Ok(dir.parent().map(Path::to_path_buf).unwrap_or(dir))
+    }
+}
+
+fn spawn(
+    stage: Stage,
+    dir: &Path,
+    config_file: &Path,
+    prefix: &str,
+    opts: &LaunchOptions,
+) -> Result<Proc, LaunchError> {
+    let bin = dir.join(format!("flowbound-{}", stage.name()));
+    let mut cmd = Command::new(&bin);
+    cmd.arg("--config")
+        .arg(config_file)
+        .arg("--prefix")
+        .arg(prefix)
+        .arg("--out")
+        .arg(&opts.out);
+    if opts.rt {
+        cmd.arg("--rt");
+    }
+    if opts.unscaled && stage == Stage::Flow {
+        cmd.arg("--unscaled");
+    }
+    if let Some((s, spec)) = &opts.fault {
+        if *s == stage {
+            cmd.arg("--fault").arg(spec);
+        }
+    }
+    cmd.stdin(Stdio::null());
+    let child = cmd
+        .spawn()
+        .map_err(|e| LaunchError::Start(format!("cannot start {}: {e}", bin.display())))?;
+    Ok(Proc {
+        stage,
+        child,
+        status: None,
+    })
+}
+
+/// Waits until `stage` marked itself ready; fails if it exits first.
+fn wait_ready(p: &mut Proc, out: &Path) -> Result<(), LaunchError> {
+    let start = Instant::now();
+    while !ready_path(out, p.stage).exists() {
+        if let Ok(Some(status)) = p.child.try_wait() {
+            p.status = Some(status);
+            return Err(LaunchError::Start(format!(
+                "stage {} {} before it was ready",
+                p.stage.name(),
+                describe(&status)
+            )));
+        }
+        if start.elapsed() > Duration::from_secs(20) {
+            return Err(LaunchError::Start(format!(
+                "stage {} did not get ready within 20 s",
+                p.stage.name()
+            )));
+        }
+        if signals::stop_requested() {
+            return Err(LaunchError::Start("interrupted while starting".into()));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(())
+}
+
+/// Stops every process still running: SIGTERM, then SIGKILL after 5 s.
+fn stop_all(procs: &mut [Proc]) {
+    // The clock first, so no new cycle starts while the others stop.
+    for p in procs.iter_mut() {
+        if p.status.is_none() {
+            // SAFETY: signalling our own child by pid.
+            unsafe { libc::kill(p.child.id() as libc::pid_t, libc::SIGTERM) };
+        }
+    }
+    let start = Instant::now();
+    for p in procs.iter_mut() {
+        while p.status.is_none() {
+            match p.child.try_wait() {
+                Ok(Some(s)) => p.status = Some(s),
+                Ok(None) if start.elapsed() > Duration::from_secs(5) => {
+                    let _ = p.child.kill();
+                    p.status = p.child.wait().ok();
+                }
+                Ok(None) => std::thread::sleep(Duration::from_millis(2)),
+                Err(_) => break,
+            }
+        }
+    }
+}
+
+fn status_line(boom: &Boom, rec: &Recorder) -> String {
+    let (s, flow, t) = rec
+        .last_row
+        .map(|r| (r.s, r.flow_cmd_total_lpm, r.t_s))
+        .unwrap_or((0.0, 0.0, 0.0));
+    format!(
+        "t {:6.2} s  path {:5.1} %  flow {:5.1} l/min  missed deadlines {}",
+        t,
+        100.0 * s / boom.path.end_s(),
+        flow,
+        rec.late_commands
+    )
+}
+
+/// Runs the stack once. `config_text` is the configuration as given (written
+/// into the run folder for the stages).
+pub fn launch(
+    config: &Config,
+    config_text: &str,
+    opts: &LaunchOptions,
+) -> Result<LaunchReport, LaunchError> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let config_file = out.join("config.toml");
+    std::fs::write(&config_file, config_text).map_err(io(&config_file))?;
+    let boom = config.boom();
+    let prefix = flowbound_ipc::fresh_prefix("fb");
+    let ipc = IpcConfig::new(prefix.clone());
+    // Clean once, before anything starts: stale resources of dead nodes from
+    // earlier runs (a fresh prefix has none of its own).
+    let _ = flowbound_ipc::clean_stale(&ipc);
+    let result = run_stack(config, &boom, &ipc, &config_file, opts);
+    for stage in Stage::ALL {
+        let _ = std::fs::remove_file(ready_path(out, stage));
+    }
+    let _ = flowbound_ipc::remove_shm(&prefix);
+    let shm_left = flowbound_ipc::list_shm(&prefix)
+        .map(|v| v.len())
+        .unwrap_or(0);
+    let mut report = result?;
+    report.prefix = prefix;
+    report.shm_left = shm_left;
+    let path = out.join("report.json");
+    let json = serde_json::to_string_pretty(&report).expect("report serializes");
+    std::fs::write(&path, json + "\n").map_err(io(&path))?;
+    Ok(report)
+}
+
+fn run_stack(
+    config: &Config,
+    boom: &Boom,
+    ipc: &IpcConfig,
+    config_file: &Path,
+    opts: &LaunchOptions,
+) -> Result<LaunchReport, LaunchError> {
+    let _ = config;
+    let out = &opts.out;
+    let dir = bin_dir(opts)?;
+    let mut recorder = Recorder::new(ipc, out, boom.dt_s)?;
+    let mut procs: Vec<Proc> = Vec::new();
+    // Downstream first; the clock (plant) last, once every stage is connected.
+    let start_result = (|| {
+        for stage in [
+            Stage::Valve,
+            Stage::Flow,
+            Stage::Ik,
+            Stage::Sensing,
+            Stage::Plant,
+        ] {
+            procs.push(spawn(stage, &dir, config_file, &ipc.prefix, opts)?);
+            let p = procs.last_mut().expect("just pushed");
+            wait_ready(p, out)?;
+        }
+        Ok::<(), LaunchError>(())
+    })();
+    if let Err(e) = start_result {
+        stop_all(&mut procs);
+        return Err(e);
+    }
+    let started = Instant::now();
+    let tty = opts.progress && std::io::stderr().is_terminal();
+    let mut last_status = Instant::now();
+    let mut failure: Option<String> = None;
+    let mut stop_reason_after: Option<Instant> = None;
+    loop {
+        recorder.poll(Duration::from_millis(20), opts.duration_s.is_some())?;
+        if signals::stop_requested() {
+            failure.get_or_insert_with(|| format!("stopped by signal {}", signals::last_signal()));
+            break;
+        }
+        // A stage that ends on its own has failed: none of them should.
+        if failure.is_none() {
+            for p in procs.iter_mut() {
+                if let Ok(Some(status)) = p.child.try_wait() {
+                    p.status = Some(status);
+                    failure = Some(format!("stage {} {}", p.stage.name(), describe(&status)));
+                    // Let the survivors reach and record their safe state.
+                    stop_reason_after = Some(Instant::now() + Duration::from_millis(100));
+                    break;
+                }
+            }
+        }
+        if let Some(t) = stop_reason_after {
+            if Instant::now() >= t {
+                break;
+            }
+            continue;
+        }
+        let done = match opts.duration_s {
+            Some(d) => started.elapsed().as_secs_f64() >= d,
+            None => recorder.complete_tick.is_some(),
+        };
+        if done {
+            break;
+        }
+        if opts.progress
+            && last_status.elapsed() >= Duration::from_millis(if tty { 100 } else { 2000 })
+        {
+            last_status = Instant::now();
+            if tty {
+                eprint!("\r{}", status_line(boom, &recorder));
+            } else {
+                eprintln!("{}", status_line(boom, &recorder));
+            }
+        }
+    }
+    if tty {
+        eprintln!();
+    }
+    stop_all(&mut procs);
+    // Take in what was still queued.
+    for _ in 0..3 {
+        recorder.poll(Duration::from_millis(1), opts.duration_s.is_some())?;
+    }
+    recorder.flush()?;
+
+    let mut stages = BTreeMap::new();
+    let mut histograms = BTreeMap::new();
+    for stage in Stage::ALL {
+        let path = out.join(format!("stage-{}.json", stage.name()));
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            if let Ok(r) = serde_json::from_str::<StageReport>(&text) {
+                for (name, h) in &r.histograms {
+                    histograms.insert(name.clone(), h.clone());
+                }
+                stages.insert(stage.name().to_string(), r);
+            }
+        }
+    }
+    for p in &procs {
+        if let Some(status) = &p.status {
+            if !status.success() && failure.is_none() {
+                failure = Some(format!("stage {} {}", p.stage.name(), describe(status)));
+            }
+        }
+    }
+    let plant = stages.get("plant");
+    let completed = recorder.complete_tick.is_some();
+    Ok(LaunchReport {
+        cycles: plant.map(|p| p.cycles).unwrap_or(0),
+        missed_deadlines: plant
+            .map(|p| p.missed_deadlines)
+            .unwrap_or(recorder.late_commands),
+        first_missed_tick: plant.and_then(|p| p.first_missed_tick),
+        completed,
+        completion_time_s: recorder
+            .complete_tick
+            .map(|t| (t + 1) as f64 * boom.dt_s)
+            .unwrap_or(0.0),
+        trace_rows: recorder.rows,
+        peak_commanded_lpm: recorder.peak_cmd_lpm,
+        max_err_mm: recorder.max_err_mm,
+        histograms,
+        stages,
+        failure,
+        prefix: String::new(),
+        shm_left: 0,
+    })
+}
+
+/// The histogram table of the report.
+pub fn histogram_table(report: &LaunchReport) -> String {
+    let mut s = format!(
+        "{:<24} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10}\n",
+        "histogram (µs)", "count", "p50", "p90", "p99", "p99.9", "max"
+    );
+    let us = |ns: u64| format!("{:.1}", ns as f64 / 1000.0);
+    for (name, h) in &report.histograms {
+        s += &format!(
+            "{:<24} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10}\n",
+            name,
+            h.count,
+            us(h.p50_ns),
+            us(h.p90_ns),
+            us(h.p99_ns),
+            us(h.p999_ns),
+            us(h.max_ns)
+        );
+    }
+    s
+}

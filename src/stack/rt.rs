@@ -1,0 +1,119 @@
+//! Real-time process set-up and the clock: SCHED_FIFO, mlockall, CPU pinning,
+//! timer slack, and sleeping to absolute CLOCK_MONOTONIC deadlines.
+//!
+//! Everything here degrades: where the system refuses (no privilege, no such
+//! CPU) the caller gets a warning naming what was refused and carries on.
+
+/// CLOCK_MONOTONIC now, ns.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns`
+/// (`clock_nanosleep`, TIMER_ABSTIME), resuming after signals. Allocation-free.
+pub fn sleep_until(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: plain syscall on a timespec we own.
+        let rc = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
+        };
+        if rc != libc::EINTR {
+            return;
+        }
+        if crate::stack::signals::stop_requested() {
+            return;
+        }
+    }
+}
+
+/// What the real-time set-up of a process should do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RtRequest {
+    /// SCHED_FIFO priority (1–99), or `None` to stay SCHED_OTHER.
+    pub fifo_priority: Option<i32>,
+    /// Lock all memory (`mlockall`).
+    pub lock_memory: bool,
+    /// Pin to this CPU.
+    pub cpu: Option<usize>,
+    /// Set the timer slack to 1 ns (the clock process).
+    pub tight_timer_slack: bool,
+}
+
+/// Applies `request` to the calling thread/process. Returns one warning per
+/// refused item; an empty list means everything was granted.
+pub fn apply(request: &RtRequest) -> Vec<String> {
+    let mut warnings = Vec::new();
+    let errno = || std::io::Error::last_os_error();
+    if request.tight_timer_slack {
+        // SAFETY: prctl with integer arguments.
+        if unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) } != 0 {
+            warnings.push(format!("timer slack 1 ns refused: {}", errno()));
+        }
+    }
+    if request.lock_memory {
+        // SAFETY: mlockall takes flags only.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+            warnings.push(format!("mlockall refused: {} (memory may page)", errno()));
+        }
+    }
+    if let Some(cpu) = request.cpu {
+        // SAFETY: cpu_set_t is plain data; CPU_SET writes within it.
+        let rc = unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if cpu < libc::CPU_SETSIZE as usize {
+                libc::CPU_SET(cpu, &mut set);
+            }
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+        };
+        if rc != 0 {
+            warnings.push(format!("pinning to CPU {cpu} refused: {}", errno()));
+        }
+    }
+    if let Some(prio) = request.fifo_priority {
+        let param = libc::sched_param {
+            sched_priority: prio,
+        };
+        // SAFETY: sched_setscheduler on ourselves with a valid param.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+            warnings.push(format!(
+                "SCHED_FIFO priority {prio} refused: {} (running SCHED_OTHER)",
+                errno()
+            ));
+        }
+    }
+    warnings
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sleep_until_is_absolute() {
+        let start = monotonic_ns();
+        sleep_until(start + 2_000_000);
+        assert!(monotonic_ns() >= start + 2_000_000);
+        // A deadline in the past returns at once.
+        sleep_until(start);
+    }
+
+    #[test]
+    fn empty_request_grants_everything() {
+        assert!(apply(&RtRequest::default()).is_empty());
+    }
+}

@@ -1,0 +1,411 @@
+//! The multi-process stack with the real binaries: equivalence with the
+//! offline simulation, histograms, no allocation in the loops, and faults.
+//! Every launch has its own iceoryx2 prefix and must leave no shared memory.
+
+mod common;
+
+use std::process::Stdio;
+
+use common::{TempDir, find_processes, flowbound, report, serial, shm_left, wait_for};
+use flowbound::trace::{TraceRow, parse_csv};
+
+fn launch(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    flowbound()
+        .args(["launch", "--quiet", "--out", out.to_str().unwrap()])
+        .args(extra)
+        .output()
+        .expect("flowbound launch starts")
+}
+
+fn trace(dir: &std::path::Path) -> Vec<TraceRow> {
+    parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap()
+}
+
+fn assert_clean(r: &serde_json::Value) {
+    let prefix = r["prefix"].as_str().unwrap();
+    assert!(!prefix.is_empty());
+    assert_eq!(r["shm_left"], 0);
+    assert!(
+        shm_left(prefix).is_empty(),
+        "shared memory left: {:?}",
+        shm_left(prefix)
+    );
+}
+
+/// Valve commands as recorded: (tick, published_ns, valid, spools).
+fn valve_commands(dir: &std::path::Path) -> Vec<(u64, u64, u32, [f64; 4])> {
+    let text = std::fs::read_to_string(dir.join("valve_commands.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let sp: Vec<f64> = f[4..8].iter().map(|v| v.parse().unwrap()).collect();
+            (
+                f[0].parse().unwrap(),
+                f[2].parse().unwrap(),
+                f[3].parse().unwrap(),
+                [sp[0], sp[1], sp[2], sp[3]],
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn launch_reproduces_the_offline_simulation() {
+    let _serial = serial();
+    let dir = TempDir::new("equiv");
+    let sim = dir.join("sim");
+    let o = flowbound()
+        .args([
+            "simulate",
+            "--mode",
+            "scaled",
+            "--out",
+            sim.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let reference = trace(&sim.join("scaled"));
+
+    // A launch with a missed deadline can only match up to that tick; try a
+    // few times for a clean one on this shared machine.
+    let mut best: Option<(usize, serde_json::Value)> = None;
+    for attempt in 0..3 {
+        let out = dir.join(&format!("launch{attempt}"));
+        let o = launch(&out, &[]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r = report(&out);
+        assert_clean(&r);
+        assert_eq!(r["completed"], true);
+        let rows = trace(&out);
+        // The flow bound holds on every row, whatever the timing.
+        for row in &rows {
+            assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
+            assert!(row.spool.iter().all(|s| s.is_finite() && s.abs() <= 1.0));
+        }
+        let first_miss = r["first_missed_tick"].as_u64();
+        let limit = first_miss.unwrap_or(u64::MAX);
+        let comparable: Vec<&TraceRow> = rows.iter().filter(|row| row.tick < limit).collect();
+        for (a, b) in comparable.iter().zip(&reference) {
+            assert_eq!(
+                **a, *b,
+                "tick {} differs from the offline simulation",
+                a.tick
+            );
+        }
+        if first_miss.is_none() {
+            assert_eq!(
+                rows.len(),
+                reference.len(),
+                "a clean launch has every row of the simulation"
+            );
+            assert_eq!(r["missed_deadlines"], 0);
+            best = Some((rows.len(), r));
+            break;
+        }
+        assert!(
+            comparable.len() as u64 + 1 >= limit.min(reference.len() as u64),
+            "rows before the first miss are all there"
+        );
+        if best.as_ref().is_none_or(|(n, _)| comparable.len() > *n) {
+            best = Some((comparable.len(), r));
+        }
+    }
+    let (matched, r) = best.unwrap();
+    eprintln!(
+        "matched {matched} of {} rows (first missed tick {:?})",
+        reference.len(),
+        r["first_missed_tick"]
+    );
+    assert!(matched >= 100, "at least the first 100 ms match");
+}
+
+#[test]
+fn report_histograms_and_no_allocation_in_the_loops() {
+    let _serial = serial();
+    let dir = TempDir::new("report");
+    let out = dir.join("run");
+    let o = launch(&out, &["--duration", "2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("loop_lateness") && stdout.contains("p99.9"),
+        "{stdout}"
+    );
+    let r = report(&out);
+    assert_clean(&r);
+    for key in [
+        "cycles",
+        "missed_deadlines",
+        "completed",
+        "completion_time_s",
+    ] {
+        assert!(r.get(key).is_some(), "report.json has {key}");
+    }
+    assert!(r["cycles"].as_u64().unwrap() >= 1000);
+    let hists = r["histograms"].as_object().unwrap();
+    for name in [
+        "loop_lateness",
+        "end_to_end",
+        "input_latency_sensing",
+        "compute_sensing",
+        "input_latency_ik",
+        "compute_ik",
+        "input_latency_flow",
+        "compute_flow",
+        "input_latency_valve",
+        "compute_valve",
+    ] {
+        let h = &hists[name];
+        for k in ["count", "p50_ns", "p90_ns", "p99_ns", "p999_ns", "max_ns"] {
+            assert!(h[k].is_u64(), "{name}.{k}");
+        }
+        assert!(h["count"].as_u64().unwrap() > 0, "{name}");
+        assert!(
+            h["p50_ns"].as_u64() <= h["p99_ns"].as_u64()
+                && h["p99_ns"].as_u64() <= h["max_ns"].as_u64()
+        );
+        let hlog = std::fs::read_to_string(out.join(format!("{name}.hlog"))).unwrap();
+        assert!(
+            hlog.contains("#[StartTime:") && hlog.contains(&format!("Tag={name}")),
+            "{name}.hlog"
+        );
+    }
+    for (stage, s) in r["stages"].as_object().unwrap() {
+        assert_eq!(
+            s["steady_state_allocations"], 0,
+            "stage {stage} allocated in its loop"
+        );
+        assert!(
+            s["steady_state_sends"].as_u64().unwrap() > 500,
+            "stage {stage} ran"
+        );
+    }
+    assert_eq!(r["stages"].as_object().unwrap().len(), 5);
+}
+
+#[test]
+fn two_launches_at_once_do_not_interfere() {
+    let _serial = serial();
+    let dir = TempDir::new("twice");
+    let (a, b) = (dir.join("a"), dir.join("b"));
+    let spawn = |out: &std::path::Path| {
+        flowbound()
+            .args([
+                "launch",
+                "--quiet",
+                "--duration",
+                "1.5",
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (pa, pb) = (spawn(&a), spawn(&b));
+    let (oa, ob) = (
+        pa.wait_with_output().unwrap(),
+        pb.wait_with_output().unwrap(),
+    );
+    assert!(
+        oa.status.success(),
+        "{}",
+        String::from_utf8_lossy(&oa.stderr)
+    );
+    assert!(
+        ob.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ob.stderr)
+    );
+    let (ra, rb) = (report(&a), report(&b));
+    assert_ne!(ra["prefix"], rb["prefix"]);
+    assert_clean(&ra);
+    assert_clean(&rb);
+    // Each recorded its own, consecutive ticks from 0.
+    for d in [&a, &b] {
+        let rows = trace(d);
+        assert!(rows.len() > 500);
+        assert_eq!(rows[0].tick, 0);
+    }
+}
+
+/// Starts a launch, waits until it runs, kills `stage` with SIGKILL.
+fn kill_mid_run(stage: &str, dir: &TempDir) -> (std::process::Output, std::path::PathBuf) {
+    let out = dir.join("run");
+    let child = flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--duration",
+            "30",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out_s = out.to_str().unwrap().to_string();
+    // Running: the plant is up and rows are being recorded.
+    wait_for(20.0, || {
+        let ok = !find_processes(&["flowbound-plant", &out_s]).is_empty()
+            && std::fs::metadata(out.join("valve_commands.csv"))
+                .map(|m| m.len() > 20_000)
+                .unwrap_or(false);
+        ok.then_some(())
+    })
+    .expect("the stack runs");
+    let pids = find_processes(&[&format!("flowbound-{stage} "), &out_s]);
+    assert_eq!(pids.len(), 1, "one {stage} process");
+    // SAFETY: sending SIGKILL to a process of this test.
+    unsafe { libc::kill(pids[0], libc::SIGKILL) };
+    let output = child.wait_with_output().unwrap();
+    (output, out)
+}
+
+#[test]
+fn killed_ik_valve_goes_neutral_launcher_reports_and_cleans_up() {
+    let _serial = serial();
+    let dir = TempDir::new("kill-ik");
+    let (o, out) = kill_mid_run("ik", &dir);
+    assert_eq!(o.status.code(), Some(1), "a dead stage fails the launch");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("stage ik") && err.contains("SIGKILL"), "{err}");
+    let r = report(&out);
+    assert!(
+        r["failure"]
+            .as_str()
+            .unwrap()
+            .contains("stage ik was killed by signal 9")
+    );
+    assert_clean(&r);
+    assert!(
+        find_processes(&[out.to_str().unwrap()]).is_empty(),
+        "every stage stopped"
+    );
+    // The valve stage went neutral within its input deadline plus one cycle
+    // (in plant ticks: the last valid command at tick T, the first neutral
+    // one computed from a frame no later than T + 1.5 + 1).
+    let cmds = valve_commands(&out);
+    let last_valid = cmds
+        .iter()
+        .rposition(|c| c.2 == 1)
+        .expect("valid commands before the kill");
+    let neutral = &cmds[last_valid + 1..];
+    assert!(!neutral.is_empty(), "neutral commands after the kill");
+    assert!(neutral.iter().all(|c| c.2 == 0 && c.3 == [0.0; 4]));
+    let t = cmds[last_valid].0;
+    assert!(
+        neutral[0].0 <= t + 3,
+        "first neutral at tick {} after the last valid at {t}",
+        neutral[0].0
+    );
+    let valve = &r["stages"]["valve"];
+    assert!(valve["neutral_commands"].as_u64().unwrap() >= 1);
+
+    // A launch right afterwards works.
+    let again = dir.join("again");
+    let o = launch(&again, &["--duration", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_clean(&report(&again));
+}
+
+#[test]
+fn killed_valve_plant_watchdog_goes_neutral() {
+    let _serial = serial();
+    let dir = TempDir::new("kill-valve");
+    let (o, out) = kill_mid_run("valve", &dir);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("stage valve was killed by signal 9"));
+    let r = report(&out);
+    assert_clean(&r);
+    let plant = &r["stages"]["plant"];
+    assert!(
+        plant["watchdog_neutral_ticks"].as_u64().unwrap() >= 1,
+        "{plant}"
+    );
+    let timeout = 2;
+    let delay = plant["watchdog_max_delay_ticks"].as_u64().unwrap();
+    assert!(delay <= timeout + 1, "watchdog neutral after {delay} ticks");
+}
+
+fn nan_fault(stage: &str, rejecting: &str) {
+    let _serial = serial();
+    let dir = TempDir::new(&format!("nan-{stage}"));
+    let out = dir.join("run");
+    let o = launch(
+        &out,
+        &["--duration", "3", "--fault", &format!("{stage}:nan@1500")],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_clean(&r);
+    assert!(
+        r["stages"][rejecting]["rejected_inputs"].as_u64().unwrap() >= 1,
+        "{} rejected it",
+        rejecting
+    );
+    // Nothing non-finite reached a valve, and the valves went neutral for the
+    // missing input.
+    let cmds = valve_commands(&out);
+    assert!(cmds.iter().all(|c| c.3.iter().all(|s| s.is_finite())));
+    assert!(
+        cmds.iter()
+            .any(|c| c.2 == 0 && (1500..=1503).contains(&c.0)),
+        "a neutral command for the bad tick"
+    );
+    assert!(
+        !cmds.iter().any(|c| c.2 == 1 && c.0 == 1500),
+        "no command from the bad message"
+    );
+    // The trace skips the bad tick and holds finite values everywhere.
+    let rows = trace(&out);
+    assert!(rows.iter().all(|row| row.tick != 1500));
+    assert!(
+        rows.iter()
+            .all(|row| row.qd_cmd.iter().chain(&row.spool).all(|v| v.is_finite()))
+    );
+    assert!(
+        rows.iter().any(|row| row.tick > 1600),
+        "the run went on after the fault"
+    );
+}
+
+#[test]
+fn nan_from_ik_is_rejected_by_flow() {
+    nan_fault("ik", "flow");
+}
+
+#[test]
+fn infinity_from_flow_is_rejected_by_valve() {
+    nan_fault("flow", "valve");
+}
+
+#[test]
+fn invalid_configuration_stops_before_any_process_starts() {
+    let dir = TempDir::new("badcfg");
+    let file = dir.join("bad.toml");
+    std::fs::write(
+        &file,
+        common::default_config_with("supply_lpm = 180.0", "supply_lpm = -180.0"),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    let o = flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--config",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("pump.supply_lpm"));
+    assert!(!out.exists(), "no run folder: nothing started");
+}
