@@ -168,6 +168,10 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         report.peak_commanded_lpm,
         report.max_err_mm
     );
+    println!(
+        "CPU: stages {:.2} s + launcher {:.2} s over {:.2} s = {:.1} % of one core",
+        report.stages_cpu_s, report.launcher_cpu_s, report.wall_s, report.cpu_percent_of_one_core
+    );
     println!("results in {}", opts.out.display());
     if let Some(f) = &report.failure {
         eprintln!("flowbound: launch failed: {f}");

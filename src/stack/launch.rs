@@ -85,6 +85,14 @@ pub struct LaunchReport {
     pub histograms: BTreeMap<String, HistogramSummary>,
     /// Per-stage counters.
     pub stages: BTreeMap<String, StageReport>,
+    /// CPU time used by the five stage processes, s (user + system).
+    pub stages_cpu_s: f64,
+    /// CPU time used by the launcher itself (recording, report), s.
+    pub launcher_cpu_s: f64,
+    /// Wall time from the clock's start to the stop, s.
+    pub wall_s: f64,
+    /// `(stages_cpu_s + launcher_cpu_s) / wall_s`, in % of one core.
+    pub cpu_percent_of_one_core: f64,
     /// Why the run failed, if it did (e.g. a stage died).
     pub failure: Option<String>,
     /// The iceoryx2 prefix used (removed at the end).
@@ -574,6 +582,8 @@ fn run_stack(
     }
     let plant = stages.get("plant");
     let completed = recorder.complete_tick.is_some();
+    let wall_s = started.elapsed().as_secs_f64();
+    let (stages_cpu_s, launcher_cpu_s) = (cpu_seconds(libc::RUSAGE_CHILDREN), cpu_seconds(libc::RUSAGE_SELF));
     Ok(LaunchReport {
         cycles: plant.map(|p| p.cycles).unwrap_or(0),
         missed_deadlines: plant
@@ -590,10 +600,23 @@ fn run_stack(
         max_err_mm: recorder.max_err_mm,
         histograms,
         stages,
+        stages_cpu_s,
+        launcher_cpu_s,
+        wall_s,
+        cpu_percent_of_one_core: 100.0 * (stages_cpu_s + launcher_cpu_s) / wall_s.max(1e-9),
         failure,
         prefix: String::new(),
         shm_left: 0,
     })
+}
+
+/// User + system CPU time of `who` (RUSAGE_SELF or RUSAGE_CHILDREN), s.
+fn cpu_seconds(who: libc::c_int) -> f64 {
+    // SAFETY: getrusage fills the struct we own.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(who, &mut u) };
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
 }
 
 /// The histogram table of the report.
