@@ -14,7 +14,7 @@ Run from the repository root after `cargo build --release`:
 
 Ratios are of medians over the pairs (p50, p99, p99.9; never of max).
 """
-import argparse, json, os, re, shutil, statistics, subprocess, sys, tempfile
+import argparse, json, os, re, shutil, statistics, struct, subprocess, sys, tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release")
@@ -78,7 +78,21 @@ def cyclictest(seconds):
     return {"p50_ns": q(0.5), "p99_ns": q(0.99), "p999_ns": q(0.999), "count": total}
 
 
+def hold_cpu_dma_latency():
+    """Zero idle-state latency for the whole benchmark, so the bare chain, the
+    stack and cyclictest (which sets it itself) all run under the same rule.
+    The stack's plant also requests it with --rt."""
+    try:
+        f = open("/dev/cpu_dma_latency", "wb", buffering=0)
+        f.write(struct.pack("i", 0))
+        return f
+    except OSError as e:
+        print(f"note: /dev/cpu_dma_latency not writable ({e}); idle states add latency to every run", file=sys.stderr)
+        return None
+
+
 def main():
+    guard = hold_cpu_dma_latency()
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=10)
@@ -115,6 +129,11 @@ def main():
     r = launch(a.long)
     print(f"  cycles {r['cycles']}  missed deadlines {r['missed_deadlines']}  "
           f"CPU {r['cpu_percent_of_one_core']:.1f} % of one core (stages {r['stages_cpu_s']:.2f} s, launcher {r['launcher_cpu_s']:.2f} s, wall {r['wall_s']:.1f} s)")
+    lat = r["histograms"]["loop_lateness"]
+    e2e = r["histograms"]["end_to_end"]
+    print(f"  loop lateness p50 {lat['p50_ns']/1e3:.1f} p99 {lat['p99_ns']/1e3:.1f} p99.9 {lat['p999_ns']/1e3:.1f} max {lat['max_ns']/1e3:.0f} µs; "
+          f"end-to-end p50 {e2e['p50_ns']/1e3:.1f} p99 {e2e['p99_ns']/1e3:.1f} max {e2e['max_ns']/1e3:.0f} µs")
+    del guard
 
 
 if __name__ == "__main__":

@@ -570,7 +570,8 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Sender<T> {
 /// service [`Topic::SERVICE`], with latest-value semantics.
 pub struct Receiver<T: Topic + ZeroCopySend + Debug + 'static> {
     subscriber: Subscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
+    /// `None` for a polling receiver (see [`Receiver::polling`]).
+    listener: Option<Listener<ipc::Service>>,
     _pubsub: publish_subscribe::PortFactory<ipc::Service, T, ()>,
     _events: event::PortFactory<ipc::Service>,
     fd: RawFd,
@@ -601,6 +602,17 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
     /// [`Receiver::next`] / [`Receiver::wait_one`] uses a large one. When the
     /// buffer is full the oldest sample is overwritten.
     pub fn with_buffer(node: &IpcNode, buffer: usize) -> Result<Self, IpcError> {
+        Self::build(node, buffer, true)
+    }
+
+    /// A receiver without an event listener, for a topic that is only read
+    /// (`latest`, `next`), never waited on: its publisher then notifies one
+    /// socket fewer per message. Waiting on it is an error.
+    pub fn polling(node: &IpcNode, buffer: usize) -> Result<Self, IpcError> {
+        Self::build(node, buffer, false)
+    }
+
+    fn build(node: &IpcNode, buffer: usize, with_events: bool) -> Result<Self, IpcError> {
         let port_err = |port: &'static str, detail: String| IpcError::PortCreation {
             service: T::SERVICE,
             port,
@@ -618,13 +630,21 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
             .buffer_size(buffer)
             .create()
             .map_err(|e| port_err("subscriber", format!("{e:?}")))?;
-        let listener = events
-            .listener_builder()
-            .create()
-            .map_err(|e| port_err("listener", format!("{e:?}")))?;
+        let listener = if with_events {
+            Some(
+                events
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| port_err("listener", format!("{e:?}")))?,
+            )
+        } else {
+            None
+        };
         // SAFETY: the descriptor belongs to the listener, which lives as long
         // as `self`; it is only polled, never closed or read here.
-        let fd = unsafe { listener.file_descriptor().native_handle() };
+        let fd = listener
+            .as_ref()
+            .map_or(-1, |l| unsafe { l.file_descriptor().native_handle() });
         Ok(Receiver {
             subscriber,
             listener,
@@ -645,10 +665,13 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
 
     /// Consumes the listener's pending notifications (never blocks).
     fn consume_events(&self) -> Result<(), IpcError> {
-        self.listener
-            .try_wait(|_| {})
-            .map(|_| ())
-            .map_err(|e| Self::recv_err("consume events", &e))
+        match &self.listener {
+            Some(l) => l
+                .try_wait(|_| {})
+                .map(|_| ())
+                .map_err(|e| Self::recv_err("consume events", &e)),
+            None => Ok(()),
+        }
     }
 
     /// Takes every pending sample and returns the newest, or `None` when
@@ -702,6 +725,12 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
         deadline: Option<Instant>,
         mut take: impl FnMut(&mut Self) -> Result<Option<T>, IpcError>,
     ) -> Result<Option<T>, IpcError> {
+        if self.listener.is_none() {
+            return Err(IpcError::Wait(format!(
+                "{} is a polling receiver: it cannot wait",
+                T::SERVICE
+            )));
+        }
         loop {
             if let Some(msg) = take(self)? {
                 return Ok(Some(msg));

@@ -158,12 +158,12 @@ impl Recorder {
         )
         .map_err(io(&valve_path))?;
         Ok(Recorder {
-            frames: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
-            states: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
-            demands: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
-            commands: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
-            valves: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
-            progress: Receiver::with_buffer(&node, RECORDER_BUFFER)?,
+            frames: Receiver::polling(&node, RECORDER_BUFFER)?,
+            states: Receiver::polling(&node, RECORDER_BUFFER)?,
+            demands: Receiver::polling(&node, RECORDER_BUFFER)?,
+            commands: Receiver::polling(&node, RECORDER_BUFFER)?,
+            valves: Receiver::polling(&node, RECORDER_BUFFER)?,
+            progress: Receiver::polling(&node, RECORDER_BUFFER)?,
             _node: node,
             pending: BTreeMap::new(),
             frame_times: BTreeMap::new(),
@@ -180,14 +180,11 @@ impl Recorder {
         })
     }
 
-    /// Waits up to `timeout` for traffic, then takes in everything queued.
-    fn poll(&mut self, timeout: Duration, record_past_completion: bool) -> Result<(), LaunchError> {
-        match self.valves.wait_one(timeout) {
-            Ok(Some(v)) => self.take_valve(v)?,
-            Ok(None) => {}
-            Err(e) if e.is_interrupted() => {}
-            Err(e) => return Err(e.into()),
-        }
+    /// Sleeps `pause`, then takes in everything queued. The recorder polls
+    /// instead of waiting on events, so the stages notify no socket of its
+    /// and it wakes 50 times a second, not 1000 (its queues hold a second).
+    fn poll(&mut self, pause: Duration, record_past_completion: bool) -> Result<(), LaunchError> {
+        std::thread::sleep(pause);
         while let Some(f) = self.frames.next()? {
             self.frame_times
                 .insert(f.header.tick, f.header.published_ns);
@@ -583,7 +580,10 @@ fn run_stack(
     let plant = stages.get("plant");
     let completed = recorder.complete_tick.is_some();
     let wall_s = started.elapsed().as_secs_f64();
-    let (stages_cpu_s, launcher_cpu_s) = (cpu_seconds(libc::RUSAGE_CHILDREN), cpu_seconds(libc::RUSAGE_SELF));
+    let (stages_cpu_s, launcher_cpu_s) = (
+        cpu_seconds(libc::RUSAGE_CHILDREN),
+        cpu_seconds(libc::RUSAGE_SELF),
+    );
     Ok(LaunchReport {
         cycles: plant.map(|p| p.cycles).unwrap_or(0),
         missed_deadlines: plant

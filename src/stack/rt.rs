@@ -52,12 +52,39 @@ pub struct RtRequest {
     pub cpu: Option<usize>,
     /// Set the timer slack to 1 ns (the clock process).
     pub tight_timer_slack: bool,
+    /// Ask the kernel for zero wake-up latency from idle states
+    /// (`/dev/cpu_dma_latency` = 0, held while the process runs; as
+    /// cyclictest does).
+    pub no_idle_latency: bool,
+}
+
+/// Keeps the real-time settings that last only while a file is open.
+#[derive(Debug, Default)]
+pub struct RtGuard {
+    _dma_latency: Option<std::fs::File>,
 }
 
 /// Applies `request` to the calling thread/process. Returns one warning per
-/// refused item; an empty list means everything was granted.
-pub fn apply(request: &RtRequest) -> Vec<String> {
+/// refused item (an empty list means everything was granted) and the guard
+/// to keep for as long as the settings should hold.
+pub fn apply(request: &RtRequest) -> (Vec<String>, RtGuard) {
     let mut warnings = Vec::new();
+    let mut guard = RtGuard::default();
+    if request.no_idle_latency {
+        use std::io::Write;
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/cpu_dma_latency")
+        {
+            Ok(mut f) => match f.write_all(&0i32.to_ne_bytes()) {
+                Ok(()) => guard._dma_latency = Some(f),
+                Err(e) => warnings.push(format!("/dev/cpu_dma_latency refused: {e}")),
+            },
+            Err(e) => warnings.push(format!(
+                "/dev/cpu_dma_latency refused: {e} (idle states may delay wake-ups)"
+            )),
+        }
+    }
     let errno = || std::io::Error::last_os_error();
     if request.tight_timer_slack {
         // SAFETY: prctl with integer arguments.
@@ -96,7 +123,7 @@ pub fn apply(request: &RtRequest) -> Vec<String> {
             ));
         }
     }
-    warnings
+    (warnings, guard)
 }
 
 #[cfg(test)]
@@ -114,6 +141,6 @@ mod tests {
 
     #[test]
     fn empty_request_grants_everything() {
-        assert!(apply(&RtRequest::default()).is_empty());
+        assert!(apply(&RtRequest::default()).0.is_empty());
     }
 }

@@ -281,6 +281,7 @@ struct Setup {
     boom: Boom,
     node: IpcNode,
     rt_warnings: Vec<String>,
+    _rt_guard: rt::RtGuard,
 }
 
 fn setup(stage: Stage, args: &StageArgs) -> Result<Setup, StageError> {
@@ -297,8 +298,9 @@ fn setup(stage: Stage, args: &StageArgs) -> Result<Setup, StageError> {
         lock_memory: rt_on,
         cpu: st.cpus.get(stage.index()).copied(),
         tight_timer_slack: stage == Stage::Plant,
+        no_idle_latency: rt_on && stage == Stage::Plant,
     };
-    let rt_warnings = rt::apply(&request);
+    let (rt_warnings, rt_guard) = rt::apply(&request);
     for w in &rt_warnings {
         eprintln!("flowbound-{}: warning: {w}", stage.name());
     }
@@ -307,6 +309,7 @@ fn setup(stage: Stage, args: &StageArgs) -> Result<Setup, StageError> {
         boom,
         node,
         rt_warnings,
+        _rt_guard: rt_guard,
     })
 }
 
@@ -506,7 +509,8 @@ fn run_sensing(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
 fn run_ik(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     let mut stage = IkStage::new(&s.boom, &s.config.ik);
     let mut rx = s.node.receiver::<JointState>()?;
-    let mut rx_progress = s.node.receiver::<PathProgress>()?;
+    let mut rx_progress =
+        Receiver::<PathProgress>::polling(&s.node, flowbound_ipc::SUBSCRIBER_BUFFER)?;
     let mut tx = s.node.sender::<VelocityDemand>()?;
     let mut meter = Meter::new(
         Stage::Ik,
@@ -568,7 +572,7 @@ fn run_flow(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     };
     let mut stage = FlowStage::new(&s.boom, mode);
     let mut rx = s.node.receiver::<VelocityDemand>()?;
-    let mut rx_state = s.node.receiver::<JointState>()?;
+    let mut rx_state = Receiver::<JointState>::polling(&s.node, flowbound_ipc::SUBSCRIBER_BUFFER)?;
     let mut tx = s.node.sender::<VelocityCommand>()?;
     let mut tx_progress = s.node.sender::<PathProgress>()?;
     let mut meter = Meter::new(
@@ -623,7 +627,7 @@ fn run_flow(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
 fn run_valve(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     let mut stage = ValveStage::new(&s.boom, &s.config.valve_control, s.config.valves.dead_zone);
     let mut rx = s.node.receiver::<VelocityCommand>()?;
-    let mut rx_state = s.node.receiver::<JointState>()?;
+    let mut rx_state = Receiver::<JointState>::polling(&s.node, flowbound_ipc::SUBSCRIBER_BUFFER)?;
     let mut tx = s.node.sender::<ValveCommand>()?;
     let mut meter = Meter::new(
         Stage::Valve,
