@@ -83,6 +83,86 @@ pub struct Config {
     /// The multi-process stack (optional; defaults shown in `config/x88.toml`).
     #[serde(default)]
     pub stack: StackConfig,
+    /// The UDP bridge (`[plant] kind = "udp"`; optional, defaults in `config/x88.toml`).
+    #[serde(default)]
+    pub udp: UdpConfig,
+    /// The CANopen/SocketCAN bridge (`[plant] kind = "socketcan"`; optional).
+    #[serde(default)]
+    pub can: CanConfig,
+}
+
+/// How the UDP bridge paces the loop.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum UdpClock {
+    /// Tick on the bridge's own clock (absolute deadlines) and take the
+    /// newest sensor datagram at each tick.
+    #[default]
+    Own,
+    /// Publish a frame as each sensor datagram arrives (the remote is the clock).
+    Remote,
+}
+
+/// `[udp]`: the hardware-in-the-loop bridge.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct UdpConfig {
+    /// Local address the bridge receives sensor datagrams on.
+    pub bind: String,
+    /// Address valve-command datagrams go to.
+    pub peer: String,
+    /// Who paces the loop.
+    pub clock: UdpClock,
+    /// With no valid sensor datagram for this many periods the frame goes
+    /// out marked invalid and neutral commands are sent.
+    pub timeout_periods: u32,
+}
+
+impl Default for UdpConfig {
+    fn default() -> Self {
+        UdpConfig { bind: "127.0.0.1:7300".into(), peer: "127.0.0.1:7301".into(), clock: UdpClock::Own, timeout_periods: 3 }
+    }
+}
+
+/// `[can]`: CANopen encoders and CAN valve electronics.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CanConfig {
+    /// SocketCAN interface, e.g. `can0`.
+    pub interface: String,
+    /// CANopen node ID of each joint's absolute encoder (1..=127), joint order.
+    pub encoder_node_ids: [u8; 4],
+    /// An encoder whose position PDO is older than this is stale, ms.
+    pub encoder_timeout_ms: f64,
+    /// A node whose heartbeat is older than this is lost, ms.
+    pub heartbeat_timeout_ms: f64,
+    /// CAN ID of the spool command frame (11-bit).
+    pub valve_command_id: u32,
+    /// Byte offset of each section's signed 16-bit little-endian command in
+    /// the frame, joint order.
+    pub valve_command_offsets: [u8; 4],
+    /// Command value at full spool (±1.0 ↦ ±full_scale).
+    pub valve_command_full_scale: i16,
+    /// CAN ID of the command-timeout heartbeat the valve electronics watch.
+    pub valve_heartbeat_id: u32,
+    /// Period of that heartbeat, ms.
+    pub valve_heartbeat_period_ms: f64,
+}
+
+impl Default for CanConfig {
+    fn default() -> Self {
+        CanConfig {
+            interface: "can0".into(),
+            encoder_node_ids: [1, 2, 3, 4],
+            encoder_timeout_ms: 20.0,
+            heartbeat_timeout_ms: 500.0,
+            valve_command_id: 0x210,
+            valve_command_offsets: [0, 2, 4, 6],
+            valve_command_full_scale: 1000,
+            valve_heartbeat_id: 0x710,
+            valve_heartbeat_period_ms: 50.0,
+        }
+    }
 }
 
 /// `[stack]`: deadlines and real-time settings of the multi-process stack.
@@ -285,10 +365,26 @@ pub struct SensorsConfig {
     pub velocity_filter_hz: f64,
 }
 
-/// `[plant]`: the simulator's physical parameters.
+/// Which first process of the stack talks to the boom.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PlantKind {
+    /// The built-in simulator (`flowbound-plant`).
+    #[default]
+    Sim,
+    /// A UDP hardware-in-the-loop bridge to a remote real-time controller.
+    Udp,
+    /// A CANopen/SocketCAN bridge to the boom's encoders and valve electronics.
+    Socketcan,
+}
+
+/// `[plant]`: which plant runs, and the simulator's physical parameters.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PlantConfig {
+    /// `sim` (default), `udp` or `socketcan`.
+    #[serde(default)]
+    pub kind: PlantKind,
     /// Boom mass (centre at mid-link), kg.
     pub boom_mass_kg: f64,
     /// Dipper mass (centre at mid-link), kg.
@@ -700,6 +796,52 @@ impl Config {
         }
         positive("trajectory.segment_time_s", t.segment_time_s)?;
         non_negative("trajectory.rest_time_s", t.rest_time_s)?;
+
+        let u = &self.udp;
+        for (key, addr) in [("udp.bind", &u.bind), ("udp.peer", &u.peer)] {
+            if addr.parse::<std::net::SocketAddr>().is_err() {
+                return Err(e(key, format!("`{addr}` is not an IP:port address")));
+            }
+        }
+        if u.timeout_periods == 0 {
+            return Err(e("udp.timeout_periods", "must be at least 1".into()));
+        }
+        let c = &self.can;
+        if c.interface.is_empty() || c.interface.len() > 15 {
+            return Err(e("can.interface", format!("`{}` is not an interface name (1–15 characters)", c.interface)));
+        }
+        for (i, id) in c.encoder_node_ids.iter().enumerate() {
+            if !(1..=127).contains(id) {
+                return Err(e("can.encoder_node_ids", format!("node {i}: CANopen node IDs are 1..=127, got {id}")));
+            }
+            if c.encoder_node_ids[..i].contains(id) {
+                return Err(e("can.encoder_node_ids", format!("node ID {id} appears twice")));
+            }
+        }
+        positive("can.encoder_timeout_ms", c.encoder_timeout_ms)?;
+        positive("can.heartbeat_timeout_ms", c.heartbeat_timeout_ms)?;
+        positive("can.valve_heartbeat_period_ms", c.valve_heartbeat_period_ms)?;
+        for (key, id) in [("can.valve_command_id", c.valve_command_id), ("can.valve_heartbeat_id", c.valve_heartbeat_id)] {
+            if id > 0x7FF {
+                return Err(e(key, format!("{id:#x} is not an 11-bit CAN ID")));
+            }
+        }
+        if c.valve_command_id == c.valve_heartbeat_id {
+            return Err(e("can.valve_heartbeat_id", "must differ from valve_command_id".into()));
+        }
+        for (i, off) in c.valve_command_offsets.iter().enumerate() {
+            if *off > 6 {
+                return Err(e("can.valve_command_offsets", format!("section {i}: a 16-bit value at byte {off} does not fit 8 bytes")));
+            }
+            for (j, other) in c.valve_command_offsets[..i].iter().enumerate() {
+                if off.abs_diff(*other) < 2 {
+                    return Err(e("can.valve_command_offsets", format!("sections {j} and {i} overlap")));
+                }
+            }
+        }
+        if c.valve_command_full_scale <= 0 {
+            return Err(e("can.valve_command_full_scale", format!("must be > 0, got {}", c.valve_command_full_scale)));
+        }
 
         let st = &self.stack;
         positive("stack.input_deadline_periods", st.input_deadline_periods)?;

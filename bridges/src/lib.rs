@@ -1,0 +1,1 @@
+//! Real-I/O bridges (in progress).
