@@ -120,7 +120,12 @@ pub struct UdpConfig {
 
 impl Default for UdpConfig {
     fn default() -> Self {
-        UdpConfig { bind: "127.0.0.1:7300".into(), peer: "127.0.0.1:7301".into(), clock: UdpClock::Own, timeout_periods: 3 }
+        UdpConfig {
+            bind: "127.0.0.1:7300".into(),
+            peer: "127.0.0.1:7301".into(),
+            clock: UdpClock::Own,
+            timeout_periods: 3,
+        }
     }
 }
 
@@ -484,12 +489,11 @@ fn find_key_line(text: &str, key: &str) -> Option<usize> {
             }
             continue;
         }
-        if table == parent {
-            if let Some((k, _)) = line.split_once('=') {
-                if k.trim() == leaf {
-                    return Some(i + 1);
-                }
-            }
+        if table == parent
+            && let Some((k, _)) = line.split_once('=')
+            && k.trim() == leaf
+        {
+            return Some(i + 1);
         }
     }
     None
@@ -808,39 +812,66 @@ impl Config {
         }
         let c = &self.can;
         if c.interface.is_empty() || c.interface.len() > 15 {
-            return Err(e("can.interface", format!("`{}` is not an interface name (1–15 characters)", c.interface)));
+            return Err(e(
+                "can.interface",
+                format!(
+                    "`{}` is not an interface name (1–15 characters)",
+                    c.interface
+                ),
+            ));
         }
         for (i, id) in c.encoder_node_ids.iter().enumerate() {
             if !(1..=127).contains(id) {
-                return Err(e("can.encoder_node_ids", format!("node {i}: CANopen node IDs are 1..=127, got {id}")));
+                return Err(e(
+                    "can.encoder_node_ids",
+                    format!("node {i}: CANopen node IDs are 1..=127, got {id}"),
+                ));
             }
             if c.encoder_node_ids[..i].contains(id) {
-                return Err(e("can.encoder_node_ids", format!("node ID {id} appears twice")));
+                return Err(e(
+                    "can.encoder_node_ids",
+                    format!("node ID {id} appears twice"),
+                ));
             }
         }
         positive("can.encoder_timeout_ms", c.encoder_timeout_ms)?;
         positive("can.heartbeat_timeout_ms", c.heartbeat_timeout_ms)?;
         positive("can.valve_heartbeat_period_ms", c.valve_heartbeat_period_ms)?;
-        for (key, id) in [("can.valve_command_id", c.valve_command_id), ("can.valve_heartbeat_id", c.valve_heartbeat_id)] {
+        for (key, id) in [
+            ("can.valve_command_id", c.valve_command_id),
+            ("can.valve_heartbeat_id", c.valve_heartbeat_id),
+        ] {
             if id > 0x7FF {
                 return Err(e(key, format!("{id:#x} is not an 11-bit CAN ID")));
             }
         }
         if c.valve_command_id == c.valve_heartbeat_id {
-            return Err(e("can.valve_heartbeat_id", "must differ from valve_command_id".into()));
+            return Err(e(
+                "can.valve_heartbeat_id",
+                "must differ from valve_command_id".into(),
+            ));
         }
         for (i, off) in c.valve_command_offsets.iter().enumerate() {
             if *off > 6 {
-                return Err(e("can.valve_command_offsets", format!("section {i}: a 16-bit value at byte {off} does not fit 8 bytes")));
+                return Err(e(
+                    "can.valve_command_offsets",
+                    format!("section {i}: a 16-bit value at byte {off} does not fit 8 bytes"),
+                ));
             }
             for (j, other) in c.valve_command_offsets[..i].iter().enumerate() {
                 if off.abs_diff(*other) < 2 {
-                    return Err(e("can.valve_command_offsets", format!("sections {j} and {i} overlap")));
+                    return Err(e(
+                        "can.valve_command_offsets",
+                        format!("sections {j} and {i} overlap"),
+                    ));
                 }
             }
         }
         if c.valve_command_full_scale <= 0 {
-            return Err(e("can.valve_command_full_scale", format!("must be > 0, got {}", c.valve_command_full_scale)));
+            return Err(e(
+                "can.valve_command_full_scale",
+                format!("must be > 0, got {}", c.valve_command_full_scale),
+            ));
         }
 
         let st = &self.stack;

@@ -229,10 +229,7 @@ impl Recorder {
     /// missed message) is skipped once later ticks have completed.
     fn emit(&mut self, record_past_completion: bool) -> Result<(), LaunchError> {
         let p = Path::new("trace.csv");
-        loop {
-            let Some((&tick, part)) = self.pending.iter().next() else {
-                break;
-            };
+        while let Some((&tick, part)) = self.pending.iter().next() {
             let complete = part.state.is_some()
                 && part.demand.is_some()
                 && part.command.is_some()

@@ -128,6 +128,8 @@ pub struct StageReport {
     pub steady_state_sends: u64,
     /// Real-time requests the system refused.
     pub rt_warnings: Vec<String>,
+    /// Plant only: the I/O's own counters (a bridge's drops and timeouts).
+    pub io_counters: Vec<(String, u64)>,
     /// Histograms by name.
     pub histograms: Vec<(String, HistogramSummary)>,
     /// Wall time of the loop, s.
@@ -276,7 +278,7 @@ fn wait_input<T: Topic + iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + 'st
 }
 
 /// The common part of every stage process: config, real-time set-up, node.
-struct Setup {
+pub struct Setup {
     config: Config,
     boom: Boom,
     node: IpcNode,
@@ -335,23 +337,92 @@ pub fn run(stage: Stage, args: &StageArgs) -> Result<StageReport, StageError> {
     }
 }
 
+/// The first process's side toward the boom: the simulator or a real-I/O
+/// bridge. The clock loop ([`run_clock`]) is the same for all of them, so the
+/// rest of the stack cannot tell which one runs.
+pub trait PlantIo {
+    /// Names of the histograms this I/O records (after the clock's own two).
+    fn histogram_names(&self) -> &'static [&'static str] {
+        &[]
+    }
+    /// The frame of tick 0, before any command.
+    fn first_frame(&mut self, now_ns: u64) -> SensorFrame;
+    /// A valid command for the current frame has arrived; a bridge forwards
+    /// it to the machine at once. No allocation.
+    fn command(&mut self, _command: &ValveCommand, _now_ns: u64, _hists: &mut [LatencyHistogram]) {}
+    /// The start of the next tick, with the command to apply (the latest
+    /// valid one, or neutral from the watchdog): returns the next frame
+    /// (marked invalid when the machine's data did not arrive). No allocation.
+    fn next_frame(
+        &mut self,
+        command: &ValveCommand,
+        now_ns: u64,
+        hists: &mut [LatencyHistogram],
+    ) -> SensorFrame;
+    /// Waits for the start of the next tick; by default sleeps to the
+    /// absolute deadline. A bridge that follows the remote's clock waits for
+    /// its datagram instead.
+    fn wait_tick(&mut self, deadline_ns: u64) {
+        rt::sleep_until(deadline_ns);
+    }
+    /// Counters for the report (drops, timeouts, …).
+    fn counters(&self) -> Vec<(String, u64)> {
+        Vec::new()
+    }
+}
+
+/// The simulated boom.
+pub struct SimIo {
+    plant: PlantSim,
+}
+
+impl SimIo {
+    /// The simulator at the path's start pose.
+    pub fn new(config: &Config, boom: &Boom) -> Result<Self, StageError> {
+        let q0 = crate::simulate::start_pose(config, boom)
+            .map_err(|e| StageError::Setup(e.to_string()))?;
+        Ok(SimIo {
+            plant: PlantSim::new(config, boom, q0),
+        })
+    }
+}
+
+impl PlantIo for SimIo {
+    fn first_frame(&mut self, _now_ns: u64) -> SensorFrame {
+        self.plant.frame()
+    }
+    fn next_frame(
+        &mut self,
+        command: &ValveCommand,
+        _now_ns: u64,
+        _hists: &mut [LatencyHistogram],
+    ) -> SensorFrame {
+        self.plant.step(command)
+    }
+}
+
 fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
-    let q0 = crate::simulate::start_pose(&s.config, &s.boom)
-        .map_err(|e| StageError::Setup(e.to_string()))?;
-    let mut plant = PlantSim::new(&s.config, &s.boom, q0);
+    let mut io = SimIo::new(&s.config, &s.boom)?;
+    run_clock(s, args, &mut io)
+}
+
+/// The clock loop of the first process, over any [`PlantIo`].
+pub fn run_clock(
+    s: Setup,
+    args: &StageArgs,
+    io: &mut dyn PlantIo,
+) -> Result<StageReport, StageError> {
     let mut tx = s.node.sender::<SensorFrame>()?;
     let mut rx = s.node.receiver::<ValveCommand>()?;
-    let mut meter = Meter::new(
-        Stage::Plant,
-        &["loop_lateness", "end_to_end"],
-        s.rt_warnings,
-    );
+    let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end"];
+    names.extend_from_slice(io.histogram_names());
+    let mut meter = Meter::new(Stage::Plant, &names, s.rt_warnings);
     mark_ready(&args.out, Stage::Plant)?;
     let period_ns = (s.boom.dt_s * 1e9).round() as u64;
     let timeout = s.config.stack.command_timeout_periods as u64;
     // Wake slightly before the deadline to stop listening, then sleep to it exactly.
     let guard_ns = 30_000.min(period_ns / 4);
-    let mut frame = plant.frame();
+    let mut frame = io.first_frame(monotonic_ns());
     let mut tick: u64 = 0;
     let mut last_command = ValveCommand::neutral(Header::default());
     let mut last_valid_tick: Option<u64> = None;
@@ -373,8 +444,9 @@ fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
         loop {
             match rx.wait_until(until) {
                 Ok(Some(cmd)) if cmd.header.tick == 0 && cmd.valid != 0 && cmd.is_finite() => {
-                    meter.hists[1]
-                        .record(monotonic_ns().saturating_sub(cmd.header.source_frame_ns));
+                    let now = monotonic_ns();
+                    meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
+                    io.command(&cmd, now, &mut meter.hists[2..]);
                     last_command = cmd;
                     last_valid_tick = Some(0);
                     got = true;
@@ -406,10 +478,7 @@ fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
         meter.cycle();
         deadline += period_ns;
         // Listen for the command computed from this frame until just before the next tick.
-        loop {
-            if got {
-                break;
-            }
+        while !got {
             let now = monotonic_ns();
             if now + guard_ns >= deadline || signals::stop_requested() {
                 break;
@@ -418,14 +487,13 @@ fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
             match rx.wait_until(until) {
                 Ok(Some(cmd)) => {
                     if cmd.header.tick == tick && cmd.is_finite() && cmd.valid != 0 {
-                        meter.hists[1]
-                            .record(monotonic_ns().saturating_sub(cmd.header.source_frame_ns));
+                        let now = monotonic_ns();
+                        meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
+                        io.command(&cmd, now, &mut meter.hists[2..]);
                         last_command = cmd;
                         got = true;
                         last_valid_tick = Some(tick);
-                        break;
-                    }
-                    if !cmd.is_finite() {
+                    } else if !cmd.is_finite() {
                         meter.report.rejected_inputs += 1;
                     }
                 }
@@ -434,7 +502,7 @@ fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
                 Err(e) => return Err(e.into()),
             }
         }
-        rt::sleep_until(deadline);
+        io.wait_tick(deadline);
         meter.hists[0].record(monotonic_ns().saturating_sub(deadline));
         if !got {
             meter.report.missed_deadlines += 1;
@@ -457,9 +525,10 @@ fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
             }
         }
         was_fresh = fresh;
-        frame = plant.step(&command);
+        frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[2..]);
         tick += 1;
     }
+    meter.report.io_counters = io.counters();
     meter.finish(&args.out)
 }
 
