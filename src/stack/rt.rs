@@ -4,16 +4,7 @@
 //! Everything here degrades: where the system refuses (no privilege, no such
 //! CPU) the caller gets a warning naming what was refused and carries on.
 
-/// CLOCK_MONOTONIC now, ns.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+pub use flowbound_ipc::monotonic_ns;
 
 /// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns`
 /// (`clock_nanosleep`, TIMER_ABSTIME), resuming after signals. Allocation-free.

@@ -249,6 +249,61 @@ fn newer(last_tick: &mut Option<u64>, tick: u64, meter: &mut Meter) -> bool {
     true
 }
 
+/// What waiting for a stage's input gave.
+enum Arrival<T> {
+    /// A message for a new tick, and when the stage woke for it (ns).
+    New(T, u64),
+    /// Nothing within the deadline after the previous input.
+    Missed,
+    /// A message for a tick already handled (ignored), or a stop request.
+    Nothing,
+}
+
+/// A stage's input: its receiver, its deadline and the last accepted tick.
+struct Input<T: Topic + iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + 'static> {
+    rx: Receiver<T>,
+    deadline: Duration,
+    last: Option<Instant>,
+    last_tick: Option<u64>,
+}
+
+impl<T: Topic + iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + 'static> Input<T> {
+    fn new(node: &IpcNode, deadline: Duration) -> Result<Self, IpcError> {
+        Ok(Input {
+            rx: node.receiver::<T>()?,
+            deadline,
+            last: None,
+            last_tick: None,
+        })
+    }
+
+    /// Waits for the next input (forever before the first one), counting
+    /// missed deadlines, stale ticks and the input latency. No allocation.
+    fn next(&mut self, meter: &mut Meter) -> Result<Arrival<T>, IpcError> {
+        let Some(msg) = wait_input(&mut self.rx, self.last.map(|t| t + self.deadline))? else {
+            if self.last.is_some() && !signals::stop_requested() {
+                meter.report.missed_inputs += 1;
+                self.last = Some(Instant::now());
+                return Ok(Arrival::Missed);
+            }
+            return Ok(Arrival::Nothing);
+        };
+        let woke = monotonic_ns();
+        self.last = Some(Instant::now());
+        if !newer(&mut self.last_tick, msg.header().tick, meter) {
+            return Ok(Arrival::Nothing);
+        }
+        meter.hists[0].record(woke.saturating_sub(msg.header().published_ns));
+        Ok(Arrival::New(msg, woke))
+    }
+
+    /// The next deadline is `period` from now (a stage that keeps acting
+    /// without input, like the valve's neutral commands, once a period).
+    fn rearm(&mut self, period: Duration) {
+        self.last = Some(Instant::now() + period - self.deadline);
+    }
+}
+
 /// `nan@TICK` → the tick.
 fn fault_tick(fault: &Option<String>) -> Option<u64> {
     fault.as_deref()?.strip_prefix("nan@")?.parse().ok()
@@ -320,6 +375,7 @@ fn mark_ready(out: &Path, stage: Stage) -> Result<(), StageError> {
     std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })
 }
 
+/// A downstream stage's input deadline.
 fn deadline_after(boom: &Boom, config: &Config) -> Duration {
     Duration::from_secs_f64(boom.dt_s * config.stack.input_deadline_periods)
 }
@@ -534,34 +590,22 @@ pub fn run_clock(
 
 fn run_sensing(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     let mut stage = SensingStage::new(&s.boom, &s.config.sensors);
-    let mut rx = s.node.receiver::<SensorFrame>()?;
+    let mut input = Input::<SensorFrame>::new(&s.node, deadline_after(&s.boom, &s.config))?;
     let mut tx = s.node.sender::<JointState>()?;
     let mut meter = Meter::new(
         Stage::Sensing,
         &["input_latency_sensing", "compute_sensing"],
         s.rt_warnings,
     );
-    let deadline = deadline_after(&s.boom, &s.config);
     let fault = fault_tick(&args.fault);
     mark_ready(&args.out, Stage::Sensing)?;
     let mut out = JointState::default();
-    let mut last: Option<Instant> = None;
-    let mut last_tick: Option<u64> = None;
     while !signals::stop_requested() {
-        let Some(frame) = wait_input(&mut rx, last.map(|t| t + deadline))? else {
-            if last.is_some() && !signals::stop_requested() {
-                meter.report.missed_inputs += 1;
-                last = Some(Instant::now());
-            }
+        let Arrival::New(frame, woke) = input.next(&mut meter)? else {
             continue;
         };
-        let woke = monotonic_ns();
-        last = Some(Instant::now());
-        if !newer(&mut last_tick, frame.header.tick, &mut meter) {
-            continue;
-        }
-        meter.hists[0].record(woke.saturating_sub(frame.header.published_ns));
         if !frame.is_finite() || frame.valid == 0 {
+            // The step marks the state invalid; downstream treats it as missing.
             meter.report.rejected_inputs += 1;
         }
         stage.step(&frame, &mut out);
@@ -577,7 +621,7 @@ fn run_sensing(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
 
 fn run_ik(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     let mut stage = IkStage::new(&s.boom, &s.config.ik);
-    let mut rx = s.node.receiver::<JointState>()?;
+    let mut input = Input::<JointState>::new(&s.node, deadline_after(&s.boom, &s.config))?;
     let mut rx_progress =
         Receiver::<PathProgress>::polling(&s.node, flowbound_ipc::SUBSCRIBER_BUFFER)?;
     let mut tx = s.node.sender::<VelocityDemand>()?;
@@ -586,27 +630,14 @@ fn run_ik(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
         &["input_latency_ik", "compute_ik"],
         s.rt_warnings,
     );
-    let deadline = deadline_after(&s.boom, &s.config);
     let fault = fault_tick(&args.fault);
     mark_ready(&args.out, Stage::Ik)?;
     let mut progress = PathProgress::default();
     let mut out = VelocityDemand::default();
-    let mut last: Option<Instant> = None;
-    let mut last_tick: Option<u64> = None;
     while !signals::stop_requested() {
-        let Some(state) = wait_input(&mut rx, last.map(|t| t + deadline))? else {
-            if last.is_some() && !signals::stop_requested() {
-                meter.report.missed_inputs += 1;
-                last = Some(Instant::now());
-            }
+        let Arrival::New(state, woke) = input.next(&mut meter)? else {
             continue;
         };
-        let woke = monotonic_ns();
-        last = Some(Instant::now());
-        if !newer(&mut last_tick, state.header.tick, &mut meter) {
-            continue;
-        }
-        meter.hists[0].record(woke.saturating_sub(state.header.published_ns));
         if let Some(p) = rx_progress.latest()? {
             if p.is_finite() {
                 progress = p;
@@ -640,7 +671,7 @@ fn run_flow(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
         Mode::Scaled
     };
     let mut stage = FlowStage::new(&s.boom, mode);
-    let mut rx = s.node.receiver::<VelocityDemand>()?;
+    let mut input = Input::<VelocityDemand>::new(&s.node, deadline_after(&s.boom, &s.config))?;
     let mut rx_state = Receiver::<JointState>::polling(&s.node, flowbound_ipc::SUBSCRIBER_BUFFER)?;
     let mut tx = s.node.sender::<VelocityCommand>()?;
     let mut tx_progress = s.node.sender::<PathProgress>()?;
@@ -649,27 +680,14 @@ fn run_flow(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
         &["input_latency_flow", "compute_flow"],
         s.rt_warnings,
     );
-    let deadline = deadline_after(&s.boom, &s.config);
     let fault = fault_tick(&args.fault);
     mark_ready(&args.out, Stage::Flow)?;
     let mut state = JointState::default();
     let (mut out, mut progress) = (VelocityCommand::default(), PathProgress::default());
-    let mut last: Option<Instant> = None;
-    let mut last_tick: Option<u64> = None;
     while !signals::stop_requested() {
-        let Some(demand) = wait_input(&mut rx, last.map(|t| t + deadline))? else {
-            if last.is_some() && !signals::stop_requested() {
-                meter.report.missed_inputs += 1;
-                last = Some(Instant::now());
-            }
+        let Arrival::New(demand, woke) = input.next(&mut meter)? else {
             continue;
         };
-        let woke = monotonic_ns();
-        last = Some(Instant::now());
-        if !newer(&mut last_tick, demand.header.tick, &mut meter) {
-            continue;
-        }
-        meter.hists[0].record(woke.saturating_sub(demand.header.published_ns));
         if let Some(st) = rx_state.latest()? {
             state = st;
         }
@@ -695,7 +713,7 @@ fn run_flow(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
 
 fn run_valve(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     let mut stage = ValveStage::new(&s.boom, &s.config.valve_control, s.config.valves.dead_zone);
-    let mut rx = s.node.receiver::<VelocityCommand>()?;
+    let mut input = Input::<VelocityCommand>::new(&s.node, deadline_after(&s.boom, &s.config))?;
     let mut rx_state = Receiver::<JointState>::polling(&s.node, flowbound_ipc::SUBSCRIBER_BUFFER)?;
     let mut tx = s.node.sender::<ValveCommand>()?;
     let mut meter = Meter::new(
@@ -703,45 +721,34 @@ fn run_valve(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
         &["input_latency_valve", "compute_valve"],
         s.rt_warnings,
     );
-    let deadline = deadline_after(&s.boom, &s.config);
     let period = Duration::from_secs_f64(s.boom.dt_s);
     mark_ready(&args.out, Stage::Valve)?;
     let mut state = JointState::default();
     let mut out = ValveCommand::default();
-    let mut last: Option<Instant> = None;
-    let mut last_tick: Option<u64> = None;
     let mut consecutive_neutral = 0u64;
     while !signals::stop_requested() {
-        let input = wait_input(&mut rx, last.map(|t| t + deadline))?;
+        let arrival = input.next(&mut meter)?;
         let woke = monotonic_ns();
         if let Some(st) = rx_state.latest()? {
             state = st;
         }
-        let good = match &input {
-            None => {
-                if last.is_none() || signals::stop_requested() {
-                    continue;
-                }
-                meter.report.missed_inputs += 1;
-                None
-            }
-            Some(cmd) if !newer(&mut last_tick, cmd.header.tick, &mut meter) => continue,
-            Some(cmd) => {
-                meter.hists[0].record(woke.saturating_sub(cmd.header.published_ns));
+        let (good, source) = match arrival {
+            Arrival::Nothing => continue,
+            Arrival::Missed => (None, state.header),
+            Arrival::New(cmd, _) => {
                 if !cmd.is_finite() || !state.is_finite() || state.valid == 0 {
                     meter.report.rejected_inputs += 1;
-                    None
+                    (None, cmd.header)
                 } else if state.header.tick != cmd.header.tick {
                     meter.report.mismatched_inputs += 1;
-                    None
+                    (None, cmd.header)
                 } else {
-                    Some(*cmd)
+                    (Some(cmd), cmd.header)
                 }
             }
         };
         match good {
             Some(cmd) => {
-                last = Some(Instant::now());
                 consecutive_neutral = 0;
                 stage.step(&state, &cmd, &mut out);
                 if !out.is_finite() {
@@ -760,10 +767,9 @@ fn run_valve(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
                 if consecutive_neutral >= s.config.stack.command_timeout_periods as u64 {
                     stage.reset();
                 }
-                let source = input.map(|c| c.header).unwrap_or(state.header);
                 out = ValveCommand::neutral(source);
                 meter.report.neutral_commands += 1;
-                last = Some(Instant::now() - deadline + period);
+                input.rearm(period);
             }
         }
         meter.hists[1].record(monotonic_ns() - woke);
