@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use flowbound::report;
 use flowbound::simulate::{self, mode_name};
 use flowbound_flow::Mode;
-use flowbound_model::config::{Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML};
+use flowbound_model::config::{Config, ConfigError, PlantKind, DEFAULT_NAME, DEFAULT_TOML};
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
 #[derive(Parser)]
@@ -26,6 +26,9 @@ enum Command {
     Simulate(SimulateArgs),
     /// Run the five-process real-time stack over iceoryx2 (the main job).
     Launch(LaunchArgs),
+    /// The boom simulator behind a UDP socket: a stand-in for the real machine
+    /// at the other end of `launch --plant udp`.
+    MachineSim(MachineSimArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
     CheckConfig {
         /// The file to check.
@@ -79,6 +82,38 @@ struct LaunchArgs {
     /// Fault injection for tests: STAGE:SPEC, e.g. `ik:nan@2000`.
     #[arg(long, hide = true)]
     fault: Option<String>,
+    /// Which first process talks to the boom (overrides `[plant] kind`).
+    #[arg(long, value_enum)]
+    plant: Option<PlantArg>,
+    /// UDP bridge: local address for sensor datagrams (overrides `[udp] bind`).
+    #[arg(long)]
+    udp_bind: Option<std::net::SocketAddr>,
+    /// UDP bridge: where valve-command datagrams go (overrides `[udp] peer`).
+    #[arg(long)]
+    udp_peer: Option<std::net::SocketAddr>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PlantArg {
+    Sim,
+    Udp,
+    Socketcan,
+}
+
+#[derive(clap::Args)]
+struct MachineSimArgs {
+    /// Configuration file (default: the embedded X88 boom).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Address to receive valve-command datagrams on.
+    #[arg(long)]
+    bind: std::net::SocketAddr,
+    /// Address to send sensor datagrams to (the stack's UDP bridge).
+    #[arg(long)]
+    peer: std::net::SocketAddr,
+    /// Stop after this long, s (default: until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration: Option<f64>,
 }
 
 /// Loads `--config FILE` or the embedded default.
@@ -155,6 +190,14 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         bin_dir: None,
         fault,
         progress: !args.quiet,
+        plant: match args.plant {
+            Some(PlantArg::Sim) => PlantKind::Sim,
+            Some(PlantArg::Udp) => PlantKind::Udp,
+            Some(PlantArg::Socketcan) => PlantKind::Socketcan,
+            None => config.plant.kind,
+        },
+        udp_bind: args.udp_bind,
+        udp_peer: args.udp_peer,
     };
     flowbound::stack::signals::install();
     let report = launch(config, config_text, &opts)?;
@@ -180,11 +223,27 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
     Ok(true)
 }
 
+fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
+    flowbound::stack::signals::install();
+    let boom = config.boom();
+    let q0 = simulate::start_pose(config, &boom)?;
+    let start = std::time::Instant::now();
+    let duration = args.duration;
+    let stop = move || {
+        flowbound::stack::signals::stop_requested() || duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
+    };
+    eprintln!("machine-sim: receiving commands on {}, sending sensor data to {}", args.bind, args.peer);
+    let stats = flowbound_bridges::udp_machine::run_machine_sim(config, q0, args.bind, args.peer, &stop)?;
+    println!("{stats:?}");
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let config_path = match &cli.command {
         Command::Simulate(a) => a.config.as_deref(),
         Command::Launch(a) => a.config.as_deref(),
+        Command::MachineSim(a) => a.config.as_deref(),
         Command::CheckConfig { file } => Some(file.as_path()),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
@@ -212,6 +271,7 @@ fn main() -> ExitCode {
                 Err(e) => Err(e),
             }
         }
+        Command::MachineSim(args) => machine_sim(args, &config),
         Command::CheckConfig { file } => {
             println!("{}: valid", file.display());
             Ok(())

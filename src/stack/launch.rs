@@ -15,12 +15,12 @@ use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
     JointState, PathProgress, SensorFrame, ValveCommand, VelocityCommand, VelocityDemand,
 };
-use flowbound_model::config::{Boom, Config};
+use flowbound_model::config::{Boom, Config, PlantKind};
 use serde::Serialize;
 
 use super::hist::HistogramSummary;
 use super::signals;
-use super::stages::{Stage, StageReport, ready_path};
+use super::stages::{Stage, StageReport, plant_binary, ready_path};
 use crate::trace::{self, TraceRow};
 
 /// How a launch is run.
@@ -40,6 +40,12 @@ pub struct LaunchOptions {
     pub fault: Option<(Stage, String)>,
     /// Show a status line while running.
     pub progress: bool,
+    /// Which first process talks to the boom.
+    pub plant: PlantKind,
+    /// UDP bridge address overrides (`--udp-bind`, `--udp-peer`).
+    pub udp_bind: Option<std::net::SocketAddr>,
+    /// See `udp_bind`.
+    pub udp_peer: Option<std::net::SocketAddr>,
 }
 
 /// Errors that stop a launch before or while it runs.
@@ -337,7 +343,11 @@ fn spawn(
     prefix: &str,
     opts: &LaunchOptions,
 ) -> Result<Proc, LaunchError> {
-    let bin = dir.join(format!("flowbound-{}", stage.name()));
+    let name = match stage {
+        Stage::Plant => plant_binary(opts.plant).to_string(),
+        other => format!("flowbound-{}", other.name()),
+    };
+    let bin = dir.join(name);
     let mut cmd = Command::new(&bin);
     cmd.arg("--config")
         .arg(config_file)
@@ -350,6 +360,14 @@ fn spawn(
     }
     if opts.unscaled && stage == Stage::Flow {
         cmd.arg("--unscaled");
+    }
+    if stage == Stage::Plant {
+        if let Some(a) = opts.udp_bind {
+            cmd.arg("--udp-bind").arg(a.to_string());
+        }
+        if let Some(a) = opts.udp_peer {
+            cmd.arg("--udp-peer").arg(a.to_string());
+        }
     }
     if let Some((s, spec)) = &opts.fault {
         if *s == stage {

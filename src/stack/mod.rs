@@ -2,6 +2,7 @@
 //! histograms, signals and the launcher.
 
 pub mod alloc;
+pub mod bridge_io;
 pub mod hist;
 pub mod launch;
 pub mod rt;

@@ -16,7 +16,7 @@ use flowbound_messages::{
     Header, JointState, PathProgress, SensorFrame, Topic, ValveCommand, VelocityCommand,
     VelocityDemand,
 };
-use flowbound_model::config::{Boom, Config};
+use flowbound_model::config::{Boom, Config, PlantKind};
 use flowbound_plant::PlantSim;
 use flowbound_sensing::SensingStage;
 use flowbound_valve::ValveStage;
@@ -89,6 +89,12 @@ pub struct StageArgs {
     /// non-finite value at that tick.
     #[arg(long, hide = true)]
     pub fault: Option<String>,
+    /// UDP bridge: local address for sensor datagrams (overrides `[udp] bind`).
+    #[arg(long)]
+    pub udp_bind: Option<std::net::SocketAddr>,
+    /// UDP bridge: where valve-command datagrams go (overrides `[udp] peer`).
+    #[arg(long)]
+    pub udp_peer: Option<std::net::SocketAddr>,
 }
 
 /// What a stage reports when it stops (`stage-<name>.json`).
@@ -421,6 +427,11 @@ pub trait PlantIo {
     fn wait_tick(&mut self, deadline_ns: u64) {
         rt::sleep_until(deadline_ns);
     }
+    /// `true` when [`PlantIo::wait_tick`] follows the machine's clock: the
+    /// loop then re-bases its deadlines on each wake-up.
+    fn follows_remote(&self) -> bool {
+        false
+    }
     /// Counters for the report (drops, timeouts, …).
     fn counters(&self) -> Vec<(String, u64)> {
         Vec::new()
@@ -478,7 +489,7 @@ pub fn run_clock(
     let timeout = s.config.stack.command_timeout_periods as u64;
     // Wake slightly before the deadline to stop listening, then sleep to it exactly.
     let guard_ns = 30_000.min(period_ns / 4);
-    let mut frame = io.first_frame(monotonic_ns());
+    let mut frame = SensorFrame::default();
     let mut tick: u64 = 0;
     let mut last_command = ValveCommand::neutral(Header::default());
     let mut last_valid_tick: Option<u64> = None;
@@ -489,6 +500,8 @@ pub fn run_clock(
     let mut got = false;
     while !got && !signals::stop_requested() {
         let now = monotonic_ns();
+        // A bridge's first frame stays invalid until the machine answers.
+        frame = io.first_frame(now);
         frame.header = Header {
             seq: 1,
             tick: 0,
@@ -560,6 +573,9 @@ pub fn run_clock(
         }
         io.wait_tick(deadline);
         meter.hists[0].record(monotonic_ns().saturating_sub(deadline));
+        if io.follows_remote() {
+            deadline = monotonic_ns();
+        }
         if !got {
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
@@ -781,19 +797,67 @@ fn run_valve(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
     meter.finish(&args.out)
 }
 
+/// The binary that plays the plant's role for `kind`.
+pub fn plant_binary(kind: PlantKind) -> &'static str {
+    match kind {
+        PlantKind::Sim => "flowbound-plant",
+        PlantKind::Udp => "flowbound-udp-bridge",
+        PlantKind::Socketcan => "flowbound-can-bridge",
+    }
+}
+
+/// Runs a real-I/O bridge in the plant's place until stopped.
+pub fn run_bridge(kind: PlantKind, args: &StageArgs) -> Result<StageReport, StageError> {
+    signals::install();
+    let s = setup(Stage::Plant, args)?;
+    match kind {
+        PlantKind::Sim => run_plant(s, args),
+        PlantKind::Udp => {
+            let parse = |key: &str, v: &str| {
+                v.parse::<std::net::SocketAddr>().map_err(|e| StageError::Setup(format!("udp.{key} `{v}`: {e}")))
+            };
+            let bind = match args.udp_bind {
+                Some(a) => a,
+                None => parse("bind", &s.config.udp.bind)?,
+            };
+            let peer = match args.udp_peer {
+                Some(a) => a,
+                None => parse("peer", &s.config.udp.peer)?,
+            };
+            let mut io = super::bridge_io::UdpIo::new(&s.config, bind, peer)?;
+            run_clock(s, args, &mut io)
+        }
+        PlantKind::Socketcan => {
+            let mut io = super::bridge_io::CanIo::open(&s.config)?;
+            run_clock(s, args, &mut io)
+        }
+    }
+}
+
+/// `main` of a bridge binary: parse, run, exit code (2 for a bad config).
+pub fn main_bridge(kind: PlantKind) -> std::process::ExitCode {
+    use clap::Parser;
+    let args = StageArgs::parse();
+    exit_code(plant_binary(kind), run_bridge(kind, &args))
+}
+
+fn exit_code(name: &str, result: Result<StageReport, StageError>) -> std::process::ExitCode {
+    match result {
+        Ok(_) => std::process::ExitCode::SUCCESS,
+        Err(StageError::Config(e)) => {
+            eprintln!("{name}: {e}");
+            std::process::ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("{name}: {e}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
 /// `main` of a stage binary: parse, run, exit code (2 for a bad config).
 pub fn main(stage: Stage) -> std::process::ExitCode {
     use clap::Parser;
     let args = StageArgs::parse();
-    match run(stage, &args) {
-        Ok(_) => std::process::ExitCode::SUCCESS,
-        Err(StageError::Config(e)) => {
-            eprintln!("flowbound-{}: {e}", stage.name());
-            std::process::ExitCode::from(2)
-        }
-        Err(e) => {
-            eprintln!("flowbound-{}: {e}", stage.name());
-            std::process::ExitCode::from(1)
-        }
-    }
+    exit_code(&format!("flowbound-{}", stage.name()), run(stage, &args))
 }

@@ -1,0 +1,687 @@
+//! The CANopen/SocketCAN bridge logic: CAN frames from the boom's absolute
+//! encoders in, a `SensorFrame` out; a `ValveCommand` in, spool command and
+//! command-timeout heartbeat frames out.
+//!
+//! Why: this is the part of a real-I/O plant process that decides what the
+//! control loop may trust. It is generic over [`Bus`] and knows nothing of
+//! IPC or clocks (the caller passes `now_ns`), so the same code is tested end
+//! to end against [`crate::can_machine`] over [`crate::bus::MemBus`] and runs
+//! on SocketCAN unchanged.
+//!
+//! Safety rules, as implemented:
+//! - a frame is `valid` only when every encoder's position is at most
+//!   `encoder_timeout_ms` old and every node whose heartbeat has been seen
+//!   was heard within `heartbeat_timeout_ms`;
+//! - the spools go out neutral when the command is marked invalid, holds a
+//!   non-finite spool, or the last polled frame was invalid;
+//! - if a command frame cannot be sent, the valve heartbeat is withheld too,
+//!   so the valve electronics time out to neutral rather than hold an old
+//!   command;
+//! - a node announcing boot-up (it reset) is sent NMT start again;
+//! - frames with unknown IDs, bad lengths or impossible values are counted
+//!   and dropped.
+
+use flowbound_messages::{JOINTS, SensorFrame, ValveCommand};
+use flowbound_model::config::{CanConfig, SensorsConfig};
+
+use crate::BridgeError;
+use crate::bus::{Bus, BusError};
+use crate::can::{
+    self, CanError, CanFrame, HEARTBEAT_BASE, NMT_ID, NmtState, TPDO1_BASE, ValveLayout,
+};
+
+/// At most this many frames are drained per [`CanBridge::poll`], so a
+/// babbling node cannot stall the loop (a 1 Mbit/s bus carries < 20 frames
+/// per millisecond).
+pub const MAX_FRAMES_PER_POLL: usize = 1024;
+
+/// What the bridge has seen and sent.
+///
+/// Invariant: `received == positions + heartbeats + unknown_id + bad_length
+/// + bad_value`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CanBridgeCounters {
+    /// Frames taken off the bus.
+    pub received: u64,
+    /// Accepted TPDO1 positions.
+    pub positions: u64,
+    /// Accepted heartbeats.
+    pub heartbeats: u64,
+    /// Dropped: an ID that is not a configured node's TPDO1 or heartbeat.
+    pub unknown_id: u64,
+    /// Dropped: a known ID with a length its layout does not allow.
+    pub bad_length: u64,
+    /// Dropped: a position beyond the encoder's resolution, or an undefined
+    /// NMT state.
+    pub bad_value: u64,
+    /// Boot-up heartbeats seen (a node reset; NMT start is re-sent).
+    pub boot_ups: u64,
+    /// NMT start commands sent.
+    pub nmt_sent: u64,
+    /// Spool command frames sent.
+    pub commands_sent: u64,
+    /// Of those, neutral because the command or the frame was not usable.
+    pub neutral_commands: u64,
+    /// Valve command-timeout heartbeats sent.
+    pub valve_heartbeats_sent: u64,
+    /// Sends that failed.
+    pub send_errors: u64,
+    /// Receives that failed.
+    pub recv_errors: u64,
+    /// Polls whose frame was invalid.
+    pub invalid_frames: u64,
+}
+
+/// What the bridge knows of one encoder node.
+#[derive(Debug, Clone, Copy, Default)]
+struct Node {
+    id: u8,
+    position: u32,
+    position_ns: Option<u64>,
+    heartbeat_ns: Option<u64>,
+    state: Option<NmtState>,
+}
+
+/// The bridge between a CAN bus and the stack's messages.
+#[derive(Debug)]
+pub struct CanBridge<B: Bus> {
+    bus: B,
+    nodes: [Node; JOINTS],
+    layout: ValveLayout,
+    encoder_limit: u64,
+    encoder_timeout_ns: u64,
+    heartbeat_timeout_ns: u64,
+    frame_valid: bool,
+    heartbeat_counter: u8,
+    next_heartbeat_ns: Option<u64>,
+    counters: CanBridgeCounters,
+}
+
+fn positive_ms(key: &str, ms: f64) -> Result<u64, BridgeError> {
+    if ms.is_finite() && ms > 0.0 && ms < 1.0e9 {
+        Ok(can::ms_to_ns(ms))
+    } else {
+        Err(BridgeError::Config(format!(
+            "can.{key} must be a positive number of ms, got {ms}"
+        )))
+    }
+}
+
+/// Checks node IDs and that no two frame types share an ID.
+fn check_ids(config: &CanConfig, layout: &ValveLayout) -> Result<(), BridgeError> {
+    let ids = config.encoder_node_ids;
+    for (i, &id) in ids.iter().enumerate() {
+        if !(1..=127).contains(&id) {
+            return Err(CanError::BadNodeId(id).into());
+        }
+        if ids[..i].contains(&id) {
+            return Err(BridgeError::Config(format!(
+                "can.encoder_node_ids: node ID {id} appears twice"
+            )));
+        }
+    }
+    for (valve_id, what) in [
+        (layout.command_id, "the valve command"),
+        (layout.heartbeat_id, "the valve heartbeat"),
+    ] {
+        if valve_id == NMT_ID {
+            return Err(CanError::IdConflict {
+                id: valve_id,
+                first: what,
+                second: "NMT",
+            }
+            .into());
+        }
+        for &node in &ids {
+            for (base, other) in [
+                (TPDO1_BASE, "an encoder's TPDO1"),
+                (HEARTBEAT_BASE, "an encoder's heartbeat"),
+            ] {
+                if valve_id == base + u32::from(node) {
+                    return Err(CanError::IdConflict {
+                        id: valve_id,
+                        first: what,
+                        second: other,
+                    }
+                    .into());
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+impl<B: Bus> CanBridge<B> {
+    /// A bridge for the configured nodes and valve layout on `bus`; encoder
+    /// positions at or above 2^`sensors.encoder_bits` are dropped as
+    /// impossible. Sends nothing yet (see [`CanBridge::start`]).
+    pub fn new(config: &CanConfig, sensors: &SensorsConfig, bus: B) -> Result<Self, BridgeError> {
+        let layout = ValveLayout::new(config)?;
+        check_ids(config, &layout)?;
+        if !(1..=32).contains(&sensors.encoder_bits) {
+            return Err(BridgeError::Config(format!(
+                "sensors.encoder_bits must be 1..=32, got {}",
+                sensors.encoder_bits
+            )));
+        }
+        Ok(CanBridge {
+            bus,
+            nodes: config.encoder_node_ids.map(|id| Node {
+                id,
+                ..Node::default()
+            }),
+            layout,
+            encoder_limit: 1u64 << sensors.encoder_bits,
+            encoder_timeout_ns: positive_ms("encoder_timeout_ms", config.encoder_timeout_ms)?,
+            heartbeat_timeout_ns: positive_ms("heartbeat_timeout_ms", config.heartbeat_timeout_ms)?,
+            frame_valid: false,
+            heartbeat_counter: 0,
+            next_heartbeat_ns: None,
+            counters: CanBridgeCounters::default(),
+        })
+    }
+
+    /// Sends NMT "start remote node" to every encoder node. Tries them all;
+    /// returns the first failure.
+    pub fn start(&mut self) -> Result<(), BusError> {
+        let mut result = Ok(());
+        for i in 0..JOINTS {
+            if let Err(e) = self.send_nmt_start(i) {
+                result = result.and(Err(e));
+            }
+        }
+        result
+    }
+
+    fn send_nmt_start(&mut self, joint: usize) -> Result<(), BusError> {
+        let frame = can::encode_nmt_start(self.nodes[joint].id)?;
+        match self.bus.send(&frame) {
+            Ok(()) => {
+                self.counters.nmt_sent += 1;
+                Ok(())
+            }
+            Err(e) => {
+                self.counters.send_errors += 1;
+                Err(e)
+            }
+        }
+    }
+
+    fn joint_of(&self, id: u32, base: u32) -> Option<usize> {
+        let node = can::node_of(id, base)?;
+        self.nodes.iter().position(|n| n.id == node)
+    }
+
+    fn handle(&mut self, frame: &CanFrame, now_ns: u64) {
+        self.counters.received += 1;
+        if let Some(j) = self.joint_of(frame.id, TPDO1_BASE) {
+            match can::decode_position(frame) {
+                Ok((_, position)) if u64::from(position) < self.encoder_limit => {
+                    let node = &mut self.nodes[j];
+                    node.position = position;
+                    node.position_ns = Some(now_ns);
+                    self.counters.positions += 1;
+                }
+                Ok(_) => self.counters.bad_value += 1,
+                Err(_) => self.counters.bad_length += 1,
+            }
+        } else if let Some(j) = self.joint_of(frame.id, HEARTBEAT_BASE) {
+            match can::decode_heartbeat(frame) {
+                Ok((_, state)) => {
+                    let node = &mut self.nodes[j];
+                    node.heartbeat_ns = Some(now_ns);
+                    node.state = Some(state);
+                    self.counters.heartbeats += 1;
+                    if state == NmtState::BootUp {
+                        // The node reset: its last position is no longer
+                        // current, and it waits for NMT start.
+                        node.position_ns = None;
+                        self.counters.boot_ups += 1;
+                        // A failed send is counted; the frame stays invalid
+                        // until the node runs, and the next boot-up or
+                        // `start` retries.
+                        let _ = self.send_nmt_start(j);
+                    }
+                }
+                Err(CanError::BadLength { .. }) => self.counters.bad_length += 1,
+                Err(_) => self.counters.bad_value += 1,
+            }
+        } else {
+            self.counters.unknown_id += 1;
+        }
+    }
+
+    /// Drains the bus (at most [`MAX_FRAMES_PER_POLL`] frames) and fills
+    /// `out` with the encoder counts and `valid`; pressures are not on this
+    /// bus (0), nor is the supply flow (`pump_flow_valid = 0`). The header is
+    /// left for the caller. `out` is filled even when the bus fails; the
+    /// failure is returned (and counted) afterwards.
+    pub fn poll(&mut self, now_ns: u64, out: &mut SensorFrame) -> Result<(), BusError> {
+        let mut result = Ok(());
+        for _ in 0..MAX_FRAMES_PER_POLL {
+            match self.bus.try_recv() {
+                Ok(Some(frame)) => self.handle(&frame, now_ns),
+                Ok(None) => break,
+                Err(e) => {
+                    self.counters.recv_errors += 1;
+                    result = Err(e);
+                    break;
+                }
+            }
+        }
+        let fresh =
+            |t: Option<u64>, timeout: u64| t.is_some_and(|t| now_ns.saturating_sub(t) <= timeout);
+        let valid = self.nodes.iter().all(|n| {
+            fresh(n.position_ns, self.encoder_timeout_ns)
+                && (n.heartbeat_ns.is_none() || fresh(n.heartbeat_ns, self.heartbeat_timeout_ns))
+        });
+        self.frame_valid = valid;
+        if !valid {
+            self.counters.invalid_frames += 1;
+        }
+        for (count, node) in out.encoder_counts.iter_mut().zip(&self.nodes) {
+            *count = node.position;
+        }
+        out.pressure_a_raw = [0; JOINTS];
+        out.pressure_b_raw = [0; JOINTS];
+        out.valid = u32::from(valid);
+        out.pump_flow_valid = 0;
+        out.pump_flow_m3s = 0.0;
+        result
+    }
+
+    /// Sends the spool command frame (neutral when `cmd.valid == 0`, a spool
+    /// is not finite, or the last polled frame was invalid) and, when due,
+    /// the valve command-timeout heartbeat. When the command frame cannot be
+    /// sent the heartbeat is withheld, so the valves time out to neutral.
+    pub fn send_command(&mut self, cmd: &ValveCommand, now_ns: u64) -> Result<(), BusError> {
+        let usable = cmd.valid != 0 && cmd.spool.iter().all(|s| s.is_finite()) && self.frame_valid;
+        let spool = if usable { cmd.spool } else { [0.0; JOINTS] };
+        let frame = self.layout.encode_command(&spool);
+        if let Err(e) = self.bus.send(&frame) {
+            self.counters.send_errors += 1;
+            return Err(e);
+        }
+        self.counters.commands_sent += 1;
+        if !usable {
+            self.counters.neutral_commands += 1;
+        }
+        let due = self.next_heartbeat_ns.is_none_or(|t| now_ns >= t);
+        if due {
+            let hb = self.layout.encode_heartbeat(self.heartbeat_counter);
+            if let Err(e) = self.bus.send(&hb) {
+                self.counters.send_errors += 1;
+                return Err(e);
+            }
+            self.counters.valve_heartbeats_sent += 1;
+            self.heartbeat_counter = self.heartbeat_counter.wrapping_add(1);
+            let period = self.layout.heartbeat_period_ns;
+            // Keep the cadence unless we fell a whole period behind.
+            self.next_heartbeat_ns = Some(match self.next_heartbeat_ns {
+                Some(t) if now_ns.saturating_sub(t) < period => t.saturating_add(period),
+                _ => now_ns.saturating_add(period),
+            });
+        }
+        Ok(())
+    }
+
+    /// Whether the frame of the last [`poll`](CanBridge::poll) was valid.
+    pub fn frame_valid(&self) -> bool {
+        self.frame_valid
+    }
+
+    /// The last heartbeat state of each encoder node (`None`: none seen).
+    pub fn node_states(&self) -> [Option<NmtState>; JOINTS] {
+        self.nodes.map(|n| n.state)
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> CanBridgeCounters {
+        self.counters
+    }
+
+    /// The valve layout in use.
+    pub fn layout(&self) -> &ValveLayout {
+        &self.layout
+    }
+
+    /// The bus.
+    pub fn bus(&self) -> &B {
+        &self.bus
+    }
+
+    /// The bus, mutably (e.g. to inject frames in a test).
+    pub fn bus_mut(&mut self) -> &mut B {
+        &mut self.bus
+    }
+
+    /// Gives the bus back.
+    pub fn into_bus(self) -> B {
+        self.bus
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::MemBus;
+    use crate::can::NmtCommand;
+    use flowbound_model::Config;
+
+    const MS: u64 = 1_000_000;
+
+    fn setup() -> (CanBridge<MemBus>, MemBus, ValveLayout) {
+        let config = Config::embedded_default();
+        let (a, b) = MemBus::pair();
+        let bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
+        let layout = ValveLayout::new(&config.can).unwrap();
+        (bridge, b, layout)
+    }
+
+    fn drain(bus: &mut MemBus) -> Vec<CanFrame> {
+        std::iter::from_fn(|| bus.try_recv().unwrap()).collect()
+    }
+
+    fn positions(bus: &mut MemBus, counts: [u32; 4]) {
+        for (i, c) in counts.iter().enumerate() {
+            bus.send(&can::encode_position(i as u8 + 1, *c).unwrap())
+                .unwrap();
+        }
+    }
+
+    fn moving() -> ValveCommand {
+        ValveCommand {
+            spool: [0.5, -0.25, 0.0, 1.0],
+            valid: 1,
+            ..ValveCommand::default()
+        }
+    }
+
+    #[test]
+    fn start_sends_nmt_start_to_every_node() {
+        let (mut bridge, mut machine, _) = setup();
+        bridge.start().unwrap();
+        let frames = drain(&mut machine);
+        let expected: Vec<CanFrame> = (1..=4)
+            .map(|n| CanFrame::new(0, &[0x01, n]).unwrap())
+            .collect();
+        assert_eq!(frames, expected);
+        assert_eq!(bridge.counters().nmt_sent, 4);
+    }
+
+    #[test]
+    fn positions_make_a_valid_frame_until_they_go_stale() {
+        let (mut bridge, mut machine, _) = setup();
+        let mut out = SensorFrame {
+            pressure_a_raw: [9; 4],
+            pump_flow_valid: 1,
+            ..SensorFrame::default()
+        };
+        bridge.poll(0, &mut out).unwrap();
+        assert_eq!(out.valid, 0, "nothing heard yet");
+        positions(&mut machine, [10, 20, 30, 40]);
+        bridge.poll(MS, &mut out).unwrap();
+        assert_eq!(out.valid, 1);
+        assert_eq!(out.encoder_counts, [10, 20, 30, 40]);
+        assert_eq!(out.pressure_a_raw, [0; 4]);
+        assert_eq!(out.pump_flow_valid, 0);
+        // 20 ms old is still fresh; 21 ms is stale.
+        bridge.poll(21 * MS, &mut out).unwrap();
+        assert_eq!(out.valid, 1);
+        bridge.poll(21 * MS + 1, &mut out).unwrap();
+        assert_eq!(out.valid, 0);
+        // Three fresh, one stale: invalid.
+        positions(&mut machine, [11, 21, 31, 41]);
+        bridge.poll(30 * MS, &mut out).unwrap();
+        assert_eq!(out.valid, 1);
+        for n in 1..=3 {
+            machine.send(&can::encode_position(n, 5).unwrap()).unwrap();
+        }
+        bridge.poll(51 * MS, &mut out).unwrap();
+        assert_eq!(out.valid, 0);
+        assert_eq!(out.encoder_counts, [5, 5, 5, 41]);
+        assert_eq!(bridge.counters().positions, 11);
+    }
+
+    #[test]
+    fn heartbeats_are_watched_once_seen() {
+        let (mut bridge, mut machine, _) = setup();
+        let mut out = SensorFrame::default();
+        for n in 1..=4 {
+            machine
+                .send(&can::encode_heartbeat(n, NmtState::Operational).unwrap())
+                .unwrap();
+        }
+        let mut t = 0;
+        // Positions every ms; heartbeats stop after t = 0.
+        while t <= 500 * MS {
+            positions(&mut machine, [1, 2, 3, 4]);
+            bridge.poll(t, &mut out).unwrap();
+            assert_eq!(out.valid, 1, "t = {t}");
+            t += MS;
+        }
+        positions(&mut machine, [1, 2, 3, 4]);
+        bridge.poll(t, &mut out).unwrap();
+        assert_eq!(out.valid, 0, "heartbeat lost after 500 ms");
+        assert_eq!(bridge.node_states(), [Some(NmtState::Operational); 4]);
+        assert_eq!(bridge.counters().heartbeats, 4);
+    }
+
+    #[test]
+    fn boot_up_is_answered_with_nmt_start() {
+        let (mut bridge, mut machine, _) = setup();
+        let mut out = SensorFrame::default();
+        positions(&mut machine, [1, 2, 3, 4]);
+        bridge.poll(0, &mut out).unwrap();
+        assert_eq!(out.valid, 1);
+        machine
+            .send(&can::encode_heartbeat(3, NmtState::BootUp).unwrap())
+            .unwrap();
+        bridge.poll(MS, &mut out).unwrap();
+        assert_eq!(out.valid, 0, "a node that reset has no current position");
+        let frames = drain(&mut machine);
+        assert_eq!(frames, vec![can::encode_nmt(NmtCommand::Start, 3).unwrap()]);
+        assert_eq!(bridge.counters().boot_ups, 1);
+    }
+
+    #[test]
+    fn unknown_and_malformed_frames_are_counted_and_dropped() {
+        let (mut bridge, mut machine, _) = setup();
+        let mut out = SensorFrame::default();
+        positions(&mut machine, [1, 2, 3, 4]);
+        let junk = [
+            CanFrame::new(0x185, &[1, 2, 3, 4]).unwrap(), // node 5: not ours
+            CanFrame::new(0x123, &[0; 8]).unwrap(),       // unknown
+            CanFrame::new(0x000, &[1, 1]).unwrap(),       // someone else's NMT
+            CanFrame::new(0x181, &[1, 2, 3]).unwrap(),    // too short
+            CanFrame::new(0x702, &[5, 5]).unwrap(),       // heartbeat too long
+            CanFrame::new(0x182, &[0x00, 0x40, 0, 0]).unwrap(), // 16384: beyond 14 bits
+            CanFrame::new(0x703, &[0x42]).unwrap(),       // undefined state
+            CanFrame {
+                id: 0x184,
+                len: 12,
+                data: [0xFF; 8],
+            }, // impossible length
+        ];
+        for f in &junk {
+            machine.send(f).unwrap();
+        }
+        bridge.poll(0, &mut out).unwrap();
+        let k = bridge.counters();
+        assert_eq!(k.received, 12);
+        assert_eq!(k.unknown_id, 3);
+        assert_eq!(k.bad_length, 3);
+        assert_eq!(k.bad_value, 2);
+        assert_eq!(k.positions, 4);
+        assert_eq!(
+            k.received,
+            k.positions + k.heartbeats + k.unknown_id + k.bad_length + k.bad_value
+        );
+        assert_eq!(out.valid, 1, "junk does not disturb good data");
+        assert_eq!(out.encoder_counts, [1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn commands_go_neutral_when_anything_is_wrong() {
+        let (mut bridge, mut machine, layout) = setup();
+        let mut out = SensorFrame::default();
+        // No valid frame yet: neutral even for a valid command.
+        bridge.send_command(&moving(), 0).unwrap();
+        let frames = drain(&mut machine);
+        assert_eq!(frames.len(), 2, "command and the first heartbeat");
+        assert_eq!(layout.decode_command(&frames[0]), Ok([0.0; 4]));
+        assert_eq!(layout.decode_heartbeat(&frames[1]), Ok(0));
+
+        positions(&mut machine, [1, 2, 3, 4]);
+        bridge.poll(MS, &mut out).unwrap();
+        bridge.send_command(&moving(), MS).unwrap();
+        let frames = drain(&mut machine);
+        assert_eq!(frames.len(), 1, "heartbeat not due yet");
+        assert_eq!(
+            layout.decode_command(&frames[0]),
+            Ok([0.5, -0.25, 0.0, 1.0])
+        );
+
+        for cmd in [
+            ValveCommand {
+                valid: 0,
+                ..moving()
+            },
+            ValveCommand {
+                spool: [0.5, f64::INFINITY, 0.0, 0.0],
+                ..moving()
+            },
+        ] {
+            bridge.send_command(&cmd, 2 * MS).unwrap();
+            let frames = drain(&mut machine);
+            assert_eq!(layout.decode_command(&frames[0]), Ok([0.0; 4]));
+        }
+        assert_eq!(bridge.counters().neutral_commands, 3);
+        assert_eq!(bridge.counters().commands_sent, 4);
+    }
+
+    #[test]
+    fn valve_heartbeat_keeps_its_period_and_rolls_over() {
+        let (mut bridge, mut machine, layout) = setup();
+        let mut counters = Vec::new();
+        for t in 0..=12_800u64 {
+            bridge.send_command(&moving(), t * MS).unwrap();
+            for f in drain(&mut machine) {
+                if let Ok(c) = layout.decode_heartbeat(&f) {
+                    counters.push((t, c));
+                }
+            }
+        }
+        // Every 50 ms from t = 0: 257 heartbeats, counter wraps after 255.
+        assert_eq!(counters.len(), 257);
+        for (k, &(t, c)) in counters.iter().enumerate() {
+            assert_eq!(t, 50 * k as u64);
+            assert_eq!(c, k as u8);
+        }
+    }
+
+    #[test]
+    fn a_failed_command_withholds_the_heartbeat() {
+        let config = Config::embedded_default();
+        let (a, mut b) = MemBus::pair_with_capacity(1);
+        let mut bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
+        // The queue is full: the command cannot go, so no heartbeat is tried.
+        bridge.bus_mut().send(&CanFrame::default()).unwrap();
+        assert!(matches!(
+            bridge.send_command(&moving(), 0),
+            Err(BusError::TxFull)
+        ));
+        let k = bridge.counters();
+        assert_eq!(
+            (k.commands_sent, k.valve_heartbeats_sent, k.send_errors),
+            (0, 0, 1)
+        );
+        assert_eq!(bridge.bus().dropped(), 1);
+        assert_eq!(drain(&mut b), vec![CanFrame::default()]);
+    }
+
+    /// Random frames of every shape, at random times: nothing panics and
+    /// every frame is counted exactly once.
+    #[test]
+    fn fuzz_random_frames() {
+        use rand::{Rng, SeedableRng};
+        let (mut bridge, mut machine, _) = setup();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x0CA9);
+        let mut out = SensorFrame::default();
+        let mut sent = 0u64;
+        let mut t = 0u64;
+        for _ in 0..20_000 {
+            for _ in 0..rng.random_range(0..8) {
+                let id = match rng.random_range(0..4) {
+                    0 => 0x180 + rng.random_range(0..6),
+                    1 => 0x700 + rng.random_range(0..6),
+                    2 => rng.random_range(0..0x800),
+                    _ => rng.random(),
+                };
+                let mut data = [0u8; 8];
+                rng.fill(&mut data);
+                if rng.random_bool(0.5) {
+                    // Plausible: a 14-bit position, a defined NMT state.
+                    data[0] = [0x00, 0x04, 0x05, 0x7F][rng.random_range(0..4)];
+                    data[1] &= 0x3F;
+                    data[2] = 0;
+                    data[3] = 0;
+                }
+                let f = CanFrame {
+                    id,
+                    len: if rng.random_bool(0.5) {
+                        [1, 4][rng.random_range(0..2)]
+                    } else {
+                        rng.random_range(0..=10)
+                    },
+                    data,
+                };
+                if machine.send(&f).is_ok() {
+                    sent += 1;
+                }
+            }
+            t = t.wrapping_add(rng.random_range(0..3_000_000));
+            if rng.random_bool(0.001) {
+                t = u64::MAX - rng.random_range(0..10);
+            }
+            let _ = bridge.poll(t, &mut out);
+            let cmd = ValveCommand {
+                spool: std::array::from_fn(|_| rng.random_range(-3.0..3.0)),
+                valid: rng.random_range(0..2),
+                ..ValveCommand::default()
+            };
+            let _ = bridge.send_command(&cmd, t);
+            drain(&mut machine);
+        }
+        let k = bridge.counters();
+        assert_eq!(k.received, sent);
+        assert_eq!(
+            k.received,
+            k.positions + k.heartbeats + k.unknown_id + k.bad_length + k.bad_value
+        );
+        assert!(k.positions > 0 && k.heartbeats > 0 && k.bad_length > 0 && k.bad_value > 0);
+    }
+
+    #[test]
+    fn configuration_conflicts_are_rejected() {
+        let config = Config::embedded_default();
+        let bad = |f: fn(&mut CanConfig)| {
+            let mut c = config.can.clone();
+            f(&mut c);
+            CanBridge::new(&c, &config.sensors, MemBus::pair().0).map(|_| ())
+        };
+        assert!(bad(|c| c.encoder_node_ids = [1, 2, 2, 4]).is_err());
+        assert!(bad(|c| c.encoder_node_ids = [0, 2, 3, 4]).is_err());
+        assert!(bad(|c| c.encoder_node_ids = [1, 2, 3, 200]).is_err());
+        assert!(bad(|c| c.valve_command_id = 0x182).is_err());
+        assert!(bad(|c| c.valve_heartbeat_id = 0x704).is_err());
+        assert!(bad(|c| c.valve_command_id = 0x000).is_err());
+        assert!(bad(|c| c.encoder_timeout_ms = -1.0).is_err());
+        assert!(bad(|c| c.heartbeat_timeout_ms = f64::INFINITY).is_err());
+        let e = bad(|c| c.valve_heartbeat_id = 0x704)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("0x704"), "{e}");
+        assert!(bad(|_| {}).is_ok());
+    }
+}

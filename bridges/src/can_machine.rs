@@ -1,0 +1,650 @@
+//! A simulated boom wired like the real one on the far end of a CAN bus:
+//! four CANopen absolute encoders and CAN valve electronics around the
+//! stack's `PlantSim`.
+//!
+//! Why: the CAN bridge must be tested end to end without hardware, against
+//! nodes that behave like the real ones, including their safety behaviour.
+//! As implemented:
+//! - each encoder node boots (sends its boot-up heartbeat `0x00` on the
+//!   first step), waits in pre-operational, goes operational on NMT start
+//!   (addressed to it or to all nodes), then sends TPDO1 with the quantized
+//!   position every step, and its heartbeat (with its NMT state) every
+//!   `heartbeat_timeout_ms / 5`; NMT stop, enter-pre-operational and the two
+//!   resets behave as CiA 301 says (a reset node boots again);
+//! - the valve node applies the latest spool command frame; it goes neutral
+//!   when no command frame or no *changing* heartbeat counter has arrived
+//!   for more than 3 × `valve_heartbeat_period_ms` (a real PVED's command
+//!   timeout), and immediately on a malformed command frame.
+//!
+//! [`CanMachine::step`] reads the bus, advances the plant one control
+//! period with the current spools and sends the TPDOs; it never allocates.
+
+use flowbound_messages::{JOINTS, SensorFrame, ValveCommand};
+use flowbound_model::config::Config;
+use flowbound_plant::PlantSim;
+
+use crate::BridgeError;
+use crate::bus::Bus;
+use crate::can::{self, CanFrame, NMT_ID, NmtCommand, NmtState, ValveLayout};
+
+/// Frames read per step at most.
+const MAX_FRAMES_PER_STEP: usize = 1024;
+/// The valve electronics' command timeout, in heartbeat periods.
+pub const VALVE_TIMEOUT_PERIODS: f64 = 3.0;
+/// Encoder heartbeat period as a fraction of the bridge's heartbeat timeout.
+const ENCODER_HEARTBEATS_PER_TIMEOUT: f64 = 5.0;
+
+/// What the simulated machine has seen and sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CanMachineCounters {
+    /// Steps run.
+    pub steps: u64,
+    /// Frames read off the bus.
+    pub received: u64,
+    /// NMT commands applied (to one of our nodes or all).
+    pub nmt: u64,
+    /// Good spool command frames.
+    pub commands: u64,
+    /// Valve heartbeats with a new counter value.
+    pub valve_heartbeats: u64,
+    /// Valve heartbeats repeating the previous counter (not counted as alive).
+    pub stuck_heartbeats: u64,
+    /// Malformed frames for a known ID (the valve goes neutral on a bad
+    /// command frame).
+    pub bad_frames: u64,
+    /// Frames for nobody here (including NMT for other nodes).
+    pub ignored: u64,
+    /// Times the valve went from active to neutral by timeout.
+    pub valve_timeouts: u64,
+    /// TPDO1 frames sent.
+    pub positions_sent: u64,
+    /// Encoder heartbeats (including boot-ups) sent.
+    pub heartbeats_sent: u64,
+    /// Sends that failed (bus full).
+    pub send_errors: u64,
+}
+
+/// An encoder node's NMT state machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum NodeState {
+    /// Powered up or reset: sends boot-up at the next step.
+    Initialising,
+    PreOperational,
+    Operational,
+    Stopped,
+}
+
+impl NodeState {
+    fn nmt(self) -> NmtState {
+        match self {
+            NodeState::Initialising => NmtState::BootUp,
+            NodeState::PreOperational => NmtState::PreOperational,
+            NodeState::Operational => NmtState::Operational,
+            NodeState::Stopped => NmtState::Stopped,
+        }
+    }
+}
+
+/// The simulated boom on a CAN bus.
+#[derive(Debug)]
+pub struct CanMachine<B: Bus> {
+    bus: B,
+    plant: PlantSim,
+    frame: SensorFrame,
+    node_ids: [u8; JOINTS],
+    states: [NodeState; JOINTS],
+    muted: [bool; JOINTS],
+    layout: ValveLayout,
+    encoder_heartbeat_ns: u64,
+    next_encoder_heartbeat_ns: Option<u64>,
+    valve_timeout_ns: u64,
+    command: [f64; JOINTS],
+    last_command_ns: Option<u64>,
+    last_valve_heartbeat_ns: Option<u64>,
+    last_counter: Option<u8>,
+    valve_active: bool,
+    counters: CanMachineCounters,
+}
+
+impl<B: Bus> CanMachine<B> {
+    /// A boom at rest at pose `q0` (rad), its nodes powered up but not yet
+    /// booted, wired as `config.can` says, on `bus`.
+    pub fn new(config: &Config, q0: [f64; JOINTS], bus: B) -> Result<Self, BridgeError> {
+        let layout = ValveLayout::new(&config.can)?;
+        for &id in &config.can.encoder_node_ids {
+            if !(1..=127).contains(&id) {
+                return Err(can::CanError::BadNodeId(id).into());
+            }
+        }
+        if !q0.iter().all(|q| q.is_finite()) {
+            return Err(BridgeError::Config(format!(
+                "start pose {q0:?} is not finite"
+            )));
+        }
+        let hb_timeout = config.can.heartbeat_timeout_ms;
+        if !(hb_timeout.is_finite() && hb_timeout > 0.0) {
+            return Err(BridgeError::Config(format!(
+                "can.heartbeat_timeout_ms must be positive, got {hb_timeout}"
+            )));
+        }
+        let plant = PlantSim::new(config, &config.boom(), q0);
+        let frame = plant.frame();
+        Ok(CanMachine {
+            bus,
+            plant,
+            frame,
+            node_ids: config.can.encoder_node_ids,
+            states: [NodeState::Initialising; JOINTS],
+            muted: [false; JOINTS],
+            encoder_heartbeat_ns: can::ms_to_ns(hb_timeout / ENCODER_HEARTBEATS_PER_TIMEOUT).max(1),
+            next_encoder_heartbeat_ns: None,
+            valve_timeout_ns: layout
+                .heartbeat_period_ns
+                .saturating_mul(VALVE_TIMEOUT_PERIODS as u64),
+            layout,
+            command: [0.0; JOINTS],
+            last_command_ns: None,
+            last_valve_heartbeat_ns: None,
+            last_counter: None,
+            valve_active: false,
+            counters: CanMachineCounters::default(),
+        })
+    }
+
+    /// Sends a frame built by `can` (a build error sends nothing); `true`
+    /// when it went out.
+    fn send(&mut self, frame: Result<CanFrame, can::CanError>) -> bool {
+        let Ok(frame) = frame else {
+            return false;
+        };
+        match self.bus.send(&frame) {
+            Ok(()) => true,
+            Err(_) => {
+                self.counters.send_errors += 1;
+                false
+            }
+        }
+    }
+
+    fn apply_nmt(&mut self, frame: &CanFrame) {
+        let Ok((command, node)) = can::decode_nmt(frame) else {
+            self.counters.bad_frames += 1;
+            return;
+        };
+        let mut applied = false;
+        for i in 0..JOINTS {
+            if node != 0 && node != self.node_ids[i] {
+                continue;
+            }
+            applied = true;
+            let state = &mut self.states[i];
+            *state = match (command, *state) {
+                // A node still initialising does not listen yet.
+                (_, NodeState::Initialising) => NodeState::Initialising,
+                (NmtCommand::Start, _) => NodeState::Operational,
+                (NmtCommand::Stop, _) => NodeState::Stopped,
+                (NmtCommand::EnterPreOperational, _) => NodeState::PreOperational,
+                (NmtCommand::ResetNode | NmtCommand::ResetCommunication, _) => {
+                    NodeState::Initialising
+                }
+            };
+        }
+        if applied {
+            self.counters.nmt += 1;
+        } else {
+            self.counters.ignored += 1;
+        }
+    }
+
+    fn handle(&mut self, frame: &CanFrame, now_ns: u64) {
+        self.counters.received += 1;
+        if frame.id == NMT_ID {
+            self.apply_nmt(frame);
+        } else if frame.id == self.layout.command_id {
+            match self.layout.decode_command(frame) {
+                Ok(spool) => {
+                    self.command = spool;
+                    self.last_command_ns = Some(now_ns);
+                    self.counters.commands += 1;
+                }
+                Err(_) => {
+                    // A real valve faults to neutral on a bad command.
+                    self.command = [0.0; JOINTS];
+                    self.counters.bad_frames += 1;
+                }
+            }
+        } else if frame.id == self.layout.heartbeat_id {
+            match self.layout.decode_heartbeat(frame) {
+                Ok(c) if self.last_counter != Some(c) => {
+                    self.last_counter = Some(c);
+                    self.last_valve_heartbeat_ns = Some(now_ns);
+                    self.counters.valve_heartbeats += 1;
+                }
+                Ok(_) => self.counters.stuck_heartbeats += 1,
+                Err(_) => self.counters.bad_frames += 1,
+            }
+        } else {
+            self.counters.ignored += 1;
+        }
+    }
+
+    /// One control period at time `now_ns`: boot-ups, read the bus, advance
+    /// the plant with the current spools (neutral if the valve timed out),
+    /// send TPDO1 of every operational encoder and heartbeats when due.
+    /// Returns the plant's sensor frame after the step.
+    pub fn step(&mut self, now_ns: u64) -> SensorFrame {
+        self.counters.steps += 1;
+        for i in 0..JOINTS {
+            if self.states[i] == NodeState::Initialising {
+                if self.send(can::encode_heartbeat(self.node_ids[i], NmtState::BootUp)) {
+                    self.counters.heartbeats_sent += 1;
+                }
+                self.states[i] = NodeState::PreOperational;
+            }
+        }
+
+        for _ in 0..MAX_FRAMES_PER_STEP {
+            match self.bus.try_recv() {
+                Ok(Some(frame)) => self.handle(&frame, now_ns),
+                Ok(None) | Err(_) => break,
+            }
+        }
+
+        let alive =
+            |t: Option<u64>| t.is_some_and(|t| now_ns.saturating_sub(t) <= self.valve_timeout_ns);
+        let active = alive(self.last_command_ns) && alive(self.last_valve_heartbeat_ns);
+        if self.valve_active && !active {
+            self.counters.valve_timeouts += 1;
+        }
+        self.valve_active = active;
+        let command = ValveCommand {
+            spool: if active { self.command } else { [0.0; JOINTS] },
+            valid: u32::from(active),
+            ..ValveCommand::default()
+        };
+        self.frame = self.plant.step(&command);
+
+        for i in 0..JOINTS {
+            if self.states[i] == NodeState::Operational
+                && !self.muted[i]
+                && self.send(can::encode_position(
+                    self.node_ids[i],
+                    self.frame.encoder_counts[i],
+                ))
+            {
+                self.counters.positions_sent += 1;
+            }
+        }
+        if self.next_encoder_heartbeat_ns.is_none_or(|t| now_ns >= t) {
+            for i in 0..JOINTS {
+                if self.muted[i] {
+                    continue;
+                }
+                if self.send(can::encode_heartbeat(
+                    self.node_ids[i],
+                    self.states[i].nmt(),
+                )) {
+                    self.counters.heartbeats_sent += 1;
+                }
+            }
+            self.next_encoder_heartbeat_ns = Some(now_ns.saturating_add(self.encoder_heartbeat_ns));
+        }
+        self.frame
+    }
+
+    /// Silences (or revives) one encoder: no TPDOs, no heartbeats, as if its
+    /// cable were cut. For fault-injection tests.
+    pub fn set_encoder_muted(&mut self, joint: usize, muted: bool) {
+        if let Some(m) = self.muted.get_mut(joint) {
+            *m = muted;
+        }
+    }
+
+    /// The encoders' NMT states.
+    pub fn encoder_states(&self) -> [NmtState; JOINTS] {
+        self.states.map(NodeState::nmt)
+    }
+
+    /// Whether the valve applied a command in the last step (not timed out).
+    pub fn valve_active(&self) -> bool {
+        self.valve_active
+    }
+
+    /// The spools the valve applied in the last step (0 when neutral).
+    pub fn applied_spool(&self) -> [f64; JOINTS] {
+        if self.valve_active {
+            self.command
+        } else {
+            [0.0; JOINTS]
+        }
+    }
+
+    /// The simulated boom.
+    pub fn plant(&self) -> &PlantSim {
+        &self.plant
+    }
+
+    /// The plant's sensor frame after the last step (the truth the bridge
+    /// should reproduce, pressures included).
+    pub fn frame(&self) -> &SensorFrame {
+        &self.frame
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> CanMachineCounters {
+        self.counters
+    }
+
+    /// The bus, mutably (e.g. to inject frames in a test).
+    pub fn bus_mut(&mut self) -> &mut B {
+        &mut self.bus
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::MemBus;
+    use crate::can_bridge::CanBridge;
+    use flowbound_model::Config;
+
+    const MS: u64 = 1_000_000;
+
+    fn home(config: &Config) -> [f64; JOINTS] {
+        config.boom().q_home
+    }
+
+    fn drain(bus: &mut MemBus) -> Vec<CanFrame> {
+        std::iter::from_fn(|| bus.try_recv().unwrap()).collect()
+    }
+
+    #[test]
+    fn nodes_boot_then_run_on_nmt_start() {
+        let config = Config::embedded_default();
+        let (a, mut master) = MemBus::pair();
+        let mut m = CanMachine::new(&config, home(&config), a).unwrap();
+        assert_eq!(m.encoder_states(), [NmtState::BootUp; 4]);
+        m.step(0);
+        let frames = drain(&mut master);
+        // Boot-ups, then the first heartbeats (pre-operational), no TPDOs.
+        let boot: Vec<CanFrame> = (1..=4)
+            .map(|n| CanFrame::new(0x700 + n, &[0x00]).unwrap())
+            .collect();
+        assert_eq!(&frames[..4], &boot[..]);
+        let pre: Vec<CanFrame> = (1..=4)
+            .map(|n| CanFrame::new(0x700 + n, &[0x7F]).unwrap())
+            .collect();
+        assert_eq!(&frames[4..], &pre[..]);
+        // Start node 2 alone, then all.
+        master.send(&can::encode_nmt_start(2).unwrap()).unwrap();
+        m.step(MS);
+        let frames = drain(&mut master);
+        assert_eq!(frames.len(), 1);
+        assert_eq!(frames[0].id, 0x182);
+        let expected = m.frame().encoder_counts[1];
+        assert_eq!(can::decode_position(&frames[0]), Ok((2, expected)));
+        master
+            .send(&can::encode_nmt(NmtCommand::Start, 0).unwrap())
+            .unwrap();
+        m.step(2 * MS);
+        let ids: Vec<u32> = drain(&mut master).iter().map(|f| f.id).collect();
+        assert_eq!(ids, [0x181, 0x182, 0x183, 0x184]);
+        // Stop node 4; reset node 1 (it boots again).
+        master
+            .send(&can::encode_nmt(NmtCommand::Stop, 4).unwrap())
+            .unwrap();
+        master
+            .send(&can::encode_nmt(NmtCommand::ResetNode, 1).unwrap())
+            .unwrap();
+        m.step(3 * MS);
+        let ids: Vec<u32> = drain(&mut master).iter().map(|f| f.id).collect();
+        assert_eq!(ids, [0x182, 0x183]);
+        m.step(4 * MS);
+        let frames = drain(&mut master);
+        assert_eq!(frames[0], CanFrame::new(0x701, &[0x00]).unwrap());
+        assert_eq!(
+            m.encoder_states(),
+            [
+                NmtState::PreOperational,
+                NmtState::Operational,
+                NmtState::Operational,
+                NmtState::Stopped
+            ]
+        );
+        // Heartbeats every 100 ms carry the states.
+        let mut beats = Vec::new();
+        for t in 5..=100 {
+            m.step(t * MS);
+            beats.extend(drain(&mut master).into_iter().filter(|f| f.id >= 0x700));
+        }
+        assert_eq!(
+            beats,
+            [0x7F, 0x05, 0x05, 0x04]
+                .iter()
+                .zip(1..)
+                .map(|(&s, n)| CanFrame::new(0x700 + n, &[s]).unwrap())
+                .collect::<Vec<_>>()
+        );
+    }
+
+    /// The valve's own rules: command plus changing heartbeat, timeout,
+    /// malformed command.
+    #[test]
+    fn valve_times_out_and_faults_to_neutral() {
+        let config = Config::embedded_default();
+        let layout = ValveLayout::new(&config.can).unwrap();
+        let (a, mut master) = MemBus::pair();
+        let mut m = CanMachine::new(&config, home(&config), a).unwrap();
+        let cmd = layout.encode_command(&[0.0, 0.0, 0.7, 0.0]);
+        master.send(&cmd).unwrap();
+        m.step(0);
+        assert!(!m.valve_active(), "no heartbeat yet");
+        master.send(&cmd).unwrap();
+        master.send(&layout.encode_heartbeat(9)).unwrap();
+        m.step(MS);
+        assert!(m.valve_active());
+        assert_eq!(m.applied_spool(), [0.0, 0.0, 0.7, 0.0]);
+        // Commands keep coming but the heartbeat repeats its counter: 150 ms
+        // after the last real heartbeat the valve goes neutral.
+        let mut t = 2;
+        while t <= 151 {
+            master.send(&cmd).unwrap();
+            if t % 50 == 0 {
+                master.send(&layout.encode_heartbeat(9)).unwrap();
+            }
+            m.step(t * MS);
+            assert!(m.valve_active(), "t = {t}");
+            t += 1;
+        }
+        master.send(&cmd).unwrap();
+        m.step(152 * MS);
+        assert!(!m.valve_active());
+        assert_eq!(m.applied_spool(), [0.0; 4]);
+        assert_eq!(m.counters().valve_timeouts, 1);
+        assert_eq!(m.counters().stuck_heartbeats, 3);
+        // Alive again; then a malformed command frame: neutral at once.
+        master.send(&layout.encode_heartbeat(10)).unwrap();
+        master.send(&cmd).unwrap();
+        m.step(153 * MS);
+        assert!(m.valve_active());
+        master
+            .send(&CanFrame::new(layout.command_id, &[0; 4]).unwrap())
+            .unwrap();
+        m.step(154 * MS);
+        assert_eq!(m.applied_spool(), [0.0; 4]);
+        assert_eq!(m.counters().bad_frames, 1);
+    }
+
+    /// Random frames at the machine: nothing panics, every frame counted once.
+    #[test]
+    fn fuzz_random_frames_at_the_machine() {
+        use rand::{Rng, SeedableRng};
+        let config = Config::embedded_default();
+        let layout = ValveLayout::new(&config.can).unwrap();
+        let (a, mut master) = MemBus::pair();
+        let mut m = CanMachine::new(&config, home(&config), a).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x0B00);
+        let mut sent = 0;
+        for t in 0..5_000u64 {
+            for _ in 0..rng.random_range(0..6) {
+                let id = [
+                    0,
+                    layout.command_id,
+                    layout.heartbeat_id,
+                    rng.random_range(0..0x800),
+                ][rng.random_range(0..4)];
+                let mut data = [0u8; 8];
+                rng.fill(&mut data);
+                let f = CanFrame {
+                    id,
+                    len: rng.random_range(0..=9),
+                    data,
+                };
+                if master.send(&f).is_ok() {
+                    sent += 1;
+                }
+            }
+            let frame = m.step(t * MS);
+            assert!(frame.pump_flow_m3s.is_finite());
+            assert!(m.plant().q().iter().all(|q| q.is_finite()));
+            drain(&mut master);
+        }
+        let k = m.counters();
+        assert_eq!(k.received, sent);
+        assert_eq!(
+            k.received,
+            k.nmt + k.commands + k.valve_heartbeats + k.stuck_heartbeats + k.bad_frames + k.ignored
+        );
+    }
+
+    /// Steps the reference plant and the bridged machine side by side.
+    struct Rig {
+        bridge: CanBridge<MemBus>,
+        machine: CanMachine<MemBus>,
+        frame: SensorFrame,
+        t: u64,
+    }
+
+    impl Rig {
+        fn new(config: &Config) -> Rig {
+            let (a, b) = MemBus::pair();
+            let mut bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
+            let machine = CanMachine::new(config, home(config), b).unwrap();
+            bridge.start().unwrap();
+            Rig {
+                bridge,
+                machine,
+                frame: SensorFrame::default(),
+                t: 0,
+            }
+        }
+
+        /// One period: machine step, bridge poll, and (optionally) a command.
+        fn period(&mut self, cmd: Option<&ValveCommand>) {
+            self.machine.step(self.t);
+            self.bridge.poll(self.t, &mut self.frame).unwrap();
+            if let Some(cmd) = cmd {
+                self.bridge.send_command(cmd, self.t).unwrap();
+            }
+            self.t += MS;
+        }
+    }
+
+    #[test]
+    fn bridge_and_machine_end_to_end() {
+        let config = Config::embedded_default();
+        let boom = config.boom();
+        let mut rig = Rig::new(&config);
+        let joint = 2; // dipper
+        let cmd = ValveCommand {
+            spool: [0.0, 0.0, 0.8, 0.0],
+            valid: 1,
+            ..ValveCommand::default()
+        };
+        // Boot and settle.
+        for _ in 0..5 {
+            rig.period(Some(&cmd));
+        }
+        assert_eq!(rig.frame.valid, 1);
+        assert_eq!(rig.machine.encoder_states(), [NmtState::Operational; 4]);
+        assert_eq!(rig.frame.encoder_counts, rig.machine.frame().encoder_counts);
+        let q_start = rig.machine.plant().q();
+
+        // The reference: the same command straight into a plant.
+        let mut reference = PlantSim::new(&config, &boom, home(&config));
+        for _ in 0..500 {
+            reference.step(&cmd);
+        }
+        let ref_dq = reference.q()[joint] - home(&config)[joint];
+        assert!(ref_dq.abs() > 0.01, "reference moves: {ref_dq}");
+
+        for _ in 0..500 {
+            rig.period(Some(&cmd));
+            assert_eq!(rig.frame.valid, 1);
+        }
+        let q = rig.machine.plant().q();
+        let dq = q[joint] - q_start[joint];
+        assert_eq!(dq.signum(), ref_dq.signum(), "moves the right way");
+        assert!(
+            (dq - ref_dq).abs() < 0.05 * ref_dq.abs(),
+            "{dq} vs {ref_dq}"
+        );
+        for i in (0..JOINTS).filter(|&i| i != joint) {
+            assert!((q[i] - q_start[i]).abs() < 1e-9, "joint {i} stays");
+        }
+        // The bridged counts follow the plant's.
+        assert_eq!(rig.frame.encoder_counts, rig.machine.frame().encoder_counts);
+        assert!(rig.machine.valve_active());
+
+        // An unknown-ID frame on the bus is counted and dropped.
+        let before = rig.bridge.counters();
+        rig.machine
+            .bus_mut()
+            .clone()
+            .send(&CanFrame::new(0x3A5, &[0xDE, 0xAD]).unwrap())
+            .unwrap();
+        rig.period(Some(&cmd));
+        let after = rig.bridge.counters();
+        assert_eq!(after.unknown_id, before.unknown_id + 1);
+        assert_eq!(rig.frame.valid, 1);
+
+        // Commands stop: the valve goes neutral within 3 heartbeat periods
+        // and the boom stops.
+        for _ in 0..160 {
+            rig.period(None);
+        }
+        assert!(!rig.machine.valve_active());
+        assert_eq!(rig.machine.counters().valve_timeouts, 1);
+        assert_eq!(rig.machine.applied_spool(), [0.0; 4]);
+        // The spool closes with its lag; after 1 s the boom is at rest.
+        for _ in 0..1000 {
+            rig.period(None);
+        }
+        let q_stopped = rig.machine.plant().q();
+        for _ in 0..100 {
+            rig.period(None);
+        }
+        let drift = (rig.machine.plant().q()[joint] - q_stopped[joint]).abs();
+        assert!(drift < 1e-5, "neutral: no motion ({drift} rad)");
+
+        // An encoder's cable is cut: the frame goes invalid and the bridge
+        // commands neutral even though the command is valid.
+        for _ in 0..50 {
+            rig.period(Some(&cmd));
+        }
+        assert!(rig.machine.valve_active());
+        rig.machine.set_encoder_muted(1, true);
+        for _ in 0..25 {
+            rig.period(Some(&cmd));
+        }
+        assert_eq!(rig.frame.valid, 0);
+        assert_eq!(rig.machine.applied_spool(), [0.0; 4]);
+        let k = rig.bridge.counters();
+        assert_eq!(
+            k.received,
+            k.positions + k.heartbeats + k.unknown_id + k.bad_length + k.bad_value
+        );
+        assert_eq!(k.send_errors + k.recv_errors, 0);
+        assert_eq!(rig.machine.counters().send_errors, 0);
+    }
+}

@@ -1,0 +1,320 @@
+//! The real-I/O plants: the UDP hardware-in-the-loop bridge and the
+//! CANopen/SocketCAN bridge, as [`PlantIo`]s of the same clock loop the
+//! simulator runs, so sensing, ik, flow and valve cannot tell which one runs.
+//!
+//! Both keep to one rule when the machine's data stops: the frame goes out
+//! marked invalid (the valve stage then commands neutral) and the bridge
+//! itself sends neutral commands until valid data returns.
+
+use std::net::{SocketAddr, UdpSocket};
+use std::os::fd::AsRawFd;
+
+use flowbound_bridges::udp_wire::{CommandDatagram, SensorReceiver, COMMAND_LEN, RECV_BUFFER_LEN};
+use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, SocketCanBus};
+use flowbound_messages::{Header, SensorFrame, ValveCommand};
+use flowbound_model::config::{Config, UdpClock};
+
+use super::hist::LatencyHistogram;
+use super::stages::{PlantIo, StageError};
+
+/// The UDP bridge: sensor datagrams in, valve-command datagrams out.
+pub struct UdpIo {
+    socket: UdpSocket,
+    peer: SocketAddr,
+    receiver: SensorReceiver,
+    buf: [u8; RECV_BUFFER_LEN],
+    out: [u8; COMMAND_LEN],
+    seq: u32,
+    clock: UdpClock,
+    period_ns: u64,
+    timeout_ns: u64,
+    last: Option<SensorFrame>,
+    last_valid_ns: Option<u64>,
+    last_arrival_ns: Option<u64>,
+    command_sent_ns: Option<u64>,
+    invalid_frames: u64,
+    neutral_sent: u64,
+    send_errors: u64,
+}
+
+impl UdpIo {
+    /// Binds `bind` and sends to `peer`.
+    pub fn new(config: &Config, bind: SocketAddr, peer: SocketAddr) -> Result<Self, StageError> {
+        let socket = UdpSocket::bind(bind).map_err(|e| StageError::Setup(format!("cannot bind UDP {bind}: {e}")))?;
+        socket.set_nonblocking(true).map_err(|e| StageError::Setup(format!("UDP {bind}: {e}")))?;
+        let period_ns = (1e9 / config.control.rate_hz).round() as u64;
+        Ok(UdpIo {
+            socket,
+            peer,
+            receiver: SensorReceiver::new(&config.sensors),
+            buf: [0; RECV_BUFFER_LEN],
+            out: [0; COMMAND_LEN],
+            seq: 0,
+            clock: config.udp.clock,
+            period_ns,
+            timeout_ns: period_ns * config.udp.timeout_periods as u64,
+            last: None,
+            last_valid_ns: None,
+            last_arrival_ns: None,
+            command_sent_ns: None,
+            invalid_frames: 0,
+            neutral_sent: 0,
+            send_errors: 0,
+        })
+    }
+
+    fn send(&mut self, cmd: &ValveCommand) {
+        self.seq = self.seq.wrapping_add(1);
+        let datagram = CommandDatagram::from_command(cmd, self.seq);
+        if !datagram.valid {
+            self.neutral_sent += 1;
+        }
+        datagram.encode(&mut self.out);
+        if self.socket.send_to(&self.out, self.peer).is_err() {
+            // The link is down (e.g. ICMP unreachable): the frame timeout handles it.
+            self.send_errors += 1;
+        }
+    }
+
+    /// Takes in every queued datagram; keeps the newest accepted.
+    fn drain(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) {
+        while let Ok((n, _from)) = self.socket.recv_from(&mut self.buf) {
+            let Ok(d) = self.receiver.accept(&self.buf[..n]) else { continue };
+            if let Some(prev) = self.last_arrival_ns {
+                hists[1].record(now_ns.saturating_sub(prev).abs_diff(self.period_ns));
+            }
+            self.last_arrival_ns = Some(now_ns);
+            if let Some(sent) = self.command_sent_ns.take() {
+                hists[0].record(now_ns.saturating_sub(sent));
+            }
+            self.last = Some(d.to_frame());
+            self.last_valid_ns = Some(now_ns);
+        }
+    }
+
+    fn frame(&mut self, now_ns: u64) -> SensorFrame {
+        let fresh = self.last_valid_ns.is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
+        match (fresh, self.last) {
+            // Sample and hold within the timeout: the remote's clock is not ours.
+            (true, Some(frame)) => frame,
+            _ => {
+                self.invalid_frames += 1;
+                // The machine may come back restarted, counting from 1 again.
+                self.receiver.reset_sequence();
+                SensorFrame { valid: 0, ..Default::default() }
+            }
+        }
+    }
+}
+
+impl PlantIo for UdpIo {
+    fn histogram_names(&self) -> &'static [&'static str] {
+        &["udp_round_trip", "udp_interarrival_jitter"]
+    }
+
+    fn first_frame(&mut self, now_ns: u64) -> SensorFrame {
+        while let Ok((n, _)) = self.socket.recv_from(&mut self.buf) {
+            if let Ok(d) = self.receiver.accept(&self.buf[..n]) {
+                self.last = Some(d.to_frame());
+                self.last_valid_ns = Some(now_ns);
+            }
+        }
+        // Until the machine answers, keep it neutral.
+        if self.last.is_none() {
+            self.send(&ValveCommand::neutral(Header::default()));
+        }
+        self.frame(now_ns)
+    }
+
+    fn command(&mut self, command: &ValveCommand, now_ns: u64, _hists: &mut [LatencyHistogram]) {
+        self.send(command);
+        self.command_sent_ns = Some(now_ns);
+    }
+
+    fn next_frame(&mut self, command: &ValveCommand, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+        if command.valid == 0 {
+            // Watchdog: no valid command from the stack.
+            self.send(command);
+        }
+        self.drain(now_ns, hists);
+        let frame = self.frame(now_ns);
+        if frame.valid == 0 {
+            self.send(&ValveCommand::neutral(Header::default()));
+        }
+        frame
+    }
+
+    fn wait_tick(&mut self, deadline_ns: u64) {
+        match self.clock {
+            UdpClock::Own => super::rt::sleep_until(deadline_ns),
+            UdpClock::Remote => {
+                // Follow the remote: wake when its datagram arrives (or at the timeout).
+                let now = super::rt::monotonic_ns();
+                let until = deadline_ns.max(now) + self.timeout_ns;
+                let wait = until.saturating_sub(now);
+                let ts = libc::timespec { tv_sec: (wait / 1_000_000_000) as libc::time_t, tv_nsec: (wait % 1_000_000_000) as libc::c_long };
+                let mut fd = libc::pollfd { fd: self.socket.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+                // SAFETY: one pollfd on our socket, a timespec we own.
+                unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
+            }
+        }
+    }
+
+    fn follows_remote(&self) -> bool {
+        self.clock == UdpClock::Remote
+    }
+
+    fn counters(&self) -> Vec<(String, u64)> {
+        let c = self.receiver.counters();
+        vec![
+            ("udp_accepted".into(), c.accepted),
+            ("udp_dropped".into(), c.dropped()),
+            ("udp_too_short".into(), c.too_short),
+            ("udp_too_long".into(), c.too_long),
+            ("udp_bad_magic".into(), c.bad_magic),
+            ("udp_bad_version".into(), c.bad_version),
+            ("udp_bad_checksum".into(), c.bad_checksum),
+            ("udp_non_finite".into(), c.non_finite),
+            ("udp_out_of_range".into(), c.out_of_range),
+            ("udp_stale".into(), c.stale),
+            ("invalid_frames".into(), self.invalid_frames),
+            ("neutral_commands_sent".into(), self.neutral_sent),
+            ("send_errors".into(), self.send_errors),
+        ]
+    }
+}
+
+/// The CAN bus a [`CanIo`] talks on: a kernel SocketCAN interface, or the
+/// in-process bus with the simulated boom behind it (`[can] interface = "sim"`).
+pub enum AnyBus {
+    /// A SocketCAN interface.
+    Socket(SocketCanBus),
+    /// The in-memory bus to [`CanMachine`].
+    Mem(MemBus),
+}
+
+impl Bus for AnyBus {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        match self {
+            AnyBus::Socket(b) => b.send(frame),
+            AnyBus::Mem(b) => b.send(frame),
+        }
+    }
+    fn try_recv(&mut self) -> Result<Option<CanFrame>, BusError> {
+        match self {
+            AnyBus::Socket(b) => b.try_recv(),
+            AnyBus::Mem(b) => b.try_recv(),
+        }
+    }
+}
+
+/// The interface name that selects the in-process simulated CAN boom.
+pub const SIM_INTERFACE: &str = "sim";
+
+/// The CANopen/SocketCAN bridge: encoder TPDOs in, spool command frames out.
+pub struct CanIo {
+    bridge: CanBridge<AnyBus>,
+    /// The simulated boom on the other end of an in-memory bus, stepped once
+    /// per period (`interface = "sim"`), else `None`.
+    machine: Option<CanMachine<MemBus>>,
+    period_ns: u64,
+    positions_seen: u64,
+    last_arrival_ns: Option<u64>,
+    command_sent_ns: Option<u64>,
+}
+
+impl CanIo {
+    /// Opens `[can] interface` (or the simulated bus) and starts the encoder nodes.
+    pub fn open(config: &Config) -> Result<Self, StageError> {
+        let setup = |e: String| StageError::Setup(e);
+        let (bus, machine) = if config.can.interface == SIM_INTERFACE {
+            let (ours, theirs) = MemBus::pair();
+            let boom = config.boom();
+            let q0 = crate::simulate::start_pose(config, &boom).map_err(|e| setup(e.to_string()))?;
+            let machine = CanMachine::new(config, q0, theirs).map_err(|e| setup(e.to_string()))?;
+            (AnyBus::Mem(ours), Some(machine))
+        } else {
+            (AnyBus::Socket(SocketCanBus::open(&config.can.interface).map_err(|e| setup(e.to_string()))?), None)
+        };
+        let mut bridge = CanBridge::new(&config.can, &config.sensors, bus).map_err(|e| setup(e.to_string()))?;
+        bridge.start().map_err(|e| setup(format!("CAN: NMT start: {e}")))?;
+        Ok(CanIo {
+            bridge,
+            machine,
+            period_ns: (1e9 / config.control.rate_hz).round() as u64,
+            positions_seen: 0,
+            last_arrival_ns: None,
+            command_sent_ns: None,
+        })
+    }
+
+    fn read(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+        if let Some(m) = &mut self.machine {
+            m.step(now_ns);
+        }
+        let mut frame = SensorFrame::default();
+        // A failed read leaves the frame invalid; the counters say why.
+        let _ = self.bridge.poll(now_ns, &mut frame);
+        let positions = self.bridge.counters().positions;
+        if positions > self.positions_seen && !hists.is_empty() {
+            if let Some(prev) = self.last_arrival_ns {
+                hists[1].record(now_ns.saturating_sub(prev).abs_diff(self.period_ns));
+            }
+            if let Some(sent) = self.command_sent_ns.take() {
+                hists[0].record(now_ns.saturating_sub(sent));
+            }
+            self.last_arrival_ns = Some(now_ns);
+        }
+        self.positions_seen = positions;
+        frame
+    }
+}
+
+impl PlantIo for CanIo {
+    fn histogram_names(&self) -> &'static [&'static str] {
+        &["can_round_trip", "can_interarrival_jitter"]
+    }
+
+    fn first_frame(&mut self, now_ns: u64) -> SensorFrame {
+        let frame = self.read(now_ns, &mut []);
+        if frame.valid == 0 {
+            let _ = self.bridge.send_command(&ValveCommand::neutral(Header::default()), now_ns);
+        }
+        frame
+    }
+
+    fn command(&mut self, command: &ValveCommand, now_ns: u64, _hists: &mut [LatencyHistogram]) {
+        let _ = self.bridge.send_command(command, now_ns);
+        self.command_sent_ns = Some(now_ns);
+    }
+
+    fn next_frame(&mut self, command: &ValveCommand, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+        if command.valid == 0 {
+            let _ = self.bridge.send_command(command, now_ns);
+        }
+        let frame = self.read(now_ns, hists);
+        if frame.valid == 0 {
+            // Keep the valves neutral (and their timeout heartbeat going) until data returns.
+            let _ = self.bridge.send_command(&ValveCommand::neutral(Header::default()), now_ns);
+        }
+        frame
+    }
+
+    fn counters(&self) -> Vec<(String, u64)> {
+        let c = self.bridge.counters();
+        vec![
+            ("can_received".into(), c.received),
+            ("can_positions".into(), c.positions),
+            ("can_heartbeats".into(), c.heartbeats),
+            ("can_unknown_id".into(), c.unknown_id),
+            ("can_bad_length".into(), c.bad_length),
+            ("can_bad_value".into(), c.bad_value),
+            ("can_boot_ups".into(), c.boot_ups),
+            ("can_commands_sent".into(), c.commands_sent),
+            ("neutral_commands_sent".into(), c.neutral_commands),
+            ("invalid_frames".into(), c.invalid_frames),
+            ("send_errors".into(), c.send_errors),
+            ("recv_errors".into(), c.recv_errors),
+        ]
+    }
+}

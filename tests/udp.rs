@@ -1,0 +1,150 @@
+//! The UDP hardware-in-the-loop bridge with the real binaries: the whole loop
+//! through `flowbound machine-sim` over loopback and across two network
+//! namespaces, and what happens when the link drops.
+
+mod common;
+
+use std::process::{Child, Stdio};
+
+use common::{flowbound, report, serial, shm_left, TempDir};
+use flowbound::trace::parse_csv;
+
+fn machine_sim(bind: &str, peer: &str, duration: &str) -> Child {
+    flowbound()
+        .args(["machine-sim", "--bind", bind, "--peer", peer, "--duration", duration])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("machine-sim starts")
+}
+
+fn stop(mut child: Child) {
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let _ = child.wait();
+}
+
+/// The plant's I/O counters from `report.json`.
+fn io_counters(r: &serde_json::Value) -> Vec<(String, u64)> {
+    serde_json::from_value(r["stages"]["plant"]["io_counters"].clone()).unwrap()
+}
+
+fn get(io: &[(String, u64)], key: &str) -> u64 {
+    io.iter().find(|(n, _)| n == key).map(|(_, v)| *v).unwrap_or_else(|| panic!("no counter {key}"))
+}
+
+fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
+    let r = report(out);
+    assert_eq!(r["completed"], true, "{r}");
+    assert_eq!(r["shm_left"], 0);
+    assert!(shm_left(r["prefix"].as_str().unwrap()).is_empty());
+    let rows = parse_csv(&std::fs::read_to_string(out.join("trace.csv")).unwrap()).unwrap();
+    assert!(rows.len() > 15_000, "{} rows", rows.len());
+    for row in &rows {
+        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9), "flow bound at tick {}", row.tick);
+    }
+    let io = io_counters(&r);
+    assert!(get(&io, "udp_accepted") > 15_000, "{io:?}");
+    assert!(r["histograms"]["udp_round_trip"]["count"].as_u64().unwrap() > 1000);
+    assert!(r["histograms"]["udp_interarrival_jitter"]["count"].as_u64().unwrap() > 1000);
+    r
+}
+
+#[test]
+fn whole_loop_through_machine_sim_over_loopback() {
+    let _serial = serial();
+    let dir = TempDir::new("udp-lo");
+    let out = dir.join("run");
+    let sim = machine_sim("127.0.0.1:7301", "127.0.0.1:7300", "120");
+    let o = flowbound()
+        .args(["launch", "--quiet", "--plant", "udp", "--udp-bind", "127.0.0.1:7300", "--udp-peer", "127.0.0.1:7301"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    stop(sim);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_completed_run(&out);
+}
+
+#[test]
+fn link_drop_goes_neutral_and_recovers() {
+    let _serial = serial();
+    let dir = TempDir::new("udp-drop");
+    let out = dir.join("run");
+    let sim = machine_sim("127.0.0.1:7311", "127.0.0.1:7310", "120");
+    let launch = flowbound()
+        .args(["launch", "--quiet", "--plant", "udp", "--udp-bind", "127.0.0.1:7310", "--udp-peer", "127.0.0.1:7311"])
+        .args(["--duration", "6", "--out", out.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    stop(sim);
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let sim = machine_sim("127.0.0.1:7311", "127.0.0.1:7310", "120");
+    let o = launch.wait_with_output().unwrap();
+    stop(sim);
+    // The link dropping is not a stage dying: the run goes on and ends normally.
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_eq!(r["shm_left"], 0);
+    let io = io_counters(&r);
+    assert!(get(&io, "invalid_frames") >= 100, "frames went out invalid while the link was down: {io:?}");
+    assert!(get(&io, "neutral_commands_sent") >= 100, "the bridge kept sending neutral: {io:?}");
+    // Valve commands: valid, then neutral during the drop, then valid again.
+    let text = std::fs::read_to_string(out.join("valve_commands.csv")).unwrap();
+    let valid: Vec<bool> = text.lines().skip(1).map(|l| l.split(',').nth(3) == Some("1")).collect();
+    let first_neutral = valid.iter().position(|v| !v).expect("neutral during the drop");
+    assert!(valid[..first_neutral].len() > 500);
+    assert!(valid[first_neutral..].iter().any(|v| *v), "valid commands once the machine is back");
+}
+
+/// Runs `cmd` as root in the shell, returning whether it succeeded.
+fn sh(cmd: &str) -> bool {
+    std::process::Command::new("sh").arg("-c").arg(cmd).stdout(Stdio::null()).stderr(Stdio::null()).status().map(|s| s.success()).unwrap_or(false)
+}
+
+#[test]
+fn whole_loop_across_two_network_namespaces() {
+    let _serial = serial();
+    let ns = format!("fbtest{}", std::process::id());
+    let (veth_a, veth_b) = (format!("fba{}", std::process::id() % 100000), format!("fbb{}", std::process::id() % 100000));
+    let setup = [
+        format!("ip netns add {ns}"),
+        format!("ip link add {veth_a} type veth peer name {veth_b}"),
+        format!("ip link set {veth_b} netns {ns}"),
+        format!("ip addr add 10.213.0.1/24 dev {veth_a}"),
+        format!("ip link set {veth_a} up"),
+        format!("ip netns exec {ns} ip addr add 10.213.0.2/24 dev {veth_b}"),
+        format!("ip netns exec {ns} ip link set {veth_b} up"),
+        format!("ip netns exec {ns} ip link set lo up"),
+    ];
+    let cleanup = || {
+        sh(&format!("ip link del {veth_a}"));
+        sh(&format!("ip netns del {ns}"));
+    };
+    if !setup.iter().all(|c| sh(c)) {
+        cleanup();
+        eprintln!("SKIPPED: network namespaces are not available here (`ip netns add` / veth failed; needs root and iproute2)");
+        return;
+    }
+    let dir = TempDir::new("udp-netns");
+    let out = dir.join("run");
+    let sim = std::process::Command::new("ip")
+        .args(["netns", "exec", &ns, env!("CARGO_BIN_EXE_flowbound"), "machine-sim"])
+        .args(["--bind", "10.213.0.2:7301", "--peer", "10.213.0.1:7300", "--duration", "120"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let o = flowbound()
+        .args(["launch", "--quiet", "--plant", "udp", "--udp-bind", "10.213.0.1:7300", "--udp-peer", "10.213.0.2:7301"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    stop(sim);
+    cleanup();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_completed_run(&out);
+}
