@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use flowbound::report;
 use flowbound::simulate::{self, mode_name};
 use flowbound_flow::Mode;
-use flowbound_model::config::{Config, ConfigError, PlantKind, DEFAULT_NAME, DEFAULT_TOML};
+use flowbound_model::config::{Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, PlantKind};
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
 #[derive(Parser)]
@@ -230,10 +230,15 @@ fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
     let start = std::time::Instant::now();
     let duration = args.duration;
     let stop = move || {
-        flowbound::stack::signals::stop_requested() || duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
+        flowbound::stack::signals::stop_requested()
+            || duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
     };
-    eprintln!("machine-sim: receiving commands on {}, sending sensor data to {}", args.bind, args.peer);
-    let stats = flowbound_bridges::udp_machine::run_machine_sim(config, q0, args.bind, args.peer, &stop)?;
+    eprintln!(
+        "machine-sim: receiving commands on {}, sending sensor data to {}",
+        args.bind, args.peer
+    );
+    let stats =
+        flowbound_bridges::udp_machine::run_machine_sim(config, q0, args.bind, args.peer, &stop)?;
     println!("{stats:?}");
     Ok(())
 }

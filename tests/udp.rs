@@ -6,12 +6,20 @@ mod common;
 
 use std::process::{Child, Stdio};
 
-use common::{flowbound, report, serial, shm_left, TempDir};
+use common::{TempDir, flowbound, report, serial, shm_left};
 use flowbound::trace::parse_csv;
 
 fn machine_sim(bind: &str, peer: &str, duration: &str) -> Child {
     flowbound()
-        .args(["machine-sim", "--bind", bind, "--peer", peer, "--duration", duration])
+        .args([
+            "machine-sim",
+            "--bind",
+            bind,
+            "--peer",
+            peer,
+            "--duration",
+            duration,
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -30,7 +38,10 @@ fn io_counters(r: &serde_json::Value) -> Vec<(String, u64)> {
 }
 
 fn get(io: &[(String, u64)], key: &str) -> u64 {
-    io.iter().find(|(n, _)| n == key).map(|(_, v)| *v).unwrap_or_else(|| panic!("no counter {key}"))
+    io.iter()
+        .find(|(n, _)| n == key)
+        .map(|(_, v)| *v)
+        .unwrap_or_else(|| panic!("no counter {key}"))
 }
 
 fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
@@ -41,12 +52,21 @@ fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
     let rows = parse_csv(&std::fs::read_to_string(out.join("trace.csv")).unwrap()).unwrap();
     assert!(rows.len() > 15_000, "{} rows", rows.len());
     for row in &rows {
-        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9), "flow bound at tick {}", row.tick);
+        assert!(
+            row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9),
+            "flow bound at tick {}",
+            row.tick
+        );
     }
     let io = io_counters(&r);
     assert!(get(&io, "udp_accepted") > 15_000, "{io:?}");
     assert!(r["histograms"]["udp_round_trip"]["count"].as_u64().unwrap() > 1000);
-    assert!(r["histograms"]["udp_interarrival_jitter"]["count"].as_u64().unwrap() > 1000);
+    assert!(
+        r["histograms"]["udp_interarrival_jitter"]["count"]
+            .as_u64()
+            .unwrap()
+            > 1000
+    );
     r
 }
 
@@ -57,7 +77,16 @@ fn whole_loop_through_machine_sim_over_loopback() {
     let out = dir.join("run");
     let sim = machine_sim("127.0.0.1:7301", "127.0.0.1:7300", "120");
     let o = flowbound()
-        .args(["launch", "--quiet", "--plant", "udp", "--udp-bind", "127.0.0.1:7300", "--udp-peer", "127.0.0.1:7301"])
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "udp",
+            "--udp-bind",
+            "127.0.0.1:7300",
+            "--udp-peer",
+            "127.0.0.1:7301",
+        ])
         .args(["--out", out.to_str().unwrap()])
         .output()
         .unwrap();
@@ -73,7 +102,16 @@ fn link_drop_goes_neutral_and_recovers() {
     let out = dir.join("run");
     let sim = machine_sim("127.0.0.1:7311", "127.0.0.1:7310", "120");
     let launch = flowbound()
-        .args(["launch", "--quiet", "--plant", "udp", "--udp-bind", "127.0.0.1:7310", "--udp-peer", "127.0.0.1:7311"])
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "udp",
+            "--udp-bind",
+            "127.0.0.1:7310",
+            "--udp-peer",
+            "127.0.0.1:7311",
+        ])
         .args(["--duration", "6", "--out", out.to_str().unwrap()])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -90,26 +128,63 @@ fn link_drop_goes_neutral_and_recovers() {
     let r = report(&out);
     assert_eq!(r["shm_left"], 0);
     let io = io_counters(&r);
-    assert!(get(&io, "invalid_frames") >= 100, "frames went out invalid while the link was down: {io:?}");
-    assert!(get(&io, "neutral_commands_sent") >= 100, "the bridge kept sending neutral: {io:?}");
+    assert!(
+        get(&io, "invalid_frames") >= 100,
+        "frames went out invalid while the link was down: {io:?}"
+    );
+    assert!(
+        get(&io, "neutral_commands_sent") >= 100,
+        "the bridge kept sending neutral: {io:?}"
+    );
     // Valve commands: valid, then neutral during the drop, then valid again.
     let text = std::fs::read_to_string(out.join("valve_commands.csv")).unwrap();
-    let valid: Vec<bool> = text.lines().skip(1).map(|l| l.split(',').nth(3) == Some("1")).collect();
-    let first_neutral = valid.iter().position(|v| !v).expect("neutral during the drop");
-    assert!(valid[..first_neutral].len() > 500);
-    assert!(valid[first_neutral..].iter().any(|v| *v), "valid commands once the machine is back");
+    let valid: Vec<bool> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(3) == Some("1"))
+        .collect();
+    // The longest run of neutral commands is the drop (about a second).
+    let (mut best, mut best_end, mut run) = (0usize, 0usize, 0usize);
+    for (i, v) in valid.iter().enumerate() {
+        run = if *v { 0 } else { run + 1 };
+        if run > best {
+            (best, best_end) = (run, i);
+        }
+    }
+    assert!(
+        best >= 300,
+        "neutral for the drop: longest neutral run {best}"
+    );
+    assert!(
+        valid[..best_end + 1 - best].iter().filter(|v| **v).count() > 500,
+        "valid before the drop"
+    );
+    assert!(
+        valid[best_end..].iter().any(|v| *v),
+        "valid commands once the machine is back"
+    );
 }
 
 /// Runs `cmd` as root in the shell, returning whether it succeeded.
 fn sh(cmd: &str) -> bool {
-    std::process::Command::new("sh").arg("-c").arg(cmd).stdout(Stdio::null()).stderr(Stdio::null()).status().map(|s| s.success()).unwrap_or(false)
+    std::process::Command::new("sh")
+        .arg("-c")
+        .arg(cmd)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false)
 }
 
 #[test]
 fn whole_loop_across_two_network_namespaces() {
     let _serial = serial();
     let ns = format!("fbtest{}", std::process::id());
-    let (veth_a, veth_b) = (format!("fba{}", std::process::id() % 100000), format!("fbb{}", std::process::id() % 100000));
+    let (veth_a, veth_b) = (
+        format!("fba{}", std::process::id() % 100000),
+        format!("fbb{}", std::process::id() % 100000),
+    );
     let setup = [
         format!("ip netns add {ns}"),
         format!("ip link add {veth_a} type veth peer name {veth_b}"),
@@ -126,20 +201,44 @@ fn whole_loop_across_two_network_namespaces() {
     };
     if !setup.iter().all(|c| sh(c)) {
         cleanup();
-        eprintln!("SKIPPED: network namespaces are not available here (`ip netns add` / veth failed; needs root and iproute2)");
+        eprintln!(
+            "SKIPPED: network namespaces are not available here (`ip netns add` / veth failed; needs root and iproute2)"
+        );
         return;
     }
     let dir = TempDir::new("udp-netns");
     let out = dir.join("run");
     let sim = std::process::Command::new("ip")
-        .args(["netns", "exec", &ns, env!("CARGO_BIN_EXE_flowbound"), "machine-sim"])
-        .args(["--bind", "10.213.0.2:7301", "--peer", "10.213.0.1:7300", "--duration", "120"])
+        .args([
+            "netns",
+            "exec",
+            &ns,
+            env!("CARGO_BIN_EXE_flowbound"),
+            "machine-sim",
+        ])
+        .args([
+            "--bind",
+            "10.213.0.2:7301",
+            "--peer",
+            "10.213.0.1:7300",
+            "--duration",
+            "120",
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
     let o = flowbound()
-        .args(["launch", "--quiet", "--plant", "udp", "--udp-bind", "10.213.0.1:7300", "--udp-peer", "10.213.0.2:7301"])
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "udp",
+            "--udp-bind",
+            "10.213.0.1:7300",
+            "--udp-peer",
+            "10.213.0.2:7301",
+        ])
         .args(["--out", out.to_str().unwrap()])
         .output()
         .unwrap();
@@ -147,4 +246,95 @@ fn whole_loop_across_two_network_namespaces() {
     cleanup();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     check_completed_run(&out);
+}
+
+#[test]
+fn junk_datagrams_are_counted_and_dropped_during_a_run() {
+    use rand::{Rng, SeedableRng};
+    let _serial = serial();
+    let dir = TempDir::new("udp-junk");
+    let out = dir.join("run");
+    let sim = machine_sim("127.0.0.1:7321", "127.0.0.1:7320", "120");
+    let launch = flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "udp",
+            "--udp-bind",
+            "127.0.0.1:7320",
+            "--udp-peer",
+            "127.0.0.1:7321",
+        ])
+        .args(["--duration", "5", "--out", out.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // Random bytes, and valid-looking datagrams cut, grown or with bits flipped.
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut template = [0u8; flowbound_bridges::udp_wire::SENSOR_LEN];
+    flowbound_bridges::SensorDatagram::default().encode(&mut template);
+    let sent = 20_000;
+    for i in 0..sent {
+        let mut bytes: Vec<u8> = match i % 3 {
+            0 => (0..rng.random_range(0..200))
+                .map(|_| rng.random())
+                .collect(),
+            1 => template[..rng.random_range(0..template.len())].to_vec(),
+            _ => {
+                let mut b = template.to_vec();
+                let k = rng.random_range(0..b.len());
+                b[k] ^= 1 << rng.random_range(0..8);
+                b
+            }
+        };
+        if i % 7 == 0 {
+            bytes.extend_from_slice(&[0u8; 9]);
+        }
+        let _ = socket.send_to(&bytes, "127.0.0.1:7320");
+        if i % 50 == 0 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+    }
+    let o = launch.wait_with_output().unwrap();
+    stop(sim);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    let io = io_counters(&r);
+    let dropped = get(&io, "udp_dropped");
+    let by_reason: u64 = [
+        "udp_too_short",
+        "udp_too_long",
+        "udp_bad_magic",
+        "udp_bad_version",
+        "udp_bad_checksum",
+        "udp_non_finite",
+        "udp_out_of_range",
+        "udp_stale",
+    ]
+    .iter()
+    .map(|k| get(&io, k))
+    .sum();
+    assert_eq!(dropped, by_reason, "the drop counters add up: {io:?}");
+    assert!(
+        dropped >= sent as u64 * 9 / 10,
+        "junk was dropped, not accepted: {dropped} of {sent}"
+    );
+    // Nothing invalid went on: the valves saw only finite commands in range.
+    let text = std::fs::read_to_string(out.join("valve_commands.csv")).unwrap();
+    for line in text.lines().skip(1) {
+        for v in line.split(',').skip(4) {
+            let x: f64 = v.parse().unwrap();
+            assert!(x.is_finite() && x.abs() <= 1.0);
+        }
+    }
+    let rows = parse_csv(&std::fs::read_to_string(out.join("trace.csv")).unwrap()).unwrap();
+    assert!(rows.len() > 3000);
+    assert!(
+        rows.iter()
+            .all(|r| r.q.iter().chain(&r.tcp).all(|v| v.is_finite()))
+    );
 }

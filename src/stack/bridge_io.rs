@@ -9,7 +9,7 @@
 use std::net::{SocketAddr, UdpSocket};
 use std::os::fd::AsRawFd;
 
-use flowbound_bridges::udp_wire::{CommandDatagram, SensorReceiver, COMMAND_LEN, RECV_BUFFER_LEN};
+use flowbound_bridges::udp_wire::{COMMAND_LEN, CommandDatagram, RECV_BUFFER_LEN, SensorReceiver};
 use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, SocketCanBus};
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
 use flowbound_model::config::{Config, UdpClock};
@@ -40,8 +40,11 @@ pub struct UdpIo {
 impl UdpIo {
     /// Binds `bind` and sends to `peer`.
     pub fn new(config: &Config, bind: SocketAddr, peer: SocketAddr) -> Result<Self, StageError> {
-        let socket = UdpSocket::bind(bind).map_err(|e| StageError::Setup(format!("cannot bind UDP {bind}: {e}")))?;
-        socket.set_nonblocking(true).map_err(|e| StageError::Setup(format!("UDP {bind}: {e}")))?;
+        let socket = UdpSocket::bind(bind)
+            .map_err(|e| StageError::Setup(format!("cannot bind UDP {bind}: {e}")))?;
+        socket
+            .set_nonblocking(true)
+            .map_err(|e| StageError::Setup(format!("UDP {bind}: {e}")))?;
         let period_ns = (1e9 / config.control.rate_hz).round() as u64;
         Ok(UdpIo {
             socket,
@@ -79,7 +82,9 @@ impl UdpIo {
     /// Takes in every queued datagram; keeps the newest accepted.
     fn drain(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) {
         while let Ok((n, _from)) = self.socket.recv_from(&mut self.buf) {
-            let Ok(d) = self.receiver.accept(&self.buf[..n]) else { continue };
+            let Ok(d) = self.receiver.accept(&self.buf[..n]) else {
+                continue;
+            };
             if let Some(prev) = self.last_arrival_ns {
                 hists[1].record(now_ns.saturating_sub(prev).abs_diff(self.period_ns));
             }
@@ -93,7 +98,9 @@ impl UdpIo {
     }
 
     fn frame(&mut self, now_ns: u64) -> SensorFrame {
-        let fresh = self.last_valid_ns.is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
+        let fresh = self
+            .last_valid_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
         match (fresh, self.last) {
             // Sample and hold within the timeout: the remote's clock is not ours.
             (true, Some(frame)) => frame,
@@ -101,7 +108,10 @@ impl UdpIo {
                 self.invalid_frames += 1;
                 // The machine may come back restarted, counting from 1 again.
                 self.receiver.reset_sequence();
-                SensorFrame { valid: 0, ..Default::default() }
+                SensorFrame {
+                    valid: 0,
+                    ..Default::default()
+                }
             }
         }
     }
@@ -131,7 +141,12 @@ impl PlantIo for UdpIo {
         self.command_sent_ns = Some(now_ns);
     }
 
-    fn next_frame(&mut self, command: &ValveCommand, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+    fn next_frame(
+        &mut self,
+        command: &ValveCommand,
+        now_ns: u64,
+        hists: &mut [LatencyHistogram],
+    ) -> SensorFrame {
         if command.valid == 0 {
             // Watchdog: no valid command from the stack.
             self.send(command);
@@ -152,8 +167,15 @@ impl PlantIo for UdpIo {
                 let now = super::rt::monotonic_ns();
                 let until = deadline_ns.max(now) + self.timeout_ns;
                 let wait = until.saturating_sub(now);
-                let ts = libc::timespec { tv_sec: (wait / 1_000_000_000) as libc::time_t, tv_nsec: (wait % 1_000_000_000) as libc::c_long };
-                let mut fd = libc::pollfd { fd: self.socket.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+                let ts = libc::timespec {
+                    tv_sec: (wait / 1_000_000_000) as libc::time_t,
+                    tv_nsec: (wait % 1_000_000_000) as libc::c_long,
+                };
+                let mut fd = libc::pollfd {
+                    fd: self.socket.as_raw_fd(),
+                    events: libc::POLLIN,
+                    revents: 0,
+                };
                 // SAFETY: one pollfd on our socket, a timespec we own.
                 unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
             }
@@ -230,14 +252,23 @@ impl CanIo {
         let (bus, machine) = if config.can.interface == SIM_INTERFACE {
             let (ours, theirs) = MemBus::pair();
             let boom = config.boom();
-            let q0 = crate::simulate::start_pose(config, &boom).map_err(|e| setup(e.to_string()))?;
+            let q0 =
+                crate::simulate::start_pose(config, &boom).map_err(|e| setup(e.to_string()))?;
             let machine = CanMachine::new(config, q0, theirs).map_err(|e| setup(e.to_string()))?;
             (AnyBus::Mem(ours), Some(machine))
         } else {
-            (AnyBus::Socket(SocketCanBus::open(&config.can.interface).map_err(|e| setup(e.to_string()))?), None)
+            (
+                AnyBus::Socket(
+                    SocketCanBus::open(&config.can.interface).map_err(|e| setup(e.to_string()))?,
+                ),
+                None,
+            )
         };
-        let mut bridge = CanBridge::new(&config.can, &config.sensors, bus).map_err(|e| setup(e.to_string()))?;
-        bridge.start().map_err(|e| setup(format!("CAN: NMT start: {e}")))?;
+        let mut bridge =
+            CanBridge::new(&config.can, &config.sensors, bus).map_err(|e| setup(e.to_string()))?;
+        bridge
+            .start()
+            .map_err(|e| setup(format!("CAN: NMT start: {e}")))?;
         Ok(CanIo {
             bridge,
             machine,
@@ -278,7 +309,9 @@ impl PlantIo for CanIo {
     fn first_frame(&mut self, now_ns: u64) -> SensorFrame {
         let frame = self.read(now_ns, &mut []);
         if frame.valid == 0 {
-            let _ = self.bridge.send_command(&ValveCommand::neutral(Header::default()), now_ns);
+            let _ = self
+                .bridge
+                .send_command(&ValveCommand::neutral(Header::default()), now_ns);
         }
         frame
     }
@@ -288,14 +321,21 @@ impl PlantIo for CanIo {
         self.command_sent_ns = Some(now_ns);
     }
 
-    fn next_frame(&mut self, command: &ValveCommand, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+    fn next_frame(
+        &mut self,
+        command: &ValveCommand,
+        now_ns: u64,
+        hists: &mut [LatencyHistogram],
+    ) -> SensorFrame {
         if command.valid == 0 {
             let _ = self.bridge.send_command(command, now_ns);
         }
         let frame = self.read(now_ns, hists);
         if frame.valid == 0 {
             // Keep the valves neutral (and their timeout heartbeat going) until data returns.
-            let _ = self.bridge.send_command(&ValveCommand::neutral(Header::default()), now_ns);
+            let _ = self
+                .bridge
+                .send_command(&ValveCommand::neutral(Header::default()), now_ns);
         }
         frame
     }

@@ -814,7 +814,8 @@ pub fn run_bridge(kind: PlantKind, args: &StageArgs) -> Result<StageReport, Stag
         PlantKind::Sim => run_plant(s, args),
         PlantKind::Udp => {
             let parse = |key: &str, v: &str| {
-                v.parse::<std::net::SocketAddr>().map_err(|e| StageError::Setup(format!("udp.{key} `{v}`: {e}")))
+                v.parse::<std::net::SocketAddr>()
+                    .map_err(|e| StageError::Setup(format!("udp.{key} `{v}`: {e}")))
             };
             let bind = match args.udp_bind {
                 Some(a) => a,

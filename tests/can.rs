@@ -1,0 +1,106 @@
+//! The CANopen/SocketCAN bridge with the real binaries. This kernel has no
+//! AF_CAN and no vcan, so the whole loop runs over the in-process CAN bus to
+//! the simulated CANopen boom (`[can] interface = "sim"`): the same bridge
+//! code, frame encoding and decoding, only the bus differs.
+
+mod common;
+
+use common::{TempDir, default_config_with, flowbound, report, serial};
+use flowbound::trace::parse_csv;
+
+#[test]
+fn whole_loop_over_the_simulated_can_bus() {
+    let _serial = serial();
+    let dir = TempDir::new("can-sim");
+    let cfg = dir.join("can.toml");
+    std::fs::write(
+        &cfg,
+        default_config_with("interface = \"can0\"", "interface = \"sim\""),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    let o = flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "socketcan",
+            "--config",
+            cfg.to_str().unwrap(),
+        ])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_eq!(r["completed"], true);
+    assert_eq!(r["shm_left"], 0);
+    let rows = parse_csv(&std::fs::read_to_string(out.join("trace.csv")).unwrap()).unwrap();
+    assert!(rows.len() > 15_000);
+    for row in &rows {
+        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
+    }
+    let io: Vec<(String, u64)> =
+        serde_json::from_value(r["stages"]["plant"]["io_counters"].clone()).unwrap();
+    let get = |k: &str| io.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap();
+    assert!(get("can_positions") > 4 * 15_000, "{io:?}");
+    assert_eq!(get("can_unknown_id"), 0);
+    assert!(r["histograms"]["can_round_trip"]["count"].as_u64().unwrap() > 1000);
+    // Tracking stays close: the same physics as the built-in simulator.
+    assert!(
+        r["max_err_mm"].as_f64().unwrap() < 73.0,
+        "{}",
+        r["max_err_mm"]
+    );
+}
+
+#[test]
+fn a_missing_can_interface_fails_clearly() {
+    let _serial = serial();
+    let dir = TempDir::new("can-missing");
+    let cfg = dir.join("can.toml");
+    std::fs::write(
+        &cfg,
+        default_config_with("interface = \"can0\"", "interface = \"fbnocan0\""),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    let before = iceoryx_files();
+    let o = flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "socketcan",
+            "--config",
+            cfg.to_str().unwrap(),
+        ])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("fbnocan0"), "names the interface: {err}");
+    assert!(
+        err.contains("no such interface") || err.contains("AF_CAN"),
+        "says why: {err}"
+    );
+    // Nothing is left behind: the same iceoryx2 files as before the launch.
+    assert_eq!(iceoryx_files(), before);
+}
+
+/// Every file of every iceoryx2 prefix in /dev/shm (the tests in this file
+/// run one at a time, so the set changes only by what a launch leaves).
+fn iceoryx_files() -> Vec<std::path::PathBuf> {
+    let mut files: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("fb"))
+        })
+        .collect();
+    files.sort();
+    files
+}
