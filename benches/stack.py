@@ -38,9 +38,24 @@ def ensure_cyclictest():
     return shutil.which("cyclictest") is not None
 
 
+PIN = None  # CPU to pin every process to (--pin), or None
+
+
+def pinned_config():
+    """The default config with every stage pinned to PIN."""
+    text = sh([os.path.join(BIN, "flowbound"), "print-config"]).stdout
+    text = re.sub(r"^cpus = \[\].*$", f"cpus = [{PIN}, {PIN}, {PIN}, {PIN}, {PIN}]", text, flags=re.M)
+    fd, path = tempfile.mkstemp(suffix=".toml", prefix="fb-bench-")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return path
+
+
 def launch(seconds, rt=True):
     out = tempfile.mkdtemp(prefix="fb-bench-")
     args = [os.path.join(BIN, "flowbound"), "launch", "--quiet", "--duration", str(seconds), "--out", out]
+    if PIN is not None:
+        args += ["--config", pinned_config()]
     if rt:
         args.append("--rt")
     subprocess.run(args, check=True, capture_output=True, text=True)
@@ -51,7 +66,10 @@ def launch(seconds, rt=True):
 
 
 def bare_chain(seconds):
-    r = sh([os.path.join(BIN, "flowbound-bare-chain"), "run", "--cycles", str(int(seconds * 1000)), "--fifo", "80"])
+    args = [os.path.join(BIN, "flowbound-bare-chain"), "run", "--cycles", str(int(seconds * 1000)), "--fifo", "80"]
+    if PIN is not None:
+        args += ["--cpu", str(PIN)]
+    r = sh(args)
     m = re.search(r"end-to-end latency ns: p50 (\d+) p99 (\d+) max (\d+)", r.stdout)
     return {"p50_ns": int(m.group(1)), "p99_ns": int(m.group(2)), "max_ns": int(m.group(3))}
 
@@ -97,7 +115,11 @@ def main():
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=10)
     ap.add_argument("--long", type=float, default=60)
+    ap.add_argument("--pin", type=int, default=None, help="pin every process (stack and bare chain) to this CPU")
     a = ap.parse_args()
+    global PIN
+    PIN = a.pin
+    print(f"pinning: {'all processes on CPU %d' % PIN if PIN is not None else 'none'}")
 
     print(f"== 1. end-to-end latency, stack vs bare chain, {a.pairs} pairs of {a.seconds} s, SCHED_FIFO")
     ratios = []

@@ -409,3 +409,45 @@ fn invalid_configuration_stops_before_any_process_starts() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("pump.supply_lpm"));
     assert!(!out.exists(), "no run folder: nothing started");
 }
+
+#[test]
+fn ctrl_c_stops_everything_cleanly_and_exits_0() {
+    let _serial = serial();
+    let dir = TempDir::new("sigint");
+    let out = dir.join("run");
+    let child = flowbound()
+        .args(["launch", "--quiet", "--out", out.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out_s = out.to_str().unwrap().to_string();
+    wait_for(20.0, || {
+        std::fs::metadata(out.join("valve_commands.csv"))
+            .map(|m| m.len() > 50_000)
+            .unwrap_or(false)
+            .then_some(())
+    })
+    .expect("the stack runs");
+    // SAFETY: signalling our own child (what Ctrl-C sends the launcher).
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("loop_lateness"),
+        "the report is printed"
+    );
+    let r = report(&out);
+    assert_eq!(r["stopped_by_signal"], 2);
+    assert_eq!(r["completed"], false);
+    assert!(r["failure"].is_null());
+    assert_clean(&r);
+    assert!(find_processes(&[&out_s]).is_empty(), "every stage stopped");
+    assert!(!trace(&out).is_empty(), "the trace was flushed");
+    for name in ["loop_lateness", "end_to_end", "compute_valve"] {
+        assert!(
+            out.join(format!("{name}.hlog")).exists(),
+            "{name}.hlog written"
+        );
+    }
+}

@@ -101,6 +101,8 @@ pub struct LaunchReport {
     pub cpu_percent_of_one_core: f64,
     /// Why the run failed, if it did (e.g. a stage died).
     pub failure: Option<String>,
+    /// The signal (SIGINT 2, SIGTERM 15) that stopped the run early, if one did.
+    pub stopped_by_signal: Option<i32>,
     /// The iceoryx2 prefix used (removed at the end).
     pub prefix: String,
     /// Shared-memory files left behind for the prefix after clean-up (0 expected).
@@ -519,11 +521,13 @@ fn run_stack(
     let tty = opts.progress && std::io::stderr().is_terminal();
     let mut last_status = Instant::now();
     let mut failure: Option<String> = None;
+    let mut stopped_by_signal: Option<i32> = None;
     let mut stop_reason_after: Option<Instant> = None;
     loop {
         recorder.poll(Duration::from_millis(20), opts.duration_s.is_some())?;
         if signals::stop_requested() {
-            failure.get_or_insert_with(|| format!("stopped by signal {}", signals::last_signal()));
+            // Ctrl-C or SIGTERM: a clean, requested stop, not a failure.
+            stopped_by_signal = Some(signals::last_signal());
             break;
         }
         // A stage that ends on its own has failed: none of them should.
@@ -620,6 +624,7 @@ fn run_stack(
         wall_s,
         cpu_percent_of_one_core: 100.0 * (stages_cpu_s + launcher_cpu_s) / wall_s.max(1e-9),
         failure,
+        stopped_by_signal,
         prefix: String::new(),
         shm_left: 0,
     })
