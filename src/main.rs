@@ -116,11 +116,20 @@ struct MachineSimArgs {
     duration: Option<f64>,
 }
 
-/// Loads `--config FILE` or the embedded default.
-fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
+/// Loads `--config FILE` or the embedded default: the validated config and
+/// its text (which `launch` hands to the stages unchanged).
+fn load_config(path: Option<&Path>) -> Result<(Config, String), ConfigError> {
     match path {
-        Some(p) => Config::from_file(p),
-        None => Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| ConfigError {
+                file: p.display().to_string(),
+                key: String::new(),
+                line: None,
+                problem: format!("cannot read the file: {e}"),
+            })?;
+            Ok((Config::from_toml_str(&text, &p.display().to_string())?, text))
+        }
+        None => Ok((Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME)?, DEFAULT_TOML.to_string())),
     }
 }
 
@@ -255,7 +264,7 @@ fn main() -> ExitCode {
             return ExitCode::SUCCESS;
         }
     };
-    let config = match load_config(config_path) {
+    let (config, config_text) = match load_config(config_path) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("flowbound: {e}");
@@ -264,18 +273,11 @@ fn main() -> ExitCode {
     };
     let result = match &cli.command {
         Command::Simulate(args) => simulate(args, &config),
-        Command::Launch(args) => {
-            // Validated above; the stages read the same text from the run folder.
-            let text = match config_path {
-                Some(p) => std::fs::read_to_string(p).unwrap_or_default(),
-                None => DEFAULT_TOML.to_string(),
-            };
-            match launch(args, &config, &text) {
-                Ok(true) => Ok(()),
-                Ok(false) => return ExitCode::from(1),
-                Err(e) => Err(e),
-            }
-        }
+        Command::Launch(args) => match launch(args, &config, &config_text) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::from(1),
+            Err(e) => Err(e),
+        },
         Command::MachineSim(args) => machine_sim(args, &config),
         Command::CheckConfig { file } => {
             println!("{}: valid", file.display());

@@ -469,7 +469,7 @@ pub fn launch(
     // Clean once, before anything starts: stale resources of dead nodes from
     // earlier runs (a fresh prefix has none of its own).
     let _ = flowbound_ipc::clean_stale(&ipc);
-    let result = run_stack(config, &boom, &ipc, &config_file, opts);
+    let result = run_stack(&boom, &ipc, &config_file, opts);
     for stage in Stage::ALL {
         let _ = std::fs::remove_file(ready_path(out, stage));
     }
@@ -487,13 +487,11 @@ pub fn launch(
 }
 
 fn run_stack(
-    config: &Config,
     boom: &Boom,
     ipc: &IpcConfig,
     config_file: &Path,
     opts: &LaunchOptions,
 ) -> Result<LaunchReport, LaunchError> {
-    let _ = config;
     let out = &opts.out;
     let dir = bin_dir(opts)?;
     let mut recorder = Recorder::new(ipc, out, boom.dt_s)?;

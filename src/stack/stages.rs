@@ -339,7 +339,7 @@ fn wait_input<T: Topic + iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + 'st
 }
 
 /// The common part of every stage process: config, real-time set-up, node.
-pub struct Setup {
+pub(crate) struct Setup {
     config: Config,
     boom: Boom,
     node: IpcNode,
@@ -474,7 +474,7 @@ fn run_plant(s: Setup, args: &StageArgs) -> Result<StageReport, StageError> {
 }
 
 /// The clock loop of the first process, over any [`PlantIo`].
-pub fn run_clock(
+pub(crate) fn run_clock(
     s: Setup,
     args: &StageArgs,
     io: &mut dyn PlantIo,
