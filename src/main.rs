@@ -127,9 +127,15 @@ fn load_config(path: Option<&Path>) -> Result<(Config, String), ConfigError> {
                 line: None,
                 problem: format!("cannot read the file: {e}"),
             })?;
-            Ok((Config::from_toml_str(&text, &p.display().to_string())?, text))
+            Ok((
+                Config::from_toml_str(&text, &p.display().to_string())?,
+                text,
+            ))
         }
-        None => Ok((Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME)?, DEFAULT_TOML.to_string())),
+        None => Ok((
+            Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME)?,
+            DEFAULT_TOML.to_string(),
+        )),
     }
 }
 

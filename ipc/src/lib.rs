@@ -118,6 +118,20 @@ pub const MAX_WAIT_SOURCES: usize = 16;
 /// Where iceoryx2 (Linux build) keeps its non-shared-memory files: service
 /// and node descriptions, and the Unix datagram sockets of event listeners.
 pub const ICEORYX2_ROOT: &str = "/tmp/iceoryx2";
+
+/// The folder iceoryx2 keeps its service, node and socket files in for this
+/// user: [`ICEORYX2_ROOT`] for root, `/tmp/iceoryx2-<uid>` for anyone else.
+/// iceoryx2 creates its folder readable by its owner only, so a folder left
+/// by a root run would lock every other user out; one per user avoids that.
+pub fn iceoryx_root() -> std::path::PathBuf {
+    // SAFETY: getuid cannot fail.
+    let uid = unsafe { libc::getuid() };
+    if uid == 0 {
+        std::path::PathBuf::from(ICEORYX2_ROOT)
+    } else {
+        std::path::PathBuf::from(format!("{ICEORYX2_ROOT}-{uid}"))
+    }
+}
 /// Where POSIX shared memory objects live on Linux.
 pub const SHM_DIR: &str = "/dev/shm";
 
@@ -249,6 +263,11 @@ pub fn iceoryx_config(config: &IpcConfig) -> Result<Config, IpcError> {
     let mut c = Config::default();
     c.global.prefix = FileName::new(config.prefix.as_bytes())
         .map_err(|e| IpcError::Config(format!("prefix '{}': {e:?}", config.prefix)))?;
+    let root = iceoryx_root();
+    let root_text = format!("{}/", root.display());
+    let root_path = iceoryx2::prelude::Path::new(root_text.as_bytes())
+        .map_err(|e| IpcError::Config(format!("root path '{root_text}': {e:?}")))?;
+    c.global.set_root_path(&root_path);
     c.global.node.cleanup_dead_nodes_on_creation = false;
     c.global.node.cleanup_dead_nodes_on_destruction = false;
     c.global.service.cleanup_dead_nodes_on_open = false;
@@ -300,7 +319,7 @@ pub fn remove_shm(prefix: &str) -> std::io::Result<usize> {
         ));
     }
     let mut removed = remove_matching(Path::new(SHM_DIR), prefix, false)?;
-    removed += remove_matching(Path::new(ICEORYX2_ROOT), prefix, true)?;
+    removed += remove_matching(&iceoryx_root(), prefix, true)?;
     Ok(removed)
 }
 
@@ -309,7 +328,7 @@ pub fn remove_shm(prefix: &str) -> std::io::Result<usize> {
 pub fn list_shm(prefix: &str) -> std::io::Result<Vec<std::path::PathBuf>> {
     let mut out = Vec::new();
     collect_matching(Path::new(SHM_DIR), prefix, false, &mut out)?;
-    collect_matching(Path::new(ICEORYX2_ROOT), prefix, true, &mut out)?;
+    collect_matching(&iceoryx_root(), prefix, true, &mut out)?;
     Ok(out)
 }
 
