@@ -8,6 +8,22 @@ mod common;
 use common::{TempDir, default_config_with, flowbound, report, serial};
 use flowbound::trace::parse_csv;
 
+/// `flowbound launch --plant socketcan` with `cfg`, into `out`.
+fn can_launch(cfg: &std::path::Path, out: &std::path::Path) -> std::process::Output {
+    flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--plant",
+            "socketcan",
+            "--config",
+            cfg.to_str().unwrap(),
+        ])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn whole_loop_over_the_simulated_can_bus() {
     let _serial = serial();
@@ -19,18 +35,7 @@ fn whole_loop_over_the_simulated_can_bus() {
     )
     .unwrap();
     let out = dir.join("run");
-    let o = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--plant",
-            "socketcan",
-            "--config",
-            cfg.to_str().unwrap(),
-        ])
-        .args(["--out", out.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let o = can_launch(&cfg, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
     assert_eq!(r["completed"], true);
@@ -66,18 +71,7 @@ fn a_missing_can_interface_fails_clearly() {
     .unwrap();
     let out = dir.join("run");
     let before = iceoryx_files();
-    let o = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--plant",
-            "socketcan",
-            "--config",
-            cfg.to_str().unwrap(),
-        ])
-        .args(["--out", out.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let o = can_launch(&cfg, &out);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("fbnocan0"), "names the interface: {err}");

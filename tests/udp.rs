@@ -26,6 +26,22 @@ fn machine_sim(bind: &str, peer: &str, duration: &str) -> Child {
         .expect("machine-sim starts")
 }
 
+/// `flowbound launch --plant udp` with the bridge on `bind`, sending to `peer`.
+fn udp_launch(bind: &str, peer: &str) -> std::process::Command {
+    let mut cmd = flowbound();
+    cmd.args([
+        "launch",
+        "--quiet",
+        "--plant",
+        "udp",
+        "--udp-bind",
+        bind,
+        "--udp-peer",
+        peer,
+    ]);
+    cmd
+}
+
 fn stop(mut child: Child) {
     // SAFETY: signalling our own child.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
@@ -76,17 +92,7 @@ fn whole_loop_through_machine_sim_over_loopback() {
     let dir = TempDir::new("udp-lo");
     let out = dir.join("run");
     let sim = machine_sim("127.0.0.1:7301", "127.0.0.1:7300", "120");
-    let o = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--plant",
-            "udp",
-            "--udp-bind",
-            "127.0.0.1:7300",
-            "--udp-peer",
-            "127.0.0.1:7301",
-        ])
+    let o = udp_launch("127.0.0.1:7300", "127.0.0.1:7301")
         .args(["--out", out.to_str().unwrap()])
         .output()
         .unwrap();
@@ -101,17 +107,7 @@ fn link_drop_goes_neutral_and_recovers() {
     let dir = TempDir::new("udp-drop");
     let out = dir.join("run");
     let sim = machine_sim("127.0.0.1:7311", "127.0.0.1:7310", "120");
-    let launch = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--plant",
-            "udp",
-            "--udp-bind",
-            "127.0.0.1:7310",
-            "--udp-peer",
-            "127.0.0.1:7311",
-        ])
+    let launch = udp_launch("127.0.0.1:7310", "127.0.0.1:7311")
         .args(["--duration", "6", "--out", out.to_str().unwrap()])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -228,17 +224,7 @@ fn whole_loop_across_two_network_namespaces() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let o = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--plant",
-            "udp",
-            "--udp-bind",
-            "10.213.0.1:7300",
-            "--udp-peer",
-            "10.213.0.2:7301",
-        ])
+    let o = udp_launch("10.213.0.1:7300", "10.213.0.2:7301")
         .args(["--out", out.to_str().unwrap()])
         .output()
         .unwrap();
@@ -255,17 +241,7 @@ fn junk_datagrams_are_counted_and_dropped_during_a_run() {
     let dir = TempDir::new("udp-junk");
     let out = dir.join("run");
     let sim = machine_sim("127.0.0.1:7321", "127.0.0.1:7320", "120");
-    let launch = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--plant",
-            "udp",
-            "--udp-bind",
-            "127.0.0.1:7320",
-            "--udp-peer",
-            "127.0.0.1:7321",
-        ])
+    let launch = udp_launch("127.0.0.1:7320", "127.0.0.1:7321")
         .args(["--duration", "5", "--out", out.to_str().unwrap()])
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
