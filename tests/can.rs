@@ -50,6 +50,10 @@ fn whole_loop_over_the_simulated_can_bus() {
     let get = |k: &str| io.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap();
     assert!(get("can_positions") > 4 * 15_000, "{io:?}");
     assert_eq!(get("can_unknown_id"), 0);
+    assert_eq!(
+        r["stages"]["plant"]["steady_state_allocations"], 0,
+        "the bridge loop allocated"
+    );
     assert!(r["histograms"]["can_round_trip"]["count"].as_u64().unwrap() > 1000);
     // Tracking stays close: the same physics as the built-in simulator.
     assert!(

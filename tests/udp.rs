@@ -76,6 +76,10 @@ fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
     }
     let io = io_counters(&r);
     assert!(get(&io, "udp_accepted") > 15_000, "{io:?}");
+    assert_eq!(
+        r["stages"]["plant"]["steady_state_allocations"], 0,
+        "the bridge loop allocated"
+    );
     assert!(r["histograms"]["udp_round_trip"]["count"].as_u64().unwrap() > 1000);
     assert!(
         r["histograms"]["udp_interarrival_jitter"]["count"]

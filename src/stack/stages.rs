@@ -220,13 +220,18 @@ impl Meter {
         result
     }
 
-    fn finish(mut self, out: &Path) -> Result<StageReport, StageError> {
-        if let Some(mark) = self.alloc_mark {
+    /// Ends the allocation count: what runs after the loop (reports) is not counted.
+    fn stop_counting(&mut self) {
+        if let Some(mark) = self.alloc_mark.take() {
             let total = super::alloc::allocations() - mark;
             self.report.steady_state_allocations = total.saturating_sub(self.transport_allocs);
             self.report.transport_allocations = self.transport_allocs;
             self.report.steady_state_sends = self.sends;
         }
+    }
+
+    fn finish(mut self, out: &Path) -> Result<StageReport, StageError> {
+        self.stop_counting();
         self.report.duration_s = self.started.elapsed().as_secs_f64();
         for h in &self.hists {
             h.write_hlog(out, self.report.duration_s)
@@ -600,6 +605,7 @@ pub(crate) fn run_clock(
         frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[2..]);
         tick += 1;
     }
+    meter.stop_counting();
     meter.report.io_counters = io.counters();
     meter.finish(&args.out)
 }
