@@ -147,3 +147,41 @@ static GLOBAL: Counting = Counting;
 fn flowbound_alloc_count() -> u64 {
     ALLOCS.with(|c| c.get())
 }
+
+#[test]
+fn time_varying_pump_limit_is_enforced() {
+    let text = flowbound_model::config::DEFAULT_TOML.replacen(
+        "limit_lpm = 120.0",
+        "limit_lpm = 120.0\nlimit_schedule = [[0.0, 120.0], [6.0, 120.0], [8.0, 70.0], [14.0, 70.0], [15.0, 150.0]]",
+        1,
+    );
+    let c = Config::from_toml_str(&text, "schedule.toml").unwrap();
+    let r = run(&c, Mode::Scaled).unwrap();
+    assert!(r.summary.completed);
+    let mut tight_at_70 = false;
+    for row in &r.rows {
+        let expected = if row.t_s <= 6.0 {
+            120.0
+        } else if row.t_s <= 8.0 {
+            120.0 - 25.0 * (row.t_s - 6.0)
+        } else if row.t_s <= 14.0 {
+            70.0
+        } else if row.t_s <= 15.0 {
+            70.0 + 80.0 * (row.t_s - 14.0)
+        } else {
+            150.0
+        };
+        assert!(
+            (row.pump_limit_lpm - expected).abs() < 1e-6,
+            "t={} limit {}",
+            row.t_s,
+            row.pump_limit_lpm
+        );
+        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
+        tight_at_70 |=
+            (8.0..14.0).contains(&row.t_s) && (row.flow_cmd_total_lpm - 70.0).abs() < 1e-6;
+    }
+    assert!(tight_at_70, "the lower limit is used while it holds");
+    // A lower limit for part of the run makes it slower than the constant 120.
+    assert!(r.summary.completion_time_s > runs().0.summary.completion_time_s);
+}
