@@ -9,10 +9,16 @@ use std::process::Stdio;
 use common::{TempDir, find_processes, flowbound, report, serial, shm_left, wait_for};
 use flowbound::trace::{TraceRow, parse_csv};
 
+/// `flowbound launch --quiet --out OUT EXTRA…`, not yet started.
+fn launch_cmd(out: &std::path::Path, extra: &[&str]) -> std::process::Command {
+    let mut cmd = flowbound();
+    cmd.args(["launch", "--quiet", "--out", out.to_str().unwrap()])
+        .args(extra);
+    cmd
+}
+
 fn launch(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
-    flowbound()
-        .args(["launch", "--quiet", "--out", out.to_str().unwrap()])
-        .args(extra)
+    launch_cmd(out, extra)
         .output()
         .expect("flowbound launch starts")
 }
@@ -191,15 +197,7 @@ fn two_launches_at_once_do_not_interfere() {
     let dir = TempDir::new("twice");
     let (a, b) = (dir.join("a"), dir.join("b"));
     let spawn = |out: &std::path::Path| {
-        flowbound()
-            .args([
-                "launch",
-                "--quiet",
-                "--duration",
-                "1.5",
-                "--out",
-                out.to_str().unwrap(),
-            ])
+        launch_cmd(out, &["--duration", "1.5"])
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
@@ -235,15 +233,7 @@ fn two_launches_at_once_do_not_interfere() {
 /// Starts a launch, waits until it runs, kills `stage` with SIGKILL.
 fn kill_mid_run(stage: &str, dir: &TempDir) -> (std::process::Output, std::path::PathBuf) {
     let out = dir.join("run");
-    let child = flowbound()
-        .args([
-            "launch",
-            "--quiet",
-            "--duration",
-            "30",
-            "--out",
-            out.to_str().unwrap(),
-        ])
+    let child = launch_cmd(&out, &["--duration", "30"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -415,8 +405,7 @@ fn ctrl_c_stops_everything_cleanly_and_exits_0() {
     let _serial = serial();
     let dir = TempDir::new("sigint");
     let out = dir.join("run");
-    let child = flowbound()
-        .args(["launch", "--quiet", "--out", out.to_str().unwrap()])
+    let child = launch_cmd(&out, &[])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()

@@ -17,6 +17,43 @@ use flowbound_model::config::{Config, UdpClock};
 use super::hist::LatencyHistogram;
 use super::stages::{PlantIo, StageError};
 
+/// The bridges' own timing: command-to-next-sensor round trip and sensor
+/// inter-arrival jitter, recorded into the I/O's two histograms
+/// (`[round_trip, interarrival_jitter]`). No allocation.
+struct LinkTiming {
+    period_ns: u64,
+    last_arrival_ns: Option<u64>,
+    command_sent_ns: Option<u64>,
+}
+
+impl LinkTiming {
+    fn new(period_ns: u64) -> Self {
+        LinkTiming {
+            period_ns,
+            last_arrival_ns: None,
+            command_sent_ns: None,
+        }
+    }
+
+    /// A command went to the machine.
+    fn command_sent(&mut self, now_ns: u64) {
+        self.command_sent_ns = Some(now_ns);
+    }
+
+    /// Fresh sensor data arrived.
+    fn arrived(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) {
+        if let [round_trip, jitter, ..] = hists {
+            if let Some(prev) = self.last_arrival_ns {
+                jitter.record(now_ns.saturating_sub(prev).abs_diff(self.period_ns));
+            }
+            if let Some(sent) = self.command_sent_ns.take() {
+                round_trip.record(now_ns.saturating_sub(sent));
+            }
+        }
+        self.last_arrival_ns = Some(now_ns);
+    }
+}
+
 /// The UDP bridge: sensor datagrams in, valve-command datagrams out.
 pub struct UdpIo {
     socket: UdpSocket,
@@ -26,12 +63,10 @@ pub struct UdpIo {
     out: [u8; COMMAND_LEN],
     seq: u32,
     clock: UdpClock,
-    period_ns: u64,
     timeout_ns: u64,
     last: Option<SensorFrame>,
     last_valid_ns: Option<u64>,
-    last_arrival_ns: Option<u64>,
-    command_sent_ns: Option<u64>,
+    timing: LinkTiming,
     invalid_frames: u64,
     neutral_sent: u64,
     send_errors: u64,
@@ -54,12 +89,10 @@ impl UdpIo {
             out: [0; COMMAND_LEN],
             seq: 0,
             clock: config.udp.clock,
-            period_ns,
             timeout_ns: period_ns * config.udp.timeout_periods as u64,
             last: None,
             last_valid_ns: None,
-            last_arrival_ns: None,
-            command_sent_ns: None,
+            timing: LinkTiming::new(period_ns),
             invalid_frames: 0,
             neutral_sent: 0,
             send_errors: 0,
@@ -85,13 +118,7 @@ impl UdpIo {
             let Ok(d) = self.receiver.accept(&self.buf[..n]) else {
                 continue;
             };
-            if let Some(prev) = self.last_arrival_ns {
-                hists[1].record(now_ns.saturating_sub(prev).abs_diff(self.period_ns));
-            }
-            self.last_arrival_ns = Some(now_ns);
-            if let Some(sent) = self.command_sent_ns.take() {
-                hists[0].record(now_ns.saturating_sub(sent));
-            }
+            self.timing.arrived(now_ns, hists);
             self.last = Some(d.to_frame());
             self.last_valid_ns = Some(now_ns);
         }
@@ -138,7 +165,7 @@ impl PlantIo for UdpIo {
 
     fn command(&mut self, command: &ValveCommand, now_ns: u64, _hists: &mut [LatencyHistogram]) {
         self.send(command);
-        self.command_sent_ns = Some(now_ns);
+        self.timing.command_sent(now_ns);
     }
 
     fn next_frame(
@@ -239,10 +266,8 @@ pub struct CanIo {
     /// The simulated boom on the other end of an in-memory bus, stepped once
     /// per period (`interface = "sim"`), else `None`.
     machine: Option<CanMachine<MemBus>>,
-    period_ns: u64,
     positions_seen: u64,
-    last_arrival_ns: Option<u64>,
-    command_sent_ns: Option<u64>,
+    timing: LinkTiming,
 }
 
 impl CanIo {
@@ -272,10 +297,8 @@ impl CanIo {
         Ok(CanIo {
             bridge,
             machine,
-            period_ns: (1e9 / config.control.rate_hz).round() as u64,
             positions_seen: 0,
-            last_arrival_ns: None,
-            command_sent_ns: None,
+            timing: LinkTiming::new((1e9 / config.control.rate_hz).round() as u64),
         })
     }
 
@@ -288,13 +311,7 @@ impl CanIo {
         let _ = self.bridge.poll(now_ns, &mut frame);
         let positions = self.bridge.counters().positions;
         if positions > self.positions_seen && !hists.is_empty() {
-            if let Some(prev) = self.last_arrival_ns {
-                hists[1].record(now_ns.saturating_sub(prev).abs_diff(self.period_ns));
-            }
-            if let Some(sent) = self.command_sent_ns.take() {
-                hists[0].record(now_ns.saturating_sub(sent));
-            }
-            self.last_arrival_ns = Some(now_ns);
+            self.timing.arrived(now_ns, hists);
         }
         self.positions_seen = positions;
         frame
@@ -318,7 +335,7 @@ impl PlantIo for CanIo {
 
     fn command(&mut self, command: &ValveCommand, now_ns: u64, _hists: &mut [LatencyHistogram]) {
         let _ = self.bridge.send_command(command, now_ns);
-        self.command_sent_ns = Some(now_ns);
+        self.timing.command_sent(now_ns);
     }
 
     fn next_frame(
