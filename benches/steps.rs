@@ -10,7 +10,7 @@ use std::time::Instant;
 use flowbound::simulate::{Lockstep, run};
 use flowbound_flow::{FlowStage, Mode, scale};
 use flowbound_ik::IkStage;
-use flowbound_messages::{JointState, PathProgress, VelocityCommand, VelocityDemand};
+use flowbound_messages::{FlowDiagnostics, JointState, PathProgress, VelocityCommand, VelocityDemand};
 use flowbound_model::Config;
 
 const SAMPLES: usize = 31;
@@ -60,16 +60,17 @@ fn main() {
     };
     let mut ik = IkStage::new(&boom, &config.ik);
     let mut flow = FlowStage::new(&boom, Mode::Scaled);
-    let (mut demand, mut command, mut out_progress) = (
+    let (mut demand, mut command, mut out_progress, mut diagnostics) = (
         VelocityDemand::default(),
         VelocityCommand::default(),
         PathProgress::default(),
+        FlowDiagnostics::default(),
     );
     report(
         "ik + flow step (4 joints)",
         measure(200_000, || {
-            ik.step(black_box(&state), black_box(&progress), &mut demand);
-            flow.step(&state, &demand, &mut command, &mut out_progress);
+            ik.compute(black_box(&state), black_box(&progress), &mut demand);
+            flow.compute(&state, &demand, &mut command, &mut out_progress, &mut diagnostics);
             black_box(&command);
         }),
     );

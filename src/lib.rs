@@ -1,16 +1,21 @@
 //! flowbound: flow-bounded trajectory scaling for hydraulic manipulators.
 //!
-//! This crate is the `flowbound` command and the glue that is not a stage:
+//! This crate is the `flowbound` command: what a user runs, over the
+//! framework below it (`flowbound-runtime` runs stages; the stages live in
+//! `services/*`).
 //!
 //! - [`plots`]: PNG figures of a run, like the paper's Figs. 6–7.
 //! - [`report`]: writing a run's files and the side-by-side table.
-//! - [`simulate`]: the five stage steps in lockstep, one process, no IPC.
-//! - [`stack`]: the five stage processes, real-time set-up, histograms, launcher.
-//! - [`trace`]: the per-cycle trace rows and their CSV format.
+//! - [`simulate`]: the offline front end — the plant and the stage chain in
+//!   lockstep, in virtual time, no IPC.
+//!
+//! The trace format and the launcher are the runtime's
+//! ([`flowbound_runtime::trace`], [`flowbound_runtime::launch`]); they are
+//! re-exported here for the command and the tests.
 #![deny(missing_docs)]
 
 pub mod plots;
 pub mod report;
 pub mod simulate;
-pub mod stack;
-pub mod trace;
+
+pub use flowbound_runtime::{launch, trace};

@@ -10,7 +10,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 use flowbound::report;
 use flowbound::simulate::{self, mode_name};
 use flowbound_flow::Mode;
-use flowbound_model::config::{Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, PlantKind};
+use flowbound_model::config::{
+    Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, Deployment, PlantKind,
+};
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
 #[derive(Parser)]
@@ -91,6 +93,19 @@ struct LaunchArgs {
     /// UDP bridge: where valve-command datagrams go (overrides `[udp] peer`).
     #[arg(long)]
     udp_peer: Option<std::net::SocketAddr>,
+    /// How the stages are deployed (overrides `[stack] deployment`).
+    #[arg(long, value_enum)]
+    deployment: Option<DeploymentArg>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeploymentArg {
+    /// Five processes over iceoryx2 (isolation; the default).
+    Processes,
+    /// One process, one thread per stage, the same iceoryx2 ports.
+    Threads,
+    /// One real-time thread calling the stages in order (the highest rates).
+    Lockstep,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -184,16 +199,13 @@ fn simulate(args: &SimulateArgs, config: &Config) -> anyhow::Result<()> {
 }
 
 fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Result<bool> {
-    use flowbound::stack::launch::{LaunchOptions, histogram_table, launch};
-    use flowbound::stack::stages::Stage;
+    use flowbound_runtime::launch::{LaunchOptions, histogram_table, launch};
+    use flowbound_runtime::runner::StageId;
     let fault = match &args.fault {
         None => None,
         Some(spec) => {
             let (name, what) = spec.split_once(':').context("--fault wants STAGE:SPEC")?;
-            let stage = Stage::ALL
-                .into_iter()
-                .find(|s| s.name() == name)
-                .context("--fault: unknown stage")?;
+            let stage = StageId::from_name(name).context("--fault: unknown stage")?;
             Some((stage, what.to_string()))
         }
     };
@@ -213,8 +225,14 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         },
         udp_bind: args.udp_bind,
         udp_peer: args.udp_peer,
+        deployment: match args.deployment {
+            Some(DeploymentArg::Processes) => Deployment::Processes,
+            Some(DeploymentArg::Threads) => Deployment::Threads,
+            Some(DeploymentArg::Lockstep) => Deployment::Lockstep,
+            None => config.stack.deployment,
+        },
     };
-    flowbound::stack::signals::install();
+    flowbound_runtime::signals::install();
     let report = launch(config, config_text, &opts)?;
     println!("{}", histogram_table(&report));
     println!(
@@ -239,13 +257,13 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
 }
 
 fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
-    flowbound::stack::signals::install();
+    flowbound_runtime::signals::install();
     let boom = config.boom();
     let q0 = simulate::start_pose(config, &boom)?;
     let start = std::time::Instant::now();
     let duration = args.duration;
     let stop = move || {
-        flowbound::stack::signals::stop_requested()
+        flowbound_runtime::signals::stop_requested()
             || duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
     };
     eprintln!(

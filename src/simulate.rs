@@ -7,18 +7,15 @@
 //! a multi-process run with no missed deadline reproduces this one value for
 //! value.
 
-use flowbound_flow::{FlowStage, Mode};
-use flowbound_ik::{IkStage, solve_pose};
-use flowbound_messages::{
-    JOINTS, JointState, PathProgress, SensorFrame, ValveCommand, VelocityCommand, VelocityDemand,
-};
+use flowbound_flow::Mode;
+use flowbound_messages::{JOINTS, SensorFrame};
 use flowbound_model::config::{Boom, Config};
 use flowbound_plant::PlantSim;
-use flowbound_sensing::SensingStage;
-use flowbound_valve::ValveStage;
+use flowbound_runtime::chain::Chain;
+use flowbound_stage::{StageContext, Stamper};
 use serde::Serialize;
 
-use crate::trace::TraceRow;
+use flowbound_runtime::trace::TraceRow;
 
 /// A run stops without completing after this many times the nominal path time.
 pub const TIMEOUT_FACTOR: f64 = 4.0;
@@ -27,67 +24,46 @@ pub const TIMEOUT_FACTOR: f64 = 4.0;
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// The path's first corner cannot be reached from the home pose.
-    #[error(
-        "the path start {start:?} m cannot be reached from the home pose (remaining error {error_mm:.1} mm)"
-    )]
-    UnreachableStart {
-        /// The first corner.
-        start: [f64; 3],
-        /// What is left after solving, mm.
-        error_mm: f64,
-    },
+    #[error(transparent)]
+    UnreachableStart(#[from] flowbound_ik::UnreachableStart),
+    /// A stage could not be built.
+    #[error("{0}")]
+    Build(#[from] flowbound_stage::BuildError),
 }
 
 /// The pose at which the boom starts: the home pose moved onto the path start
 /// by the inverse kinematics' own pseudo-inverse.
 pub fn start_pose(config: &Config, boom: &Boom) -> Result<[f64; JOINTS], SimError> {
-    let ik = IkStage::new(boom, &config.ik);
-    let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
-    if err > 1e-4 {
-        return Err(SimError::UnreachableStart {
-            start: boom.path.start().to_array(),
-            error_mm: err * 1e3,
-        });
-    }
-    Ok(q)
+    Ok(flowbound_ik::start_pose(boom, &config.ik)?)
 }
 
-/// The five stages wired in lockstep, with the messages between them.
+/// The plant and the four stages wired in lockstep ([`Chain`]), in virtual
+/// time: the same stage code, policies and header stamping as every
+/// deployment of the stack.
 pub struct Lockstep {
     boom: Boom,
     plant: PlantSim,
-    sensing: SensingStage,
-    ik: IkStage,
-    flow: FlowStage,
-    valve: ValveStage,
+    chain: Chain,
     frame: SensorFrame,
-    state: JointState,
-    demand: VelocityDemand,
-    command: VelocityCommand,
-    progress: PathProgress,
-    valve_cmd: ValveCommand,
+    frame_stamper: Stamper,
+    tick: u64,
 }
 
 impl Lockstep {
     /// All stages built from `config`, the boom at rest at the path start.
     pub fn new(config: &Config, mode: Mode) -> Result<Self, SimError> {
-        let boom = config.boom();
+        let ctx = StageContext::new(config.clone());
+        let boom = ctx.boom.clone();
         let q0 = start_pose(config, &boom)?;
         let plant = PlantSim::new(config, &boom, q0);
         let frame = plant.frame();
         Ok(Lockstep {
-            sensing: SensingStage::new(&boom, &config.sensors),
-            ik: IkStage::new(&boom, &config.ik),
-            flow: FlowStage::new(&boom, mode),
-            valve: ValveStage::new(&boom, &config.valve_control, config.valves.dead_zone),
+            chain: Chain::for_mode(&ctx, mode)?,
             plant,
             frame,
             boom,
-            state: JointState::default(),
-            demand: VelocityDemand::default(),
-            command: VelocityCommand::default(),
-            progress: PathProgress::default(),
-            valve_cmd: ValveCommand::default(),
+            frame_stamper: Stamper::default(),
+            tick: 0,
         })
     }
 
@@ -101,29 +77,31 @@ impl Lockstep {
         &self.plant
     }
 
+    /// The stages (for inspection).
+    pub fn chain(&self) -> &Chain {
+        &self.chain
+    }
+
     /// One control cycle: the stages on the current frame, then the plant
     /// advanced with the resulting valve command. Returns the cycle's row and
     /// whether the path is complete. No allocation.
     pub fn step(&mut self) -> (TraceRow, bool) {
-        self.sensing.step(&self.frame, &mut self.state);
-        self.ik.step(&self.state, &self.progress, &mut self.demand);
-        self.flow.step(
-            &self.state,
-            &self.demand,
-            &mut self.command,
-            &mut self.progress,
-        );
-        self.valve
-            .step(&self.state, &self.command, &mut self.valve_cmd);
+        let now_ns = (self.tick as f64 * self.boom.dt_s * 1e9) as u64;
+        self.frame_stamper
+            .stamp_origin(&mut self.frame, self.tick, now_ns);
+        self.chain.cycle(&self.frame, now_ns);
+        let c = &self.chain;
         let row = TraceRow::from_messages(
             self.boom.dt_s,
-            &self.state,
-            &self.demand,
-            &self.command,
-            &self.valve_cmd,
+            c.state(),
+            c.demand(),
+            c.command(),
+            c.diagnostics(),
+            c.valve_command(),
         );
-        self.frame = self.plant.step(&self.valve_cmd);
-        (row, self.progress.complete != 0)
+        self.frame = self.plant.step(c.valve_command());
+        self.tick += 1;
+        (row, c.progress().complete != 0)
     }
 }
 

@@ -119,33 +119,12 @@ fn no_allocation_in_the_lockstep_cycle() {
     );
 }
 
-// A counting global allocator for this test binary: counts allocations made on
-// the current thread only, so parallel tests do not disturb the count.
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-struct Counting;
-thread_local! { static ALLOCS: Cell<u64> = const { Cell::new(0) }; }
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// The counting allocator; counts per thread, so parallel tests do not disturb it.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: flowbound_sys::alloc::CountingAlloc = flowbound_sys::alloc::CountingAlloc;
 
 fn flowbound_alloc_count() -> u64 {
-    ALLOCS.with(|c| c.get())
+    flowbound_sys::alloc::thread_allocations()
 }
 
 #[test]

@@ -25,7 +25,6 @@ pub mod bus;
 pub mod can;
 pub mod can_bridge;
 pub mod can_machine;
-pub mod clock;
 pub mod udp_machine;
 pub mod udp_wire;
 

@@ -28,7 +28,7 @@ use flowbound_model::config::Config;
 use flowbound_plant::PlantSim;
 
 use crate::BridgeError;
-use crate::clock::{monotonic_ns, sleep_until_ns};
+use flowbound_sys::clock::{monotonic_ns, sleep_until};
 use crate::udp_wire::{
     CommandDatagram, CommandReceiver, RECV_BUFFER_LEN, SENSOR_LEN, SensorDatagram, WireCounters,
 };
@@ -103,7 +103,7 @@ pub fn run_machine_sim(
     let mut deadline = monotonic_ns().saturating_add(period_ns);
 
     while !stop() {
-        sleep_until_ns(deadline).map_err(BridgeError::Clock)?;
+        sleep_until(deadline, || false);
 
         let mut fresh = false;
         for _ in 0..MAX_DATAGRAMS_PER_PERIOD {

@@ -3,7 +3,6 @@
 //! machine's period loop) never allocate. A counting global allocator
 //! counts allocations per thread.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::net::UdpSocket;
 use std::sync::Arc;
@@ -18,36 +17,13 @@ use flowbound_bridges::{
 use flowbound_messages::{SensorFrame, ValveCommand};
 use flowbound_model::Config;
 
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn allocations() -> u64 {
-    ALLOCATIONS.try_with(Cell::get).unwrap_or(0)
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: flowbound_sys::alloc::CountingAlloc = flowbound_sys::alloc::CountingAlloc;
+
+/// This thread's allocations: parallel tests do not disturb the count.
+fn allocations() -> u64 {
+    flowbound_sys::alloc::thread_allocations()
+}
 
 fn moving() -> ValveCommand {
     ValveCommand {

@@ -410,16 +410,9 @@ pub fn clean_stale(config: &IpcConfig) -> Result<usize, IpcError> {
     }
 }
 
-/// CLOCK_MONOTONIC now, in ns: the time base of the message headers.
-pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid out-pointer; CLOCK_MONOTONIC always exists.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+/// CLOCK_MONOTONIC now, in ns: the time base of the message headers (the
+/// one copy, in `flowbound-sys`).
+pub use flowbound_sys::clock::monotonic_ns;
 
 /// The publish-subscribe and event services of one topic.
 type ServicePair<T> = (

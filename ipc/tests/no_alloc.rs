@@ -11,79 +11,28 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicIsize, AtomicUsize, Ordering};
 use std::time::Duration;
 
 use common::TestPrefix;
 use flowbound_ipc::IpcNode;
 use flowbound_messages::{Header, JointState};
-
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-static LARGEST: AtomicUsize = AtomicUsize::new(0);
-static LIVE_BYTES: AtomicIsize = AtomicIsize::new(0);
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn counting() -> bool {
-    COUNTING.try_with(|c| c.get()).unwrap_or(false)
-}
-
-fn reset() {
-    ALLOCATIONS.store(0, Ordering::Relaxed);
-    LARGEST.store(0, Ordering::Relaxed);
-    LIVE_BYTES.store(0, Ordering::Relaxed);
-}
-
-/// Runs `f` with counting on; returns (allocations, largest, live bytes).
-fn measure<F: FnMut()>(mut f: F) -> (usize, usize, isize) {
-    reset();
-    COUNTING.with(|c| c.set(true));
-    f();
-    COUNTING.with(|c| c.set(false));
-    (
-        ALLOCATIONS.load(Ordering::Relaxed),
-        LARGEST.load(Ordering::Relaxed),
-        LIVE_BYTES.load(Ordering::Relaxed),
-    )
-}
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if counting() {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-            LARGEST.fetch_max(layout.size(), Ordering::Relaxed);
-            LIVE_BYTES.fetch_add(layout.size() as isize, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if counting() {
-            LIVE_BYTES.fetch_sub(layout.size() as isize, Ordering::Relaxed);
-        }
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if counting() {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-            LARGEST.fetch_max(new_size, Ordering::Relaxed);
-            LIVE_BYTES.fetch_add(
-                new_size as isize - layout.size() as isize,
-                Ordering::Relaxed,
-            );
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use flowbound_sys::alloc::{CountingAlloc, reset_thread_largest, thread_heap};
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
+
+/// Runs `f` on this thread; returns (allocations, largest, live bytes) of its span.
+fn measure<F: FnMut()>(mut f: F) -> (usize, usize, isize) {
+    reset_thread_largest();
+    let before = thread_heap();
+    f();
+    let after = thread_heap();
+    (
+        (after.allocations - before.allocations) as usize,
+        after.largest,
+        (after.live_bytes - before.live_bytes) as isize,
+    )
+}
 
 const ROUNDS: u64 = 1000;
 
@@ -107,20 +56,20 @@ fn hot_path_heap_use() {
 
         // Receive side: nothing at all.
         let mut got = 0;
-        let (allocs, _, _) = measure(|| {
-            for seq in 11..11 + ROUNDS {
-                msg.header.seq = seq;
-                COUNTING.with(|c| c.set(false));
-                tx.send(&msg).unwrap();
-                COUNTING.with(|c| c.set(true));
+        let mut allocs = 0;
+        for seq in 11..11 + ROUNDS {
+            msg.header.seq = seq;
+            tx.send(&msg).unwrap();
+            let (a, _, _) = measure(|| {
                 if let Some(m) = rx.wait(Duration::from_millis(100)).unwrap() {
                     assert_eq!(m.header.seq, seq);
                     got += 1;
                 }
                 assert_eq!(rx.latest().unwrap(), None);
                 assert_eq!(rx.wait(Duration::from_micros(10)).unwrap(), None);
-            }
-        });
+            });
+            allocs += a;
+        }
         assert_eq!(got, ROUNDS);
         assert_eq!(allocs, 0, "heap allocations on the receive side");
 

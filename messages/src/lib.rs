@@ -214,25 +214,19 @@ impl Topic for PathProgress {
     }
 }
 
-/// Flow-limited joint velocities and the flows behind them.
+/// Flow-limited joint velocities: the control output of the flow stage, and
+/// all the valve stage needs. The flows behind them are telemetry and travel
+/// separately ([`FlowDiagnostics`]), so a bad telemetry value can never
+/// force the valves neutral.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.VelocityCommand.v1")]
+#[type_name("flowbound.VelocityCommand.v2")]
 pub struct VelocityCommand {
     /// Header, derived from the demand.
     pub header: Header,
     /// Limited joint velocities `s_dot · qd_req`, rad/s.
     pub qd_cmd: [f64; JOINTS],
-    /// Pump-side flow each actuator needs at `s_dot = 1`, m³/s; signed:
-    /// + feeds the A side (extension, positive rotation), − the B side.
-    pub flow_req_m3s: [f64; JOINTS],
-    /// Sum of `|flow_req_m3s|`, m³/s.
-    pub flow_req_total_m3s: f64,
-    /// Total flow after scaling, `s_dot · flow_req_total`, m³/s.
-    pub flow_cmd_total_m3s: f64,
-    /// The pump limit the scaling enforced this cycle, m³/s.
-    pub pump_limit_m3s: f64,
-    /// Scaling factor, in [0, 1].
+    /// Scaling factor applied, in [0, 1].
     pub s_dot: f64,
     /// Path parameter the demand was computed at, s.
     pub s: f64,
@@ -247,13 +241,72 @@ impl Topic for VelocityCommand {
         &mut self.header
     }
     fn is_finite(&self) -> bool {
-        all_finite(&self.qd_cmd)
-            && all_finite(&self.flow_req_m3s)
+        all_finite(&self.qd_cmd) && self.s_dot.is_finite() && self.s.is_finite()
+    }
+}
+
+/// The flow stage's telemetry of one cycle: the flows behind its scaling
+/// decision. Read by the recorder and the trace, never by a control stage.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.FlowDiagnostics.v1")]
+pub struct FlowDiagnostics {
+    /// Header, derived from the demand.
+    pub header: Header,
+    /// Pump-side flow each actuator needs at `s_dot = 1`, m³/s; signed:
+    /// + feeds the A side (extension, positive rotation), − the B side.
+    pub flow_req_m3s: [f64; JOINTS],
+    /// Sum of `|flow_req_m3s|`, m³/s.
+    pub flow_req_total_m3s: f64,
+    /// Total flow after scaling, `s_dot · flow_req_total`, m³/s.
+    pub flow_cmd_total_m3s: f64,
+    /// The pump limit the scaling enforced this cycle, m³/s: the smaller of
+    /// the configured schedule and the latest [`SupplyLimit`].
+    pub pump_limit_m3s: f64,
+    /// Scaling factor, in [0, 1].
+    pub s_dot: f64,
+}
+
+impl Topic for FlowDiagnostics {
+    const SERVICE: &'static str = "flowbound/flow_diagnostics";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        all_finite(&self.flow_req_m3s)
             && self.flow_req_total_m3s.is_finite()
             && self.flow_cmd_total_m3s.is_finite()
             && self.pump_limit_m3s.is_finite()
             && self.s_dot.is_finite()
-            && self.s.is_finite()
+    }
+}
+
+/// A live limit on the supply flow, from any stage that knows better than the
+/// configured schedule (a pressure guard, a site supervisor). The flow stage
+/// enforces the smaller of the two.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.SupplyLimit.v1")]
+pub struct SupplyLimit {
+    /// Header, derived from the message the limit was computed from.
+    pub header: Header,
+    /// Flow the scaling may command in total, m³/s (≥ 0).
+    pub limit_m3s: f64,
+}
+
+impl Topic for SupplyLimit {
+    const SERVICE: &'static str = "flowbound/supply_limit";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.limit_m3s.is_finite()
     }
 }
 
@@ -310,6 +363,8 @@ mod tests {
             size_of::<VelocityDemand>(),
             size_of::<PathProgress>(),
             size_of::<VelocityCommand>(),
+            size_of::<FlowDiagnostics>(),
+            size_of::<SupplyLimit>(),
             size_of::<ValveCommand>(),
         ] {
             assert_eq!(size % 8, 0, "size {size}");
@@ -335,6 +390,8 @@ mod tests {
             VelocityDemand::SERVICE,
             PathProgress::SERVICE,
             VelocityCommand::SERVICE,
+            FlowDiagnostics::SERVICE,
+            SupplyLimit::SERVICE,
             ValveCommand::SERVICE,
         ];
         for (i, a) in names.iter().enumerate() {

@@ -187,6 +187,13 @@ pub struct StackConfig {
     pub priorities: [i32; 5],
     /// Optional CPU per stage in the same order; empty for no pinning.
     pub cpus: Vec<usize>,
+    /// How the stages are deployed (also `flowbound launch --deployment`).
+    pub deployment: Deployment,
+    /// What the clock does after a stall longer than a period.
+    pub overrun: Overrun,
+    /// Extra stage processes started and supervised with the five
+    /// (`[[stack.stage]]`).
+    pub stage: Vec<ExtraStage>,
 }
 
 impl Default for StackConfig {
@@ -197,8 +204,72 @@ impl Default for StackConfig {
             realtime: false,
             priorities: [80, 79, 78, 77, 76],
             cpus: Vec::new(),
+            deployment: Deployment::Processes,
+            overrun: Overrun::Skip,
+            stage: Vec::new(),
         }
     }
+}
+
+/// How the same stage code is deployed (`[stack] deployment`).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Deployment {
+    /// One process per stage over iceoryx2: isolation (the default).
+    #[default]
+    Processes,
+    /// One process, one thread per stage, the same iceoryx2 ports.
+    Threads,
+    /// One real-time thread, clocked like the plant, calling the stages in
+    /// order every period: the highest rates.
+    Lockstep,
+}
+
+impl Deployment {
+    /// The name used in config files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Deployment::Processes => "processes",
+            Deployment::Threads => "threads",
+            Deployment::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// What the clock does after a stall of k > 1 periods (`[stack] overrun`).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Overrun {
+    /// Resume at the next period boundary; the boom integrates the held
+    /// command over the skipped periods, which are counted.
+    #[default]
+    Skip,
+    /// Run the missed periods back to back (every one of them late).
+    CatchUp,
+}
+
+/// One `[[stack.stage]]` entry: an extra stage process under supervision.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExtraStage {
+    /// Its name (histograms, report, ready marker): letters, digits, `-`, `_`.
+    pub name: String,
+    /// Its binary: an absolute path, or relative to the folder of the
+    /// `flowbound` binaries (e.g. `examples/pressure_guard`).
+    pub binary: String,
+    /// SCHED_FIFO priority under `--rt` (1–99).
+    #[serde(default = "default_extra_priority")]
+    pub priority: i32,
+    /// CPU to pin it to, if any.
+    #[serde(default)]
+    pub cpu: Option<usize>,
+    /// Its own options, passed after `--`.
+    #[serde(default)]
+    pub args: Vec<String>,
+}
+
+fn default_extra_priority() -> i32 {
+    75
 }
 
 /// `[control]`.
@@ -902,6 +973,35 @@ impl Config {
                 "stack.cpus",
                 format!("needs one CPU per stage (5) or none, got {}", st.cpus.len()),
             ));
+        }
+        const BUILT_IN: [&str; 7] = ["plant", "sensing", "ik", "flow", "valve", "launcher", "stack"];
+        for (i, x) in st.stage.iter().enumerate() {
+            let key = |k: &str| format!("stack.stage[{i}].{k}");
+            let ok = !x.name.is_empty()
+                && x.name.len() <= 32
+                && x.name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            if !ok {
+                return Err(e(
+                    &key("name"),
+                    format!("must be 1-32 letters, digits, '-' or '_', got '{}'", x.name),
+                ));
+            }
+            if BUILT_IN.contains(&x.name.as_str())
+                || st.stage[..i].iter().any(|y| y.name == x.name)
+            {
+                return Err(e(&key("name"), format!("'{}' is already taken", x.name)));
+            }
+            if x.binary.trim().is_empty() {
+                return Err(e(&key("binary"), "must not be empty".into()));
+            }
+            if !(1..=99).contains(&x.priority) {
+                return Err(e(
+                    &key("priority"),
+                    format!("SCHED_FIFO priorities are 1..=99, got {}", x.priority),
+                ));
+            }
         }
         Ok(())
     }

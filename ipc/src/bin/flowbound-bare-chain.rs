@@ -404,22 +404,9 @@ fn run_role(role: &str, config: &IpcConfig, opts: &Options) -> Result<(), String
     }
 }
 
+/// The one absolute sleep of the workspace (`flowbound-sys`), retrying after signals.
 fn abs_sleep_until(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: a valid absolute timespec; EINTR just ends the sleep early and
-    // the loop below retries.
-    while unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        )
-    } == libc::EINTR
-    {}
+    flowbound_sys::clock::sleep_until(deadline_ns, || false);
 }
 
 fn run_clock(

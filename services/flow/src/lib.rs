@@ -20,8 +20,10 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{
-    Header, JOINTS, JointState, PathProgress, VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JOINTS, JointState, PathProgress, SupplyLimit, Topic, VelocityCommand,
+    VelocityDemand,
 };
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::Boom;
 use flowbound_model::hydraulics::{Actuator, pump_flows};
 use flowbound_model::schedule::PumpSchedule;
@@ -87,7 +89,10 @@ pub struct FlowStage {
     end_s: f64,
     mode: Mode,
     s: f64,
-    seq: u64,
+    /// The last good live supply limit (m³/s) and the sequence number of the
+    /// last `SupplyLimit` message looked at.
+    live_limit: Option<f64>,
+    live_seen: u64,
 }
 
 impl FlowStage {
@@ -102,7 +107,8 @@ impl FlowStage {
             end_s: boom.path.end_s(),
             mode,
             s: 0.0,
-            seq: 0,
+            live_limit: None,
+            live_seen: 0,
         }
     }
 
@@ -111,19 +117,30 @@ impl FlowStage {
         self.s
     }
 
+    /// The live supply limit in force, m³/s, if one has been received.
+    pub fn live_limit(&self) -> Option<f64> {
+        self.live_limit
+    }
+
     /// One cycle: `state` and `demand` of the same tick in, the limited
-    /// velocities and the path progress out. Pure apart from the stage's own
-    /// `s`; no allocation.
-    pub fn step(
+    /// velocities, the path progress and the flows behind them out (headers
+    /// left for the runtime to stamp). The pump limit is the smaller of the
+    /// configured schedule and the live supply limit. Pure apart from the
+    /// stage's own `s`; no allocation.
+    pub fn compute(
         &mut self,
         state: &JointState,
         demand: &VelocityDemand,
         command: &mut VelocityCommand,
         progress: &mut PathProgress,
+        diagnostics: &mut FlowDiagnostics,
     ) {
-        self.seq += 1;
         let t_s = demand.header.tick as f64 * self.dt_s;
-        let pump_limit = self.pump_limit.at(t_s);
+        let scheduled = self.pump_limit.at(t_s);
+        let pump_limit = match self.live_limit {
+            Some(live) => scheduled.min(live),
+            None => scheduled,
+        };
         let flows = pump_flows(&self.actuators, &state.q, &demand.qd_req);
         let scaling = scale(&flows, &self.a_limits, &self.b_limits, pump_limit);
         let s_dot = match self.mode {
@@ -131,25 +148,86 @@ impl FlowStage {
             Mode::Unscaled => 1.0,
         };
         *command = VelocityCommand {
-            header: Header::derived(&demand.header, self.seq),
+            header: Default::default(),
             qd_cmd: demand.qd_req.map(|v| v * s_dot),
+            s_dot,
+            s: demand.s,
+        };
+        *diagnostics = FlowDiagnostics {
+            header: Default::default(),
             flow_req_m3s: flows,
             flow_req_total_m3s: scaling.required_total_m3s,
             flow_cmd_total_m3s: scaling.required_total_m3s * s_dot,
             pump_limit_m3s: pump_limit,
             s_dot,
-            s: demand.s,
         };
         // Integrate from the s the demand was computed at, so the path advances
         // exactly by what was commanded.
         self.s = (demand.s + s_dot * self.dt_s).min(self.end_s);
         *progress = PathProgress {
-            header: Header::derived(&demand.header, self.seq),
+            header: Default::default(),
             s: self.s,
             s_dot,
             complete: (self.s >= self.end_s) as u32,
             reserved: 0,
         };
+    }
+
+    /// Takes in the latest `SupplyLimit`; `false` if it was unusable (not
+    /// finite, or negative) and the previous live limit stays in force.
+    fn take_supply_limit(&mut self, latest: &SupplyLimit) -> bool {
+        if latest.header.seq == 0 || latest.header.seq == self.live_seen {
+            return true;
+        }
+        self.live_seen = latest.header.seq;
+        if latest.is_finite() && latest.limit_m3s >= 0.0 {
+            self.live_limit = Some(latest.limit_m3s);
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// Policy: a demand or joint state that is not finite, an invalid state, or
+/// a state of another tick than the demand publishes nothing (the valve
+/// stage's deadline then puts the spools to neutral). A live supply limit
+/// that is not finite or negative is ignored and counted; the last good one
+/// stays in force (it can only ever lower the configured limit).
+impl Stage for FlowStage {
+    const NAME: &'static str = "flow";
+    type Trigger = VelocityDemand;
+    type Aux = (JointState, SupplyLimit);
+    type Outputs = (VelocityCommand, PathProgress, FlowDiagnostics);
+
+    fn build(ctx: &StageContext) -> Result<Self, BuildError> {
+        let mode = if ctx.unscaled { Mode::Unscaled } else { Mode::Scaled };
+        Ok(FlowStage::new(&ctx.boom, mode))
+    }
+
+    fn step(&mut self, demand: &VelocityDemand, aux: &Self::Aux, out: &mut Self::Outputs) -> Outcome {
+        let (state, supply) = aux;
+        let supply_ok = self.take_supply_limit(supply);
+        if !demand.is_finite() || !state.is_finite() {
+            return Outcome::Drop(InputFault::NonFinite);
+        }
+        if state.valid == 0 {
+            return Outcome::Drop(InputFault::Invalid);
+        }
+        if state.header.tick != demand.header.tick {
+            return Outcome::Drop(InputFault::Mismatched);
+        }
+        let (command, progress, diagnostics) = out;
+        self.compute(state, demand, command, progress, diagnostics);
+        if supply_ok {
+            Outcome::Publish(demand.header)
+        } else {
+            Outcome::PublishDespite(demand.header, InputFault::NonFinite)
+        }
+    }
+
+    fn inject_fault(out: &mut Self::Outputs) {
+        out.0.qd_cmd[1] = f64::INFINITY;
     }
 }
 
@@ -260,19 +338,72 @@ mod tests {
             ..Default::default()
         };
         let (mut cmd, mut prog) = (VelocityCommand::default(), PathProgress::default());
-        stage.step(&state, &demand, &mut cmd, &mut prog);
+        let mut diag = FlowDiagnostics::default();
+        stage.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
         assert!(cmd.s_dot < 1.0);
-        assert!(cmd.flow_cmd_total_m3s <= boom.pump_limit.at(0.0) * (1.0 + 1e-12));
+        assert!(diag.flow_cmd_total_m3s <= boom.pump_limit.at(0.0) * (1.0 + 1e-12));
         assert!((prog.s - (1.0 + cmd.s_dot * boom.dt_s)).abs() < 1e-15);
         assert_eq!(cmd.qd_cmd[1], 0.5 * cmd.s_dot);
         demand.s = boom.path.end_s();
         demand.qd_req = [0.0; JOINTS];
-        stage.step(&state, &demand, &mut cmd, &mut prog);
+        stage.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
         assert_eq!(prog.s, boom.path.end_s());
         assert_eq!(prog.complete, 1);
         let mut unscaled = FlowStage::new(&boom, Mode::Unscaled);
         demand.qd_req = [0.0, 0.5, 0.0, 0.0];
-        unscaled.step(&state, &demand, &mut cmd, &mut prog);
+        unscaled.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
         assert_eq!(cmd.s_dot, 1.0);
+    }
+
+    fn policy_inputs() -> (FlowStage, VelocityDemand, JointState) {
+        let boom = flowbound_model::Config::embedded_default().boom();
+        let stage = FlowStage::new(&boom, Mode::Scaled);
+        let header = flowbound_messages::Header { seq: 1, tick: 5, ..Default::default() };
+        let state = JointState { header, q: boom.q_home, valid: 1, ..Default::default() };
+        let demand = VelocityDemand { header, qd_req: [0.0, 0.5, 0.0, 0.0], s: 1.0, ..Default::default() };
+        (stage, demand, state)
+    }
+
+    #[test]
+    fn policy_drops_bad_and_mismatched_inputs() {
+        let (mut stage, mut demand, mut state) = policy_inputs();
+        let mut out = Default::default();
+        let supply = SupplyLimit::default();
+        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Publish(demand.header));
+        demand.qd_req[0] = f64::NAN;
+        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Drop(InputFault::NonFinite));
+        demand.qd_req[0] = 0.0;
+        state.valid = 0;
+        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Drop(InputFault::Invalid));
+        state.valid = 1;
+        state.header.tick = 4;
+        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Drop(InputFault::Mismatched));
+    }
+
+    #[test]
+    fn live_supply_limit_lowers_never_raises_and_bad_ones_are_ignored() {
+        let (mut stage, demand, state) = policy_inputs();
+        let mut out: <FlowStage as Stage>::Outputs = Default::default();
+        let configured = stage.pump_limit.at(0.0);
+        let header = |seq| flowbound_messages::Header { seq, ..Default::default() };
+        // Lower: enforced.
+        let low = SupplyLimit { header: header(1), limit_m3s: configured / 4.0 };
+        stage.step(&demand, &(state, low), &mut out);
+        assert_eq!(out.2.pump_limit_m3s, configured / 4.0);
+        assert!(out.2.flow_cmd_total_m3s <= configured / 4.0 * (1.0 + 1e-12));
+        // Higher than the schedule: the schedule stays.
+        let high = SupplyLimit { header: header(2), limit_m3s: configured * 3.0 };
+        stage.step(&demand, &(state, high), &mut out);
+        assert_eq!(out.2.pump_limit_m3s, configured);
+        // NaN: ignored, counted, the last good one (the high one) stays.
+        let nan = SupplyLimit { header: header(3), limit_m3s: f64::NAN };
+        assert_eq!(
+            stage.step(&demand, &(state, nan), &mut out),
+            Outcome::PublishDespite(demand.header, InputFault::NonFinite)
+        );
+        assert_eq!(out.2.pump_limit_m3s, configured);
+        assert!(out.0.is_finite());
+        let neg = SupplyLimit { header: header(4), limit_m3s: -1.0 };
+        assert!(matches!(stage.step(&demand, &(state, neg), &mut out), Outcome::PublishDespite(..)));
     }
 }

@@ -22,7 +22,8 @@
 //! of the same cycle, so the stage stays a pure function of its inputs.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JOINTS, JointState, PathProgress, VelocityDemand};
+use flowbound_messages::{JOINTS, JointState, PathProgress, Topic, VelocityDemand};
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::{Geometry, Jacobian};
 use flowbound_model::trajectory::SquarePath;
@@ -78,7 +79,10 @@ pub struct IkStage {
     q_min: [f64; JOINTS],
     q_max: [f64; JOINTS],
     params: IkConfig,
-    seq: u64,
+    /// The last good path progress, and the sequence number of the last
+    /// progress message looked at.
+    progress: PathProgress,
+    progress_seen: u64,
 }
 
 impl IkStage {
@@ -90,7 +94,8 @@ impl IkStage {
             q_min: boom.q_min,
             q_max: boom.q_max,
             params: params.clone(),
-            seq: 0,
+            progress: PathProgress::default(),
+            progress_seen: 0,
         }
     }
 
@@ -113,19 +118,19 @@ impl IkStage {
     }
 
     /// One cycle: the joint state and the latest path progress in, the
-    /// velocity demand out. No allocation.
-    pub fn step(
+    /// velocity demand out (its header left for the runtime to stamp). No
+    /// allocation.
+    pub fn compute(
         &mut self,
         state: &JointState,
         progress: &PathProgress,
         demand: &mut VelocityDemand,
     ) {
-        self.seq += 1;
         let sample = self.path.sample(progress.s);
         let tcp = DVec3::from_array(state.tcp);
         let v = sample.velocity + (sample.position - tcp) * self.params.position_gain_per_s;
         *demand = VelocityDemand {
-            header: Header::derived(&state.header, self.seq),
+            header: Default::default(),
             qd_req: self.joint_velocities(&state.q, v),
             tcp_ref: sample.position.to_array(),
             tcp: state.tcp,
@@ -151,6 +156,86 @@ pub fn solve_pose(stage: &IkStage, seed: [f64; JOINTS], target: DVec3) -> ([f64;
     }
     let err = (target - stage.geometry.forward(&q)).length();
     (q, err)
+}
+
+/// The path is unreachable from the home pose.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error(
+    "the path start {start:?} m cannot be reached from the home pose (remaining error {error_mm:.1} mm)"
+)]
+pub struct UnreachableStart {
+    /// The first corner.
+    pub start: [f64; 3],
+    /// What is left after solving, mm.
+    pub error_mm: f64,
+}
+
+/// The pose at which the boom starts: the home pose moved onto the path start
+/// by the inverse kinematics' own pseudo-inverse.
+pub fn start_pose(boom: &Boom, params: &IkConfig) -> Result<[f64; JOINTS], UnreachableStart> {
+    let ik = IkStage::new(boom, params);
+    let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
+    if err > 1e-4 {
+        return Err(UnreachableStart {
+            start: boom.path.start().to_array(),
+            error_mm: err * 1e3,
+        });
+    }
+    Ok(q)
+}
+
+/// Policy: an invalid or non-finite joint state publishes nothing (nothing
+/// goes on toward the valves; the valve stage's deadline takes over). A
+/// non-finite path progress is ignored — the last good one is kept — and
+/// counted. A progress that is not from the previous tick (after a gap) is
+/// counted as mismatched and used anyway: the path parameter is the flow
+/// stage's, and the newest one is the best estimate.
+impl Stage for IkStage {
+    const NAME: &'static str = "ik";
+    type Trigger = JointState;
+    type Aux = (PathProgress,);
+    type Outputs = (VelocityDemand,);
+
+    fn build(ctx: &StageContext) -> Result<Self, BuildError> {
+        Ok(IkStage::new(&ctx.boom, &ctx.config.ik))
+    }
+
+    fn step(
+        &mut self,
+        state: &JointState,
+        aux: &(PathProgress,),
+        out: &mut (VelocityDemand,),
+    ) -> Outcome {
+        let latest = aux.0;
+        let mut fault = None;
+        if latest.header.seq != 0 && latest.header.seq != self.progress_seen {
+            self.progress_seen = latest.header.seq;
+            if latest.is_finite() {
+                self.progress = latest;
+            } else {
+                fault = Some(InputFault::NonFinite);
+            }
+        }
+        if !state.is_finite() {
+            return Outcome::Drop(InputFault::NonFinite);
+        }
+        if state.valid == 0 {
+            return Outcome::Drop(InputFault::Invalid);
+        }
+        if fault.is_none() && state.header.tick > 0 && self.progress.header.tick + 1 != state.header.tick {
+            fault = Some(InputFault::Mismatched);
+        }
+        let progress = self.progress;
+        self.compute(state, &progress, &mut out.0);
+        match fault {
+            None => Outcome::Publish(state.header),
+            Some(f) => Outcome::PublishDespite(state.header, f),
+        }
+    }
+
+    fn inject_fault(out: &mut (VelocityDemand,)) {
+        out.0.qd_req[1] = f64::NAN;
+    }
 }
 
 #[cfg(test)]
@@ -259,12 +344,70 @@ mod tests {
             ..Default::default()
         };
         let mut demand = VelocityDemand::default();
-        ik.step(&state, &progress, &mut demand);
+        ik.compute(&state, &progress, &mut demand);
         let sample = boom.path.sample(2.0);
         assert_eq!(demand.tcp_ref, sample.position.to_array());
         let jac = boom.geometry.jacobian(&q);
         let v = jac * SVector::<f64, JOINTS>::from_column_slice(&demand.qd_req);
         let expected = sample.velocity + (sample.position - tcp) * 2.0;
         assert!((DVec3::new(v[0], v[1], v[2]) - expected).length() < 1e-9);
+    }
+}
+
+#[cfg(test)]
+mod policy_tests {
+    use super::*;
+    use flowbound_messages::Header;
+    use flowbound_model::Config;
+
+    fn setup() -> (IkStage, JointState) {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let ik = IkStage::new(&boom, &c.ik);
+        let q = start_pose(&boom, &c.ik).unwrap();
+        let state = JointState {
+            header: Header { seq: 1, tick: 1, ..Default::default() },
+            q,
+            tcp: boom.geometry.forward(&q).to_array(),
+            valid: 1,
+            ..Default::default()
+        };
+        (ik, state)
+    }
+
+    #[test]
+    fn bad_state_publishes_nothing() {
+        let (mut ik, mut state) = setup();
+        let mut out = Default::default();
+        state.q[2] = f64::NAN;
+        assert_eq!(ik.step(&state, &Default::default(), &mut out), Outcome::Drop(InputFault::NonFinite));
+        state.q[2] = 0.0;
+        state.valid = 0;
+        assert_eq!(ik.step(&state, &Default::default(), &mut out), Outcome::Drop(InputFault::Invalid));
+    }
+
+    #[test]
+    fn non_finite_progress_is_ignored_and_the_last_good_one_kept() {
+        let (mut ik, state) = setup();
+        let mut out = Default::default();
+        let good = PathProgress { header: Header { seq: 1, tick: 0, ..Default::default() }, s: 1.5, ..Default::default() };
+        assert_eq!(ik.step(&state, &(good,), &mut out), Outcome::Publish(state.header));
+        assert_eq!(out.0.s, 1.5);
+        let bad = PathProgress { header: Header { seq: 2, tick: 1, ..Default::default() }, s: f64::NAN, ..Default::default() };
+        let mut next = state;
+        next.header.tick = 2;
+        assert_eq!(ik.step(&next, &(bad,), &mut out), Outcome::PublishDespite(next.header, InputFault::NonFinite));
+        assert_eq!(out.0.s, 1.5, "kept the last good progress");
+        assert!(out.0.qd_req.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn a_progress_gap_is_counted_and_used() {
+        let (mut ik, mut state) = setup();
+        let mut out = Default::default();
+        let old = PathProgress { header: Header { seq: 1, tick: 3, ..Default::default() }, s: 2.0, ..Default::default() };
+        state.header.tick = 9;
+        assert_eq!(ik.step(&state, &(old,), &mut out), Outcome::PublishDespite(state.header, InputFault::Mismatched));
+        assert_eq!(out.0.s, 2.0);
     }
 }

@@ -7,7 +7,8 @@
 //! unfiltered.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JOINTS, JointState, SensorFrame};
+use flowbound_messages::{JOINTS, JointState, SensorFrame};
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::kinematics::Geometry;
 use flowbound_model::sensors::{Encoder, PressureSensor};
@@ -22,7 +23,6 @@ pub struct SensingStage {
     alpha: f64,
     previous: Option<[f64; JOINTS]>,
     qd: [f64; JOINTS],
-    seq: u64,
 }
 
 impl SensingStage {
@@ -38,7 +38,6 @@ impl SensingStage {
                 - (-2.0 * std::f64::consts::PI * sensors.velocity_filter_hz * boom.dt_s).exp(),
             previous: None,
             qd: [0.0; JOINTS],
-            seq: 0,
         }
     }
 
@@ -50,9 +49,9 @@ impl SensingStage {
 
     /// One cycle. An invalid frame produces an invalid state and resets the
     /// velocity filter; no allocation.
-    pub fn step(&mut self, frame: &SensorFrame, out: &mut JointState) {
-        self.seq += 1;
-        let header = Header::derived(&frame.header, self.seq);
+    /// The header is left for the runtime to stamp.
+    pub fn compute(&mut self, frame: &SensorFrame, out: &mut JointState) {
+        let header = Default::default();
         if frame.valid == 0 || !frame.pump_flow_m3s.is_finite() {
             self.reset();
             *out = JointState {
@@ -88,9 +87,40 @@ impl SensingStage {
     }
 }
 
+/// Policy: an invalid or non-finite frame yields an *invalid* joint state
+/// (published, so the stages downstream see the gap at once and treat it as
+/// missing) and resets the velocity filter. A missing frame publishes
+/// nothing: the next stages' own deadlines take over.
+impl Stage for SensingStage {
+    const NAME: &'static str = "sensing";
+    type Trigger = SensorFrame;
+    type Aux = ();
+    type Outputs = (JointState,);
+
+    fn build(ctx: &StageContext) -> Result<Self, BuildError> {
+        Ok(SensingStage::new(&ctx.boom, &ctx.config.sensors))
+    }
+
+    fn step(&mut self, frame: &SensorFrame, _: &(), out: &mut (JointState,)) -> Outcome {
+        self.compute(frame, &mut out.0);
+        if !frame.pump_flow_m3s.is_finite() {
+            Outcome::Fallback(frame.header, InputFault::NonFinite)
+        } else if frame.valid == 0 {
+            Outcome::Fallback(frame.header, InputFault::Invalid)
+        } else {
+            Outcome::Publish(frame.header)
+        }
+    }
+
+    fn inject_fault(out: &mut (JointState,)) {
+        out.0.q[1] = f64::NAN;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use flowbound_messages::Header;
     use flowbound_model::Config;
 
     #[test]
@@ -119,17 +149,23 @@ mod tests {
                 valid: 1,
                 ..Default::default()
             };
-            stage.step(&frame, &mut out);
+            let mut outs = (JointState::default(),);
+            assert_eq!(Stage::step(&mut stage, &frame, &(), &mut outs), Outcome::Publish(frame.header));
+            out = outs.0;
             for i in 0..JOINTS {
                 assert!((out.q[i] - q[i]).abs() <= enc.resolution_rad() / 2.0 + 1e-12);
             }
         }
         assert!((out.qd[1] - qd).abs() < 0.02, "{}", out.qd[1]);
         assert!(out.qd[0].abs() < 1e-12);
-        assert_eq!(out.header.tick, 1999);
         let tcp = boom.geometry.forward(&out.q);
         assert_eq!(out.tcp, tcp.to_array());
-        stage.step(&SensorFrame::default(), &mut out);
-        assert_eq!(out.valid, 0);
+        let mut outs = (out,);
+        let bad = SensorFrame::default();
+        assert_eq!(
+            Stage::step(&mut stage, &bad, &(), &mut outs),
+            Outcome::Fallback(bad.header, InputFault::Invalid)
+        );
+        assert_eq!(outs.0.valid, 0);
     }
 }

@@ -9,12 +9,16 @@
 //! feed-forward, which the dead-zone inversion maps past the spool's
 //! dead-zone. The result is saturated to [−1, 1].
 //!
-//! If an input is missing, late or not finite, the caller sends
-//! [`ValveCommand::neutral`] and calls [`ValveStage::reset`]; the stage never
-//! produces a command from a bad input.
+//! Its input policy (the [`Stage`] implementation, run by every deployment
+//! and by the offline simulation): if an input is missing, late, of another
+//! tick or not finite, it publishes [`ValveCommand::neutral`], and again every
+//! period until good inputs return; after `command_timeout_periods` neutral
+//! periods in a row it also forgets its joint reference. It never produces a
+//! command from a bad input, and sends neutral once more when the run stops.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JOINTS, JointState, ValveCommand, VelocityCommand};
+use flowbound_messages::{Header, JOINTS, JointState, Topic, ValveCommand, VelocityCommand};
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::{Boom, ValveControlConfig};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::units::deg_to_rad;
@@ -47,7 +51,11 @@ pub struct ValveStage {
     max_error: f64,
     blend: f64,
     q_ref: Option<[f64; JOINTS]>,
-    seq: u64,
+    /// Neutral periods in a row, and after how many the reference is reset.
+    consecutive_neutral: u64,
+    reset_after: u64,
+    /// The header of the last output, for the final neutral command.
+    last_source: Header,
 }
 
 impl ValveStage {
@@ -63,8 +71,17 @@ impl ValveStage {
             max_error: deg_to_rad(control.max_position_error_deg),
             blend: control.dead_zone_blend,
             q_ref: None,
-            seq: 0,
+            consecutive_neutral: 0,
+            reset_after: 2,
+            last_source: Header::default(),
         }
+    }
+
+    /// Forget the joint reference after this many neutral periods in a row
+    /// (`[stack] command_timeout_periods`: as long as the plant's watchdog).
+    pub fn with_reset_after(mut self, periods: u64) -> Self {
+        self.reset_after = periods.max(1);
+        self
     }
 
     /// Forgets the joint reference; the next valid cycle starts from the
@@ -74,9 +91,9 @@ impl ValveStage {
     }
 
     /// One cycle: the joint state and velocity command of the same tick in,
-    /// spool commands out. No allocation.
-    pub fn step(&mut self, state: &JointState, command: &VelocityCommand, out: &mut ValveCommand) {
-        self.seq += 1;
+    /// spool commands out (the header left for the runtime to stamp). No
+    /// allocation.
+    pub fn compute(&mut self, state: &JointState, command: &VelocityCommand, out: &mut ValveCommand) {
         let q_ref = self.q_ref.get_or_insert(state.q);
         let mut spool = [0.0; JOINTS];
         for i in 0..JOINTS {
@@ -95,11 +112,70 @@ impl ValveStage {
                 .clamp(q - self.max_error, q + self.max_error);
         }
         *out = ValveCommand {
-            header: Header::derived(&command.header, self.seq),
+            header: Header::default(),
             spool,
             valid: 1,
             reserved: 0,
         };
+    }
+}
+
+impl ValveStage {
+    /// The safe state: neutral spools for `source`'s tick. A short gap keeps
+    /// the joint reference (its band bounds it anyway), so a late message the
+    /// plant still received in time changes nothing; an outage as long as the
+    /// plant's watchdog restarts from the measured pose.
+    fn neutral(&mut self, source: Header, fault: InputFault, out: &mut ValveCommand) -> Outcome {
+        self.consecutive_neutral += 1;
+        if self.consecutive_neutral >= self.reset_after {
+            self.reset();
+        }
+        *out = ValveCommand::neutral(Header::default());
+        self.last_source = source;
+        Outcome::Fallback(source, fault)
+    }
+}
+
+impl Stage for ValveStage {
+    const NAME: &'static str = "valve";
+    type Trigger = VelocityCommand;
+    type Aux = (JointState,);
+    type Outputs = (ValveCommand,);
+
+    fn build(ctx: &StageContext) -> Result<Self, BuildError> {
+        let c = &ctx.config;
+        Ok(ValveStage::new(&ctx.boom, &c.valve_control, c.valves.dead_zone)
+            .with_reset_after(c.stack.command_timeout_periods as u64))
+    }
+
+    fn step(&mut self, cmd: &VelocityCommand, aux: &(JointState,), out: &mut (ValveCommand,)) -> Outcome {
+        let state = &aux.0;
+        if !cmd.is_finite() || !state.is_finite() {
+            return self.neutral(cmd.header, InputFault::NonFinite, &mut out.0);
+        }
+        if state.valid == 0 {
+            return self.neutral(cmd.header, InputFault::Invalid, &mut out.0);
+        }
+        if state.header.tick != cmd.header.tick {
+            return self.neutral(cmd.header, InputFault::Mismatched, &mut out.0);
+        }
+        self.compute(state, cmd, &mut out.0);
+        if !out.0.is_finite() {
+            // Never reached with finite inputs; a last guard before the valves.
+            return self.neutral(cmd.header, InputFault::NonFinite, &mut out.0);
+        }
+        self.consecutive_neutral = 0;
+        self.last_source = cmd.header;
+        Outcome::Publish(cmd.header)
+    }
+
+    fn on_missing(&mut self, aux: &(JointState,), out: &mut (ValveCommand,)) -> Outcome {
+        self.neutral(aux.0.header, InputFault::Missing, &mut out.0)
+    }
+
+    fn on_stop(&mut self, out: &mut (ValveCommand,)) -> Option<Header> {
+        out.0 = ValveCommand::neutral(Header::default());
+        Some(self.last_source)
     }
 }
 
@@ -145,7 +221,7 @@ mod tests {
             ..Default::default()
         };
         let mut out = ValveCommand::default();
-        stage.step(&state, &cmd, &mut out);
+        stage.compute(&state, &cmd, &mut out);
         assert!(
             (out.spool[1] - (0.3 + 0.7 * 0.5)).abs() < 1e-9,
             "{:?}",
@@ -158,7 +234,7 @@ mod tests {
             qd_cmd: [5.0, -5.0, 5.0, -5.0],
             ..Default::default()
         };
-        stage.step(&state, &cmd, &mut out);
+        stage.compute(&state, &cmd, &mut out);
         assert!(out.spool.iter().all(|s| s.abs() <= 1.0));
         assert_eq!(out.spool[0], 1.0);
         assert_eq!(out.spool[1], -1.0);
@@ -176,14 +252,79 @@ mod tests {
         };
         let cmd = VelocityCommand::default();
         let mut out = ValveCommand::default();
-        stage.step(&state, &cmd, &mut out);
+        stage.compute(&state, &cmd, &mut out);
         // The boom sagged by 0.01 rad on the lift: the stage pushes it back up.
         state.q[1] -= 0.01;
-        stage.step(&state, &cmd, &mut out);
+        stage.compute(&state, &cmd, &mut out);
         assert!(out.spool[1] > 0.0);
         // After a reset the reference is the new pose: no correction.
         stage.reset();
-        stage.step(&state, &cmd, &mut out);
+        stage.compute(&state, &cmd, &mut out);
         assert_eq!(out.spool[1], 0.0);
+    }
+}
+
+#[cfg(test)]
+mod policy_tests {
+    use super::*;
+    use flowbound_model::Config;
+
+    fn setup() -> (ValveStage, VelocityCommand, JointState) {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let stage = ValveStage::build(&StageContext::new(c)).unwrap();
+        let header = Header { seq: 1, tick: 7, ..Default::default() };
+        let state = JointState { header, q: boom.q_home, valid: 1, ..Default::default() };
+        let cmd = VelocityCommand { header, qd_cmd: [0.0, 0.2, -0.1, 0.0], s_dot: 1.0, s: 1.0 };
+        (stage, cmd, state)
+    }
+
+    fn is_neutral(v: &ValveCommand) -> bool {
+        v.valid == 0 && v.spool == [0.0; JOINTS]
+    }
+
+    #[test]
+    fn good_inputs_command_the_spools() {
+        let (mut stage, cmd, state) = setup();
+        let mut out = Default::default();
+        assert_eq!(stage.step(&cmd, &(state,), &mut out), Outcome::Publish(cmd.header));
+        assert_eq!(out.0.valid, 1);
+        assert!(out.0.spool[1] != 0.0);
+    }
+
+    #[test]
+    fn every_bad_input_gives_neutral() {
+        let (mut stage, cmd, state) = setup();
+        let mut out = Default::default();
+        let mut nan = cmd;
+        nan.qd_cmd[2] = f64::NAN;
+        assert_eq!(stage.step(&nan, &(state,), &mut out), Outcome::Fallback(nan.header, InputFault::NonFinite));
+        assert!(is_neutral(&out.0));
+        let mut inf_state = state;
+        inf_state.q[0] = f64::INFINITY;
+        assert!(matches!(stage.step(&cmd, &(inf_state,), &mut out), Outcome::Fallback(_, InputFault::NonFinite)));
+        assert!(is_neutral(&out.0));
+        let mut other_tick = state;
+        other_tick.header.tick = 6;
+        assert!(matches!(stage.step(&cmd, &(other_tick,), &mut out), Outcome::Fallback(_, InputFault::Mismatched)));
+        assert!(is_neutral(&out.0));
+        assert!(matches!(stage.on_missing(&(state,), &mut out), Outcome::Fallback(_, InputFault::Missing)));
+        assert!(is_neutral(&out.0));
+        assert!(stage.on_stop(&mut out).is_some());
+        assert!(is_neutral(&out.0));
+    }
+
+    #[test]
+    fn a_long_outage_resets_the_reference() {
+        let (mut stage, cmd, state) = setup();
+        let mut out = Default::default();
+        stage.step(&cmd, &(state,), &mut out);
+        assert!(stage.q_ref.is_some());
+        stage.on_missing(&(state,), &mut out);
+        assert!(stage.q_ref.is_some(), "one missed period keeps the reference");
+        stage.on_missing(&(state,), &mut out);
+        assert!(stage.q_ref.is_none(), "command_timeout_periods (2) in a row reset it");
+        stage.step(&cmd, &(state,), &mut out);
+        assert_eq!(stage.consecutive_neutral, 0);
     }
 }

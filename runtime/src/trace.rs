@@ -7,7 +7,9 @@
 
 use std::io::{self, Write};
 
-use flowbound_messages::{JOINTS, JointState, ValveCommand, VelocityCommand, VelocityDemand};
+use flowbound_messages::{
+    FlowDiagnostics, JOINTS, JointState, ValveCommand, VelocityCommand, VelocityDemand,
+};
 use flowbound_model::units::m3s_to_lpm;
 
 /// One control cycle. Angles rad, joint velocities rad/s, positions m, flows l/min.
@@ -54,6 +56,7 @@ impl TraceRow {
         state: &JointState,
         demand: &VelocityDemand,
         command: &VelocityCommand,
+        diagnostics: &FlowDiagnostics,
         valve: &ValveCommand,
     ) -> Self {
         let tick = state.header.tick;
@@ -69,10 +72,10 @@ impl TraceRow {
             q: state.q,
             qd_req: demand.qd_req,
             qd_cmd: command.qd_cmd,
-            flow_req_lpm: command.flow_req_m3s.map(m3s_to_lpm),
-            flow_req_total_lpm: m3s_to_lpm(command.flow_req_total_m3s),
-            flow_cmd_total_lpm: m3s_to_lpm(command.flow_cmd_total_m3s),
-            pump_limit_lpm: m3s_to_lpm(command.pump_limit_m3s),
+            flow_req_lpm: diagnostics.flow_req_m3s.map(m3s_to_lpm),
+            flow_req_total_lpm: m3s_to_lpm(diagnostics.flow_req_total_m3s),
+            flow_cmd_total_lpm: m3s_to_lpm(diagnostics.flow_cmd_total_m3s),
+            pump_limit_lpm: m3s_to_lpm(diagnostics.pump_limit_m3s),
             pump_flow_lpm: m3s_to_lpm(state.pump_flow_m3s),
             tcp: state.tcp,
             reference: demand.tcp_ref,

@@ -1,8 +1,15 @@
-//! `flowbound launch`: starts the five stage processes under a fresh iceoryx2
-//! prefix, starts the clock once every stage is connected, records the trace,
-//! shows progress, stops everything cleanly (at the end of the path, after
-//! `--duration`, on Ctrl-C, or when a stage dies), removes the shared memory it
-//! created and writes the report.
+//! `flowbound launch`: the launcher and supervisor. It removes what dead runs
+//! left in shared memory, starts the stack in the configured deployment (five
+//! stage processes, or one `flowbound-stack` process running threads or one
+//! lockstep thread) plus any `[[stack.stage]]` extras under a fresh iceoryx2
+//! prefix, starts the clock once every stage is connected, records the
+//! trace, shows progress, stops everything cleanly (at the end of the path,
+//! after `--duration`, on Ctrl-C, or when any supervised process dies),
+//! removes the shared memory it created and writes the report.
+//!
+//! The stages cannot be orphaned: each watches the launcher
+//! ([`crate::signals::watch_supervisor`]) and, should it die — even by
+//! SIGKILL — puts its outputs to the safe state, writes its report and exits.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -13,14 +20,17 @@ use std::time::{Duration, Instant};
 
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
-    JointState, PathProgress, SensorFrame, ValveCommand, VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
+    VelocityCommand, VelocityDemand,
 };
-use flowbound_model::config::{Boom, Config, PlantKind};
+use flowbound_model::config::{Boom, Config, Deployment, ExtraStage, PlantKind};
+use flowbound_model::units::m3s_to_lpm;
 use serde::Serialize;
 
-use super::hist::HistogramSummary;
-use super::signals;
-use super::stages::{Stage, StageReport, plant_binary, ready_path};
+use crate::cleanup::{self, Removed};
+use crate::hist::HistogramSummary;
+use crate::runner::{StageId, StageReport, plant_binary, ready_path};
+use crate::signals;
 use crate::trace::{self, TraceRow};
 
 /// How a launch is run.
@@ -37,7 +47,9 @@ pub struct LaunchOptions {
     /// Where the stage binaries are (default: beside the running executable).
     pub bin_dir: Option<PathBuf>,
     /// Hidden, for fault tests: (stage, spec) passed as `--fault spec`.
-    pub fault: Option<(Stage, String)>,
+    pub fault: Option<(StageId, String)>,
+    /// How the stages are deployed (`[stack] deployment`, `--deployment`).
+    pub deployment: Deployment,
     /// Show a status line while running.
     pub progress: bool,
     /// Which first process talks to the boom.
@@ -103,6 +115,14 @@ pub struct LaunchReport {
     pub failure: Option<String>,
     /// The signal (SIGINT 2, SIGTERM 15) that stopped the run early, if one did.
     pub stopped_by_signal: Option<i32>,
+    /// The deployment that ran.
+    pub deployment: String,
+    /// Whole periods the clock skipped after stalls (`[stack] overrun = "skip"`).
+    pub skipped_periods: u64,
+    /// What this launch removed of dead runs before it started.
+    pub dead_runs_removed: Vec<Removed>,
+    /// Live supply limits received (`SupplyLimit` messages).
+    pub supply_limits: u64,
     /// The iceoryx2 prefix used (removed at the end).
     pub prefix: String,
     /// Shared-memory files left behind for the prefix after clean-up (0 expected).
@@ -122,6 +142,7 @@ struct Partial {
     state: Option<JointState>,
     demand: Option<VelocityDemand>,
     command: Option<VelocityCommand>,
+    diagnostics: Option<FlowDiagnostics>,
     valve: Option<ValveCommand>,
     progress: Option<PathProgress>,
 }
@@ -133,8 +154,12 @@ struct Recorder {
     states: Receiver<JointState>,
     demands: Receiver<VelocityDemand>,
     commands: Receiver<VelocityCommand>,
+    diagnostics: Receiver<FlowDiagnostics>,
     valves: Receiver<ValveCommand>,
     progress: Receiver<PathProgress>,
+    supplies: Receiver<SupplyLimit>,
+    supply_log: BufWriter<File>,
+    supply_count: u64,
     pending: BTreeMap<u64, Partial>,
     frame_times: BTreeMap<u64, u64>,
     trace: BufWriter<File>,
@@ -165,13 +190,20 @@ impl Recorder {
             "tick,seq,published_ns,valid,spool_1,spool_2,spool_3,spool_4"
         )
         .map_err(io(&valve_path))?;
+        let supply_path = out.join("supply_limits.csv");
+        let mut supply_log = BufWriter::new(File::create(&supply_path).map_err(io(&supply_path))?);
+        writeln!(supply_log, "tick,seq,published_ns,limit_lpm").map_err(io(&supply_path))?;
         Ok(Recorder {
             frames: Receiver::polling(&node, RECORDER_BUFFER)?,
             states: Receiver::polling(&node, RECORDER_BUFFER)?,
             demands: Receiver::polling(&node, RECORDER_BUFFER)?,
             commands: Receiver::polling(&node, RECORDER_BUFFER)?,
+            diagnostics: Receiver::polling(&node, RECORDER_BUFFER)?,
             valves: Receiver::polling(&node, RECORDER_BUFFER)?,
             progress: Receiver::polling(&node, RECORDER_BUFFER)?,
+            supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
+            supply_log,
+            supply_count: 0,
             _node: node,
             pending: BTreeMap::new(),
             frame_times: BTreeMap::new(),
@@ -205,6 +237,22 @@ impl Recorder {
         }
         while let Some(m) = self.commands.next()? {
             self.pending.entry(m.header.tick).or_default().command = Some(m);
+        }
+        while let Some(m) = self.diagnostics.next()? {
+            self.pending.entry(m.header.tick).or_default().diagnostics = Some(m);
+        }
+        while let Some(m) = self.supplies.next()? {
+            let p = Path::new("supply_limits.csv");
+            writeln!(
+                self.supply_log,
+                "{},{},{},{:?}",
+                m.header.tick,
+                m.header.seq,
+                m.header.published_ns,
+                m3s_to_lpm(m.limit_m3s)
+            )
+            .map_err(io(p))?;
+            self.supply_count += 1;
         }
         while let Some(m) = self.progress.next()? {
             self.pending.entry(m.header.tick).or_default().progress = Some(m);
@@ -241,6 +289,7 @@ impl Recorder {
             let complete = part.state.is_some()
                 && part.demand.is_some()
                 && part.command.is_some()
+                && part.diagnostics.is_some()
                 && part.valve.is_some()
                 && part.progress.is_some();
             if !complete {
@@ -257,10 +306,11 @@ impl Recorder {
                 continue;
             }
             let part = self.pending.remove(&tick).expect("present");
-            let (st, de, co, va, pr) = (
+            let (st, de, co, di, va, pr) = (
                 part.state.unwrap(),
                 part.demand.unwrap(),
                 part.command.unwrap(),
+                part.diagnostics.unwrap(),
                 part.valve.unwrap(),
                 part.progress.unwrap(),
             );
@@ -273,7 +323,7 @@ impl Recorder {
             if self.complete_tick.is_some() && !record_past_completion {
                 continue;
             }
-            let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &va);
+            let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &di, &va);
             row.write_csv(&mut self.trace).map_err(io(p))?;
             self.rows += 1;
             self.next_tick = tick + 1;
@@ -289,15 +339,36 @@ impl Recorder {
 
     fn flush(&mut self) -> Result<(), LaunchError> {
         self.trace.flush().map_err(io(Path::new("trace.csv")))?;
+        self.supply_log
+            .flush()
+            .map_err(io(Path::new("supply_limits.csv")))?;
         self.valve_log
             .flush()
             .map_err(io(Path::new("valve_commands.csv")))
     }
 }
 
-/// A started stage process.
+/// A process to start and supervise: a stage binary, the one-process stack,
+/// or an extra stage.
+struct Unit {
+    /// Its name in messages ("stage ik was killed by signal 9").
+    name: String,
+    /// The binary.
+    binary: PathBuf,
+    /// Arguments before the common stage arguments.
+    args: Vec<String>,
+    /// Arguments after `--` (an extra stage's own options).
+    stage_args: Vec<String>,
+    /// Ready markers it writes once its ports are open.
+    ready: Vec<String>,
+    /// The fault spec to pass (`--fault`), tests only.
+    fault: Option<String>,
+}
+
+/// A started process.
 struct Proc {
-    stage: Stage,
+    name: String,
+    ready: Vec<String>,
     child: Child,
     status: Option<ExitStatus>,
 }
@@ -338,71 +409,143 @@ fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
     }
 }
 
-fn spawn(
-    stage: Stage,
-    dir: &Path,
-    config_file: &Path,
-    prefix: &str,
-    opts: &LaunchOptions,
-) -> Result<Proc, LaunchError> {
-    let name = match stage {
-        Stage::Plant => plant_binary(opts.plant).to_string(),
-        other => format!("flowbound-{}", other.name()),
+/// The processes of `deployment`, in start order: extras and downstream
+/// stages first, the clock last, once every stage is connected.
+fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
+    let fault_for = |name: &str| {
+        opts.fault
+            .as_ref()
+            .filter(|(s, _)| s.name() == name)
+            .map(|(_, spec)| spec.clone())
     };
-    let bin = dir.join(name);
-    let mut cmd = Command::new(&bin);
-    cmd.arg("--config")
+    let mut units: Vec<Unit> = config
+        .stack
+        .stage
+        .iter()
+        .map(|x: &ExtraStage| {
+            let binary = Path::new(&x.binary);
+            Unit {
+                name: x.name.clone(),
+                binary: if binary.is_absolute() {
+                    binary.to_path_buf()
+                } else {
+                    dir.join(binary)
+                },
+                args: vec!["--name".into(), x.name.clone()],
+                stage_args: x.args.clone(),
+                ready: vec![x.name.clone()],
+                fault: None,
+            }
+        })
+        .collect();
+    match opts.deployment {
+        Deployment::Processes => {
+            for id in [StageId::Valve, StageId::Flow, StageId::Ik, StageId::Sensing, StageId::Plant] {
+                let binary = match id {
+                    StageId::Plant => plant_binary(opts.plant).to_string(),
+                    other => format!("flowbound-{}", other.name()),
+                };
+                let mut args = Vec::new();
+                if opts.unscaled && id == StageId::Flow {
+                    args.push("--unscaled".into());
+                }
+                units.push(Unit {
+                    name: id.name().into(),
+                    binary: dir.join(binary),
+                    args,
+                    stage_args: Vec::new(),
+                    ready: vec![id.name().into()],
+                    fault: fault_for(id.name()),
+                });
+            }
+        }
+        d => {
+            let plant = match opts.plant {
+                PlantKind::Sim => "sim",
+                PlantKind::Udp => "udp",
+                PlantKind::Socketcan => "socketcan",
+            };
+            let mut args = vec![
+                "--deployment".to_string(),
+                d.name().to_string(),
+                "--plant".into(),
+                plant.into(),
+            ];
+            if opts.unscaled {
+                args.push("--unscaled".into());
+            }
+            let fault = opts.fault.as_ref().map(|(s, spec)| {
+                args.push("--name".into());
+                args.push(s.name().into());
+                spec.clone()
+            });
+            units.push(Unit {
+                name: format!("stack ({})", d.name()),
+                binary: dir.join("flowbound-stack"),
+                args,
+                stage_args: Vec::new(),
+                ready: StageId::ALL.iter().map(|s| s.name().to_string()).collect(),
+                fault,
+            });
+        }
+    }
+    units
+}
+
+fn spawn(unit: Unit, config_file: &Path, prefix: &str, opts: &LaunchOptions) -> Result<Proc, LaunchError> {
+    let mut cmd = Command::new(&unit.binary);
+    cmd.args(&unit.args)
+        .arg("--config")
         .arg(config_file)
         .arg("--prefix")
         .arg(prefix)
         .arg("--out")
-        .arg(&opts.out);
+        .arg(&opts.out)
+        .arg("--supervisor")
+        .arg(std::process::id().to_string());
     if opts.rt {
         cmd.arg("--rt");
     }
-    if opts.unscaled && stage == Stage::Flow {
-        cmd.arg("--unscaled");
+    if let Some(a) = opts.udp_bind {
+        cmd.arg("--udp-bind").arg(a.to_string());
     }
-    if stage == Stage::Plant {
-        if let Some(a) = opts.udp_bind {
-            cmd.arg("--udp-bind").arg(a.to_string());
-        }
-        if let Some(a) = opts.udp_peer {
-            cmd.arg("--udp-peer").arg(a.to_string());
-        }
+    if let Some(a) = opts.udp_peer {
+        cmd.arg("--udp-peer").arg(a.to_string());
     }
-    if let Some((s, spec)) = &opts.fault {
-        if *s == stage {
-            cmd.arg("--fault").arg(spec);
-        }
+    if let Some(spec) = &unit.fault {
+        cmd.arg("--fault").arg(spec);
+    }
+    if !unit.stage_args.is_empty() {
+        cmd.arg("--").args(&unit.stage_args);
     }
     cmd.stdin(Stdio::null());
     let child = cmd
         .spawn()
-        .map_err(|e| LaunchError::Start(format!("cannot start {}: {e}", bin.display())))?;
+        .map_err(|e| LaunchError::Start(format!("cannot start {}: {e}", unit.binary.display())))?;
     Ok(Proc {
-        stage,
+        name: unit.name,
+        ready: unit.ready,
         child,
         status: None,
     })
 }
 
-/// Waits until `stage` marked itself ready; fails if it exits first.
+/// Waits until `p` marked itself ready; fails if it exits first.
 fn wait_ready(p: &mut Proc, out: &Path) -> Result<(), LaunchError> {
     let start = Instant::now();
-    while !ready_path(out, p.stage).exists() {
+    while !p.ready.iter().all(|n| ready_path(out, n).exists()) {
         if let Ok(Some(status)) = p.child.try_wait() {
             p.status = Some(status);
             return Err(LaunchError::Start(format!(
                 "stage {} {} before it was ready",
-                p.stage.name(),
+                p.name,
                 describe(&status)
             )));
         }
         if start.elapsed() > Duration::from_secs(20) {
             return Err(LaunchError::Start(format!(
                 "stage {} did not get ready within 20 s",
-                p.stage.name()
+                p.name
             )));
         }
         if signals::stop_requested() {
@@ -464,14 +607,26 @@ pub fn launch(
     let config_file = out.join("config.toml");
     std::fs::write(&config_file, config_text).map_err(io(&config_file))?;
     let boom = config.boom();
+    // Everything dead runs left behind (a launcher killed before it could
+    // clean up), whoever ran them; live runs are not touched.
+    let dead_runs_removed = cleanup::clean_dead_runs();
+    for r in &dead_runs_removed {
+        eprintln!(
+            "flowbound: removed {} shared-memory file(s) of a dead run (prefix {}, process {} is gone)",
+            r.files, r.prefix, r.pid
+        );
+    }
     let prefix = flowbound_ipc::fresh_prefix("fb");
     let ipc = IpcConfig::new(prefix.clone());
     // Clean once, before anything starts: stale resources of dead nodes from
     // earlier runs (a fresh prefix has none of its own).
     let _ = flowbound_ipc::clean_stale(&ipc);
-    let result = run_stack(&boom, &ipc, &config_file, opts);
-    for stage in Stage::ALL {
-        let _ = std::fs::remove_file(ready_path(out, stage));
+    let result = run_stack(config, &boom, &ipc, &config_file, opts);
+    for stage in StageId::ALL {
+        let _ = std::fs::remove_file(ready_path(out, stage.name()));
+    }
+    for x in &config.stack.stage {
+        let _ = std::fs::remove_file(ready_path(out, &x.name));
     }
     let _ = flowbound_ipc::remove_shm(&prefix);
     let shm_left = flowbound_ipc::list_shm(&prefix)
@@ -480,6 +635,7 @@ pub fn launch(
     let mut report = result?;
     report.prefix = prefix;
     report.shm_left = shm_left;
+    report.dead_runs_removed = dead_runs_removed;
     let path = out.join("report.json");
     let json = serde_json::to_string_pretty(&report).expect("report serializes");
     std::fs::write(&path, json + "\n").map_err(io(&path))?;
@@ -487,6 +643,7 @@ pub fn launch(
 }
 
 fn run_stack(
+    config: &Config,
     boom: &Boom,
     ipc: &IpcConfig,
     config_file: &Path,
@@ -498,14 +655,8 @@ fn run_stack(
     let mut procs: Vec<Proc> = Vec::new();
     // Downstream first; the clock (plant) last, once every stage is connected.
     let start_result = (|| {
-        for stage in [
-            Stage::Valve,
-            Stage::Flow,
-            Stage::Ik,
-            Stage::Sensing,
-            Stage::Plant,
-        ] {
-            procs.push(spawn(stage, &dir, config_file, &ipc.prefix, opts)?);
+        for unit in units(config, &dir, opts) {
+            procs.push(spawn(unit, config_file, &ipc.prefix, opts)?);
             let p = procs.last_mut().expect("just pushed");
             wait_ready(p, out)?;
         }
@@ -533,7 +684,7 @@ fn run_stack(
             for p in procs.iter_mut() {
                 if let Ok(Some(status)) = p.child.try_wait() {
                     p.status = Some(status);
-                    failure = Some(format!("stage {} {}", p.stage.name(), describe(&status)));
+                    failure = Some(format!("stage {} {}", p.name, describe(&status)));
                     // Let the survivors reach and record their safe state.
                     stop_reason_after = Some(Instant::now() + Duration::from_millis(100));
                     break;
@@ -576,25 +727,30 @@ fn run_stack(
 
     let mut stages = BTreeMap::new();
     let mut histograms = BTreeMap::new();
-    for stage in Stage::ALL {
-        let path = out.join(format!("stage-{}.json", stage.name()));
+    let names = StageId::ALL
+        .iter()
+        .map(|s| s.name().to_string())
+        .chain(config.stack.stage.iter().map(|x| x.name.clone()));
+    for name in names {
+        let path = out.join(format!("stage-{name}.json"));
         if let Ok(text) = std::fs::read_to_string(&path) {
             if let Ok(r) = serde_json::from_str::<StageReport>(&text) {
                 for (name, h) in &r.histograms {
                     histograms.insert(name.clone(), h.clone());
                 }
-                stages.insert(stage.name().to_string(), r);
+                stages.insert(name.clone(), r);
             }
         }
     }
     for p in &procs {
         if let Some(status) = &p.status {
             if !status.success() && failure.is_none() {
-                failure = Some(format!("stage {} {}", p.stage.name(), describe(status)));
+                failure = Some(format!("stage {} {}", p.name, describe(status)));
             }
         }
     }
     let plant = stages.get("plant");
+    let skipped_periods = plant.map(|p| p.skipped_periods).unwrap_or(0);
     let completed = recorder.complete_tick.is_some();
     let wall_s = started.elapsed().as_secs_f64();
     let (stages_cpu_s, launcher_cpu_s) = (
@@ -623,6 +779,10 @@ fn run_stack(
         cpu_percent_of_one_core: 100.0 * (stages_cpu_s + launcher_cpu_s) / wall_s.max(1e-9),
         failure,
         stopped_by_signal,
+        deployment: opts.deployment.name().into(),
+        skipped_periods,
+        dead_runs_removed: Vec::new(),
+        supply_limits: recorder.supply_count,
         prefix: String::new(),
         shm_left: 0,
     })

@@ -4,33 +4,7 @@
 //! Everything here degrades: where the system refuses (no privilege, no such
 //! CPU) the caller gets a warning naming what was refused and carries on.
 
-pub use flowbound_ipc::monotonic_ns;
-
-/// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns`
-/// (`clock_nanosleep`, TIMER_ABSTIME), resuming after signals. Allocation-free.
-pub fn sleep_until(deadline_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
-    };
-    loop {
-        // SAFETY: plain syscall on a timespec we own.
-        let rc = unsafe {
-            libc::clock_nanosleep(
-                libc::CLOCK_MONOTONIC,
-                libc::TIMER_ABSTIME,
-                &ts,
-                std::ptr::null_mut(),
-            )
-        };
-        if rc != libc::EINTR {
-            return;
-        }
-        if crate::stack::signals::stop_requested() {
-            return;
-        }
-    }
-}
+pub use crate::clock::{monotonic_ns, sleep_until};
 
 /// What the real-time set-up of a process should do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -39,3 +39,27 @@ pub fn request_stop() {
 pub fn last_signal() -> i32 {
     SIGNAL.load(Ordering::Relaxed)
 }
+
+static SUPERVISOR: AtomicI32 = AtomicI32::new(0);
+
+/// Stop this process when its supervisor (the launcher, process `pid`) dies,
+/// however it dies — SIGKILL included: the kernel sends this process SIGTERM
+/// the moment its parent exits (`PR_SET_PDEATHSIG`), which runs the normal
+/// clean stop (safe outputs, reports). If the supervisor is already gone
+/// when this is called, the stop is requested at once.
+pub fn watch_supervisor(pid: u32) {
+    SUPERVISOR.store(pid as i32, Ordering::SeqCst);
+    // SAFETY: prctl with integer arguments.
+    unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0) };
+    // The parent may have died before the prctl took effect.
+    if supervisor_lost() {
+        request_stop();
+    }
+}
+
+/// `true` when a supervisor is watched and is no longer this process's parent.
+pub fn supervisor_lost() -> bool {
+    let pid = SUPERVISOR.load(Ordering::Relaxed);
+    // SAFETY: getppid cannot fail.
+    pid != 0 && unsafe { libc::getppid() } != pid
+}

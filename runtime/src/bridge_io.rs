@@ -14,8 +14,9 @@ use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, 
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
 use flowbound_model::config::{Config, UdpClock};
 
-use super::hist::LatencyHistogram;
-use super::stages::{PlantIo, StageError};
+use crate::hist::LatencyHistogram;
+use crate::plant_io::PlantIo;
+use crate::runner::StageError;
 
 /// The bridges' own timing: command-to-next-sensor round trip and sensor
 /// inter-arrival jitter, recorded into the I/O's two histograms
@@ -188,10 +189,10 @@ impl PlantIo for UdpIo {
 
     fn wait_tick(&mut self, deadline_ns: u64) {
         match self.clock {
-            UdpClock::Own => super::rt::sleep_until(deadline_ns),
+            UdpClock::Own => crate::clock::sleep_until(deadline_ns),
             UdpClock::Remote => {
                 // Follow the remote: wake when its datagram arrives (or at the timeout).
-                let now = super::rt::monotonic_ns();
+                let now = crate::clock::monotonic_ns();
                 let until = deadline_ns.max(now) + self.timeout_ns;
                 let wait = until.saturating_sub(now);
                 let ts = libc::timespec {
@@ -278,7 +279,7 @@ impl CanIo {
             let (ours, theirs) = MemBus::pair();
             let boom = config.boom();
             let q0 =
-                crate::simulate::start_pose(config, &boom).map_err(|e| setup(e.to_string()))?;
+                flowbound_ik::start_pose(&boom, &config.ik).map_err(|e| setup(e.to_string()))?;
             let machine = CanMachine::new(config, q0, theirs).map_err(|e| setup(e.to_string()))?;
             (AnyBus::Mem(ours), Some(machine))
         } else {

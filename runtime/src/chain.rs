@@ -1,0 +1,182 @@
+//! The four downstream stages called in order on one thread: the offline
+//! simulation (`flowbound simulate`, virtual time) and the lockstep
+//! deployment (one real-time thread, real clock) both run this.
+//!
+//! Each stage runs through its [`Stage`] implementation — the same `step`
+//! and input policy as in the multi-process stack — and every output is
+//! stamped with a [`Stamper`], as the runtime's senders do. A stage that
+//! publishes nothing leaves its successor's trigger missing, and the
+//! successor's `on_missing` policy runs, exactly as its deadline would fire
+//! in the stack (so the valve stage's neutral fallback runs here too).
+//!
+//! The timing is the multi-process stack's: the valve command computed from
+//! sensor frame k reaches the plant at tick k+1, and the inverse kinematics
+//! of tick k uses the path progress the flow stage published at tick k−1.
+
+use flowbound_flow::{FlowStage, Mode};
+use flowbound_ik::IkStage;
+use flowbound_messages::{
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
+    VelocityCommand, VelocityDemand,
+};
+use flowbound_sensing::SensingStage;
+use flowbound_stage::{BuildError, Outcome, Stage, StageContext, StampAll, Stamper};
+use flowbound_valve::ValveStage;
+
+use crate::runner::StageReport;
+
+/// One stage with its outputs, stampers and counters.
+pub struct Slot<S: Stage> {
+    /// The stage.
+    pub stage: S,
+    /// Its latest outputs.
+    pub out: S::Outputs,
+    stampers: [Stamper; 3],
+    /// Its counters, in the stage-report format.
+    pub report: StageReport,
+}
+
+impl<S: Stage> Slot<S>
+where
+    S::Outputs: StampAll,
+{
+    fn new(ctx: &StageContext) -> Result<Self, BuildError> {
+        Ok(Slot {
+            stage: S::build(ctx)?,
+            out: S::Outputs::default(),
+            stampers: [Stamper::default(); 3],
+            report: StageReport {
+                stage: S::NAME.into(),
+                ..Default::default()
+            },
+        })
+    }
+
+    /// Runs the stage on `input` (or on its absence), stamps what it
+    /// publishes at `now_ns`, counts faults. `true` if it published.
+    fn run(&mut self, input: Option<&S::Trigger>, aux: &S::Aux, now_ns: u64) -> bool {
+        let outcome = match input {
+            Some(m) => self.stage.step(m, aux, &mut self.out),
+            None => self.stage.on_missing(aux, &mut self.out),
+        };
+        count(&mut self.report, &outcome);
+        match outcome.source() {
+            Some(source) => {
+                self.out.stamp_all(&mut self.stampers, &source, now_ns);
+                self.report.cycles += 1;
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+/// Counts an outcome into a stage report, as the process runner does.
+fn count(r: &mut StageReport, outcome: &Outcome) {
+    use flowbound_stage::InputFault::*;
+    match outcome.fault() {
+        None => {}
+        Some(Missing) => r.missed_inputs += 1,
+        Some(Stale) => r.stale_inputs += 1,
+        Some(Mismatched) => r.mismatched_inputs += 1,
+        Some(NonFinite | Invalid) => r.rejected_inputs += 1,
+    }
+    if matches!(outcome, Outcome::Fallback(..)) {
+        r.neutral_commands += 1;
+    }
+}
+
+/// What one cycle of the chain published.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Published {
+    /// sensing, ik, flow, valve: whether each published this cycle.
+    pub stages: [bool; 4],
+}
+
+/// Sensing, ik, flow and valve in lockstep.
+pub struct Chain {
+    /// The sensing stage.
+    pub sensing: Slot<SensingStage>,
+    /// The inverse kinematics.
+    pub ik: Slot<IkStage>,
+    /// Algorithm 1.
+    pub flow: Slot<FlowStage>,
+    /// Valve control.
+    pub valve: Slot<ValveStage>,
+    /// The latest live supply limit (from an extra stage), if any.
+    pub supply: SupplyLimit,
+}
+
+impl Chain {
+    /// All four stages built from `ctx`.
+    pub fn new(ctx: &StageContext) -> Result<Self, BuildError> {
+        Ok(Chain {
+            sensing: Slot::new(ctx)?,
+            ik: Slot::new(ctx)?,
+            flow: Slot::new(ctx)?,
+            valve: Slot::new(ctx)?,
+            supply: SupplyLimit::default(),
+        })
+    }
+
+    /// A chain for the offline simulation in `mode`.
+    pub fn for_mode(ctx: &StageContext, mode: Mode) -> Result<Self, BuildError> {
+        let mut ctx = ctx.clone();
+        ctx.unscaled = mode == Mode::Unscaled;
+        Chain::new(&ctx)
+    }
+
+    /// One control cycle on `frame` (stamped), every output stamped at
+    /// `now_ns`. No allocation.
+    pub fn cycle(&mut self, frame: &SensorFrame, now_ns: u64) -> Published {
+        let sensed = self.sensing.run(Some(frame), &(), now_ns);
+        let state = self.sensing.out.0;
+        // The progress of the previous cycle, as in the stack.
+        let progress = self.flow.out.1;
+        let demanded = self.ik.run(sensed.then_some(&state), &(progress,), now_ns);
+        let demand = self.ik.out.0;
+        let limited = self
+            .flow
+            .run(demanded.then_some(&demand), &(state, self.supply), now_ns);
+        let command = self.flow.out.0;
+        let valved = self.valve.run(limited.then_some(&command), &(state,), now_ns);
+        Published {
+            stages: [sensed, demanded, limited, valved],
+        }
+    }
+
+    /// The safe output at the stop: the valve stage's final neutral command.
+    pub fn stop(&mut self) -> Option<ValveCommand> {
+        let source = self.valve.stage.on_stop(&mut self.valve.out)?;
+        self.valve
+            .out
+            .stamp_all(&mut self.valve.stampers, &source, 0);
+        self.valve.report.final_safe_output = true;
+        Some(self.valve.out.0)
+    }
+
+    /// The latest joint state.
+    pub fn state(&self) -> &JointState {
+        &self.sensing.out.0
+    }
+    /// The latest velocity demand.
+    pub fn demand(&self) -> &VelocityDemand {
+        &self.ik.out.0
+    }
+    /// The latest velocity command.
+    pub fn command(&self) -> &VelocityCommand {
+        &self.flow.out.0
+    }
+    /// The latest path progress.
+    pub fn progress(&self) -> &PathProgress {
+        &self.flow.out.1
+    }
+    /// The latest flow diagnostics.
+    pub fn diagnostics(&self) -> &FlowDiagnostics {
+        &self.flow.out.2
+    }
+    /// The latest valve command.
+    pub fn valve_command(&self) -> &ValveCommand {
+        &self.valve.out.0
+    }
+}

@@ -1,0 +1,332 @@
+//! The one-process deployments, chosen by `[stack] deployment`:
+//!
+//! - `threads`: one thread per stage, each with its own iceoryx2 node and the
+//!   same ports and loops as the stage processes ([`run_stage`], [`run_clock`]).
+//! - `lockstep`: one real-time thread, clocked like the plant, that calls the
+//!   stages in order every period ([`Chain`]) and republishes every message
+//!   over iceoryx2 for the recorder and any extra stages. The end-to-end
+//!   latency is the sum of the stages' compute.
+//!
+//! The `flowbound-stack` binary runs either under the launcher's supervision;
+//! the five-process deployment needs neither (each stage binary is its own
+//! process).
+
+use std::time::{Duration, Instant};
+
+use flowbound_flow::FlowStage;
+use flowbound_ik::IkStage;
+use flowbound_ipc::{IpcConfig, IpcNode, Receiver, SUBSCRIBER_BUFFER};
+use flowbound_messages::{
+    Topic,
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
+    VelocityCommand, VelocityDemand,
+};
+use flowbound_model::config::{Deployment, PlantKind};
+use flowbound_sensing::SensingStage;
+use flowbound_stage::Stamper;
+use flowbound_valve::ValveStage;
+
+use crate::chain::Chain;
+use crate::clock::monotonic_ns;
+use crate::plant_io::PlantIo;
+use crate::ports::{SendStats, StampedSender};
+use crate::runner::{
+    Meter, StageArgs, StageEnv, StageError, StageId, StageReport, Watchdog, hist_name,
+    open_plant_io, periods_to_skip, ready_path, run_clock, run_stage, write_report,
+};
+use crate::signals;
+
+/// Runs the whole chain in this process in `deployment` (threads or lockstep).
+pub fn run(deployment: Deployment, kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
+    match deployment {
+        Deployment::Threads => run_threads(kind, args),
+        Deployment::Lockstep => run_lockstep(kind, args).map(|_| ()),
+        Deployment::Processes => Err(StageError::Setup(
+            "the processes deployment runs one binary per stage, not flowbound-stack".into(),
+        )),
+    }
+}
+
+fn env_for(id: StageId, args: &StageArgs) -> Result<StageEnv, StageError> {
+    let mut a = args.clone();
+    a.name = Some(id.name().to_string());
+    // Fault injection (`--fault`) is for one stage: the launcher names it.
+    if args.name.as_deref() != Some(id.name()) {
+        a.fault = None;
+    }
+    StageEnv::from_args(id.name(), &a)
+}
+
+/// One thread per stage; the clock starts once the other four are ready.
+/// A stage thread that ends on its own (an error, a panic) stops the rest:
+/// the process then exits non-zero, which the launcher reports as a death.
+fn run_threads(kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
+    type Handle = std::thread::JoinHandle<Result<StageReport, StageError>>;
+    let mut handles: Vec<(&'static str, Handle)> = Vec::new();
+    let spawn = |name: &'static str,
+                 f: Box<dyn FnOnce() -> Result<StageReport, StageError> + Send>|
+     -> Result<Handle, StageError> {
+        std::thread::Builder::new()
+            .name(format!("fb-{name}"))
+            .spawn(f)
+            .map_err(|e| StageError::Setup(format!("cannot start the {name} thread: {e}")))
+    };
+    let envs = [
+        env_for(StageId::Valve, args)?,
+        env_for(StageId::Flow, args)?,
+        env_for(StageId::Ik, args)?,
+        env_for(StageId::Sensing, args)?,
+    ];
+    let [valve, flow, ik, sensing] = envs;
+    let out = args.out.clone();
+    handles.push(("valve", spawn("valve", Box::new(move || run_stage::<ValveStage>(&valve)))?));
+    handles.push(("flow", spawn("flow", Box::new(move || run_stage::<FlowStage>(&flow)))?));
+    handles.push(("ik", spawn("ik", Box::new(move || run_stage::<IkStage>(&ik)))?));
+    handles.push((
+        "sensing",
+        spawn("sensing", Box::new(move || run_stage::<SensingStage>(&sensing)))?,
+    ));
+    // Downstream ready before the clock, as the launcher does for processes.
+    let start = Instant::now();
+    for name in ["valve", "flow", "ik", "sensing"] {
+        while !ready_path(&out, name).exists() {
+            if signals::stop_requested() || handles.iter().any(|(_, h)| h.is_finished()) {
+                break;
+            }
+            if start.elapsed() > Duration::from_secs(20) {
+                signals::request_stop();
+                return Err(StageError::Setup(format!("stage {name} did not get ready")));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    let plant_env = env_for(StageId::Plant, args)?;
+    let plant_args = args.clone();
+    handles.push((
+        "plant",
+        spawn(
+            "plant",
+            Box::new(move || {
+                let mut io = open_plant_io(kind, &plant_env, Some(&plant_args))?;
+                run_clock(&plant_env, io.as_mut())
+            }),
+        )?,
+    ));
+    // Supervise the threads: the first to end on its own stops the others.
+    let mut failure: Option<String> = None;
+    while !signals::stop_requested() {
+        if let Some((name, _)) = handles.iter().find(|(_, h)| h.is_finished()) {
+            failure = Some(format!("the {name} thread ended on its own"));
+            signals::request_stop();
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    for (name, h) in handles {
+        match h.join() {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => {
+                failure.get_or_insert(format!("stage {name}: {e}"));
+            }
+            Err(_) => {
+                failure.get_or_insert(format!("stage {name} panicked"));
+            }
+        }
+    }
+    match failure {
+        Some(f) => Err(StageError::Setup(f)),
+        None => Ok(()),
+    }
+}
+
+/// The senders the lockstep thread republishes on, one per topic.
+struct Outlets {
+    frame: StampedSender<SensorFrame>,
+    state: StampedSender<JointState>,
+    demand: StampedSender<VelocityDemand>,
+    command: StampedSender<VelocityCommand>,
+    progress: StampedSender<PathProgress>,
+    diagnostics: StampedSender<FlowDiagnostics>,
+    valve: StampedSender<ValveCommand>,
+}
+
+impl Outlets {
+    fn new(node: &IpcNode) -> Result<Self, StageError> {
+        Ok(Outlets {
+            frame: StampedSender::new(node)?,
+            state: StampedSender::new(node)?,
+            demand: StampedSender::new(node)?,
+            command: StampedSender::new(node)?,
+            progress: StampedSender::new(node)?,
+            diagnostics: StampedSender::new(node)?,
+            valve: StampedSender::new(node)?,
+        })
+    }
+
+    /// Republishes what the chain published this cycle (headers already stamped).
+    fn publish(&mut self, chain: &Chain, stages: [bool; 4], st: &mut SendStats) -> Result<(), StageError> {
+        if stages[0] {
+            self.state.send_stamped(chain.state(), st)?;
+        }
+        if stages[1] {
+            self.demand.send_stamped(chain.demand(), st)?;
+        }
+        if stages[2] {
+            self.command.send_stamped(chain.command(), st)?;
+            self.progress.send_stamped(chain.progress(), st)?;
+            self.diagnostics.send_stamped(chain.diagnostics(), st)?;
+        }
+        if stages[3] {
+            self.valve.send_stamped(chain.valve_command(), st)?;
+        }
+        Ok(())
+    }
+}
+
+/// One real-time thread: clock, plant I/O and the four stages in order.
+pub fn run_lockstep(kind: PlantKind, args: &StageArgs) -> Result<StageReport, StageError> {
+    let env = env_for(StageId::Plant, args)?;
+    let mut io = open_plant_io(kind, &env, Some(args))?;
+    lockstep_loop(&env, io.as_mut())
+}
+
+fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, StageError> {
+    let mut chain = Chain::new(&env.ctx)?;
+    let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
+    let mut outlets = Outlets::new(&node)?;
+    let mut supply_rx = Receiver::<SupplyLimit>::polling(&node, SUBSCRIBER_BUFFER)?;
+    let (warnings, _rt_guard) = crate::rt::apply(&env.rt);
+    for w in &warnings {
+        eprintln!("flowbound-stack: warning: {w}");
+    }
+    let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
+    names.extend_from_slice(io.histogram_names());
+    let mut meter = Meter::new(&env.name, &names, warnings);
+    let config = &env.ctx.config;
+    let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
+    let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
+    let mut frame_stamper = Stamper::default();
+    for id in StageId::ALL {
+        let path = ready_path(&env.out, id.name());
+        std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })?;
+    }
+    let mut frame = io.first_frame(monotonic_ns());
+    let mut tick: u64 = 0;
+    let mut deadline = monotonic_ns();
+    while !signals::stop_requested() {
+        let start = monotonic_ns();
+        frame_stamper.stamp_origin(&mut frame, tick, start);
+        outlets.frame.send_stamped(&frame, &mut meter.send)?;
+        if let Some(s) = supply_rx.latest()? {
+            chain.supply = s;
+        }
+        let published = chain.cycle(&frame, start);
+        let done = monotonic_ns();
+        meter.hists[2].record(done - start);
+        let cmd = *chain.valve_command();
+        if published.stages[3] && cmd.valid != 0 && cmd.is_finite() {
+            meter.hists[1].record(done - start);
+            io.command(&cmd, done, &mut meter.hists[3..]);
+            watchdog.accept(cmd, tick);
+        }
+        outlets.publish(&chain, published.stages, &mut meter.send)?;
+        meter.cycle();
+        deadline += period_ns;
+        if monotonic_ns() > deadline {
+            // The cycle's command was not out by the next period boundary.
+            meter.report.missed_deadlines += 1;
+            meter.report.first_missed_tick.get_or_insert(tick);
+        }
+        io.wait_tick(deadline);
+        let woke = monotonic_ns();
+        meter.hists[0].record(woke.saturating_sub(deadline));
+        if io.follows_remote() {
+            deadline = woke;
+        }
+        let command = watchdog.command(tick, &mut meter.report);
+        let skipped = if io.follows_remote() {
+            0
+        } else {
+            periods_to_skip(config.stack.overrun, deadline, woke, period_ns)
+        };
+        if skipped > 0 {
+            io.skip_periods(&command, skipped);
+            deadline += skipped * period_ns;
+            meter.report.skipped_periods += skipped;
+        }
+        frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[3..]);
+        tick += 1 + skipped;
+    }
+    meter.stop_counting();
+    if let Some(neutral) = chain.stop() {
+        outlets.valve.send_stamped(&neutral, &mut meter.send)?;
+    }
+    io.safe_stop(monotonic_ns());
+    meter.report.final_command_neutral = true;
+    meter.report.io_counters = io.counters();
+    // The four stages ran on this thread: their reports carry their own
+    // policy counters and the thread's allocation count.
+    let allocations = meter.report.steady_state_allocations;
+    let supervisor_lost = signals::supervisor_lost();
+    for mut r in [
+        chain.sensing.report.clone(),
+        chain.ik.report.clone(),
+        chain.flow.report.clone(),
+        chain.valve.report.clone(),
+    ] {
+        r.steady_state_allocations = allocations;
+        r.rt_warnings = meter.report.rt_warnings.clone();
+        r.supervisor_lost = supervisor_lost;
+        write_report(&env.out, &r)?;
+    }
+    meter.finish(&env.out)
+}
+
+/// Command-line arguments of `flowbound-stack`.
+#[derive(Debug, Clone, clap::Parser)]
+pub struct StackArgs {
+    /// `threads` or `lockstep`.
+    #[arg(long)]
+    pub deployment: String,
+    /// The plant I/O: `sim`, `udp` or `socketcan`.
+    #[arg(long, default_value = "sim")]
+    pub plant: String,
+    /// The stage arguments, as for every stage binary.
+    #[command(flatten)]
+    pub stage: StageArgs,
+}
+
+/// `main` of `flowbound-stack`.
+pub fn stack_main() -> std::process::ExitCode {
+    use clap::Parser;
+    let args = StackArgs::parse();
+    crate::runner::process_start(&args.stage);
+    let deployment = match args.deployment.as_str() {
+        "threads" => Deployment::Threads,
+        "lockstep" => Deployment::Lockstep,
+        other => {
+            eprintln!("flowbound-stack: --deployment must be threads or lockstep, got '{other}'");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    let kind = match args.plant.as_str() {
+        "sim" => PlantKind::Sim,
+        "udp" => PlantKind::Udp,
+        "socketcan" => PlantKind::Socketcan,
+        other => {
+            eprintln!("flowbound-stack: --plant must be sim, udp or socketcan, got '{other}'");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    match run(deployment, kind, &args.stage) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(StageError::Config(e)) => {
+            eprintln!("flowbound-stack: {e}");
+            std::process::ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("flowbound-stack: {e}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}

@@ -1,0 +1,99 @@
+//! The boom side of the clock: one trait for the simulator and the real-I/O
+//! bridges, so nothing downstream of the first stage can tell which one runs.
+
+use flowbound_messages::{Header, SensorFrame, ValveCommand};
+use flowbound_model::config::{Boom, Config};
+use flowbound_plant::PlantSim;
+
+use crate::hist::LatencyHistogram;
+use crate::runner::StageError;
+
+/// The first stage's side toward the boom: the simulator or a real-I/O
+/// bridge. The clock loop is the same for all of them.
+pub trait PlantIo {
+    /// Names of the histograms this I/O records (after the clock's own two).
+    fn histogram_names(&self) -> &'static [&'static str] {
+        &[]
+    }
+    /// The frame of tick 0, before any command.
+    fn first_frame(&mut self, now_ns: u64) -> SensorFrame;
+    /// A valid command for the current frame has arrived; a bridge forwards
+    /// it to the machine at once. No allocation.
+    fn command(&mut self, _command: &ValveCommand, _now_ns: u64, _hists: &mut [LatencyHistogram]) {}
+    /// The start of the next tick, with the command to apply (the latest
+    /// valid one, or neutral from the watchdog): returns the next frame
+    /// (marked invalid when the machine's data did not arrive). No allocation.
+    fn next_frame(
+        &mut self,
+        command: &ValveCommand,
+        now_ns: u64,
+        hists: &mut [LatencyHistogram],
+    ) -> SensorFrame;
+    /// The clock stalled and skips `periods` whole periods (`[stack] overrun
+    /// = "skip"`): the boom went on moving under the held `command`. A real
+    /// boom does so by itself; the simulator integrates them. No allocation.
+    fn skip_periods(&mut self, _command: &ValveCommand, _periods: u64) {}
+    /// Waits for the start of the next tick; by default sleeps to the
+    /// absolute deadline. A bridge that follows the remote's clock waits for
+    /// its datagram instead.
+    fn wait_tick(&mut self, deadline_ns: u64) {
+        crate::clock::sleep_until(deadline_ns);
+    }
+    /// `true` when [`PlantIo::wait_tick`] follows the machine's clock: the
+    /// loop then re-bases its deadlines on each wake-up.
+    fn follows_remote(&self) -> bool {
+        false
+    }
+    /// The run is ending (or the supervisor is gone): put the valves to
+    /// neutral. By default the neutral command is forwarded like any other.
+    fn safe_stop(&mut self, now_ns: u64) {
+        self.command(&ValveCommand::neutral(Header::default()), now_ns, &mut []);
+    }
+    /// Counters for the report (drops, timeouts, …).
+    fn counters(&self) -> Vec<(String, u64)> {
+        Vec::new()
+    }
+}
+
+/// The simulated boom.
+pub struct SimIo {
+    plant: PlantSim,
+}
+
+impl SimIo {
+    /// The simulator at the path's start pose.
+    pub fn new(config: &Config, boom: &Boom) -> Result<Self, StageError> {
+        let q0 = flowbound_ik::start_pose(boom, &config.ik)
+            .map_err(|e| StageError::Setup(e.to_string()))?;
+        Ok(SimIo {
+            plant: PlantSim::new(config, boom, q0),
+        })
+    }
+
+    /// The simulator (for inspection).
+    pub fn plant(&self) -> &PlantSim {
+        &self.plant
+    }
+}
+
+impl PlantIo for SimIo {
+    fn first_frame(&mut self, _now_ns: u64) -> SensorFrame {
+        self.plant.frame()
+    }
+    fn next_frame(
+        &mut self,
+        command: &ValveCommand,
+        _now_ns: u64,
+        _hists: &mut [LatencyHistogram],
+    ) -> SensorFrame {
+        self.plant.step(command)
+    }
+    fn skip_periods(&mut self, command: &ValveCommand, periods: u64) {
+        for _ in 0..periods {
+            self.plant.step(command);
+        }
+    }
+    fn safe_stop(&mut self, _now_ns: u64) {
+        // The simulated spools get neutral at the next step; there is none.
+    }
+}

@@ -1,0 +1,822 @@
+//! The generic stage loop and the clock loop.
+//!
+//! [`run_stage`] runs any [`Stage`] over iceoryx2: it waits for the trigger
+//! with a deadline, polls the auxiliary inputs, hands the stage the input (or
+//! the news that it is missing or stale), and publishes and counts what the
+//! stage's policy decided. [`run_clock`] is the first stage: it owns the
+//! period, talks to the boom through a [`PlantIo`], keeps the watchdog and
+//! applies the overrun policy.
+//!
+//! Lifecycle per stage: build the stage and its ports (allocation allowed),
+//! mark itself ready, run the loop (no allocation, no locking, no I/O), and
+//! on a stop request leave the loop, publish the stage's last safe output and
+//! write its histograms and counters to the run folder. Both loops run the
+//! same in a process of their own or on a thread of a one-process deployment.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
+use flowbound_messages::{Header, SensorFrame, Topic, ValveCommand};
+use flowbound_model::config::{Config, Overrun, PlantKind};
+use flowbound_stage::{InputFault, Outcome, Stage, StageContext};
+use serde::{Deserialize, Serialize};
+
+use crate::alloc::thread_allocations;
+use crate::clock::monotonic_ns;
+use crate::hist::{HistogramSummary, LatencyHistogram};
+use crate::plant_io::{PlantIo, SimIo};
+use crate::ports::{AuxPorts, OutPorts, Port, SendStats, StampedSender};
+use crate::rt::{self, RtRequest};
+use crate::signals;
+
+/// The five built-in stages, in the order of `[stack] priorities` and `cpus`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StageId {
+    /// The clock and the boom (simulated or real I/O).
+    Plant,
+    /// Counts to angles, FK.
+    Sensing,
+    /// Inverse kinematics.
+    Ik,
+    /// Algorithm 1.
+    Flow,
+    /// Valve control.
+    Valve,
+}
+
+impl StageId {
+    /// All built-in stages, plant first.
+    pub const ALL: [StageId; 5] = [
+        StageId::Plant,
+        StageId::Sensing,
+        StageId::Ik,
+        StageId::Flow,
+        StageId::Valve,
+    ];
+
+    /// The stage's name (binary `flowbound-<name>`).
+    pub fn name(self) -> &'static str {
+        match self {
+            StageId::Plant => "plant",
+            StageId::Sensing => "sensing",
+            StageId::Ik => "ik",
+            StageId::Flow => "flow",
+            StageId::Valve => "valve",
+        }
+    }
+
+    /// Position in `[stack] priorities` and `cpus`.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// The built-in stage called `name`, if there is one.
+    pub fn from_name(name: &str) -> Option<StageId> {
+        StageId::ALL.into_iter().find(|s| s.name() == name)
+    }
+}
+
+/// Command-line arguments of every stage binary (the launcher passes them).
+#[derive(Debug, Clone, clap::Parser)]
+pub struct StageArgs {
+    /// Configuration file (the launcher writes the run's config into the run folder).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// iceoryx2 prefix of the run.
+    #[arg(long)]
+    pub prefix: String,
+    /// Run folder for histograms and counters.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// SCHED_FIFO + mlockall.
+    #[arg(long)]
+    pub rt: bool,
+    /// Run the flow stage without scaling (the reference run).
+    #[arg(long)]
+    pub unscaled: bool,
+    /// The stage's name in this run (an extra stage's `[[stack.stage]] name`).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// The supervisor's process id: when it dies the stage stops safely.
+    #[arg(long)]
+    pub supervisor: Option<u32>,
+    /// Fault injection for tests: `nan@TICK` makes this stage publish a
+    /// non-finite value at that tick.
+    #[arg(long, hide = true)]
+    pub fault: Option<String>,
+    /// UDP bridge: local address for sensor datagrams (overrides `[udp] bind`).
+    #[arg(long)]
+    pub udp_bind: Option<std::net::SocketAddr>,
+    /// UDP bridge: where valve-command datagrams go (overrides `[udp] peer`).
+    #[arg(long)]
+    pub udp_peer: Option<std::net::SocketAddr>,
+    /// The stage's own options (`[[stack.stage]] args`).
+    #[arg(last = true)]
+    pub stage_args: Vec<String>,
+}
+
+/// What a stage reports when it stops (`stage-<name>.json`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+pub struct StageReport {
+    /// Stage name.
+    pub stage: String,
+    /// Loop iterations that produced output.
+    pub cycles: u64,
+    /// Inputs that did not arrive within the deadline.
+    pub missed_inputs: u64,
+    /// Inputs rejected because a value was not finite or the data invalid.
+    pub rejected_inputs: u64,
+    /// Inputs whose companion message (same tick) was not there.
+    pub mismatched_inputs: u64,
+    /// Inputs for a tick already handled (repeated or out of order), ignored.
+    pub stale_inputs: u64,
+    /// Plant only: valve commands not there when the next tick started.
+    pub missed_deadlines: u64,
+    /// Plant only: the tick whose command was the first to miss its deadline.
+    pub first_missed_tick: Option<u64>,
+    /// Plant only: whole periods skipped after stalls (`[stack] overrun = "skip"`).
+    #[serde(default)]
+    pub skipped_periods: u64,
+    /// Plant only: ticks on which the watchdog held the spools neutral.
+    pub watchdog_neutral_ticks: u64,
+    /// Plant only: the longest time, in ticks, from the last valid command to
+    /// the watchdog's neutral (at most `command_timeout_periods`).
+    pub watchdog_max_delay_ticks: u64,
+    /// Safe-state (fallback) outputs published because an input was missing
+    /// or bad: for the valve stage, neutral commands.
+    pub neutral_commands: u64,
+    /// A last safe output (e.g. neutral spools) was published at the stop.
+    #[serde(default)]
+    pub final_safe_output: bool,
+    /// Plant only: the boom side was put to neutral at the stop.
+    #[serde(default)]
+    pub final_command_neutral: bool,
+    /// The stage stopped because its supervisor (the launcher) died.
+    #[serde(default)]
+    pub supervisor_lost: bool,
+    /// Heap allocations by our code between the 100th cycle and the stop
+    /// (must be 0): every allocation of the stage's thread, minus those made
+    /// inside the transport's send.
+    pub steady_state_allocations: u64,
+    /// Allocations made inside iceoryx2's send over the same span: iceoryx2
+    /// 0.10 allocates (and frees) one small block per loaned sample.
+    pub transport_allocations: u64,
+    /// Messages sent over the same span.
+    pub steady_state_sends: u64,
+    /// Real-time requests the system refused.
+    pub rt_warnings: Vec<String>,
+    /// Plant only: the I/O's own counters (a bridge's drops and timeouts).
+    pub io_counters: Vec<(String, u64)>,
+    /// Histograms by name.
+    pub histograms: Vec<(String, HistogramSummary)>,
+    /// Wall time of the loop, s.
+    pub duration_s: f64,
+}
+
+/// Errors of a stage.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// The configuration is invalid (exit code 2).
+    #[error(transparent)]
+    Config(#[from] flowbound_model::ConfigError),
+    /// IPC failed.
+    #[error("{0}")]
+    Ipc(#[from] IpcError),
+    /// The run folder could not be written.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Setting up the stage or the boom failed.
+    #[error("{0}")]
+    Setup(String),
+}
+
+impl From<flowbound_stage::BuildError> for StageError {
+    fn from(e: flowbound_stage::BuildError) -> Self {
+        StageError::Setup(e.0)
+    }
+}
+
+/// The ready marker a stage creates once its ports are open.
+pub fn ready_path(out: &Path, name: &str) -> PathBuf {
+    out.join(format!(".ready-{name}"))
+}
+
+/// Everything a stage needs to run, resolved once at start-up: the same for
+/// a stage process and a stage thread.
+#[derive(Debug, Clone)]
+pub struct StageEnv {
+    /// The stage's name in this run.
+    pub name: String,
+    /// What the stage is built from.
+    pub ctx: StageContext,
+    /// iceoryx2 prefix of the run.
+    pub prefix: String,
+    /// Run folder.
+    pub out: PathBuf,
+    /// Real-time settings for the stage's thread.
+    pub rt: RtRequest,
+    /// Fault injection tick (`--fault nan@TICK`), tests only.
+    pub fault_tick: Option<u64>,
+}
+
+impl StageEnv {
+    /// Resolves a stage's environment from its command line.
+    pub fn from_args(default_name: &str, args: &StageArgs) -> Result<StageEnv, StageError> {
+        let config = match &args.config {
+            Some(p) => Config::from_file(p)?,
+            None => Config::embedded_default(),
+        };
+        let name = args.name.clone().unwrap_or_else(|| default_name.to_string());
+        let mut ctx = StageContext::new(config);
+        ctx.unscaled = args.unscaled;
+        ctx.args = args.stage_args.clone();
+        let rt = rt_request(&ctx.config, &name, args.rt);
+        Ok(StageEnv {
+            name,
+            ctx,
+            prefix: args.prefix.clone(),
+            out: args.out.clone(),
+            rt,
+            fault_tick: fault_tick(&args.fault),
+        })
+    }
+
+    /// The input deadline of a downstream stage.
+    pub fn input_deadline(&self) -> Duration {
+        Duration::from_secs_f64(self.ctx.boom.dt_s * self.ctx.config.stack.input_deadline_periods)
+    }
+}
+
+/// The real-time request of stage `name` under `config` (`rt_flag`: `--rt`).
+pub fn rt_request(config: &Config, name: &str, rt_flag: bool) -> RtRequest {
+    let st = &config.stack;
+    let rt_on = rt_flag || st.realtime;
+    let (priority, cpu) = match StageId::from_name(name) {
+        Some(id) => (st.priorities[id.index()], st.cpus.get(id.index()).copied()),
+        None => st
+            .stage
+            .iter()
+            .find(|x| x.name == name)
+            .map(|x| (x.priority, x.cpu))
+            .unwrap_or((st.priorities[4], None)),
+    };
+    let clock = name == StageId::Plant.name();
+    RtRequest {
+        fifo_priority: rt_on.then_some(priority),
+        lock_memory: rt_on,
+        cpu,
+        tight_timer_slack: clock,
+        no_idle_latency: rt_on && clock,
+    }
+}
+
+/// `nan@TICK` → the tick.
+fn fault_tick(fault: &Option<String>) -> Option<u64> {
+    fault.as_deref()?.strip_prefix("nan@")?.parse().ok()
+}
+
+/// Steady-state bookkeeping of a loop.
+pub(crate) struct Meter {
+    pub(crate) report: StageReport,
+    pub(crate) hists: Vec<LatencyHistogram>,
+    alloc_mark: Option<u64>,
+    pub(crate) send: SendStats,
+    started: Instant,
+}
+
+impl Meter {
+    pub(crate) fn new(name: &str, hist_names: &[&'static str], rt_warnings: Vec<String>) -> Self {
+        Meter {
+            report: StageReport {
+                stage: name.into(),
+                rt_warnings,
+                ..Default::default()
+            },
+            hists: hist_names.iter().map(|n| LatencyHistogram::new(n)).collect(),
+            alloc_mark: None,
+            send: SendStats::default(),
+            started: Instant::now(),
+        }
+    }
+
+    /// Counts a cycle; after 100 cycles starts the allocation count.
+    pub(crate) fn cycle(&mut self) {
+        self.report.cycles += 1;
+        if self.report.cycles == 100 {
+            self.alloc_mark = Some(thread_allocations());
+            self.send = SendStats::default();
+        }
+    }
+
+    /// Counts what the stage's policy reported.
+    pub(crate) fn count(&mut self, outcome: &Outcome) {
+        match outcome.fault() {
+            None => {}
+            Some(InputFault::Missing) => self.report.missed_inputs += 1,
+            Some(InputFault::Stale) => self.report.stale_inputs += 1,
+            Some(InputFault::Mismatched) => self.report.mismatched_inputs += 1,
+            Some(InputFault::NonFinite | InputFault::Invalid) => self.report.rejected_inputs += 1,
+        }
+        if matches!(outcome, Outcome::Fallback(..)) {
+            self.report.neutral_commands += 1;
+        }
+    }
+
+    /// Ends the allocation count: what runs after the loop (reports) is not counted.
+    pub(crate) fn stop_counting(&mut self) {
+        if let Some(mark) = self.alloc_mark.take() {
+            let total = thread_allocations() - mark;
+            self.report.steady_state_allocations =
+                total.saturating_sub(self.send.transport_allocations);
+            self.report.transport_allocations = self.send.transport_allocations;
+            self.report.steady_state_sends = self.send.sends;
+        }
+    }
+
+    pub(crate) fn finish(mut self, out: &Path) -> Result<StageReport, StageError> {
+        self.stop_counting();
+        self.report.duration_s = self.started.elapsed().as_secs_f64();
+        self.report.supervisor_lost = signals::supervisor_lost();
+        for h in &self.hists {
+            h.write_hlog(out, self.report.duration_s)
+                .map_err(|source| StageError::Io {
+                    path: out.join(format!("{}.hlog", h.name)),
+                    source,
+                })?;
+            self.report
+                .histograms
+                .push((h.name.to_string(), h.summary()));
+        }
+        write_report(out, &self.report)?;
+        Ok(self.report)
+    }
+}
+
+/// Writes `stage-<name>.json`.
+pub(crate) fn write_report(out: &Path, report: &StageReport) -> Result<(), StageError> {
+    let path = out.join(format!("stage-{}.json", report.stage));
+    let json = serde_json::to_string_pretty(report).expect("report serializes");
+    std::fs::write(&path, json).map_err(|source| StageError::Io { path, source })
+}
+
+/// A histogram name made once at start-up (`input_latency_<stage>`).
+pub(crate) fn hist_name(kind: &str, stage: &str) -> &'static str {
+    // Leaked once per stage at start-up: names live as long as the process.
+    Box::leak(format!("{kind}_{stage}").into_boxed_str())
+}
+
+/// What waiting for a stage's trigger gave.
+enum Arrival<T> {
+    /// A message for a new tick, and when the stage woke for it (ns).
+    New(T),
+    /// A message for a tick already handled.
+    Stale(T),
+    /// Nothing within the deadline after the previous input.
+    Missed,
+    /// A stop request, or nothing yet before the first input.
+    Nothing,
+}
+
+/// A stage's trigger: its receiver, its deadline and the last accepted tick.
+struct Input<T: Port> {
+    rx: Receiver<T>,
+    deadline: Duration,
+    last: Option<Instant>,
+    last_tick: Option<u64>,
+}
+
+impl<T: Port> Input<T> {
+    fn new(node: &IpcNode, deadline: Duration) -> Result<Self, IpcError> {
+        Ok(Input {
+            rx: node.receiver::<T>()?,
+            deadline,
+            last: None,
+            last_tick: None,
+        })
+    }
+
+    /// Waits for the next input (forever before the first one), recording
+    /// the input latency. No allocation.
+    fn next(&mut self, latency: &mut LatencyHistogram) -> Result<Arrival<T>, IpcError> {
+        let Some(msg) = wait_input(&mut self.rx, self.last.map(|t| t + self.deadline))? else {
+            if self.last.is_some() && !signals::stop_requested() {
+                self.last = Some(Instant::now());
+                return Ok(Arrival::Missed);
+            }
+            return Ok(Arrival::Nothing);
+        };
+        let woke = monotonic_ns();
+        self.last = Some(Instant::now());
+        let tick = msg.header().tick;
+        if self.last_tick.is_some_and(|t| tick <= t) {
+            return Ok(Arrival::Stale(msg));
+        }
+        self.last_tick = Some(tick);
+        latency.record(woke.saturating_sub(msg.header().published_ns));
+        Ok(Arrival::New(msg))
+    }
+
+    /// The next deadline is `period` from now (a stage that keeps acting
+    /// without input, like the valve's neutral commands, once a period).
+    fn rearm(&mut self, period: Duration) {
+        self.last = Some(Instant::now() + period - self.deadline);
+    }
+}
+
+/// Waits for the next `T` until `deadline`, or until a stop is requested.
+/// `Ok(None)` on timeout or stop.
+fn wait_input<T: Port>(rx: &mut Receiver<T>, deadline: Option<Instant>) -> Result<Option<T>, IpcError> {
+    loop {
+        if signals::stop_requested() {
+            return Ok(None);
+        }
+        // Without a deadline (before the first input) wake every 50 ms to
+        // check for a stop.
+        let until = deadline.unwrap_or_else(|| Instant::now() + Duration::from_millis(50));
+        match rx.wait_until(until) {
+            Ok(Some(m)) => return Ok(Some(m)),
+            Ok(None) if deadline.is_some() => return Ok(None),
+            Ok(None) => continue,
+            Err(e) if e.is_interrupted() => continue,
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+fn mark_ready(out: &Path, name: &str) -> Result<(), StageError> {
+    let path = ready_path(out, name);
+    std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })
+}
+
+/// Applies the stage's real-time request to the calling thread, warning once
+/// per refused item.
+fn apply_rt(env: &StageEnv) -> (Vec<String>, rt::RtGuard) {
+    let (warnings, guard) = rt::apply(&env.rt);
+    for w in &warnings {
+        eprintln!("flowbound-{}: warning: {w}", env.name);
+    }
+    (warnings, guard)
+}
+
+/// Runs stage `S` over iceoryx2 until a stop is requested.
+pub fn run_stage<S>(env: &StageEnv) -> Result<StageReport, StageError>
+where
+    S: Stage,
+    S::Trigger: Port,
+    S::Aux: AuxPorts,
+    S::Outputs: OutPorts,
+{
+    let mut stage = S::build(&env.ctx)?;
+    let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), &env.name)?;
+    let mut input = Input::<S::Trigger>::new(&node, env.input_deadline())?;
+    let mut aux_rx = S::Aux::open(&node)?;
+    let mut tx = S::Outputs::open(&node)?;
+    let (warnings, _rt_guard) = apply_rt(env);
+    let names = [
+        hist_name("input_latency", &env.name),
+        hist_name("compute", &env.name),
+    ];
+    let mut meter = Meter::new(&env.name, &names, warnings);
+    let period = Duration::from_secs_f64(env.ctx.boom.dt_s);
+    let mut aux = S::Aux::default();
+    let mut out = S::Outputs::default();
+    mark_ready(&env.out, &env.name)?;
+    while !signals::stop_requested() {
+        let arrival = input.next(&mut meter.hists[0])?;
+        let woke = monotonic_ns();
+        S::Aux::poll(&mut aux_rx, &mut aux)?;
+        let (outcome, missed) = match arrival {
+            Arrival::Nothing => continue,
+            Arrival::New(msg) => (stage.step(&msg, &aux, &mut out), false),
+            Arrival::Stale(msg) => (stage.on_stale(&msg, &mut out), false),
+            Arrival::Missed => (stage.on_missing(&aux, &mut out), true),
+        };
+        meter.count(&outcome);
+        let Some(source) = outcome.source() else {
+            continue;
+        };
+        if missed {
+            // The stage keeps acting without input: once a period.
+            input.rearm(period);
+        }
+        if env.fault_tick == Some(source.tick) {
+            S::inject_fault(&mut out);
+        }
+        meter.hists[1].record(monotonic_ns().saturating_sub(woke));
+        S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
+        meter.cycle();
+    }
+    meter.stop_counting();
+    if let Some(source) = stage.on_stop(&mut out) {
+        S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
+        meter.report.final_safe_output = true;
+    }
+    meter.finish(&env.out)
+}
+
+/// The clock's watchdog and deadline bookkeeping, shared by the clock
+/// process and the lockstep thread.
+pub(crate) struct Watchdog {
+    timeout: u64,
+    last_command: ValveCommand,
+    last_valid_tick: Option<u64>,
+    was_fresh: bool,
+}
+
+impl Watchdog {
+    pub(crate) fn new(timeout_periods: u32) -> Self {
+        Watchdog {
+            timeout: timeout_periods as u64,
+            last_command: ValveCommand::neutral(Header::default()),
+            last_valid_tick: None,
+            was_fresh: false,
+        }
+    }
+
+    /// A valid command for `tick` arrived.
+    pub(crate) fn accept(&mut self, cmd: ValveCommand, tick: u64) {
+        self.last_command = cmd;
+        self.last_valid_tick = Some(tick);
+    }
+
+    /// The command to apply at the end of `tick`: the latest valid one, or
+    /// neutral once it is older than the timeout.
+    pub(crate) fn command(&mut self, tick: u64, report: &mut StageReport) -> ValveCommand {
+        let fresh = self
+            .last_valid_tick
+            .is_some_and(|t| tick.saturating_sub(t) < self.timeout);
+        if !fresh {
+            report.watchdog_neutral_ticks += 1;
+            if self.was_fresh {
+                if let Some(t) = self.last_valid_tick {
+                    report.watchdog_max_delay_ticks =
+                        report.watchdog_max_delay_ticks.max(tick - t);
+                }
+            }
+        }
+        self.was_fresh = fresh;
+        if fresh {
+            self.last_command
+        } else {
+            ValveCommand::neutral(Header::default())
+        }
+    }
+}
+
+/// After waking for `deadline_ns` at `now_ns`: the whole periods lost to a
+/// stall, which `[stack] overrun = "skip"` skips (0 under `catch_up`).
+pub(crate) fn periods_to_skip(policy: Overrun, deadline_ns: u64, now_ns: u64, period_ns: u64) -> u64 {
+    match policy {
+        Overrun::CatchUp => 0,
+        Overrun::Skip => now_ns.saturating_sub(deadline_ns) / period_ns,
+    }
+}
+
+/// The clock loop of the first stage, over any [`PlantIo`].
+pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, StageError> {
+    let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), &env.name)?;
+    let mut tx = StampedSender::<SensorFrame>::new(&node)?;
+    let mut rx = node.receiver::<ValveCommand>()?;
+    let (warnings, _rt_guard) = apply_rt(env);
+    let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end"];
+    names.extend_from_slice(io.histogram_names());
+    let mut meter = Meter::new(&env.name, &names, warnings);
+    let config = &env.ctx.config;
+    let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
+    let overrun = config.stack.overrun;
+    let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
+    // Wake slightly before the deadline to stop listening, then sleep to it exactly.
+    let guard_ns = 30_000.min(period_ns / 4);
+    mark_ready(&env.out, &env.name)?;
+    let mut frame;
+    let mut tick: u64 = 0;
+    // Start-up handshake: offer frame 0 until its valve command comes back, so
+    // the clock starts only once the whole chain is connected. Stages ignore a
+    // repeated tick, so offering it twice changes nothing.
+    let mut got = false;
+    let mut startup_send = SendStats::default();
+    while !got && !signals::stop_requested() {
+        // A bridge's first frame stays invalid until the machine answers.
+        frame = io.first_frame(monotonic_ns());
+        tx.send_origin(&mut frame, 0, &mut startup_send)?;
+        let until = Instant::now() + Duration::from_millis(100);
+        loop {
+            match rx.wait_until(until) {
+                Ok(Some(cmd)) if cmd.header.tick == 0 && cmd.valid != 0 && cmd.is_finite() => {
+                    let now = monotonic_ns();
+                    meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
+                    io.command(&cmd, now, &mut meter.hists[2..]);
+                    watchdog.accept(cmd, 0);
+                    got = true;
+                    break;
+                }
+                Ok(Some(_)) => continue,
+                Ok(None) => break,
+                Err(e) if e.is_interrupted() => break,
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+    let mut deadline = monotonic_ns();
+    let mut first = true;
+    frame = SensorFrame::default();
+    while !signals::stop_requested() {
+        if !first {
+            tx.send_origin(&mut frame, tick, &mut meter.send)?;
+            got = false;
+        }
+        first = false;
+        meter.cycle();
+        deadline += period_ns;
+        // Listen for the command computed from this frame until just before the next tick.
+        while !got {
+            let now = monotonic_ns();
+            if now + guard_ns >= deadline || signals::stop_requested() {
+                break;
+            }
+            let until = Instant::now() + Duration::from_nanos(deadline - guard_ns - now);
+            match rx.wait_until(until) {
+                Ok(Some(cmd)) => {
+                    if cmd.header.tick == tick && cmd.is_finite() && cmd.valid != 0 {
+                        let now = monotonic_ns();
+                        meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
+                        io.command(&cmd, now, &mut meter.hists[2..]);
+                        watchdog.accept(cmd, tick);
+                        got = true;
+                    } else if !cmd.is_finite() {
+                        meter.report.rejected_inputs += 1;
+                    }
+                }
+                Ok(None) => break,
+                Err(e) if e.is_interrupted() => continue,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        io.wait_tick(deadline);
+        let woke = monotonic_ns();
+        meter.hists[0].record(woke.saturating_sub(deadline));
+        if io.follows_remote() {
+            deadline = woke;
+        }
+        if !got {
+            meter.report.missed_deadlines += 1;
+            meter.report.first_missed_tick.get_or_insert(tick);
+        }
+        let command = watchdog.command(tick, &mut meter.report);
+        // A stall of k whole periods: resume at the next boundary instead of
+        // running k late cycles back to back; the boom moved on meanwhile.
+        let skipped = if io.follows_remote() {
+            0
+        } else {
+            periods_to_skip(overrun, deadline, woke, period_ns)
+        };
+        if skipped > 0 {
+            io.skip_periods(&command, skipped);
+            deadline += skipped * period_ns;
+            meter.report.skipped_periods += skipped;
+        }
+        frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[2..]);
+        tick += 1 + skipped;
+    }
+    meter.stop_counting();
+    io.safe_stop(monotonic_ns());
+    meter.report.final_command_neutral = true;
+    meter.report.io_counters = io.counters();
+    meter.finish(&env.out)
+}
+
+/// The binary that plays the plant's role for `kind`.
+pub fn plant_binary(kind: PlantKind) -> &'static str {
+    match kind {
+        PlantKind::Sim => "flowbound-plant",
+        PlantKind::Udp => "flowbound-udp-bridge",
+        PlantKind::Socketcan => "flowbound-can-bridge",
+    }
+}
+
+/// Opens the plant I/O of `kind` for `env` (the simulator or a bridge).
+pub fn open_plant_io(kind: PlantKind, env: &StageEnv, args: Option<&StageArgs>) -> Result<Box<dyn PlantIo>, StageError> {
+    let config = &env.ctx.config;
+    Ok(match kind {
+        PlantKind::Sim => Box::new(SimIo::new(config, &env.ctx.boom)?),
+        PlantKind::Udp => {
+            let parse = |key: &str, v: &str| {
+                v.parse::<std::net::SocketAddr>()
+                    .map_err(|e| StageError::Setup(format!("udp.{key} `{v}`: {e}")))
+            };
+            let bind = match args.and_then(|a| a.udp_bind) {
+                Some(a) => a,
+                None => parse("bind", &config.udp.bind)?,
+            };
+            let peer = match args.and_then(|a| a.udp_peer) {
+                Some(a) => a,
+                None => parse("peer", &config.udp.peer)?,
+            };
+            Box::new(crate::bridge_io::UdpIo::new(config, bind, peer)?)
+        }
+        PlantKind::Socketcan => Box::new(crate::bridge_io::CanIo::open(config)?),
+    })
+}
+
+/// Prepares a stage process: signal handler, supervisor watch.
+pub fn process_start(args: &StageArgs) {
+    signals::install();
+    if let Some(pid) = args.supervisor {
+        signals::watch_supervisor(pid);
+    }
+}
+
+/// `main` of a plant binary (simulator or bridge): parse, run, exit code.
+pub fn plant_main(kind: PlantKind) -> std::process::ExitCode {
+    use clap::Parser;
+    let args = StageArgs::parse();
+    process_start(&args);
+    let result = StageEnv::from_args(StageId::Plant.name(), &args).and_then(|env| {
+        let mut io = open_plant_io(kind, &env, Some(&args))?;
+        run_clock(&env, io.as_mut())
+    });
+    exit_code(plant_binary(kind), result)
+}
+
+/// `main` of any stage binary: `flowbound_runtime::runner::stage_main::<MyStage>()`.
+pub fn stage_main<S>() -> std::process::ExitCode
+where
+    S: Stage,
+    S::Trigger: Port,
+    S::Aux: AuxPorts,
+    S::Outputs: OutPorts,
+{
+    use clap::Parser;
+    let args = StageArgs::parse();
+    process_start(&args);
+    let name = args.name.clone().unwrap_or_else(|| S::NAME.to_string());
+    let result = StageEnv::from_args(S::NAME, &args).and_then(|env| run_stage::<S>(&env));
+    exit_code(&format!("flowbound-{name}"), result)
+}
+
+/// The exit code for a stage's result: 0, 2 for a bad config, 1 otherwise.
+pub fn exit_code(name: &str, result: Result<StageReport, StageError>) -> std::process::ExitCode {
+    match result {
+        Ok(_) => std::process::ExitCode::SUCCESS,
+        Err(StageError::Config(e)) => {
+            eprintln!("{name}: {e}");
+            std::process::ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("{name}: {e}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn skip_counts_whole_lost_periods_only() {
+        let p = 1_000_000;
+        assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 10 * p + 30_000, p), 0);
+        assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 11 * p + 1, p), 1);
+        assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 15 * p + 500_000, p), 5);
+        assert_eq!(periods_to_skip(Overrun::CatchUp, 10 * p, 15 * p, p), 0);
+        assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 9 * p, p), 0);
+    }
+
+    #[test]
+    fn watchdog_goes_neutral_after_the_timeout() {
+        let mut w = Watchdog::new(2);
+        let mut r = StageReport::default();
+        let cmd = ValveCommand { spool: [0.5; 4], valid: 1, ..Default::default() };
+        w.accept(cmd, 0);
+        assert_eq!(w.command(0, &mut r).valid, 1);
+        assert_eq!(w.command(1, &mut r).valid, 1);
+        assert_eq!(w.command(2, &mut r).valid, 0);
+        assert_eq!(r.watchdog_neutral_ticks, 1);
+        assert_eq!(r.watchdog_max_delay_ticks, 2);
+    }
+
+    #[test]
+    fn rt_request_resolves_built_in_and_extra_stages() {
+        let mut c = Config::embedded_default();
+        c.stack.stage.push(flowbound_model::config::ExtraStage {
+            name: "guard".into(),
+            binary: "x".into(),
+            priority: 42,
+            cpu: Some(1),
+            args: vec![],
+        });
+        let r = rt_request(&c, "guard", true);
+        assert_eq!((r.fifo_priority, r.cpu), (Some(42), Some(1)));
+        let r = rt_request(&c, "plant", true);
+        assert_eq!(r.fifo_priority, Some(80));
+        assert!(r.tight_timer_slack && r.no_idle_latency);
+        assert_eq!(rt_request(&c, "ik", false).fifo_priority, None);
+    }
+}

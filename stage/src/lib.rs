@@ -1,0 +1,267 @@
+//! The `Stage` trait: what one control stage of flowbound is, independent of
+//! how it is deployed.
+//!
+//! A stage is a message-driven state machine. It is woken by one *trigger*
+//! topic, may read the latest value of a few *auxiliary* topics, and writes a
+//! fixed tuple of output messages. Its whole behaviour — the computation and
+//! the *input policy* (what to do with a missing, stale, mismatched or
+//! non-finite input) — lives in the implementation, in the stage's own crate,
+//! so it is unit-tested there and runs unchanged in every deployment: the
+//! offline lockstep simulation, one process per stage over iceoryx2, one
+//! thread per stage, or one real-time lockstep thread. The runtime
+//! (`flowbound-runtime`) owns the loop, the ports, the clock and the header
+//! stamping; the stage never sees IPC.
+//!
+//! Lifecycle, after copper-rs: [`Stage::build`] (allocation allowed), then
+//! [`Stage::step`] / [`Stage::on_missing`] once per cycle (no allocation, no
+//! locking, no I/O), then [`Stage::on_stop`] once.
+#![deny(missing_docs)]
+
+use flowbound_messages::{Header, Topic};
+use flowbound_model::config::{Boom, Config};
+
+/// Why an input was not used as it came.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputFault {
+    /// The trigger did not arrive within its deadline.
+    Missing,
+    /// The trigger's tick is not newer than the last one handled.
+    Stale,
+    /// A companion (auxiliary) message is not for the same tick.
+    Mismatched,
+    /// A value was NaN or infinite.
+    NonFinite,
+    /// The data is marked invalid (e.g. the plant could not read its sensors).
+    Invalid,
+}
+
+/// What one call of a stage did; the runtime publishes and counts accordingly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The outputs are written: publish them, derived from this header
+    /// (its tick and source-frame time).
+    Publish(Header),
+    /// Publish as normal, but count the fault (a tolerated irregularity).
+    PublishDespite(Header, InputFault),
+    /// The input was unusable; the outputs hold the stage's safe fallback
+    /// (e.g. neutral spools): publish them and count the fault.
+    Fallback(Header, InputFault),
+    /// The input was unusable and nothing is published this cycle.
+    Drop(InputFault),
+}
+
+impl Outcome {
+    /// The header to derive the outputs from, if anything is published.
+    pub fn source(&self) -> Option<Header> {
+        match *self {
+            Outcome::Publish(h) | Outcome::PublishDespite(h, _) | Outcome::Fallback(h, _) => {
+                Some(h)
+            }
+            Outcome::Drop(_) => None,
+        }
+    }
+
+    /// The fault to count, if any.
+    pub fn fault(&self) -> Option<InputFault> {
+        match *self {
+            Outcome::Publish(_) => None,
+            Outcome::PublishDespite(_, f) | Outcome::Fallback(_, f) | Outcome::Drop(f) => Some(f),
+        }
+    }
+}
+
+/// What a stage is built from: the validated configuration and run options.
+#[derive(Debug, Clone)]
+pub struct StageContext {
+    /// The run's configuration.
+    pub config: Config,
+    /// The boom in SI, derived from `config`.
+    pub boom: Boom,
+    /// Run without flow scaling (the reference run of the flow stage).
+    pub unscaled: bool,
+    /// Arguments after `--` on the stage's command line (extra stages' own
+    /// options, from `[[stack.stage]] args`).
+    pub args: Vec<String>,
+}
+
+impl StageContext {
+    /// A context for `config` with default options.
+    pub fn new(config: Config) -> Self {
+        let boom = config.boom();
+        StageContext {
+            config,
+            boom,
+            unscaled: false,
+            args: Vec::new(),
+        }
+    }
+}
+
+/// A stage could not be built.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BuildError(pub String);
+
+/// One control stage. See the crate documentation for the lifecycle.
+pub trait Stage: Sized {
+    /// The stage's name: binary `flowbound-<name>`, histogram and report names.
+    const NAME: &'static str;
+    /// The topic whose arrival runs the stage.
+    type Trigger: Topic;
+    /// The latest values of the other topics it reads: a tuple of topic
+    /// types, `()` for none. Before the first message of a topic arrives its
+    /// slot holds `Default::default()` (header `seq` 0, "never written").
+    type Aux: Copy + Default;
+    /// What it writes each cycle: a tuple of topic types, all published
+    /// together when the outcome says so.
+    type Outputs: Copy + Default;
+
+    /// Builds the stage (allocation allowed).
+    fn build(ctx: &StageContext) -> Result<Self, BuildError>;
+
+    /// One cycle on a trigger for a new tick. No allocation, locking or I/O.
+    fn step(&mut self, input: &Self::Trigger, aux: &Self::Aux, out: &mut Self::Outputs)
+    -> Outcome;
+
+    /// The trigger did not arrive within its deadline. By default nothing is
+    /// published; a stage next to the actuators publishes its safe state.
+    fn on_missing(&mut self, aux: &Self::Aux, out: &mut Self::Outputs) -> Outcome {
+        let _ = (aux, out);
+        Outcome::Drop(InputFault::Missing)
+    }
+
+    /// A trigger for a tick already handled (repeated or out of order). By
+    /// default it is ignored.
+    fn on_stale(&mut self, input: &Self::Trigger, out: &mut Self::Outputs) -> Outcome {
+        let _ = (input, out);
+        Outcome::Drop(InputFault::Stale)
+    }
+
+    /// The run is stopping: a last output to publish (a safe state), if any.
+    fn on_stop(&mut self, out: &mut Self::Outputs) -> Option<Header> {
+        let _ = out;
+        None
+    }
+
+    /// Test hook (`--fault nan@TICK`): corrupt the outputs with a non-finite
+    /// control value, so the tests can prove the next stage rejects it.
+    fn inject_fault(out: &mut Self::Outputs) {
+        let _ = out;
+    }
+}
+
+/// Stamps message headers: one per-publisher sequence counter, and the one
+/// place where a header's sequence number, publication time and source frame
+/// time are written. The runtime's senders and the offline simulation both
+/// use it.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Stamper {
+    seq: u64,
+}
+
+impl Stamper {
+    /// Stamps `msg` as derived from `source` (same tick and source-frame
+    /// time), published at `now_ns`, with the next sequence number.
+    pub fn stamp<T: Topic>(&mut self, msg: &mut T, source: &Header, now_ns: u64) {
+        self.seq += 1;
+        *msg.header_mut() = Header {
+            seq: self.seq,
+            tick: source.tick,
+            published_ns: now_ns,
+            source_frame_ns: source.source_frame_ns,
+        };
+    }
+
+    /// Stamps a message that originates a tick (a sensor frame): its source
+    /// frame is itself.
+    pub fn stamp_origin<T: Topic>(&mut self, msg: &mut T, tick: u64, now_ns: u64) {
+        self.seq += 1;
+        *msg.header_mut() = Header {
+            seq: self.seq,
+            tick,
+            published_ns: now_ns,
+            source_frame_ns: now_ns,
+        };
+    }
+
+    /// Messages stamped so far.
+    pub fn count(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// A tuple of output messages, stamped together.
+pub trait StampAll {
+    /// How many messages the tuple holds.
+    const LEN: usize;
+    /// Stamps every message with its own stamper (`stampers.len() >= LEN`).
+    fn stamp_all(&mut self, stampers: &mut [Stamper], source: &Header, now_ns: u64);
+}
+
+impl StampAll for () {
+    const LEN: usize = 0;
+    fn stamp_all(&mut self, _: &mut [Stamper], _: &Header, _: u64) {}
+}
+
+impl<A: Topic> StampAll for (A,) {
+    const LEN: usize = 1;
+    fn stamp_all(&mut self, st: &mut [Stamper], source: &Header, now_ns: u64) {
+        st[0].stamp(&mut self.0, source, now_ns);
+    }
+}
+
+impl<A: Topic, B: Topic> StampAll for (A, B) {
+    const LEN: usize = 2;
+    fn stamp_all(&mut self, st: &mut [Stamper], source: &Header, now_ns: u64) {
+        st[0].stamp(&mut self.0, source, now_ns);
+        st[1].stamp(&mut self.1, source, now_ns);
+    }
+}
+
+impl<A: Topic, B: Topic, C: Topic> StampAll for (A, B, C) {
+    const LEN: usize = 3;
+    fn stamp_all(&mut self, st: &mut [Stamper], source: &Header, now_ns: u64) {
+        st[0].stamp(&mut self.0, source, now_ns);
+        st[1].stamp(&mut self.1, source, now_ns);
+        st[2].stamp(&mut self.2, source, now_ns);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_messages::{JointState, ValveCommand};
+
+    #[test]
+    fn stamper_numbers_and_derives() {
+        let mut st = Stamper::default();
+        let source = Header {
+            seq: 9,
+            tick: 41,
+            published_ns: 5,
+            source_frame_ns: 3,
+        };
+        let mut m = JointState::default();
+        st.stamp(&mut m, &source, 100);
+        assert_eq!(m.header, Header { seq: 1, tick: 41, published_ns: 100, source_frame_ns: 3 });
+        st.stamp(&mut m, &source, 101);
+        assert_eq!(m.header.seq, 2);
+        let mut outs = (JointState::default(), ValveCommand::default());
+        let mut sts = [Stamper::default(); 2];
+        outs.stamp_all(&mut sts, &source, 7);
+        assert_eq!(outs.0.header.seq, 1);
+        assert_eq!(outs.1.header.tick, 41);
+        assert_eq!(outs.1.header.published_ns, 7);
+    }
+
+    #[test]
+    fn outcome_accessors() {
+        let h = Header::default();
+        assert_eq!(Outcome::Publish(h).fault(), None);
+        assert_eq!(Outcome::Drop(InputFault::Stale).source(), None);
+        assert_eq!(
+            Outcome::Fallback(h, InputFault::Missing).fault(),
+            Some(InputFault::Missing)
+        );
+    }
+}
