@@ -6,60 +6,32 @@ mod common;
 
 use std::process::Stdio;
 
-use common::{TempDir, find_processes, flowbound, report, serial, shm_left, wait_for};
-use flowbound::trace::{TraceRow, parse_csv};
-
-/// `flowbound launch --quiet --out OUT EXTRA…`, not yet started.
-fn launch_cmd(out: &std::path::Path, extra: &[&str]) -> std::process::Command {
-    let mut cmd = flowbound();
-    cmd.args(["launch", "--quiet", "--out", out.to_str().unwrap()])
-        .args(extra);
-    cmd
-}
-
-fn launch(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
-    launch_cmd(out, extra)
-        .output()
-        .expect("flowbound launch starts")
-}
-
-fn trace(dir: &std::path::Path) -> Vec<TraceRow> {
-    parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap()
-}
-
-fn assert_clean(r: &serde_json::Value) {
-    let prefix = r["prefix"].as_str().unwrap();
-    assert!(!prefix.is_empty());
-    assert_eq!(r["shm_left"], 0);
-    assert!(
-        shm_left(prefix).is_empty(),
-        "shared memory left: {:?}",
-        shm_left(prefix)
-    );
-}
-
-/// Valve commands as recorded: (tick, published_ns, valid, spools).
-fn valve_commands(dir: &std::path::Path) -> Vec<(u64, u64, u32, [f64; 4])> {
-    let text = std::fs::read_to_string(dir.join("valve_commands.csv")).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let sp: Vec<f64> = f[4..8].iter().map(|v| v.parse().unwrap()).collect();
-            (
-                f[0].parse().unwrap(),
-                f[2].parse().unwrap(),
-                f[3].parse().unwrap(),
-                [sp[0], sp[1], sp[2], sp[3]],
-            )
-        })
-        .collect()
-}
+use common::{
+    TempDir, assert_clean, find_processes, flowbound, launch, launch_cmd, report, serial, trace,
+    valve_commands, wait_for,
+};
+use flowbound::trace::TraceRow;
 
 #[test]
 fn launch_reproduces_the_offline_simulation() {
+    assert_reproduces("processes");
+}
+
+#[test]
+fn threads_deployment_reproduces_the_offline_simulation() {
+    assert_reproduces("threads");
+}
+
+#[test]
+fn lockstep_deployment_reproduces_the_offline_simulation() {
+    assert_reproduces("lockstep");
+}
+
+/// A launch in `deployment` writes the trace of `simulate --mode scaled`
+/// (up to its first missed deadline, if it had one).
+fn assert_reproduces(deployment: &str) {
     let _serial = serial();
-    let dir = TempDir::new("equiv");
+    let dir = TempDir::new(&format!("equiv-{deployment}"));
     let sim = dir.join("sim");
     let o = flowbound()
         .args([
@@ -79,11 +51,19 @@ fn launch_reproduces_the_offline_simulation() {
     let mut best: Option<(usize, serde_json::Value)> = None;
     for attempt in 0..3 {
         let out = dir.join(&format!("launch{attempt}"));
-        let o = launch(&out, &[]);
+        let o = launch(&out, &["--deployment", deployment]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let r = report(&out);
         assert_clean(&r);
         assert_eq!(r["completed"], true);
+        assert_eq!(r["deployment"], deployment);
+        // Every stage reported, with its policy counters and no allocation.
+        for stage in ["plant", "sensing", "ik", "flow", "valve"] {
+            let s = &r["stages"][stage];
+            assert_eq!(s["steady_state_allocations"], 0, "{deployment}/{stage}: {s}");
+            assert_eq!(s["rejected_inputs"], 0, "{deployment}/{stage}");
+        }
+        assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
         let rows = trace(&out);
         // The flow bound holds on every row, whatever the timing.
         for row in &rows {

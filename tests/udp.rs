@@ -178,6 +178,10 @@ fn sh(cmd: &str) -> bool {
 }
 
 #[test]
+#[cfg_attr(
+    not(any(flowbound_ci, flowbound_root_netns)),
+    ignore = "needs root and iproute2 (ip netns, veth); runs always under CI=true"
+)]
 fn whole_loop_across_two_network_namespaces() {
     let _serial = serial();
     let ns = format!("fbtest{}", std::process::id());
@@ -201,10 +205,9 @@ fn whole_loop_across_two_network_namespaces() {
     };
     if !setup.iter().all(|c| sh(c)) {
         cleanup();
-        eprintln!(
-            "SKIPPED: network namespaces are not available here (`ip netns add` / veth failed; needs root and iproute2)"
+        panic!(
+            "network namespaces are not available here (`ip netns add` / veth failed; needs root and iproute2)"
         );
-        return;
     }
     let dir = TempDir::new("udp-netns");
     let out = dir.join("run");

@@ -1,6 +1,7 @@
 //! The product runs unprivileged: `--rt` degrades with one clear warning per
-//! refused item, and the run still works. Needs root to switch to `nobody`;
-//! skipped (with a message) where that is not possible.
+//! refused item, and the run still works. Needs root and `runuser` to switch
+//! to `nobody`: ignored (with the reason) where the build found neither, and
+//! a failure under `CI=true` when they are missing.
 
 mod common;
 
@@ -10,22 +11,33 @@ use std::process::Command;
 use common::TempDir;
 
 #[test]
+#[cfg_attr(
+    not(any(flowbound_ci, flowbound_root_runuser)),
+    ignore = "needs root and runuser to switch to `nobody`; runs always under CI=true"
+)]
 fn rt_without_privileges_warns_and_runs() {
-    let bin = env!("CARGO_BIN_EXE_flowbound");
     // SAFETY: getuid cannot fail.
     let root = unsafe { libc::getuid() } == 0;
-    let can_switch = root
-        && Command::new("runuser")
-            .args(["-u", "nobody", "--", "test", "-x", bin])
-            .status()
-            .map(|s| s.success())
-            .unwrap_or(false);
-    if !can_switch {
-        eprintln!("SKIPPED: needs root, runuser and a build that user `nobody` can execute");
-        return;
-    }
+    assert!(root, "needs root to switch to `nobody`");
     let dir = TempDir::new("nobody");
     std::fs::set_permissions(&dir.0, std::fs::Permissions::from_mode(0o777)).unwrap();
+    // The build folder may sit where `nobody` cannot reach (e.g. under
+    // /root): run copies of the binaries from a folder it can.
+    let built = std::path::Path::new(env!("CARGO_BIN_EXE_flowbound")).parent().unwrap();
+    let bin_dir = dir.join("bin");
+    std::fs::create_dir(&bin_dir).unwrap();
+    for name in ["flowbound", "flowbound-plant", "flowbound-sensing", "flowbound-ik", "flowbound-flow", "flowbound-valve"] {
+        std::fs::copy(built.join(name), bin_dir.join(name)).unwrap();
+    }
+    std::fs::set_permissions(&bin_dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let bin_path = bin_dir.join("flowbound");
+    let bin = bin_path.to_str().unwrap();
+    let can_switch = Command::new("runuser")
+        .args(["-u", "nobody", "--", "test", "-x", bin])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    assert!(can_switch, "needs runuser, and user `nobody` able to run {bin}");
     let out = dir.join("run");
     let o = Command::new("runuser")
         .args([

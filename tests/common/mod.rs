@@ -4,6 +4,8 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+use flowbound::trace::TraceRow;
+
 /// The `flowbound` binary built for this test run.
 pub fn flowbound() -> Command {
     Command::new(env!("CARGO_BIN_EXE_flowbound"))
@@ -94,3 +96,54 @@ pub fn serial() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// `flowbound launch --quiet --out OUT EXTRA…`, not yet started.
+pub fn launch_cmd(out: &std::path::Path, extra: &[&str]) -> std::process::Command {
+    let mut cmd = flowbound();
+    cmd.args(["launch", "--quiet", "--out", out.to_str().unwrap()])
+        .args(extra);
+    cmd
+}
+
+/// Runs `flowbound launch --quiet --out OUT EXTRA…` to the end.
+pub fn launch(out: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    launch_cmd(out, extra)
+        .output()
+        .expect("flowbound launch starts")
+}
+
+/// The run's trace rows.
+pub fn trace(dir: &std::path::Path) -> Vec<TraceRow> {
+    flowbound::trace::parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap()
+}
+
+/// The run removed all of its shared memory.
+pub fn assert_clean(r: &serde_json::Value) {
+    let prefix = r["prefix"].as_str().unwrap();
+    assert!(!prefix.is_empty());
+    assert_eq!(r["shm_left"], 0);
+    assert!(
+        shm_left(prefix).is_empty(),
+        "shared memory left: {:?}",
+        shm_left(prefix)
+    );
+}
+
+/// Valve commands as recorded: (tick, published_ns, valid, spools).
+pub fn valve_commands(dir: &std::path::Path) -> Vec<(u64, u64, u32, [f64; 4])> {
+    let text = std::fs::read_to_string(dir.join("valve_commands.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let sp: Vec<f64> = f[4..8].iter().map(|v| v.parse().unwrap()).collect();
+            (
+                f[0].parse().unwrap(),
+                f[2].parse().unwrap(),
+                f[3].parse().unwrap(),
+                [sp[0], sp[1], sp[2], sp[3]],
+            )
+        })
+        .collect()
+}
+

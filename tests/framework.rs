@@ -1,0 +1,253 @@
+//! The framework with the real binaries: an extra stage added by
+//! configuration (the example pressure guard), the supervisor that cannot
+//! orphan the stack, and the overrun policy after a real stall.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::process::Stdio;
+use std::time::Duration;
+
+use common::{
+    TempDir, assert_clean, find_processes, launch, launch_cmd, report, serial, shm_left, trace,
+    wait_for,
+};
+
+/// The default config plus the example pressure guard, set so that it lowers
+/// the limit all through the default run (its pressures are ~100–120 bar).
+fn guard_config(dir: &TempDir) -> std::path::PathBuf {
+    let text = format!(
+        "{}\n[[stack.stage]]\nname = \"pressure_guard\"\nbinary = \"flowbound-pressure-guard\"\n\
+         args = [\"--start-bar\", \"40\", \"--relief-bar\", \"210\", \"--floor-lpm\", \"60\"]\n",
+        flowbound_model::config::DEFAULT_TOML
+    );
+    let path = dir.join("guard.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `supply_limits.csv`: tick → limit, l/min.
+fn supply_limits(dir: &std::path::Path) -> BTreeMap<u64, f64> {
+    let text = std::fs::read_to_string(dir.join("supply_limits.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].parse().unwrap(), f[3].parse().unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
+    let _serial = serial();
+    let dir = TempDir::new("guard");
+    let config = guard_config(&dir);
+    let out = dir.join("run");
+    let o = launch(&out, &["--config", config.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_clean(&r);
+    assert_eq!(r["completed"], true);
+    assert!(r["stages"]["pressure_guard"]["cycles"].as_u64().unwrap() > 1000);
+    let limits = supply_limits(&out);
+    assert!(limits.len() > 1000, "the guard published");
+    assert!(
+        limits.values().any(|l| *l < 115.0),
+        "the guard lowered the limit"
+    );
+    let configured = 120.0;
+    let rows = trace(&out);
+    let first = *limits.keys().next().unwrap();
+    let mut checked = 0;
+    for row in &rows {
+        // The bound always holds against the limit the flow stage used.
+        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
+        assert!(row.pump_limit_lpm <= configured * (1.0 + 1e-12));
+        if row.tick < first + 3 {
+            continue;
+        }
+        // The limit in force is one the guard published at most 3 periods
+        // earlier (from the state of tick t−3 … t).
+        let recent = (row.tick - 3..=row.tick)
+            .filter_map(|k| limits.get(&k))
+            .any(|l| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9);
+        assert!(
+            recent,
+            "tick {}: limit {} is not one published in the last 3 periods",
+            row.tick, row.pump_limit_lpm
+        );
+        checked += 1;
+    }
+    assert!(checked as f64 > 0.9 * rows.len() as f64, "{checked} of {}", rows.len());
+}
+
+#[test]
+fn a_dead_extra_stage_stops_the_run_safely() {
+    let _serial = serial();
+    let dir = TempDir::new("guard-kill");
+    let config = guard_config(&dir);
+    let out = dir.join("run");
+    let out_s = out.to_str().unwrap().to_string();
+    let child = launch_cmd(&out, &["--config", config.to_str().unwrap(), "--duration", "30"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = wait_for(20.0, || {
+        let p = find_processes(&["flowbound-pressure-guard", &out_s]);
+        let running = std::fs::metadata(out.join("supply_limits.csv"))
+            .map(|m| m.len() > 10_000)
+            .unwrap_or(false);
+        (running && p.len() == 1).then(|| p[0])
+    })
+    .expect("the guard runs");
+    // SAFETY: SIGKILL to a process of this test.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("stage pressure_guard was killed by signal 9"), "{err}");
+    let r = report(&out);
+    assert_clean(&r);
+    assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
+    assert_eq!(r["stages"]["plant"]["final_command_neutral"], true);
+    assert!(find_processes(&[&out_s]).is_empty(), "every stage stopped");
+}
+
+#[test]
+fn sigkill_of_the_launcher_orphans_nothing() {
+    let _serial = serial();
+    let dir = TempDir::new("kill-launcher");
+    let out = dir.join("run");
+    let out_s = out.to_str().unwrap().to_string();
+    let mut child = launch_cmd(&out, &["--duration", "30"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stages = ["plant", "sensing", "ik", "flow", "valve"];
+    wait_for(20.0, || {
+        let all = stages
+            .iter()
+            .all(|s| find_processes(&[&format!("flowbound-{s} "), &out_s]).len() == 1);
+        let running = std::fs::metadata(out.join("trace.csv"))
+            .map(|m| m.len() > 100_000)
+            .unwrap_or(false);
+        (all && running).then_some(())
+    })
+    .expect("the stack runs");
+    // The run's prefix, from a stage's command line.
+    let pid = find_processes(&["flowbound-plant ", &out_s])[0];
+    let cmdline = String::from_utf8(std::fs::read(format!("/proc/{pid}/cmdline")).unwrap()).unwrap();
+    let args: Vec<&str> = cmdline.split('\0').collect();
+    let prefix = args[args.iter().position(|a| *a == "--prefix").unwrap() + 1].to_string();
+    assert!(!shm_left(&prefix).is_empty(), "the run has shared memory");
+
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    // Every stage notices, goes safe, reports and exits within 1 s.
+    let gone = wait_for(1.0, || find_processes(&[&out_s]).is_empty().then_some(()));
+    assert!(
+        gone.is_some(),
+        "stages still running 1 s after the launcher died: {:?}",
+        find_processes(&[&out_s])
+    );
+    for s in stages {
+        let path = out.join(format!("stage-{s}.json"));
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(r["supervisor_lost"], true, "{s}");
+    }
+    let valve: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("stage-valve.json")).unwrap()).unwrap();
+    assert_eq!(valve["final_safe_output"], true, "the last valve command is neutral");
+    let plant: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("stage-plant.json")).unwrap()).unwrap();
+    assert_eq!(plant["final_command_neutral"], true);
+
+    // The next launch removes what the dead run left, and says so.
+    assert!(!shm_left(&prefix).is_empty(), "the dead run left files behind");
+    let again = dir.join("again");
+    let o = launch(&again, &["--duration", "0.5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains(&prefix));
+    let r = report(&again);
+    assert!(
+        r["dead_runs_removed"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|d| d["prefix"] == prefix.as_str()),
+        "{}",
+        r["dead_runs_removed"]
+    );
+    assert!(shm_left(&prefix).is_empty(), "{:?}", shm_left(&prefix));
+    assert_clean(&r);
+}
+
+/// Launches, stalls the clock process for `stall` with SIGSTOP/SIGCONT,
+/// and returns the report.
+fn stalled_run(policy: &str, stall: Duration) -> serde_json::Value {
+    let dir = TempDir::new(&format!("stall-{policy}"));
+    let config = dir.join("c.toml");
+    std::fs::write(
+        &config,
+        common::default_config_with("overrun = \"skip\"", &format!("overrun = \"{policy}\"")),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    let out_s = out.to_str().unwrap().to_string();
+    let child = launch_cmd(&out, &["--config", config.to_str().unwrap(), "--duration", "3"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = wait_for(20.0, || {
+        let p = find_processes(&["flowbound-plant ", &out_s]);
+        let running = std::fs::metadata(out.join("trace.csv"))
+            .map(|m| m.len() > 200_000)
+            .unwrap_or(false);
+        (running && p.len() == 1).then(|| p[0])
+    })
+    .expect("the stack runs");
+    // SAFETY: signals to a process of this test.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(stall);
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_clean(&r);
+    r
+}
+
+#[test]
+fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
+    let _serial = serial();
+    let stall = Duration::from_millis(60);
+    let skip = stalled_run("skip", stall);
+    let plant = &skip["stages"]["plant"];
+    let skipped = plant["skipped_periods"].as_u64().unwrap();
+    assert!(skipped >= 50, "a 60 ms stall skips ~60 periods, got {skipped}");
+    assert_eq!(skip["skipped_periods"], skipped);
+    // The stall costs one missed deadline (plus the host's own, a few).
+    let missed = skip["missed_deadlines"].as_u64().unwrap();
+    assert!(missed < 30, "skip: {missed} missed deadlines");
+    // Wall-clock true: the ticks cover the whole run including the stall.
+    let cycles = plant["cycles"].as_u64().unwrap();
+    let wall = plant["duration_s"].as_f64().unwrap();
+    assert!(
+        ((cycles + skipped) as f64 / 1000.0 - wall).abs() < 0.2,
+        "ticks {} vs wall {wall} s",
+        cycles + skipped
+    );
+
+    let catch_up = stalled_run("catch_up", stall);
+    assert_eq!(catch_up["stages"]["plant"]["skipped_periods"], 0);
+    let missed_cu = catch_up["missed_deadlines"].as_u64().unwrap();
+    assert!(
+        missed_cu >= 40,
+        "catch_up: the stall's periods run back to back and miss, got {missed_cu}"
+    );
+}
