@@ -302,13 +302,20 @@ fn killed_valve_plant_watchdog_goes_neutral() {
     assert!(delay <= timeout + 1, "watchdog neutral after {delay} ticks");
 }
 
-fn nan_fault(stage: &str, rejecting: &str) {
+fn nan_fault(stage: &str, rejecting: &str, deployment: &str) {
     let _serial = serial();
-    let dir = TempDir::new(&format!("nan-{stage}"));
+    let dir = TempDir::new(&format!("nan-{stage}-{deployment}"));
     let out = dir.join("run");
     let o = launch(
         &out,
-        &["--duration", "3", "--fault", &format!("{stage}:nan@1500")],
+        &[
+            "--duration",
+            "3",
+            "--deployment",
+            deployment,
+            "--fault",
+            &format!("{stage}:nan@1500"),
+        ],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
@@ -346,12 +353,42 @@ fn nan_fault(stage: &str, rejecting: &str) {
 
 #[test]
 fn nan_from_ik_is_rejected_by_flow() {
-    nan_fault("ik", "flow");
+    nan_fault("ik", "flow", "processes");
+}
+
+#[test]
+fn nan_from_ik_is_rejected_by_flow_in_the_threads_and_lockstep_deployments() {
+    nan_fault("ik", "flow", "threads");
+    nan_fault("ik", "flow", "lockstep");
+}
+
+#[test]
+fn non_finite_telemetry_never_forces_the_valves_neutral() {
+    let _serial = serial();
+    let dir = TempDir::new("nan-telemetry");
+    let out = dir.join("run");
+    let o = launch(
+        &out,
+        &["--duration", "3", "--fault", "flow:telemetry-nan@1500"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_clean(&r);
+    let valve = &r["stages"]["valve"];
+    assert_eq!(valve["rejected_inputs"], 0, "{valve}");
+    // The command of the tick with the bad telemetry went out, valid.
+    let cmds = valve_commands(&out);
+    assert!(cmds.iter().any(|c| c.0 == 1500 && c.2 == 1), "tick 1500 commanded");
+    // The telemetry itself is recorded as it was.
+    let rows = trace(&out);
+    let bad = rows.iter().find(|row| row.tick == 1500).expect("tick 1500 traced");
+    assert!(bad.flow_req_lpm[1].is_nan());
+    assert!(bad.qd_cmd.iter().chain(&bad.spool).all(|v| v.is_finite()));
 }
 
 #[test]
 fn infinity_from_flow_is_rejected_by_valve() {
-    nan_fault("flow", "valve");
+    nan_fault("flow", "valve", "processes");
 }
 
 #[test]

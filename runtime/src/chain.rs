@@ -20,7 +20,7 @@ use flowbound_messages::{
     VelocityCommand, VelocityDemand,
 };
 use flowbound_sensing::SensingStage;
-use flowbound_stage::{BuildError, Outcome, Stage, StageContext, StampAll, Stamper};
+use flowbound_stage::{BuildError, Fault, Outcome, Stage, StageContext, StampAll, Stamper};
 use flowbound_valve::ValveStage;
 
 use crate::runner::StageReport;
@@ -34,6 +34,8 @@ pub struct Slot<S: Stage> {
     stampers: [Stamper; 3],
     /// Its counters, in the stage-report format.
     pub report: StageReport,
+    /// A fault to inject (tests only).
+    pub fault: Option<Fault>,
 }
 
 impl<S: Stage> Slot<S>
@@ -49,6 +51,7 @@ where
                 stage: S::NAME.into(),
                 ..Default::default()
             },
+            fault: None,
         })
     }
 
@@ -62,6 +65,7 @@ where
         count(&mut self.report, &outcome);
         match outcome.source() {
             Some(source) => {
+                Fault::apply::<S>(self.fault, source.tick, &mut self.out);
                 self.out.stamp_all(&mut self.stampers, &source, now_ns);
                 self.report.cycles += 1;
                 true
@@ -142,6 +146,17 @@ impl Chain {
         let valved = self.valve.run(limited.then_some(&command), &(state,), now_ns);
         Published {
             stages: [sensed, demanded, limited, valved],
+        }
+    }
+
+    /// Injects `fault` into the outputs of the stage called `stage` (tests).
+    pub fn inject(&mut self, stage: &str, fault: Option<Fault>) {
+        match stage {
+            "sensing" => self.sensing.fault = fault,
+            "ik" => self.ik.fault = fault,
+            "flow" => self.flow.fault = fault,
+            "valve" => self.valve.fault = fault,
+            _ => {}
         }
     }
 

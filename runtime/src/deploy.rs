@@ -187,11 +187,14 @@ impl Outlets {
 pub fn run_lockstep(kind: PlantKind, args: &StageArgs) -> Result<StageReport, StageError> {
     let env = env_for(StageId::Plant, args)?;
     let mut io = open_plant_io(kind, &env, Some(args))?;
-    lockstep_loop(&env, io.as_mut())
+    lockstep_loop(&env, io.as_mut(), args)
 }
 
-fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, StageError> {
+fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo, args: &StageArgs) -> Result<StageReport, StageError> {
     let mut chain = Chain::new(&env.ctx)?;
+    if let Some(stage) = &args.name {
+        chain.inject(stage, args.fault.as_deref().and_then(flowbound_stage::Fault::parse));
+    }
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
     let mut outlets = Outlets::new(&node)?;
     let mut supply_rx = Receiver::<SupplyLimit>::polling(&node, SUBSCRIBER_BUFFER)?;
@@ -232,7 +235,8 @@ fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
         outlets.publish(&chain, published.stages, &mut meter.send)?;
         meter.cycle();
         deadline += period_ns;
-        if monotonic_ns() > deadline {
+        let got_in_time = monotonic_ns() <= deadline;
+        if !got_in_time {
             // The cycle's command was not out by the next period boundary.
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
@@ -253,6 +257,12 @@ fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             io.skip_periods(&command, skipped);
             deadline += skipped * period_ns;
             meter.report.skipped_periods += skipped;
+            // A stall is one missed deadline (not k), and the trace departs
+            // from the offline simulation here.
+            if got_in_time {
+                meter.report.missed_deadlines += 1;
+            }
+            meter.report.first_missed_tick.get_or_insert(tick);
         }
         frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[3..]);
         tick += 1 + skipped;

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
 use flowbound_messages::{Header, SensorFrame, Topic, ValveCommand};
 use flowbound_model::config::{Config, Overrun, PlantKind};
-use flowbound_stage::{InputFault, Outcome, Stage, StageContext};
+use flowbound_stage::{Fault, InputFault, Outcome, Stage, StageContext};
 use serde::{Deserialize, Serialize};
 
 use crate::alloc::thread_allocations;
@@ -102,7 +102,8 @@ pub struct StageArgs {
     #[arg(long)]
     pub supervisor: Option<u32>,
     /// Fault injection for tests: `nan@TICK` makes this stage publish a
-    /// non-finite value at that tick.
+    /// non-finite control value at that tick, `telemetry-nan@TICK` a
+    /// non-finite telemetry value.
     #[arg(long, hide = true)]
     pub fault: Option<String>,
     /// UDP bridge: local address for sensor datagrams (overrides `[udp] bind`).
@@ -221,8 +222,8 @@ pub struct StageEnv {
     pub out: PathBuf,
     /// Real-time settings for the stage's thread.
     pub rt: RtRequest,
-    /// Fault injection tick (`--fault nan@TICK`), tests only.
-    pub fault_tick: Option<u64>,
+    /// Fault injection (`--fault nan@TICK`), tests only.
+    pub fault: Option<Fault>,
 }
 
 impl StageEnv {
@@ -243,7 +244,7 @@ impl StageEnv {
             prefix: args.prefix.clone(),
             out: args.out.clone(),
             rt,
-            fault_tick: fault_tick(&args.fault),
+            fault: args.fault.as_deref().and_then(Fault::parse),
         })
     }
 
@@ -274,11 +275,6 @@ pub fn rt_request(config: &Config, name: &str, rt_flag: bool) -> RtRequest {
         tight_timer_slack: clock,
         no_idle_latency: rt_on && clock,
     }
-}
-
-/// `nan@TICK` → the tick.
-fn fault_tick(fault: &Option<String>) -> Option<u64> {
-    fault.as_deref()?.strip_prefix("nan@")?.parse().ok()
 }
 
 /// Steady-state bookkeeping of a loop.
@@ -505,9 +501,7 @@ where
             // The stage keeps acting without input: once a period.
             input.rearm(period);
         }
-        if env.fault_tick == Some(source.tick) {
-            S::inject_fault(&mut out);
-        }
+        Fault::apply::<S>(env.fault, source.tick, &mut out);
         meter.hists[1].record(monotonic_ns().saturating_sub(woke));
         S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
         meter.cycle();
@@ -668,6 +662,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
+        let got_in_time = got;
         let command = watchdog.command(tick, &mut meter.report);
         // A stall of k whole periods: resume at the next boundary instead of
         // running k late cycles back to back; the boom moved on meanwhile.
@@ -680,6 +675,12 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             io.skip_periods(&command, skipped);
             deadline += skipped * period_ns;
             meter.report.skipped_periods += skipped;
+            // A stall is one missed deadline (not k), and the trace departs
+            // from the offline simulation here.
+            if got_in_time {
+                meter.report.missed_deadlines += 1;
+            }
+            meter.report.first_missed_tick.get_or_insert(tick);
         }
         frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[2..]);
         tick += 1 + skipped;

@@ -148,6 +148,40 @@ pub trait Stage: Sized {
     fn inject_fault(out: &mut Self::Outputs) {
         let _ = out;
     }
+
+    /// Test hook (`--fault telemetry-nan@TICK`): corrupt a telemetry-only
+    /// output, so the tests can prove it never forces the valves neutral.
+    fn inject_telemetry_fault(out: &mut Self::Outputs) {
+        let _ = out;
+    }
+}
+
+/// A fault injected by the tests (`--fault nan@TICK` or `telemetry-nan@TICK`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Fault {
+    /// The tick whose outputs are corrupted.
+    pub tick: u64,
+    /// Corrupt telemetry only, not a control value.
+    pub telemetry: bool,
+}
+
+impl Fault {
+    /// Parses `nan@TICK` or `telemetry-nan@TICK`.
+    pub fn parse(spec: &str) -> Option<Fault> {
+        if let Some(t) = spec.strip_prefix("telemetry-nan@") {
+            return Some(Fault { tick: t.parse().ok()?, telemetry: true });
+        }
+        Some(Fault { tick: spec.strip_prefix("nan@")?.parse().ok()?, telemetry: false })
+    }
+
+    /// Applies the fault to `out` if `tick` is its tick.
+    pub fn apply<S: Stage>(fault: Option<Fault>, tick: u64, out: &mut S::Outputs) {
+        match fault {
+            Some(f) if f.tick == tick && f.telemetry => S::inject_telemetry_fault(out),
+            Some(f) if f.tick == tick => S::inject_fault(out),
+            _ => {}
+        }
+    }
 }
 
 /// Stamps message headers: one per-publisher sequence counter, and the one

@@ -229,6 +229,10 @@ impl Stage for FlowStage {
     fn inject_fault(out: &mut Self::Outputs) {
         out.0.qd_cmd[1] = f64::INFINITY;
     }
+
+    fn inject_telemetry_fault(out: &mut Self::Outputs) {
+        out.2.flow_req_m3s[1] = f64::NAN;
+    }
 }
 
 #[cfg(test)]
