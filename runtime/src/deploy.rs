@@ -31,8 +31,8 @@ use crate::clock::monotonic_ns;
 use crate::plant_io::PlantIo;
 use crate::ports::{SendStats, StampedSender};
 use crate::runner::{
-    Meter, StageArgs, StageEnv, StageError, StageId, StageReport, Watchdog, hist_name,
-    open_plant_io, periods_to_skip, ready_path, run_clock, run_stage, write_report,
+    Meter, Period, StageArgs, StageEnv, StageError, StageId, StageReport, Watchdog, hist_name,
+    open_plant_io, ready_path, run_clock, run_stage, write_report,
 };
 use crate::signals;
 
@@ -207,17 +207,16 @@ fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo, args: &StageArgs) -> Resu
     let mut meter = Meter::new(&env.name, &names, warnings);
     let config = &env.ctx.config;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
-    let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
+    let mut period = Period::new(config, period_ns, Watchdog::new(config.stack.command_timeout_periods));
     let mut frame_stamper = Stamper::default();
     for id in StageId::ALL {
         let path = ready_path(&env.out, id.name());
         std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })?;
     }
     let mut frame = io.first_frame(monotonic_ns());
-    let mut tick: u64 = 0;
-    let mut deadline = monotonic_ns();
     while !signals::stop_requested() {
         let start = monotonic_ns();
+        let tick = period.tick;
         frame_stamper.stamp_origin(&mut frame, tick, start);
         outlets.frame.send_stamped(&frame, &mut meter.send)?;
         if let Some(s) = supply_rx.latest()? {
@@ -230,42 +229,20 @@ fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo, args: &StageArgs) -> Resu
         if published.stages[3] && cmd.valid != 0 && cmd.is_finite() {
             meter.hists[1].record(done - start);
             io.command(&cmd, done, &mut meter.hists[3..]);
-            watchdog.accept(cmd, tick);
+            period.watchdog.accept(cmd, tick);
         }
+        // The command is ready at `done`: in time if before the next boundary
+        // (republishing for the recorder is not on the control path).
+        period.deadline += period_ns;
+        let got_in_time = done <= period.deadline;
         outlets.publish(&chain, published.stages, &mut meter.send)?;
         meter.cycle();
-        deadline += period_ns;
-        let got_in_time = monotonic_ns() <= deadline;
         if !got_in_time {
             // The cycle's command was not out by the next period boundary.
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        io.wait_tick(deadline);
-        let woke = monotonic_ns();
-        meter.hists[0].record(woke.saturating_sub(deadline));
-        if io.follows_remote() {
-            deadline = woke;
-        }
-        let command = watchdog.command(tick, &mut meter.report);
-        let skipped = if io.follows_remote() {
-            0
-        } else {
-            periods_to_skip(config.stack.overrun, deadline, woke, period_ns)
-        };
-        if skipped > 0 {
-            io.skip_periods(&command, skipped);
-            deadline += skipped * period_ns;
-            meter.report.skipped_periods += skipped;
-            // A stall is one missed deadline (not k), and the trace departs
-            // from the offline simulation here.
-            if got_in_time {
-                meter.report.missed_deadlines += 1;
-            }
-            meter.report.first_missed_tick.get_or_insert(tick);
-        }
-        frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[3..]);
-        tick += 1 + skipped;
+        frame = period.end(io, &mut meter, got_in_time, 3);
     }
     meter.stop_counting();
     if let Some(neutral) = chain.stop() {

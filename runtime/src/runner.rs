@@ -563,6 +563,66 @@ impl Watchdog {
     }
 }
 
+/// The clock's period bookkeeping — deadline, tick, watchdog, overrun policy —
+/// shared by the clock process and the lockstep thread.
+pub(crate) struct Period {
+    /// The tick of the current frame.
+    pub(crate) tick: u64,
+    /// The absolute deadline that ends the current period, ns.
+    pub(crate) deadline: u64,
+    period_ns: u64,
+    overrun: Overrun,
+    pub(crate) watchdog: Watchdog,
+}
+
+impl Period {
+    pub(crate) fn new(config: &Config, period_ns: u64, watchdog: Watchdog) -> Self {
+        Period {
+            tick: 0,
+            deadline: monotonic_ns(),
+            period_ns,
+            overrun: config.stack.overrun,
+            watchdog,
+        }
+    }
+
+    /// Ends the period: waits for its deadline, records the lateness
+    /// (`meter.hists[0]`), applies the watchdog's command and the overrun
+    /// policy, and returns the next frame. `got_in_time`: the command of this
+    /// tick arrived before the deadline. `io_hists`: where the I/O's own
+    /// histograms start in `meter.hists`. No allocation.
+    pub(crate) fn end(&mut self, io: &mut dyn PlantIo, meter: &mut Meter, got_in_time: bool, io_hists: usize) -> SensorFrame {
+        io.wait_tick(self.deadline);
+        let woke = monotonic_ns();
+        meter.hists[0].record(woke.saturating_sub(self.deadline));
+        if io.follows_remote() {
+            self.deadline = woke;
+        }
+        let command = self.watchdog.command(self.tick, &mut meter.report);
+        // A stall of k whole periods: resume at the next boundary instead of
+        // running k late cycles back to back; the boom moved on meanwhile.
+        let skipped = if io.follows_remote() {
+            0
+        } else {
+            periods_to_skip(self.overrun, self.deadline, woke, self.period_ns)
+        };
+        if skipped > 0 {
+            io.skip_periods(&command, skipped);
+            self.deadline += skipped * self.period_ns;
+            meter.report.skipped_periods += skipped;
+            // A stall is one missed deadline (not k), and the trace departs
+            // from the offline simulation here.
+            if got_in_time {
+                meter.report.missed_deadlines += 1;
+            }
+            meter.report.first_missed_tick.get_or_insert(self.tick);
+        }
+        let frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[io_hists..]);
+        self.tick += 1 + skipped;
+        frame
+    }
+}
+
 /// After waking for `deadline_ns` at `now_ns`: the whole periods lost to a
 /// stall, which `[stack] overrun = "skip"` skips (0 under `catch_up`).
 pub(crate) fn periods_to_skip(policy: Overrun, deadline_ns: u64, now_ns: u64, period_ns: u64) -> u64 {
@@ -583,13 +643,11 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let mut meter = Meter::new(&env.name, &names, warnings);
     let config = &env.ctx.config;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
-    let overrun = config.stack.overrun;
-    let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
     // Wake slightly before the deadline to stop listening, then sleep to it exactly.
     let guard_ns = 30_000.min(period_ns / 4);
+    let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
     mark_ready(&env.out, &env.name)?;
     let mut frame;
-    let mut tick: u64 = 0;
     // Start-up handshake: offer frame 0 until its valve command comes back, so
     // the clock starts only once the whole chain is connected. Stages ignore a
     // repeated tick, so offering it twice changes nothing.
@@ -617,17 +675,18 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             }
         }
     }
-    let mut deadline = monotonic_ns();
+    let mut period = Period::new(config, period_ns, watchdog);
     let mut first = true;
     frame = SensorFrame::default();
     while !signals::stop_requested() {
         if !first {
-            tx.send_origin(&mut frame, tick, &mut meter.send)?;
+            tx.send_origin(&mut frame, period.tick, &mut meter.send)?;
             got = false;
         }
         first = false;
         meter.cycle();
-        deadline += period_ns;
+        period.deadline += period_ns;
+        let (tick, deadline) = (period.tick, period.deadline);
         // Listen for the command computed from this frame until just before the next tick.
         while !got {
             let now = monotonic_ns();
@@ -641,7 +700,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
                         let now = monotonic_ns();
                         meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
                         io.command(&cmd, now, &mut meter.hists[2..]);
-                        watchdog.accept(cmd, tick);
+                        period.watchdog.accept(cmd, tick);
                         got = true;
                     } else if !cmd.is_finite() {
                         meter.report.rejected_inputs += 1;
@@ -652,38 +711,11 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
                 Err(e) => return Err(e.into()),
             }
         }
-        io.wait_tick(deadline);
-        let woke = monotonic_ns();
-        meter.hists[0].record(woke.saturating_sub(deadline));
-        if io.follows_remote() {
-            deadline = woke;
-        }
         if !got {
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        let got_in_time = got;
-        let command = watchdog.command(tick, &mut meter.report);
-        // A stall of k whole periods: resume at the next boundary instead of
-        // running k late cycles back to back; the boom moved on meanwhile.
-        let skipped = if io.follows_remote() {
-            0
-        } else {
-            periods_to_skip(overrun, deadline, woke, period_ns)
-        };
-        if skipped > 0 {
-            io.skip_periods(&command, skipped);
-            deadline += skipped * period_ns;
-            meter.report.skipped_periods += skipped;
-            // A stall is one missed deadline (not k), and the trace departs
-            // from the offline simulation here.
-            if got_in_time {
-                meter.report.missed_deadlines += 1;
-            }
-            meter.report.first_missed_tick.get_or_insert(tick);
-        }
-        frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[2..]);
-        tick += 1 + skipped;
+        frame = period.end(io, &mut meter, got, 2);
     }
     meter.stop_counting();
     io.safe_stop(monotonic_ns());
