@@ -33,7 +33,9 @@ fn root() -> bool {
 fn main() {
     println!("cargo::rerun-if-env-changed=CI");
     println!("cargo::rerun-if-changed=build.rs");
-    println!("cargo::rustc-check-cfg=cfg(flowbound_ci, flowbound_root_netns, flowbound_root_runuser)");
+    println!(
+        "cargo::rustc-check-cfg=cfg(flowbound_ci, flowbound_root_netns, flowbound_root_runuser)"
+    );
     if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
         println!("cargo::rustc-cfg=flowbound_ci");
     }

@@ -10,7 +10,9 @@ use std::time::Instant;
 use flowbound::simulate::{Lockstep, run};
 use flowbound_flow::{FlowStage, Mode, scale};
 use flowbound_ik::IkStage;
-use flowbound_messages::{FlowDiagnostics, JointState, PathProgress, VelocityCommand, VelocityDemand};
+use flowbound_messages::{
+    FlowDiagnostics, JointState, PathProgress, VelocityCommand, VelocityDemand,
+};
 use flowbound_model::Config;
 
 const SAMPLES: usize = 31;
@@ -70,7 +72,13 @@ fn main() {
         "ik + flow step (4 joints)",
         measure(200_000, || {
             ik.compute(black_box(&state), black_box(&progress), &mut demand);
-            flow.compute(&state, &demand, &mut command, &mut out_progress, &mut diagnostics);
+            flow.compute(
+                &state,
+                &demand,
+                &mut command,
+                &mut out_progress,
+                &mut diagnostics,
+            );
             black_box(&command);
         }),
     );

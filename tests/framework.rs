@@ -79,7 +79,11 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
         );
         checked += 1;
     }
-    assert!(checked as f64 > 0.9 * rows.len() as f64, "{checked} of {}", rows.len());
+    assert!(
+        checked as f64 > 0.9 * rows.len() as f64,
+        "{checked} of {}",
+        rows.len()
+    );
 }
 
 #[test]
@@ -89,11 +93,14 @@ fn a_dead_extra_stage_stops_the_run_safely() {
     let config = guard_config(&dir);
     let out = dir.join("run");
     let out_s = out.to_str().unwrap().to_string();
-    let child = launch_cmd(&out, &["--config", config.to_str().unwrap(), "--duration", "30"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = launch_cmd(
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "30"],
+    )
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
     let pid = wait_for(20.0, || {
         let p = find_processes(&["flowbound-pressure-guard", &out_s]);
         let running = std::fs::metadata(out.join("supply_limits.csv"))
@@ -107,7 +114,10 @@ fn a_dead_extra_stage_stops_the_run_safely() {
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("stage pressure_guard was killed by signal 9"), "{err}");
+    assert!(
+        err.contains("stage pressure_guard was killed by signal 9"),
+        "{err}"
+    );
     let r = report(&out);
     assert_clean(&r);
     assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
@@ -139,7 +149,8 @@ fn sigkill_of_the_launcher_orphans_nothing() {
     .expect("the stack runs");
     // The run's prefix, from a stage's command line.
     let pid = find_processes(&["flowbound-plant ", &out_s])[0];
-    let cmdline = String::from_utf8(std::fs::read(format!("/proc/{pid}/cmdline")).unwrap()).unwrap();
+    let cmdline =
+        String::from_utf8(std::fs::read(format!("/proc/{pid}/cmdline")).unwrap()).unwrap();
     let args: Vec<&str> = cmdline.split('\0').collect();
     let prefix = args[args.iter().position(|a| *a == "--prefix").unwrap() + 1].to_string();
     assert!(!shm_left(&prefix).is_empty(), "the run has shared memory");
@@ -160,14 +171,22 @@ fn sigkill_of_the_launcher_orphans_nothing() {
         assert_eq!(r["supervisor_lost"], true, "{s}");
     }
     let valve: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("stage-valve.json")).unwrap()).unwrap();
-    assert_eq!(valve["final_safe_output"], true, "the last valve command is neutral");
+        serde_json::from_str(&std::fs::read_to_string(out.join("stage-valve.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        valve["final_safe_output"], true,
+        "the last valve command is neutral"
+    );
     let plant: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("stage-plant.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out.join("stage-plant.json")).unwrap())
+            .unwrap();
     assert_eq!(plant["final_command_neutral"], true);
 
     // The next launch removes what the dead run left, and says so.
-    assert!(!shm_left(&prefix).is_empty(), "the dead run left files behind");
+    assert!(
+        !shm_left(&prefix).is_empty(),
+        "the dead run left files behind"
+    );
     let again = dir.join("again");
     let o = launch(&again, &["--duration", "0.5"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -198,11 +217,14 @@ fn stalled_run(policy: &str, stall: Duration) -> serde_json::Value {
     .unwrap();
     let out = dir.join("run");
     let out_s = out.to_str().unwrap().to_string();
-    let child = launch_cmd(&out, &["--config", config.to_str().unwrap(), "--duration", "3"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = launch_cmd(
+        &out,
+        &["--config", config.to_str().unwrap(), "--duration", "3"],
+    )
+    .stdout(Stdio::null())
+    .stderr(Stdio::piped())
+    .spawn()
+    .unwrap();
     let pid = wait_for(20.0, || {
         let p = find_processes(&["flowbound-plant ", &out_s]);
         let running = std::fs::metadata(out.join("trace.csv"))
@@ -229,7 +251,10 @@ fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
     let skip = stalled_run("skip", stall);
     let plant = &skip["stages"]["plant"];
     let skipped = plant["skipped_periods"].as_u64().unwrap();
-    assert!(skipped >= 50, "a 60 ms stall skips ~60 periods, got {skipped}");
+    assert!(
+        skipped >= 50,
+        "a 60 ms stall skips ~60 periods, got {skipped}"
+    );
     assert_eq!(skip["skipped_periods"], skipped);
     // The stall costs one missed deadline (plus the host's own, a few).
     let missed = skip["missed_deadlines"].as_u64().unwrap();

@@ -60,7 +60,10 @@ fn assert_reproduces(deployment: &str) {
         // Every stage reported, with its policy counters and no allocation.
         for stage in ["plant", "sensing", "ik", "flow", "valve"] {
             let s = &r["stages"][stage];
-            assert_eq!(s["steady_state_allocations"], 0, "{deployment}/{stage}: {s}");
+            assert_eq!(
+                s["steady_state_allocations"], 0,
+                "{deployment}/{stage}: {s}"
+            );
             assert_eq!(s["rejected_inputs"], 0, "{deployment}/{stage}");
         }
         assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
@@ -378,10 +381,16 @@ fn non_finite_telemetry_never_forces_the_valves_neutral() {
     assert_eq!(valve["rejected_inputs"], 0, "{valve}");
     // The command of the tick with the bad telemetry went out, valid.
     let cmds = valve_commands(&out);
-    assert!(cmds.iter().any(|c| c.0 == 1500 && c.2 == 1), "tick 1500 commanded");
+    assert!(
+        cmds.iter().any(|c| c.0 == 1500 && c.2 == 1),
+        "tick 1500 commanded"
+    );
     // The telemetry itself is recorded as it was.
     let rows = trace(&out);
-    let bad = rows.iter().find(|row| row.tick == 1500).expect("tick 1500 traced");
+    let bad = rows
+        .iter()
+        .find(|row| row.tick == 1500)
+        .expect("tick 1500 traced");
     assert!(bad.flow_req_lpm[1].is_nan());
     assert!(bad.qd_cmd.iter().chain(&bad.spool).all(|v| v.is_finite()));
 }

@@ -23,10 +23,19 @@ fn rt_without_privileges_warns_and_runs() {
     std::fs::set_permissions(&dir.0, std::fs::Permissions::from_mode(0o777)).unwrap();
     // The build folder may sit where `nobody` cannot reach (e.g. under
     // /root): run copies of the binaries from a folder it can.
-    let built = std::path::Path::new(env!("CARGO_BIN_EXE_flowbound")).parent().unwrap();
+    let built = std::path::Path::new(env!("CARGO_BIN_EXE_flowbound"))
+        .parent()
+        .unwrap();
     let bin_dir = dir.join("bin");
     std::fs::create_dir(&bin_dir).unwrap();
-    for name in ["flowbound", "flowbound-plant", "flowbound-sensing", "flowbound-ik", "flowbound-flow", "flowbound-valve"] {
+    for name in [
+        "flowbound",
+        "flowbound-plant",
+        "flowbound-sensing",
+        "flowbound-ik",
+        "flowbound-flow",
+        "flowbound-valve",
+    ] {
         std::fs::copy(built.join(name), bin_dir.join(name)).unwrap();
     }
     std::fs::set_permissions(&bin_dir, std::fs::Permissions::from_mode(0o755)).unwrap();
@@ -37,7 +46,10 @@ fn rt_without_privileges_warns_and_runs() {
         .status()
         .map(|s| s.success())
         .unwrap_or(false);
-    assert!(can_switch, "needs runuser, and user `nobody` able to run {bin}");
+    assert!(
+        can_switch,
+        "needs runuser, and user `nobody` able to run {bin}"
+    );
     let out = dir.join("run");
     let o = Command::new("runuser")
         .args([

@@ -28,10 +28,10 @@ use flowbound_model::config::Config;
 use flowbound_plant::PlantSim;
 
 use crate::BridgeError;
-use flowbound_sys::clock::{monotonic_ns, sleep_until};
 use crate::udp_wire::{
     CommandDatagram, CommandReceiver, RECV_BUFFER_LEN, SENSOR_LEN, SensorDatagram, WireCounters,
 };
+use flowbound_sys::clock::{monotonic_ns, sleep_until};
 
 /// With no accepted command for this many periods the valves go neutral.
 pub const COMMAND_TIMEOUT_PERIODS: u64 = 3;

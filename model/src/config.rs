@@ -974,7 +974,9 @@ impl Config {
                 format!("needs one CPU per stage (5) or none, got {}", st.cpus.len()),
             ));
         }
-        const BUILT_IN: [&str; 7] = ["plant", "sensing", "ik", "flow", "valve", "launcher", "stack"];
+        const BUILT_IN: [&str; 7] = [
+            "plant", "sensing", "ik", "flow", "valve", "launcher", "stack",
+        ];
         for (i, x) in st.stage.iter().enumerate() {
             let key = |k: &str| format!("stack.stage[{i}].{k}");
             let ok = !x.name.is_empty()
@@ -988,8 +990,7 @@ impl Config {
                     format!("must be 1-32 letters, digits, '-' or '_', got '{}'", x.name),
                 ));
             }
-            if BUILT_IN.contains(&x.name.as_str())
-                || st.stage[..i].iter().any(|y| y.name == x.name)
+            if BUILT_IN.contains(&x.name.as_str()) || st.stage[..i].iter().any(|y| y.name == x.name)
             {
                 return Err(e(&key("name"), format!("'{}' is already taken", x.name)));
             }

@@ -14,9 +14,9 @@ use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, 
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
 use flowbound_model::config::{Config, UdpClock};
 
+use crate::error::StageError;
 use crate::hist::LatencyHistogram;
 use crate::plant_io::PlantIo;
-use crate::runner::StageError;
 
 /// The bridges' own timing: command-to-next-sensor round trip and sensor
 /// inter-arrival jitter, recorded into the I/O's two histograms

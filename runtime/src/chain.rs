@@ -143,7 +143,9 @@ impl Chain {
             .flow
             .run(demanded.then_some(&demand), &(state, self.supply), now_ns);
         let command = self.flow.out.0;
-        let valved = self.valve.run(limited.then_some(&command), &(state,), now_ns);
+        let valved = self
+            .valve
+            .run(limited.then_some(&command), &(state,), now_ns);
         Published {
             stages: [sensed, demanded, limited, valved],
         }

@@ -100,7 +100,10 @@ mod tests {
         let (prefix, pid) = parse_prefix(&format!("{p}iox2_abc.service")).unwrap();
         assert_eq!(prefix, p);
         assert_eq!(pid, std::process::id());
-        assert_eq!(parse_prefix("fbfb_1f_2_3_x"), Some(("fbfb_1f_2_3_".into(), 0x1f)));
+        assert_eq!(
+            parse_prefix("fbfb_1f_2_3_x"),
+            Some(("fbfb_1f_2_3_".into(), 0x1f))
+        );
         assert_eq!(parse_prefix("fbfb_1f_2_3"), None);
         assert_eq!(parse_prefix("iox2_fbfb_1f_2_3_"), None);
         assert_eq!(parse_prefix("fbtoolongtag_1_2_3_"), None);
@@ -129,7 +132,11 @@ mod tests {
         std::fs::write(&dead_file, b"x").unwrap();
         std::fs::write(&live_file, b"x").unwrap();
         let removed = clean_dead_runs();
-        assert!(removed.iter().any(|r| r.prefix == dead && r.pid == dead_pid && r.files == 1));
+        assert!(
+            removed
+                .iter()
+                .any(|r| r.prefix == dead && r.pid == dead_pid && r.files == 1)
+        );
         assert!(!dead_file.exists());
         assert!(live_file.exists());
         std::fs::remove_file(live_file).unwrap();

@@ -17,8 +17,7 @@ use flowbound_flow::FlowStage;
 use flowbound_ik::IkStage;
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver, SUBSCRIBER_BUFFER};
 use flowbound_messages::{
-    Topic,
-    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, Topic, ValveCommand,
     VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Deployment, PlantKind};
@@ -79,12 +78,24 @@ fn run_threads(kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
     ];
     let [valve, flow, ik, sensing] = envs;
     let out = args.out.clone();
-    handles.push(("valve", spawn("valve", Box::new(move || run_stage::<ValveStage>(&valve)))?));
-    handles.push(("flow", spawn("flow", Box::new(move || run_stage::<FlowStage>(&flow)))?));
-    handles.push(("ik", spawn("ik", Box::new(move || run_stage::<IkStage>(&ik)))?));
+    handles.push((
+        "valve",
+        spawn("valve", Box::new(move || run_stage::<ValveStage>(&valve)))?,
+    ));
+    handles.push((
+        "flow",
+        spawn("flow", Box::new(move || run_stage::<FlowStage>(&flow)))?,
+    ));
+    handles.push((
+        "ik",
+        spawn("ik", Box::new(move || run_stage::<IkStage>(&ik)))?,
+    ));
     handles.push((
         "sensing",
-        spawn("sensing", Box::new(move || run_stage::<SensingStage>(&sensing)))?,
+        spawn(
+            "sensing",
+            Box::new(move || run_stage::<SensingStage>(&sensing)),
+        )?,
     ));
     // Downstream ready before the clock, as the launcher does for processes.
     let start = Instant::now();
@@ -164,7 +175,12 @@ impl Outlets {
     }
 
     /// Republishes what the chain published this cycle (headers already stamped).
-    fn publish(&mut self, chain: &Chain, stages: [bool; 4], st: &mut SendStats) -> Result<(), StageError> {
+    fn publish(
+        &mut self,
+        chain: &Chain,
+        stages: [bool; 4],
+        st: &mut SendStats,
+    ) -> Result<(), StageError> {
         if stages[0] {
             self.state.send_stamped(chain.state(), st)?;
         }
@@ -190,10 +206,19 @@ pub fn run_lockstep(kind: PlantKind, args: &StageArgs) -> Result<StageReport, St
     lockstep_loop(&env, io.as_mut(), args)
 }
 
-fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo, args: &StageArgs) -> Result<StageReport, StageError> {
+fn lockstep_loop(
+    env: &StageEnv,
+    io: &mut dyn PlantIo,
+    args: &StageArgs,
+) -> Result<StageReport, StageError> {
     let mut chain = Chain::new(&env.ctx)?;
     if let Some(stage) = &args.name {
-        chain.inject(stage, args.fault.as_deref().and_then(flowbound_stage::Fault::parse));
+        chain.inject(
+            stage,
+            args.fault
+                .as_deref()
+                .and_then(flowbound_stage::Fault::parse),
+        );
     }
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
     let mut outlets = Outlets::new(&node)?;
@@ -202,12 +227,17 @@ fn lockstep_loop(env: &StageEnv, io: &mut dyn PlantIo, args: &StageArgs) -> Resu
     for w in &warnings {
         eprintln!("flowbound-stack: warning: {w}");
     }
-    let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
+    let mut names: Vec<&'static str> =
+        vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
     names.extend_from_slice(io.histogram_names());
     let mut meter = Meter::new(&env.name, &names, warnings);
     let config = &env.ctx.config;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
-    let mut period = Period::new(config, period_ns, Watchdog::new(config.stack.command_timeout_periods));
+    let mut period = Period::new(
+        config,
+        period_ns,
+        Watchdog::new(config.stack.command_timeout_periods),
+    );
     let mut frame_stamper = Stamper::default();
     for id in StageId::ALL {
         let path = ready_path(&env.out, id.name());

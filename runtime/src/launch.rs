@@ -440,7 +440,13 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
         .collect();
     match opts.deployment {
         Deployment::Processes => {
-            for id in [StageId::Valve, StageId::Flow, StageId::Ik, StageId::Sensing, StageId::Plant] {
+            for id in [
+                StageId::Valve,
+                StageId::Flow,
+                StageId::Ik,
+                StageId::Sensing,
+                StageId::Plant,
+            ] {
                 let binary = match id {
                     StageId::Plant => plant_binary(opts.plant).to_string(),
                     other => format!("flowbound-{}", other.name()),
@@ -492,7 +498,12 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
     units
 }
 
-fn spawn(unit: Unit, config_file: &Path, prefix: &str, opts: &LaunchOptions) -> Result<Proc, LaunchError> {
+fn spawn(
+    unit: Unit,
+    config_file: &Path,
+    prefix: &str,
+    opts: &LaunchOptions,
+) -> Result<Proc, LaunchError> {
     let mut cmd = Command::new(&unit.binary);
     cmd.args(&unit.args)
         .arg("--config")

@@ -12,6 +12,7 @@
 //!   ports, for any tuple of topics; the sender stamps headers in one place.
 //! - [`plant_io`], [`bridge_io`]: the boom side of the clock — the simulator,
 //!   the UDP and CAN bridges — behind one trait.
+//! - [`error`]: the stage error type.
 //! - [`runner`]: the generic stage loop (input deadlines, policy, counters)
 //!   and the clock loop (watchdog, overrun policy), with the stage binaries'
 //!   `main`s.
@@ -30,6 +31,7 @@ pub mod bridge_io;
 pub mod chain;
 pub mod cleanup;
 pub mod deploy;
+pub mod error;
 pub mod hist;
 pub mod launch;
 pub mod plant_io;

@@ -5,8 +5,8 @@ use flowbound_messages::{Header, SensorFrame, ValveCommand};
 use flowbound_model::config::{Boom, Config};
 use flowbound_plant::PlantSim;
 
+use crate::error::StageError;
 use crate::hist::LatencyHistogram;
-use crate::runner::StageError;
 
 /// The first stage's side toward the boom: the simulator or a real-I/O
 /// bridge. The clock loop is the same for all of them.

@@ -87,8 +87,12 @@ pub trait OutPorts: StampAll + Copy + Default {
     fn open(node: &IpcNode) -> Result<Self::Tx, IpcError>;
     /// Stamps every message as derived from `source` and sends it. No
     /// allocation of ours.
-    fn publish(tx: &mut Self::Tx, msgs: &mut Self, source: &Header, stats: &mut SendStats)
-    -> Result<(), IpcError>;
+    fn publish(
+        tx: &mut Self::Tx,
+        msgs: &mut Self,
+        source: &Header,
+        stats: &mut SendStats,
+    ) -> Result<(), IpcError>;
 }
 
 /// A sender with its stamper: the runtime's one place that writes headers.
@@ -144,7 +148,12 @@ impl<A: Port> OutPorts for (A,) {
     fn open(node: &IpcNode) -> Result<Self::Tx, IpcError> {
         StampedSender::new(node)
     }
-    fn publish(tx: &mut Self::Tx, m: &mut Self, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
+    fn publish(
+        tx: &mut Self::Tx,
+        m: &mut Self,
+        src: &Header,
+        st: &mut SendStats,
+    ) -> Result<(), IpcError> {
         tx.send_derived(&mut m.0, src, st)
     }
 }
@@ -154,7 +163,12 @@ impl<A: Port, B: Port> OutPorts for (A, B) {
     fn open(node: &IpcNode) -> Result<Self::Tx, IpcError> {
         Ok((StampedSender::new(node)?, StampedSender::new(node)?))
     }
-    fn publish(tx: &mut Self::Tx, m: &mut Self, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
+    fn publish(
+        tx: &mut Self::Tx,
+        m: &mut Self,
+        src: &Header,
+        st: &mut SendStats,
+    ) -> Result<(), IpcError> {
         tx.0.send_derived(&mut m.0, src, st)?;
         tx.1.send_derived(&mut m.1, src, st)
     }
@@ -169,7 +183,12 @@ impl<A: Port, B: Port, C: Port> OutPorts for (A, B, C) {
             StampedSender::new(node)?,
         ))
     }
-    fn publish(tx: &mut Self::Tx, m: &mut Self, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
+    fn publish(
+        tx: &mut Self::Tx,
+        m: &mut Self,
+        src: &Header,
+        st: &mut SendStats,
+    ) -> Result<(), IpcError> {
         tx.0.send_derived(&mut m.0, src, st)?;
         tx.1.send_derived(&mut m.1, src, st)?;
         tx.2.send_derived(&mut m.2, src, st)

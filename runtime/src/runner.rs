@@ -175,33 +175,7 @@ pub struct StageReport {
     pub duration_s: f64,
 }
 
-/// Errors of a stage.
-#[derive(Debug, thiserror::Error)]
-pub enum StageError {
-    /// The configuration is invalid (exit code 2).
-    #[error(transparent)]
-    Config(#[from] flowbound_model::ConfigError),
-    /// IPC failed.
-    #[error("{0}")]
-    Ipc(#[from] IpcError),
-    /// The run folder could not be written.
-    #[error("cannot write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// Why.
-        source: std::io::Error,
-    },
-    /// Setting up the stage or the boom failed.
-    #[error("{0}")]
-    Setup(String),
-}
-
-impl From<flowbound_stage::BuildError> for StageError {
-    fn from(e: flowbound_stage::BuildError) -> Self {
-        StageError::Setup(e.0)
-    }
-}
+pub use crate::error::StageError;
 
 /// The ready marker a stage creates once its ports are open.
 pub fn ready_path(out: &Path, name: &str) -> PathBuf {
@@ -233,7 +207,10 @@ impl StageEnv {
             Some(p) => Config::from_file(p)?,
             None => Config::embedded_default(),
         };
-        let name = args.name.clone().unwrap_or_else(|| default_name.to_string());
+        let name = args
+            .name
+            .clone()
+            .unwrap_or_else(|| default_name.to_string());
         let mut ctx = StageContext::new(config);
         ctx.unscaled = args.unscaled;
         ctx.args = args.stage_args.clone();
@@ -294,7 +271,10 @@ impl Meter {
                 rt_warnings,
                 ..Default::default()
             },
-            hists: hist_names.iter().map(|n| LatencyHistogram::new(n)).collect(),
+            hists: hist_names
+                .iter()
+                .map(|n| LatencyHistogram::new(n))
+                .collect(),
             alloc_mark: None,
             send: SendStats::default(),
             started: Instant::now(),
@@ -427,7 +407,10 @@ impl<T: Port> Input<T> {
 
 /// Waits for the next `T` until `deadline`, or until a stop is requested.
 /// `Ok(None)` on timeout or stop.
-fn wait_input<T: Port>(rx: &mut Receiver<T>, deadline: Option<Instant>) -> Result<Option<T>, IpcError> {
+fn wait_input<T: Port>(
+    rx: &mut Receiver<T>,
+    deadline: Option<Instant>,
+) -> Result<Option<T>, IpcError> {
     loop {
         if signals::stop_requested() {
             return Ok(None);
@@ -549,8 +532,7 @@ impl Watchdog {
             report.watchdog_neutral_ticks += 1;
             if self.was_fresh {
                 if let Some(t) = self.last_valid_tick {
-                    report.watchdog_max_delay_ticks =
-                        report.watchdog_max_delay_ticks.max(tick - t);
+                    report.watchdog_max_delay_ticks = report.watchdog_max_delay_ticks.max(tick - t);
                 }
             }
         }
@@ -591,7 +573,13 @@ impl Period {
     /// policy, and returns the next frame. `got_in_time`: the command of this
     /// tick arrived before the deadline. `io_hists`: where the I/O's own
     /// histograms start in `meter.hists`. No allocation.
-    pub(crate) fn end(&mut self, io: &mut dyn PlantIo, meter: &mut Meter, got_in_time: bool, io_hists: usize) -> SensorFrame {
+    pub(crate) fn end(
+        &mut self,
+        io: &mut dyn PlantIo,
+        meter: &mut Meter,
+        got_in_time: bool,
+        io_hists: usize,
+    ) -> SensorFrame {
         io.wait_tick(self.deadline);
         let woke = monotonic_ns();
         meter.hists[0].record(woke.saturating_sub(self.deadline));
@@ -625,7 +613,12 @@ impl Period {
 
 /// After waking for `deadline_ns` at `now_ns`: the whole periods lost to a
 /// stall, which `[stack] overrun = "skip"` skips (0 under `catch_up`).
-pub(crate) fn periods_to_skip(policy: Overrun, deadline_ns: u64, now_ns: u64, period_ns: u64) -> u64 {
+pub(crate) fn periods_to_skip(
+    policy: Overrun,
+    deadline_ns: u64,
+    now_ns: u64,
+    period_ns: u64,
+) -> u64 {
     match policy {
         Overrun::CatchUp => 0,
         Overrun::Skip => now_ns.saturating_sub(deadline_ns) / period_ns,
@@ -734,7 +727,11 @@ pub fn plant_binary(kind: PlantKind) -> &'static str {
 }
 
 /// Opens the plant I/O of `kind` for `env` (the simulator or a bridge).
-pub fn open_plant_io(kind: PlantKind, env: &StageEnv, args: Option<&StageArgs>) -> Result<Box<dyn PlantIo>, StageError> {
+pub fn open_plant_io(
+    kind: PlantKind,
+    env: &StageEnv,
+    args: Option<&StageArgs>,
+) -> Result<Box<dyn PlantIo>, StageError> {
     let config = &env.ctx.config;
     Ok(match kind {
         PlantKind::Sim => Box::new(SimIo::new(config, &env.ctx.boom)?),
@@ -815,9 +812,15 @@ mod tests {
     #[test]
     fn skip_counts_whole_lost_periods_only() {
         let p = 1_000_000;
-        assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 10 * p + 30_000, p), 0);
+        assert_eq!(
+            periods_to_skip(Overrun::Skip, 10 * p, 10 * p + 30_000, p),
+            0
+        );
         assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 11 * p + 1, p), 1);
-        assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 15 * p + 500_000, p), 5);
+        assert_eq!(
+            periods_to_skip(Overrun::Skip, 10 * p, 15 * p + 500_000, p),
+            5
+        );
         assert_eq!(periods_to_skip(Overrun::CatchUp, 10 * p, 15 * p, p), 0);
         assert_eq!(periods_to_skip(Overrun::Skip, 10 * p, 9 * p, p), 0);
     }
@@ -826,7 +829,11 @@ mod tests {
     fn watchdog_goes_neutral_after_the_timeout() {
         let mut w = Watchdog::new(2);
         let mut r = StageReport::default();
-        let cmd = ValveCommand { spool: [0.5; 4], valid: 1, ..Default::default() };
+        let cmd = ValveCommand {
+            spool: [0.5; 4],
+            valid: 1,
+            ..Default::default()
+        };
         w.accept(cmd, 0);
         assert_eq!(w.command(0, &mut r).valid, 1);
         assert_eq!(w.command(1, &mut r).valid, 1);

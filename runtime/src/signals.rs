@@ -50,7 +50,15 @@ static SUPERVISOR: AtomicI32 = AtomicI32::new(0);
 pub fn watch_supervisor(pid: u32) {
     SUPERVISOR.store(pid as i32, Ordering::SeqCst);
     // SAFETY: prctl with integer arguments.
-    unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0) };
+    unsafe {
+        libc::prctl(
+            libc::PR_SET_PDEATHSIG,
+            libc::SIGTERM as libc::c_ulong,
+            0,
+            0,
+            0,
+        )
+    };
     // The parent may have died before the prctl took effect.
     if supervisor_lost() {
         request_stop();

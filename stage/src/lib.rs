@@ -120,8 +120,7 @@ pub trait Stage: Sized {
     fn build(ctx: &StageContext) -> Result<Self, BuildError>;
 
     /// One cycle on a trigger for a new tick. No allocation, locking or I/O.
-    fn step(&mut self, input: &Self::Trigger, aux: &Self::Aux, out: &mut Self::Outputs)
-    -> Outcome;
+    fn step(&mut self, input: &Self::Trigger, aux: &Self::Aux, out: &mut Self::Outputs) -> Outcome;
 
     /// The trigger did not arrive within its deadline. By default nothing is
     /// published; a stage next to the actuators publishes its safe state.
@@ -169,9 +168,15 @@ impl Fault {
     /// Parses `nan@TICK` or `telemetry-nan@TICK`.
     pub fn parse(spec: &str) -> Option<Fault> {
         if let Some(t) = spec.strip_prefix("telemetry-nan@") {
-            return Some(Fault { tick: t.parse().ok()?, telemetry: true });
+            return Some(Fault {
+                tick: t.parse().ok()?,
+                telemetry: true,
+            });
         }
-        Some(Fault { tick: spec.strip_prefix("nan@")?.parse().ok()?, telemetry: false })
+        Some(Fault {
+            tick: spec.strip_prefix("nan@")?.parse().ok()?,
+            telemetry: false,
+        })
     }
 
     /// Applies the fault to `out` if `tick` is its tick.
@@ -277,7 +282,15 @@ mod tests {
         };
         let mut m = JointState::default();
         st.stamp(&mut m, &source, 100);
-        assert_eq!(m.header, Header { seq: 1, tick: 41, published_ns: 100, source_frame_ns: 3 });
+        assert_eq!(
+            m.header,
+            Header {
+                seq: 1,
+                tick: 41,
+                published_ns: 100,
+                source_frame_ns: 3
+            }
+        );
         st.stamp(&mut m, &source, 101);
         assert_eq!(m.header.seq, 2);
         let mut outs = (JointState::default(), ValveCommand::default());

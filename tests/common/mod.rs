@@ -146,4 +146,3 @@ pub fn valve_commands(dir: &std::path::Path) -> Vec<(u64, u64, u32, [f64; 4])> {
         })
         .collect()
 }
-

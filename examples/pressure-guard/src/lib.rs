@@ -57,12 +57,18 @@ impl GuardParams {
                 .parse()
                 .ok()
                 .filter(|v: &f64| v.is_finite())
-                .ok_or_else(|| BuildError(format!("pressure guard: {key} `{value}` is not a number")))?;
+                .ok_or_else(|| {
+                    BuildError(format!("pressure guard: {key} `{value}` is not a number"))
+                })?;
             match key.as_str() {
                 "--start-bar" => start_bar = v,
                 "--relief-bar" => relief_bar = v,
                 "--floor-lpm" => floor_lpm = v,
-                other => return Err(BuildError(format!("pressure guard: unknown option {other}"))),
+                other => {
+                    return Err(BuildError(format!(
+                        "pressure guard: unknown option {other}"
+                    )));
+                }
             }
         }
         if !(start_bar < relief_bar) || floor_lpm < 0.0 || floor_lpm > pump.limit_lpm {
@@ -163,14 +169,23 @@ mod tests {
     fn bad_states_publish_nothing() {
         let mut g = PressureGuard::build(&ctx(&[])).unwrap();
         let mut out = Default::default();
-        let mut s = JointState { valid: 1, ..Default::default() };
+        let mut s = JointState {
+            valid: 1,
+            ..Default::default()
+        };
         s.pressure_a_pa[1] = 200e5;
         assert!(matches!(g.step(&s, &(), &mut out), Outcome::Publish(_)));
         assert!(out.0.limit_m3s < lpm_to_m3s(120.0));
         s.pressure_b_pa[0] = f64::NAN;
-        assert_eq!(g.step(&s, &(), &mut out), Outcome::Drop(InputFault::NonFinite));
+        assert_eq!(
+            g.step(&s, &(), &mut out),
+            Outcome::Drop(InputFault::NonFinite)
+        );
         s.pressure_b_pa[0] = 0.0;
         s.valid = 0;
-        assert_eq!(g.step(&s, &(), &mut out), Outcome::Drop(InputFault::Invalid));
+        assert_eq!(
+            g.step(&s, &(), &mut out),
+            Outcome::Drop(InputFault::Invalid)
+        );
     }
 }

@@ -23,10 +23,10 @@ use flowbound_messages::{
     FlowDiagnostics, JOINTS, JointState, PathProgress, SupplyLimit, Topic, VelocityCommand,
     VelocityDemand,
 };
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::Boom;
 use flowbound_model::hydraulics::{Actuator, pump_flows};
 use flowbound_model::schedule::PumpSchedule;
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 
 /// Flows below this (m³/s, about 6e-7 l/min) count as no flow: they impose no
 /// limit, so the divisions in Algorithm 1 never divide by ~0.
@@ -201,11 +201,20 @@ impl Stage for FlowStage {
     type Outputs = (VelocityCommand, PathProgress, FlowDiagnostics);
 
     fn build(ctx: &StageContext) -> Result<Self, BuildError> {
-        let mode = if ctx.unscaled { Mode::Unscaled } else { Mode::Scaled };
+        let mode = if ctx.unscaled {
+            Mode::Unscaled
+        } else {
+            Mode::Scaled
+        };
         Ok(FlowStage::new(&ctx.boom, mode))
     }
 
-    fn step(&mut self, demand: &VelocityDemand, aux: &Self::Aux, out: &mut Self::Outputs) -> Outcome {
+    fn step(
+        &mut self,
+        demand: &VelocityDemand,
+        aux: &Self::Aux,
+        out: &mut Self::Outputs,
+    ) -> Outcome {
         let (state, supply) = aux;
         let supply_ok = self.take_supply_limit(supply);
         if !demand.is_finite() || !state.is_finite() {
@@ -362,9 +371,23 @@ mod tests {
     fn policy_inputs() -> (FlowStage, VelocityDemand, JointState) {
         let boom = flowbound_model::Config::embedded_default().boom();
         let stage = FlowStage::new(&boom, Mode::Scaled);
-        let header = flowbound_messages::Header { seq: 1, tick: 5, ..Default::default() };
-        let state = JointState { header, q: boom.q_home, valid: 1, ..Default::default() };
-        let demand = VelocityDemand { header, qd_req: [0.0, 0.5, 0.0, 0.0], s: 1.0, ..Default::default() };
+        let header = flowbound_messages::Header {
+            seq: 1,
+            tick: 5,
+            ..Default::default()
+        };
+        let state = JointState {
+            header,
+            q: boom.q_home,
+            valid: 1,
+            ..Default::default()
+        };
+        let demand = VelocityDemand {
+            header,
+            qd_req: [0.0, 0.5, 0.0, 0.0],
+            s: 1.0,
+            ..Default::default()
+        };
         (stage, demand, state)
     }
 
@@ -373,15 +396,27 @@ mod tests {
         let (mut stage, mut demand, mut state) = policy_inputs();
         let mut out = Default::default();
         let supply = SupplyLimit::default();
-        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Publish(demand.header));
+        assert_eq!(
+            stage.step(&demand, &(state, supply), &mut out),
+            Outcome::Publish(demand.header)
+        );
         demand.qd_req[0] = f64::NAN;
-        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Drop(InputFault::NonFinite));
+        assert_eq!(
+            stage.step(&demand, &(state, supply), &mut out),
+            Outcome::Drop(InputFault::NonFinite)
+        );
         demand.qd_req[0] = 0.0;
         state.valid = 0;
-        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Drop(InputFault::Invalid));
+        assert_eq!(
+            stage.step(&demand, &(state, supply), &mut out),
+            Outcome::Drop(InputFault::Invalid)
+        );
         state.valid = 1;
         state.header.tick = 4;
-        assert_eq!(stage.step(&demand, &(state, supply), &mut out), Outcome::Drop(InputFault::Mismatched));
+        assert_eq!(
+            stage.step(&demand, &(state, supply), &mut out),
+            Outcome::Drop(InputFault::Mismatched)
+        );
     }
 
     #[test]
@@ -389,25 +424,43 @@ mod tests {
         let (mut stage, demand, state) = policy_inputs();
         let mut out: <FlowStage as Stage>::Outputs = Default::default();
         let configured = stage.pump_limit.at(0.0);
-        let header = |seq| flowbound_messages::Header { seq, ..Default::default() };
+        let header = |seq| flowbound_messages::Header {
+            seq,
+            ..Default::default()
+        };
         // Lower: enforced.
-        let low = SupplyLimit { header: header(1), limit_m3s: configured / 4.0 };
+        let low = SupplyLimit {
+            header: header(1),
+            limit_m3s: configured / 4.0,
+        };
         stage.step(&demand, &(state, low), &mut out);
         assert_eq!(out.2.pump_limit_m3s, configured / 4.0);
         assert!(out.2.flow_cmd_total_m3s <= configured / 4.0 * (1.0 + 1e-12));
         // Higher than the schedule: the schedule stays.
-        let high = SupplyLimit { header: header(2), limit_m3s: configured * 3.0 };
+        let high = SupplyLimit {
+            header: header(2),
+            limit_m3s: configured * 3.0,
+        };
         stage.step(&demand, &(state, high), &mut out);
         assert_eq!(out.2.pump_limit_m3s, configured);
         // NaN: ignored, counted, the last good one (the high one) stays.
-        let nan = SupplyLimit { header: header(3), limit_m3s: f64::NAN };
+        let nan = SupplyLimit {
+            header: header(3),
+            limit_m3s: f64::NAN,
+        };
         assert_eq!(
             stage.step(&demand, &(state, nan), &mut out),
             Outcome::PublishDespite(demand.header, InputFault::NonFinite)
         );
         assert_eq!(out.2.pump_limit_m3s, configured);
         assert!(out.0.is_finite());
-        let neg = SupplyLimit { header: header(4), limit_m3s: -1.0 };
-        assert!(matches!(stage.step(&demand, &(state, neg), &mut out), Outcome::PublishDespite(..)));
+        let neg = SupplyLimit {
+            header: header(4),
+            limit_m3s: -1.0,
+        };
+        assert!(matches!(
+            stage.step(&demand, &(state, neg), &mut out),
+            Outcome::PublishDespite(..)
+        ));
     }
 }

@@ -23,10 +23,10 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{JOINTS, JointState, PathProgress, Topic, VelocityDemand};
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::{Geometry, Jacobian};
 use flowbound_model::trajectory::SquarePath;
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use glam::DVec3;
 use nalgebra::{Matrix3, SVector, Vector3};
 
@@ -222,7 +222,10 @@ impl Stage for IkStage {
         if state.valid == 0 {
             return Outcome::Drop(InputFault::Invalid);
         }
-        if fault.is_none() && state.header.tick > 0 && self.progress.header.tick + 1 != state.header.tick {
+        if fault.is_none()
+            && state.header.tick > 0
+            && self.progress.header.tick + 1 != state.header.tick
+        {
             fault = Some(InputFault::Mismatched);
         }
         let progress = self.progress;
@@ -366,7 +369,11 @@ mod policy_tests {
         let ik = IkStage::new(&boom, &c.ik);
         let q = start_pose(&boom, &c.ik).unwrap();
         let state = JointState {
-            header: Header { seq: 1, tick: 1, ..Default::default() },
+            header: Header {
+                seq: 1,
+                tick: 1,
+                ..Default::default()
+            },
             q,
             tcp: boom.geometry.forward(&q).to_array(),
             valid: 1,
@@ -380,23 +387,51 @@ mod policy_tests {
         let (mut ik, mut state) = setup();
         let mut out = Default::default();
         state.q[2] = f64::NAN;
-        assert_eq!(ik.step(&state, &Default::default(), &mut out), Outcome::Drop(InputFault::NonFinite));
+        assert_eq!(
+            ik.step(&state, &Default::default(), &mut out),
+            Outcome::Drop(InputFault::NonFinite)
+        );
         state.q[2] = 0.0;
         state.valid = 0;
-        assert_eq!(ik.step(&state, &Default::default(), &mut out), Outcome::Drop(InputFault::Invalid));
+        assert_eq!(
+            ik.step(&state, &Default::default(), &mut out),
+            Outcome::Drop(InputFault::Invalid)
+        );
     }
 
     #[test]
     fn non_finite_progress_is_ignored_and_the_last_good_one_kept() {
         let (mut ik, state) = setup();
         let mut out = Default::default();
-        let good = PathProgress { header: Header { seq: 1, tick: 0, ..Default::default() }, s: 1.5, ..Default::default() };
-        assert_eq!(ik.step(&state, &(good,), &mut out), Outcome::Publish(state.header));
+        let good = PathProgress {
+            header: Header {
+                seq: 1,
+                tick: 0,
+                ..Default::default()
+            },
+            s: 1.5,
+            ..Default::default()
+        };
+        assert_eq!(
+            ik.step(&state, &(good,), &mut out),
+            Outcome::Publish(state.header)
+        );
         assert_eq!(out.0.s, 1.5);
-        let bad = PathProgress { header: Header { seq: 2, tick: 1, ..Default::default() }, s: f64::NAN, ..Default::default() };
+        let bad = PathProgress {
+            header: Header {
+                seq: 2,
+                tick: 1,
+                ..Default::default()
+            },
+            s: f64::NAN,
+            ..Default::default()
+        };
         let mut next = state;
         next.header.tick = 2;
-        assert_eq!(ik.step(&next, &(bad,), &mut out), Outcome::PublishDespite(next.header, InputFault::NonFinite));
+        assert_eq!(
+            ik.step(&next, &(bad,), &mut out),
+            Outcome::PublishDespite(next.header, InputFault::NonFinite)
+        );
         assert_eq!(out.0.s, 1.5, "kept the last good progress");
         assert!(out.0.qd_req.iter().all(|v| v.is_finite()));
     }
@@ -405,9 +440,20 @@ mod policy_tests {
     fn a_progress_gap_is_counted_and_used() {
         let (mut ik, mut state) = setup();
         let mut out = Default::default();
-        let old = PathProgress { header: Header { seq: 1, tick: 3, ..Default::default() }, s: 2.0, ..Default::default() };
+        let old = PathProgress {
+            header: Header {
+                seq: 1,
+                tick: 3,
+                ..Default::default()
+            },
+            s: 2.0,
+            ..Default::default()
+        };
         state.header.tick = 9;
-        assert_eq!(ik.step(&state, &(old,), &mut out), Outcome::PublishDespite(state.header, InputFault::Mismatched));
+        assert_eq!(
+            ik.step(&state, &(old,), &mut out),
+            Outcome::PublishDespite(state.header, InputFault::Mismatched)
+        );
         assert_eq!(out.0.s, 2.0);
     }
 }

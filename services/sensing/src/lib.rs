@@ -8,10 +8,10 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{JOINTS, JointState, SensorFrame};
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::kinematics::Geometry;
 use flowbound_model::sensors::{Encoder, PressureSensor};
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 
 /// The sensing stage.
 #[derive(Debug, Clone)]
@@ -150,7 +150,10 @@ mod tests {
                 ..Default::default()
             };
             let mut outs = (JointState::default(),);
-            assert_eq!(Stage::step(&mut stage, &frame, &(), &mut outs), Outcome::Publish(frame.header));
+            assert_eq!(
+                Stage::step(&mut stage, &frame, &(), &mut outs),
+                Outcome::Publish(frame.header)
+            );
             out = outs.0;
             for i in 0..JOINTS {
                 assert!((out.q[i] - q[i]).abs() <= enc.resolution_rad() / 2.0 + 1e-12);

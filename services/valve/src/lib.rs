@@ -18,10 +18,10 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{Header, JOINTS, JointState, Topic, ValveCommand, VelocityCommand};
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use flowbound_model::config::{Boom, ValveControlConfig};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::units::deg_to_rad;
+use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 
 /// Dead-zone inversion: maps a normalized flow demand `u ∈ [−1, 1]` to the
 /// spool command that produces it through a valve with dead-zone `dz`.
@@ -93,7 +93,12 @@ impl ValveStage {
     /// One cycle: the joint state and velocity command of the same tick in,
     /// spool commands out (the header left for the runtime to stamp). No
     /// allocation.
-    pub fn compute(&mut self, state: &JointState, command: &VelocityCommand, out: &mut ValveCommand) {
+    pub fn compute(
+        &mut self,
+        state: &JointState,
+        command: &VelocityCommand,
+        out: &mut ValveCommand,
+    ) {
         let q_ref = self.q_ref.get_or_insert(state.q);
         let mut spool = [0.0; JOINTS];
         for i in 0..JOINTS {
@@ -144,11 +149,18 @@ impl Stage for ValveStage {
 
     fn build(ctx: &StageContext) -> Result<Self, BuildError> {
         let c = &ctx.config;
-        Ok(ValveStage::new(&ctx.boom, &c.valve_control, c.valves.dead_zone)
-            .with_reset_after(c.stack.command_timeout_periods as u64))
+        Ok(
+            ValveStage::new(&ctx.boom, &c.valve_control, c.valves.dead_zone)
+                .with_reset_after(c.stack.command_timeout_periods as u64),
+        )
     }
 
-    fn step(&mut self, cmd: &VelocityCommand, aux: &(JointState,), out: &mut (ValveCommand,)) -> Outcome {
+    fn step(
+        &mut self,
+        cmd: &VelocityCommand,
+        aux: &(JointState,),
+        out: &mut (ValveCommand,),
+    ) -> Outcome {
         let state = &aux.0;
         if !cmd.is_finite() || !state.is_finite() {
             return self.neutral(cmd.header, InputFault::NonFinite, &mut out.0);
@@ -273,9 +285,23 @@ mod policy_tests {
         let c = Config::embedded_default();
         let boom = c.boom();
         let stage = ValveStage::build(&StageContext::new(c)).unwrap();
-        let header = Header { seq: 1, tick: 7, ..Default::default() };
-        let state = JointState { header, q: boom.q_home, valid: 1, ..Default::default() };
-        let cmd = VelocityCommand { header, qd_cmd: [0.0, 0.2, -0.1, 0.0], s_dot: 1.0, s: 1.0 };
+        let header = Header {
+            seq: 1,
+            tick: 7,
+            ..Default::default()
+        };
+        let state = JointState {
+            header,
+            q: boom.q_home,
+            valid: 1,
+            ..Default::default()
+        };
+        let cmd = VelocityCommand {
+            header,
+            qd_cmd: [0.0, 0.2, -0.1, 0.0],
+            s_dot: 1.0,
+            s: 1.0,
+        };
         (stage, cmd, state)
     }
 
@@ -287,7 +313,10 @@ mod policy_tests {
     fn good_inputs_command_the_spools() {
         let (mut stage, cmd, state) = setup();
         let mut out = Default::default();
-        assert_eq!(stage.step(&cmd, &(state,), &mut out), Outcome::Publish(cmd.header));
+        assert_eq!(
+            stage.step(&cmd, &(state,), &mut out),
+            Outcome::Publish(cmd.header)
+        );
         assert_eq!(out.0.valid, 1);
         assert!(out.0.spool[1] != 0.0);
     }
@@ -298,17 +327,29 @@ mod policy_tests {
         let mut out = Default::default();
         let mut nan = cmd;
         nan.qd_cmd[2] = f64::NAN;
-        assert_eq!(stage.step(&nan, &(state,), &mut out), Outcome::Fallback(nan.header, InputFault::NonFinite));
+        assert_eq!(
+            stage.step(&nan, &(state,), &mut out),
+            Outcome::Fallback(nan.header, InputFault::NonFinite)
+        );
         assert!(is_neutral(&out.0));
         let mut inf_state = state;
         inf_state.q[0] = f64::INFINITY;
-        assert!(matches!(stage.step(&cmd, &(inf_state,), &mut out), Outcome::Fallback(_, InputFault::NonFinite)));
+        assert!(matches!(
+            stage.step(&cmd, &(inf_state,), &mut out),
+            Outcome::Fallback(_, InputFault::NonFinite)
+        ));
         assert!(is_neutral(&out.0));
         let mut other_tick = state;
         other_tick.header.tick = 6;
-        assert!(matches!(stage.step(&cmd, &(other_tick,), &mut out), Outcome::Fallback(_, InputFault::Mismatched)));
+        assert!(matches!(
+            stage.step(&cmd, &(other_tick,), &mut out),
+            Outcome::Fallback(_, InputFault::Mismatched)
+        ));
         assert!(is_neutral(&out.0));
-        assert!(matches!(stage.on_missing(&(state,), &mut out), Outcome::Fallback(_, InputFault::Missing)));
+        assert!(matches!(
+            stage.on_missing(&(state,), &mut out),
+            Outcome::Fallback(_, InputFault::Missing)
+        ));
         assert!(is_neutral(&out.0));
         assert!(stage.on_stop(&mut out).is_some());
         assert!(is_neutral(&out.0));
@@ -321,9 +362,15 @@ mod policy_tests {
         stage.step(&cmd, &(state,), &mut out);
         assert!(stage.q_ref.is_some());
         stage.on_missing(&(state,), &mut out);
-        assert!(stage.q_ref.is_some(), "one missed period keeps the reference");
+        assert!(
+            stage.q_ref.is_some(),
+            "one missed period keeps the reference"
+        );
         stage.on_missing(&(state,), &mut out);
-        assert!(stage.q_ref.is_none(), "command_timeout_periods (2) in a row reset it");
+        assert!(
+            stage.q_ref.is_none(),
+            "command_timeout_periods (2) in a row reset it"
+        );
         stage.step(&cmd, &(state,), &mut out);
         assert_eq!(stage.consecutive_neutral, 0);
     }
