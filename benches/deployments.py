@@ -61,11 +61,19 @@ def bare_chain(seconds, pin=None):
     return {"p50_ns": int(m.group(1)), "p99_ns": int(m.group(2)), "max_ns": int(m.group(3))}
 
 
-def cyclictest_late(seconds, interval_us, late_us):
-    """Wake-ups later than `late_us` in a cyclictest run of `seconds`."""
-    r = sh(["cyclictest", "-m", "-p80", f"-i{interval_us}", "-t1", "-q", "-h", "2000", "-D", f"{int(seconds)}s"])
+def cyclictest_start(seconds, interval_us, cpu=None):
+    """Starts cyclictest for `seconds` (on `cpu` if given); read it with cyclictest_late."""
+    args = ["cyclictest", "-m", "-p80", f"-i{interval_us}", "-t1", "-q", "-h", "2000", "-D", f"{int(seconds)}s"]
+    if cpu is not None:
+        args.insert(1, f"-a{cpu}")
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def cyclictest_late(proc, late_us):
+    """Wake-ups later than `late_us` in a cyclictest run started by cyclictest_start."""
+    stdout, _ = proc.communicate()
     late, total, overflows = 0, 0, 0
-    for line in r.stdout.splitlines():
+    for line in stdout.splitlines():
         if line.startswith("# Histogram Overflows"):
             overflows = int(line.split(":")[1].split()[0])
             continue
@@ -128,11 +136,16 @@ def main():
         print(f"  median p50 ratio threads/processes: {statistics.median(ratios):.2f} (target ≤ 0.5)")
 
     if a.only in (None, "3") and shutil.which("cyclictest"):
-        print("== 3. lockstep at 10 kHz vs cyclictest -i100 (wake-ups > 80 µs), same window length")
+        # The same window: cyclictest runs while the lockstep thread runs, on
+        # the other CPU when the stack is pinned (else wherever it lands).
+        other = None if pin is None else (0 if pin != 0 else 1)
+        print("== 3. lockstep at 10 kHz vs cyclictest -i100 (wake-ups > 80 µs) running in the same window"
+              + ("" if other is None else f" on CPU {other}"))
         p99s, ratios = [], []
         for i in range(a.pairs):
-            late, total = cyclictest_late(a.seconds, 100, 80)
+            ct = cyclictest_start(a.seconds + 1, 100, other)
             r = launch("lockstep", a.seconds, pin, rate_hz=10000.0)
+            late, total = cyclictest_late(ct, 80)
             e2e = r["histograms"]["end_to_end"]
             lat = r["histograms"]["loop_lateness"]
             missed = r["missed_deadlines"]

@@ -183,7 +183,10 @@ pub struct StackConfig {
     pub command_timeout_periods: u32,
     /// Run with SCHED_FIFO, mlockall (also `flowbound launch --rt`).
     pub realtime: bool,
-    /// SCHED_FIFO priorities: plant (the clock, highest), sensing, ik, flow, valve.
+    /// SCHED_FIFO priorities: plant (the clock, highest), sensing, ik, flow,
+    /// valve. By default each stage outranks the one before it, so a stage
+    /// woken by its input preempts its publisher at once instead of waiting
+    /// for it to finish its cycle (the hop costs only the wake-up).
     pub priorities: [i32; 5],
     /// Optional CPU per stage in the same order; empty for no pinning.
     pub cpus: Vec<usize>,
@@ -202,7 +205,7 @@ impl Default for StackConfig {
             input_deadline_periods: 1.5,
             command_timeout_periods: 2,
             realtime: false,
-            priorities: [80, 79, 78, 77, 76],
+            priorities: [80, 76, 77, 78, 79],
             cpus: Vec::new(),
             deployment: Deployment::Processes,
             overrun: Overrun::Skip,

@@ -662,6 +662,7 @@ fn run_stack(
 ) -> Result<LaunchReport, LaunchError> {
     let out = &opts.out;
     let dir = bin_dir(opts)?;
+    keep_off_rt_cpus(config);
     let mut recorder = Recorder::new(ipc, out, boom.dt_s)?;
     let mut procs: Vec<Proc> = Vec::new();
     // Downstream first; the clock (plant) last, once every stage is connected.
@@ -797,6 +798,31 @@ fn run_stack(
         prefix: String::new(),
         shm_left: 0,
     })
+}
+
+/// Moves the launcher (recorder, status line, report) off the CPUs the
+/// stages are pinned to, so its work never lands on a real-time CPU. Where
+/// nothing is pinned, or nothing would be left, it stays where it is.
+fn keep_off_rt_cpus(config: &Config) {
+    let st = &config.stack;
+    let pinned: Vec<usize> = st.cpus.iter().copied().chain(st.stage.iter().filter_map(|x| x.cpu)).collect();
+    if pinned.is_empty() {
+        return;
+    }
+    // SAFETY: sysconf with a valid name.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+    let free: Vec<usize> = (0..n.min(libc::CPU_SETSIZE as usize)).filter(|c| !pinned.contains(c)).collect();
+    if free.is_empty() {
+        return;
+    }
+    // SAFETY: cpu_set_t is plain data; CPU_SET writes within it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in free {
+            libc::CPU_SET(c, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+    }
 }
 
 /// User + system CPU time of `who` (RUSAGE_SELF or RUSAGE_CHILDREN), s.
