@@ -4,6 +4,8 @@
 //! framework below it (`flowbound-runtime` runs stages; the stages live in
 //! `services/*`).
 //!
+//! - [`plan`]: the offline time-optimal reference and the comparison of
+//!   pointwise and look-ahead scaling.
 //! - [`plots`]: PNG figures of a run, like the paper's Figs. 6–7.
 //! - [`report`]: writing a run's files and the side-by-side table.
 //! - [`simulate`]: the offline front end — the plant and the stage chain in
@@ -14,6 +16,7 @@
 //! re-exported here for the command and the tests.
 #![deny(missing_docs)]
 
+pub mod plan;
 pub mod plots;
 pub mod report;
 pub mod simulate;

@@ -31,6 +31,10 @@ enum Command {
     /// The boom simulator behind a UDP socket: a stand-in for the real machine
     /// at the other end of `launch --plant udp`.
     MachineSim(MachineSimArgs),
+    /// The offline time-optimal reference: the flow-limited velocity curve
+    /// along the path and the minimum-time profile (`[scaling]`); with
+    /// `--compare`, the paper's scaling and the look-ahead against it.
+    Plan(PlanArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
     CheckConfig {
         /// The file to check.
@@ -58,6 +62,19 @@ struct SimulateArgs {
     /// Output folder (default: a new folder under runs/).
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct PlanArgs {
+    /// Configuration file (default: the embedded X88 boom).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output folder (default: a new folder under runs/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Also simulate pointwise and look-ahead (factor 1 and 1.5) and compare.
+    #[arg(long)]
+    compare: bool,
 }
 
 #[derive(clap::Args)]
@@ -256,6 +273,45 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
     Ok(true)
 }
 
+fn plan(args: &PlanArgs, config: &Config) -> anyhow::Result<()> {
+    use flowbound::plan;
+    let out = args.out.clone().unwrap_or_else(|| default_out("plan"));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let profile = plan::plan(config).context("planning")?;
+    let csv = out.join("plan.csv");
+    plan::write_csv(&csv, &profile).with_context(|| format!("writing {}", csv.display()))?;
+    flowbound::plots::plot_plan(
+        &out.join("plan.png"),
+        &profile.t_s,
+        &profile.limit,
+        &profile.s_dot,
+        config.scaling.max_speed_factor,
+    )?;
+    println!(
+        "minimum time {:.3} s (max_speed_factor {}, max_path_accel {} 1/s², pump limit at its lowest {:.1} l/min)",
+        profile.min_time_s(),
+        config.scaling.max_speed_factor,
+        config.scaling.max_path_accel,
+        flowbound_model::units::m3s_to_lpm(config.boom().pump_limit.min_m3s())
+    );
+    if args.compare {
+        let (rows, runs, plans) = plan::compare(config).context("comparison")?;
+        let mut curves: Vec<(&str, Vec<(f64, f64)>)> = runs
+            .iter()
+            .map(|(n, r)| (n.as_str(), r.rows.iter().map(|row| (row.t_s, row.s_dot)).collect()))
+            .collect();
+        if let Some((_, p)) = plans.last() {
+            curves.push(("plan optimum", p.t_s.iter().copied().zip(p.s_dot.iter().copied()).collect()));
+        }
+        flowbound::plots::plot_s_dot_compare(&out.join("s_dot_compare.png"), &curves)?;
+        let text = plan::table(&rows);
+        std::fs::write(out.join("compare.md"), &text)?;
+        print!("{text}");
+    }
+    println!("results in {}", out.display());
+    Ok(())
+}
+
 fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
     flowbound_runtime::signals::install();
     let boom = config.boom();
@@ -282,6 +338,7 @@ fn main() -> ExitCode {
         Command::Simulate(a) => a.config.as_deref(),
         Command::Launch(a) => a.config.as_deref(),
         Command::MachineSim(a) => a.config.as_deref(),
+        Command::Plan(a) => a.config.as_deref(),
         Command::CheckConfig { file } => Some(file.as_path()),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
@@ -303,6 +360,7 @@ fn main() -> ExitCode {
             Err(e) => Err(e),
         },
         Command::MachineSim(args) => machine_sim(args, &config),
+        Command::Plan(args) => plan(args, &config),
         Command::CheckConfig { file } => {
             println!("{}: valid", file.display());
             Ok(())

@@ -886,6 +886,54 @@ fn ticks(span: f64, labels: usize) -> impl Fn(&f64) -> String {
     }
 }
 
+/// `plan.png`: the flow-limited velocity curve `s_dot_max(s)` (capped at the
+/// speed factor) and the time-optimal profile, against time along the profile.
+pub fn plot_plan(
+    path: &Path,
+    t_s: &[f64],
+    limit: &[f64],
+    s_dot: &[f64],
+    factor: f64,
+) -> Result<PathBuf, PlotError> {
+    if t_s.is_empty() {
+        return Err(PlotError::Empty { what: "plan" });
+    }
+    if let Some(dir) = path.parent() {
+        prepare(dir)?;
+    }
+    let pts = |v: &[f64]| -> Vec<(f64, f64)> {
+        t_s.iter().zip(v).map(|(t, y)| (*t, y.min(factor * 1.2))).collect()
+    };
+    let curves = vec![
+        Curve::new("flow-limited s_dot_max", GRAY_C, 2, Line::Dashed, vec![pts(limit)]),
+        Curve::new("time-optimal s_dot", BLUE_C, 2, Line::Solid, vec![pts(s_dot)]),
+    ];
+    time_plot(path, "Plan: flow-limited curve and minimum-time profile", "s_dot", &curves, YScale::Unit)?;
+    Ok(path.to_path_buf())
+}
+
+/// `s_dot_compare.png`: `s_dot` against time for several runs (and the
+/// plan's optimum), as in the README's comparison.
+pub fn plot_s_dot_compare(path: &Path, runs: &[(&str, Vec<(f64, f64)>)]) -> Result<PathBuf, PlotError> {
+    if runs.is_empty() {
+        return Err(PlotError::Empty { what: "comparison" });
+    }
+    if let Some(dir) = path.parent() {
+        prepare(dir)?;
+    }
+    let colors = [RED_C, BLUE_C, GREEN_C, DARK_C, ORANGE_C];
+    let curves: Vec<Curve> = runs
+        .iter()
+        .enumerate()
+        .map(|(i, (label, pts))| {
+            let line = if *label == "plan optimum" { Line::Dashed } else { Line::Solid };
+            Curve::new(label, colors[i % colors.len()], 2, line, vec![pts.clone()])
+        })
+        .collect();
+    time_plot(path, "s_dot against time: pointwise (paper) vs look-ahead vs optimum", "s_dot", &curves, YScale::Unit)?;
+    Ok(path.to_path_buf())
+}
+
 /// A figure of curves over time.
 fn time_plot(
     path: &Path,

@@ -139,6 +139,13 @@ pub struct Summary {
     pub max_limit_excess_lpm: f64,
     /// Largest tracking error, mm.
     pub max_err_mm: f64,
+    /// Largest |s̈| between consecutive cycles, 1/s².
+    pub max_path_accel: f64,
+    /// Largest |d³s/dt³| between consecutive cycles, 1/s³.
+    pub max_path_jerk: f64,
+    /// Cycles on which the measured-state bound forced a deceleration beyond
+    /// `max_path_accel` (look-ahead scaling; 0 pointwise).
+    pub safety_events: usize,
     /// Per segment.
     pub segments: Vec<SegmentSummary>,
 }
@@ -185,6 +192,14 @@ pub fn summarize(boom: &Boom, mode: Mode, rows: &[TraceRow], completed: bool) ->
         peak_pump_lpm: max(|r| r.pump_flow_lpm),
         max_limit_excess_lpm: max(|r| r.flow_cmd_total_lpm - r.pump_limit_lpm),
         max_err_mm: max(|r| r.err_mm),
+        max_path_accel: path_accels(boom.dt_s, rows).map(f64::abs).fold(0.0, f64::max),
+        max_path_jerk: {
+            let acc: Vec<f64> = path_accels(boom.dt_s, rows).collect();
+            acc.windows(2)
+                .map(|w| ((w[1] - w[0]) / boom.dt_s).abs())
+                .fold(0.0, f64::max)
+        },
+        safety_events: rows.iter().filter(|r| r.safety_event).count(),
         segments: (0..n)
             .map(|k| SegmentSummary {
                 segment: k + 1,
@@ -198,6 +213,11 @@ pub fn summarize(boom: &Boom, mode: Mode, rows: &[TraceRow], completed: bool) ->
             })
             .collect(),
     }
+}
+
+/// s̈ between consecutive rows, 1/s².
+pub fn path_accels(dt_s: f64, rows: &[TraceRow]) -> impl Iterator<Item = f64> + '_ {
+    rows.windows(2).map(move |w| (w[1].s_dot - w[0].s_dot) / dt_s)
 }
 
 /// Runs the path once in `mode` until it completes (or times out).

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use common::{
     TempDir, assert_clean, find_processes, launch, launch_cmd, report, serial, shm_left, trace,
-    wait_for,
+    valve_commands, wait_for,
 };
 
 /// The default config plus the example pressure guard, set so that it lowers
@@ -26,14 +26,14 @@ fn guard_config(dir: &TempDir) -> std::path::PathBuf {
     path
 }
 
-/// `supply_limits.csv`: tick → limit, l/min.
-fn supply_limits(dir: &std::path::Path) -> BTreeMap<u64, f64> {
+/// `supply_limits.csv`: tick → (published_ns, limit l/min).
+fn supply_limits(dir: &std::path::Path) -> BTreeMap<u64, (u64, f64)> {
     let text = std::fs::read_to_string(dir.join("supply_limits.csv")).unwrap();
     text.lines()
         .skip(1)
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), f[3].parse().unwrap())
+            (f[0].parse().unwrap(), (f[2].parse().unwrap(), f[3].parse().unwrap()))
         })
         .collect()
 }
@@ -44,7 +44,9 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
     let dir = TempDir::new("guard");
     let config = guard_config(&dir);
     let out = dir.join("run");
-    let o = launch(&out, &["--config", config.to_str().unwrap()]);
+    // --rt: the stages and the guard run SCHED_FIFO, so background load on
+    // a shared machine cannot starve the guard for periods at a time.
+    let o = launch(&out, &["--config", config.to_str().unwrap(), "--rt"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
     assert_clean(&r);
@@ -53,37 +55,45 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
     let limits = supply_limits(&out);
     assert!(limits.len() > 1000, "the guard published");
     assert!(
-        limits.values().any(|l| *l < 115.0),
+        limits.values().any(|(_, l)| *l < 115.0),
         "the guard lowered the limit"
     );
+    // When each tick's valve command went out: the flow stage had decided by then.
+    let decided: BTreeMap<u64, u64> = valve_commands(&out)
+        .into_iter()
+        .filter(|c| c.2 == 1)
+        .map(|c| (c.0, c.1))
+        .collect();
     let configured = 120.0;
     let rows = trace(&out);
-    let first = *limits.keys().next().unwrap();
     let mut checked = 0;
     for row in &rows {
         // The bound always holds against the limit the flow stage used.
         assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
         assert!(row.pump_limit_lpm <= configured * (1.0 + 1e-12));
-        if row.tick < first + 3 {
+        let Some(&decided_ns) = decided.get(&row.tick) else {
             continue;
-        }
-        // The limit in force is one the guard published at most 3 periods
-        // earlier (from the state of tick t−3 … t).
-        let recent = (row.tick - 3..=row.tick)
+        };
+        // The newest limit the guard had published by then …
+        let Some((&newest, _)) = limits.iter().rev().find(|(_, (ns, _))| *ns <= decided_ns) else {
+            continue;
+        };
+        // … is followed within 3 periods: the limit in force is one the guard
+        // published no more than 3 periods before it.
+        let recent = (newest.saturating_sub(3)..=newest)
             .filter_map(|k| limits.get(&k))
-            .any(|l| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9);
+            .any(|(_, l)| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9);
         assert!(
             recent,
-            "tick {}: limit {} is not one published in the last 3 periods",
-            row.tick, row.pump_limit_lpm
+            "tick {}: limit {} is none of those published at ticks {}..={}",
+            row.tick,
+            row.pump_limit_lpm,
+            newest.saturating_sub(3),
+            newest
         );
         checked += 1;
     }
-    assert!(
-        checked as f64 > 0.9 * rows.len() as f64,
-        "{checked} of {}",
-        rows.len()
-    );
+    assert!(checked as f64 > 0.9 * rows.len() as f64, "{checked} of {}", rows.len());
 }
 
 #[test]
@@ -217,9 +227,10 @@ fn stalled_run(policy: &str, stall: Duration) -> serde_json::Value {
     .unwrap();
     let out = dir.join("run");
     let out_s = out.to_str().unwrap().to_string();
+    // --rt: only the injected stall, not background load, should cost periods.
     let child = launch_cmd(
         &out,
-        &["--config", config.to_str().unwrap(), "--duration", "3"],
+        &["--config", config.to_str().unwrap(), "--duration", "3", "--rt"],
     )
     .stdout(Stdio::null())
     .stderr(Stdio::piped())

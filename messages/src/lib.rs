@@ -193,7 +193,7 @@ pub struct PathProgress {
     pub header: Header,
     /// Path parameter after this cycle's integration, s (path time).
     pub s: f64,
-    /// Scaling factor applied this cycle, in [0, 1].
+    /// Scaling factor applied this cycle, in [0, `max_speed_factor`].
     pub s_dot: f64,
     /// 1 once `s` has reached the end of the path.
     pub complete: u32,
@@ -226,7 +226,7 @@ pub struct VelocityCommand {
     pub header: Header,
     /// Limited joint velocities `s_dot · qd_req`, rad/s.
     pub qd_cmd: [f64; JOINTS],
-    /// Scaling factor applied, in [0, 1].
+    /// Scaling factor applied, in [0, `max_speed_factor`].
     pub s_dot: f64,
     /// Path parameter the demand was computed at, s.
     pub s: f64,
@@ -249,7 +249,7 @@ impl Topic for VelocityCommand {
 /// decision. Read by the recorder and the trace, never by a control stage.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.FlowDiagnostics.v1")]
+#[type_name("flowbound.FlowDiagnostics.v2")]
 pub struct FlowDiagnostics {
     /// Header, derived from the demand.
     pub header: Header,
@@ -263,8 +263,13 @@ pub struct FlowDiagnostics {
     /// The pump limit the scaling enforced this cycle, m³/s: the smaller of
     /// the configured schedule and the latest [`SupplyLimit`].
     pub pump_limit_m3s: f64,
-    /// Scaling factor, in [0, 1].
+    /// Scaling factor, in [0, `max_speed_factor`].
     pub s_dot: f64,
+    /// 1 when the measured-state bound forced a deceleration beyond
+    /// `max_path_accel` this cycle (look-ahead scaling only).
+    pub safety_event: u32,
+    /// Padding; always 0.
+    pub reserved: u32,
 }
 
 impl Topic for FlowDiagnostics {

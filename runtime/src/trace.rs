@@ -47,6 +47,9 @@ pub struct TraceRow {
     pub err_mm: f64,
     /// Spool commands sent for the next tick.
     pub spool: [f64; JOINTS],
+    /// The measured-state bound forced a deceleration beyond
+    /// `max_path_accel` (look-ahead scaling; always false pointwise).
+    pub safety_event: bool,
 }
 
 impl TraceRow {
@@ -81,6 +84,7 @@ impl TraceRow {
             reference: demand.tcp_ref,
             err_mm: err * 1000.0,
             spool: valve.spool,
+            safety_event: diagnostics.safety_event != 0,
         }
     }
 
@@ -112,7 +116,7 @@ impl TraceRow {
         for v in &self.spool {
             write!(w, ",{v:?}")?;
         }
-        writeln!(w)
+        writeln!(w, ",{}", self.safety_event as u8)
     }
 }
 
@@ -139,6 +143,7 @@ pub fn header() -> String {
         .map(String::from),
     );
     cols.extend((1..=JOINTS).map(|i| format!("spool_{i}")));
+    cols.push("safety_event".into());
     cols.join(",")
 }
 
@@ -189,6 +194,7 @@ pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
             reference: [num(b + 7)?, num(b + 8)?, num(b + 9)?],
             err_mm: num(b + 10)?,
             spool: arr(b + 11)?,
+            safety_event: num(b + 11 + j)? != 0.0,
         });
     }
     Ok(rows)

@@ -23,10 +23,14 @@ use flowbound_messages::{
     FlowDiagnostics, JOINTS, JointState, PathProgress, SupplyLimit, Topic, VelocityCommand,
     VelocityDemand,
 };
-use flowbound_model::config::Boom;
+use flowbound_model::config::{Boom, ScalingMode};
 use flowbound_model::hydraulics::{Actuator, pump_flows};
 use flowbound_model::schedule::PumpSchedule;
 use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
+
+pub mod lookahead;
+
+use lookahead::{Lookahead, speed_bound};
 
 /// Flows below this (m³/s, about 6e-7 l/min) count as no flow: they impose no
 /// limit, so the divisions in Algorithm 1 never divide by ~0.
@@ -48,22 +52,11 @@ pub struct Scaling {
 /// limit, all m³/s and ≥ 0. Allocation-free, O(n).
 pub fn scale(flows: &[f64], a_limits: &[f64], b_limits: &[f64], pump_limit: f64) -> Scaling {
     debug_assert!(flows.len() == a_limits.len() && flows.len() == b_limits.len());
-    let mut s_dot: f64 = 1.0;
-    let mut required = 0.0;
-    for ((&q, &a_lim), &b_lim) in flows.iter().zip(a_limits).zip(b_limits) {
-        let magnitude = q.abs();
-        if magnitude > FLOW_EPSILON_M3S {
-            let limit = if q > 0.0 { a_lim } else { b_lim };
-            s_dot = s_dot.min(limit / magnitude);
-        }
-        required += magnitude;
-    }
-    if required > FLOW_EPSILON_M3S {
-        // Corrected last step: Q_p / Q_r, not Q_p / (s_dot · Q_r).
-        s_dot = s_dot.min(pump_limit / required);
-    }
+    // The bound starts at +∞ and takes minima, so min(bound, 1) is exactly
+    // the printed algorithm's s_dot that starts at 1 (min is exact).
+    let (bound, required) = speed_bound(flows, a_limits, b_limits, pump_limit);
     Scaling {
-        s_dot: s_dot.clamp(0.0, 1.0),
+        s_dot: bound.min(1.0).clamp(0.0, 1.0),
         required_total_m3s: required,
     }
 }
@@ -93,6 +86,9 @@ pub struct FlowStage {
     /// last `SupplyLimit` message looked at.
     live_limit: Option<f64>,
     live_seen: u64,
+    /// `[scaling] mode = "lookahead"`: the planned curve and its state.
+    lookahead: Option<Lookahead>,
+    safety_events: u64,
 }
 
 impl FlowStage {
@@ -109,7 +105,22 @@ impl FlowStage {
             s: 0.0,
             live_limit: None,
             live_seen: 0,
+            lookahead: None,
+            safety_events: 0,
         }
+    }
+
+    /// Scales with the look-ahead (`[scaling] mode = "lookahead"`) instead of
+    /// Algorithm 1 alone; Algorithm 1 stays the safety bound.
+    pub fn with_lookahead(mut self, lookahead: Lookahead) -> Self {
+        self.lookahead = Some(lookahead);
+        self
+    }
+
+    /// Cycles on which the safety bound forced a deceleration beyond
+    /// `max_path_accel` (lookahead only).
+    pub fn safety_events(&self) -> u64 {
+        self.safety_events
     }
 
     /// The current path parameter.
@@ -142,11 +153,24 @@ impl FlowStage {
             None => scheduled,
         };
         let flows = pump_flows(&self.actuators, &state.q, &demand.qd_req);
-        let scaling = scale(&flows, &self.a_limits, &self.b_limits, pump_limit);
-        let s_dot = match self.mode {
-            Mode::Scaled => scaling.s_dot,
-            Mode::Unscaled => 1.0,
+        let mut safety_event = false;
+        let (s_dot, required) = match (self.mode, self.lookahead.as_mut()) {
+            (Mode::Scaled, Some(la)) => {
+                let (bound, required) = speed_bound(&flows, &self.a_limits, &self.b_limits, pump_limit);
+                let d = la.decide(demand.s, bound);
+                safety_event = d.safety_event;
+                (d.s_dot, required)
+            }
+            (mode, _) => {
+                let scaling = scale(&flows, &self.a_limits, &self.b_limits, pump_limit);
+                let s_dot = match mode {
+                    Mode::Scaled => scaling.s_dot,
+                    Mode::Unscaled => 1.0,
+                };
+                (s_dot, scaling.required_total_m3s)
+            }
         };
+        self.safety_events += safety_event as u64;
         *command = VelocityCommand {
             header: Default::default(),
             qd_cmd: demand.qd_req.map(|v| v * s_dot),
@@ -156,10 +180,12 @@ impl FlowStage {
         *diagnostics = FlowDiagnostics {
             header: Default::default(),
             flow_req_m3s: flows,
-            flow_req_total_m3s: scaling.required_total_m3s,
-            flow_cmd_total_m3s: scaling.required_total_m3s * s_dot,
+            flow_req_total_m3s: required,
+            flow_cmd_total_m3s: required * s_dot,
             pump_limit_m3s: pump_limit,
             s_dot,
+            safety_event: safety_event as u32,
+            reserved: 0,
         };
         // Integrate from the s the demand was computed at, so the path advances
         // exactly by what was commanded.
@@ -206,7 +232,18 @@ impl Stage for FlowStage {
         } else {
             Mode::Scaled
         };
-        Ok(FlowStage::new(&ctx.boom, mode))
+        let stage = FlowStage::new(&ctx.boom, mode);
+        let scaling = &ctx.config.scaling;
+        if mode == Mode::Unscaled || scaling.mode != ScalingMode::Lookahead {
+            return Ok(stage);
+        }
+        let boom = &ctx.boom;
+        let q0 = flowbound_ik::start_pose(boom, &ctx.config.ik)
+            .map_err(|e| BuildError(e.to_string()))?;
+        // The planner's pump limit: the schedule's minimum (conservative in time).
+        let curve =
+            lookahead::limit_curve(boom, &ctx.config.ik, q0, boom.pump_limit.min_m3s(), boom.dt_s);
+        Ok(stage.with_lookahead(Lookahead::new(&curve, boom.dt_s, scaling, boom.dt_s)))
     }
 
     fn step(
