@@ -83,6 +83,25 @@ fn main() {
         }),
     );
 
+    // The look-ahead decision at the default horizon (1 s of path = 1000 grid
+    // points at 1 kHz), on the default path's flow-limited curve.
+    {
+        use flowbound_flow::lookahead::{Lookahead, limit_curve};
+        let mut sc = config.scaling.clone();
+        sc.max_speed_factor = 1.5;
+        let q0 = flowbound_ik::start_pose(&boom, &config.ik).unwrap();
+        let curve = limit_curve(&boom, &config.ik, q0, boom.pump_limit.min_m3s(), boom.dt_s);
+        let mut la = Lookahead::new(&curve, boom.dt_s, &sc, boom.dt_s);
+        let mut s = 0.0;
+        report(
+            "lookahead decision, 1 s horizon",
+            measure(200_000, || {
+                s = (s + 0.0007) % 17.0;
+                black_box(la.decide(black_box(s), black_box(1.2)));
+            }),
+        );
+    }
+
     // Algorithm 1 alone: cost should grow linearly with the actuator count.
     let mut per_actuator = Vec::new();
     for n in [4usize, 16, 64] {

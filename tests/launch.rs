@@ -27,17 +27,39 @@ fn lockstep_deployment_reproduces_the_offline_simulation() {
     assert_reproduces("lockstep");
 }
 
+#[test]
+fn lookahead_scaling_in_the_stack_reproduces_the_offline_simulation() {
+    assert_reproduces_with(
+        "processes",
+        Some(("mode = \"pointwise\"", "mode = \"lookahead\"\nmax_speed_factor = 1.5")),
+    );
+}
+
 /// A launch in `deployment` writes the trace of `simulate --mode scaled`
 /// (up to its first missed deadline, if it had one).
 fn assert_reproduces(deployment: &str) {
+    assert_reproduces_with(deployment, None)
+}
+
+/// As [`assert_reproduces`], with one line of the default config replaced.
+fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     let _serial = serial();
     let dir = TempDir::new(&format!("equiv-{deployment}"));
     let sim = dir.join("sim");
+    let config = dir.join("config.toml");
+    let text = match change {
+        Some((from, to)) => common::default_config_with(from, to).replacen("max_speed_factor = 1.0", "", 1),
+        None => flowbound_model::config::DEFAULT_TOML.to_string(),
+    };
+    std::fs::write(&config, text).unwrap();
+    let config_s = config.to_str().unwrap().to_string();
     let o = flowbound()
         .args([
             "simulate",
             "--mode",
             "scaled",
+            "--config",
+            &config_s,
             "--out",
             sim.to_str().unwrap(),
         ])
@@ -51,7 +73,7 @@ fn assert_reproduces(deployment: &str) {
     let mut best: Option<(usize, serde_json::Value)> = None;
     for attempt in 0..3 {
         let out = dir.join(&format!("launch{attempt}"));
-        let o = launch(&out, &["--deployment", deployment]);
+        let o = launch(&out, &["--deployment", deployment, "--config", &config_s]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let r = report(&out);
         assert_clean(&r);

@@ -163,6 +163,9 @@ pub struct Decision {
 pub struct Lookahead {
     /// `planned_k²`: the planned curve squared, `min(curve·(1 − margin), factor)²`.
     planned_sq: Vec<f64>,
+    /// `planned_k² + 2·accel·k·ds`: with it the horizon bound at `s` is a
+    /// plain minimum over a slice, minus `2·accel·s` (finite accel only).
+    reach_sq: Vec<f64>,
     ds: f64,
     horizon_points: usize,
     accel: f64,
@@ -176,15 +179,26 @@ impl Lookahead {
     /// parameters, for a control period `dt_s`.
     pub fn new(curve: &[f64], ds: f64, scaling: &ScalingConfig, dt_s: f64) -> Self {
         let factor = scaling.max_speed_factor;
-        let planned_sq = curve
+        let planned_sq: Vec<f64> = curve
             .iter()
             .map(|c| {
                 let v = (c * (1.0 - scaling.plan_margin)).min(factor);
                 v * v
             })
             .collect();
+        let accel = scaling.max_path_accel;
+        let reach_sq = if accel.is_finite() {
+            planned_sq
+                .iter()
+                .enumerate()
+                .map(|(k, w)| w + 2.0 * accel * k as f64 * ds)
+                .collect()
+        } else {
+            Vec::new()
+        };
         Lookahead {
             planned_sq,
+            reach_sq,
             ds,
             horizon_points: (scaling.horizon_s / ds).ceil() as usize,
             accel: scaling.max_path_accel,
@@ -203,13 +217,26 @@ impl Lookahead {
         let last = self.planned_sq.len() - 1;
         let first = ((s / self.ds).floor().max(0.0) as usize).min(last);
         let end = (first + self.horizon_points).min(last);
-        let two_a = 2.0 * self.accel;
-        let mut best = f64::INFINITY;
-        for (j, w) in self.planned_sq[first..=end].iter().enumerate() {
-            let dist = ((first + j) as f64 * self.ds - s).max(0.0);
-            best = best.min(w + two_a * dist);
+        // The grid point at or behind s counts at distance 0; the ones ahead
+        // at their distance: reach_j − 2·a·s = w_j + 2·a·(j·ds − s).
+        let mut best = self.planned_sq[first];
+        if end > first {
+            // Four independent minima: the loop is bound by latency otherwise.
+            let mut m = [f64::INFINITY; 4];
+            let ahead = &self.reach_sq[first + 1..=end];
+            let mut chunks = ahead.chunks_exact(4);
+            for c in &mut chunks {
+                for l in 0..4 {
+                    m[l] = m[l].min(c[l]);
+                }
+            }
+            for &v in chunks.remainder() {
+                m[0] = m[0].min(v);
+            }
+            let reach = m[0].min(m[1]).min(m[2].min(m[3]));
+            best = best.min(reach - 2.0 * self.accel * s);
         }
-        best.sqrt()
+        best.max(0.0).sqrt()
     }
 
     /// One cycle at path parameter `s`, with `safety` the uncapped Algorithm 1
