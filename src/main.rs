@@ -301,7 +301,7 @@ fn plan(args: &PlanArgs, config: &Config) -> anyhow::Result<()> {
             .map(|(n, r)| (n.as_str(), r.rows.iter().map(|row| (row.t_s, row.s_dot)).collect()))
             .collect();
         if let Some((_, p)) = plans.last() {
-            curves.push(("plan optimum", p.t_s.iter().copied().zip(p.s_dot.iter().copied()).collect()));
+            curves.push(("plan optimum, factor 1.5", p.t_s.iter().copied().zip(p.s_dot.iter().copied()).collect()));
         }
         flowbound::plots::plot_s_dot_compare(&out.join("s_dot_compare.png"), &curves)?;
         let text = plan::table(&rows);

@@ -926,7 +926,7 @@ pub fn plot_s_dot_compare(path: &Path, runs: &[(&str, Vec<(f64, f64)>)]) -> Resu
         .iter()
         .enumerate()
         .map(|(i, (label, pts))| {
-            let line = if *label == "plan optimum" { Line::Dashed } else { Line::Solid };
+            let line = if label.starts_with("plan") { Line::Dashed } else { Line::Solid };
             Curve::new(label, colors[i % colors.len()], 2, line, vec![pts.clone()])
         })
         .collect();
