@@ -298,10 +298,18 @@ fn plan(args: &PlanArgs, config: &Config) -> anyhow::Result<()> {
         let (rows, runs, plans) = plan::compare(config).context("comparison")?;
         let mut curves: Vec<(&str, Vec<(f64, f64)>)> = runs
             .iter()
-            .map(|(n, r)| (n.as_str(), r.rows.iter().map(|row| (row.t_s, row.s_dot)).collect()))
+            .map(|(n, r)| {
+                (
+                    n.as_str(),
+                    r.rows.iter().map(|row| (row.t_s, row.s_dot)).collect(),
+                )
+            })
             .collect();
         if let Some((_, p)) = plans.last() {
-            curves.push(("plan optimum, factor 1.5", p.t_s.iter().copied().zip(p.s_dot.iter().copied()).collect()));
+            curves.push((
+                "plan optimum, factor 1.5",
+                p.t_s.iter().copied().zip(p.s_dot.iter().copied()).collect(),
+            ));
         }
         flowbound::plots::plot_s_dot_compare(&out.join("s_dot_compare.png"), &curves)?;
         let text = plan::table(&rows);

@@ -27,7 +27,13 @@ pub fn plan(config: &Config) -> Result<Profile, SimError> {
     let ds = grid_step(config);
     let curve = limit_curve(&boom, &config.ik, q0, boom.pump_limit.min_m3s(), ds);
     let sc = &config.scaling;
-    Ok(time_optimal(&curve, ds, sc.max_speed_factor, sc.max_path_accel, 1.0f64.min(sc.max_speed_factor)))
+    Ok(time_optimal(
+        &curve,
+        ds,
+        sc.max_speed_factor,
+        sc.max_path_accel,
+        1.0f64.min(sc.max_speed_factor),
+    ))
 }
 
 /// Writes `plan.csv`: `s, s_dot_max, s_dot, t_s`.
@@ -113,7 +119,13 @@ pub fn table(rows: &[Row]) -> String {
     let mut s = String::from(
         "| run | completion (s) | peak commanded flow (l/min) | max \\|s̈\\| (1/s²) | max jerk of s (1/s³) | max tracking error (mm) | safety events |\n| --- | --- | --- | --- | --- | --- | --- |\n",
     );
-    let f = |v: f64, d: usize| if v.is_nan() { "–".to_string() } else { format!("{v:.d$}") };
+    let f = |v: f64, d: usize| {
+        if v.is_nan() {
+            "–".to_string()
+        } else {
+            format!("{v:.d$}")
+        }
+    };
     for r in rows {
         s += &format!(
             "| {} | {} | {} | {} | {} | {} | {} |\n",
@@ -131,14 +143,22 @@ pub fn table(rows: &[Row]) -> String {
 
 /// Runs the paper's scaling and the look-ahead at factor 1 and 1.5 on
 /// `config` (its `max_path_accel`), with the plans, for the README table.
-pub fn compare(config: &Config) -> Result<(Vec<Row>, Vec<(String, Run)>, Vec<(String, Profile)>), SimError> {
+pub fn compare(
+    config: &Config,
+) -> Result<(Vec<Row>, Vec<(String, Run)>, Vec<(String, Profile)>), SimError> {
     let mut pointwise = config.clone();
     pointwise.scaling.mode = ScalingMode::Pointwise;
-    let mut runs = vec![("pointwise (paper)".to_string(), simulate::run(&pointwise, Mode::Scaled)?)];
+    let mut runs = vec![(
+        "pointwise (paper)".to_string(),
+        simulate::run(&pointwise, Mode::Scaled)?,
+    )];
     let mut plans = Vec::new();
     for factor in [1.0, 1.5] {
         let c = lookahead_config(config, factor);
-        runs.push((format!("lookahead, factor {factor}"), simulate::run(&c, Mode::Scaled)?));
+        runs.push((
+            format!("lookahead, factor {factor}"),
+            simulate::run(&c, Mode::Scaled)?,
+        ));
         plans.push((format!("plan optimum, factor {factor}"), plan(&c)?));
     }
     let mut rows: Vec<Row> = runs.iter().map(|(n, r)| row(n, r)).collect();

@@ -902,19 +902,43 @@ pub fn plot_plan(
         prepare(dir)?;
     }
     let pts = |v: &[f64]| -> Vec<(f64, f64)> {
-        t_s.iter().zip(v).map(|(t, y)| (*t, y.min(factor * 1.2))).collect()
+        t_s.iter()
+            .zip(v)
+            .map(|(t, y)| (*t, y.min(factor * 1.2)))
+            .collect()
     };
     let curves = vec![
-        Curve::new("flow-limited s_dot_max", GRAY_C, 2, Line::Dashed, vec![pts(limit)]),
-        Curve::new("time-optimal s_dot", BLUE_C, 2, Line::Solid, vec![pts(s_dot)]),
+        Curve::new(
+            "flow-limited s_dot_max",
+            GRAY_C,
+            2,
+            Line::Dashed,
+            vec![pts(limit)],
+        ),
+        Curve::new(
+            "time-optimal s_dot",
+            BLUE_C,
+            2,
+            Line::Solid,
+            vec![pts(s_dot)],
+        ),
     ];
-    time_plot(path, "Plan: flow-limited curve and minimum-time profile", "s_dot", &curves, YScale::Unit)?;
+    time_plot(
+        path,
+        "Plan: flow-limited curve and minimum-time profile",
+        "s_dot",
+        &curves,
+        YScale::Unit,
+    )?;
     Ok(path.to_path_buf())
 }
 
 /// `s_dot_compare.png`: `s_dot` against time for several runs (and the
 /// plan's optimum), as in the README's comparison.
-pub fn plot_s_dot_compare(path: &Path, runs: &[(&str, Vec<(f64, f64)>)]) -> Result<PathBuf, PlotError> {
+pub fn plot_s_dot_compare(
+    path: &Path,
+    runs: &[(&str, Vec<(f64, f64)>)],
+) -> Result<PathBuf, PlotError> {
     if runs.is_empty() {
         return Err(PlotError::Empty { what: "comparison" });
     }
@@ -926,11 +950,21 @@ pub fn plot_s_dot_compare(path: &Path, runs: &[(&str, Vec<(f64, f64)>)]) -> Resu
         .iter()
         .enumerate()
         .map(|(i, (label, pts))| {
-            let line = if label.starts_with("plan") { Line::Dashed } else { Line::Solid };
+            let line = if label.starts_with("plan") {
+                Line::Dashed
+            } else {
+                Line::Solid
+            };
             Curve::new(label, colors[i % colors.len()], 2, line, vec![pts.clone()])
         })
         .collect();
-    time_plot(path, "s_dot against time: pointwise (paper) vs look-ahead vs optimum", "s_dot", &curves, YScale::Unit)?;
+    time_plot(
+        path,
+        "s_dot against time: pointwise (paper) vs look-ahead vs optimum",
+        "s_dot",
+        &curves,
+        YScale::Unit,
+    )?;
     Ok(path.to_path_buf())
 }
 

@@ -192,7 +192,9 @@ pub fn summarize(boom: &Boom, mode: Mode, rows: &[TraceRow], completed: bool) ->
         peak_pump_lpm: max(|r| r.pump_flow_lpm),
         max_limit_excess_lpm: max(|r| r.flow_cmd_total_lpm - r.pump_limit_lpm),
         max_err_mm: max(|r| r.err_mm),
-        max_path_accel: path_accels(boom.dt_s, rows).map(f64::abs).fold(0.0, f64::max),
+        max_path_accel: path_accels(boom.dt_s, rows)
+            .map(f64::abs)
+            .fold(0.0, f64::max),
         max_path_jerk: {
             let acc: Vec<f64> = path_accels(boom.dt_s, rows).collect();
             acc.windows(2)
@@ -217,7 +219,8 @@ pub fn summarize(boom: &Boom, mode: Mode, rows: &[TraceRow], completed: bool) ->
 
 /// s̈ between consecutive rows, 1/s².
 pub fn path_accels(dt_s: f64, rows: &[TraceRow]) -> impl Iterator<Item = f64> + '_ {
-    rows.windows(2).map(move |w| (w[1].s_dot - w[0].s_dot) / dt_s)
+    rows.windows(2)
+        .map(move |w| (w[1].s_dot - w[0].s_dot) / dt_s)
 }
 
 /// Runs the path once in `mode` until it completes (or times out).

@@ -33,7 +33,10 @@ fn supply_limits(dir: &std::path::Path) -> BTreeMap<u64, (u64, f64)> {
         .skip(1)
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), (f[2].parse().unwrap(), f[3].parse().unwrap()))
+            (
+                f[0].parse().unwrap(),
+                (f[2].parse().unwrap(), f[3].parse().unwrap()),
+            )
         })
         .collect()
 }
@@ -93,7 +96,11 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
         );
         checked += 1;
     }
-    assert!(checked as f64 > 0.9 * rows.len() as f64, "{checked} of {}", rows.len());
+    assert!(
+        checked as f64 > 0.9 * rows.len() as f64,
+        "{checked} of {}",
+        rows.len()
+    );
 }
 
 #[test]
@@ -230,7 +237,13 @@ fn stalled_run(policy: &str, stall: Duration) -> serde_json::Value {
     // --rt: only the injected stall, not background load, should cost periods.
     let child = launch_cmd(
         &out,
-        &["--config", config.to_str().unwrap(), "--duration", "3", "--rt"],
+        &[
+            "--config",
+            config.to_str().unwrap(),
+            "--duration",
+            "3",
+            "--rt",
+        ],
     )
     .stdout(Stdio::null())
     .stderr(Stdio::piped())

@@ -31,7 +31,10 @@ fn lockstep_deployment_reproduces_the_offline_simulation() {
 fn lookahead_scaling_in_the_stack_reproduces_the_offline_simulation() {
     assert_reproduces_with(
         "processes",
-        Some(("mode = \"pointwise\"", "mode = \"lookahead\"\nmax_speed_factor = 1.5")),
+        Some((
+            "mode = \"pointwise\"",
+            "mode = \"lookahead\"\nmax_speed_factor = 1.5",
+        )),
     );
 }
 
@@ -48,7 +51,9 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     let sim = dir.join("sim");
     let config = dir.join("config.toml");
     let text = match change {
-        Some((from, to)) => common::default_config_with(from, to).replacen("max_speed_factor = 1.0", "", 1),
+        Some((from, to)) => {
+            common::default_config_with(from, to).replacen("max_speed_factor = 1.0", "", 1)
+        }
         None => flowbound_model::config::DEFAULT_TOML.to_string(),
     };
     std::fs::write(&config, text).unwrap();

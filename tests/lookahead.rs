@@ -44,8 +44,18 @@ fn with_mode(c: &Config, mode: ScalingMode, factor: f64, accel: f64) -> Config {
 /// side within its limit.
 fn assert_flow_bound(c: &Config, r: &Run) {
     let j = &c.joints;
-    let a = [j.slew.valve_a_limit_lpm, j.lift.valve_a_limit_lpm, j.dipper.valve_a_limit_lpm, j.tilt.valve_a_limit_lpm];
-    let b = [j.slew.valve_b_limit_lpm, j.lift.valve_b_limit_lpm, j.dipper.valve_b_limit_lpm, j.tilt.valve_b_limit_lpm];
+    let a = [
+        j.slew.valve_a_limit_lpm,
+        j.lift.valve_a_limit_lpm,
+        j.dipper.valve_a_limit_lpm,
+        j.tilt.valve_a_limit_lpm,
+    ];
+    let b = [
+        j.slew.valve_b_limit_lpm,
+        j.lift.valve_b_limit_lpm,
+        j.dipper.valve_b_limit_lpm,
+        j.tilt.valve_b_limit_lpm,
+    ];
     for row in &r.rows {
         assert!(
             row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9),
@@ -56,8 +66,16 @@ fn assert_flow_bound(c: &Config, r: &Run) {
         );
         for i in 0..4 {
             let q = row.flow_req_lpm[i] * row.s_dot;
-            let limit = if row.flow_req_lpm[i] > 0.0 { a[i] } else { b[i] };
-            assert!(q.abs() <= limit * (1.0 + 1e-9) + 1e-9, "tick {}: valve {i} {q} > {limit}", row.tick);
+            let limit = if row.flow_req_lpm[i] > 0.0 {
+                a[i]
+            } else {
+                b[i]
+            };
+            assert!(
+                q.abs() <= limit * (1.0 + 1e-9) + 1e-9,
+                "tick {}: valve {i} {q} > {limit}",
+                row.tick
+            );
         }
     }
 }
@@ -69,14 +87,25 @@ fn assert_accel_bound(c: &Config, r: &Run) {
     for (k, acc) in path_accels(dt, &r.rows).enumerate() {
         let row = &r.rows[k + 1];
         if !row.safety_event {
-            assert!(acc.abs() <= a * (1.0 + 1e-6), "tick {}: s̈ = {acc}", row.tick);
+            assert!(
+                acc.abs() <= a * (1.0 + 1e-6),
+                "tick {}: s̈ = {acc}",
+                row.tick
+            );
         }
     }
-    assert_eq!(r.summary.safety_events, r.rows.iter().filter(|r| r.safety_event).count());
+    assert_eq!(
+        r.summary.safety_events,
+        r.rows.iter().filter(|r| r.safety_event).count()
+    );
 }
 
 fn acceptance(base: &Config, name: &str) {
-    let pointwise = run(&with_mode(base, ScalingMode::Pointwise, 1.0, 2.0), Mode::Scaled).unwrap();
+    let pointwise = run(
+        &with_mode(base, ScalingMode::Pointwise, 1.0, 2.0),
+        Mode::Scaled,
+    )
+    .unwrap();
     assert!(pointwise.summary.completed);
     for factor in [1.0, 1.5] {
         let c = with_mode(base, ScalingMode::Lookahead, factor, 2.0);
@@ -99,8 +128,14 @@ fn acceptance(base: &Config, name: &str) {
             );
             assert!(r.summary.max_path_jerk < pointwise.summary.max_path_jerk);
         } else {
-            assert!(t < pointwise.summary.completion_time_s, "{name}: the speed-up is faster");
-            assert!(r.rows.iter().any(|row| row.s_dot > 1.2), "{name}: it used the spare flow");
+            assert!(
+                t < pointwise.summary.completion_time_s,
+                "{name}: the speed-up is faster"
+            );
+            assert!(
+                r.rows.iter().any(|row| row.s_dot > 1.2),
+                "{name}: it used the spare flow"
+            );
         }
     }
 }
@@ -115,7 +150,11 @@ fn lookahead_where_a_valve_limit_binds_and_the_slew_moves() {
     let base = slew_config();
     // The slew's valve limit does bind on this path.
     let pw = run(&base, Mode::Scaled).unwrap();
-    assert!(pw.rows.iter().any(|r| r.flow_req_lpm[0].abs() * r.s_dot >= 8.0 * (1.0 - 1e-6)));
+    assert!(
+        pw.rows
+            .iter()
+            .any(|r| r.flow_req_lpm[0].abs() * r.s_dot >= 8.0 * (1.0 - 1e-6))
+    );
     acceptance(&base, "slew");
 }
 
@@ -142,9 +181,21 @@ fn unbounded_acceleration_is_accepted_as_inf_in_toml() {
 fn invalid_scaling_values_exit_2_naming_the_key() {
     let dir = common::TempDir::new("scaling-config");
     for (from, to, key) in [
-        ("max_path_accel = 2.0", "max_path_accel = 0.0", "scaling.max_path_accel"),
-        ("max_path_accel = 2.0", "max_path_accel = -1.0", "scaling.max_path_accel"),
-        ("max_speed_factor = 1.0", "max_speed_factor = 0.9", "scaling.max_speed_factor"),
+        (
+            "max_path_accel = 2.0",
+            "max_path_accel = 0.0",
+            "scaling.max_path_accel",
+        ),
+        (
+            "max_path_accel = 2.0",
+            "max_path_accel = -1.0",
+            "scaling.max_path_accel",
+        ),
+        (
+            "max_speed_factor = 1.0",
+            "max_speed_factor = 0.9",
+            "scaling.max_speed_factor",
+        ),
         ("mode = \"pointwise\"", "mode = \"fastest\"", "scaling.mode"),
     ] {
         let path = dir.join("bad.toml");
@@ -158,7 +209,12 @@ fn invalid_scaling_values_exit_2_naming_the_key() {
 
 #[test]
 fn no_allocation_per_cycle_in_lookahead() {
-    let c = with_mode(&Config::embedded_default(), ScalingMode::Lookahead, 1.5, 2.0);
+    let c = with_mode(
+        &Config::embedded_default(),
+        ScalingMode::Lookahead,
+        1.5,
+        2.0,
+    );
     let mut sim = Lockstep::new(&c, Mode::Scaled).unwrap();
     for _ in 0..100 {
         sim.step();

@@ -28,7 +28,10 @@ impl PumpSchedule {
     /// The lowest limit the schedule ever sets, m³/s (it is piecewise linear
     /// and held outside its points, so the minimum is at a point).
     pub fn min_m3s(&self) -> f64 {
-        self.points.iter().map(|p| p.1).fold(f64::INFINITY, f64::min)
+        self.points
+            .iter()
+            .map(|p| p.1)
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// The limit at time `t_s`, m³/s. Allocation-free.

@@ -12,8 +12,7 @@
 //! SIGKILL — puts its outputs to the safe state, writes its report and exits.
 
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufWriter, IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -24,14 +23,14 @@ use flowbound_messages::{
     VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Boom, Config, Deployment, ExtraStage, PlantKind};
-use flowbound_model::units::m3s_to_lpm;
 use serde::Serialize;
 
 use crate::cleanup::{self, Removed};
 use crate::hist::HistogramSummary;
 use crate::runner::{StageId, StageReport, plant_binary, ready_path};
 use crate::signals;
-use crate::trace::{self, TraceRow};
+use crate::sinks::{FileSink, Record, SinkError};
+use crate::trace::TraceRow;
 
 /// How a launch is run.
 #[derive(Debug, Clone)]
@@ -77,6 +76,9 @@ pub enum LaunchError {
     /// A stage binary could not be started or did not get ready.
     #[error("{0}")]
     Start(String),
+    /// A file of the run could not be written by the recorder.
+    #[error(transparent)]
+    Sink(#[from] SinkError),
 }
 
 /// `report.json`.
@@ -123,6 +125,8 @@ pub struct LaunchReport {
     pub dead_runs_removed: Vec<Removed>,
     /// Live supply limits received (`SupplyLimit` messages).
     pub supply_limits: u64,
+    /// Records the file writer could not keep up with and dropped (0 expected).
+    pub recorder_dropped: u64,
     /// The iceoryx2 prefix used (removed at the end).
     pub prefix: String,
     /// Shared-memory files left behind for the prefix after clean-up (0 expected).
@@ -158,12 +162,11 @@ struct Recorder {
     valves: Receiver<ValveCommand>,
     progress: Receiver<PathProgress>,
     supplies: Receiver<SupplyLimit>,
-    supply_log: BufWriter<File>,
     supply_count: u64,
     pending: BTreeMap<u64, Partial>,
     frame_times: BTreeMap<u64, u64>,
-    trace: BufWriter<File>,
-    valve_log: BufWriter<File>,
+    /// The files, written by their own thread.
+    files: FileSink,
     dt_s: f64,
     rows: u64,
     next_tick: u64,
@@ -177,22 +180,14 @@ struct Recorder {
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
 
+/// Records the file writer may fall behind by (several seconds of rows at
+/// 1 kHz) before the drain drops rather than waits.
+const SINK_CAPACITY: usize = 1 << 16;
+
 impl Recorder {
     fn new(ipc: &IpcConfig, out: &Path, dt_s: f64) -> Result<Self, LaunchError> {
         let node = IpcNode::new(ipc, "launcher")?;
-        let trace_path = out.join("trace.csv");
-        let mut trace = BufWriter::new(File::create(&trace_path).map_err(io(&trace_path))?);
-        trace::write_header(&mut trace).map_err(io(&trace_path))?;
-        let valve_path = out.join("valve_commands.csv");
-        let mut valve_log = BufWriter::new(File::create(&valve_path).map_err(io(&valve_path))?);
-        writeln!(
-            valve_log,
-            "tick,seq,published_ns,valid,spool_1,spool_2,spool_3,spool_4"
-        )
-        .map_err(io(&valve_path))?;
-        let supply_path = out.join("supply_limits.csv");
-        let mut supply_log = BufWriter::new(File::create(&supply_path).map_err(io(&supply_path))?);
-        writeln!(supply_log, "tick,seq,published_ns,limit_lpm").map_err(io(&supply_path))?;
+        let files = FileSink::start(out, SINK_CAPACITY)?;
         Ok(Recorder {
             frames: Receiver::polling(&node, RECORDER_BUFFER)?,
             states: Receiver::polling(&node, RECORDER_BUFFER)?,
@@ -202,13 +197,11 @@ impl Recorder {
             valves: Receiver::polling(&node, RECORDER_BUFFER)?,
             progress: Receiver::polling(&node, RECORDER_BUFFER)?,
             supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
-            supply_log,
             supply_count: 0,
             _node: node,
             pending: BTreeMap::new(),
             frame_times: BTreeMap::new(),
-            trace,
-            valve_log,
+            files,
             dt_s,
             rows: 0,
             next_tick: 0,
@@ -242,16 +235,7 @@ impl Recorder {
             self.pending.entry(m.header.tick).or_default().diagnostics = Some(m);
         }
         while let Some(m) = self.supplies.next()? {
-            let p = Path::new("supply_limits.csv");
-            writeln!(
-                self.supply_log,
-                "{},{},{},{:?}",
-                m.header.tick,
-                m.header.seq,
-                m.header.published_ns,
-                m3s_to_lpm(m.limit_m3s)
-            )
-            .map_err(io(p))?;
+            self.files.send(Record::Supply(m));
             self.supply_count += 1;
         }
         while let Some(m) = self.progress.next()? {
@@ -264,17 +248,7 @@ impl Recorder {
     }
 
     fn take_valve(&mut self, v: ValveCommand) -> Result<(), LaunchError> {
-        let p = Path::new("valve_commands.csv");
-        write!(
-            self.valve_log,
-            "{},{},{},{}",
-            v.header.tick, v.header.seq, v.header.published_ns, v.valid
-        )
-        .map_err(io(p))?;
-        for s in v.spool {
-            write!(self.valve_log, ",{s:?}").map_err(io(p))?;
-        }
-        writeln!(self.valve_log).map_err(io(p))?;
+        self.files.send(Record::Valve(v));
         if v.valid != 0 {
             self.pending.entry(v.header.tick).or_default().valve = Some(v);
         }
@@ -284,7 +258,6 @@ impl Recorder {
     /// Writes complete rows in tick order; a tick that never completes (a
     /// missed message) is skipped once later ticks have completed.
     fn emit(&mut self, record_past_completion: bool) -> Result<(), LaunchError> {
-        let p = Path::new("trace.csv");
         while let Some((&tick, part)) = self.pending.iter().next() {
             let complete = part.state.is_some()
                 && part.demand.is_some()
@@ -324,7 +297,7 @@ impl Recorder {
                 continue;
             }
             let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &di, &va);
-            row.write_csv(&mut self.trace).map_err(io(p))?;
+            self.files.send(Record::Trace(row));
             self.rows += 1;
             self.next_tick = tick + 1;
             self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
@@ -337,14 +310,10 @@ impl Recorder {
         Ok(())
     }
 
-    fn flush(&mut self) -> Result<(), LaunchError> {
-        self.trace.flush().map_err(io(Path::new("trace.csv")))?;
-        self.supply_log
-            .flush()
-            .map_err(io(Path::new("supply_limits.csv")))?;
-        self.valve_log
-            .flush()
-            .map_err(io(Path::new("valve_commands.csv")))
+    /// Stops the file writer once everything queued is written; returns
+    /// the records it had to drop.
+    fn finish(self) -> Result<u64, LaunchError> {
+        Ok(self.files.finish()?)
     }
 }
 
@@ -735,7 +704,16 @@ fn run_stack(
     for _ in 0..3 {
         recorder.poll(Duration::from_millis(1), opts.duration_s.is_some())?;
     }
-    recorder.flush()?;
+    let completed = recorder.complete_tick.is_some();
+    let (trace_rows, peak_cmd_lpm, max_err_mm, late_commands, supply_count, complete_tick) = (
+        recorder.rows,
+        recorder.peak_cmd_lpm,
+        recorder.max_err_mm,
+        recorder.late_commands,
+        recorder.supply_count,
+        recorder.complete_tick,
+    );
+    let recorder_dropped = recorder.finish()?;
 
     let mut stages = BTreeMap::new();
     let mut histograms = BTreeMap::new();
@@ -763,7 +741,6 @@ fn run_stack(
     }
     let plant = stages.get("plant");
     let skipped_periods = plant.map(|p| p.skipped_periods).unwrap_or(0);
-    let completed = recorder.complete_tick.is_some();
     let wall_s = started.elapsed().as_secs_f64();
     let (stages_cpu_s, launcher_cpu_s) = (
         cpu_seconds(libc::RUSAGE_CHILDREN),
@@ -771,18 +748,15 @@ fn run_stack(
     );
     Ok(LaunchReport {
         cycles: plant.map(|p| p.cycles).unwrap_or(0),
-        missed_deadlines: plant
-            .map(|p| p.missed_deadlines)
-            .unwrap_or(recorder.late_commands),
+        missed_deadlines: plant.map(|p| p.missed_deadlines).unwrap_or(late_commands),
         first_missed_tick: plant.and_then(|p| p.first_missed_tick),
         completed,
-        completion_time_s: recorder
-            .complete_tick
+        completion_time_s: complete_tick
             .map(|t| (t + 1) as f64 * boom.dt_s)
             .unwrap_or(0.0),
-        trace_rows: recorder.rows,
-        peak_commanded_lpm: recorder.peak_cmd_lpm,
-        max_err_mm: recorder.max_err_mm,
+        trace_rows,
+        peak_commanded_lpm: peak_cmd_lpm,
+        max_err_mm,
         histograms,
         stages,
         stages_cpu_s,
@@ -794,7 +768,8 @@ fn run_stack(
         deployment: opts.deployment.name().into(),
         skipped_periods,
         dead_runs_removed: Vec::new(),
-        supply_limits: recorder.supply_count,
+        supply_limits: supply_count,
+        recorder_dropped,
         prefix: String::new(),
         shm_left: 0,
     })
@@ -805,13 +780,20 @@ fn run_stack(
 /// nothing is pinned, or nothing would be left, it stays where it is.
 fn keep_off_rt_cpus(config: &Config) {
     let st = &config.stack;
-    let pinned: Vec<usize> = st.cpus.iter().copied().chain(st.stage.iter().filter_map(|x| x.cpu)).collect();
+    let pinned: Vec<usize> = st
+        .cpus
+        .iter()
+        .copied()
+        .chain(st.stage.iter().filter_map(|x| x.cpu))
+        .collect();
     if pinned.is_empty() {
         return;
     }
     // SAFETY: sysconf with a valid name.
     let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
-    let free: Vec<usize> = (0..n.min(libc::CPU_SETSIZE as usize)).filter(|c| !pinned.contains(c)).collect();
+    let free: Vec<usize> = (0..n.min(libc::CPU_SETSIZE as usize))
+        .filter(|c| !pinned.contains(c))
+        .collect();
     if free.is_empty() {
         return;
     }

@@ -21,6 +21,8 @@
 //! - [`deploy`]: the one-process deployments (a thread per stage, or one
 //!   lockstep real-time thread).
 //! - [`trace`]: the per-cycle trace rows and their CSV format.
+//! - [`sinks`]: the recorder's file writer, fed over a bounded crossbeam
+//!   channel so file I/O never holds up the drain.
 //! - [`cleanup`]: finds and removes what dead runs left in shared memory.
 //! - [`launch`]: the launcher and supervisor.
 //!
@@ -39,6 +41,7 @@ pub mod ports;
 pub mod rt;
 pub mod runner;
 pub mod signals;
+pub mod sinks;
 pub mod trace;
 
 /// The monotonic clock of every message header, and absolute sleeps.

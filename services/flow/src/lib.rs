@@ -156,7 +156,8 @@ impl FlowStage {
         let mut safety_event = false;
         let (s_dot, required) = match (self.mode, self.lookahead.as_mut()) {
             (Mode::Scaled, Some(la)) => {
-                let (bound, required) = speed_bound(&flows, &self.a_limits, &self.b_limits, pump_limit);
+                let (bound, required) =
+                    speed_bound(&flows, &self.a_limits, &self.b_limits, pump_limit);
                 let d = la.decide(demand.s, bound);
                 safety_event = d.safety_event;
                 (d.s_dot, required)
@@ -241,8 +242,13 @@ impl Stage for FlowStage {
         let q0 = flowbound_ik::start_pose(boom, &ctx.config.ik)
             .map_err(|e| BuildError(e.to_string()))?;
         // The planner's pump limit: the schedule's minimum (conservative in time).
-        let curve =
-            lookahead::limit_curve(boom, &ctx.config.ik, q0, boom.pump_limit.min_m3s(), boom.dt_s);
+        let curve = lookahead::limit_curve(
+            boom,
+            &ctx.config.ik,
+            q0,
+            boom.pump_limit.min_m3s(),
+            boom.dt_s,
+        );
         Ok(stage.with_lookahead(Lookahead::new(&curve, boom.dt_s, scaling, boom.dt_s)))
     }
 

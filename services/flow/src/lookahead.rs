@@ -36,7 +36,12 @@ use crate::FLOW_EPSILON_M3S;
 /// signed pump-side flows at `s_dot = 1`), not capped at 1: `+∞` when no
 /// actuator needs flow. Algorithm 1's `s_dot` is `min(this, 1)`. Also returns
 /// the total required flow `Q_r`. Allocation-free, O(n).
-pub fn speed_bound(flows: &[f64], a_limits: &[f64], b_limits: &[f64], pump_limit: f64) -> (f64, f64) {
+pub fn speed_bound(
+    flows: &[f64],
+    a_limits: &[f64],
+    b_limits: &[f64],
+    pump_limit: f64,
+) -> (f64, f64) {
     let mut bound = f64::INFINITY;
     let mut required = 0.0;
     for ((&q, &a_lim), &b_lim) in flows.iter().zip(a_limits).zip(b_limits) {
@@ -59,7 +64,13 @@ pub fn speed_bound(flows: &[f64], a_limits: &[f64], b_limits: &[f64], pump_limit
 /// from the joint velocities the inverse kinematics requires along the
 /// reference path. The pump limit is `pump_limit_m3s` (the planner takes
 /// the minimum of the configured schedule: conservative in time).
-pub fn limit_curve(boom: &Boom, ik_params: &IkConfig, q0: [f64; JOINTS], pump_limit_m3s: f64, ds: f64) -> Vec<f64> {
+pub fn limit_curve(
+    boom: &Boom,
+    ik_params: &IkConfig,
+    q0: [f64; JOINTS],
+    pump_limit_m3s: f64,
+    ds: f64,
+) -> Vec<f64> {
     let mut ik = IkStage::new(boom, ik_params);
     let end = boom.path.end_s();
     let n = (end / ds).ceil() as usize;
@@ -80,7 +91,12 @@ pub fn limit_curve(boom: &Boom, ik_params: &IkConfig, q0: [f64; JOINTS], pump_li
         };
         ik.compute(&state, &progress, &mut demand);
         let flows = pump_flows(&boom.actuators, &q, &demand.qd_req);
-        let (bound, _) = speed_bound(&flows, &boom.valve_a_limit_m3s, &boom.valve_b_limit_m3s, pump_limit_m3s);
+        let (bound, _) = speed_bound(
+            &flows,
+            &boom.valve_a_limit_m3s,
+            &boom.valve_b_limit_m3s,
+            pump_limit_m3s,
+        );
         curve.push(bound);
         // Follow the reference at s_dot = 1 (path time): the pose the boom
         // has there when it tracks the path.
@@ -292,7 +308,10 @@ mod tests {
             }
         }
         assert!((p.s_dot[2000] - 0.4).abs() < 1e-12);
-        assert!((p.s_dot[3999] - 1.5).abs() < 1e-12, "reaches the factor again");
+        assert!(
+            (p.s_dot[3999] - 1.5).abs() < 1e-12,
+            "reaches the factor again"
+        );
         // Unbounded acceleration: the limit itself.
         let q = time_optimal(&curve, ds, 1.5, f64::INFINITY, 1.0);
         assert_eq!(q.s_dot[1], 1.5);
@@ -337,7 +356,9 @@ mod tests {
     #[test]
     fn the_horizon_decelerates_before_a_dip() {
         let ds = 0.001;
-        let curve: Vec<f64> = (0..5000).map(|k| if k >= 1000 { 0.5 } else { 10.0 }).collect();
+        let curve: Vec<f64> = (0..5000)
+            .map(|k| if k >= 1000 { 0.5 } else { 10.0 })
+            .collect();
         let mut la = Lookahead::new(&curve, ds, &scaling(1.5, 2.0), ds);
         la.previous = 1.5;
         // 0.5 s of path before the dip: must already be below sqrt(0.25 + 2·2·0.5).
