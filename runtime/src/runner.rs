@@ -349,7 +349,7 @@ pub(crate) fn hist_name(kind: &str, stage: &str) -> &'static str {
 
 /// What waiting for a stage's trigger gave.
 enum Arrival<T> {
-    /// A message for a new tick, and when the stage woke for it (ns).
+    /// A message for a new tick.
     New(T),
     /// A message for a tick already handled.
     Stale(T),

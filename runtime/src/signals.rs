@@ -65,9 +65,42 @@ pub fn watch_supervisor(pid: u32) {
     }
 }
 
-/// `true` when a supervisor is watched and is no longer this process's parent.
+/// `true` when a supervisor is watched and is gone: no longer this process's
+/// parent, or dying. The second check matters because the kernel signals
+/// (and reparents) the children when the *thread* that started them exits:
+/// while the rest of a multi-threaded launcher is still being torn down,
+/// `getppid()` still names it, but its main thread is already a zombie.
 pub fn supervisor_lost() -> bool {
     let pid = SUPERVISOR.load(Ordering::Relaxed);
     // SAFETY: getppid cannot fail.
-    pid != 0 && unsafe { libc::getppid() } != pid
+    pid != 0 && (unsafe { libc::getppid() } != pid || !running(pid))
+}
+
+/// Whether process `pid` exists and its main thread is not a zombie.
+fn running(pid: i32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return false;
+    };
+    // `pid (comm) state …`: the state follows the last ')'.
+    let state = stat
+        .rsplit_once(')')
+        .and_then(|(_, rest)| rest.trim_start().chars().next());
+    !matches!(state, Some('Z' | 'X' | 'x') | None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_live_process_is_running_a_reaped_one_is_not() {
+        assert!(running(std::process::id() as i32));
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let pid = child.id() as i32;
+        // Exited but not reaped: a zombie.
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        assert!(!running(pid), "a zombie is not running");
+        child.wait().unwrap();
+        assert!(!running(pid));
+    }
 }
