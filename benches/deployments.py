@@ -18,7 +18,9 @@ whole script, so both sides of every comparison run under the same rule.
 Zero allocation per cycle in every deployment is a test
 (`tests/launch.rs`), not a benchmark.
 """
-import argparse, json, os, re, shutil, statistics, struct, subprocess, sys, tempfile
+import argparse, json, os, re, shutil, statistics, subprocess, sys, tempfile
+
+from stack import hold_cpu_dma_latency  # benches/stack.py, beside this script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release")
@@ -86,16 +88,6 @@ def cyclictest_late(proc, late_us):
             if us > late_us:
                 late += n
     return late + overflows, total + overflows
-
-
-def hold_cpu_dma_latency():
-    try:
-        f = open("/dev/cpu_dma_latency", "wb", buffering=0)
-        f.write(struct.pack("i", 0))
-        return f
-    except OSError as e:
-        print(f"note: /dev/cpu_dma_latency not writable ({e})", file=sys.stderr)
-        return None
 
 
 def us(ns):
