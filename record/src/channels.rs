@@ -1,0 +1,292 @@
+//! What a recording holds: the records the recorder's sinks consume, the
+//! channel list (one per stack topic, plus the scene, the transforms, the
+//! events and the latency summary), and the [`Encoder`] that turns records
+//! into channel messages. The MCAP writer, the live server and replay all use
+//! this one list, so a recording and a live view show the same thing.
+
+use std::collections::BTreeMap;
+
+use flowbound_messages::{
+    FlowDiagnostics, JointState, PathProgress, SupplyLimit, ValveCommand, VelocityCommand,
+    VelocityDemand,
+};
+use flowbound_model::config::Boom;
+
+use crate::events::{Event, EventDetector};
+use crate::json::{self, JsonValue};
+use crate::latency::{LatencySummary, LatencyTracker};
+use crate::live::LiveChannel;
+use crate::scene::{self, SceneBuilder};
+
+/// The messages of one complete control cycle (one row of `trace.csv`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Cycle {
+    /// Sensing's state.
+    pub state: JointState,
+    /// The inverse kinematics' demand.
+    pub demand: VelocityDemand,
+    /// The path progress.
+    pub progress: PathProgress,
+    /// The flow stage's command.
+    pub command: VelocityCommand,
+    /// The flow stage's diagnostics.
+    pub diagnostics: FlowDiagnostics,
+    /// The valve command of this cycle (recorded on its own channel from
+    /// [`Record::Valve`]; here for the scene and the trace row).
+    pub valve: ValveCommand,
+}
+
+/// One thing the recorder's drain hands to its sinks.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Record {
+    /// A complete cycle.
+    Cycle(Box<Cycle>),
+    /// A valve command as sent, valid or not (`valve_commands.csv`).
+    Valve(ValveCommand),
+    /// A live supply limit (`supply_limits.csv`).
+    Supply(SupplyLimit),
+    /// Something the launcher saw (a stage's exit or death).
+    Event(Event),
+    /// Latency percentiles (from the stages' own histograms at the end).
+    Latency(LatencySummary),
+}
+
+/// Which run a recording is of; stored as the MCAP metadata record
+/// [`RunMeta::NAME`], so a recording can be reported on alone.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunMeta {
+    /// `launch` or `simulate`.
+    pub source: String,
+    /// `scaled` or `unscaled`.
+    pub mode: String,
+    /// The deployment (`processes`, `threads`, `lockstep`) or `offline`.
+    pub deployment: String,
+    /// The configuration as given, TOML.
+    pub config_toml: String,
+}
+
+impl RunMeta {
+    /// The metadata record's name.
+    pub const NAME: &'static str = "flowbound.run";
+
+    /// As MCAP metadata.
+    pub fn to_map(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("source".to_string(), self.source.clone()),
+            ("mode".to_string(), self.mode.clone()),
+            ("deployment".to_string(), self.deployment.clone()),
+            ("config".to_string(), self.config_toml.clone()),
+        ])
+    }
+
+    /// From MCAP metadata; `None` when a key is missing.
+    pub fn from_map(m: &BTreeMap<String, String>) -> Option<Self> {
+        Some(RunMeta {
+            source: m.get("source")?.clone(),
+            mode: m.get("mode")?.clone(),
+            deployment: m.get("deployment")?.clone(),
+            config_toml: m.get("config")?.clone(),
+        })
+    }
+}
+
+/// The channels of a recording, in this order (indices are [`Ch`]).
+pub const TOPICS: [&str; 11] = [
+    "/joint_state",
+    "/velocity_demand",
+    "/path_progress",
+    "/velocity_command",
+    "/flow_diagnostics",
+    "/valve_command",
+    "/supply_limit",
+    "/boom",
+    "/tf",
+    "/events",
+    "/latency",
+];
+
+/// A channel by index into [`TOPICS`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(usize)]
+pub enum Ch {
+    /// `/joint_state`
+    JointState,
+    /// `/velocity_demand`
+    VelocityDemand,
+    /// `/path_progress`
+    PathProgress,
+    /// `/velocity_command`
+    VelocityCommand,
+    /// `/flow_diagnostics`
+    FlowDiagnostics,
+    /// `/valve_command`
+    ValveCommand,
+    /// `/supply_limit`
+    SupplyLimit,
+    /// `/boom`: the 3D scene.
+    Boom,
+    /// `/tf`: a transform per joint.
+    Tf,
+    /// `/events`: Foxglove `Log` entries.
+    Events,
+    /// `/latency`: percentiles once a second.
+    Latency,
+}
+
+/// Every channel with its schema.
+pub fn channels() -> Vec<LiveChannel> {
+    let topic = |ch: Ch, name: &str, schema: String| LiveChannel {
+        topic: TOPICS[ch as usize].to_string(),
+        encoding: "json".into(),
+        schema_name: name.to_string(),
+        schema_encoding: "jsonschema".into(),
+        schema,
+    };
+    vec![
+        topic(Ch::JointState, "flowbound.JointState", JointState::schema()),
+        topic(
+            Ch::VelocityDemand,
+            "flowbound.VelocityDemand",
+            VelocityDemand::schema(),
+        ),
+        topic(
+            Ch::PathProgress,
+            "flowbound.PathProgress",
+            PathProgress::schema(),
+        ),
+        topic(
+            Ch::VelocityCommand,
+            "flowbound.VelocityCommand",
+            VelocityCommand::schema(),
+        ),
+        topic(
+            Ch::FlowDiagnostics,
+            "flowbound.FlowDiagnostics",
+            FlowDiagnostics::schema(),
+        ),
+        topic(
+            Ch::ValveCommand,
+            "flowbound.ValveCommand",
+            ValveCommand::schema(),
+        ),
+        topic(Ch::SupplyLimit, "flowbound.SupplyLimit", SupplyLimit::schema()),
+        topic(Ch::Boom, "foxglove.SceneUpdate", scene::scene_update_schema()),
+        topic(Ch::Tf, "foxglove.FrameTransforms", scene::frame_transforms_schema()),
+        topic(Ch::Events, "foxglove.Log", crate::events::log_schema()),
+        topic(Ch::Latency, "flowbound.Latency", crate::latency::schema()),
+    ]
+}
+
+/// Turns records into channel messages: the topics as they are, and the
+/// scene, events and latency derived from them. Each sink owns one.
+pub struct Encoder {
+    scene: SceneBuilder,
+    events: EventDetector,
+    latency: LatencyTracker,
+    buf: String,
+    pending_events: Vec<Event>,
+}
+
+impl Encoder {
+    /// An encoder for runs of `boom`.
+    pub fn new(boom: &Boom) -> Self {
+        Encoder {
+            scene: SceneBuilder::new(boom),
+            events: EventDetector::new(boom.dt_s),
+            latency: LatencyTracker::new(),
+            buf: String::with_capacity(4096),
+            pending_events: Vec::new(),
+        }
+    }
+
+    /// Encodes `record`. `wants(channel, log_time_ns)` is asked before any
+    /// encoding work (a throttled sink says no to most cycles); every message
+    /// it wants goes to `emit(channel, log_time_ns, payload)`.
+    pub fn encode(
+        &mut self,
+        record: &Record,
+        wants: &mut dyn FnMut(Ch, u64) -> bool,
+        emit: &mut dyn FnMut(Ch, u64, &[u8]),
+    ) {
+        match record {
+            Record::Cycle(c) => {
+                let mut put = |ch: Ch, t: u64, m: &dyn Fn(&mut String), buf: &mut String| {
+                    if wants(ch, t) {
+                        buf.clear();
+                        m(buf);
+                        emit(ch, t, buf.as_bytes());
+                    }
+                };
+                let b = &mut self.buf;
+                put(Ch::JointState, c.state.header.published_ns, &|o| c.state.write(o), b);
+                put(Ch::VelocityDemand, c.demand.header.published_ns, &|o| c.demand.write(o), b);
+                put(Ch::PathProgress, c.progress.header.published_ns, &|o| c.progress.write(o), b);
+                put(Ch::VelocityCommand, c.command.header.published_ns, &|o| c.command.write(o), b);
+                put(
+                    Ch::FlowDiagnostics,
+                    c.diagnostics.header.published_ns,
+                    &|o| c.diagnostics.write(o),
+                    b,
+                );
+                let t = c.state.header.published_ns;
+                if self.scene.due(c) {
+                    if wants(Ch::Boom, t) {
+                        self.scene.scene_update(c, &mut self.buf);
+                        emit(Ch::Boom, t, self.buf.as_bytes());
+                    }
+                    if wants(Ch::Tf, t) {
+                        self.scene.frame_transforms(c, &mut self.buf);
+                        emit(Ch::Tf, t, self.buf.as_bytes());
+                    }
+                }
+                self.pending_events.clear();
+                self.events.on_cycle(c, &mut self.pending_events);
+                if let Some(summary) = self.latency.on_cycle(c) {
+                    self.emit_latency(&summary, wants, emit);
+                }
+            }
+            Record::Valve(v) => {
+                if wants(Ch::ValveCommand, v.header.published_ns) {
+                    json::encode(v, &mut self.buf);
+                    emit(Ch::ValveCommand, v.header.published_ns, self.buf.as_bytes());
+                }
+                self.pending_events.clear();
+                self.events.on_valve(v, &mut self.pending_events);
+            }
+            Record::Supply(m) => {
+                if wants(Ch::SupplyLimit, m.header.published_ns) {
+                    json::encode(m, &mut self.buf);
+                    emit(Ch::SupplyLimit, m.header.published_ns, self.buf.as_bytes());
+                }
+                self.pending_events.clear();
+                self.events.on_supply(m, &mut self.pending_events);
+            }
+            Record::Event(e) => {
+                self.pending_events.clear();
+                self.pending_events.push(e.clone());
+            }
+            Record::Latency(s) => {
+                self.pending_events.clear();
+                self.emit_latency(s, wants, emit);
+            }
+        }
+        for e in &self.pending_events {
+            if wants(Ch::Events, e.time_ns) {
+                e.write_log(&mut self.buf);
+                emit(Ch::Events, e.time_ns, self.buf.as_bytes());
+            }
+        }
+    }
+
+    fn emit_latency(
+        &mut self,
+        s: &LatencySummary,
+        wants: &mut dyn FnMut(Ch, u64) -> bool,
+        emit: &mut dyn FnMut(Ch, u64, &[u8]),
+    ) {
+        if wants(Ch::Latency, s.time_ns) {
+            s.write(&mut self.buf);
+            emit(Ch::Latency, s.time_ns, self.buf.as_bytes());
+        }
+    }
+}

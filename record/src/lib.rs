@@ -1,0 +1,31 @@
+//! Recording and viewing flowbound runs.
+//!
+//! A run is recorded as one MCAP file (`run.mcap`), the format rosbag2 writes
+//! by default and Foxglove opens: one channel per stack topic, each message
+//! JSON-encoded with a JSON schema, logged at its publication time, plus a 3D
+//! scene of the boom, the run's events and its latency percentiles. The same
+//! channels can be served live over the Foxglove WebSocket protocol while the
+//! stack runs, or replayed from a recording.
+//!
+//! Module map:
+//! - [`json`]: the JSON encoding of every topic and its JSON schema (exact:
+//!   every float reads back to the same bits).
+//! - [`scene`]: the boom as Foxglove `SceneUpdate` / `FrameTransforms`.
+//! - [`events`]: `Log` entries derived from the messages (missed deadlines,
+//!   safe-state entries, limit changes) and from the launcher.
+//! - [`latency`]: per-topic latency histograms, summarized once a second.
+//! - [`channels`]: the recording's channel list, shared by the MCAP writer,
+//!   the live server and replay.
+//! - [`mcap_out`]: writing `run.mcap`.
+//! - [`mcap_in`]: reading a recording back, robust to truncation.
+//! - [`live`]: the Foxglove WebSocket server.
+#![deny(missing_docs)]
+
+pub mod channels;
+pub mod events;
+pub mod json;
+pub mod latency;
+pub mod live;
+pub mod mcap_in;
+pub mod mcap_out;
+pub mod scene;

@@ -1,0 +1,124 @@
+//! Writing `run.mcap`: every record of a run, encoded by the shared
+//! [`Encoder`], into an MCAP file with one channel per topic and a JSON
+//! schema each, logged at the messages' publication times, zstd-compressed
+//! in chunks. The run's configuration and mode go in as metadata, so the file
+//! alone is enough for `flowbound report`.
+//!
+//! Chunks are small (256 KiB) so that a launcher killed mid-run leaves a file
+//! readable up to its last fraction of a second.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use flowbound_model::config::Boom;
+use mcap::records::{MessageHeader, Metadata};
+
+use crate::channels::{Ch, Encoder, Record, RunMeta, TOPICS, channels};
+
+/// The recording could not be written.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {source}")]
+pub struct McapOutError {
+    /// The file.
+    pub path: PathBuf,
+    /// Why.
+    pub source: mcap::McapError,
+}
+
+/// An MCAP file being written.
+pub struct McapRecorder {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    ids: [u16; TOPICS.len()],
+    counts: [u64; TOPICS.len()],
+    encoder: Encoder,
+}
+
+/// Bytes per chunk.
+const CHUNK_BYTES: u64 = 256 * 1024;
+
+impl McapRecorder {
+    /// Creates `path` with every channel and the run's metadata.
+    pub fn create(path: &Path, boom: &Boom, meta: &RunMeta) -> Result<Self, McapOutError> {
+        let err = |source| McapOutError {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::create(path).map_err(|e| err(mcap::McapError::Io(e)))?;
+        let mut writer = mcap::WriteOptions::new()
+            .profile("")
+            .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(CHUNK_BYTES))
+            .create(BufWriter::new(file))
+            .map_err(err)?;
+        writer
+            .write_metadata(&Metadata {
+                name: RunMeta::NAME.into(),
+                metadata: meta.to_map(),
+            })
+            .map_err(err)?;
+        let mut ids = [0u16; TOPICS.len()];
+        for (slot, ch) in ids.iter_mut().zip(channels()) {
+            let schema = writer
+                .add_schema(&ch.schema_name, &ch.schema_encoding, ch.schema.as_bytes())
+                .map_err(err)?;
+            *slot = writer
+                .add_channel(schema, &ch.topic, &ch.encoding, &BTreeMap::new())
+                .map_err(err)?;
+        }
+        Ok(McapRecorder {
+            path: path.to_path_buf(),
+            writer,
+            ids,
+            counts: [0; TOPICS.len()],
+            encoder: Encoder::new(boom),
+        })
+    }
+
+    /// Writes the messages of `record`.
+    pub fn write(&mut self, record: &Record) -> Result<(), McapOutError> {
+        let mut failed = None;
+        let (writer, ids, counts) = (&mut self.writer, &self.ids, &mut self.counts);
+        self.encoder
+            .encode(record, &mut |_, _| true, &mut |ch: Ch, t, payload| {
+                if failed.is_some() {
+                    return;
+                }
+                let k = ch as usize;
+                let header = MessageHeader {
+                    channel_id: ids[k],
+                    sequence: counts[k] as u32,
+                    log_time: t,
+                    publish_time: t,
+                };
+                match writer.write_to_known_channel(&header, payload) {
+                    Ok(()) => counts[k] += 1,
+                    Err(e) => failed = Some(e),
+                }
+            });
+        match failed {
+            None => Ok(()),
+            Some(source) => Err(McapOutError {
+                path: self.path.clone(),
+                source,
+            }),
+        }
+    }
+
+    /// Messages written so far per channel, in [`TOPICS`] order.
+    pub fn counts(&self) -> [u64; TOPICS.len()] {
+        self.counts
+    }
+
+    /// Writes the summary and closes the file.
+    pub fn finish(mut self) -> Result<[u64; TOPICS.len()], McapOutError> {
+        self.writer.finish().map_err(|source| McapOutError {
+            path: self.path.clone(),
+            source,
+        })?;
+        Ok(self.counts)
+    }
+}

@@ -1,0 +1,149 @@
+//! `run.mcap` written and read back: every channel has a schema, every
+//! message decodes to exactly what was recorded, log times increase, and a
+//! cut or damaged file yields what precedes the damage and says where.
+
+use flowbound_messages::{JointState, SupplyLimit, ValveCommand};
+use flowbound_model::config::Config;
+use flowbound_record::channels::{Cycle, Record, RunMeta, TOPICS};
+use flowbound_record::json;
+use flowbound_record::mcap_in;
+use flowbound_record::mcap_out::McapRecorder;
+
+const CYCLES: u64 = 3000;
+
+fn cycle(tick: u64) -> Cycle {
+    let mut c = Cycle::default();
+    let t = 5_000_000_000 + tick * 1_000_000;
+    for h in [
+        &mut c.state.header,
+        &mut c.demand.header,
+        &mut c.progress.header,
+        &mut c.command.header,
+        &mut c.diagnostics.header,
+        &mut c.valve.header,
+    ] {
+        h.tick = tick;
+        h.seq = tick + 1;
+        h.source_frame_ns = t;
+        h.published_ns = t + 20_000;
+    }
+    c.state.q = [0.001 * tick as f64, 0.7, -1.2, 1.0 / (tick as f64 + 3.0)];
+    c.state.valid = 1;
+    c.diagnostics.pump_limit_m3s = if tick < 1500 { 0.002 } else { 0.0015 };
+    c.diagnostics.flow_req_total_m3s = 0.1 + 0.2;
+    c.valve.valid = 1;
+    c
+}
+
+fn write(path: &std::path::Path) -> [u64; TOPICS.len()] {
+    let config = Config::embedded_default();
+    let meta = RunMeta {
+        source: "test".into(),
+        mode: "scaled".into(),
+        deployment: "offline".into(),
+        config_toml: "# the embedded default\n".into(),
+    };
+    let mut rec = McapRecorder::create(path, &config.boom(), &meta).unwrap();
+    for tick in 0..CYCLES {
+        let c = cycle(tick);
+        rec.write(&Record::Cycle(Box::new(c))).unwrap();
+        rec.write(&Record::Valve(c.valve)).unwrap();
+        if tick % 1000 == 10 {
+            let mut s = SupplyLimit::default();
+            s.header = c.state.header;
+            s.limit_m3s = 0.0019;
+            rec.write(&Record::Supply(s)).unwrap();
+        }
+    }
+    rec.finish().unwrap()
+}
+
+fn dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("fb-mcap-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn a_recording_reads_back_exactly() {
+    let d = dir("exact");
+    let path = d.join("run.mcap");
+    let counts = write(&path);
+    let rec = mcap_in::read(&path).unwrap();
+    assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
+    assert_eq!(rec.meta.as_ref().unwrap().mode, "scaled");
+    assert_eq!(rec.channels.len(), TOPICS.len());
+    for c in rec.channels.values() {
+        assert!(!c.schema.is_empty() && !c.schema_name.is_empty(), "{c:?}");
+        let _: serde_json::Value = serde_json::from_str(&c.schema).unwrap();
+    }
+    for (i, topic) in TOPICS.iter().enumerate() {
+        let n = rec.topic(topic).count() as u64;
+        assert_eq!(n, counts[i], "{topic}");
+        let times: Vec<u64> = rec.topic(topic).map(|m| m.log_time_ns).collect();
+        assert!(times.windows(2).all(|w| w[0] <= w[1]), "{topic} in order");
+    }
+    assert_eq!(rec.topic("/joint_state").count() as u64, CYCLES);
+    assert_eq!(rec.topic("/valve_command").count() as u64, CYCLES);
+    assert_eq!(rec.topic("/supply_limit").count(), 3);
+    assert_eq!(rec.topic("/boom").count(), 75, "25 Hz");
+    assert_eq!(rec.topic("/latency").count(), 2, "once a second");
+    for (tick, m) in rec.topic("/joint_state").enumerate() {
+        let s: JointState = json::decode(&m.data).unwrap();
+        assert_eq!(s, cycle(tick as u64).state);
+        assert_eq!(m.log_time_ns, s.header.published_ns);
+    }
+    let v: ValveCommand = json::decode(&rec.topic("/valve_command").last().unwrap().data).unwrap();
+    assert_eq!(v, cycle(CYCLES - 1).valve);
+    let events: Vec<String> = rec
+        .topic("/events")
+        .map(|m| {
+            serde_json::from_slice::<serde_json::Value>(&m.data).unwrap()["message"]
+                .as_str()
+                .unwrap()
+                .to_string()
+        })
+        .collect();
+    assert!(events.iter().any(|e| e.contains("pump limit changed: 120.0 → 90.0")), "{events:?}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_cut_or_damaged_recording_yields_what_precedes_the_damage() {
+    let d = dir("cut");
+    let path = d.join("run.mcap");
+    write(&path);
+    let whole = std::fs::read(&path).unwrap();
+    let full = mcap_in::read(&path).unwrap();
+
+    let cut = d.join("cut.mcap");
+    std::fs::write(&cut, &whole[..whole.len() / 2]).unwrap();
+    let rec = mcap_in::read(&cut).unwrap();
+    let damage = rec.damage.clone().expect("damage reported");
+    assert!(!rec.complete);
+    assert!(damage.offset > 8 && damage.offset < whole.len() as u64 / 2);
+    assert!(damage.to_string().contains("cut.mcap"), "{damage}");
+    assert!(damage.to_string().contains(&format!("byte {}", damage.offset)));
+    assert!(rec.messages.len() > 100 && rec.messages.len() < full.messages.len());
+    assert_eq!(rec.messages[..], full.messages[..rec.messages.len()], "a prefix");
+
+    let mut broken = whole.clone();
+    let mid = whole.len() / 3;
+    for b in &mut broken[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let bad = d.join("bad.mcap");
+    std::fs::write(&bad, &broken).unwrap();
+    let rec = mcap_in::read(&bad).unwrap();
+    let damage = rec.damage.expect("damage reported");
+    assert!(damage.offset <= mid as u64 + 64, "{damage}");
+    assert_eq!(rec.messages[..], full.messages[..rec.messages.len()]);
+
+    let junk = d.join("junk.mcap");
+    std::fs::write(&junk, b"time,s\n0,0\n").unwrap();
+    assert!(matches!(
+        mcap_in::read(&junk),
+        Err(mcap_in::ReadError::NotMcap { .. })
+    ));
+    std::fs::remove_dir_all(&d).unwrap();
+}
