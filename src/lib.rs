@@ -7,6 +7,7 @@
 //! - [`plan`]: the offline time-optimal reference and the comparison of
 //!   pointwise and look-ahead scaling.
 //! - [`plots`]: PNG figures of a run, like the paper's Figs. 6–7.
+//! - [`recording`]: `report` and `replay` from a run's `run.mcap` alone.
 //! - [`report`]: writing a run's files and the side-by-side table.
 //! - [`simulate`]: the offline front end — the plant and the stage chain in
 //!   lockstep, in virtual time, no IPC.
@@ -18,6 +19,7 @@
 
 pub mod plan;
 pub mod plots;
+pub mod recording;
 pub mod report;
 pub mod simulate;
 

@@ -35,6 +35,15 @@ enum Command {
     /// along the path and the minimum-time profile (`[scaling]`); with
     /// `--compare`, the paper's scaling and the look-ahead against it.
     Plan(PlanArgs),
+    /// Rebuild a run's summary.json and plots from its recording (run.mcap).
+    /// A damaged recording is reported as far as it is readable, then exits 2.
+    Report {
+        /// A run folder (with run.mcap) or a .mcap file.
+        target: PathBuf,
+    },
+    /// Stream a recording to the live Foxglove WebSocket server, starting
+    /// when the first viewer connects.
+    Replay(ReplayArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
     CheckConfig {
         /// The file to check.
@@ -63,6 +72,21 @@ struct SimulateArgs {
     #[arg(long)]
     out: Option<PathBuf>,
 }
+
+#[derive(clap::Args)]
+struct ReplayArgs {
+    /// The recording.
+    file: PathBuf,
+    /// Where to serve it (loopback unless told otherwise).
+    #[arg(long, default_value = DEFAULT_LIVE)]
+    live: std::net::SocketAddr,
+    /// Playback speed: 1 is the recorded pace, 10 ten times faster.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+}
+
+/// Where the live view is served unless told otherwise: loopback only.
+const DEFAULT_LIVE: &str = "127.0.0.1:8765";
 
 #[derive(clap::Args)]
 struct PlanArgs {
@@ -113,6 +137,10 @@ struct LaunchArgs {
     /// How the stages are deployed (overrides `[stack] deployment`).
     #[arg(long, value_enum)]
     deployment: Option<DeploymentArg>,
+    /// Serve the run live over the Foxglove WebSocket protocol (default
+    /// address 127.0.0.1:8765; loopback unless told otherwise).
+    #[arg(long, num_args = 0..=1, default_missing_value = DEFAULT_LIVE, value_name = "ADDR")]
+    live: Option<std::net::SocketAddr>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -180,7 +208,9 @@ fn default_out(kind: &str) -> PathBuf {
     PathBuf::from("runs").join(format!("{kind}-{secs}-{}", std::process::id()))
 }
 
-fn simulate(args: &SimulateArgs, config: &Config) -> anyhow::Result<()> {
+fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::Result<()> {
+    use flowbound_record::channels::{Record, RunMeta};
+    use flowbound_record::mcap_out::McapRecorder;
     let out = args.out.clone().unwrap_or_else(|| default_out("simulate"));
     let modes: &[Mode] = match args.mode {
         ModeArg::Both => &[Mode::Scaled, Mode::Unscaled],
@@ -190,8 +220,29 @@ fn simulate(args: &SimulateArgs, config: &Config) -> anyhow::Result<()> {
     let end_s = config.boom().path.end_s();
     let mut runs = Vec::new();
     for &mode in modes {
-        let run = simulate::run(config, mode).context("simulation")?;
         let dir = out.join(mode_name(mode));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let meta = RunMeta {
+            source: "simulate".into(),
+            mode: mode_name(mode).into(),
+            deployment: "offline".into(),
+            config_toml: config_text.to_string(),
+        };
+        let mut recorder = McapRecorder::create(&dir.join("run.mcap"), &config.boom(), &meta)?;
+        let mut failed = None;
+        let run = simulate::run_with(config, mode, &mut |c| {
+            if failed.is_none() {
+                let wrote = recorder
+                    .write(&Record::Cycle(*c))
+                    .and_then(|()| recorder.write(&Record::Valve(c.valve)));
+                failed = wrote.err();
+            }
+        })
+        .context("simulation")?;
+        if let Some(e) = failed {
+            return Err(e.into());
+        }
+        recorder.finish()?;
         report::write_run(&dir, &run, end_s)?;
         runs.push(run);
     }
@@ -248,9 +299,32 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
             Some(DeploymentArg::Lockstep) => Deployment::Lockstep,
             None => config.stack.deployment,
         },
+        live: args.live,
+        config_name: args
+            .config
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| DEFAULT_NAME.to_string()),
     };
     flowbound_runtime::signals::install();
     let report = launch(config, config_text, &opts)?;
+    // The run's summary and plots, from the trace it wrote (`flowbound
+    // report` rebuilds the same from run.mcap).
+    let trace_path = opts.out.join("trace.csv");
+    let text = std::fs::read_to_string(&trace_path)
+        .with_context(|| format!("reading {}", trace_path.display()))?;
+    let rows = flowbound::trace::parse_csv(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", trace_path.display()))?;
+    if !rows.is_empty() {
+        let boom = config.boom();
+        let mode = if args.unscaled {
+            Mode::Unscaled
+        } else {
+            Mode::Scaled
+        };
+        let summary = simulate::summarize(&boom, mode, &rows, report.completed);
+        report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
+    }
     println!("{}", histogram_table(&report));
     println!(
         "cycles {}  missed deadlines {}  completed {}  completion time {:.3} s  peak commanded flow {:.1} l/min  max tracking error {:.1} mm",
@@ -320,6 +394,74 @@ fn plan(args: &PlanArgs, config: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `flowbound report`: exit 0, or 2 with what was readable reported.
+fn report_cmd(target: &Path) -> ExitCode {
+    match flowbound::recording::report(target) {
+        Ok(outcome) => {
+            println!("{}", report::side_by_side(&[&outcome.summary]));
+            for f in &outcome.files {
+                println!("wrote {}", f.display());
+            }
+            match outcome.damage {
+                None => ExitCode::SUCCESS,
+                Some(d) => {
+                    eprintln!(
+                        "flowbound: {d}\nflowbound: reported the {} readable cycle(s) only",
+                        outcome.summary.cycles
+                    );
+                    ExitCode::from(2)
+                }
+            }
+        }
+        Err(e) => {
+            eprintln!("flowbound: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn replay_cmd(args: &ReplayArgs) -> ExitCode {
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        eprintln!(
+            "flowbound: --speed must be a positive number, not {}",
+            args.speed
+        );
+        return ExitCode::from(2);
+    }
+    flowbound_runtime::signals::install();
+    let result = flowbound::recording::replay(
+        &args.file,
+        args.live,
+        args.speed,
+        &mut |addr| {
+            eprintln!(
+                "flowbound: replaying {} at ws://{addr} (starts when a viewer connects: Foxglove, Open connection → Foxglove WebSocket)",
+                args.file.display()
+            )
+        },
+        &flowbound_runtime::signals::stop_requested,
+    );
+    match result {
+        Ok((stats, damage)) => {
+            println!(
+                "replayed {} message(s), {:.2} s of recording",
+                stats.messages, stats.recorded_s
+            );
+            match damage {
+                None => ExitCode::SUCCESS,
+                Some(d) => {
+                    eprintln!("flowbound: {d}");
+                    ExitCode::from(2)
+                }
+            }
+        }
+        Err(e) => {
+            eprintln!("flowbound: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
 fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
     flowbound_runtime::signals::install();
     let boom = config.boom();
@@ -348,6 +490,8 @@ fn main() -> ExitCode {
         Command::MachineSim(a) => a.config.as_deref(),
         Command::Plan(a) => a.config.as_deref(),
         Command::CheckConfig { file } => Some(file.as_path()),
+        Command::Report { target } => return report_cmd(target),
+        Command::Replay(args) => return replay_cmd(args),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
             return ExitCode::SUCCESS;
@@ -361,7 +505,7 @@ fn main() -> ExitCode {
         }
     };
     let result = match &cli.command {
-        Command::Simulate(args) => simulate(args, &config),
+        Command::Simulate(args) => simulate(args, &config, &config_text),
         Command::Launch(args) => match launch(args, &config, &config_text) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::from(1),
@@ -373,7 +517,7 @@ fn main() -> ExitCode {
             println!("{}: valid", file.display());
             Ok(())
         }
-        Command::PrintConfig => Ok(()),
+        Command::PrintConfig | Command::Report { .. } | Command::Replay(_) => Ok(()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

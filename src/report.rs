@@ -49,16 +49,28 @@ pub fn write_run(dir: &Path, run: &Run, end_s: f64) -> Result<Vec<PathBuf>, Repo
     fs::create_dir_all(dir).map_err(io_err(dir))?;
     let trace_path = dir.join("trace.csv");
     write_trace(&trace_path, &run.rows)?;
-    let summary_path = dir.join("summary.json");
-    let json = serde_json::to_string_pretty(&run.summary).expect("summary serializes");
-    fs::write(&summary_path, json + "\n").map_err(io_err(&summary_path))?;
-    let mut files = vec![trace_path, summary_path];
-    files.extend(crate::plots::plot_run(
+    let mut files = vec![trace_path];
+    files.extend(write_summary_and_plots(
         dir,
-        &run.summary.mode,
+        &run.summary,
         &run.rows,
         end_s,
     )?);
+    Ok(files)
+}
+
+/// Writes `summary.json` and the PNG plots of `rows` into `dir`.
+pub fn write_summary_and_plots(
+    dir: &Path,
+    summary: &Summary,
+    rows: &[trace::TraceRow],
+    end_s: f64,
+) -> Result<Vec<PathBuf>, ReportError> {
+    let summary_path = dir.join("summary.json");
+    let json = serde_json::to_string_pretty(summary).expect("summary serializes");
+    fs::write(&summary_path, json + "\n").map_err(io_err(&summary_path))?;
+    let mut files = vec![summary_path];
+    files.extend(crate::plots::plot_run(dir, &summary.mode, rows, end_s)?);
     Ok(files)
 }
 

@@ -15,6 +15,7 @@ use flowbound_runtime::chain::Chain;
 use flowbound_stage::{StageContext, Stamper};
 use serde::Serialize;
 
+use flowbound_record::channels::Cycle;
 use flowbound_runtime::trace::TraceRow;
 
 /// A run stops without completing after this many times the nominal path time.
@@ -80,6 +81,19 @@ impl Lockstep {
     /// The stages (for inspection).
     pub fn chain(&self) -> &Chain {
         &self.chain
+    }
+
+    /// The messages of the last cycle [`Lockstep::step`] ran.
+    pub fn last_cycle(&self) -> Cycle {
+        let c = &self.chain;
+        Cycle {
+            state: *c.state(),
+            demand: *c.demand(),
+            progress: *c.progress(),
+            command: *c.command(),
+            diagnostics: *c.diagnostics(),
+            valve: *c.valve_command(),
+        }
     }
 
     /// One control cycle: the stages on the current frame, then the plant
@@ -225,6 +239,16 @@ pub fn path_accels(dt_s: f64, rows: &[TraceRow]) -> impl Iterator<Item = f64> + 
 
 /// Runs the path once in `mode` until it completes (or times out).
 pub fn run(config: &Config, mode: Mode) -> Result<Run, SimError> {
+    run_with(config, mode, &mut |_| {})
+}
+
+/// [`run`], handing every cycle's messages to `on_cycle` as it goes (the
+/// recording).
+pub fn run_with(
+    config: &Config,
+    mode: Mode,
+    on_cycle: &mut dyn FnMut(&Cycle),
+) -> Result<Run, SimError> {
     let mut sim = Lockstep::new(config, mode)?;
     let boom = sim.boom().clone();
     let max_cycles = (boom.path.end_s() * TIMEOUT_FACTOR / boom.dt_s).ceil() as usize;
@@ -232,6 +256,7 @@ pub fn run(config: &Config, mode: Mode) -> Result<Run, SimError> {
     let mut completed = false;
     while rows.len() < max_cycles {
         let (row, done) = sim.step();
+        on_cycle(&sim.last_cycle());
         rows.push(row);
         if done {
             completed = true;

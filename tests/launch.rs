@@ -94,6 +94,10 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
             assert_eq!(s["rejected_inputs"], 0, "{deployment}/{stage}");
         }
         assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
+        for (sink, dropped) in r["recorder_dropped"].as_object().unwrap() {
+            assert_eq!(dropped, 0, "recorder sink {sink}");
+        }
+        common::assert_recording_matches(&out);
         let rows = trace(&out);
         // The flow bound holds on every row, whatever the timing.
         for row in &rows {

@@ -40,7 +40,7 @@ pub struct Cycle {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Record {
     /// A complete cycle.
-    Cycle(Box<Cycle>),
+    Cycle(Cycle),
     /// A valve command as sent, valid or not (`valve_commands.csv`).
     Valve(ValveCommand),
     /// A live supply limit (`supply_limits.csv`).
@@ -169,9 +169,21 @@ pub fn channels() -> Vec<LiveChannel> {
             "flowbound.ValveCommand",
             ValveCommand::schema(),
         ),
-        topic(Ch::SupplyLimit, "flowbound.SupplyLimit", SupplyLimit::schema()),
-        topic(Ch::Boom, "foxglove.SceneUpdate", scene::scene_update_schema()),
-        topic(Ch::Tf, "foxglove.FrameTransforms", scene::frame_transforms_schema()),
+        topic(
+            Ch::SupplyLimit,
+            "flowbound.SupplyLimit",
+            SupplyLimit::schema(),
+        ),
+        topic(
+            Ch::Boom,
+            "foxglove.SceneUpdate",
+            scene::scene_update_schema(),
+        ),
+        topic(
+            Ch::Tf,
+            "foxglove.FrameTransforms",
+            scene::frame_transforms_schema(),
+        ),
         topic(Ch::Events, "foxglove.Log", crate::events::log_schema()),
         topic(Ch::Latency, "flowbound.Latency", crate::latency::schema()),
     ]
@@ -185,6 +197,7 @@ pub struct Encoder {
     latency: LatencyTracker,
     buf: String,
     pending_events: Vec<Event>,
+    last_event_ns: u64,
 }
 
 impl Encoder {
@@ -196,6 +209,7 @@ impl Encoder {
             latency: LatencyTracker::new(),
             buf: String::with_capacity(4096),
             pending_events: Vec::new(),
+            last_event_ns: 0,
         }
     }
 
@@ -218,10 +232,30 @@ impl Encoder {
                     }
                 };
                 let b = &mut self.buf;
-                put(Ch::JointState, c.state.header.published_ns, &|o| c.state.write(o), b);
-                put(Ch::VelocityDemand, c.demand.header.published_ns, &|o| c.demand.write(o), b);
-                put(Ch::PathProgress, c.progress.header.published_ns, &|o| c.progress.write(o), b);
-                put(Ch::VelocityCommand, c.command.header.published_ns, &|o| c.command.write(o), b);
+                put(
+                    Ch::JointState,
+                    c.state.header.published_ns,
+                    &|o| c.state.write(o),
+                    b,
+                );
+                put(
+                    Ch::VelocityDemand,
+                    c.demand.header.published_ns,
+                    &|o| c.demand.write(o),
+                    b,
+                );
+                put(
+                    Ch::PathProgress,
+                    c.progress.header.published_ns,
+                    &|o| c.progress.write(o),
+                    b,
+                );
+                put(
+                    Ch::VelocityCommand,
+                    c.command.header.published_ns,
+                    &|o| c.command.write(o),
+                    b,
+                );
                 put(
                     Ch::FlowDiagnostics,
                     c.diagnostics.header.published_ns,
@@ -271,9 +305,14 @@ impl Encoder {
             }
         }
         for e in &self.pending_events {
-            if wants(Ch::Events, e.time_ns) {
+            // The launcher's events are stamped when it sees them, which can
+            // be before the cycles it is still draining; the channel stays
+            // in log-time order (the entry keeps its own timestamp).
+            let t = e.time_ns.max(self.last_event_ns);
+            self.last_event_ns = t;
+            if wants(Ch::Events, t) {
                 e.write_log(&mut self.buf);
-                emit(Ch::Events, e.time_ns, self.buf.as_bytes());
+                emit(Ch::Events, t, self.buf.as_bytes());
             }
         }
     }

@@ -190,7 +190,10 @@ impl EventDetector {
             time_ns: m.header.published_ns,
             level: Level::Info,
             name: "supply".into(),
-            message: format!("supply limit published: {:.1} l/min", m3s_to_lpm(m.limit_m3s)),
+            message: format!(
+                "supply limit published: {:.1} l/min",
+                m3s_to_lpm(m.limit_m3s)
+            ),
         });
     }
 }
@@ -222,7 +225,10 @@ mod tests {
         assert!(msgs[2].contains("120.0 → 60.0 l/min"));
         assert!(msgs[3].starts_with("path complete"));
         out.clear();
-        let mut v = ValveCommand { valid: 1, ..Default::default() };
+        let mut v = ValveCommand {
+            valid: 1,
+            ..Default::default()
+        };
         d.on_valve(&v, &mut out);
         v.valid = 0;
         d.on_valve(&v, &mut out);

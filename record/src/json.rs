@@ -16,8 +16,8 @@
 use std::fmt::Write as _;
 
 use flowbound_messages::{
-    FlowDiagnostics, Header, JointState, PathProgress, SupplyLimit, ValveCommand,
-    VelocityCommand, VelocityDemand,
+    FlowDiagnostics, Header, JointState, PathProgress, SupplyLimit, ValveCommand, VelocityCommand,
+    VelocityDemand,
 };
 use flowbound_model::units::m3s_to_lpm;
 use serde_json::Value;
@@ -52,8 +52,9 @@ pub trait JsonValue: Sized {
 /// Appends `x` as exact JSON: a number, or a string for non-finite values.
 pub fn write_f64(x: f64, out: &mut String) {
     if x.is_finite() {
-        // `{:?}` is the shortest text that parses back to the same bits.
-        let _ = write!(out, "{x:?}");
+        // The shortest text that parses back to the same bits (as `{:?}`
+        // prints, several times faster).
+        out.push_str(ryu::Buffer::new().format_finite(x));
     } else if x.is_nan() {
         out.push_str("\"NaN\"");
     } else if x > 0.0 {
@@ -266,7 +267,15 @@ json_struct!(
     ],
     extra = |m, put| {
         for (i, f) in m.flow_req_m3s.iter().enumerate() {
-            put(["flow_req_1_lpm", "flow_req_2_lpm", "flow_req_3_lpm", "flow_req_4_lpm"][i], m3s_to_lpm(*f));
+            put(
+                [
+                    "flow_req_1_lpm",
+                    "flow_req_2_lpm",
+                    "flow_req_3_lpm",
+                    "flow_req_4_lpm",
+                ][i],
+                m3s_to_lpm(*f),
+            );
         }
         put("flow_req_total_lpm", m3s_to_lpm(m.flow_req_total_m3s));
         put("flow_cmd_total_lpm", m3s_to_lpm(m.flow_cmd_total_m3s));
@@ -335,7 +344,10 @@ mod tests {
         let mut s = String::new();
         encode(&d, &mut s);
         let back: FlowDiagnostics = decode(s.as_bytes()).unwrap();
-        assert_eq!(back.flow_req_m3s.map(f64::to_bits), d.flow_req_m3s.map(f64::to_bits));
+        assert_eq!(
+            back.flow_req_m3s.map(f64::to_bits),
+            d.flow_req_m3s.map(f64::to_bits)
+        );
         assert!(back.flow_req_total_m3s.is_nan());
         assert_eq!(back.flow_cmd_total_m3s, f64::INFINITY);
         assert_eq!(back.pump_limit_m3s, f64::NEG_INFINITY);
@@ -348,8 +360,14 @@ mod tests {
     #[test]
     fn schemas_are_json_and_list_every_field() {
         for (schema, fields) in [
-            (JointState::schema(), &["header", "q", "tcp", "pump_flow_lpm"][..]),
-            (FlowDiagnostics::schema(), &["flow_cmd_total_lpm", "safety_event"][..]),
+            (
+                JointState::schema(),
+                &["header", "q", "tcp", "pump_flow_lpm"][..],
+            ),
+            (
+                FlowDiagnostics::schema(),
+                &["flow_cmd_total_lpm", "safety_event"][..],
+            ),
             (ValveCommand::schema(), &["spool", "valid"][..]),
         ] {
             let v: Value = serde_json::from_str(&schema).expect("schema is JSON");
@@ -363,7 +381,10 @@ mod tests {
     fn errors_name_the_field() {
         let mut s = String::new();
         encode(&ValveCommand::default(), &mut s);
-        let broken = s.replace("\"spool\":[0.0,0.0,0.0,0.0]", "\"spool\":[0.0,true,0.0,0.0]");
+        let broken = s.replace(
+            "\"spool\":[0.0,0.0,0.0,0.0]",
+            "\"spool\":[0.0,true,0.0,0.0]",
+        );
         let e = decode::<ValveCommand>(broken.as_bytes()).unwrap_err();
         assert_eq!(e.field, "spool[1]");
         let e = decode::<ValveCommand>(br#"{"header":{}}"#).unwrap_err();

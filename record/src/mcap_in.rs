@@ -157,7 +157,11 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
             McapRecord::Footer(_) => {
                 rec.complete = buf[next..].starts_with(mcap::MAGIC);
                 if !rec.complete {
-                    rec.damage = Some(damage(&rec, next, "no closing magic after the footer".into()));
+                    rec.damage = Some(damage(
+                        &rec,
+                        next,
+                        "no closing magic after the footer".into(),
+                    ));
                 }
                 break;
             }

@@ -52,6 +52,10 @@ impl McapRecorder {
             .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(CHUNK_BYTES))
+            // The fastest level, on this thread only: zstd's default worker
+            // threads would compete with the stages for the CPUs.
+            .compression_level(1)
+            .compression_threads(0)
             .create(BufWriter::new(file))
             .map_err(err)?;
         writer

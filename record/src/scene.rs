@@ -95,7 +95,13 @@ impl SceneBuilder {
             if i > 0 {
                 out.push(',');
             }
-            link_cube(out, p[i + 1], p[i + 2], LINK_WIDTH_M * (1.4 - 0.2 * i as f64), colors[i]);
+            link_cube(
+                out,
+                p[i + 1],
+                p[i + 2],
+                LINK_WIDTH_M * (1.4 - 0.2 * i as f64),
+                colors[i],
+            );
         }
         out.push_str("],\"cylinders\":[");
         let h = self.geometry.base_height_m.max(0.05);
@@ -108,7 +114,12 @@ impl SceneBuilder {
         out.push_str("}],\"spheres\":[");
         sphere(out, p[4], 0.08, [0.9, 0.1, 0.1, 1.0]);
         out.push(',');
-        sphere(out, DVec3::from_array(cycle.demand.tcp_ref), 0.05, [0.1, 0.8, 0.2, 0.9]);
+        sphere(
+            out,
+            DVec3::from_array(cycle.demand.tcp_ref),
+            0.05,
+            [0.1, 0.8, 0.2, 0.9],
+        );
         out.push_str("],\"lines\":[]");
         entity_close(out);
         out.push(',');
@@ -145,9 +156,24 @@ impl SceneBuilder {
                 DVec3::new(0.0, g.base_radial_m, g.base_height_m),
                 DQuat::from_rotation_x(q[1]),
             ),
-            ("boom", "dipper", DVec3::new(0.0, g.links_m[0], 0.0), DQuat::from_rotation_x(q[2])),
-            ("dipper", "tool", DVec3::new(0.0, g.links_m[1], 0.0), DQuat::from_rotation_x(q[3])),
-            ("tool", "tcp", DVec3::new(0.0, g.links_m[2], 0.0), DQuat::IDENTITY),
+            (
+                "boom",
+                "dipper",
+                DVec3::new(0.0, g.links_m[0], 0.0),
+                DQuat::from_rotation_x(q[2]),
+            ),
+            (
+                "dipper",
+                "tool",
+                DVec3::new(0.0, g.links_m[1], 0.0),
+                DQuat::from_rotation_x(q[3]),
+            ),
+            (
+                "tool",
+                "tcp",
+                DVec3::new(0.0, g.links_m[2], 0.0),
+                DQuat::IDENTITY,
+            ),
         ];
         out.push_str("{\"transforms\":[");
         for (i, (parent, child, tr, rot)) in frames.iter().enumerate() {
@@ -311,7 +337,10 @@ fn time_schema() -> String {
         "time",
         &[
             ("sec", r#"{"type":"integer","minimum":0}"#.into()),
-            ("nsec", r#"{"type":"integer","minimum":0,"maximum":999999999}"#.into()),
+            (
+                "nsec",
+                r#"{"type":"integer","minimum":0,"maximum":999999999}"#.into(),
+            ),
         ],
     )
 }
@@ -332,7 +361,12 @@ fn pose_schema() -> String {
                 "orientation",
                 object(
                     "foxglove.Quaternion",
-                    &[("x", NUM.into()), ("y", NUM.into()), ("z", NUM.into()), ("w", NUM.into())],
+                    &[
+                        ("x", NUM.into()),
+                        ("y", NUM.into()),
+                        ("z", NUM.into()),
+                        ("w", NUM.into()),
+                    ],
                 ),
             ),
         ],
@@ -342,7 +376,12 @@ fn pose_schema() -> String {
 fn color_schema() -> String {
     object(
         "foxglove.Color",
-        &[("r", NUM.into()), ("g", NUM.into()), ("b", NUM.into()), ("a", NUM.into())],
+        &[
+            ("r", NUM.into()),
+            ("g", NUM.into()),
+            ("b", NUM.into()),
+            ("a", NUM.into()),
+        ],
     )
 }
 
@@ -351,7 +390,11 @@ pub fn scene_update_schema() -> String {
     let shaped = |title: &str| {
         object(
             title,
-            &[("pose", pose_schema()), ("size", vec3_schema()), ("color", color_schema())],
+            &[
+                ("pose", pose_schema()),
+                ("size", vec3_schema()),
+                ("color", color_schema()),
+            ],
         )
     };
     let cylinder = object(
@@ -420,7 +463,12 @@ pub fn frame_transforms_schema() -> String {
                 "rotation",
                 object(
                     "foxglove.Quaternion",
-                    &[("x", NUM.into()), ("y", NUM.into()), ("z", NUM.into()), ("w", NUM.into())],
+                    &[
+                        ("x", NUM.into()),
+                        ("y", NUM.into()),
+                        ("z", NUM.into()),
+                        ("w", NUM.into()),
+                    ],
                 ),
             ),
         ],

@@ -46,7 +46,7 @@ fn write(path: &std::path::Path) -> [u64; TOPICS.len()] {
     let mut rec = McapRecorder::create(path, &config.boom(), &meta).unwrap();
     for tick in 0..CYCLES {
         let c = cycle(tick);
-        rec.write(&Record::Cycle(Box::new(c))).unwrap();
+        rec.write(&Record::Cycle(c)).unwrap();
         rec.write(&Record::Valve(c.valve)).unwrap();
         if tick % 1000 == 10 {
             let mut s = SupplyLimit::default();
@@ -104,7 +104,12 @@ fn a_recording_reads_back_exactly() {
                 .to_string()
         })
         .collect();
-    assert!(events.iter().any(|e| e.contains("pump limit changed: 120.0 → 90.0")), "{events:?}");
+    assert!(
+        events
+            .iter()
+            .any(|e| e.contains("pump limit changed: 120.0 → 90.0")),
+        "{events:?}"
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }
 
@@ -123,9 +128,17 @@ fn a_cut_or_damaged_recording_yields_what_precedes_the_damage() {
     assert!(!rec.complete);
     assert!(damage.offset > 8 && damage.offset < whole.len() as u64 / 2);
     assert!(damage.to_string().contains("cut.mcap"), "{damage}");
-    assert!(damage.to_string().contains(&format!("byte {}", damage.offset)));
+    assert!(
+        damage
+            .to_string()
+            .contains(&format!("byte {}", damage.offset))
+    );
     assert!(rec.messages.len() > 100 && rec.messages.len() < full.messages.len());
-    assert_eq!(rec.messages[..], full.messages[..rec.messages.len()], "a prefix");
+    assert_eq!(
+        rec.messages[..],
+        full.messages[..rec.messages.len()],
+        "a prefix"
+    );
 
     let mut broken = whole.clone();
     let mid = whole.len() / 3;

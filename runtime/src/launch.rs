@@ -12,7 +12,6 @@
 //! SIGKILL — puts its outputs to the safe state, writes its report and exits.
 
 use std::collections::BTreeMap;
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -29,8 +28,11 @@ use crate::cleanup::{self, Removed};
 use crate::hist::HistogramSummary;
 use crate::runner::{StageId, StageReport, plant_binary, ready_path};
 use crate::signals;
-use crate::sinks::{FileSink, Record, SinkError};
+use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, SinkError, Sinks};
 use crate::trace::TraceRow;
+use flowbound_record::channels::{Cycle, Record, RunMeta};
+use flowbound_record::events::{Event, Level};
+use flowbound_record::latency::{LatencyEntry, LatencySummary};
 
 /// How a launch is run.
 #[derive(Debug, Clone)]
@@ -57,6 +59,10 @@ pub struct LaunchOptions {
     pub udp_bind: Option<std::net::SocketAddr>,
     /// See `udp_bind`.
     pub udp_peer: Option<std::net::SocketAddr>,
+    /// Serve the run live over the Foxglove WebSocket protocol here.
+    pub live: Option<std::net::SocketAddr>,
+    /// The configuration file's name, for the recording's metadata.
+    pub config_name: String,
 }
 
 /// Errors that stop a launch before or while it runs.
@@ -125,8 +131,14 @@ pub struct LaunchReport {
     pub dead_runs_removed: Vec<Removed>,
     /// Live supply limits received (`SupplyLimit` messages).
     pub supply_limits: u64,
-    /// Records the file writer could not keep up with and dropped (0 expected).
-    pub recorder_dropped: u64,
+    /// Records each recorder sink (`files`, `mcap`, `live`, `progress`)
+    /// could not keep up with and dropped (0 expected but for a stalled
+    /// viewer's `live`).
+    pub recorder_dropped: BTreeMap<String, u64>,
+    /// Messages the live server dropped for viewers too slow to take them.
+    pub live_viewer_dropped: u64,
+    /// Where the live view was served, if it was.
+    pub live_addr: Option<String>,
     /// The iceoryx2 prefix used (removed at the end).
     pub prefix: String,
     /// Shared-memory files left behind for the prefix after clean-up (0 expected).
@@ -165,8 +177,10 @@ struct Recorder {
     supply_count: u64,
     pending: BTreeMap<u64, Partial>,
     frame_times: BTreeMap<u64, u64>,
-    /// The files, written by their own thread.
-    files: FileSink,
+    /// The sinks, each on its own thread.
+    sinks: Sinks,
+    live_dropped: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
+    live_addr: Option<std::net::SocketAddr>,
     dt_s: f64,
     rows: u64,
     next_tick: u64,
@@ -180,15 +194,58 @@ struct Recorder {
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
 
-/// Records the file writer may fall behind by (several seconds of rows at
-/// 1 kHz) before the drain drops rather than waits.
-const SINK_CAPACITY: usize = 1 << 16;
+/// Records a sink may fall behind by (eight seconds of cycles at 1 kHz)
+/// before the drain drops rather than waits.
+const SINK_CAPACITY: usize = 1 << 13;
 
 impl Recorder {
-    fn new(ipc: &IpcConfig, out: &Path, dt_s: f64) -> Result<Self, LaunchError> {
+    fn new(
+        ipc: &IpcConfig,
+        config: &Config,
+        config_text: &str,
+        boom: &Boom,
+        opts: &LaunchOptions,
+    ) -> Result<Self, LaunchError> {
+        let out = &opts.out;
+        let dt_s = boom.dt_s;
         let node = IpcNode::new(ipc, "launcher")?;
-        let files = FileSink::start(out, SINK_CAPACITY)?;
+        let mut sinks = Sinks::default();
+        sinks.add(
+            "files",
+            Box::new(FileSink::create(out, dt_s)?),
+            SINK_CAPACITY,
+        )?;
+        let meta = RunMeta {
+            source: "launch".into(),
+            mode: if opts.unscaled { "unscaled" } else { "scaled" }.into(),
+            deployment: opts.deployment.name().into(),
+            config_toml: config_text.to_string(),
+        };
+        let _ = config;
+        sinks.add(
+            "mcap",
+            Box::new(McapSink::create(&out.join("run.mcap"), boom, &meta)?),
+            SINK_CAPACITY,
+        )?;
+        let mut live_addr = None;
+        let mut live_dropped = None;
+        if let Some(addr) = opts.live {
+            let live = LiveSink::bind(addr, boom, &format!("flowbound {}", opts.config_name))?;
+            let bound = live.local_addr();
+            eprintln!(
+                "flowbound: live view at ws://{bound} (Foxglove: Open connection → Foxglove WebSocket; layout docs/foxglove-layout.json)"
+            );
+            live_addr = Some(bound);
+            live_dropped = Some(live.dropped_counter());
+            sinks.add("live", Box::new(live), SINK_CAPACITY)?;
+        }
+        if opts.progress {
+            sinks.add("progress", Box::new(ProgressSink::new(boom)), SINK_CAPACITY)?;
+        }
         Ok(Recorder {
+            sinks,
+            live_dropped,
+            live_addr,
             frames: Receiver::polling(&node, RECORDER_BUFFER)?,
             states: Receiver::polling(&node, RECORDER_BUFFER)?,
             demands: Receiver::polling(&node, RECORDER_BUFFER)?,
@@ -201,7 +258,6 @@ impl Recorder {
             _node: node,
             pending: BTreeMap::new(),
             frame_times: BTreeMap::new(),
-            files,
             dt_s,
             rows: 0,
             next_tick: 0,
@@ -235,7 +291,7 @@ impl Recorder {
             self.pending.entry(m.header.tick).or_default().diagnostics = Some(m);
         }
         while let Some(m) = self.supplies.next()? {
-            self.files.send(Record::Supply(m));
+            self.sinks.send(&Record::Supply(m));
             self.supply_count += 1;
         }
         while let Some(m) = self.progress.next()? {
@@ -248,7 +304,7 @@ impl Recorder {
     }
 
     fn take_valve(&mut self, v: ValveCommand) -> Result<(), LaunchError> {
-        self.files.send(Record::Valve(v));
+        self.sinks.send(&Record::Valve(v));
         if v.valid != 0 {
             self.pending.entry(v.header.tick).or_default().valve = Some(v);
         }
@@ -297,7 +353,14 @@ impl Recorder {
                 continue;
             }
             let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &di, &va);
-            self.files.send(Record::Trace(row));
+            self.sinks.send(&Record::Cycle(Cycle {
+                state: st,
+                demand: de,
+                progress: pr,
+                command: co,
+                diagnostics: di,
+                valve: va,
+            }));
             self.rows += 1;
             self.next_tick = tick + 1;
             self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
@@ -310,10 +373,20 @@ impl Recorder {
         Ok(())
     }
 
-    /// Stops the file writer once everything queued is written; returns
-    /// the records it had to drop.
-    fn finish(self) -> Result<u64, LaunchError> {
-        Ok(self.files.finish()?)
+    /// Something the launcher saw, for `/events`.
+    fn event(&mut self, level: Level, name: &str, message: String) {
+        self.sinks.send(&Record::Event(Event {
+            time_ns: flowbound_sys::clock::monotonic_ns(),
+            level,
+            name: name.to_string(),
+            message,
+        }));
+    }
+
+    /// Stops every sink once everything queued is written; returns the
+    /// records each had to drop.
+    fn finish(self) -> Result<BTreeMap<String, u64>, LaunchError> {
+        Ok(self.sinks.finish()?)
     }
 }
 
@@ -561,20 +634,6 @@ fn stop_all(procs: &mut [Proc]) {
     }
 }
 
-fn status_line(boom: &Boom, rec: &Recorder) -> String {
-    let (s, flow, t) = rec
-        .last_row
-        .map(|r| (r.s, r.flow_cmd_total_lpm, r.t_s))
-        .unwrap_or((0.0, 0.0, 0.0));
-    format!(
-        "t {:6.2} s  path {:5.1} %  flow {:5.1} l/min  missed deadlines {}",
-        t,
-        100.0 * s / boom.path.end_s(),
-        flow,
-        rec.late_commands
-    )
-}
-
 /// Runs the stack once. `config_text` is the configuration as given (written
 /// into the run folder for the stages).
 pub fn launch(
@@ -601,7 +660,7 @@ pub fn launch(
     // Clean once, before anything starts: stale resources of dead nodes from
     // earlier runs (a fresh prefix has none of its own).
     let _ = flowbound_ipc::clean_stale(&ipc);
-    let result = run_stack(config, &boom, &ipc, &config_file, opts);
+    let result = run_stack(config, config_text, &boom, &ipc, &config_file, opts);
     for stage in StageId::ALL {
         let _ = std::fs::remove_file(ready_path(out, stage.name()));
     }
@@ -624,6 +683,7 @@ pub fn launch(
 
 fn run_stack(
     config: &Config,
+    config_text: &str,
     boom: &Boom,
     ipc: &IpcConfig,
     config_file: &Path,
@@ -632,7 +692,7 @@ fn run_stack(
     let out = &opts.out;
     let dir = bin_dir(opts)?;
     keep_off_rt_cpus(config);
-    let mut recorder = Recorder::new(ipc, out, boom.dt_s)?;
+    let mut recorder = Recorder::new(ipc, config, config_text, boom, opts)?;
     let mut procs: Vec<Proc> = Vec::new();
     // Downstream first; the clock (plant) last, once every stage is connected.
     let start_result = (|| {
@@ -648,8 +708,6 @@ fn run_stack(
         return Err(e);
     }
     let started = Instant::now();
-    let tty = opts.progress && std::io::stderr().is_terminal();
-    let mut last_status = Instant::now();
     let mut failure: Option<String> = None;
     let mut stopped_by_signal: Option<i32> = None;
     let mut stop_reason_after: Option<Instant> = None;
@@ -665,7 +723,9 @@ fn run_stack(
             for p in procs.iter_mut() {
                 if let Ok(Some(status)) = p.child.try_wait() {
                     p.status = Some(status);
-                    failure = Some(format!("stage {} {}", p.name, describe(&status)));
+                    let what = format!("stage {} {}", p.name, describe(&status));
+                    recorder.event(Level::Error, &p.name, format!("{what}: stopping the run"));
+                    failure = Some(what);
                     // Let the survivors reach and record their safe state.
                     stop_reason_after = Some(Instant::now() + Duration::from_millis(100));
                     break;
@@ -685,20 +745,14 @@ fn run_stack(
         if done {
             break;
         }
-        if opts.progress
-            && last_status.elapsed() >= Duration::from_millis(if tty { 100 } else { 2000 })
-        {
-            last_status = Instant::now();
-            if tty {
-                eprint!("\r{}", status_line(boom, &recorder));
-            } else {
-                eprintln!("{}", status_line(boom, &recorder));
-            }
-        }
     }
-    if tty {
-        eprintln!();
-    }
+    let why = match (&failure, stopped_by_signal) {
+        (Some(f), _) => format!("stopping the stack: {f}"),
+        (None, Some(sig)) => format!("stopping the stack: signal {sig}"),
+        (None, None) if opts.duration_s.is_some() => "stopping the stack: duration reached".into(),
+        (None, None) => "stopping the stack: path complete".into(),
+    };
+    recorder.event(Level::Info, "launcher", why);
     stop_all(&mut procs);
     // Take in what was still queued.
     for _ in 0..3 {
@@ -713,7 +767,6 @@ fn run_stack(
         recorder.supply_count,
         recorder.complete_tick,
     );
-    let recorder_dropped = recorder.finish()?;
 
     let mut stages = BTreeMap::new();
     let mut histograms = BTreeMap::new();
@@ -739,6 +792,53 @@ fn run_stack(
             }
         }
     }
+    for (name, r) in &stages {
+        let counts = [
+            ("rejected", r.rejected_inputs),
+            ("missing", r.missed_inputs),
+            ("mismatched", r.mismatched_inputs),
+            ("stale", r.stale_inputs),
+        ];
+        if counts.iter().any(|(_, n)| *n > 0) {
+            let list: Vec<String> = counts
+                .iter()
+                .filter(|(_, n)| *n > 0)
+                .map(|(what, n)| format!("{n} {what}"))
+                .collect();
+            recorder.event(
+                Level::Warning,
+                name,
+                format!("inputs not used: {}", list.join(", ")),
+            );
+        }
+        if r.final_safe_output || r.final_command_neutral {
+            recorder.event(
+                Level::Info,
+                name,
+                "exited in the safe state (neutral)".into(),
+            );
+        }
+    }
+    recorder.sinks.send(&Record::Latency(LatencySummary {
+        time_ns: flowbound_sys::clock::monotonic_ns(),
+        window: "whole run (the stages' own histograms)".into(),
+        histograms: histograms
+            .iter()
+            .map(|(name, h)| LatencyEntry {
+                name: name.clone(),
+                count: h.count,
+                p50_us: h.p50_ns as f64 / 1e3,
+                p99_us: h.p99_ns as f64 / 1e3,
+                max_us: h.max_ns as f64 / 1e3,
+            })
+            .collect(),
+    }));
+    let live_addr = recorder.live_addr.map(|a| a.to_string());
+    let live_counter = recorder.live_dropped.clone();
+    let recorder_dropped = recorder.finish()?;
+    let live_viewer_dropped = live_counter
+        .map(|c| c.load(std::sync::atomic::Ordering::Relaxed))
+        .unwrap_or(0);
     let plant = stages.get("plant");
     let skipped_periods = plant.map(|p| p.skipped_periods).unwrap_or(0);
     let wall_s = started.elapsed().as_secs_f64();
@@ -770,6 +870,8 @@ fn run_stack(
         dead_runs_removed: Vec::new(),
         supply_limits: supply_count,
         recorder_dropped,
+        live_viewer_dropped,
+        live_addr,
         prefix: String::new(),
         shm_left: 0,
     })

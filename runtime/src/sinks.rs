@@ -1,72 +1,224 @@
-//! The recorder's file sink. The launcher's drain loop reads the iceoryx2
-//! subscriptions (never a stage loop) and hands finished records to a writer
-//! thread over a bounded crossbeam channel, so file I/O never holds up the
-//! drain: if the disk falls behind by more than the channel's capacity, the
-//! records that do not fit are dropped and counted (`recorder_dropped` in
-//! `report.json`) instead of stalling it. Shutdown goes through
-//! `crossbeam::select!` on a second channel; the writer drains what is queued
-//! before it flushes and exits.
+//! The recorder's sinks. The launcher's drain loop reads the iceoryx2
+//! subscriptions (never a stage loop) and hands every record to each sink —
+//! the CSV files, `run.mcap`, the live Foxglove server, the progress line —
+//! over that sink's own bounded crossbeam channel. Each sink runs on its own
+//! thread, so a slow disk or a stalled viewer holds up only itself: when its
+//! channel is full, the records that do not fit are dropped and counted for
+//! that sink (`recorder_dropped` in `report.json`), and the drain, and with
+//! it the stages, never wait. Shutdown goes through `crossbeam::select!` on a
+//! second channel; a sink writes what is queued before it finishes.
 
+use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, IsTerminal, Write};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crossbeam::channel::{Receiver, Sender, TrySendError, bounded};
-use flowbound_messages::{SupplyLimit, ValveCommand};
+use flowbound_model::config::Boom;
 use flowbound_model::units::m3s_to_lpm;
+use flowbound_record::channels::{Ch, Encoder, Record, RunMeta, channels};
+use flowbound_record::live::LiveServer;
+use flowbound_record::mcap_out::McapRecorder;
 
 use crate::trace::{self, TraceRow};
 
-/// A file could not be written.
+/// A sink failed.
 #[derive(Debug, thiserror::Error)]
-#[error("{path}: {source}")]
+#[error("{path}: {message}")]
 pub struct SinkError {
-    /// The file.
+    /// The file (or address) it writes.
     pub path: PathBuf,
     /// Why.
-    pub source: std::io::Error,
+    pub message: String,
 }
 
-/// One record for the run's files.
-#[derive(Debug, Clone, Copy)]
-pub enum Record {
-    /// A complete trace row (`trace.csv`).
-    Trace(TraceRow),
-    /// A valve command as sent (`valve_commands.csv`).
-    Valve(ValveCommand),
-    /// A live supply limit (`supply_limits.csv`).
-    Supply(SupplyLimit),
+impl SinkError {
+    fn io(path: &Path, e: std::io::Error) -> Self {
+        SinkError {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
+    }
 }
 
-/// The writer thread and the channels that feed it.
-pub struct FileSink {
+/// Something that consumes records on its own thread.
+pub trait Sink: Send + 'static {
+    /// Takes one record.
+    fn write(&mut self, record: &Record) -> Result<(), SinkError>;
+    /// Flushes and closes, once everything queued has been written.
+    fn finish(self: Box<Self>) -> Result<(), SinkError>;
+}
+
+/// A sink's thread and the channels that feed it.
+pub struct SinkThread {
+    name: String,
     records: Sender<Record>,
     stop: Sender<()>,
-    writer: JoinHandle<Result<(), SinkError>>,
+    thread: JoinHandle<Result<(), SinkError>>,
     dropped: u64,
 }
 
-struct Files {
+fn run_sink(
+    mut sink: Box<dyn Sink>,
+    records: Receiver<Record>,
+    stop: Receiver<()>,
+) -> Result<(), SinkError> {
+    loop {
+        crossbeam::select! {
+            recv(records) -> r => match r {
+                Ok(r) => sink.write(&r)?,
+                Err(_) => break,
+            },
+            recv(stop) -> _ => {
+                // Whatever is still queued goes out first.
+                while let Ok(r) = records.try_recv() {
+                    sink.write(&r)?;
+                }
+                break;
+            }
+        }
+    }
+    sink.finish()
+}
+
+impl SinkThread {
+    /// Starts `sink` on its own thread with room for `capacity` records.
+    pub fn start(name: &str, sink: Box<dyn Sink>, capacity: usize) -> Result<Self, SinkError> {
+        let (records, records_rx) = bounded(capacity);
+        let (stop, stop_rx) = bounded(1);
+        let thread = std::thread::Builder::new()
+            .name(format!("fb-sink-{name}"))
+            .spawn(move || run_sink(sink, records_rx, stop_rx))
+            .map_err(|e| SinkError::io(Path::new(name), e))?;
+        Ok(SinkThread {
+            name: name.to_string(),
+            records,
+            stop,
+            thread,
+            dropped: 0,
+        })
+    }
+
+    /// Queues `record` without ever blocking; a full queue (or a sink that
+    /// has failed, whose error [`SinkThread::finish`] returns) drops it.
+    pub fn send(&mut self, record: Record) {
+        match self.records.try_send(record) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.dropped += 1,
+        }
+    }
+
+    /// Stops the sink once it has written everything queued; returns the
+    /// records it dropped, or its error.
+    pub fn finish(self) -> Result<u64, SinkError> {
+        let _ = self.stop.send(());
+        match self.thread.join() {
+            Ok(result) => result.map(|()| self.dropped),
+            Err(_) => Err(SinkError {
+                path: PathBuf::from(&self.name),
+                message: "the sink's thread panicked".into(),
+            }),
+        }
+    }
+}
+
+/// Every sink of a run: one record in, one copy to each.
+#[derive(Default)]
+pub struct Sinks {
+    threads: Vec<SinkThread>,
+}
+
+impl Sinks {
+    /// Adds a started sink.
+    pub fn add(
+        &mut self,
+        name: &str,
+        sink: Box<dyn Sink>,
+        capacity: usize,
+    ) -> Result<(), SinkError> {
+        self.threads.push(SinkThread::start(name, sink, capacity)?);
+        Ok(())
+    }
+
+    /// Hands `record` to every sink (never blocks).
+    pub fn send(&mut self, record: &Record) {
+        for t in &mut self.threads {
+            t.send(record.clone());
+        }
+    }
+
+    /// Stops every sink; returns the records each dropped, by name, or the
+    /// first error (after every sink has been stopped).
+    pub fn finish(self) -> Result<BTreeMap<String, u64>, SinkError> {
+        let mut dropped = BTreeMap::new();
+        let mut first_error = None;
+        for t in self.threads {
+            let name = t.name.clone();
+            match t.finish() {
+                Ok(n) => {
+                    dropped.insert(name, n);
+                }
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        match first_error {
+            None => Ok(dropped),
+            Some(e) => Err(e),
+        }
+    }
+}
+
+/// `trace.csv`, `valve_commands.csv` and `supply_limits.csv`.
+pub struct FileSink {
+    dt_s: f64,
     trace: (PathBuf, BufWriter<File>),
     valves: (PathBuf, BufWriter<File>),
     supplies: (PathBuf, BufWriter<File>),
 }
 
 fn create(path: PathBuf, header: &str) -> Result<(PathBuf, BufWriter<File>), SinkError> {
-    let err = |source| SinkError {
-        path: path.clone(),
-        source,
-    };
-    let mut w = BufWriter::new(File::create(&path).map_err(err)?);
-    writeln!(w, "{header}").map_err(err)?;
+    let mut w = BufWriter::new(File::create(&path).map_err(|e| SinkError::io(&path, e))?);
+    writeln!(w, "{header}").map_err(|e| SinkError::io(&path, e))?;
     Ok((path, w))
 }
 
-impl Files {
+impl FileSink {
+    /// Creates the files in `out` (errors here, before anything runs).
+    pub fn create(out: &Path, dt_s: f64) -> Result<Self, SinkError> {
+        Ok(FileSink {
+            dt_s,
+            trace: create(out.join("trace.csv"), &trace::header())?,
+            valves: create(
+                out.join("valve_commands.csv"),
+                "tick,seq,published_ns,valid,spool_1,spool_2,spool_3,spool_4",
+            )?,
+            supplies: create(
+                out.join("supply_limits.csv"),
+                "tick,seq,published_ns,limit_lpm",
+            )?,
+        })
+    }
+}
+
+impl Sink for FileSink {
     fn write(&mut self, r: &Record) -> Result<(), SinkError> {
         let (path, result) = match r {
-            Record::Trace(row) => (&self.trace.0, row.write_csv(&mut self.trace.1)),
+            Record::Cycle(c) => {
+                let row = TraceRow::from_messages(
+                    self.dt_s,
+                    &c.state,
+                    &c.demand,
+                    &c.command,
+                    &c.diagnostics,
+                    &c.valve,
+                );
+                (&self.trace.0, row.write_csv(&mut self.trace.1))
+            }
             Record::Valve(v) => {
                 let w = &mut self.valves.1;
                 let result = (|| {
@@ -93,124 +245,237 @@ impl Files {
                     m3s_to_lpm(m.limit_m3s)
                 ),
             ),
+            Record::Event(_) | Record::Latency(_) => return Ok(()),
         };
-        result.map_err(|source| SinkError {
-            path: path.clone(),
-            source,
-        })
+        result.map_err(|e| SinkError::io(path, e))
     }
 
-    fn flush(&mut self) -> Result<(), SinkError> {
+    fn finish(mut self: Box<Self>) -> Result<(), SinkError> {
         for (path, w) in [&mut self.trace, &mut self.valves, &mut self.supplies] {
-            w.flush().map_err(|source| SinkError {
-                path: path.clone(),
-                source,
-            })?;
+            w.flush().map_err(|e| SinkError::io(path, e))?;
         }
         Ok(())
     }
 }
 
-fn run_writer(
-    mut files: Files,
-    records: Receiver<Record>,
-    stop: Receiver<()>,
-) -> Result<(), SinkError> {
-    loop {
-        crossbeam::select! {
-            recv(records) -> r => match r {
-                Ok(r) => files.write(&r)?,
-                Err(_) => break,
-            },
-            recv(stop) -> _ => {
-                // Whatever is still queued goes to the files first.
-                while let Ok(r) = records.try_recv() {
-                    files.write(&r)?;
-                }
-                break;
-            }
-        }
+/// `run.mcap`.
+pub struct McapSink(McapRecorder);
+
+impl McapSink {
+    /// Creates `path` (errors here, before anything runs).
+    pub fn create(path: &Path, boom: &Boom, meta: &RunMeta) -> Result<Self, SinkError> {
+        McapRecorder::create(path, boom, meta)
+            .map(McapSink)
+            .map_err(|e| SinkError {
+                path: e.path,
+                message: e.source.to_string(),
+            })
     }
-    files.flush()
 }
 
-impl FileSink {
-    /// Creates the run's files in `out` (errors here, before anything runs)
-    /// and starts the writer with room for `capacity` records.
-    pub fn start(out: &Path, capacity: usize) -> Result<Self, SinkError> {
-        let files = Files {
-            trace: create(out.join("trace.csv"), &trace::header())?,
-            valves: create(
-                out.join("valve_commands.csv"),
-                "tick,seq,published_ns,valid,spool_1,spool_2,spool_3,spool_4",
-            )?,
-            supplies: create(
-                out.join("supply_limits.csv"),
-                "tick,seq,published_ns,limit_lpm",
-            )?,
-        };
-        let (records, records_rx) = bounded(capacity);
-        let (stop, stop_rx) = bounded(1);
-        let writer = std::thread::Builder::new()
-            .name("fb-recorder-files".into())
-            .spawn(move || run_writer(files, records_rx, stop_rx))
-            .map_err(|source| SinkError {
-                path: out.to_path_buf(),
-                source,
-            })?;
-        Ok(FileSink {
-            records,
-            stop,
-            writer,
-            dropped: 0,
+impl Sink for McapSink {
+    fn write(&mut self, r: &Record) -> Result<(), SinkError> {
+        self.0.write(r).map_err(|e| SinkError {
+            path: e.path,
+            message: e.source.to_string(),
         })
     }
 
-    /// Queues `record` without ever blocking; a full queue (or a writer that
-    /// has failed, whose error [`FileSink::finish`] returns) drops it.
-    pub fn send(&mut self, record: Record) {
-        match self.records.try_send(record) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.dropped += 1,
-        }
+    fn finish(self: Box<Self>) -> Result<(), SinkError> {
+        self.0.finish().map(|_| ()).map_err(|e| SinkError {
+            path: e.path,
+            message: e.source.to_string(),
+        })
+    }
+}
+
+/// The shortest interval between two messages of one channel sent to live
+/// viewers, ns: a viewer redraws at 50 Hz at most, and the 1 kHz topics would
+/// cost every viewer twenty times the bandwidth for nothing. The scene,
+/// events and latency pass as they come (they are already slow).
+pub const LIVE_TOPIC_INTERVAL_NS: u64 = 20_000_000;
+
+/// The live Foxglove WebSocket server, fed the same channels as `run.mcap`,
+/// throttled for viewers.
+pub struct LiveSink {
+    server: Option<LiveServer>,
+    dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    encoder: Encoder,
+    last_sent_ns: [Option<u64>; flowbound_record::channels::TOPICS.len()],
+}
+
+impl LiveSink {
+    /// Binds `addr` (errors here, before anything runs).
+    pub fn bind(addr: SocketAddr, boom: &Boom, name: &str) -> Result<Self, SinkError> {
+        let server = LiveServer::bind(addr, name, channels()).map_err(|e| SinkError {
+            path: PathBuf::from(addr.to_string()),
+            message: e.to_string(),
+        })?;
+        Ok(LiveSink {
+            server: Some(server),
+            dropped: Default::default(),
+            encoder: Encoder::new(boom),
+            last_sent_ns: Default::default(),
+        })
     }
 
-    /// Records dropped so far.
-    pub fn dropped(&self) -> u64 {
-        self.dropped
+    /// The address viewers connect to.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.server.as_ref().expect("running").local_addr()
     }
 
-    /// Stops the writer once it has written everything queued; returns the
-    /// records dropped, or the first write error.
-    pub fn finish(self) -> Result<u64, SinkError> {
-        let _ = self.stop.send(());
-        match self.writer.join() {
-            Ok(result) => result.map(|()| self.dropped),
-            Err(_) => Err(SinkError {
-                path: PathBuf::from("recorder"),
-                source: std::io::Error::other("the file writer panicked"),
-            }),
+    /// Where the messages the server dropped for slow viewers are counted
+    /// (set when the sink finishes).
+    pub fn dropped_counter(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
+        self.dropped.clone()
+    }
+}
+
+/// Whether a throttled channel may send at `t_ns`.
+fn throttle(last: &mut Option<u64>, ch: Ch, t_ns: u64) -> bool {
+    let throttled = matches!(
+        ch,
+        Ch::JointState
+            | Ch::VelocityDemand
+            | Ch::PathProgress
+            | Ch::VelocityCommand
+            | Ch::FlowDiagnostics
+            | Ch::ValveCommand
+    );
+    if throttled
+        && let Some(prev) = *last
+        && t_ns < prev.saturating_add(LIVE_TOPIC_INTERVAL_NS)
+    {
+        return false;
+    }
+    *last = Some(t_ns);
+    true
+}
+
+impl Sink for LiveSink {
+    fn write(&mut self, r: &Record) -> Result<(), SinkError> {
+        let server = self.server.as_ref().expect("running");
+        // Nobody watching: the encoder still follows the run (the trail, the
+        // events' state), but nothing is encoded.
+        let watching = server.clients() > 0;
+        let last = &mut self.last_sent_ns;
+        self.encoder.encode(
+            r,
+            &mut |ch, t| watching && throttle(&mut last[ch as usize], ch, t),
+            &mut |ch, t, payload| server.publish(ch as usize, t, payload),
+        );
+        Ok(())
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<(), SinkError> {
+        if let Some(s) = self.server.take() {
+            self.dropped
+                .store(s.dropped(), std::sync::atomic::Ordering::Relaxed);
+            s.shutdown();
         }
+        Ok(())
+    }
+}
+
+/// The status line on stderr: path progress, flow against the limit,
+/// `s_dot`, cycles without a complete record.
+pub struct ProgressSink {
+    dt_s: f64,
+    end_s: f64,
+    tty: bool,
+    every: Duration,
+    last_print: Instant,
+    last_tick: Option<u64>,
+    missed: u64,
+    printed: bool,
+}
+
+impl ProgressSink {
+    /// A status line for `boom`'s path.
+    pub fn new(boom: &Boom) -> Self {
+        let tty = std::io::stderr().is_terminal();
+        ProgressSink {
+            dt_s: boom.dt_s,
+            end_s: boom.path.end_s(),
+            tty,
+            every: Duration::from_millis(if tty { 100 } else { 2000 }),
+            last_print: Instant::now(),
+            last_tick: None,
+            missed: 0,
+            printed: false,
+        }
+    }
+}
+
+impl Sink for ProgressSink {
+    fn write(&mut self, r: &Record) -> Result<(), SinkError> {
+        let Record::Cycle(c) = r else { return Ok(()) };
+        let tick = c.state.header.tick;
+        if let Some(last) = self.last_tick
+            && tick > last + 1
+        {
+            self.missed += tick - last - 1;
+        }
+        self.last_tick = Some(tick);
+        if self.last_print.elapsed() < self.every {
+            return Ok(());
+        }
+        self.last_print = Instant::now();
+        let line = format!(
+            "t {:6.2} s  path {:5.1} %  s_dot {:5.3}  flow {:5.1} / {:5.1} l/min  cycles missed {}",
+            tick as f64 * self.dt_s,
+            100.0 * c.progress.s / self.end_s,
+            c.command.s_dot,
+            m3s_to_lpm(c.diagnostics.flow_cmd_total_m3s),
+            m3s_to_lpm(c.diagnostics.pump_limit_m3s),
+            self.missed
+        );
+        if self.tty {
+            eprint!("\r{line}");
+        } else {
+            eprintln!("{line}");
+        }
+        self.printed = true;
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<(), SinkError> {
+        if self.tty && self.printed {
+            eprintln!();
+        }
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use flowbound_messages::ValveCommand;
+    use flowbound_record::channels::Cycle;
+
+    fn cycle(tick: u64) -> Record {
+        let mut c = Cycle::default();
+        c.state.header.tick = tick;
+        Record::Cycle(c)
+    }
 
     #[test]
     fn everything_queued_is_written_before_the_stop() {
         let dir = std::env::temp_dir().join(format!("fb-sink-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let mut sink = FileSink::start(&dir, 10_000).unwrap();
+        let mut sinks = Sinks::default();
+        sinks
+            .add(
+                "files",
+                Box::new(FileSink::create(&dir, 0.001).unwrap()),
+                10_000,
+            )
+            .unwrap();
         for tick in 0..5000 {
-            sink.send(Record::Trace(TraceRow {
-                tick,
-                ..Default::default()
-            }));
+            sinks.send(&cycle(tick));
         }
-        sink.send(Record::Valve(ValveCommand::neutral(Default::default())));
-        assert_eq!(sink.finish().unwrap(), 0);
+        sinks.send(&Record::Valve(ValveCommand::neutral(Default::default())));
+        assert_eq!(sinks.finish().unwrap()["files"], 0);
         let rows =
             trace::parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap();
         assert_eq!(rows.len(), 5000);
@@ -220,26 +485,61 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    #[test]
-    fn a_full_queue_drops_and_counts_instead_of_blocking() {
-        let dir = std::env::temp_dir().join(format!("fb-sink-full-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut sink = FileSink::start(&dir, 4).unwrap();
-        // Far more than the queue holds, as fast as possible: never blocks.
-        for tick in 0..100_000 {
-            sink.send(Record::Trace(TraceRow {
-                tick,
-                ..Default::default()
-            }));
+    /// A sink that takes its time, like a disk that has fallen behind.
+    struct Slow(std::sync::Arc<std::sync::atomic::AtomicU64>);
+    impl Sink for Slow {
+        fn write(&mut self, _: &Record) -> Result<(), SinkError> {
+            std::thread::sleep(Duration::from_micros(200));
+            self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            Ok(())
         }
-        let dropped = sink.finish().unwrap();
+        fn finish(self: Box<Self>) -> Result<(), SinkError> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_slow_sink_drops_and_counts_for_itself_only() {
+        let dir = std::env::temp_dir().join(format!("fb-sink-slow-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let written = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let mut sinks = Sinks::default();
+        sinks
+            .add(
+                "files",
+                Box::new(FileSink::create(&dir, 0.001).unwrap()),
+                1 << 17,
+            )
+            .unwrap();
+        sinks
+            .add("slow", Box::new(Slow(written.clone())), 4)
+            .unwrap();
+        // Far more than the slow queue holds, as fast as possible: never blocks.
+        for tick in 0..100_000 {
+            sinks.send(&cycle(tick));
+        }
+        let dropped = sinks.finish().unwrap();
         let rows =
             trace::parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap();
+        assert_eq!(rows.len(), 100_000, "the fast sink lost nothing");
+        assert_eq!(dropped["files"], 0);
+        assert!(dropped["slow"] > 0);
         assert_eq!(
-            rows.len() as u64 + dropped,
+            written.load(std::sync::atomic::Ordering::Relaxed) + dropped["slow"],
             100_000,
             "every record written or counted"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_live_throttle_passes_50_hz_of_a_topic_and_everything_slow() {
+        let mut last = None;
+        let sent = (0..1000u64)
+            .filter(|k| throttle(&mut last, Ch::FlowDiagnostics, k * 1_000_000))
+            .count();
+        assert_eq!(sent, 50);
+        let mut last = None;
+        assert!((0..10u64).all(|k| throttle(&mut last, Ch::Events, k)));
     }
 }

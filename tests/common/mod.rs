@@ -146,3 +146,71 @@ pub fn valve_commands(dir: &std::path::Path) -> Vec<(u64, u64, u32, [f64; 4])> {
         })
         .collect()
 }
+
+/// Lines of a CSV file of the run, without its header.
+pub fn csv_rows(dir: &std::path::Path, name: &str) -> usize {
+    std::fs::read_to_string(dir.join(name))
+        .unwrap()
+        .lines()
+        .count()
+        - 1
+}
+
+/// The run's `run.mcap` holds what its CSV files hold: every channel with a
+/// schema, one message per trace row on each cycle topic, one per line of
+/// `valve_commands.csv` and `supply_limits.csv` (where the run wrote them),
+/// log times in order on every channel; and `flowbound report` on it
+/// rebuilds the run's own `summary.json` exactly.
+pub fn assert_recording_matches(dir: &std::path::Path) {
+    use flowbound_record::channels::TOPICS;
+    let rec = flowbound_record::mcap_in::read(&dir.join("run.mcap")).expect("run.mcap readable");
+    assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
+    assert_eq!(rec.channels.len(), TOPICS.len());
+    for c in rec.channels.values() {
+        assert!(
+            !c.schema.is_empty() && !c.schema_name.is_empty() && c.schema_encoding == "jsonschema",
+            "{c:?}"
+        );
+        let times: Vec<u64> = rec.topic(&c.topic).map(|m| m.log_time_ns).collect();
+        assert!(
+            times.windows(2).all(|w| w[0] <= w[1]),
+            "{}: log times in order",
+            c.topic
+        );
+    }
+    let rows = trace(dir).len();
+    assert!(rows > 0);
+    for topic in [
+        "/joint_state",
+        "/velocity_demand",
+        "/path_progress",
+        "/velocity_command",
+        "/flow_diagnostics",
+    ] {
+        assert_eq!(rec.topic(topic).count(), rows, "{topic} vs trace.csv");
+    }
+    let valves = if dir.join("valve_commands.csv").exists() {
+        csv_rows(dir, "valve_commands.csv")
+    } else {
+        rows
+    };
+    assert_eq!(rec.topic("/valve_command").count(), valves);
+    let supplies = if dir.join("supply_limits.csv").exists() {
+        csv_rows(dir, "supply_limits.csv")
+    } else {
+        0
+    };
+    assert_eq!(rec.topic("/supply_limit").count(), supplies);
+    // ≥ 25 Hz of scene over the recorded span.
+    let boom = rec.topic("/boom").count() as f64;
+    let span_s = rows as f64 * 1e-3;
+    assert!(boom >= 25.0 * span_s - 2.0, "{boom} scenes over {span_s} s");
+    assert!(rec.topic("/tf").count() as f64 >= boom);
+    assert!(rec.topic("/events").count() >= 1);
+    assert!(rec.topic("/latency").count() as f64 >= span_s.floor());
+    let before = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json");
+    let o = run(&["report", dir.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let after = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    assert_eq!(before, after, "report rebuilds summary.json exactly");
+}

@@ -1,0 +1,318 @@
+//! Working from a recording alone: `flowbound report` rebuilds a run's
+//! `summary.json` and plots from its `run.mcap`, and `flowbound replay`
+//! streams a recording to the live Foxglove server at its own pace.
+//!
+//! The trace rows are rebuilt from the recorded messages with the same
+//! [`TraceRow::from_messages`] the recorder used, so a report from the
+//! recording equals the run's own, bit for bit. A damaged recording is
+//! reported as far as it is readable, and the damage is returned too.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use flowbound_flow::Mode;
+use flowbound_messages::{
+    FlowDiagnostics, JointState, PathProgress, ValveCommand, VelocityCommand, VelocityDemand,
+};
+use flowbound_model::config::{Config, ConfigError};
+use flowbound_record::channels::RunMeta;
+use flowbound_record::json::{self, JsonError, JsonValue};
+use flowbound_record::live::{LiveError, LiveServer};
+use flowbound_record::mcap_in::{self, Damage, ReadError, RecordedMessage, Recording};
+
+use crate::report::{self, ReportError};
+use crate::simulate::{self, Summary};
+use crate::trace::TraceRow;
+
+/// A recording that cannot be reported on or replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    /// The file cannot be read at all.
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// The file has no flowbound run metadata (not a flowbound recording, or
+    /// cut before it).
+    #[error("{path}: no `{}` metadata: not a flowbound recording", RunMeta::NAME)]
+    NoMeta {
+        /// The file.
+        path: PathBuf,
+    },
+    /// The recorded configuration does not load.
+    #[error("{path}: the recorded configuration: {source}")]
+    Config {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: ConfigError,
+    },
+    /// A message does not decode.
+    #[error("{path}: {topic} message {index}: {source}")]
+    Decode {
+        /// The file.
+        path: PathBuf,
+        /// Its topic.
+        topic: String,
+        /// Its position on the topic, from 0.
+        index: usize,
+        /// Why.
+        source: JsonError,
+    },
+    /// The cycle topics do not line up.
+    #[error("{path}: {problem}")]
+    Inconsistent {
+        /// The file.
+        path: PathBuf,
+        /// What does not line up.
+        problem: String,
+    },
+    /// The report could not be written.
+    #[error(transparent)]
+    Report(#[from] ReportError),
+    /// The live server could not start.
+    #[error(transparent)]
+    Live(#[from] LiveError),
+}
+
+/// A run rebuilt from its recording.
+#[derive(Debug)]
+pub struct Rebuilt {
+    /// The run's metadata.
+    pub meta: RunMeta,
+    /// The configuration it ran with.
+    pub config: Config,
+    /// Its trace rows.
+    pub rows: Vec<TraceRow>,
+    /// Whether the path completed.
+    pub completed: bool,
+    /// Where the file stopped being readable, if it did.
+    pub damage: Option<Damage>,
+}
+
+fn decode_topic<T: JsonValue>(
+    rec: &Recording,
+    path: &Path,
+    topic: &str,
+) -> Result<Vec<T>, RecordingError> {
+    rec.topic(topic)
+        .enumerate()
+        .map(|(index, m): (usize, &RecordedMessage)| {
+            json::decode(&m.data).map_err(|source| RecordingError::Decode {
+                path: path.to_path_buf(),
+                topic: topic.to_string(),
+                index,
+                source,
+            })
+        })
+        .collect()
+}
+
+/// Rebuilds the run recorded in `path`.
+pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
+    let rec = mcap_in::read(path)?;
+    let meta = rec.meta.clone().ok_or_else(|| RecordingError::NoMeta {
+        path: path.to_path_buf(),
+    })?;
+    let config =
+        Config::from_toml_str(&meta.config_toml, &format!("{} (recorded)", path.display()))
+            .map_err(|source| RecordingError::Config {
+                path: path.to_path_buf(),
+                source,
+            })?;
+    let dt_s = config.boom().dt_s;
+    let states: Vec<JointState> = decode_topic(&rec, path, "/joint_state")?;
+    let demands: Vec<VelocityDemand> = decode_topic(&rec, path, "/velocity_demand")?;
+    let progress: Vec<PathProgress> = decode_topic(&rec, path, "/path_progress")?;
+    let commands: Vec<VelocityCommand> = decode_topic(&rec, path, "/velocity_command")?;
+    let diagnostics: Vec<FlowDiagnostics> = decode_topic(&rec, path, "/flow_diagnostics")?;
+    let valves: Vec<ValveCommand> = decode_topic(&rec, path, "/valve_command")?;
+    // The recorder's rule: a cycle's valve command is the last valid one of
+    // its tick.
+    let mut valve_of_tick = BTreeMap::new();
+    for v in valves.iter().filter(|v| v.valid != 0) {
+        valve_of_tick.insert(v.header.tick, *v);
+    }
+    let n = [
+        states.len(),
+        demands.len(),
+        progress.len(),
+        commands.len(),
+        diagnostics.len(),
+    ];
+    let complete_file = rec.damage.is_none();
+    if complete_file && n.iter().any(|&k| k != n[0]) {
+        return Err(RecordingError::Inconsistent {
+            path: path.to_path_buf(),
+            problem: format!("the cycle topics have different message counts {n:?}"),
+        });
+    }
+    let mut rows = Vec::with_capacity(n[0]);
+    let mut completed = false;
+    for i in 0..*n.iter().min().expect("five topics") {
+        let tick = states[i].header.tick;
+        let ticks = [
+            demands[i].header.tick,
+            progress[i].header.tick,
+            commands[i].header.tick,
+            diagnostics[i].header.tick,
+        ];
+        if ticks.iter().any(|&t| t != tick) {
+            return Err(RecordingError::Inconsistent {
+                path: path.to_path_buf(),
+                problem: format!("cycle {i}: the topics' ticks differ ({tick} vs {ticks:?})"),
+            });
+        }
+        let Some(valve) = valve_of_tick.get(&tick) else {
+            if complete_file {
+                return Err(RecordingError::Inconsistent {
+                    path: path.to_path_buf(),
+                    problem: format!("cycle {i} (tick {tick}) has no valid valve command"),
+                });
+            }
+            // Cut off before its valve command: the readable part ends here.
+            break;
+        };
+        rows.push(TraceRow::from_messages(
+            dt_s,
+            &states[i],
+            &demands[i],
+            &commands[i],
+            &diagnostics[i],
+            valve,
+        ));
+        completed |= progress[i].complete != 0;
+    }
+    Ok(Rebuilt {
+        meta,
+        config,
+        rows,
+        completed,
+        damage: rec.damage,
+    })
+}
+
+/// The mode a recording names.
+pub fn mode_of(meta: &RunMeta) -> Mode {
+    if meta.mode == "unscaled" {
+        Mode::Unscaled
+    } else {
+        Mode::Scaled
+    }
+}
+
+/// What `flowbound report` produced.
+#[derive(Debug)]
+pub struct ReportOutcome {
+    /// The summary.
+    pub summary: Summary,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+    /// Where the recording stopped being readable, if it did.
+    pub damage: Option<Damage>,
+}
+
+/// `flowbound report RUN_DIR|RUN.mcap`: `summary.json` and the plots,
+/// written beside the recording.
+pub fn report(target: &Path) -> Result<ReportOutcome, RecordingError> {
+    let (dir, file) = if target.is_dir() {
+        (target.to_path_buf(), target.join("run.mcap"))
+    } else {
+        (
+            target
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| PathBuf::from(".")),
+            target.to_path_buf(),
+        )
+    };
+    let run = rebuild(&file)?;
+    let boom = run.config.boom();
+    let summary = simulate::summarize(&boom, mode_of(&run.meta), &run.rows, run.completed);
+    let files = if run.rows.is_empty() {
+        Vec::new()
+    } else {
+        report::write_summary_and_plots(&dir, &summary, &run.rows, boom.path.end_s())?
+    };
+    Ok(ReportOutcome {
+        summary,
+        files,
+        damage: run.damage,
+    })
+}
+
+/// What a replay sent.
+#[derive(Debug, Clone, Copy)]
+pub struct ReplayStats {
+    /// Messages published.
+    pub messages: u64,
+    /// Recorded time covered, s.
+    pub recorded_s: f64,
+}
+
+/// `flowbound replay`: serves the recording's channels at `addr` and, once a
+/// viewer has connected, publishes every message at `speed` × its recorded
+/// pace. `on_bound` is told the address; `stop` ends it early.
+pub fn replay(
+    path: &Path,
+    addr: std::net::SocketAddr,
+    speed: f64,
+    on_bound: &mut dyn FnMut(std::net::SocketAddr),
+    stop: &dyn Fn() -> bool,
+) -> Result<(ReplayStats, Option<Damage>), RecordingError> {
+    let rec = mcap_in::read(path)?;
+    let ids: Vec<u16> = rec.channels.keys().copied().collect();
+    let index: BTreeMap<u16, usize> = ids.iter().enumerate().map(|(i, id)| (*id, i)).collect();
+    let server = LiveServer::bind(
+        addr,
+        &format!("flowbound replay {}", path.display()),
+        rec.channels.values().cloned().collect(),
+    )?;
+    on_bound(server.local_addr());
+    while server.clients() == 0 {
+        if stop() {
+            server.shutdown();
+            return Ok((
+                ReplayStats {
+                    messages: 0,
+                    recorded_s: 0.0,
+                },
+                rec.damage,
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut order: Vec<&RecordedMessage> = rec.messages.iter().collect();
+    order.sort_by_key(|m| m.log_time_ns);
+    let t0 = order.first().map(|m| m.log_time_ns).unwrap_or(0);
+    let start = Instant::now();
+    let mut sent = 0u64;
+    for m in &order {
+        if stop() {
+            break;
+        }
+        let due = Duration::from_secs_f64((m.log_time_ns - t0) as f64 / 1e9 / speed);
+        let elapsed = start.elapsed();
+        if due > elapsed {
+            std::thread::sleep(due - elapsed);
+        }
+        if let Some(&ch) = index.get(&m.channel_id) {
+            server.publish(ch, m.log_time_ns, &m.data);
+            sent += 1;
+        }
+    }
+    // Let the last messages reach the viewers before closing.
+    std::thread::sleep(Duration::from_millis(200));
+    server.shutdown();
+    let recorded_s = order
+        .last()
+        .map(|m| (m.log_time_ns - t0) as f64 / 1e9)
+        .unwrap_or(0.0);
+    Ok((
+        ReplayStats {
+            messages: sent,
+            recorded_s,
+        },
+        rec.damage,
+    ))
+}

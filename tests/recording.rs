@@ -1,0 +1,283 @@
+//! Recordings and the live view, with the real binaries: `run.mcap` of
+//! `simulate` and of `launch` holds what their CSV files hold and rebuilds
+//! their `summary.json` exactly; a cut or foreign file is reported as far as
+//! it is readable and exits 2; a viewer of `launch --live` receives the boom
+//! and the flows while a stalled viewer changes nothing in the loops; and
+//! `replay` streams a recording to a viewer.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::net::{SocketAddr, TcpStream};
+use std::process::Stdio;
+use std::sync::mpsc;
+use std::time::Duration;
+
+use common::{
+    TempDir, assert_recording_matches, flowbound, launch_cmd, report, run, serial, trace,
+};
+use serde_json::{Value, json};
+use tungstenite::client::IntoClientRequest;
+use tungstenite::http::HeaderValue;
+use tungstenite::{Message, WebSocket};
+
+type Client = WebSocket<TcpStream>;
+
+fn simulate(dir: &std::path::Path, mode: &str) {
+    let o = run(&["simulate", "--mode", mode, "--out", dir.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn simulate_records_each_mode_and_report_rebuilds_its_summary() {
+    // One at a time: the live test times real loops.
+    let _serial = serial();
+    let dir = TempDir::new("rec-sim");
+    simulate(&dir.0, "both");
+    for mode in ["scaled", "unscaled"] {
+        assert_recording_matches(&dir.join(mode));
+    }
+}
+
+#[test]
+fn a_cut_or_foreign_recording_is_reported_as_far_as_readable_and_exits_2() {
+    let _serial = serial();
+    let dir = TempDir::new("rec-cut");
+    simulate(&dir.0, "scaled");
+    let full: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("scaled").join("summary.json")).unwrap(),
+    )
+    .unwrap();
+    let bytes = std::fs::read(dir.join("scaled").join("run.mcap")).unwrap();
+    let cut_dir = dir.join("cut");
+    std::fs::create_dir_all(&cut_dir).unwrap();
+    let cut = cut_dir.join("run.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 3 / 5]).unwrap();
+    let o = run(&["report", cut.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(cut.to_str().unwrap()), "names the file: {err}");
+    assert!(err.contains("unreadable from byte"), "says where: {err}");
+    let partial: Value =
+        serde_json::from_str(&std::fs::read_to_string(cut_dir.join("summary.json")).unwrap())
+            .expect("what was readable is still reported");
+    let (n, total) = (
+        partial["cycles"].as_u64().unwrap(),
+        full["cycles"].as_u64().unwrap(),
+    );
+    assert!(n > total / 4 && n < total, "{n} of {total} cycles");
+    assert!(cut_dir.join("flow.png").exists());
+
+    let foreign = dir.join("trace.mcap");
+    std::fs::copy(dir.join("scaled").join("trace.csv"), &foreign).unwrap();
+    let o = run(&["report", foreign.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("not an MCAP file") && err.contains("trace.mcap"),
+        "{err}"
+    );
+}
+
+/// Reads the child's stderr on a thread; returns the `ws://` address it
+/// announces and a receiver of the remaining lines.
+fn announced_address(child: &mut std::process::Child) -> (SocketAddr, mpsc::Receiver<String>) {
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("the address is announced");
+        if let Some(rest) = line.split("ws://").nth(1) {
+            let addr = rest.split_whitespace().next().unwrap();
+            return (addr.parse().expect("an address"), rx);
+        }
+    }
+}
+
+/// A Foxglove WebSocket viewer: connected, greeted, channels by topic.
+fn viewer(addr: SocketAddr) -> (Client, BTreeMap<String, u64>) {
+    let mut request = format!("ws://{addr}/").into_client_request().unwrap();
+    request.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        HeaderValue::from_static("foxglove.websocket.v1"),
+    );
+    let stream = TcpStream::connect(addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    let (mut client, response) = tungstenite::client(request, stream).unwrap();
+    assert_eq!(
+        response.headers()["Sec-WebSocket-Protocol"],
+        "foxglove.websocket.v1"
+    );
+    let mut channels = BTreeMap::new();
+    while channels.is_empty() {
+        if let Message::Text(t) = client.read().unwrap() {
+            let v: Value = serde_json::from_str(t.as_str()).unwrap();
+            if v["op"] == "advertise" {
+                for c in v["channels"].as_array().unwrap() {
+                    assert!(!c["schema"].as_str().unwrap().is_empty(), "{c}");
+                    channels.insert(
+                        c["topic"].as_str().unwrap().to_string(),
+                        c["id"].as_u64().unwrap(),
+                    );
+                }
+            }
+        }
+    }
+    (client, channels)
+}
+
+fn subscribe(client: &mut Client, channels: &BTreeMap<String, u64>, topics: &[&str]) {
+    let subs: Vec<Value> = topics
+        .iter()
+        .enumerate()
+        .map(|(i, t)| json!({"id": i, "channelId": channels[*t]}))
+        .collect();
+    client
+        .send(Message::text(
+            json!({"op": "subscribe", "subscriptions": subs}).to_string(),
+        ))
+        .unwrap();
+}
+
+/// Reads binary message frames until `enough` says so: (subscription, payload).
+fn receive(client: &mut Client, mut enough: impl FnMut(u32, &Value) -> bool) {
+    loop {
+        match client.read() {
+            Ok(Message::Binary(b)) => {
+                assert_eq!(b[0], 0x01, "message data opcode");
+                let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
+                let payload: Value = serde_json::from_slice(&b[13..]).expect("JSON payload");
+                if enough(sub, &payload) {
+                    return;
+                }
+            }
+            Ok(_) => {}
+            Err(e) => panic!("the viewer's connection failed: {e}"),
+        }
+    }
+}
+
+#[test]
+fn a_live_viewer_sees_the_boom_and_the_flows_and_a_stalled_one_changes_nothing() {
+    let _serial = serial();
+    let dir = TempDir::new("rec-live");
+    let sim = dir.join("sim");
+    simulate(&sim, "scaled");
+    let reference = trace(&sim.join("scaled"));
+    // A launch with a missed deadline can only match up to that tick; try a
+    // few times for a clean window on this shared machine.
+    let mut matched = 0;
+    for attempt in 0..3 {
+        matched = matched.max(live_launch(
+            &dir.join(&format!("launch{attempt}")),
+            &reference,
+        ));
+        if matched == reference.len() {
+            break;
+        }
+    }
+    assert!(matched >= 100, "{matched} rows before the first miss");
+}
+
+/// One `launch --live` with a stalled viewer and a reading one; returns the
+/// rows that equal the simulation's before the first missed deadline.
+fn live_launch(out: &std::path::Path, reference: &[flowbound::trace::TraceRow]) -> usize {
+    let mut child = launch_cmd(out, &["--live", "127.0.0.1:0"])
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let (addr, _lines) = announced_address(&mut child);
+    assert!(addr.ip().is_loopback());
+    // A viewer that subscribes to everything and never reads again.
+    let (mut stalled, channels) = viewer(addr);
+    let all: Vec<&str> = channels.keys().map(String::as_str).collect();
+    subscribe(&mut stalled, &channels, &all);
+    let (mut client, channels) = viewer(addr);
+    subscribe(&mut client, &channels, &["/boom", "/flow_diagnostics"]);
+    let (mut scenes, mut flows) = (0, 0);
+    receive(&mut client, |sub, v| {
+        if sub == 0 {
+            assert!(v["entities"].as_array().unwrap().len() >= 3, "{v}");
+            scenes += 1;
+        } else {
+            assert!(
+                v["flow_cmd_total_lpm"].as_f64().unwrap()
+                    <= v["pump_limit_lpm"].as_f64().unwrap() + 1e-9
+            );
+            flows += 1;
+        }
+        scenes >= 20 && flows >= 20
+    });
+    drop(client);
+    let status = child.wait().unwrap();
+    assert!(status.success());
+    drop(stalled);
+    let r = report(out);
+    assert_eq!(r["completed"], true);
+    assert_eq!(r["recorder_dropped"]["files"], 0);
+    assert_eq!(r["recorder_dropped"]["mcap"], 0);
+    assert_recording_matches(out);
+    // The loops ran as without viewers: the simulation's trace, up to the
+    // first missed deadline.
+    let limit = r["first_missed_tick"].as_u64().unwrap_or(u64::MAX);
+    let rows = trace(out);
+    let comparable: Vec<_> = rows.iter().filter(|row| row.tick < limit).collect();
+    for (a, b) in comparable.iter().zip(reference) {
+        assert_eq!(**a, *b, "tick {}", a.tick);
+    }
+    if limit == u64::MAX {
+        assert_eq!(rows.len(), reference.len());
+    }
+    comparable.len()
+}
+
+#[test]
+fn replay_streams_a_recording_to_a_viewer() {
+    let _serial = serial();
+    let dir = TempDir::new("rec-replay");
+    simulate(&dir.0, "scaled");
+    let file = dir.join("scaled").join("run.mcap");
+    let mut child = flowbound()
+        .args([
+            "replay",
+            file.to_str().unwrap(),
+            "--live",
+            "127.0.0.1:0",
+            "--speed",
+            "20",
+        ])
+        .stderr(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (addr, _lines) = announced_address(&mut child);
+    let (mut client, channels) = viewer(addr);
+    subscribe(&mut client, &channels, &["/boom", "/joint_state"]);
+    let (mut scenes, mut states, mut last_tick) = (0, 0, None::<u64>);
+    receive(&mut client, |sub, v| {
+        if sub == 0 {
+            scenes += 1;
+        } else {
+            let tick = v["header"]["tick"].as_u64().unwrap();
+            assert!(last_tick.is_none_or(|t| tick > t), "in order");
+            last_tick = Some(tick);
+            states += 1;
+        }
+        scenes >= 50 && states >= 200
+    });
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("replayed"));
+}
