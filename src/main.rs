@@ -141,6 +141,9 @@ struct LaunchArgs {
     /// address 127.0.0.1:8765; loopback unless told otherwise).
     #[arg(long, num_args = 0..=1, default_missing_value = DEFAULT_LIVE, value_name = "ADDR")]
     live: Option<std::net::SocketAddr>,
+    /// Do not write run.mcap (for measuring the recorder's cost).
+    #[arg(long)]
+    no_record: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -300,6 +303,7 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
             None => config.stack.deployment,
         },
         live: args.live,
+        record: !args.no_record,
         config_name: args
             .config
             .as_ref()
@@ -336,8 +340,12 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         report.max_err_mm
     );
     println!(
-        "CPU: stages {:.2} s + launcher {:.2} s over {:.2} s = {:.1} % of one core",
-        report.stages_cpu_s, report.launcher_cpu_s, report.wall_s, report.cpu_percent_of_one_core
+        "CPU: stages {:.2} s + launcher {:.2} s over {:.2} s = {:.1} % of one core (recorder {:.1} %)",
+        report.stages_cpu_s,
+        report.launcher_cpu_s,
+        report.wall_s,
+        report.cpu_percent_of_one_core,
+        report.recorder_cpu_percent_of_one_core
     );
     println!("results in {}", opts.out.display());
     if let Some(f) = &report.failure {

@@ -63,6 +63,8 @@ pub struct LaunchOptions {
     pub live: Option<std::net::SocketAddr>,
     /// The configuration file's name, for the recording's metadata.
     pub config_name: String,
+    /// Write `run.mcap` (`--no-record` turns it off, for comparisons).
+    pub record: bool,
 }
 
 /// Errors that stop a launch before or while it runs.
@@ -135,6 +137,11 @@ pub struct LaunchReport {
     /// could not keep up with and dropped (0 expected but for a stalled
     /// viewer's `live`).
     pub recorder_dropped: BTreeMap<String, u64>,
+    /// CPU time of the recorder, s: the drain loop (`drain`) and each sink's
+    /// thread (the live server's with its own threads).
+    pub recorder_cpu_s: BTreeMap<String, f64>,
+    /// All of `recorder_cpu_s` over `wall_s`, in % of one core.
+    pub recorder_cpu_percent_of_one_core: f64,
     /// Messages the live server dropped for viewers too slow to take them.
     pub live_viewer_dropped: u64,
     /// Where the live view was served, if it was.
@@ -222,11 +229,13 @@ impl Recorder {
             config_toml: config_text.to_string(),
         };
         let _ = config;
-        sinks.add(
-            "mcap",
-            Box::new(McapSink::create(&out.join("run.mcap"), boom, &meta)?),
-            SINK_CAPACITY,
-        )?;
+        if opts.record {
+            sinks.add(
+                "mcap",
+                Box::new(McapSink::create(&out.join("run.mcap"), boom, &meta)?),
+                SINK_CAPACITY,
+            )?;
+        }
         let mut live_addr = None;
         let mut live_dropped = None;
         if let Some(addr) = opts.live {
@@ -385,7 +394,7 @@ impl Recorder {
 
     /// Stops every sink once everything queued is written; returns the
     /// records each had to drop.
-    fn finish(self) -> Result<BTreeMap<String, u64>, LaunchError> {
+    fn finish(self) -> Result<BTreeMap<String, crate::sinks::SinkStats>, LaunchError> {
         Ok(self.sinks.finish()?)
     }
 }
@@ -708,6 +717,7 @@ fn run_stack(
         return Err(e);
     }
     let started = Instant::now();
+    let drain_cpu_start = crate::sinks::thread_cpu_s();
     let mut failure: Option<String> = None;
     let mut stopped_by_signal: Option<i32> = None;
     let mut stop_reason_after: Option<Instant> = None;
@@ -835,7 +845,17 @@ fn run_stack(
     }));
     let live_addr = recorder.live_addr.map(|a| a.to_string());
     let live_counter = recorder.live_dropped.clone();
-    let recorder_dropped = recorder.finish()?;
+    let drain_cpu_s = crate::sinks::thread_cpu_s() - drain_cpu_start;
+    let sink_stats = recorder.finish()?;
+    let recorder_dropped: BTreeMap<String, u64> = sink_stats
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dropped))
+        .collect();
+    let mut recorder_cpu_s: BTreeMap<String, f64> = sink_stats
+        .iter()
+        .map(|(k, v)| (k.clone(), v.cpu_s))
+        .collect();
+    recorder_cpu_s.insert("drain".into(), drain_cpu_s);
     let live_viewer_dropped = live_counter
         .map(|c| c.load(std::sync::atomic::Ordering::Relaxed))
         .unwrap_or(0);
@@ -870,6 +890,9 @@ fn run_stack(
         dead_runs_removed: Vec::new(),
         supply_limits: supply_count,
         recorder_dropped,
+        recorder_cpu_percent_of_one_core: 100.0 * recorder_cpu_s.values().sum::<f64>()
+            / wall_s.max(1e-9),
+        recorder_cpu_s,
         live_viewer_dropped,
         live_addr,
         prefix: String::new(),

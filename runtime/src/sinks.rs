@@ -48,8 +48,10 @@ impl SinkError {
 pub trait Sink: Send + 'static {
     /// Takes one record.
     fn write(&mut self, record: &Record) -> Result<(), SinkError>;
-    /// Flushes and closes, once everything queued has been written.
-    fn finish(self: Box<Self>) -> Result<(), SinkError>;
+    /// Flushes and closes, once everything queued has been written;
+    /// returns the CPU time of any threads the sink ran itself, s (0 for
+    /// most: the sink's own thread is measured by [`SinkThread`]).
+    fn finish(self: Box<Self>) -> Result<f64, SinkError>;
 }
 
 /// A sink's thread and the channels that feed it.
@@ -57,15 +59,27 @@ pub struct SinkThread {
     name: String,
     records: Sender<Record>,
     stop: Sender<()>,
-    thread: JoinHandle<Result<(), SinkError>>,
+    thread: JoinHandle<Result<f64, SinkError>>,
     dropped: u64,
 }
 
+/// CPU time of the calling thread, s.
+pub fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime fills the struct we own.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Returns the CPU seconds the sink used (its thread and its own threads).
 fn run_sink(
     mut sink: Box<dyn Sink>,
     records: Receiver<Record>,
     stop: Receiver<()>,
-) -> Result<(), SinkError> {
+) -> Result<f64, SinkError> {
     loop {
         crossbeam::select! {
             recv(records) -> r => match r {
@@ -81,7 +95,8 @@ fn run_sink(
             }
         }
     }
-    sink.finish()
+    let own = sink.finish()?;
+    Ok(thread_cpu_s() + own)
 }
 
 impl SinkThread {
@@ -112,17 +127,29 @@ impl SinkThread {
     }
 
     /// Stops the sink once it has written everything queued; returns the
-    /// records it dropped, or its error.
-    pub fn finish(self) -> Result<u64, SinkError> {
+    /// records it dropped and the CPU it used, or its error.
+    pub fn finish(self) -> Result<SinkStats, SinkError> {
         let _ = self.stop.send(());
         match self.thread.join() {
-            Ok(result) => result.map(|()| self.dropped),
+            Ok(result) => result.map(|cpu_s| SinkStats {
+                dropped: self.dropped,
+                cpu_s,
+            }),
             Err(_) => Err(SinkError {
                 path: PathBuf::from(&self.name),
                 message: "the sink's thread panicked".into(),
             }),
         }
     }
+}
+
+/// What a sink did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SinkStats {
+    /// Records it could not keep up with, dropped.
+    pub dropped: u64,
+    /// CPU time it used, s.
+    pub cpu_s: f64,
 }
 
 /// Every sink of a run: one record in, one copy to each.
@@ -150,16 +177,16 @@ impl Sinks {
         }
     }
 
-    /// Stops every sink; returns the records each dropped, by name, or the
-    /// first error (after every sink has been stopped).
-    pub fn finish(self) -> Result<BTreeMap<String, u64>, SinkError> {
+    /// Stops every sink; returns what each did, by name, or the first error
+    /// (after every sink has been stopped).
+    pub fn finish(self) -> Result<BTreeMap<String, SinkStats>, SinkError> {
         let mut dropped = BTreeMap::new();
         let mut first_error = None;
         for t in self.threads {
             let name = t.name.clone();
             match t.finish() {
-                Ok(n) => {
-                    dropped.insert(name, n);
+                Ok(stats) => {
+                    dropped.insert(name, stats);
                 }
                 Err(e) => {
                     first_error.get_or_insert(e);
@@ -250,11 +277,11 @@ impl Sink for FileSink {
         result.map_err(|e| SinkError::io(path, e))
     }
 
-    fn finish(mut self: Box<Self>) -> Result<(), SinkError> {
+    fn finish(mut self: Box<Self>) -> Result<f64, SinkError> {
         for (path, w) in [&mut self.trace, &mut self.valves, &mut self.supplies] {
             w.flush().map_err(|e| SinkError::io(path, e))?;
         }
-        Ok(())
+        Ok(0.0)
     }
 }
 
@@ -281,8 +308,8 @@ impl Sink for McapSink {
         })
     }
 
-    fn finish(self: Box<Self>) -> Result<(), SinkError> {
-        self.0.finish().map(|_| ()).map_err(|e| SinkError {
+    fn finish(self: Box<Self>) -> Result<f64, SinkError> {
+        self.0.finish().map(|_| 0.0).map_err(|e| SinkError {
             path: e.path,
             message: e.source.to_string(),
         })
@@ -367,14 +394,41 @@ impl Sink for LiveSink {
         Ok(())
     }
 
-    fn finish(mut self: Box<Self>) -> Result<(), SinkError> {
+    fn finish(mut self: Box<Self>) -> Result<f64, SinkError> {
+        // The server's own threads (accept, one per viewer), before they go.
+        let cpu_s = threads_cpu_s("live-");
         if let Some(s) = self.server.take() {
             self.dropped
                 .store(s.dropped(), std::sync::atomic::Ordering::Relaxed);
             s.shutdown();
         }
-        Ok(())
+        Ok(cpu_s)
     }
+}
+
+/// CPU seconds of this process's live threads whose name starts with
+/// `prefix` (from `/proc/self/task`).
+fn threads_cpu_s(prefix: &str) -> f64 {
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    let mut total = 0.0;
+    for t in tasks.flatten() {
+        let comm = std::fs::read_to_string(t.path().join("comm")).unwrap_or_default();
+        if !comm.starts_with(prefix) {
+            continue;
+        }
+        let stat = std::fs::read_to_string(t.path().join("stat")).unwrap_or_default();
+        // After the ")" closing the name: state is field 3, utime 14, stime 15.
+        if let Some((_, rest)) = stat.rsplit_once(')') {
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+            total += (ticks(11) + ticks(12)) / hz;
+        }
+    }
+    total
 }
 
 /// The status line on stderr: path progress, flow against the limit,
@@ -439,11 +493,11 @@ impl Sink for ProgressSink {
         Ok(())
     }
 
-    fn finish(self: Box<Self>) -> Result<(), SinkError> {
+    fn finish(self: Box<Self>) -> Result<f64, SinkError> {
         if self.tty && self.printed {
             eprintln!();
         }
-        Ok(())
+        Ok(0.0)
     }
 }
 
@@ -475,7 +529,7 @@ mod tests {
             sinks.send(&cycle(tick));
         }
         sinks.send(&Record::Valve(ValveCommand::neutral(Default::default())));
-        assert_eq!(sinks.finish().unwrap()["files"], 0);
+        assert_eq!(sinks.finish().unwrap()["files"].dropped, 0);
         let rows =
             trace::parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap();
         assert_eq!(rows.len(), 5000);
@@ -493,8 +547,8 @@ mod tests {
             self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             Ok(())
         }
-        fn finish(self: Box<Self>) -> Result<(), SinkError> {
-            Ok(())
+        fn finish(self: Box<Self>) -> Result<f64, SinkError> {
+            Ok(0.0)
         }
     }
 
@@ -518,7 +572,12 @@ mod tests {
         for tick in 0..100_000 {
             sinks.send(&cycle(tick));
         }
-        let dropped = sinks.finish().unwrap();
+        let dropped: BTreeMap<String, u64> = sinks
+            .finish()
+            .unwrap()
+            .into_iter()
+            .map(|(k, v)| (k, v.dropped))
+            .collect();
         let rows =
             trace::parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap();
         assert_eq!(rows.len(), 100_000, "the fast sink lost nothing");

@@ -88,33 +88,39 @@ impl TraceRow {
         }
     }
 
-    /// Writes the row as one CSV line. `{:?}` on f64 prints the shortest text
-    /// that parses back to the same bits, so a trace read back is exact.
+    /// Writes the row as one CSV line. Floats are the shortest text that
+    /// parses back to the same bits (ryu, as `{:?}` prints but faster: the
+    /// recorder writes a thousand rows a second), so a trace read back is
+    /// exact.
     pub fn write_csv<W: Write>(&self, w: &mut W) -> io::Result<()> {
-        write!(
-            w,
-            "{},{:?},{:?},{:?}",
-            self.tick, self.t_s, self.s, self.s_dot
-        )?;
+        let mut buf = ryu::Buffer::new();
+        let mut put = |w: &mut W, x: f64| {
+            w.write_all(b",")?;
+            w.write_all(buf.format(x).as_bytes())
+        };
+        write!(w, "{}", self.tick)?;
+        for x in [self.t_s, self.s, self.s_dot] {
+            put(w, x)?;
+        }
         for group in [&self.q, &self.qd_req, &self.qd_cmd, &self.flow_req_lpm] {
             for v in group {
-                write!(w, ",{v:?}")?;
+                put(w, *v)?;
             }
         }
-        write!(
-            w,
-            ",{:?},{:?},{:?},{:?}",
+        for x in [
             self.flow_req_total_lpm,
             self.flow_cmd_total_lpm,
             self.pump_limit_lpm,
-            self.pump_flow_lpm
-        )?;
-        for v in self.tcp.iter().chain(&self.reference) {
-            write!(w, ",{v:?}")?;
+            self.pump_flow_lpm,
+        ] {
+            put(w, x)?;
         }
-        write!(w, ",{:?}", self.err_mm)?;
+        for v in self.tcp.iter().chain(&self.reference) {
+            put(w, *v)?;
+        }
+        put(w, self.err_mm)?;
         for v in &self.spool {
-            write!(w, ",{v:?}")?;
+            put(w, *v)?;
         }
         writeln!(w, ",{}", self.safety_event as u8)
     }
@@ -214,13 +220,21 @@ mod tests {
             q: [0.1, -0.2, 1e-17, std::f64::consts::PI],
             flow_req_lpm: [-12.5, 130.0, 0.0, -0.0],
             err_mm: 72.999999,
+            flow_req_total_lpm: f64::NAN,
+            pump_limit_lpm: f64::INFINITY,
+            pump_flow_lpm: f64::NEG_INFINITY,
+            reference: [1e-7, 1e16, 123456789012345680.0],
             ..Default::default()
         };
         let mut buf = Vec::new();
         write_header(&mut buf).unwrap();
         row.write_csv(&mut buf).unwrap();
         let back = parse_csv(std::str::from_utf8(&buf).unwrap()).unwrap();
-        assert_eq!(back, vec![row]);
+        assert!(back[0].flow_req_total_lpm.is_nan());
+        let (mut back, mut row) = (back[0], row);
+        back.flow_req_total_lpm = 0.0;
+        row.flow_req_total_lpm = 0.0;
+        assert_eq!(back, row);
         assert!(
             header().contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm")
         );
