@@ -166,31 +166,17 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
                 break;
             }
             McapRecord::Chunk { header, data } => {
-                let reader = match mcap::read::ChunkReader::new(header, &data) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        rec.damage = Some(damage(&rec, off, format!("chunk: {e}")));
-                        break;
-                    }
-                };
                 // A chunk is all or nothing: a damaged one adds no messages.
-                let mut inner = Vec::new();
-                let mut failed = None;
-                for r in reader {
-                    match r {
-                        Ok(r) => inner.push(owned(r)),
-                        Err(e) => {
-                            failed = Some(format!("chunk: {e}"));
-                            break;
+                match chunk_records(&header, &data) {
+                    Ok(inner) => {
+                        for r in inner {
+                            take(&mut rec, &mut schemas, r);
                         }
                     }
-                }
-                if let Some(problem) = failed {
-                    rec.damage = Some(damage(&rec, off, problem));
-                    break;
-                }
-                for r in inner {
-                    take(&mut rec, &mut schemas, r);
+                    Err(problem) => {
+                        rec.damage = Some(damage(&rec, off, format!("chunk: {problem}")));
+                        break;
+                    }
                 }
             }
             other => take(&mut rec, &mut schemas, owned(other)),
@@ -198,6 +184,48 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
         off = next;
     }
     Ok(rec)
+}
+
+/// The records of one chunk, decompressed and checked against the chunk's
+/// CRC (the `mcap` crate's chunk reader does not check it, and a flipped
+/// byte can decompress without complaint).
+fn chunk_records(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<Kept>, String> {
+    let bytes: std::borrow::Cow<[u8]> = match header.compression.as_str() {
+        "" => data.into(),
+        "zstd" => zstd::bulk::decompress(data, header.uncompressed_size as usize)
+            .map_err(|e| format!("zstd: {e}"))?
+            .into(),
+        other => return Err(format!("unsupported compression `{other}`")),
+    };
+    if bytes.len() as u64 != header.uncompressed_size {
+        return Err(format!(
+            "{} bytes decompressed, the header says {}",
+            bytes.len(),
+            header.uncompressed_size
+        ));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&bytes) != header.uncompressed_crc {
+        return Err("CRC mismatch: the chunk's content is damaged".into());
+    }
+    let mut out = Vec::new();
+    let mut off = 0;
+    while off < bytes.len() {
+        if bytes.len() - off < 9 {
+            return Err(format!("a record header at chunk byte {off} is cut off"));
+        }
+        let op = bytes[off];
+        let len = u64::from_le_bytes(bytes[off + 1..off + 9].try_into().expect("8 bytes"));
+        let start = off + 9;
+        if len > (bytes.len() - start) as u64 {
+            return Err(format!("a record at chunk byte {off} runs past the chunk"));
+        }
+        let body = &bytes[start..start + len as usize];
+        let r = mcap::read::parse_record(op, body)
+            .map_err(|e| format!("record at chunk byte {off}: {e}"))?;
+        out.push(owned(r));
+        off = start + len as usize;
+    }
+    Ok(out)
 }
 
 /// The records this reader keeps, owning their data.

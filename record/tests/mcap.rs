@@ -140,16 +140,29 @@ fn a_cut_or_damaged_recording_yields_what_precedes_the_damage() {
         "a prefix"
     );
 
+    // A few bytes flipped inside a chunk's compressed data: caught by the
+    // chunk's CRC, or by the decompressor.
     let mut broken = whole.clone();
-    let mid = whole.len() / 3;
-    for b in &mut broken[mid..mid + 64] {
+    let chunk = {
+        // Walk the records (opcode, length, body) to the first chunk past a third.
+        let mut off = 8;
+        loop {
+            let len = u64::from_le_bytes(whole[off + 1..off + 9].try_into().unwrap()) as usize;
+            if whole[off] == 0x06 && off > whole.len() / 3 {
+                break off;
+            }
+            off += 9 + len;
+        }
+    };
+    let mid = chunk + 200;
+    for b in &mut broken[mid..mid + 4] {
         *b ^= 0x5a;
     }
     let bad = d.join("bad.mcap");
     std::fs::write(&bad, &broken).unwrap();
     let rec = mcap_in::read(&bad).unwrap();
     let damage = rec.damage.expect("damage reported");
-    assert!(damage.offset <= mid as u64 + 64, "{damage}");
+    assert_eq!(damage.offset, chunk as u64, "{damage}");
     assert_eq!(rec.messages[..], full.messages[..rec.messages.len()]);
 
     let junk = d.join("junk.mcap");
