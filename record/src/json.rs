@@ -278,7 +278,15 @@ json_struct!(
             );
         }
         for (i, f) in m.flow_req_m3s.iter().enumerate() {
-            put(["flow_cmd_1_lpm", "flow_cmd_2_lpm", "flow_cmd_3_lpm", "flow_cmd_4_lpm"][i], m3s_to_lpm(*f * m.s_dot));
+            put(
+                [
+                    "flow_cmd_1_lpm",
+                    "flow_cmd_2_lpm",
+                    "flow_cmd_3_lpm",
+                    "flow_cmd_4_lpm",
+                ][i],
+                m3s_to_lpm(*f * m.s_dot),
+            );
         }
         put("flow_req_total_lpm", m3s_to_lpm(m.flow_req_total_m3s));
         put("flow_cmd_total_lpm", m3s_to_lpm(m.flow_cmd_total_m3s));

@@ -53,5 +53,8 @@ fn every_path_of_the_layout_is_a_recorded_field() {
         }
     }
     // The 3D panel shows the scene.
-    assert_eq!(layout["configById"]["3D!boom"]["topics"]["/boom"]["visible"], true);
+    assert_eq!(
+        layout["configById"]["3D!boom"]["topics"]["/boom"]["visible"],
+        true
+    );
 }

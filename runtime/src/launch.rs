@@ -201,9 +201,9 @@ struct Recorder {
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
 
-/// Records a sink may fall behind by (eight seconds of cycles at 1 kHz)
-/// before the drain drops rather than waits.
-const SINK_CAPACITY: usize = 1 << 13;
+/// Batches a sink may fall behind by (the drain's polls: five seconds at
+/// 50 Hz) before the drain drops rather than waits.
+const SINK_CAPACITY: usize = 256;
 
 impl Recorder {
     fn new(
@@ -309,7 +309,9 @@ impl Recorder {
         while let Some(v) = self.valves.next()? {
             self.take_valve(v)?;
         }
-        self.emit(record_past_completion)
+        self.emit(record_past_completion)?;
+        self.sinks.flush();
+        Ok(())
     }
 
     fn take_valve(&mut self, v: ValveCommand) -> Result<(), LaunchError> {

@@ -1,18 +1,22 @@
 //! The recorder's sinks. The launcher's drain loop reads the iceoryx2
-//! subscriptions (never a stage loop) and hands every record to each sink —
-//! the CSV files, `run.mcap`, the live Foxglove server, the progress line —
-//! over that sink's own bounded crossbeam channel. Each sink runs on its own
-//! thread, so a slow disk or a stalled viewer holds up only itself: when its
-//! channel is full, the records that do not fit are dropped and counted for
-//! that sink (`recorder_dropped` in `report.json`), and the drain, and with
-//! it the stages, never wait. Shutdown goes through `crossbeam::select!` on a
-//! second channel; a sink writes what is queued before it finishes.
+//! subscriptions (never a stage loop) and hands the records of each poll, as
+//! one shared batch, to each sink — the CSV files, `run.mcap`, the live
+//! Foxglove server, the progress line — over that sink's own bounded
+//! crossbeam channel. Each sink runs on its own thread, so a slow disk or a
+//! stalled viewer holds up only itself: when its channel is full, the batch
+//! that does not fit is dropped and its records counted for that sink
+//! (`recorder_dropped` in `report.json`), and the drain, and with it the
+//! stages, never wait. Batches, not single records, because a wake-up per
+//! record would cost each sink thread two thousand context switches a
+//! second. Shutdown goes through `crossbeam::select!` on a second channel; a
+//! sink writes what is queued before it finishes.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, IsTerminal, Write};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -57,11 +61,14 @@ pub trait Sink: Send + 'static {
 /// A sink's thread and the channels that feed it.
 pub struct SinkThread {
     name: String,
-    records: Sender<Record>,
+    records: Sender<Batch>,
     stop: Sender<()>,
     thread: JoinHandle<Result<f64, SinkError>>,
     dropped: u64,
 }
+
+/// The records of one poll of the drain, shared by every sink.
+pub type Batch = Arc<Vec<Record>>;
 
 /// CPU time of the calling thread, s.
 pub fn thread_cpu_s() -> f64 {
@@ -77,19 +84,23 @@ pub fn thread_cpu_s() -> f64 {
 /// Returns the CPU seconds the sink used (its thread and its own threads).
 fn run_sink(
     mut sink: Box<dyn Sink>,
-    records: Receiver<Record>,
+    records: Receiver<Batch>,
     stop: Receiver<()>,
 ) -> Result<f64, SinkError> {
     loop {
         crossbeam::select! {
-            recv(records) -> r => match r {
-                Ok(r) => sink.write(&r)?,
+            recv(records) -> b => match b {
+                Ok(b) => for r in b.iter() {
+                    sink.write(r)?;
+                },
                 Err(_) => break,
             },
             recv(stop) -> _ => {
                 // Whatever is still queued goes out first.
-                while let Ok(r) = records.try_recv() {
-                    sink.write(&r)?;
+                while let Ok(b) = records.try_recv() {
+                    for r in b.iter() {
+                        sink.write(r)?;
+                    }
                 }
                 break;
             }
@@ -100,7 +111,7 @@ fn run_sink(
 }
 
 impl SinkThread {
-    /// Starts `sink` on its own thread with room for `capacity` records.
+    /// Starts `sink` on its own thread with room for `capacity` batches.
     pub fn start(name: &str, sink: Box<dyn Sink>, capacity: usize) -> Result<Self, SinkError> {
         let (records, records_rx) = bounded(capacity);
         let (stop, stop_rx) = bounded(1);
@@ -117,12 +128,14 @@ impl SinkThread {
         })
     }
 
-    /// Queues `record` without ever blocking; a full queue (or a sink that
+    /// Queues `batch` without ever blocking; a full queue (or a sink that
     /// has failed, whose error [`SinkThread::finish`] returns) drops it.
-    pub fn send(&mut self, record: Record) {
-        match self.records.try_send(record) {
+    pub fn send(&mut self, batch: &Batch) {
+        match self.records.try_send(batch.clone()) {
             Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.dropped += 1,
+            Err(TrySendError::Full(b) | TrySendError::Disconnected(b)) => {
+                self.dropped += b.len() as u64
+            }
         }
     }
 
@@ -152,10 +165,11 @@ pub struct SinkStats {
     pub cpu_s: f64,
 }
 
-/// Every sink of a run: one record in, one copy to each.
+/// Every sink of a run: records collected, then one shared batch to each.
 #[derive(Default)]
 pub struct Sinks {
     threads: Vec<SinkThread>,
+    pending: Vec<Record>,
 }
 
 impl Sinks {
@@ -170,16 +184,27 @@ impl Sinks {
         Ok(())
     }
 
-    /// Hands `record` to every sink (never blocks).
+    /// Adds `record` to the next batch.
     pub fn send(&mut self, record: &Record) {
+        self.pending.push(record.clone());
+    }
+
+    /// Hands the records added since the last flush to every sink (never
+    /// blocks).
+    pub fn flush(&mut self) {
+        if self.pending.is_empty() {
+            return;
+        }
+        let batch: Batch = Arc::new(std::mem::take(&mut self.pending));
         for t in &mut self.threads {
-            t.send(record.clone());
+            t.send(&batch);
         }
     }
 
     /// Stops every sink; returns what each did, by name, or the first error
     /// (after every sink has been stopped).
-    pub fn finish(self) -> Result<BTreeMap<String, SinkStats>, SinkError> {
+    pub fn finish(mut self) -> Result<BTreeMap<String, SinkStats>, SinkError> {
+        self.flush();
         let mut dropped = BTreeMap::new();
         let mut first_error = None;
         for t in self.threads {
@@ -571,6 +596,8 @@ mod tests {
         // Far more than the slow queue holds, as fast as possible: never blocks.
         for tick in 0..100_000 {
             sinks.send(&cycle(tick));
+            // Batches of 1: the worst case for the queues.
+            sinks.flush();
         }
         let dropped: BTreeMap<String, u64> = sinks
             .finish()
