@@ -162,12 +162,13 @@ impl Chain {
         }
     }
 
-    /// The safe output at the stop: the valve stage's final neutral command.
-    pub fn stop(&mut self) -> Option<ValveCommand> {
+    /// The safe output at the stop: the valve stage's final neutral command,
+    /// published at `now_ns`.
+    pub fn stop(&mut self, now_ns: u64) -> Option<ValveCommand> {
         let source = self.valve.stage.on_stop(&mut self.valve.out)?;
         self.valve
             .out
-            .stamp_all(&mut self.valve.stampers, &source, 0);
+            .stamp_all(&mut self.valve.stampers, &source, now_ns);
         self.valve.report.final_safe_output = true;
         Some(self.valve.out.0)
     }

@@ -275,7 +275,7 @@ fn lockstep_loop(
         frame = period.end(io, &mut meter, got_in_time, 3);
     }
     meter.stop_counting();
-    if let Some(neutral) = chain.stop() {
+    if let Some(neutral) = chain.stop(monotonic_ns()) {
         outlets.valve.send_stamped(&neutral, &mut meter.send)?;
     }
     io.safe_stop(monotonic_ns());

@@ -192,7 +192,6 @@ struct Recorder {
     rows: u64,
     next_tick: u64,
     complete_tick: Option<u64>,
-    last_row: Option<TraceRow>,
     peak_cmd_lpm: f64,
     max_err_mm: f64,
     late_commands: u64,
@@ -208,7 +207,6 @@ const SINK_CAPACITY: usize = 256;
 impl Recorder {
     fn new(
         ipc: &IpcConfig,
-        config: &Config,
         config_text: &str,
         boom: &Boom,
         opts: &LaunchOptions,
@@ -228,7 +226,6 @@ impl Recorder {
             deployment: opts.deployment.name().into(),
             config_toml: config_text.to_string(),
         };
-        let _ = config;
         if opts.record {
             sinks.add(
                 "mcap",
@@ -271,7 +268,6 @@ impl Recorder {
             rows: 0,
             next_tick: 0,
             complete_tick: None,
-            last_row: None,
             peak_cmd_lpm: 0.0,
             max_err_mm: 0.0,
             late_commands: 0,
@@ -376,7 +372,6 @@ impl Recorder {
             self.next_tick = tick + 1;
             self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
             self.max_err_mm = self.max_err_mm.max(row.err_mm);
-            self.last_row = Some(row);
             if pr.complete != 0 && self.complete_tick.is_none() {
                 self.complete_tick = Some(tick);
             }
@@ -703,7 +698,7 @@ fn run_stack(
     let out = &opts.out;
     let dir = bin_dir(opts)?;
     keep_off_rt_cpus(config);
-    let mut recorder = Recorder::new(ipc, config, config_text, boom, opts)?;
+    let mut recorder = Recorder::new(ipc, config_text, boom, opts)?;
     let mut procs: Vec<Proc> = Vec::new();
     // Downstream first; the clock (plant) last, once every stage is connected.
     let start_result = (|| {
