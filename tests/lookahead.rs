@@ -119,13 +119,15 @@ fn acceptance(base: &Config, name: &str) {
             t <= optimum * 1.03 && t >= optimum * 0.97,
             "{name} factor {factor}: {t} s vs plan {optimum} s"
         );
+        // With the valves' lag compensated (`[valve_control] lead_time_s`),
+        // going faster costs no accuracy.
+        assert!(
+            r.summary.max_err_mm <= pointwise.summary.max_err_mm,
+            "{name} factor {factor}: tracking error {} > pointwise {}",
+            r.summary.max_err_mm,
+            pointwise.summary.max_err_mm
+        );
         if factor == 1.0 {
-            assert!(
-                r.summary.max_err_mm <= pointwise.summary.max_err_mm,
-                "{name}: tracking error {} > pointwise {}",
-                r.summary.max_err_mm,
-                pointwise.summary.max_err_mm
-            );
             assert!(r.summary.max_path_jerk < pointwise.summary.max_path_jerk);
         } else {
             assert!(

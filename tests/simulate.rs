@@ -30,12 +30,10 @@ fn unscaled_completes_in_nominal_time_and_demands_too_much() {
         s.completion_time_s
     );
     assert!(s.peak_required_lpm >= 240.0, "{}", s.peak_required_lpm);
-    // The pump saturates: flow is divided.
-    assert!(
-        s.peak_pump_lpm >= 180.0 * (1.0 - 1e-9),
-        "{}",
-        s.peak_pump_lpm
-    );
+    // The pump runs at its limit (within 0.5 %: the lead of the valve
+    // controller keeps the saturated spools from asking for the last few
+    // tenths of a l/min).
+    assert!(s.peak_pump_lpm >= 180.0 * 0.995, "{}", s.peak_pump_lpm);
 }
 
 #[test]

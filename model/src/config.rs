@@ -475,6 +475,17 @@ pub struct ValveControlConfig {
     /// Below this normalized flow the dead-zone inversion blends linearly to
     /// zero, so the spool does not chatter across the dead-zone at rest.
     pub dead_zone_blend: f64,
+    /// Spool-lag compensation: the velocity feed-forward leads by this much
+    /// (its filtered rate times this), s; 0 (the default) is off.
+    #[serde(default)]
+    pub lead_time_s: f64,
+    /// Time constant of the filter on the feed-forward's rate, s.
+    #[serde(default = "default_lead_filter_s")]
+    pub lead_filter_s: f64,
+}
+
+fn default_lead_filter_s() -> f64 {
+    0.02
 }
 
 /// `[sensors]`.
@@ -865,6 +876,8 @@ impl Config {
             vc.max_position_error_deg,
         )?;
         positive("valve_control.dead_zone_blend", vc.dead_zone_blend)?;
+        non_negative("valve_control.lead_time_s", vc.lead_time_s)?;
+        positive("valve_control.lead_filter_s", vc.lead_filter_s)?;
         if vc.dead_zone_blend >= 1.0 {
             return Err(e(
                 "valve_control.dead_zone_blend",

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 
 use flowbound_messages::{
-    FlowDiagnostics, JointState, PathProgress, SupplyLimit, ValveCommand, VelocityCommand,
+    FlowDiagnostics, JointState, PathProgress, SupplyLimit, Topic, ValveCommand, VelocityCommand,
     VelocityDemand,
 };
 use flowbound_model::config::Boom;
@@ -189,6 +189,22 @@ pub fn channels() -> Vec<LiveChannel> {
     ]
 }
 
+/// Encodes a topic message on `ch`, logged at its publication time, if the
+/// sink wants it.
+fn put<T: JsonValue + Topic>(
+    ch: Ch,
+    m: &T,
+    wants: &mut dyn FnMut(Ch, u64) -> bool,
+    emit: &mut dyn FnMut(Ch, u64, &[u8]),
+    buf: &mut String,
+) {
+    let t = m.header().published_ns;
+    if wants(ch, t) {
+        json::encode(m, buf);
+        emit(ch, t, buf.as_bytes());
+    }
+}
+
 /// Turns records into channel messages: the topics as they are, and the
 /// scene, events and latency derived from them. Each sink owns one.
 pub struct Encoder {
@@ -224,44 +240,12 @@ impl Encoder {
     ) {
         match record {
             Record::Cycle(c) => {
-                let mut put = |ch: Ch, t: u64, m: &dyn Fn(&mut String), buf: &mut String| {
-                    if wants(ch, t) {
-                        buf.clear();
-                        m(buf);
-                        emit(ch, t, buf.as_bytes());
-                    }
-                };
                 let b = &mut self.buf;
-                put(
-                    Ch::JointState,
-                    c.state.header.published_ns,
-                    &|o| c.state.write(o),
-                    b,
-                );
-                put(
-                    Ch::VelocityDemand,
-                    c.demand.header.published_ns,
-                    &|o| c.demand.write(o),
-                    b,
-                );
-                put(
-                    Ch::PathProgress,
-                    c.progress.header.published_ns,
-                    &|o| c.progress.write(o),
-                    b,
-                );
-                put(
-                    Ch::VelocityCommand,
-                    c.command.header.published_ns,
-                    &|o| c.command.write(o),
-                    b,
-                );
-                put(
-                    Ch::FlowDiagnostics,
-                    c.diagnostics.header.published_ns,
-                    &|o| c.diagnostics.write(o),
-                    b,
-                );
+                put(Ch::JointState, &c.state, wants, emit, b);
+                put(Ch::VelocityDemand, &c.demand, wants, emit, b);
+                put(Ch::PathProgress, &c.progress, wants, emit, b);
+                put(Ch::VelocityCommand, &c.command, wants, emit, b);
+                put(Ch::FlowDiagnostics, &c.diagnostics, wants, emit, b);
                 let t = c.state.header.published_ns;
                 if self.scene.due(c) {
                     if wants(Ch::Boom, t) {
@@ -280,18 +264,12 @@ impl Encoder {
                 }
             }
             Record::Valve(v) => {
-                if wants(Ch::ValveCommand, v.header.published_ns) {
-                    json::encode(v, &mut self.buf);
-                    emit(Ch::ValveCommand, v.header.published_ns, self.buf.as_bytes());
-                }
+                put(Ch::ValveCommand, v, wants, emit, &mut self.buf);
                 self.pending_events.clear();
                 self.events.on_valve(v, &mut self.pending_events);
             }
             Record::Supply(m) => {
-                if wants(Ch::SupplyLimit, m.header.published_ns) {
-                    json::encode(m, &mut self.buf);
-                    emit(Ch::SupplyLimit, m.header.published_ns, self.buf.as_bytes());
-                }
+                put(Ch::SupplyLimit, m, wants, emit, &mut self.buf);
                 self.pending_events.clear();
                 self.events.on_supply(m, &mut self.pending_events);
             }

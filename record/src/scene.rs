@@ -352,24 +352,22 @@ fn vec3_schema() -> String {
     )
 }
 
+fn quat_schema() -> String {
+    object(
+        "foxglove.Quaternion",
+        &[
+            ("x", NUM.into()),
+            ("y", NUM.into()),
+            ("z", NUM.into()),
+            ("w", NUM.into()),
+        ],
+    )
+}
+
 fn pose_schema() -> String {
     object(
         "foxglove.Pose",
-        &[
-            ("position", vec3_schema()),
-            (
-                "orientation",
-                object(
-                    "foxglove.Quaternion",
-                    &[
-                        ("x", NUM.into()),
-                        ("y", NUM.into()),
-                        ("z", NUM.into()),
-                        ("w", NUM.into()),
-                    ],
-                ),
-            ),
-        ],
+        &[("position", vec3_schema()), ("orientation", quat_schema())],
     )
 }
 
@@ -459,18 +457,7 @@ pub fn frame_transforms_schema() -> String {
             ("parent_frame_id", r#"{"type":"string"}"#.into()),
             ("child_frame_id", r#"{"type":"string"}"#.into()),
             ("translation", vec3_schema()),
-            (
-                "rotation",
-                object(
-                    "foxglove.Quaternion",
-                    &[
-                        ("x", NUM.into()),
-                        ("y", NUM.into()),
-                        ("z", NUM.into()),
-                        ("w", NUM.into()),
-                    ],
-                ),
-            ),
+            ("rotation", quat_schema()),
         ],
     );
     object("foxglove.FrameTransforms", &[("transforms", array(tf))])
