@@ -10,7 +10,7 @@ use flowbound_messages::{SupplyLimit, ValveCommand};
 use flowbound_model::units::m3s_to_lpm;
 
 use crate::channels::Cycle;
-use crate::json::write_str;
+use crate::json::{write_str, write_time};
 
 /// Foxglove's log levels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -42,13 +42,9 @@ impl Event {
     /// The event as `foxglove.Log` JSON into `out`.
     pub fn write_log(&self, out: &mut String) {
         out.clear();
-        let _ = write!(
-            out,
-            "{{\"timestamp\":{{\"sec\":{},\"nsec\":{}}},\"level\":{},\"message\":",
-            self.time_ns / 1_000_000_000,
-            self.time_ns % 1_000_000_000,
-            self.level as u8
-        );
+        out.push_str("{\"timestamp\":");
+        write_time(self.time_ns, out);
+        let _ = write!(out, ",\"level\":{},\"message\":", self.level as u8);
         write_str(&self.message, out);
         out.push_str(",\"name\":");
         write_str(&self.name, out);

@@ -318,6 +318,16 @@ pub fn decode<T: JsonValue>(bytes: &[u8]) -> Result<T, JsonError> {
     T::read(&v, "")
 }
 
+/// Appends a time in ns as Foxglove's `{"sec":…,"nsec":…}`.
+pub fn write_time(t_ns: u64, out: &mut String) {
+    let _ = write!(
+        out,
+        "{{\"sec\":{},\"nsec\":{}}}",
+        t_ns / 1_000_000_000,
+        t_ns % 1_000_000_000
+    );
+}
+
 /// Escapes `s` as a JSON string literal (for the scene and log messages).
 pub fn write_str(s: &str, out: &mut String) {
     out.push('"');

@@ -9,7 +9,7 @@ use std::fmt::Write as _;
 use hdrhistogram::Histogram;
 
 use crate::channels::Cycle;
-use crate::json::{write_f64, write_str};
+use crate::json::{write_f64, write_str, write_time};
 
 /// p50/p99/max of one histogram, µs.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,12 +54,9 @@ impl LatencySummary {
     /// As JSON into `out`.
     pub fn write(&self, out: &mut String) {
         out.clear();
-        let _ = write!(
-            out,
-            "{{\"timestamp\":{{\"sec\":{},\"nsec\":{}}},\"window\":",
-            self.time_ns / 1_000_000_000,
-            self.time_ns % 1_000_000_000
-        );
+        out.push_str("{\"timestamp\":");
+        write_time(self.time_ns, out);
+        out.push_str(",\"window\":");
         write_str(&self.window, out);
         out.push_str(",\"histograms\":[");
         for (i, e) in self.histograms.iter().enumerate() {

@@ -17,7 +17,7 @@ use flowbound_model::kinematics::Geometry;
 use glam::{DQuat, DVec3};
 
 use crate::channels::Cycle;
-use crate::json::{write_f64, write_str};
+use crate::json::{write_f64, write_str, write_time};
 
 /// Control ticks between two scenes (25 Hz at the 1 kHz default).
 pub const SCENE_PERIOD_TICKS: u64 = 40;
@@ -181,7 +181,7 @@ impl SceneBuilder {
                 out.push(',');
             }
             out.push_str("{\"timestamp\":");
-            time(out, t);
+            write_time(t, out);
             out.push_str(",\"parent_frame_id\":");
             write_str(parent, out);
             out.push_str(",\"child_frame_id\":");
@@ -207,15 +207,6 @@ impl SceneBuilder {
             + r2 * DVec3::new(0.0, g.links_m[1], 0.0)
             + r3 * DVec3::new(0.0, g.links_m[2], 0.0)
     }
-}
-
-fn time(out: &mut String, t_ns: u64) {
-    let _ = write!(
-        out,
-        "{{\"sec\":{},\"nsec\":{}}}",
-        t_ns / 1_000_000_000,
-        t_ns % 1_000_000_000
-    );
 }
 
 fn vec3(out: &mut String, v: DVec3) {
@@ -258,7 +249,7 @@ fn color(out: &mut String, c: [f64; 4]) {
 
 fn entity_open(out: &mut String, t_ns: u64, id: &str) {
     out.push_str("{\"timestamp\":");
-    time(out, t_ns);
+    write_time(t_ns, out);
     out.push_str(",\"frame_id\":\"base\",\"id\":");
     write_str(id, out);
     out.push_str(
