@@ -15,23 +15,13 @@ ratio, and the recorder's CPU (`recorder_cpu_percent_of_one_core`: the drain
 loop plus every sink thread and the live server's threads, over wall time).
 Medians over the pairs. `/dev/cpu_dma_latency` is held at 0 throughout.
 """
-import argparse, json, os, re, shutil, socket, statistics, subprocess, tempfile, time
+import argparse, json, os, shutil, socket, statistics, subprocess, tempfile
 
+from deployments import config  # benches/deployments.py: the default config, optionally pinned
 from stack import hold_cpu_dma_latency  # benches/stack.py, beside this script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release")
-
-
-def config(pin):
-    text = subprocess.run([os.path.join(BIN, "flowbound"), "print-config"], check=True,
-                          capture_output=True, text=True).stdout
-    if pin is not None:
-        text = re.sub(r"^cpus = \[\].*$", f"cpus = [{pin}, {pin}, {pin}, {pin}, {pin}]", text, flags=re.M)
-    fd, path = tempfile.mkstemp(suffix=".toml", prefix="fb-bench-")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    return path
 
 
 def free_port():
