@@ -1,0 +1,633 @@
+//! The bridge process: the stack's topics out to Zenoh, guarded remote input
+//! in. The launcher starts it with the stack when `[zenoh]` is enabled (or
+//! `launch --zenoh`) and supervises it, but it is not a control stage:
+//!
+//! - the stages never wait for it. It reads the topics with its own polling
+//!   subscribers (their queues hold a second), so a slow or stalled bridge
+//!   loses only its own view, never a cycle; it never runs real-time;
+//! - if it dies, the launcher reports it and the control loop goes on;
+//! - what it forwards into the stack is a [`SupplyLimit`] the flow stage
+//!   already treats as "lower only, finite, non-negative", after the
+//!   [`crate::guard`] has checked it, and a stop request, delivered to the
+//!   launcher as the SIGINT Ctrl-C would send.
+//!
+//! Each 1 kHz topic is published at `[zenoh] publish_hz` (its latest
+//! message at that rate; every message at the control rate); a valve
+//! command that enters or leaves the safe state is always published.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crossbeam::channel::{self, RecvTimeoutError};
+use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
+use flowbound_messages::{
+    FlowDiagnostics, Header, JointState, PathProgress, SensorFrame, SupplyLimit, Topic,
+    ValveCommand, VelocityCommand, VelocityDemand,
+};
+use flowbound_model::config::{Config, ZenohConfig};
+use flowbound_model::units::{lpm_to_m3s, m3s_to_lpm};
+use flowbound_record::json::{self, JsonValue};
+use flowbound_runtime::ports::{SendStats, StampedSender};
+use serde::Serialize;
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::CongestionControl;
+
+use crate::ZenohError;
+use crate::guard::{InputCounts, InputGuard};
+use crate::keys;
+use crate::session::Network;
+use crate::status::{DeadlineTracker, RunState, Status, TopicLatency, finite};
+
+/// The bridge's name in the run (its ready marker, its report, messages).
+pub const NAME: &str = "zenoh";
+
+/// Receive buffer per topic: a second of messages.
+const BUFFER: usize = flowbound_ipc::MAX_BUFFER;
+
+/// How often the stack's topics are drained, at the least.
+const POLL: Duration = Duration::from_millis(20);
+
+/// What the bridge runs with.
+#[derive(Debug, Clone)]
+pub struct BridgeOptions {
+    /// The run's name in keys.
+    pub run_name: String,
+    /// `[zenoh]` with the command line's overrides applied.
+    pub zenoh: ZenohConfig,
+    /// The iceoryx2 prefix of the run.
+    pub prefix: String,
+    /// The run folder (ready marker, report, remote stop request).
+    pub out: PathBuf,
+    /// The launcher: a valid remote stop is a SIGINT to it.
+    pub supervisor: Option<u32>,
+}
+
+/// `zenoh-bridge.json`, written when the bridge stops.
+#[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq)]
+pub struct BridgeReport {
+    /// The run name in keys.
+    pub run_name: String,
+    /// Endpoints listened on.
+    pub listen: Vec<String>,
+    /// Endpoints connected to.
+    pub connect: Vec<String>,
+    /// Messages published per topic.
+    pub published: std::collections::BTreeMap<String, u64>,
+    /// What the remote-input guard saw.
+    pub remote_input: InputCounts,
+    /// Supply limits forwarded into the stack.
+    pub limits_forwarded: u64,
+    /// The last one, l/min.
+    pub last_remote_limit_lpm: Option<f64>,
+    /// Whether a remote stop request was delivered to the launcher.
+    pub stop_requested: bool,
+    /// Missed deadlines seen from the headers.
+    pub missed_deadlines: u64,
+    /// Sensor frames seen.
+    pub frames: u64,
+    /// CPU time of the bridge process (all its threads, Zenoh's too), s.
+    pub cpu_s: f64,
+    /// Wall time, s.
+    pub wall_s: f64,
+    /// `cpu_s / wall_s`, % of one core.
+    pub cpu_percent_of_one_core: f64,
+    /// Why it stopped.
+    pub ended: String,
+}
+
+/// The remote stop request's file in the run folder, for the launcher's
+/// report (the request itself is the SIGINT).
+pub fn stop_request_path(out: &Path) -> PathBuf {
+    out.join("remote-stop.json")
+}
+
+/// The configured pump limit a remote limit may not exceed, l/min: the
+/// largest of the schedule, or the constant limit.
+pub fn configured_limit_lpm(config: &Config) -> f64 {
+    match &config.pump.limit_schedule {
+        Some(points) => points.iter().map(|p| p[1]).fold(0.0, f64::max),
+        None => config.pump.limit_lpm,
+    }
+}
+
+/// A remote input that passed the guard.
+enum Remote {
+    Limit { lpm: f64, received_ns: u64 },
+    Stop { reason: Option<String> },
+}
+
+/// One published topic: its publisher and its decimation state.
+struct Outlet {
+    name: &'static str,
+    publisher: Publisher<'static>,
+    sent: u64,
+}
+
+impl Outlet {
+    fn put(&mut self, text: &str) {
+        // Congestion control `Drop`: a slow network loses samples, never
+        // holds up the bridge.
+        if self.publisher.put(text.as_bytes().to_vec()).wait().is_ok() {
+            self.sent += 1;
+        }
+    }
+}
+
+/// The newest message of a topic since the last publication.
+struct Latest<T> {
+    outlet: Option<Outlet>,
+    newest: Option<T>,
+    fresh: bool,
+}
+
+impl<T: JsonValue + Copy> Latest<T> {
+    fn take(&mut self, m: T, every: bool, text: &mut String) {
+        self.newest = Some(m);
+        self.fresh = true;
+        if every {
+            self.publish(text);
+        }
+    }
+
+    fn publish(&mut self, text: &mut String) {
+        if let (Some(o), Some(m), true) = (self.outlet.as_mut(), self.newest.as_ref(), self.fresh) {
+            json::encode(m, text);
+            o.put(text);
+        }
+        self.fresh = false;
+    }
+}
+
+/// The stack's topics as the bridge reads them: a polling subscriber each,
+/// the newest message and its outlet, and the trackers fed from headers.
+struct Taps {
+    frames: Receiver<SensorFrame>,
+    valves: Receiver<ValveCommand>,
+    progress_rx: Receiver<PathProgress>,
+    diag_rx: Receiver<FlowDiagnostics>,
+    states_rx: Option<Receiver<JointState>>,
+    demands_rx: Option<Receiver<VelocityDemand>>,
+    commands_rx: Option<Receiver<VelocityCommand>>,
+    state: Latest<JointState>,
+    demand: Latest<VelocityDemand>,
+    progress: Latest<PathProgress>,
+    command: Latest<VelocityCommand>,
+    diag: Latest<FlowDiagnostics>,
+    valve: Latest<ValveCommand>,
+    last_valid: Option<u32>,
+    deadlines: DeadlineTracker,
+    latency: [TopicLatency; 3],
+}
+
+impl Taps {
+    fn open(
+        node: &IpcNode,
+        session: &zenoh::Session,
+        run: &str,
+        topics: &[String],
+    ) -> Result<Self, ZenohError> {
+        let wants = |t: &str| topics.iter().any(|x| x == t);
+        fn latest<T>(outlet: Option<Outlet>) -> Latest<T> {
+            Latest {
+                outlet,
+                newest: None,
+                fresh: false,
+            }
+        }
+        let outlet = |t: &'static str| -> Result<Option<Outlet>, ZenohError> {
+            if wants(t) {
+                declare(session, run, t).map(Some)
+            } else {
+                Ok(None)
+            }
+        };
+        Ok(Taps {
+            frames: Receiver::polling(node, BUFFER)?,
+            valves: Receiver::polling(node, BUFFER)?,
+            progress_rx: Receiver::polling(node, BUFFER)?,
+            diag_rx: Receiver::polling(node, BUFFER)?,
+            states_rx: if wants("joint_state") {
+                Some(Receiver::polling(node, BUFFER)?)
+            } else {
+                None
+            },
+            demands_rx: if wants("velocity_demand") {
+                Some(Receiver::polling(node, BUFFER)?)
+            } else {
+                None
+            },
+            commands_rx: if wants("velocity_command") {
+                Some(Receiver::polling(node, BUFFER)?)
+            } else {
+                None
+            },
+            state: latest(outlet("joint_state")?),
+            demand: latest(outlet("velocity_demand")?),
+            progress: latest(outlet("path_progress")?),
+            command: latest(outlet("velocity_command")?),
+            diag: latest(outlet("flow_diagnostics")?),
+            valve: latest(outlet("valve_command")?),
+            last_valid: None,
+            deadlines: DeadlineTracker::default(),
+            latency: [
+                TopicLatency::new("joint_state"),
+                TopicLatency::new("flow_diagnostics"),
+                TopicLatency::new("valve_command"),
+            ],
+        })
+    }
+
+    fn drain_frames(&mut self) -> Result<(), ZenohError> {
+        while let Some(f) = self.frames.next()? {
+            self.deadlines
+                .on_frame(f.header.tick, f.header.published_ns);
+        }
+        Ok(())
+    }
+
+    /// Takes in everything queued, valve commands first (see
+    /// [`DeadlineTracker`]); `every`: publish each message as it comes.
+    fn drain(&mut self, settle: bool, every: bool, text: &mut String) -> Result<(), ZenohError> {
+        while let Some(v) = self.valves.next()? {
+            self.deadlines
+                .on_valve(v.header.tick, v.header.published_ns);
+            self.latency[2].record(v.header.published_ns, v.header.source_frame_ns);
+            // Entering or leaving the safe state is always worth a message.
+            let change = self.last_valid.is_some_and(|l| l != v.valid);
+            self.last_valid = Some(v.valid);
+            self.valve.take(v, every || change, text);
+        }
+        if settle {
+            self.deadlines.settle();
+        }
+        self.drain_frames()?;
+        if let Some(rx) = self.states_rx.as_mut() {
+            while let Some(m) = rx.next()? {
+                self.latency[0].record(m.header.published_ns, m.header.source_frame_ns);
+                self.state.take(m, every, text);
+            }
+        }
+        if let Some(rx) = self.demands_rx.as_mut() {
+            while let Some(m) = rx.next()? {
+                self.demand.take(m, every, text);
+            }
+        }
+        if let Some(rx) = self.commands_rx.as_mut() {
+            while let Some(m) = rx.next()? {
+                self.command.take(m, every, text);
+            }
+        }
+        while let Some(m) = self.progress_rx.next()? {
+            self.progress.take(m, every, text);
+        }
+        while let Some(m) = self.diag_rx.next()? {
+            self.latency[1].record(m.header.published_ns, m.header.source_frame_ns);
+            self.diag.take(m, every, text);
+        }
+        Ok(())
+    }
+
+    /// Publishes each topic's newest message, if new since the last time.
+    fn publish_all(&mut self, text: &mut String) {
+        self.state.publish(text);
+        self.demand.publish(text);
+        self.command.publish(text);
+        self.progress.publish(text);
+        self.diag.publish(text);
+        self.valve.publish(text);
+    }
+
+    fn outlets(&self) -> impl Iterator<Item = &Outlet> {
+        [
+            self.state.outlet.as_ref(),
+            self.demand.outlet.as_ref(),
+            self.command.outlet.as_ref(),
+            self.progress.outlet.as_ref(),
+            self.diag.outlet.as_ref(),
+            self.valve.outlet.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
+    }
+
+    fn published(&self) -> u64 {
+        self.outlets().map(|o| o.sent).sum()
+    }
+}
+
+fn current_monotonic_ns() -> u64 {
+    flowbound_sys::clock::monotonic_ns()
+}
+
+/// Process CPU time (all threads), s.
+fn process_cpu_s() -> f64 {
+    // SAFETY: getrusage fills the struct we own.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
+}
+
+fn declare(session: &zenoh::Session, run: &str, topic: &'static str) -> Result<Outlet, ZenohError> {
+    let key = keys::key(run, topic);
+    let publisher = session
+        .declare_publisher(key.clone())
+        .encoding(Encoding::APPLICATION_JSON.with_schema(keys::schema_title(topic)))
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .map_err(|e| ZenohError::zenoh(&format!("declaring {key}"), e))?;
+    Ok(Outlet {
+        name: topic,
+        publisher,
+        sent: 0,
+    })
+}
+
+/// Runs the bridge until `stop()` (SIGTERM from the launcher, or the
+/// launcher gone); returns its report (also written to the run folder).
+pub fn run(
+    config: &Config,
+    opts: &BridgeOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<BridgeReport, ZenohError> {
+    let started = Instant::now();
+    let cpu_start = process_cpu_s();
+    let boom = config.boom();
+    let z = &opts.zenoh;
+    let run_name = opts.run_name.as_str();
+    let net = Network::from_config(z);
+    let session = net.open()?;
+
+    let node = IpcNode::new(&IpcConfig::new(opts.prefix.clone()), "zenoh-bridge")?;
+    let wants = |t: &str| z.topics.iter().any(|x| x == t);
+    let mut supply_tx = StampedSender::<SupplyLimit>::new(&node)?;
+
+    let mut taps = Taps::open(&node, &session, run_name, &z.topics)?;
+    let mut status_out = if wants(keys::STATUS) {
+        Some(declare(&session, run_name, keys::STATUS)?)
+    } else {
+        None
+    };
+
+    // Remote input: checked and counted on Zenoh's thread, forwarded here.
+    let configured_lpm = configured_limit_lpm(config);
+    let guard = Arc::new(Mutex::new(InputGuard::new(
+        configured_lpm,
+        z.max_input_rate_hz,
+    )));
+    // Room for a whole burst the rate limit lets through (one second's worth).
+    let (input_tx, input_rx) = channel::bounded::<Remote>(1024);
+    let subscribe = |topic: &str, on: Box<dyn Fn(&[u8], u64) + Send + Sync>| {
+        let key = keys::key(run_name, topic);
+        session
+            .declare_subscriber(key.clone())
+            .callback(move |sample: zenoh::sample::Sample| {
+                on(&sample.payload().to_bytes(), current_monotonic_ns())
+            })
+            .wait()
+            .map_err(|e| ZenohError::zenoh(&format!("subscribing to {key}"), e))
+    };
+    let (g, tx) = (guard.clone(), input_tx.clone());
+    let _limit_sub = subscribe(
+        keys::SUPPLY_LIMIT,
+        Box::new(move |payload, now| {
+            let r = g.lock().expect("guard").supply_limit(payload, now);
+            if let Ok(lpm) = r {
+                let _ = tx.try_send(Remote::Limit {
+                    lpm,
+                    received_ns: now,
+                });
+            }
+        }),
+    )?;
+    let (g, tx) = (guard.clone(), input_tx);
+    let _stop_sub = subscribe(
+        keys::STOP,
+        Box::new(move |payload, now| {
+            let r = g.lock().expect("guard").stop(payload, now);
+            if let Ok(reason) = r {
+                let _ = tx.try_send(Remote::Stop { reason });
+            }
+        }),
+    )?;
+    // Declared last: a client that sees the token knows the inputs are live.
+    let alive_key = keys::key(run_name, keys::ALIVE);
+    let alive = session
+        .liveliness()
+        .declare_token(alive_key.clone())
+        .wait()
+        .map_err(|e| ZenohError::zenoh(&format!("declaring {alive_key}"), e))?;
+
+    let ready = flowbound_runtime::runner::ready_path(&opts.out, NAME);
+    std::fs::write(&ready, b"").map_err(|source| ZenohError::Io {
+        path: ready.clone(),
+        source,
+    })?;
+    eprintln!(
+        "flowbound-zenoh-bridge: run `{run_name}` on flowbound/{run_name}/* (listen {:?}, connect {:?})",
+        net.listen, net.connect
+    );
+
+    let every = z.publish_hz >= 1.0 / boom.dt_s - 1e-9;
+    let publish_period = Duration::from_secs_f64(1.0 / z.publish_hz);
+    let poll = POLL.min(publish_period);
+    let mut next_publish = Instant::now() + publish_period;
+    let mut next_status = Instant::now() + Duration::from_secs(1);
+    let mut report = BridgeReport {
+        run_name: run_name.to_string(),
+        listen: net.listen.clone(),
+        connect: net.connect.clone(),
+        ..Default::default()
+    };
+    let mut text = String::with_capacity(1024);
+    let mut stats = SendStats::default();
+    let ended = loop {
+        if stop() {
+            break if flowbound_runtime::signals::supervisor_lost() {
+                "the launcher is gone".to_string()
+            } else {
+                "the run ended".to_string()
+            };
+        }
+        let wait = next_publish
+            .min(next_status)
+            .saturating_duration_since(Instant::now())
+            .min(poll);
+        match input_rx.recv_timeout(wait) {
+            Ok(Remote::Limit { lpm, received_ns }) => {
+                // The tick the limit takes effect from: the newest frame now.
+                taps.drain_frames()?;
+                let source = Header {
+                    seq: 0,
+                    tick: taps.deadlines.newest_tick().unwrap_or(0),
+                    published_ns: received_ns,
+                    source_frame_ns: received_ns,
+                };
+                let mut msg = SupplyLimit {
+                    header: Header::default(),
+                    limit_m3s: lpm_to_m3s(lpm),
+                };
+                supply_tx.send_derived(&mut msg, &source, &mut stats)?;
+                report.limits_forwarded += 1;
+                report.last_remote_limit_lpm = Some(lpm);
+                continue;
+            }
+            Ok(Remote::Stop { reason }) => {
+                deliver_stop(opts, reason.as_deref(), &mut report);
+                continue;
+            }
+            Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {}
+        }
+        taps.drain(true, every, &mut text)?;
+        let now = Instant::now();
+        if now >= next_publish {
+            if !every {
+                taps.publish_all(&mut text);
+            }
+            next_publish += publish_period;
+            if next_publish < now {
+                next_publish = now + publish_period;
+            }
+        }
+        if now >= next_status {
+            next_status += Duration::from_secs(1);
+            if next_status < now {
+                next_status = now + Duration::from_secs(1);
+            }
+            if let Some(o) = status_out.as_mut() {
+                let s = status(
+                    &StatusInputs {
+                        run: run_name,
+                        state: RunState::Running,
+                        reason: None,
+                        started,
+                        cpu_start,
+                        end_s: boom.path.end_s(),
+                        configured_lpm,
+                        remote_lpm: report.last_remote_limit_lpm,
+                        counts: guard.lock().expect("guard").counts(),
+                        published: taps.published(),
+                    },
+                    &mut taps,
+                );
+                let text = serde_json::to_string(&s).expect("status serializes");
+                o.put(&text);
+            }
+        }
+    };
+    // What the stages published while stopping (the valve's final neutral).
+    taps.drain(false, every, &mut text)?;
+    taps.publish_all(&mut text);
+    let counts = guard.lock().expect("guard").counts();
+    if let Some(o) = status_out.as_mut() {
+        let s = status(
+            &StatusInputs {
+                run: run_name,
+                state: RunState::Ended,
+                reason: Some(ended.clone()),
+                started,
+                cpu_start,
+                end_s: boom.path.end_s(),
+                configured_lpm,
+                remote_lpm: report.last_remote_limit_lpm,
+                counts,
+                published: taps.published(),
+            },
+            &mut taps,
+        );
+        o.put(&serde_json::to_string(&s).expect("status serializes"));
+    }
+    for o in taps.outlets().chain(status_out.as_ref()) {
+        report.published.insert(o.name.to_string(), o.sent);
+    }
+    drop(alive);
+    let _ = session.close().wait();
+    report.remote_input = counts;
+    report.missed_deadlines = taps.deadlines.missed;
+    report.frames = taps.deadlines.frames;
+    report.wall_s = started.elapsed().as_secs_f64();
+    report.cpu_s = process_cpu_s() - cpu_start;
+    report.cpu_percent_of_one_core = 100.0 * report.cpu_s / report.wall_s.max(1e-9);
+    report.ended = ended;
+    let path = opts.out.join("zenoh-bridge.json");
+    let text = serde_json::to_string_pretty(&report).expect("report serializes");
+    std::fs::write(&path, text + "\n").map_err(|source| ZenohError::Io { path, source })?;
+    Ok(report)
+}
+
+/// Records the request in the run folder and signals the launcher, as
+/// Ctrl-C does. Without a launcher there is nothing to stop.
+fn deliver_stop(opts: &BridgeOptions, reason: Option<&str>, report: &mut BridgeReport) {
+    let why = reason.unwrap_or("(no reason given)");
+    let Some(pid) = opts.supervisor else {
+        eprintln!(
+            "flowbound-zenoh-bridge: remote stop request ({why}) ignored: no launcher to stop"
+        );
+        return;
+    };
+    eprintln!("flowbound-zenoh-bridge: remote stop request ({why}): stopping the run");
+    let record = serde_json::json!({ "reason": reason, "received_ns": current_monotonic_ns() });
+    let _ = std::fs::write(stop_request_path(&opts.out), record.to_string());
+    report.stop_requested = true;
+    // SAFETY: kill with our supervisor's pid and a valid signal.
+    unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
+}
+
+struct StatusInputs<'a> {
+    run: &'a str,
+    state: RunState,
+    reason: Option<String>,
+    started: Instant,
+    cpu_start: f64,
+    end_s: f64,
+    configured_lpm: f64,
+    remote_lpm: Option<f64>,
+    counts: InputCounts,
+    published: u64,
+}
+
+fn status(i: &StatusInputs, taps: &mut Taps) -> Status {
+    let uptime_s = i.started.elapsed().as_secs_f64();
+    let (mut latency_1s, mut latency_run) = (Vec::new(), Vec::new());
+    for l in taps.latency.iter_mut() {
+        let (w, r) = l.take_rows();
+        latency_1s.push(w);
+        latency_run.push(r);
+    }
+    Status {
+        run: i.run.to_string(),
+        state: i.state,
+        reason: i.reason.clone(),
+        uptime_s,
+        tick: taps.deadlines.newest_tick().unwrap_or(0),
+        frames: taps.deadlines.frames,
+        missed_deadlines: taps.deadlines.missed,
+        s: taps.progress.newest.and_then(|p| finite(p.s)),
+        s_end: i.end_s,
+        complete: taps.progress.newest.is_some_and(|p| p.complete != 0),
+        s_dot: taps.progress.newest.and_then(|p| finite(p.s_dot)),
+        flow_cmd_total_lpm: taps
+            .diag
+            .newest
+            .and_then(|d| finite(m3s_to_lpm(d.flow_cmd_total_m3s))),
+        flow_req_total_lpm: taps
+            .diag
+            .newest
+            .and_then(|d| finite(m3s_to_lpm(d.flow_req_total_m3s))),
+        pump_limit_lpm: taps
+            .diag
+            .newest
+            .and_then(|d| finite(m3s_to_lpm(d.pump_limit_m3s))),
+        configured_limit_lpm: i.configured_lpm,
+        remote_limit_lpm: i.remote_lpm,
+        valve_valid: taps.valve.newest.map(|v| v.valid != 0 && v.is_finite()),
+        latency_1s,
+        latency_run,
+        remote_input: i.counts,
+        published: i.published,
+        bridge_cpu_percent: 100.0 * (process_cpu_s() - i.cpu_start) / uptime_s.max(1e-9),
+    }
+}

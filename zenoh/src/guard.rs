@@ -1,0 +1,324 @@
+//! The remote-input guard. Nothing from the network reaches the stack
+//! without passing it: a payload is parsed strictly, checked (finite, not
+//! negative, not above the configured pump limit), then rate-limited; each
+//! message ends up counted exactly once, as accepted or under the first
+//! check it failed.
+//!
+//! It lowers nothing itself: the flow stage enforces the smaller of the
+//! configured schedule and the live limit, so an accepted remote limit can
+//! only ever lower the supply, never raise it.
+
+use serde::{Deserialize, Serialize};
+
+/// Largest payload looked at, bytes; anything longer is malformed.
+pub const MAX_PAYLOAD: usize = 1024;
+
+/// Why a remote message was dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// Not the documented JSON (or too long, or unknown fields).
+    Malformed,
+    /// A limit that is NaN or infinite.
+    NonFinite,
+    /// A negative limit.
+    Negative,
+    /// A limit above the configured pump limit (it could not lower anything;
+    /// a sender asking for more flow than configured is confused or hostile).
+    AbovePumpLimit,
+    /// Valid, but more messages than `[zenoh] max_input_rate_hz` allows.
+    RateLimited,
+}
+
+/// What the guard saw, message by message.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InputCounts {
+    /// Supply limits accepted and forwarded to the stack.
+    pub limits_accepted: u64,
+    /// Stop requests accepted.
+    pub stops_accepted: u64,
+    /// Dropped: not the documented JSON.
+    pub malformed: u64,
+    /// Dropped: a NaN or infinite limit.
+    pub non_finite: u64,
+    /// Dropped: a negative limit.
+    pub negative: u64,
+    /// Dropped: above the configured pump limit.
+    pub above_pump_limit: u64,
+    /// Dropped: over the rate limit.
+    pub rate_limited: u64,
+}
+
+impl InputCounts {
+    /// Messages dropped, for any reason.
+    pub fn rejected(&self) -> u64 {
+        self.malformed + self.non_finite + self.negative + self.above_pump_limit + self.rate_limited
+    }
+
+    /// Messages looked at.
+    pub fn received(&self) -> u64 {
+        self.limits_accepted + self.stops_accepted + self.rejected()
+    }
+
+    fn count(&mut self, r: Rejection) {
+        *match r {
+            Rejection::Malformed => &mut self.malformed,
+            Rejection::NonFinite => &mut self.non_finite,
+            Rejection::Negative => &mut self.negative,
+            Rejection::AbovePumpLimit => &mut self.above_pump_limit,
+            Rejection::RateLimited => &mut self.rate_limited,
+        } += 1;
+    }
+}
+
+/// A token bucket: `rate_hz` messages a second, bursts of up to one
+/// second's worth (at least one).
+#[derive(Debug, Clone)]
+pub struct RateLimiter {
+    rate_hz: f64,
+    capacity: f64,
+    tokens: f64,
+    last_ns: Option<u64>,
+}
+
+impl RateLimiter {
+    /// A full bucket.
+    pub fn new(rate_hz: f64) -> Self {
+        let capacity = rate_hz.max(1.0);
+        RateLimiter {
+            rate_hz,
+            capacity,
+            tokens: capacity,
+            last_ns: None,
+        }
+    }
+
+    /// Takes a token at `now_ns` if there is one.
+    pub fn allow(&mut self, now_ns: u64) -> bool {
+        if let Some(last) = self.last_ns {
+            let dt_s = now_ns.saturating_sub(last) as f64 * 1e-9;
+            self.tokens = (self.tokens + dt_s * self.rate_hz).min(self.capacity);
+        }
+        self.last_ns = Some(now_ns);
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// A number, or the recording's spelling of a non-finite one.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Number {
+    Finite(f64),
+    Text(String),
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LimitPayload {
+    limit_lpm: Number,
+    #[serde(default)]
+    #[allow(dead_code)]
+    source: Option<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StopPayload {
+    #[serde(default)]
+    reason: Option<String>,
+}
+
+/// Parses a `supply_limit` payload into l/min, checking only its form and
+/// value (not the pump limit or the rate).
+pub fn parse_limit_lpm(payload: &[u8]) -> Result<f64, Rejection> {
+    if payload.len() > MAX_PAYLOAD {
+        return Err(Rejection::Malformed);
+    }
+    let p: LimitPayload = serde_json::from_slice(payload).map_err(|_| Rejection::Malformed)?;
+    let v = match p.limit_lpm {
+        Number::Finite(v) => v,
+        Number::Text(t) => match t.as_str() {
+            "NaN" | "Infinity" | "-Infinity" => return Err(Rejection::NonFinite),
+            _ => return Err(Rejection::Malformed),
+        },
+    };
+    if !v.is_finite() {
+        return Err(Rejection::NonFinite);
+    }
+    if v < 0.0 {
+        return Err(Rejection::Negative);
+    }
+    Ok(v)
+}
+
+/// Parses a `stop` payload into its reason (if it gave one).
+pub fn parse_stop(payload: &[u8]) -> Result<Option<String>, Rejection> {
+    if payload.len() > MAX_PAYLOAD {
+        return Err(Rejection::Malformed);
+    }
+    let p: StopPayload = serde_json::from_slice(payload).map_err(|_| Rejection::Malformed)?;
+    Ok(p.reason)
+}
+
+/// The guard: one per bridge, shared by both remote inputs (one rate limit
+/// for the two).
+#[derive(Debug, Clone)]
+pub struct InputGuard {
+    max_limit_lpm: f64,
+    limiter: RateLimiter,
+    counts: InputCounts,
+}
+
+impl InputGuard {
+    /// `max_limit_lpm`: the configured pump limit (its schedule's largest
+    /// value); `rate_hz`: `[zenoh] max_input_rate_hz`.
+    pub fn new(max_limit_lpm: f64, rate_hz: f64) -> Self {
+        InputGuard {
+            max_limit_lpm,
+            limiter: RateLimiter::new(rate_hz),
+            counts: InputCounts::default(),
+        }
+    }
+
+    /// A `supply_limit` message received at `now_ns`: the limit to forward,
+    /// l/min, or why it was dropped. Counted either way.
+    pub fn supply_limit(&mut self, payload: &[u8], now_ns: u64) -> Result<f64, Rejection> {
+        let r = parse_limit_lpm(payload).and_then(|v| {
+            if v > self.max_limit_lpm {
+                Err(Rejection::AbovePumpLimit)
+            } else if !self.limiter.allow(now_ns) {
+                Err(Rejection::RateLimited)
+            } else {
+                Ok(v)
+            }
+        });
+        match r {
+            Ok(_) => self.counts.limits_accepted += 1,
+            Err(e) => self.counts.count(e),
+        }
+        r
+    }
+
+    /// A `stop` message received at `now_ns`: its reason, or why it was
+    /// dropped. Counted either way.
+    pub fn stop(&mut self, payload: &[u8], now_ns: u64) -> Result<Option<String>, Rejection> {
+        let r = parse_stop(payload).and_then(|reason| {
+            if self.limiter.allow(now_ns) {
+                Ok(reason)
+            } else {
+                Err(Rejection::RateLimited)
+            }
+        });
+        match &r {
+            Ok(_) => self.counts.stops_accepted += 1,
+            Err(e) => self.counts.count(*e),
+        }
+        r
+    }
+
+    /// The counts so far.
+    pub fn counts(&self) -> InputCounts {
+        self.counts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn limits_are_parsed_strictly() {
+        assert_eq!(parse_limit_lpm(br#"{"limit_lpm": 90}"#), Ok(90.0));
+        assert_eq!(
+            parse_limit_lpm(br#"{"limit_lpm": 90.5, "source": "site"}"#),
+            Ok(90.5)
+        );
+        for bad in [
+            &b""[..],
+            b"90",
+            b"{}",
+            br#"{"limit": 90}"#,
+            br#"{"limit_lpm": "ninety"}"#,
+            br#"{"limit_lpm": 90, "extra": 1}"#,
+            br#"{"limit_lpm": null}"#,
+            br#"{"limit_lpm": 1e999}"#,
+            b"\xff\xfe",
+        ] {
+            assert_eq!(
+                parse_limit_lpm(bad),
+                Err(Rejection::Malformed),
+                "{}",
+                String::from_utf8_lossy(bad)
+            );
+        }
+        for nf in ["NaN", "Infinity", "-Infinity"] {
+            let p = format!(r#"{{"limit_lpm": "{nf}"}}"#);
+            assert_eq!(parse_limit_lpm(p.as_bytes()), Err(Rejection::NonFinite));
+        }
+        assert_eq!(
+            parse_limit_lpm(br#"{"limit_lpm": -1}"#),
+            Err(Rejection::Negative)
+        );
+        let long = format!(r#"{{"limit_lpm": 90, "source": "{}"}}"#, "x".repeat(2000));
+        assert_eq!(parse_limit_lpm(long.as_bytes()), Err(Rejection::Malformed));
+        assert_eq!(parse_stop(b"{}"), Ok(None));
+        assert_eq!(
+            parse_stop(br#"{"reason": "shift end"}"#),
+            Ok(Some("shift end".into()))
+        );
+        assert_eq!(parse_stop(b"stop"), Err(Rejection::Malformed));
+        assert_eq!(parse_stop(br#"{"why": 1}"#), Err(Rejection::Malformed));
+    }
+
+    #[test]
+    fn guard_counts_every_message_once_and_limits_the_rate() {
+        let mut g = InputGuard::new(120.0, 10.0);
+        assert_eq!(
+            g.supply_limit(br#"{"limit_lpm": 120.5}"#, 0),
+            Err(Rejection::AbovePumpLimit)
+        );
+        assert_eq!(g.supply_limit(br#"{"limit_lpm": 120}"#, 0), Ok(120.0));
+        // A burst: one second's worth (10) passes, the rest is dropped.
+        let mut ok = 1;
+        for i in 0..100 {
+            if g.supply_limit(br#"{"limit_lpm": 80}"#, i * MS / 10).is_ok() {
+                ok += 1;
+            }
+        }
+        assert_eq!(ok, 10);
+        // Refilled at 10/s: about two more after 190 ms, shared with stops.
+        assert!(g.stop(b"{}", 200 * MS).is_ok());
+        assert!(g.stop(b"{}", 200 * MS).is_ok());
+        assert_eq!(g.stop(b"{}", 200 * MS), Err(Rejection::RateLimited));
+        // Invalid messages spend no tokens.
+        assert_eq!(
+            g.supply_limit(b"garbage", 300 * MS),
+            Err(Rejection::Malformed)
+        );
+        assert_eq!(g.supply_limit(br#"{"limit_lpm": 50}"#, 300 * MS), Ok(50.0));
+        let c = g.counts();
+        assert_eq!(c.received(), 1 + 1 + 100 + 3 + 2);
+        assert_eq!(c.limits_accepted, 11);
+        assert_eq!(c.stops_accepted, 2);
+        assert_eq!(c.above_pump_limit, 1);
+        assert_eq!(c.malformed, 1);
+        assert_eq!(c.rate_limited, 91 + 1);
+    }
+
+    #[test]
+    fn rate_limiter_refills_to_its_capacity_only() {
+        let mut r = RateLimiter::new(2.0);
+        assert!(r.allow(0) && r.allow(0) && !r.allow(0));
+        // A long pause refills two tokens, not more.
+        assert!(r.allow(10_000 * MS) && r.allow(10_000 * MS) && !r.allow(10_000 * MS));
+        let mut slow = RateLimiter::new(0.5);
+        assert!(slow.allow(0) && !slow.allow(MS));
+        assert!(slow.allow(2_000 * MS));
+    }
+}

@@ -1,0 +1,74 @@
+//! `flowbound-zenoh-bridge`: the stack's bridge to Zenoh, started by
+//! `flowbound launch` when `[zenoh]` is enabled. Thin glue over
+//! [`flowbound_zenoh::bridge::run`].
+
+use std::process::ExitCode;
+
+use clap::Parser;
+use flowbound_model::config::{Config, check_run_name};
+use flowbound_runtime::runner::StageArgs;
+use flowbound_zenoh::bridge::{self, BridgeOptions};
+
+/// Command line: the stage arguments every process of the stack gets, plus
+/// the launcher's resolution of `[zenoh]` and `launch --zenoh …`.
+#[derive(Debug, Parser)]
+#[command(name = "flowbound-zenoh-bridge", version, about)]
+struct Args {
+    /// The run's name in keys (`flowbound/<run name>/…`).
+    #[arg(long)]
+    run_name: String,
+    /// Endpoints to connect to (replace `[zenoh] connect`).
+    #[arg(long = "connect")]
+    connect: Vec<String>,
+    /// Endpoints to listen on (replace `[zenoh] listen`).
+    #[arg(long = "listen")]
+    listen: Vec<String>,
+    /// The stage arguments (`--config`, `--prefix`, `--out`, `--supervisor`).
+    /// `--rt` is ignored: the bridge is never real-time.
+    #[command(flatten)]
+    stage: StageArgs,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    flowbound_runtime::runner::process_start(&args.stage);
+    let config = match &args.stage.config {
+        Some(p) => match Config::from_file(p) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!("flowbound-zenoh-bridge: {e}");
+                return ExitCode::from(2);
+            }
+        },
+        None => Config::embedded_default(),
+    };
+    let mut zenoh = config.zenoh.clone();
+    if !args.connect.is_empty() {
+        zenoh.connect = args.connect.clone();
+    }
+    if !args.listen.is_empty() {
+        zenoh.listen = Some(args.listen.clone());
+    }
+    if let Err((key, problem)) = zenoh.check(config.control.rate_hz) {
+        eprintln!("flowbound-zenoh-bridge: {key} (from the command line): {problem}");
+        return ExitCode::from(2);
+    }
+    if let Err(problem) = check_run_name(&args.run_name, false) {
+        eprintln!("flowbound-zenoh-bridge: --run-name: {problem}");
+        return ExitCode::from(2);
+    }
+    let opts = BridgeOptions {
+        run_name: args.run_name,
+        zenoh,
+        prefix: args.stage.prefix.clone(),
+        out: args.stage.out.clone(),
+        supervisor: args.stage.supervisor,
+    };
+    match bridge::run(&config, &opts, &flowbound_runtime::signals::stop_requested) {
+        Ok(_) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("flowbound-zenoh-bridge: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
