@@ -11,7 +11,7 @@ use flowbound::report;
 use flowbound::simulate::{self, mode_name};
 use flowbound_flow::Mode;
 use flowbound_model::config::{
-    Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, Deployment, PlantKind,
+    Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, Deployment, PlantKind, ZENOH_DEFAULT_LISTEN,
 };
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
@@ -44,6 +44,13 @@ enum Command {
     /// Stream a recording to the live Foxglove WebSocket server, starting
     /// when the first viewer connects.
     Replay(ReplayArgs),
+    /// Watch a run over Zenoh (its bridge: `launch --zenoh`): path progress,
+    /// total flow against the limit, s_dot, missed deadlines, latencies.
+    /// Exits 0 when the run ends, 1 when it is lost or never appears.
+    Monitor(MonitorArgs),
+    /// Send a run a lower supply limit or a stop request over Zenoh (the
+    /// bridge's guarded inputs).
+    Remote(RemoteArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
     CheckConfig {
         /// The file to check.
@@ -83,6 +90,57 @@ struct ReplayArgs {
     /// Playback speed: 1 is the recorded pace, 10 ten times faster.
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
+}
+
+#[derive(clap::Args)]
+struct MonitorArgs {
+    /// The run (its `[zenoh] run_name`; by default the run folder's name);
+    /// default: the first run heard of.
+    run: Option<String>,
+    /// Where the run's bridge listens (or a Zenoh router).
+    /// (Repeat for more than one.)
+    #[arg(long, value_name = "ENDPOINT", default_value = ZENOH_DEFAULT_LISTEN)]
+    connect: Vec<String>,
+    /// Redraws per second.
+    #[arg(long, default_value_t = 5.0)]
+    refresh_hz: f64,
+    /// How long to wait for the run to appear, s.
+    #[arg(long, default_value_t = 30.0)]
+    wait: f64,
+}
+
+#[derive(clap::Args)]
+struct RemoteArgs {
+    /// The run to send to.
+    #[arg(long)]
+    run: String,
+    /// Where the run's bridge listens (or a Zenoh router).
+    /// (Repeat for more than one.)
+    #[arg(long, value_name = "ENDPOINT", default_value = ZENOH_DEFAULT_LISTEN)]
+    connect: Vec<String>,
+    /// What to send.
+    #[command(subcommand)]
+    what: RemoteCommand,
+}
+
+#[derive(Subcommand)]
+enum RemoteCommand {
+    /// A supply limit, l/min: the run's flow is bounded by the smaller of
+    /// it and the configured limit (it can only lower it).
+    Limit {
+        /// The limit, l/min (0 ≤ limit ≤ the configured pump limit).
+        #[arg(allow_negative_numbers = true)]
+        lpm: f64,
+        /// Who asks (shows in the bridge's log).
+        #[arg(long)]
+        source: Option<String>,
+    },
+    /// Stop the run, as Ctrl-C on its machine would.
+    Stop {
+        /// Why (recorded in the run's report).
+        #[arg(long)]
+        reason: Option<String>,
+    },
 }
 
 /// Where the live view is served unless told otherwise: loopback only.
@@ -144,6 +202,53 @@ struct LaunchArgs {
     /// Do not write run.mcap (for measuring the recorder's cost).
     #[arg(long)]
     no_record: bool,
+    /// Start the Zenoh bridge (as `[zenoh] enabled = true`), connecting to
+    /// these endpoints instead of `[zenoh] connect` (none: as configured).
+    #[arg(long, num_args = 0.., value_name = "ENDPOINT")]
+    zenoh: Option<Vec<String>>,
+    /// Where the Zenoh bridge listens instead of `[zenoh] listen` (default
+    /// loopback, tcp/127.0.0.1:7447; repeat for more); implies `--zenoh`.
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_listen: Option<Vec<String>>,
+}
+
+/// A usage error found after parsing (exit code 2).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct UsageError(String);
+
+/// The Zenoh bridge of a launch, if any: `[zenoh]` and the command line.
+fn zenoh_launch(
+    args: &LaunchArgs,
+    config: &Config,
+    out: &Path,
+) -> Result<Option<flowbound_runtime::launch::ZenohLaunch>, UsageError> {
+    use flowbound_model::config::check_endpoint;
+    if !(config.zenoh.enabled || args.zenoh.is_some() || args.zenoh_listen.is_some()) {
+        return Ok(None);
+    }
+    let connect = args.zenoh.clone().unwrap_or_default();
+    let listen = args.zenoh_listen.clone().unwrap_or_default();
+    for (flag, list) in [("--zenoh", &connect), ("--zenoh-listen", &listen)] {
+        for ep in list {
+            check_endpoint(ep).map_err(|p| UsageError(format!("{flag}: {p}")))?;
+        }
+    }
+    if config.zenoh.mode == flowbound_model::config::ZenohMode::Client && !listen.is_empty() {
+        return Err(UsageError(
+            "--zenoh-listen: a client ([zenoh] mode = \"client\") listens nowhere".into(),
+        ));
+    }
+    let run_name = if config.zenoh.run_name.is_empty() {
+        flowbound_runtime::launch::default_run_name(out)
+    } else {
+        config.zenoh.run_name.clone()
+    };
+    Ok(Some(flowbound_runtime::launch::ZenohLaunch {
+        run_name,
+        connect,
+        listen,
+    }))
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -280,8 +385,14 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
             Some((stage, what.to_string()))
         }
     };
+    let out = args.out.clone().unwrap_or_else(|| default_out("launch"));
+    let zenoh = zenoh_launch(args, config, &out)?;
+    if let Some(z) = &zenoh {
+        println!("Zenoh: this run is flowbound/{}/…", z.run_name);
+    }
     let opts = LaunchOptions {
-        out: args.out.clone().unwrap_or_else(|| default_out("launch")),
+        zenoh,
+        out,
         rt: args.rt || config.stack.realtime,
         duration_s: args.duration,
         unscaled: args.unscaled,
@@ -490,6 +601,114 @@ fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn monitor_cmd(args: &MonitorArgs) -> ExitCode {
+    use flowbound_zenoh::monitor::{MonitorEnd, MonitorOptions, monitor};
+    use std::io::IsTerminal;
+    flowbound_runtime::signals::install();
+    let opts = MonitorOptions {
+        connect: args.connect.clone(),
+        run: args.run.clone(),
+        refresh_hz: args.refresh_hz,
+        wait_s: args.wait,
+        ..MonitorOptions::default()
+    };
+    let stdout = std::io::stdout();
+    let tty = stdout.is_terminal();
+    let mut out = stdout.lock();
+    match monitor(
+        &opts,
+        &mut out,
+        tty,
+        &flowbound_runtime::signals::stop_requested,
+    ) {
+        Ok(MonitorEnd::Ended(s)) => {
+            println!(
+                "run `{}` ended: {}",
+                s.run,
+                s.reason.as_deref().unwrap_or("(no reason)")
+            );
+            ExitCode::SUCCESS
+        }
+        Ok(MonitorEnd::Interrupted) => ExitCode::SUCCESS,
+        Ok(MonitorEnd::Lost(why)) => {
+            eprintln!("flowbound monitor: {why}");
+            ExitCode::from(1)
+        }
+        Ok(MonitorEnd::NotFound) => {
+            eprintln!(
+                "flowbound monitor: no run{} heard of at {:?} within {} s",
+                args.run
+                    .as_ref()
+                    .map(|r| format!(" `{r}`"))
+                    .unwrap_or_default(),
+                args.connect,
+                args.wait
+            );
+            ExitCode::from(1)
+        }
+        Err(flowbound_zenoh::ZenohError::Usage(e)) => {
+            eprintln!("flowbound monitor: {e}");
+            ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("flowbound monitor: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn remote_cmd(args: &RemoteArgs) -> ExitCode {
+    use flowbound_zenoh::ZenohError;
+    use flowbound_zenoh::remote::Remote;
+    let run = || -> Result<String, ZenohError> {
+        if let RemoteCommand::Limit { lpm, .. } = &args.what {
+            if !(lpm.is_finite() && *lpm >= 0.0) {
+                return Err(ZenohError::Usage(format!(
+                    "the limit must be a finite number ≥ 0 l/min, got {lpm}"
+                )));
+            }
+        }
+        let remote = Remote::connect(args.connect.clone(), &args.run)?;
+        if !remote.wait_for_bridge(std::time::Duration::from_secs(10)) {
+            return Err(ZenohError::Zenoh(format!(
+                "no bridge for run `{}` reachable at {:?} within 10 s",
+                args.run, args.connect
+            )));
+        }
+        let what = match &args.what {
+            RemoteCommand::Limit { lpm, source } => {
+                remote.send_limit(*lpm, source.as_deref())?;
+                format!("supply limit {lpm} l/min")
+            }
+            RemoteCommand::Stop { reason } => {
+                remote.send_stop(reason.as_deref())?;
+                "stop request".to_string()
+            }
+        };
+        // Let the message leave before the session closes.
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        remote.close();
+        Ok(what)
+    };
+    match run() {
+        Ok(what) => {
+            println!(
+                "sent {what} to run `{}` (the bridge forwards it if it passes its guard; see its status `remote_input`)",
+                args.run
+            );
+            ExitCode::SUCCESS
+        }
+        Err(ZenohError::Usage(e)) => {
+            eprintln!("flowbound remote: {e}");
+            ExitCode::from(2)
+        }
+        Err(e) => {
+            eprintln!("flowbound remote: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let config_path = match &cli.command {
@@ -499,6 +718,8 @@ fn main() -> ExitCode {
         Command::Plan(a) => a.config.as_deref(),
         Command::CheckConfig { file } => Some(file.as_path()),
         Command::Report { target } => return report_cmd(target),
+        Command::Monitor(args) => return monitor_cmd(args),
+        Command::Remote(args) => return remote_cmd(args),
         Command::Replay(args) => return replay_cmd(args),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
@@ -517,6 +738,10 @@ fn main() -> ExitCode {
         Command::Launch(args) => match launch(args, &config, &config_text) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::from(1),
+            Err(e) if e.downcast_ref::<UsageError>().is_some() => {
+                eprintln!("flowbound: {e}");
+                return ExitCode::from(2);
+            }
             Err(e) => Err(e),
         },
         Command::MachineSim(args) => machine_sim(args, &config),
@@ -525,7 +750,11 @@ fn main() -> ExitCode {
             println!("{}: valid", file.display());
             Ok(())
         }
-        Command::PrintConfig | Command::Report { .. } | Command::Replay(_) => Ok(()),
+        Command::PrintConfig
+        | Command::Report { .. }
+        | Command::Replay(_)
+        | Command::Monitor(_)
+        | Command::Remote(_) => Ok(()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

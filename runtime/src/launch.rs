@@ -65,6 +65,57 @@ pub struct LaunchOptions {
     pub config_name: String,
     /// Write `run.mcap` (`--no-record` turns it off, for comparisons).
     pub record: bool,
+    /// Start the Zenoh bridge (`[zenoh] enabled`, `--zenoh`).
+    pub zenoh: Option<ZenohLaunch>,
+}
+
+/// The Zenoh bridge of a launch: `[zenoh]` from the configuration, with the
+/// command line's overrides.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ZenohLaunch {
+    /// The run's name in keys (`flowbound/<run name>/…`).
+    pub run_name: String,
+    /// Endpoints to connect to instead of `[zenoh] connect` (if any).
+    pub connect: Vec<String>,
+    /// Endpoints to listen on instead of `[zenoh] listen` (if any).
+    pub listen: Vec<String>,
+}
+
+/// The bridge's binary, started beside the stage binaries.
+pub const ZENOH_BRIDGE_BINARY: &str = "flowbound-zenoh-bridge";
+
+/// The bridge's name in the run (its ready marker, events, report).
+pub const ZENOH_BRIDGE_NAME: &str = "zenoh";
+
+/// The bridge's report in the run folder.
+pub const ZENOH_BRIDGE_REPORT: &str = "zenoh-bridge.json";
+
+/// Where the bridge leaves a remote stop request's reason for the report
+/// (the request itself reaches the launcher as SIGINT).
+pub const REMOTE_STOP_FILE: &str = "remote-stop.json";
+
+/// The default run name: the run folder's name, with anything a Zenoh key
+/// chunk may not hold replaced by `_`.
+pub fn default_run_name(out: &Path) -> String {
+    let name: String = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.') {
+                c
+            } else {
+                '_'
+            }
+        })
+        .take(64)
+        .collect();
+    if name.is_empty() || name.chars().all(|c| c == '.') {
+        "flowbound".into()
+    } else {
+        name
+    }
 }
 
 /// Errors that stop a launch before or while it runs.
@@ -146,6 +197,12 @@ pub struct LaunchReport {
     pub live_viewer_dropped: u64,
     /// Where the live view was served, if it was.
     pub live_addr: Option<String>,
+    /// The Zenoh bridge's own report (`zenoh-bridge.json`), if it ran.
+    pub zenoh_bridge: Option<serde_json::Value>,
+    /// How the Zenoh bridge died, if it did (the run went on without it).
+    pub zenoh_bridge_failure: Option<String>,
+    /// The reason of a remote stop request that ended the run, if one did.
+    pub remote_stop: Option<String>,
     /// The iceoryx2 prefix used (removed at the end).
     pub prefix: String,
     /// Shared-memory files left behind for the prefix after clean-up (0 expected).
@@ -411,6 +468,9 @@ struct Unit {
     ready: Vec<String>,
     /// The fault spec to pass (`--fault`), tests only.
     fault: Option<String>,
+    /// A control stage: its death stops the run. (The Zenoh bridge is not
+    /// one: its death is reported and the loop goes on.)
+    control: bool,
 }
 
 /// A started process.
@@ -419,6 +479,7 @@ struct Proc {
     ready: Vec<String>,
     child: Child,
     status: Option<ExitStatus>,
+    control: bool,
 }
 
 fn describe(status: &ExitStatus) -> String {
@@ -483,9 +544,32 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                 stage_args: x.args.clone(),
                 ready: vec![x.name.clone()],
                 fault: None,
+                control: true,
             }
         })
         .collect();
+    if let Some(z) = &opts.zenoh {
+        // First, so it is subscribed before the first frame.
+        let mut args = vec!["--run-name".to_string(), z.run_name.clone()];
+        for ep in &z.connect {
+            args.extend(["--connect".to_string(), ep.clone()]);
+        }
+        for ep in &z.listen {
+            args.extend(["--listen".to_string(), ep.clone()]);
+        }
+        units.insert(
+            0,
+            Unit {
+                name: ZENOH_BRIDGE_NAME.into(),
+                binary: dir.join(ZENOH_BRIDGE_BINARY),
+                args,
+                stage_args: Vec::new(),
+                ready: vec![ZENOH_BRIDGE_NAME.into()],
+                fault: None,
+                control: false,
+            },
+        );
+    }
     match opts.deployment {
         Deployment::Processes => {
             for id in [
@@ -510,6 +594,7 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                     stage_args: Vec::new(),
                     ready: vec![id.name().into()],
                     fault: fault_for(id.name()),
+                    control: true,
                 });
             }
         }
@@ -540,6 +625,7 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                 stage_args: Vec::new(),
                 ready: StageId::ALL.iter().map(|s| s.name().to_string()).collect(),
                 fault,
+                control: true,
             });
         }
     }
@@ -586,6 +672,7 @@ fn spawn(
         ready: unit.ready,
         child,
         status: None,
+        control: unit.control,
     })
 }
 
@@ -616,16 +703,22 @@ fn wait_ready(p: &mut Proc, out: &Path) -> Result<(), LaunchError> {
 }
 
 /// Stops every process still running: SIGTERM, then SIGKILL after 5 s.
+/// The control stages first, then the rest (the Zenoh bridge), so the
+/// bridge's last status shows how the stages ended.
 fn stop_all(procs: &mut [Proc]) {
-    // The clock first, so no new cycle starts while the others stop.
-    for p in procs.iter_mut() {
+    stop_where(procs, |p| p.control);
+    stop_where(procs, |p| !p.control);
+}
+
+fn stop_where(procs: &mut [Proc], which: impl Fn(&Proc) -> bool) {
+    for p in procs.iter_mut().filter(|p| which(p)) {
         if p.status.is_none() {
             // SAFETY: signalling our own child by pid.
             unsafe { libc::kill(p.child.id() as libc::pid_t, libc::SIGTERM) };
         }
     }
     let start = Instant::now();
-    for p in procs.iter_mut() {
+    for p in procs.iter_mut().filter(|p| which(p)) {
         while p.status.is_none() {
             match p.child.try_wait() {
                 Ok(Some(s)) => p.status = Some(s),
@@ -651,6 +744,10 @@ pub fn launch(
     std::fs::create_dir_all(out).map_err(io(out))?;
     let config_file = out.join("config.toml");
     std::fs::write(&config_file, config_text).map_err(io(&config_file))?;
+    // What an earlier run in this folder left must not be taken for ours.
+    for stale in [ZENOH_BRIDGE_REPORT, REMOTE_STOP_FILE] {
+        let _ = std::fs::remove_file(out.join(stale));
+    }
     let boom = config.boom();
     // Everything dead runs left behind (a launcher killed before it could
     // clean up), whoever ran them; live runs are not touched.
@@ -673,6 +770,7 @@ pub fn launch(
     for x in &config.stack.stage {
         let _ = std::fs::remove_file(ready_path(out, &x.name));
     }
+    let _ = std::fs::remove_file(ready_path(out, ZENOH_BRIDGE_NAME));
     let _ = flowbound_ipc::remove_shm(&prefix);
     let shm_left = flowbound_ipc::list_shm(&prefix)
         .map(|v| v.len())
@@ -718,6 +816,7 @@ fn run_stack(
     let mut failure: Option<String> = None;
     let mut stopped_by_signal: Option<i32> = None;
     let mut stop_reason_after: Option<Instant> = None;
+    let mut zenoh_failure: Option<String> = None;
     loop {
         recorder.poll(Duration::from_millis(20), opts.duration_s.is_some())?;
         if signals::stop_requested() {
@@ -725,9 +824,27 @@ fn run_stack(
             stopped_by_signal = Some(signals::last_signal());
             break;
         }
+        // The bridge is off the control path: its death is reported, and
+        // the run goes on without it.
+        for p in procs
+            .iter_mut()
+            .filter(|p| !p.control && p.status.is_none())
+        {
+            if let Ok(Some(status)) = p.child.try_wait() {
+                p.status = Some(status);
+                let what = format!("the Zenoh bridge {}", describe(&status));
+                eprintln!("flowbound: {what}: the control loop goes on without it");
+                recorder.event(
+                    Level::Warning,
+                    &p.name,
+                    format!("{what}: the control loop goes on without it"),
+                );
+                zenoh_failure = Some(what);
+            }
+        }
         // A stage that ends on its own has failed: none of them should.
         if failure.is_none() {
-            for p in procs.iter_mut() {
+            for p in procs.iter_mut().filter(|p| p.control) {
                 if let Ok(Some(status)) = p.child.try_wait() {
                     p.status = Some(status);
                     let what = format!("stage {} {}", p.name, describe(&status));
@@ -753,8 +870,13 @@ fn run_stack(
             break;
         }
     }
+    let remote_stop = remote_stop_reason(out);
     let why = match (&failure, stopped_by_signal) {
         (Some(f), _) => format!("stopping the stack: {f}"),
+        (None, Some(_)) if remote_stop.is_some() => format!(
+            "stopping the stack: remote stop request over Zenoh ({})",
+            remote_stop.as_deref().unwrap_or_default()
+        ),
         (None, Some(sig)) => format!("stopping the stack: signal {sig}"),
         (None, None) if opts.duration_s.is_some() => "stopping the stack: duration reached".into(),
         (None, None) => "stopping the stack: path complete".into(),
@@ -792,7 +914,7 @@ fn run_stack(
             }
         }
     }
-    for p in &procs {
+    for p in procs.iter().filter(|p| p.control) {
         if let Some(status) = &p.status {
             if !status.success() && failure.is_none() {
                 failure = Some(format!("stage {} {}", p.name, describe(status)));
@@ -892,9 +1014,27 @@ fn run_stack(
         recorder_cpu_s,
         live_viewer_dropped,
         live_addr,
+        zenoh_bridge: std::fs::read_to_string(out.join(ZENOH_BRIDGE_REPORT))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok()),
+        zenoh_bridge_failure: zenoh_failure,
+        remote_stop,
         prefix: String::new(),
         shm_left: 0,
     })
+}
+
+/// The reason of a remote stop request the Zenoh bridge delivered, if it
+/// did ([`REMOTE_STOP_FILE`]).
+fn remote_stop_reason(out: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(out.join(REMOTE_STOP_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some(
+        v["reason"]
+            .as_str()
+            .unwrap_or("no reason given")
+            .to_string(),
+    )
 }
 
 /// Moves the launcher (recorder, status line, report) off the CPUs the

@@ -41,8 +41,7 @@ use crate::keys;
 use crate::session::Network;
 use crate::status::{DeadlineTracker, RunState, Status, TopicLatency, finite};
 
-/// The bridge's name in the run (its ready marker, its report, messages).
-pub const NAME: &str = "zenoh";
+use flowbound_runtime::launch::{REMOTE_STOP_FILE, ZENOH_BRIDGE_NAME as NAME, ZENOH_BRIDGE_REPORT};
 
 /// Receive buffer per topic: a second of messages.
 const BUFFER: usize = flowbound_ipc::MAX_BUFFER;
@@ -65,7 +64,8 @@ pub struct BridgeOptions {
     pub supervisor: Option<u32>,
 }
 
-/// `zenoh-bridge.json`, written when the bridge stops.
+/// The bridge's report ([`ZENOH_BRIDGE_REPORT`] in the run folder), written
+/// when it stops; the launcher folds it into `report.json`.
 #[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq)]
 pub struct BridgeReport {
     /// The run name in keys.
@@ -101,7 +101,7 @@ pub struct BridgeReport {
 /// The remote stop request's file in the run folder, for the launcher's
 /// report (the request itself is the SIGINT).
 pub fn stop_request_path(out: &Path) -> PathBuf {
-    out.join("remote-stop.json")
+    out.join(REMOTE_STOP_FILE)
 }
 
 /// The configured pump limit a remote limit may not exceed, l/min: the
@@ -552,7 +552,7 @@ pub fn run(
     report.cpu_s = process_cpu_s() - cpu_start;
     report.cpu_percent_of_one_core = 100.0 * report.cpu_s / report.wall_s.max(1e-9);
     report.ended = ended;
-    let path = opts.out.join("zenoh-bridge.json");
+    let path = opts.out.join(ZENOH_BRIDGE_REPORT);
     let text = serde_json::to_string_pretty(&report).expect("report serializes");
     std::fs::write(&path, text + "\n").map_err(|source| ZenohError::Io { path, source })?;
     Ok(report)

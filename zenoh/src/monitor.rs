@@ -279,7 +279,7 @@ fn render(run: &str, v: &View) -> String {
                     None => "–",
                 }
             );
-            for row in &st.latency_1s {
+            for row in st.latency_1s.iter().filter(|r| r.count > 0) {
                 t += &format!(
                     "  latency   {:<17} p50 {:>7.1} µs  p99 {:>7.1} µs  max {:>8.1} µs (last s)\n",
                     row.topic, row.p50_us, row.p99_us, row.max_us
