@@ -214,3 +214,40 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
     let after = std::fs::read_to_string(dir.join("summary.json")).unwrap();
     assert_eq!(before, after, "report rebuilds summary.json exactly");
 }
+
+/// The trace of `flowbound simulate --mode scaled` (the embedded default,
+/// or `config`), simulated into `dir`.
+pub fn simulated_trace(dir: &std::path::Path, config: Option<&std::path::Path>) -> Vec<TraceRow> {
+    let mut args = vec![
+        "simulate".to_string(),
+        "--mode".into(),
+        "scaled".into(),
+        "--out".into(),
+        dir.to_str().unwrap().into(),
+    ];
+    if let Some(c) = config {
+        args.extend(["--config".into(), c.to_str().unwrap().into()]);
+    }
+    let o = flowbound().args(&args).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    trace(&dir.join("scaled"))
+}
+
+/// Asserts that `rows` equal `reference` row for row before `until` (a
+/// launch's first missed tick: timing decides after it); returns how many
+/// rows were compared.
+pub fn assert_equal_before(rows: &[TraceRow], reference: &[TraceRow], until: Option<u64>) -> usize {
+    let limit = until.unwrap_or(u64::MAX);
+    let mut n = 0;
+    for (a, b) in rows.iter().filter(|r| r.tick < limit).zip(reference) {
+        assert_eq!(a, b, "tick {} differs from the offline simulation", a.tick);
+        n += 1;
+    }
+    n
+}
+
+/// A loopback TCP endpoint on a port free a moment ago (for a Zenoh listener).
+pub fn free_endpoint() -> String {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    format!("tcp/{}", l.local_addr().unwrap())
+}

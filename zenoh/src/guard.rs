@@ -132,12 +132,20 @@ struct StopPayload {
     reason: Option<String>,
 }
 
+/// Whether `payload` is at most [`MAX_PAYLOAD`] bytes of a JSON object.
+/// (serde would also read a struct from an array: `[60]` is no limit.)
+fn object_sized(payload: &[u8]) -> Result<(), Rejection> {
+    let first = payload.iter().find(|b| !b.is_ascii_whitespace());
+    if payload.len() > MAX_PAYLOAD || first != Some(&b'{') {
+        return Err(Rejection::Malformed);
+    }
+    Ok(())
+}
+
 /// Parses a `supply_limit` payload into l/min, checking only its form and
 /// value (not the pump limit or the rate).
 pub fn parse_limit_lpm(payload: &[u8]) -> Result<f64, Rejection> {
-    if payload.len() > MAX_PAYLOAD {
-        return Err(Rejection::Malformed);
-    }
+    object_sized(payload)?;
     let p: LimitPayload = serde_json::from_slice(payload).map_err(|_| Rejection::Malformed)?;
     let v = match p.limit_lpm {
         Number::Finite(v) => v,
@@ -157,9 +165,7 @@ pub fn parse_limit_lpm(payload: &[u8]) -> Result<f64, Rejection> {
 
 /// Parses a `stop` payload into its reason (if it gave one).
 pub fn parse_stop(payload: &[u8]) -> Result<Option<String>, Rejection> {
-    if payload.len() > MAX_PAYLOAD {
-        return Err(Rejection::Malformed);
-    }
+    object_sized(payload)?;
     let p: StopPayload = serde_json::from_slice(payload).map_err(|_| Rejection::Malformed)?;
     Ok(p.reason)
 }
@@ -248,6 +254,8 @@ mod tests {
             br#"{"limit_lpm": 90, "extra": 1}"#,
             br#"{"limit_lpm": null}"#,
             br#"{"limit_lpm": 1e999}"#,
+            b"[90]",
+            br#"[90, "site"]"#,
             b"\xff\xfe",
         ] {
             assert_eq!(
@@ -273,6 +281,7 @@ mod tests {
             Ok(Some("shift end".into()))
         );
         assert_eq!(parse_stop(b"stop"), Err(Rejection::Malformed));
+        assert_eq!(parse_stop(b"[]"), Err(Rejection::Malformed));
         assert_eq!(parse_stop(br#"{"why": 1}"#), Err(Rejection::Malformed));
     }
 

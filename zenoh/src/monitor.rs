@@ -102,12 +102,12 @@ pub fn monitor(
     tty: bool,
     stop: &dyn Fn() -> bool,
 ) -> Result<MonitorEnd, ZenohError> {
-    let session = Network::connecting(opts.connect.clone()).open()?;
-    let run_chunk = opts.run.clone().unwrap_or_else(|| "*".into());
     if let Some(r) = &opts.run {
         flowbound_model::config::check_run_name(r, false)
             .map_err(|p| ZenohError::Usage(format!("run name: {p}")))?;
     }
+    let session = Network::connecting(opts.connect.clone()).open()?;
+    let run_chunk = opts.run.clone().unwrap_or_else(|| "*".into());
     let view = Arc::new(Mutex::new(View {
         run: opts.run.clone(),
         ..Default::default()

@@ -1,0 +1,484 @@
+//! The Zenoh bridge with the real binaries, on this machine's loopback: a
+//! launch with the bridge on publishes its topics (exactly the recording's
+//! messages) to a separate Zenoh client and to `flowbound monitor`, which
+//! exits when the run ends; a remote supply limit bounds the commanded flow
+//! within 3 periods of being sent; 10⁵ invalid remote messages are all
+//! counted and dropped while the run completes as the offline simulation
+//! does; and a bridge killed mid-run is reported while the loop completes
+//! its path.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::process::{Child, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use common::{
+    TempDir, assert_clean, assert_equal_before, find_processes, free_endpoint, launch_cmd, report,
+    serial, simulated_trace, trace, valve_commands, wait_for,
+};
+use flowbound_messages::{JointState, PathProgress};
+use flowbound_record::json;
+use flowbound_zenoh::remote::Remote;
+use flowbound_zenoh::status::{RunState, Status};
+use zenoh::Wait;
+
+/// Every sample a test client received, by topic, in arrival order.
+type Received = Arc<Mutex<BTreeMap<String, Vec<Vec<u8>>>>>;
+
+/// A launch with the bridge listening on a fresh loopback port.
+struct Run {
+    dir: TempDir,
+    endpoint: String,
+    child: Child,
+}
+
+impl Run {
+    fn start(tag: &str, extra: &[&str]) -> Run {
+        let dir = TempDir::new(tag);
+        let endpoint = free_endpoint();
+        let mut args = vec!["--zenoh-listen", endpoint.as_str()];
+        args.extend_from_slice(extra);
+        let child = launch_cmd(&dir.join("run"), &args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        Run {
+            dir,
+            endpoint,
+            child,
+        }
+    }
+
+    fn out(&self) -> std::path::PathBuf {
+        self.dir.join("run")
+    }
+
+    /// A client of the run's bridge, once the bridge is up.
+    fn client(&self) -> Remote {
+        let remote = Remote::connect(vec![self.endpoint.clone()], "run").unwrap();
+        assert!(
+            remote.wait_for_bridge(Duration::from_secs(20)),
+            "the bridge came up"
+        );
+        remote
+    }
+
+    /// Waits for the launch to end; its report.
+    fn finish(self) -> (serde_json::Value, TempDir) {
+        let o = self.child.wait_with_output().unwrap();
+        assert!(
+            o.status.success(),
+            "launch: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let r = report(&self.dir.join("run"));
+        assert_clean(&r);
+        (r, self.dir)
+    }
+}
+
+/// Subscribes to every topic of run `run`, storing what arrives.
+fn collect(remote: &Remote) -> (Received, zenoh::pubsub::Subscriber<()>) {
+    let got: Received = Arc::default();
+    let g = got.clone();
+    let sub = remote
+        .session()
+        .declare_subscriber("flowbound/run/*")
+        .callback(move |s: zenoh::sample::Sample| {
+            let topic = s
+                .key_expr()
+                .as_str()
+                .rsplit('/')
+                .next()
+                .unwrap()
+                .to_string();
+            g.lock()
+                .unwrap()
+                .entry(topic)
+                .or_default()
+                .push(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .unwrap();
+    (got, sub)
+}
+
+fn statuses(got: &Received) -> Vec<Status> {
+    got.lock()
+        .unwrap()
+        .get("status")
+        .map(|v| {
+            v.iter()
+                .map(|b| serde_json::from_slice::<Status>(b).expect("status decodes"))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Equal but for the l/min ↔ m³/s round trip.
+fn same(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * b.abs()
+}
+
+fn newest_tick(got: &Received) -> Option<u64> {
+    let g = got.lock().unwrap();
+    let last = g.get("joint_state")?.last()?;
+    Some(json::decode::<JointState>(last).unwrap().header.tick)
+}
+
+#[test]
+fn the_bridge_publishes_the_recorded_messages_and_monitor_follows_the_run_to_its_end() {
+    let _serial = serial();
+    let run = Run::start("zenoh-topics", &[]);
+    let endpoint = run.endpoint.clone();
+    let remote = run.client();
+    let (got, _sub) = collect(&remote);
+    let monitor = common::flowbound()
+        .args([
+            "monitor",
+            "--connect",
+            &run.endpoint,
+            "--refresh-hz",
+            "2",
+            "run",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (r, dir) = run.finish();
+    let m = monitor.wait_with_output().unwrap();
+    let screen = String::from_utf8_lossy(&m.stdout);
+    assert!(
+        m.status.success(),
+        "monitor exits 0 when the run ends: {screen}\n{}",
+        String::from_utf8_lossy(&m.stderr)
+    );
+    for what in ["s_dot", "l/min", "missed deadlines", "p99", "ended"] {
+        assert!(screen.contains(what), "the monitor shows {what}: {screen}");
+    }
+    assert_eq!(r["completed"], true);
+    assert!(r["zenoh_bridge_failure"].is_null());
+    let bridge = &r["zenoh_bridge"];
+    assert_eq!(bridge["listen"][0], endpoint.as_str());
+    assert_eq!(bridge["remote_input"]["limits_accepted"], 0);
+    assert!(bridge["published"]["status"].as_u64().unwrap() >= 15);
+    std::thread::sleep(Duration::from_millis(200));
+    remote.close();
+
+    let out = dir.join("run");
+    let rows = trace(&out);
+    let by_tick: BTreeMap<u64, &flowbound::trace::TraceRow> =
+        rows.iter().map(|r| (r.tick, r)).collect();
+    let got = got.lock().unwrap();
+    // The default topics, at about 50 Hz over a ~21 s run.
+    let seconds = rows.len() as f64 / 1000.0;
+    for topic in [
+        "joint_state",
+        "path_progress",
+        "flow_diagnostics",
+        "valve_command",
+    ] {
+        let n = got.get(topic).map(Vec::len).unwrap_or(0);
+        assert!(
+            n as f64 >= 40.0 * seconds,
+            "{topic}: {n} messages in {seconds} s"
+        );
+    }
+    // Each message is exactly the recording's: same decoding, same bits.
+    let mut checked = 0;
+    for bytes in &got["joint_state"] {
+        let m: JointState = json::decode(bytes).unwrap();
+        if let Some(row) = by_tick.get(&m.header.tick) {
+            assert_eq!(m.q, row.q, "tick {}", m.header.tick);
+            checked += 1;
+        }
+    }
+    assert!(checked >= 500, "{checked} joint states matched the trace");
+    let last: PathProgress = json::decode(got["path_progress"].last().unwrap()).unwrap();
+    assert_eq!(
+        last.complete, 1,
+        "the last progress published shows the path complete"
+    );
+    drop(got);
+}
+
+#[test]
+fn a_remote_supply_limit_bounds_the_commanded_flow_within_3_periods() {
+    let _serial = serial();
+    // The embedded path commands the full 120 l/min from 6 s to 9 s.
+    let reference_dir = TempDir::new("zenoh-limit-ref");
+    let reference = simulated_trace(&reference_dir.0, None);
+    const LIMIT_LPM: f64 = 60.0;
+    let mut last_failure = String::new();
+    // The 3-period bound is a timing claim on a shared 2-core machine: a
+    // run whose loop missed deadlines around the limit is tried again.
+    for attempt in 0..3 {
+        let run = Run::start(&format!("zenoh-limit-{attempt}"), &["--duration", "10"]);
+        let remote = run.client();
+        let (got, _sub) = collect(&remote);
+        wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 6000)).expect("the run reached 6 s");
+        let sent_ns = flowbound_sys::clock::monotonic_ns();
+        remote.send_limit(LIMIT_LPM, Some("test")).unwrap();
+        let (r, dir) = run.finish();
+        remote.close();
+        let out = dir.join("run");
+        let limits = std::fs::read_to_string(out.join("supply_limits.csv")).unwrap();
+        let forwarded: Vec<Vec<String>> = limits
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(str::to_string).collect())
+            .collect();
+        assert_eq!(forwarded.len(), 1, "one limit forwarded: {limits}");
+        assert_eq!(forwarded[0][3].parse::<f64>().unwrap(), LIMIT_LPM);
+        let forwarded_ns: u64 = forwarded[0][2].parse().unwrap();
+        let tick: u64 = forwarded[0][0].parse().unwrap();
+        assert_eq!(r["supply_limits"], 1);
+        assert_eq!(r["zenoh_bridge"]["limits_forwarded"], 1);
+        assert_eq!(r["zenoh_bridge"]["remote_input"]["limits_accepted"], 1);
+        let rows = trace(&out);
+        // Before the limit the run is the offline simulation (up to a miss).
+        let first_miss = r["first_missed_tick"].as_u64().map(|m| m.min(tick));
+        let matched = assert_equal_before(&rows, &reference, first_miss.or(Some(tick)));
+        if matched <= 100 {
+            last_failure = format!(
+                "only {matched} rows to compare (first missed tick {:?}, limit at {tick})",
+                r["first_missed_tick"]
+            );
+            continue;
+        }
+        // The new limit is in force from 3 periods after the bridge got it
+        // at the latest, and bounds every command from then on.
+        for row in rows.iter().filter(|row| row.tick >= tick + 3) {
+            assert!(same(row.pump_limit_lpm, LIMIT_LPM), "tick {}", row.tick);
+            assert!(
+                row.flow_cmd_total_lpm <= LIMIT_LPM * (1.0 + 1e-9),
+                "tick {}",
+                row.tick
+            );
+        }
+        // ... where the offline run commanded more: the limit did something.
+        assert!(
+            reference.iter().any(|row| row.tick >= tick + 3
+                && row.tick < 9000
+                && row.flow_cmd_total_lpm > 100.0)
+        );
+        // From the remote send: every valve command published 3 periods
+        // after it went out came from a flow bounded by the new limit.
+        let valves = valve_commands(&out);
+        let by_tick: BTreeMap<u64, &flowbound::trace::TraceRow> =
+            rows.iter().map(|r| (r.tick, r)).collect();
+        let deadline_ns = sent_ns + 3_000_000;
+        let late: Vec<u64> = valves
+            .iter()
+            .filter(|(_, published_ns, valid, _)| *valid == 1 && *published_ns >= deadline_ns)
+            .filter_map(|(t, ..)| by_tick.get(t))
+            .filter(|row| !same(row.pump_limit_lpm, LIMIT_LPM))
+            .map(|row| row.tick)
+            .collect();
+        eprintln!(
+            "attempt {attempt}: remote send → bridge forward {:.0} µs, forwarded at tick {tick}",
+            (forwarded_ns as f64 - sent_ns as f64) / 1e3
+        );
+        let misses_near = r["first_missed_tick"]
+            .as_u64()
+            .is_some_and(|m| m + 100 >= tick && m <= tick + 3);
+        if late.is_empty() {
+            return;
+        }
+        last_failure = format!(
+            "commands published ≥ 3 ms after the send still under the old limit at ticks {late:?} (forward took {} µs)",
+            (forwarded_ns as f64 - sent_ns as f64) / 1e3
+        );
+        assert!(
+            misses_near || attempt < 2,
+            "{last_failure}, without a missed deadline to explain it"
+        );
+    }
+    panic!("{last_failure}");
+}
+
+#[test]
+fn invalid_remote_input_is_counted_and_dropped_and_the_run_is_unaffected() {
+    let _serial = serial();
+    let reference_dir = TempDir::new("zenoh-flood-ref");
+    let reference = simulated_trace(&reference_dir.0, None);
+    let run = Run::start("zenoh-flood", &[]);
+    let remote = run.client();
+    let (got, _sub) = collect(&remote);
+    // 10⁵ invalid messages of every kind, and a burst of 2000 valid limits
+    // at the configured 120 l/min (they lower nothing) that the rate limit
+    // must mostly drop.
+    let invalid: [&[u8]; 10] = [
+        b"",
+        b"not json",
+        b"{\"limit_lpm\": \"NaN\"}",
+        b"{\"limit_lpm\": \"Infinity\"}",
+        b"{\"limit_lpm\": -1}",
+        b"{\"limit_lpm\": 120.001}",
+        b"{\"limit_lpm\": 1e308}",
+        b"{\"limit\": 60}",
+        b"{\"limit_lpm\": 60, \"force\": true}",
+        b"[60]",
+    ];
+    const INVALID: usize = 100_000;
+    for i in 0..INVALID {
+        remote
+            .send_raw("supply_limit", invalid[i % invalid.len()])
+            .unwrap();
+    }
+    const VALID: usize = 2000;
+    for _ in 0..VALID {
+        remote.send_limit(120.0, Some("flood")).unwrap();
+    }
+    // Malformed stop requests must not stop anything either.
+    for _ in 0..100 {
+        remote.send_raw("stop", b"please stop").unwrap();
+    }
+    let total = (INVALID + VALID + 100) as u64;
+    let seen = wait_for(60.0, || {
+        statuses(&got)
+            .last()
+            .filter(|s| s.remote_input.received() >= total)
+            .cloned()
+    });
+    let (r, dir) = run.finish();
+    remote.close();
+    let counts = seen
+        .expect("the bridge looked at every message")
+        .remote_input;
+    assert_eq!(counts.received(), total);
+    assert_eq!(counts.stops_accepted, 0);
+    assert_eq!(counts.malformed, 10_000 * 5 + 100, "{counts:?}");
+    assert_eq!(counts.non_finite, 20_000, "{counts:?}");
+    assert_eq!(counts.negative, 10_000, "{counts:?}");
+    assert_eq!(counts.above_pump_limit, 20_000, "{counts:?}");
+    assert!(
+        counts.limits_accepted >= 10 && counts.limits_accepted < 200,
+        "the rate limit (10/s) let through {}",
+        counts.limits_accepted
+    );
+    assert_eq!(
+        counts.limits_accepted + counts.rate_limited,
+        VALID as u64,
+        "{counts:?}"
+    );
+    // Only the accepted limits reached the stack, each at 120 l/min.
+    assert_eq!(r["supply_limits"], counts.limits_accepted);
+    assert_eq!(
+        r["zenoh_bridge"]["remote_input"],
+        serde_json::to_value(counts).unwrap()
+    );
+    assert!(r["stopped_by_signal"].is_null() && r["remote_stop"].is_null());
+    assert_eq!(r["completed"], true);
+    let rows = trace(&dir.join("run"));
+    for row in &rows {
+        assert!(same(row.pump_limit_lpm, 120.0), "tick {}", row.tick);
+        assert!(row.flow_cmd_total_lpm <= 120.0 * (1.0 + 1e-9));
+    }
+    let matched = assert_equal_before(&rows, &reference, r["first_missed_tick"].as_u64());
+    eprintln!(
+        "matched {matched} of {} rows of the offline simulation (first missed tick {:?})",
+        reference.len(),
+        r["first_missed_tick"]
+    );
+    assert!(matched >= 100);
+}
+
+#[test]
+fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
+    let _serial = serial();
+    let run = Run::start("zenoh-kill", &[]);
+    let remote = run.client();
+    let (got, _sub) = collect(&remote);
+    let monitor = common::flowbound()
+        .args(["monitor", "--connect", &run.endpoint, "run"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 3000)).expect("the run reached 3 s");
+    let out = run.out();
+    let pids = find_processes(&["flowbound-zenoh-bridge", out.to_str().unwrap()]);
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    // SAFETY: killing the bridge process found above.
+    unsafe { libc::kill(pids[0], libc::SIGKILL) };
+    let m = monitor.wait_with_output().unwrap();
+    assert_eq!(
+        m.status.code(),
+        Some(1),
+        "the monitor reports the lost bridge: {}",
+        String::from_utf8_lossy(&m.stderr)
+    );
+    assert!(String::from_utf8_lossy(&m.stderr).contains("went away"));
+    let (r, dir) = run.finish();
+    remote.close();
+    assert_eq!(r["completed"], true, "the loop completed its path");
+    assert!(r["failure"].is_null(), "{}", r["failure"]);
+    let why = r["zenoh_bridge_failure"].as_str().unwrap();
+    assert!(why.contains("signal 9"), "{why}");
+    let rows = trace(&dir.join("run"));
+    // The rows reach the end of the path (each row's `s` is its demand's,
+    // one step short of the end on the last).
+    assert!(rows.last().unwrap().s >= 18.0 - 0.01, "{:?}", rows.last());
+    let last = statuses(&got);
+    assert!(
+        last.iter().all(|s| s.state == RunState::Running),
+        "a killed bridge sent no last status"
+    );
+}
+
+#[test]
+fn bad_zenoh_settings_exit_2_naming_the_flag_or_key() {
+    let dir = TempDir::new("zenoh-bad");
+    let o = common::run(&[
+        "launch",
+        "--out",
+        dir.join("r").to_str().unwrap(),
+        "--zenoh",
+        "udp/127.0.0.1:7447",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--zenoh") && err.contains("udp/127.0.0.1:7447"),
+        "{err}"
+    );
+    let config = dir.join("client.toml");
+    std::fs::write(
+        &config,
+        common::default_config_with("mode = \"peer\"", "mode = \"client\""),
+    )
+    .unwrap();
+    let o = common::run(&["check-config", config.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("client.toml") && err.contains("zenoh.connect"),
+        "{err}"
+    );
+    let o = common::run(&["remote", "--run", "x", "limit", "NaN"]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = common::run(&[
+        "monitor",
+        "--connect",
+        "tcp/127.0.0.1:1",
+        "--wait",
+        "1",
+        "a/b",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
