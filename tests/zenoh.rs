@@ -162,6 +162,10 @@ fn the_bridge_publishes_the_recorded_messages_and_monitor_follows_the_run_to_its
     }
     assert_eq!(r["completed"], true);
     assert!(r["zenoh_bridge_failure"].is_null());
+    // One more subscriber on every topic costs the stages no allocation.
+    for stage in ["plant", "sensing", "ik", "flow", "valve"] {
+        assert_eq!(r["stages"][stage]["steady_state_allocations"], 0, "{stage}");
+    }
     let bridge = &r["zenoh_bridge"];
     assert_eq!(bridge["listen"][0], endpoint.as_str());
     assert_eq!(bridge["remote_input"]["limits_accepted"], 0);

@@ -1070,7 +1070,7 @@ fn keep_off_rt_cpus(config: &Config) {
 }
 
 /// User + system CPU time of `who` (RUSAGE_SELF or RUSAGE_CHILDREN), s.
-fn cpu_seconds(who: libc::c_int) -> f64 {
+pub fn cpu_seconds(who: libc::c_int) -> f64 {
     // SAFETY: getrusage fills the struct we own.
     let mut u: libc::rusage = unsafe { std::mem::zeroed() };
     unsafe { libc::getrusage(who, &mut u) };

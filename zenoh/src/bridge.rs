@@ -322,13 +322,9 @@ fn current_monotonic_ns() -> u64 {
     flowbound_sys::clock::monotonic_ns()
 }
 
-/// Process CPU time (all threads), s.
+/// Process CPU time (all threads, Zenoh's too), s.
 fn process_cpu_s() -> f64 {
-    // SAFETY: getrusage fills the struct we own.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
-    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
-    t(u.ru_utime) + t(u.ru_stime)
+    flowbound_runtime::launch::cpu_seconds(libc::RUSAGE_SELF)
 }
 
 fn declare(session: &zenoh::Session, run: &str, topic: &'static str) -> Result<Outlet, ZenohError> {
