@@ -5,7 +5,9 @@ Run from the repository root after `cargo build --release`:
 
     python3 benches/zenoh.py [--pairs 3] [--seconds 10] [--pin CPU]
 
-Alternating pairs of `flowbound launch --rt --no-record --duration S`:
+Pairs of `flowbound launch --rt --no-record --duration S`, the order
+alternating from pair to pair (off-on, on-off, …) so a drift of the host
+cancels out:
   off: no bridge
   on:  `--zenoh-listen tcp/127.0.0.1:PORT` (the default topics at 50 Hz,
        status at 1 Hz) with one subscriber, `flowbound monitor`, on every
@@ -68,8 +70,12 @@ def main():
     ratios, pcts = [], []
     with hold_cpu_dma_latency():
         for k in range(a.pairs):
-            off = launch(a.seconds, cfg, False)
-            on = launch(a.seconds, cfg, True)
+            if k % 2 == 0:
+                off = launch(a.seconds, cfg, False)
+                on = launch(a.seconds, cfg, True)
+            else:
+                on = launch(a.seconds, cfg, True)
+                off = launch(a.seconds, cfg, False)
             ratio = on["p99_us"] / off["p99_us"]
             ratios.append(ratio)
             pcts.append(on["bridge_pct"])

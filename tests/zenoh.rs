@@ -313,6 +313,9 @@ fn invalid_remote_input_is_counted_and_dropped_and_the_run_is_unaffected() {
     let run = Run::start("zenoh-flood", &[]);
     let remote = run.client();
     let (got, _sub) = collect(&remote);
+    // Flood a running loop (the flood itself costs CPU on these two cores:
+    // from its start, timing may make the run miss deadlines).
+    wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 1000)).expect("the run reached 1 s");
     // 10⁵ invalid messages of every kind, and a burst of 2000 valid limits
     // at the configured 120 l/min (they lower nothing) that the rate limit
     // must mostly drop.

@@ -475,7 +475,9 @@ pub fn run(
                 deliver_stop(opts, reason.as_deref(), &mut report);
                 continue;
             }
-            Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {}
+            Err(RecvTimeoutError::Timeout) => {}
+            // Only if Zenoh dropped both subscriptions: keep bridging out.
+            Err(RecvTimeoutError::Disconnected) => std::thread::sleep(wait),
         }
         taps.drain(true, every, &mut text)?;
         let now = Instant::now();
