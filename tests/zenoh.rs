@@ -221,7 +221,11 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_within_3_periods() {
     // The 3-period bound is a timing claim on a shared 2-core machine: a
     // run whose loop missed deadlines around the limit is tried again.
     for attempt in 0..3 {
-        let run = Run::start(&format!("zenoh-limit-{attempt}"), &["--duration", "10"]);
+        // Lockstep: one thread runs the chain, reading the live limit each period.
+        let run = Run::start(
+            &format!("zenoh-limit-{attempt}"),
+            &["--duration", "10", "--deployment", "lockstep"],
+        );
         let remote = run.client();
         let (got, _sub) = collect(&remote);
         wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 6000)).expect("the run reached 6 s");
@@ -241,6 +245,7 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_within_3_periods() {
         let forwarded_ns: u64 = forwarded[0][2].parse().unwrap();
         let tick: u64 = forwarded[0][0].parse().unwrap();
         assert_eq!(r["supply_limits"], 1);
+        assert_eq!(r["deployment"], "lockstep");
         assert_eq!(r["zenoh_bridge"]["limits_forwarded"], 1);
         assert_eq!(r["zenoh_bridge"]["remote_input"]["limits_accepted"], 1);
         let rows = trace(&out);
@@ -398,7 +403,9 @@ fn invalid_remote_input_is_counted_and_dropped_and_the_run_is_unaffected() {
 #[test]
 fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
     let _serial = serial();
-    let run = Run::start("zenoh-kill", &[]);
+    // The threads deployment: the bridge is a process of its own whatever
+    // the stages' deployment.
+    let run = Run::start("zenoh-kill", &["--deployment", "threads"]);
     let remote = run.client();
     let (got, _sub) = collect(&remote);
     let monitor = common::flowbound()
@@ -425,6 +432,7 @@ fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
     remote.close();
     assert_eq!(r["completed"], true, "the loop completed its path");
     assert!(r["failure"].is_null(), "{}", r["failure"]);
+    assert_eq!(r["deployment"], "threads");
     let why = r["zenoh_bridge_failure"].as_str().unwrap();
     assert!(why.contains("signal 9"), "{why}");
     let rows = trace(&dir.join("run"));
