@@ -274,14 +274,17 @@ fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
     let stall = Duration::from_millis(60);
     // The host adds stalls of its own on this shared machine: a few tries for
     // a window in which it kept quiet (as the equivalence tests do).
+    // A noisy spell can last several runs (a CI rehearsal once saw 119,
+    // 369 and 353 misses in a row), so up to six tries, a pause between.
     let mut tries = Vec::new();
     let skip = loop {
         let r = stalled_run("skip", stall);
         let missed = r["missed_deadlines"].as_u64().unwrap();
         tries.push(missed);
-        if missed < 30 || tries.len() == 3 {
+        if missed < 30 || tries.len() == 6 {
             break r;
         }
+        std::thread::sleep(Duration::from_secs(2));
     };
     let plant = &skip["stages"]["plant"];
     let skipped = plant["skipped_periods"].as_u64().unwrap();
