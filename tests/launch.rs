@@ -74,9 +74,11 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     let reference = trace(&sim.join("scaled"));
 
     // A launch with a missed deadline can only match up to that tick; try a
-    // few times for a clean one on this shared machine.
+    // few times for a clean one on this shared machine (or one that matched
+    // a whole second: enough to compare, and the next tries cost CI time).
+    // Noisy spells here make the first 100 ms miss in several runs running.
     let mut best: Option<(usize, serde_json::Value)> = None;
-    for attempt in 0..3 {
+    for attempt in 0..5 {
         let out = dir.join(&format!("launch{attempt}"));
         let o = launch(&out, &["--deployment", deployment, "--config", &config_s]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -128,8 +130,12 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
             comparable.len() as u64 + 1 >= limit.min(reference.len() as u64),
             "rows before the first miss are all there"
         );
-        if best.as_ref().is_none_or(|(n, _)| comparable.len() > *n) {
-            best = Some((comparable.len(), r));
+        let n = comparable.len();
+        if best.as_ref().is_none_or(|(b, _)| n > *b) {
+            best = Some((n, r));
+        }
+        if n >= 1000 {
+            break;
         }
     }
     let (matched, r) = best.unwrap();

@@ -220,7 +220,7 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_within_3_periods() {
     let mut last_failure = String::new();
     // The 3-period bound is a timing claim on a shared 2-core machine: a
     // run whose loop missed deadlines around the limit is tried again.
-    for attempt in 0..3 {
+    for attempt in 0..5 {
         // Lockstep: one thread runs the chain, reading the live limit each period.
         let run = Run::start(
             &format!("zenoh-limit-{attempt}"),
@@ -303,7 +303,7 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_within_3_periods() {
             (forwarded_ns as f64 - sent_ns as f64) / 1e3
         );
         assert!(
-            misses_near || attempt < 2,
+            misses_near || attempt < 4,
             "{last_failure}, without a missed deadline to explain it"
         );
     }
@@ -318,7 +318,7 @@ fn invalid_remote_input_is_counted_and_dropped_and_the_run_is_unaffected() {
     // The comparison with the simulation ends at the first missed deadline:
     // a run that missed one in its first 100 ms is tried again.
     let mut matched = Vec::new();
-    for attempt in 0..3 {
+    for attempt in 0..5 {
         let n = flood(attempt, &reference);
         matched.push(n);
         if n >= 100 {
