@@ -438,6 +438,13 @@ pub fn run(
         connect: net.connect.clone(),
         ..Default::default()
     };
+    let run_info = RunInfo {
+        run: run_name,
+        started,
+        cpu_start,
+        end_s: boom.path.end_s(),
+        configured_lpm,
+    };
     let mut text = String::with_capacity(1024);
     let mut stats = SendStats::default();
     let ended = loop {
@@ -496,19 +503,13 @@ pub fn run(
                 next_status = now + Duration::from_secs(1);
             }
             if let Some(o) = status_out.as_mut() {
+                let counts = guard.lock().expect("guard").counts();
                 let s = status(
-                    &StatusInputs {
-                        run: run_name,
-                        state: RunState::Running,
-                        reason: None,
-                        started,
-                        cpu_start,
-                        end_s: boom.path.end_s(),
-                        configured_lpm,
-                        remote_lpm: report.last_remote_limit_lpm,
-                        counts: guard.lock().expect("guard").counts(),
-                        published: taps.published(),
-                    },
+                    &run_info,
+                    RunState::Running,
+                    None,
+                    &report,
+                    counts,
                     &mut taps,
                 );
                 let text = serde_json::to_string(&s).expect("status serializes");
@@ -521,19 +522,13 @@ pub fn run(
     taps.publish_all(&mut text);
     let counts = guard.lock().expect("guard").counts();
     if let Some(o) = status_out.as_mut() {
+        let reason = Some(ended.clone());
         let s = status(
-            &StatusInputs {
-                run: run_name,
-                state: RunState::Ended,
-                reason: Some(ended.clone()),
-                started,
-                cpu_start,
-                end_s: boom.path.end_s(),
-                configured_lpm,
-                remote_lpm: report.last_remote_limit_lpm,
-                counts,
-                published: taps.published(),
-            },
+            &run_info,
+            RunState::Ended,
+            reason,
+            &report,
+            counts,
             &mut taps,
         );
         o.put(&serde_json::to_string(&s).expect("status serializes"));
@@ -574,20 +569,23 @@ fn deliver_stop(opts: &BridgeOptions, reason: Option<&str>, report: &mut BridgeR
     unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
 }
 
-struct StatusInputs<'a> {
+/// What a status says that does not change during the run.
+struct RunInfo<'a> {
     run: &'a str,
-    state: RunState,
-    reason: Option<String>,
     started: Instant,
     cpu_start: f64,
     end_s: f64,
     configured_lpm: f64,
-    remote_lpm: Option<f64>,
-    counts: InputCounts,
-    published: u64,
 }
 
-fn status(i: &StatusInputs, taps: &mut Taps) -> Status {
+fn status(
+    i: &RunInfo,
+    state: RunState,
+    reason: Option<String>,
+    report: &BridgeReport,
+    counts: InputCounts,
+    taps: &mut Taps,
+) -> Status {
     let uptime_s = i.started.elapsed().as_secs_f64();
     let (mut latency_1s, mut latency_run) = (Vec::new(), Vec::new());
     for l in taps.latency.iter_mut() {
@@ -597,8 +595,8 @@ fn status(i: &StatusInputs, taps: &mut Taps) -> Status {
     }
     Status {
         run: i.run.to_string(),
-        state: i.state,
-        reason: i.reason.clone(),
+        state,
+        reason,
         uptime_s,
         tick: taps.deadlines.newest_tick().unwrap_or(0),
         frames: taps.deadlines.frames,
@@ -620,12 +618,12 @@ fn status(i: &StatusInputs, taps: &mut Taps) -> Status {
             .newest
             .and_then(|d| finite(m3s_to_lpm(d.pump_limit_m3s))),
         configured_limit_lpm: i.configured_lpm,
-        remote_limit_lpm: i.remote_lpm,
+        remote_limit_lpm: report.last_remote_limit_lpm,
         valve_valid: taps.valve.newest.map(|v| v.valid != 0 && v.is_finite()),
         latency_1s,
         latency_run,
-        remote_input: i.counts,
-        published: i.published,
+        remote_input: counts,
+        published: taps.published(),
         bridge_cpu_percent: 100.0 * (process_cpu_s() - i.cpu_start) / uptime_s.max(1e-9),
     }
 }
