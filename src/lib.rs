@@ -9,6 +9,8 @@
 //! - [`plots`]: PNG figures of a run, like the paper's Figs. 6–7.
 //! - [`recording`]: `report` and `replay` from a run's `run.mcap` alone.
 //! - [`report`]: writing a run's files and the side-by-side table.
+//! - [`resim`]: `flowbound resim`, a recorded run replayed through the same
+//!   stage code and compared bit for bit.
 //! - [`simulate`]: the offline front end — the plant and the stage chain in
 //!   lockstep, in virtual time, no IPC.
 //!
@@ -21,6 +23,7 @@ pub mod plan;
 pub mod plots;
 pub mod recording;
 pub mod report;
+pub mod resim;
 pub mod simulate;
 
 pub use flowbound_runtime::{launch, trace};

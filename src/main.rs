@@ -41,6 +41,10 @@ enum Command {
         /// A run folder (with run.mcap) or a .mcap file.
         target: PathBuf,
     },
+    /// Replay a recorded run through the same stage code (and, for the
+    /// simulated boom, the same plant model) and compare every output with
+    /// the recording, bit for bit. Exit 0 equal, 1 mismatch, 2 bad input.
+    Resim(ResimArgs),
     /// Stream a recording to the live Foxglove WebSocket server, starting
     /// when the first viewer connects.
     Replay(ReplayArgs),
@@ -78,6 +82,19 @@ struct SimulateArgs {
     /// Output folder (default: a new folder under runs/).
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct ResimArgs {
+    /// A run folder (with run.mcap) or a .mcap file.
+    target: PathBuf,
+    /// Replay the recorded inputs through this configuration instead (what
+    /// if): reports where the outputs diverge.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Replay only this stage (plant, sensing, ik, flow, valve).
+    #[arg(long)]
+    stage: Option<String>,
 }
 
 #[derive(clap::Args)]
@@ -335,6 +352,7 @@ fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::
             mode: mode_name(mode).into(),
             deployment: "offline".into(),
             config_toml: config_text.to_string(),
+            plant: "sim".into(),
         };
         let mut recorder = McapRecorder::create(&dir.join("run.mcap"), &config.boom(), &meta)?;
         let mut failed = None;
@@ -557,6 +575,29 @@ fn report_cmd(target: &Path) -> ExitCode {
     }
 }
 
+fn resim_cmd(args: &ResimArgs) -> ExitCode {
+    let opts = flowbound::resim::ResimOptions {
+        config: args.config.clone(),
+        stage: args.stage.clone(),
+    };
+    let start = std::time::Instant::now();
+    match flowbound::resim::resim(&args.target, &opts) {
+        Ok(r) => {
+            print!("{}", r.table());
+            println!("replayed in {:.2} s", start.elapsed().as_secs_f64());
+            if r.is_equal() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => {
+            eprintln!("flowbound resim: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
 fn replay_cmd(args: &ReplayArgs) -> ExitCode {
     if !(args.speed.is_finite() && args.speed > 0.0) {
         eprintln!(
@@ -739,6 +780,7 @@ fn main() -> ExitCode {
         Command::Monitor(args) => return monitor_cmd(args),
         Command::Remote(args) => return remote_cmd(args),
         Command::Replay(args) => return replay_cmd(args),
+        Command::Resim(args) => return resim_cmd(args),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
             return ExitCode::SUCCESS;
@@ -771,6 +813,7 @@ fn main() -> ExitCode {
         Command::PrintConfig
         | Command::Report { .. }
         | Command::Replay(_)
+        | Command::Resim(_)
         | Command::Monitor(_)
         | Command::Remote(_) => Ok(()),
     };

@@ -18,7 +18,7 @@ use flowbound_messages::{
 use flowbound_model::config::{Config, ConfigError};
 use flowbound_record::channels::RunMeta;
 use flowbound_record::json::{self, JsonError, JsonValue};
-use flowbound_record::live::{LiveError, LiveServer};
+use flowbound_record::live::{LiveChannel, LiveError, LiveServer};
 use flowbound_record::mcap_in::{self, Damage, ReadError, RecordedMessage, Recording};
 
 use crate::report::{self, ReportError};
@@ -261,12 +261,22 @@ pub fn replay(
     stop: &dyn Fn() -> bool,
 ) -> Result<(ReplayStats, Option<Damage>), RecordingError> {
     let rec = mcap_in::read(path)?;
-    let ids: Vec<u16> = rec.channels.keys().copied().collect();
-    let index: BTreeMap<u16, usize> = ids.iter().enumerate().map(|(i, id)| (*id, i)).collect();
+    // The viewers' channels; the raw ones are for resim, not for Foxglove.
+    let viewable: Vec<(u16, &LiveChannel)> = rec
+        .channels
+        .iter()
+        .filter(|(_, c)| c.encoding != flowbound_record::raw::RAW_ENCODING)
+        .map(|(id, c)| (*id, c))
+        .collect();
+    let index: BTreeMap<u16, usize> = viewable
+        .iter()
+        .enumerate()
+        .map(|(i, (id, _))| (*id, i))
+        .collect();
     let server = LiveServer::bind(
         addr,
         &format!("flowbound replay {}", path.display()),
-        rec.channels.values().cloned().collect(),
+        viewable.iter().map(|(_, c)| (*c).clone()).collect(),
     )?;
     on_bound(server.local_addr());
     while server.clients() == 0 {

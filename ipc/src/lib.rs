@@ -478,7 +478,7 @@ impl IpcNode {
             .node
             .service_builder(&name)
             .publish_subscribe::<T>()
-            .max_publishers(MAX_PUBLISHERS)
+            .max_publishers(T::PUBLISHERS)
             .max_subscribers(MAX_SUBSCRIBERS)
             .max_nodes(MAX_NODES)
             .subscriber_max_buffer_size(MAX_BUFFER)
@@ -491,7 +491,7 @@ impl IpcNode {
             .node
             .service_builder(&name)
             .event()
-            .max_notifiers(MAX_PUBLISHERS)
+            .max_notifiers(T::PUBLISHERS)
             .max_listeners(MAX_SUBSCRIBERS)
             .max_nodes(MAX_NODES)
             .event_id_max_value(EVENT_ID_MAX)

@@ -27,6 +27,11 @@ pub trait Topic: Copy + Default {
     /// The iceoryx2 service name (relative; each run adds its own prefix).
     const SERVICE: &'static str;
 
+    /// Most publishers the topic's service admits. One stage writes each
+    /// topic (the spare lets a replacement start before the old one is
+    /// gone); a topic every stage writes ([`StepRecord`]) says more.
+    const PUBLISHERS: usize = 2;
+
     /// The message header.
     fn header(&self) -> &Header;
 
@@ -356,6 +361,236 @@ impl Topic for ValveCommand {
     }
 }
 
+/// Which input message a stage used: enough of its header to find it in a
+/// recording (sequence numbers are per publisher, so the tick and the
+/// publication time tell two publishers of one topic apart). All zero: the
+/// slot was never written, or there was no input.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, ZeroCopySend)]
+#[type_name("flowbound.InputRef.v1")]
+pub struct InputRef {
+    /// The message's sequence number (0: none).
+    pub seq: u64,
+    /// Its tick.
+    pub tick: u64,
+    /// Its publication time, ns.
+    pub published_ns: u64,
+}
+
+impl InputRef {
+    /// The reference to the message with `header`.
+    pub fn of(header: &Header) -> Self {
+        InputRef {
+            seq: header.seq,
+            tick: header.tick,
+            published_ns: header.published_ns,
+        }
+    }
+
+    /// `true` when it refers to no message.
+    pub fn is_none(&self) -> bool {
+        self.seq == 0
+    }
+}
+
+/// Most latest-value (auxiliary) inputs one stage may read.
+pub const MAX_AUX: usize = 3;
+/// Bytes of a stage name in a [`StepRecord`].
+pub const STAGE_NAME_LEN: usize = 16;
+
+/// What the runtime called on a stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum StepCall {
+    /// `step`: a trigger for a new tick.
+    Step = 1,
+    /// `on_stale`: a trigger for a tick already handled.
+    Stale = 2,
+    /// `on_missing`: no trigger within the deadline.
+    Missing = 3,
+    /// `on_stop`: the last safe output at the stop.
+    Stop = 4,
+}
+
+impl StepCall {
+    /// From its wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            1 => StepCall::Step,
+            2 => StepCall::Stale,
+            3 => StepCall::Missing,
+            4 => StepCall::Stop,
+            _ => return None,
+        })
+    }
+}
+
+/// One call of one stage, as the runtime made it: which inputs the stage
+/// saw (the trigger and each latest-value input, by reference) and what it
+/// decided. Every stage publishes one per call, so a recording holds every
+/// decision the host's timing made and `flowbound resim` can replay it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.StepRecord.v1")]
+pub struct StepRecord {
+    /// Header: `seq` counts the stage's calls; `tick` is the trigger's (or
+    /// the published output's) tick.
+    pub header: Header,
+    /// The stage's name in the run, NUL-padded.
+    pub stage: [u8; STAGE_NAME_LEN],
+    /// The call ([`StepCall`] as `u32`).
+    pub call: u32,
+    /// What the stage decided: 0 nothing (a stop without output), 1 publish,
+    /// 2 publish despite a fault, 3 fallback, 4 drop.
+    pub outcome: u32,
+    /// The trigger message (none for `Missing` and `Stop`).
+    pub trigger: InputRef,
+    /// The latest value in each auxiliary slot, in the stage's `Aux` order.
+    pub aux: [InputRef; MAX_AUX],
+    /// A test fault injected into this call's outputs: 0 none, 1 a
+    /// non-finite control value, 2 a non-finite telemetry value.
+    pub fault_injected: u32,
+    /// Padding to a multiple of 8 bytes; always 0.
+    pub reserved: u32,
+}
+
+impl StepRecord {
+    /// The stage name in a fixed field (longer names are cut).
+    pub fn name_field(name: &str) -> [u8; STAGE_NAME_LEN] {
+        let mut f = [0u8; STAGE_NAME_LEN];
+        let n = name.len().min(STAGE_NAME_LEN);
+        f[..n].copy_from_slice(&name.as_bytes()[..n]);
+        f
+    }
+
+    /// The stage name.
+    pub fn stage_name(&self) -> &str {
+        let n = self
+            .stage
+            .iter()
+            .position(|b| *b == 0)
+            .unwrap_or(STAGE_NAME_LEN);
+        std::str::from_utf8(&self.stage[..n]).unwrap_or("")
+    }
+}
+
+impl Topic for StepRecord {
+    const SERVICE: &'static str = "flowbound/step_record";
+    // The built-in stages, extra stages and a spare.
+    const PUBLISHERS: usize = 12;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        true
+    }
+}
+
+/// Where the command the plant applied at the end of a tick came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum AppliedSource {
+    /// The valve command of this very tick, in time.
+    Fresh = 1,
+    /// An older valid command, still within the watchdog's timeout.
+    Held = 2,
+    /// Neutral: the watchdog's timeout passed without a valid command.
+    WatchdogNeutral = 3,
+}
+
+/// What the clock decided at the end of one period: whether the tick's
+/// command came in time, the command it applied (and where it came from),
+/// and the periods it skipped after a stall. With the recorded sensor frames
+/// this is everything the host's timing decided on the plant side.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.PlantTick.v1")]
+pub struct PlantTick {
+    /// Header: `tick` is the tick whose period ended.
+    pub header: Header,
+    /// The command applied to the valves for the next period.
+    pub applied: ValveCommand,
+    /// Its source ([`AppliedSource`] as `u32`).
+    pub source: u32,
+    /// 1 when this tick's own command arrived before its deadline.
+    pub in_time: u32,
+    /// The tick of the valve command applied (0 when neutral).
+    pub command_tick: u64,
+    /// Whole periods skipped after this tick (a stall, `overrun = "skip"`).
+    pub skipped_periods: u64,
+}
+
+impl Topic for PlantTick {
+    const SERVICE: &'static str = "flowbound/plant_tick";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.applied.is_finite()
+    }
+}
+
+/// A message as raw bytes, for recordings that must read back bit for bit.
+///
+/// # Safety
+/// Implemented only for `#[repr(C)]` types of integers and floats with no
+/// padding (every field a multiple of 8 bytes or paired with a `reserved`
+/// field; checked by the size assertions below), for which every byte
+/// pattern is a valid value.
+pub unsafe trait Raw: Copy + Default {
+    /// The message's bytes.
+    fn as_bytes(&self) -> &[u8] {
+        // SAFETY: `Self` has no padding (trait contract), so every byte is initialised.
+        unsafe {
+            std::slice::from_raw_parts((self as *const Self).cast::<u8>(), size_of::<Self>())
+        }
+    }
+
+    /// The message from exactly `size_of::<Self>()` bytes; `None` otherwise.
+    fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() != size_of::<Self>() {
+            return None;
+        }
+        let mut v = Self::default();
+        // SAFETY: lengths match and every byte pattern is a valid `Self`.
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                bytes.as_ptr(),
+                (&mut v as *mut Self).cast::<u8>(),
+                bytes.len(),
+            );
+        }
+        Some(v)
+    }
+}
+
+macro_rules! raw {
+    ($($t:ty = $size:expr),* $(,)?) => {$(
+        // SAFETY: see the trait; the size pins the padding-free layout.
+        unsafe impl Raw for $t {}
+        const _: () = assert!(size_of::<$t>() == $size);
+    )*};
+}
+
+raw!(
+    SensorFrame = 32 + 16 + 8 + 8 + 4 + 4 + 8,
+    JointState = 32 + 4 * 4 * 8 + 24 + 8 + 4 + 4,
+    VelocityDemand = 32 + 4 * 8 + 24 + 24 + 8,
+    PathProgress = 32 + 8 + 8 + 4 + 4,
+    VelocityCommand = 32 + 4 * 8 + 8 + 8,
+    FlowDiagnostics = 32 + 4 * 8 + 4 * 8 + 4 + 4,
+    SupplyLimit = 32 + 8,
+    ValveCommand = 32 + 4 * 8 + 4 + 4,
+    StepRecord = 32 + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
+    PlantTick = 32 + (32 + 4 * 8 + 4 + 4) + 4 + 4 + 8 + 8,
+);
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -371,9 +606,28 @@ mod tests {
             size_of::<FlowDiagnostics>(),
             size_of::<SupplyLimit>(),
             size_of::<ValveCommand>(),
+            size_of::<StepRecord>(),
+            size_of::<PlantTick>(),
         ] {
             assert_eq!(size % 8, 0, "size {size}");
         }
+    }
+
+    #[test]
+    fn raw_bytes_read_back_bit_for_bit() {
+        let mut m = FlowDiagnostics::default();
+        m.flow_req_m3s[1] = f64::NAN;
+        m.pump_limit_m3s = -0.0;
+        m.header.seq = 7;
+        let back = FlowDiagnostics::from_bytes(m.as_bytes()).unwrap();
+        assert_eq!(back.as_bytes(), m.as_bytes());
+        assert!(FlowDiagnostics::from_bytes(&m.as_bytes()[1..]).is_none());
+        let r = StepRecord {
+            stage: StepRecord::name_field("valve"),
+            ..Default::default()
+        };
+        assert_eq!(r.stage_name(), "valve");
+        assert_eq!(StepRecord::default().stage_name(), "");
     }
 
     #[test]
@@ -398,6 +652,8 @@ mod tests {
             FlowDiagnostics::SERVICE,
             SupplyLimit::SERVICE,
             ValveCommand::SERVICE,
+            StepRecord::SERVICE,
+            PlantTick::SERVICE,
         ];
         for (i, a) in names.iter().enumerate() {
             for b in &names[i + 1..] {

@@ -722,6 +722,25 @@ pub enum PlantKind {
     Socketcan,
 }
 
+impl PlantKind {
+    /// Every kind.
+    pub const ALL: [PlantKind; 3] = [PlantKind::Sim, PlantKind::Udp, PlantKind::Socketcan];
+
+    /// Its name in configuration files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            PlantKind::Sim => "sim",
+            PlantKind::Udp => "udp",
+            PlantKind::Socketcan => "socketcan",
+        }
+    }
+
+    /// The kind called `name`.
+    pub fn from_name(name: &str) -> Option<PlantKind> {
+        PlantKind::ALL.into_iter().find(|k| k.name() == name)
+    }
+}
+
 /// `[plant]`: which plant runs, and the simulator's physical parameters.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]

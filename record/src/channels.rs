@@ -49,6 +49,8 @@ pub enum Record {
     Event(Event),
     /// Latency percentiles (from the stages' own histograms at the end).
     Latency(LatencySummary),
+    /// A message for the raw channels (resim); viewers and files ignore it.
+    Raw(crate::raw::RawMessage),
 }
 
 /// Which run a recording is of; stored as the MCAP metadata record
@@ -63,6 +65,9 @@ pub struct RunMeta {
     pub deployment: String,
     /// The configuration as given, TOML.
     pub config_toml: String,
+    /// The plant I/O (`sim`, `udp`, `socketcan`; recordings from before it
+    /// was kept read as `sim`).
+    pub plant: String,
 }
 
 impl RunMeta {
@@ -76,6 +81,7 @@ impl RunMeta {
             ("mode".to_string(), self.mode.clone()),
             ("deployment".to_string(), self.deployment.clone()),
             ("config".to_string(), self.config_toml.clone()),
+            ("plant".to_string(), self.plant.clone()),
         ])
     }
 
@@ -86,6 +92,7 @@ impl RunMeta {
             mode: m.get("mode")?.clone(),
             deployment: m.get("deployment")?.clone(),
             config_toml: m.get("config")?.clone(),
+            plant: m.get("plant").cloned().unwrap_or_else(|| "sim".into()),
         })
     }
 }
@@ -281,6 +288,7 @@ impl Encoder {
                 self.pending_events.clear();
                 self.emit_latency(s, wants, emit);
             }
+            Record::Raw(_) => return,
         }
         for e in &self.pending_events {
             // The launcher's events are stamped when it sees them, which can

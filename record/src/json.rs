@@ -16,8 +16,8 @@
 use std::fmt::Write as _;
 
 use flowbound_messages::{
-    FlowDiagnostics, Header, JointState, PathProgress, SupplyLimit, ValveCommand, VelocityCommand,
-    VelocityDemand,
+    FlowDiagnostics, Header, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
+    VelocityCommand, VelocityDemand,
 };
 use flowbound_model::units::m3s_to_lpm;
 use serde_json::Value;
@@ -298,6 +298,19 @@ json_struct!(
     "flowbound.SupplyLimit",
     [header, limit_m3s],
     extra = |m, put| put("limit_lpm", m3s_to_lpm(m.limit_m3s))
+);
+json_struct!(
+    SensorFrame,
+    "flowbound.SensorFrame",
+    [
+        header,
+        encoder_counts,
+        pressure_a_raw,
+        pressure_b_raw,
+        valid,
+        pump_flow_valid,
+        pump_flow_m3s
+    ]
 );
 json_struct!(
     ValveCommand,

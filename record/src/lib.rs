@@ -16,6 +16,7 @@
 //! - [`latency`]: per-topic latency histograms, summarized once a second.
 //! - [`channels`]: the recording's channel list, shared by the MCAP writer,
 //!   the live server and replay.
+//! - [`raw`]: the raw channels (every message as its bytes, for resim).
 //! - [`mcap_out`]: writing `run.mcap`.
 //! - [`mcap_in`]: reading a recording back, robust to truncation.
 //! - [`live`]: the Foxglove WebSocket server.
@@ -28,4 +29,5 @@ pub mod latency;
 pub mod live;
 pub mod mcap_in;
 pub mod mcap_out;
+pub mod raw;
 pub mod scene;

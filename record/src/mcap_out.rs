@@ -16,6 +16,7 @@ use flowbound_model::config::Boom;
 use mcap::records::{MessageHeader, Metadata};
 
 use crate::channels::{Ch, Encoder, Record, RunMeta, TOPICS, channels};
+use crate::raw::{RAW_ENCODING, RAW_TOPICS};
 
 /// The recording could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -33,6 +34,8 @@ pub struct McapRecorder {
     writer: mcap::Writer<BufWriter<File>>,
     ids: [u16; TOPICS.len()],
     counts: [u64; TOPICS.len()],
+    raw_ids: [u16; RAW_TOPICS.len()],
+    raw_counts: [u64; RAW_TOPICS.len()],
     encoder: Encoder,
 }
 
@@ -73,17 +76,47 @@ impl McapRecorder {
                 .add_channel(schema, &ch.topic, &ch.encoding, &BTreeMap::new())
                 .map_err(err)?;
         }
+        let mut raw_ids = [0u16; RAW_TOPICS.len()];
+        for (slot, (topic, type_name, size)) in raw_ids.iter_mut().zip(RAW_TOPICS) {
+            let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
+            let schema = writer
+                .add_schema(type_name, RAW_ENCODING, layout.as_bytes())
+                .map_err(err)?;
+            *slot = writer
+                .add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
+                .map_err(err)?;
+        }
         Ok(McapRecorder {
             path: path.to_path_buf(),
             writer,
             ids,
             counts: [0; TOPICS.len()],
+            raw_ids,
+            raw_counts: [0; RAW_TOPICS.len()],
             encoder: Encoder::new(boom),
         })
     }
 
     /// Writes the messages of `record`.
     pub fn write(&mut self, record: &Record) -> Result<(), McapOutError> {
+        if let Record::Raw(m) = record {
+            let k = m.channel();
+            let t = m.published_ns();
+            let header = MessageHeader {
+                channel_id: self.raw_ids[k],
+                sequence: self.raw_counts[k] as u32,
+                log_time: t,
+                publish_time: t,
+            };
+            self.writer
+                .write_to_known_channel(&header, m.bytes())
+                .map_err(|source| McapOutError {
+                    path: self.path.clone(),
+                    source,
+                })?;
+            self.raw_counts[k] += 1;
+            return Ok(());
+        }
         let mut failed = None;
         let (writer, ids, counts) = (&mut self.writer, &self.ids, &mut self.counts);
         self.encoder

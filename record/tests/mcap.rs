@@ -42,6 +42,7 @@ fn write(path: &std::path::Path) -> [u64; TOPICS.len()] {
         mode: "scaled".into(),
         deployment: "offline".into(),
         config_toml: "# the embedded default\n".into(),
+        plant: "sim".into(),
     };
     let mut rec = McapRecorder::create(path, &config.boom(), &meta).unwrap();
     for tick in 0..CYCLES {
@@ -72,8 +73,9 @@ fn a_recording_reads_back_exactly() {
     let rec = mcap_in::read(&path).unwrap();
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
     assert_eq!(rec.meta.as_ref().unwrap().mode, "scaled");
-    assert_eq!(rec.channels.len(), TOPICS.len());
-    for c in rec.channels.values() {
+    let raw = flowbound_record::raw::RAW_TOPICS.len();
+    assert_eq!(rec.channels.len(), TOPICS.len() + raw);
+    for c in rec.channels.values().filter(|c| c.encoding == "json") {
         assert!(!c.schema.is_empty() && !c.schema_name.is_empty(), "{c:?}");
         let _: serde_json::Value = serde_json::from_str(&c.schema).unwrap();
     }

@@ -16,11 +16,13 @@
 use flowbound_flow::{FlowStage, Mode};
 use flowbound_ik::IkStage;
 use flowbound_messages::{
-    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
-    VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, StepCall, StepRecord, SupplyLimit,
+    Topic, ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_sensing::SensingStage;
-use flowbound_stage::{BuildError, Fault, Outcome, Stage, StageContext, StampAll, Stamper};
+use flowbound_stage::{
+    BuildError, Fault, Outcome, Stage, StageContext, StampAll, Stamper, StepLog,
+};
 use flowbound_valve::ValveStage;
 
 use crate::runner::StageReport;
@@ -36,6 +38,10 @@ pub struct Slot<S: Stage> {
     pub report: StageReport,
     /// A fault to inject (tests only).
     pub fault: Option<Fault>,
+    log: StepLog,
+    /// The record of the latest call (what the lockstep deployment
+    /// republishes for the recording).
+    pub step: StepRecord,
 }
 
 impl<S: Stage> Slot<S>
@@ -52,26 +58,34 @@ where
                 ..Default::default()
             },
             fault: None,
+            log: StepLog::new(S::NAME),
+            step: StepRecord::default(),
         })
     }
 
     /// Runs the stage on `input` (or on its absence), stamps what it
     /// publishes at `now_ns`, counts faults. `true` if it published.
     fn run(&mut self, input: Option<&S::Trigger>, aux: &S::Aux, now_ns: u64) -> bool {
-        let outcome = match input {
-            Some(m) => self.stage.step(m, aux, &mut self.out),
-            None => self.stage.on_missing(aux, &mut self.out),
+        let (outcome, call) = match input {
+            Some(m) => (self.stage.step(m, aux, &mut self.out), StepCall::Step),
+            None => (self.stage.on_missing(aux, &mut self.out), StepCall::Missing),
         };
         count(&mut self.report, &outcome);
-        match outcome.source() {
-            Some(source) => {
-                Fault::apply::<S>(self.fault, source.tick, &mut self.out);
-                self.out.stamp_all(&mut self.stampers, &source, now_ns);
-                self.report.cycles += 1;
-                true
-            }
-            None => false,
+        let mut injected = 0;
+        if let Some(source) = outcome.source() {
+            injected = Fault::apply::<S>(self.fault, source.tick, &mut self.out);
+            self.out.stamp_all(&mut self.stampers, &source, now_ns);
+            self.report.cycles += 1;
         }
+        self.step = self.log.record(
+            call,
+            input.map(|m| m.header()),
+            aux,
+            Some(&outcome),
+            injected,
+            now_ns,
+        );
+        outcome.source().is_some()
     }
 }
 
@@ -164,13 +178,29 @@ impl Chain {
 
     /// The safe output at the stop: the valve stage's final neutral command,
     /// published at `now_ns`.
+    /// The valve stage's step record of the stop is then in `valve.step`.
     pub fn stop(&mut self, now_ns: u64) -> Option<ValveCommand> {
-        let source = self.valve.stage.on_stop(&mut self.valve.out)?;
-        self.valve
-            .out
-            .stamp_all(&mut self.valve.stampers, &source, now_ns);
-        self.valve.report.final_safe_output = true;
-        Some(self.valve.out.0)
+        let v = &mut self.valve;
+        let last = v.stage.on_stop(&mut v.out);
+        let aux = (self.sensing.out.0,);
+        let outcome = last.map(Outcome::Publish);
+        v.step = v
+            .log
+            .record(StepCall::Stop, None, &aux, outcome.as_ref(), 0, now_ns);
+        let source = last?;
+        v.out.stamp_all(&mut v.stampers, &source, now_ns);
+        v.report.final_safe_output = true;
+        Some(v.out.0)
+    }
+
+    /// The step records of the latest cycle, sensing to valve.
+    pub fn steps(&self) -> [&StepRecord; 4] {
+        [
+            &self.sensing.step,
+            &self.ik.step,
+            &self.flow.step,
+            &self.valve.step,
+        ]
     }
 
     /// The latest joint state.

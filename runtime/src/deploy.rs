@@ -17,8 +17,8 @@ use flowbound_flow::FlowStage;
 use flowbound_ik::IkStage;
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver, SUBSCRIBER_BUFFER};
 use flowbound_messages::{
-    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, Topic, ValveCommand,
-    VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, StepRecord, SupplyLimit, Topic,
+    ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Deployment, PlantKind};
 use flowbound_sensing::SensingStage;
@@ -159,6 +159,7 @@ struct Outlets {
     progress: StampedSender<PathProgress>,
     diagnostics: StampedSender<FlowDiagnostics>,
     valve: StampedSender<ValveCommand>,
+    steps: StampedSender<StepRecord>,
 }
 
 impl Outlets {
@@ -171,6 +172,7 @@ impl Outlets {
             progress: StampedSender::new(node)?,
             diagnostics: StampedSender::new(node)?,
             valve: StampedSender::new(node)?,
+            steps: StampedSender::new(node)?,
         })
     }
 
@@ -194,6 +196,9 @@ impl Outlets {
         }
         if stages[3] {
             self.valve.send_stamped(chain.valve_command(), st)?;
+        }
+        for step in chain.steps() {
+            self.steps.send_stamped(step, st)?;
         }
         Ok(())
     }
@@ -237,7 +242,8 @@ fn lockstep_loop(
         config,
         period_ns,
         Watchdog::new(config.stack.command_timeout_periods),
-    );
+        &node,
+    )?;
     let mut frame_stamper = Stamper::default();
     for id in StageId::ALL {
         let path = ready_path(&env.out, id.name());
@@ -272,12 +278,13 @@ fn lockstep_loop(
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        frame = period.end(io, &mut meter, got_in_time, 3);
+        frame = period.end(io, &mut meter, got_in_time, 3)?;
     }
     meter.stop_counting();
     if let Some(neutral) = chain.stop(monotonic_ns()) {
         outlets.valve.send_stamped(&neutral, &mut meter.send)?;
     }
+    outlets.steps.send_stamped(&chain.valve.step, &mut meter.send)?;
     io.safe_stop(monotonic_ns());
     meter.report.final_command_neutral = true;
     meter.report.io_counters = io.counters();
@@ -326,11 +333,10 @@ pub fn stack_main() -> std::process::ExitCode {
             return std::process::ExitCode::from(2);
         }
     };
-    let kind = match args.plant.as_str() {
-        "sim" => PlantKind::Sim,
-        "udp" => PlantKind::Udp,
-        "socketcan" => PlantKind::Socketcan,
-        other => {
+    let kind = match PlantKind::from_name(&args.plant) {
+        Some(kind) => kind,
+        None => {
+            let other = &args.plant;
             eprintln!("flowbound-stack: --plant must be sim, udp or socketcan, got '{other}'");
             return std::process::ExitCode::from(2);
         }

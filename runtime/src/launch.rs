@@ -18,8 +18,8 @@ use std::time::{Duration, Instant};
 
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
-    FlowDiagnostics, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
-    VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, PathProgress, PlantTick, SensorFrame, StepRecord, SupplyLimit,
+    ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Boom, Config, Deployment, ExtraStage, PlantKind};
 use serde::Serialize;
@@ -33,6 +33,7 @@ use crate::trace::TraceRow;
 use flowbound_record::channels::{Cycle, Record, RunMeta};
 use flowbound_record::events::{Event, Level};
 use flowbound_record::latency::{LatencyEntry, LatencySummary};
+use flowbound_record::raw::RawMessage;
 
 /// How a launch is run.
 #[derive(Debug, Clone)]
@@ -238,6 +239,8 @@ struct Recorder {
     valves: Receiver<ValveCommand>,
     progress: Receiver<PathProgress>,
     supplies: Receiver<SupplyLimit>,
+    steps: Receiver<StepRecord>,
+    ticks: Receiver<PlantTick>,
     supply_count: u64,
     pending: BTreeMap<u64, Partial>,
     frame_times: BTreeMap<u64, u64>,
@@ -282,6 +285,7 @@ impl Recorder {
             mode: if opts.unscaled { "unscaled" } else { "scaled" }.into(),
             deployment: opts.deployment.name().into(),
             config_toml: config_text.to_string(),
+            plant: opts.plant.name().into(),
         };
         if opts.record {
             sinks.add(
@@ -317,6 +321,8 @@ impl Recorder {
             valves: Receiver::polling(&node, RECORDER_BUFFER)?,
             progress: Receiver::polling(&node, RECORDER_BUFFER)?,
             supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
+            steps: Receiver::polling(&node, RECORDER_BUFFER)?,
+            ticks: Receiver::polling(&node, RECORDER_BUFFER)?,
             supply_count: 0,
             _node: node,
             pending: BTreeMap::new(),
@@ -336,30 +342,46 @@ impl Recorder {
     /// and it wakes 50 times a second, not 1000 (its queues hold a second).
     fn poll(&mut self, pause: Duration, record_past_completion: bool) -> Result<(), LaunchError> {
         std::thread::sleep(pause);
+        // Every message also goes to the raw channels, as it came: resim
+        // replays from those.
         while let Some(f) = self.frames.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Frame(f)));
             self.frame_times
                 .insert(f.header.tick, f.header.published_ns);
         }
         while let Some(m) = self.states.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::State(m)));
             self.pending.entry(m.header.tick).or_default().state = Some(m);
         }
         while let Some(m) = self.demands.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Demand(m)));
             self.pending.entry(m.header.tick).or_default().demand = Some(m);
         }
         while let Some(m) = self.commands.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Command(m)));
             self.pending.entry(m.header.tick).or_default().command = Some(m);
         }
         while let Some(m) = self.diagnostics.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Diagnostics(m)));
             self.pending.entry(m.header.tick).or_default().diagnostics = Some(m);
         }
+        while let Some(m) = self.progress.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Progress(m)));
+            self.pending.entry(m.header.tick).or_default().progress = Some(m);
+        }
+        while let Some(m) = self.steps.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Step(m)));
+        }
+        while let Some(m) = self.ticks.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Tick(m)));
+        }
         while let Some(m) = self.supplies.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Supply(m)));
             self.sinks.send(&Record::Supply(m));
             self.supply_count += 1;
         }
-        while let Some(m) = self.progress.next()? {
-            self.pending.entry(m.header.tick).or_default().progress = Some(m);
-        }
         while let Some(v) = self.valves.next()? {
+            self.sinks.send(&Record::Raw(RawMessage::Valve(v)));
             self.take_valve(v)?;
         }
         self.emit(record_past_completion)?;
@@ -599,11 +621,7 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
             }
         }
         d => {
-            let plant = match opts.plant {
-                PlantKind::Sim => "sim",
-                PlantKind::Udp => "udp",
-                PlantKind::Socketcan => "socketcan",
-            };
+            let plant = opts.plant.name();
             let mut args = vec![
                 "--deployment".to_string(),
                 d.name().to_string(),

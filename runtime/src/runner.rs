@@ -17,9 +17,11 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
-use flowbound_messages::{Header, SensorFrame, Topic, ValveCommand};
+use flowbound_messages::{
+    AppliedSource, Header, PlantTick, SensorFrame, StepCall, StepRecord, Topic, ValveCommand,
+};
 use flowbound_model::config::{Config, Overrun, PlantKind};
-use flowbound_stage::{Fault, InputFault, Outcome, Stage, StageContext};
+use flowbound_stage::{Fault, InputFault, Outcome, Stage, StageContext, StepLog};
 use serde::{Deserialize, Serialize};
 
 use crate::alloc::thread_allocations;
@@ -456,6 +458,8 @@ where
     let mut input = Input::<S::Trigger>::new(&node, env.input_deadline())?;
     let mut aux_rx = S::Aux::open(&node)?;
     let mut tx = S::Outputs::open(&node)?;
+    let mut steps = StampedSender::<StepRecord>::new(&node)?;
+    let mut log = StepLog::new(&env.name);
     let (warnings, _rt_guard) = apply_rt(env);
     let names = [
         hist_name("input_latency", &env.name),
@@ -470,30 +474,59 @@ where
         let arrival = input.next(&mut meter.hists[0])?;
         let woke = monotonic_ns();
         S::Aux::poll(&mut aux_rx, &mut aux)?;
-        let (outcome, missed) = match arrival {
+        let (outcome, call, trigger) = match arrival {
             Arrival::Nothing => continue,
-            Arrival::New(msg) => (stage.step(&msg, &aux, &mut out), false),
-            Arrival::Stale(msg) => (stage.on_stale(&msg, &mut out), false),
-            Arrival::Missed => (stage.on_missing(&aux, &mut out), true),
+            Arrival::New(msg) => (
+                stage.step(&msg, &aux, &mut out),
+                StepCall::Step,
+                Some(*msg.header()),
+            ),
+            Arrival::Stale(msg) => (
+                stage.on_stale(&msg, &mut out),
+                StepCall::Stale,
+                Some(*msg.header()),
+            ),
+            Arrival::Missed => (stage.on_missing(&aux, &mut out), StepCall::Missing, None),
         };
         meter.count(&outcome);
-        let Some(source) = outcome.source() else {
-            continue;
-        };
-        if missed {
-            // The stage keeps acting without input: once a period.
-            input.rearm(period);
+        let mut injected = 0;
+        if let Some(source) = outcome.source() {
+            if call == StepCall::Missing {
+                // The stage keeps acting without input: once a period.
+                input.rearm(period);
+            }
+            injected = Fault::apply::<S>(env.fault, source.tick, &mut out);
+            meter.hists[1].record(monotonic_ns().saturating_sub(woke));
+            S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
+            meter.cycle();
         }
-        Fault::apply::<S>(env.fault, source.tick, &mut out);
-        meter.hists[1].record(monotonic_ns().saturating_sub(woke));
-        S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
-        meter.cycle();
+        // After the outputs, so the record costs the next stage no latency.
+        let record = log.record(
+            call,
+            trigger.as_ref(),
+            &aux,
+            Some(&outcome),
+            injected,
+            monotonic_ns(),
+        );
+        steps.send_stamped(&record, &mut meter.send)?;
     }
     meter.stop_counting();
-    if let Some(source) = stage.on_stop(&mut out) {
+    let last = stage.on_stop(&mut out);
+    if let Some(source) = last {
         S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
         meter.report.final_safe_output = true;
     }
+    let outcome = last.map(Outcome::Publish);
+    let record = log.record(
+        StepCall::Stop,
+        None,
+        &aux,
+        outcome.as_ref(),
+        0,
+        monotonic_ns(),
+    );
+    steps.send_stamped(&record, &mut meter.send)?;
     meter.finish(&env.out)
 }
 
@@ -523,8 +556,13 @@ impl Watchdog {
     }
 
     /// The command to apply at the end of `tick`: the latest valid one, or
-    /// neutral once it is older than the timeout.
-    pub(crate) fn command(&mut self, tick: u64, report: &mut StageReport) -> ValveCommand {
+    /// neutral once it is older than the timeout; with where it came from
+    /// and its tick.
+    pub(crate) fn command(
+        &mut self,
+        tick: u64,
+        report: &mut StageReport,
+    ) -> (ValveCommand, AppliedSource, u64) {
         let fresh = self
             .last_valid_tick
             .is_some_and(|t| tick.saturating_sub(t) < self.timeout);
@@ -537,10 +575,14 @@ impl Watchdog {
             }
         }
         self.was_fresh = fresh;
-        if fresh {
-            self.last_command
-        } else {
-            ValveCommand::neutral(Header::default())
+        match self.last_valid_tick {
+            Some(t) if fresh && t == tick => (self.last_command, AppliedSource::Fresh, t),
+            Some(t) if fresh => (self.last_command, AppliedSource::Held, t),
+            _ => (
+                ValveCommand::neutral(Header::default()),
+                AppliedSource::WatchdogNeutral,
+                0,
+            ),
         }
     }
 }
@@ -555,38 +597,47 @@ pub(crate) struct Period {
     period_ns: u64,
     overrun: Overrun,
     pub(crate) watchdog: Watchdog,
+    /// Where each period's decisions go (for the recording and resim).
+    ticks: StampedSender<PlantTick>,
 }
 
 impl Period {
-    pub(crate) fn new(config: &Config, period_ns: u64, watchdog: Watchdog) -> Self {
-        Period {
+    pub(crate) fn new(
+        config: &Config,
+        period_ns: u64,
+        watchdog: Watchdog,
+        node: &IpcNode,
+    ) -> Result<Self, IpcError> {
+        Ok(Period {
             tick: 0,
             deadline: monotonic_ns(),
             period_ns,
             overrun: config.stack.overrun,
             watchdog,
-        }
+            ticks: StampedSender::new(node)?,
+        })
     }
 
     /// Ends the period: waits for its deadline, records the lateness
     /// (`meter.hists[0]`), applies the watchdog's command and the overrun
-    /// policy, and returns the next frame. `got_in_time`: the command of this
-    /// tick arrived before the deadline. `io_hists`: where the I/O's own
-    /// histograms start in `meter.hists`. No allocation.
+    /// policy, publishes what it decided ([`PlantTick`]), and returns the
+    /// next frame. `got_in_time`: the command of this tick arrived before the
+    /// deadline. `io_hists`: where the I/O's own histograms start in
+    /// `meter.hists`. No allocation.
     pub(crate) fn end(
         &mut self,
         io: &mut dyn PlantIo,
         meter: &mut Meter,
         got_in_time: bool,
         io_hists: usize,
-    ) -> SensorFrame {
+    ) -> Result<SensorFrame, IpcError> {
         io.wait_tick(self.deadline);
         let woke = monotonic_ns();
         meter.hists[0].record(woke.saturating_sub(self.deadline));
         if io.follows_remote() {
             self.deadline = woke;
         }
-        let command = self.watchdog.command(self.tick, &mut meter.report);
+        let (command, source, command_tick) = self.watchdog.command(self.tick, &mut meter.report);
         // A stall of k whole periods: resume at the next boundary instead of
         // running k late cycles back to back; the boom moved on meanwhile.
         let skipped = if io.follows_remote() {
@@ -605,9 +656,19 @@ impl Period {
             }
             meter.report.first_missed_tick.get_or_insert(self.tick);
         }
+        let mut decided = PlantTick {
+            applied: command,
+            source: source as u32,
+            in_time: got_in_time as u32,
+            command_tick,
+            skipped_periods: skipped,
+            ..Default::default()
+        };
+        self.ticks
+            .send_origin(&mut decided, self.tick, &mut meter.send)?;
         let frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[io_hists..]);
         self.tick += 1 + skipped;
-        frame
+        Ok(frame)
     }
 }
 
@@ -668,7 +729,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             }
         }
     }
-    let mut period = Period::new(config, period_ns, watchdog);
+    let mut period = Period::new(config, period_ns, watchdog, &node)?;
     let mut first = true;
     frame = SensorFrame::default();
     while !signals::stop_requested() {
@@ -708,7 +769,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        frame = period.end(io, &mut meter, got, 2);
+        frame = period.end(io, &mut meter, got, 2)?;
     }
     meter.stop_counting();
     io.safe_stop(monotonic_ns());
@@ -835,9 +896,12 @@ mod tests {
             ..Default::default()
         };
         w.accept(cmd, 0);
-        assert_eq!(w.command(0, &mut r).valid, 1);
-        assert_eq!(w.command(1, &mut r).valid, 1);
-        assert_eq!(w.command(2, &mut r).valid, 0);
+        let (c, src, t) = w.command(0, &mut r);
+        assert_eq!((c.valid, src, t), (1, AppliedSource::Fresh, 0));
+        let (c, src, _) = w.command(1, &mut r);
+        assert_eq!((c.valid, src), (1, AppliedSource::Held));
+        let (c, src, _) = w.command(2, &mut r);
+        assert_eq!((c.valid, src), (0, AppliedSource::WatchdogNeutral));
         assert_eq!(r.watchdog_neutral_ticks, 1);
         assert_eq!(r.watchdog_max_delay_ticks, 2);
     }

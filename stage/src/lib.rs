@@ -17,7 +17,7 @@
 //! locking, no I/O), then [`Stage::on_stop`] once.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, Topic};
+use flowbound_messages::{Header, InputRef, MAX_AUX, StepCall, StepRecord, Topic};
 use flowbound_model::config::{Boom, Config};
 
 /// Why an input was not used as it came.
@@ -58,6 +58,17 @@ impl Outcome {
                 Some(h)
             }
             Outcome::Drop(_) => None,
+        }
+    }
+
+    /// The outcome as recorded in a [`StepRecord`]: 1 publish, 2 publish
+    /// despite a fault, 3 fallback, 4 drop.
+    pub fn code(&self) -> u32 {
+        match self {
+            Outcome::Publish(_) => 1,
+            Outcome::PublishDespite(..) => 2,
+            Outcome::Fallback(..) => 3,
+            Outcome::Drop(_) => 4,
         }
     }
 
@@ -111,7 +122,7 @@ pub trait Stage: Sized {
     /// The latest values of the other topics it reads: a tuple of topic
     /// types, `()` for none. Before the first message of a topic arrives its
     /// slot holds `Default::default()` (header `seq` 0, "never written").
-    type Aux: Copy + Default;
+    type Aux: Copy + Default + AuxRefs;
     /// What it writes each cycle: a tuple of topic types, all published
     /// together when the outcome says so.
     type Outputs: Copy + Default;
@@ -179,13 +190,119 @@ impl Fault {
         })
     }
 
-    /// Applies the fault to `out` if `tick` is its tick.
-    pub fn apply<S: Stage>(fault: Option<Fault>, tick: u64, out: &mut S::Outputs) {
+    /// Applies the fault to `out` if `tick` is its tick. Returns what it
+    /// injected, as a [`StepRecord`] records it: 0 nothing, 1 a control
+    /// value, 2 a telemetry value.
+    pub fn apply<S: Stage>(fault: Option<Fault>, tick: u64, out: &mut S::Outputs) -> u32 {
         match fault {
-            Some(f) if f.tick == tick && f.telemetry => S::inject_telemetry_fault(out),
-            Some(f) if f.tick == tick => S::inject_fault(out),
+            Some(f) if f.tick == tick && f.telemetry => {
+                S::inject_telemetry_fault(out);
+                2
+            }
+            Some(f) if f.tick == tick => {
+                S::inject_fault(out);
+                1
+            }
+            _ => 0,
+        }
+    }
+
+    /// Injects again what a [`StepRecord`] says was injected (`code` from
+    /// [`Fault::apply`]): the replay of a faulted run.
+    pub fn reapply<S: Stage>(code: u32, out: &mut S::Outputs) {
+        match code {
+            1 => S::inject_fault(out),
+            2 => S::inject_telemetry_fault(out),
             _ => {}
         }
+    }
+}
+
+/// A tuple of latest-value inputs that can say which message each slot
+/// holds, for the step record.
+pub trait AuxRefs {
+    /// The message in each slot (all zero past the tuple's length).
+    fn refs(&self) -> [InputRef; MAX_AUX];
+}
+
+impl AuxRefs for () {
+    fn refs(&self) -> [InputRef; MAX_AUX] {
+        [InputRef::default(); MAX_AUX]
+    }
+}
+
+impl<A: Topic> AuxRefs for (A,) {
+    fn refs(&self) -> [InputRef; MAX_AUX] {
+        let mut r = [InputRef::default(); MAX_AUX];
+        r[0] = InputRef::of(self.0.header());
+        r
+    }
+}
+
+impl<A: Topic, B: Topic> AuxRefs for (A, B) {
+    fn refs(&self) -> [InputRef; MAX_AUX] {
+        let mut r = [InputRef::default(); MAX_AUX];
+        r[0] = InputRef::of(self.0.header());
+        r[1] = InputRef::of(self.1.header());
+        r
+    }
+}
+
+impl<A: Topic, B: Topic, C: Topic> AuxRefs for (A, B, C) {
+    fn refs(&self) -> [InputRef; MAX_AUX] {
+        [
+            InputRef::of(self.0.header()),
+            InputRef::of(self.1.header()),
+            InputRef::of(self.2.header()),
+        ]
+    }
+}
+
+/// Writes a stage's [`StepRecord`]s: one per call, in the one place the
+/// process runner and the lockstep chain share. No allocation.
+#[derive(Debug, Clone, Copy)]
+pub struct StepLog {
+    name: [u8; flowbound_messages::STAGE_NAME_LEN],
+    stamper: Stamper,
+}
+
+impl StepLog {
+    /// The log of the stage called `name` in this run.
+    pub fn new(name: &str) -> Self {
+        StepLog {
+            name: StepRecord::name_field(name),
+            stamper: Stamper::default(),
+        }
+    }
+
+    /// The record of one call at `now_ns`: `trigger` is the trigger's header
+    /// (none for a missing trigger or the stop), `aux` the latest values the
+    /// call saw, `outcome` what it decided (`None`: a stop with no output).
+    pub fn record<A: AuxRefs>(
+        &mut self,
+        call: StepCall,
+        trigger: Option<&Header>,
+        aux: &A,
+        outcome: Option<&Outcome>,
+        fault_injected: u32,
+        now_ns: u64,
+    ) -> StepRecord {
+        let tick = trigger
+            .map(|h| h.tick)
+            .or_else(|| outcome.and_then(|o| o.source()).map(|h| h.tick))
+            .unwrap_or(0);
+        let mut rec = StepRecord {
+            header: Header::default(),
+            stage: self.name,
+            call: call as u32,
+            outcome: outcome.map_or(0, |o| o.code()),
+            trigger: trigger.map(InputRef::of).unwrap_or_default(),
+            aux: aux.refs(),
+            fault_injected,
+            reserved: 0,
+        };
+        self.stamper.stamp_origin(&mut rec, tick, now_ns);
+        rec
     }
 }
 

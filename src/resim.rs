@@ -1,0 +1,864 @@
+//! `flowbound resim`: replays a recorded run through the same stage code and
+//! compares every output with the recording, bit for bit.
+//!
+//! A run depends on two kinds of things: its configuration, and what the host
+//! decided while it ran — which sensor frames arrived, which input each stage
+//! call saw (or that its trigger was missing or stale), which command the
+//! clock applied, which periods it skipped after a stall. The recorder keeps
+//! all of the second kind on the raw channels of `run.mcap`
+//! ([`flowbound_record::raw`]): every message of every topic as its bytes,
+//! one [`StepRecord`] per stage call and one [`PlantTick`] per period.
+//!
+//! Replay rebuilds each built-in stage from the configuration and calls it
+//! exactly as the runtime did, with the very messages it saw; for a
+//! simulated plant, the plant model is stepped with the recorded applied
+//! commands. Every output is stamped as the runtime stamps it and compared
+//! with the recorded message of the same sequence number (everything but
+//! the publication time, which is the host's). So any run — any deployment,
+//! with misses, stalls, extra stages, live and remote limits — replays
+//! exactly, and a replay through another configuration (`--config`) shows
+//! where that configuration would have decided differently on the same
+//! inputs.
+//!
+//! Extra stages (`[[stack.stage]]`) are not replayed: their outputs (e.g. a
+//! live `SupplyLimit`) are inputs here, like the sensor frames.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use flowbound_flow::FlowStage;
+use flowbound_ik::IkStage;
+use flowbound_messages::{
+    AppliedSource, FlowDiagnostics, InputRef, JointState, MAX_AUX, PathProgress, PlantTick, Raw,
+    SensorFrame, StepCall, StepRecord, SupplyLimit, Topic, ValveCommand, VelocityCommand,
+    VelocityDemand,
+};
+use flowbound_model::config::{Config, ConfigError};
+use flowbound_record::channels::RunMeta;
+use flowbound_record::json::{self, JsonValue};
+use flowbound_record::mcap_in::{self, Damage, ReadError};
+use flowbound_record::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
+use flowbound_runtime::plant_io::{PlantIo, SimIo};
+use flowbound_sensing::SensingStage;
+use flowbound_stage::{Fault, Outcome, Stage, StageContext, StampAll, Stamper};
+use flowbound_valve::ValveStage;
+
+/// A recording that cannot be replayed (exit code 2).
+#[derive(Debug, thiserror::Error)]
+pub enum ResimError {
+    /// The file cannot be read at all (missing, or not MCAP).
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// The file is cut or damaged: a replay of part of a run would report
+    /// the rest as missing, so it is refused.
+    #[error("{0}")]
+    Damaged(Damage),
+    /// No flowbound run metadata.
+    #[error("{path}: no `{}` metadata: not a flowbound recording", RunMeta::NAME)]
+    NoMeta {
+        /// The file.
+        path: PathBuf,
+    },
+    /// No raw channels: recorded before resim existed, or by `simulate`.
+    #[error(
+        "{path}: no raw channels ({RAW_ENCODING}): this recording does not hold the run's inputs (recorded by `simulate`, or by a flowbound without resim)"
+    )]
+    NoInputs {
+        /// The file.
+        path: PathBuf,
+    },
+    /// A raw channel of another type or size.
+    #[error("{path}: channel {topic}: {problem}")]
+    Foreign {
+        /// The file.
+        path: PathBuf,
+        /// The channel.
+        topic: String,
+        /// What is wrong.
+        problem: String,
+    },
+    /// The configuration (recorded or `--config`) does not load.
+    #[error("{0}")]
+    Config(#[from] ConfigError),
+    /// A stage or the plant cannot be built from the configuration.
+    #[error("{0}")]
+    Build(String),
+    /// `--stage` names no stage of the recording.
+    #[error("--stage {0}: no such stage in the recording (stages: {1})")]
+    NoStage(String, String),
+}
+
+/// Everything a recording holds for replay, by topic.
+#[derive(Debug, Default, Clone)]
+pub struct Inputs {
+    /// The run's metadata.
+    pub meta: Option<RunMeta>,
+    /// Sensor frames, in recording order.
+    pub frames: Vec<SensorFrame>,
+    /// Joint states.
+    pub states: Vec<JointState>,
+    /// Velocity demands.
+    pub demands: Vec<VelocityDemand>,
+    /// Path progress.
+    pub progress: Vec<PathProgress>,
+    /// Velocity commands.
+    pub commands: Vec<VelocityCommand>,
+    /// Flow diagnostics.
+    pub diagnostics: Vec<FlowDiagnostics>,
+    /// Live supply limits.
+    pub supplies: Vec<SupplyLimit>,
+    /// Valve commands, valid or not.
+    pub valves: Vec<ValveCommand>,
+    /// Stage calls, every stage.
+    pub steps: Vec<StepRecord>,
+    /// The clock's decisions, per period.
+    pub ticks: Vec<PlantTick>,
+}
+
+/// The recording of `target`: a run folder (its `run.mcap`) or a `.mcap` file.
+pub fn recording_file(target: &Path) -> PathBuf {
+    if target.is_dir() {
+        target.join("run.mcap")
+    } else {
+        target.to_path_buf()
+    }
+}
+
+impl Inputs {
+    /// Reads the raw channels of `target` (a run folder or `.mcap`).
+    pub fn load(target: &Path) -> Result<Inputs, ResimError> {
+        let path = recording_file(target);
+        let rec = mcap_in::read(&path)?;
+        if let Some(d) = rec.damage {
+            return Err(ResimError::Damaged(d));
+        }
+        let meta = rec.meta.clone().ok_or_else(|| ResimError::NoMeta {
+            path: path.clone(),
+        })?;
+        let mut by_id: HashMap<u16, usize> = HashMap::new();
+        for (id, ch) in &rec.channels {
+            if ch.encoding != RAW_ENCODING {
+                continue;
+            }
+            let foreign = |problem: String| ResimError::Foreign {
+                path: path.clone(),
+                topic: ch.topic.clone(),
+                problem,
+            };
+            let k = RAW_TOPICS
+                .iter()
+                .position(|(t, _, _)| *t == ch.topic)
+                .ok_or_else(|| foreign("not a raw channel of this flowbound".into()))?;
+            if ch.schema_name != RAW_TOPICS[k].1 {
+                return Err(foreign(format!(
+                    "type {} where this flowbound reads {}",
+                    ch.schema_name, RAW_TOPICS[k].1
+                )));
+            }
+            by_id.insert(*id, k);
+        }
+        if by_id.is_empty() {
+            return Err(ResimError::NoInputs { path });
+        }
+        let mut inputs = Inputs {
+            meta: Some(meta),
+            ..Default::default()
+        };
+        for m in &rec.messages {
+            let Some(&k) = by_id.get(&m.channel_id) else {
+                continue;
+            };
+            let msg = RawMessage::decode(k, &m.data).ok_or_else(|| ResimError::Foreign {
+                path: path.clone(),
+                topic: RAW_TOPICS[k].0.to_string(),
+                problem: format!(
+                    "a message of {} bytes where {} holds {}",
+                    m.data.len(),
+                    RAW_TOPICS[k].1,
+                    RAW_TOPICS[k].2
+                ),
+            })?;
+            inputs.push(msg);
+        }
+        Ok(inputs)
+    }
+
+    fn push(&mut self, m: RawMessage) {
+        match m {
+            RawMessage::Frame(m) => self.frames.push(m),
+            RawMessage::State(m) => self.states.push(m),
+            RawMessage::Demand(m) => self.demands.push(m),
+            RawMessage::Progress(m) => self.progress.push(m),
+            RawMessage::Command(m) => self.commands.push(m),
+            RawMessage::Diagnostics(m) => self.diagnostics.push(m),
+            RawMessage::Supply(m) => self.supplies.push(m),
+            RawMessage::Valve(m) => self.valves.push(m),
+            RawMessage::Step(m) => self.steps.push(m),
+            RawMessage::Tick(m) => self.ticks.push(m),
+        }
+    }
+
+    /// The step records of `stage`, in call order.
+    pub fn steps_of(&self, stage: &str) -> Vec<StepRecord> {
+        let mut v: Vec<StepRecord> = self
+            .steps
+            .iter()
+            .filter(|s| s.stage_name() == stage)
+            .copied()
+            .collect();
+        v.sort_by_key(|s| s.header.seq);
+        v
+    }
+
+    /// The names of the stages that recorded steps, in first-seen order.
+    pub fn stage_names(&self) -> Vec<String> {
+        let mut names: Vec<String> = Vec::new();
+        for s in &self.steps {
+            if !names.iter().any(|n| n == s.stage_name()) {
+                names.push(s.stage_name().to_string());
+            }
+        }
+        names
+    }
+
+    /// The clock's decisions in order.
+    pub fn plant_ticks(&self) -> Vec<PlantTick> {
+        let mut v = self.ticks.clone();
+        v.sort_by_key(|t| t.header.seq);
+        v
+    }
+}
+
+/// A recorded message type, found by reference (inputs) or by sequence
+/// number and tick (outputs).
+pub trait Recorded: Topic + Raw + JsonValue {
+    /// The messages of this type.
+    fn all(inputs: &Inputs) -> &[Self];
+    /// Its index.
+    fn index(ix: &Index) -> &TopicIndex<Self>;
+}
+
+/// One topic's messages by reference and by (seq, tick).
+#[derive(Debug)]
+pub struct TopicIndex<T> {
+    by_ref: HashMap<InputRef, T>,
+    by_seq: HashMap<(u64, u64), T>,
+}
+
+impl<T: Recorded> TopicIndex<T> {
+    fn new(inputs: &Inputs) -> Self {
+        let mut by_ref = HashMap::new();
+        let mut by_seq = HashMap::new();
+        for m in T::all(inputs) {
+            by_ref.insert(InputRef::of(m.header()), *m);
+            by_seq.entry((m.header().seq, m.header().tick)).or_insert(*m);
+        }
+        TopicIndex { by_ref, by_seq }
+    }
+}
+
+macro_rules! recorded {
+    ($($t:ty => $field:ident),* $(,)?) => {
+        /// Every topic's index.
+        #[derive(Debug)]
+        pub struct Index { $($field: TopicIndex<$t>,)* }
+        impl Index {
+            /// Indexes `inputs`.
+            pub fn new(inputs: &Inputs) -> Self {
+                Index { $($field: TopicIndex::new(inputs),)* }
+            }
+        }
+        $(impl Recorded for $t {
+            fn all(inputs: &Inputs) -> &[Self] { &inputs.$field }
+            fn index(ix: &Index) -> &TopicIndex<Self> { &ix.$field }
+        })*
+    };
+}
+
+recorded!(
+    SensorFrame => frames,
+    JointState => states,
+    VelocityDemand => demands,
+    PathProgress => progress,
+    VelocityCommand => commands,
+    FlowDiagnostics => diagnostics,
+    SupplyLimit => supplies,
+    ValveCommand => valves,
+);
+
+/// Where a replay first departs from the recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mismatch {
+    /// The stage (or `plant`).
+    pub stage: String,
+    /// The tick.
+    pub tick: u64,
+    /// The field (dotted path), or what is missing.
+    pub field: String,
+    /// The recorded value.
+    pub recorded: String,
+    /// The replayed value.
+    pub replayed: String,
+}
+
+impl std::fmt::Display for Mismatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} tick {}: {}: recorded {}, replayed {}",
+            self.stage, self.tick, self.field, self.recorded, self.replayed
+        )
+    }
+}
+
+/// The replay of one stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageResim {
+    /// The stage.
+    pub stage: String,
+    /// Calls (or, for the plant, periods) replayed.
+    pub steps: u64,
+    /// Outputs compared.
+    pub outputs: u64,
+    /// Outputs equal, bit for bit.
+    pub equal: u64,
+    /// The first departure, if any.
+    pub first_mismatch: Option<Mismatch>,
+    /// Not replayed (an extra stage): why.
+    pub skipped: Option<String>,
+}
+
+impl StageResim {
+    fn new(stage: &str) -> Self {
+        StageResim {
+            stage: stage.to_string(),
+            steps: 0,
+            outputs: 0,
+            equal: 0,
+            first_mismatch: None,
+            skipped: None,
+        }
+    }
+
+    fn mismatch(&mut self, m: Mismatch) {
+        self.first_mismatch.get_or_insert(m);
+    }
+
+    /// Every output equal and nothing missing.
+    pub fn is_equal(&self) -> bool {
+        self.first_mismatch.is_none()
+    }
+}
+
+/// The latest-value inputs of a stage, looked up from a step record.
+pub trait AuxReplay: Sized {
+    /// The tuple the call saw, or the reference that is not in the recording.
+    fn lookup(refs: &[InputRef; MAX_AUX], ix: &Index) -> Result<Self, InputRef>;
+}
+
+fn find<T: Recorded>(r: &InputRef, ix: &Index) -> Result<T, InputRef> {
+    if r.is_none() {
+        return Ok(T::default());
+    }
+    T::index(ix).by_ref.get(r).copied().ok_or(*r)
+}
+
+impl AuxReplay for () {
+    fn lookup(_: &[InputRef; MAX_AUX], _: &Index) -> Result<Self, InputRef> {
+        Ok(())
+    }
+}
+
+impl<A: Recorded> AuxReplay for (A,) {
+    fn lookup(refs: &[InputRef; MAX_AUX], ix: &Index) -> Result<Self, InputRef> {
+        Ok((find(&refs[0], ix)?,))
+    }
+}
+
+impl<A: Recorded, B: Recorded> AuxReplay for (A, B) {
+    fn lookup(refs: &[InputRef; MAX_AUX], ix: &Index) -> Result<Self, InputRef> {
+        Ok((find(&refs[0], ix)?, find(&refs[1], ix)?))
+    }
+}
+
+/// A stage's outputs, compared with the recording.
+pub trait OutputsReplay: StampAll {
+    /// Compares each replayed message with the recorded one of the same
+    /// sequence number and tick: `(compared, equal, first mismatch)`.
+    fn compare(&self, ix: &Index, stage: &str) -> (u64, u64, Option<Mismatch>);
+}
+
+/// Compares one replayed output with its recording (all but the publication time).
+fn compare_one<T: Recorded>(replayed: &T, ix: &Index, stage: &str) -> Result<(), Mismatch> {
+    let h = *replayed.header();
+    let Some(recorded) = T::index(ix).by_seq.get(&(h.seq, h.tick)) else {
+        return Err(Mismatch {
+            stage: stage.to_string(),
+            tick: h.tick,
+            field: format!("{} #{}", T::SERVICE, h.seq),
+            recorded: "nothing".into(),
+            replayed: "a message".into(),
+        });
+    };
+    let mut r = *replayed;
+    r.header_mut().published_ns = recorded.header().published_ns;
+    if r.as_bytes() == recorded.as_bytes() {
+        return Ok(());
+    }
+    let (field, a, b) = first_difference(recorded, &r);
+    Err(Mismatch {
+        stage: stage.to_string(),
+        tick: h.tick,
+        field: format!("{}.{field}", T::SERVICE.trim_start_matches("flowbound/")),
+        recorded: a,
+        replayed: b,
+    })
+}
+
+/// The first field (dotted path) where two messages' JSON forms differ,
+/// with both values. The recorded struct fields come before the derived
+/// viewer fields (`*_lpm`).
+fn first_difference<T: JsonValue>(a: &T, b: &T) -> (String, String, String) {
+    let value = |m: &T| {
+        let mut s = String::new();
+        json::encode(m, &mut s);
+        serde_json::from_str::<serde_json::Value>(&s).unwrap_or(serde_json::Value::Null)
+    };
+    let mut diffs = Vec::new();
+    diff_values("", &value(a), &value(b), &mut diffs);
+    diffs.sort_by_key(|(path, _, _)| path.ends_with("_lpm"));
+    diffs
+        .into_iter()
+        .next()
+        .unwrap_or_else(|| ("(bytes)".into(), "-".into(), "-".into()))
+}
+
+fn diff_values(
+    path: &str,
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    out: &mut Vec<(String, String, String)>,
+) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            for (k, va) in x {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                diff_values(&p, va, y.get(k).unwrap_or(&Value::Null), out);
+            }
+        }
+        (Value::Array(x), Value::Array(y)) if x.len() == y.len() => {
+            for (i, (va, vb)) in x.iter().zip(y).enumerate() {
+                diff_values(&format!("{path}[{i}]"), va, vb, out);
+            }
+        }
+        _ if a != b => out.push((path.to_string(), a.to_string(), b.to_string())),
+        _ => {}
+    }
+}
+
+fn tally<T: Recorded>(
+    m: &T,
+    ix: &Index,
+    stage: &str,
+    acc: &mut (u64, u64, Option<Mismatch>),
+) {
+    acc.0 += 1;
+    match compare_one(m, ix, stage) {
+        Ok(()) => acc.1 += 1,
+        Err(e) => {
+            acc.2.get_or_insert(e);
+        }
+    }
+}
+
+impl<A: Recorded> OutputsReplay for (A,) {
+    fn compare(&self, ix: &Index, stage: &str) -> (u64, u64, Option<Mismatch>) {
+        let mut acc = (0, 0, None);
+        tally(&self.0, ix, stage, &mut acc);
+        acc
+    }
+}
+
+impl<A: Recorded, B: Recorded, C: Recorded> OutputsReplay for (A, B, C) {
+    fn compare(&self, ix: &Index, stage: &str) -> (u64, u64, Option<Mismatch>) {
+        let mut acc = (0, 0, None);
+        tally(&self.0, ix, stage, &mut acc);
+        tally(&self.1, ix, stage, &mut acc);
+        tally(&self.2, ix, stage, &mut acc);
+        acc
+    }
+}
+
+/// A trigger message, looked up by reference.
+fn trigger<S: Stage>(r: &StepRecord, ix: &Index) -> Result<S::Trigger, InputRef>
+where
+    S::Trigger: Recorded,
+{
+    if r.trigger.is_none() {
+        return Err(r.trigger);
+    }
+    find(&r.trigger, ix)
+}
+
+fn missing_input(stage: &str, tick: u64, what: &InputRef) -> Mismatch {
+    Mismatch {
+        stage: stage.to_string(),
+        tick,
+        field: format!(
+            "input seq {} of tick {} (published {} ns)",
+            what.seq, what.tick, what.published_ns
+        ),
+        recorded: "not in the recording".into(),
+        replayed: "needed".into(),
+    }
+}
+
+/// Replays stage `S`, called `name` in the run, from its step records.
+pub fn replay_stage<S>(ctx: &StageContext, name: &str, ix: &Index, inputs: &Inputs) -> StageResim
+where
+    S: Stage,
+    S::Trigger: Recorded,
+    S::Aux: AuxReplay,
+    S::Outputs: OutputsReplay,
+{
+    let mut res = StageResim::new(name);
+    let mut stage = match S::build(ctx) {
+        Ok(s) => s,
+        Err(e) => {
+            res.mismatch(Mismatch {
+                stage: name.into(),
+                tick: 0,
+                field: "build".into(),
+                recorded: "built".into(),
+                replayed: e.to_string(),
+            });
+            return res;
+        }
+    };
+    let mut stampers = [Stamper::default(); 3];
+    let mut out = S::Outputs::default();
+    let mut expected_seq = 1;
+    for rec in inputs.steps_of(name) {
+        let tick = rec.header.tick;
+        if rec.header.seq != expected_seq {
+            // The recorder lost records: the stage's state from here on
+            // cannot be known.
+            res.mismatch(Mismatch {
+                stage: name.into(),
+                tick,
+                field: format!("step record #{expected_seq}"),
+                recorded: "missing".into(),
+                replayed: "needed".into(),
+            });
+            break;
+        }
+        expected_seq += 1;
+        res.steps += 1;
+        let aux = match S::Aux::lookup(&rec.aux, ix) {
+            Ok(a) => a,
+            Err(r) => {
+                res.mismatch(missing_input(name, tick, &r));
+                break;
+            }
+        };
+        let call = StepCall::from_u32(rec.call);
+        let outcome = match call {
+            Some(StepCall::Step) | Some(StepCall::Stale) => match trigger::<S>(&rec, ix) {
+                Ok(t) if call == Some(StepCall::Step) => Some(stage.step(&t, &aux, &mut out)),
+                Ok(t) => Some(stage.on_stale(&t, &mut out)),
+                Err(r) => {
+                    res.mismatch(missing_input(name, tick, &r));
+                    break;
+                }
+            },
+            Some(StepCall::Missing) => Some(stage.on_missing(&aux, &mut out)),
+            Some(StepCall::Stop) => stage.on_stop(&mut out).map(Outcome::Publish),
+            None => {
+                res.mismatch(Mismatch {
+                    stage: name.into(),
+                    tick,
+                    field: "call".into(),
+                    recorded: rec.call.to_string(),
+                    replayed: "a known call".into(),
+                });
+                break;
+            }
+        };
+        let code = outcome.as_ref().map_or(0, Outcome::code);
+        if code != rec.outcome {
+            res.mismatch(Mismatch {
+                stage: name.into(),
+                tick,
+                field: "outcome".into(),
+                recorded: outcome_name(rec.outcome).into(),
+                replayed: outcome_name(code).into(),
+            });
+        }
+        if let Some(source) = outcome.and_then(|o| o.source()) {
+            Fault::reapply::<S>(rec.fault_injected, &mut out);
+            out.stamp_all(&mut stampers, &source, 0);
+            let (n, eq, m) = out.compare(ix, name);
+            res.outputs += n;
+            res.equal += eq;
+            if let Some(m) = m {
+                res.mismatch(m);
+            }
+        }
+    }
+    res
+}
+
+fn outcome_name(code: u32) -> &'static str {
+    match code {
+        0 => "nothing",
+        1 => "publish",
+        2 => "publish-despite",
+        3 => "fallback",
+        4 => "drop",
+        _ => "unknown",
+    }
+}
+
+/// Replays the simulated plant: the model stepped with the recorded applied
+/// commands, each frame compared with the recorded one of its tick, and each
+/// applied command checked against the valve command it came from.
+pub fn replay_plant(config: &Config, inputs: &Inputs, ix: &Index) -> StageResim {
+    let mut res = StageResim::new("plant");
+    let boom = config.boom();
+    let mut io = match SimIo::new(config, &boom) {
+        Ok(io) => io,
+        Err(e) => {
+            res.mismatch(Mismatch {
+                stage: "plant".into(),
+                tick: 0,
+                field: "build".into(),
+                recorded: "built".into(),
+                replayed: e.to_string(),
+            });
+            return res;
+        }
+    };
+    let mut frames: HashMap<u64, SensorFrame> = HashMap::new();
+    for f in &inputs.frames {
+        frames.entry(f.header.tick).or_insert(*f);
+    }
+    let valves_by_tick: HashMap<(u64, u64), ValveCommand> = ix
+        .valves
+        .by_ref
+        .values()
+        .map(|v| ((v.header.tick, v.header.seq), *v))
+        .collect();
+    let check = |res: &mut StageResim, tick: u64, replayed: &SensorFrame| {
+        let Some(recorded) = frames.get(&tick) else {
+            return false;
+        };
+        res.outputs += 1;
+        match frame_difference(recorded, replayed) {
+            None => res.equal += 1,
+            Some((field, a, b)) => res.mismatch(Mismatch {
+                stage: "plant".into(),
+                tick,
+                field: format!("sensor_frame.{field}"),
+                recorded: a,
+                replayed: b,
+            }),
+        }
+        true
+    };
+    let first = io.first_frame(0);
+    check(&mut res, 0, &first);
+    let ticks = inputs.plant_ticks();
+    for (i, t) in ticks.iter().enumerate() {
+        res.steps += 1;
+        let tick = t.header.tick;
+        let fresh_or_held = t.source == AppliedSource::Fresh as u32
+            || t.source == AppliedSource::Held as u32;
+        if fresh_or_held {
+            let h = t.applied.header;
+            match valves_by_tick.get(&(h.tick, h.seq)) {
+                Some(v) if v.as_bytes() == t.applied.as_bytes() => {}
+                found => res.mismatch(Mismatch {
+                    stage: "plant".into(),
+                    tick,
+                    field: format!("applied command (valve command #{} of tick {})", h.seq, h.tick),
+                    recorded: if found.is_some() {
+                        "a different valve command".into()
+                    } else {
+                        "no such valve command".into()
+                    },
+                    replayed: "the applied one".into(),
+                }),
+            }
+        }
+        if t.skipped_periods > 0 {
+            io.skip_periods(&t.applied, t.skipped_periods);
+        }
+        let frame = io.next_frame(&t.applied, 0, &mut []);
+        let next = tick + 1 + t.skipped_periods;
+        // The stop can come between a period's end and its frame's publication.
+        if !check(&mut res, next, &frame) && i + 1 < ticks.len() {
+            res.mismatch(Mismatch {
+                stage: "plant".into(),
+                tick: next,
+                field: "sensor_frame".into(),
+                recorded: "nothing".into(),
+                replayed: "a frame".into(),
+            });
+        }
+    }
+    res
+}
+
+/// The first differing field of two sensor frames, or `None`. The header's
+/// times and sequence number are the host's (a frame is stamped when it is
+/// published, and frame 0 is offered until the chain answers).
+fn frame_difference(a: &SensorFrame, b: &SensorFrame) -> Option<(String, String, String)> {
+    let mut b = *b;
+    b.header = a.header;
+    (a.as_bytes() != b.as_bytes()).then(|| first_difference(a, &b))
+}
+
+/// What to replay.
+#[derive(Debug, Clone, Default)]
+pub struct ResimOptions {
+    /// Another configuration to replay through (what-if); `None`: the
+    /// recorded one.
+    pub config: Option<PathBuf>,
+    /// Only this stage (`plant`, `sensing`, `ik`, `flow`, `valve`).
+    pub stage: Option<String>,
+}
+
+/// The replay of a run.
+#[derive(Debug, Clone)]
+pub struct Resim {
+    /// The recording.
+    pub file: PathBuf,
+    /// Its metadata.
+    pub meta: RunMeta,
+    /// Replayed through another configuration.
+    pub what_if: Option<PathBuf>,
+    /// One entry per stage, plant first.
+    pub stages: Vec<StageResim>,
+}
+
+impl Resim {
+    /// Every replayed stage equal.
+    pub fn is_equal(&self) -> bool {
+        self.stages.iter().all(StageResim::is_equal)
+    }
+
+    /// The table `flowbound resim` prints.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "resim {} ({} deployment, {}, plant {}{})\n",
+            self.file.display(),
+            self.meta.deployment,
+            self.meta.mode,
+            self.meta.plant,
+            match &self.what_if {
+                Some(p) => format!(", through {}", p.display()),
+                None => String::new(),
+            }
+        );
+        s.push_str(&format!(
+            "{:<16} {:>9} {:>21}  first mismatch\n",
+            "stage", "steps", "outputs equal"
+        ));
+        for st in &self.stages {
+            if let Some(why) = &st.skipped {
+                s.push_str(&format!(
+                    "{:<16} {:>9} {:>21}  not replayed: {why}\n",
+                    st.stage, st.steps, "-"
+                ));
+                continue;
+            }
+            s.push_str(&format!(
+                "{:<16} {:>9} {:>21}  {}\n",
+                st.stage,
+                st.steps,
+                format!("{}/{}", st.equal, st.outputs),
+                match &st.first_mismatch {
+                    None => "-".to_string(),
+                    Some(m) => m.to_string(),
+                }
+            ));
+        }
+        s.push_str(if self.is_equal() {
+            "every replayed output equals the recording, bit for bit\n"
+        } else if self.what_if.is_some() {
+            "the outputs diverge from the recording (first mismatch per stage above)\n"
+        } else {
+            "MISMATCH: the replay departs from the recording (first mismatch per stage above)\n"
+        });
+        s
+    }
+}
+
+/// The built-in stages, in chain order.
+pub const BUILT_IN: [&str; 4] = ["sensing", "ik", "flow", "valve"];
+
+/// Replays the run recorded at `target`.
+pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
+    let file = recording_file(target);
+    let inputs = Inputs::load(target)?;
+    let meta = inputs.meta.clone().expect("load checks the metadata");
+    let config = match &opts.config {
+        Some(p) => Config::from_file(p)?,
+        None => Config::from_toml_str(&meta.config_toml, &file.display().to_string())?,
+    };
+    let names = inputs.stage_names();
+    let plant_sim = meta.plant == "sim";
+    if let Some(want) = &opts.stage {
+        let known = want == "plant" || names.iter().any(|n| n == want);
+        if !known {
+            let mut all = vec!["plant".to_string()];
+            all.extend(names.iter().cloned());
+            return Err(ResimError::NoStage(want.clone(), all.join(", ")));
+        }
+    }
+    let wanted = |n: &str| opts.stage.as_deref().is_none_or(|w| w == n);
+    let ix = Index::new(&inputs);
+    let mut ctx = StageContext::new(config.clone());
+    ctx.unscaled = meta.mode == "unscaled";
+    let mut stages = Vec::new();
+    if wanted("plant") {
+        if plant_sim {
+            stages.push(replay_plant(&config, &inputs, &ix));
+        } else {
+            let mut r = StageResim::new("plant");
+            r.steps = inputs.ticks.len() as u64;
+            r.skipped = Some(format!(
+                "real I/O ({}): its recorded frames are the inputs",
+                meta.plant
+            ));
+            stages.push(r);
+        }
+    }
+    for name in BUILT_IN.iter().filter(|n| wanted(n)) {
+        stages.push(match *name {
+            "sensing" => replay_stage::<SensingStage>(&ctx, name, &ix, &inputs),
+            "ik" => replay_stage::<IkStage>(&ctx, name, &ix, &inputs),
+            "flow" => replay_stage::<FlowStage>(&ctx, name, &ix, &inputs),
+            _ => replay_stage::<ValveStage>(&ctx, name, &ix, &inputs),
+        });
+    }
+    for name in names.iter().filter(|n| !BUILT_IN.contains(&n.as_str())) {
+        if wanted(name) {
+            let mut r = StageResim::new(name);
+            r.steps = inputs.steps_of(name).len() as u64;
+            r.skipped = Some("an extra stage: its outputs are inputs here".into());
+            stages.push(r);
+        }
+    }
+    Ok(Resim {
+        file,
+        meta,
+        what_if: opts.config.clone(),
+        stages,
+    })
+}
