@@ -184,9 +184,14 @@ struct LaunchArgs {
     /// Run folder (default: a new folder under runs/).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// SCHED_FIFO priorities per stage and mlockall (warns and continues where refused).
-    #[arg(long)]
+    /// Real time even where the configuration says `[stack] realtime = false`:
+    /// SCHED_FIFO priorities per stage, mlockall, the cpu_dma_latency hold
+    /// (one line says what the system refused, and the run goes on).
+    #[arg(long, conflicts_with = "no_rt")]
     rt: bool,
+    /// Without real time (the default is `[stack] realtime = true`).
+    #[arg(long)]
+    no_rt: bool,
     /// Run this long, s, holding the end of the path after it completes
     /// (default: stop when the path completes).
     #[arg(long)]
@@ -411,7 +416,7 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
     let opts = LaunchOptions {
         zenoh,
         out,
-        rt: args.rt || config.stack.realtime,
+        rt: args.rt || (config.stack.realtime && !args.no_rt),
         duration_s: args.duration,
         unscaled: args.unscaled,
         bin_dir: None,

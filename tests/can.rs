@@ -3,9 +3,7 @@
 //! the simulated CANopen boom (`[can] interface = "sim"`): the same bridge
 //! code, frame encoding and decoding, only the bus differs.
 
-mod common;
-
-use common::{TempDir, default_config_with, flowbound, report, serial};
+use crate::common::{TempDir, default_config_with, flowbound, report, serial};
 use flowbound::trace::parse_csv;
 
 /// `flowbound launch --plant socketcan` with `cfg`, into `out`.

@@ -1,8 +1,6 @@
 //! The command line: outputs, exit codes and configuration errors.
 
-mod common;
-
-use common::{TempDir, default_config_with, run};
+use crate::common::{TempDir, default_config_with, run};
 
 #[test]
 fn simulate_writes_traces_summaries_and_plots() {

@@ -2,13 +2,11 @@
 //! configuration (the example pressure guard), the supervisor that cannot
 //! orphan the stack, and the overrun policy after a real stall.
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::process::Stdio;
 use std::time::Duration;
 
-use common::{
+use crate::common::{
     TempDir, assert_clean, find_processes, launch, launch_cmd, report, serial, shm_left, trace,
     valve_commands, wait_for,
 };
@@ -222,19 +220,28 @@ fn sigkill_of_the_launcher_orphans_nothing() {
     assert_clean(&r);
 }
 
+/// What a stalled run recorded.
+struct Stalled {
+    report: serde_json::Value,
+    /// The clock's decisions, period by period.
+    ticks: Vec<flowbound_messages::PlantTick>,
+    /// How long the clock was stopped, as the test measured it, ms.
+    stopped_ms: u64,
+    _dir: TempDir,
+}
+
 /// Launches, stalls the clock process for `stall` with SIGSTOP/SIGCONT,
-/// and returns the report.
-fn stalled_run(policy: &str, stall: Duration) -> serde_json::Value {
+/// and returns what the run recorded.
+fn stalled_run(policy: &str, stall: Duration) -> Stalled {
     let dir = TempDir::new(&format!("stall-{policy}"));
     let config = dir.join("c.toml");
     std::fs::write(
         &config,
-        common::default_config_with("overrun = \"skip\"", &format!("overrun = \"{policy}\"")),
+        crate::common::default_config_with("overrun = \"skip\"", &format!("overrun = \"{policy}\"")),
     )
     .unwrap();
     let out = dir.join("run");
     let out_s = out.to_str().unwrap().to_string();
-    // --rt: only the injected stall, not background load, should cost periods.
     let child = launch_cmd(
         &out,
         &[
@@ -257,59 +264,84 @@ fn stalled_run(policy: &str, stall: Duration) -> serde_json::Value {
         (running && p.len() == 1).then(|| p[0])
     })
     .expect("the stack runs");
+    let stopped = std::time::Instant::now();
     // SAFETY: signals to a process of this test.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
     std::thread::sleep(stall);
     unsafe { libc::kill(pid, libc::SIGCONT) };
+    let stopped_ms = stopped.elapsed().as_millis() as u64;
     let o = child.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r = report(&out);
-    assert_clean(&r);
-    r
+    let report = report(&out);
+    assert_clean(&report);
+    crate::common::assert_resim_equal(&out);
+    let ticks = crate::common::recorded_inputs(&out).plant_ticks();
+    Stalled {
+        report,
+        ticks,
+        stopped_ms,
+        _dir: dir,
+    }
+}
+
+/// Misses as the clock counts them, from its recorded decisions: a command
+/// not in time, or a stall (one miss, however many periods it skipped).
+fn recorded_misses(t: &flowbound_messages::PlantTick) -> u64 {
+    (t.in_time == 0 || t.skipped_periods > 0) as u64
 }
 
 #[test]
 fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
     let _serial = serial();
     let stall = Duration::from_millis(60);
-    // The host adds stalls of its own on this shared machine: a few tries for
-    // a window in which it kept quiet (as the equivalence tests do).
-    // A noisy spell can last several runs (a CI rehearsal once saw 119,
-    // 369 and 353 misses in a row), so up to six tries, a pause between.
-    let mut tries = Vec::new();
-    let skip = loop {
-        let r = stalled_run("skip", stall);
-        let missed = r["missed_deadlines"].as_u64().unwrap();
-        tries.push(missed);
-        if missed < 30 || tries.len() == 6 {
-            break r;
-        }
-        std::thread::sleep(Duration::from_secs(2));
-    };
-    let plant = &skip["stages"]["plant"];
-    let skipped = plant["skipped_periods"].as_u64().unwrap();
+    // Checked where the recording shows the stall, not by the run's total
+    // misses: the host may add stalls of its own, and they are recorded too.
+    let skip = stalled_run("skip", stall);
+    let r = &skip.report;
+    let stalled = skip
+        .ticks
+        .iter()
+        .max_by_key(|t| t.skipped_periods)
+        .expect("periods recorded");
+    let skipped = stalled.skipped_periods;
+    // Stopped for D ms from somewhere inside a period: D - 1 or D whole
+    // periods lost, and the signal's own delivery on either side.
+    let d = skip.stopped_ms;
     assert!(
-        skipped >= 50,
-        "a 60 ms stall skips ~60 periods, got {skipped}"
+        skipped + 2 >= d && skipped <= d + 2,
+        "a {d} ms stall skipped {skipped} periods (tick {})",
+        stalled.header.tick
     );
-    assert_eq!(skip["skipped_periods"], skipped);
-    // The stall costs one missed deadline (plus the host's own, a few).
-    let missed = skip["missed_deadlines"].as_u64().unwrap();
-    assert!(missed < 30, "skip: missed deadlines per try {tries:?}");
-    // Wall-clock true: the ticks cover the whole run including the stall.
-    let cycles = plant["cycles"].as_u64().unwrap();
-    let wall = plant["duration_s"].as_f64().unwrap();
-    assert!(
-        ((cycles + skipped) as f64 / 1000.0 - wall).abs() < 0.2,
-        "ticks {} vs wall {wall} s",
-        cycles + skipped
-    );
+    assert_eq!(recorded_misses(stalled), 1, "the stall is one miss");
+    // The report counts what the recording holds.
+    let total_skipped: u64 = skip.ticks.iter().map(|t| t.skipped_periods).sum();
+    assert_eq!(r["skipped_periods"], total_skipped);
+    assert_eq!(r["stages"]["plant"]["skipped_periods"], total_skipped);
+    let misses: u64 = skip.ticks.iter().map(recorded_misses).sum();
+    assert_eq!(r["missed_deadlines"], misses);
+    // Wall-clock true: the ticks jump over the skipped periods.
+    let after = skip
+        .ticks
+        .iter()
+        .find(|t| t.header.seq == stalled.header.seq + 1)
+        .expect("the clock ran on after the stall");
+    assert_eq!(after.header.tick, stalled.header.tick + 1 + skipped);
 
     let catch_up = stalled_run("catch_up", stall);
-    assert_eq!(catch_up["stages"]["plant"]["skipped_periods"], 0);
-    let missed_cu = catch_up["missed_deadlines"].as_u64().unwrap();
+    assert!(catch_up.ticks.iter().all(|t| t.skipped_periods == 0));
+    assert_eq!(catch_up.report["stages"]["plant"]["skipped_periods"], 0);
+    // The stall's periods run back to back, each one late: the longest run
+    // of consecutive misses covers most of the stall.
+    let (mut run, mut longest) = (0u64, 0u64);
+    for t in &catch_up.ticks {
+        run = if t.in_time == 0 { run + 1 } else { 0 };
+        longest = longest.max(run);
+    }
+    let d = catch_up.stopped_ms;
     assert!(
-        missed_cu >= 40,
-        "catch_up: the stall's periods run back to back and miss, got {missed_cu}"
+        longest * 2 >= d,
+        "catch_up: a {d} ms stall gave {longest} misses in a row"
     );
+    let misses: u64 = catch_up.ticks.iter().map(recorded_misses).sum();
+    assert_eq!(catch_up.report["missed_deadlines"], misses);
 }

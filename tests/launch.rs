@@ -2,15 +2,13 @@
 //! offline simulation, histograms, no allocation in the loops, and faults.
 //! Every launch has its own iceoryx2 prefix and must leave no shared memory.
 
-mod common;
-
 use std::process::Stdio;
 
-use common::{
+use crate::common::{
     TempDir, assert_clean, find_processes, flowbound, launch, launch_cmd, report, serial, trace,
     valve_commands, wait_for,
 };
-use flowbound::trace::TraceRow;
+use flowbound_messages::StepCall;
 
 #[test]
 fn launch_reproduces_the_offline_simulation() {
@@ -52,7 +50,7 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     let config = dir.join("config.toml");
     let text = match change {
         Some((from, to)) => {
-            common::default_config_with(from, to).replacen("max_speed_factor = 1.0", "", 1)
+            crate::common::default_config_with(from, to).replacen("max_speed_factor = 1.0", "", 1)
         }
         None => flowbound_model::config::DEFAULT_TOML.to_string(),
     };
@@ -73,78 +71,43 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     assert!(o.status.success());
     let reference = trace(&sim.join("scaled"));
 
-    // A launch with a missed deadline can only match up to that tick; try a
-    // few times for a clean one on this shared machine (or one that matched
-    // a whole second: enough to compare, and the next tries cost CI time).
-    // Noisy spells here make the first 100 ms miss in several runs running.
-    let mut best: Option<(usize, serde_json::Value)> = None;
-    for attempt in 0..5 {
-        let out = dir.join(&format!("launch{attempt}"));
-        let o = launch(&out, &["--deployment", deployment, "--config", &config_s]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let r = report(&out);
-        assert_clean(&r);
-        assert_eq!(r["completed"], true);
-        assert_eq!(r["deployment"], deployment);
-        // Every stage reported, with its policy counters and no allocation.
-        for stage in ["plant", "sensing", "ik", "flow", "valve"] {
-            let s = &r["stages"][stage];
-            assert_eq!(
-                s["steady_state_allocations"], 0,
-                "{deployment}/{stage}: {s}"
-            );
-            assert_eq!(s["rejected_inputs"], 0, "{deployment}/{stage}");
-        }
-        assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
-        for (sink, dropped) in r["recorder_dropped"].as_object().unwrap() {
-            assert_eq!(dropped, 0, "recorder sink {sink}");
-        }
-        common::assert_recording_matches(&out);
-        let rows = trace(&out);
-        // The flow bound holds on every row, whatever the timing.
-        for row in &rows {
-            assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
-            assert!(row.spool.iter().all(|s| s.is_finite() && s.abs() <= 1.0));
-        }
-        let first_miss = r["first_missed_tick"].as_u64();
-        let limit = first_miss.unwrap_or(u64::MAX);
-        let comparable: Vec<&TraceRow> = rows.iter().filter(|row| row.tick < limit).collect();
-        for (a, b) in comparable.iter().zip(&reference) {
-            assert_eq!(
-                **a, *b,
-                "tick {} differs from the offline simulation",
-                a.tick
-            );
-        }
-        if first_miss.is_none() {
-            assert_eq!(
-                rows.len(),
-                reference.len(),
-                "a clean launch has every row of the simulation"
-            );
-            assert_eq!(r["missed_deadlines"], 0);
-            best = Some((rows.len(), r));
-            break;
-        }
-        assert!(
-            comparable.len() as u64 + 1 >= limit.min(reference.len() as u64),
-            "rows before the first miss are all there"
+    let out = dir.join("launch");
+    let o = launch(&out, &["--deployment", deployment, "--config", &config_s]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_clean(&r);
+    assert_eq!(r["completed"], true);
+    assert_eq!(r["deployment"], deployment);
+    // Every stage reported, with its policy counters and no allocation.
+    for stage in ["plant", "sensing", "ik", "flow", "valve"] {
+        let s = &r["stages"][stage];
+        assert_eq!(
+            s["steady_state_allocations"], 0,
+            "{deployment}/{stage}: {s}"
         );
-        let n = comparable.len();
-        if best.as_ref().is_none_or(|(b, _)| n > *b) {
-            best = Some((n, r));
-        }
-        if n >= 1000 {
-            break;
-        }
+        assert_eq!(s["rejected_inputs"], 0, "{deployment}/{stage}");
     }
-    let (matched, r) = best.unwrap();
+    assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
+    for (sink, dropped) in r["recorder_dropped"].as_object().unwrap() {
+        assert_eq!(dropped, 0, "recorder sink {sink}");
+    }
+    crate::common::assert_recording_matches(&out);
+    let rows = trace(&out);
+    // The flow bound holds on every row, whatever the timing.
+    for row in &rows {
+        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
+        assert!(row.spool.iter().all(|s| s.is_finite() && s.abs() <= 1.0));
+    }
+    // The whole run replays bit for bit, whatever the host did.
+    let table = crate::common::assert_resim_equal(&out);
+    // Before the first missed deadline it is the offline simulation itself;
+    // after it, the host's timing decided (and the replay above covers it).
+    let matched = crate::common::assert_matches_simulation(&rows, &reference, &r);
     eprintln!(
-        "matched {matched} of {} rows (first missed tick {:?})",
+        "{table}matched the simulation for {matched} of {} rows (first missed tick {:?})",
         reference.len(),
         r["first_missed_tick"]
     );
-    assert!(matched >= 100, "at least the first 100 ms match");
 }
 
 #[test]
@@ -365,30 +328,61 @@ fn nan_fault(stage: &str, rejecting: &str, deployment: &str) {
         "{} rejected it",
         rejecting
     );
-    // Nothing non-finite reached a valve, and the valves went neutral for the
-    // missing input.
+    // Nothing non-finite reached a valve.
     let cmds = valve_commands(&out);
     assert!(cmds.iter().all(|c| c.3.iter().all(|s| s.is_finite())));
+    // Where the recording shows the fault landed: the faulted call, the
+    // rejecting stage's call on that message, and what the valves did next.
+    let inputs = crate::common::recorded_inputs(&out);
+    let faulted: Vec<_> = inputs
+        .steps_of(stage)
+        .into_iter()
+        .filter(|s| s.fault_injected == 1)
+        .collect();
+    assert_eq!(faulted.len(), 1, "one faulted call of {stage}");
+    let tick = faulted[0].header.tick;
+    let rejected = inputs
+        .steps_of(rejecting)
+        .into_iter()
+        .find(|s| s.call == StepCall::Step as u32 && s.trigger.tick == tick)
+        .expect("the rejecting stage saw the bad message");
+    // Dropped (flow publishes nothing) or a fallback (valve goes neutral).
     assert!(
-        cmds.iter()
-            .any(|c| c.2 == 0 && (1500..=1503).contains(&c.0)),
-        "a neutral command for the bad tick"
+        rejected.outcome == 3 || rejected.outcome == 4,
+        "{rejecting} rejected tick {tick}: outcome {}",
+        rejected.outcome
     );
     assert!(
-        !cmds.iter().any(|c| c.2 == 1 && c.0 == 1500),
-        "no command from the bad message"
+        !cmds.iter().any(|c| c.2 == 1 && c.0 == tick),
+        "no valid command from the bad message of tick {tick}"
     );
+    // The valve's next call after the bad tick: with no input it went
+    // neutral (its fallback); if the host held it past the next input, it
+    // commanded that one.
+    let valve_steps = inputs.steps_of("valve");
+    let next = valve_steps
+        .iter()
+        .find(|s| s.header.tick >= tick && !(s.call == StepCall::Step as u32 && s.trigger.tick < tick))
+        .expect("the valve ran after the fault");
+    if next.call == StepCall::Missing as u32 || rejecting == "valve" {
+        assert_eq!(next.outcome, 3, "neutral fallback: {next:?}");
+        assert!(
+            cmds.iter().any(|c| c.2 == 0 && c.0 >= tick && c.0 <= next.header.tick),
+            "a neutral command for the bad tick"
+        );
+    }
     // The trace skips the bad tick and holds finite values everywhere.
     let rows = trace(&out);
-    assert!(rows.iter().all(|row| row.tick != 1500));
+    assert!(rows.iter().all(|row| row.tick != tick));
     assert!(
         rows.iter()
             .all(|row| row.qd_cmd.iter().chain(&row.spool).all(|v| v.is_finite()))
     );
     assert!(
-        rows.iter().any(|row| row.tick > 1600),
+        rows.iter().any(|row| row.tick > tick + 100),
         "the run went on after the fault"
     );
+    crate::common::assert_resim_equal(&out);
 }
 
 #[test]
@@ -443,7 +437,7 @@ fn invalid_configuration_stops_before_any_process_starts() {
     let file = dir.join("bad.toml");
     std::fs::write(
         &file,
-        common::default_config_with("supply_lpm = 180.0", "supply_lpm = -180.0"),
+        crate::common::default_config_with("supply_lpm = 180.0", "supply_lpm = -180.0"),
     )
     .unwrap();
     let out = dir.join("run");

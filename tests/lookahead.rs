@@ -2,16 +2,12 @@
 //! pointwise rule and the offline time-optimal plan, on the default path and
 //! on a path where a valve limit binds and the slew moves.
 
-mod common;
-
 use flowbound::plan;
 use flowbound::simulate::{Lockstep, Run, path_accels, run};
 use flowbound_flow::Mode;
 use flowbound_model::Config;
 use flowbound_model::config::{DEFAULT_TOML, ScalingMode};
 
-#[global_allocator]
-static GLOBAL: flowbound_sys::alloc::CountingAlloc = flowbound_sys::alloc::CountingAlloc;
 
 fn config(text: &str) -> Config {
     Config::from_toml_str(text, "test.toml").unwrap()
@@ -181,7 +177,7 @@ fn unbounded_acceleration_is_accepted_as_inf_in_toml() {
 
 #[test]
 fn invalid_scaling_values_exit_2_naming_the_key() {
-    let dir = common::TempDir::new("scaling-config");
+    let dir = crate::common::TempDir::new("scaling-config");
     for (from, to, key) in [
         (
             "max_path_accel = 2.0",
@@ -201,8 +197,8 @@ fn invalid_scaling_values_exit_2_naming_the_key() {
         ("mode = \"pointwise\"", "mode = \"fastest\"", "scaling.mode"),
     ] {
         let path = dir.join("bad.toml");
-        std::fs::write(&path, common::default_config_with(from, to)).unwrap();
-        let o = common::run(&["check-config", path.to_str().unwrap()]);
+        std::fs::write(&path, crate::common::default_config_with(from, to)).unwrap();
+        let o = crate::common::run(&["check-config", path.to_str().unwrap()]);
         assert_eq!(o.status.code(), Some(2), "{to}");
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(key) && err.contains("bad.toml"), "{to}: {err}");
@@ -230,9 +226,9 @@ fn no_allocation_per_cycle_in_lookahead() {
 
 #[test]
 fn plan_writes_its_curve_and_prints_the_minimum_time() {
-    let dir = common::TempDir::new("plan");
+    let dir = crate::common::TempDir::new("plan");
     let out = dir.join("plan");
-    let o = common::run(&["plan", "--out", out.to_str().unwrap()]);
+    let o = crate::common::run(&["plan", "--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("minimum time"), "{text}");

@@ -1,8 +1,6 @@
 //! The offline simulation reproduces the paper's study (issue acceptance),
 //! checked on the trace, never on wall-clock time.
 
-mod common;
-
 use flowbound::simulate::{Lockstep, Run, run};
 use flowbound_flow::Mode;
 use flowbound_model::Config;
@@ -117,9 +115,6 @@ fn no_allocation_in_the_lockstep_cycle() {
     );
 }
 
-// The counting allocator; counts per thread, so parallel tests do not disturb it.
-#[global_allocator]
-static GLOBAL: flowbound_sys::alloc::CountingAlloc = flowbound_sys::alloc::CountingAlloc;
 
 fn flowbound_alloc_count() -> u64 {
     flowbound_sys::alloc::thread_allocations()

@@ -2,11 +2,9 @@
 //! through `flowbound machine-sim` over loopback and across two network
 //! namespaces, and what happens when the link drops.
 
-mod common;
-
 use std::process::{Child, Stdio};
 
-use common::{TempDir, flowbound, report, serial, shm_left};
+use crate::common::{TempDir, flowbound, report, serial, shm_left};
 use flowbound::trace::parse_csv;
 
 fn machine_sim(bind: &str, peer: &str, duration: &str) -> Child {

@@ -1,14 +1,12 @@
-//! The product runs unprivileged: `--rt` degrades with one clear warning per
-//! refused item, and the run still works. Needs root and `runuser` to switch
+//! The product runs unprivileged: real time (the default) degrades with one
+//! line that says what the system refused, and the run still works. Needs root and `runuser` to switch
 //! to `nobody`: ignored (with the reason) where the build found neither, and
 //! a failure under `CI=true` when they are missing.
-
-mod common;
 
 use std::os::unix::fs::PermissionsExt;
 use std::process::Command;
 
-use common::TempDir;
+use crate::common::TempDir;
 
 #[test]
 #[cfg_attr(
@@ -58,7 +56,6 @@ fn rt_without_privileges_warns_and_runs() {
             "--",
             bin,
             "launch",
-            "--rt",
             "--quiet",
             "--duration",
             "1",
@@ -70,15 +67,20 @@ fn rt_without_privileges_warns_and_runs() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
+    // One line for the whole run, naming what was refused.
+    let refused: Vec<&str> = err.lines().filter(|l| l.contains("refused")).collect();
+    assert_eq!(refused.len(), 1, "{err}");
     assert!(
-        err.contains("flowbound-plant: warning: SCHED_FIFO priority 80 refused"),
+        refused[0].contains("real time refused")
+            && refused[0].contains("SCHED_FIFO")
+            && refused[0].contains("mlockall"),
         "{err}"
     );
-    assert!(err.contains("mlockall refused"), "{err}");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert!(report["cycles"].as_u64().unwrap() > 500);
     assert_eq!(report["shm_left"], 0);
+    assert!(!report["rt_refused"].as_array().unwrap().is_empty());
     let warnings = report["stages"]["plant"]["rt_warnings"].as_array().unwrap();
     assert!(
         warnings

@@ -7,16 +7,14 @@
 //! does; and a bridge killed mid-run is reported while the loop completes
 //! its path.
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use common::{
+use crate::common::{
     TempDir, assert_clean, assert_equal_before, find_processes, free_endpoint, launch_cmd, report,
-    serial, simulated_trace, trace, valve_commands, wait_for,
+    serial, simulated_trace, trace, wait_for,
 };
 use flowbound_messages::{JointState, PathProgress};
 use flowbound_record::json;
@@ -136,7 +134,7 @@ fn the_bridge_publishes_the_recorded_messages_and_monitor_follows_the_run_to_its
     let endpoint = run.endpoint.clone();
     let remote = run.client();
     let (got, _sub) = collect(&remote);
-    let monitor = common::flowbound()
+    let monitor = crate::common::flowbound()
         .args([
             "monitor",
             "--connect",
@@ -211,103 +209,81 @@ fn the_bridge_publishes_the_recorded_messages_and_monitor_follows_the_run_to_its
 }
 
 #[test]
-fn a_remote_supply_limit_bounds_the_commanded_flow_within_3_periods() {
+fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
     let _serial = serial();
     // The embedded path commands the full 120 l/min from 6 s to 9 s.
     let reference_dir = TempDir::new("zenoh-limit-ref");
     let reference = simulated_trace(&reference_dir.0, None);
     const LIMIT_LPM: f64 = 60.0;
-    let mut last_failure = String::new();
-    // The 3-period bound is a timing claim on a shared 2-core machine: a
-    // run whose loop missed deadlines around the limit is tried again.
-    for attempt in 0..5 {
-        // Lockstep: one thread runs the chain, reading the live limit each period.
-        let run = Run::start(
-            &format!("zenoh-limit-{attempt}"),
-            &["--duration", "10", "--deployment", "lockstep"],
-        );
-        let remote = run.client();
-        let (got, _sub) = collect(&remote);
-        wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 6000)).expect("the run reached 6 s");
-        let sent_ns = flowbound_sys::clock::monotonic_ns();
-        remote.send_limit(LIMIT_LPM, Some("test")).unwrap();
-        let (r, dir) = run.finish();
-        remote.close();
-        let out = dir.join("run");
-        let limits = std::fs::read_to_string(out.join("supply_limits.csv")).unwrap();
-        let forwarded: Vec<Vec<String>> = limits
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').map(str::to_string).collect())
-            .collect();
-        assert_eq!(forwarded.len(), 1, "one limit forwarded: {limits}");
-        assert_eq!(forwarded[0][3].parse::<f64>().unwrap(), LIMIT_LPM);
-        let forwarded_ns: u64 = forwarded[0][2].parse().unwrap();
-        let tick: u64 = forwarded[0][0].parse().unwrap();
-        assert_eq!(r["supply_limits"], 1);
-        assert_eq!(r["deployment"], "lockstep");
-        assert_eq!(r["zenoh_bridge"]["limits_forwarded"], 1);
-        assert_eq!(r["zenoh_bridge"]["remote_input"]["limits_accepted"], 1);
-        let rows = trace(&out);
-        // Before the limit the run is the offline simulation (up to a miss).
-        let first_miss = r["first_missed_tick"].as_u64().map(|m| m.min(tick));
-        let matched = assert_equal_before(&rows, &reference, first_miss.or(Some(tick)));
-        if matched <= 100 {
-            last_failure = format!(
-                "only {matched} rows to compare (first missed tick {:?}, limit at {tick})",
-                r["first_missed_tick"]
-            );
-            continue;
-        }
-        // The new limit is in force from 3 periods after the bridge got it
-        // at the latest, and bounds every command from then on.
-        for row in rows.iter().filter(|row| row.tick >= tick + 3) {
-            assert!(same(row.pump_limit_lpm, LIMIT_LPM), "tick {}", row.tick);
-            assert!(
-                row.flow_cmd_total_lpm <= LIMIT_LPM * (1.0 + 1e-9),
-                "tick {}",
-                row.tick
-            );
-        }
-        // ... where the offline run commanded more: the limit did something.
+    // Lockstep: one thread runs the chain, reading the live limit each period.
+    let run = Run::start(
+        "zenoh-limit",
+        &["--duration", "10", "--deployment", "lockstep"],
+    );
+    let remote = run.client();
+    let (got, _sub) = collect(&remote);
+    wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 6000)).expect("the run reached 6 s");
+    let sent_ns = flowbound_sys::clock::monotonic_ns();
+    remote.send_limit(LIMIT_LPM, Some("test")).unwrap();
+    let (r, dir) = run.finish();
+    remote.close();
+    let out = dir.join("run");
+    assert_eq!(r["supply_limits"], 1);
+    assert_eq!(r["deployment"], "lockstep");
+    assert_eq!(r["zenoh_bridge"]["limits_forwarded"], 1);
+    assert_eq!(r["zenoh_bridge"]["remote_input"]["limits_accepted"], 1);
+    // Where the recording shows the limit landed: the one limit forwarded,
+    // the first frame published after it, and the first flow call that saw it.
+    let inputs = crate::common::recorded_inputs(&out);
+    assert_eq!(inputs.supplies.len(), 1, "one limit forwarded");
+    let limit = inputs.supplies[0];
+    assert!(same(limit.limit_m3s * 60_000.0, LIMIT_LPM));
+    let limit_ref = flowbound_messages::InputRef::of(&limit.header);
+    let next_frame = inputs
+        .frames
+        .iter()
+        .filter(|f| f.header.published_ns > limit.header.published_ns)
+        .map(|f| f.header.tick)
+        .min()
+        .expect("frames after the limit");
+    let flow = inputs.steps_of("flow");
+    let first_use = flow
+        .iter()
+        .position(|s| s.aux[1] == limit_ref)
+        .expect("the flow stage used the limit");
+    let used_at = flow[first_use].header.tick;
+    // A live limit is read every period: in force from the period after it
+    // was published (or the one it raced), whatever the host's timing.
+    assert!(
+        used_at <= next_frame,
+        "published before the frame of tick {next_frame}, first used at tick {used_at}"
+    );
+    assert!(
+        flow[first_use..].iter().all(|s| s.aux[1] == limit_ref),
+        "and used from then on"
+    );
+    eprintln!(
+        "remote send → bridge forward {:.0} µs, first used at tick {used_at}",
+        (limit.header.published_ns as f64 - sent_ns as f64) / 1e3
+    );
+    let rows = trace(&out);
+    // Before the limit the run is the offline simulation (up to a miss).
+    let first_miss = r["first_missed_tick"].as_u64().map_or(used_at, |m| m.min(used_at));
+    assert_equal_before(&rows, &reference, Some(first_miss));
+    // The new limit bounds every command from then on ...
+    for row in rows.iter().filter(|row| row.tick >= used_at) {
+        assert!(same(row.pump_limit_lpm, LIMIT_LPM), "tick {}", row.tick);
         assert!(
-            reference.iter().any(|row| row.tick >= tick + 3
-                && row.tick < 9000
-                && row.flow_cmd_total_lpm > 100.0)
-        );
-        // From the remote send: every valve command published 3 periods
-        // after it went out came from a flow bounded by the new limit.
-        let valves = valve_commands(&out);
-        let by_tick: BTreeMap<u64, &flowbound::trace::TraceRow> =
-            rows.iter().map(|r| (r.tick, r)).collect();
-        let deadline_ns = sent_ns + 3_000_000;
-        let late: Vec<u64> = valves
-            .iter()
-            .filter(|(_, published_ns, valid, _)| *valid == 1 && *published_ns >= deadline_ns)
-            .filter_map(|(t, ..)| by_tick.get(t))
-            .filter(|row| !same(row.pump_limit_lpm, LIMIT_LPM))
-            .map(|row| row.tick)
-            .collect();
-        eprintln!(
-            "attempt {attempt}: remote send → bridge forward {:.0} µs, forwarded at tick {tick}",
-            (forwarded_ns as f64 - sent_ns as f64) / 1e3
-        );
-        let misses_near = r["first_missed_tick"]
-            .as_u64()
-            .is_some_and(|m| m + 100 >= tick && m <= tick + 3);
-        if late.is_empty() {
-            return;
-        }
-        last_failure = format!(
-            "commands published ≥ 3 ms after the send still under the old limit at ticks {late:?} (forward took {} µs)",
-            (forwarded_ns as f64 - sent_ns as f64) / 1e3
-        );
-        assert!(
-            misses_near || attempt < 4,
-            "{last_failure}, without a missed deadline to explain it"
+            row.flow_cmd_total_lpm <= LIMIT_LPM * (1.0 + 1e-9),
+            "tick {}",
+            row.tick
         );
     }
-    panic!("{last_failure}");
+    // ... where the offline run commanded more: the limit did something.
+    assert!(reference.iter().any(|row| row.tick >= used_at
+        && row.tick < 9000
+        && row.flow_cmd_total_lpm > 100.0));
+    crate::common::assert_resim_equal(&out);
 }
 
 #[test]
@@ -315,23 +291,7 @@ fn invalid_remote_input_is_counted_and_dropped_and_the_run_is_unaffected() {
     let _serial = serial();
     let reference_dir = TempDir::new("zenoh-flood-ref");
     let reference = simulated_trace(&reference_dir.0, None);
-    // The comparison with the simulation ends at the first missed deadline:
-    // a run that missed one in its first 100 ms is tried again.
-    let mut matched = Vec::new();
-    for attempt in 0..5 {
-        let n = flood(attempt, &reference);
-        matched.push(n);
-        if n >= 100 {
-            return;
-        }
-    }
-    panic!("rows matching the simulation per try: {matched:?}");
-}
-
-/// One flooded run (every assertion but the length of the comparison);
-/// returns how many rows equal the offline simulation's.
-fn flood(attempt: usize, reference: &[flowbound::trace::TraceRow]) -> usize {
-    let run = Run::start(&format!("zenoh-flood-{attempt}"), &[]);
+    let run = Run::start("zenoh-flood", &[]);
     let remote = run.client();
     let (got, _sub) = collect(&remote);
     // Flood a running loop (the flood itself costs CPU on these two cores:
@@ -407,13 +367,14 @@ fn flood(attempt: usize, reference: &[flowbound::trace::TraceRow]) -> usize {
         assert!(same(row.pump_limit_lpm, 120.0), "tick {}", row.tick);
         assert!(row.flow_cmd_total_lpm <= 120.0 * (1.0 + 1e-9));
     }
-    let matched = assert_equal_before(&rows, reference, r["first_missed_tick"].as_u64());
+    // The run is the simulation up to its first miss, and replays whole.
+    let matched = assert_equal_before(&rows, &reference, r["first_missed_tick"].as_u64());
     eprintln!(
         "matched {matched} of {} rows of the offline simulation (first missed tick {:?})",
         reference.len(),
         r["first_missed_tick"]
     );
-    matched
+    crate::common::assert_resim_equal(&dir.join("run"));
 }
 
 #[test]
@@ -424,7 +385,7 @@ fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
     let run = Run::start("zenoh-kill", &["--deployment", "threads"]);
     let remote = run.client();
     let (got, _sub) = collect(&remote);
-    let monitor = common::flowbound()
+    let monitor = crate::common::flowbound()
         .args(["monitor", "--connect", &run.endpoint, "run"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -465,7 +426,7 @@ fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
 #[test]
 fn bad_zenoh_settings_exit_2_naming_the_flag_or_key() {
     let dir = TempDir::new("zenoh-bad");
-    let o = common::run(&[
+    let o = crate::common::run(&[
         "launch",
         "--out",
         dir.join("r").to_str().unwrap(),
@@ -481,24 +442,24 @@ fn bad_zenoh_settings_exit_2_naming_the_flag_or_key() {
     let config = dir.join("client.toml");
     std::fs::write(
         &config,
-        common::default_config_with("mode = \"peer\"", "mode = \"client\""),
+        crate::common::default_config_with("mode = \"peer\"", "mode = \"client\""),
     )
     .unwrap();
-    let o = common::run(&["check-config", config.to_str().unwrap()]);
+    let o = crate::common::run(&["check-config", config.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("client.toml") && err.contains("zenoh.connect"),
         "{err}"
     );
-    let o = common::run(&["remote", "--run", "x", "limit", "NaN"]);
+    let o = crate::common::run(&["remote", "--run", "x", "limit", "NaN"]);
     assert_eq!(
         o.status.code(),
         Some(2),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let o = common::run(&[
+    let o = crate::common::run(&[
         "monitor",
         "--connect",
         "tcp/127.0.0.1:1",

@@ -1,11 +1,9 @@
 //! Smoke test of the `flowbound-bare-chain` baseline: a short run of the
 //! five-process chain completes, reports, and leaves no files behind.
 
-mod common;
-
 use std::process::Command;
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 
 #[test]
 fn short_bare_chain_run_reports_latency() {

@@ -4,11 +4,9 @@
 //!
 //! Alone in its test binary because it changes the working directory.
 
-mod common;
-
 use std::time::Duration;
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 use flowbound_ipc::{IpcNode, list_shm};
 use flowbound_messages::SensorFrame;
 

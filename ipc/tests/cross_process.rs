@@ -2,12 +2,10 @@
 //! process (role chosen by an environment variable), which talks to the
 //! parent over the same prefix.
 
-mod common;
-
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 use flowbound_ipc::{IpcConfig, IpcNode, clean_stale, list_shm, remove_shm};
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
 

@@ -9,17 +9,13 @@
 //!   test pins that down: at most one allocation of at most 64 bytes per
 //!   send, and no growth of live heap bytes.
 
-mod common;
-
 use std::time::Duration;
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 use flowbound_ipc::IpcNode;
 use flowbound_messages::{Header, JointState};
-use flowbound_sys::alloc::{CountingAlloc, reset_thread_largest, thread_heap};
+use flowbound_sys::alloc::{reset_thread_largest, thread_heap};
 
-#[global_allocator]
-static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// Runs `f` on this thread; returns (allocations, largest, live bytes) of its span.
 fn measure<F: FnMut()>(mut f: F) -> (usize, usize, isize) {

@@ -2,11 +2,9 @@
 //! `wait_one` take every message in order, while an ordinary receiver on the
 //! same topic keeps latest-value semantics.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 use flowbound_ipc::{IpcNode, MAX_BUFFER, Receiver};
 use flowbound_messages::{JointState, ValveCommand};
 

@@ -1,12 +1,10 @@
 //! Same-process round trips of every topic type, latest-value semantics and
 //! nanosecond wait timeouts.
 
-mod common;
-
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 use flowbound_ipc::{IpcNode, Waitable, wait_any};
 use flowbound_messages::*;
 use iceoryx2::prelude::ZeroCopySend;

@@ -2,12 +2,10 @@
 //! signal handling disabled), and a signal that interrupts a wait surfaces as
 //! `IpcError::Interrupted`. Also: a wait does not spin.
 
-mod common;
-
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use common::TestPrefix;
+use crate::common::TestPrefix;
 use flowbound_ipc::{IpcError, IpcNode};
 use flowbound_messages::{SensorFrame, ValveCommand};
 

@@ -391,7 +391,9 @@ pub struct StackConfig {
     /// The plant's own watchdog: with no valid valve command for this many
     /// periods it puts the spools to neutral.
     pub command_timeout_periods: u32,
-    /// Run with SCHED_FIFO, mlockall (also `flowbound launch --rt`).
+    /// Run with SCHED_FIFO, mlockall and the `/dev/cpu_dma_latency` hold
+    /// (default; `flowbound launch --no-rt` runs without). Where the system
+    /// refuses, the launch says so in one line and runs on.
     pub realtime: bool,
     /// SCHED_FIFO priorities: plant (the clock, highest), sensing, ik, flow,
     /// valve. By default each stage outranks the one before it, so a stage
@@ -414,7 +416,7 @@ impl Default for StackConfig {
         StackConfig {
             input_deadline_periods: 1.5,
             command_timeout_periods: 2,
-            realtime: false,
+            realtime: true,
             priorities: [80, 76, 77, 78, 79],
             cpus: Vec::new(),
             deployment: Deployment::Processes,

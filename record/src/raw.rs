@@ -7,7 +7,10 @@
 //! the runtime's own decisions ([`StepRecord`]: which inputs each stage call
 //! saw; [`PlantTick`]: which command the clock applied and which periods it
 //! skipped). Bytes read back bit for bit, NaN payloads included, and cost
-//! the recorder a copy instead of a JSON encoding.
+//! the recorder a copy instead of a JSON encoding. A raw channel holds its
+//! topic in the order the recorder drained it: per publisher in publication
+//! order, but a topic with several publishers (the step records) is not
+//! sorted by log time. Readers find messages by header, not by position.
 
 use flowbound_messages::{
     FlowDiagnostics, JointState, PathProgress, PlantTick, Raw, SensorFrame, StepRecord,

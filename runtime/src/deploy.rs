@@ -228,10 +228,7 @@ fn lockstep_loop(
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
     let mut outlets = Outlets::new(&node)?;
     let mut supply_rx = Receiver::<SupplyLimit>::polling(&node, SUBSCRIBER_BUFFER)?;
-    let (warnings, _rt_guard) = crate::rt::apply(&env.rt);
-    for w in &warnings {
-        eprintln!("flowbound-stack: warning: {w}");
-    }
+    let (warnings, _rt_guard) = crate::runner::apply_rt(env);
     let mut names: Vec<&'static str> =
         vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
     names.extend_from_slice(io.histogram_names());

@@ -183,6 +183,9 @@ pub struct LaunchReport {
     pub skipped_periods: u64,
     /// What this launch removed of dead runs before it started.
     pub dead_runs_removed: Vec<Removed>,
+    /// What of real time the system refused (SCHED_FIFO, mlockall, the
+    /// cpu_dma_latency hold); empty when all was granted or not asked for.
+    pub rt_refused: Vec<String>,
     /// Live supply limits received (`SupplyLimit` messages).
     pub supply_limits: u64,
     /// Records each recorder sink (`files`, `mcap`, `live`, `progress`)
@@ -667,7 +670,8 @@ fn spawn(
         .arg("--supervisor")
         .arg(std::process::id().to_string());
     if opts.rt {
-        cmd.arg("--rt");
+        // The launcher said once what the system refuses.
+        cmd.arg("--rt").arg("--rt-quiet");
     }
     if let Some(a) = opts.udp_bind {
         cmd.arg("--udp-bind").arg(a.to_string());
@@ -776,6 +780,17 @@ pub fn launch(
             r.files, r.prefix, r.pid
         );
     }
+    let rt_refused = if opts.rt {
+        crate::rt::probe(&crate::runner::rt_request(config, StageId::Plant.name(), true))
+    } else {
+        Vec::new()
+    };
+    if !rt_refused.is_empty() {
+        eprintln!(
+            "flowbound: warning: real time refused: {}; running without it (needs root, or CAP_SYS_NICE with an rtprio and memlock limit; --no-rt silences this)",
+            rt_refused.join(", ")
+        );
+    }
     let prefix = flowbound_ipc::fresh_prefix("fb");
     let ipc = IpcConfig::new(prefix.clone());
     // Clean once, before anything starts: stale resources of dead nodes from
@@ -797,6 +812,7 @@ pub fn launch(
     report.prefix = prefix;
     report.shm_left = shm_left;
     report.dead_runs_removed = dead_runs_removed;
+    report.rt_refused = rt_refused;
     let path = out.join("report.json");
     let json = serde_json::to_string_pretty(&report).expect("report serializes");
     std::fs::write(&path, json + "\n").map_err(io(&path))?;
@@ -1025,6 +1041,7 @@ fn run_stack(
         deployment: opts.deployment.name().into(),
         skipped_periods,
         dead_runs_removed: Vec::new(),
+        rt_refused: Vec::new(),
         supply_limits: supply_count,
         recorder_dropped,
         recorder_cpu_percent_of_one_core: 100.0 * recorder_cpu_s.values().sum::<f64>()

@@ -91,6 +91,48 @@ pub fn apply(request: &RtRequest) -> (Vec<String>, RtGuard) {
     (warnings, guard)
 }
 
+/// What the system would refuse of `request`, tried without keeping any of
+/// it: SCHED_FIFO on a short-lived thread, `mlockall` undone at once, the
+/// `/dev/cpu_dma_latency` hold opened and closed. The launcher asks once, so
+/// a run says in one line what it runs without.
+pub fn probe(request: &RtRequest) -> Vec<String> {
+    let mut refused = Vec::new();
+    if let Some(prio) = request.fifo_priority {
+        let tried = std::thread::spawn(move || {
+            let param = libc::sched_param {
+                sched_priority: prio,
+            };
+            // SAFETY: on this throwaway thread only, with a valid param.
+            let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+            (rc != 0).then(std::io::Error::last_os_error)
+        })
+        .join()
+        .ok()
+        .flatten();
+        if let Some(e) = tried {
+            refused.push(format!("SCHED_FIFO ({e})"));
+        }
+    }
+    if request.lock_memory {
+        // SAFETY: flags only; undone right away.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT) } != 0 {
+            refused.push(format!("mlockall ({})", std::io::Error::last_os_error()));
+        } else {
+            // SAFETY: no arguments.
+            unsafe { libc::munlockall() };
+        }
+    }
+    if request.no_idle_latency {
+        if let Err(e) = std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/cpu_dma_latency")
+        {
+            refused.push(format!("the /dev/cpu_dma_latency hold ({e})"));
+        }
+    }
+    refused
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

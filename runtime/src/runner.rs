@@ -94,6 +94,10 @@ pub struct StageArgs {
     /// SCHED_FIFO + mlockall.
     #[arg(long)]
     pub rt: bool,
+    /// The launcher has already said in one line what the system refuses:
+    /// keep refusals for the report, print nothing.
+    #[arg(long, hide = true)]
+    pub rt_quiet: bool,
     /// Run the flow stage without scaling (the reference run).
     #[arg(long)]
     pub unscaled: bool,
@@ -198,6 +202,8 @@ pub struct StageEnv {
     pub out: PathBuf,
     /// Real-time settings for the stage's thread.
     pub rt: RtRequest,
+    /// Refusals go to the report only (the launcher printed them once).
+    pub rt_quiet: bool,
     /// Fault injection (`--fault nan@TICK`), tests only.
     pub fault: Option<Fault>,
 }
@@ -223,6 +229,7 @@ impl StageEnv {
             prefix: args.prefix.clone(),
             out: args.out.clone(),
             rt,
+            rt_quiet: args.rt_quiet,
             fault: args.fault.as_deref().and_then(Fault::parse),
         })
     }
@@ -436,11 +443,13 @@ fn mark_ready(out: &Path, name: &str) -> Result<(), StageError> {
 }
 
 /// Applies the stage's real-time request to the calling thread, warning once
-/// per refused item.
-fn apply_rt(env: &StageEnv) -> (Vec<String>, rt::RtGuard) {
+/// per refused item (unless the launcher already has).
+pub(crate) fn apply_rt(env: &StageEnv) -> (Vec<String>, rt::RtGuard) {
     let (warnings, guard) = rt::apply(&env.rt);
-    for w in &warnings {
-        eprintln!("flowbound-{}: warning: {w}", env.name);
+    if !env.rt_quiet {
+        for w in &warnings {
+            eprintln!("flowbound-{}: warning: {w}", env.name);
+        }
     }
     (warnings, guard)
 }

@@ -1,5 +1,4 @@
 //! Shared helpers for the integration tests.
-#![allow(dead_code)]
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -165,15 +164,20 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
     use flowbound_record::channels::TOPICS;
     let rec = flowbound_record::mcap_in::read(&dir.join("run.mcap")).expect("run.mcap readable");
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
-    assert_eq!(rec.channels.len(), TOPICS.len());
+    let raw = flowbound_record::raw::RAW_TOPICS.len();
+    assert_eq!(rec.channels.len(), TOPICS.len() + raw);
     for c in rec.channels.values() {
+        let json = c.schema_encoding == "jsonschema";
+        let raw = c.encoding == flowbound_record::raw::RAW_ENCODING;
         assert!(
-            !c.schema.is_empty() && !c.schema_name.is_empty() && c.schema_encoding == "jsonschema",
+            !c.schema.is_empty() && !c.schema_name.is_empty() && (json || raw),
             "{c:?}"
         );
+        // The viewers' channels are in log-time order; a raw channel holds
+        // its topic in the order the recorder drained it (per publisher).
         let times: Vec<u64> = rec.topic(&c.topic).map(|m| m.log_time_ns).collect();
         assert!(
-            times.windows(2).all(|w| w[0] <= w[1]),
+            raw || times.windows(2).all(|w| w[0] <= w[1]),
             "{}: log times in order",
             c.topic
         );
@@ -215,6 +219,26 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
     assert_eq!(before, after, "report rebuilds summary.json exactly");
 }
 
+/// `flowbound resim DIR` (the real binary) replays the whole run bit for bit,
+/// whatever the host did while it ran; returns its table.
+pub fn assert_resim_equal(dir: &std::path::Path) -> String {
+    let o = run(&["resim", dir.to_str().unwrap()]);
+    let table = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        o.status.success(),
+        "resim of {}: {table}{}",
+        dir.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(table.contains("bit for bit"), "{table}");
+    table
+}
+
+/// The run's recorded inputs (its raw channels), as resim reads them.
+pub fn recorded_inputs(dir: &std::path::Path) -> flowbound::resim::Inputs {
+    flowbound::resim::Inputs::load(dir).expect("run.mcap holds the run's inputs")
+}
+
 /// The trace of `flowbound simulate --mode scaled` (the embedded default,
 /// or `config`), simulated into `dir`.
 pub fn simulated_trace(dir: &std::path::Path, config: Option<&std::path::Path>) -> Vec<TraceRow> {
@@ -242,6 +266,26 @@ pub fn assert_equal_before(rows: &[TraceRow], reference: &[TraceRow], until: Opt
     for (a, b) in rows.iter().filter(|r| r.tick < limit).zip(reference) {
         assert_eq!(a, b, "tick {} differs from the offline simulation", a.tick);
         n += 1;
+    }
+    n
+}
+
+/// A launch's trace equals the simulation's row for row before its first
+/// missed deadline (`report.json` `first_missed_tick`), however early that
+/// came; with no miss, the whole trace. Returns the rows compared.
+pub fn assert_matches_simulation(
+    rows: &[TraceRow],
+    reference: &[TraceRow],
+    report: &serde_json::Value,
+) -> usize {
+    let first_miss = report["first_missed_tick"].as_u64();
+    let n = assert_equal_before(rows, reference, first_miss);
+    if first_miss.is_none() {
+        assert_eq!(
+            rows.len(),
+            reference.len(),
+            "a launch without a miss has every row of the simulation"
+        );
     }
     n
 }

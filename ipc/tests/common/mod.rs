@@ -1,5 +1,4 @@
 //! Helpers shared by the integration tests.
-#![allow(dead_code)]
 
 use flowbound_ipc::{IpcConfig, list_shm, remove_shm};
 
