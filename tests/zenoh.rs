@@ -252,10 +252,12 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
         .position(|s| s.aux[1] == limit_ref)
         .expect("the flow stage used the limit");
     let used_at = flow[first_use].header.tick;
-    // A live limit is read every period: in force from the period after it
-    // was published (or the one it raced), whatever the host's timing.
+    // A live limit is read every period: in force from the first period that
+    // starts after it was published (or the next, when its publication raced
+    // that period's start: headers are stamped just before the send),
+    // whatever the host's timing.
     assert!(
-        used_at <= next_frame,
+        used_at <= next_frame + 1,
         "published before the frame of tick {next_frame}, first used at tick {used_at}"
     );
     assert!(

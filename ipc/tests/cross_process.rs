@@ -17,7 +17,12 @@ const MESSAGES: u64 = 100;
 /// the given role and prefix.
 fn spawn_child(role: &str, prefix: &str) -> std::process::Child {
     Command::new(std::env::current_exe().unwrap())
-        .args(["child_entry", "--exact", "--nocapture", "--test-threads=1"])
+        .args([
+            "cross_process::child_entry",
+            "--exact",
+            "--nocapture",
+            "--test-threads=1",
+        ])
         .env(ROLE_VAR, role)
         .env(PREFIX_VAR, prefix)
         .stdout(Stdio::null())

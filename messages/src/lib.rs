@@ -59,7 +59,19 @@ pub struct Header {
     pub source_frame_ns: u64,
 }
 
+/// The bit that marks a warm-up tick: before the path starts, the clock
+/// runs the whole chain on frames of ticks `WARMUP_TICK | k` (the boom held
+/// at rest) until every stage answers on time. The runtime passes them
+/// through without calling any stage, so the path then starts at tick 0
+/// with every stage as built.
+pub const WARMUP_TICK: u64 = 1 << 63;
+
 impl Header {
+    /// `true` for a message of a warm-up tick ([`WARMUP_TICK`]).
+    pub fn is_warmup(&self) -> bool {
+        self.tick & WARMUP_TICK != 0
+    }
+
     /// A header for a message derived from `source`: same tick and source
     /// frame time, with the given sequence number.
     pub fn derived(source: &Header, seq: u64) -> Self {

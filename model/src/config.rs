@@ -406,6 +406,10 @@ pub struct StackConfig {
     pub deployment: Deployment,
     /// What the clock does after a stall longer than a period.
     pub overrun: Overrun,
+    /// Warm-up before the path starts: at least this many periods with the
+    /// boom at rest, and until every stage has answered on time for 100
+    /// periods in a row (0: none).
+    pub warmup_periods: u32,
     /// Extra stage processes started and supervised with the five
     /// (`[[stack.stage]]`).
     pub stage: Vec<ExtraStage>,
@@ -421,6 +425,7 @@ impl Default for StackConfig {
             cpus: Vec::new(),
             deployment: Deployment::Processes,
             overrun: Overrun::Skip,
+            warmup_periods: 200,
             stage: Vec::new(),
         }
     }

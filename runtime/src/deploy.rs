@@ -246,6 +246,29 @@ fn lockstep_loop(
         let path = ready_path(&env.out, id.name());
         std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })?;
     }
+    // Warm-up: the boom at rest for `warmup_periods` periods, the frames
+    // passed on for the recorder and any extra stage; the chain itself is
+    // one thread and has no wake-up path to warm.
+    let warmup = config.stack.warmup_periods as u64;
+    let mut deadline = monotonic_ns();
+    let mut warm_send = SendStats::default();
+    for k in 0..warmup {
+        if signals::stop_requested() {
+            break;
+        }
+        let mut frame = io.hold_frame(monotonic_ns());
+        let source = flowbound_messages::Header {
+            tick: flowbound_messages::WARMUP_TICK | k,
+            ..Default::default()
+        };
+        outlets
+            .frame
+            .send_warmup(&mut frame, &source, true, &mut warm_send)?;
+        deadline += period_ns;
+        io.wait_tick(deadline);
+    }
+    meter.report.warmup_periods = warmup;
+    meter.report.warmup_settled = true;
     let mut frame = io.first_frame(monotonic_ns());
     while !signals::stop_requested() {
         let start = monotonic_ns();

@@ -183,6 +183,9 @@ pub struct LaunchReport {
     pub skipped_periods: u64,
     /// What this launch removed of dead runs before it started.
     pub dead_runs_removed: Vec<Removed>,
+    /// Deadlines missed in the path's first 100 ms (from the clock's
+    /// recorded decisions): what the warm-up is for.
+    pub missed_first_100ms: u64,
     /// What of real time the system refused (SCHED_FIFO, mlockall, the
     /// cpu_dma_latency hold); empty when all was granted or not asked for.
     pub rt_refused: Vec<String>,
@@ -244,6 +247,9 @@ struct Recorder {
     supplies: Receiver<SupplyLimit>,
     steps: Receiver<StepRecord>,
     ticks: Receiver<PlantTick>,
+    /// Ticks of the path's first 100 ms, and the deadlines missed in them.
+    early_ticks: u64,
+    early_misses: u64,
     supply_count: u64,
     pending: BTreeMap<u64, Partial>,
     frame_times: BTreeMap<u64, u64>,
@@ -326,6 +332,8 @@ impl Recorder {
             supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
             steps: Receiver::polling(&node, RECORDER_BUFFER)?,
             ticks: Receiver::polling(&node, RECORDER_BUFFER)?,
+            early_ticks: (0.1 / dt_s).round() as u64,
+            early_misses: 0,
             supply_count: 0,
             _node: node,
             pending: BTreeMap::new(),
@@ -349,27 +357,45 @@ impl Recorder {
         // replays from those.
         while let Some(f) = self.frames.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Frame(f)));
+            if f.header.is_warmup() {
+                continue;
+            }
             self.frame_times
                 .insert(f.header.tick, f.header.published_ns);
         }
         while let Some(m) = self.states.next()? {
             self.sinks.send(&Record::Raw(RawMessage::State(m)));
+            if m.header.is_warmup() {
+                continue;
+            }
             self.pending.entry(m.header.tick).or_default().state = Some(m);
         }
         while let Some(m) = self.demands.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Demand(m)));
+            if m.header.is_warmup() {
+                continue;
+            }
             self.pending.entry(m.header.tick).or_default().demand = Some(m);
         }
         while let Some(m) = self.commands.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Command(m)));
+            if m.header.is_warmup() {
+                continue;
+            }
             self.pending.entry(m.header.tick).or_default().command = Some(m);
         }
         while let Some(m) = self.diagnostics.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Diagnostics(m)));
+            if m.header.is_warmup() {
+                continue;
+            }
             self.pending.entry(m.header.tick).or_default().diagnostics = Some(m);
         }
         while let Some(m) = self.progress.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Progress(m)));
+            if m.header.is_warmup() {
+                continue;
+            }
             self.pending.entry(m.header.tick).or_default().progress = Some(m);
         }
         while let Some(m) = self.steps.next()? {
@@ -377,14 +403,23 @@ impl Recorder {
         }
         while let Some(m) = self.ticks.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Tick(m)));
+            if m.header.tick < self.early_ticks {
+                self.early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
+            }
         }
         while let Some(m) = self.supplies.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Supply(m)));
+            if m.header.is_warmup() {
+                continue;
+            }
             self.sinks.send(&Record::Supply(m));
             self.supply_count += 1;
         }
         while let Some(v) = self.valves.next()? {
             self.sinks.send(&Record::Raw(RawMessage::Valve(v)));
+            if v.header.is_warmup() {
+                continue;
+            }
             self.take_valve(v)?;
         }
         self.emit(record_past_completion)?;
@@ -922,6 +957,7 @@ fn run_stack(
         recorder.poll(Duration::from_millis(1), opts.duration_s.is_some())?;
     }
     let completed = recorder.complete_tick.is_some();
+    let early_misses = recorder.early_misses;
     let (trace_rows, peak_cmd_lpm, max_err_mm, late_commands, supply_count, complete_tick) = (
         recorder.rows,
         recorder.peak_cmd_lpm,
@@ -1042,6 +1078,7 @@ fn run_stack(
         skipped_periods,
         dead_runs_removed: Vec::new(),
         rt_refused: Vec::new(),
+        missed_first_100ms: early_misses,
         supply_limits: supply_count,
         recorder_dropped,
         recorder_cpu_percent_of_one_core: 100.0 * recorder_cpu_s.values().sum::<f64>()

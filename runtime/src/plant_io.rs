@@ -17,6 +17,12 @@ pub trait PlantIo {
     }
     /// The frame of tick 0, before any command.
     fn first_frame(&mut self, now_ns: u64) -> SensorFrame;
+    /// A frame of the warm-up before the path: the boom held at rest. By
+    /// default the machine is sent neutral and read, as every period. No
+    /// allocation.
+    fn hold_frame(&mut self, now_ns: u64) -> SensorFrame {
+        self.next_frame(&ValveCommand::neutral(Header::default()), now_ns, &mut [])
+    }
     /// A valid command for the current frame has arrived; a bridge forwards
     /// it to the machine at once. No allocation.
     fn command(&mut self, _command: &ValveCommand, _now_ns: u64, _hists: &mut [LatencyHistogram]) {}
@@ -78,6 +84,11 @@ impl SimIo {
 
 impl PlantIo for SimIo {
     fn first_frame(&mut self, _now_ns: u64) -> SensorFrame {
+        self.plant.frame()
+    }
+    fn hold_frame(&mut self, _now_ns: u64) -> SensorFrame {
+        // At rest: not stepped, so the path starts from the same state as
+        // the offline simulation.
         self.plant.frame()
     }
     fn next_frame(

@@ -39,7 +39,9 @@ impl AuxPorts for () {
 }
 
 fn take<T: Port>(rx: &mut Receiver<T>, slot: &mut T) -> Result<(), IpcError> {
-    if let Some(m) = rx.latest()? {
+    // A warm-up message carries no data: the slot keeps what it had, so the
+    // path's first step sees what the offline chain sees.
+    if let Some(m) = rx.latest()?.filter(|m| !m.header().is_warmup()) {
         *slot = m;
     }
     Ok(())
@@ -93,12 +95,22 @@ pub trait OutPorts: StampAll + Copy + Default {
         source: &Header,
         stats: &mut SendStats,
     ) -> Result<(), IpcError>;
+    /// Passes a warm-up tick on: an empty message per topic, derived from
+    /// `source` (a warm-up header), numbered apart from the real outputs.
+    fn publish_warmup(
+        tx: &mut Self::Tx,
+        source: &Header,
+        stats: &mut SendStats,
+    ) -> Result<(), IpcError>;
 }
 
 /// A sender with its stamper: the runtime's one place that writes headers.
 pub struct StampedSender<T: Port> {
     tx: Sender<T>,
     stamper: Stamper,
+    /// Warm-up messages have sequence numbers of their own, so the real
+    /// outputs are numbered as in the offline chain.
+    warmup: Stamper,
 }
 
 impl<T: Port> StampedSender<T> {
@@ -107,7 +119,26 @@ impl<T: Port> StampedSender<T> {
         Ok(StampedSender {
             tx: node.sender::<T>()?,
             stamper: Stamper::default(),
+            warmup: Stamper::default(),
         })
+    }
+
+    /// Sends an empty message for warm-up tick `source.tick`, derived from
+    /// `source` (or, with `origin`, originating the tick: a sensor frame).
+    pub fn send_warmup(
+        &mut self,
+        msg: &mut T,
+        source: &Header,
+        origin: bool,
+        stats: &mut SendStats,
+    ) -> Result<(), IpcError> {
+        debug_assert!(source.is_warmup());
+        if origin {
+            self.warmup.stamp_origin(msg, source.tick, monotonic_ns());
+        } else {
+            self.warmup.stamp(msg, source, monotonic_ns());
+        }
+        self.send_stamped(msg, stats)
     }
 
     /// Stamps `msg` as derived from `source`, published now, and sends it.
@@ -156,6 +187,9 @@ impl<A: Port> OutPorts for (A,) {
     ) -> Result<(), IpcError> {
         tx.send_derived(&mut m.0, src, st)
     }
+    fn publish_warmup(tx: &mut Self::Tx, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
+        tx.send_warmup(&mut A::default(), src, false, st)
+    }
 }
 
 impl<A: Port, B: Port> OutPorts for (A, B) {
@@ -171,6 +205,10 @@ impl<A: Port, B: Port> OutPorts for (A, B) {
     ) -> Result<(), IpcError> {
         tx.0.send_derived(&mut m.0, src, st)?;
         tx.1.send_derived(&mut m.1, src, st)
+    }
+    fn publish_warmup(tx: &mut Self::Tx, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
+        tx.0.send_warmup(&mut A::default(), src, false, st)?;
+        tx.1.send_warmup(&mut B::default(), src, false, st)
     }
 }
 
@@ -192,5 +230,10 @@ impl<A: Port, B: Port, C: Port> OutPorts for (A, B, C) {
         tx.0.send_derived(&mut m.0, src, st)?;
         tx.1.send_derived(&mut m.1, src, st)?;
         tx.2.send_derived(&mut m.2, src, st)
+    }
+    fn publish_warmup(tx: &mut Self::Tx, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
+        tx.0.send_warmup(&mut A::default(), src, false, st)?;
+        tx.1.send_warmup(&mut B::default(), src, false, st)?;
+        tx.2.send_warmup(&mut C::default(), src, false, st)
     }
 }

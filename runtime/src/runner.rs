@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
 use flowbound_messages::{
     AppliedSource, Header, PlantTick, SensorFrame, StepCall, StepRecord, Topic, ValveCommand,
+    WARMUP_TICK,
 };
 use flowbound_model::config::{Config, Overrun, PlantKind};
 use flowbound_stage::{Fault, InputFault, Outcome, Stage, StageContext, StepLog};
@@ -145,6 +146,13 @@ pub struct StageReport {
     /// Plant only: whole periods skipped after stalls (`[stack] overrun = "skip"`).
     #[serde(default)]
     pub skipped_periods: u64,
+    /// Plant only: warm-up periods before the path started (boom at rest).
+    #[serde(default)]
+    pub warmup_periods: u64,
+    /// Plant only: the warm-up ended because every stage had answered on
+    /// time for 100 periods in a row (not by its cap).
+    #[serde(default)]
+    pub warmup_settled: bool,
     /// Plant only: ticks on which the watchdog held the spools neutral.
     pub watchdog_neutral_ticks: u64,
     /// Plant only: the longest time, in ticks, from the last valid command to
@@ -362,6 +370,8 @@ enum Arrival<T> {
     New(T),
     /// A message for a tick already handled.
     Stale(T),
+    /// A message of a warm-up tick: passed on, no stage call.
+    Warmup(T),
     /// Nothing within the deadline after the previous input.
     Missed,
     /// A stop request, or nothing yet before the first input.
@@ -396,6 +406,10 @@ impl<T: Port> Input<T> {
             }
             return Ok(Arrival::Nothing);
         };
+        if msg.header().is_warmup() {
+            // Not an input yet: the deadline starts with the path.
+            return Ok(Arrival::Warmup(msg));
+        }
         let woke = monotonic_ns();
         self.last = Some(Instant::now());
         let tick = msg.header().tick;
@@ -485,6 +499,10 @@ where
         S::Aux::poll(&mut aux_rx, &mut aux)?;
         let (outcome, call, trigger) = match arrival {
             Arrival::Nothing => continue,
+            Arrival::Warmup(msg) => {
+                S::Outputs::publish_warmup(&mut tx, msg.header(), &mut meter.send)?;
+                continue;
+            }
             Arrival::New(msg) => (
                 stage.step(&msg, &aux, &mut out),
                 StepCall::Step,
@@ -710,6 +728,24 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let guard_ns = 30_000.min(period_ns / 4);
     let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
     mark_ready(&env.out, &env.name)?;
+    if config.stack.warmup_periods > 0 {
+        let w = warm_up(
+            config.stack.warmup_periods as u64,
+            period_ns,
+            guard_ns,
+            io,
+            &mut tx,
+            &mut rx,
+        )?;
+        meter.report.warmup_periods = w.periods;
+        meter.report.warmup_settled = w.settled;
+        if !w.settled && !signals::stop_requested() {
+            eprintln!(
+                "flowbound-{}: warning: the chain did not answer on time for {WARMUP_ON_TIME} periods in a row within {} warm-up periods; the path starts anyway",
+                env.name, w.periods
+            );
+        }
+    }
     let mut frame;
     // Start-up handshake: offer frame 0 until its valve command comes back, so
     // the clock starts only once the whole chain is connected. Stages ignore a
@@ -785,6 +821,97 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     meter.report.final_command_neutral = true;
     meter.report.io_counters = io.counters();
     meter.finish(&env.out)
+}
+
+/// Warm-up periods in a row every stage must answer on time before the path starts.
+pub const WARMUP_ON_TIME: u64 = 100;
+
+/// What the warm-up did.
+pub(crate) struct Warmup {
+    /// Periods it ran.
+    pub(crate) periods: u64,
+    /// It ended on [`WARMUP_ON_TIME`] answers in a row (not on its cap).
+    pub(crate) settled: bool,
+}
+
+/// Before the path: the boom held at rest (the simulator not stepped, a real
+/// machine sent neutral), the whole chain run on warm-up ticks once a
+/// period — page faults taken, caches and wake-up paths warm — for at least
+/// `periods` periods and until the valve command came back in time
+/// [`WARMUP_ON_TIME`] periods in a row (at most ten times `periods`). The
+/// stages pass warm-up ticks on without a call, so the path then starts
+/// at tick 0 exactly as the offline chain does.
+pub(crate) fn warm_up(
+    periods: u64,
+    period_ns: u64,
+    guard_ns: u64,
+    io: &mut dyn PlantIo,
+    tx: &mut StampedSender<SensorFrame>,
+    rx: &mut Receiver<ValveCommand>,
+) -> Result<Warmup, StageError> {
+    // Warm-up sends are not the run's: counted apart, never reported.
+    let mut send = SendStats::default();
+    let warm = |k: u64| Header {
+        tick: WARMUP_TICK | k,
+        ..Header::default()
+    };
+    // Offer warm-up tick 0 until the chain answers: every stage is connected.
+    loop {
+        if signals::stop_requested() {
+            return Ok(Warmup {
+                periods: 0,
+                settled: false,
+            });
+        }
+        let mut frame = io.hold_frame(monotonic_ns());
+        tx.send_warmup(&mut frame, &warm(0), true, &mut send)?;
+        if wait_answer(rx, WARMUP_TICK, monotonic_ns() + 100_000_000, 0)? {
+            break;
+        }
+    }
+    let cap = (periods * 10).max(periods + WARMUP_ON_TIME);
+    let mut deadline = monotonic_ns();
+    let (mut k, mut in_a_row) = (1u64, 0u64);
+    while !signals::stop_requested() && k <= cap && (k <= periods || in_a_row < WARMUP_ON_TIME) {
+        deadline += period_ns;
+        let mut frame = io.hold_frame(monotonic_ns());
+        tx.send_warmup(&mut frame, &warm(k), true, &mut send)?;
+        let got = wait_answer(rx, WARMUP_TICK | k, deadline, guard_ns)?;
+        in_a_row = if got { in_a_row + 1 } else { 0 };
+        io.wait_tick(deadline);
+        if io.follows_remote() {
+            deadline = monotonic_ns();
+        }
+        k += 1;
+    }
+    Ok(Warmup {
+        periods: k - 1,
+        settled: in_a_row >= WARMUP_ON_TIME,
+    })
+}
+
+/// Waits until `guard_ns` before `deadline_ns` for the valve command of
+/// `tick`; `true` if it came. Other ticks' commands are skipped.
+fn wait_answer(
+    rx: &mut Receiver<ValveCommand>,
+    tick: u64,
+    deadline_ns: u64,
+    guard_ns: u64,
+) -> Result<bool, StageError> {
+    loop {
+        let now = monotonic_ns();
+        if now + guard_ns >= deadline_ns || signals::stop_requested() {
+            return Ok(false);
+        }
+        let until = Instant::now() + Duration::from_nanos(deadline_ns - guard_ns - now);
+        match rx.wait_until(until) {
+            Ok(Some(cmd)) if cmd.header.tick == tick => return Ok(true),
+            Ok(Some(_)) => continue,
+            Ok(None) => return Ok(false),
+            Err(e) if e.is_interrupted() => continue,
+            Err(e) => return Err(e.into()),
+        }
+    }
 }
 
 /// The binary that plays the plant's role for `kind`.
@@ -930,6 +1057,9 @@ mod tests {
         let r = rt_request(&c, "plant", true);
         assert_eq!(r.fifo_priority, Some(80));
         assert!(r.tight_timer_slack && r.no_idle_latency);
+        // Real time is the default; `--no-rt` (realtime = false) asks for none.
+        assert_eq!(rt_request(&c, "ik", false).fifo_priority, Some(77));
+        c.stack.realtime = false;
         assert_eq!(rt_request(&c, "ik", false).fifo_priority, None);
     }
 }

@@ -242,6 +242,10 @@ impl Taps {
 
     fn drain_frames(&mut self) -> Result<(), ZenohError> {
         while let Some(f) = self.frames.next()? {
+            // The warm-up before the path is not part of the run.
+            if f.header.is_warmup() {
+                continue;
+            }
             self.deadlines
                 .on_frame(f.header.tick, f.header.published_ns);
         }
@@ -252,6 +256,10 @@ impl Taps {
     /// [`DeadlineTracker`]); `every`: publish each message as it comes.
     fn drain(&mut self, settle: bool, every: bool, text: &mut String) -> Result<(), ZenohError> {
         while let Some(v) = self.valves.next()? {
+            // The warm-up before the path is not part of the run.
+            if v.header.is_warmup() {
+                continue;
+            }
             self.deadlines
                 .on_valve(v.header.tick, v.header.published_ns);
             self.latency[2].record(v.header.published_ns, v.header.source_frame_ns);
@@ -266,24 +274,44 @@ impl Taps {
         self.drain_frames()?;
         if let Some(rx) = self.states_rx.as_mut() {
             while let Some(m) = rx.next()? {
+                // The warm-up before the path is not part of the run.
+                if m.header.is_warmup() {
+                    continue;
+                }
                 self.latency[0].record(m.header.published_ns, m.header.source_frame_ns);
                 self.state.take(m, every, text);
             }
         }
         if let Some(rx) = self.demands_rx.as_mut() {
             while let Some(m) = rx.next()? {
+                // The warm-up before the path is not part of the run.
+                if m.header.is_warmup() {
+                    continue;
+                }
                 self.demand.take(m, every, text);
             }
         }
         if let Some(rx) = self.commands_rx.as_mut() {
             while let Some(m) = rx.next()? {
+                // The warm-up before the path is not part of the run.
+                if m.header.is_warmup() {
+                    continue;
+                }
                 self.command.take(m, every, text);
             }
         }
         while let Some(m) = self.progress_rx.next()? {
+            // The warm-up before the path is not part of the run.
+            if m.header.is_warmup() {
+                continue;
+            }
             self.progress.take(m, every, text);
         }
         while let Some(m) = self.diag_rx.next()? {
+            // The warm-up before the path is not part of the run.
+            if m.header.is_warmup() {
+                continue;
+            }
             self.latency[1].record(m.header.published_ns, m.header.source_frame_ns);
             self.diag.take(m, every, text);
         }
