@@ -24,6 +24,7 @@
 //! live `SupplyLimit`) are inputs here, like the sensor frames.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 use std::path::{Path, PathBuf};
 
 use flowbound_flow::FlowStage;
@@ -124,62 +125,75 @@ pub fn recording_file(target: &Path) -> PathBuf {
     }
 }
 
+/// The index in [`RAW_TOPICS`] of a raw channel, or what is wrong with it.
+fn raw_channel(ch: &flowbound_record::live::LiveChannel) -> Result<usize, String> {
+    let k = RAW_TOPICS
+        .iter()
+        .position(|(t, _, _)| *t == ch.topic)
+        .ok_or_else(|| "not a raw channel of this flowbound".to_string())?;
+    if ch.schema_name != RAW_TOPICS[k].1 {
+        return Err(format!(
+            "type {} where this flowbound reads {}",
+            ch.schema_name, RAW_TOPICS[k].1
+        ));
+    }
+    Ok(k)
+}
+
 impl Inputs {
     /// Reads the raw channels of `target` (a run folder or `.mcap`).
     pub fn load(target: &Path) -> Result<Inputs, ResimError> {
         let path = recording_file(target);
-        let rec = mcap_in::read(&path)?;
+        // Only the raw channels, decoded straight from the chunks: the
+        // viewers' JSON is not even decompressed.
+        let mut inputs = Inputs::default();
+        let mut problem: Option<(String, String)> = None;
+        let rec = mcap_in::visit(&path, &|c| c.encoding == RAW_ENCODING, &mut |_, c, _, data| {
+            if problem.is_some() {
+                return;
+            }
+            match raw_channel(c) {
+                Err(p) => problem = Some((c.topic.clone(), p)),
+                Ok(k) => match RawMessage::decode(k, data) {
+                    Some(m) => inputs.push(m),
+                    None => {
+                        problem = Some((
+                            c.topic.clone(),
+                            format!(
+                                "a message of {} bytes where {} holds {}",
+                                data.len(),
+                                RAW_TOPICS[k].1,
+                                RAW_TOPICS[k].2
+                            ),
+                        ))
+                    }
+                },
+            }
+        })?;
         if let Some(d) = rec.damage {
             return Err(ResimError::Damaged(d));
         }
         let meta = rec.meta.clone().ok_or_else(|| ResimError::NoMeta {
             path: path.clone(),
         })?;
-        let mut by_id: HashMap<u16, usize> = HashMap::new();
-        for (id, ch) in &rec.channels {
-            if ch.encoding != RAW_ENCODING {
-                continue;
+        let mut raw_channels = 0;
+        for ch in rec.channels.values().filter(|c| c.encoding == RAW_ENCODING) {
+            raw_channels += 1;
+            if let Err(p) = raw_channel(ch) {
+                problem.get_or_insert((ch.topic.clone(), p));
             }
-            let foreign = |problem: String| ResimError::Foreign {
-                path: path.clone(),
-                topic: ch.topic.clone(),
-                problem,
-            };
-            let k = RAW_TOPICS
-                .iter()
-                .position(|(t, _, _)| *t == ch.topic)
-                .ok_or_else(|| foreign("not a raw channel of this flowbound".into()))?;
-            if ch.schema_name != RAW_TOPICS[k].1 {
-                return Err(foreign(format!(
-                    "type {} where this flowbound reads {}",
-                    ch.schema_name, RAW_TOPICS[k].1
-                )));
-            }
-            by_id.insert(*id, k);
         }
-        if by_id.is_empty() {
+        if let Some((topic, problem)) = problem {
+            return Err(ResimError::Foreign {
+                path,
+                topic,
+                problem,
+            });
+        }
+        if raw_channels == 0 {
             return Err(ResimError::NoInputs { path });
         }
-        let mut inputs = Inputs {
-            meta: Some(meta),
-            ..Default::default()
-        };
-        for m in &rec.messages {
-            let Some(&k) = by_id.get(&m.channel_id) else {
-                continue;
-            };
-            let msg = RawMessage::decode(k, &m.data).ok_or_else(|| ResimError::Foreign {
-                path: path.clone(),
-                topic: RAW_TOPICS[k].0.to_string(),
-                problem: format!(
-                    "a message of {} bytes where {} holds {}",
-                    m.data.len(),
-                    RAW_TOPICS[k].1,
-                    RAW_TOPICS[k].2
-                ),
-            })?;
-            inputs.push(msg);
-        }
+        inputs.meta = Some(meta);
         Ok(inputs)
     }
 
@@ -200,10 +214,11 @@ impl Inputs {
 
     /// The step records of `stage`, in call order.
     pub fn steps_of(&self, stage: &str) -> Vec<StepRecord> {
+        let name = StepRecord::name_field(stage);
         let mut v: Vec<StepRecord> = self
             .steps
             .iter()
-            .filter(|s| s.stage_name() == stage)
+            .filter(|s| s.stage == name)
             .copied()
             .collect();
         v.sort_by_key(|s| s.header.seq);
@@ -212,13 +227,23 @@ impl Inputs {
 
     /// The names of the stages that recorded steps, in first-seen order.
     pub fn stage_names(&self) -> Vec<String> {
-        let mut names: Vec<String> = Vec::new();
+        let mut fields = Vec::new();
         for s in &self.steps {
-            if !names.iter().any(|n| n == s.stage_name()) {
-                names.push(s.stage_name().to_string());
+            if !fields.contains(&s.stage) {
+                fields.push(s.stage);
             }
         }
-        names
+        fields
+            .iter()
+            .map(|f| {
+                StepRecord {
+                    stage: *f,
+                    ..Default::default()
+                }
+                .stage_name()
+                .to_string()
+            })
+            .collect()
     }
 
     /// The clock's decisions in order.
@@ -238,17 +263,40 @@ pub trait Recorded: Topic + Raw + JsonValue {
     fn index(ix: &Index) -> &TopicIndex<Self>;
 }
 
+/// A fast hasher for header keys (a few integers, not attacker-chosen).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for c in bytes.chunks(8) {
+            let mut a = [0u8; 8];
+            a[..c.len()].copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(a));
+        }
+    }
+    fn write_u64(&mut self, n: u64) {
+        self.0 = (self.0.rotate_left(5) ^ n).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+type KeyMap<K, V> = HashMap<K, V, BuildHasherDefault<KeyHasher>>;
+
 /// One topic's messages by reference and by (seq, tick).
 #[derive(Debug)]
 pub struct TopicIndex<T> {
-    by_ref: HashMap<InputRef, T>,
-    by_seq: HashMap<(u64, u64), T>,
+    by_ref: KeyMap<InputRef, T>,
+    by_seq: KeyMap<(u64, u64), T>,
 }
 
 impl<T: Recorded> TopicIndex<T> {
     fn new(inputs: &Inputs) -> Self {
-        let mut by_ref = HashMap::new();
-        let mut by_seq = HashMap::new();
+        let n = T::all(inputs).len();
+        let mut by_ref = KeyMap::with_capacity_and_hasher(n, Default::default());
+        let mut by_seq = KeyMap::with_capacity_and_hasher(n, Default::default());
         for m in T::all(inputs) {
             by_ref.insert(InputRef::of(m.header()), *m);
             by_seq.entry((m.header().seq, m.header().tick)).or_insert(*m);

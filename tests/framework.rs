@@ -83,7 +83,10 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
         // published no more than 3 periods before it.
         let recent = (newest.saturating_sub(3)..=newest)
             .filter_map(|k| limits.get(&k))
-            .any(|(_, l)| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9);
+            .any(|(_, l)| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9)
+            // In the path's first periods the flow stage may decide before
+            // the guard's first limit has come: the configured one holds.
+            || (newest < 3 && (row.pump_limit_lpm - configured).abs() < 1e-9);
         assert!(
             recent,
             "tick {}: limit {} is none of those published at ticks {}..={}",

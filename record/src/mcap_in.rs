@@ -101,6 +101,39 @@ impl Recording {
 /// Reads `path`. Damage is not an error: what was readable comes back with
 /// [`Recording::damage`] set.
 pub fn read(path: &Path) -> Result<Recording, ReadError> {
+    read_only(path, &|_| true)
+}
+
+/// Reads `path` keeping only the messages of the channels `wanted` accepts
+/// (every channel is still listed). A reader that needs a few channels of a
+/// long run skips copying the rest.
+pub fn read_only(
+    path: &Path,
+    wanted: &dyn Fn(&LiveChannel) -> bool,
+) -> Result<Recording, ReadError> {
+    let mut messages = Vec::new();
+    let mut rec = visit(path, wanted, &mut |channel_id, _, log_time_ns, data| {
+        messages.push(RecordedMessage {
+            channel_id,
+            log_time_ns,
+            data: data.to_vec(),
+        })
+    })?;
+    rec.messages = messages;
+    Ok(rec)
+}
+
+/// Reads `path` and hands each message of a channel `wanted` accepts to
+/// `on_message(channel id, channel, log time ns, payload)` as it is read,
+/// without copying it (resim decodes the raw channels straight from the
+/// chunks); a message of a channel not (yet) defined is skipped. The
+/// returned recording has the metadata, channels and damage, and no
+/// messages. A chunk is all or nothing: a damaged one hands over nothing.
+pub fn visit(
+    path: &Path,
+    wanted: &dyn Fn(&LiveChannel) -> bool,
+    on_message: &mut dyn FnMut(u16, &LiveChannel, u64, &[u8]),
+) -> Result<Recording, ReadError> {
     let buf = std::fs::read(path).map_err(|source| ReadError::Io {
         path: path.to_path_buf(),
         source,
@@ -112,22 +145,29 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
     }
     let mut rec = Recording::default();
     let mut schemas: BTreeMap<u16, (String, String, String)> = BTreeMap::new();
+    let mut dctx = None;
     let mut off = mcap::MAGIC.len();
-    let damage = |rec: &Recording, offset: usize, problem: String| Damage {
+    // Messages handed over so far, and the last one's log time.
+    let mut seen = (0usize, 0u64);
+    let mut on_message = |id: u16, channel: &LiveChannel, t: u64, data: &[u8]| {
+        seen = (seen.0 + 1, t);
+        on_message(id, channel, t, data)
+    };
+    let damage = |seen: (usize, u64), offset: usize, problem: String| Damage {
         path: path.to_path_buf(),
         offset: offset as u64,
         file_len: buf.len() as u64,
         problem,
-        messages_read: rec.messages.len(),
-        last_log_time_ns: rec.messages.last().map(|m| m.log_time_ns).unwrap_or(0),
+        messages_read: seen.0,
+        last_log_time_ns: seen.1,
     };
     loop {
         if off == buf.len() {
-            rec.damage = Some(damage(&rec, off, "the file ends without a footer".into()));
+            rec.damage = Some(damage(seen, off, "the file ends without a footer".into()));
             break;
         }
         if buf.len() - off < 9 {
-            rec.damage = Some(damage(&rec, off, "a record header is cut off".into()));
+            rec.damage = Some(damage(seen, off, "a record header is cut off".into()));
             break;
         }
         let op = buf[off];
@@ -135,7 +175,7 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
         let body_start = off + 9;
         if len > (buf.len() - body_start) as u64 {
             rec.damage = Some(damage(
-                &rec,
+                seen,
                 off,
                 format!(
                     "a record (opcode 0x{op:02x}) of {len} bytes is cut off after {} bytes",
@@ -148,7 +188,7 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
         let parsed = match mcap::read::parse_record(op, body) {
             Ok(r) => r,
             Err(e) => {
-                rec.damage = Some(damage(&rec, off, format!("record opcode 0x{op:02x}: {e}")));
+                rec.damage = Some(damage(seen, off, format!("record opcode 0x{op:02x}: {e}")));
                 break;
             }
         };
@@ -158,7 +198,7 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
                 rec.complete = buf[next..].starts_with(mcap::MAGIC);
                 if !rec.complete {
                     rec.damage = Some(damage(
-                        &rec,
+                        seen,
                         next,
                         "no closing magic after the footer".into(),
                     ));
@@ -167,34 +207,76 @@ pub fn read(path: &Path) -> Result<Recording, ReadError> {
             }
             McapRecord::Chunk { header, data } => {
                 // A chunk is all or nothing: a damaged one adds no messages.
-                match chunk_records(&header, &data) {
+                let channels = &rec.channels;
+                let skip = |id: u16| channels.get(&id).is_some_and(|c| !wanted(c));
+                // The message indexes after a chunk name its channels: a
+                // chunk of unwanted channels only is not even decompressed.
+                let indexed = indexed_channels(&buf, next);
+                if !indexed.is_empty() && indexed.iter().all(|id| skip(*id)) {
+                    off = next;
+                    continue;
+                }
+                let bytes = match decompress(&header, &data, &mut dctx) {
+                    Ok(b) => b,
+                    Err(problem) => {
+                        rec.damage = Some(damage(seen, off, format!("chunk: {problem}")));
+                        break;
+                    }
+                };
+                match chunk_records(&bytes, &skip) {
                     Ok(inner) => {
                         for r in inner {
-                            take(&mut rec, &mut schemas, r);
+                            take(&mut rec, &mut schemas, r, &mut on_message);
                         }
                     }
                     Err(problem) => {
-                        rec.damage = Some(damage(&rec, off, format!("chunk: {problem}")));
+                        rec.damage = Some(damage(seen, off, format!("chunk: {problem}")));
                         break;
                     }
                 }
             }
-            other => take(&mut rec, &mut schemas, owned(other)),
+            McapRecord::Message { header, data } => {
+                if let Some(c) = rec.channels.get(&header.channel_id).filter(|c| wanted(c)) {
+                    on_message(header.channel_id, c, header.log_time, &data);
+                }
+            }
+            other => take(&mut rec, &mut schemas, owned(other), &mut on_message),
         }
         off = next;
     }
     Ok(rec)
 }
 
-/// The records of one chunk, decompressed and checked against the chunk's
-/// CRC (the `mcap` crate's chunk reader does not check it, and a flipped
-/// byte can decompress without complaint).
-fn chunk_records(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<Kept>, String> {
-    let bytes: std::borrow::Cow<[u8]> = match header.compression.as_str() {
-        "" => data.into(),
-        "zstd" => zstd::bulk::decompress(data, header.uncompressed_size as usize)
-            .map_err(|e| format!("zstd: {e}"))?
-            .into(),
+/// The channels of the message index records that start at `off` (those
+/// a writer puts right after each chunk); empty if there are none.
+fn indexed_channels(buf: &[u8], mut off: usize) -> Vec<u16> {
+    let mut ids = Vec::new();
+    while buf.len().saturating_sub(off) >= 11 && buf[off] == mcap::records::op::MESSAGE_INDEX {
+        let len = u64::from_le_bytes(buf[off + 1..off + 9].try_into().expect("8 bytes"));
+        ids.push(u16::from_le_bytes([buf[off + 9], buf[off + 10]]));
+        off = off.saturating_add(9).saturating_add(len as usize);
+    }
+    ids
+}
+
+/// One chunk's content, decompressed and checked against the chunk's CRC
+/// (the `mcap` crate's chunk reader does not check it, and a flipped byte
+/// can decompress without complaint). `dctx`: a decompressor to reuse.
+fn decompress(
+    header: &mcap::records::ChunkHeader,
+    data: &[u8],
+    dctx: &mut Option<zstd::bulk::Decompressor<'static>>,
+) -> Result<Vec<u8>, String> {
+    let bytes: Vec<u8> = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => {
+            if dctx.is_none() {
+                *dctx = Some(zstd::bulk::Decompressor::new().map_err(|e| format!("zstd: {e}"))?);
+            }
+            let d = dctx.as_mut().expect("just made");
+            d.decompress(data, header.uncompressed_size as usize)
+                .map_err(|e| format!("zstd: {e}"))?
+        }
         other => return Err(format!("unsupported compression `{other}`")),
     };
     if bytes.len() as u64 != header.uncompressed_size {
@@ -207,6 +289,15 @@ fn chunk_records(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec
     if header.uncompressed_crc != 0 && crc32fast::hash(&bytes) != header.uncompressed_crc {
         return Err("CRC mismatch: the chunk's content is damaged".into());
     }
+    Ok(bytes)
+}
+
+/// The records of one decompressed chunk; messages of channels `skip`
+/// names are left out unparsed.
+fn chunk_records<'a>(
+    bytes: &'a [u8],
+    skip: &dyn Fn(u16) -> bool,
+) -> Result<Vec<Kept<'a>>, String> {
     let mut out = Vec::new();
     let mut off = 0;
     while off < bytes.len() {
@@ -220,6 +311,25 @@ fn chunk_records(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec
             return Err(format!("a record at chunk byte {off} runs past the chunk"));
         }
         let body = &bytes[start..start + len as usize];
+        // A message opens with its channel id: skip unwanted ones unparsed.
+        if op == mcap::records::op::MESSAGE
+            && body.len() >= 2
+            && skip(u16::from_le_bytes([body[0], body[1]]))
+        {
+            off = start + len as usize;
+            continue;
+        }
+        if op == mcap::records::op::MESSAGE {
+            // Channel id (2), sequence (4), log time (8), publish time (8), data.
+            if body.len() < 22 {
+                return Err(format!("a message at chunk byte {off} is cut off"));
+            }
+            let id = u16::from_le_bytes([body[0], body[1]]);
+            let t = u64::from_le_bytes(body[6..14].try_into().expect("8 bytes"));
+            out.push(Kept::Message(id, t, &body[22..]));
+            off = start + len as usize;
+            continue;
+        }
         let r = mcap::read::parse_record(op, body)
             .map_err(|e| format!("record at chunk byte {off}: {e}"))?;
         out.push(owned(r));
@@ -228,32 +338,35 @@ fn chunk_records(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec
     Ok(out)
 }
 
-/// The records this reader keeps, owning their data.
-enum Kept {
+/// The records this reader keeps; a message borrows its payload from the
+/// chunk (or file) it is in.
+enum Kept<'a> {
     Schema(u16, String, String, Vec<u8>),
     Channel(mcap::records::Channel),
-    Message(RecordedMessage),
+    Message(u16, u64, &'a [u8]),
     Metadata(mcap::records::Metadata),
     Other,
 }
 
-fn owned(r: McapRecord<'_>) -> Kept {
+/// A record other than a message, owning its data (messages are handed
+/// over where they are read).
+fn owned(r: McapRecord<'_>) -> Kept<'static> {
     match r {
         McapRecord::Schema { header, data } => {
             Kept::Schema(header.id, header.name, header.encoding, data.into_owned())
         }
         McapRecord::Channel(c) => Kept::Channel(c),
-        McapRecord::Message { header, data } => Kept::Message(RecordedMessage {
-            channel_id: header.channel_id,
-            log_time_ns: header.log_time,
-            data: data.into_owned(),
-        }),
         McapRecord::Metadata(m) => Kept::Metadata(m),
         _ => Kept::Other,
     }
 }
 
-fn take(rec: &mut Recording, schemas: &mut BTreeMap<u16, (String, String, String)>, r: Kept) {
+fn take(
+    rec: &mut Recording,
+    schemas: &mut BTreeMap<u16, (String, String, String)>,
+    r: Kept<'_>,
+    on_message: &mut dyn FnMut(u16, &LiveChannel, u64, &[u8]),
+) {
     match r {
         Kept::Schema(id, name, encoding, data) => {
             schemas.insert(
@@ -275,7 +388,11 @@ fn take(rec: &mut Recording, schemas: &mut BTreeMap<u16, (String, String, String
                 },
             );
         }
-        Kept::Message(m) => rec.messages.push(m),
+        Kept::Message(id, t, data) => {
+            if let Some(c) = rec.channels.get(&id) {
+                on_message(id, c, t, data);
+            }
+        }
         Kept::Metadata(m) => {
             if m.name == RunMeta::NAME {
                 rec.meta = RunMeta::from_map(&m.metadata);

@@ -16,7 +16,7 @@ use flowbound_model::config::Boom;
 use mcap::records::{MessageHeader, Metadata};
 
 use crate::channels::{Ch, Encoder, Record, RunMeta, TOPICS, channels};
-use crate::raw::{RAW_ENCODING, RAW_TOPICS};
+use crate::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
 
 /// The recording could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -36,8 +36,17 @@ pub struct McapRecorder {
     counts: [u64; TOPICS.len()],
     raw_ids: [u16; RAW_TOPICS.len()],
     raw_counts: [u64; RAW_TOPICS.len()],
+    /// Raw messages waiting for a chunk of their own.
+    raw_pending: Vec<RawMessage>,
+    raw_pending_bytes: usize,
     encoder: Encoder,
 }
+
+/// Bytes of raw messages per raw chunk. The raw channels go in chunks of
+/// their own, so a reader of only the viewers' channels (or only the raw
+/// ones, as resim) skips the others' chunks undecompressed; small enough
+/// that a launcher killed mid-run loses a fraction of a second of them.
+const RAW_CHUNK_BYTES: usize = 128 * 1024;
 
 /// Bytes per chunk.
 const CHUNK_BYTES: u64 = 256 * 1024;
@@ -93,6 +102,8 @@ impl McapRecorder {
             counts: [0; TOPICS.len()],
             raw_ids,
             raw_counts: [0; RAW_TOPICS.len()],
+            raw_pending: Vec::with_capacity(2 * RAW_CHUNK_BYTES / 64),
+            raw_pending_bytes: 0,
             encoder: Encoder::new(boom),
         })
     }
@@ -100,21 +111,11 @@ impl McapRecorder {
     /// Writes the messages of `record`.
     pub fn write(&mut self, record: &Record) -> Result<(), McapOutError> {
         if let Record::Raw(m) = record {
-            let k = m.channel();
-            let t = m.published_ns();
-            let header = MessageHeader {
-                channel_id: self.raw_ids[k],
-                sequence: self.raw_counts[k] as u32,
-                log_time: t,
-                publish_time: t,
-            };
-            self.writer
-                .write_to_known_channel(&header, m.bytes())
-                .map_err(|source| McapOutError {
-                    path: self.path.clone(),
-                    source,
-                })?;
-            self.raw_counts[k] += 1;
+            self.raw_pending.push(*m);
+            self.raw_pending_bytes += m.bytes().len();
+            if self.raw_pending_bytes >= RAW_CHUNK_BYTES {
+                self.write_raw_chunk()?;
+            }
             return Ok(());
         }
         let mut failed = None;
@@ -145,6 +146,38 @@ impl McapRecorder {
         }
     }
 
+    /// Ends the current chunk, writes the pending raw messages as a chunk of
+    /// their own, and ends that too.
+    fn write_raw_chunk(&mut self) -> Result<(), McapOutError> {
+        if self.raw_pending.is_empty() {
+            return Ok(());
+        }
+        let path = &self.path;
+        let err = |source| McapOutError {
+            path: path.clone(),
+            source,
+        };
+        self.writer.flush().map_err(err)?;
+        for m in &self.raw_pending {
+            let k = m.channel();
+            let t = m.published_ns();
+            let header = MessageHeader {
+                channel_id: self.raw_ids[k],
+                sequence: self.raw_counts[k] as u32,
+                log_time: t,
+                publish_time: t,
+            };
+            self.writer
+                .write_to_known_channel(&header, m.bytes())
+                .map_err(err)?;
+            self.raw_counts[k] += 1;
+        }
+        self.writer.flush().map_err(err)?;
+        self.raw_pending.clear();
+        self.raw_pending_bytes = 0;
+        Ok(())
+    }
+
     /// Messages written so far per channel, in [`TOPICS`] order.
     pub fn counts(&self) -> [u64; TOPICS.len()] {
         self.counts
@@ -152,6 +185,7 @@ impl McapRecorder {
 
     /// Writes the summary and closes the file.
     pub fn finish(mut self) -> Result<[u64; TOPICS.len()], McapOutError> {
+        self.write_raw_chunk()?;
         self.writer.finish().map_err(|source| McapOutError {
             path: self.path.clone(),
             source,
