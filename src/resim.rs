@@ -190,7 +190,8 @@ impl Inputs {
                 problem,
             });
         }
-        if raw_channels == 0 {
+        // `simulate` writes the raw channels but no run's inputs.
+        if raw_channels == 0 || (inputs.steps.is_empty() && inputs.ticks.is_empty()) {
             return Err(ResimError::NoInputs { path });
         }
         inputs.meta = Some(meta);

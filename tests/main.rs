@@ -11,6 +11,7 @@ mod framework;
 mod launch;
 mod lookahead;
 mod recording;
+mod resim;
 mod simulate;
 mod udp;
 mod unprivileged;
