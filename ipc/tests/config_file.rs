@@ -2,7 +2,8 @@
 //! iceoryx2 looks by default, and where this repository keeps its own
 //! configuration) is never read: the transport builds its config in code.
 //!
-//! Alone in its test binary because it changes the working directory.
+//! It changes the working directory of the whole test process while it runs;
+//! the other tests of this binary use absolute paths only.
 
 use std::time::Duration;
 

@@ -151,7 +151,9 @@ pub fn visit(
     let mut seen = (0usize, 0u64);
     let mut on_message = |id: u16, channel: &LiveChannel, t: u64, data: &[u8]| {
         seen = (seen.0 + 1, t);
-        on_message(id, channel, t, data)
+        if wanted(channel) {
+            on_message(id, channel, t, data)
+        }
     };
     let damage = |seen: (usize, u64), offset: usize, problem: String| Damage {
         path: path.to_path_buf(),
@@ -236,7 +238,7 @@ pub fn visit(
                 }
             }
             McapRecord::Message { header, data } => {
-                if let Some(c) = rec.channels.get(&header.channel_id).filter(|c| wanted(c)) {
+                if let Some(c) = rec.channels.get(&header.channel_id) {
                     on_message(header.channel_id, c, header.log_time, &data);
                 }
             }

@@ -235,12 +235,7 @@ fn lockstep_loop(
     let mut meter = Meter::new(&env.name, &names, warnings);
     let config = &env.ctx.config;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
-    let mut period = Period::new(
-        config,
-        period_ns,
-        Watchdog::new(config.stack.command_timeout_periods),
-        &node,
-    )?;
+    let ticks = StampedSender::new(&node)?;
     let mut frame_stamper = Stamper::default();
     for id in StageId::ALL {
         let path = ready_path(&env.out, id.name());
@@ -269,13 +264,20 @@ fn lockstep_loop(
     }
     meter.report.warmup_periods = warmup;
     meter.report.warmup_settled = true;
+    // The path's first period starts now, after the warm-up.
+    let mut period = Period::new(
+        config,
+        period_ns,
+        Watchdog::new(config.stack.command_timeout_periods),
+        ticks,
+    );
     let mut frame = io.first_frame(monotonic_ns());
     while !signals::stop_requested() {
         let start = monotonic_ns();
         let tick = period.tick;
         frame_stamper.stamp_origin(&mut frame, tick, start);
         outlets.frame.send_stamped(&frame, &mut meter.send)?;
-        if let Some(s) = supply_rx.latest()? {
+        if let Some(s) = supply_rx.latest()?.filter(|s| !s.header.is_warmup()) {
             chain.supply = s;
         }
         let published = chain.cycle(&frame, start);

@@ -707,6 +707,9 @@ fn spawn(
     if opts.rt {
         // The launcher said once what the system refuses.
         cmd.arg("--rt").arg("--rt-quiet");
+    } else {
+        // Whatever the run's configuration file says.
+        cmd.arg("--no-rt");
     }
     if let Some(a) = opts.udp_bind {
         cmd.arg("--udp-bind").arg(a.to_string());

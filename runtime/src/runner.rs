@@ -95,6 +95,9 @@ pub struct StageArgs {
     /// SCHED_FIFO + mlockall.
     #[arg(long)]
     pub rt: bool,
+    /// No real time, whatever the configuration says (`launch --no-rt`).
+    #[arg(long, conflicts_with = "rt")]
+    pub no_rt: bool,
     /// The launcher has already said in one line what the system refuses:
     /// keep refusals for the report, print nothing.
     #[arg(long, hide = true)]
@@ -230,7 +233,8 @@ impl StageEnv {
         let mut ctx = StageContext::new(config);
         ctx.unscaled = args.unscaled;
         ctx.args = args.stage_args.clone();
-        let rt = rt_request(&ctx.config, &name, args.rt);
+        let rt_on = args.rt || (ctx.config.stack.realtime && !args.no_rt);
+        let rt = rt_request(&ctx.config, &name, rt_on);
         Ok(StageEnv {
             name,
             ctx,
@@ -248,10 +252,11 @@ impl StageEnv {
     }
 }
 
-/// The real-time request of stage `name` under `config` (`rt_flag`: `--rt`).
-pub fn rt_request(config: &Config, name: &str, rt_flag: bool) -> RtRequest {
+/// The real-time request of stage `name` under `config`: its priority and
+/// CPU; `rt_on` says whether real time is asked for at all (`--rt`, or
+/// `[stack] realtime` without `--no-rt`).
+pub fn rt_request(config: &Config, name: &str, rt_on: bool) -> RtRequest {
     let st = &config.stack;
-    let rt_on = rt_flag || st.realtime;
     let (priority, cpu) = match StageId::from_name(name) {
         Some(id) => (st.priorities[id.index()], st.cpus.get(id.index()).copied()),
         None => st
@@ -629,20 +634,23 @@ pub(crate) struct Period {
 }
 
 impl Period {
+    /// The first period starts now. `ticks` is opened by the caller at
+    /// start-up: opening a service takes milliseconds, which must not fall
+    /// inside the first period.
     pub(crate) fn new(
         config: &Config,
         period_ns: u64,
         watchdog: Watchdog,
-        node: &IpcNode,
-    ) -> Result<Self, IpcError> {
-        Ok(Period {
+        ticks: StampedSender<PlantTick>,
+    ) -> Self {
+        Period {
             tick: 0,
             deadline: monotonic_ns(),
             period_ns,
             overrun: config.stack.overrun,
             watchdog,
-            ticks: StampedSender::new(node)?,
-        })
+            ticks,
+        }
     }
 
     /// Ends the period: waits for its deadline, records the lateness
@@ -718,6 +726,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), &env.name)?;
     let mut tx = StampedSender::<SensorFrame>::new(&node)?;
     let mut rx = node.receiver::<ValveCommand>()?;
+    let ticks = StampedSender::<PlantTick>::new(&node)?;
     let (warnings, _rt_guard) = apply_rt(env);
     let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end"];
     names.extend_from_slice(io.histogram_names());
@@ -774,7 +783,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             }
         }
     }
-    let mut period = Period::new(config, period_ns, watchdog, &node)?;
+    let mut period = Period::new(config, period_ns, watchdog, ticks);
     let mut first = true;
     frame = SensorFrame::default();
     while !signals::stop_requested() {
@@ -1057,9 +1066,7 @@ mod tests {
         let r = rt_request(&c, "plant", true);
         assert_eq!(r.fifo_priority, Some(80));
         assert!(r.tight_timer_slack && r.no_idle_latency);
-        // Real time is the default; `--no-rt` (realtime = false) asks for none.
-        assert_eq!(rt_request(&c, "ik", false).fifo_priority, Some(77));
-        c.stack.realtime = false;
+        assert_eq!(rt_request(&c, "ik", true).fifo_priority, Some(77));
         assert_eq!(rt_request(&c, "ik", false).fifo_priority, None);
     }
 }
