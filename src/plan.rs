@@ -141,11 +141,12 @@ pub fn table(rows: &[Row]) -> String {
     s
 }
 
+/// What [`compare`] returns: the table rows, the named runs, the named plans.
+pub type Comparison = (Vec<Row>, Vec<(String, Run)>, Vec<(String, Profile)>);
+
 /// Runs the paper's scaling and the look-ahead at factor 1 and 1.5 on
 /// `config` (its `max_path_accel`), with the plans, for the README table.
-pub fn compare(
-    config: &Config,
-) -> Result<(Vec<Row>, Vec<(String, Run)>, Vec<(String, Profile)>), SimError> {
+pub fn compare(config: &Config) -> Result<Comparison, SimError> {
     let mut pointwise = config.clone();
     pointwise.scaling.mode = ScalingMode::Pointwise;
     let mut runs = vec![(

@@ -148,34 +148,39 @@ impl Inputs {
         // viewers' JSON is not even decompressed.
         let mut inputs = Inputs::default();
         let mut problem: Option<(String, String)> = None;
-        let rec = mcap_in::visit(&path, &|c| c.encoding == RAW_ENCODING, &mut |_, c, _, data| {
-            if problem.is_some() {
-                return;
-            }
-            match raw_channel(c) {
-                Err(p) => problem = Some((c.topic.clone(), p)),
-                Ok(k) => match RawMessage::decode(k, data) {
-                    Some(m) => inputs.push(m),
-                    None => {
-                        problem = Some((
-                            c.topic.clone(),
-                            format!(
-                                "a message of {} bytes where {} holds {}",
-                                data.len(),
-                                RAW_TOPICS[k].1,
-                                RAW_TOPICS[k].2
-                            ),
-                        ))
-                    }
-                },
-            }
-        })?;
+        let rec = mcap_in::visit(
+            &path,
+            &|c| c.encoding == RAW_ENCODING,
+            &mut |_, c, _, data| {
+                if problem.is_some() {
+                    return;
+                }
+                match raw_channel(c) {
+                    Err(p) => problem = Some((c.topic.clone(), p)),
+                    Ok(k) => match RawMessage::decode(k, data) {
+                        Some(m) => inputs.push(m),
+                        None => {
+                            problem = Some((
+                                c.topic.clone(),
+                                format!(
+                                    "a message of {} bytes where {} holds {}",
+                                    data.len(),
+                                    RAW_TOPICS[k].1,
+                                    RAW_TOPICS[k].2
+                                ),
+                            ))
+                        }
+                    },
+                }
+            },
+        )?;
         if let Some(d) = rec.damage {
             return Err(ResimError::Damaged(d));
         }
-        let meta = rec.meta.clone().ok_or_else(|| ResimError::NoMeta {
-            path: path.clone(),
-        })?;
+        let meta = rec
+            .meta
+            .clone()
+            .ok_or_else(|| ResimError::NoMeta { path: path.clone() })?;
         let mut raw_channels = 0;
         for ch in rec.channels.values().filter(|c| c.encoding == RAW_ENCODING) {
             raw_channels += 1;
@@ -300,7 +305,9 @@ impl<T: Recorded> TopicIndex<T> {
         let mut by_seq = KeyMap::with_capacity_and_hasher(n, Default::default());
         for m in T::all(inputs) {
             by_ref.insert(InputRef::of(m.header()), *m);
-            by_seq.entry((m.header().seq, m.header().tick)).or_insert(*m);
+            by_seq
+                .entry((m.header().seq, m.header().tick))
+                .or_insert(*m);
         }
         TopicIndex { by_ref, by_seq }
     }
@@ -510,12 +517,7 @@ fn diff_values(
     }
 }
 
-fn tally<T: Recorded>(
-    m: &T,
-    ix: &Index,
-    stage: &str,
-    acc: &mut (u64, u64, Option<Mismatch>),
-) {
+fn tally<T: Recorded>(m: &T, ix: &Index, stage: &str, acc: &mut (u64, u64, Option<Mismatch>)) {
     acc.0 += 1;
     match compare_one(m, ix, stage) {
         Ok(()) => acc.1 += 1,
@@ -591,8 +593,7 @@ where
     };
     let mut stampers = [Stamper::default(); 3];
     let mut out = S::Outputs::default();
-    let mut expected_seq = 1;
-    for rec in inputs.steps_of(name) {
+    for (expected_seq, rec) in (1..).zip(inputs.steps_of(name)) {
         let tick = rec.header.tick;
         if rec.header.seq != expected_seq {
             // The recorder lost records: the stage's state from here on
@@ -606,7 +607,6 @@ where
             });
             break;
         }
-        expected_seq += 1;
         res.steps += 1;
         let aux = match S::Aux::lookup(&rec.aux, ix) {
             Ok(a) => a,
@@ -725,8 +725,8 @@ pub fn replay_plant(config: &Config, inputs: &Inputs, ix: &Index) -> StageResim 
     for (i, t) in ticks.iter().enumerate() {
         res.steps += 1;
         let tick = t.header.tick;
-        let fresh_or_held = t.source == AppliedSource::Fresh as u32
-            || t.source == AppliedSource::Held as u32;
+        let fresh_or_held =
+            t.source == AppliedSource::Fresh as u32 || t.source == AppliedSource::Held as u32;
         if fresh_or_held {
             let h = t.applied.header;
             match valves_by_tick.get(&(h.tick, h.seq)) {
@@ -734,7 +734,10 @@ pub fn replay_plant(config: &Config, inputs: &Inputs, ix: &Index) -> StageResim 
                 found => res.mismatch(Mismatch {
                     stage: "plant".into(),
                     tick,
-                    field: format!("applied command (valve command #{} of tick {})", h.seq, h.tick),
+                    field: format!(
+                        "applied command (valve command #{} of tick {})",
+                        h.seq, h.tick
+                    ),
                     recorded: if found.is_some() {
                         "a different valve command".into()
                     } else {

@@ -240,7 +240,10 @@ fn stalled_run(policy: &str, stall: Duration) -> Stalled {
     let config = dir.join("c.toml");
     std::fs::write(
         &config,
-        crate::common::default_config_with("overrun = \"skip\"", &format!("overrun = \"{policy}\"")),
+        crate::common::default_config_with(
+            "overrun = \"skip\"",
+            &format!("overrun = \"{policy}\""),
+        ),
     )
     .unwrap();
     let out = dir.join("run");

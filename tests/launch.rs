@@ -362,12 +362,15 @@ fn nan_fault(stage: &str, rejecting: &str, deployment: &str) {
     let valve_steps = inputs.steps_of("valve");
     let next = valve_steps
         .iter()
-        .find(|s| s.header.tick >= tick && !(s.call == StepCall::Step as u32 && s.trigger.tick < tick))
+        .find(|s| {
+            s.header.tick >= tick && !(s.call == StepCall::Step as u32 && s.trigger.tick < tick)
+        })
         .expect("the valve ran after the fault");
     if next.call == StepCall::Missing as u32 || rejecting == "valve" {
         assert_eq!(next.outcome, 3, "neutral fallback: {next:?}");
         assert!(
-            cmds.iter().any(|c| c.2 == 0 && c.0 >= tick && c.0 <= next.header.tick),
+            cmds.iter()
+                .any(|c| c.2 == 0 && c.0 >= tick && c.0 <= next.header.tick),
             "a neutral command for the bad tick"
         );
     }

@@ -8,7 +8,6 @@ use flowbound_flow::Mode;
 use flowbound_model::Config;
 use flowbound_model::config::{DEFAULT_TOML, ScalingMode};
 
-
 fn config(text: &str) -> Config {
     Config::from_toml_str(text, "test.toml").unwrap()
 }

@@ -14,7 +14,9 @@ fn resim_replays_equal_names_a_what_if_departure_and_refuses_bad_input() {
     let table = assert_resim_equal(&out);
     for stage in ["plant", "sensing", "ik", "flow", "valve"] {
         assert!(
-            table.lines().any(|l| l.starts_with(stage) && l.ends_with(" -")),
+            table
+                .lines()
+                .any(|l| l.starts_with(stage) && l.ends_with(" -")),
             "{stage} replayed equal: {table}"
         );
     }
@@ -64,7 +66,13 @@ fn resim_replays_equal_names_a_what_if_departure_and_refuses_bad_input() {
     let o = run(&["resim", out.to_str().unwrap(), "--stage", "nope"]);
     assert_eq!(o.status.code(), Some(2));
     let sim = dir.join("sim");
-    let o = run(&["simulate", "--mode", "scaled", "--out", sim.to_str().unwrap()]);
+    let o = run(&[
+        "simulate",
+        "--mode",
+        "scaled",
+        "--out",
+        sim.to_str().unwrap(),
+    ]);
     assert!(o.status.success());
     let o = run(&["resim", sim.join("scaled").to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));

@@ -115,7 +115,6 @@ fn no_allocation_in_the_lockstep_cycle() {
     );
 }
 
-
 fn flowbound_alloc_count() -> u64 {
     flowbound_sys::alloc::thread_allocations()
 }

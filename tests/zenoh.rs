@@ -270,7 +270,9 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
     );
     let rows = trace(&out);
     // Before the limit the run is the offline simulation (up to a miss).
-    let first_miss = r["first_missed_tick"].as_u64().map_or(used_at, |m| m.min(used_at));
+    let first_miss = r["first_missed_tick"]
+        .as_u64()
+        .map_or(used_at, |m| m.min(used_at));
     assert_equal_before(&rows, &reference, Some(first_miss));
     // The new limit bounds every command from then on ...
     for row in rows.iter().filter(|row| row.tick >= used_at) {
@@ -282,9 +284,11 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
         );
     }
     // ... where the offline run commanded more: the limit did something.
-    assert!(reference.iter().any(|row| row.tick >= used_at
-        && row.tick < 9000
-        && row.flow_cmd_total_lpm > 100.0));
+    assert!(
+        reference
+            .iter()
+            .any(|row| row.tick >= used_at && row.tick < 9000 && row.flow_cmd_total_lpm > 100.0)
+    );
     crate::common::assert_resim_equal(&out);
 }
 

@@ -16,7 +16,6 @@ use flowbound_ipc::IpcNode;
 use flowbound_messages::{Header, JointState};
 use flowbound_sys::alloc::{reset_thread_largest, thread_heap};
 
-
 /// Runs `f` on this thread; returns (allocations, largest, live bytes) of its span.
 fn measure<F: FnMut()>(mut f: F) -> (usize, usize, isize) {
     reset_thread_largest();

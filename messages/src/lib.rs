@@ -559,9 +559,7 @@ pub unsafe trait Raw: Copy + Default {
     /// The message's bytes.
     fn as_bytes(&self) -> &[u8] {
         // SAFETY: `Self` has no padding (trait contract), so every byte is initialised.
-        unsafe {
-            std::slice::from_raw_parts((self as *const Self).cast::<u8>(), size_of::<Self>())
-        }
+        unsafe { std::slice::from_raw_parts((self as *const Self).cast::<u8>(), size_of::<Self>()) }
     }
 
     /// The message from exactly `size_of::<Self>()` bytes; `None` otherwise.

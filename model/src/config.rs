@@ -1251,7 +1251,8 @@ impl Config {
                 format!("must be a finite number >= 1, got {}", sc.max_speed_factor),
             ));
         }
-        if !(sc.max_path_accel > 0.0) {
+        // NaN fails too.
+        if sc.max_path_accel.is_nan() || sc.max_path_accel <= 0.0 {
             return Err(e(
                 "scaling.max_path_accel",
                 format!("must be > 0 (inf for unbounded), got {}", sc.max_path_accel),

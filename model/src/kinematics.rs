@@ -71,9 +71,9 @@ impl Geometry {
         // Planar joint j moves every link from j on: sum their contributions.
         for j in 1..JOINTS {
             let (mut dr, mut dz) = (0.0, 0.0);
-            for i in (j - 1)..3 {
-                dr -= self.links_m[i] * phi[i].sin();
-                dz += self.links_m[i] * phi[i].cos();
+            for (link, angle) in self.links_m.iter().zip(&phi).skip(j - 1) {
+                dr -= link * angle.sin();
+                dz += link * angle.cos();
             }
             jac[(0, j)] = -dr * s1;
             jac[(1, j)] = dr * c1;

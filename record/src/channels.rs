@@ -37,6 +37,9 @@ pub struct Cycle {
 }
 
 /// One thing the recorder's drain hands to its sinks.
+// By value, not boxed: records travel in batches (one allocation per batch
+// of a 20 ms drain), so the size of the largest variant costs nothing extra.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Record {
     /// A complete cycle.

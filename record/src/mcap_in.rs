@@ -123,6 +123,10 @@ pub fn read_only(
     Ok(rec)
 }
 
+/// What [`visit`] calls for each message: channel id, channel, log time
+/// (ns), payload.
+pub type OnMessage<'a> = dyn FnMut(u16, &LiveChannel, u64, &[u8]) + 'a;
+
 /// Reads `path` and hands each message of a channel `wanted` accepts to
 /// `on_message(channel id, channel, log time ns, payload)` as it is read,
 /// without copying it (resim decodes the raw channels straight from the
@@ -132,7 +136,7 @@ pub fn read_only(
 pub fn visit(
     path: &Path,
     wanted: &dyn Fn(&LiveChannel) -> bool,
-    on_message: &mut dyn FnMut(u16, &LiveChannel, u64, &[u8]),
+    on_message: &mut OnMessage<'_>,
 ) -> Result<Recording, ReadError> {
     let buf = std::fs::read(path).map_err(|source| ReadError::Io {
         path: path.to_path_buf(),
@@ -296,10 +300,7 @@ fn decompress(
 
 /// The records of one decompressed chunk; messages of channels `skip`
 /// names are left out unparsed.
-fn chunk_records<'a>(
-    bytes: &'a [u8],
-    skip: &dyn Fn(u16) -> bool,
-) -> Result<Vec<Kept<'a>>, String> {
+fn chunk_records<'a>(bytes: &'a [u8], skip: &dyn Fn(u16) -> bool) -> Result<Vec<Kept<'a>>, String> {
     let mut out = Vec::new();
     let mut off = 0;
     while off < bytes.len() {
@@ -367,7 +368,7 @@ fn take(
     rec: &mut Recording,
     schemas: &mut BTreeMap<u16, (String, String, String)>,
     r: Kept<'_>,
-    on_message: &mut dyn FnMut(u16, &LiveChannel, u64, &[u8]),
+    on_message: &mut OnMessage<'_>,
 ) {
     match r {
         Kept::Schema(id, name, encoding, data) => {

@@ -50,9 +50,10 @@ fn write(path: &std::path::Path) -> [u64; TOPICS.len()] {
         rec.write(&Record::Cycle(c)).unwrap();
         rec.write(&Record::Valve(c.valve)).unwrap();
         if tick % 1000 == 10 {
-            let mut s = SupplyLimit::default();
-            s.header = c.state.header;
-            s.limit_m3s = 0.0019;
+            let s = SupplyLimit {
+                header: c.state.header,
+                limit_m3s: 0.0019,
+            };
             rec.write(&Record::Supply(s)).unwrap();
         }
     }

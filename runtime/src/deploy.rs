@@ -306,7 +306,9 @@ fn lockstep_loop(
     if let Some(neutral) = chain.stop(monotonic_ns()) {
         outlets.valve.send_stamped(&neutral, &mut meter.send)?;
     }
-    outlets.steps.send_stamped(&chain.valve.step, &mut meter.send)?;
+    outlets
+        .steps
+        .send_stamped(&chain.valve.step, &mut meter.send)?;
     io.safe_stop(monotonic_ns());
     meter.report.final_command_neutral = true;
     meter.report.io_counters = io.counters();

@@ -467,10 +467,10 @@ impl Recorder {
                 part.valve.unwrap(),
                 part.progress.unwrap(),
             );
-            if let Some(next_frame) = self.frame_times.get(&(tick + 1)) {
-                if va.header.published_ns > *next_frame {
-                    self.late_commands += 1;
-                }
+            if let Some(next_frame) = self.frame_times.get(&(tick + 1))
+                && va.header.published_ns > *next_frame
+            {
+                self.late_commands += 1;
             }
             self.frame_times.retain(|t, _| *t + 2 > tick);
             if self.complete_tick.is_some() && !record_past_completion {
@@ -819,7 +819,11 @@ pub fn launch(
         );
     }
     let rt_refused = if opts.rt {
-        crate::rt::probe(&crate::runner::rt_request(config, StageId::Plant.name(), true))
+        crate::rt::probe(&crate::runner::rt_request(
+            config,
+            StageId::Plant.name(),
+            true,
+        ))
     } else {
         Vec::new()
     };
@@ -978,20 +982,21 @@ fn run_stack(
         .chain(config.stack.stage.iter().map(|x| x.name.clone()));
     for name in names {
         let path = out.join(format!("stage-{name}.json"));
-        if let Ok(text) = std::fs::read_to_string(&path) {
-            if let Ok(r) = serde_json::from_str::<StageReport>(&text) {
-                for (name, h) in &r.histograms {
-                    histograms.insert(name.clone(), h.clone());
-                }
-                stages.insert(name.clone(), r);
+        if let Ok(text) = std::fs::read_to_string(&path)
+            && let Ok(r) = serde_json::from_str::<StageReport>(&text)
+        {
+            for (name, h) in &r.histograms {
+                histograms.insert(name.clone(), h.clone());
             }
+            stages.insert(name.clone(), r);
         }
     }
     for p in procs.iter().filter(|p| p.control) {
-        if let Some(status) = &p.status {
-            if !status.success() && failure.is_none() {
-                failure = Some(format!("stage {} {}", p.name, describe(status)));
-            }
+        if let Some(status) = &p.status
+            && !status.success()
+            && failure.is_none()
+        {
+            failure = Some(format!("stage {} {}", p.name, describe(status)));
         }
     }
     for (name, r) in &stages {

@@ -122,13 +122,12 @@ pub fn probe(request: &RtRequest) -> Vec<String> {
             unsafe { libc::munlockall() };
         }
     }
-    if request.no_idle_latency {
-        if let Err(e) = std::fs::OpenOptions::new()
+    if request.no_idle_latency
+        && let Err(e) = std::fs::OpenOptions::new()
             .write(true)
             .open("/dev/cpu_dma_latency")
-        {
-            refused.push(format!("the /dev/cpu_dma_latency hold ({e})"));
-        }
+    {
+        refused.push(format!("the /dev/cpu_dma_latency hold ({e})"));
     }
     refused
 }

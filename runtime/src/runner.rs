@@ -600,10 +600,10 @@ impl Watchdog {
             .is_some_and(|t| tick.saturating_sub(t) < self.timeout);
         if !fresh {
             report.watchdog_neutral_ticks += 1;
-            if self.was_fresh {
-                if let Some(t) = self.last_valid_tick {
-                    report.watchdog_max_delay_ticks = report.watchdog_max_delay_ticks.max(tick - t);
-                }
+            if self.was_fresh
+                && let Some(t) = self.last_valid_tick
+            {
+                report.watchdog_max_delay_ticks = report.watchdog_max_delay_ticks.max(tick - t);
             }
         }
         self.was_fresh = fresh;

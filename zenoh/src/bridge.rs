@@ -43,6 +43,9 @@ use crate::status::{DeadlineTracker, RunState, Status, TopicLatency, finite};
 
 use flowbound_runtime::launch::{REMOTE_STOP_FILE, ZENOH_BRIDGE_NAME as NAME, ZENOH_BRIDGE_REPORT};
 
+/// A subscriber's handler: the payload and its arrival time (monotonic ns).
+type OnSample = dyn Fn(&[u8], u64) + Send + Sync;
+
 /// Receive buffer per topic: a second of messages.
 const BUFFER: usize = flowbound_ipc::MAX_BUFFER;
 
@@ -404,7 +407,7 @@ pub fn run(
     )));
     // Room for a whole burst the rate limit lets through (one second's worth).
     let (input_tx, input_rx) = channel::bounded::<Remote>(1024);
-    let subscribe = |topic: &str, on: Box<dyn Fn(&[u8], u64) + Send + Sync>| {
+    let subscribe = |topic: &str, on: Box<OnSample>| {
         let key = keys::key(run_name, topic);
         session
             .declare_subscriber(key.clone())

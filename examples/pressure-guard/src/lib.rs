@@ -71,7 +71,9 @@ impl GuardParams {
                 }
             }
         }
-        if !(start_bar < relief_bar) || floor_lpm < 0.0 || floor_lpm > pump.limit_lpm {
+        // `start_bar >= relief_bar` would let a NaN through.
+        let ordered = start_bar.partial_cmp(&relief_bar) == Some(std::cmp::Ordering::Less);
+        if !ordered || floor_lpm < 0.0 || floor_lpm > pump.limit_lpm {
             return Err(BuildError(format!(
                 "pressure guard: needs start-bar < relief-bar and 0 <= floor-lpm <= {} (pump.limit_lpm), got {start_bar}, {relief_bar}, {floor_lpm}",
                 pump.limit_lpm
