@@ -62,6 +62,47 @@ enum Command {
     },
     /// Print the embedded default configuration (config/x88.toml).
     PrintConfig,
+    /// One process of the stack, as `launch` starts it: `flowbound stage
+    /// NAME ARGS…` with NAME one of plant, udp-bridge, can-bridge, sensing,
+    /// ik, flow, valve, stack, zenoh-bridge (one binary for all of them).
+    #[command(hide = true)]
+    Stage {
+        /// The process.
+        name: String,
+        /// Its own command line (`--config`, `--prefix`, `--out`, …).
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<std::ffi::OsString>,
+    },
+}
+
+/// The stage processes count their own allocations (the report's
+/// `steady_state_allocations` must be 0): the counting allocator, per thread.
+#[global_allocator]
+static ALLOC: flowbound_runtime::alloc::CountingAlloc = flowbound_runtime::alloc::CountingAlloc;
+
+/// `flowbound stage NAME ARGS…`: runs that process of the stack.
+fn stage_cmd(name: &str, args: &[std::ffi::OsString]) -> ExitCode {
+    use flowbound_runtime::{deploy, runner};
+    let argv: Vec<std::ffi::OsString> = std::iter::once(format!("flowbound-{name}").into())
+        .chain(args.iter().cloned())
+        .collect();
+    match name {
+        "plant" => runner::plant_main_from(PlantKind::Sim, argv),
+        "udp-bridge" => runner::plant_main_from(PlantKind::Udp, argv),
+        "can-bridge" => runner::plant_main_from(PlantKind::Socketcan, argv),
+        "sensing" => runner::stage_main_from::<flowbound_sensing::SensingStage, _, _>(argv),
+        "ik" => runner::stage_main_from::<flowbound_ik::IkStage, _, _>(argv),
+        "flow" => runner::stage_main_from::<flowbound_flow::FlowStage, _, _>(argv),
+        "valve" => runner::stage_main_from::<flowbound_valve::ValveStage, _, _>(argv),
+        "stack" => deploy::stack_main_from(argv),
+        "zenoh-bridge" => flowbound_zenoh::cli::bridge_main_from(argv),
+        other => {
+            eprintln!(
+                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge)"
+            );
+            ExitCode::from(2)
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -786,6 +827,7 @@ fn main() -> ExitCode {
         Command::Remote(args) => return remote_cmd(args),
         Command::Replay(args) => return replay_cmd(args),
         Command::Resim(args) => return resim_cmd(args),
+        Command::Stage { name, args } => return stage_cmd(name, args),
         Command::PrintConfig => {
             print!("{DEFAULT_TOML}");
             return ExitCode::SUCCESS;
@@ -819,6 +861,7 @@ fn main() -> ExitCode {
         | Command::Report { .. }
         | Command::Replay(_)
         | Command::Resim(_)
+        | Command::Stage { .. }
         | Command::Monitor(_)
         | Command::Remote(_) => Ok(()),
     };

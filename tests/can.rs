@@ -53,6 +53,9 @@ fn whole_loop_over_the_simulated_can_bus() {
         "the bridge loop allocated"
     );
     assert!(r["histograms"]["can_round_trip"]["count"].as_u64().unwrap() > 1000);
+    // The controller half replays from the frames the bridge published.
+    let table = crate::common::assert_resim_equal(&out);
+    assert!(table.contains("plant socketcan"), "{table}");
     // Tracking stays close: the same physics as the built-in simulator.
     assert!(
         r["max_err_mm"].as_f64().unwrap() < 73.0,

@@ -53,6 +53,13 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
     assert_clean(&r);
     assert_eq!(r["completed"], true);
     assert!(r["stages"]["pressure_guard"]["cycles"].as_u64().unwrap() > 1000);
+    // The guard's limits are inputs of the replay; the guard itself is not
+    // replayed (its binary is its own).
+    let table = crate::common::assert_resim_equal(&out);
+    assert!(
+        table.contains("pressure_guard") && table.contains("an extra stage"),
+        "{table}"
+    );
     let limits = supply_limits(&out);
     assert!(limits.len() > 1000, "the guard published");
     assert!(
@@ -166,7 +173,7 @@ fn sigkill_of_the_launcher_orphans_nothing() {
     })
     .expect("the stack runs");
     // The run's prefix, from a stage's command line.
-    let pid = find_processes(&["flowbound-plant ", &out_s])[0];
+    let pid = find_processes(&["stage plant ", &out_s])[0];
     let cmdline =
         String::from_utf8(std::fs::read(format!("/proc/{pid}/cmdline")).unwrap()).unwrap();
     let args: Vec<&str> = cmdline.split('\0').collect();
@@ -263,7 +270,7 @@ fn stalled_run(policy: &str, stall: Duration) -> Stalled {
     .spawn()
     .unwrap();
     let pid = wait_for(20.0, || {
-        let p = find_processes(&["flowbound-plant ", &out_s]);
+        let p = find_processes(&["stage plant ", &out_s]);
         let running = std::fs::metadata(out.join("trace.csv"))
             .map(|m| m.len() > 200_000)
             .unwrap_or(false);

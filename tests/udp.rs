@@ -85,6 +85,12 @@ fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
             .unwrap()
             > 1000
     );
+    // The controller half replays from the frames the bridge published.
+    let table = crate::common::assert_resim_equal(out);
+    assert!(
+        table.contains("plant udp") && table.contains("not replayed"),
+        "{table}"
+    );
     r
 }
 

@@ -26,16 +26,8 @@ fn rt_without_privileges_warns_and_runs() {
         .unwrap();
     let bin_dir = dir.join("bin");
     std::fs::create_dir(&bin_dir).unwrap();
-    for name in [
-        "flowbound",
-        "flowbound-plant",
-        "flowbound-sensing",
-        "flowbound-ik",
-        "flowbound-flow",
-        "flowbound-valve",
-    ] {
-        std::fs::copy(built.join(name), bin_dir.join(name)).unwrap();
-    }
+    // One binary: every process of the stack is `flowbound stage NAME`.
+    std::fs::copy(built.join("flowbound"), bin_dir.join("flowbound")).unwrap();
     std::fs::set_permissions(&bin_dir, std::fs::Permissions::from_mode(0o755)).unwrap();
     let bin_path = bin_dir.join("flowbound");
     let bin = bin_path.to_str().unwrap();

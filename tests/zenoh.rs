@@ -399,7 +399,7 @@ fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
         .unwrap();
     wait_for(20.0, || newest_tick(&got).filter(|t| *t >= 3000)).expect("the run reached 3 s");
     let out = run.out();
-    let pids = find_processes(&["flowbound-zenoh-bridge", out.to_str().unwrap()]);
+    let pids = find_processes(&["stage zenoh-bridge", out.to_str().unwrap()]);
     assert_eq!(pids.len(), 1, "{pids:?}");
     // SAFETY: killing the bridge process found above.
     unsafe { libc::kill(pids[0], libc::SIGKILL) };

@@ -41,7 +41,7 @@ pub fn run(deployment: Deployment, kind: PlantKind, args: &StageArgs) -> Result<
         Deployment::Threads => run_threads(kind, args),
         Deployment::Lockstep => run_lockstep(kind, args).map(|_| ()),
         Deployment::Processes => Err(StageError::Setup(
-            "the processes deployment runs one binary per stage, not flowbound-stack".into(),
+            "the processes deployment runs one process per stage, not the one-process stack".into(),
         )),
     }
 }
@@ -344,10 +344,15 @@ pub struct StackArgs {
     pub stage: StageArgs,
 }
 
-/// `main` of `flowbound-stack`.
-pub fn stack_main() -> std::process::ExitCode {
+/// `main` of the one-process stack (`flowbound stage stack …`) from its
+/// command line (`args[0]` names it).
+pub fn stack_main_from<I, T>(args: I) -> std::process::ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
     use clap::Parser;
-    let args = StackArgs::parse();
+    let args = StackArgs::parse_from(args);
     crate::runner::process_start(&args.stage);
     let deployment = match args.deployment.as_str() {
         "threads" => Deployment::Threads,

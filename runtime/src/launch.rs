@@ -26,7 +26,7 @@ use serde::Serialize;
 
 use crate::cleanup::{self, Removed};
 use crate::hist::HistogramSummary;
-use crate::runner::{StageId, StageReport, plant_binary, ready_path};
+use crate::runner::{StageId, StageReport, plant_stage, ready_path};
 use crate::signals;
 use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, SinkError, Sinks};
 use crate::trace::TraceRow;
@@ -83,7 +83,11 @@ pub struct ZenohLaunch {
 }
 
 /// The bridge's binary, started beside the stage binaries.
-pub const ZENOH_BRIDGE_BINARY: &str = "flowbound-zenoh-bridge";
+pub const ZENOH_BRIDGE_STAGE: &str = "zenoh-bridge";
+
+/// The one binary of the stack: every built-in process is `flowbound stage
+/// NAME …` (one link for all of them); extra stages are binaries of their own.
+pub const FLOWBOUND_BINARY: &str = "flowbound";
 
 /// The bridge's name in the run (its ready marker, events, report).
 pub const ZENOH_BRIDGE_NAME: &str = "zenoh";
@@ -571,7 +575,7 @@ fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
         .map_err(|e| LaunchError::Start(format!("cannot find own executable: {e}")))?;
     // Test binaries live in target/<profile>/deps; the stage binaries one up.
     let dir = exe.parent().map(Path::to_path_buf).unwrap_or_default();
-    if dir.join("flowbound-plant").exists() {
+    if dir.join(FLOWBOUND_BINARY).exists() {
         Ok(dir)
     } else {
         Ok(dir.parent().map(Path::to_path_buf).unwrap_or(dir))
@@ -621,8 +625,8 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
             0,
             Unit {
                 name: ZENOH_BRIDGE_NAME.into(),
-                binary: dir.join(ZENOH_BRIDGE_BINARY),
-                args,
+                binary: dir.join(FLOWBOUND_BINARY),
+                args: stage_args(ZENOH_BRIDGE_STAGE, args),
                 stage_args: Vec::new(),
                 ready: vec![ZENOH_BRIDGE_NAME.into()],
                 fault: None,
@@ -639,9 +643,9 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                 StageId::Sensing,
                 StageId::Plant,
             ] {
-                let binary = match id {
-                    StageId::Plant => plant_binary(opts.plant).to_string(),
-                    other => format!("flowbound-{}", other.name()),
+                let stage = match id {
+                    StageId::Plant => plant_stage(opts.plant),
+                    other => other.name(),
                 };
                 let mut args = Vec::new();
                 if opts.unscaled && id == StageId::Flow {
@@ -649,8 +653,8 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                 }
                 units.push(Unit {
                     name: id.name().into(),
-                    binary: dir.join(binary),
-                    args,
+                    binary: dir.join(FLOWBOUND_BINARY),
+                    args: stage_args(stage, args),
                     stage_args: Vec::new(),
                     ready: vec![id.name().into()],
                     fault: fault_for(id.name()),
@@ -676,8 +680,8 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
             });
             units.push(Unit {
                 name: format!("stack ({})", d.name()),
-                binary: dir.join("flowbound-stack"),
-                args,
+                binary: dir.join(FLOWBOUND_BINARY),
+                args: stage_args("stack", args),
                 stage_args: Vec::new(),
                 ready: StageId::ALL.iter().map(|s| s.name().to_string()).collect(),
                 fault,
@@ -686,6 +690,13 @@ fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
         }
     }
     units
+}
+
+/// `stage NAME ARGS…`: the command line of a built-in process.
+fn stage_args(stage: &str, args: Vec<String>) -> Vec<String> {
+    let mut all = vec!["stage".to_string(), stage.to_string()];
+    all.extend(args);
+    all
 }
 
 fn spawn(

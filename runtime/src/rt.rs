@@ -57,6 +57,9 @@ pub fn apply(request: &RtRequest) -> (Vec<String>, RtGuard) {
             warnings.push(format!("timer slack 1 ns refused: {}", errno()));
         }
     }
+    // The loop's stack is touched once here, so its first cycles take no
+    // page fault (locked in place with mlockall below, where granted).
+    prefault_stack();
     if request.lock_memory {
         // SAFETY: mlockall takes flags only.
         if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
@@ -89,6 +92,17 @@ pub fn apply(request: &RtRequest) -> (Vec<String>, RtGuard) {
         }
     }
     (warnings, guard)
+}
+
+/// Stack a loop may use, touched before it starts.
+const PREFAULT_STACK_BYTES: usize = 256 * 1024;
+
+/// Writes a stack frame of [`PREFAULT_STACK_BYTES`]: every page of it is
+/// faulted in now, not in the loop.
+#[inline(never)]
+fn prefault_stack() {
+    let mut frame = [0u8; PREFAULT_STACK_BYTES];
+    std::hint::black_box(&mut frame);
 }
 
 /// What the system would refuse of `request`, tried without keeping any of

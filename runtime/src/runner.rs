@@ -923,12 +923,12 @@ fn wait_answer(
     }
 }
 
-/// The binary that plays the plant's role for `kind`.
-pub fn plant_binary(kind: PlantKind) -> &'static str {
+/// The stage of `flowbound stage NAME` that plays the plant's role for `kind`.
+pub fn plant_stage(kind: PlantKind) -> &'static str {
     match kind {
-        PlantKind::Sim => "flowbound-plant",
-        PlantKind::Udp => "flowbound-udp-bridge",
-        PlantKind::Socketcan => "flowbound-can-bridge",
+        PlantKind::Sim => "plant",
+        PlantKind::Udp => "udp-bridge",
+        PlantKind::Socketcan => "can-bridge",
     }
 }
 
@@ -968,19 +968,25 @@ pub fn process_start(args: &StageArgs) {
     }
 }
 
-/// `main` of a plant binary (simulator or bridge): parse, run, exit code.
-pub fn plant_main(kind: PlantKind) -> std::process::ExitCode {
+/// `main` of a plant process (simulator or bridge) from its command line
+/// (`args[0]` names it): parse, run, exit code.
+pub fn plant_main_from<I, T>(kind: PlantKind, args: I) -> std::process::ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
     use clap::Parser;
-    let args = StageArgs::parse();
+    let args = StageArgs::parse_from(args);
     process_start(&args);
     let result = StageEnv::from_args(StageId::Plant.name(), &args).and_then(|env| {
         let mut io = open_plant_io(kind, &env, Some(&args))?;
         run_clock(&env, io.as_mut())
     });
-    exit_code(plant_binary(kind), result)
+    exit_code(&format!("flowbound-{}", plant_stage(kind)), result)
 }
 
-/// `main` of any stage binary: `flowbound_runtime::runner::stage_main::<MyStage>()`.
+/// `main` of any stage binary of your own:
+/// `flowbound_runtime::runner::stage_main::<MyStage>()`.
 pub fn stage_main<S>() -> std::process::ExitCode
 where
     S: Stage,
@@ -988,8 +994,22 @@ where
     S::Aux: AuxPorts,
     S::Outputs: OutPorts,
 {
+    stage_main_from::<S, _, _>(std::env::args_os())
+}
+
+/// `main` of a stage process from its command line (`args[0]` names it):
+/// the built-in stages run so, as `flowbound stage NAME …`.
+pub fn stage_main_from<S, I, T>(args: I) -> std::process::ExitCode
+where
+    S: Stage,
+    S::Trigger: Port,
+    S::Aux: AuxPorts,
+    S::Outputs: OutPorts,
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
     use clap::Parser;
-    let args = StageArgs::parse();
+    let args = StageArgs::parse_from(args);
     process_start(&args);
     let name = args.name.clone().unwrap_or_else(|| S::NAME.to_string());
     let result = StageEnv::from_args(S::NAME, &args).and_then(|env| run_stage::<S>(&env));

@@ -21,6 +21,7 @@
 #![deny(missing_docs)]
 
 pub mod bridge;
+pub mod cli;
 pub mod guard;
 pub mod keys;
 pub mod monitor;

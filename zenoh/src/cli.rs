@@ -1,13 +1,13 @@
-//! `flowbound-zenoh-bridge`: the stack's bridge to Zenoh, started by
-//! `flowbound launch` when `[zenoh]` is enabled. Thin glue over
-//! [`flowbound_zenoh::bridge::run`].
+//! The bridge process's command line (`flowbound stage zenoh-bridge …`,
+//! started by `flowbound launch` when `[zenoh]` is enabled): parse, check,
+//! then [`crate::bridge::run`].
 
 use std::process::ExitCode;
 
+use crate::bridge::{self, BridgeOptions};
 use clap::Parser;
 use flowbound_model::config::{Config, check_run_name};
 use flowbound_runtime::runner::StageArgs;
-use flowbound_zenoh::bridge::{self, BridgeOptions};
 
 /// Command line: the stage arguments every process of the stack gets, plus
 /// the launcher's resolution of `[zenoh]` and `launch --zenoh …`.
@@ -29,8 +29,13 @@ struct Args {
     stage: StageArgs,
 }
 
-fn main() -> ExitCode {
-    let args = Args::parse();
+/// `main` of the bridge process, from its command line (`args[0]` names it).
+pub fn bridge_main_from<I, T>(args: I) -> ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let args = Args::parse_from(args);
     flowbound_runtime::runner::process_start(&args.stage);
     let config = match &args.stage.config {
         Some(p) => match Config::from_file(p) {

@@ -1,8 +1,0 @@
-//! The sensing stage process: the generic runner over [`flowbound_sensing::SensingStage`].
-
-#[global_allocator]
-static ALLOC: flowbound_runtime::alloc::CountingAlloc = flowbound_runtime::alloc::CountingAlloc;
-
-fn main() -> std::process::ExitCode {
-    flowbound_runtime::runner::stage_main::<flowbound_sensing::SensingStage>()
-}

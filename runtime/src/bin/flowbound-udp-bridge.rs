@@ -1,8 +1,0 @@
-//! The clock process with the UDP hardware-in-the-loop bridge in the plant's place.
-
-#[global_allocator]
-static ALLOC: flowbound_runtime::alloc::CountingAlloc = flowbound_runtime::alloc::CountingAlloc;
-
-fn main() -> std::process::ExitCode {
-    flowbound_runtime::runner::plant_main(flowbound_model::config::PlantKind::Udp)
-}
