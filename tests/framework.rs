@@ -165,7 +165,7 @@ fn sigkill_of_the_launcher_orphans_nothing() {
     wait_for(20.0, || {
         let all = stages
             .iter()
-            .all(|s| find_processes(&[&format!("flowbound-{s} "), &out_s]).len() == 1);
+            .all(|s| find_processes(&[&format!("stage {s} "), &out_s]).len() == 1);
         let running = std::fs::metadata(out.join("trace.csv"))
             .map(|m| m.len() > 100_000)
             .unwrap_or(false);
