@@ -233,8 +233,8 @@ struct LaunchArgs {
     /// Without real time (the default is `[stack] realtime = true`).
     #[arg(long)]
     no_rt: bool,
-    /// Run this long, s, holding the end of the path after it completes
-    /// (default: stop when the path completes).
+    /// Run the path this long, s, from its first frame after the warm-up,
+    /// holding its end after it completes (default: stop when it completes).
     #[arg(long)]
     duration: Option<f64>,
     /// Run without flow scaling (the reference run).

@@ -70,7 +70,9 @@ fn rt_without_privileges_warns_and_runs() {
     );
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    assert!(report["cycles"].as_u64().unwrap() > 500);
+    // A second of path, wall-clock true (a stall counts its skipped periods).
+    let ticks = report["cycles"].as_u64().unwrap() + report["skipped_periods"].as_u64().unwrap();
+    assert!(ticks > 500, "{ticks} ticks in the 1 s run");
     assert_eq!(report["shm_left"], 0);
     assert!(!report["rt_refused"].as_array().unwrap().is_empty());
     let warnings = report["stages"]["plant"]["rt_warnings"].as_array().unwrap();

@@ -251,6 +251,8 @@ struct Recorder {
     supplies: Receiver<SupplyLimit>,
     steps: Receiver<StepRecord>,
     ticks: Receiver<PlantTick>,
+    /// When the first frame of the path (after the warm-up) was taken in.
+    path_started: Option<Instant>,
     /// Ticks of the path's first 100 ms, and the deadlines missed in them.
     early_ticks: u64,
     early_misses: u64,
@@ -336,6 +338,7 @@ impl Recorder {
             supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
             steps: Receiver::polling(&node, RECORDER_BUFFER)?,
             ticks: Receiver::polling(&node, RECORDER_BUFFER)?,
+            path_started: None,
             early_ticks: (0.1 / dt_s).round() as u64,
             early_misses: 0,
             supply_count: 0,
@@ -364,6 +367,7 @@ impl Recorder {
             if f.header.is_warmup() {
                 continue;
             }
+            self.path_started.get_or_insert_with(Instant::now);
             self.frame_times
                 .insert(f.header.tick, f.header.published_ns);
         }
@@ -949,8 +953,12 @@ fn run_stack(
             }
             continue;
         }
+        // `--duration` is the path's: it counts from the first frame after
+        // the warm-up.
         let done = match opts.duration_s {
-            Some(d) => started.elapsed().as_secs_f64() >= d,
+            Some(d) => recorder
+                .path_started
+                .is_some_and(|t| t.elapsed().as_secs_f64() >= d),
             None => recorder.complete_tick.is_some(),
         };
         if done {
