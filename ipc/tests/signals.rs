@@ -37,6 +37,9 @@ extern "C" fn on_usr1(_: libc::c_int) {
 #[test]
 fn no_handlers_installed_and_signals_interrupt_wait() {
     let prefix = TestPrefix::new("sig");
+    // What the test process inherited (a shell may start it with SIGINT
+    // ignored): iceoryx2 must leave it as it is.
+    let (int_before, term_before) = (handler_of(libc::SIGINT), handler_of(libc::SIGTERM));
     {
         let node = IpcNode::new(&prefix.config, "signals").unwrap();
         let mut tx = node.sender::<SensorFrame>().unwrap();
@@ -45,8 +48,8 @@ fn no_handlers_installed_and_signals_interrupt_wait() {
         assert!(rx.wait(Duration::from_millis(10)).unwrap().is_some());
         assert_eq!(rx.wait(Duration::from_micros(100)).unwrap(), None);
         node.node().wait(Duration::from_micros(10)).unwrap();
-        assert_eq!(handler_of(libc::SIGINT), libc::SIG_DFL, "SIGINT handler");
-        assert_eq!(handler_of(libc::SIGTERM), libc::SIG_DFL, "SIGTERM handler");
+        assert_eq!(handler_of(libc::SIGINT), int_before, "SIGINT handler");
+        assert_eq!(handler_of(libc::SIGTERM), term_before, "SIGTERM handler");
 
         // Our own handler, without SA_RESTART: the wait returns Interrupted.
         // SAFETY: installing a handler that only stores to an atomic.
