@@ -16,7 +16,12 @@ use flowbound_model::config::{
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
 #[derive(Parser)]
-#[command(name = "flowbound", version, about)]
+#[command(
+    name = "flowbound",
+    version,
+    about,
+    after_help = "Examples:\n  flowbound launch                      # the stack on the simulated X88 boom, results in runs/launch-*\n  flowbound simulate                    # the same chain offline, scaled and unscaled\n  flowbound report runs/launch-XXXX     # rebuild summary and figures from run.mcap\n  flowbound resim runs/launch-XXXX      # replay the run bit for bit\n\n`flowbound help COMMAND` shows each command's options and defaults."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -25,18 +30,33 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the five stages in lockstep in one process (no IPC), deterministic.
+    #[command(
+        after_help = "Example:\n  flowbound simulate --mode scaled --out /tmp/sim   # trace.csv, summary.json, run.mcap, figures"
+    )]
     Simulate(SimulateArgs),
     /// Run the five-process real-time stack over iceoryx2 (the main job).
+    #[command(
+        after_help = "Examples:\n  flowbound launch                                   # default boom, until the path completes\n  flowbound launch --deployment threads --duration 5 --out /tmp/run\n  flowbound launch --live                            # and watch it in Foxglove at ws://127.0.0.1:8765\n\nThe first line says the deployment, the real-time state and where the results go;\nthe run folder gets report.json, run.mcap, trace.csv, the .hlog histograms and the\nfigures (latency.png among them)."
+    )]
     Launch(LaunchArgs),
     /// The boom simulator behind a UDP socket: a stand-in for the real machine
     /// at the other end of `launch --plant udp`.
+    #[command(
+        after_help = "Example (two terminals):\n  flowbound machine-sim --bind 127.0.0.1:9100 --peer 127.0.0.1:9101\n  flowbound launch --plant udp --udp-bind 127.0.0.1:9101 --udp-peer 127.0.0.1:9100"
+    )]
     MachineSim(MachineSimArgs),
     /// The offline time-optimal reference: the flow-limited velocity curve
     /// along the path and the minimum-time profile (`[scaling]`); with
     /// `--compare`, the paper's scaling and the look-ahead against it.
+    #[command(
+        after_help = "Example:\n  flowbound plan --compare --out /tmp/plan   # plan.png, compare.md, s_dot_compare.png"
+    )]
     Plan(PlanArgs),
     /// Rebuild a run's summary.json and plots from its recording (run.mcap).
     /// A damaged recording is reported as far as it is readable, then exits 2.
+    #[command(
+        after_help = "Example:\n  flowbound report runs/launch-XXXX   # summary.json and the figures, latency.png from the .hlog files"
+    )]
     Report {
         /// A run folder (with run.mcap) or a .mcap file.
         target: PathBuf,
@@ -44,18 +64,33 @@ enum Command {
     /// Replay a recorded run through the same stage code (and, for the
     /// simulated boom, the same plant model) and compare every output with
     /// the recording, bit for bit. Exit 0 equal, 1 mismatch, 2 bad input.
+    #[command(
+        after_help = "Examples:\n  flowbound resim runs/launch-XXXX                          # every stage, every call\n  flowbound resim runs/launch-XXXX --config other.toml      # what if: the first decision that differs"
+    )]
     Resim(ResimArgs),
     /// Stream a recording to the live Foxglove WebSocket server, starting
     /// when the first viewer connects.
+    #[command(
+        after_help = "Example:\n  flowbound replay runs/launch-XXXX/run.mcap --speed 2   # then open ws://127.0.0.1:8765 in Foxglove"
+    )]
     Replay(ReplayArgs),
     /// Watch a run over Zenoh (its bridge: `launch --zenoh`): path progress,
     /// total flow against the limit, s_dot, missed deadlines, latencies.
     /// Exits 0 when the run ends, 1 when it is lost or never appears.
+    #[command(
+        after_help = "Example:\n  flowbound launch --zenoh-listen tcp/0.0.0.0:7447      # on the machine\n  flowbound monitor --connect tcp/BOOM-HOST:7447        # anywhere"
+    )]
     Monitor(MonitorArgs),
     /// Send a run a lower supply limit or a stop request over Zenoh (the
     /// bridge's guarded inputs).
+    #[command(
+        after_help = "Examples:\n  flowbound remote --run launch-XXXX limit 60\n  flowbound remote --run launch-XXXX stop --reason \"operator\""
+    )]
     Remote(RemoteArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
+    #[command(
+        after_help = "Example:\n  flowbound print-config > my.toml && flowbound check-config my.toml"
+    )]
     CheckConfig {
         /// The file to check.
         file: PathBuf,
@@ -504,6 +539,16 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         let summary = simulate::summarize(&boom, mode, &rows, report.completed);
         report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
     }
+    let misses = flowbound::plots::Misses {
+        missed: report.missed_deadlines,
+        cycles: report.cycles,
+    };
+    report::write_latency(
+        &opts.out,
+        &format!("launch ({}): latency by percentile", report.deployment),
+        config.boom().dt_s,
+        Some(misses),
+    )?;
     println!("{}", histogram_table(&report));
     println!(
         "cycles {}  missed deadlines {}  completed {}  completion time {:.3} s  peak commanded flow {:.1} l/min  max tracking error {:.1} mm",

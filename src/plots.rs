@@ -662,11 +662,20 @@ fn prepare(dir: &Path) -> Result<(), PlotError> {
 /// Runs one figure's drawing at `SS`× into memory, box-filters it down to
 /// `WIDTH`×`HEIGHT` and writes the PNG, naming the file in any error.
 fn figure(path: &Path, draw: impl FnOnce(&Area) -> DrawResult<()>) -> Result<(), PlotError> {
+    figure_of_height(path, HEIGHT, draw)
+}
+
+/// [`figure`] of another height (`WIDTH` wide, final px).
+fn figure_of_height(
+    path: &Path,
+    height: u32,
+    draw: impl FnOnce(&Area) -> DrawResult<()>,
+) -> Result<(), PlotError> {
     let fail = |e: Box<dyn StdError>| PlotError::Draw {
         path: path.to_path_buf(),
         message: e.to_string(),
     };
-    let (w, h) = (px(WIDTH), px(HEIGHT));
+    let (w, h) = (px(WIDTH), px(height));
     let mut big = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut big, (w, h)).into_drawing_area();
@@ -674,10 +683,30 @@ fn figure(path: &Path, draw: impl FnOnce(&Area) -> DrawResult<()>) -> Result<(),
         root.present().map_err(|e| fail(e.into()))?;
     }
     let small = downsample(&big, w as usize, SS as usize);
-    let mut out = BitMapBackend::new(path, (WIDTH, HEIGHT));
-    out.blit_bitmap((0, 0), (WIDTH, HEIGHT), &small)
-        .map_err(|e| fail(e.into()))?;
-    out.present().map_err(|e| fail(e.into()))
+    write_png(path, WIDTH, height, &small)
+}
+
+/// Writes an 8-bit RGB image as PNG. The `png` crate directly rather than
+/// plotters' `image`-based encoder: the same file, without building `image`'s
+/// other codecs.
+fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), PlotError> {
+    // Encoded in memory, then written in one call, so a full disk is an error
+    // here rather than lost in a buffered writer's drop.
+    let mut bytes = Vec::new();
+    let mut encoder = png::Encoder::new(&mut bytes, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder
+        .write_header()
+        .and_then(|mut w| w.write_image_data(rgb).and_then(|()| w.finish()))
+        .map_err(|e| PlotError::Draw {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    std::fs::write(path, bytes).map_err(|source| PlotError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Averages `k`×`k` blocks of an RGB image `w` pixels wide.
@@ -1092,6 +1121,201 @@ fn yz_plot(path: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> 
     })
 }
 
+/// Height of `latency.png`, final px: its legend lists every histogram.
+const LATENCY_HEIGHT: u32 = 680;
+/// Stage colours of `latency.png`, in the chain's order; a stage's compute
+/// time is solid, its input latency dashed in the same colour.
+const STAGE_COLORS: [(&str, RGBColor); 4] = [
+    ("sensing", BLUE_C),
+    ("ik", GREEN_C),
+    ("flow", ORANGE_C),
+    ("valve", RGBColor(148, 103, 189)),
+];
+/// Colours of histograms of other stages (user stages), in turn.
+const OTHER_COLORS: [RGBColor; 3] = [
+    RGBColor(23, 190, 207),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+];
+
+/// Deadlines missed over a run, for `latency.png`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Misses {
+    /// Commands that missed their deadline.
+    pub missed: u64,
+    /// Control cycles of the run.
+    pub cycles: u64,
+}
+
+/// `-log10(1 - q)`: the percentile axis of a latency distribution, where
+/// 0 is the median's left end (0 %), 1 is 90 %, 2 is 99 %, 3 is 99.9 % …
+fn percentile_x(q: f64) -> f64 {
+    -(1.0 - q).max(1e-12).log10()
+}
+
+/// A histogram's percentile distribution as (percentile axis, log10 µs)
+/// points, up to its largest value (the last quantile is capped at
+/// `1 - 1/count`, where the axis would otherwise run to infinity).
+fn distribution(hist: &hdrhistogram::Histogram<u64>) -> Vec<(f64, f64)> {
+    let n = hist.len().max(1) as f64;
+    let x_max = percentile_x(1.0 - 1.0 / n);
+    let log_us = |ns: u64| (ns.max(1) as f64 / 1e3).log10();
+    let mut pts: Vec<(f64, f64)> = hist
+        .iter_quantiles(8)
+        .map(|v| {
+            (
+                percentile_x(v.quantile_iterated_to()).min(x_max),
+                log_us(v.value_iterated_to()),
+            )
+        })
+        .collect();
+    pts.insert(0, (0.0, log_us(hist.min())));
+    pts.push((x_max, log_us(hist.max())));
+    pts
+}
+
+/// `latency.png`: every histogram's percentile distribution on log axes, as
+/// HdrHistogram's plotter draws it (x: percentile, 0 % … 99.999 %; y: µs),
+/// with the control period and, on it, the percentile beyond which commands
+/// missed their deadline.
+///
+/// `hists` are (name, histogram in ns); a name `compute_<stage>` or
+/// `input_latency_<stage>` gets its stage's colour. Errors if `hists` is
+/// empty or all of them are, or the file cannot be written.
+pub fn plot_latency(
+    path: &Path,
+    title: &str,
+    hists: &[(String, hdrhistogram::Histogram<u64>)],
+    period_s: f64,
+    misses: Option<Misses>,
+) -> Result<PathBuf, PlotError> {
+    let hists: Vec<_> = hists.iter().filter(|(_, h)| !h.is_empty()).collect();
+    if hists.is_empty() {
+        return Err(PlotError::Empty {
+            what: "latency histograms",
+        });
+    }
+    if let Some(dir) = path.parent() {
+        prepare(dir)?;
+    }
+    let period_us = period_s * 1e6;
+    let mut others = OTHER_COLORS.iter().cycle();
+    let mut other_stage: Vec<(String, RGBColor)> = Vec::new();
+    let mut curves: Vec<Curve> = Vec::new();
+    for (name, hist) in &hists {
+        let stage = name
+            .strip_prefix("compute_")
+            .or_else(|| name.strip_prefix("input_latency_"));
+        let (color, width, line) = match (name.as_str(), stage) {
+            ("end_to_end", _) => (DARK_C, 3, Line::Solid),
+            ("loop_lateness", _) => (RED_C, 3, Line::Solid),
+            (_, Some(stage)) => {
+                let color = STAGE_COLORS
+                    .iter()
+                    .find(|(s, _)| *s == stage)
+                    .map(|(_, c)| *c)
+                    .or_else(|| {
+                        other_stage
+                            .iter()
+                            .find(|(s, _)| s == stage)
+                            .map(|(_, c)| *c)
+                    })
+                    .unwrap_or_else(|| {
+                        let c = *others.next().expect("cycle");
+                        other_stage.push((stage.to_string(), c));
+                        c
+                    });
+                let line = if name.starts_with("compute_") {
+                    Line::Solid
+                } else {
+                    Line::Dashed
+                };
+                (color, 2, line)
+            }
+            _ => (GRAY_C, 2, Line::Solid),
+        };
+        let us = |q: f64| hist.value_at_quantile(q) as f64 / 1e3;
+        curves.push(
+            Curve::new(name, color, width, line, vec![distribution(hist)]).note(Some(format!(
+                "p99 {:.1} µs, max {:.1} µs",
+                us(0.99),
+                hist.max() as f64 / 1e3
+            ))),
+        );
+    }
+    let Some(((_, x_hi), (y_lo, y_hi))) = bounds(&curves) else {
+        return Err(PlotError::Draw {
+            path: path.to_path_buf(),
+            message: "no finite values to plot".into(),
+        });
+    };
+    let x_hi = x_hi.ceil().max(3.0);
+    let period_y = period_us.max(1e-3).log10();
+    let (y_lo, y_hi) = (
+        y_lo.min(period_y).floor(),
+        (y_hi.max(period_y) + 0.3).ceil(),
+    );
+    let period_curve = Curve::new(
+        &format!("period {period_us:.0} µs"),
+        GRAY_C,
+        2,
+        Line::Dashed,
+        vec![vec![(0.0, period_y), (x_hi, period_y)]],
+    )
+    .note(misses.map(|m| match m.missed {
+        0 => format!("no deadline missed in {} cycles", m.cycles),
+        n => format!("{n} missed of {} cycles (●)", m.cycles),
+    }));
+    // The percentile beyond which commands came late: missed/cycles of the
+    // run lie to its right.
+    let miss_x = misses
+        .filter(|m| m.missed > 0 && m.cycles > 0)
+        .map(|m| percentile_x(1.0 - (m.missed as f64 / m.cycles as f64).min(1.0)));
+    curves.push(period_curve);
+    figure_of_height(path, LATENCY_HEIGHT, |root| {
+        let (chart_area, legend_area) = layout(root, title)?;
+        let mut chart = ChartBuilder::on(&chart_area)
+            .margin(px(12))
+            .x_label_area_size(px(48))
+            .y_label_area_size(px(72))
+            .build_cartesian_2d(0.0..x_hi, y_lo..y_hi)?;
+        let integral = |v: f64| ((v - v.round()).abs() < 1e-6).then(|| v.round() as i32);
+        let x_label = |v: &f64| match integral(*v) {
+            Some(0) => "0%".to_string(),
+            Some(k) if k > 0 => {
+                let pct = 100.0 * (1.0 - 10f64.powi(-k));
+                format!("{pct:.prec$}%", prec = (k - 2).max(0) as usize)
+            }
+            _ => String::new(),
+        };
+        let y_label = |v: &f64| match integral(*v) {
+            Some(k) if k < 0 => format!("{:.prec$}", 10f64.powi(k), prec = (-k) as usize),
+            Some(k) => format!("{:.0}", 10f64.powi(k)),
+            None => String::new(),
+        };
+        chart
+            .configure_mesh()
+            .x_desc("percentile")
+            .y_desc("latency (µs, log)")
+            .x_labels(x_hi as usize + 1)
+            .y_labels((y_hi - y_lo) as usize + 1)
+            .x_label_formatter(&x_label)
+            .y_label_formatter(&y_label)
+            .label_style((FONT, px(LABEL_SIZE)))
+            .axis_desc_style((FONT, px(DESC_SIZE)))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .light_line_style(RGBColor(242, 242, 242))
+            .draw()?;
+        draw_curves(root, &chart, &curves)?;
+        if let Some(x) = miss_x {
+            let at = chart.backend_coord(&(x.min(x_hi), period_y));
+            root.draw(&Circle::new(at, px(6), RED_C.filled()))?;
+        }
+        legend(&legend_area, &curves)
+    })?;
+    Ok(path.to_path_buf())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1342,5 +1566,42 @@ mod tests {
             assert!((s - 0.3).abs() <= 0.05 + 1e-9, "speed {s}");
         }
         assert!(speeds(&rows[..1], |r| r.tcp)[0].1.is_nan());
+    }
+
+    #[test]
+    fn latency_distribution_runs_along_the_percentile_axis() {
+        assert_eq!(percentile_x(0.0), 0.0);
+        assert!((percentile_x(0.99) - 2.0).abs() < 1e-9);
+        let mut h = hdrhistogram::Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3).unwrap();
+        for v in 1..=10_000u64 {
+            h.record(v * 100).unwrap();
+        }
+        let pts = distribution(&h);
+        assert!(pts.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].1 <= w[1].1));
+        // Ends at the largest value (1 ms), at the last sample's percentile.
+        let &(x, y) = pts.last().unwrap();
+        assert!((x - 4.0).abs() < 1e-6 && (y - 3.0).abs() < 1e-3, "{x} {y}");
+
+        let dir = TempDir::new("latency");
+        let path = dir.0.join("latency.png");
+        let misses = Some(Misses {
+            missed: 3,
+            cycles: 10_000,
+        });
+        let hists = vec![
+            ("compute_ik".to_string(), h.clone()),
+            ("input_latency_guard".to_string(), h),
+        ];
+        plot_latency(&path, "t", &hists, 1e-3, misses).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(bytes[..8], PNG_SIGNATURE);
+        let empty = vec![(
+            "end_to_end".to_string(),
+            hdrhistogram::Histogram::<u64>::new(3).unwrap(),
+        )];
+        assert!(matches!(
+            plot_latency(&path, "t", &empty, 1e-3, None),
+            Err(PlotError::Empty { .. })
+        ));
     }
 }

@@ -24,6 +24,7 @@ use flowbound_record::mcap_in::{self, Damage, ReadError, RecordedMessage, Record
 use crate::report::{self, ReportError};
 use crate::simulate::{self, Summary};
 use crate::trace::TraceRow;
+use flowbound_runtime::launch::LaunchReport;
 
 /// A recording that cannot be reported on or replayed.
 #[derive(Debug, thiserror::Error)]
@@ -234,6 +235,21 @@ pub fn report(target: &Path) -> Result<ReportOutcome, RecordingError> {
     } else {
         report::write_summary_and_plots(&dir, &summary, &run.rows, boom.path.end_s())?
     };
+    let mut files = files;
+    // A launch's folder: its latency figure, rebuilt from the `.hlog` files,
+    // with the misses its report.json counted.
+    let launch = std::fs::read_to_string(dir.join("report.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<LaunchReport>(&t).ok());
+    let misses = launch.as_ref().map(|r| crate::plots::Misses {
+        missed: r.missed_deadlines,
+        cycles: r.cycles,
+    });
+    let title = match &launch {
+        Some(r) => format!("launch ({}): latency by percentile", r.deployment),
+        None => "latency by percentile".to_string(),
+    };
+    files.extend(report::write_latency(&dir, &title, boom.dt_s, misses)?);
     Ok(ReportOutcome {
         summary,
         files,

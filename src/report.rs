@@ -23,6 +23,9 @@ pub enum ReportError {
     /// A plot could not be drawn.
     #[error(transparent)]
     Plot(#[from] crate::plots::PlotError),
+    /// A histogram file of the run folder could not be read.
+    #[error(transparent)]
+    Hlog(#[from] flowbound_runtime::hist::HlogError),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> ReportError + '_ {
@@ -122,4 +125,36 @@ pub fn side_by_side(summaries: &[&Summary]) -> String {
         });
     }
     out
+}
+
+/// Writes `dir/latency.png` from the run folder's `.hlog` files (the
+/// launcher's latency histograms, one per file, named by its stem): see
+/// [`crate::plots::plot_latency`]. `None` when the folder has no `.hlog`
+/// (a `simulate` run).
+pub fn write_latency(
+    dir: &Path,
+    title: &str,
+    period_s: f64,
+    misses: Option<crate::plots::Misses>,
+) -> Result<Option<PathBuf>, ReportError> {
+    let mut files: Vec<PathBuf> = fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "hlog"))
+        .collect();
+    if files.is_empty() {
+        return Ok(None);
+    }
+    files.sort();
+    let mut hists = Vec::with_capacity(files.len());
+    for f in &files {
+        let name = f
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        hists.push((name, flowbound_runtime::hist::read_hlog(f)?));
+    }
+    let path = dir.join("latency.png");
+    crate::plots::plot_latency(&path, title, &hists, period_s, misses)?;
+    Ok(Some(path))
 }

@@ -160,7 +160,22 @@ fn report_histograms_and_no_allocation_in_the_loops() {
             hlog.contains("#[StartTime:") && hlog.contains(&format!("Tag={name}")),
             "{name}.hlog"
         );
+        // The .hlog holds the very histogram report.json summarizes.
+        let back = flowbound_runtime::hist::read_hlog(&out.join(format!("{name}.hlog"))).unwrap();
+        assert_eq!(
+            back.len(),
+            h["count"].as_u64().unwrap(),
+            "{name}.hlog count"
+        );
+        assert_eq!(back.max(), h["max_ns"].as_u64().unwrap(), "{name}.hlog max");
     }
+    // The jitter figure, and `report` rebuilds it from the .hlog files.
+    let latency = out.join("latency.png");
+    assert_eq!(png_size(&latency), (1000, 680));
+    std::fs::remove_file(&latency).unwrap();
+    let o = crate::common::run(&["report", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(png_size(&latency), (1000, 680));
     for (stage, s) in r["stages"].as_object().unwrap() {
         assert_eq!(
             s["steady_state_allocations"], 0,
@@ -499,4 +514,18 @@ fn ctrl_c_stops_everything_cleanly_and_exits_0() {
             "{name}.hlog written"
         );
     }
+}
+
+/// Width and height of a PNG file, from its IHDR chunk.
+fn png_size(path: &std::path::Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(
+        &bytes[..8],
+        b"\x89PNG\r\n\x1a\n",
+        "{} is a PNG",
+        path.display()
+    );
+    assert_eq!(&bytes[12..16], b"IHDR");
+    let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().unwrap());
+    (be(16), be(20))
 }

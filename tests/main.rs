@@ -7,6 +7,7 @@ mod common;
 
 mod can;
 mod cli;
+mod docs;
 mod framework;
 mod launch;
 mod lookahead;

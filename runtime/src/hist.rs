@@ -6,8 +6,10 @@ use std::io::Write;
 use std::path::Path;
 
 use hdrhistogram::Histogram;
-use hdrhistogram::serialization::V2Serializer;
-use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use hdrhistogram::serialization::interval_log::{
+    IntervalLogIterator, IntervalLogWriterBuilder, LogEntry, Tag,
+};
+use hdrhistogram::serialization::{Deserializer, V2Serializer};
 use serde::{Deserialize, Serialize};
 
 /// Longest latency tracked, ns (10 s); longer values are clamped to it.
@@ -101,12 +103,86 @@ impl LatencyHistogram {
     }
 }
 
+/// Why an `.hlog` file could not be read back.
+#[derive(Debug, thiserror::Error)]
+pub enum HlogError {
+    /// The file could not be read.
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A line is not an interval-log entry, or its histogram does not decode.
+    #[error("{}: {what}", path.display())]
+    Format {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        what: String,
+    },
+}
+
+/// Reads every histogram of an interval log written by
+/// [`LatencyHistogram::write_hlog`] (or any V2 `.hlog` of HdrHistogram's
+/// tools): the intervals' histograms summed, values in ns.
+pub fn read_hlog(path: &Path) -> Result<Histogram<u64>, HlogError> {
+    let format = |what: String| HlogError::Format {
+        path: path.to_path_buf(),
+        what,
+    };
+    let text = std::fs::read(path).map_err(|source| HlogError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut total: Option<Histogram<u64>> = None;
+    for entry in IntervalLogIterator::new(&text) {
+        let entry = entry.map_err(|e| format(format!("not an interval log ({e:?})")))?;
+        let LogEntry::Interval(interval) = entry else {
+            continue;
+        };
+        let bytes = base64_decode(interval.encoded_histogram())
+            .ok_or_else(|| format("an interval's histogram is not base64".into()))?;
+        let h: Histogram<u64> = Deserializer::new()
+            .deserialize(&mut &bytes[..])
+            .map_err(|e| format(format!("an interval's histogram does not decode ({e:?})")))?;
+        match &mut total {
+            None => total = Some(h),
+            Some(t) => t
+                .add(&h)
+                .map_err(|e| format(format!("intervals of different ranges ({e:?})")))?,
+        }
+    }
+    total.ok_or_else(|| format("no histogram interval in the file".into()))
+}
+
+/// Standard base64 (with or without padding); `None` on any other byte.
+fn base64_decode(s: &str) -> Option<Vec<u8>> {
+    let mut out = Vec::with_capacity(s.len() * 3 / 4);
+    let (mut acc, mut bits) = (0u32, 0);
+    for c in s.bytes().filter(|&c| c != b'=') {
+        let v = match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' => 62,
+            b'/' => 63,
+            _ => return None,
+        };
+        acc = (acc << 6) | u32::from(v);
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+        }
+    }
+    Some(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hdrhistogram::serialization::Deserializer;
-    use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
-
     #[test]
     fn percentiles_and_hlog_round_trip() {
         let mut h = LatencyHistogram::new("test_latency");
@@ -122,34 +198,19 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("flowbound-hist-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         h.write_hlog(&dir, 1.5).unwrap();
-        let text = std::fs::read(dir.join("test_latency.hlog")).unwrap();
-        let mut found = 0;
-        for entry in IntervalLogIterator::new(&text) {
-            if let Ok(LogEntry::Interval(ilh)) = entry {
-                let bytes = base64_decode(ilh.encoded_histogram());
-                let back: Histogram<u64> =
-                    Deserializer::new().deserialize(&mut &bytes[..]).unwrap();
-                assert_eq!(back.len(), 1002);
-                assert_eq!(ilh.tag().map(|t| t.as_str()), Some("test_latency"));
-                found += 1;
-            }
-        }
-        assert_eq!(found, 1);
+        let back = read_hlog(&dir.join("test_latency.hlog")).unwrap();
+        assert_eq!(back.len(), 1002);
+        assert_eq!(back.value_at_quantile(0.5), h.hist.value_at_quantile(0.5));
+        assert_eq!(back.max(), h.hist.max());
+        std::fs::write(dir.join("bad.hlog"), "Tag=x,0.0,1.0,0.0,HISTFAKE!!\n").unwrap();
+        assert!(matches!(
+            read_hlog(&dir.join("bad.hlog")),
+            Err(HlogError::Format { .. })
+        ));
+        assert!(matches!(
+            read_hlog(&dir.join("missing.hlog")),
+            Err(HlogError::Io { .. })
+        ));
         std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    fn base64_decode(s: &str) -> Vec<u8> {
-        const A: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-        let mut out = Vec::new();
-        let (mut acc, mut bits) = (0u32, 0);
-        for c in s.bytes().filter(|&c| c != b'=') {
-            acc = (acc << 6) | A.iter().position(|&x| x == c).unwrap() as u32;
-            bits += 6;
-            if bits >= 8 {
-                bits -= 8;
-                out.push((acc >> bits) as u8);
-            }
-        }
-        out
     }
 }

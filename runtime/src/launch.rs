@@ -22,7 +22,7 @@ use flowbound_messages::{
     ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Boom, Config, Deployment, ExtraStage, PlantKind};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::cleanup::{self, Removed};
 use crate::hist::HistogramSummary;
@@ -146,7 +146,7 @@ pub enum LaunchError {
 }
 
 /// `report.json`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct LaunchReport {
     /// Plant cycles (ticks).
     pub cycles: u64,
@@ -842,6 +842,28 @@ pub fn launch(
     } else {
         Vec::new()
     };
+    // First, what runs where: a user should not have to read the report to
+    // learn that the run was not real-time.
+    let real_time = match (opts.rt, rt_refused.is_empty()) {
+        (false, _) => "off".to_string(),
+        (true, true) => format!(
+            "on (SCHED_FIFO {}, mlockall)",
+            config
+                .stack
+                .priorities
+                .iter()
+                .map(|p| p.to_string())
+                .collect::<Vec<_>>()
+                .join("/")
+        ),
+        (true, false) => "refused".to_string(),
+    };
+    eprintln!(
+        "flowbound launch: deployment {}, plant {}, real time {real_time}; results in {}",
+        opts.deployment.name(),
+        opts.plant.name(),
+        out.display()
+    );
     if !rt_refused.is_empty() {
         eprintln!(
             "flowbound: warning: real time refused: {}; running without it (needs root, or CAP_SYS_NICE with an rtprio and memlock limit; --no-rt silences this)",

@@ -1,0 +1,167 @@
+//! The documentation against the code: every relative link of README.md and
+//! docs/ resolves, and every `flowbound` command line they show names a
+//! subcommand and flags that exist (checked against the binary's own help).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use crate::common::run;
+
+/// README.md and every Markdown file under docs/.
+fn documents() -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut docs = vec![root.join("README.md")];
+    let mut more: Vec<PathBuf> = std::fs::read_dir(root.join("docs"))
+        .expect("docs/")
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "md"))
+        .collect();
+    more.sort();
+    docs.extend(more);
+    docs
+}
+
+/// The targets of the Markdown links `[text](target)` of `text`.
+fn links(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut rest = text;
+    while let Some(i) = rest.find("](") {
+        rest = &rest[i + 2..];
+        if let Some(end) = rest.find(')') {
+            out.push(rest[..end].trim().to_string());
+            rest = &rest[end..];
+        }
+    }
+    out
+}
+
+/// The code of `text`: fenced blocks and inline spans.
+fn code(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut fenced = false;
+    for line in text.lines() {
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+            continue;
+        }
+        if fenced {
+            out.push(line.to_string());
+        } else {
+            out.extend(line.split('`').skip(1).step_by(2).map(str::to_string));
+        }
+    }
+    out
+}
+
+/// The `flowbound SUBCOMMAND ARGS…` command lines in a piece of code: each
+/// as its words, cut at the shell's `|`, `&&`, `;`, `&` and `#`.
+fn command_lines(code: &str) -> Vec<Vec<String>> {
+    let mut out = Vec::new();
+    let before_comment = code.split('#').next().unwrap_or("");
+    for part in before_comment.split(['|', ';', '&']) {
+        let words: Vec<&str> = part.split_whitespace().collect();
+        for (i, w) in words.iter().enumerate() {
+            let program = w.rsplit('/').next().unwrap_or(w);
+            let Some(sub) = words.get(i + 1) else {
+                continue;
+            };
+            let is_word = sub.chars().all(|c| c.is_ascii_lowercase() || c == '-');
+            if program == "flowbound" && is_word && !sub.starts_with('-') {
+                out.push(words[i + 1..].iter().map(|s| s.to_string()).collect());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn every_relative_link_in_the_docs_resolves() {
+    let mut broken = Vec::new();
+    let mut checked = 0;
+    for doc in documents() {
+        let text = std::fs::read_to_string(&doc).unwrap();
+        for target in links(&text) {
+            let target = target.split_whitespace().next().unwrap_or("");
+            if target.is_empty()
+                || target.starts_with('#')
+                || target.contains("://")
+                || target.starts_with("mailto:")
+            {
+                continue;
+            }
+            let file = target.split('#').next().unwrap();
+            checked += 1;
+            if !doc.parent().unwrap().join(file).exists() {
+                broken.push(format!("{}: {target}", doc.display()));
+            }
+        }
+    }
+    assert!(broken.is_empty(), "broken links:\n{}", broken.join("\n"));
+    assert!(checked > 10, "only {checked} relative links found");
+}
+
+#[test]
+fn every_flowbound_command_shown_in_the_docs_exists() {
+    // Help text's flags by command path (`["remote", "limit"]`), or `None`
+    // where there is no such command.
+    let mut helps: BTreeMap<Vec<String>, Option<BTreeSet<String>>> = BTreeMap::new();
+    let mut help_flags = |path: Vec<String>| -> Option<BTreeSet<String>> {
+        helps
+            .entry(path.clone())
+            .or_insert_with(|| {
+                let args: Vec<&str> = path.iter().map(String::as_str).chain(["--help"]).collect();
+                let o = run(&args);
+                o.status.success().then(|| {
+                    String::from_utf8_lossy(&o.stdout)
+                        .split(|c: char| c.is_whitespace() || c == ',' || c == '[' || c == ']')
+                        .filter(|w| w.starts_with("--") && w.len() > 2)
+                        .map(|w| w.split('=').next().unwrap().to_string())
+                        .collect()
+                })
+            })
+            .clone()
+    };
+    let mut wrong = Vec::new();
+    let mut checked = 0;
+    for doc in documents() {
+        let text = std::fs::read_to_string(&doc).unwrap();
+        for snippet in code(&text) {
+            for line in command_lines(&snippet) {
+                let sub = line[0].clone();
+                checked += 1;
+                let Some(mut known) = help_flags(vec![sub.clone()]) else {
+                    wrong.push(format!(
+                        "{}: no subcommand `flowbound {sub}`",
+                        doc.display()
+                    ));
+                    continue;
+                };
+                // Nested subcommands (`remote … limit`): their flags too.
+                for w in line[1..]
+                    .iter()
+                    .filter(|w| w.chars().all(|c| c.is_ascii_lowercase()))
+                {
+                    known.extend(help_flags(vec![sub.clone(), w.clone()]).unwrap_or_default());
+                }
+                for flag in line[1..]
+                    .iter()
+                    .filter(|w| w.starts_with("--") && w.len() > 2)
+                {
+                    let flag = flag
+                        .split('=')
+                        .next()
+                        .unwrap()
+                        .trim_end_matches([',', '.', ')']);
+                    if !known.contains(flag) {
+                        wrong.push(format!(
+                            "{}: `flowbound {sub}` has no {flag}",
+                            doc.display()
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
+    assert!(checked > 10, "only {checked} command lines found");
+}
