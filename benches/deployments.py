@@ -6,7 +6,7 @@ Run from the repository root after `cargo build --release`:
     python3 benches/deployments.py [--pairs 3] [--seconds 10] [--pin CPU]
 
 1. processes at 1 kHz: end-to-end p99 against the bare five-process iceoryx2
-   chain (`flowbound-bare-chain`), same SCHED_FIFO and pinning, alternating.
+   chain (`flowbound stage bare-chain`), same SCHED_FIFO and pinning, alternating.
 2. threads vs processes at 1 kHz: end-to-end p50, alternating.
 3. lockstep at 10 kHz: end-to-end (sensor frame to valve command) p99, and
    missed deadlines against `cyclictest -m -p80 -i100` wake-ups later than
@@ -56,7 +56,7 @@ def launch(deployment, seconds, pin=None, rate_hz=None):
 
 
 def bare_chain(seconds, pin=None):
-    args = [os.path.join(BIN, "flowbound-bare-chain"), "run", "--cycles", str(int(seconds * 1000)), "--fifo", "80"]
+    args = [os.path.join(BIN, "flowbound"), "stage", "bare-chain", "run", "--cycles", str(int(seconds * 1000)), "--fifo", "80"]
     if pin is not None:
         args += ["--cpu", str(pin)]
     m = re.search(r"end-to-end latency ns: p50 (\d+) p99 (\d+) max (\d+)", sh(args).stdout)

@@ -6,7 +6,7 @@ Run from the repository root after `cargo build --release`:
     python3 benches/stack.py [--pairs 3] [--seconds 10] [--long 60]
 
 1. End-to-end latency of the stack at 1 kHz against a bare iceoryx2 chain of
-   five processes (`flowbound-bare-chain`: same message size class, same
+   five processes (`flowbound stage bare-chain`: same message size class, same
    publish + event + ppoll scheme), alternating, same SCHED_FIFO settings.
 2. Loop jitter: the plant's wake-up lateness against `cyclictest -m -p80
    -i1000` (Debian's rt-tests; installed here if missing), alternating blocks.
@@ -66,7 +66,7 @@ def launch(seconds, rt=True):
 
 
 def bare_chain(seconds):
-    args = [os.path.join(BIN, "flowbound-bare-chain"), "run", "--cycles", str(int(seconds * 1000)), "--fifo", "80"]
+    args = [os.path.join(BIN, "flowbound"), "stage", "bare-chain", "run", "--cycles", str(int(seconds * 1000)), "--fifo", "80"]
     if PIN is not None:
         args += ["--cpu", str(PIN)]
     r = sh(args)

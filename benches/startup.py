@@ -9,7 +9,7 @@ Alternating, N times each:
 - `flowbound launch` (real time by default, warm-up on, no MCAP): the
   deadlines missed in the path's first 100 ms (`report.json`
   `missed_first_100ms`, counted from the clock's recorded decisions);
-- `flowbound-bare-chain run --warmup 0 --cycles 100 --fifo 80`: a bare
+- `flowbound stage bare-chain run --warmup 0 --cycles 100 --fifo 80`: a bare
   five-process iceoryx2 chain, cold, its first 100 periods (`lost`).
 
 Prints both per run, the sums and the medians; `--no-warmup` runs the stack
@@ -44,7 +44,7 @@ def launch(deployment, warmup):
 
 
 def bare():
-    o = subprocess.run([os.path.join(BIN, "flowbound-bare-chain"), "run", "--warmup", "0",
+    o = subprocess.run([os.path.join(BIN, "flowbound"), "stage", "bare-chain", "run", "--warmup", "0",
                         "--cycles", "100", "--fifo", "80"],
                        check=True, capture_output=True, text=True).stdout
     return int(re.search(r"lost \(not back before the next period\): (\d+)", o).group(1))

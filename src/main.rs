@@ -99,7 +99,8 @@ enum Command {
     PrintConfig,
     /// One process of the stack, as `launch` starts it: `flowbound stage
     /// NAME ARGS…` with NAME one of plant, udp-bridge, can-bridge, sensing,
-    /// ik, flow, valve, stack, zenoh-bridge (one binary for all of them).
+    /// ik, flow, valve, stack, zenoh-bridge, bare-chain (one binary for all
+    /// of them).
     #[command(hide = true)]
     Stage {
         /// The process.
@@ -131,9 +132,13 @@ fn stage_cmd(name: &str, args: &[std::ffi::OsString]) -> ExitCode {
         "valve" => runner::stage_main_from::<flowbound_valve::ValveStage, _, _>(argv),
         "stack" => deploy::stack_main_from(argv),
         "zenoh-bridge" => flowbound_zenoh::cli::bridge_main_from(argv),
+        // The benchmarks' baseline: the transport alone, no stage logic.
+        "bare-chain" => {
+            flowbound_ipc::bare_chain::main_from(&["stage", "bare-chain"], args.to_vec())
+        }
         other => {
             eprintln!(
-                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge)"
+                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge, bare-chain)"
             );
             ExitCode::from(2)
         }

@@ -136,6 +136,10 @@ fn every_flowbound_command_shown_in_the_docs_exists() {
                     ));
                     continue;
                 };
+                // `flowbound stage NAME ARGS…` passes ARGS to the process.
+                if sub == "stage" {
+                    continue;
+                }
                 // Nested subcommands (`remote … limit`): their flags too.
                 for w in line[1..]
                     .iter()

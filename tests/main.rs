@@ -5,6 +5,7 @@
 
 mod common;
 
+mod bare_chain;
 mod can;
 mod cli;
 mod docs;

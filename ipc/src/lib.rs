@@ -79,6 +79,8 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 pub use iceoryx2::config::Config;
 pub use iceoryx2::node::Node;
 
+pub mod bare_chain;
+
 /// Most subscribers (and event listeners) one topic supports. `JointState`
 /// has three consumers (ik, flow, valve); the launcher may record everything.
 pub const MAX_SUBSCRIBERS: usize = 8;

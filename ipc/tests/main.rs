@@ -5,7 +5,6 @@
 
 mod common;
 
-mod bare_chain;
 mod config_file;
 mod cross_process;
 mod no_alloc;

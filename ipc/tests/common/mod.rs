@@ -16,7 +16,8 @@ impl TestPrefix {
     }
 
     /// Removes the prefix's files and asserts that nothing is left in
-    /// /dev/shm (or below /tmp/iceoryx2). Call after every port is dropped.
+    /// /dev/shm or below /tmp/iceoryx2 (`list_shm`, the one way every test
+    /// and the launcher look). Call after every port is dropped.
     pub fn finish(self) -> usize {
         let prefix = self.config.prefix.clone();
         let before = list_shm(&prefix).expect("list");
@@ -24,13 +25,6 @@ impl TestPrefix {
         assert_eq!(removed, before.len(), "removed {removed} of {before:?}");
         let left = list_shm(&prefix).expect("list");
         assert!(left.is_empty(), "left behind: {left:?}");
-        let shm_left: Vec<_> = std::fs::read_dir("/dev/shm")
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-            .map(|e| e.path())
-            .collect();
-        assert!(shm_left.is_empty(), "left in /dev/shm: {shm_left:?}");
         removed
     }
 }

@@ -15,11 +15,12 @@
 //! the end it prints p50/p99/max of the latency and of its own wake-up
 //! lateness, in ns.
 //!
-//! Usage:
+//! It is `flowbound stage bare-chain …` (one binary with the stack, so both
+//! start alike):
 //!
 //! ```text
-//! flowbound-bare-chain run [OPTIONS]             # start all five, report, clean up
-//! flowbound-bare-chain ROLE --prefix P [OPTIONS] # one process: clock, forward1..forward3, sink
+//! flowbound stage bare-chain run [OPTIONS]             # start all five, report, clean up
+//! flowbound stage bare-chain ROLE --prefix P [OPTIONS] # one process: clock, forward1..forward3, sink
 //!
 //! OPTIONS: --cycles N (10000)  --warmup N (500)  --period-us N (1000)
 //!          --fifo PRIO (SCHED_FIFO + mlockall)  --cpu N (pin to one CPU)
@@ -27,10 +28,11 @@
 //!
 //! Exit codes: 0 success, 2 bad usage, 1 runtime failure.
 
+use std::ffi::OsString;
 use std::process::{Command, ExitCode};
 use std::time::{Duration, Instant};
 
-use flowbound_ipc::{
+use crate::{
     EVENT_ID_MAX, HISTORY_SIZE, IpcConfig, MAX_BUFFER, MAX_NODES, MAX_PUBLISHERS, MAX_SUBSCRIBERS,
     PUBLISHER_MAX_LOANED, SUBSCRIBER_BUFFER, SUBSCRIBER_MAX_BORROWED, fresh_prefix, iceoryx_config,
     monotonic_ns, remove_shm,
@@ -69,9 +71,9 @@ struct Options {
 }
 
 fn usage(msg: &str) -> ExitCode {
-    eprintln!("flowbound-bare-chain: {msg}");
+    eprintln!("flowbound stage bare-chain: {msg}");
     eprintln!(
-        "usage: flowbound-bare-chain run|clock|forward1|forward2|forward3|sink [--prefix P] \
+        "usage: flowbound stage bare-chain run|clock|forward1|forward2|forward3|sink [--prefix P] \
          [--cycles N] [--warmup N] [--period-us N] [--fifo PRIO] [--cpu N]"
     );
     ExitCode::from(2)
@@ -110,8 +112,15 @@ fn parse(args: &[String]) -> Result<Options, String> {
     Ok(o)
 }
 
-fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
+/// Runs the bare chain with `args` (a role, then options). `relaunch` is how
+/// this program starts itself for one role: the executable's arguments that
+/// come before the role (`["stage", "bare-chain"]` for the `flowbound`
+/// binary).
+pub fn main_from(relaunch: &[&str], args: Vec<OsString>) -> ExitCode {
+    let args: Vec<String> = args
+        .into_iter()
+        .map(|a| a.to_string_lossy().into_owned())
+        .collect();
     let Some(role) = args.first().cloned() else {
         return usage("no role given");
     };
@@ -120,7 +129,7 @@ fn main() -> ExitCode {
         Err(e) => return usage(&e),
     };
     let result = match role.as_str() {
-        "run" => launch(&args[1..], &opts),
+        "run" => launch(relaunch, &args[1..], &opts),
         r if ROLES.contains(&r) => {
             let Some(prefix) = opts.prefix.clone() else {
                 return usage("a single role needs --prefix");
@@ -132,18 +141,19 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("flowbound-bare-chain {role}: {e}");
+            eprintln!("flowbound stage bare-chain {role}: {e}");
             ExitCode::from(1)
         }
     }
 }
 
 /// Starts the four forwarding stages, then the clock; waits; cleans up.
-fn launch(args: &[String], opts: &Options) -> Result<(), String> {
+fn launch(relaunch: &[&str], args: &[String], opts: &Options) -> Result<(), String> {
     let prefix = opts.prefix.clone().unwrap_or_else(|| fresh_prefix("bare"));
     let exe = std::env::current_exe().map_err(|e| format!("current_exe: {e}"))?;
     let spawn = |role: &str| {
         Command::new(&exe)
+            .args(relaunch)
             .arg(role)
             .args(args)
             .args(["--prefix", &prefix])
