@@ -525,8 +525,8 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
             .map(|p| p.display().to_string())
             .unwrap_or_else(|| DEFAULT_NAME.to_string()),
     };
-    flowbound_runtime::signals::install();
-    let report = launch(config, config_text, &opts)?;
+    let stop = flowbound_runtime::signals::install();
+    let report = launch(config, config_text, &opts, &stop)?;
     // The run's summary and plots, from the trace it wrote (`flowbound
     // report` rebuilds the same from run.mcap).
     let trace_path = opts.out.join("trace.csv");
@@ -702,7 +702,7 @@ fn replay_cmd(args: &ReplayArgs) -> ExitCode {
         );
         return ExitCode::from(2);
     }
-    flowbound_runtime::signals::install();
+    let stop = flowbound_runtime::signals::install();
     let result = flowbound::recording::replay(
         &args.file,
         args.live,
@@ -713,7 +713,7 @@ fn replay_cmd(args: &ReplayArgs) -> ExitCode {
                 args.file.display()
             )
         },
-        &flowbound_runtime::signals::stop_requested,
+        &|| stop.is_requested(),
     );
     match result {
         Ok((stats, damage)) => {
@@ -737,14 +737,13 @@ fn replay_cmd(args: &ReplayArgs) -> ExitCode {
 }
 
 fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
-    flowbound_runtime::signals::install();
+    let token = flowbound_runtime::signals::install();
     let boom = config.boom();
     let q0 = simulate::start_pose(config, &boom)?;
     let start = std::time::Instant::now();
     let duration = args.duration;
     let stop = move || {
-        flowbound_runtime::signals::stop_requested()
-            || duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
+        token.is_requested() || duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d)
     };
     eprintln!(
         "machine-sim: receiving commands on {}, sending sensor data to {}",
@@ -759,7 +758,7 @@ fn machine_sim(args: &MachineSimArgs, config: &Config) -> anyhow::Result<()> {
 fn monitor_cmd(args: &MonitorArgs) -> ExitCode {
     use flowbound_zenoh::monitor::{MonitorEnd, MonitorOptions, monitor};
     use std::io::IsTerminal;
-    flowbound_runtime::signals::install();
+    let stop = flowbound_runtime::signals::install();
     let opts = MonitorOptions {
         connect: args.connect.clone(),
         run: args.run.clone(),
@@ -770,12 +769,7 @@ fn monitor_cmd(args: &MonitorArgs) -> ExitCode {
     let stdout = std::io::stdout();
     let tty = stdout.is_terminal();
     let mut out = stdout.lock();
-    match monitor(
-        &opts,
-        &mut out,
-        tty,
-        &flowbound_runtime::signals::stop_requested,
-    ) {
+    match monitor(&opts, &mut out, tty, &|| stop.is_requested()) {
         Ok(MonitorEnd::Ended(s)) => {
             println!(
                 "run `{}` ended: {}",

@@ -187,9 +187,9 @@ impl PlantIo for UdpIo {
         frame
     }
 
-    fn wait_tick(&mut self, deadline_ns: u64) {
+    fn wait_tick(&mut self, deadline_ns: u64, stop: &crate::signals::StopToken) {
         match self.clock {
-            UdpClock::Own => crate::clock::sleep_until(deadline_ns),
+            UdpClock::Own => crate::clock::sleep_until(deadline_ns, stop),
             UdpClock::Remote => {
                 // Follow the remote: wake when its datagram arrives (or at the timeout).
                 let now = crate::clock::monotonic_ns();

@@ -33,33 +33,40 @@ use crate::runner::{
     Meter, Period, StageArgs, StageEnv, StageError, StageId, StageReport, Watchdog, hist_name,
     open_plant_io, ready_path, run_clock, run_stage, write_report,
 };
-use crate::signals;
+use crate::signals::StopToken;
 
-/// Runs the whole chain in this process in `deployment` (threads or lockstep).
-pub fn run(deployment: Deployment, kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
+/// Runs the whole chain in this process in `deployment` (threads or
+/// lockstep) until `stop` is requested (or a stage ends on its own, which
+/// requests it).
+pub fn run(
+    deployment: Deployment,
+    kind: PlantKind,
+    args: &StageArgs,
+    stop: StopToken,
+) -> Result<(), StageError> {
     match deployment {
-        Deployment::Threads => run_threads(kind, args),
-        Deployment::Lockstep => run_lockstep(kind, args).map(|_| ()),
+        Deployment::Threads => run_threads(kind, args, stop),
+        Deployment::Lockstep => run_lockstep(kind, args, stop).map(|_| ()),
         Deployment::Processes => Err(StageError::Setup(
             "the processes deployment runs one process per stage, not the one-process stack".into(),
         )),
     }
 }
 
-fn env_for(id: StageId, args: &StageArgs) -> Result<StageEnv, StageError> {
+fn env_for(id: StageId, args: &StageArgs, stop: StopToken) -> Result<StageEnv, StageError> {
     let mut a = args.clone();
     a.name = Some(id.name().to_string());
     // Fault injection (`--fault`) is for one stage: the launcher names it.
     if args.name.as_deref() != Some(id.name()) {
         a.fault = None;
     }
-    StageEnv::from_args(id.name(), &a)
+    StageEnv::from_args(id.name(), &a, stop)
 }
 
 /// One thread per stage; the clock starts once the other four are ready.
 /// A stage thread that ends on its own (an error, a panic) stops the rest:
 /// the process then exits non-zero, which the launcher reports as a death.
-fn run_threads(kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
+fn run_threads(kind: PlantKind, args: &StageArgs, stop: StopToken) -> Result<(), StageError> {
     type Handle = std::thread::JoinHandle<Result<StageReport, StageError>>;
     let mut handles: Vec<(&'static str, Handle)> = Vec::new();
     let spawn = |name: &'static str,
@@ -71,10 +78,10 @@ fn run_threads(kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
             .map_err(|e| StageError::Setup(format!("cannot start the {name} thread: {e}")))
     };
     let envs = [
-        env_for(StageId::Valve, args)?,
-        env_for(StageId::Flow, args)?,
-        env_for(StageId::Ik, args)?,
-        env_for(StageId::Sensing, args)?,
+        env_for(StageId::Valve, args, stop)?,
+        env_for(StageId::Flow, args, stop)?,
+        env_for(StageId::Ik, args, stop)?,
+        env_for(StageId::Sensing, args, stop)?,
     ];
     let [valve, flow, ik, sensing] = envs;
     let out = args.out.clone();
@@ -101,17 +108,17 @@ fn run_threads(kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
     let start = Instant::now();
     for name in ["valve", "flow", "ik", "sensing"] {
         while !ready_path(&out, name).exists() {
-            if signals::stop_requested() || handles.iter().any(|(_, h)| h.is_finished()) {
+            if stop.is_requested() || handles.iter().any(|(_, h)| h.is_finished()) {
                 break;
             }
             if start.elapsed() > Duration::from_secs(20) {
-                signals::request_stop();
+                stop.request();
                 return Err(StageError::Setup(format!("stage {name} did not get ready")));
             }
             std::thread::sleep(Duration::from_millis(2));
         }
     }
-    let plant_env = env_for(StageId::Plant, args)?;
+    let plant_env = env_for(StageId::Plant, args, stop)?;
     let plant_args = args.clone();
     handles.push((
         "plant",
@@ -125,10 +132,10 @@ fn run_threads(kind: PlantKind, args: &StageArgs) -> Result<(), StageError> {
     ));
     // Supervise the threads: the first to end on its own stops the others.
     let mut failure: Option<String> = None;
-    while !signals::stop_requested() {
+    while !stop.is_requested() {
         if let Some((name, _)) = handles.iter().find(|(_, h)| h.is_finished()) {
             failure = Some(format!("the {name} thread ended on its own"));
-            signals::request_stop();
+            stop.request();
             break;
         }
         std::thread::sleep(Duration::from_millis(2));
@@ -205,8 +212,12 @@ impl Outlets {
 }
 
 /// One real-time thread: clock, plant I/O and the four stages in order.
-pub fn run_lockstep(kind: PlantKind, args: &StageArgs) -> Result<StageReport, StageError> {
-    let env = env_for(StageId::Plant, args)?;
+pub fn run_lockstep(
+    kind: PlantKind,
+    args: &StageArgs,
+    stop: StopToken,
+) -> Result<StageReport, StageError> {
+    let env = env_for(StageId::Plant, args, stop)?;
     let mut io = open_plant_io(kind, &env, Some(args))?;
     lockstep_loop(&env, io.as_mut(), args)
 }
@@ -248,7 +259,7 @@ fn lockstep_loop(
     let mut deadline = monotonic_ns();
     let mut warm_send = SendStats::default();
     for k in 0..warmup {
-        if signals::stop_requested() {
+        if env.stop.is_requested() {
             break;
         }
         let mut frame = io.hold_frame(monotonic_ns());
@@ -260,7 +271,7 @@ fn lockstep_loop(
             .frame
             .send_warmup(&mut frame, &source, true, &mut warm_send)?;
         deadline += period_ns;
-        io.wait_tick(deadline);
+        io.wait_tick(deadline, &env.stop);
     }
     meter.report.warmup_periods = warmup;
     meter.report.warmup_settled = true;
@@ -270,9 +281,10 @@ fn lockstep_loop(
         period_ns,
         Watchdog::new(config.stack.command_timeout_periods),
         ticks,
+        env.stop,
     );
     let mut frame = io.first_frame(monotonic_ns());
-    while !signals::stop_requested() {
+    while !env.stop.is_requested() {
         let start = monotonic_ns();
         let tick = period.tick;
         frame_stamper.stamp_origin(&mut frame, tick, start);
@@ -315,7 +327,7 @@ fn lockstep_loop(
     // The four stages ran on this thread: their reports carry their own
     // policy counters and the thread's allocation count.
     let allocations = meter.report.steady_state_allocations;
-    let supervisor_lost = signals::supervisor_lost();
+    let supervisor_lost = env.stop.supervisor_lost();
     for mut r in [
         chain.sensing.report.clone(),
         chain.ik.report.clone(),
@@ -327,7 +339,7 @@ fn lockstep_loop(
         r.supervisor_lost = supervisor_lost;
         write_report(&env.out, &r)?;
     }
-    meter.finish(&env.out)
+    meter.finish(&env.out, &env.stop)
 }
 
 /// Command-line arguments of `flowbound-stack`.
@@ -353,7 +365,7 @@ where
 {
     use clap::Parser;
     let args = StackArgs::parse_from(args);
-    crate::runner::process_start(&args.stage);
+    let stop = crate::runner::process_start(&args.stage);
     let deployment = match args.deployment.as_str() {
         "threads" => Deployment::Threads,
         "lockstep" => Deployment::Lockstep,
@@ -370,7 +382,7 @@ where
             return std::process::ExitCode::from(2);
         }
     };
-    match run(deployment, kind, &args.stage) {
+    match run(deployment, kind, &args.stage, stop) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(StageError::Config(e)) => {
             eprintln!("flowbound-stack: {e}");

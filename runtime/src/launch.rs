@@ -8,7 +8,7 @@
 //! removes the shared memory it created and writes the report.
 //!
 //! The stages cannot be orphaned: each watches the launcher
-//! ([`crate::signals::watch_supervisor`]) and, should it die — even by
+//! ([`crate::signals::StopToken::watch_supervisor`]) and, should it die — even by
 //! SIGKILL — puts its outputs to the safe state, writes its report and exits.
 
 use std::collections::BTreeMap;
@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::cleanup::{self, Removed};
 use crate::hist::HistogramSummary;
 use crate::runner::{StageId, StageReport, plant_stage, ready_path};
-use crate::signals;
+use crate::signals::StopToken;
 use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, SinkError, Sinks};
 use crate::trace::TraceRow;
 use flowbound_record::channels::{Cycle, Record, RunMeta};
@@ -752,7 +752,7 @@ fn spawn(
 }
 
 /// Waits until `p` marked itself ready; fails if it exits first.
-fn wait_ready(p: &mut Proc, out: &Path) -> Result<(), LaunchError> {
+fn wait_ready(p: &mut Proc, out: &Path, stop: &StopToken) -> Result<(), LaunchError> {
     let start = Instant::now();
     while !p.ready.iter().all(|n| ready_path(out, n).exists()) {
         if let Ok(Some(status)) = p.child.try_wait() {
@@ -769,7 +769,7 @@ fn wait_ready(p: &mut Proc, out: &Path) -> Result<(), LaunchError> {
                 p.name
             )));
         }
-        if signals::stop_requested() {
+        if stop.is_requested() {
             return Err(LaunchError::Start("interrupted while starting".into()));
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -808,12 +808,15 @@ fn stop_where(procs: &mut [Proc], which: impl Fn(&Proc) -> bool) {
     }
 }
 
-/// Runs the stack once. `config_text` is the configuration as given (written
-/// into the run folder for the stages).
+/// Runs the stack once, until the path completes (or `--duration`), a
+/// supervised process dies, or `stop` is requested (Ctrl-C, when the
+/// caller passes the process's token). `config_text` is the configuration
+/// as given (written into the run folder for the stages).
 pub fn launch(
     config: &Config,
     config_text: &str,
     opts: &LaunchOptions,
+    stop: &StopToken,
 ) -> Result<LaunchReport, LaunchError> {
     let out = &opts.out;
     std::fs::create_dir_all(out).map_err(io(out))?;
@@ -875,7 +878,7 @@ pub fn launch(
     // Clean once, before anything starts: stale resources of dead nodes from
     // earlier runs (a fresh prefix has none of its own).
     let _ = flowbound_ipc::clean_stale(&ipc);
-    let result = run_stack(config, config_text, &boom, &ipc, &config_file, opts);
+    let result = run_stack(config, config_text, &boom, &ipc, &config_file, opts, stop);
     for stage in StageId::ALL {
         let _ = std::fs::remove_file(ready_path(out, stage.name()));
     }
@@ -905,6 +908,7 @@ fn run_stack(
     ipc: &IpcConfig,
     config_file: &Path,
     opts: &LaunchOptions,
+    stop: &StopToken,
 ) -> Result<LaunchReport, LaunchError> {
     let out = &opts.out;
     let dir = bin_dir(opts)?;
@@ -916,7 +920,7 @@ fn run_stack(
         for unit in units(config, &dir, opts) {
             procs.push(spawn(unit, config_file, &ipc.prefix, opts)?);
             let p = procs.last_mut().expect("just pushed");
-            wait_ready(p, out)?;
+            wait_ready(p, out, stop)?;
         }
         Ok::<(), LaunchError>(())
     })();
@@ -932,9 +936,9 @@ fn run_stack(
     let mut zenoh_failure: Option<String> = None;
     loop {
         recorder.poll(Duration::from_millis(20), opts.duration_s.is_some())?;
-        if signals::stop_requested() {
+        if stop.is_requested() {
             // Ctrl-C or SIGTERM: a clean, requested stop, not a failure.
-            stopped_by_signal = Some(signals::last_signal());
+            stopped_by_signal = Some(stop.signal());
             break;
         }
         // The bridge is off the control path: its death is reported, and

@@ -5,7 +5,8 @@
 //!
 //! - [`clock`], [`alloc`]: the one monotonic clock, absolute sleep and
 //!   counting allocator (from `flowbound-sys`), with the stop-aware sleep.
-//! - [`signals`]: SIGINT/SIGTERM to a stop flag; parent-death detection.
+//! - [`signals`]: the stop token every loop is handed, set by SIGINT/SIGTERM
+//!   and by the supervisor's death.
 //! - [`rt`]: SCHED_FIFO, mlockall, pinning, timer slack; degrades with warnings.
 //! - [`hist`]: latency histograms and `.hlog` interval logs (hdrhistogram).
 //! - [`ports`]: a stage's trigger, auxiliary inputs and outputs as iceoryx2
@@ -49,9 +50,9 @@ pub mod clock {
     pub use flowbound_sys::clock::monotonic_ns;
 
     /// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns`, resuming
-    /// after signals unless a stop was requested. Allocation-free.
-    pub fn sleep_until(deadline_ns: u64) {
-        flowbound_sys::clock::sleep_until(deadline_ns, crate::signals::stop_requested);
+    /// after signals unless `stop` was requested. Allocation-free.
+    pub fn sleep_until(deadline_ns: u64, stop: &crate::signals::StopToken) {
+        flowbound_sys::clock::sleep_until(deadline_ns, || stop.is_requested());
     }
 }
 

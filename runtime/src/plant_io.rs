@@ -41,9 +41,9 @@ pub trait PlantIo {
     fn skip_periods(&mut self, _command: &ValveCommand, _periods: u64) {}
     /// Waits for the start of the next tick; by default sleeps to the
     /// absolute deadline. A bridge that follows the remote's clock waits for
-    /// its datagram instead.
-    fn wait_tick(&mut self, deadline_ns: u64) {
-        crate::clock::sleep_until(deadline_ns);
+    /// its datagram instead. Returns early once `stop` is requested.
+    fn wait_tick(&mut self, deadline_ns: u64, stop: &crate::signals::StopToken) {
+        crate::clock::sleep_until(deadline_ns, stop);
     }
     /// `true` when [`PlantIo::wait_tick`] follows the machine's clock: the
     /// loop then re-bases its deadlines on each wake-up.

@@ -153,10 +153,11 @@ mod tests {
     #[test]
     fn sleep_until_is_absolute() {
         let start = monotonic_ns();
-        sleep_until(start + 2_000_000);
+        let stop = crate::signals::StopToken::new();
+        sleep_until(start + 2_000_000, &stop);
         assert!(monotonic_ns() >= start + 2_000_000);
         // A deadline in the past returns at once.
-        sleep_until(start);
+        sleep_until(start, &stop);
     }
 
     #[test]

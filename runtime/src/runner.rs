@@ -31,7 +31,7 @@ use crate::hist::{HistogramSummary, LatencyHistogram};
 use crate::plant_io::{PlantIo, SimIo};
 use crate::ports::{AuxPorts, OutPorts, Port, SendStats, StampedSender};
 use crate::rt::{self, RtRequest};
-use crate::signals;
+use crate::signals::{self, StopToken};
 
 /// The five built-in stages, in the order of `[stack] priorities` and `cpus`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -217,11 +217,18 @@ pub struct StageEnv {
     pub rt_quiet: bool,
     /// Fault injection (`--fault nan@TICK`), tests only.
     pub fault: Option<Fault>,
+    /// The stop request the stage's loop polls.
+    pub stop: StopToken,
 }
 
 impl StageEnv {
-    /// Resolves a stage's environment from its command line.
-    pub fn from_args(default_name: &str, args: &StageArgs) -> Result<StageEnv, StageError> {
+    /// Resolves a stage's environment from its command line; its loop stops
+    /// on `stop`.
+    pub fn from_args(
+        default_name: &str,
+        args: &StageArgs,
+        stop: StopToken,
+    ) -> Result<StageEnv, StageError> {
         let config = match &args.config {
             Some(p) => Config::from_file(p)?,
             None => Config::embedded_default(),
@@ -243,6 +250,7 @@ impl StageEnv {
             rt,
             rt_quiet: args.rt_quiet,
             fault: args.fault.as_deref().and_then(Fault::parse),
+            stop,
         })
     }
 
@@ -337,10 +345,16 @@ impl Meter {
         }
     }
 
-    pub(crate) fn finish(mut self, out: &Path) -> Result<StageReport, StageError> {
+    /// Writes the histograms and the report; `stop` tells whether the
+    /// supervisor was lost.
+    pub(crate) fn finish(
+        mut self,
+        out: &Path,
+        stop: &StopToken,
+    ) -> Result<StageReport, StageError> {
         self.stop_counting();
         self.report.duration_s = self.started.elapsed().as_secs_f64();
-        self.report.supervisor_lost = signals::supervisor_lost();
+        self.report.supervisor_lost = stop.supervisor_lost();
         for h in &self.hists {
             h.write_hlog(out, self.report.duration_s)
                 .map_err(|source| StageError::Io {
@@ -401,11 +415,16 @@ impl<T: Port> Input<T> {
         })
     }
 
-    /// Waits for the next input (forever before the first one), recording
-    /// the input latency. No allocation.
-    fn next(&mut self, latency: &mut LatencyHistogram) -> Result<Arrival<T>, IpcError> {
-        let Some(msg) = wait_input(&mut self.rx, self.last.map(|t| t + self.deadline))? else {
-            if self.last.is_some() && !signals::stop_requested() {
+    /// Waits for the next input (forever before the first one, or until
+    /// `stop`), recording the input latency. No allocation.
+    fn next(
+        &mut self,
+        latency: &mut LatencyHistogram,
+        stop: &StopToken,
+    ) -> Result<Arrival<T>, IpcError> {
+        let deadline = self.last.map(|t| t + self.deadline);
+        let Some(msg) = wait_input(&mut self.rx, deadline, stop)? else {
+            if self.last.is_some() && !stop.is_requested() {
                 self.last = Some(Instant::now());
                 return Ok(Arrival::Missed);
             }
@@ -433,14 +452,15 @@ impl<T: Port> Input<T> {
     }
 }
 
-/// Waits for the next `T` until `deadline`, or until a stop is requested.
+/// Waits for the next `T` until `deadline`, or until `stop` is requested.
 /// `Ok(None)` on timeout or stop.
 fn wait_input<T: Port>(
     rx: &mut Receiver<T>,
     deadline: Option<Instant>,
+    stop: &StopToken,
 ) -> Result<Option<T>, IpcError> {
     loop {
-        if signals::stop_requested() {
+        if stop.is_requested() {
             return Ok(None);
         }
         // Without a deadline (before the first input) wake every 50 ms to
@@ -473,7 +493,7 @@ pub(crate) fn apply_rt(env: &StageEnv) -> (Vec<String>, rt::RtGuard) {
     (warnings, guard)
 }
 
-/// Runs stage `S` over iceoryx2 until a stop is requested.
+/// Runs stage `S` over iceoryx2 until `env.stop` is requested.
 pub fn run_stage<S>(env: &StageEnv) -> Result<StageReport, StageError>
 where
     S: Stage,
@@ -498,8 +518,8 @@ where
     let mut aux = S::Aux::default();
     let mut out = S::Outputs::default();
     mark_ready(&env.out, &env.name)?;
-    while !signals::stop_requested() {
-        let arrival = input.next(&mut meter.hists[0])?;
+    while !env.stop.is_requested() {
+        let arrival = input.next(&mut meter.hists[0], &env.stop)?;
         let woke = monotonic_ns();
         S::Aux::poll(&mut aux_rx, &mut aux)?;
         let (outcome, call, trigger) = match arrival {
@@ -559,7 +579,7 @@ where
         monotonic_ns(),
     );
     steps.send_stamped(&record, &mut meter.send)?;
-    meter.finish(&env.out)
+    meter.finish(&env.out, &env.stop)
 }
 
 /// The clock's watchdog and deadline bookkeeping, shared by the clock
@@ -631,6 +651,8 @@ pub(crate) struct Period {
     pub(crate) watchdog: Watchdog,
     /// Where each period's decisions go (for the recording and resim).
     ticks: StampedSender<PlantTick>,
+    /// Ends the wait for a deadline early.
+    stop: StopToken,
 }
 
 impl Period {
@@ -642,6 +664,7 @@ impl Period {
         period_ns: u64,
         watchdog: Watchdog,
         ticks: StampedSender<PlantTick>,
+        stop: StopToken,
     ) -> Self {
         Period {
             tick: 0,
@@ -650,6 +673,7 @@ impl Period {
             overrun: config.stack.overrun,
             watchdog,
             ticks,
+            stop,
         }
     }
 
@@ -666,7 +690,7 @@ impl Period {
         got_in_time: bool,
         io_hists: usize,
     ) -> Result<SensorFrame, IpcError> {
-        io.wait_tick(self.deadline);
+        io.wait_tick(self.deadline, &self.stop);
         let woke = monotonic_ns();
         meter.hists[0].record(woke.saturating_sub(self.deadline));
         if io.follows_remote() {
@@ -743,12 +767,12 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             period_ns,
             guard_ns,
             io,
-            &mut tx,
-            &mut rx,
+            (&mut tx, &mut rx),
+            &env.stop,
         )?;
         meter.report.warmup_periods = w.periods;
         meter.report.warmup_settled = w.settled;
-        if !w.settled && !signals::stop_requested() {
+        if !w.settled && !env.stop.is_requested() {
             eprintln!(
                 "flowbound-{}: warning: the chain did not answer on time for {WARMUP_ON_TIME} periods in a row within {} warm-up periods; the path starts anyway",
                 env.name, w.periods
@@ -761,7 +785,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     // repeated tick, so offering it twice changes nothing.
     let mut got = false;
     let mut startup_send = SendStats::default();
-    while !got && !signals::stop_requested() {
+    while !got && !env.stop.is_requested() {
         // A bridge's first frame stays invalid until the machine answers.
         frame = io.first_frame(monotonic_ns());
         tx.send_origin(&mut frame, 0, &mut startup_send)?;
@@ -783,10 +807,10 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             }
         }
     }
-    let mut period = Period::new(config, period_ns, watchdog, ticks);
+    let mut period = Period::new(config, period_ns, watchdog, ticks, env.stop);
     let mut first = true;
     frame = SensorFrame::default();
-    while !signals::stop_requested() {
+    while !env.stop.is_requested() {
         if !first {
             tx.send_origin(&mut frame, period.tick, &mut meter.send)?;
             got = false;
@@ -798,7 +822,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
         // Listen for the command computed from this frame until just before the next tick.
         while !got {
             let now = monotonic_ns();
-            if now + guard_ns >= deadline || signals::stop_requested() {
+            if now + guard_ns >= deadline || env.stop.is_requested() {
                 break;
             }
             let until = Instant::now() + Duration::from_nanos(deadline - guard_ns - now);
@@ -829,7 +853,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     io.safe_stop(monotonic_ns());
     meter.report.final_command_neutral = true;
     meter.report.io_counters = io.counters();
-    meter.finish(&env.out)
+    meter.finish(&env.out, &env.stop)
 }
 
 /// Warm-up periods in a row every stage must answer on time before the path starts.
@@ -855,8 +879,8 @@ pub(crate) fn warm_up(
     period_ns: u64,
     guard_ns: u64,
     io: &mut dyn PlantIo,
-    tx: &mut StampedSender<SensorFrame>,
-    rx: &mut Receiver<ValveCommand>,
+    (tx, rx): (&mut StampedSender<SensorFrame>, &mut Receiver<ValveCommand>),
+    stop: &StopToken,
 ) -> Result<Warmup, StageError> {
     // Warm-up sends are not the run's: counted apart, never reported.
     let mut send = SendStats::default();
@@ -866,7 +890,7 @@ pub(crate) fn warm_up(
     };
     // Offer warm-up tick 0 until the chain answers: every stage is connected.
     loop {
-        if signals::stop_requested() {
+        if stop.is_requested() {
             return Ok(Warmup {
                 periods: 0,
                 settled: false,
@@ -874,20 +898,20 @@ pub(crate) fn warm_up(
         }
         let mut frame = io.hold_frame(monotonic_ns());
         tx.send_warmup(&mut frame, &warm(0), true, &mut send)?;
-        if wait_answer(rx, WARMUP_TICK, monotonic_ns() + 100_000_000, 0)? {
+        if wait_answer(rx, WARMUP_TICK, monotonic_ns() + 100_000_000, 0, stop)? {
             break;
         }
     }
     let cap = (periods * 10).max(periods + WARMUP_ON_TIME);
     let mut deadline = monotonic_ns();
     let (mut k, mut in_a_row) = (1u64, 0u64);
-    while !signals::stop_requested() && k <= cap && (k <= periods || in_a_row < WARMUP_ON_TIME) {
+    while !stop.is_requested() && k <= cap && (k <= periods || in_a_row < WARMUP_ON_TIME) {
         deadline += period_ns;
         let mut frame = io.hold_frame(monotonic_ns());
         tx.send_warmup(&mut frame, &warm(k), true, &mut send)?;
-        let got = wait_answer(rx, WARMUP_TICK | k, deadline, guard_ns)?;
+        let got = wait_answer(rx, WARMUP_TICK | k, deadline, guard_ns, stop)?;
         in_a_row = if got { in_a_row + 1 } else { 0 };
-        io.wait_tick(deadline);
+        io.wait_tick(deadline, stop);
         if io.follows_remote() {
             deadline = monotonic_ns();
         }
@@ -900,16 +924,18 @@ pub(crate) fn warm_up(
 }
 
 /// Waits until `guard_ns` before `deadline_ns` for the valve command of
-/// `tick`; `true` if it came. Other ticks' commands are skipped.
+/// `tick`; `true` if it came. Other ticks' commands are skipped; `stop` ends
+/// the wait.
 fn wait_answer(
     rx: &mut Receiver<ValveCommand>,
     tick: u64,
     deadline_ns: u64,
     guard_ns: u64,
+    stop: &StopToken,
 ) -> Result<bool, StageError> {
     loop {
         let now = monotonic_ns();
-        if now + guard_ns >= deadline_ns || signals::stop_requested() {
+        if now + guard_ns >= deadline_ns || stop.is_requested() {
             return Ok(false);
         }
         let until = Instant::now() + Duration::from_nanos(deadline_ns - guard_ns - now);
@@ -960,12 +986,14 @@ pub fn open_plant_io(
     })
 }
 
-/// Prepares a stage process: signal handler, supervisor watch.
-pub fn process_start(args: &StageArgs) {
-    signals::install();
+/// Prepares a stage process: the signal handler and the supervisor watch
+/// set the returned token, which the process hands to its loops.
+pub fn process_start(args: &StageArgs) -> StopToken {
+    let stop = signals::install();
     if let Some(pid) = args.supervisor {
-        signals::watch_supervisor(pid);
+        stop.watch_supervisor(pid);
     }
+    stop
 }
 
 /// `main` of a plant process (simulator or bridge) from its command line
@@ -977,8 +1005,8 @@ where
 {
     use clap::Parser;
     let args = StageArgs::parse_from(args);
-    process_start(&args);
-    let result = StageEnv::from_args(StageId::Plant.name(), &args).and_then(|env| {
+    let stop = process_start(&args);
+    let result = StageEnv::from_args(StageId::Plant.name(), &args, stop).and_then(|env| {
         let mut io = open_plant_io(kind, &env, Some(&args))?;
         run_clock(&env, io.as_mut())
     });
@@ -1010,9 +1038,9 @@ where
 {
     use clap::Parser;
     let args = StageArgs::parse_from(args);
-    process_start(&args);
+    let stop = process_start(&args);
     let name = args.name.clone().unwrap_or_else(|| S::NAME.to_string());
-    let result = StageEnv::from_args(S::NAME, &args).and_then(|env| run_stage::<S>(&env));
+    let result = StageEnv::from_args(S::NAME, &args, stop).and_then(|env| run_stage::<S>(&env));
     exit_code(&format!("flowbound-{name}"), result)
 }
 

@@ -373,12 +373,12 @@ fn declare(session: &zenoh::Session, run: &str, topic: &'static str) -> Result<O
     })
 }
 
-/// Runs the bridge until `stop()` (SIGTERM from the launcher, or the
+/// Runs the bridge until `stop` is requested (SIGTERM from the launcher, or the
 /// launcher gone); returns its report (also written to the run folder).
 pub fn run(
     config: &Config,
     opts: &BridgeOptions,
-    stop: &dyn Fn() -> bool,
+    stop: &flowbound_runtime::signals::StopToken,
 ) -> Result<BridgeReport, ZenohError> {
     let started = Instant::now();
     let cpu_start = process_cpu_s();
@@ -479,8 +479,8 @@ pub fn run(
     let mut text = String::with_capacity(1024);
     let mut stats = SendStats::default();
     let ended = loop {
-        if stop() {
-            break if flowbound_runtime::signals::supervisor_lost() {
+        if stop.is_requested() {
+            break if stop.supervisor_lost() {
                 "the launcher is gone".to_string()
             } else {
                 "the run ended".to_string()

@@ -36,7 +36,7 @@ where
     T: Into<std::ffi::OsString> + Clone,
 {
     let args = Args::parse_from(args);
-    flowbound_runtime::runner::process_start(&args.stage);
+    let stop = flowbound_runtime::runner::process_start(&args.stage);
     let config = match &args.stage.config {
         Some(p) => match Config::from_file(p) {
             Ok(c) => c,
@@ -69,7 +69,7 @@ where
         out: args.stage.out.clone(),
         supervisor: args.stage.supervisor,
     };
-    match bridge::run(&config, &opts, &flowbound_runtime::signals::stop_requested) {
+    match bridge::run(&config, &opts, &stop) {
         Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("flowbound-zenoh-bridge: {e}");
