@@ -126,10 +126,12 @@ fn stage_cmd(name: &str, args: &[std::ffi::OsString]) -> ExitCode {
         "plant" => runner::plant_main_from(PlantKind::Sim, argv),
         "udp-bridge" => runner::plant_main_from(PlantKind::Udp, argv),
         "can-bridge" => runner::plant_main_from(PlantKind::Socketcan, argv),
-        "sensing" => runner::stage_main_from::<flowbound_sensing::SensingStage, _, _>(argv),
-        "ik" => runner::stage_main_from::<flowbound_ik::IkStage, _, _>(argv),
-        "flow" => runner::stage_main_from::<flowbound_flow::FlowStage, _, _>(argv),
-        "valve" => runner::stage_main_from::<flowbound_valve::ValveStage, _, _>(argv),
+        "sensing" => {
+            runner::corruptible_stage_main_from::<flowbound_sensing::SensingStage, _, _>(argv)
+        }
+        "ik" => runner::corruptible_stage_main_from::<flowbound_ik::IkStage, _, _>(argv),
+        "flow" => runner::corruptible_stage_main_from::<flowbound_flow::FlowStage, _, _>(argv),
+        "valve" => runner::corruptible_stage_main_from::<flowbound_valve::ValveStage, _, _>(argv),
         "stack" => deploy::stack_main_from(argv),
         "zenoh-bridge" => flowbound_zenoh::cli::bridge_main_from(argv),
         // The benchmarks' baseline: the transport alone, no stage logic.
@@ -486,6 +488,8 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         Some(spec) => {
             let (name, what) = spec.split_once(':').context("--fault wants STAGE:SPEC")?;
             let stage = StageId::from_name(name).context("--fault: unknown stage")?;
+            flowbound_stage::fault::Fault::parse(what)
+                .context("--fault: SPEC is nan@TICK or telemetry-nan@TICK")?;
             Some((stage, what.to_string()))
         }
     };

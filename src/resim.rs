@@ -41,7 +41,8 @@ use flowbound_record::mcap_in::{self, Damage, ReadError};
 use flowbound_record::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
 use flowbound_runtime::plant_io::{PlantIo, SimIo};
 use flowbound_sensing::SensingStage;
-use flowbound_stage::{Fault, Outcome, Stage, StageContext, StampAll, Stamper};
+use flowbound_stage::fault::{self, Corruptible};
+use flowbound_stage::{Outcome, Stage, StageContext, StampAll, Stamper};
 use flowbound_valve::ValveStage;
 
 /// A recording that cannot be replayed (exit code 2).
@@ -569,10 +570,11 @@ fn missing_input(stage: &str, tick: u64, what: &InputRef) -> Mismatch {
     }
 }
 
-/// Replays stage `S`, called `name` in the run, from its step records.
+/// Replays stage `S`, called `name` in the run, from its step records
+/// (with the faults the tests injected, as they were injected).
 pub fn replay_stage<S>(ctx: &StageContext, name: &str, ix: &Index, inputs: &Inputs) -> StageResim
 where
-    S: Stage,
+    S: Corruptible,
     S::Trigger: Recorded,
     S::Aux: AuxReplay,
     S::Outputs: OutputsReplay,
@@ -649,7 +651,7 @@ where
             });
         }
         if let Some(source) = outcome.and_then(|o| o.source()) {
-            Fault::reapply::<S>(rec.fault_injected, &mut out);
+            fault::reapply::<S>(rec.fault_injected, &mut out);
             out.stamp_all(&mut stampers, &source, 0);
             let (n, eq, m) = out.compare(ix, name);
             res.outputs += n;

@@ -2,10 +2,12 @@
 //! short run of the five-process chain completes, reports, and leaves no
 //! shared memory behind.
 
-use crate::common::{run, shm_left};
+use crate::common::{run, serial, shm_left};
 
 #[test]
 fn short_bare_chain_run_reports_latency() {
+    // One chain at a time, as every test that starts one.
+    let _serial = serial();
     let prefix = flowbound_ipc::fresh_prefix("chain");
     let out = run(&[
         "stage",

@@ -88,18 +88,12 @@ fn a_missing_can_interface_fails_clearly() {
     assert_eq!(iceoryx_files(), before);
 }
 
-/// Every file of every iceoryx2 prefix in /dev/shm (the tests in this file
-/// run one at a time, so the set changes only by what a launch leaves).
+/// Every file of every flowbound iceoryx2 prefix (`fb…`), by the one lister
+/// the launcher and every test use (the tests in this file run one at a
+/// time, as every test that starts a chain does, so the set changes only by
+/// what a launch leaves).
 fn iceoryx_files() -> Vec<std::path::PathBuf> {
-    let mut files: Vec<_> = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with("fb"))
-        })
-        .collect();
+    let mut files = flowbound_ipc::list_shm("fb").expect("list shared memory");
     files.sort();
     files
 }

@@ -20,12 +20,11 @@ use flowbound_messages::{
     Topic, ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_sensing::SensingStage;
-use flowbound_stage::{
-    BuildError, Fault, Outcome, Stage, StageContext, StampAll, Stamper, StepLog,
-};
+use flowbound_stage::fault::{self, Fault, Injector};
+use flowbound_stage::{BuildError, Outcome, Stage, StageContext, StampAll, Stamper, StepLog};
 use flowbound_valve::ValveStage;
 
-use crate::runner::StageReport;
+use crate::runner::{StageId, StageReport};
 
 /// One stage with its outputs, stampers and counters.
 pub struct Slot<S: Stage> {
@@ -36,8 +35,8 @@ pub struct Slot<S: Stage> {
     stampers: [Stamper; 3],
     /// Its counters, in the stage-report format.
     pub report: StageReport,
-    /// A fault to inject (tests only).
-    pub fault: Option<Fault>,
+    /// A fault armed by the tests, if any.
+    pub fault: Option<Injector<S::Outputs>>,
     log: StepLog,
     /// The record of the latest call (what the lockstep deployment
     /// republishes for the recording).
@@ -73,7 +72,7 @@ where
         count(&mut self.report, &outcome);
         let mut injected = 0;
         if let Some(source) = outcome.source() {
-            injected = Fault::apply::<S>(self.fault, source.tick, &mut self.out);
+            injected = fault::apply(self.fault.as_ref(), source.tick, &mut self.out);
             self.out.stamp_all(&mut self.stampers, &source, now_ns);
             self.report.cycles += 1;
         }
@@ -165,14 +164,17 @@ impl Chain {
         }
     }
 
-    /// Injects `fault` into the outputs of the stage called `stage` (tests).
-    pub fn inject(&mut self, stage: &str, fault: Option<Fault>) {
+    /// Arms `fault` on the outputs of `stage` (tests). The clock (the
+    /// plant) has no outputs of a stage to corrupt.
+    pub fn inject(&mut self, stage: StageId, fault: Fault) {
         match stage {
-            "sensing" => self.sensing.fault = fault,
-            "ik" => self.ik.fault = fault,
-            "flow" => self.flow.fault = fault,
-            "valve" => self.valve.fault = fault,
-            _ => {}
+            StageId::Sensing => {
+                self.sensing.fault = Some(Injector::for_stage::<SensingStage>(fault))
+            }
+            StageId::Ik => self.ik.fault = Some(Injector::for_stage::<IkStage>(fault)),
+            StageId::Flow => self.flow.fault = Some(Injector::for_stage::<FlowStage>(fault)),
+            StageId::Valve => self.valve.fault = Some(Injector::for_stage::<ValveStage>(fault)),
+            StageId::Plant => {}
         }
     }
 

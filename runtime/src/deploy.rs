@@ -23,6 +23,7 @@ use flowbound_messages::{
 use flowbound_model::config::{Deployment, PlantKind};
 use flowbound_sensing::SensingStage;
 use flowbound_stage::Stamper;
+use flowbound_stage::fault::Fault;
 use flowbound_valve::ValveStage;
 
 use crate::chain::Chain;
@@ -31,7 +32,7 @@ use crate::plant_io::PlantIo;
 use crate::ports::{SendStats, StampedSender};
 use crate::runner::{
     Meter, Period, StageArgs, StageEnv, StageError, StageId, StageReport, Watchdog, hist_name,
-    open_plant_io, ready_path, run_clock, run_stage, write_report,
+    open_plant_io, ready_path, run_clock, run_corruptible_stage, write_report,
 };
 use crate::signals::StopToken;
 
@@ -87,21 +88,30 @@ fn run_threads(kind: PlantKind, args: &StageArgs, stop: StopToken) -> Result<(),
     let out = args.out.clone();
     handles.push((
         "valve",
-        spawn("valve", Box::new(move || run_stage::<ValveStage>(&valve)))?,
+        spawn(
+            "valve",
+            Box::new(move || run_corruptible_stage::<ValveStage>(&valve)),
+        )?,
     ));
     handles.push((
         "flow",
-        spawn("flow", Box::new(move || run_stage::<FlowStage>(&flow)))?,
+        spawn(
+            "flow",
+            Box::new(move || run_corruptible_stage::<FlowStage>(&flow)),
+        )?,
     ));
     handles.push((
         "ik",
-        spawn("ik", Box::new(move || run_stage::<IkStage>(&ik)))?,
+        spawn(
+            "ik",
+            Box::new(move || run_corruptible_stage::<IkStage>(&ik)),
+        )?,
     ));
     handles.push((
         "sensing",
         spawn(
             "sensing",
-            Box::new(move || run_stage::<SensingStage>(&sensing)),
+            Box::new(move || run_corruptible_stage::<SensingStage>(&sensing)),
         )?,
     ));
     // Downstream ready before the clock, as the launcher does for processes.
@@ -228,13 +238,11 @@ fn lockstep_loop(
     args: &StageArgs,
 ) -> Result<StageReport, StageError> {
     let mut chain = Chain::new(&env.ctx)?;
-    if let Some(stage) = &args.name {
-        chain.inject(
-            stage,
-            args.fault
-                .as_deref()
-                .and_then(flowbound_stage::Fault::parse),
-        );
+    // `--name STAGE --fault SPEC`: the launcher names the faulted stage.
+    let named = args.name.as_deref().and_then(StageId::from_name);
+    let fault = args.fault.as_deref().and_then(Fault::parse);
+    if let (Some(stage), Some(fault)) = (named, fault) {
+        chain.inject(stage, fault);
     }
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
     let mut outlets = Outlets::new(&node)?;

@@ -859,7 +859,7 @@ pub fn launch(
                 .collect::<Vec<_>>()
                 .join("/")
         ),
-        (true, false) => "refused".to_string(),
+        (true, false) => "asked for, not granted (below)".to_string(),
     };
     eprintln!(
         "flowbound launch: deployment {}, plant {}, real time {real_time}; results in {}",

@@ -22,7 +22,8 @@ use flowbound_messages::{
     WARMUP_TICK,
 };
 use flowbound_model::config::{Config, Overrun, PlantKind};
-use flowbound_stage::{Fault, InputFault, Outcome, Stage, StageContext, StepLog};
+use flowbound_stage::fault::{self, Corruptible, Fault, Injector};
+use flowbound_stage::{InputFault, Outcome, Stage, StageContext, StepLog};
 use serde::{Deserialize, Serialize};
 
 use crate::alloc::thread_allocations;
@@ -249,7 +250,14 @@ impl StageEnv {
             out: args.out.clone(),
             rt,
             rt_quiet: args.rt_quiet,
-            fault: args.fault.as_deref().and_then(Fault::parse),
+            fault: match args.fault.as_deref() {
+                None => None,
+                Some(spec) => Some(Fault::parse(spec).ok_or_else(|| {
+                    StageError::Setup(format!(
+                        "--fault `{spec}`: expected nan@TICK or telemetry-nan@TICK"
+                    ))
+                })?),
+            },
             stop,
         })
     }
@@ -493,8 +501,40 @@ pub(crate) fn apply_rt(env: &StageEnv) -> (Vec<String>, rt::RtGuard) {
     (warnings, guard)
 }
 
-/// Runs stage `S` over iceoryx2 until `env.stop` is requested.
+/// Runs stage `S` over iceoryx2 until `env.stop` is requested. A stage of
+/// your own cannot be faulted: `env.fault` is an error here.
 pub fn run_stage<S>(env: &StageEnv) -> Result<StageReport, StageError>
+where
+    S: Stage,
+    S::Trigger: Port,
+    S::Aux: AuxPorts,
+    S::Outputs: OutPorts,
+{
+    if env.fault.is_some() {
+        return Err(StageError::Setup(format!(
+            "--fault: stage {} cannot be faulted (only the built-in stages can)",
+            env.name
+        )));
+    }
+    run_stage_armed::<S>(env, None)
+}
+
+/// [`run_stage`] for a stage the tests can fault: `env.fault`, if any, is
+/// armed on its outputs.
+pub fn run_corruptible_stage<S>(env: &StageEnv) -> Result<StageReport, StageError>
+where
+    S: Corruptible,
+    S::Trigger: Port,
+    S::Aux: AuxPorts,
+    S::Outputs: OutPorts,
+{
+    run_stage_armed::<S>(env, env.fault.map(Injector::for_stage::<S>))
+}
+
+fn run_stage_armed<S>(
+    env: &StageEnv,
+    injector: Option<Injector<S::Outputs>>,
+) -> Result<StageReport, StageError>
 where
     S: Stage,
     S::Trigger: Port,
@@ -547,7 +587,7 @@ where
                 // The stage keeps acting without input: once a period.
                 input.rearm(period);
             }
-            injected = Fault::apply::<S>(env.fault, source.tick, &mut out);
+            injected = fault::apply(injector.as_ref(), source.tick, &mut out);
             meter.hists[1].record(monotonic_ns().saturating_sub(woke));
             S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
             meter.cycle();
@@ -1025,8 +1065,7 @@ where
     stage_main_from::<S, _, _>(std::env::args_os())
 }
 
-/// `main` of a stage process from its command line (`args[0]` names it):
-/// the built-in stages run so, as `flowbound stage NAME …`.
+/// `main` of a stage process from its command line (`args[0]` names it).
 pub fn stage_main_from<S, I, T>(args: I) -> std::process::ExitCode
 where
     S: Stage,
@@ -1036,11 +1075,34 @@ where
     I: IntoIterator<Item = T>,
     T: Into<std::ffi::OsString> + Clone,
 {
+    stage_process::<S>(args.into_iter().map(Into::into), run_stage::<S>)
+}
+
+/// [`stage_main_from`] for a stage the tests can fault (`--fault`): the
+/// built-in stages run so, as `flowbound stage NAME …`.
+pub fn corruptible_stage_main_from<S, I, T>(args: I) -> std::process::ExitCode
+where
+    S: Corruptible,
+    S::Trigger: Port,
+    S::Aux: AuxPorts,
+    S::Outputs: OutPorts,
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    stage_process::<S>(args.into_iter().map(Into::into), run_corruptible_stage::<S>)
+}
+
+/// Parses a stage process's command line, runs `run` on its environment
+/// and maps the result to the exit code.
+fn stage_process<S: Stage>(
+    args: impl Iterator<Item = std::ffi::OsString>,
+    run: fn(&StageEnv) -> Result<StageReport, StageError>,
+) -> std::process::ExitCode {
     use clap::Parser;
     let args = StageArgs::parse_from(args);
     let stop = process_start(&args);
     let name = args.name.clone().unwrap_or_else(|| S::NAME.to_string());
-    let result = StageEnv::from_args(S::NAME, &args, stop).and_then(|env| run_stage::<S>(&env));
+    let result = StageEnv::from_args(S::NAME, &args, stop).and_then(|env| run(&env));
     exit_code(&format!("flowbound-{name}"), result)
 }
 

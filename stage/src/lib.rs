@@ -17,6 +17,8 @@
 //! locking, no I/O), then [`Stage::on_stop`] once.
 #![deny(missing_docs)]
 
+pub mod fault;
+
 use flowbound_messages::{Header, InputRef, MAX_AUX, StepCall, StepRecord, Topic};
 use flowbound_model::config::{Boom, Config};
 
@@ -151,70 +153,6 @@ pub trait Stage: Sized {
     fn on_stop(&mut self, out: &mut Self::Outputs) -> Option<Header> {
         let _ = out;
         None
-    }
-
-    /// Test hook (`--fault nan@TICK`): corrupt the outputs with a non-finite
-    /// control value, so the tests can prove the next stage rejects it.
-    fn inject_fault(out: &mut Self::Outputs) {
-        let _ = out;
-    }
-
-    /// Test hook (`--fault telemetry-nan@TICK`): corrupt a telemetry-only
-    /// output, so the tests can prove it never forces the valves neutral.
-    fn inject_telemetry_fault(out: &mut Self::Outputs) {
-        let _ = out;
-    }
-}
-
-/// A fault injected by the tests (`--fault nan@TICK` or `telemetry-nan@TICK`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Fault {
-    /// The tick whose outputs are corrupted.
-    pub tick: u64,
-    /// Corrupt telemetry only, not a control value.
-    pub telemetry: bool,
-}
-
-impl Fault {
-    /// Parses `nan@TICK` or `telemetry-nan@TICK`.
-    pub fn parse(spec: &str) -> Option<Fault> {
-        if let Some(t) = spec.strip_prefix("telemetry-nan@") {
-            return Some(Fault {
-                tick: t.parse().ok()?,
-                telemetry: true,
-            });
-        }
-        Some(Fault {
-            tick: spec.strip_prefix("nan@")?.parse().ok()?,
-            telemetry: false,
-        })
-    }
-
-    /// Applies the fault to `out` if `tick` is its tick. Returns what it
-    /// injected, as a [`StepRecord`] records it: 0 nothing, 1 a control
-    /// value, 2 a telemetry value.
-    pub fn apply<S: Stage>(fault: Option<Fault>, tick: u64, out: &mut S::Outputs) -> u32 {
-        match fault {
-            Some(f) if f.tick == tick && f.telemetry => {
-                S::inject_telemetry_fault(out);
-                2
-            }
-            Some(f) if f.tick == tick => {
-                S::inject_fault(out);
-                1
-            }
-            _ => 0,
-        }
-    }
-
-    /// Injects again what a [`StepRecord`] says was injected (`code` from
-    /// [`Fault::apply`]): the replay of a faulted run.
-    pub fn reapply<S: Stage>(code: u32, out: &mut S::Outputs) {
-        match code {
-            1 => S::inject_fault(out),
-            2 => S::inject_telemetry_fault(out),
-            _ => {}
-        }
     }
 }
 

@@ -277,13 +277,16 @@ impl Stage for FlowStage {
             Outcome::PublishDespite(demand.header, InputFault::NonFinite)
         }
     }
+}
 
-    fn inject_fault(out: &mut Self::Outputs) {
-        out.0.qd_cmd[1] = f64::INFINITY;
-    }
-
-    fn inject_telemetry_fault(out: &mut Self::Outputs) {
-        out.2.flow_req_m3s[1] = f64::NAN;
+/// The tests' faults: an infinite joint-velocity command (control), a NaN
+/// required flow in the diagnostics (telemetry only).
+impl flowbound_stage::fault::Corruptible for FlowStage {
+    fn corrupt(kind: flowbound_stage::fault::FaultKind, out: &mut Self::Outputs) {
+        match kind {
+            flowbound_stage::fault::FaultKind::Control => out.0.qd_cmd[1] = f64::INFINITY,
+            flowbound_stage::fault::FaultKind::Telemetry => out.2.flow_req_m3s[1] = f64::NAN,
+        }
     }
 }
 

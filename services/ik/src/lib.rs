@@ -235,9 +235,15 @@ impl Stage for IkStage {
             Some(f) => Outcome::PublishDespite(state.header, f),
         }
     }
+}
 
-    fn inject_fault(out: &mut (VelocityDemand,)) {
-        out.0.qd_req[1] = f64::NAN;
+/// The tests' fault: a NaN required joint velocity (ik has no telemetry-only
+/// output).
+impl flowbound_stage::fault::Corruptible for IkStage {
+    fn corrupt(kind: flowbound_stage::fault::FaultKind, out: &mut (VelocityDemand,)) {
+        if kind == flowbound_stage::fault::FaultKind::Control {
+            out.0.qd_req[1] = f64::NAN;
+        }
     }
 }
 

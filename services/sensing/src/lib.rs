@@ -111,9 +111,14 @@ impl Stage for SensingStage {
             Outcome::Publish(frame.header)
         }
     }
+}
 
-    fn inject_fault(out: &mut (JointState,)) {
-        out.0.q[1] = f64::NAN;
+/// The tests' fault: a NaN joint angle (sensing has no telemetry-only output).
+impl flowbound_stage::fault::Corruptible for SensingStage {
+    fn corrupt(kind: flowbound_stage::fault::FaultKind, out: &mut (JointState,)) {
+        if kind == flowbound_stage::fault::FaultKind::Control {
+            out.0.q[1] = f64::NAN;
+        }
     }
 }
 

@@ -213,6 +213,16 @@ impl Stage for ValveStage {
     }
 }
 
+/// The tests' fault: a NaN spool position (control), which the clock must
+/// refuse to apply; the valve has no telemetry-only output.
+impl flowbound_stage::fault::Corruptible for ValveStage {
+    fn corrupt(kind: flowbound_stage::fault::FaultKind, out: &mut (ValveCommand,)) {
+        if kind == flowbound_stage::fault::FaultKind::Control {
+            out.0.spool[1] = f64::NAN;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
