@@ -577,18 +577,14 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
         report.recorder_cpu_percent_of_one_core
     );
     if let Some(b) = &report.zenoh_bridge {
-        let published: u64 = b["published"]
-            .as_object()
-            .map(|m| m.values().filter_map(|v| v.as_u64()).sum())
-            .unwrap_or(0);
-        let input: flowbound_zenoh::guard::InputCounts =
-            serde_json::from_value(b["remote_input"].clone()).unwrap_or_default();
+        let published: u64 = b.published.values().sum();
+        let input = &b.remote_input;
         println!(
             "Zenoh bridge: {published} messages published; remote input: {} limits and {} stops accepted, {} dropped; {:.1} % of one core",
             input.limits_accepted,
             input.stops_accepted,
             input.rejected(),
-            b["cpu_percent_of_one_core"].as_f64().unwrap_or(0.0)
+            b.cpu_percent_of_one_core
         );
     }
     if let Some(f) = &report.zenoh_bridge_failure {

@@ -238,9 +238,7 @@ pub fn report(target: &Path) -> Result<ReportOutcome, RecordingError> {
     let mut files = files;
     // A launch's folder: its latency figure, rebuilt from the `.hlog` files,
     // with the misses its report.json counted.
-    let launch = std::fs::read_to_string(dir.join("report.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<LaunchReport>(&t).ok());
+    let launch = LaunchReport::read(&dir).ok();
     let misses = launch.as_ref().map(|r| crate::plots::Misses {
         missed: r.missed_deadlines,
         cycles: r.cycles,

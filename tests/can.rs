@@ -36,32 +36,27 @@ fn whole_loop_over_the_simulated_can_bus() {
     let o = can_launch(&cfg, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
-    assert_eq!(r["completed"], true);
-    assert_eq!(r["shm_left"], 0);
+    assert!(r.completed);
+    assert_eq!(r.shm_left, 0);
     let rows = parse_csv(&std::fs::read_to_string(out.join("trace.csv")).unwrap()).unwrap();
     assert!(rows.len() > 15_000);
     for row in &rows {
         assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
     }
-    let io: Vec<(String, u64)> =
-        serde_json::from_value(r["stages"]["plant"]["io_counters"].clone()).unwrap();
+    let io = &r.stages["plant"].io_counters;
     let get = |k: &str| io.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap();
     assert!(get("can_positions") > 4 * 15_000, "{io:?}");
     assert_eq!(get("can_unknown_id"), 0);
     assert_eq!(
-        r["stages"]["plant"]["steady_state_allocations"], 0,
+        r.stages["plant"].steady_state_allocations, 0,
         "the bridge loop allocated"
     );
-    assert!(r["histograms"]["can_round_trip"]["count"].as_u64().unwrap() > 1000);
+    assert!(r.histograms["can_round_trip"].count > 1000);
     // The controller half replays from the frames the bridge published.
     let table = crate::common::assert_resim_equal(&out);
     assert!(table.contains("plant socketcan"), "{table}");
     // Tracking stays close: the same physics as the built-in simulator.
-    assert!(
-        r["max_err_mm"].as_f64().unwrap() < 73.0,
-        "{}",
-        r["max_err_mm"]
-    );
+    assert!(r.max_err_mm < 73.0, "{}", r.max_err_mm);
 }
 
 #[test]

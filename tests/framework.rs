@@ -6,6 +6,8 @@ use std::collections::BTreeMap;
 use std::process::Stdio;
 use std::time::Duration;
 
+use flowbound_rundir::{LaunchReport, StageReport, read_json, stage_report_path};
+
 use crate::common::{
     TempDir, assert_clean, find_processes, launch, launch_cmd, report, serial, shm_left, trace,
     valve_commands, wait_for,
@@ -51,8 +53,8 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
     assert_clean(&r);
-    assert_eq!(r["completed"], true);
-    assert!(r["stages"]["pressure_guard"]["cycles"].as_u64().unwrap() > 1000);
+    assert!(r.completed);
+    assert!(r.stages["pressure_guard"].cycles > 1000);
     // The guard's limits are inputs of the replay; the guard itself is not
     // replayed (its binary is its own).
     let table = crate::common::assert_resim_equal(&out);
@@ -145,8 +147,8 @@ fn a_dead_extra_stage_stops_the_run_safely() {
     );
     let r = report(&out);
     assert_clean(&r);
-    assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
-    assert_eq!(r["stages"]["plant"]["final_command_neutral"], true);
+    assert!(r.stages["valve"].final_safe_output);
+    assert!(r.stages["plant"].final_command_neutral);
     assert!(find_processes(&[&out_s]).is_empty(), "every stage stopped");
 }
 
@@ -190,22 +192,13 @@ fn sigkill_of_the_launcher_orphans_nothing() {
         find_processes(&[&out_s])
     );
     for s in stages {
-        let path = out.join(format!("stage-{s}.json"));
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!(r["supervisor_lost"], true, "{s}");
+        let r: StageReport = read_json(&stage_report_path(&out, s)).unwrap();
+        assert!(r.supervisor_lost, "{s}");
     }
-    let valve: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("stage-valve.json")).unwrap())
-            .unwrap();
-    assert_eq!(
-        valve["final_safe_output"], true,
-        "the last valve command is neutral"
-    );
-    let plant: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("stage-plant.json")).unwrap())
-            .unwrap();
-    assert_eq!(plant["final_command_neutral"], true);
+    let valve: StageReport = read_json(&stage_report_path(&out, "valve")).unwrap();
+    assert!(valve.final_safe_output, "the last valve command is neutral");
+    let plant: StageReport = read_json(&stage_report_path(&out, "plant")).unwrap();
+    assert!(plant.final_command_neutral);
 
     // The next launch removes what the dead run left, and says so.
     assert!(
@@ -218,13 +211,9 @@ fn sigkill_of_the_launcher_orphans_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains(&prefix));
     let r = report(&again);
     assert!(
-        r["dead_runs_removed"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|d| d["prefix"] == prefix.as_str()),
-        "{}",
-        r["dead_runs_removed"]
+        r.dead_runs_removed.iter().any(|d| d.prefix == prefix),
+        "{:?}",
+        r.dead_runs_removed
     );
     assert!(shm_left(&prefix).is_empty(), "{:?}", shm_left(&prefix));
     assert_clean(&r);
@@ -232,7 +221,7 @@ fn sigkill_of_the_launcher_orphans_nothing() {
 
 /// What a stalled run recorded.
 struct Stalled {
-    report: serde_json::Value,
+    report: LaunchReport,
     /// The clock's decisions, period by period.
     ticks: Vec<flowbound_messages::PlantTick>,
     /// How long the clock was stopped, as the test measured it, ms.
@@ -328,10 +317,10 @@ fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
     assert_eq!(recorded_misses(stalled), 1, "the stall is one miss");
     // The report counts what the recording holds.
     let total_skipped: u64 = skip.ticks.iter().map(|t| t.skipped_periods).sum();
-    assert_eq!(r["skipped_periods"], total_skipped);
-    assert_eq!(r["stages"]["plant"]["skipped_periods"], total_skipped);
+    assert_eq!(r.skipped_periods, total_skipped);
+    assert_eq!(r.stages["plant"].skipped_periods, total_skipped);
     let misses: u64 = skip.ticks.iter().map(recorded_misses).sum();
-    assert_eq!(r["missed_deadlines"], misses);
+    assert_eq!(r.missed_deadlines, misses);
     // Wall-clock true: the ticks jump over the skipped periods.
     let after = skip
         .ticks
@@ -342,7 +331,7 @@ fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
 
     let catch_up = stalled_run("catch_up", stall);
     assert!(catch_up.ticks.iter().all(|t| t.skipped_periods == 0));
-    assert_eq!(catch_up.report["stages"]["plant"]["skipped_periods"], 0);
+    assert_eq!(catch_up.report.stages["plant"].skipped_periods, 0);
     // The stall's periods run back to back, each one late: the longest run
     // of consecutive misses covers most of the stall.
     let (mut run, mut longest) = (0u64, 0u64);
@@ -356,5 +345,5 @@ fn overrun_skip_turns_a_stall_into_one_miss_catch_up_into_many() {
         "catch_up: a {d} ms stall gave {longest} misses in a row"
     );
     let misses: u64 = catch_up.ticks.iter().map(recorded_misses).sum();
-    assert_eq!(catch_up.report["missed_deadlines"], misses);
+    assert_eq!(catch_up.report.missed_deadlines, misses);
 }

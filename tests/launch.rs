@@ -76,20 +76,17 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
     assert_clean(&r);
-    assert_eq!(r["completed"], true);
-    assert_eq!(r["deployment"], deployment);
+    assert!(r.completed);
+    assert_eq!(r.deployment, deployment);
     // Every stage reported, with its policy counters and no allocation.
     for stage in ["plant", "sensing", "ik", "flow", "valve"] {
-        let s = &r["stages"][stage];
-        assert_eq!(
-            s["steady_state_allocations"], 0,
-            "{deployment}/{stage}: {s}"
-        );
-        assert_eq!(s["rejected_inputs"], 0, "{deployment}/{stage}");
+        let s = &r.stages[stage];
+        assert_eq!(s.steady_state_allocations, 0, "{deployment}/{stage}: {s:?}");
+        assert_eq!(s.rejected_inputs, 0, "{deployment}/{stage}");
     }
-    assert_eq!(r["stages"]["valve"]["final_safe_output"], true);
-    for (sink, dropped) in r["recorder_dropped"].as_object().unwrap() {
-        assert_eq!(dropped, 0, "recorder sink {sink}");
+    assert!(r.stages["valve"].final_safe_output);
+    for (sink, dropped) in &r.recorder_dropped {
+        assert_eq!(*dropped, 0, "recorder sink {sink}");
     }
     crate::common::assert_recording_matches(&out);
     let rows = trace(&out);
@@ -106,7 +103,7 @@ fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
     eprintln!(
         "{table}matched the simulation for {matched} of {} rows (first missed tick {:?})",
         reference.len(),
-        r["first_missed_tick"]
+        r.first_missed_tick
     );
 }
 
@@ -124,16 +121,9 @@ fn report_histograms_and_no_allocation_in_the_loops() {
     );
     let r = report(&out);
     assert_clean(&r);
-    for key in [
-        "cycles",
-        "missed_deadlines",
-        "completed",
-        "completion_time_s",
-    ] {
-        assert!(r.get(key).is_some(), "report.json has {key}");
-    }
-    assert!(r["cycles"].as_u64().unwrap() >= 1000);
-    let hists = r["histograms"].as_object().unwrap();
+    // report.json read as the typed LaunchReport: every field is there.
+    assert!(r.cycles >= 1000);
+    let hists = &r.histograms;
     for name in [
         "loop_lateness",
         "end_to_end",
@@ -147,13 +137,14 @@ fn report_histograms_and_no_allocation_in_the_loops() {
         "compute_valve",
     ] {
         let h = &hists[name];
-        for k in ["count", "p50_ns", "p90_ns", "p99_ns", "p999_ns", "max_ns"] {
-            assert!(h[k].is_u64(), "{name}.{k}");
-        }
-        assert!(h["count"].as_u64().unwrap() > 0, "{name}");
+        assert!(h.count > 0, "{name}");
         assert!(
-            h["p50_ns"].as_u64() <= h["p99_ns"].as_u64()
-                && h["p99_ns"].as_u64() <= h["max_ns"].as_u64()
+            h.p50_ns <= h.p90_ns && h.p90_ns <= h.p99_ns,
+            "{name}: {h:?}"
+        );
+        assert!(
+            h.p99_ns <= h.p999_ns && h.p999_ns <= h.max_ns,
+            "{name}: {h:?}"
         );
         let hlog = std::fs::read_to_string(out.join(format!("{name}.hlog"))).unwrap();
         assert!(
@@ -162,12 +153,8 @@ fn report_histograms_and_no_allocation_in_the_loops() {
         );
         // The .hlog holds the very histogram report.json summarizes.
         let back = flowbound_runtime::hist::read_hlog(&out.join(format!("{name}.hlog"))).unwrap();
-        assert_eq!(
-            back.len(),
-            h["count"].as_u64().unwrap(),
-            "{name}.hlog count"
-        );
-        assert_eq!(back.max(), h["max_ns"].as_u64().unwrap(), "{name}.hlog max");
+        assert_eq!(back.len(), h.count, "{name}.hlog count");
+        assert_eq!(back.max(), h.max_ns, "{name}.hlog max");
     }
     // The jitter figure, and `report` rebuilds it from the .hlog files.
     let latency = out.join("latency.png");
@@ -176,17 +163,14 @@ fn report_histograms_and_no_allocation_in_the_loops() {
     let o = crate::common::run(&["report", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(png_size(&latency), (1000, 680));
-    for (stage, s) in r["stages"].as_object().unwrap() {
+    for (stage, s) in &r.stages {
         assert_eq!(
-            s["steady_state_allocations"], 0,
+            s.steady_state_allocations, 0,
             "stage {stage} allocated in its loop"
         );
-        assert!(
-            s["steady_state_sends"].as_u64().unwrap() > 500,
-            "stage {stage} ran"
-        );
+        assert!(s.steady_state_sends > 500, "stage {stage} ran");
     }
-    assert_eq!(r["stages"].as_object().unwrap().len(), 5);
+    assert_eq!(r.stages.len(), 5);
 }
 
 #[test]
@@ -217,7 +201,7 @@ fn two_launches_at_once_do_not_interfere() {
         String::from_utf8_lossy(&ob.stderr)
     );
     let (ra, rb) = (report(&a), report(&b));
-    assert_ne!(ra["prefix"], rb["prefix"]);
+    assert_ne!(ra.prefix, rb.prefix);
     assert_clean(&ra);
     assert_clean(&rb);
     // Each recorded its own, consecutive ticks from 0.
@@ -264,8 +248,8 @@ fn killed_ik_valve_goes_neutral_launcher_reports_and_cleans_up() {
     assert!(err.contains("stage ik") && err.contains("SIGKILL"), "{err}");
     let r = report(&out);
     assert!(
-        r["failure"]
-            .as_str()
+        r.failure
+            .as_deref()
             .unwrap()
             .contains("stage ik was killed by signal 9")
     );
@@ -291,8 +275,7 @@ fn killed_ik_valve_goes_neutral_launcher_reports_and_cleans_up() {
         "first neutral at tick {} after the last valid at {t}",
         neutral[0].0
     );
-    let valve = &r["stages"]["valve"];
-    assert!(valve["neutral_commands"].as_u64().unwrap() >= 1);
+    assert!(r.stages["valve"].neutral_commands >= 1);
 
     // A launch right afterwards works.
     let again = dir.join("again");
@@ -310,13 +293,10 @@ fn killed_valve_plant_watchdog_goes_neutral() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("stage valve was killed by signal 9"));
     let r = report(&out);
     assert_clean(&r);
-    let plant = &r["stages"]["plant"];
-    assert!(
-        plant["watchdog_neutral_ticks"].as_u64().unwrap() >= 1,
-        "{plant}"
-    );
+    let plant = &r.stages["plant"];
+    assert!(plant.watchdog_neutral_ticks >= 1, "{plant:?}");
     let timeout = 2;
-    let delay = plant["watchdog_max_delay_ticks"].as_u64().unwrap();
+    let delay = plant.watchdog_max_delay_ticks;
     assert!(delay <= timeout + 1, "watchdog neutral after {delay} ticks");
 }
 
@@ -339,7 +319,7 @@ fn nan_fault(stage: &str, rejecting: &str, deployment: &str) {
     let r = report(&out);
     assert_clean(&r);
     assert!(
-        r["stages"][rejecting]["rejected_inputs"].as_u64().unwrap() >= 1,
+        r.stages[rejecting].rejected_inputs >= 1,
         "{} rejected it",
         rejecting
     );
@@ -426,8 +406,8 @@ fn non_finite_telemetry_never_forces_the_valves_neutral() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
     assert_clean(&r);
-    let valve = &r["stages"]["valve"];
-    assert_eq!(valve["rejected_inputs"], 0, "{valve}");
+    let valve = &r.stages["valve"];
+    assert_eq!(valve.rejected_inputs, 0, "{valve:?}");
     // The command of the tick with the bad telemetry went out, valid.
     let cmds = valve_commands(&out);
     assert!(
@@ -502,9 +482,9 @@ fn ctrl_c_stops_everything_cleanly_and_exits_0() {
         "the report is printed"
     );
     let r = report(&out);
-    assert_eq!(r["stopped_by_signal"], 2);
-    assert_eq!(r["completed"], false);
-    assert!(r["failure"].is_null());
+    assert_eq!(r.stopped_by_signal, Some(2));
+    assert!(!r.completed);
+    assert!(r.failure.is_none());
     assert_clean(&r);
     assert!(find_processes(&[&out_s]).is_empty(), "every stage stopped");
     assert!(!trace(&out).is_empty(), "the trace was flushed");

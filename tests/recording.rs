@@ -212,9 +212,9 @@ fn live_launch(out: &std::path::Path, reference: &[flowbound::trace::TraceRow]) 
     assert!(status.success());
     drop(stalled);
     let r = report(out);
-    assert_eq!(r["completed"], true);
-    assert_eq!(r["recorder_dropped"]["files"], 0);
-    assert_eq!(r["recorder_dropped"]["mcap"], 0);
+    assert!(r.completed);
+    assert_eq!(r.recorder_dropped["files"], 0);
+    assert_eq!(r.recorder_dropped["mcap"], 0);
     assert_recording_matches(out);
     // The loops ran as without viewers: the simulation's trace, up to the
     // first missed deadline.

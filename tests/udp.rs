@@ -2,6 +2,7 @@
 //! through `flowbound machine-sim` over loopback and across two network
 //! namespaces, and what happens when the link drops.
 
+use flowbound_rundir::LaunchReport;
 use std::process::{Child, Stdio};
 
 use crate::common::{TempDir, flowbound, report, serial, shm_left};
@@ -47,8 +48,8 @@ fn stop(mut child: Child) {
 }
 
 /// The plant's I/O counters from `report.json`.
-fn io_counters(r: &serde_json::Value) -> Vec<(String, u64)> {
-    serde_json::from_value(r["stages"]["plant"]["io_counters"].clone()).unwrap()
+fn io_counters(r: &LaunchReport) -> Vec<(String, u64)> {
+    r.stages["plant"].io_counters.clone()
 }
 
 fn get(io: &[(String, u64)], key: &str) -> u64 {
@@ -58,11 +59,11 @@ fn get(io: &[(String, u64)], key: &str) -> u64 {
         .unwrap_or_else(|| panic!("no counter {key}"))
 }
 
-fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
+fn check_completed_run(out: &std::path::Path) -> LaunchReport {
     let r = report(out);
-    assert_eq!(r["completed"], true, "{r}");
-    assert_eq!(r["shm_left"], 0);
-    assert!(shm_left(r["prefix"].as_str().unwrap()).is_empty());
+    assert!(r.completed, "{r:?}");
+    assert_eq!(r.shm_left, 0);
+    assert!(shm_left(&r.prefix).is_empty());
     let rows = parse_csv(&std::fs::read_to_string(out.join("trace.csv")).unwrap()).unwrap();
     assert!(rows.len() > 15_000, "{} rows", rows.len());
     for row in &rows {
@@ -75,16 +76,11 @@ fn check_completed_run(out: &std::path::Path) -> serde_json::Value {
     let io = io_counters(&r);
     assert!(get(&io, "udp_accepted") > 15_000, "{io:?}");
     assert_eq!(
-        r["stages"]["plant"]["steady_state_allocations"], 0,
+        r.stages["plant"].steady_state_allocations, 0,
         "the bridge loop allocated"
     );
-    assert!(r["histograms"]["udp_round_trip"]["count"].as_u64().unwrap() > 1000);
-    assert!(
-        r["histograms"]["udp_interarrival_jitter"]["count"]
-            .as_u64()
-            .unwrap()
-            > 1000
-    );
+    assert!(r.histograms["udp_round_trip"].count > 1000);
+    assert!(r.histograms["udp_interarrival_jitter"].count > 1000);
     // The controller half replays from the frames the bridge published.
     let table = crate::common::assert_resim_equal(out);
     assert!(
@@ -130,7 +126,7 @@ fn link_drop_goes_neutral_and_recovers() {
     // The link dropping is not a stage dying: the run goes on and ends normally.
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = report(&out);
-    assert_eq!(r["shm_left"], 0);
+    assert_eq!(r.shm_left, 0);
     let io = io_counters(&r);
     assert!(
         get(&io, "invalid_frames") >= 100,

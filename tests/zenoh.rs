@@ -65,7 +65,7 @@ impl Run {
     }
 
     /// Waits for the launch to end; its report.
-    fn finish(self) -> (serde_json::Value, TempDir) {
+    fn finish(self) -> (flowbound_rundir::LaunchReport, TempDir) {
         let o = self.child.wait_with_output().unwrap();
         assert!(
             o.status.success(),
@@ -158,16 +158,16 @@ fn the_bridge_publishes_the_recorded_messages_and_monitor_follows_the_run_to_its
     for what in ["s_dot", "l/min", "missed deadlines", "p99", "ended"] {
         assert!(screen.contains(what), "the monitor shows {what}: {screen}");
     }
-    assert_eq!(r["completed"], true);
-    assert!(r["zenoh_bridge_failure"].is_null());
+    assert!(r.completed);
+    assert!(r.zenoh_bridge_failure.is_none());
     // One more subscriber on every topic costs the stages no allocation.
     for stage in ["plant", "sensing", "ik", "flow", "valve"] {
-        assert_eq!(r["stages"][stage]["steady_state_allocations"], 0, "{stage}");
+        assert_eq!(r.stages[stage].steady_state_allocations, 0, "{stage}");
     }
-    let bridge = &r["zenoh_bridge"];
-    assert_eq!(bridge["listen"][0], endpoint.as_str());
-    assert_eq!(bridge["remote_input"]["limits_accepted"], 0);
-    assert!(bridge["published"]["status"].as_u64().unwrap() >= 15);
+    let bridge = r.zenoh_bridge.as_ref().expect("the bridge's report");
+    assert_eq!(bridge.listen[0], endpoint);
+    assert_eq!(bridge.remote_input.limits_accepted, 0);
+    assert!(bridge.published["status"] >= 15);
     std::thread::sleep(Duration::from_millis(200));
     remote.close();
 
@@ -228,10 +228,11 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
     let (r, dir) = run.finish();
     remote.close();
     let out = dir.join("run");
-    assert_eq!(r["supply_limits"], 1);
-    assert_eq!(r["deployment"], "lockstep");
-    assert_eq!(r["zenoh_bridge"]["limits_forwarded"], 1);
-    assert_eq!(r["zenoh_bridge"]["remote_input"]["limits_accepted"], 1);
+    assert_eq!(r.supply_limits, 1);
+    assert_eq!(r.deployment, "lockstep");
+    let bridge = r.zenoh_bridge.as_ref().expect("the bridge's report");
+    assert_eq!(bridge.limits_forwarded, 1);
+    assert_eq!(bridge.remote_input.limits_accepted, 1);
     // Where the recording shows the limit landed: the one limit forwarded,
     // the first frame published after it, and the first flow call that saw it.
     let inputs = crate::common::recorded_inputs(&out);
@@ -270,9 +271,7 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
     );
     let rows = trace(&out);
     // Before the limit the run is the offline simulation (up to a miss).
-    let first_miss = r["first_missed_tick"]
-        .as_u64()
-        .map_or(used_at, |m| m.min(used_at));
+    let first_miss = r.first_missed_tick.map_or(used_at, |m| m.min(used_at));
     assert_equal_before(&rows, &reference, Some(first_miss));
     // The new limit bounds every command from then on ...
     for row in rows.iter().filter(|row| row.tick >= used_at) {
@@ -361,24 +360,27 @@ fn invalid_remote_input_is_counted_and_dropped_and_the_run_is_unaffected() {
         "{counts:?}"
     );
     // Only the accepted limits reached the stack, each at 120 l/min.
-    assert_eq!(r["supply_limits"], counts.limits_accepted);
+    assert_eq!(r.supply_limits, counts.limits_accepted);
     assert_eq!(
-        r["zenoh_bridge"]["remote_input"],
-        serde_json::to_value(counts).unwrap()
+        r.zenoh_bridge
+            .as_ref()
+            .expect("the bridge's report")
+            .remote_input,
+        counts
     );
-    assert!(r["stopped_by_signal"].is_null() && r["remote_stop"].is_null());
-    assert_eq!(r["completed"], true);
+    assert!(r.stopped_by_signal.is_none() && r.remote_stop.is_none());
+    assert!(r.completed);
     let rows = trace(&dir.join("run"));
     for row in &rows {
         assert!(same(row.pump_limit_lpm, 120.0), "tick {}", row.tick);
         assert!(row.flow_cmd_total_lpm <= 120.0 * (1.0 + 1e-9));
     }
     // The run is the simulation up to its first miss, and replays whole.
-    let matched = assert_equal_before(&rows, &reference, r["first_missed_tick"].as_u64());
+    let matched = assert_equal_before(&rows, &reference, r.first_missed_tick);
     eprintln!(
         "matched {matched} of {} rows of the offline simulation (first missed tick {:?})",
         reference.len(),
-        r["first_missed_tick"]
+        r.first_missed_tick
     );
     crate::common::assert_resim_equal(&dir.join("run"));
 }
@@ -413,10 +415,10 @@ fn a_bridge_killed_mid_run_is_reported_and_the_loop_completes_its_path() {
     assert!(String::from_utf8_lossy(&m.stderr).contains("went away"));
     let (r, dir) = run.finish();
     remote.close();
-    assert_eq!(r["completed"], true, "the loop completed its path");
-    assert!(r["failure"].is_null(), "{}", r["failure"]);
-    assert_eq!(r["deployment"], "threads");
-    let why = r["zenoh_bridge_failure"].as_str().unwrap();
+    assert!(r.completed, "the loop completed its path");
+    assert!(r.failure.is_none(), "{:?}", r.failure);
+    assert_eq!(r.deployment, "threads");
+    let why = r.zenoh_bridge_failure.as_deref().unwrap();
     assert!(why.contains("signal 9"), "{why}");
     let rows = trace(&dir.join("run"));
     // The rows reach the end of the path (each row's `s` is its demand's,

@@ -12,16 +12,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The files of one dead run that were removed.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct Removed {
-    /// The run's prefix.
-    pub prefix: String,
-    /// The process that owned it.
-    pub pid: u32,
-    /// Files removed.
-    pub files: usize,
-}
+pub use flowbound_rundir::Removed;
 
 /// The flowbound prefix a file name starts with, and the pid in it:
 /// `fb` + up to 8 letters/digits + `_<hex pid>_<hex>_<hex>_`.

@@ -10,7 +10,6 @@ use hdrhistogram::serialization::interval_log::{
     IntervalLogIterator, IntervalLogWriterBuilder, LogEntry, Tag,
 };
 use hdrhistogram::serialization::{Deserializer, V2Serializer};
-use serde::{Deserialize, Serialize};
 
 /// Longest latency tracked, ns (10 s); longer values are clamped to it.
 pub const MAX_NS: u64 = 10_000_000_000;
@@ -23,22 +22,7 @@ pub struct LatencyHistogram {
     start_unix_s: f64,
 }
 
-/// Percentiles of one histogram, as in `report.json`.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct HistogramSummary {
-    /// Samples.
-    pub count: u64,
-    /// Median, ns.
-    pub p50_ns: u64,
-    /// 90th percentile, ns.
-    pub p90_ns: u64,
-    /// 99th percentile, ns.
-    pub p99_ns: u64,
-    /// 99.9th percentile, ns.
-    pub p999_ns: u64,
-    /// Largest, ns.
-    pub max_ns: u64,
-}
+pub use flowbound_rundir::HistogramSummary;
 
 impl LatencyHistogram {
     /// An empty histogram, 3 significant digits, 1 ns … 10 s.

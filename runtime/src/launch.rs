@@ -22,10 +22,8 @@ use flowbound_messages::{
     ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Boom, Config, Deployment, ExtraStage, PlantKind};
-use serde::{Deserialize, Serialize};
 
-use crate::cleanup::{self, Removed};
-use crate::hist::HistogramSummary;
+use crate::cleanup;
 use crate::runner::{StageId, StageReport, plant_stage, ready_path};
 use crate::signals::StopToken;
 use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, SinkError, Sinks};
@@ -92,12 +90,7 @@ pub const FLOWBOUND_BINARY: &str = "flowbound";
 /// The bridge's name in the run (its ready marker, events, report).
 pub const ZENOH_BRIDGE_NAME: &str = "zenoh";
 
-/// The bridge's report in the run folder.
-pub const ZENOH_BRIDGE_REPORT: &str = "zenoh-bridge.json";
-
-/// Where the bridge leaves a remote stop request's reason for the report
-/// (the request itself reaches the launcher as SIGINT).
-pub const REMOTE_STOP_FILE: &str = "remote-stop.json";
+pub use flowbound_rundir::{REMOTE_STOP_FILE, ZENOH_BRIDGE_REPORT};
 
 /// The default run name: the run folder's name, with anything a Zenoh key
 /// chunk may not hold replaced by `_`.
@@ -145,80 +138,7 @@ pub enum LaunchError {
     Sink(#[from] SinkError),
 }
 
-/// `report.json`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct LaunchReport {
-    /// Plant cycles (ticks).
-    pub cycles: u64,
-    /// Valve commands not there when the next tick started.
-    pub missed_deadlines: u64,
-    /// The first tick whose command missed its deadline, if any: the trace
-    /// equals `flowbound simulate`'s before it.
-    pub first_missed_tick: Option<u64>,
-    /// Whether the path completed.
-    pub completed: bool,
-    /// When it did (path-completion tick + 1 period), s; 0 if not.
-    pub completion_time_s: f64,
-    /// Trace rows recorded.
-    pub trace_rows: u64,
-    /// Largest commanded total flow, l/min.
-    pub peak_commanded_lpm: f64,
-    /// Largest tracking error, mm.
-    pub max_err_mm: f64,
-    /// Every histogram by name.
-    pub histograms: BTreeMap<String, HistogramSummary>,
-    /// Per-stage counters.
-    pub stages: BTreeMap<String, StageReport>,
-    /// CPU time used by the five stage processes, s (user + system).
-    pub stages_cpu_s: f64,
-    /// CPU time used by the launcher itself (recording, report), s.
-    pub launcher_cpu_s: f64,
-    /// Wall time from the clock's start to the stop, s.
-    pub wall_s: f64,
-    /// `(stages_cpu_s + launcher_cpu_s) / wall_s`, in % of one core.
-    pub cpu_percent_of_one_core: f64,
-    /// Why the run failed, if it did (e.g. a stage died).
-    pub failure: Option<String>,
-    /// The signal (SIGINT 2, SIGTERM 15) that stopped the run early, if one did.
-    pub stopped_by_signal: Option<i32>,
-    /// The deployment that ran.
-    pub deployment: String,
-    /// Whole periods the clock skipped after stalls (`[stack] overrun = "skip"`).
-    pub skipped_periods: u64,
-    /// What this launch removed of dead runs before it started.
-    pub dead_runs_removed: Vec<Removed>,
-    /// Deadlines missed in the path's first 100 ms (from the clock's
-    /// recorded decisions): what the warm-up is for.
-    pub missed_first_100ms: u64,
-    /// What of real time the system refused (SCHED_FIFO, mlockall, the
-    /// cpu_dma_latency hold); empty when all was granted or not asked for.
-    pub rt_refused: Vec<String>,
-    /// Live supply limits received (`SupplyLimit` messages).
-    pub supply_limits: u64,
-    /// Records each recorder sink (`files`, `mcap`, `live`, `progress`)
-    /// could not keep up with and dropped (0 expected but for a stalled
-    /// viewer's `live`).
-    pub recorder_dropped: BTreeMap<String, u64>,
-    /// CPU time of the recorder, s: the drain loop (`drain`) and each sink's
-    /// thread (the live server's with its own threads).
-    pub recorder_cpu_s: BTreeMap<String, f64>,
-    /// All of `recorder_cpu_s` over `wall_s`, in % of one core.
-    pub recorder_cpu_percent_of_one_core: f64,
-    /// Messages the live server dropped for viewers too slow to take them.
-    pub live_viewer_dropped: u64,
-    /// Where the live view was served, if it was.
-    pub live_addr: Option<String>,
-    /// The Zenoh bridge's own report (`zenoh-bridge.json`), if it ran.
-    pub zenoh_bridge: Option<serde_json::Value>,
-    /// How the Zenoh bridge died, if it did (the run went on without it).
-    pub zenoh_bridge_failure: Option<String>,
-    /// The reason of a remote stop request that ended the run, if one did.
-    pub remote_stop: Option<String>,
-    /// The iceoryx2 prefix used (removed at the end).
-    pub prefix: String,
-    /// Shared-memory files left behind for the prefix after clean-up (0 expected).
-    pub shm_left: usize,
-}
+pub use flowbound_rundir::LaunchReport;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LaunchError + '_ {
     move |source| LaunchError::Io {
@@ -1139,9 +1059,8 @@ fn run_stack(
         recorder_cpu_s,
         live_viewer_dropped,
         live_addr,
-        zenoh_bridge: std::fs::read_to_string(out.join(ZENOH_BRIDGE_REPORT))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok()),
+        // Absent when the bridge did not run or died before writing it.
+        zenoh_bridge: flowbound_rundir::read_json(&out.join(ZENOH_BRIDGE_REPORT)).ok(),
         zenoh_bridge_failure: zenoh_failure,
         remote_stop,
         prefix: String::new(),

@@ -24,11 +24,10 @@ use flowbound_messages::{
 use flowbound_model::config::{Config, Overrun, PlantKind};
 use flowbound_stage::fault::{self, Corruptible, Fault, Injector};
 use flowbound_stage::{InputFault, Outcome, Stage, StageContext, StepLog};
-use serde::{Deserialize, Serialize};
 
 use crate::alloc::thread_allocations;
 use crate::clock::monotonic_ns;
-use crate::hist::{HistogramSummary, LatencyHistogram};
+use crate::hist::LatencyHistogram;
 use crate::plant_io::{PlantIo, SimIo};
 use crate::ports::{AuxPorts, OutPorts, Port, SendStats, StampedSender};
 use crate::rt::{self, RtRequest};
@@ -128,77 +127,11 @@ pub struct StageArgs {
     pub stage_args: Vec<String>,
 }
 
-/// What a stage reports when it stops (`stage-<name>.json`).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
-pub struct StageReport {
-    /// Stage name.
-    pub stage: String,
-    /// Loop iterations that produced output.
-    pub cycles: u64,
-    /// Inputs that did not arrive within the deadline.
-    pub missed_inputs: u64,
-    /// Inputs rejected because a value was not finite or the data invalid.
-    pub rejected_inputs: u64,
-    /// Inputs whose companion message (same tick) was not there.
-    pub mismatched_inputs: u64,
-    /// Inputs for a tick already handled (repeated or out of order), ignored.
-    pub stale_inputs: u64,
-    /// Plant only: valve commands not there when the next tick started.
-    pub missed_deadlines: u64,
-    /// Plant only: the tick whose command was the first to miss its deadline.
-    pub first_missed_tick: Option<u64>,
-    /// Plant only: whole periods skipped after stalls (`[stack] overrun = "skip"`).
-    #[serde(default)]
-    pub skipped_periods: u64,
-    /// Plant only: warm-up periods before the path started (boom at rest).
-    #[serde(default)]
-    pub warmup_periods: u64,
-    /// Plant only: the warm-up ended because every stage had answered on
-    /// time for 100 periods in a row (not by its cap).
-    #[serde(default)]
-    pub warmup_settled: bool,
-    /// Plant only: ticks on which the watchdog held the spools neutral.
-    pub watchdog_neutral_ticks: u64,
-    /// Plant only: the longest time, in ticks, from the last valid command to
-    /// the watchdog's neutral (at most `command_timeout_periods`).
-    pub watchdog_max_delay_ticks: u64,
-    /// Safe-state (fallback) outputs published because an input was missing
-    /// or bad: for the valve stage, neutral commands.
-    pub neutral_commands: u64,
-    /// A last safe output (e.g. neutral spools) was published at the stop.
-    #[serde(default)]
-    pub final_safe_output: bool,
-    /// Plant only: the boom side was put to neutral at the stop.
-    #[serde(default)]
-    pub final_command_neutral: bool,
-    /// The stage stopped because its supervisor (the launcher) died.
-    #[serde(default)]
-    pub supervisor_lost: bool,
-    /// Heap allocations by our code between the 100th cycle and the stop
-    /// (must be 0): every allocation of the stage's thread, minus those made
-    /// inside the transport's send.
-    pub steady_state_allocations: u64,
-    /// Allocations made inside iceoryx2's send over the same span: iceoryx2
-    /// 0.10 allocates (and frees) one small block per loaned sample.
-    pub transport_allocations: u64,
-    /// Messages sent over the same span.
-    pub steady_state_sends: u64,
-    /// Real-time requests the system refused.
-    pub rt_warnings: Vec<String>,
-    /// Plant only: the I/O's own counters (a bridge's drops and timeouts).
-    pub io_counters: Vec<(String, u64)>,
-    /// Histograms by name.
-    pub histograms: Vec<(String, HistogramSummary)>,
-    /// Wall time of the loop, s.
-    pub duration_s: f64,
-}
+pub use flowbound_rundir::StageReport;
 
 pub use crate::error::StageError;
 
-/// The ready marker a stage creates once its ports are open.
-pub fn ready_path(out: &Path, name: &str) -> PathBuf {
-    out.join(format!(".ready-{name}"))
-}
+pub use flowbound_rundir::ready_path;
 
 /// Everything a stage needs to run, resolved once at start-up: the same for
 /// a stage process and a stage thread.

@@ -1,5 +1,6 @@
 //! Shared helpers for the integration tests.
 
+use flowbound_rundir::LaunchReport;
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -80,9 +81,8 @@ pub fn wait_for<T>(secs: f64, mut f: impl FnMut() -> Option<T>) -> Option<T> {
 }
 
 /// The run's `report.json`.
-pub fn report(dir: &std::path::Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(dir.join("report.json")).expect("report.json written");
-    serde_json::from_str(&text).unwrap()
+pub fn report(dir: &std::path::Path) -> LaunchReport {
+    LaunchReport::read(dir).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// Files in /dev/shm and /tmp/iceoryx2 left for `prefix`.
@@ -117,10 +117,10 @@ pub fn trace(dir: &std::path::Path) -> Vec<TraceRow> {
 }
 
 /// The run removed all of its shared memory.
-pub fn assert_clean(r: &serde_json::Value) {
-    let prefix = r["prefix"].as_str().unwrap();
+pub fn assert_clean(r: &LaunchReport) {
+    let prefix = &r.prefix;
     assert!(!prefix.is_empty());
-    assert_eq!(r["shm_left"], 0);
+    assert_eq!(r.shm_left, 0);
     assert!(
         shm_left(prefix).is_empty(),
         "shared memory left: {:?}",
@@ -276,9 +276,9 @@ pub fn assert_equal_before(rows: &[TraceRow], reference: &[TraceRow], until: Opt
 pub fn assert_matches_simulation(
     rows: &[TraceRow],
     reference: &[TraceRow],
-    report: &serde_json::Value,
+    report: &LaunchReport,
 ) -> usize {
-    let first_miss = report["first_missed_tick"].as_u64();
+    let first_miss = report.first_missed_tick;
     let n = assert_equal_before(rows, reference, first_miss);
     if first_miss.is_none() {
         assert_eq!(

@@ -29,7 +29,6 @@ use flowbound_model::config::{Config, ZenohConfig};
 use flowbound_model::units::{lpm_to_m3s, m3s_to_lpm};
 use flowbound_record::json::{self, JsonValue};
 use flowbound_runtime::ports::{SendStats, StampedSender};
-use serde::Serialize;
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
 use zenoh::pubsub::Publisher;
@@ -41,7 +40,8 @@ use crate::keys;
 use crate::session::Network;
 use crate::status::{DeadlineTracker, RunState, Status, TopicLatency, finite};
 
-use flowbound_runtime::launch::{REMOTE_STOP_FILE, ZENOH_BRIDGE_NAME as NAME, ZENOH_BRIDGE_REPORT};
+use flowbound_rundir::{REMOTE_STOP_FILE, ZENOH_BRIDGE_REPORT};
+use flowbound_runtime::launch::ZENOH_BRIDGE_NAME as NAME;
 
 /// A subscriber's handler: the payload and its arrival time (monotonic ns).
 type OnSample = dyn Fn(&[u8], u64) + Send + Sync;
@@ -67,39 +67,7 @@ pub struct BridgeOptions {
     pub supervisor: Option<u32>,
 }
 
-/// The bridge's report ([`ZENOH_BRIDGE_REPORT`] in the run folder), written
-/// when it stops; the launcher folds it into `report.json`.
-#[derive(Debug, Clone, Default, Serialize, serde::Deserialize, PartialEq)]
-pub struct BridgeReport {
-    /// The run name in keys.
-    pub run_name: String,
-    /// Endpoints listened on.
-    pub listen: Vec<String>,
-    /// Endpoints connected to.
-    pub connect: Vec<String>,
-    /// Messages published per topic.
-    pub published: std::collections::BTreeMap<String, u64>,
-    /// What the remote-input guard saw.
-    pub remote_input: InputCounts,
-    /// Supply limits forwarded into the stack.
-    pub limits_forwarded: u64,
-    /// The last one, l/min.
-    pub last_remote_limit_lpm: Option<f64>,
-    /// Whether a remote stop request was delivered to the launcher.
-    pub stop_requested: bool,
-    /// Missed deadlines seen from the headers.
-    pub missed_deadlines: u64,
-    /// Sensor frames seen.
-    pub frames: u64,
-    /// CPU time of the bridge process (all its threads, Zenoh's too), s.
-    pub cpu_s: f64,
-    /// Wall time, s.
-    pub wall_s: f64,
-    /// `cpu_s / wall_s`, % of one core.
-    pub cpu_percent_of_one_core: f64,
-    /// Why it stopped.
-    pub ended: String,
-}
+pub use flowbound_rundir::BridgeReport;
 
 /// The remote stop request's file in the run folder, for the launcher's
 /// report (the request itself is the SIGINT).

@@ -8,7 +8,7 @@
 //! configured schedule and the live limit, so an accepted remote limit can
 //! only ever lower the supply, never raise it.
 
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 /// Largest payload looked at, bytes; anything longer is malformed.
 pub const MAX_PAYLOAD: usize = 1024;
@@ -29,45 +29,17 @@ pub enum Rejection {
     RateLimited,
 }
 
-/// What the guard saw, message by message.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct InputCounts {
-    /// Supply limits accepted and forwarded to the stack.
-    pub limits_accepted: u64,
-    /// Stop requests accepted.
-    pub stops_accepted: u64,
-    /// Dropped: not the documented JSON.
-    pub malformed: u64,
-    /// Dropped: a NaN or infinite limit.
-    pub non_finite: u64,
-    /// Dropped: a negative limit.
-    pub negative: u64,
-    /// Dropped: above the configured pump limit.
-    pub above_pump_limit: u64,
-    /// Dropped: over the rate limit.
-    pub rate_limited: u64,
-}
+pub use flowbound_rundir::InputCounts;
 
-impl InputCounts {
-    /// Messages dropped, for any reason.
-    pub fn rejected(&self) -> u64 {
-        self.malformed + self.non_finite + self.negative + self.above_pump_limit + self.rate_limited
-    }
-
-    /// Messages looked at.
-    pub fn received(&self) -> u64 {
-        self.limits_accepted + self.stops_accepted + self.rejected()
-    }
-
-    fn count(&mut self, r: Rejection) {
-        *match r {
-            Rejection::Malformed => &mut self.malformed,
-            Rejection::NonFinite => &mut self.non_finite,
-            Rejection::Negative => &mut self.negative,
-            Rejection::AbovePumpLimit => &mut self.above_pump_limit,
-            Rejection::RateLimited => &mut self.rate_limited,
-        } += 1;
-    }
+/// Counts a dropped message under its reason.
+fn count(counts: &mut InputCounts, r: Rejection) {
+    *match r {
+        Rejection::Malformed => &mut counts.malformed,
+        Rejection::NonFinite => &mut counts.non_finite,
+        Rejection::Negative => &mut counts.negative,
+        Rejection::AbovePumpLimit => &mut counts.above_pump_limit,
+        Rejection::RateLimited => &mut counts.rate_limited,
+    } += 1;
 }
 
 /// A token bucket: `rate_hz` messages a second, bursts of up to one
@@ -204,7 +176,7 @@ impl InputGuard {
         });
         match r {
             Ok(_) => self.counts.limits_accepted += 1,
-            Err(e) => self.counts.count(e),
+            Err(e) => count(&mut self.counts, e),
         }
         r
     }
@@ -221,7 +193,7 @@ impl InputGuard {
         });
         match &r {
             Ok(_) => self.counts.stops_accepted += 1,
-            Err(e) => self.counts.count(*e),
+            Err(e) => count(&mut self.counts, *e),
         }
         r
     }
