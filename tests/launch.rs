@@ -221,15 +221,8 @@ fn kill_mid_run(stage: &str, dir: &TempDir) -> (std::process::Output, std::path:
         .spawn()
         .unwrap();
     let out_s = out.to_str().unwrap().to_string();
-    // Running: the plant is up and rows are being recorded.
-    wait_for(20.0, || {
-        let ok = !find_processes(&["stage plant ", &out_s]).is_empty()
-            && std::fs::metadata(out.join("valve_commands.csv"))
-                .map(|m| m.len() > 20_000)
-                .unwrap_or(false);
-        ok.then_some(())
-    })
-    .expect("the stack runs");
+    // Running: rows are being recorded.
+    crate::common::wait_until_recorded(&out, 250);
     let pids = find_processes(&[&format!("stage {stage} "), &out_s]);
     assert_eq!(pids.len(), 1, "one {stage} process");
     // SAFETY: sending SIGKILL to a process of this test.

@@ -117,8 +117,10 @@ fn link_drop_goes_neutral_and_recovers() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_secs(2));
+    // Long enough before the drop for its valid commands to show.
+    crate::common::wait_until_recorded(&out, 1500);
     stop(sim);
+    // The outage itself: a second without the machine.
     std::thread::sleep(std::time::Duration::from_secs(1));
     let sim = machine_sim("127.0.0.1:7311", "127.0.0.1:7310", "120");
     let o = launch.wait_with_output().unwrap();
@@ -254,7 +256,7 @@ fn junk_datagrams_are_counted_and_dropped_during_a_run() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1500));
+    crate::common::wait_until_recorded(&out, 1000);
     // Random bytes, and valid-looking datagrams cut, grown or with bits flipped.
     let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);

@@ -168,7 +168,6 @@ fn the_bridge_publishes_the_recorded_messages_and_monitor_follows_the_run_to_its
     assert_eq!(bridge.listen[0], endpoint);
     assert_eq!(bridge.remote_input.limits_accepted, 0);
     assert!(bridge.published["status"] >= 15);
-    std::thread::sleep(Duration::from_millis(200));
     remote.close();
 
     let out = dir.join("run");

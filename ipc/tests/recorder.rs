@@ -47,16 +47,20 @@ fn recorder_sees_every_message_in_order() {
         assert_eq!(recorder.wait_one(Duration::from_micros(300)).unwrap(), None);
         assert!(t0.elapsed() >= Duration::from_micros(300));
         let config = prefix.config.clone();
+        let (got_tx, got_rx) = std::sync::mpsc::channel::<()>();
         let writer = std::thread::spawn(move || {
             let node = IpcNode::new(&config, "writer").unwrap();
             let mut tx = node.sender::<JointState>().unwrap();
+            // Sent a little later, so the recorder is waiting when they come.
             std::thread::sleep(Duration::from_millis(10));
             tx.send(&state(501)).unwrap();
             tx.send(&state(502)).unwrap();
-            std::thread::sleep(Duration::from_millis(100));
+            // The publisher lives until the recorder has both.
+            got_rx.recv_timeout(Duration::from_secs(10)).unwrap();
         });
         let a = recorder.wait_one(Duration::from_secs(5)).unwrap().unwrap();
         let b = recorder.wait_one(Duration::from_secs(5)).unwrap().unwrap();
+        got_tx.send(()).unwrap();
         assert_eq!((a.header.seq, b.header.seq), (501, 502));
         writer.join().unwrap();
     }

@@ -183,16 +183,19 @@ fn wait_wakes_on_message_from_another_thread() {
     {
         let node = IpcNode::new(&prefix.config, "waiter").unwrap();
         let mut rx = node.receiver::<PathProgress>().unwrap();
+        let (got_tx, got_rx) = std::sync::mpsc::channel::<()>();
         let writer = std::thread::spawn(move || {
             let node = IpcNode::new(&config, "writer").unwrap();
             let mut tx = node.sender::<PathProgress>().unwrap();
+            // Sent a little later, so the reader is waiting when it comes.
             std::thread::sleep(Duration::from_millis(20));
             tx.send(&patterned::<PathProgress>(9)).unwrap();
-            // keep the publisher alive until the reader has the message
-            std::thread::sleep(Duration::from_millis(200));
+            // The publisher lives until the reader has the message.
+            got_rx.recv_timeout(Duration::from_secs(10)).unwrap();
         });
         let t0 = Instant::now();
         let got = rx.wait(Duration::from_secs(5)).unwrap().expect("message");
+        got_tx.send(()).unwrap();
         assert_eq!(got.header.seq, 9);
         assert!(t0.elapsed() < Duration::from_secs(4));
         writer.join().unwrap();

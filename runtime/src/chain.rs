@@ -106,8 +106,14 @@ fn count(r: &mut StageReport, outcome: &Outcome) {
 /// What one cycle of the chain published.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Published {
-    /// sensing, ik, flow, valve: whether each published this cycle.
-    pub stages: [bool; 4],
+    /// The sensing stage published its joint state.
+    pub sensing: bool,
+    /// The ik stage published its velocity demand.
+    pub ik: bool,
+    /// The flow stage published its command, progress and diagnostics.
+    pub flow: bool,
+    /// The valve stage published its valve command.
+    pub valve: bool,
 }
 
 /// Sensing, ik, flow and valve in lockstep.
@@ -160,7 +166,10 @@ impl Chain {
             .valve
             .run(limited.then_some(&command), &(state,), now_ns);
         Published {
-            stages: [sensed, demanded, limited, valved],
+            sensing: sensed,
+            ik: demanded,
+            flow: limited,
+            valve: valved,
         }
     }
 

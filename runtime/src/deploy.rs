@@ -26,13 +26,13 @@ use flowbound_stage::Stamper;
 use flowbound_stage::fault::Fault;
 use flowbound_valve::ValveStage;
 
-use crate::chain::Chain;
+use crate::chain::{Chain, Published};
 use crate::clock::monotonic_ns;
 use crate::plant_io::PlantIo;
 use crate::ports::{SendStats, StampedSender};
 use crate::runner::{
     Meter, Period, StageArgs, StageEnv, StageError, StageId, StageReport, Watchdog, hist_name,
-    open_plant_io, ready_path, run_clock, run_corruptible_stage, write_report,
+    open_plant_io, ready_path, run_clock, run_corruptible_stage, slot, write_report,
 };
 use crate::signals::StopToken;
 
@@ -197,21 +197,21 @@ impl Outlets {
     fn publish(
         &mut self,
         chain: &Chain,
-        stages: [bool; 4],
+        published: &Published,
         st: &mut SendStats,
     ) -> Result<(), StageError> {
-        if stages[0] {
+        if published.sensing {
             self.state.send_stamped(chain.state(), st)?;
         }
-        if stages[1] {
+        if published.ik {
             self.demand.send_stamped(chain.demand(), st)?;
         }
-        if stages[2] {
+        if published.flow {
             self.command.send_stamped(chain.command(), st)?;
             self.progress.send_stamped(chain.progress(), st)?;
             self.diagnostics.send_stamped(chain.diagnostics(), st)?;
         }
-        if stages[3] {
+        if published.valve {
             self.valve.send_stamped(chain.valve_command(), st)?;
         }
         for step in chain.steps() {
@@ -302,25 +302,25 @@ fn lockstep_loop(
         }
         let published = chain.cycle(&frame, start);
         let done = monotonic_ns();
-        meter.hists[2].record(done - start);
+        meter.hists[slot::CHAIN_COMPUTE].record(done - start);
         let cmd = *chain.valve_command();
-        if published.stages[3] && cmd.valid != 0 && cmd.is_finite() {
-            meter.hists[1].record(done - start);
-            io.command(&cmd, done, &mut meter.hists[3..]);
+        if published.valve && cmd.valid != 0 && cmd.is_finite() {
+            meter.hists[slot::END_TO_END].record(done - start);
+            io.command(&cmd, done, &mut meter.hists[slot::LOCKSTEP_IO..]);
             period.watchdog.accept(cmd, tick);
         }
         // The command is ready at `done`: in time if before the next boundary
         // (republishing for the recorder is not on the control path).
         period.deadline += period_ns;
         let got_in_time = done <= period.deadline;
-        outlets.publish(&chain, published.stages, &mut meter.send)?;
+        outlets.publish(&chain, &published, &mut meter.send)?;
         meter.cycle();
         if !got_in_time {
             // The cycle's command was not out by the next period boundary.
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        frame = period.end(io, &mut meter, got_in_time, 3)?;
+        frame = period.end(io, &mut meter, got_in_time, slot::LOCKSTEP_IO)?;
     }
     meter.stop_counting();
     if let Some(neutral) = chain.stop(monotonic_ns()) {

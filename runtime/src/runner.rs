@@ -213,7 +213,8 @@ pub fn rt_request(config: &Config, name: &str, rt_on: bool) -> RtRequest {
             .iter()
             .find(|x| x.name == name)
             .map(|x| (x.priority, x.cpu))
-            .unwrap_or((st.priorities[4], None)),
+            // Not configured: the valve stage's priority.
+            .unwrap_or((st.priorities[StageId::Valve.index()], None)),
     };
     let clock = name == StageId::Plant.name();
     RtRequest {
@@ -223,6 +224,27 @@ pub fn rt_request(config: &Config, name: &str, rt_on: bool) -> RtRequest {
         tight_timer_slack: clock,
         no_idle_latency: rt_on && clock,
     }
+}
+
+/// Where each histogram sits in a [`Meter`]'s `hists`: the order its names
+/// are given in. A stage loop has two; the clock has two and then its I/O's
+/// own; the lockstep thread has the clock's two, the chain's compute time,
+/// then the I/O's.
+pub(crate) mod slot {
+    /// A stage loop: its trigger's input latency.
+    pub(crate) const INPUT_LATENCY: usize = 0;
+    /// A stage loop: its compute time.
+    pub(crate) const COMPUTE: usize = 1;
+    /// The clock: its wake-up lateness.
+    pub(crate) const LOOP_LATENESS: usize = 0;
+    /// The clock: frame to valve command, end to end.
+    pub(crate) const END_TO_END: usize = 1;
+    /// The clock process: where the plant I/O's histograms start.
+    pub(crate) const CLOCK_IO: usize = 2;
+    /// The lockstep thread: the four stages' compute time.
+    pub(crate) const CHAIN_COMPUTE: usize = 2;
+    /// The lockstep thread: where the plant I/O's histograms start.
+    pub(crate) const LOCKSTEP_IO: usize = 3;
 }
 
 /// Steady-state bookkeeping of a loop.
@@ -492,7 +514,7 @@ where
     let mut out = S::Outputs::default();
     mark_ready(&env.out, &env.name)?;
     while !env.stop.is_requested() {
-        let arrival = input.next(&mut meter.hists[0], &env.stop)?;
+        let arrival = input.next(&mut meter.hists[slot::INPUT_LATENCY], &env.stop)?;
         let woke = monotonic_ns();
         S::Aux::poll(&mut aux_rx, &mut aux)?;
         let (outcome, call, trigger) = match arrival {
@@ -521,7 +543,7 @@ where
                 input.rearm(period);
             }
             injected = fault::apply(injector.as_ref(), source.tick, &mut out);
-            meter.hists[1].record(monotonic_ns().saturating_sub(woke));
+            meter.hists[slot::COMPUTE].record(monotonic_ns().saturating_sub(woke));
             S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
             meter.cycle();
         }
@@ -651,7 +673,7 @@ impl Period {
     }
 
     /// Ends the period: waits for its deadline, records the lateness
-    /// (`meter.hists[0]`), applies the watchdog's command and the overrun
+    /// (`slot::LOOP_LATENESS`), applies the watchdog's command and the overrun
     /// policy, publishes what it decided ([`PlantTick`]), and returns the
     /// next frame. `got_in_time`: the command of this tick arrived before the
     /// deadline. `io_hists`: where the I/O's own histograms start in
@@ -665,7 +687,7 @@ impl Period {
     ) -> Result<SensorFrame, IpcError> {
         io.wait_tick(self.deadline, &self.stop);
         let woke = monotonic_ns();
-        meter.hists[0].record(woke.saturating_sub(self.deadline));
+        meter.hists[slot::LOOP_LATENESS].record(woke.saturating_sub(self.deadline));
         if io.follows_remote() {
             self.deadline = woke;
         }
@@ -767,8 +789,9 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             match rx.wait_until(until) {
                 Ok(Some(cmd)) if cmd.header.tick == 0 && cmd.valid != 0 && cmd.is_finite() => {
                     let now = monotonic_ns();
-                    meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
-                    io.command(&cmd, now, &mut meter.hists[2..]);
+                    meter.hists[slot::END_TO_END]
+                        .record(now.saturating_sub(cmd.header.source_frame_ns));
+                    io.command(&cmd, now, &mut meter.hists[slot::CLOCK_IO..]);
                     watchdog.accept(cmd, 0);
                     got = true;
                     break;
@@ -803,8 +826,9 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
                 Ok(Some(cmd)) => {
                     if cmd.header.tick == tick && cmd.is_finite() && cmd.valid != 0 {
                         let now = monotonic_ns();
-                        meter.hists[1].record(now.saturating_sub(cmd.header.source_frame_ns));
-                        io.command(&cmd, now, &mut meter.hists[2..]);
+                        meter.hists[slot::END_TO_END]
+                            .record(now.saturating_sub(cmd.header.source_frame_ns));
+                        io.command(&cmd, now, &mut meter.hists[slot::CLOCK_IO..]);
                         period.watchdog.accept(cmd, tick);
                         got = true;
                     } else if !cmd.is_finite() {
@@ -820,7 +844,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        frame = period.end(io, &mut meter, got, 2)?;
+        frame = period.end(io, &mut meter, got, slot::CLOCK_IO)?;
     }
     meter.stop_counting();
     io.safe_stop(monotonic_ns());

@@ -68,6 +68,18 @@ pub fn find_processes(parts: &[&str]) -> Vec<i32> {
     pids
 }
 
+/// Waits (up to 20 s) until the launch into `out` has run `rows` cycles of
+/// its path: the recorder has written that many rows of
+/// `valve_commands.csv` (it writes in blocks, so a few more may have run).
+pub fn wait_until_recorded(out: &std::path::Path, rows: usize) {
+    wait_for(20.0, || {
+        std::fs::read(out.join("valve_commands.csv"))
+            .is_ok_and(|b| b.iter().filter(|&&c| c == b'\n').count() > rows)
+            .then_some(())
+    })
+    .expect("the launch records its run");
+}
+
 /// Waits up to `secs` for `f` to return `Some`.
 pub fn wait_for<T>(secs: f64, mut f: impl FnMut() -> Option<T>) -> Option<T> {
     let start = std::time::Instant::now();
