@@ -73,8 +73,9 @@ impl StopToken {
     /// dies, however it dies — SIGKILL included: the kernel sends this
     /// process SIGTERM the moment its parent exits (`PR_SET_PDEATHSIG`),
     /// which runs the normal clean stop (safe outputs, reports) through the
-    /// process's token. If the supervisor is already gone when this is
-    /// called, the stop is requested at once.
+    /// process's token — so call it on that one ([`StopToken::process`]).
+    /// If the supervisor is already gone when this is called, the stop is
+    /// requested at once.
     pub fn watch_supervisor(&self, pid: u32) {
         self.0.supervisor.store(pid as i32, Ordering::SeqCst);
         // SAFETY: prctl with integer arguments.
