@@ -315,3 +315,72 @@ impl InputCounts {
         self.limits_accepted + self.stops_accepted + self.rejected()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_report_reads_back_as_written_and_a_bad_file_is_named() {
+        let dir = std::env::temp_dir().join(format!("flowbound-rundir-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut report = LaunchReport {
+            cycles: 20_905,
+            missed_deadlines: 3,
+            first_missed_tick: Some(17),
+            completed: true,
+            completion_time_s: 20.95,
+            trace_rows: 20_905,
+            peak_commanded_lpm: 120.0,
+            max_err_mm: 5.3,
+            histograms: BTreeMap::new(),
+            stages: BTreeMap::new(),
+            stages_cpu_s: 3.7,
+            launcher_cpu_s: 1.1,
+            wall_s: 21.1,
+            cpu_percent_of_one_core: 22.7,
+            failure: None,
+            stopped_by_signal: None,
+            deployment: "processes".into(),
+            skipped_periods: 0,
+            dead_runs_removed: Vec::new(),
+            missed_first_100ms: 0,
+            rt_refused: Vec::new(),
+            supply_limits: 0,
+            recorder_dropped: BTreeMap::new(),
+            recorder_cpu_s: BTreeMap::new(),
+            recorder_cpu_percent_of_one_core: 4.2,
+            live_viewer_dropped: 0,
+            live_addr: None,
+            zenoh_bridge: Some(BridgeReport {
+                run_name: "r".into(),
+                ..Default::default()
+            }),
+            zenoh_bridge_failure: None,
+            remote_stop: None,
+            prefix: "fbx_1_2_3_".into(),
+            shm_left: 0,
+        };
+        report.stages.insert(
+            "valve".into(),
+            StageReport {
+                stage: "valve".into(),
+                final_safe_output: true,
+                ..Default::default()
+            },
+        );
+        let json = serde_json::to_string_pretty(&report).unwrap();
+        std::fs::write(dir.join(LAUNCH_REPORT), &json).unwrap();
+        assert_eq!(LaunchReport::read(&dir).unwrap(), report);
+        // Not a launch report: the error names the file and the problem.
+        std::fs::write(dir.join(LAUNCH_REPORT), "{\"cycles\": \"many\"}").unwrap();
+        let err = LaunchReport::read(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains("report.json") && err.contains("line 1"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+        let err = LaunchReport::read(&dir).unwrap_err();
+        assert!(matches!(err, ReadError::Io { .. }), "{err}");
+    }
+}
