@@ -7,7 +7,7 @@
 //!   over iceoryx2 for the recorder and any extra stages. The end-to-end
 //!   latency is the sum of the stages' compute.
 //!
-//! The `flowbound-stack` binary runs either under the launcher's supervision;
+//! `flowbound stage stack` runs either under the launcher's supervision;
 //! the five-process deployment needs neither (each stage binary is its own
 //! process).
 
@@ -350,7 +350,7 @@ fn lockstep_loop(
     meter.finish(&env.out, &env.stop)
 }
 
-/// Command-line arguments of `flowbound-stack`.
+/// Command-line arguments of `flowbound stage stack`.
 #[derive(Debug, Clone, clap::Parser)]
 pub struct StackArgs {
     /// `threads` or `lockstep`.

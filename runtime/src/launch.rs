@@ -1,6 +1,6 @@
 //! `flowbound launch`: the launcher and supervisor. It removes what dead runs
 //! left in shared memory, starts the stack in the configured deployment (five
-//! stage processes, or one `flowbound-stack` process running threads or one
+//! stage processes, or one `flowbound stage stack` process running threads or one
 //! lockstep thread) plus any `[[stack.stage]]` extras under a fresh iceoryx2
 //! prefix, starts the clock once every stage is connected, records the
 //! trace, shows progress, stops everything cleanly (at the end of the path,

@@ -58,7 +58,7 @@ impl StageId {
         StageId::Valve,
     ];
 
-    /// The stage's name (binary `flowbound-<name>`).
+    /// The stage's name (`flowbound stage <name>`).
     pub fn name(self) -> &'static str {
         match self {
             StageId::Plant => "plant",

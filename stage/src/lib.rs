@@ -117,7 +117,7 @@ pub struct BuildError(pub String);
 
 /// One control stage. See the crate documentation for the lifecycle.
 pub trait Stage: Sized {
-    /// The stage's name: binary `flowbound-<name>`, histogram and report names.
+    /// The stage's name: its process and thread names, histogram and report names.
     const NAME: &'static str;
     /// The topic whose arrival runs the stage.
     type Trigger: Topic;
