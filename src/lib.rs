@@ -15,7 +15,7 @@
 //!   lockstep, in virtual time, no IPC.
 //!
 //! The trace format and the launcher are the runtime's
-//! ([`flowbound_runtime::trace`], [`flowbound_runtime::launch`]); they are
+//! ([`flowbound_chain::trace`], [`flowbound_chain::launch`]); they are
 //! re-exported here for the command and the tests.
 #![deny(missing_docs)]
 
@@ -26,4 +26,4 @@ pub mod report;
 pub mod resim;
 pub mod simulate;
 
-pub use flowbound_runtime::{launch, trace};
+pub use flowbound_chain::{launch, trace};

@@ -118,21 +118,13 @@ static ALLOC: flowbound_runtime::alloc::CountingAlloc = flowbound_runtime::alloc
 
 /// `flowbound stage NAME ARGS…`: runs that process of the stack.
 fn stage_cmd(name: &str, args: &[std::ffi::OsString]) -> ExitCode {
-    use flowbound_runtime::{deploy, runner};
     let argv: Vec<std::ffi::OsString> = std::iter::once(format!("flowbound-{name}").into())
         .chain(args.iter().cloned())
         .collect();
+    if let Some(code) = flowbound_chain::stages::builtin_main(name, argv.clone()) {
+        return code;
+    }
     match name {
-        "plant" => runner::plant_main_from(PlantKind::Sim, argv),
-        "udp-bridge" => runner::plant_main_from(PlantKind::Udp, argv),
-        "can-bridge" => runner::plant_main_from(PlantKind::Socketcan, argv),
-        "sensing" => {
-            runner::corruptible_stage_main_from::<flowbound_sensing::SensingStage, _, _>(argv)
-        }
-        "ik" => runner::corruptible_stage_main_from::<flowbound_ik::IkStage, _, _>(argv),
-        "flow" => runner::corruptible_stage_main_from::<flowbound_flow::FlowStage, _, _>(argv),
-        "valve" => runner::corruptible_stage_main_from::<flowbound_valve::ValveStage, _, _>(argv),
-        "stack" => deploy::stack_main_from(argv),
         "zenoh-bridge" => flowbound_zenoh::cli::bridge_main_from(argv),
         // The benchmarks' baseline: the transport alone, no stage logic.
         "bare-chain" => {
@@ -327,7 +319,7 @@ fn zenoh_launch(
     args: &LaunchArgs,
     config: &Config,
     out: &Path,
-) -> Result<Option<flowbound_runtime::launch::ZenohLaunch>, UsageError> {
+) -> Result<Option<flowbound_chain::launch::ZenohLaunch>, UsageError> {
     use flowbound_model::config::check_endpoint;
     if !(config.zenoh.enabled || args.zenoh.is_some() || args.zenoh_listen.is_some()) {
         return Ok(None);
@@ -345,11 +337,11 @@ fn zenoh_launch(
         ));
     }
     let run_name = if config.zenoh.run_name.is_empty() {
-        flowbound_runtime::launch::default_run_name(out)
+        flowbound_chain::launch::default_run_name(out)
     } else {
         config.zenoh.run_name.clone()
     };
-    Ok(Some(flowbound_runtime::launch::ZenohLaunch {
+    Ok(Some(flowbound_chain::launch::ZenohLaunch {
         run_name,
         connect,
         listen,
@@ -481,8 +473,53 @@ fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::
 }
 
 fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Result<bool> {
-    use flowbound_runtime::launch::{LaunchOptions, histogram_table, launch};
-    use flowbound_runtime::runner::StageId;
+    let opts = launch_options(args, config)?;
+    let stop = flowbound_runtime::signals::install();
+    let report = flowbound_chain::launch::launch(config, config_text, &opts, &stop)?;
+    // The run's summary and plots, from the trace it wrote (`flowbound
+    // report` rebuilds the same from run.mcap).
+    let trace_path = opts.out.join("trace.csv");
+    let text = std::fs::read_to_string(&trace_path)
+        .with_context(|| format!("reading {}", trace_path.display()))?;
+    let rows = flowbound::trace::parse_csv(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", trace_path.display()))?;
+    if !rows.is_empty() {
+        let boom = config.boom();
+        let mode = if args.unscaled {
+            Mode::Unscaled
+        } else {
+            Mode::Scaled
+        };
+        let summary = simulate::summarize(&boom, mode, &rows, report.completed);
+        report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
+    }
+    let misses = flowbound::plots::Misses {
+        missed: report.missed_deadlines,
+        cycles: report.cycles,
+    };
+    report::write_latency(
+        &opts.out,
+        &format!("launch ({}): latency by percentile", report.deployment),
+        config.boom().dt_s,
+        Some(misses),
+    )?;
+    print_launch_summary(&report);
+    println!("results in {}", opts.out.display());
+    if let Some(f) = &report.failure {
+        eprintln!("flowbound: launch failed: {f}");
+        return Ok(false);
+    }
+    Ok(true)
+}
+
+/// The launcher's options from `flowbound launch`'s arguments over the
+/// configuration.
+fn launch_options(
+    args: &LaunchArgs,
+    config: &Config,
+) -> anyhow::Result<flowbound_chain::launch::LaunchOptions> {
+    use flowbound_chain::launch::LaunchOptions;
+    use flowbound_chain::stages::StageId;
     let fault = match &args.fault {
         None => None,
         Some(spec) => {
@@ -498,7 +535,7 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
     if let Some(z) = &zenoh {
         println!("Zenoh: this run is flowbound/{}/…", z.run_name);
     }
-    let opts = LaunchOptions {
+    Ok(LaunchOptions {
         zenoh,
         out,
         rt: args.rt || (config.stack.realtime && !args.no_rt),
@@ -528,37 +565,12 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
             .as_ref()
             .map(|p| p.display().to_string())
             .unwrap_or_else(|| DEFAULT_NAME.to_string()),
-    };
-    let stop = flowbound_runtime::signals::install();
-    let report = launch(config, config_text, &opts, &stop)?;
-    // The run's summary and plots, from the trace it wrote (`flowbound
-    // report` rebuilds the same from run.mcap).
-    let trace_path = opts.out.join("trace.csv");
-    let text = std::fs::read_to_string(&trace_path)
-        .with_context(|| format!("reading {}", trace_path.display()))?;
-    let rows = flowbound::trace::parse_csv(&text)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", trace_path.display()))?;
-    if !rows.is_empty() {
-        let boom = config.boom();
-        let mode = if args.unscaled {
-            Mode::Unscaled
-        } else {
-            Mode::Scaled
-        };
-        let summary = simulate::summarize(&boom, mode, &rows, report.completed);
-        report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
-    }
-    let misses = flowbound::plots::Misses {
-        missed: report.missed_deadlines,
-        cycles: report.cycles,
-    };
-    report::write_latency(
-        &opts.out,
-        &format!("launch ({}): latency by percentile", report.deployment),
-        config.boom().dt_s,
-        Some(misses),
-    )?;
-    println!("{}", histogram_table(&report));
+    })
+}
+
+/// The launch's numbers, as printed at its end.
+fn print_launch_summary(report: &flowbound_chain::launch::LaunchReport) {
+    println!("{}", flowbound_chain::launch::histogram_table(report));
     println!(
         "cycles {}  missed deadlines {}  completed {}  completion time {:.3} s  peak commanded flow {:.1} l/min  max tracking error {:.1} mm",
         report.cycles,
@@ -590,12 +602,6 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
     if let Some(f) = &report.zenoh_bridge_failure {
         eprintln!("flowbound: {f} (the run went on without it)");
     }
-    println!("results in {}", opts.out.display());
-    if let Some(f) = &report.failure {
-        eprintln!("flowbound: launch failed: {f}");
-        return Ok(false);
-    }
-    Ok(true)
 }
 
 fn plan(args: &PlanArgs, config: &Config) -> anyhow::Result<()> {

@@ -143,9 +143,17 @@ pub fn plot_run(
         return Err(PlotError::InvalidEnd { end_s });
     }
     prepare(dir)?;
-    let mut out = Vec::with_capacity(5);
+    Ok(vec![
+        run_flow(dir, label, rows)?,
+        run_tcp_speed(dir, label, rows)?,
+        run_scaling(dir, label, rows, end_s)?,
+        run_path_yz(dir, label, rows)?,
+        run_error(dir, label, rows)?,
+    ])
+}
 
-    // 1. Flow.
+/// The total-flow figure: required, delivered, commanded and the limit.
+fn run_flow(dir: &Path, label: &str, rows: &[TraceRow]) -> Result<PathBuf, PlotError> {
     let path = dir.join("flow.png");
     let curves = vec![
         flow_curve(rows, "required (s_dot = 1)", RED_C, 2, |r| {
@@ -163,9 +171,11 @@ pub fn plot_run(
         &curves,
         YScale::FromZero,
     )?;
-    out.push(path);
+    Ok(path)
+}
 
-    // 2. TCP speed.
+/// The TCP-speed figure: measured against the reference.
+fn run_tcp_speed(dir: &Path, label: &str, rows: &[TraceRow]) -> Result<PathBuf, PlotError> {
     let path = dir.join("tcp_speed.png");
     let tcp_v = speeds(rows, |r| r.tcp);
     let ref_v = speeds(rows, |r| r.reference);
@@ -182,9 +192,16 @@ pub fn plot_run(
         &curves,
         YScale::FromZero,
     )?;
-    out.push(path);
+    Ok(path)
+}
 
-    // 3. Scaling.
+/// The scaling figure: `s_dot` and the normalized path parameter.
+fn run_scaling(
+    dir: &Path,
+    label: &str,
+    rows: &[TraceRow],
+    end_s: f64,
+) -> Result<PathBuf, PlotError> {
     let path = dir.join("scaling.png");
     let s_dot: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.s_dot)).collect();
     let s_norm: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.s / end_s)).collect();
@@ -218,9 +235,11 @@ pub fn plot_run(
         &curves,
         YScale::Unit,
     )?;
-    out.push(path);
+    Ok(path)
+}
 
-    // 4. Path in the y–z plane.
+/// The TCP path against the reference in the y–z plane.
+fn run_path_yz(dir: &Path, label: &str, rows: &[TraceRow]) -> Result<PathBuf, PlotError> {
     let path = dir.join("path_yz.png");
     let curves = vec![
         Curve::new(
@@ -243,9 +262,11 @@ pub fn plot_run(
         &format!("{label}: TCP path in the y–z plane"),
         &curves,
     )?;
-    out.push(path);
+    Ok(path)
+}
 
-    // 5. Tracking error.
+/// The tracking-error figure.
+fn run_error(dir: &Path, label: &str, rows: &[TraceRow]) -> Result<PathBuf, PlotError> {
     let path = dir.join("error.png");
     let err: Vec<(f64, f64)> = rows.iter().map(|r| (r.t_s, r.err_mm)).collect();
     let curves = vec![
@@ -265,9 +286,7 @@ pub fn plot_run(
         &curves,
         YScale::FromZero,
     )?;
-    out.push(path);
-
-    Ok(out)
+    Ok(path)
 }
 
 /// Writes the figures comparing a scaled and an unscaled run of the same path
@@ -1174,6 +1193,73 @@ fn distribution(hist: &hdrhistogram::Histogram<u64>) -> Vec<(f64, f64)> {
     pts
 }
 
+/// `Some(k)` when `v` is the whole number `k`.
+fn integral(v: f64) -> Option<i32> {
+    ((v - v.round()).abs() < 1e-6).then(|| v.round() as i32)
+}
+
+/// The latency figure's x labels: at x = k, the percentile 1 − 10⁻ᵏ.
+fn percentile_label(v: &f64) -> String {
+    match integral(*v) {
+        Some(0) => "0%".to_string(),
+        Some(k) if k > 0 => {
+            let pct = 100.0 * (1.0 - 10f64.powi(-k));
+            format!("{pct:.prec$}%", prec = (k - 2).max(0) as usize)
+        }
+        _ => String::new(),
+    }
+}
+
+/// The latency figure's y labels: at y = k, 10ᵏ µs.
+fn log_us_label(v: &f64) -> String {
+    match integral(*v) {
+        Some(k) if k < 0 => format!("{:.prec$}", 10f64.powi(k), prec = (-k) as usize),
+        Some(k) => format!("{:.0}", 10f64.powi(k)),
+        None => String::new(),
+    }
+}
+
+/// The colour, width and dash of each latency histogram's curve: the loop's
+/// own two stand out, a stage's compute (solid) and input latency (dashed)
+/// share its colour, an extra stage gets the next free one.
+#[derive(Default)]
+struct LatencyStyle {
+    extra_stages: Vec<(String, RGBColor)>,
+}
+
+impl LatencyStyle {
+    fn of(&mut self, name: &str) -> (RGBColor, u32, Line) {
+        let stage = name
+            .strip_prefix("compute_")
+            .or_else(|| name.strip_prefix("input_latency_"));
+        match (name, stage) {
+            ("end_to_end", _) => (DARK_C, 3, Line::Solid),
+            ("loop_lateness", _) => (RED_C, 3, Line::Solid),
+            (_, Some(stage)) => {
+                let line = if name.starts_with("compute_") {
+                    Line::Solid
+                } else {
+                    Line::Dashed
+                };
+                (self.stage_color(stage), 2, line)
+            }
+            _ => (GRAY_C, 2, Line::Solid),
+        }
+    }
+
+    fn stage_color(&mut self, stage: &str) -> RGBColor {
+        if let Some((_, c)) = STAGE_COLORS.iter().find(|(s, _)| *s == stage) {
+            return *c;
+        }
+        if let Some((_, c)) = self.extra_stages.iter().find(|(s, _)| s == stage) {
+            return *c;
+        }
+        let c = OTHER_COLORS[self.extra_stages.len() % OTHER_COLORS.len()];
+        self.extra_stages.push((stage.to_string(), c));
+        c
+    }
+}
+
 /// `latency.png`: every histogram's percentile distribution on log axes, as
 /// HdrHistogram's plotter draws it (x: percentile, 0 % … 99.999 %; y: µs),
 /// with the control period and, on it, the percentile beyond which commands
@@ -1199,50 +1285,19 @@ pub fn plot_latency(
         prepare(dir)?;
     }
     let period_us = period_s * 1e6;
-    let mut others = OTHER_COLORS.iter().cycle();
-    let mut other_stage: Vec<(String, RGBColor)> = Vec::new();
-    let mut curves: Vec<Curve> = Vec::new();
-    for (name, hist) in &hists {
-        let stage = name
-            .strip_prefix("compute_")
-            .or_else(|| name.strip_prefix("input_latency_"));
-        let (color, width, line) = match (name.as_str(), stage) {
-            ("end_to_end", _) => (DARK_C, 3, Line::Solid),
-            ("loop_lateness", _) => (RED_C, 3, Line::Solid),
-            (_, Some(stage)) => {
-                let color = STAGE_COLORS
-                    .iter()
-                    .find(|(s, _)| *s == stage)
-                    .map(|(_, c)| *c)
-                    .or_else(|| {
-                        other_stage
-                            .iter()
-                            .find(|(s, _)| s == stage)
-                            .map(|(_, c)| *c)
-                    })
-                    .unwrap_or_else(|| {
-                        let c = *others.next().expect("cycle");
-                        other_stage.push((stage.to_string(), c));
-                        c
-                    });
-                let line = if name.starts_with("compute_") {
-                    Line::Solid
-                } else {
-                    Line::Dashed
-                };
-                (color, 2, line)
-            }
-            _ => (GRAY_C, 2, Line::Solid),
-        };
-        let us = |q: f64| hist.value_at_quantile(q) as f64 / 1e3;
-        curves.push(
+    let mut style = LatencyStyle::default();
+    let mut curves: Vec<Curve> = hists
+        .iter()
+        .map(|(name, hist)| {
+            let (color, width, line) = style.of(name);
+            let us = |q: f64| hist.value_at_quantile(q) as f64 / 1e3;
             Curve::new(name, color, width, line, vec![distribution(hist)]).note(Some(format!(
                 "p99 {:.1} µs, max {:.1} µs",
                 us(0.99),
                 hist.max() as f64 / 1e3
-            ))),
-        );
-    }
+            )))
+        })
+        .collect();
     let Some(((_, x_hi), (y_lo, y_hi))) = bounds(&curves) else {
         return Err(PlotError::Draw {
             path: path.to_path_buf(),
@@ -1279,28 +1334,14 @@ pub fn plot_latency(
             .x_label_area_size(px(48))
             .y_label_area_size(px(72))
             .build_cartesian_2d(0.0..x_hi, y_lo..y_hi)?;
-        let integral = |v: f64| ((v - v.round()).abs() < 1e-6).then(|| v.round() as i32);
-        let x_label = |v: &f64| match integral(*v) {
-            Some(0) => "0%".to_string(),
-            Some(k) if k > 0 => {
-                let pct = 100.0 * (1.0 - 10f64.powi(-k));
-                format!("{pct:.prec$}%", prec = (k - 2).max(0) as usize)
-            }
-            _ => String::new(),
-        };
-        let y_label = |v: &f64| match integral(*v) {
-            Some(k) if k < 0 => format!("{:.prec$}", 10f64.powi(k), prec = (-k) as usize),
-            Some(k) => format!("{:.0}", 10f64.powi(k)),
-            None => String::new(),
-        };
         chart
             .configure_mesh()
             .x_desc("percentile")
             .y_desc("latency (µs, log)")
             .x_labels(x_hi as usize + 1)
             .y_labels((y_hi - y_lo) as usize + 1)
-            .x_label_formatter(&x_label)
-            .y_label_formatter(&y_label)
+            .x_label_formatter(&percentile_label)
+            .y_label_formatter(&log_us_label)
             .label_style((FONT, px(LABEL_SIZE)))
             .axis_desc_style((FONT, px(DESC_SIZE)))
             .bold_line_style(RGBColor(215, 215, 215))

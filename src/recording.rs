@@ -24,7 +24,7 @@ use flowbound_record::mcap_in::{self, Damage, ReadError, RecordedMessage, Record
 use crate::report::{self, ReportError};
 use crate::simulate::{self, Summary};
 use crate::trace::TraceRow;
-use flowbound_runtime::launch::LaunchReport;
+use flowbound_chain::launch::LaunchReport;
 
 /// A recording that cannot be reported on or replayed.
 #[derive(Debug, thiserror::Error)]

@@ -27,6 +27,7 @@ use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 use std::path::{Path, PathBuf};
 
+use flowbound_chain::plant_io::SimIo;
 use flowbound_flow::FlowStage;
 use flowbound_ik::IkStage;
 use flowbound_messages::{
@@ -39,7 +40,7 @@ use flowbound_record::channels::RunMeta;
 use flowbound_record::json::{self, JsonValue};
 use flowbound_record::mcap_in::{self, Damage, ReadError};
 use flowbound_record::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
-use flowbound_runtime::plant_io::{PlantIo, SimIo};
+use flowbound_runtime::plant_io::PlantIo;
 use flowbound_sensing::SensingStage;
 use flowbound_stage::fault::{self, Corruptible};
 use flowbound_stage::{Outcome, Stage, StageContext, StampAll, Stamper};

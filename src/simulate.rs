@@ -7,16 +7,16 @@
 //! a multi-process run with no missed deadline reproduces this one value for
 //! value.
 
+use flowbound_chain::chain::Chain;
 use flowbound_flow::Mode;
 use flowbound_messages::{JOINTS, SensorFrame};
 use flowbound_model::config::{Boom, Config};
 use flowbound_plant::PlantSim;
-use flowbound_runtime::chain::Chain;
 use flowbound_stage::{StageContext, Stamper};
 use serde::Serialize;
 
+use flowbound_chain::trace::TraceRow;
 use flowbound_record::channels::Cycle;
-use flowbound_runtime::trace::TraceRow;
 
 /// A run stops without completing after this many times the nominal path time.
 pub const TIMEOUT_FACTOR: f64 = 4.0;

@@ -74,6 +74,8 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
         .filter(|c| c.2 == 1)
         .map(|c| (c.0, c.1))
         .collect();
+    // The limits in the order the guard published them: (tick, ns, l/min).
+    let published: Vec<(u64, u64, f64)> = limits.iter().map(|(t, (ns, l))| (*t, *ns, *l)).collect();
     let configured = 120.0;
     let rows = trace(&out);
     let mut checked = 0;
@@ -85,24 +87,26 @@ fn pressure_guard_drives_the_pump_limit_live_within_3_periods() {
             continue;
         };
         // The newest limit the guard had published by then …
-        let Some((&newest, _)) = limits.iter().rev().find(|(_, (ns, _))| *ns <= decided_ns) else {
+        let Some(newest) = published.iter().rposition(|(_, ns, _)| *ns <= decided_ns) else {
             continue;
         };
-        // … is followed within 3 periods: the limit in force is one the guard
-        // published no more than 3 periods before it.
-        let recent = (newest.saturating_sub(3)..=newest)
-            .filter_map(|k| limits.get(&k))
-            .any(|(_, l)| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9)
+        // … is followed within 3 periods: the limit in force is one of the
+        // guard's last 4 before it. Periods, not tick numbers: after a stall
+        // the clock skips ticks (`overrun = "skip"`), and no frame, no limit,
+        // exists for them.
+        let window = &published[newest.saturating_sub(3)..=newest];
+        let recent = window
+            .iter()
+            .any(|(_, _, l)| (l.min(configured) - row.pump_limit_lpm).abs() < 1e-9)
             // In the path's first periods the flow stage may decide before
             // the guard's first limit has come: the configured one holds.
             || (newest < 3 && (row.pump_limit_lpm - configured).abs() < 1e-9);
         assert!(
             recent,
-            "tick {}: limit {} is none of those published at ticks {}..={}",
+            "tick {}: limit {} is none of those published at ticks {:?}",
             row.tick,
             row.pump_limit_lpm,
-            newest.saturating_sub(3),
-            newest
+            window.iter().map(|(t, _, _)| *t).collect::<Vec<_>>()
         );
         checked += 1;
     }

@@ -11,22 +11,22 @@ use crate::common::{
 use flowbound_messages::StepCall;
 
 #[test]
-fn launch_reproduces_the_offline_simulation() {
+fn reproduces_the_offline_simulation_in_processes() {
     assert_reproduces("processes");
 }
 
 #[test]
-fn threads_deployment_reproduces_the_offline_simulation() {
+fn reproduces_the_offline_simulation_in_threads() {
     assert_reproduces("threads");
 }
 
 #[test]
-fn lockstep_deployment_reproduces_the_offline_simulation() {
+fn reproduces_the_offline_simulation_in_lockstep() {
     assert_reproduces("lockstep");
 }
 
 #[test]
-fn lookahead_scaling_in_the_stack_reproduces_the_offline_simulation() {
+fn reproduces_the_offline_simulation_with_lookahead_scaling() {
     assert_reproduces_with(
         "processes",
         Some((
@@ -44,7 +44,8 @@ fn assert_reproduces(deployment: &str) {
 
 /// As [`assert_reproduces`], with one line of the default config replaced.
 fn assert_reproduces_with(deployment: &str, change: Option<(&str, &str)>) {
-    let _serial = serial();
+    // Checked by resim and per-row bounds only: one other such run may share the host.
+    let _paired = crate::common::paired();
     let dir = TempDir::new(&format!("equiv-{deployment}"));
     let sim = dir.join("sim");
     let config = dir.join("config.toml");

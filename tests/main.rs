@@ -15,6 +15,7 @@ mod lookahead;
 mod recording;
 mod resim;
 mod simulate;
+mod toy_chain;
 mod udp;
 mod unprivileged;
 mod zenoh;

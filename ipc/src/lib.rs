@@ -783,6 +783,28 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
         Ok(msg)
     }
 
+    /// Takes every pending message in order (as [`Receiver::next`]) and
+    /// hands each to `f` with whether it belongs to the path (`false` for
+    /// the warm-up before it,
+    /// [`Header::is_warmup`](flowbound_messages::Header::is_warmup)). Never
+    /// blocks; no allocation.
+    pub fn drain(&mut self, mut f: impl FnMut(T, bool)) -> Result<(), IpcError> {
+        while let Some(m) = self.next()? {
+            let on_path = !m.header().is_warmup();
+            f(m, on_path);
+        }
+        Ok(())
+    }
+
+    /// [`Receiver::drain`] for the path's messages only.
+    pub fn drain_path(&mut self, mut f: impl FnMut(T)) -> Result<(), IpcError> {
+        self.drain(|m, on_path| {
+            if on_path {
+                f(m)
+            }
+        })
+    }
+
     /// Blocks until a message is pending or `timeout` has passed; returns the
     /// oldest pending message (as [`Receiver::next`]), or `None` on timeout.
     /// Same resolution and signal behaviour as [`Receiver::wait`].

@@ -415,6 +415,28 @@ pub struct StackConfig {
     pub stage: Vec<ExtraStage>,
 }
 
+impl StackConfig {
+    /// The stages `priorities` and `cpus` list, in their order.
+    pub const BUILT_IN_ORDER: [&'static str; 5] = ["plant", "sensing", "ik", "flow", "valve"];
+
+    /// The SCHED_FIFO priority and CPU of stage `name`: a built-in stage's
+    /// from `priorities` and `cpus`, an extra stage's from its
+    /// `[[stack.stage]]`; any other stage gets the valve stage's priority
+    /// and no CPU.
+    pub fn priority_and_cpu(&self, name: &str) -> (i32, Option<usize>) {
+        let valve = Self::BUILT_IN_ORDER.len() - 1;
+        match Self::BUILT_IN_ORDER.iter().position(|n| *n == name) {
+            Some(i) => (self.priorities[i], self.cpus.get(i).copied()),
+            None => self
+                .stage
+                .iter()
+                .find(|x| x.name == name)
+                .map(|x| (x.priority, x.cpu))
+                .unwrap_or((self.priorities[valve], None)),
+        }
+    }
+}
+
 impl Default for StackConfig {
     fn default() -> Self {
         StackConfig {

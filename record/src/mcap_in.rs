@@ -138,15 +138,7 @@ pub fn visit(
     wanted: &dyn Fn(&LiveChannel) -> bool,
     on_message: &mut OnMessage<'_>,
 ) -> Result<Recording, ReadError> {
-    let buf = std::fs::read(path).map_err(|source| ReadError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    if !buf.starts_with(mcap::MAGIC) {
-        return Err(ReadError::NotMcap {
-            path: path.to_path_buf(),
-        });
-    }
+    let buf = read_mcap_bytes(path)?;
     let mut rec = Recording::default();
     let mut schemas: BTreeMap<u16, (String, String, String)> = BTreeMap::new();
     let mut dctx = None;
@@ -168,29 +160,13 @@ pub fn visit(
         last_log_time_ns: seen.1,
     };
     loop {
-        if off == buf.len() {
-            rec.damage = Some(damage(seen, off, "the file ends without a footer".into()));
-            break;
-        }
-        if buf.len() - off < 9 {
-            rec.damage = Some(damage(seen, off, "a record header is cut off".into()));
-            break;
-        }
-        let op = buf[off];
-        let len = u64::from_le_bytes(buf[off + 1..off + 9].try_into().expect("8 bytes"));
-        let body_start = off + 9;
-        if len > (buf.len() - body_start) as u64 {
-            rec.damage = Some(damage(
-                seen,
-                off,
-                format!(
-                    "a record (opcode 0x{op:02x}) of {len} bytes is cut off after {} bytes",
-                    buf.len() - body_start
-                ),
-            ));
-            break;
-        }
-        let body = &buf[body_start..body_start + len as usize];
+        let (op, body, next) = match record_at(&buf, off) {
+            Ok(r) => r,
+            Err(problem) => {
+                rec.damage = Some(damage(seen, off, problem));
+                break;
+            }
+        };
         let parsed = match mcap::read::parse_record(op, body) {
             Ok(r) => r,
             Err(e) => {
@@ -198,7 +174,6 @@ pub fn visit(
                 break;
             }
         };
-        let next = body_start + len as usize;
         match parsed {
             McapRecord::Footer(_) => {
                 rec.complete = buf[next..].starts_with(mcap::MAGIC);
@@ -251,6 +226,43 @@ pub fn visit(
         off = next;
     }
     Ok(rec)
+}
+
+/// The bytes of the MCAP file `path`: an error unless it starts with the
+/// MCAP magic.
+fn read_mcap_bytes(path: &Path) -> Result<Vec<u8>, ReadError> {
+    let buf = std::fs::read(path).map_err(|source| ReadError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    if !buf.starts_with(mcap::MAGIC) {
+        return Err(ReadError::NotMcap {
+            path: path.to_path_buf(),
+        });
+    }
+    Ok(buf)
+}
+
+/// The record at `off`: its opcode, its body and where the next one
+/// starts; or what is wrong with it (the file ends, the record is cut off).
+fn record_at(buf: &[u8], off: usize) -> Result<(u8, &[u8], usize), String> {
+    if off == buf.len() {
+        return Err("the file ends without a footer".into());
+    }
+    if buf.len() - off < 9 {
+        return Err("a record header is cut off".into());
+    }
+    let op = buf[off];
+    let len = u64::from_le_bytes(buf[off + 1..off + 9].try_into().expect("8 bytes"));
+    let body_start = off + 9;
+    if len > (buf.len() - body_start) as u64 {
+        return Err(format!(
+            "a record (opcode 0x{op:02x}) of {len} bytes is cut off after {} bytes",
+            buf.len() - body_start
+        ));
+    }
+    let next = body_start + len as usize;
+    Ok((op, &buf[body_start..next], next))
 }
 
 /// The channels of the message index records that start at `off` (those

@@ -24,6 +24,8 @@ pub const RECORDING: &str = "run.mcap";
 pub const TRACE: &str = "trace.csv";
 /// The Zenoh bridge's report.
 pub const ZENOH_BRIDGE_REPORT: &str = "zenoh-bridge.json";
+/// The Zenoh bridge's name in the run (its ready marker, events, report).
+pub const ZENOH_BRIDGE_NAME: &str = "zenoh";
 /// Where the Zenoh bridge leaves a remote stop request's reason for the
 /// launcher's report (the request itself reaches the launcher as SIGINT).
 pub const REMOTE_STOP_FILE: &str = "remote-stop.json";

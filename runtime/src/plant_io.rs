@@ -1,11 +1,11 @@
-//! The boom side of the clock: one trait for the simulator and the real-I/O
-//! bridges, so nothing downstream of the first stage can tell which one runs.
+//! The machine side of the clock: one trait for a simulator and any real-I/O
+//! bridge, so nothing downstream of the first stage can tell which one runs.
+//! The clock's protocol is the runtime's one contract with a chain: it
+//! publishes a [`SensorFrame`] each period and applies the [`ValveCommand`]
+//! that comes back.
 
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
-use flowbound_model::config::{Boom, Config};
-use flowbound_plant::PlantSim;
 
-use crate::error::StageError;
 use crate::hist::LatencyHistogram;
 
 /// The first stage's side toward the boom: the simulator or a real-I/O
@@ -58,53 +58,5 @@ pub trait PlantIo {
     /// Counters for the report (drops, timeouts, …).
     fn counters(&self) -> Vec<(String, u64)> {
         Vec::new()
-    }
-}
-
-/// The simulated boom.
-pub struct SimIo {
-    plant: PlantSim,
-}
-
-impl SimIo {
-    /// The simulator at the path's start pose.
-    pub fn new(config: &Config, boom: &Boom) -> Result<Self, StageError> {
-        let q0 = flowbound_ik::start_pose(boom, &config.ik)
-            .map_err(|e| StageError::Setup(e.to_string()))?;
-        Ok(SimIo {
-            plant: PlantSim::new(config, boom, q0),
-        })
-    }
-
-    /// The simulator (for inspection).
-    pub fn plant(&self) -> &PlantSim {
-        &self.plant
-    }
-}
-
-impl PlantIo for SimIo {
-    fn first_frame(&mut self, _now_ns: u64) -> SensorFrame {
-        self.plant.frame()
-    }
-    fn hold_frame(&mut self, _now_ns: u64) -> SensorFrame {
-        // At rest: not stepped, so the path starts from the same state as
-        // the offline simulation.
-        self.plant.frame()
-    }
-    fn next_frame(
-        &mut self,
-        command: &ValveCommand,
-        _now_ns: u64,
-        _hists: &mut [LatencyHistogram],
-    ) -> SensorFrame {
-        self.plant.step(command)
-    }
-    fn skip_periods(&mut self, command: &ValveCommand, periods: u64) {
-        for _ in 0..periods {
-            self.plant.step(command);
-        }
-    }
-    fn safe_stop(&mut self, _now_ns: u64) {
-        // The simulated spools get neutral at the next step; there is none.
     }
 }

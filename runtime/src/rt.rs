@@ -23,6 +23,19 @@ pub struct RtRequest {
     pub no_idle_latency: bool,
 }
 
+impl RtRequest {
+    /// The request for a loop that owns the period (the clock, the lockstep
+    /// thread): a 1 ns timer slack, and, when real time is on, no idle-state
+    /// wake-up latency.
+    pub fn for_clock(self) -> Self {
+        RtRequest {
+            tight_timer_slack: true,
+            no_idle_latency: self.fifo_priority.is_some(),
+            ..self
+        }
+    }
+}
+
 /// Keeps the real-time settings that last only while a file is open.
 #[derive(Debug, Default)]
 pub struct RtGuard {

@@ -21,64 +21,17 @@ use flowbound_messages::{
     AppliedSource, Header, PlantTick, SensorFrame, StepCall, StepRecord, Topic, ValveCommand,
     WARMUP_TICK,
 };
-use flowbound_model::config::{Config, Overrun, PlantKind};
+use flowbound_model::config::{Config, Overrun};
 use flowbound_stage::fault::{self, Corruptible, Fault, Injector};
 use flowbound_stage::{InputFault, Outcome, Stage, StageContext, StepLog};
 
 use crate::alloc::thread_allocations;
 use crate::clock::monotonic_ns;
 use crate::hist::LatencyHistogram;
-use crate::plant_io::{PlantIo, SimIo};
+use crate::plant_io::PlantIo;
 use crate::ports::{AuxPorts, OutPorts, Port, SendStats, StampedSender};
 use crate::rt::{self, RtRequest};
 use crate::signals::{self, StopToken};
-
-/// The five built-in stages, in the order of `[stack] priorities` and `cpus`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StageId {
-    /// The clock and the boom (simulated or real I/O).
-    Plant,
-    /// Counts to angles, FK.
-    Sensing,
-    /// Inverse kinematics.
-    Ik,
-    /// Algorithm 1.
-    Flow,
-    /// Valve control.
-    Valve,
-}
-
-impl StageId {
-    /// All built-in stages, plant first.
-    pub const ALL: [StageId; 5] = [
-        StageId::Plant,
-        StageId::Sensing,
-        StageId::Ik,
-        StageId::Flow,
-        StageId::Valve,
-    ];
-
-    /// The stage's name (`flowbound stage <name>`).
-    pub fn name(self) -> &'static str {
-        match self {
-            StageId::Plant => "plant",
-            StageId::Sensing => "sensing",
-            StageId::Ik => "ik",
-            StageId::Flow => "flow",
-            StageId::Valve => "valve",
-        }
-    }
-
-    /// Position in `[stack] priorities` and `cpus`.
-    pub fn index(self) -> usize {
-        self as usize
-    }
-
-    /// The built-in stage called `name`, if there is one.
-    pub fn from_name(name: &str) -> Option<StageId> {
-        StageId::ALL.into_iter().find(|s| s.name() == name)
-    }
-}
 
 /// Command-line arguments of every stage binary (the launcher passes them).
 #[derive(Debug, Clone, clap::Parser)]
@@ -102,9 +55,6 @@ pub struct StageArgs {
     /// keep refusals for the report, print nothing.
     #[arg(long, hide = true)]
     pub rt_quiet: bool,
-    /// Run the flow stage without scaling (the reference run).
-    #[arg(long)]
-    pub unscaled: bool,
     /// The stage's name in this run (an extra stage's `[[stack.stage]] name`).
     #[arg(long)]
     pub name: Option<String>,
@@ -116,12 +66,6 @@ pub struct StageArgs {
     /// non-finite telemetry value.
     #[arg(long, hide = true)]
     pub fault: Option<String>,
-    /// UDP bridge: local address for sensor datagrams (overrides `[udp] bind`).
-    #[arg(long)]
-    pub udp_bind: Option<std::net::SocketAddr>,
-    /// UDP bridge: where valve-command datagrams go (overrides `[udp] peer`).
-    #[arg(long)]
-    pub udp_peer: Option<std::net::SocketAddr>,
     /// The stage's own options (`[[stack.stage]] args`).
     #[arg(last = true)]
     pub stage_args: Vec<String>,
@@ -172,7 +116,6 @@ impl StageEnv {
             .clone()
             .unwrap_or_else(|| default_name.to_string());
         let mut ctx = StageContext::new(config);
-        ctx.unscaled = args.unscaled;
         ctx.args = args.stage_args.clone();
         let rt_on = args.rt || (ctx.config.stack.realtime && !args.no_rt);
         let rt = rt_request(&ctx.config, &name, rt_on);
@@ -202,27 +145,18 @@ impl StageEnv {
 }
 
 /// The real-time request of stage `name` under `config`: its priority and
-/// CPU; `rt_on` says whether real time is asked for at all (`--rt`, or
-/// `[stack] realtime` without `--no-rt`).
+/// CPU (`[stack] priorities` and `cpus` for a built-in stage, its
+/// `[[stack.stage]]` for an extra one); `rt_on` says whether real time is
+/// asked for at all (`--rt`, or `[stack] realtime` without `--no-rt`). A
+/// clock loop adds its own settings ([`RtRequest::for_clock`]).
 pub fn rt_request(config: &Config, name: &str, rt_on: bool) -> RtRequest {
-    let st = &config.stack;
-    let (priority, cpu) = match StageId::from_name(name) {
-        Some(id) => (st.priorities[id.index()], st.cpus.get(id.index()).copied()),
-        None => st
-            .stage
-            .iter()
-            .find(|x| x.name == name)
-            .map(|x| (x.priority, x.cpu))
-            // Not configured: the valve stage's priority.
-            .unwrap_or((st.priorities[StageId::Valve.index()], None)),
-    };
-    let clock = name == StageId::Plant.name();
+    let (priority, cpu) = config.stack.priority_and_cpu(name);
     RtRequest {
         fifo_priority: rt_on.then_some(priority),
         lock_memory: rt_on,
         cpu,
-        tight_timer_slack: clock,
-        no_idle_latency: rt_on && clock,
+        tight_timer_slack: false,
+        no_idle_latency: false,
     }
 }
 
@@ -285,16 +219,7 @@ impl Meter {
 
     /// Counts what the stage's policy reported.
     pub(crate) fn count(&mut self, outcome: &Outcome) {
-        match outcome.fault() {
-            None => {}
-            Some(InputFault::Missing) => self.report.missed_inputs += 1,
-            Some(InputFault::Stale) => self.report.stale_inputs += 1,
-            Some(InputFault::Mismatched) => self.report.mismatched_inputs += 1,
-            Some(InputFault::NonFinite | InputFault::Invalid) => self.report.rejected_inputs += 1,
-        }
-        if matches!(outcome, Outcome::Fallback(..)) {
-            self.report.neutral_commands += 1;
-        }
+        count_outcome(&mut self.report, outcome);
     }
 
     /// Ends the allocation count: what runs after the loop (reports) is not counted.
@@ -330,6 +255,21 @@ impl Meter {
         }
         write_report(out, &self.report)?;
         Ok(self.report)
+    }
+}
+
+/// Counts what a stage's policy reported into its report: the one place a
+/// stage loop and a lockstep slot count input faults and fallbacks.
+pub(crate) fn count_outcome(r: &mut StageReport, outcome: &Outcome) {
+    match outcome.fault() {
+        None => {}
+        Some(InputFault::Missing) => r.missed_inputs += 1,
+        Some(InputFault::Stale) => r.stale_inputs += 1,
+        Some(InputFault::Mismatched) => r.mismatched_inputs += 1,
+        Some(InputFault::NonFinite | InputFault::Invalid) => r.rejected_inputs += 1,
+    }
+    if matches!(outcome, Outcome::Fallback(..)) {
+        r.neutral_commands += 1;
     }
 }
 
@@ -444,10 +384,10 @@ fn mark_ready(out: &Path, name: &str) -> Result<(), StageError> {
     std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })
 }
 
-/// Applies the stage's real-time request to the calling thread, warning once
-/// per refused item (unless the launcher already has).
-pub(crate) fn apply_rt(env: &StageEnv) -> (Vec<String>, rt::RtGuard) {
-    let (warnings, guard) = rt::apply(&env.rt);
+/// Applies `request` (the stage's, or its clock form) to the calling
+/// thread, warning once per refused item (unless the launcher already has).
+pub(crate) fn apply_rt(env: &StageEnv, request: &RtRequest) -> (Vec<String>, rt::RtGuard) {
+    let (warnings, guard) = rt::apply(request);
     if !env.rt_quiet {
         for w in &warnings {
             eprintln!("flowbound-{}: warning: {w}", env.name);
@@ -503,7 +443,7 @@ where
     let mut tx = S::Outputs::open(&node)?;
     let mut steps = StampedSender::<StepRecord>::new(&node)?;
     let mut log = StepLog::new(&env.name);
-    let (warnings, _rt_guard) = apply_rt(env);
+    let (warnings, _rt_guard) = apply_rt(env, &env.rt);
     let names = [
         hist_name("input_latency", &env.name),
         hist_name("compute", &env.name),
@@ -746,7 +686,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let mut tx = StampedSender::<SensorFrame>::new(&node)?;
     let mut rx = node.receiver::<ValveCommand>()?;
     let ticks = StampedSender::<PlantTick>::new(&node)?;
-    let (warnings, _rt_guard) = apply_rt(env);
+    let (warnings, _rt_guard) = apply_rt(env, &env.rt.for_clock());
     let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end"];
     names.extend_from_slice(io.histogram_names());
     let mut meter = Meter::new(&env.name, &names, warnings);
@@ -774,75 +714,26 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             );
         }
     }
-    let mut frame;
-    // Start-up handshake: offer frame 0 until its valve command comes back, so
-    // the clock starts only once the whole chain is connected. Stages ignore a
-    // repeated tick, so offering it twice changes nothing.
-    let mut got = false;
-    let mut startup_send = SendStats::default();
-    while !got && !env.stop.is_requested() {
-        // A bridge's first frame stays invalid until the machine answers.
-        frame = io.first_frame(monotonic_ns());
-        tx.send_origin(&mut frame, 0, &mut startup_send)?;
-        let until = Instant::now() + Duration::from_millis(100);
-        loop {
-            match rx.wait_until(until) {
-                Ok(Some(cmd)) if cmd.header.tick == 0 && cmd.valid != 0 && cmd.is_finite() => {
-                    let now = monotonic_ns();
-                    meter.hists[slot::END_TO_END]
-                        .record(now.saturating_sub(cmd.header.source_frame_ns));
-                    io.command(&cmd, now, &mut meter.hists[slot::CLOCK_IO..]);
-                    watchdog.accept(cmd, 0);
-                    got = true;
-                    break;
-                }
-                Ok(Some(_)) => continue,
-                Ok(None) => break,
-                Err(e) if e.is_interrupted() => break,
-                Err(e) => return Err(e.into()),
-            }
-        }
-    }
+    handshake(io, (&mut tx, &mut rx), &mut meter, &mut watchdog, &env.stop)?;
     let mut period = Period::new(config, period_ns, watchdog, ticks, env.stop);
+    let mut frame = SensorFrame::default();
     let mut first = true;
-    frame = SensorFrame::default();
     while !env.stop.is_requested() {
-        if !first {
+        // Frame 0 went out in the handshake, and its command came back.
+        let got = if first {
+            first = false;
+            true
+        } else {
             tx.send_origin(&mut frame, period.tick, &mut meter.send)?;
-            got = false;
-        }
-        first = false;
+            false
+        };
         meter.cycle();
         period.deadline += period_ns;
-        let (tick, deadline) = (period.tick, period.deadline);
         // Listen for the command computed from this frame until just before the next tick.
-        while !got {
-            let now = monotonic_ns();
-            if now + guard_ns >= deadline || env.stop.is_requested() {
-                break;
-            }
-            let until = Instant::now() + Duration::from_nanos(deadline - guard_ns - now);
-            match rx.wait_until(until) {
-                Ok(Some(cmd)) => {
-                    if cmd.header.tick == tick && cmd.is_finite() && cmd.valid != 0 {
-                        let now = monotonic_ns();
-                        meter.hists[slot::END_TO_END]
-                            .record(now.saturating_sub(cmd.header.source_frame_ns));
-                        io.command(&cmd, now, &mut meter.hists[slot::CLOCK_IO..]);
-                        period.watchdog.accept(cmd, tick);
-                        got = true;
-                    } else if !cmd.is_finite() {
-                        meter.report.rejected_inputs += 1;
-                    }
-                }
-                Ok(None) => break,
-                Err(e) if e.is_interrupted() => continue,
-                Err(e) => return Err(e.into()),
-            }
-        }
+        let got = got || listen(&mut rx, &mut period, guard_ns, io, &mut meter, &env.stop)?;
         if !got {
             meter.report.missed_deadlines += 1;
-            meter.report.first_missed_tick.get_or_insert(tick);
+            meter.report.first_missed_tick.get_or_insert(period.tick);
         }
         frame = period.end(io, &mut meter, got, slot::CLOCK_IO)?;
     }
@@ -851,6 +742,105 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     meter.report.final_command_neutral = true;
     meter.report.io_counters = io.counters();
     meter.finish(&env.out, &env.stop)
+}
+
+/// A valve command the clock may apply for `tick`: computed from that
+/// tick's frame, valid, every value finite. The one test, wherever a
+/// command comes back (handshake, clock loop, lockstep thread).
+pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64) -> bool {
+    cmd.header.tick == tick && cmd.valid != 0 && cmd.is_finite()
+}
+
+/// Takes in a usable command for `tick` at `now_ns`: its end-to-end
+/// latency, the I/O's forward to the machine, the watchdog's record.
+pub(crate) fn take_command(
+    cmd: &ValveCommand,
+    tick: u64,
+    now_ns: u64,
+    io: &mut dyn PlantIo,
+    meter: &mut Meter,
+    io_hists: usize,
+    watchdog: &mut Watchdog,
+) {
+    meter.hists[slot::END_TO_END].record(now_ns.saturating_sub(cmd.header.source_frame_ns));
+    io.command(cmd, now_ns, &mut meter.hists[io_hists..]);
+    watchdog.accept(*cmd, tick);
+}
+
+/// Start-up handshake: offers frame 0 until its valve command comes back,
+/// so the clock starts only once the whole chain is connected. Stages
+/// ignore a repeated tick, so offering it twice changes nothing.
+fn handshake(
+    io: &mut dyn PlantIo,
+    (tx, rx): (&mut StampedSender<SensorFrame>, &mut Receiver<ValveCommand>),
+    meter: &mut Meter,
+    watchdog: &mut Watchdog,
+    stop: &StopToken,
+) -> Result<(), StageError> {
+    let mut send = SendStats::default();
+    while !stop.is_requested() {
+        // A bridge's first frame stays invalid until the machine answers.
+        let mut frame = io.first_frame(monotonic_ns());
+        tx.send_origin(&mut frame, 0, &mut send)?;
+        let until = Instant::now() + Duration::from_millis(100);
+        loop {
+            match rx.wait_until(until) {
+                Ok(Some(cmd)) if usable_command(&cmd, 0) => {
+                    take_command(&cmd, 0, monotonic_ns(), io, meter, slot::CLOCK_IO, watchdog);
+                    return Ok(());
+                }
+                Ok(Some(_)) => continue,
+                Ok(None) => break,
+                Err(e) if e.is_interrupted() => break,
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Listens for the command of the current period's frame until `guard_ns`
+/// before its deadline; `true` if it came (and was taken in). Non-finite
+/// commands are counted as rejected. No allocation.
+fn listen(
+    rx: &mut Receiver<ValveCommand>,
+    period: &mut Period,
+    guard_ns: u64,
+    io: &mut dyn PlantIo,
+    meter: &mut Meter,
+    stop: &StopToken,
+) -> Result<bool, StageError> {
+    let (tick, deadline) = (period.tick, period.deadline);
+    loop {
+        let now = monotonic_ns();
+        if now + guard_ns >= deadline || stop.is_requested() {
+            return Ok(false);
+        }
+        let until = Instant::now() + Duration::from_nanos(deadline - guard_ns - now);
+        match rx.wait_until(until) {
+            Ok(Some(cmd)) if usable_command(&cmd, tick) => {
+                let now = monotonic_ns();
+                take_command(
+                    &cmd,
+                    tick,
+                    now,
+                    io,
+                    meter,
+                    slot::CLOCK_IO,
+                    &mut period.watchdog,
+                );
+                return Ok(true);
+            }
+            Ok(Some(cmd)) => {
+                if !cmd.is_finite() {
+                    meter.report.rejected_inputs += 1;
+                }
+            }
+            Ok(None) => return Ok(false),
+            Err(e) if e.is_interrupted() => continue,
+            Err(e) => return Err(e.into()),
+        }
+    }
 }
 
 /// Warm-up periods in a row every stage must answer on time before the path starts.
@@ -946,43 +936,6 @@ fn wait_answer(
     }
 }
 
-/// The stage of `flowbound stage NAME` that plays the plant's role for `kind`.
-pub fn plant_stage(kind: PlantKind) -> &'static str {
-    match kind {
-        PlantKind::Sim => "plant",
-        PlantKind::Udp => "udp-bridge",
-        PlantKind::Socketcan => "can-bridge",
-    }
-}
-
-/// Opens the plant I/O of `kind` for `env` (the simulator or a bridge).
-pub fn open_plant_io(
-    kind: PlantKind,
-    env: &StageEnv,
-    args: Option<&StageArgs>,
-) -> Result<Box<dyn PlantIo>, StageError> {
-    let config = &env.ctx.config;
-    Ok(match kind {
-        PlantKind::Sim => Box::new(SimIo::new(config, &env.ctx.boom)?),
-        PlantKind::Udp => {
-            let parse = |key: &str, v: &str| {
-                v.parse::<std::net::SocketAddr>()
-                    .map_err(|e| StageError::Setup(format!("udp.{key} `{v}`: {e}")))
-            };
-            let bind = match args.and_then(|a| a.udp_bind) {
-                Some(a) => a,
-                None => parse("bind", &config.udp.bind)?,
-            };
-            let peer = match args.and_then(|a| a.udp_peer) {
-                Some(a) => a,
-                None => parse("peer", &config.udp.peer)?,
-            };
-            Box::new(crate::bridge_io::UdpIo::new(config, bind, peer)?)
-        }
-        PlantKind::Socketcan => Box::new(crate::bridge_io::CanIo::open(config)?),
-    })
-}
-
 /// Prepares a stage process: the signal handler and the supervisor watch
 /// set the returned token, which the process hands to its loops.
 pub fn process_start(args: &StageArgs) -> StopToken {
@@ -991,23 +944,6 @@ pub fn process_start(args: &StageArgs) -> StopToken {
         stop.watch_supervisor(pid);
     }
     stop
-}
-
-/// `main` of a plant process (simulator or bridge) from its command line
-/// (`args[0]` names it): parse, run, exit code.
-pub fn plant_main_from<I, T>(kind: PlantKind, args: I) -> std::process::ExitCode
-where
-    I: IntoIterator<Item = T>,
-    T: Into<std::ffi::OsString> + Clone,
-{
-    use clap::Parser;
-    let args = StageArgs::parse_from(args);
-    let stop = process_start(&args);
-    let result = StageEnv::from_args(StageId::Plant.name(), &args, stop).and_then(|env| {
-        let mut io = open_plant_io(kind, &env, Some(&args))?;
-        run_clock(&env, io.as_mut())
-    });
-    exit_code(&format!("flowbound-{}", plant_stage(kind)), result)
 }
 
 /// `main` of any stage binary of your own:
@@ -1132,7 +1068,10 @@ mod tests {
         assert_eq!((r.fifo_priority, r.cpu), (Some(42), Some(1)));
         let r = rt_request(&c, "plant", true);
         assert_eq!(r.fifo_priority, Some(80));
-        assert!(r.tight_timer_slack && r.no_idle_latency);
+        assert!(!r.tight_timer_slack && !r.no_idle_latency);
+        let clock = r.for_clock();
+        assert!(clock.tight_timer_slack && clock.no_idle_latency);
+        assert!(!rt_request(&c, "plant", false).for_clock().no_idle_latency);
         assert_eq!(rt_request(&c, "ik", true).fifo_priority, Some(77));
         assert_eq!(rt_request(&c, "ik", false).fifo_priority, None);
     }

@@ -48,6 +48,16 @@ pub fn sleep_until(deadline_ns: u64, stop: impl Fn() -> bool) -> bool {
     }
 }
 
+/// User + system CPU time of `who` (`libc::RUSAGE_SELF` or
+/// `libc::RUSAGE_CHILDREN`), s: what a process or its children cost.
+pub fn cpu_seconds(who: libc::c_int) -> f64 {
+    // SAFETY: getrusage fills the struct we own.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(who, &mut u) };
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

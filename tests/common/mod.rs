@@ -102,10 +102,58 @@ pub fn shm_left(prefix: &str) -> Vec<std::path::PathBuf> {
     flowbound_ipc::list_shm(prefix).unwrap_or_default()
 }
 
-/// One test at a time for the tests that time real loops on this 2-core machine.
-pub fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+/// Taken exclusively by [`serial`], shared by [`paired`].
+static LOOPS: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+/// How many [`paired`] tests run now, at most two.
+static PAIRED: (std::sync::Mutex<u32>, std::sync::Condvar) =
+    (std::sync::Mutex::new(0), std::sync::Condvar::new());
+
+/// The right to run a real-time stack: alone ([`serial`]) or beside one
+/// other [`paired`] test.
+pub struct LoopGuard {
+    _alone: Option<std::sync::RwLockWriteGuard<'static, ()>>,
+    _shared: Option<std::sync::RwLockReadGuard<'static, ()>>,
+    paired: bool,
+}
+
+impl Drop for LoopGuard {
+    fn drop(&mut self) {
+        if self.paired {
+            let mut n = PAIRED.0.lock().unwrap_or_else(|e| e.into_inner());
+            *n -= 1;
+            PAIRED.1.notify_one();
+        }
+    }
+}
+
+/// One test at a time for the tests that time real loops on this 2-core
+/// machine (a stall's length, a limit within N periods, an outage).
+pub fn serial() -> LoopGuard {
+    LoopGuard {
+        _alone: Some(LOOPS.write().unwrap_or_else(|e| e.into_inner())),
+        _shared: None,
+        paired: false,
+    }
+}
+
+/// For a test whose launch is checked only by what its recording says
+/// happened (resim, the flow bound on every row): it may run beside one
+/// other such test, never beside a [`serial`] one. The host's timing changes
+/// how far such a run matches the offline simulation, not whether it passes.
+pub fn paired() -> LoopGuard {
+    {
+        let mut n = PAIRED.0.lock().unwrap_or_else(|e| e.into_inner());
+        while *n >= 2 {
+            n = PAIRED.1.wait(n).unwrap_or_else(|e| e.into_inner());
+        }
+        *n += 1;
+    }
+    LoopGuard {
+        _alone: None,
+        _shared: Some(LOOPS.read().unwrap_or_else(|e| e.into_inner())),
+        paired: true,
+    }
 }
 
 /// `flowbound launch --quiet --out OUT EXTRA…`, not yet started.

@@ -40,8 +40,8 @@ use crate::keys;
 use crate::session::Network;
 use crate::status::{DeadlineTracker, RunState, Status, TopicLatency, finite};
 
+use flowbound_rundir::ZENOH_BRIDGE_NAME as NAME;
 use flowbound_rundir::{REMOTE_STOP_FILE, ZENOH_BRIDGE_REPORT};
-use flowbound_runtime::launch::ZENOH_BRIDGE_NAME as NAME;
 
 /// A subscriber's handler: the payload and its arrival time (monotonic ns).
 type OnSample = dyn Fn(&[u8], u64) + Send + Sync;
@@ -91,13 +91,13 @@ enum Remote {
 }
 
 /// One published topic: its publisher and its decimation state.
-struct Outlet {
+struct KeyPublisher {
     name: &'static str,
     publisher: Publisher<'static>,
     sent: u64,
 }
 
-impl Outlet {
+impl KeyPublisher {
     fn put(&mut self, text: &str) {
         // Congestion control `Drop`: a slow network loses samples, never
         // holds up the bridge.
@@ -105,11 +105,16 @@ impl Outlet {
             self.sent += 1;
         }
     }
+
+    /// Publishes a run status as its JSON.
+    fn put_status(&mut self, status: &Status) {
+        self.put(&serde_json::to_string(status).expect("status serializes"));
+    }
 }
 
 /// The newest message of a topic since the last publication.
 struct Latest<T> {
-    outlet: Option<Outlet>,
+    outlet: Option<KeyPublisher>,
     newest: Option<T>,
     fresh: bool,
 }
@@ -134,7 +139,7 @@ impl<T: JsonValue + Copy> Latest<T> {
 
 /// The stack's topics as the bridge reads them: a polling subscriber each,
 /// the newest message and its outlet, and the trackers fed from headers.
-struct Taps {
+struct StackTopics {
     frames: Receiver<SensorFrame>,
     valves: Receiver<ValveCommand>,
     progress_rx: Receiver<PathProgress>,
@@ -150,10 +155,23 @@ struct Taps {
     valve: Latest<ValveCommand>,
     last_valid: Option<u32>,
     deadlines: DeadlineTracker,
-    latency: [TopicLatency; 3],
+    latency: Latencies,
 }
 
-impl Taps {
+/// The publication latency of the topics the status reports, by topic.
+struct Latencies {
+    state: TopicLatency,
+    diagnostics: TopicLatency,
+    valve: TopicLatency,
+}
+
+impl Latencies {
+    fn all(&mut self) -> [&mut TopicLatency; 3] {
+        [&mut self.state, &mut self.diagnostics, &mut self.valve]
+    }
+}
+
+impl StackTopics {
     fn open(
         node: &IpcNode,
         session: &zenoh::Session,
@@ -161,21 +179,21 @@ impl Taps {
         topics: &[String],
     ) -> Result<Self, ZenohError> {
         let wants = |t: &str| topics.iter().any(|x| x == t);
-        fn latest<T>(outlet: Option<Outlet>) -> Latest<T> {
+        fn latest<T>(outlet: Option<KeyPublisher>) -> Latest<T> {
             Latest {
                 outlet,
                 newest: None,
                 fresh: false,
             }
         }
-        let outlet = |t: &'static str| -> Result<Option<Outlet>, ZenohError> {
+        let outlet = |t: &'static str| -> Result<Option<KeyPublisher>, ZenohError> {
             if wants(t) {
                 declare(session, run, t).map(Some)
             } else {
                 Ok(None)
             }
         };
-        Ok(Taps {
+        Ok(StackTopics {
             frames: Receiver::polling(node, BUFFER)?,
             valves: Receiver::polling(node, BUFFER)?,
             progress_rx: Receiver::polling(node, BUFFER)?,
@@ -203,89 +221,60 @@ impl Taps {
             valve: latest(outlet("valve_command")?),
             last_valid: None,
             deadlines: DeadlineTracker::default(),
-            latency: [
-                TopicLatency::new("joint_state"),
-                TopicLatency::new("flow_diagnostics"),
-                TopicLatency::new("valve_command"),
-            ],
+            latency: Latencies {
+                state: TopicLatency::new("joint_state"),
+                diagnostics: TopicLatency::new("flow_diagnostics"),
+                valve: TopicLatency::new("valve_command"),
+            },
         })
     }
 
     fn drain_frames(&mut self) -> Result<(), ZenohError> {
-        while let Some(f) = self.frames.next()? {
-            // The warm-up before the path is not part of the run.
-            if f.header.is_warmup() {
-                continue;
-            }
-            self.deadlines
-                .on_frame(f.header.tick, f.header.published_ns);
-        }
+        // The warm-up before the path is not part of the run.
+        let deadlines = &mut self.deadlines;
+        self.frames
+            .drain_path(|f| deadlines.on_frame(f.header.tick, f.header.published_ns))?;
         Ok(())
     }
 
     /// Takes in everything queued, valve commands first (see
     /// [`DeadlineTracker`]); `every`: publish each message as it comes.
     fn drain(&mut self, settle: bool, every: bool, text: &mut String) -> Result<(), ZenohError> {
-        while let Some(v) = self.valves.next()? {
-            // The warm-up before the path is not part of the run.
-            if v.header.is_warmup() {
-                continue;
-            }
-            self.deadlines
-                .on_valve(v.header.tick, v.header.published_ns);
-            self.latency[2].record(v.header.published_ns, v.header.source_frame_ns);
+        let (deadlines, latency) = (&mut self.deadlines, &mut self.latency.valve);
+        let (last_valid, valve) = (&mut self.last_valid, &mut self.valve);
+        // The warm-up before the path is not part of the run.
+        self.valves.drain_path(|v| {
+            deadlines.on_valve(v.header.tick, v.header.published_ns);
+            latency.record(v.header.published_ns, v.header.source_frame_ns);
             // Entering or leaving the safe state is always worth a message.
-            let change = self.last_valid.is_some_and(|l| l != v.valid);
-            self.last_valid = Some(v.valid);
-            self.valve.take(v, every || change, text);
-        }
+            let change = last_valid.is_some_and(|l| l != v.valid);
+            *last_valid = Some(v.valid);
+            valve.take(v, every || change, text);
+        })?;
         if settle {
             self.deadlines.settle();
         }
         self.drain_frames()?;
         if let Some(rx) = self.states_rx.as_mut() {
-            while let Some(m) = rx.next()? {
-                // The warm-up before the path is not part of the run.
-                if m.header.is_warmup() {
-                    continue;
-                }
-                self.latency[0].record(m.header.published_ns, m.header.source_frame_ns);
-                self.state.take(m, every, text);
-            }
+            let (latency, state) = (&mut self.latency.state, &mut self.state);
+            rx.drain_path(|m| {
+                latency.record(m.header.published_ns, m.header.source_frame_ns);
+                state.take(m, every, text);
+            })?;
         }
         if let Some(rx) = self.demands_rx.as_mut() {
-            while let Some(m) = rx.next()? {
-                // The warm-up before the path is not part of the run.
-                if m.header.is_warmup() {
-                    continue;
-                }
-                self.demand.take(m, every, text);
-            }
+            rx.drain_path(|m| self.demand.take(m, every, text))?;
         }
         if let Some(rx) = self.commands_rx.as_mut() {
-            while let Some(m) = rx.next()? {
-                // The warm-up before the path is not part of the run.
-                if m.header.is_warmup() {
-                    continue;
-                }
-                self.command.take(m, every, text);
-            }
+            rx.drain_path(|m| self.command.take(m, every, text))?;
         }
-        while let Some(m) = self.progress_rx.next()? {
-            // The warm-up before the path is not part of the run.
-            if m.header.is_warmup() {
-                continue;
-            }
-            self.progress.take(m, every, text);
-        }
-        while let Some(m) = self.diag_rx.next()? {
-            // The warm-up before the path is not part of the run.
-            if m.header.is_warmup() {
-                continue;
-            }
-            self.latency[1].record(m.header.published_ns, m.header.source_frame_ns);
-            self.diag.take(m, every, text);
-        }
+        self.progress_rx
+            .drain_path(|m| self.progress.take(m, every, text))?;
+        let (latency, diag) = (&mut self.latency.diagnostics, &mut self.diag);
+        self.diag_rx.drain_path(|m| {
+            latency.record(m.header.published_ns, m.header.source_frame_ns);
+            diag.take(m, every, text);
+        })?;
         Ok(())
     }
 
@@ -299,7 +288,7 @@ impl Taps {
         self.valve.publish(text);
     }
 
-    fn outlets(&self) -> impl Iterator<Item = &Outlet> {
+    fn outlets(&self) -> impl Iterator<Item = &KeyPublisher> {
         [
             self.state.outlet.as_ref(),
             self.demand.outlet.as_ref(),
@@ -323,10 +312,14 @@ fn current_monotonic_ns() -> u64 {
 
 /// Process CPU time (all threads, Zenoh's too), s.
 fn process_cpu_s() -> f64 {
-    flowbound_runtime::launch::cpu_seconds(libc::RUSAGE_SELF)
+    flowbound_sys::clock::cpu_seconds(libc::RUSAGE_SELF)
 }
 
-fn declare(session: &zenoh::Session, run: &str, topic: &'static str) -> Result<Outlet, ZenohError> {
+fn declare(
+    session: &zenoh::Session,
+    run: &str,
+    topic: &'static str,
+) -> Result<KeyPublisher, ZenohError> {
     let key = keys::key(run, topic);
     let publisher = session
         .declare_publisher(key.clone())
@@ -334,7 +327,7 @@ fn declare(session: &zenoh::Session, run: &str, topic: &'static str) -> Result<O
         .congestion_control(CongestionControl::Drop)
         .wait()
         .map_err(|e| ZenohError::zenoh(&format!("declaring {key}"), e))?;
-    Ok(Outlet {
+    Ok(KeyPublisher {
         name: topic,
         publisher,
         sent: 0,
@@ -355,17 +348,12 @@ pub fn run(
     let run_name = opts.run_name.as_str();
     let net = Network::from_config(z);
     let session = net.open()?;
-
     let node = IpcNode::new(&IpcConfig::new(opts.prefix.clone()), "zenoh-bridge")?;
-    let wants = |t: &str| z.topics.iter().any(|x| x == t);
     let mut supply_tx = StampedSender::<SupplyLimit>::new(&node)?;
-
-    let mut taps = Taps::open(&node, &session, run_name, &z.topics)?;
-    let mut status_out = if wants(keys::STATUS) {
-        Some(declare(&session, run_name, keys::STATUS)?)
-    } else {
-        None
-    };
+    let mut taps = StackTopics::open(&node, &session, run_name, &z.topics)?;
+    let mut status_out = (z.topics.iter().any(|t| t == keys::STATUS))
+        .then(|| declare(&session, run_name, keys::STATUS))
+        .transpose()?;
 
     // Remote input: checked and counted on Zenoh's thread, forwarded here.
     let configured_lpm = configured_limit_lpm(config);
@@ -375,52 +363,11 @@ pub fn run(
     )));
     // Room for a whole burst the rate limit lets through (one second's worth).
     let (input_tx, input_rx) = channel::bounded::<Remote>(1024);
-    let subscribe = |topic: &str, on: Box<OnSample>| {
-        let key = keys::key(run_name, topic);
-        session
-            .declare_subscriber(key.clone())
-            .callback(move |sample: zenoh::sample::Sample| {
-                on(&sample.payload().to_bytes(), current_monotonic_ns())
-            })
-            .wait()
-            .map_err(|e| ZenohError::zenoh(&format!("subscribing to {key}"), e))
-    };
-    let (g, tx) = (guard.clone(), input_tx.clone());
-    let _limit_sub = subscribe(
-        keys::SUPPLY_LIMIT,
-        Box::new(move |payload, now| {
-            let r = g.lock().expect("guard").supply_limit(payload, now);
-            if let Ok(lpm) = r {
-                let _ = tx.try_send(Remote::Limit {
-                    lpm,
-                    received_ns: now,
-                });
-            }
-        }),
-    )?;
-    let (g, tx) = (guard.clone(), input_tx);
-    let _stop_sub = subscribe(
-        keys::STOP,
-        Box::new(move |payload, now| {
-            let r = g.lock().expect("guard").stop(payload, now);
-            if let Ok(reason) = r {
-                let _ = tx.try_send(Remote::Stop { reason });
-            }
-        }),
-    )?;
+    let _subscriptions = subscribe_remote_input(&session, run_name, &guard, input_tx)?;
     // Declared last: a client that sees the token knows the inputs are live.
-    let alive_key = keys::key(run_name, keys::ALIVE);
-    let alive = session
-        .liveliness()
-        .declare_token(alive_key.clone())
-        .wait()
-        .map_err(|e| ZenohError::zenoh(&format!("declaring {alive_key}"), e))?;
+    let alive = declare_alive(&session, run_name)?;
 
-    let ready = flowbound_runtime::runner::ready_path(&opts.out, NAME);
-    std::fs::write(&ready, b"").map_err(|source| ZenohError::Io {
-        path: ready.clone(),
-        source,
-    })?;
+    mark_ready(&opts.out)?;
     eprintln!(
         "flowbound-zenoh-bridge: run `{run_name}` on flowbound/{run_name}/* (listen {:?}, connect {:?})",
         net.listen, net.connect
@@ -445,14 +392,9 @@ pub fn run(
         configured_lpm,
     };
     let mut text = String::with_capacity(1024);
-    let mut stats = SendStats::default();
     let ended = loop {
         if stop.is_requested() {
-            break if stop.supervisor_lost() {
-                "the launcher is gone".to_string()
-            } else {
-                "the run ended".to_string()
-            };
+            break stop_reason(stop);
         }
         let wait = next_publish
             .min(next_status)
@@ -460,21 +402,7 @@ pub fn run(
             .min(poll);
         match input_rx.recv_timeout(wait) {
             Ok(Remote::Limit { lpm, received_ns }) => {
-                // The tick the limit takes effect from: the newest frame now.
-                taps.drain_frames()?;
-                let source = Header {
-                    seq: 0,
-                    tick: taps.deadlines.newest_tick().unwrap_or(0),
-                    published_ns: received_ns,
-                    source_frame_ns: received_ns,
-                };
-                let mut msg = SupplyLimit {
-                    header: Header::default(),
-                    limit_m3s: lpm_to_m3s(lpm),
-                };
-                supply_tx.send_derived(&mut msg, &source, &mut stats)?;
-                report.limits_forwarded += 1;
-                report.last_remote_limit_lpm = Some(lpm);
+                forward_limit(lpm, received_ns, &mut taps, &mut supply_tx, &mut report)?;
                 continue;
             }
             Ok(Remote::Stop { reason }) => {
@@ -487,67 +415,181 @@ pub fn run(
         }
         taps.drain(true, every, &mut text)?;
         let now = Instant::now();
-        if now >= next_publish {
-            if !every {
-                taps.publish_all(&mut text);
-            }
-            next_publish += publish_period;
-            if next_publish < now {
-                next_publish = now + publish_period;
-            }
+        if due(&mut next_publish, publish_period, now) && !every {
+            taps.publish_all(&mut text);
         }
-        if now >= next_status {
-            next_status += Duration::from_secs(1);
-            if next_status < now {
-                next_status = now + Duration::from_secs(1);
-            }
-            if let Some(o) = status_out.as_mut() {
-                let counts = guard.lock().expect("guard").counts();
-                let s = status(
-                    &run_info,
-                    RunState::Running,
-                    None,
-                    &report,
-                    counts,
-                    &mut taps,
-                );
-                let text = serde_json::to_string(&s).expect("status serializes");
-                o.put(&text);
-            }
+        if due(&mut next_status, Duration::from_secs(1), now)
+            && let Some(o) = status_out.as_mut()
+        {
+            let counts = guard.lock().expect("guard").counts();
+            o.put_status(&status(&run_info, None, &report, counts, &mut taps));
         }
     };
-    // What the stages published while stopping (the valve's final neutral).
-    taps.drain(false, every, &mut text)?;
-    taps.publish_all(&mut text);
     let counts = guard.lock().expect("guard").counts();
-    if let Some(o) = status_out.as_mut() {
-        let reason = Some(ended.clone());
-        let s = status(
-            &run_info,
-            RunState::Ended,
-            reason,
-            &report,
-            counts,
-            &mut taps,
-        );
-        o.put(&serde_json::to_string(&s).expect("status serializes"));
-    }
-    for o in taps.outlets().chain(status_out.as_ref()) {
-        report.published.insert(o.name.to_string(), o.sent);
-    }
+    let last = (&run_info, counts, ended.as_str());
+    publish_last(&mut taps, status_out.as_mut(), last, every, &mut report)?;
     drop(alive);
     let _ = session.close().wait();
     report.remote_input = counts;
     report.missed_deadlines = taps.deadlines.missed;
     report.frames = taps.deadlines.frames;
+    finish_report(report, ended, started, cpu_start, &opts.out)
+}
+
+/// At the end: what the stages published while stopping (the valve's final
+/// neutral), the last status (`ended` and why), and each key's count into
+/// the report.
+fn publish_last(
+    taps: &mut StackTopics,
+    mut status_out: Option<&mut KeyPublisher>,
+    (run_info, counts, ended): (&RunInfo, InputCounts, &str),
+    every: bool,
+    report: &mut BridgeReport,
+) -> Result<(), ZenohError> {
+    let mut text = String::new();
+    taps.drain(false, every, &mut text)?;
+    taps.publish_all(&mut text);
+    if let Some(o) = status_out.as_deref_mut() {
+        o.put_status(&status(run_info, Some(ended), report, counts, taps));
+    }
+    for o in taps.outlets().chain(status_out.as_deref()) {
+        report.published.insert(o.name.to_string(), o.sent);
+    }
+    Ok(())
+}
+
+/// Why the bridge stops, for its last status and report.
+fn stop_reason(stop: &flowbound_runtime::signals::StopToken) -> String {
+    if stop.supervisor_lost() {
+        "the launcher is gone".to_string()
+    } else {
+        "the run ended".to_string()
+    }
+}
+
+/// The bridge's liveliness token: while it is declared, clients know the
+/// run's remote inputs are live.
+fn declare_alive(
+    session: &zenoh::Session,
+    run_name: &str,
+) -> Result<zenoh::liveliness::LivelinessToken, ZenohError> {
+    let alive_key = keys::key(run_name, keys::ALIVE);
+    session
+        .liveliness()
+        .declare_token(alive_key.clone())
+        .wait()
+        .map_err(|e| ZenohError::zenoh(&format!("declaring {alive_key}"), e))
+}
+
+/// Whether the periodic job at `next` is due at `now`; if so, moves `next`
+/// on by `period` (from now, after a stall longer than a period).
+fn due(next: &mut Instant, period: Duration, now: Instant) -> bool {
+    if now < *next {
+        return false;
+    }
+    *next += period;
+    if *next < now {
+        *next = now + period;
+    }
+    true
+}
+
+/// Marks the bridge ready in the run folder: its subscriptions and
+/// publishers are declared.
+fn mark_ready(out: &Path) -> Result<(), ZenohError> {
+    let path = flowbound_rundir::ready_path(out, NAME);
+    std::fs::write(&path, b"").map_err(|source| ZenohError::Io { path, source })
+}
+
+/// Completes the bridge's report with its cost and end, and writes it to
+/// the run folder.
+fn finish_report(
+    mut report: BridgeReport,
+    ended: String,
+    started: Instant,
+    cpu_start: f64,
+    out: &Path,
+) -> Result<BridgeReport, ZenohError> {
     report.wall_s = started.elapsed().as_secs_f64();
     report.cpu_s = process_cpu_s() - cpu_start;
     report.cpu_percent_of_one_core = 100.0 * report.cpu_s / report.wall_s.max(1e-9);
     report.ended = ended;
-    let path = opts.out.join(ZENOH_BRIDGE_REPORT);
+    let path = out.join(ZENOH_BRIDGE_REPORT);
     let text = serde_json::to_string_pretty(&report).expect("report serializes");
     std::fs::write(&path, text + "\n").map_err(|source| ZenohError::Io { path, source })?;
     Ok(report)
+}
+
+/// The remote inputs' subscriptions (a supply limit, a stop request):
+/// each sample is checked and counted by `guard` on Zenoh's thread, and
+/// what passes goes to `input_tx` for the bridge loop.
+fn subscribe_remote_input(
+    session: &zenoh::Session,
+    run_name: &str,
+    guard: &Arc<Mutex<InputGuard>>,
+    input_tx: channel::Sender<Remote>,
+) -> Result<[zenoh::pubsub::Subscriber<()>; 2], ZenohError> {
+    let subscribe = |topic: &str, on: Box<OnSample>| {
+        let key = keys::key(run_name, topic);
+        session
+            .declare_subscriber(key.clone())
+            .callback(move |sample: zenoh::sample::Sample| {
+                on(&sample.payload().to_bytes(), current_monotonic_ns())
+            })
+            .wait()
+            .map_err(|e| ZenohError::zenoh(&format!("subscribing to {key}"), e))
+    };
+    let (g, tx) = (guard.clone(), input_tx.clone());
+    let limit = subscribe(
+        keys::SUPPLY_LIMIT,
+        Box::new(move |payload, now| {
+            let r = g.lock().expect("guard").supply_limit(payload, now);
+            if let Ok(lpm) = r {
+                let _ = tx.try_send(Remote::Limit {
+                    lpm,
+                    received_ns: now,
+                });
+            }
+        }),
+    )?;
+    let (g, tx) = (guard.clone(), input_tx);
+    let stop = subscribe(
+        keys::STOP,
+        Box::new(move |payload, now| {
+            let r = g.lock().expect("guard").stop(payload, now);
+            if let Ok(reason) = r {
+                let _ = tx.try_send(Remote::Stop { reason });
+            }
+        }),
+    )?;
+    Ok([limit, stop])
+}
+
+/// Forwards a remote supply limit into the stack, in force from the tick
+/// of the newest frame now.
+fn forward_limit(
+    lpm: f64,
+    received_ns: u64,
+    taps: &mut StackTopics,
+    supply_tx: &mut StampedSender<SupplyLimit>,
+    report: &mut BridgeReport,
+) -> Result<(), ZenohError> {
+    taps.drain_frames()?;
+    let source = Header {
+        seq: 0,
+        tick: taps.deadlines.newest_tick().unwrap_or(0),
+        published_ns: received_ns,
+        source_frame_ns: received_ns,
+    };
+    let mut msg = SupplyLimit {
+        header: Header::default(),
+        limit_m3s: lpm_to_m3s(lpm),
+    };
+    // The bridge's own sends are not counted against a loop.
+    supply_tx.send_derived(&mut msg, &source, &mut SendStats::default())?;
+    report.limits_forwarded += 1;
+    report.last_remote_limit_lpm = Some(lpm);
+    Ok(())
 }
 
 /// Records the request in the run folder and signals the launcher, as
@@ -577,17 +619,21 @@ struct RunInfo<'a> {
     configured_lpm: f64,
 }
 
+/// The run's status now (`ended`: the run is over, and why).
 fn status(
     i: &RunInfo,
-    state: RunState,
-    reason: Option<String>,
+    ended: Option<&str>,
     report: &BridgeReport,
     counts: InputCounts,
-    taps: &mut Taps,
+    taps: &mut StackTopics,
 ) -> Status {
+    let (state, reason) = match ended {
+        Some(why) => (RunState::Ended, Some(why.to_string())),
+        None => (RunState::Running, None),
+    };
     let uptime_s = i.started.elapsed().as_secs_f64();
     let (mut latency_1s, mut latency_run) = (Vec::new(), Vec::new());
-    for l in taps.latency.iter_mut() {
+    for l in taps.latency.all() {
         let (w, r) = l.take_rows();
         latency_1s.push(w);
         latency_run.push(r);

@@ -90,6 +90,54 @@ impl View {
     }
 }
 
+impl View {
+    /// Takes in one sample of the run's keys (if it is of the run watched).
+    fn take_sample(&mut self, key: &str, bytes: &[u8]) {
+        if !self.accept(key) {
+            return;
+        }
+        let ok = match topic_of(key) {
+            keys::STATUS => serde_json::from_slice::<Status>(bytes)
+                .map(|st| self.status = Some(st))
+                .is_ok(),
+            "path_progress" => json::decode::<PathProgress>(bytes)
+                .map(|p| self.progress = Some(p))
+                .is_ok(),
+            "flow_diagnostics" => json::decode::<FlowDiagnostics>(bytes)
+                .map(|d| self.diag = Some(d))
+                .is_ok(),
+            _ => true,
+        };
+        self.messages += 1;
+        self.heard = Some(Instant::now());
+        if !ok {
+            self.undecodable += 1;
+        }
+    }
+
+    /// How the watch of `run` ends now, if it does: the last status came,
+    /// the bridge went away, or the run has been silent for `silence_s`.
+    fn end(&self, run: &str, silence_s: f64) -> Option<MonitorEnd> {
+        if let Some(s) = self.status.as_ref().filter(|s| s.state == RunState::Ended) {
+            return Some(MonitorEnd::Ended(Box::new(s.clone())));
+        }
+        if self.bridge_gone {
+            return Some(MonitorEnd::Lost(format!(
+                "the bridge of run `{run}` went away without a last status"
+            )));
+        }
+        if self
+            .heard
+            .is_some_and(|h| h.elapsed().as_secs_f64() > silence_s)
+        {
+            return Some(MonitorEnd::Lost(format!(
+                "run `{run}` has been silent for {silence_s} s"
+            )));
+        }
+        None
+    }
+}
+
 fn topic_of(key: &str) -> &str {
     key.rsplit('/').next().unwrap_or("")
 }
@@ -117,28 +165,9 @@ pub fn monitor(
         .declare_subscriber(format!("{}/{run_chunk}/*", keys::ROOT))
         .callback(move |s: Sample| {
             let key = s.key_expr().as_str().to_string();
-            let mut v = v.lock().expect("view");
-            if !v.accept(&key) {
-                return;
-            }
-            let bytes = s.payload().to_bytes();
-            let ok = match topic_of(&key) {
-                keys::STATUS => serde_json::from_slice::<Status>(&bytes)
-                    .map(|st| v.status = Some(st))
-                    .is_ok(),
-                "path_progress" => json::decode::<PathProgress>(&bytes)
-                    .map(|p| v.progress = Some(p))
-                    .is_ok(),
-                "flow_diagnostics" => json::decode::<FlowDiagnostics>(&bytes)
-                    .map(|d| v.diag = Some(d))
-                    .is_ok(),
-                _ => true,
-            };
-            v.messages += 1;
-            v.heard = Some(Instant::now());
-            if !ok {
-                v.undecodable += 1;
-            }
+            v.lock()
+                .expect("view")
+                .take_sample(&key, &s.payload().to_bytes());
         })
         .wait()
         .map_err(|e| ZenohError::zenoh("subscribing", e))?;
@@ -185,21 +214,8 @@ pub fn monitor(
         let _ = out.write_all(text.as_bytes());
         let _ = out.flush();
         drawn_lines = text.lines().count();
-        if let Some(s) = v.status.as_ref().filter(|s| s.state == RunState::Ended) {
-            break MonitorEnd::Ended(Box::new(s.clone()));
-        }
-        if v.bridge_gone {
-            break MonitorEnd::Lost(format!(
-                "the bridge of run `{run}` went away without a last status"
-            ));
-        }
-        if v.heard
-            .is_some_and(|h| h.elapsed().as_secs_f64() > opts.silence_s)
-        {
-            break MonitorEnd::Lost(format!(
-                "run `{run}` has been silent for {} s",
-                opts.silence_s
-            ));
+        if let Some(end) = v.end(&run, opts.silence_s) {
+            break end;
         }
     };
     let _ = session.close().wait();

@@ -2,9 +2,9 @@
 //! simulation (`flowbound simulate`, virtual time) and the lockstep
 //! deployment (one real-time thread, real clock) both run this.
 //!
-//! Each stage runs through its [`Stage`] implementation — the same `step`
-//! and input policy as in the multi-process stack — and every output is
-//! stamped with a [`Stamper`], as the runtime's senders do. A stage that
+//! Each stage runs in a runtime [`Slot`] — the same `step` and input
+//! policy as in the multi-process stack, every output stamped as the
+//! runtime's senders do. A stage that
 //! publishes nothing leaves its successor's trigger missing, and the
 //! successor's `on_missing` policy runs, exactly as its deadline would fire
 //! in the stack (so the valve stage's neutral fallback runs here too).
@@ -16,95 +16,19 @@
 use flowbound_flow::{FlowStage, Mode};
 use flowbound_ik::IkStage;
 use flowbound_messages::{
-    FlowDiagnostics, JointState, PathProgress, SensorFrame, StepCall, StepRecord, SupplyLimit,
-    Topic, ValveCommand, VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, StepRecord, SupplyLimit, ValveCommand,
+    VelocityCommand, VelocityDemand,
 };
+use flowbound_runtime::lockstep::Slot;
 use flowbound_sensing::SensingStage;
-use flowbound_stage::fault::{self, Fault, Injector};
-use flowbound_stage::{BuildError, Outcome, Stage, StageContext, StampAll, Stamper, StepLog};
+use flowbound_stage::fault::{Fault, Injector};
+use flowbound_stage::{BuildError, StageContext};
 use flowbound_valve::ValveStage;
 
-use crate::runner::{StageId, StageReport};
-
-/// One stage with its outputs, stampers and counters.
-pub struct Slot<S: Stage> {
-    /// The stage.
-    pub stage: S,
-    /// Its latest outputs.
-    pub out: S::Outputs,
-    stampers: [Stamper; 3],
-    /// Its counters, in the stage-report format.
-    pub report: StageReport,
-    /// A fault armed by the tests, if any.
-    pub fault: Option<Injector<S::Outputs>>,
-    log: StepLog,
-    /// The record of the latest call (what the lockstep deployment
-    /// republishes for the recording).
-    pub step: StepRecord,
-}
-
-impl<S: Stage> Slot<S>
-where
-    S::Outputs: StampAll,
-{
-    fn new(ctx: &StageContext) -> Result<Self, BuildError> {
-        Ok(Slot {
-            stage: S::build(ctx)?,
-            out: S::Outputs::default(),
-            stampers: [Stamper::default(); 3],
-            report: StageReport {
-                stage: S::NAME.into(),
-                ..Default::default()
-            },
-            fault: None,
-            log: StepLog::new(S::NAME),
-            step: StepRecord::default(),
-        })
-    }
-
-    /// Runs the stage on `input` (or on its absence), stamps what it
-    /// publishes at `now_ns`, counts faults. `true` if it published.
-    fn run(&mut self, input: Option<&S::Trigger>, aux: &S::Aux, now_ns: u64) -> bool {
-        let (outcome, call) = match input {
-            Some(m) => (self.stage.step(m, aux, &mut self.out), StepCall::Step),
-            None => (self.stage.on_missing(aux, &mut self.out), StepCall::Missing),
-        };
-        count(&mut self.report, &outcome);
-        let mut injected = 0;
-        if let Some(source) = outcome.source() {
-            injected = fault::apply(self.fault.as_ref(), source.tick, &mut self.out);
-            self.out.stamp_all(&mut self.stampers, &source, now_ns);
-            self.report.cycles += 1;
-        }
-        self.step = self.log.record(
-            call,
-            input.map(|m| m.header()),
-            aux,
-            Some(&outcome),
-            injected,
-            now_ns,
-        );
-        outcome.source().is_some()
-    }
-}
-
-/// Counts an outcome into a stage report, as the process runner does.
-fn count(r: &mut StageReport, outcome: &Outcome) {
-    use flowbound_stage::InputFault::*;
-    match outcome.fault() {
-        None => {}
-        Some(Missing) => r.missed_inputs += 1,
-        Some(Stale) => r.stale_inputs += 1,
-        Some(Mismatched) => r.mismatched_inputs += 1,
-        Some(NonFinite | Invalid) => r.rejected_inputs += 1,
-    }
-    if matches!(outcome, Outcome::Fallback(..)) {
-        r.neutral_commands += 1;
-    }
-}
+use crate::stages::StageId;
 
 /// What one cycle of the chain published.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Published {
     /// The sensing stage published its joint state.
     pub sensing: bool,
@@ -191,17 +115,8 @@ impl Chain {
     /// published at `now_ns`.
     /// The valve stage's step record of the stop is then in `valve.step`.
     pub fn stop(&mut self, now_ns: u64) -> Option<ValveCommand> {
-        let v = &mut self.valve;
-        let last = v.stage.on_stop(&mut v.out);
         let aux = (self.sensing.out.0,);
-        let outcome = last.map(Outcome::Publish);
-        v.step = v
-            .log
-            .record(StepCall::Stop, None, &aux, outcome.as_ref(), 0, now_ns);
-        let source = last?;
-        v.out.stamp_all(&mut v.stampers, &source, now_ns);
-        v.report.final_safe_output = true;
-        Some(v.out.0)
+        self.valve.stop(&aux, now_ns).then_some(self.valve.out.0)
     }
 
     /// The step records of the latest cycle, sensing to valve.

@@ -14,9 +14,9 @@ use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, 
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
 use flowbound_model::config::{Config, UdpClock};
 
-use crate::error::StageError;
-use crate::hist::LatencyHistogram;
-use crate::plant_io::PlantIo;
+use flowbound_runtime::hist::LatencyHistogram;
+use flowbound_runtime::plant_io::PlantIo;
+use flowbound_runtime::runner::StageError;
 
 /// The bridges' own timing: command-to-next-sensor round trip and sensor
 /// inter-arrival jitter, recorded into the I/O's two histograms
@@ -187,12 +187,12 @@ impl PlantIo for UdpIo {
         frame
     }
 
-    fn wait_tick(&mut self, deadline_ns: u64, stop: &crate::signals::StopToken) {
+    fn wait_tick(&mut self, deadline_ns: u64, stop: &flowbound_runtime::signals::StopToken) {
         match self.clock {
-            UdpClock::Own => crate::clock::sleep_until(deadline_ns, stop),
+            UdpClock::Own => flowbound_runtime::clock::sleep_until(deadline_ns, stop),
             UdpClock::Remote => {
                 // Follow the remote: wake when its datagram arrives (or at the timeout).
-                let now = crate::clock::monotonic_ns();
+                let now = flowbound_runtime::clock::monotonic_ns();
                 let until = deadline_ns.max(now) + self.timeout_ns;
                 let wait = until.saturating_sub(now);
                 let ts = libc::timespec {

@@ -1,0 +1,270 @@
+//! The flowbound chain's one-process deployments, chosen by `[stack]
+//! deployment`, on the runtime's generic ones:
+//!
+//! - `threads`: the four stages and the clock each on a thread of its own
+//!   ([`flowbound_runtime::deploy::run_threads`]).
+//! - `lockstep`: one real-time thread, clocked like the plant, that calls the
+//!   stages in order every period ([`Chain`] as a
+//!   [`flowbound_runtime::lockstep::LockstepChain`]) and republishes every
+//!   message over iceoryx2 for the recorder and any extra stages. The
+//!   end-to-end latency is the sum of the stages' compute.
+//!
+//! `flowbound stage stack` runs either under the launcher's supervision;
+//! the five-process deployment needs neither (each stage is its own
+//! process).
+
+use flowbound_flow::FlowStage;
+use flowbound_ik::IkStage;
+use flowbound_ipc::{IpcNode, Receiver, SUBSCRIBER_BUFFER};
+use flowbound_messages::{
+    FlowDiagnostics, JointState, PathProgress, SensorFrame, StepRecord, SupplyLimit, ValveCommand,
+    VelocityCommand, VelocityDemand,
+};
+use flowbound_model::config::{Deployment, PlantKind};
+use flowbound_runtime::deploy::{ThreadStage, run_threads};
+use flowbound_runtime::lockstep::{LockstepChain, run_lockstep};
+use flowbound_runtime::ports::{SendStats, StampedSender};
+use flowbound_runtime::runner::{
+    StageEnv, StageError, StageReport, exit_code, process_start, run_clock, run_corruptible_stage,
+};
+use flowbound_runtime::signals::StopToken;
+use flowbound_sensing::SensingStage;
+use flowbound_stage::fault::Fault;
+use flowbound_valve::ValveStage;
+
+use crate::chain::{Chain, Published};
+use crate::stages::{BuiltinArgs, StageId, open_plant_io};
+
+/// Runs the whole chain in this process in `deployment` (threads or
+/// lockstep) until `stop` is requested (or a stage ends on its own, which
+/// requests it).
+pub fn run(
+    deployment: Deployment,
+    kind: PlantKind,
+    args: &BuiltinArgs,
+    stop: StopToken,
+) -> Result<(), StageError> {
+    match deployment {
+        Deployment::Threads => run_chain_threads(kind, args, stop),
+        Deployment::Lockstep => run_chain_lockstep(kind, args, stop).map(|_| ()),
+        Deployment::Processes => Err(StageError::Setup(
+            "the processes deployment runs one process per stage, not the one-process stack".into(),
+        )),
+    }
+}
+
+/// The environment of stage `id` in the one-process stack.
+fn env_for(id: StageId, args: &BuiltinArgs, stop: StopToken) -> Result<StageEnv, StageError> {
+    let mut a = args.clone();
+    a.stage.name = Some(id.name().to_string());
+    // Fault injection (`--fault`) is for one stage: the launcher names it.
+    if args.stage.name.as_deref() != Some(id.name()) {
+        a.stage.fault = None;
+    }
+    a.env(id.name(), stop)
+}
+
+/// One thread per stage; the clock starts once the other four are ready.
+fn run_chain_threads(
+    kind: PlantKind,
+    args: &BuiltinArgs,
+    stop: StopToken,
+) -> Result<(), StageError> {
+    let stage = |id: StageId| -> Result<ThreadStage, StageError> {
+        let env = env_for(id, args, stop)?;
+        Ok(ThreadStage::new(id.name(), move || match id {
+            StageId::Sensing => run_corruptible_stage::<SensingStage>(&env),
+            StageId::Ik => run_corruptible_stage::<IkStage>(&env),
+            StageId::Flow => run_corruptible_stage::<FlowStage>(&env),
+            StageId::Valve => run_corruptible_stage::<ValveStage>(&env),
+            StageId::Plant => unreachable!("the clock is not a downstream stage"),
+        }))
+    };
+    // Started from the valve back to sensing, each ready before its publisher.
+    let stages = StageId::DOWNSTREAM
+        .into_iter()
+        .rev()
+        .map(stage)
+        .collect::<Result<Vec<_>, _>>()?;
+    let plant_env = env_for(StageId::Plant, args, stop)?;
+    let plant_args = args.clone();
+    let clock = ThreadStage::new(StageId::Plant.name(), move || {
+        let mut io = open_plant_io(kind, &plant_env, &plant_args)?;
+        run_clock(&plant_env, io.as_mut())
+    });
+    run_threads(&args.stage.out, stages, clock, stop)
+}
+
+/// The senders the lockstep thread republishes on, one per topic.
+struct Republishers {
+    state: StampedSender<JointState>,
+    demand: StampedSender<VelocityDemand>,
+    command: StampedSender<VelocityCommand>,
+    progress: StampedSender<PathProgress>,
+    diagnostics: StampedSender<FlowDiagnostics>,
+    valve: StampedSender<ValveCommand>,
+    steps: StampedSender<StepRecord>,
+}
+
+impl Republishers {
+    fn new(node: &IpcNode) -> Result<Self, StageError> {
+        Ok(Republishers {
+            state: StampedSender::new(node)?,
+            demand: StampedSender::new(node)?,
+            command: StampedSender::new(node)?,
+            progress: StampedSender::new(node)?,
+            diagnostics: StampedSender::new(node)?,
+            valve: StampedSender::new(node)?,
+            steps: StampedSender::new(node)?,
+        })
+    }
+
+    /// Republishes what the chain published this cycle (headers already stamped).
+    fn publish(
+        &mut self,
+        chain: &Chain,
+        published: &Published,
+        st: &mut SendStats,
+    ) -> Result<(), StageError> {
+        if published.sensing {
+            self.state.send_stamped(chain.state(), st)?;
+        }
+        if published.ik {
+            self.demand.send_stamped(chain.demand(), st)?;
+        }
+        if published.flow {
+            self.command.send_stamped(chain.command(), st)?;
+            self.progress.send_stamped(chain.progress(), st)?;
+            self.diagnostics.send_stamped(chain.diagnostics(), st)?;
+        }
+        if published.valve {
+            self.valve.send_stamped(chain.valve_command(), st)?;
+        }
+        for step in chain.steps() {
+            self.steps.send_stamped(step, st)?;
+        }
+        Ok(())
+    }
+}
+
+/// The built-in chain as the lockstep thread runs it: the four stages, the
+/// senders it republishes their outputs on, the live supply limit.
+struct LockstepStack {
+    chain: Chain,
+    published: Published,
+    outlets: Republishers,
+    supply_rx: Receiver<SupplyLimit>,
+}
+
+impl LockstepChain for LockstepStack {
+    fn stage_names(&self) -> Vec<String> {
+        StageId::DOWNSTREAM
+            .iter()
+            .map(|id| id.name().to_string())
+            .collect()
+    }
+
+    fn poll_inputs(&mut self) -> Result<(), StageError> {
+        if let Some(s) = self.supply_rx.latest()?.filter(|s| !s.header.is_warmup()) {
+            self.chain.supply = s;
+        }
+        Ok(())
+    }
+
+    fn cycle(&mut self, frame: &SensorFrame, now_ns: u64) -> Option<ValveCommand> {
+        self.published = self.chain.cycle(frame, now_ns);
+        self.published.valve.then_some(*self.chain.valve_command())
+    }
+
+    fn publish(&mut self, send: &mut SendStats) -> Result<(), StageError> {
+        self.outlets.publish(&self.chain, &self.published, send)
+    }
+
+    fn stop(&mut self, now_ns: u64, send: &mut SendStats) -> Result<(), StageError> {
+        if let Some(neutral) = self.chain.stop(now_ns) {
+            self.outlets.valve.send_stamped(&neutral, send)?;
+        }
+        self.outlets
+            .steps
+            .send_stamped(&self.chain.valve.step, send)?;
+        Ok(())
+    }
+
+    fn reports(&self) -> Vec<StageReport> {
+        vec![
+            self.chain.sensing.report.clone(),
+            self.chain.ik.report.clone(),
+            self.chain.flow.report.clone(),
+            self.chain.valve.report.clone(),
+        ]
+    }
+}
+
+/// One real-time thread: clock, plant I/O and the four stages in order.
+pub fn run_chain_lockstep(
+    kind: PlantKind,
+    args: &BuiltinArgs,
+    stop: StopToken,
+) -> Result<StageReport, StageError> {
+    let env = env_for(StageId::Plant, args, stop)?;
+    let mut io = open_plant_io(kind, &env, args)?;
+    let mut chain = Chain::new(&env.ctx)?;
+    // `--name STAGE --fault SPEC`: the launcher names the faulted stage.
+    let named = args.stage.name.as_deref().and_then(StageId::from_name);
+    let fault = args.stage.fault.as_deref().and_then(Fault::parse);
+    if let (Some(stage), Some(fault)) = (named, fault) {
+        chain.inject(stage, fault);
+    }
+    run_lockstep(&env, io.as_mut(), |node: &IpcNode| {
+        Ok(LockstepStack {
+            chain,
+            published: Published::default(),
+            outlets: Republishers::new(node)?,
+            supply_rx: Receiver::<SupplyLimit>::polling(node, SUBSCRIBER_BUFFER)?,
+        })
+    })
+}
+
+/// Command-line arguments of `flowbound stage stack`.
+#[derive(Debug, Clone, clap::Parser)]
+pub struct StackArgs {
+    /// `threads` or `lockstep`.
+    #[arg(long)]
+    pub deployment: String,
+    /// The plant I/O: `sim`, `udp` or `socketcan`.
+    #[arg(long, default_value = "sim")]
+    pub plant: String,
+    /// The stage arguments, as for every built-in stage.
+    #[command(flatten)]
+    pub stage: BuiltinArgs,
+}
+
+/// `main` of the one-process stack (`flowbound stage stack …`) from its
+/// command line (`args[0]` names it).
+pub fn stack_main_from<I, T>(args: I) -> std::process::ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    use clap::Parser;
+    let args = StackArgs::parse_from(args);
+    let stop = process_start(&args.stage.stage);
+    let deployment = match args.deployment.as_str() {
+        "threads" => Deployment::Threads,
+        "lockstep" => Deployment::Lockstep,
+        other => {
+            eprintln!("flowbound-stack: --deployment must be threads or lockstep, got '{other}'");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    let kind = match PlantKind::from_name(&args.plant) {
+        Some(kind) => kind,
+        None => {
+            let other = &args.plant;
+            eprintln!("flowbound-stack: --plant must be sim, udp or socketcan, got '{other}'");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    let result = run(deployment, kind, &args.stage, stop).map(|()| StageReport::default());
+    exit_code("flowbound-stack", result)
+}

@@ -1,0 +1,328 @@
+//! The launcher's recorder: every message of the run taken in over
+//! iceoryx2, assembled into trace rows in tick order, and handed to the
+//! sinks (files, MCAP, live view, progress line).
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
+use flowbound_messages::{
+    FlowDiagnostics, JointState, PathProgress, PlantTick, SensorFrame, StepRecord, SupplyLimit,
+    ValveCommand, VelocityCommand, VelocityDemand,
+};
+use flowbound_model::config::Boom;
+use flowbound_record::channels::{Cycle, Record, RunMeta};
+use flowbound_record::events::{Event, Level};
+use flowbound_record::raw::RawMessage;
+
+use super::options::{LaunchError, LaunchOptions};
+use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, Sinks};
+use crate::trace::TraceRow;
+
+/// Rows waiting for their last message, by tick.
+#[derive(Default)]
+struct PendingRow {
+    state: Option<JointState>,
+    demand: Option<VelocityDemand>,
+    command: Option<VelocityCommand>,
+    diagnostics: Option<FlowDiagnostics>,
+    valve: Option<ValveCommand>,
+    progress: Option<PathProgress>,
+}
+
+/// Records every message of the run in tick order.
+pub(super) struct Recorder {
+    _node: IpcNode,
+    frames: Receiver<SensorFrame>,
+    states: Receiver<JointState>,
+    demands: Receiver<VelocityDemand>,
+    commands: Receiver<VelocityCommand>,
+    diagnostics: Receiver<FlowDiagnostics>,
+    valves: Receiver<ValveCommand>,
+    progress: Receiver<PathProgress>,
+    supplies: Receiver<SupplyLimit>,
+    steps: Receiver<StepRecord>,
+    ticks: Receiver<PlantTick>,
+    /// When the first frame of the path (after the warm-up) was taken in.
+    pub(super) path_started: Option<Instant>,
+    /// Ticks of the path's first 100 ms, and the deadlines missed in them.
+    early_ticks: u64,
+    early_misses: u64,
+    supply_count: u64,
+    pending: BTreeMap<u64, PendingRow>,
+    frame_times: BTreeMap<u64, u64>,
+    /// The sinks, each on its own thread.
+    pub(super) sinks: Sinks,
+    pub(super) live_dropped: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
+    live_addr: Option<std::net::SocketAddr>,
+    dt_s: f64,
+    rows: u64,
+    next_tick: u64,
+    pub(super) complete_tick: Option<u64>,
+    peak_cmd_lpm: f64,
+    max_err_mm: f64,
+    late_commands: u64,
+}
+
+/// What the recorder took in over the run.
+pub(super) struct Taken {
+    /// Trace rows written.
+    pub(super) rows: u64,
+    /// The highest commanded total flow, l/min.
+    pub(super) peak_cmd_lpm: f64,
+    /// The largest tracking error, mm.
+    pub(super) max_err_mm: f64,
+    /// Valve commands that came after their period.
+    pub(super) late_commands: u64,
+    /// Live supply limits seen.
+    pub(super) supply_count: u64,
+    /// The tick that completed the path, if it did.
+    pub(super) complete_tick: Option<u64>,
+    /// Deadlines missed in the path's first 100 ms.
+    pub(super) early_misses: u64,
+    /// Where the live view served, if it did.
+    pub(super) live_addr: Option<std::net::SocketAddr>,
+}
+
+/// Capacity of the recorder's subscriber queues: a second of messages.
+const RECORDER_BUFFER: usize = 1024;
+
+/// Batches a sink may fall behind by (the drain's polls: five seconds at
+/// 50 Hz) before the drain drops rather than waits.
+const SINK_CAPACITY: usize = 256;
+
+impl Recorder {
+    pub(super) fn new(
+        ipc: &IpcConfig,
+        config_text: &str,
+        boom: &Boom,
+        opts: &LaunchOptions,
+    ) -> Result<Self, LaunchError> {
+        let out = &opts.out;
+        let dt_s = boom.dt_s;
+        let node = IpcNode::new(ipc, "launcher")?;
+        let mut sinks = Sinks::default();
+        sinks.add(
+            "files",
+            Box::new(FileSink::create(out, dt_s)?),
+            SINK_CAPACITY,
+        )?;
+        let meta = RunMeta {
+            source: "launch".into(),
+            mode: if opts.unscaled { "unscaled" } else { "scaled" }.into(),
+            deployment: opts.deployment.name().into(),
+            config_toml: config_text.to_string(),
+            plant: opts.plant.name().into(),
+        };
+        if opts.record {
+            sinks.add(
+                "mcap",
+                Box::new(McapSink::create(&out.join("run.mcap"), boom, &meta)?),
+                SINK_CAPACITY,
+            )?;
+        }
+        let mut live_addr = None;
+        let mut live_dropped = None;
+        if let Some(addr) = opts.live {
+            let live = LiveSink::bind(addr, boom, &format!("flowbound {}", opts.config_name))?;
+            let bound = live.local_addr();
+            eprintln!(
+                "flowbound: live view at ws://{bound} (Foxglove: Open connection → Foxglove WebSocket; layout docs/foxglove-layout.json)"
+            );
+            live_addr = Some(bound);
+            live_dropped = Some(live.dropped_counter());
+            sinks.add("live", Box::new(live), SINK_CAPACITY)?;
+        }
+        if opts.progress {
+            sinks.add("progress", Box::new(ProgressSink::new(boom)), SINK_CAPACITY)?;
+        }
+        Ok(Recorder {
+            sinks,
+            live_dropped,
+            live_addr,
+            frames: Receiver::polling(&node, RECORDER_BUFFER)?,
+            states: Receiver::polling(&node, RECORDER_BUFFER)?,
+            demands: Receiver::polling(&node, RECORDER_BUFFER)?,
+            commands: Receiver::polling(&node, RECORDER_BUFFER)?,
+            diagnostics: Receiver::polling(&node, RECORDER_BUFFER)?,
+            valves: Receiver::polling(&node, RECORDER_BUFFER)?,
+            progress: Receiver::polling(&node, RECORDER_BUFFER)?,
+            supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
+            steps: Receiver::polling(&node, RECORDER_BUFFER)?,
+            ticks: Receiver::polling(&node, RECORDER_BUFFER)?,
+            path_started: None,
+            early_ticks: (0.1 / dt_s).round() as u64,
+            early_misses: 0,
+            supply_count: 0,
+            _node: node,
+            pending: BTreeMap::new(),
+            frame_times: BTreeMap::new(),
+            dt_s,
+            rows: 0,
+            next_tick: 0,
+            complete_tick: None,
+            peak_cmd_lpm: 0.0,
+            max_err_mm: 0.0,
+            late_commands: 0,
+        })
+    }
+
+    /// Sleeps `pause`, then takes in everything queued. The recorder polls
+    /// instead of waiting on events, so the stages notify no socket of its
+    /// and it wakes 50 times a second, not 1000 (its queues hold a second).
+    pub(super) fn poll(
+        &mut self,
+        pause: Duration,
+        record_past_completion: bool,
+    ) -> Result<(), LaunchError> {
+        std::thread::sleep(pause);
+        // Every message also goes to the raw channels, as it came: resim
+        // replays from those. The warm-up's go there only.
+        let (sinks, pending) = (&mut self.sinks, &mut self.pending);
+        let (path_started, frame_times) = (&mut self.path_started, &mut self.frame_times);
+        self.frames.drain(|f, on_path| {
+            sinks.send(&Record::Raw(RawMessage::Frame(f)));
+            if on_path {
+                path_started.get_or_insert_with(Instant::now);
+                frame_times.insert(f.header.tick, f.header.published_ns);
+            }
+        })?;
+        macro_rules! into_rows {
+            ($rx:ident, $raw:ident, $field:ident) => {
+                self.$rx.drain(|m, on_path| {
+                    sinks.send(&Record::Raw(RawMessage::$raw(m)));
+                    if on_path {
+                        pending.entry(m.header.tick).or_default().$field = Some(m);
+                    }
+                })?
+            };
+        }
+        into_rows!(states, State, state);
+        into_rows!(demands, Demand, demand);
+        into_rows!(commands, Command, command);
+        into_rows!(diagnostics, Diagnostics, diagnostics);
+        into_rows!(progress, Progress, progress);
+        // Step records and the clock's decisions: every one, warm-up included.
+        self.steps
+            .drain(|m, _| sinks.send(&Record::Raw(RawMessage::Step(m))))?;
+        let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
+        self.ticks.drain(|m, _| {
+            sinks.send(&Record::Raw(RawMessage::Tick(m)));
+            if m.header.tick < early_ticks {
+                *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
+            }
+        })?;
+        let supply_count = &mut self.supply_count;
+        self.supplies.drain(|m, on_path| {
+            sinks.send(&Record::Raw(RawMessage::Supply(m)));
+            if on_path {
+                sinks.send(&Record::Supply(m));
+                *supply_count += 1;
+            }
+        })?;
+        self.valves.drain(|v, on_path| {
+            sinks.send(&Record::Raw(RawMessage::Valve(v)));
+            if on_path {
+                sinks.send(&Record::Valve(v));
+                // Only a valid command completes a row.
+                if v.valid != 0 {
+                    pending.entry(v.header.tick).or_default().valve = Some(v);
+                }
+            }
+        })?;
+        self.emit(record_past_completion)?;
+        self.sinks.flush();
+        Ok(())
+    }
+
+    /// Writes complete rows in tick order; a tick that never completes (a
+    /// missed message) is skipped once later ticks have completed.
+    fn emit(&mut self, record_past_completion: bool) -> Result<(), LaunchError> {
+        while let Some((&tick, part)) = self.pending.iter().next() {
+            let complete = part.state.is_some()
+                && part.demand.is_some()
+                && part.command.is_some()
+                && part.diagnostics.is_some()
+                && part.valve.is_some()
+                && part.progress.is_some();
+            if !complete {
+                // Give up on a tick only when two later ticks are complete.
+                let later_complete = self
+                    .pending
+                    .range(tick + 1..)
+                    .filter(|(_, q)| q.state.is_some() && q.valve.is_some() && q.progress.is_some())
+                    .count();
+                if later_complete < 2 {
+                    break;
+                }
+                self.pending.remove(&tick);
+                continue;
+            }
+            let part = self.pending.remove(&tick).expect("present");
+            let (st, de, co, di, va, pr) = (
+                part.state.unwrap(),
+                part.demand.unwrap(),
+                part.command.unwrap(),
+                part.diagnostics.unwrap(),
+                part.valve.unwrap(),
+                part.progress.unwrap(),
+            );
+            if let Some(next_frame) = self.frame_times.get(&(tick + 1))
+                && va.header.published_ns > *next_frame
+            {
+                self.late_commands += 1;
+            }
+            self.frame_times.retain(|t, _| *t + 2 > tick);
+            if self.complete_tick.is_some() && !record_past_completion {
+                continue;
+            }
+            let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &di, &va);
+            self.sinks.send(&Record::Cycle(Cycle {
+                state: st,
+                demand: de,
+                progress: pr,
+                command: co,
+                diagnostics: di,
+                valve: va,
+            }));
+            self.rows += 1;
+            self.next_tick = tick + 1;
+            self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
+            self.max_err_mm = self.max_err_mm.max(row.err_mm);
+            if pr.complete != 0 && self.complete_tick.is_none() {
+                self.complete_tick = Some(tick);
+            }
+        }
+        Ok(())
+    }
+
+    /// Something the launcher saw, for `/events`.
+    pub(super) fn event(&mut self, level: Level, name: &str, message: String) {
+        self.sinks.send(&Record::Event(Event {
+            time_ns: flowbound_sys::clock::monotonic_ns(),
+            level,
+            name: name.to_string(),
+            message,
+        }));
+    }
+
+    /// Stops every sink once everything queued is written; returns the
+    /// records each had to drop.
+    /// What the recorder took in, for the report.
+    pub(super) fn summary(&self) -> Taken {
+        Taken {
+            rows: self.rows,
+            peak_cmd_lpm: self.peak_cmd_lpm,
+            max_err_mm: self.max_err_mm,
+            late_commands: self.late_commands,
+            supply_count: self.supply_count,
+            complete_tick: self.complete_tick,
+            early_misses: self.early_misses,
+            live_addr: self.live_addr,
+        }
+    }
+
+    pub(super) fn finish(self) -> Result<BTreeMap<String, crate::sinks::SinkStats>, LaunchError> {
+        Ok(self.sinks.finish()?)
+    }
+}

@@ -1,0 +1,236 @@
+//! Stages called in order on one thread, for any chain: a [`Slot`] runs one
+//! [`Stage`] as the process runner would (same `step`, same input policy,
+//! same stamping and counting), and [`run_lockstep`] is the real-time loop
+//! of the lockstep deployment over any [`LockstepChain`] — clock, plant I/O
+//! and the chain's stages on one thread.
+//!
+//! A stage that publishes nothing leaves its successor's trigger missing,
+//! and the successor's `on_missing` policy runs, exactly as its deadline
+//! would fire in the multi-process stack. The offline simulation drives a
+//! chain of slots in virtual time; this loop drives it on the real clock.
+
+use flowbound_ipc::{IpcConfig, IpcNode};
+use flowbound_messages::{
+    Header, SensorFrame, StepCall, StepRecord, Topic, ValveCommand, WARMUP_TICK,
+};
+use flowbound_stage::fault::{self, Injector};
+use flowbound_stage::{BuildError, Outcome, Stage, StageContext, StampAll, Stamper, StepLog};
+
+use crate::clock::monotonic_ns;
+use crate::plant_io::PlantIo;
+use crate::ports::{SendStats, StampedSender};
+use crate::runner::{
+    Meter, Period, StageEnv, StageError, StageReport, Watchdog, apply_rt, count_outcome, hist_name,
+    ready_path, slot, take_command, usable_command, write_report,
+};
+
+/// One stage with its outputs, stampers and counters.
+pub struct Slot<S: Stage> {
+    /// The stage.
+    pub stage: S,
+    /// Its latest outputs.
+    pub out: S::Outputs,
+    stampers: [Stamper; 3],
+    /// Its counters, in the stage-report format.
+    pub report: StageReport,
+    /// A fault armed by the tests, if any.
+    pub fault: Option<Injector<S::Outputs>>,
+    log: StepLog,
+    /// The record of the latest call (what the lockstep deployment
+    /// republishes for the recording).
+    pub step: StepRecord,
+}
+
+impl<S: Stage> Slot<S>
+where
+    S::Outputs: StampAll,
+{
+    /// The stage built from `ctx`.
+    pub fn new(ctx: &StageContext) -> Result<Self, BuildError> {
+        Ok(Slot {
+            stage: S::build(ctx)?,
+            out: S::Outputs::default(),
+            stampers: [Stamper::default(); 3],
+            report: StageReport {
+                stage: S::NAME.into(),
+                ..Default::default()
+            },
+            fault: None,
+            log: StepLog::new(S::NAME),
+            step: StepRecord::default(),
+        })
+    }
+
+    /// Runs the stage on `input` (or on its absence), stamps what it
+    /// publishes at `now_ns`, counts faults. `true` if it published. No
+    /// allocation.
+    pub fn run(&mut self, input: Option<&S::Trigger>, aux: &S::Aux, now_ns: u64) -> bool {
+        let (outcome, call) = match input {
+            Some(m) => (self.stage.step(m, aux, &mut self.out), StepCall::Step),
+            None => (self.stage.on_missing(aux, &mut self.out), StepCall::Missing),
+        };
+        count_outcome(&mut self.report, &outcome);
+        let mut injected = 0;
+        if let Some(source) = outcome.source() {
+            injected = fault::apply(self.fault.as_ref(), source.tick, &mut self.out);
+            self.out.stamp_all(&mut self.stampers, &source, now_ns);
+            self.report.cycles += 1;
+        }
+        self.step = self.log.record(
+            call,
+            input.map(|m| m.header()),
+            aux,
+            Some(&outcome),
+            injected,
+            now_ns,
+        );
+        outcome.source().is_some()
+    }
+
+    /// The run is stopping: the stage's last safe output (`on_stop`),
+    /// stamped at `now_ns`; `true` if it gave one. Its step record of the
+    /// stop is then in `step`.
+    pub fn stop(&mut self, aux: &S::Aux, now_ns: u64) -> bool {
+        let last = self.stage.on_stop(&mut self.out);
+        let outcome = last.map(Outcome::Publish);
+        self.step = self
+            .log
+            .record(StepCall::Stop, None, aux, outcome.as_ref(), 0, now_ns);
+        match last {
+            Some(source) => {
+                self.out.stamp_all(&mut self.stampers, &source, now_ns);
+                self.report.final_safe_output = true;
+                true
+            }
+            None => false,
+        }
+    }
+}
+
+/// A chain the lockstep thread can run: its stages in order on each frame,
+/// the last of them answering with the valve command.
+pub trait LockstepChain {
+    /// The names of the stages it runs (their ready markers, their reports).
+    fn stage_names(&self) -> Vec<String>;
+    /// Before a cycle: takes the latest of any live inputs from outside
+    /// the chain (an extra stage's limit, say). No allocation.
+    fn poll_inputs(&mut self) -> Result<(), StageError> {
+        Ok(())
+    }
+    /// One control cycle on `frame` (stamped), every output stamped at
+    /// `now_ns`: the valve command, if the last stage published one. No
+    /// allocation.
+    fn cycle(&mut self, frame: &SensorFrame, now_ns: u64) -> Option<ValveCommand>;
+    /// Republishes what the latest cycle published, for the recorder and
+    /// any extra stage (headers already stamped). No allocation.
+    fn publish(&mut self, send: &mut SendStats) -> Result<(), StageError>;
+    /// The run is stopping: publishes the stages' last safe outputs.
+    fn stop(&mut self, now_ns: u64, send: &mut SendStats) -> Result<(), StageError>;
+    /// The stages' counters, in the stage-report format.
+    fn reports(&self) -> Vec<StageReport>;
+}
+
+/// One real-time thread: clock, plant I/O and the chain `build` makes on the
+/// thread's iceoryx2 node (where it opens the senders it republishes on).
+/// Writes the ready markers of the clock (`env.name`) and of every stage of
+/// the chain, then each stage's report, and returns the clock's.
+pub fn run_lockstep<C: LockstepChain>(
+    env: &StageEnv,
+    io: &mut dyn PlantIo,
+    build: impl FnOnce(&IpcNode) -> Result<C, StageError>,
+) -> Result<StageReport, StageError> {
+    let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
+    let mut chain = build(&node)?;
+    let mut frames = StampedSender::<SensorFrame>::new(&node)?;
+    let ticks = StampedSender::new(&node)?;
+    let (warnings, _rt_guard) = apply_rt(env, &env.rt.for_clock());
+    let mut names: Vec<&'static str> =
+        vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
+    names.extend_from_slice(io.histogram_names());
+    let mut meter = Meter::new(&env.name, &names, warnings);
+    let config = &env.ctx.config;
+    let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
+    let mut frame_stamper = Stamper::default();
+    for name in std::iter::once(env.name.clone()).chain(chain.stage_names()) {
+        let path = ready_path(&env.out, &name);
+        std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })?;
+    }
+    // Warm-up: the boom at rest for `warmup_periods` periods, the frames
+    // passed on for the recorder and any extra stage; the chain itself is
+    // one thread and has no wake-up path to warm.
+    let warmup = config.stack.warmup_periods as u64;
+    let mut deadline = monotonic_ns();
+    let mut warm_send = SendStats::default();
+    for k in 0..warmup {
+        if env.stop.is_requested() {
+            break;
+        }
+        let mut frame = io.hold_frame(monotonic_ns());
+        let source = Header {
+            tick: WARMUP_TICK | k,
+            ..Default::default()
+        };
+        frames.send_warmup(&mut frame, &source, true, &mut warm_send)?;
+        deadline += period_ns;
+        io.wait_tick(deadline, &env.stop);
+    }
+    meter.report.warmup_periods = warmup;
+    meter.report.warmup_settled = true;
+    // The path's first period starts now, after the warm-up.
+    let mut period = Period::new(
+        config,
+        period_ns,
+        Watchdog::new(config.stack.command_timeout_periods),
+        ticks,
+        env.stop,
+    );
+    let mut frame = io.first_frame(monotonic_ns());
+    while !env.stop.is_requested() {
+        let start = monotonic_ns();
+        let tick = period.tick;
+        frame_stamper.stamp_origin(&mut frame, tick, start);
+        frames.send_stamped(&frame, &mut meter.send)?;
+        chain.poll_inputs()?;
+        let command = chain.cycle(&frame, start);
+        let done = monotonic_ns();
+        meter.hists[slot::CHAIN_COMPUTE].record(done - start);
+        if let Some(cmd) = command.filter(|c| usable_command(c, tick)) {
+            let io_hists = slot::LOCKSTEP_IO;
+            take_command(
+                &cmd,
+                tick,
+                done,
+                io,
+                &mut meter,
+                io_hists,
+                &mut period.watchdog,
+            );
+        }
+        // The command is ready at `done`: in time if before the next boundary
+        // (republishing for the recorder is not on the control path).
+        period.deadline += period_ns;
+        let got_in_time = done <= period.deadline;
+        chain.publish(&mut meter.send)?;
+        meter.cycle();
+        if !got_in_time {
+            meter.report.missed_deadlines += 1;
+            meter.report.first_missed_tick.get_or_insert(tick);
+        }
+        frame = period.end(io, &mut meter, got_in_time, slot::LOCKSTEP_IO)?;
+    }
+    meter.stop_counting();
+    chain.stop(monotonic_ns(), &mut meter.send)?;
+    io.safe_stop(monotonic_ns());
+    meter.report.final_command_neutral = true;
+    meter.report.io_counters = io.counters();
+    // The chain's stages ran on this thread: their reports carry their own
+    // policy counters and the thread's allocation count.
+    let supervisor_lost = env.stop.supervisor_lost();
+    for mut r in chain.reports() {
+        r.steady_state_allocations = meter.report.steady_state_allocations;
+        r.rt_warnings = meter.report.rt_warnings.clone();
+        r.supervisor_lost = supervisor_lost;
+        write_report(&env.out, &r)?;
+    }
+    meter.finish(&env.out, &env.stop)
+}
