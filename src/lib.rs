@@ -11,8 +11,8 @@
 //! - [`report`]: writing a run's files and the side-by-side table.
 //! - [`resim`]: `flowbound resim`, a recorded run replayed through the same
 //!   stage code and compared bit for bit.
-//! - [`simulate`]: the offline front end — the plant and the stage chain in
-//!   lockstep, in virtual time, no IPC.
+//! - [`simulate`]: the offline front end — the plant and the stage chain called
+//!   in order, in virtual time, no IPC.
 //!
 //! The trace format and the launcher are the runtime's
 //! ([`flowbound_chain::trace`], [`flowbound_chain::launch`]); they are

@@ -29,7 +29,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the five stages in lockstep in one process (no IPC), deterministic.
+    /// Run the five stages in order in one process (no IPC), deterministic.
     #[command(
         after_help = "Example:\n  flowbound simulate --mode scaled --out /tmp/sim   # trace.csv, summary.json, run.mcap, figures"
     )]
@@ -382,8 +382,32 @@ struct MachineSimArgs {
 }
 
 /// Loads `--config FILE` or the embedded default: the validated config and
-/// its text (which `launch` hands to the stages unchanged).
+/// its text, self-contained (waypoints from a file inline), which `launch`
+/// hands to the stages. Every corner or waypoint must be reachable.
 fn load_config(path: Option<&Path>) -> Result<(Config, String), ConfigError> {
+    let (config, text) = read_config(path)?;
+    let name = path.map_or_else(|| DEFAULT_NAME.to_string(), |p| p.display().to_string());
+    if let Err(u) = flowbound_ik::check_path_reachable(&config.boom(), &config.ik) {
+        let problem = format!("unreachable: {u}");
+        let t = &config.trajectory;
+        return Err(match t.kind {
+            flowbound_model::config::TrajectoryKind::Waypoints => {
+                t.waypoint_error(&name, u.index, problem)
+            }
+            flowbound_model::config::TrajectoryKind::Polygon => ConfigError {
+                file: name,
+                key: format!("trajectory.corners_m[{}]", u.index),
+                line: None,
+                problem,
+            },
+        });
+    }
+    let text = config.self_contained_text(&text);
+    Ok((config, text))
+}
+
+/// The configuration file (or the embedded default), parsed and validated.
+fn read_config(path: Option<&Path>) -> Result<(Config, String), ConfigError> {
     match path {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| ConfigError {

@@ -233,7 +233,7 @@ fn run_scaling(
         &format!("{label}: trajectory scaling"),
         "s_dot, s / end_s (–)",
         &curves,
-        YScale::Unit,
+        YScale::ZeroToOne,
     )?;
     Ok(path)
 }
@@ -633,14 +633,14 @@ enum YScale {
     /// From 0 (or the data minimum, if negative) to a little above the maximum.
     FromZero,
     /// At least [0, 1], widened if the data leave it.
-    Unit,
+    ZeroToOne,
 }
 
 /// The y range of a time plot for data in `[lo, hi]`.
 fn y_range(scale: YScale, lo: f64, hi: f64) -> (f64, f64) {
     let (lo, hi) = match scale {
         YScale::FromZero => (lo.min(0.0), hi.max(0.0)),
-        YScale::Unit => (lo.min(0.0), hi.max(1.0)),
+        YScale::ZeroToOne => (lo.min(0.0), hi.max(1.0)),
     };
     let span = hi - lo;
     if span > 0.0 {
@@ -976,7 +976,7 @@ pub fn plot_plan(
         "Plan: flow-limited curve and minimum-time profile",
         "s_dot",
         &curves,
-        YScale::Unit,
+        YScale::ZeroToOne,
     )?;
     Ok(path.to_path_buf())
 }
@@ -1011,7 +1011,7 @@ pub fn plot_s_dot_compare(
         "s_dot against time: pointwise (paper) vs look-ahead vs optimum",
         "s_dot",
         &curves,
-        YScale::Unit,
+        YScale::ZeroToOne,
     )?;
     Ok(path.to_path_buf())
 }

@@ -1,4 +1,4 @@
-//! The offline simulation: the five stage `step`s in lockstep in one process,
+//! The offline simulation: the five stage `step`s called in order in one process,
 //! no IPC, deterministic.
 //!
 //! The timing is the multi-process stack's: the valve command computed from
@@ -38,7 +38,7 @@ pub fn start_pose(config: &Config, boom: &Boom) -> Result<[f64; JOINTS], SimErro
     Ok(flowbound_ik::start_pose(boom, &config.ik)?)
 }
 
-/// The plant and the four stages wired in lockstep ([`Chain`]), in virtual
+/// The plant and the four stages called in order ([`Chain`]), in virtual
 /// time: the same stage code, policies and header stamping as every
 /// deployment of the stack.
 pub struct Lockstep {

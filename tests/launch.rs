@@ -289,9 +289,34 @@ fn killed_valve_plant_watchdog_goes_neutral() {
     assert_clean(&r);
     let plant = &r.stages["plant"];
     assert!(plant.watchdog_neutral_ticks >= 1, "{plant:?}");
+    // From the recorded plant ticks: the clock periods between the last
+    // fresh command and the first neutral one. Periods, not tick numbers: a
+    // host stall there skips ticks (`overrun = "skip"`) in which the clock
+    // could not act.
+    use flowbound_messages::AppliedSource;
+    let ticks = crate::common::recorded_inputs(&out).ticks;
+    let neutral = ticks
+        .iter()
+        .position(|t| t.source == AppliedSource::WatchdogNeutral as u32)
+        .expect("a neutral period was recorded");
+    let fresh = ticks[..neutral]
+        .iter()
+        .rposition(|t| t.source == AppliedSource::Fresh as u32)
+        .expect("a fresh command before it");
     let timeout = 2;
-    let delay = plant.watchdog_max_delay_ticks;
-    assert!(delay <= timeout + 1, "watchdog neutral after {delay} ticks");
+    let periods = neutral - fresh;
+    assert!(
+        periods <= timeout + 1,
+        "watchdog neutral after {periods} periods"
+    );
+    // The report's delay is the same gap in ticks: the periods and what was skipped.
+    let skipped: u64 = ticks[fresh + 1..=neutral]
+        .iter()
+        .map(|t| t.skipped_periods)
+        .sum();
+    let in_ticks = ticks[neutral].header.tick - ticks[fresh].header.tick;
+    assert_eq!(in_ticks, periods as u64 + skipped);
+    assert!(plant.watchdog_max_delay_ticks >= in_ticks.min(timeout as u64));
 }
 
 fn nan_fault(stage: &str, rejecting: &str, deployment: &str) {

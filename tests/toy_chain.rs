@@ -16,7 +16,7 @@ use flowbound_messages::{Header, JointState, SensorFrame, ValveCommand};
 use flowbound_rundir::{StageReport, read_json, stage_report_path};
 use flowbound_runtime::deploy::{ThreadStage, run_threads};
 use flowbound_runtime::hist::LatencyHistogram;
-use flowbound_runtime::lockstep::{LockstepChain, Slot, run_lockstep};
+use flowbound_runtime::lockstep::{InlineStage, LockstepChain, run_lockstep};
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_runtime::ports::SendStats;
 use flowbound_runtime::runner::{StageArgs, StageEnv, StageError, run_clock, run_stage};
@@ -167,8 +167,8 @@ impl PlantIo for ToyMachine {
 
 /// The two stages on one lockstep thread.
 struct ToyLockstep {
-    reader: Slot<Reader>,
-    driver: Slot<Driver>,
+    reader: InlineStage<Reader>,
+    driver: InlineStage<Driver>,
 }
 
 impl LockstepChain for ToyLockstep {
@@ -301,8 +301,8 @@ fn a_toy_chain_runs_in_lockstep() {
     let ctx = clock_env.ctx.clone();
     run_lockstep(&clock_env, &mut ToyMachine::new(), |_node| {
         Ok(ToyLockstep {
-            reader: Slot::new(&ctx)?,
-            driver: Slot::new(&ctx)?,
+            reader: InlineStage::new(&ctx)?,
+            driver: InlineStage::new(&ctx)?,
         })
     })
     .unwrap();

@@ -175,16 +175,7 @@ impl PlantIo for UdpIo {
         now_ns: u64,
         hists: &mut [LatencyHistogram],
     ) -> SensorFrame {
-        if command.valid == 0 {
-            // Watchdog: no valid command from the stack.
-            self.send(command);
-        }
-        self.drain(now_ns, hists);
-        let frame = self.frame(now_ns);
-        if frame.valid == 0 {
-            self.send(&ValveCommand::neutral(Header::default()));
-        }
-        frame
+        self.exchange(command, now_ns, hists)
     }
 
     fn wait_tick(&mut self, deadline_ns: u64, stop: &flowbound_runtime::signals::StopToken) {
@@ -319,6 +310,55 @@ impl CanIo {
     }
 }
 
+/// A bridge's link to the machine, and the one policy both bridges follow
+/// on it each period.
+trait Link {
+    /// Sends `command` to the machine now. No allocation.
+    fn send_command(&mut self, command: &ValveCommand, now_ns: u64);
+    /// Takes in what the machine sent and returns the period's frame
+    /// (invalid when its data did not arrive). No allocation.
+    fn read_frame(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame;
+
+    /// The period's exchange: a command the watchdog made neutral (no valid
+    /// command from the stack) goes out at once; then the frame is read,
+    /// and while the machine's data is missing the valves are kept neutral
+    /// (and their timeout heartbeat going) until it returns.
+    fn exchange(
+        &mut self,
+        command: &ValveCommand,
+        now_ns: u64,
+        hists: &mut [LatencyHistogram],
+    ) -> SensorFrame {
+        if command.valid == 0 {
+            self.send_command(command, now_ns);
+        }
+        let frame = self.read_frame(now_ns, hists);
+        if frame.valid == 0 {
+            self.send_command(&ValveCommand::neutral(Header::default()), now_ns);
+        }
+        frame
+    }
+}
+
+impl Link for UdpIo {
+    fn send_command(&mut self, command: &ValveCommand, _now_ns: u64) {
+        self.send(command);
+    }
+    fn read_frame(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+        self.drain(now_ns, hists);
+        self.frame(now_ns)
+    }
+}
+
+impl Link for CanIo {
+    fn send_command(&mut self, command: &ValveCommand, now_ns: u64) {
+        let _ = self.bridge.send_command(command, now_ns);
+    }
+    fn read_frame(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
+        self.read(now_ns, hists)
+    }
+}
+
 impl PlantIo for CanIo {
     fn histogram_names(&self) -> &'static [&'static str] {
         &["can_round_trip", "can_interarrival_jitter"]
@@ -345,17 +385,7 @@ impl PlantIo for CanIo {
         now_ns: u64,
         hists: &mut [LatencyHistogram],
     ) -> SensorFrame {
-        if command.valid == 0 {
-            let _ = self.bridge.send_command(command, now_ns);
-        }
-        let frame = self.read(now_ns, hists);
-        if frame.valid == 0 {
-            // Keep the valves neutral (and their timeout heartbeat going) until data returns.
-            let _ = self
-                .bridge
-                .send_command(&ValveCommand::neutral(Header::default()), now_ns);
-        }
-        frame
+        self.exchange(command, now_ns, hists)
     }
 
     fn counters(&self) -> Vec<(String, u64)> {

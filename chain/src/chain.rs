@@ -2,7 +2,7 @@
 //! simulation (`flowbound simulate`, virtual time) and the lockstep
 //! deployment (one real-time thread, real clock) both run this.
 //!
-//! Each stage runs in a runtime [`Slot`] — the same `step` and input
+//! Each stage runs in a runtime [`InlineStage`] — the same `step` and input
 //! policy as in the multi-process stack, every output stamped as the
 //! runtime's senders do. A stage that
 //! publishes nothing leaves its successor's trigger missing, and the
@@ -19,7 +19,7 @@ use flowbound_messages::{
     FlowDiagnostics, JointState, PathProgress, SensorFrame, StepRecord, SupplyLimit, ValveCommand,
     VelocityCommand, VelocityDemand,
 };
-use flowbound_runtime::lockstep::Slot;
+use flowbound_runtime::lockstep::InlineStage;
 use flowbound_sensing::SensingStage;
 use flowbound_stage::fault::{Fault, Injector};
 use flowbound_stage::{BuildError, StageContext};
@@ -40,16 +40,16 @@ pub struct Published {
     pub valve: bool,
 }
 
-/// Sensing, ik, flow and valve in lockstep.
+/// Sensing, ik, flow and valve, called in order each cycle.
 pub struct Chain {
     /// The sensing stage.
-    pub sensing: Slot<SensingStage>,
+    pub sensing: InlineStage<SensingStage>,
     /// The inverse kinematics.
-    pub ik: Slot<IkStage>,
+    pub ik: InlineStage<IkStage>,
     /// Algorithm 1.
-    pub flow: Slot<FlowStage>,
+    pub flow: InlineStage<FlowStage>,
     /// Valve control.
-    pub valve: Slot<ValveStage>,
+    pub valve: InlineStage<ValveStage>,
     /// The latest live supply limit (from an extra stage), if any.
     pub supply: SupplyLimit,
 }
@@ -58,10 +58,10 @@ impl Chain {
     /// All four stages built from `ctx`.
     pub fn new(ctx: &StageContext) -> Result<Self, BuildError> {
         Ok(Chain {
-            sensing: Slot::new(ctx)?,
-            ik: Slot::new(ctx)?,
-            flow: Slot::new(ctx)?,
-            valve: Slot::new(ctx)?,
+            sensing: InlineStage::new(ctx)?,
+            ik: InlineStage::new(ctx)?,
+            flow: InlineStage::new(ctx)?,
+            valve: InlineStage::new(ctx)?,
             supply: SupplyLimit::default(),
         })
     }

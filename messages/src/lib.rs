@@ -1,7 +1,7 @@
 //! The message types of the flowbound stack: one type per topic.
 //!
 //! Every stage consumes and produces these and nothing else, so the offline
-//! simulation (all stages in one process, in lockstep) and the multi-process
+//! simulation (all stages called in order in one process) and the multi-process
 //! stack (one process per stage, over shared memory) run the same stage code on
 //! the same bytes. Each type is `#[repr(C)]`, `Copy`, has a fixed size (arrays
 //! sized by [`JOINTS`], no pointers), and names its service beside it

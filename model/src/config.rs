@@ -16,7 +16,7 @@ use crate::JOINTS;
 use crate::hydraulics::{Actuator, Cylinder, Motor};
 use crate::kinematics::Geometry;
 use crate::schedule::PumpSchedule;
-use crate::trajectory::SquarePath;
+use crate::trajectory::{Path as TrajectoryPath, SquarePath, Waypoint, WaypointPath};
 use crate::units::{bar_to_pa, cm3_to_m3, deg_to_rad, lpm_to_m3s, mm_to_m};
 
 /// The default configuration: the RamBooms X88-series boom, embedded so that
@@ -789,17 +789,178 @@ pub struct PlantConfig {
     pub friction_pressure_bar: f64,
 }
 
-/// `[trajectory]`: a closed polygon of quintic rest-to-rest segments.
+/// `[trajectory] kind`: which path the tool follows.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TrajectoryKind {
+    /// A closed polygon of rest-to-rest segments (`corners_m`,
+    /// `segment_time_s`, `rest_time_s`).
+    #[default]
+    Polygon,
+    /// Waypoints, inline (`[[trajectory.waypoints]]`) or from a CSV `file`.
+    Waypoints,
+}
+
+/// `[trajectory]`: the path, a polygon or waypoints.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryConfig {
-    /// The corners `[x, y, z]`, m, in the base frame (y away from the base,
-    /// z up). The path starts at the first and returns to it.
+    /// `polygon` (default) or `waypoints`.
+    #[serde(default)]
+    pub kind: TrajectoryKind,
+    /// Polygon: the corners `[x, y, z]`, m, in the base frame (y away from
+    /// the base, z up). The path starts at the first and returns to it.
+    #[serde(default)]
     pub corners_m: Vec<[f64; 3]>,
-    /// Travel time of each segment at `s_dot = 1`, s.
-    pub segment_time_s: f64,
-    /// Rest after each segment, s.
-    pub rest_time_s: f64,
+    /// Polygon: travel time of each segment at `s_dot = 1`, s.
+    pub segment_time_s: Option<f64>,
+    /// Polygon: rest after each segment, s.
+    pub rest_time_s: Option<f64>,
+    /// Waypoints: the tool returns to its start (the last waypoint repeats
+    /// the first).
+    #[serde(default)]
+    pub closed: bool,
+    /// Waypoints: a CSV file (absolute, or relative to the configuration
+    /// file) with the header `duration_s,x_m,y_m,z_m,dwell_s`.
+    pub file: Option<String>,
+    /// Waypoints, inline (`[[trajectory.waypoints]]`), or as read from `file`.
+    #[serde(default)]
+    pub waypoints: Vec<WaypointConfig>,
+    /// Where each waypoint was read from, for errors: the CSV file and line
+    /// of each row (empty when inline).
+    #[serde(skip)]
+    pub waypoint_lines: Vec<SourceLine>,
+}
+
+/// One waypoint: reached `duration_s` after the previous one (after its
+/// dwell), at `x_m, y_m, z_m`, held `dwell_s` (0: passed at speed).
+#[derive(Debug, Clone, Copy, Deserialize, serde::Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct WaypointConfig {
+    /// Travel time from the previous waypoint at `s_dot = 1`, s; 0 for the first.
+    pub duration_s: f64,
+    /// Base-frame x, m.
+    pub x_m: f64,
+    /// Base-frame y (away from the base), m.
+    pub y_m: f64,
+    /// Base-frame z (up), m.
+    pub z_m: f64,
+    /// Stop here this long, s; 0 passes through with continuous velocity.
+    #[serde(default)]
+    pub dwell_s: f64,
+}
+
+/// Where a value was read: a file and a 1-based line.
+pub type SourceLine = (String, usize);
+
+/// The CSV columns of a waypoint file, in their usual order.
+pub const WAYPOINT_COLUMNS: [&str; 5] = ["duration_s", "x_m", "y_m", "z_m", "dwell_s"];
+
+/// Reads a waypoint CSV (`file` names it in errors): a header naming the
+/// columns of [`WAYPOINT_COLUMNS`] (any order; `dwell_s` may be left out),
+/// then one waypoint per line. A bad row is an error naming the file, the
+/// line and the column.
+pub fn parse_waypoints_csv(
+    text: &str,
+    file: &str,
+) -> Result<(Vec<WaypointConfig>, Vec<SourceLine>), ConfigError> {
+    let at = |line: usize, key: &str, problem: String| ConfigError {
+        file: file.to_string(),
+        key: key.to_string(),
+        line: Some(line),
+        problem,
+    };
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.trim()))
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'));
+    let Some((header_line, header)) = lines.next() else {
+        return Err(at(
+            1,
+            "",
+            "empty file: expected a header `duration_s,x_m,y_m,z_m,dwell_s`".into(),
+        ));
+    };
+    let names: Vec<&str> = header.split(',').map(str::trim).collect();
+    for n in &names {
+        if !WAYPOINT_COLUMNS.contains(n) {
+            return Err(at(
+                header_line,
+                n,
+                format!(
+                    "unknown column (the columns are {})",
+                    WAYPOINT_COLUMNS.join(",")
+                ),
+            ));
+        }
+    }
+    let column = |name: &str| names.iter().position(|n| *n == name);
+    for required in &WAYPOINT_COLUMNS[..4] {
+        if column(required).is_none() {
+            return Err(at(header_line, required, "missing column".into()));
+        }
+    }
+    let (mut rows, mut where_) = (Vec::new(), Vec::new());
+    for (line, text) in lines {
+        let cells: Vec<&str> = text.split(',').map(str::trim).collect();
+        if cells.len() != names.len() {
+            return Err(at(
+                line,
+                "",
+                format!("{} values for {} columns", cells.len(), names.len()),
+            ));
+        }
+        let value = |name: &str| -> Result<f64, ConfigError> {
+            let Some(i) = column(name) else {
+                return Ok(0.0);
+            };
+            let v: f64 = cells[i]
+                .parse()
+                .map_err(|_| at(line, name, format!("`{}` is not a number", cells[i])))?;
+            if !v.is_finite() {
+                return Err(at(line, name, format!("must be finite, got {v}")));
+            }
+            Ok(v)
+        };
+        rows.push(WaypointConfig {
+            duration_s: value("duration_s")?,
+            x_m: value("x_m")?,
+            y_m: value("y_m")?,
+            z_m: value("z_m")?,
+            dwell_s: value("dwell_s")?,
+        });
+        where_.push((file.to_string(), line));
+    }
+    Ok((rows, where_))
+}
+
+impl TrajectoryConfig {
+    /// The waypoints for the path.
+    pub fn waypoint_list(&self) -> Vec<Waypoint> {
+        self.waypoints
+            .iter()
+            .map(|w| Waypoint {
+                duration_s: w.duration_s,
+                position: [w.x_m, w.y_m, w.z_m],
+                dwell_s: w.dwell_s,
+            })
+            .collect()
+    }
+
+    /// The error for waypoint `i` (0-based): at its CSV line, or at
+    /// `trajectory.waypoints` of the configuration `file`.
+    pub fn waypoint_error(&self, file: &str, i: usize, problem: String) -> ConfigError {
+        match self.waypoint_lines.get(i) {
+            Some((csv, line)) => ConfigError {
+                file: csv.clone(),
+                key: format!("row {}", i + 1),
+                line: Some(*line),
+                problem,
+            },
+            None => err(file, format!("trajectory.waypoints[{i}]"), problem),
+        }
+    }
 }
 
 /// The configuration turned into SI, ready for the stages.
@@ -830,7 +991,7 @@ pub struct Boom {
     /// Relief pressure, Pa.
     pub max_pressure_pa: f64,
     /// The path.
-    pub path: SquarePath,
+    pub path: TrajectoryPath,
 }
 
 /// Where a configuration comes from, for error messages.
@@ -886,6 +1047,19 @@ fn find_key_line(text: &str, key: &str) -> Option<usize> {
     None
 }
 
+/// `name` as given, if absolute; else beside the configuration file `file`
+/// (for the embedded default, the working directory).
+fn resolve_beside(file: &str, name: &str) -> std::path::PathBuf {
+    let p = Path::new(name);
+    if p.is_absolute() || file == DEFAULT_NAME {
+        return p.to_path_buf();
+    }
+    Path::new(file)
+        .parent()
+        .map(|d| d.join(p))
+        .unwrap_or_else(|| p.to_path_buf())
+}
+
 impl Config {
     /// The embedded default configuration (the X88 boom).
     pub fn embedded_default() -> Self {
@@ -919,11 +1093,186 @@ impl Config {
                 problem: inner.message().to_string(),
             }
         })?;
+        let mut config = config;
+        config.read_waypoint_file(text, file)?;
         config.validate(file).map_err(|mut e| {
-            e.line = find_key_line(text, &e.key);
+            // Errors at a CSV row already carry its line.
+            if e.file == file {
+                e.line = find_key_line(text, &e.key);
+            }
             e
         })?;
         Ok(config)
+    }
+
+    /// `[trajectory] file`: reads the waypoints from it (relative to the
+    /// configuration file `file`). Inline waypoints beside it are an error.
+    fn read_waypoint_file(&mut self, text: &str, file: &str) -> Result<(), ConfigError> {
+        let t = &mut self.trajectory;
+        let Some(name) = t.file.clone() else {
+            return Ok(());
+        };
+        let at_key = |problem: String| ConfigError {
+            line: find_key_line(text, "trajectory.file"),
+            ..err(file, "trajectory.file", problem)
+        };
+        if t.kind != TrajectoryKind::Waypoints {
+            return Err(at_key("is for kind = \"waypoints\", not this kind".into()));
+        }
+        if !t.waypoints.is_empty() {
+            return Err(at_key(
+                "give the waypoints inline or in a file, not both".into(),
+            ));
+        }
+        let path = resolve_beside(file, &name);
+        let shown = path.display().to_string();
+        let csv = std::fs::read_to_string(&path)
+            .map_err(|e| at_key(format!("cannot read `{shown}`: {e}")))?;
+        let (rows, lines) = parse_waypoints_csv(&csv, &shown)?;
+        t.waypoints = rows;
+        t.waypoint_lines = lines;
+        Ok(())
+    }
+
+    /// The configuration text to hand on (the run folder's `config.toml`,
+    /// the recording): `text` itself, unless the waypoints come from a
+    /// file — then the same configuration with them inline, so the run is
+    /// self-contained. Comments are not kept in that case.
+    pub fn self_contained_text(&self, text: &str) -> String {
+        if self.trajectory.file.is_none() {
+            return text.to_string();
+        }
+        let Ok(mut table) = text.parse::<toml::Table>() else {
+            return text.to_string();
+        };
+        if let Some(toml::Value::Table(t)) = table.get_mut("trajectory") {
+            t.remove("file");
+            let rows =
+                toml::Value::try_from(&self.trajectory.waypoints).expect("waypoints serialize");
+            t.insert("waypoints".into(), rows);
+        }
+        toml::to_string(&table).unwrap_or_else(|_| text.to_string())
+    }
+
+    /// Checks `[trajectory]`: the keys of its kind, and only those.
+    fn validate_trajectory(&self, file: &str) -> Result<(), ConfigError> {
+        let t = &self.trajectory;
+        let e = |key: &str, problem: String| err(file, key, problem);
+        let unused = |key: &str, kind: &str| {
+            e(
+                &format!("trajectory.{key}"),
+                format!("is for kind = \"{kind}\", not this kind"),
+            )
+        };
+        match t.kind {
+            TrajectoryKind::Polygon => {
+                if t.file.is_some() {
+                    return Err(unused("file", "waypoints"));
+                }
+                if !t.waypoints.is_empty() {
+                    return Err(unused("waypoints", "waypoints"));
+                }
+                if t.closed {
+                    return Err(unused("closed", "waypoints"));
+                }
+                if t.corners_m.len() < 2 {
+                    return Err(e(
+                        "trajectory.corners_m",
+                        format!("needs at least 2 corners, got {}", t.corners_m.len()),
+                    ));
+                }
+                for (i, c) in t.corners_m.iter().enumerate() {
+                    if !c.iter().all(|v| v.is_finite()) {
+                        return Err(e(
+                            "trajectory.corners_m",
+                            format!("corner {i} has a non-finite coordinate"),
+                        ));
+                    }
+                }
+                match t.segment_time_s {
+                    Some(v) if v.is_finite() && v > 0.0 => {}
+                    Some(v) => {
+                        return Err(e(
+                            "trajectory.segment_time_s",
+                            format!("must be > 0, got {v}"),
+                        ));
+                    }
+                    None => {
+                        return Err(e(
+                            "trajectory.segment_time_s",
+                            "missing (a polygon needs it)".into(),
+                        ));
+                    }
+                }
+                match t.rest_time_s {
+                    Some(v) if v.is_finite() && v >= 0.0 => {}
+                    Some(v) => {
+                        return Err(e("trajectory.rest_time_s", format!("must be ≥ 0, got {v}")));
+                    }
+                    None => {
+                        return Err(e(
+                            "trajectory.rest_time_s",
+                            "missing (a polygon needs it)".into(),
+                        ));
+                    }
+                }
+            }
+            TrajectoryKind::Waypoints => {
+                for (key, set) in [
+                    ("corners_m", !t.corners_m.is_empty()),
+                    ("segment_time_s", t.segment_time_s.is_some()),
+                    ("rest_time_s", t.rest_time_s.is_some()),
+                ] {
+                    if set {
+                        return Err(unused(key, "polygon"));
+                    }
+                }
+                if t.waypoints.len() < 2 {
+                    return Err(e(
+                        "trajectory.waypoints",
+                        format!("needs at least 2 waypoints, got {}", t.waypoints.len()),
+                    ));
+                }
+                for (i, w) in t.waypoints.iter().enumerate() {
+                    let bad = |problem: String| t.waypoint_error(file, i, problem);
+                    let values = [w.duration_s, w.x_m, w.y_m, w.z_m, w.dwell_s];
+                    if !values.iter().all(|v| v.is_finite()) {
+                        return Err(bad("every value must be finite".into()));
+                    }
+                    if i == 0 && w.duration_s != 0.0 {
+                        return Err(bad(format!(
+                            "duration_s: the first waypoint is the start, 0, got {}",
+                            w.duration_s
+                        )));
+                    }
+                    if i > 0 && w.duration_s <= 0.0 {
+                        return Err(bad(format!(
+                            "duration_s: must be > 0, got {}",
+                            w.duration_s
+                        )));
+                    }
+                    if w.dwell_s < 0.0 {
+                        return Err(bad(format!("dwell_s: must be ≥ 0, got {}", w.dwell_s)));
+                    }
+                }
+                let (first, last) = (&t.waypoints[0], &t.waypoints[t.waypoints.len() - 1]);
+                let gap = ((first.x_m - last.x_m).powi(2)
+                    + (first.y_m - last.y_m).powi(2)
+                    + (first.z_m - last.z_m).powi(2))
+                .sqrt();
+                if t.closed && gap > 1e-6 {
+                    return Err(t.waypoint_error(
+                        file,
+                        t.waypoints.len() - 1,
+                        format!(
+                            "closed = true: the last waypoint must be the first again, it is {:.1} mm away",
+                            gap * 1e3
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Checks every value; the first problem found is returned.
@@ -1172,23 +1521,7 @@ impl Config {
         positive("plant.compensator_dp_bar", pl.compensator_dp_bar)?;
         non_negative("plant.friction_pressure_bar", pl.friction_pressure_bar)?;
 
-        let t = &self.trajectory;
-        if t.corners_m.len() < 2 {
-            return Err(e(
-                "trajectory.corners_m",
-                format!("needs at least 2 corners, got {}", t.corners_m.len()),
-            ));
-        }
-        for (i, c) in t.corners_m.iter().enumerate() {
-            if !c.iter().all(|v| v.is_finite()) {
-                return Err(e(
-                    "trajectory.corners_m",
-                    format!("corner {i} has a non-finite coordinate"),
-                ));
-            }
-        }
-        positive("trajectory.segment_time_s", t.segment_time_s)?;
-        non_negative("trajectory.rest_time_s", t.rest_time_s)?;
+        self.validate_trajectory(file)?;
 
         self.zenoh
             .check(self.control.rate_hz)
@@ -1392,11 +1725,17 @@ impl Config {
             supply_m3s: lpm_to_m3s(self.pump.supply_lpm),
             ls_margin_pa: bar_to_pa(self.pump.ls_margin_bar),
             max_pressure_pa: bar_to_pa(self.pump.max_pressure_bar),
-            path: SquarePath::new(
-                &self.trajectory.corners_m,
-                self.trajectory.segment_time_s,
-                self.trajectory.rest_time_s,
-            ),
+            path: match self.trajectory.kind {
+                TrajectoryKind::Polygon => TrajectoryPath::Polygon(SquarePath::new(
+                    &self.trajectory.corners_m,
+                    self.trajectory.segment_time_s.unwrap_or(f64::NAN),
+                    self.trajectory.rest_time_s.unwrap_or(0.0),
+                )),
+                TrajectoryKind::Waypoints => TrajectoryPath::Waypoints(WaypointPath::new(
+                    &self.trajectory.waypoint_list(),
+                    self.trajectory.closed,
+                )),
+            },
         }
     }
 }

@@ -28,7 +28,11 @@ const TRAIL_POINTS: usize = 250;
 /// Builds scenes and transforms from cycles.
 pub struct SceneBuilder {
     geometry: Geometry,
+    /// The reference path as drawn: a polygon's corners, or a waypoint
+    /// path sampled along its length.
     corners: Vec<DVec3>,
+    /// Whether the reference is drawn as a loop.
+    closed: bool,
     trail: VecDeque<DVec3>,
     next_tick: u64,
 }
@@ -36,12 +40,27 @@ pub struct SceneBuilder {
 /// Width of the link primitives, m.
 const LINK_WIDTH_M: f64 = 0.12;
 
+/// Points along `path` to draw it by: a polygon's corners (its edges are
+/// straight), or 200 samples of a waypoint path (its segments are curves).
+fn reference_points(path: &flowbound_model::trajectory::Path) -> Vec<DVec3> {
+    match path {
+        flowbound_model::trajectory::Path::Polygon(p) => p.corners().to_vec(),
+        flowbound_model::trajectory::Path::Waypoints(_) => {
+            let n = 200;
+            (0..=n)
+                .map(|i| path.sample(path.end_s() * i as f64 / n as f64).position)
+                .collect()
+        }
+    }
+}
+
 impl SceneBuilder {
     /// A builder for `boom`'s geometry and path.
     pub fn new(boom: &Boom) -> Self {
         SceneBuilder {
             geometry: boom.geometry,
-            corners: boom.path.corners().to_vec(),
+            corners: reference_points(&boom.path),
+            closed: boom.path.closed(),
             trail: VecDeque::with_capacity(TRAIL_POINTS),
             next_tick: 0,
         }
@@ -126,7 +145,8 @@ impl SceneBuilder {
         // The reference square.
         entity_open(out, t, "reference");
         out.push_str(",\"cubes\":[],\"cylinders\":[],\"spheres\":[],\"lines\":[");
-        line(out, 1, &self.corners, [0.1, 0.8, 0.2, 1.0]);
+        let kind = if self.closed { 1 } else { 0 };
+        line(out, kind, &self.corners, [0.1, 0.8, 0.2, 1.0]);
         out.push(']');
         entity_close(out);
         out.push(',');

@@ -1,4 +1,4 @@
-//! Stages called in order on one thread, for any chain: a [`Slot`] runs one
+//! Stages called in order on one thread, for any chain: a [`InlineStage`] runs one
 //! [`Stage`] as the process runner would (same `step`, same input policy,
 //! same stamping and counting), and [`run_lockstep`] is the real-time loop
 //! of the lockstep deployment over any [`LockstepChain`] — clock, plant I/O
@@ -7,7 +7,7 @@
 //! A stage that publishes nothing leaves its successor's trigger missing,
 //! and the successor's `on_missing` policy runs, exactly as its deadline
 //! would fire in the multi-process stack. The offline simulation drives a
-//! chain of slots in virtual time; this loop drives it on the real clock.
+//! chain of inline stages in virtual time; this loop drives one on the real clock.
 
 use flowbound_ipc::{IpcConfig, IpcNode};
 use flowbound_messages::{
@@ -20,12 +20,12 @@ use crate::clock::monotonic_ns;
 use crate::plant_io::PlantIo;
 use crate::ports::{SendStats, StampedSender};
 use crate::runner::{
-    Meter, Period, StageEnv, StageError, StageReport, Watchdog, apply_rt, count_outcome, hist_name,
-    ready_path, slot, take_command, usable_command, write_report,
+    LoopStats, Period, StageEnv, StageError, StageReport, Watchdog, apply_rt, count_outcome,
+    hist_index, hist_name, ready_path, take_command, usable_command, write_report,
 };
 
 /// One stage with its outputs, stampers and counters.
-pub struct Slot<S: Stage> {
+pub struct InlineStage<S: Stage> {
     /// The stage.
     pub stage: S,
     /// Its latest outputs.
@@ -41,13 +41,13 @@ pub struct Slot<S: Stage> {
     pub step: StepRecord,
 }
 
-impl<S: Stage> Slot<S>
+impl<S: Stage> InlineStage<S>
 where
     S::Outputs: StampAll,
 {
     /// The stage built from `ctx`.
     pub fn new(ctx: &StageContext) -> Result<Self, BuildError> {
-        Ok(Slot {
+        Ok(InlineStage {
             stage: S::build(ctx)?,
             out: S::Outputs::default(),
             stampers: [Stamper::default(); 3],
@@ -147,7 +147,7 @@ pub fn run_lockstep<C: LockstepChain>(
     let mut names: Vec<&'static str> =
         vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
     names.extend_from_slice(io.histogram_names());
-    let mut meter = Meter::new(&env.name, &names, warnings);
+    let mut meter = LoopStats::new(&env.name, &names, warnings);
     let config = &env.ctx.config;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
     let mut frame_stamper = Stamper::default();
@@ -193,9 +193,9 @@ pub fn run_lockstep<C: LockstepChain>(
         chain.poll_inputs()?;
         let command = chain.cycle(&frame, start);
         let done = monotonic_ns();
-        meter.hists[slot::CHAIN_COMPUTE].record(done - start);
+        meter.hists[hist_index::CHAIN_COMPUTE].record(done - start);
         if let Some(cmd) = command.filter(|c| usable_command(c, tick)) {
-            let io_hists = slot::LOCKSTEP_IO;
+            let io_hists = hist_index::LOCKSTEP_IO;
             take_command(
                 &cmd,
                 tick,
@@ -216,7 +216,7 @@ pub fn run_lockstep<C: LockstepChain>(
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(tick);
         }
-        frame = period.end(io, &mut meter, got_in_time, slot::LOCKSTEP_IO)?;
+        frame = period.end(io, &mut meter, got_in_time, hist_index::LOCKSTEP_IO)?;
     }
     meter.stop_counting();
     chain.stop(monotonic_ns(), &mut meter.send)?;

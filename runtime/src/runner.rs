@@ -160,11 +160,11 @@ pub fn rt_request(config: &Config, name: &str, rt_on: bool) -> RtRequest {
     }
 }
 
-/// Where each histogram sits in a [`Meter`]'s `hists`: the order its names
+/// Where each histogram sits in a [`LoopStats`]'s `hists`: the order its names
 /// are given in. A stage loop has two; the clock has two and then its I/O's
 /// own; the lockstep thread has the clock's two, the chain's compute time,
 /// then the I/O's.
-pub(crate) mod slot {
+pub(crate) mod hist_index {
     /// A stage loop: its trigger's input latency.
     pub(crate) const INPUT_LATENCY: usize = 0;
     /// A stage loop: its compute time.
@@ -182,7 +182,7 @@ pub(crate) mod slot {
 }
 
 /// Steady-state bookkeeping of a loop.
-pub(crate) struct Meter {
+pub(crate) struct LoopStats {
     pub(crate) report: StageReport,
     pub(crate) hists: Vec<LatencyHistogram>,
     alloc_mark: Option<u64>,
@@ -190,9 +190,9 @@ pub(crate) struct Meter {
     started: Instant,
 }
 
-impl Meter {
+impl LoopStats {
     pub(crate) fn new(name: &str, hist_names: &[&'static str], rt_warnings: Vec<String>) -> Self {
-        Meter {
+        LoopStats {
             report: StageReport {
                 stage: name.into(),
                 rt_warnings,
@@ -259,7 +259,7 @@ impl Meter {
 }
 
 /// Counts what a stage's policy reported into its report: the one place a
-/// stage loop and a lockstep slot count input faults and fallbacks.
+/// stage loop and an inline stage count input faults and fallbacks.
 pub(crate) fn count_outcome(r: &mut StageReport, outcome: &Outcome) {
     match outcome.fault() {
         None => {}
@@ -448,13 +448,13 @@ where
         hist_name("input_latency", &env.name),
         hist_name("compute", &env.name),
     ];
-    let mut meter = Meter::new(&env.name, &names, warnings);
+    let mut meter = LoopStats::new(&env.name, &names, warnings);
     let period = Duration::from_secs_f64(env.ctx.boom.dt_s);
     let mut aux = S::Aux::default();
     let mut out = S::Outputs::default();
     mark_ready(&env.out, &env.name)?;
     while !env.stop.is_requested() {
-        let arrival = input.next(&mut meter.hists[slot::INPUT_LATENCY], &env.stop)?;
+        let arrival = input.next(&mut meter.hists[hist_index::INPUT_LATENCY], &env.stop)?;
         let woke = monotonic_ns();
         S::Aux::poll(&mut aux_rx, &mut aux)?;
         let (outcome, call, trigger) = match arrival {
@@ -483,7 +483,7 @@ where
                 input.rearm(period);
             }
             injected = fault::apply(injector.as_ref(), source.tick, &mut out);
-            meter.hists[slot::COMPUTE].record(monotonic_ns().saturating_sub(woke));
+            meter.hists[hist_index::COMPUTE].record(monotonic_ns().saturating_sub(woke));
             S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
             meter.cycle();
         }
@@ -613,7 +613,7 @@ impl Period {
     }
 
     /// Ends the period: waits for its deadline, records the lateness
-    /// (`slot::LOOP_LATENESS`), applies the watchdog's command and the overrun
+    /// (`hist_index::LOOP_LATENESS`), applies the watchdog's command and the overrun
     /// policy, publishes what it decided ([`PlantTick`]), and returns the
     /// next frame. `got_in_time`: the command of this tick arrived before the
     /// deadline. `io_hists`: where the I/O's own histograms start in
@@ -621,13 +621,13 @@ impl Period {
     pub(crate) fn end(
         &mut self,
         io: &mut dyn PlantIo,
-        meter: &mut Meter,
+        meter: &mut LoopStats,
         got_in_time: bool,
         io_hists: usize,
     ) -> Result<SensorFrame, IpcError> {
         io.wait_tick(self.deadline, &self.stop);
         let woke = monotonic_ns();
-        meter.hists[slot::LOOP_LATENESS].record(woke.saturating_sub(self.deadline));
+        meter.hists[hist_index::LOOP_LATENESS].record(woke.saturating_sub(self.deadline));
         if io.follows_remote() {
             self.deadline = woke;
         }
@@ -689,7 +689,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let (warnings, _rt_guard) = apply_rt(env, &env.rt.for_clock());
     let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end"];
     names.extend_from_slice(io.histogram_names());
-    let mut meter = Meter::new(&env.name, &names, warnings);
+    let mut meter = LoopStats::new(&env.name, &names, warnings);
     let config = &env.ctx.config;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
     // Wake slightly before the deadline to stop listening, then sleep to it exactly.
@@ -735,7 +735,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             meter.report.missed_deadlines += 1;
             meter.report.first_missed_tick.get_or_insert(period.tick);
         }
-        frame = period.end(io, &mut meter, got, slot::CLOCK_IO)?;
+        frame = period.end(io, &mut meter, got, hist_index::CLOCK_IO)?;
     }
     meter.stop_counting();
     io.safe_stop(monotonic_ns());
@@ -758,11 +758,11 @@ pub(crate) fn take_command(
     tick: u64,
     now_ns: u64,
     io: &mut dyn PlantIo,
-    meter: &mut Meter,
+    meter: &mut LoopStats,
     io_hists: usize,
     watchdog: &mut Watchdog,
 ) {
-    meter.hists[slot::END_TO_END].record(now_ns.saturating_sub(cmd.header.source_frame_ns));
+    meter.hists[hist_index::END_TO_END].record(now_ns.saturating_sub(cmd.header.source_frame_ns));
     io.command(cmd, now_ns, &mut meter.hists[io_hists..]);
     watchdog.accept(*cmd, tick);
 }
@@ -773,7 +773,7 @@ pub(crate) fn take_command(
 fn handshake(
     io: &mut dyn PlantIo,
     (tx, rx): (&mut StampedSender<SensorFrame>, &mut Receiver<ValveCommand>),
-    meter: &mut Meter,
+    meter: &mut LoopStats,
     watchdog: &mut Watchdog,
     stop: &StopToken,
 ) -> Result<(), StageError> {
@@ -786,7 +786,15 @@ fn handshake(
         loop {
             match rx.wait_until(until) {
                 Ok(Some(cmd)) if usable_command(&cmd, 0) => {
-                    take_command(&cmd, 0, monotonic_ns(), io, meter, slot::CLOCK_IO, watchdog);
+                    take_command(
+                        &cmd,
+                        0,
+                        monotonic_ns(),
+                        io,
+                        meter,
+                        hist_index::CLOCK_IO,
+                        watchdog,
+                    );
                     return Ok(());
                 }
                 Ok(Some(_)) => continue,
@@ -807,7 +815,7 @@ fn listen(
     period: &mut Period,
     guard_ns: u64,
     io: &mut dyn PlantIo,
-    meter: &mut Meter,
+    meter: &mut LoopStats,
     stop: &StopToken,
 ) -> Result<bool, StageError> {
     let (tick, deadline) = (period.tick, period.deadline);
@@ -826,7 +834,7 @@ fn listen(
                     now,
                     io,
                     meter,
-                    slot::CLOCK_IO,
+                    hist_index::CLOCK_IO,
                     &mut period.watchdog,
                 );
                 return Ok(true);
@@ -969,20 +977,6 @@ where
     T: Into<std::ffi::OsString> + Clone,
 {
     stage_process::<S>(args.into_iter().map(Into::into), run_stage::<S>)
-}
-
-/// [`stage_main_from`] for a stage the tests can fault (`--fault`): the
-/// built-in stages run so, as `flowbound stage NAME …`.
-pub fn corruptible_stage_main_from<S, I, T>(args: I) -> std::process::ExitCode
-where
-    S: Corruptible,
-    S::Trigger: Port,
-    S::Aux: AuxPorts,
-    S::Outputs: OutPorts,
-    I: IntoIterator<Item = T>,
-    T: Into<std::ffi::OsString> + Clone,
-{
-    stage_process::<S>(args.into_iter().map(Into::into), run_corruptible_stage::<S>)
 }
 
 /// Parses a stage process's command line, runs `run` on its environment

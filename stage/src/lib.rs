@@ -7,7 +7,7 @@
 //! the *input policy* (what to do with a missing, stale, mismatched or
 //! non-finite input) — lives in the implementation, in the stage's own crate,
 //! so it is unit-tested there and runs unchanged in every deployment: the
-//! offline lockstep simulation, one process per stage over iceoryx2, one
+//! offline simulation, one process per stage over iceoryx2, one
 //! thread per stage, or one real-time lockstep thread. The runtime
 //! (`flowbound-runtime`) owns the loop, the ports, the clock and the header
 //! stamping; the stage never sees IPC.

@@ -44,7 +44,7 @@ pub use options::{
 };
 pub use report::histogram_table;
 
-use options::io;
+use options::write_error;
 use recorder::Recorder;
 
 /// Runs the stack once, until the path completes (or `--duration`), a
@@ -58,9 +58,9 @@ pub fn launch(
     stop: &StopToken,
 ) -> Result<LaunchReport, LaunchError> {
     let out = &opts.out;
-    std::fs::create_dir_all(out).map_err(io(out))?;
+    std::fs::create_dir_all(out).map_err(write_error(out))?;
     let config_file = out.join(flowbound_rundir::CONFIG_FILE);
-    std::fs::write(&config_file, config_text).map_err(io(&config_file))?;
+    std::fs::write(&config_file, config_text).map_err(write_error(&config_file))?;
     // What an earlier run in this folder left must not be taken for ours.
     for stale in [ZENOH_BRIDGE_REPORT, REMOTE_STOP_FILE] {
         let _ = std::fs::remove_file(out.join(stale));
@@ -130,7 +130,7 @@ pub fn launch(
     report.rt_refused = rt_refused;
     let path = out.join(flowbound_rundir::LAUNCH_REPORT);
     let json = serde_json::to_string_pretty(&report).expect("report serializes");
-    std::fs::write(&path, json + "\n").map_err(io(&path))?;
+    std::fs::write(&path, json + "\n").map_err(write_error(&path))?;
     Ok(report)
 }
 

@@ -111,7 +111,7 @@ pub enum LaunchError {
 }
 
 /// `map_err` for a run-folder file that could not be written.
-pub(super) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LaunchError + '_ {
+pub(super) fn write_error(path: &Path) -> impl FnOnce(std::io::Error) -> LaunchError + '_ {
     move |source| LaunchError::Io {
         path: path.to_path_buf(),
         source,

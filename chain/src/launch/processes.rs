@@ -15,7 +15,7 @@ use crate::stages::{StageId, plant_stage};
 
 /// A process to start and supervise: a stage binary, the one-process stack,
 /// or an extra stage.
-pub(super) struct Unit {
+pub(super) struct ProcessSpec {
     /// Its name in messages ("stage ik was killed by signal 9").
     name: String,
     /// The binary.
@@ -51,7 +51,7 @@ pub(super) fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
 /// The processes of `deployment`, in start order: the Zenoh bridge (so it
 /// is subscribed before the first frame), extra and downstream stages, the
 /// clock last, once every stage is connected.
-pub(super) fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
+pub(super) fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
     let bridge = opts.zenoh.as_ref().map(|z| zenoh_unit(z, dir));
     let extras = config.stack.stage.iter().map(|x| extra_unit(x, dir));
     bridge
@@ -63,9 +63,9 @@ pub(super) fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<Un
 
 /// An extra stage (`[[stack.stage]]`): its own binary, by path (relative
 /// to the stage binaries' folder).
-fn extra_unit(x: &ExtraStage, dir: &Path) -> Unit {
+fn extra_unit(x: &ExtraStage, dir: &Path) -> ProcessSpec {
     let binary = Path::new(&x.binary);
-    Unit {
+    ProcessSpec {
         name: x.name.clone(),
         binary: if binary.is_absolute() {
             binary.to_path_buf()
@@ -81,7 +81,7 @@ fn extra_unit(x: &ExtraStage, dir: &Path) -> Unit {
 }
 
 /// The Zenoh bridge: an observer, not a control stage.
-fn zenoh_unit(z: &super::options::ZenohLaunch, dir: &Path) -> Unit {
+fn zenoh_unit(z: &super::options::ZenohLaunch, dir: &Path) -> ProcessSpec {
     let mut args = vec!["--run-name".to_string(), z.run_name.clone()];
     for ep in &z.connect {
         args.extend(["--connect".to_string(), ep.clone()]);
@@ -89,7 +89,7 @@ fn zenoh_unit(z: &super::options::ZenohLaunch, dir: &Path) -> Unit {
     for ep in &z.listen {
         args.extend(["--listen".to_string(), ep.clone()]);
     }
-    Unit {
+    ProcessSpec {
         name: ZENOH_BRIDGE_NAME.into(),
         binary: dir.join(FLOWBOUND_BINARY),
         args: stage_args(ZENOH_BRIDGE_STAGE, args),
@@ -102,7 +102,7 @@ fn zenoh_unit(z: &super::options::ZenohLaunch, dir: &Path) -> Unit {
 
 /// The built-in chain: five stage processes, valve first and the clock
 /// last, or one `flowbound stage stack` process.
-fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
+fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
     match opts.deployment {
         Deployment::Processes => {
             let fault_for = |name: &str| {
@@ -123,7 +123,7 @@ fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                     if opts.unscaled && id == StageId::Flow {
                         args.push("--unscaled".into());
                     }
-                    Unit {
+                    ProcessSpec {
                         name: id.name().into(),
                         binary: dir.join(FLOWBOUND_BINARY),
                         args: stage_args(stage, args),
@@ -150,7 +150,7 @@ fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<Unit> {
                 args.push(s.name().into());
                 spec.clone()
             });
-            vec![Unit {
+            vec![ProcessSpec {
                 name: format!("stack ({})", d.name()),
                 binary: dir.join(FLOWBOUND_BINARY),
                 args: stage_args("stack", args),
@@ -172,7 +172,7 @@ fn stage_args(stage: &str, args: Vec<String>) -> Vec<String> {
 
 /// Starts `unit` under supervision, with the common stage arguments.
 pub(super) fn spawn(
-    unit: Unit,
+    unit: ProcessSpec,
     config_file: &Path,
     prefix: &str,
     opts: &LaunchOptions,

@@ -25,7 +25,7 @@
 use flowbound_messages::{JOINTS, JointState, PathProgress, Topic, VelocityDemand};
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::{Geometry, Jacobian};
-use flowbound_model::trajectory::SquarePath;
+use flowbound_model::trajectory::Path;
 use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use glam::DVec3;
 use nalgebra::{Matrix3, SVector, Vector3};
@@ -75,7 +75,7 @@ pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; JOINTS], v: DVec3) ->
 #[derive(Debug, Clone)]
 pub struct IkStage {
     geometry: Geometry,
-    path: SquarePath,
+    path: Path,
     q_min: [f64; JOINTS],
     q_max: [f64; JOINTS],
     params: IkConfig,
@@ -182,6 +182,38 @@ pub fn start_pose(boom: &Boom, params: &IkConfig) -> Result<[f64; JOINTS], Unrea
         });
     }
     Ok(q)
+}
+
+/// A point of the path (a corner or a waypoint) the boom cannot reach.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("{point:?} m cannot be reached within the joint limits (remaining error {error_mm:.1} mm)")]
+pub struct UnreachablePoint {
+    /// Which point, 0-based, in the path's order.
+    pub index: usize,
+    /// Where it is, m.
+    pub point: [f64; 3],
+    /// What is left after solving, mm.
+    pub error_mm: f64,
+}
+
+/// Checks that every corner or waypoint of the path can be reached, each
+/// solved from the pose of the one before (the first from the home pose),
+/// as the boom would move between them. Start-up only.
+pub fn check_path_reachable(boom: &Boom, params: &IkConfig) -> Result<(), UnreachablePoint> {
+    let ik = IkStage::new(boom, params);
+    let mut q = boom.q_home;
+    for (index, point) in boom.path.points().iter().enumerate() {
+        let (next, err) = solve_pose(&ik, q, *point);
+        if err > 1e-4 {
+            return Err(UnreachablePoint {
+                index,
+                point: point.to_array(),
+                error_mm: err * 1e3,
+            });
+        }
+        q = next;
+    }
+    Ok(())
 }
 
 /// Policy: an invalid or non-finite joint state publishes nothing (nothing
