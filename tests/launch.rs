@@ -264,9 +264,16 @@ fn killed_ik_valve_goes_neutral_launcher_reports_and_cleans_up() {
     assert!(!neutral.is_empty(), "neutral commands after the kill");
     assert!(neutral.iter().all(|c| c.2 == 0 && c.3 == [0.0; 4]));
     let t = cmds[last_valid].0;
+    // Counted in frames, not tick numbers: a host stall there skips ticks
+    // (`overrun = "skip"`), and no frame exists for them.
+    let frames_between = crate::common::recorded_inputs(&out)
+        .frames
+        .iter()
+        .filter(|f| f.header.tick > t && f.header.tick <= neutral[0].0)
+        .count();
     assert!(
-        neutral[0].0 <= t + 3,
-        "first neutral at tick {} after the last valid at {t}",
+        frames_between <= 3,
+        "first neutral at tick {} after the last valid at {t}: {frames_between} frames",
         neutral[0].0
     );
     assert!(r.stages["valve"].neutral_commands >= 1);

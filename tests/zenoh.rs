@@ -256,8 +256,17 @@ fn a_remote_supply_limit_bounds_the_commanded_flow_from_the_next_period() {
     // starts after it was published (or the next, when its publication raced
     // that period's start: headers are stamped just before the send),
     // whatever the host's timing.
+    // Counted in frames, not tick numbers: a host stall there skips ticks
+    // (`overrun = "skip"`), and no frame exists for them.
+    let frame_at = |tick: u64| {
+        inputs
+            .frames
+            .iter()
+            .position(|f| f.header.tick == tick)
+            .expect("a recorded frame")
+    };
     assert!(
-        used_at <= next_frame + 1,
+        frame_at(used_at) <= frame_at(next_frame) + 1,
         "published before the frame of tick {next_frame}, first used at tick {used_at}"
     );
     assert!(
