@@ -41,6 +41,7 @@ impl LatencyHistogram {
     }
 
     /// Records one value, ns (clamped to `[1, MAX_NS]`). Allocation-free.
+    #[inline]
     pub fn record(&mut self, ns: u64) {
         let _ = self.hist.record(ns.clamp(1, MAX_NS));
     }

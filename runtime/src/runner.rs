@@ -209,6 +209,8 @@ impl LoopStats {
     }
 
     /// Counts a cycle; after 100 cycles starts the allocation count.
+    // Called every cycle from loops instantiated in other crates.
+    #[inline]
     pub(crate) fn cycle(&mut self) {
         self.report.cycles += 1;
         if self.report.cycles == 100 {
@@ -218,6 +220,8 @@ impl LoopStats {
     }
 
     /// Counts what the stage's policy reported.
+    // Called every cycle from loops instantiated in other crates.
+    #[inline]
     pub(crate) fn count(&mut self, outcome: &Outcome) {
         count_outcome(&mut self.report, outcome);
     }
@@ -260,6 +264,8 @@ impl LoopStats {
 
 /// Counts what a stage's policy reported into its report: the one place a
 /// stage loop and an inline stage count input faults and fallbacks.
+// Called every cycle from loops instantiated in other crates.
+#[inline]
 pub(crate) fn count_outcome(r: &mut StageReport, outcome: &Outcome) {
     match outcome.fault() {
         None => {}
@@ -747,12 +753,16 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
 /// A valve command the clock may apply for `tick`: computed from that
 /// tick's frame, valid, every value finite. The one test, wherever a
 /// command comes back (handshake, clock loop, lockstep thread).
+// Called every cycle from loops instantiated in other crates.
+#[inline]
 pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64) -> bool {
     cmd.header.tick == tick && cmd.valid != 0 && cmd.is_finite()
 }
 
 /// Takes in a usable command for `tick` at `now_ns`: its end-to-end
 /// latency, the I/O's forward to the machine, the watchdog's record.
+// Called every cycle from loops instantiated in other crates.
+#[inline]
 pub(crate) fn take_command(
     cmd: &ValveCommand,
     tick: u64,
