@@ -92,7 +92,8 @@ fn check_completed_run(out: &std::path::Path) -> LaunchReport {
 
 #[test]
 fn whole_loop_through_machine_sim_over_loopback() {
-    let _serial = serial();
+    // Checked by resim, the flow bound and counts: one other such run may share the host.
+    let _paired = crate::common::paired();
     let dir = TempDir::new("udp-lo");
     let out = dir.join("run");
     let sim = machine_sim("127.0.0.1:7301", "127.0.0.1:7300", "120");
@@ -185,7 +186,8 @@ fn sh(cmd: &str) -> bool {
     ignore = "needs root and iproute2 (ip netns, veth); runs always under CI=true"
 )]
 fn whole_loop_across_two_network_namespaces() {
-    let _serial = serial();
+    // Checked by resim, the flow bound and counts: one other such run may share the host.
+    let _paired = crate::common::paired();
     let ns = format!("fbtest{}", std::process::id());
     let (veth_a, veth_b) = (
         format!("fba{}", std::process::id() % 100000),
