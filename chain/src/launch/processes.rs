@@ -123,6 +123,9 @@ fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
                     if opts.unscaled && id == StageId::Flow {
                         args.push("--unscaled".into());
                     }
+                    if id == StageId::Plant {
+                        args.extend(udp_overrides(opts));
+                    }
                     ProcessSpec {
                         name: id.name().into(),
                         binary: dir.join(FLOWBOUND_BINARY),
@@ -145,6 +148,7 @@ fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
             if opts.unscaled {
                 args.push("--unscaled".into());
             }
+            args.extend(udp_overrides(opts));
             let fault = opts.fault.as_ref().map(|(s, spec)| {
                 args.push("--name".into());
                 args.push(s.name().into());
@@ -161,6 +165,20 @@ fn chain_units(dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
             }]
         }
     }
+}
+
+/// `--udp-bind`, `--udp-peer` as given to `launch`: for the process that
+/// plays the plant's role only (an extra stage or the Zenoh bridge does not
+/// take them).
+fn udp_overrides(opts: &LaunchOptions) -> Vec<String> {
+    let mut args = Vec::new();
+    if let Some(a) = opts.udp_bind {
+        args.extend(["--udp-bind".to_string(), a.to_string()]);
+    }
+    if let Some(a) = opts.udp_peer {
+        args.extend(["--udp-peer".to_string(), a.to_string()]);
+    }
+    args
 }
 
 /// `stage NAME ARGS…`: the command line of a built-in process.
@@ -192,12 +210,6 @@ pub(super) fn spawn(
     } else {
         // Whatever the run's configuration file says.
         cmd.arg("--no-rt");
-    }
-    if let Some(a) = opts.udp_bind {
-        cmd.arg("--udp-bind").arg(a.to_string());
-    }
-    if let Some(a) = opts.udp_peer {
-        cmd.arg("--udp-peer").arg(a.to_string());
     }
     if let Some(spec) = &unit.fault {
         cmd.arg("--fault").arg(spec);
@@ -250,4 +262,65 @@ pub(super) fn ready_markers(config: &Config) -> Vec<String> {
         .chain(config.stack.stage.iter().map(|x| x.name.clone()))
         .chain(std::iter::once(ZENOH_BRIDGE_NAME.to_string()))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::config::{ExtraStage, PlantKind};
+
+    fn opts(deployment: Deployment) -> LaunchOptions {
+        LaunchOptions {
+            out: PathBuf::from("/tmp/unused"),
+            rt: false,
+            duration_s: None,
+            unscaled: false,
+            bin_dir: None,
+            fault: None,
+            deployment,
+            progress: false,
+            plant: PlantKind::Udp,
+            udp_bind: Some("127.0.0.1:7400".parse().unwrap()),
+            udp_peer: Some("127.0.0.1:7401".parse().unwrap()),
+            live: None,
+            config_name: "test".into(),
+            record: false,
+            zenoh: Some(super::super::options::ZenohLaunch {
+                run_name: "r".into(),
+                connect: vec![],
+                listen: vec![],
+            }),
+        }
+    }
+
+    #[test]
+    fn only_the_plant_gets_the_udp_addresses() {
+        let mut config = Config::embedded_default();
+        config.stack.stage.push(ExtraStage {
+            name: "guard".into(),
+            binary: "guard-bin".into(),
+            priority: 70,
+            cpu: None,
+            args: vec![],
+        });
+        let dir = Path::new("/bin-dir");
+        let has_udp = |u: &ProcessSpec| u.args.iter().any(|a| a == "--udp-bind");
+        let procs = units(&config, dir, &opts(Deployment::Processes));
+        let names: Vec<&str> = procs.iter().map(|u| u.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["zenoh", "guard", "valve", "flow", "ik", "sensing", "plant"]
+        );
+        for u in &procs {
+            assert_eq!(has_udp(u), u.name == "plant", "{}: {:?}", u.name, u.args);
+        }
+        assert!(
+            procs[6]
+                .args
+                .starts_with(&["stage".into(), "udp-bridge".into()])
+        );
+        let one = units(&config, dir, &opts(Deployment::Lockstep));
+        assert_eq!(one.len(), 3);
+        assert!(has_udp(&one[2]) && !has_udp(&one[0]) && !has_udp(&one[1]));
+    }
 }
