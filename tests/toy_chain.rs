@@ -261,8 +261,18 @@ fn assert_ran(args: &[String], deployment: &str) {
     );
 }
 
-fn prefix(tag: &str) -> String {
-    format!("fbtoy{tag}{}", std::process::id())
+/// The run's iceoryx2 prefix; its shared memory is removed when the guard
+/// drops, whether the test passed or panicked.
+struct Prefix(String);
+
+impl Drop for Prefix {
+    fn drop(&mut self) {
+        let _ = flowbound_ipc::remove_shm(&self.0);
+    }
+}
+
+fn prefix(tag: &str) -> Prefix {
+    Prefix(format!("fbtoy{tag}{}", std::process::id()))
 }
 
 #[test]
@@ -270,7 +280,7 @@ fn a_toy_chain_runs_on_threads() {
     let _paired = paired();
     let dir = TempDir::new("toy-threads");
     let prefix = prefix("t");
-    let args = stage_args(&dir, &prefix);
+    let args = stage_args(&dir, &prefix.0);
     let stop = StopToken::new();
     let (reader, driver) = (
         env(Reader::NAME, &args, stop),
@@ -284,7 +294,6 @@ fn a_toy_chain_runs_on_threads() {
     let clock = ThreadStage::new(CLOCK, move || run_clock(&clock_env, &mut ToyMachine::new()));
     run_threads(&run_folder(&args), stages, clock, stop).unwrap();
     assert_ran(&args, "threads");
-    let _ = flowbound_ipc::remove_shm(&prefix);
 }
 
 fn run_folder(args: &[String]) -> std::path::PathBuf {
@@ -296,7 +305,7 @@ fn a_toy_chain_runs_in_lockstep() {
     let _paired = paired();
     let dir = TempDir::new("toy-lockstep");
     let prefix = prefix("l");
-    let args = stage_args(&dir, &prefix);
+    let args = stage_args(&dir, &prefix.0);
     let clock_env = env(CLOCK, &args, StopToken::new());
     let ctx = clock_env.ctx.clone();
     run_lockstep(&clock_env, &mut ToyMachine::new(), |_node| {
@@ -307,7 +316,6 @@ fn a_toy_chain_runs_in_lockstep() {
     })
     .unwrap();
     assert_ran(&args, "lockstep");
-    let _ = flowbound_ipc::remove_shm(&prefix);
 }
 
 const ROLE_VAR: &str = "FLOWBOUND_TOY_ROLE";
@@ -349,7 +357,7 @@ fn a_toy_chain_runs_as_processes() {
     let _paired = paired();
     let dir = TempDir::new("toy-procs");
     let prefix = prefix("p");
-    let mut args = stage_args(&dir, &prefix);
+    let mut args = stage_args(&dir, &prefix.0);
     args.extend(supervisor_args());
     let out = run_folder(&args);
     let start = |role: &str| {
@@ -381,5 +389,4 @@ fn a_toy_chain_runs_as_processes() {
         assert!(p.status.unwrap().success(), "{} {:?}", p.name, p.status);
     }
     assert_ran(&args, "processes");
-    let _ = flowbound_ipc::remove_shm(&prefix);
 }
