@@ -4,6 +4,8 @@
 //! framework below it (`flowbound-runtime` runs stages; the stages live in
 //! `services/*`).
 //!
+//! - [`config`]: the whole configuration file, each section parsed by the
+//!   crate that owns it.
 //! - [`plan`]: the offline time-optimal reference and the comparison of
 //!   pointwise and look-ahead scaling.
 //! - [`plots`]: PNG figures of a run, like the paper's Figs. 6–7.
@@ -19,6 +21,7 @@
 //! re-exported here for the command and the tests.
 #![deny(missing_docs)]
 
+pub mod config;
 pub mod plan;
 pub mod plots;
 pub mod recording;

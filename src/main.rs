@@ -7,12 +7,13 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
+use flowbound::config::FileConfig;
 use flowbound::report;
 use flowbound::simulate::{self, mode_name};
 use flowbound_flow::Mode;
-use flowbound_model::config::{
-    Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, Deployment, PlantKind, ZENOH_DEFAULT_LISTEN,
-};
+use flowbound_model::config::{Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, PlantKind};
+use flowbound_runtime::config::Deployment;
+use flowbound_zenoh::config::{ZENOH_DEFAULT_LISTEN, ZenohConfig};
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
 #[derive(Parser)]
@@ -317,11 +318,11 @@ struct UsageError(String);
 /// The Zenoh bridge of a launch, if any: `[zenoh]` and the command line.
 fn zenoh_launch(
     args: &LaunchArgs,
-    config: &Config,
+    zenoh: &ZenohConfig,
     out: &Path,
 ) -> Result<Option<flowbound_chain::launch::ZenohLaunch>, UsageError> {
-    use flowbound_model::config::check_endpoint;
-    if !(config.zenoh.enabled || args.zenoh.is_some() || args.zenoh_listen.is_some()) {
+    use flowbound_zenoh::config::check_endpoint;
+    if !(zenoh.enabled || args.zenoh.is_some() || args.zenoh_listen.is_some()) {
         return Ok(None);
     }
     let connect = args.zenoh.clone().unwrap_or_default();
@@ -331,15 +332,15 @@ fn zenoh_launch(
             check_endpoint(ep).map_err(|p| UsageError(format!("{flag}: {p}")))?;
         }
     }
-    if config.zenoh.mode == flowbound_model::config::ZenohMode::Client && !listen.is_empty() {
+    if zenoh.mode == flowbound_zenoh::config::ZenohMode::Client && !listen.is_empty() {
         return Err(UsageError(
             "--zenoh-listen: a client ([zenoh] mode = \"client\") listens nowhere".into(),
         ));
     }
-    let run_name = if config.zenoh.run_name.is_empty() {
+    let run_name = if zenoh.run_name.is_empty() {
         flowbound_chain::launch::default_run_name(out)
     } else {
-        config.zenoh.run_name.clone()
+        zenoh.run_name.clone()
     };
     Ok(Some(flowbound_chain::launch::ZenohLaunch {
         run_name,
@@ -381,51 +382,29 @@ struct MachineSimArgs {
     duration: Option<f64>,
 }
 
-/// Loads `--config FILE` or the embedded default: the validated config and
-/// its text, self-contained (waypoints from a file inline), which `launch`
-/// hands to the stages. Every corner or waypoint must be reachable.
-fn load_config(path: Option<&Path>) -> Result<(Config, String), ConfigError> {
-    let (config, text) = read_config(path)?;
-    let name = path.map_or_else(|| DEFAULT_NAME.to_string(), |p| p.display().to_string());
+/// Loads `--config FILE` or the embedded default, every section checked
+/// by its owner: the validated config and its text, self-contained
+/// (waypoints from a file inline), which `launch` hands to the stages.
+/// Every corner or waypoint must be reachable.
+fn load_config(path: Option<&Path>) -> Result<(FileConfig, String), ConfigError> {
+    let (file_config, doc) = FileConfig::load(path)?;
+    let config = &file_config.machine;
     if let Err(u) = flowbound_ik::check_path_reachable(&config.boom(), &config.ik) {
         let problem = format!("unreachable: {u}");
         let t = &config.trajectory;
         return Err(match t.kind {
             flowbound_model::config::TrajectoryKind::Waypoints => {
-                t.waypoint_error(&name, u.index, problem)
+                t.waypoint_error(doc.file(), u.index, problem)
             }
-            flowbound_model::config::TrajectoryKind::Polygon => ConfigError {
-                file: name,
-                key: format!("trajectory.corners_m[{}]", u.index),
-                line: None,
+            flowbound_model::config::TrajectoryKind::Polygon => ConfigError::new(
+                doc.file(),
+                format!("trajectory.corners_m[{}]", u.index),
                 problem,
-            },
+            ),
         });
     }
-    let text = config.self_contained_text(&text);
-    Ok((config, text))
-}
-
-/// The configuration file (or the embedded default), parsed and validated.
-fn read_config(path: Option<&Path>) -> Result<(Config, String), ConfigError> {
-    match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| ConfigError {
-                file: p.display().to_string(),
-                key: String::new(),
-                line: None,
-                problem: format!("cannot read the file: {e}"),
-            })?;
-            Ok((
-                Config::from_toml_str(&text, &p.display().to_string())?,
-                text,
-            ))
-        }
-        None => Ok((
-            Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME)?,
-            DEFAULT_TOML.to_string(),
-        )),
-    }
+    let text = config.self_contained_text(doc.text());
+    Ok((file_config, text))
 }
 
 /// A fresh folder name under `runs/`.
@@ -496,10 +475,11 @@ fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::
     Ok(())
 }
 
-fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Result<bool> {
-    let opts = launch_options(args, config)?;
+fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Result<bool> {
+    let opts = launch_options(args, file)?;
     let stop = flowbound_runtime::signals::install();
-    let report = flowbound_chain::launch::launch(config, config_text, &opts, &stop)?;
+    let config = &file.machine;
+    let report = flowbound_chain::launch::launch(config, &file.stack, config_text, &opts, &stop)?;
     // The run's summary and plots, from the trace it wrote (`flowbound
     // report` rebuilds the same from run.mcap).
     let trace_path = opts.out.join("trace.csv");
@@ -540,7 +520,7 @@ fn launch(args: &LaunchArgs, config: &Config, config_text: &str) -> anyhow::Resu
 /// configuration.
 fn launch_options(
     args: &LaunchArgs,
-    config: &Config,
+    config: &FileConfig,
 ) -> anyhow::Result<flowbound_chain::launch::LaunchOptions> {
     use flowbound_chain::launch::LaunchOptions;
     use flowbound_chain::stages::StageId;
@@ -555,7 +535,7 @@ fn launch_options(
         }
     };
     let out = args.out.clone().unwrap_or_else(|| default_out("launch"));
-    let zenoh = zenoh_launch(args, config, &out)?;
+    let zenoh = zenoh_launch(args, &config.zenoh, &out)?;
     if let Some(z) = &zenoh {
         println!("Zenoh: this run is flowbound/{}/…", z.run_name);
     }
@@ -572,7 +552,7 @@ fn launch_options(
             Some(PlantArg::Sim) => PlantKind::Sim,
             Some(PlantArg::Udp) => PlantKind::Udp,
             Some(PlantArg::Socketcan) => PlantKind::Socketcan,
-            None => config.plant.kind,
+            None => config.machine.plant.kind,
         },
         udp_bind: args.udp_bind,
         udp_peer: args.udp_peer,
@@ -915,7 +895,7 @@ fn main() -> ExitCode {
         }
     };
     let result = match &cli.command {
-        Command::Simulate(args) => simulate(args, &config, &config_text),
+        Command::Simulate(args) => simulate(args, &config.machine, &config_text),
         Command::Launch(args) => match launch(args, &config, &config_text) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::from(1),
@@ -925,8 +905,8 @@ fn main() -> ExitCode {
             }
             Err(e) => Err(e),
         },
-        Command::MachineSim(args) => machine_sim(args, &config),
-        Command::Plan(args) => plan(args, &config),
+        Command::MachineSim(args) => machine_sim(args, &config.machine),
+        Command::Plan(args) => plan(args, &config.machine),
         Command::CheckConfig { file } => {
             println!("{}: valid", file.display());
             Ok(())

@@ -36,10 +36,12 @@ use flowbound_messages::{
     VelocityDemand,
 };
 use flowbound_model::config::{Config, ConfigError};
+use flowbound_model::document::Document;
 use flowbound_record::channels::RunMeta;
 use flowbound_record::json::{self, JsonValue};
 use flowbound_record::mcap_in::{self, Damage, ReadError};
 use flowbound_record::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
+use flowbound_runtime::config::StackConfig;
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_sensing::SensingStage;
 use flowbound_stage::fault::{self, Corruptible};
@@ -862,10 +864,13 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
     let file = recording_file(target);
     let inputs = Inputs::load(target)?;
     let meta = inputs.meta.clone().expect("load checks the metadata");
-    let config = match &opts.config {
-        Some(p) => Config::from_file(p)?,
-        None => Config::from_toml_str(&meta.config_toml, &file.display().to_string())?,
+    let doc = match &opts.config {
+        Some(p) => Document::read(p)?,
+        None => Document::parse(&meta.config_toml, &file.display().to_string())?,
     };
+    let config = Config::from_document(&doc)?;
+    // The valve stage's reset follows the run's `[stack]` watchdog.
+    let command_timeout_periods = doc.take::<StackConfig>()?.command_timeout_periods;
     let names = inputs.stage_names();
     let plant_sim = meta.plant == "sim";
     if let Some(want) = &opts.stage {
@@ -880,6 +885,7 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
     let ix = Index::new(&inputs);
     let mut ctx = StageContext::new(config.clone());
     ctx.unscaled = meta.mode == "unscaled";
+    ctx.command_timeout_periods = command_timeout_periods;
     let mut stages = Vec::new();
     if wanted("plant") {
         if plant_sim {

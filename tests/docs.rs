@@ -169,3 +169,147 @@ fn every_flowbound_command_shown_in_the_docs_exists() {
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
     assert!(checked > 10, "only {checked} command lines found");
 }
+
+/// The keys a section's struct accepts, as its `deny_unknown_fields` lists
+/// them when handed a key it does not know.
+fn struct_keys<T: serde::de::DeserializeOwned + Default>() -> BTreeSet<String> {
+    let doc = flowbound_model::Document::parse("[t]\nno_such_key_ = 0\n", "probe.toml").unwrap();
+    let Err(e) = doc.section::<T>("t") else {
+        panic!("a struct that denies unknown keys");
+    };
+    let (_, expected) = e
+        .problem
+        .split_once("expected")
+        .unwrap_or_else(|| panic!("{e}"));
+    expected
+        .split('`')
+        .skip(1)
+        .step_by(2)
+        .map(str::to_string)
+        .collect()
+}
+
+/// A wrapper giving a struct without `Default` one (only for the probe,
+/// which fails before any field is needed).
+struct Probe<T>(Option<T>);
+
+impl<T> Default for Probe<T> {
+    fn default() -> Self {
+        Probe(None)
+    }
+}
+
+impl<'de, T: serde::Deserialize<'de>> serde::Deserialize<'de> for Probe<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        T::deserialize(d).map(|t| Probe(Some(t)))
+    }
+}
+
+/// The keys docs/configuration.md's table documents, by table: the first
+/// code span of a row is `table.key` (or `[[table]]`), the spans after it
+/// in that cell are sibling keys; `<slew|lift|…>` and `<j>` are one joint.
+fn documented_keys() -> BTreeMap<String, BTreeSet<String>> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("docs/configuration.md")).unwrap();
+    let mut out: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for line in text
+        .lines()
+        .filter(|l| l.starts_with("| `") || l.starts_with("| [["))
+    {
+        let cell = line.split(" | ").next().unwrap().trim_start_matches("| ");
+        let cell = cell.replace("\\|", "|");
+        let mut table: Option<String> = cell
+            .strip_prefix("`[[")
+            .and_then(|c| c.split_once("]]`"))
+            .map(|(t, _)| t.to_string());
+        for span in cell.split('`').skip(1).step_by(2) {
+            if span.starts_with("[[") {
+                continue;
+            }
+            let span = match (span.find('<'), span.find('>')) {
+                (Some(a), Some(b)) => format!("{}<j>{}", &span[..a], &span[b + 1..]),
+                _ => span.to_string(),
+            };
+            let key = match (&table, span.rsplit_once('.')) {
+                (None, Some((t, k))) => {
+                    table = Some(t.to_string());
+                    k.to_string()
+                }
+                (Some(t), Some((t2, k))) if t2.starts_with(t.as_str()) || t == t2 => {
+                    table = Some(t2.to_string());
+                    k.to_string()
+                }
+                (Some(_), Some(_)) => panic!("row mixes tables: {line}"),
+                (Some(_), None) => span.clone(),
+                (None, None) => panic!("a row's first key names its table: {line}"),
+            };
+            out.entry(table.clone().unwrap()).or_default().insert(key);
+        }
+    }
+    out
+}
+
+#[test]
+fn the_configuration_reference_documents_exactly_the_keys_of_each_section() {
+    use flowbound_model::config as m;
+    let structs: Vec<(&str, BTreeSet<String>)> = vec![
+        ("control", struct_keys::<Probe<m::ControlConfig>>()),
+        ("geometry", struct_keys::<Probe<m::GeometryConfig>>()),
+        ("joints.<j>", struct_keys::<Probe<m::JointConfig>>()),
+        ("joints.<j>.motor", struct_keys::<Probe<m::MotorConfig>>()),
+        (
+            "joints.<j>.cylinder",
+            struct_keys::<Probe<m::CylinderConfig>>(),
+        ),
+        ("valves", struct_keys::<Probe<m::ValvesConfig>>()),
+        ("pump", struct_keys::<Probe<m::PumpConfig>>()),
+        ("ik", struct_keys::<Probe<m::IkConfig>>()),
+        (
+            "valve_control",
+            struct_keys::<Probe<m::ValveControlConfig>>(),
+        ),
+        ("sensors", struct_keys::<Probe<m::SensorsConfig>>()),
+        ("plant", struct_keys::<Probe<m::PlantConfig>>()),
+        ("trajectory", struct_keys::<Probe<m::TrajectoryConfig>>()),
+        ("scaling", struct_keys::<m::ScalingConfig>()),
+        (
+            "stack",
+            struct_keys::<flowbound_runtime::config::StackConfig>(),
+        ),
+        (
+            "stack.stage",
+            struct_keys::<Probe<flowbound_runtime::config::ExtraStage>>(),
+        ),
+        ("udp", struct_keys::<flowbound_bridges::UdpConfig>()),
+        ("can", struct_keys::<flowbound_bridges::CanConfig>()),
+        (
+            "zenoh",
+            struct_keys::<flowbound_zenoh::config::ZenohConfig>(),
+        ),
+    ];
+    let docs = documented_keys();
+    let tables: BTreeSet<&str> = structs.iter().map(|(t, _)| *t).collect();
+    for (table, mut keys) in structs {
+        // A field that is a documented table of its own (a joint's motor or
+        // cylinder, `[[stack.stage]]`) is documented by that table's rows.
+        keys.retain(|k| !tables.contains(format!("{table}.{k}").as_str()));
+        let documented = docs.get(table).cloned().unwrap_or_default();
+        assert_eq!(
+            documented, keys,
+            "docs/configuration.md against the struct of `[{table}]`"
+        );
+    }
+    for table in docs.keys() {
+        assert!(
+            tables.contains(table.as_str()),
+            "documented table `{table}` has no struct here"
+        );
+    }
+    // Every top-level section is some crate's, and the reference covers them all.
+    let top: BTreeSet<&str> = tables
+        .iter()
+        .map(|t| t.split('.').next().unwrap())
+        .collect();
+    let known: BTreeSet<&str> = flowbound::config::sections().into_iter().collect();
+    assert_eq!(top, known);
+}

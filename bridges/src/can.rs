@@ -32,8 +32,8 @@
 //! Example with the defaults: spools `[0.5, −0.25, 0, 1]` are ID `0x210`,
 //! data `[0xF4, 0x01, 0x06, 0xFF, 0x00, 0x00, 0xE8, 0x03]`.
 
+use crate::config::CanConfig;
 use flowbound_messages::JOINTS;
-use flowbound_model::config::CanConfig;
 
 /// Largest 11-bit standard identifier.
 pub const MAX_STANDARD_ID: u32 = 0x7FF;

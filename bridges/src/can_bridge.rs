@@ -21,8 +21,9 @@
 //! - frames with unknown IDs, bad lengths or impossible values are counted
 //!   and dropped.
 
+use crate::config::CanConfig;
 use flowbound_messages::{JOINTS, SensorFrame, ValveCommand};
-use flowbound_model::config::{CanConfig, SensorsConfig};
+use flowbound_model::config::SensorsConfig;
 
 use crate::BridgeError;
 use crate::bus::{Bus, BusError};
@@ -373,8 +374,8 @@ mod tests {
     fn setup() -> (CanBridge<MemBus>, MemBus, ValveLayout) {
         let config = Config::embedded_default();
         let (a, b) = MemBus::pair();
-        let bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
-        let layout = ValveLayout::new(&config.can).unwrap();
+        let bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
         (bridge, b, layout)
     }
 
@@ -584,7 +585,7 @@ mod tests {
     fn a_failed_command_withholds_the_heartbeat() {
         let config = Config::embedded_default();
         let (a, mut b) = MemBus::pair_with_capacity(1);
-        let mut bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
+        let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
         // The queue is full: the command cannot go, so no heartbeat is tried.
         bridge.bus_mut().send(&CanFrame::default()).unwrap();
         assert!(matches!(
@@ -666,7 +667,7 @@ mod tests {
     fn configuration_conflicts_are_rejected() {
         let config = Config::embedded_default();
         let bad = |f: fn(&mut CanConfig)| {
-            let mut c = config.can.clone();
+            let mut c = CanConfig::default();
             f(&mut c);
             CanBridge::new(&c, &config.sensors, MemBus::pair().0).map(|_| ())
         };

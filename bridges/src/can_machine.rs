@@ -19,6 +19,7 @@
 //! [`CanMachine::step`] reads the bus, advances the plant one control
 //! period with the current spools and sends the TPDOs; it never allocates.
 
+use crate::config::CanConfig;
 use flowbound_messages::{JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::config::Config;
 use flowbound_plant::PlantSim;
@@ -108,10 +109,15 @@ pub struct CanMachine<B: Bus> {
 
 impl<B: Bus> CanMachine<B> {
     /// A boom at rest at pose `q0` (rad), its nodes powered up but not yet
-    /// booted, wired as `config.can` says, on `bus`.
-    pub fn new(config: &Config, q0: [f64; JOINTS], bus: B) -> Result<Self, BridgeError> {
-        let layout = ValveLayout::new(&config.can)?;
-        for &id in &config.can.encoder_node_ids {
+    /// booted, wired as `can` says, on `bus`.
+    pub fn new(
+        config: &Config,
+        can: &CanConfig,
+        q0: [f64; JOINTS],
+        bus: B,
+    ) -> Result<Self, BridgeError> {
+        let layout = ValveLayout::new(can)?;
+        for &id in &can.encoder_node_ids {
             if !(1..=127).contains(&id) {
                 return Err(can::CanError::BadNodeId(id).into());
             }
@@ -121,7 +127,7 @@ impl<B: Bus> CanMachine<B> {
                 "start pose {q0:?} is not finite"
             )));
         }
-        let hb_timeout = config.can.heartbeat_timeout_ms;
+        let hb_timeout = can.heartbeat_timeout_ms;
         if !(hb_timeout.is_finite() && hb_timeout > 0.0) {
             return Err(BridgeError::Config(format!(
                 "can.heartbeat_timeout_ms must be positive, got {hb_timeout}"
@@ -133,7 +139,7 @@ impl<B: Bus> CanMachine<B> {
             bus,
             plant,
             frame,
-            node_ids: config.can.encoder_node_ids,
+            node_ids: can.encoder_node_ids,
             states: [NodeState::Initialising; JOINTS],
             muted: [false; JOINTS],
             encoder_heartbeat_ns: can::ms_to_ns(hb_timeout / ENCODER_HEARTBEATS_PER_TIMEOUT).max(1),
@@ -362,7 +368,7 @@ mod tests {
     fn nodes_boot_then_run_on_nmt_start() {
         let config = Config::embedded_default();
         let (a, mut master) = MemBus::pair();
-        let mut m = CanMachine::new(&config, home(&config), a).unwrap();
+        let mut m = CanMachine::new(&config, &CanConfig::default(), home(&config), a).unwrap();
         assert_eq!(m.encoder_states(), [NmtState::BootUp; 4]);
         m.step(0);
         let frames = drain(&mut master);
@@ -432,9 +438,9 @@ mod tests {
     #[test]
     fn valve_times_out_and_faults_to_neutral() {
         let config = Config::embedded_default();
-        let layout = ValveLayout::new(&config.can).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
         let (a, mut master) = MemBus::pair();
-        let mut m = CanMachine::new(&config, home(&config), a).unwrap();
+        let mut m = CanMachine::new(&config, &CanConfig::default(), home(&config), a).unwrap();
         let cmd = layout.encode_command(&[0.0, 0.0, 0.7, 0.0]);
         master.send(&cmd).unwrap();
         m.step(0);
@@ -480,9 +486,9 @@ mod tests {
     fn fuzz_random_frames_at_the_machine() {
         use rand::{Rng, SeedableRng};
         let config = Config::embedded_default();
-        let layout = ValveLayout::new(&config.can).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
         let (a, mut master) = MemBus::pair();
-        let mut m = CanMachine::new(&config, home(&config), a).unwrap();
+        let mut m = CanMachine::new(&config, &CanConfig::default(), home(&config), a).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x0B00);
         let mut sent = 0;
         for t in 0..5_000u64 {
@@ -528,8 +534,8 @@ mod tests {
     impl Rig {
         fn new(config: &Config) -> Rig {
             let (a, b) = MemBus::pair();
-            let mut bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
-            let machine = CanMachine::new(config, home(config), b).unwrap();
+            let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
+            let machine = CanMachine::new(config, &CanConfig::default(), home(config), b).unwrap();
             bridge.start().unwrap();
             Rig {
                 bridge,

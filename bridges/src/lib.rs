@@ -16,6 +16,9 @@
 //!   logic (generic over the bus, no IPC), and [`can_machine`] a simulated
 //!   boom wired like the real one on the other end of a bus.
 //!
+//! [`config`] holds `[udp]` and `[can]`, the configuration sections the
+//! bridges own.
+//!
 //! Nothing in here allocates, blocks or panics in a per-cycle function
 //! (encode, decode, poll, step) once constructed; malformed input is a typed
 //! error or a counted drop.
@@ -25,6 +28,7 @@ pub mod bus;
 pub mod can;
 pub mod can_bridge;
 pub mod can_machine;
+pub mod config;
 pub mod udp_machine;
 pub mod udp_wire;
 
@@ -32,6 +36,7 @@ pub use bus::{Bus, BusError, MemBus, SocketCanBus};
 pub use can::{CanError, CanFrame};
 pub use can_bridge::{CanBridge, CanBridgeCounters};
 pub use can_machine::{CanMachine, CanMachineCounters};
+pub use config::{CanConfig, UdpClock, UdpConfig};
 pub use udp_machine::{MachineStats, run_machine_sim};
 pub use udp_wire::{
     CommandDatagram, CommandReceiver, DropReason, SensorDatagram, SensorReceiver, WireCounters,

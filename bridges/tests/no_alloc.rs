@@ -9,6 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use flowbound_bridges::CanConfig;
 use flowbound_bridges::udp_wire::{COMMAND_LEN, RECV_BUFFER_LEN, SENSOR_LEN};
 use flowbound_bridges::{
     Bus, CanBridge, CanFrame, CanMachine, CommandDatagram, CommandReceiver, MemBus, SensorDatagram,
@@ -76,8 +77,9 @@ fn can_bridge_and_machine_do_not_allocate() {
     let config = Config::embedded_default();
     let (a, b) = MemBus::pair();
     let mut injector = b.clone();
-    let mut bridge = CanBridge::new(&config.can, &config.sensors, a).unwrap();
-    let mut machine = CanMachine::new(&config, config.boom().q_home, b).unwrap();
+    let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
+    let mut machine =
+        CanMachine::new(&config, &CanConfig::default(), config.boom().q_home, b).unwrap();
     let mut frame = SensorFrame::default();
     bridge.start().unwrap();
     let ms = 1_000_000;

@@ -11,8 +11,9 @@ use std::os::fd::AsRawFd;
 
 use flowbound_bridges::udp_wire::{COMMAND_LEN, CommandDatagram, RECV_BUFFER_LEN, SensorReceiver};
 use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, SocketCanBus};
+use flowbound_bridges::{CanConfig, UdpClock, UdpConfig};
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
-use flowbound_model::config::{Config, UdpClock};
+use flowbound_model::config::Config;
 
 use flowbound_runtime::hist::LatencyHistogram;
 use flowbound_runtime::plant_io::PlantIo;
@@ -75,7 +76,12 @@ pub struct UdpIo {
 
 impl UdpIo {
     /// Binds `bind` and sends to `peer`.
-    pub fn new(config: &Config, bind: SocketAddr, peer: SocketAddr) -> Result<Self, StageError> {
+    pub fn new(
+        config: &Config,
+        udp: &UdpConfig,
+        bind: SocketAddr,
+        peer: SocketAddr,
+    ) -> Result<Self, StageError> {
         let socket = UdpSocket::bind(bind)
             .map_err(|e| StageError::Setup(format!("cannot bind UDP {bind}: {e}")))?;
         socket
@@ -89,8 +95,8 @@ impl UdpIo {
             buf: [0; RECV_BUFFER_LEN],
             out: [0; COMMAND_LEN],
             seq: 0,
-            clock: config.udp.clock,
-            timeout_ns: period_ns * config.udp.timeout_periods as u64,
+            clock: udp.clock,
+            timeout_ns: period_ns * udp.timeout_periods as u64,
             last: None,
             last_valid_ns: None,
             timing: LinkTiming::new(period_ns),
@@ -264,25 +270,26 @@ pub struct CanIo {
 
 impl CanIo {
     /// Opens `[can] interface` (or the simulated bus) and starts the encoder nodes.
-    pub fn open(config: &Config) -> Result<Self, StageError> {
+    pub fn open(config: &Config, can: &CanConfig) -> Result<Self, StageError> {
         let setup = |e: String| StageError::Setup(e);
-        let (bus, machine) = if config.can.interface == SIM_INTERFACE {
+        let (bus, machine) = if can.interface == SIM_INTERFACE {
             let (ours, theirs) = MemBus::pair();
             let boom = config.boom();
             let q0 =
                 flowbound_ik::start_pose(&boom, &config.ik).map_err(|e| setup(e.to_string()))?;
-            let machine = CanMachine::new(config, q0, theirs).map_err(|e| setup(e.to_string()))?;
+            let machine =
+                CanMachine::new(config, can, q0, theirs).map_err(|e| setup(e.to_string()))?;
             (AnyBus::Mem(ours), Some(machine))
         } else {
             (
                 AnyBus::Socket(
-                    SocketCanBus::open(&config.can.interface).map_err(|e| setup(e.to_string()))?,
+                    SocketCanBus::open(&can.interface).map_err(|e| setup(e.to_string()))?,
                 ),
                 None,
             )
         };
         let mut bridge =
-            CanBridge::new(&config.can, &config.sensors, bus).map_err(|e| setup(e.to_string()))?;
+            CanBridge::new(can, &config.sensors, bus).map_err(|e| setup(e.to_string()))?;
         bridge
             .start()
             .map_err(|e| setup(format!("CAN: NMT start: {e}")))?;

@@ -20,7 +20,8 @@ use flowbound_messages::{
     FlowDiagnostics, JointState, PathProgress, SensorFrame, StepRecord, SupplyLimit, ValveCommand,
     VelocityCommand, VelocityDemand,
 };
-use flowbound_model::config::{Deployment, PlantKind};
+use flowbound_model::config::PlantKind;
+use flowbound_runtime::config::Deployment;
 use flowbound_runtime::deploy::{ThreadStage, run_threads};
 use flowbound_runtime::lockstep::{LockstepChain, run_lockstep};
 use flowbound_runtime::ports::{SendStats, StampedSender};

@@ -2,9 +2,11 @@
 //! I/O kinds that can play the first stage's role — and the `main` of each
 //! as `flowbound stage NAME …` runs it.
 
+use flowbound_bridges::{CanConfig, UdpConfig};
 use flowbound_flow::FlowStage;
 use flowbound_ik::IkStage;
-use flowbound_model::config::{PlantKind, StackConfig};
+use flowbound_model::config::PlantKind;
+use flowbound_runtime::config::StackConfig;
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_runtime::ports::{AuxPorts, OutPorts, Port};
 use flowbound_runtime::runner::{
@@ -110,21 +112,25 @@ pub fn open_plant_io(
     Ok(match kind {
         PlantKind::Sim => Box::new(SimIo::new(config, &env.ctx.boom)?),
         PlantKind::Udp => {
+            let udp: UdpConfig = env.doc.take()?;
             let parse = |key: &str, v: &str| {
                 v.parse::<std::net::SocketAddr>()
                     .map_err(|e| StageError::Setup(format!("udp.{key} `{v}`: {e}")))
             };
             let bind = match args.udp_bind {
                 Some(a) => a,
-                None => parse("bind", &config.udp.bind)?,
+                None => parse("bind", &udp.bind)?,
             };
             let peer = match args.udp_peer {
                 Some(a) => a,
-                None => parse("peer", &config.udp.peer)?,
+                None => parse("peer", &udp.peer)?,
             };
-            Box::new(crate::bridge_io::UdpIo::new(config, bind, peer)?)
+            Box::new(crate::bridge_io::UdpIo::new(config, &udp, bind, peer)?)
         }
-        PlantKind::Socketcan => Box::new(crate::bridge_io::CanIo::open(config)?),
+        PlantKind::Socketcan => Box::new(crate::bridge_io::CanIo::open(
+            config,
+            &env.doc.take::<CanConfig>()?,
+        )?),
     })
 }
 

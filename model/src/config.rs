@@ -9,8 +9,10 @@
 //! file, the key (with its line where it can be found) and the problem.
 
 use serde::Deserialize;
-use std::fmt;
 use std::path::Path;
+
+pub use crate::document::ConfigError;
+use crate::document::{Document, find_key_line};
 
 use crate::JOINTS;
 use crate::hydraulics::{Actuator, Cylinder, Motor};
@@ -28,37 +30,11 @@ pub const DEFAULT_NAME: &str = "<embedded config/x88.toml>";
 /// Joint names in order; also the keys under `[joints]`.
 pub const JOINT_NAMES: [&str; JOINTS] = ["slew", "lift", "dipper", "tilt"];
 
-/// A configuration error: which file, which key, where, and what is wrong.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConfigError {
-    /// The file the configuration came from.
-    pub file: String,
-    /// Dotted key path, e.g. `joints.lift.cylinder.rod_mm` (empty for syntax errors).
-    pub key: String,
-    /// 1-based line of the key, where it could be located.
-    pub line: Option<usize>,
-    /// What is wrong.
-    pub problem: String,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "invalid configuration {}", self.file)?;
-        if let Some(line) = self.line {
-            write!(f, ":{line}")?;
-        }
-        if !self.key.is_empty() {
-            write!(f, ": key `{}`", self.key)?;
-        }
-        write!(f, ": {}", self.problem)
-    }
-}
-
-impl std::error::Error for ConfigError {}
-
-/// The whole configuration file.
+/// The machine and the algorithms' parameters: the sections of the
+/// configuration file this crate owns ([`Config::SECTIONS`]). The file's
+/// other sections (`[stack]`, `[udp]`, `[can]`, `[zenoh]`) belong to the
+/// crates that use them (see [`crate::document`]).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
 pub struct Config {
     /// Loop rate.
     pub control: ControlConfig,
@@ -83,374 +59,6 @@ pub struct Config {
     /// How `s_dot` is chosen (optional; default: the paper's pointwise rule).
     #[serde(default)]
     pub scaling: ScalingConfig,
-    /// The multi-process stack (optional; defaults shown in `config/x88.toml`).
-    #[serde(default)]
-    pub stack: StackConfig,
-    /// The UDP bridge (`[plant] kind = "udp"`; optional, defaults in `config/x88.toml`).
-    #[serde(default)]
-    pub udp: UdpConfig,
-    /// The CANopen/SocketCAN bridge (`[plant] kind = "socketcan"`; optional).
-    #[serde(default)]
-    pub can: CanConfig,
-    /// The Zenoh bridge: remote monitoring and guarded remote input
-    /// (optional; off unless enabled here or by `flowbound launch --zenoh`).
-    #[serde(default)]
-    pub zenoh: ZenohConfig,
-}
-
-/// How the Zenoh bridge joins the network.
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum ZenohMode {
-    /// A peer: listens (loopback by default) and connects to `connect`.
-    #[default]
-    Peer,
-    /// A client of a Zenoh router (or peer) at `connect`; listens nowhere.
-    Client,
-}
-
-/// The topics the Zenoh bridge can publish, by their key's last chunk
-/// (`flowbound/<run name>/<topic>`).
-pub const ZENOH_TOPICS: [&str; 7] = [
-    "joint_state",
-    "velocity_demand",
-    "path_progress",
-    "velocity_command",
-    "flow_diagnostics",
-    "valve_command",
-    "status",
-];
-
-/// The loopback endpoint a peer listens on unless told otherwise.
-pub const ZENOH_DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
-
-/// `[zenoh]`: the bridge of the stack to Zenoh, for what crosses machines.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct ZenohConfig {
-    /// Start the bridge with the stack (also `flowbound launch --zenoh`).
-    pub enabled: bool,
-    /// `peer` (default) or `client`.
-    pub mode: ZenohMode,
-    /// Endpoints to connect to, e.g. `["tcp/192.168.1.20:7447"]`.
-    pub connect: Vec<String>,
-    /// Endpoints a peer listens on; default loopback only
-    /// ([`ZENOH_DEFAULT_LISTEN`]). A client listens nowhere.
-    pub listen: Option<Vec<String>>,
-    /// Multicast scouting (finding peers on the LAN by themselves): off, so
-    /// the bridge talks only to the endpoints it is given.
-    pub multicast_scouting: bool,
-    /// The run's name in keys (`flowbound/<run name>/…`); empty: the run
-    /// folder's name.
-    pub run_name: String,
-    /// What to publish (from [`ZENOH_TOPICS`]).
-    pub topics: Vec<String>,
-    /// How often each 1 kHz topic is published, Hz (the latest message at
-    /// that rate; the control rate publishes every message). `status` is
-    /// published once a second.
-    pub publish_hz: f64,
-    /// Most remote input messages (`supply_limit` and `stop` together)
-    /// accepted per second; more are counted and dropped.
-    pub max_input_rate_hz: f64,
-}
-
-impl Default for ZenohConfig {
-    fn default() -> Self {
-        ZenohConfig {
-            enabled: false,
-            mode: ZenohMode::Peer,
-            connect: Vec::new(),
-            listen: None,
-            multicast_scouting: false,
-            run_name: String::new(),
-            topics: [
-                "joint_state",
-                "path_progress",
-                "flow_diagnostics",
-                "valve_command",
-                "status",
-            ]
-            .iter()
-            .map(|s| s.to_string())
-            .collect(),
-            publish_hz: 50.0,
-            max_input_rate_hz: 10.0,
-        }
-    }
-}
-
-impl ZenohConfig {
-    /// The endpoints to listen on, defaults applied.
-    pub fn listen_endpoints(&self) -> Vec<String> {
-        match (&self.listen, self.mode) {
-            (Some(l), _) => l.clone(),
-            (None, ZenohMode::Peer) => vec![ZENOH_DEFAULT_LISTEN.to_string()],
-            (None, ZenohMode::Client) => Vec::new(),
-        }
-    }
-
-    /// Checks the section; `key` names the offending key (`zenoh.…`).
-    pub fn check(&self, rate_hz: f64) -> Result<(), (String, String)> {
-        let e = |k: &str, p: String| Err((format!("zenoh.{k}"), p));
-        for (key, list) in [
-            ("connect", &self.connect),
-            ("listen", self.listen.as_ref().unwrap_or(&Vec::new())),
-        ] {
-            for ep in list {
-                if let Err(p) = check_endpoint(ep) {
-                    return e(key, p);
-                }
-            }
-        }
-        if self.mode == ZenohMode::Client {
-            if self.connect.is_empty() {
-                return e(
-                    "connect",
-                    "a client needs at least one endpoint to connect to".into(),
-                );
-            }
-            if self.listen.as_ref().is_some_and(|l| !l.is_empty()) {
-                return e(
-                    "listen",
-                    "a client listens nowhere: remove it or use mode = \"peer\"".into(),
-                );
-            }
-        }
-        if let Err(p) = check_run_name(&self.run_name, true) {
-            return e("run_name", p);
-        }
-        for (i, t) in self.topics.iter().enumerate() {
-            if !ZENOH_TOPICS.contains(&t.as_str()) {
-                return e(
-                    "topics",
-                    format!(
-                        "`{t}` is not a topic; choose from {}",
-                        ZENOH_TOPICS.join(", ")
-                    ),
-                );
-            }
-            if self.topics[..i].contains(t) {
-                return e("topics", format!("`{t}` appears twice"));
-            }
-        }
-        if !(self.publish_hz.is_finite() && self.publish_hz > 0.0 && self.publish_hz <= rate_hz) {
-            return e(
-                "publish_hz",
-                format!(
-                    "must be > 0 and at most the control rate ({rate_hz} Hz), got {}",
-                    self.publish_hz
-                ),
-            );
-        }
-        if !(self.max_input_rate_hz.is_finite()
-            && self.max_input_rate_hz > 0.0
-            && self.max_input_rate_hz <= 1000.0)
-        {
-            return e(
-                "max_input_rate_hz",
-                format!("must be > 0 and ≤ 1000, got {}", self.max_input_rate_hz),
-            );
-        }
-        Ok(())
-    }
-}
-
-/// Checks a Zenoh endpoint as the bridge accepts it: `tcp/HOST:PORT` (the
-/// bridge is built with the TCP transport only).
-pub fn check_endpoint(ep: &str) -> Result<(), String> {
-    let Some(addr) = ep.strip_prefix("tcp/") else {
-        return Err(format!(
-            "`{ep}` is not a TCP endpoint (`tcp/HOST:PORT`, e.g. `{ZENOH_DEFAULT_LISTEN}`)"
-        ));
-    };
-    let ok = match addr.rsplit_once(':') {
-        Some((host, port)) => {
-            !host.is_empty() && port.parse::<u16>().is_ok() && !host.contains(['/', '?', '#', ' '])
-        }
-        None => false,
-    };
-    if ok {
-        Ok(())
-    } else {
-        Err(format!("`{ep}`: expected `tcp/HOST:PORT`"))
-    }
-}
-
-/// Checks a run name for use as one chunk of a key expression: letters,
-/// digits, `_`, `-`, `.`; `empty_ok` allows "" (meaning "the default").
-pub fn check_run_name(name: &str, empty_ok: bool) -> Result<(), String> {
-    if name.is_empty() {
-        return if empty_ok {
-            Ok(())
-        } else {
-            Err("must not be empty".into())
-        };
-    }
-    if name.len() > 64 {
-        return Err(format!("`{name}` is longer than 64 characters"));
-    }
-    if name
-        .chars()
-        .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
-    {
-        Ok(())
-    } else {
-        Err(format!(
-            "`{name}`: only letters, digits, `_`, `-` and `.` (it is a chunk of a Zenoh key)"
-        ))
-    }
-}
-
-/// How the UDP bridge paces the loop.
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum UdpClock {
-    /// Tick on the bridge's own clock (absolute deadlines) and take the
-    /// newest sensor datagram at each tick.
-    #[default]
-    Own,
-    /// Publish a frame as each sensor datagram arrives (the remote is the clock).
-    Remote,
-}
-
-/// `[udp]`: the hardware-in-the-loop bridge.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct UdpConfig {
-    /// Local address the bridge receives sensor datagrams on.
-    pub bind: String,
-    /// Address valve-command datagrams go to.
-    pub peer: String,
-    /// Who paces the loop.
-    pub clock: UdpClock,
-    /// With no valid sensor datagram for this many periods the frame goes
-    /// out marked invalid and neutral commands are sent.
-    pub timeout_periods: u32,
-}
-
-impl Default for UdpConfig {
-    fn default() -> Self {
-        UdpConfig {
-            bind: "127.0.0.1:7300".into(),
-            peer: "127.0.0.1:7301".into(),
-            clock: UdpClock::Own,
-            timeout_periods: 3,
-        }
-    }
-}
-
-/// `[can]`: CANopen encoders and CAN valve electronics.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct CanConfig {
-    /// SocketCAN interface, e.g. `can0`.
-    pub interface: String,
-    /// CANopen node ID of each joint's absolute encoder (1..=127), joint order.
-    pub encoder_node_ids: [u8; 4],
-    /// An encoder whose position PDO is older than this is stale, ms.
-    pub encoder_timeout_ms: f64,
-    /// A node whose heartbeat is older than this is lost, ms.
-    pub heartbeat_timeout_ms: f64,
-    /// CAN ID of the spool command frame (11-bit).
-    pub valve_command_id: u32,
-    /// Byte offset of each section's signed 16-bit little-endian command in
-    /// the frame, joint order.
-    pub valve_command_offsets: [u8; 4],
-    /// Command value at full spool (±1.0 ↦ ±full_scale).
-    pub valve_command_full_scale: i16,
-    /// CAN ID of the command-timeout heartbeat the valve electronics watch.
-    pub valve_heartbeat_id: u32,
-    /// Period of that heartbeat, ms.
-    pub valve_heartbeat_period_ms: f64,
-}
-
-impl Default for CanConfig {
-    fn default() -> Self {
-        CanConfig {
-            interface: "can0".into(),
-            encoder_node_ids: [1, 2, 3, 4],
-            encoder_timeout_ms: 20.0,
-            heartbeat_timeout_ms: 500.0,
-            valve_command_id: 0x210,
-            valve_command_offsets: [0, 2, 4, 6],
-            valve_command_full_scale: 1000,
-            valve_heartbeat_id: 0x710,
-            valve_heartbeat_period_ms: 50.0,
-        }
-    }
-}
-
-/// `[stack]`: deadlines and real-time settings of the multi-process stack.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct StackConfig {
-    /// A downstream stage whose input has not arrived this many control
-    /// periods after the previous one treats it as missing (the valve stage
-    /// then commands neutral spools).
-    pub input_deadline_periods: f64,
-    /// The plant's own watchdog: with no valid valve command for this many
-    /// periods it puts the spools to neutral.
-    pub command_timeout_periods: u32,
-    /// Run with SCHED_FIFO, mlockall and the `/dev/cpu_dma_latency` hold
-    /// (default; `flowbound launch --no-rt` runs without). Where the system
-    /// refuses, the launch says so in one line and runs on.
-    pub realtime: bool,
-    /// SCHED_FIFO priorities: plant (the clock, highest), sensing, ik, flow,
-    /// valve. By default each stage outranks the one before it, so a stage
-    /// woken by its input preempts its publisher at once instead of waiting
-    /// for it to finish its cycle (the hop costs only the wake-up).
-    pub priorities: [i32; 5],
-    /// Optional CPU per stage in the same order; empty for no pinning.
-    pub cpus: Vec<usize>,
-    /// How the stages are deployed (also `flowbound launch --deployment`).
-    pub deployment: Deployment,
-    /// What the clock does after a stall longer than a period.
-    pub overrun: Overrun,
-    /// Warm-up before the path starts: at least this many periods with the
-    /// boom at rest, and until every stage has answered on time for 100
-    /// periods in a row (0: none).
-    pub warmup_periods: u32,
-    /// Extra stage processes started and supervised with the five
-    /// (`[[stack.stage]]`).
-    pub stage: Vec<ExtraStage>,
-}
-
-impl StackConfig {
-    /// The stages `priorities` and `cpus` list, in their order.
-    pub const BUILT_IN_ORDER: [&'static str; 5] = ["plant", "sensing", "ik", "flow", "valve"];
-
-    /// The SCHED_FIFO priority and CPU of stage `name`: a built-in stage's
-    /// from `priorities` and `cpus`, an extra stage's from its
-    /// `[[stack.stage]]`; any other stage gets the valve stage's priority
-    /// and no CPU.
-    pub fn priority_and_cpu(&self, name: &str) -> (i32, Option<usize>) {
-        let valve = Self::BUILT_IN_ORDER.len() - 1;
-        match Self::BUILT_IN_ORDER.iter().position(|n| *n == name) {
-            Some(i) => (self.priorities[i], self.cpus.get(i).copied()),
-            None => self
-                .stage
-                .iter()
-                .find(|x| x.name == name)
-                .map(|x| (x.priority, x.cpu))
-                .unwrap_or((self.priorities[valve], None)),
-        }
-    }
-}
-
-impl Default for StackConfig {
-    fn default() -> Self {
-        StackConfig {
-            input_deadline_periods: 1.5,
-            command_timeout_periods: 2,
-            realtime: true,
-            priorities: [80, 76, 77, 78, 79],
-            cpus: Vec::new(),
-            deployment: Deployment::Processes,
-            overrun: Overrun::Skip,
-            warmup_periods: 200,
-            stage: Vec::new(),
-        }
-    }
 }
 
 /// `[scaling]`: how the flow stage chooses `s_dot`.
@@ -495,67 +103,6 @@ pub enum ScalingMode {
     /// Algorithm 1 as the safety bound, plus the planned curve ahead, a
     /// bounded path acceleration and a speed-up factor.
     Lookahead,
-}
-
-/// How the same stage code is deployed (`[stack] deployment`).
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum Deployment {
-    /// One process per stage over iceoryx2: isolation (the default).
-    #[default]
-    Processes,
-    /// One process, one thread per stage, the same iceoryx2 ports.
-    Threads,
-    /// One real-time thread, clocked like the plant, calling the stages in
-    /// order every period: the highest rates.
-    Lockstep,
-}
-
-impl Deployment {
-    /// The name used in config files and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Deployment::Processes => "processes",
-            Deployment::Threads => "threads",
-            Deployment::Lockstep => "lockstep",
-        }
-    }
-}
-
-/// What the clock does after a stall of k > 1 periods (`[stack] overrun`).
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Overrun {
-    /// Resume at the next period boundary; the boom integrates the held
-    /// command over the skipped periods, which are counted.
-    #[default]
-    Skip,
-    /// Run the missed periods back to back (every one of them late).
-    CatchUp,
-}
-
-/// One `[[stack.stage]]` entry: an extra stage process under supervision.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct ExtraStage {
-    /// Its name (histograms, report, ready marker): letters, digits, `-`, `_`.
-    pub name: String,
-    /// Its binary: an absolute path, or relative to the folder of the
-    /// `flowbound` binaries (e.g. `examples/pressure_guard`).
-    pub binary: String,
-    /// SCHED_FIFO priority under `--rt` (1–99).
-    #[serde(default = "default_extra_priority")]
-    pub priority: i32,
-    /// CPU to pin it to, if any.
-    #[serde(default)]
-    pub cpu: Option<usize>,
-    /// Its own options, passed after `--`.
-    #[serde(default)]
-    pub args: Vec<String>,
-}
-
-fn default_extra_priority() -> i32 {
-    75
 }
 
 /// `[control]`.
@@ -994,57 +541,9 @@ pub struct Boom {
     pub path: TrajectoryPath,
 }
 
-/// Where a configuration comes from, for error messages.
+/// An error at `key` of `file`.
 fn err(file: &str, key: impl Into<String>, problem: impl Into<String>) -> ConfigError {
-    ConfigError {
-        file: file.to_string(),
-        key: key.into(),
-        line: None,
-        problem: problem.into(),
-    }
-}
-
-/// 1-based line of a byte offset.
-fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())]
-        .bytes()
-        .filter(|&b| b == b'\n')
-        .count()
-        + 1
-}
-
-/// Best-effort line of a dotted key in the TOML text: the `leaf =` line inside
-/// the `[parent]` table, or the `[key]` header for tables.
-fn find_key_line(text: &str, key: &str) -> Option<usize> {
-    let (parent, leaf) = match key.rsplit_once('.') {
-        Some((p, l)) => (p, l),
-        None => ("", key),
-    };
-    let leaf = leaf.split('[').next().unwrap_or(leaf);
-    let mut table = String::new();
-    for (i, raw) in text.lines().enumerate() {
-        let line = raw.trim();
-        if let Some(h) = line.strip_prefix('[') {
-            table = h
-                .trim_start_matches('[')
-                .split(']')
-                .next()
-                .unwrap_or("")
-                .trim()
-                .to_string();
-            if table == key {
-                return Some(i + 1);
-            }
-            continue;
-        }
-        if table == parent
-            && let Some((k, _)) = line.split_once('=')
-            && k.trim() == leaf
-        {
-            return Some(i + 1);
-        }
-    }
-    None
+    ConfigError::new(file, key, problem)
 }
 
 /// `name` as given, if absolute; else beside the configuration file `file`
@@ -1060,6 +559,338 @@ fn resolve_beside(file: &str, name: &str) -> std::path::PathBuf {
         .unwrap_or_else(|| p.to_path_buf())
 }
 
+/// The checks every section's `validate` shares; errors are at `file`.
+struct Checker<'a> {
+    file: &'a str,
+}
+
+impl Checker<'_> {
+    fn err(&self, key: &str, problem: String) -> ConfigError {
+        err(self.file, key, problem)
+    }
+
+    fn finite(&self, key: &str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() {
+            Ok(())
+        } else {
+            Err(self.err(key, format!("must be a finite number, got {v}")))
+        }
+    }
+
+    fn positive(&self, key: &str, v: f64) -> Result<(), ConfigError> {
+        self.finite(key, v)?;
+        if v > 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(key, format!("must be > 0, got {v}")))
+        }
+    }
+
+    fn non_negative(&self, key: &str, v: f64) -> Result<(), ConfigError> {
+        self.finite(key, v)?;
+        if v >= 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(key, format!("must be ≥ 0, got {v}")))
+        }
+    }
+}
+
+impl ControlConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        c.positive("control.rate_hz", self.rate_hz)?;
+        if self.rate_hz > 100_000.0 {
+            return Err(c.err(
+                "control.rate_hz",
+                format!("{} Hz is above the supported 100 kHz", self.rate_hz),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl GeometryConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        c.non_negative("geometry.base_height_m", self.base_height_m)?;
+        c.non_negative("geometry.base_radial_m", self.base_radial_m)?;
+        c.positive("geometry.boom_m", self.boom_m)?;
+        c.positive("geometry.dipper_m", self.dipper_m)?;
+        c.positive("geometry.tool_m", self.tool_m)
+    }
+}
+
+impl JointConfig {
+    /// Checks `[joints.<name>]`: limits, home, valve limits, its actuator.
+    fn validate(&self, name: &str, c: &Checker) -> Result<(), ConfigError> {
+        let j = self;
+        let k = |leaf: &str| format!("joints.{name}.{leaf}");
+        c.finite(&k("min_deg"), j.min_deg)?;
+        c.finite(&k("max_deg"), j.max_deg)?;
+        c.finite(&k("home_deg"), j.home_deg)?;
+        if j.min_deg >= j.max_deg {
+            return Err(c.err(
+                &k("max_deg"),
+                format!("must be above min_deg ({} ≥ {})", j.min_deg, j.max_deg),
+            ));
+        }
+        if j.min_deg < -180.0 || j.max_deg > 180.0 {
+            return Err(c.err(&k("min_deg"), "joint limits must lie within ±180°".into()));
+        }
+        if j.home_deg < j.min_deg || j.home_deg > j.max_deg {
+            return Err(c.err(
+                &k("home_deg"),
+                format!("{} is outside [{}, {}]", j.home_deg, j.min_deg, j.max_deg),
+            ));
+        }
+        c.positive(&k("valve_a_limit_lpm"), j.valve_a_limit_lpm)?;
+        c.positive(&k("valve_b_limit_lpm"), j.valve_b_limit_lpm)?;
+        match (&j.motor, &j.cylinder) {
+            (Some(_), Some(_)) | (None, None) => Err(c.err(
+                &format!("joints.{name}"),
+                "needs exactly one of `motor` and `cylinder`".into(),
+            )),
+            (Some(m), None) => m.validate(name, c),
+            (None, Some(cyl)) => cyl.validate(name, j, c),
+        }
+    }
+}
+
+impl MotorConfig {
+    fn validate(&self, name: &str, c: &Checker) -> Result<(), ConfigError> {
+        let k = |leaf: &str| format!("joints.{name}.motor.{leaf}");
+        c.positive(&k("displacement_cm3"), self.displacement_cm3)?;
+        c.positive(&k("gear_ratio"), self.gear_ratio)?;
+        c.positive(&k("volumetric_efficiency"), self.volumetric_efficiency)?;
+        if self.volumetric_efficiency > 1.0 {
+            return Err(c.err(
+                &k("volumetric_efficiency"),
+                format!("must be ≤ 1, got {}", self.volumetric_efficiency),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl CylinderConfig {
+    /// Checks the cylinder of joint `name` (`j`): its areas, its triangle,
+    /// and that the joint's limits map into its stroke.
+    fn validate(&self, name: &str, j: &JointConfig, c: &Checker) -> Result<(), ConfigError> {
+        let cy = self;
+        let k = |leaf: &str| format!("joints.{name}.cylinder.{leaf}");
+        c.positive(&k("bore_mm"), cy.bore_mm)?;
+        c.positive(&k("rod_mm"), cy.rod_mm)?;
+        if cy.rod_mm >= cy.bore_mm {
+            return Err(c.err(
+                &k("rod_mm"),
+                format!(
+                    "rod ({} mm) must be thinner than the bore ({} mm)",
+                    cy.rod_mm, cy.bore_mm
+                ),
+            ));
+        }
+        if cy.count == 0 {
+            return Err(c.err(&k("count"), "must be at least 1".into()));
+        }
+        c.positive(&k("l1_m"), cy.l1_m)?;
+        c.positive(&k("l2_m"), cy.l2_m)?;
+        c.positive(&k("x0_m"), cy.x0_m)?;
+        c.positive(&k("stroke_m"), cy.stroke_m)?;
+        c.finite(&k("qcc_offset_deg"), cy.qcc_offset_deg)?;
+        if cy.qcc_sign != 1.0 && cy.qcc_sign != -1.0 {
+            return Err(c.err(
+                &k("qcc_sign"),
+                format!("must be 1 or -1, got {}", cy.qcc_sign),
+            ));
+        }
+        let lo = (cy.l1_m - cy.l2_m).abs();
+        let hi = cy.l1_m + cy.l2_m;
+        let (len_min, len_max) = (cy.x0_m, cy.x0_m + cy.stroke_m);
+        if len_min <= lo || len_max >= hi {
+            return Err(c.err(
+                &k("stroke_m"),
+                format!(
+                    "cylinder length {len_min:.3}…{len_max:.3} m does not fit strictly between |L1−L2| = {lo:.3} and L1+L2 = {hi:.3} m"
+                ),
+            ));
+        }
+        let cyl = Cylinder::from_config(cy);
+        // 1 mm of tolerance: limits are given in degrees with few decimals.
+        const TOL_M: f64 = 1.0e-3;
+        for (leaf, deg) in [("min_deg", j.min_deg), ("max_deg", j.max_deg)] {
+            let qcc = cyl.qcc(deg_to_rad(deg));
+            let len = cyl.length(deg_to_rad(deg));
+            if !(qcc > 0.0 && qcc < std::f64::consts::PI) {
+                return Err(c.err(
+                    &format!("joints.{name}.{leaf}"),
+                    format!(
+                        "closed-chain angle {:.1}° at this limit is outside (0°, 180°)",
+                        qcc.to_degrees()
+                    ),
+                ));
+            }
+            if len < len_min - TOL_M || len > len_max + TOL_M {
+                return Err(c.err(
+                    &format!("joints.{name}.{leaf}"),
+                    format!(
+                        "{deg}° needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m"
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl ValvesConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        c.finite("valves.dead_zone", self.dead_zone)?;
+        if !(0.0..=0.9).contains(&self.dead_zone) {
+            return Err(c.err(
+                "valves.dead_zone",
+                format!("must be in [0, 0.9], got {}", self.dead_zone),
+            ));
+        }
+        c.positive("valves.spool_time_constant_s", self.spool_time_constant_s)
+    }
+}
+
+impl PumpConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        c.positive("pump.supply_lpm", self.supply_lpm)?;
+        c.positive("pump.limit_lpm", self.limit_lpm)?;
+        c.positive("pump.ls_margin_bar", self.ls_margin_bar)?;
+        c.positive("pump.max_pressure_bar", self.max_pressure_bar)?;
+        let Some(points) = &self.limit_schedule else {
+            return Ok(());
+        };
+        if points.is_empty() {
+            return Err(c.err(
+                "pump.limit_schedule",
+                "needs at least one [t_s, lpm] point".into(),
+            ));
+        }
+        for (i, [t, lpm]) in points.iter().enumerate() {
+            c.finite(&format!("pump.limit_schedule[{i}]"), *t)?;
+            if !(lpm.is_finite() && *lpm >= 0.0) {
+                return Err(c.err(
+                    "pump.limit_schedule",
+                    format!("point {i}: flow must be finite and ≥ 0, got {lpm}"),
+                ));
+            }
+            if i > 0 && *t <= points[i - 1][0] {
+                return Err(c.err(
+                    "pump.limit_schedule",
+                    format!(
+                        "point {i}: times must increase strictly ({t} after {})",
+                        points[i - 1][0]
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl IkConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        c.non_negative("ik.limit_weight", self.limit_weight)?;
+        c.positive("ik.limit_slope_per_rad", self.limit_slope_per_rad)?;
+        c.non_negative("ik.position_gain_per_s", self.position_gain_per_s)
+    }
+}
+
+impl ValveControlConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        let vc = self;
+        c.non_negative("valve_control.position_gain_per_s", vc.position_gain_per_s)?;
+        c.positive(
+            "valve_control.max_position_error_deg",
+            vc.max_position_error_deg,
+        )?;
+        c.positive("valve_control.dead_zone_blend", vc.dead_zone_blend)?;
+        c.non_negative("valve_control.lead_time_s", vc.lead_time_s)?;
+        c.positive("valve_control.lead_filter_s", vc.lead_filter_s)?;
+        if vc.dead_zone_blend >= 1.0 {
+            return Err(c.err(
+                "valve_control.dead_zone_blend",
+                format!("must be < 1, got {}", vc.dead_zone_blend),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl SensorsConfig {
+    /// Checks `[sensors]`; the velocity filter must sit below half of
+    /// `rate_hz`, the control rate.
+    fn validate(&self, rate_hz: f64, c: &Checker) -> Result<(), ConfigError> {
+        let s = self;
+        if !(8..=24).contains(&s.encoder_bits) {
+            return Err(c.err(
+                "sensors.encoder_bits",
+                format!("must be in 8..=24, got {}", s.encoder_bits),
+            ));
+        }
+        if !(8..=16).contains(&s.pressure_bits) {
+            return Err(c.err(
+                "sensors.pressure_bits",
+                format!("must be in 8..=16, got {}", s.pressure_bits),
+            ));
+        }
+        c.positive("sensors.pressure_full_scale_bar", s.pressure_full_scale_bar)?;
+        c.positive("sensors.velocity_filter_hz", s.velocity_filter_hz)?;
+        if s.velocity_filter_hz >= rate_hz / 2.0 {
+            return Err(c.err(
+                "sensors.velocity_filter_hz",
+                format!("must be below half the control rate ({} Hz)", rate_hz / 2.0),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl PlantConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        c.non_negative("plant.boom_mass_kg", self.boom_mass_kg)?;
+        c.non_negative("plant.dipper_mass_kg", self.dipper_mass_kg)?;
+        c.non_negative("plant.tool_mass_kg", self.tool_mass_kg)?;
+        c.positive("plant.compensator_dp_bar", self.compensator_dp_bar)?;
+        c.non_negative("plant.friction_pressure_bar", self.friction_pressure_bar)
+    }
+}
+
+impl ScalingConfig {
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        let sc = self;
+        if !(sc.max_speed_factor >= 1.0 && sc.max_speed_factor.is_finite()) {
+            return Err(c.err(
+                "scaling.max_speed_factor",
+                format!("must be a finite number >= 1, got {}", sc.max_speed_factor),
+            ));
+        }
+        // NaN fails too.
+        if sc.max_path_accel.is_nan() || sc.max_path_accel <= 0.0 {
+            return Err(c.err(
+                "scaling.max_path_accel",
+                format!("must be > 0 (inf for unbounded), got {}", sc.max_path_accel),
+            ));
+        }
+        if !(sc.horizon_s > 0.0 && sc.horizon_s.is_finite()) {
+            return Err(c.err(
+                "scaling.horizon_s",
+                format!("must be a finite number > 0, got {}", sc.horizon_s),
+            ));
+        }
+        if !(0.0..0.5).contains(&sc.plan_margin) {
+            return Err(c.err(
+                "scaling.plan_margin",
+                format!("must be in [0, 0.5), got {}", sc.plan_margin),
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl Config {
     /// The embedded default configuration (the X88 boom).
     pub fn embedded_default() -> Self {
@@ -1067,41 +898,40 @@ impl Config {
         Self::from_toml_str(DEFAULT_TOML, DEFAULT_NAME).expect("embedded configuration is valid")
     }
 
-    /// Reads and validates a configuration file.
+    /// The sections this crate parses; a file's other sections belong to
+    /// other crates.
+    pub const SECTIONS: [&'static str; 11] = [
+        "control",
+        "geometry",
+        "joints",
+        "valves",
+        "pump",
+        "ik",
+        "valve_control",
+        "sensors",
+        "plant",
+        "trajectory",
+        "scaling",
+    ];
+
+    /// Reads a configuration file and validates this crate's sections of it.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let name = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| err(&name, "", format!("cannot read the file: {e}")))?;
-        Self::from_toml_str(&text, &name)
+        Self::from_document(&Document::read(path)?)
     }
 
-    /// Parses and validates configuration text; `file` names it in errors.
+    /// Parses configuration text and validates this crate's sections of
+    /// it; `file` names it in errors.
     pub fn from_toml_str(text: &str, file: &str) -> Result<Self, ConfigError> {
-        let de = toml::Deserializer::parse(text).map_err(|e| ConfigError {
-            file: file.to_string(),
-            key: String::new(),
-            line: e.span().map(|s| line_of(text, s.start)),
-            problem: e.message().to_string(),
-        })?;
-        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
-            let path = e.path().to_string();
-            let inner = e.into_inner();
-            ConfigError {
-                file: file.to_string(),
-                key: if path == "." { String::new() } else { path },
-                line: inner.span().map(|s| line_of(text, s.start)),
-                problem: inner.message().to_string(),
-            }
-        })?;
-        let mut config = config;
+        Self::from_document(&Document::parse(text, file)?)
+    }
+
+    /// This crate's sections of `doc`, parsed and validated (the other
+    /// sections are not looked at).
+    pub fn from_document(doc: &Document) -> Result<Self, ConfigError> {
+        let (text, file) = (doc.text(), doc.file());
+        let mut config: Config = doc.sections_as()?;
         config.read_waypoint_file(text, file)?;
-        config.validate(file).map_err(|mut e| {
-            // Errors at a CSV row already carry its line.
-            if e.file == file {
-                e.line = find_key_line(text, &e.key);
-            }
-            e
-        })?;
+        config.validate(file).map_err(|e| doc.locate(e))?;
         Ok(config)
     }
 
@@ -1217,475 +1047,94 @@ impl Config {
                     }
                 }
             }
-            TrajectoryKind::Waypoints => {
-                for (key, set) in [
-                    ("corners_m", !t.corners_m.is_empty()),
-                    ("segment_time_s", t.segment_time_s.is_some()),
-                    ("rest_time_s", t.rest_time_s.is_some()),
-                ] {
-                    if set {
-                        return Err(unused(key, "polygon"));
-                    }
-                }
-                if t.waypoints.len() < 2 {
-                    return Err(e(
-                        "trajectory.waypoints",
-                        format!("needs at least 2 waypoints, got {}", t.waypoints.len()),
-                    ));
-                }
-                for (i, w) in t.waypoints.iter().enumerate() {
-                    let bad = |problem: String| t.waypoint_error(file, i, problem);
-                    let values = [w.duration_s, w.x_m, w.y_m, w.z_m, w.dwell_s];
-                    if !values.iter().all(|v| v.is_finite()) {
-                        return Err(bad("every value must be finite".into()));
-                    }
-                    if i == 0 && w.duration_s != 0.0 {
-                        return Err(bad(format!(
-                            "duration_s: the first waypoint is the start, 0, got {}",
-                            w.duration_s
-                        )));
-                    }
-                    if i > 0 && w.duration_s <= 0.0 {
-                        return Err(bad(format!(
-                            "duration_s: must be > 0, got {}",
-                            w.duration_s
-                        )));
-                    }
-                    if w.dwell_s < 0.0 {
-                        return Err(bad(format!("dwell_s: must be ≥ 0, got {}", w.dwell_s)));
-                    }
-                }
-                let (first, last) = (&t.waypoints[0], &t.waypoints[t.waypoints.len() - 1]);
-                let gap = ((first.x_m - last.x_m).powi(2)
-                    + (first.y_m - last.y_m).powi(2)
-                    + (first.z_m - last.z_m).powi(2))
-                .sqrt();
-                if t.closed && gap > 1e-6 {
-                    return Err(t.waypoint_error(
-                        file,
-                        t.waypoints.len() - 1,
-                        format!(
-                            "closed = true: the last waypoint must be the first again, it is {:.1} mm away",
-                            gap * 1e3
-                        ),
-                    ));
-                }
-            }
+            TrajectoryKind::Waypoints => self.validate_waypoints(file)?,
         }
         Ok(())
     }
 
-    /// Checks every value; the first problem found is returned.
-    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+    /// Checks `[trajectory]` of kind `waypoints`: no polygon keys, at least
+    /// two rows, each row's values, and a closed path that closes.
+    fn validate_waypoints(&self, file: &str) -> Result<(), ConfigError> {
+        let t = &self.trajectory;
         let e = |key: &str, problem: String| err(file, key, problem);
-        let finite = |key: &str, v: f64| -> Result<(), ConfigError> {
-            if v.is_finite() {
-                Ok(())
-            } else {
-                Err(e(key, format!("must be a finite number, got {v}")))
-            }
+        let unused = |key: &str, kind: &str| {
+            e(
+                &format!("trajectory.{key}"),
+                format!("is for kind = \"{kind}\", not this kind"),
+            )
         };
-        let positive = |key: &str, v: f64| -> Result<(), ConfigError> {
-            finite(key, v)?;
-            if v > 0.0 {
-                Ok(())
-            } else {
-                Err(e(key, format!("must be > 0, got {v}")))
-            }
-        };
-        let non_negative = |key: &str, v: f64| -> Result<(), ConfigError> {
-            finite(key, v)?;
-            if v >= 0.0 {
-                Ok(())
-            } else {
-                Err(e(key, format!("must be ≥ 0, got {v}")))
-            }
-        };
-
-        positive("control.rate_hz", self.control.rate_hz)?;
-        if self.control.rate_hz > 100_000.0 {
-            return Err(e(
-                "control.rate_hz",
-                format!("{} Hz is above the supported 100 kHz", self.control.rate_hz),
-            ));
-        }
-        let g = &self.geometry;
-        non_negative("geometry.base_height_m", g.base_height_m)?;
-        non_negative("geometry.base_radial_m", g.base_radial_m)?;
-        positive("geometry.boom_m", g.boom_m)?;
-        positive("geometry.dipper_m", g.dipper_m)?;
-        positive("geometry.tool_m", g.tool_m)?;
-
-        for (name, j) in JOINT_NAMES.iter().zip(self.joints.as_array()) {
-            let k = |leaf: &str| format!("joints.{name}.{leaf}");
-            finite(&k("min_deg"), j.min_deg)?;
-            finite(&k("max_deg"), j.max_deg)?;
-            finite(&k("home_deg"), j.home_deg)?;
-            if j.min_deg >= j.max_deg {
-                return Err(e(
-                    &k("max_deg"),
-                    format!("must be above min_deg ({} ≥ {})", j.min_deg, j.max_deg),
-                ));
-            }
-            if j.min_deg < -180.0 || j.max_deg > 180.0 {
-                return Err(e(
-                    &k("min_deg"),
-                    "joint limits must lie within ±180°".into(),
-                ));
-            }
-            if j.home_deg < j.min_deg || j.home_deg > j.max_deg {
-                return Err(e(
-                    &k("home_deg"),
-                    format!("{} is outside [{}, {}]", j.home_deg, j.min_deg, j.max_deg),
-                ));
-            }
-            positive(&k("valve_a_limit_lpm"), j.valve_a_limit_lpm)?;
-            positive(&k("valve_b_limit_lpm"), j.valve_b_limit_lpm)?;
-            match (&j.motor, &j.cylinder) {
-                (Some(_), Some(_)) | (None, None) => {
-                    return Err(e(
-                        &format!("joints.{name}"),
-                        "needs exactly one of `motor` and `cylinder`".into(),
-                    ));
-                }
-                (Some(m), None) => {
-                    let k = |leaf: &str| format!("joints.{name}.motor.{leaf}");
-                    positive(&k("displacement_cm3"), m.displacement_cm3)?;
-                    positive(&k("gear_ratio"), m.gear_ratio)?;
-                    positive(&k("volumetric_efficiency"), m.volumetric_efficiency)?;
-                    if m.volumetric_efficiency > 1.0 {
-                        return Err(e(
-                            &k("volumetric_efficiency"),
-                            format!("must be ≤ 1, got {}", m.volumetric_efficiency),
-                        ));
-                    }
-                }
-                (None, Some(c)) => {
-                    let k = |leaf: &str| format!("joints.{name}.cylinder.{leaf}");
-                    positive(&k("bore_mm"), c.bore_mm)?;
-                    positive(&k("rod_mm"), c.rod_mm)?;
-                    if c.rod_mm >= c.bore_mm {
-                        return Err(e(
-                            &k("rod_mm"),
-                            format!(
-                                "rod ({} mm) must be thinner than the bore ({} mm)",
-                                c.rod_mm, c.bore_mm
-                            ),
-                        ));
-                    }
-                    if c.count == 0 {
-                        return Err(e(&k("count"), "must be at least 1".into()));
-                    }
-                    positive(&k("l1_m"), c.l1_m)?;
-                    positive(&k("l2_m"), c.l2_m)?;
-                    positive(&k("x0_m"), c.x0_m)?;
-                    positive(&k("stroke_m"), c.stroke_m)?;
-                    finite(&k("qcc_offset_deg"), c.qcc_offset_deg)?;
-                    if c.qcc_sign != 1.0 && c.qcc_sign != -1.0 {
-                        return Err(e(
-                            &k("qcc_sign"),
-                            format!("must be 1 or -1, got {}", c.qcc_sign),
-                        ));
-                    }
-                    let lo = (c.l1_m - c.l2_m).abs();
-                    let hi = c.l1_m + c.l2_m;
-                    let (len_min, len_max) = (c.x0_m, c.x0_m + c.stroke_m);
-                    if len_min <= lo || len_max >= hi {
-                        return Err(e(
-                            &k("stroke_m"),
-                            format!(
-                                "cylinder length {len_min:.3}…{len_max:.3} m does not fit strictly between |L1−L2| = {lo:.3} and L1+L2 = {hi:.3} m"
-                            ),
-                        ));
-                    }
-                    let cyl = Cylinder::from_config(c);
-                    // 1 mm of tolerance: limits are given in degrees with few decimals.
-                    const TOL_M: f64 = 1.0e-3;
-                    for (leaf, deg) in [("min_deg", j.min_deg), ("max_deg", j.max_deg)] {
-                        let qcc = cyl.qcc(deg_to_rad(deg));
-                        let len = cyl.length(deg_to_rad(deg));
-                        if !(qcc > 0.0 && qcc < std::f64::consts::PI) {
-                            return Err(e(
-                                &format!("joints.{name}.{leaf}"),
-                                format!(
-                                    "closed-chain angle {:.1}° at this limit is outside (0°, 180°)",
-                                    qcc.to_degrees()
-                                ),
-                            ));
-                        }
-                        if len < len_min - TOL_M || len > len_max + TOL_M {
-                            return Err(e(
-                                &format!("joints.{name}.{leaf}"),
-                                format!(
-                                    "{deg}° needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m"
-                                ),
-                            ));
-                        }
-                    }
-                }
-            }
-        }
-
-        let v = &self.valves;
-        finite("valves.dead_zone", v.dead_zone)?;
-        if !(0.0..=0.9).contains(&v.dead_zone) {
-            return Err(e(
-                "valves.dead_zone",
-                format!("must be in [0, 0.9], got {}", v.dead_zone),
-            ));
-        }
-        positive("valves.spool_time_constant_s", v.spool_time_constant_s)?;
-
-        let p = &self.pump;
-        positive("pump.supply_lpm", p.supply_lpm)?;
-        positive("pump.limit_lpm", p.limit_lpm)?;
-        positive("pump.ls_margin_bar", p.ls_margin_bar)?;
-        positive("pump.max_pressure_bar", p.max_pressure_bar)?;
-        if let Some(points) = &p.limit_schedule {
-            if points.is_empty() {
-                return Err(e(
-                    "pump.limit_schedule",
-                    "needs at least one [t_s, lpm] point".into(),
-                ));
-            }
-            for (i, [t, lpm]) in points.iter().enumerate() {
-                let key = format!("pump.limit_schedule[{i}]");
-                finite(&key, *t)?;
-                if !(lpm.is_finite() && *lpm >= 0.0) {
-                    return Err(e(
-                        "pump.limit_schedule",
-                        format!("point {i}: flow must be finite and ≥ 0, got {lpm}"),
-                    ));
-                }
-                if i > 0 && *t <= points[i - 1][0] {
-                    return Err(e(
-                        "pump.limit_schedule",
-                        format!(
-                            "point {i}: times must increase strictly ({t} after {})",
-                            points[i - 1][0]
-                        ),
-                    ));
-                }
-            }
-        }
-
-        non_negative("ik.limit_weight", self.ik.limit_weight)?;
-        positive("ik.limit_slope_per_rad", self.ik.limit_slope_per_rad)?;
-        non_negative("ik.position_gain_per_s", self.ik.position_gain_per_s)?;
-
-        let vc = &self.valve_control;
-        non_negative("valve_control.position_gain_per_s", vc.position_gain_per_s)?;
-        positive(
-            "valve_control.max_position_error_deg",
-            vc.max_position_error_deg,
-        )?;
-        positive("valve_control.dead_zone_blend", vc.dead_zone_blend)?;
-        non_negative("valve_control.lead_time_s", vc.lead_time_s)?;
-        positive("valve_control.lead_filter_s", vc.lead_filter_s)?;
-        if vc.dead_zone_blend >= 1.0 {
-            return Err(e(
-                "valve_control.dead_zone_blend",
-                format!("must be < 1, got {}", vc.dead_zone_blend),
-            ));
-        }
-
-        let s = &self.sensors;
-        if !(8..=24).contains(&s.encoder_bits) {
-            return Err(e(
-                "sensors.encoder_bits",
-                format!("must be in 8..=24, got {}", s.encoder_bits),
-            ));
-        }
-        if !(8..=16).contains(&s.pressure_bits) {
-            return Err(e(
-                "sensors.pressure_bits",
-                format!("must be in 8..=16, got {}", s.pressure_bits),
-            ));
-        }
-        positive("sensors.pressure_full_scale_bar", s.pressure_full_scale_bar)?;
-        positive("sensors.velocity_filter_hz", s.velocity_filter_hz)?;
-        if s.velocity_filter_hz >= self.control.rate_hz / 2.0 {
-            return Err(e(
-                "sensors.velocity_filter_hz",
-                format!(
-                    "must be below half the control rate ({} Hz)",
-                    self.control.rate_hz / 2.0
-                ),
-            ));
-        }
-
-        let pl = &self.plant;
-        non_negative("plant.boom_mass_kg", pl.boom_mass_kg)?;
-        non_negative("plant.dipper_mass_kg", pl.dipper_mass_kg)?;
-        non_negative("plant.tool_mass_kg", pl.tool_mass_kg)?;
-        positive("plant.compensator_dp_bar", pl.compensator_dp_bar)?;
-        non_negative("plant.friction_pressure_bar", pl.friction_pressure_bar)?;
-
-        self.validate_trajectory(file)?;
-
-        self.zenoh
-            .check(self.control.rate_hz)
-            .map_err(|(key, problem)| e(&key, problem))?;
-        let u = &self.udp;
-        for (key, addr) in [("udp.bind", &u.bind), ("udp.peer", &u.peer)] {
-            if addr.parse::<std::net::SocketAddr>().is_err() {
-                return Err(e(key, format!("`{addr}` is not an IP:port address")));
-            }
-        }
-        if u.timeout_periods == 0 {
-            return Err(e("udp.timeout_periods", "must be at least 1".into()));
-        }
-        let c = &self.can;
-        if c.interface.is_empty() || c.interface.len() > 15 {
-            return Err(e(
-                "can.interface",
-                format!(
-                    "`{}` is not an interface name (1–15 characters)",
-                    c.interface
-                ),
-            ));
-        }
-        for (i, id) in c.encoder_node_ids.iter().enumerate() {
-            if !(1..=127).contains(id) {
-                return Err(e(
-                    "can.encoder_node_ids",
-                    format!("node {i}: CANopen node IDs are 1..=127, got {id}"),
-                ));
-            }
-            if c.encoder_node_ids[..i].contains(id) {
-                return Err(e(
-                    "can.encoder_node_ids",
-                    format!("node ID {id} appears twice"),
-                ));
-            }
-        }
-        positive("can.encoder_timeout_ms", c.encoder_timeout_ms)?;
-        positive("can.heartbeat_timeout_ms", c.heartbeat_timeout_ms)?;
-        positive("can.valve_heartbeat_period_ms", c.valve_heartbeat_period_ms)?;
-        for (key, id) in [
-            ("can.valve_command_id", c.valve_command_id),
-            ("can.valve_heartbeat_id", c.valve_heartbeat_id),
+        for (key, set) in [
+            ("corners_m", !t.corners_m.is_empty()),
+            ("segment_time_s", t.segment_time_s.is_some()),
+            ("rest_time_s", t.rest_time_s.is_some()),
         ] {
-            if id > 0x7FF {
-                return Err(e(key, format!("{id:#x} is not an 11-bit CAN ID")));
+            if set {
+                return Err(unused(key, "polygon"));
             }
         }
-        if c.valve_command_id == c.valve_heartbeat_id {
+        if t.waypoints.len() < 2 {
             return Err(e(
-                "can.valve_heartbeat_id",
-                "must differ from valve_command_id".into(),
+                "trajectory.waypoints",
+                format!("needs at least 2 waypoints, got {}", t.waypoints.len()),
             ));
         }
-        for (i, off) in c.valve_command_offsets.iter().enumerate() {
-            if *off > 6 {
-                return Err(e(
-                    "can.valve_command_offsets",
-                    format!("section {i}: a 16-bit value at byte {off} does not fit 8 bytes"),
-                ));
+        for (i, w) in t.waypoints.iter().enumerate() {
+            let bad = |problem: String| t.waypoint_error(file, i, problem);
+            let values = [w.duration_s, w.x_m, w.y_m, w.z_m, w.dwell_s];
+            if !values.iter().all(|v| v.is_finite()) {
+                return Err(bad("every value must be finite".into()));
             }
-            for (j, other) in c.valve_command_offsets[..i].iter().enumerate() {
-                if off.abs_diff(*other) < 2 {
-                    return Err(e(
-                        "can.valve_command_offsets",
-                        format!("sections {j} and {i} overlap"),
-                    ));
-                }
+            if i == 0 && w.duration_s != 0.0 {
+                return Err(bad(format!(
+                    "duration_s: the first waypoint is the start, 0, got {}",
+                    w.duration_s
+                )));
+            }
+            if i > 0 && w.duration_s <= 0.0 {
+                return Err(bad(format!(
+                    "duration_s: must be > 0, got {}",
+                    w.duration_s
+                )));
+            }
+            if w.dwell_s < 0.0 {
+                return Err(bad(format!("dwell_s: must be ≥ 0, got {}", w.dwell_s)));
             }
         }
-        if c.valve_command_full_scale <= 0 {
-            return Err(e(
-                "can.valve_command_full_scale",
-                format!("must be > 0, got {}", c.valve_command_full_scale),
-            ));
-        }
-
-        let sc = &self.scaling;
-        if !(sc.max_speed_factor >= 1.0 && sc.max_speed_factor.is_finite()) {
-            return Err(e(
-                "scaling.max_speed_factor",
-                format!("must be a finite number >= 1, got {}", sc.max_speed_factor),
-            ));
-        }
-        // NaN fails too.
-        if sc.max_path_accel.is_nan() || sc.max_path_accel <= 0.0 {
-            return Err(e(
-                "scaling.max_path_accel",
-                format!("must be > 0 (inf for unbounded), got {}", sc.max_path_accel),
-            ));
-        }
-        if !(sc.horizon_s > 0.0 && sc.horizon_s.is_finite()) {
-            return Err(e(
-                "scaling.horizon_s",
-                format!("must be a finite number > 0, got {}", sc.horizon_s),
-            ));
-        }
-        if !(0.0..0.5).contains(&sc.plan_margin) {
-            return Err(e(
-                "scaling.plan_margin",
-                format!("must be in [0, 0.5), got {}", sc.plan_margin),
-            ));
-        }
-
-        let st = &self.stack;
-        positive("stack.input_deadline_periods", st.input_deadline_periods)?;
-        if st.input_deadline_periods < 1.0 {
-            return Err(e(
-                "stack.input_deadline_periods",
+        let (first, last) = (&t.waypoints[0], &t.waypoints[t.waypoints.len() - 1]);
+        let gap = ((first.x_m - last.x_m).powi(2)
+            + (first.y_m - last.y_m).powi(2)
+            + (first.z_m - last.z_m).powi(2))
+        .sqrt();
+        if t.closed && gap > 1e-6 {
+            return Err(t.waypoint_error(
+                file,
+                t.waypoints.len() - 1,
                 format!(
-                    "must be at least 1 period, got {}",
-                    st.input_deadline_periods
+                    "closed = true: the last waypoint must be the first again, it is {:.1} mm away",
+                    gap * 1e3
                 ),
             ));
-        }
-        if st.command_timeout_periods == 0 {
-            return Err(e(
-                "stack.command_timeout_periods",
-                "must be at least 1".into(),
-            ));
-        }
-        if let Some(p) = st.priorities.iter().find(|p| !(1..=99).contains(*p)) {
-            return Err(e(
-                "stack.priorities",
-                format!("SCHED_FIFO priorities are 1..=99, got {p}"),
-            ));
-        }
-        if !st.cpus.is_empty() && st.cpus.len() != 5 {
-            return Err(e(
-                "stack.cpus",
-                format!("needs one CPU per stage (5) or none, got {}", st.cpus.len()),
-            ));
-        }
-        const BUILT_IN: [&str; 7] = [
-            "plant", "sensing", "ik", "flow", "valve", "launcher", "stack",
-        ];
-        for (i, x) in st.stage.iter().enumerate() {
-            let key = |k: &str| format!("stack.stage[{i}].{k}");
-            let ok = !x.name.is_empty()
-                && x.name.len() <= 32
-                && x.name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-            if !ok {
-                return Err(e(
-                    &key("name"),
-                    format!("must be 1-32 letters, digits, '-' or '_', got '{}'", x.name),
-                ));
-            }
-            if BUILT_IN.contains(&x.name.as_str()) || st.stage[..i].iter().any(|y| y.name == x.name)
-            {
-                return Err(e(&key("name"), format!("'{}' is already taken", x.name)));
-            }
-            if x.binary.trim().is_empty() {
-                return Err(e(&key("binary"), "must not be empty".into()));
-            }
-            if !(1..=99).contains(&x.priority) {
-                return Err(e(
-                    &key("priority"),
-                    format!("SCHED_FIFO priorities are 1..=99, got {}", x.priority),
-                ));
-            }
         }
         Ok(())
+    }
+
+    /// Checks every value, section by section; the first problem found is
+    /// returned.
+    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let c = Checker { file };
+        self.control.validate(&c)?;
+        self.geometry.validate(&c)?;
+        for (name, j) in JOINT_NAMES.iter().zip(self.joints.as_array()) {
+            j.validate(name, &c)?;
+        }
+        self.valves.validate(&c)?;
+        self.pump.validate(&c)?;
+        self.ik.validate(&c)?;
+        self.valve_control.validate(&c)?;
+        self.sensors.validate(self.control.rate_hz, &c)?;
+        self.plant.validate(&c)?;
+        self.validate_trajectory(file)?;
+        self.scaling.validate(&c)
     }
 
     /// The configuration in SI units, ready for the stages.
@@ -1782,43 +1231,6 @@ mod tests {
     }
 
     #[test]
-    fn zenoh_section_is_checked_key_by_key() {
-        let c = Config::from_toml_str(DEFAULT_TOML, DEFAULT_NAME).unwrap();
-        assert_eq!(c.zenoh.listen_endpoints(), vec![ZENOH_DEFAULT_LISTEN]);
-        assert!(!c.zenoh.multicast_scouting && !c.zenoh.enabled);
-        let e = with("mode = \"peer\"", "mode = \"router\"").unwrap_err();
-        assert_eq!(e.key, "zenoh.mode");
-        let e = with("connect = []", "connect = [\"udp/1.2.3.4:7447\"]").unwrap_err();
-        assert_eq!(e.key, "zenoh.connect");
-        assert!(e.problem.contains("not a TCP endpoint"), "{e}");
-        let e = with("connect = []", "connect = [\"tcp/host\"]").unwrap_err();
-        assert_eq!(e.key, "zenoh.connect");
-        let e = with("mode = \"peer\"", "mode = \"client\"").unwrap_err();
-        assert_eq!(
-            e.key, "zenoh.connect",
-            "a client needs somewhere to connect"
-        );
-        let client = DEFAULT_TOML
-            .replacen("mode = \"peer\"", "mode = \"client\"", 1)
-            .replacen("connect = []", "connect = [\"tcp/10.0.0.2:7447\"]", 1);
-        let e = Config::from_toml_str(&client, "test.toml").unwrap_err();
-        assert_eq!(e.key, "zenoh.listen", "a client listens nowhere");
-        let e = with("run_name = \"\"", "run_name = \"a/b\"").unwrap_err();
-        assert_eq!(e.key, "zenoh.run_name");
-        let e = with("run_name = \"\"", "run_name = \"x*\"").unwrap_err();
-        assert_eq!(e.key, "zenoh.run_name");
-        let e = with("\"valve_command\", \"status\"]", "\"valves\"]").unwrap_err();
-        assert_eq!(e.key, "zenoh.topics");
-        let e = with("publish_hz = 50.0", "publish_hz = 2000.0").unwrap_err();
-        assert_eq!(e.key, "zenoh.publish_hz");
-        let e = with("max_input_rate_hz = 10.0", "max_input_rate_hz = 0.0").unwrap_err();
-        assert_eq!(e.key, "zenoh.max_input_rate_hz");
-        let e = with("publish_hz = 50.0", "publish_hz = 50.0\nport = 1").unwrap_err();
-        assert_eq!(e.key, "zenoh.port");
-        assert!(e.line.is_some());
-    }
-
-    #[test]
     fn unknown_key_is_named_with_its_line() {
         let e = with("rate_hz = 1000.0", "rate_hz = 1000.0\nrate_khz = 1.0").unwrap_err();
         assert_eq!(e.key, "control.rate_khz");
@@ -1882,14 +1294,5 @@ mod tests {
         )
         .unwrap_err();
         assert_eq!(e.key, "pump.limit_schedule");
-    }
-
-    #[test]
-    fn finds_lines_of_nested_keys() {
-        let text = "[a]\nx = 1\n[a.b]\nx = 2\ny = 3\n";
-        assert_eq!(find_key_line(text, "a.x"), Some(2));
-        assert_eq!(find_key_line(text, "a.b.x"), Some(4));
-        assert_eq!(find_key_line(text, "a.b"), Some(3));
-        assert_eq!(find_key_line(text, "a.b.z"), None);
     }
 }

@@ -6,7 +6,10 @@
 //! loop and the offline simulation can call the very same code.
 //!
 //! Module map:
-//! - [`config`]: the typed, validated configuration (`config/x88.toml`).
+//! - [`config`]: the machine and the algorithms' parameters, typed and
+//!   validated (`config/x88.toml`).
+//! - [`document`]: the configuration file as sections, each parsed by the
+//!   crate that owns it; [`ConfigError`].
 //! - [`units`]: the one place where l/min, degrees and bar become SI.
 //! - [`kinematics`]: forward kinematics and the analytic Jacobian.
 //! - [`hydraulics`]: closed-chain cylinder geometry, eqs. (2)–(3), and
@@ -18,6 +21,7 @@
 #![deny(missing_docs)]
 
 pub mod config;
+pub mod document;
 pub mod hydraulics;
 pub mod kinematics;
 pub mod schedule;
@@ -25,5 +29,6 @@ pub mod sensors;
 pub mod trajectory;
 pub mod units;
 
-pub use config::{Config, ConfigError};
+pub use config::Config;
+pub use document::{ConfigError, Document, Section};
 pub use flowbound_messages::JOINTS;

@@ -15,6 +15,8 @@
 //!   ports, for any tuple of topics; the sender stamps headers in one place.
 //! - [`plant_io`]: the machine side of the clock (a simulator or a real-I/O
 //!   bridge) behind one trait.
+//! - [`config`]: `[stack]`, the section of the configuration file the
+//!   runtime owns (deadlines, real time, deployment, extra stages).
 //! - [`error`]: the stage error type.
 //! - [`runner`]: the generic stage loop (input deadlines, policy, counters)
 //!   and the clock loop (watchdog, overrun policy), with a stage
@@ -26,6 +28,7 @@
 #![deny(missing_docs)]
 
 pub mod cleanup;
+pub mod config;
 pub mod deploy;
 pub mod error;
 pub mod hist;

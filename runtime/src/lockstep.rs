@@ -148,7 +148,7 @@ pub fn run_lockstep<C: LockstepChain>(
         vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
     names.extend_from_slice(io.histogram_names());
     let mut meter = LoopStats::new(&env.name, &names, warnings);
-    let config = &env.ctx.config;
+    let stack = &env.stack;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
     let mut frame_stamper = Stamper::default();
     for name in std::iter::once(env.name.clone()).chain(chain.stage_names()) {
@@ -158,7 +158,7 @@ pub fn run_lockstep<C: LockstepChain>(
     // Warm-up: the boom at rest for `warmup_periods` periods, the frames
     // passed on for the recorder and any extra stage; the chain itself is
     // one thread and has no wake-up path to warm.
-    let warmup = config.stack.warmup_periods as u64;
+    let warmup = stack.warmup_periods as u64;
     let mut deadline = monotonic_ns();
     let mut warm_send = SendStats::default();
     for k in 0..warmup {
@@ -178,9 +178,9 @@ pub fn run_lockstep<C: LockstepChain>(
     meter.report.warmup_settled = true;
     // The path's first period starts now, after the warm-up.
     let mut period = Period::new(
-        config,
+        stack.overrun,
         period_ns,
-        Watchdog::new(config.stack.command_timeout_periods),
+        Watchdog::new(stack.command_timeout_periods),
         ticks,
         env.stop,
     );

@@ -16,12 +16,14 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use crate::config::{Overrun, StackConfig};
 use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
 use flowbound_messages::{
     AppliedSource, Header, PlantTick, SensorFrame, StepCall, StepRecord, Topic, ValveCommand,
     WARMUP_TICK,
 };
-use flowbound_model::config::{Config, Overrun};
+use flowbound_model::config::{Config, DEFAULT_NAME, DEFAULT_TOML};
+use flowbound_model::document::Document;
 use flowbound_stage::fault::{self, Corruptible, Fault, Injector};
 use flowbound_stage::{InputFault, Outcome, Stage, StageContext, StepLog};
 
@@ -85,6 +87,11 @@ pub struct StageEnv {
     pub name: String,
     /// What the stage is built from.
     pub ctx: StageContext,
+    /// `[stack]`: the deadlines and real-time settings it runs under.
+    pub stack: StackConfig,
+    /// The configuration file, for the sections other crates own (a
+    /// bridge's `[udp]` or `[can]`, an extra stage's own).
+    pub doc: Document,
     /// iceoryx2 prefix of the run.
     pub prefix: String,
     /// Run folder.
@@ -107,21 +114,26 @@ impl StageEnv {
         args: &StageArgs,
         stop: StopToken,
     ) -> Result<StageEnv, StageError> {
-        let config = match &args.config {
-            Some(p) => Config::from_file(p)?,
-            None => Config::embedded_default(),
+        let doc = match &args.config {
+            Some(p) => Document::read(p)?,
+            None => Document::parse(DEFAULT_TOML, DEFAULT_NAME)?,
         };
+        let config = Config::from_document(&doc)?;
+        let stack: StackConfig = doc.take()?;
         let name = args
             .name
             .clone()
             .unwrap_or_else(|| default_name.to_string());
         let mut ctx = StageContext::new(config);
         ctx.args = args.stage_args.clone();
-        let rt_on = args.rt || (ctx.config.stack.realtime && !args.no_rt);
-        let rt = rt_request(&ctx.config, &name, rt_on);
+        ctx.command_timeout_periods = stack.command_timeout_periods;
+        let rt_on = args.rt || (stack.realtime && !args.no_rt);
+        let rt = rt_request(&stack, &name, rt_on);
         Ok(StageEnv {
             name,
             ctx,
+            stack,
+            doc,
             prefix: args.prefix.clone(),
             out: args.out.clone(),
             rt,
@@ -140,17 +152,17 @@ impl StageEnv {
 
     /// The input deadline of a downstream stage.
     pub fn input_deadline(&self) -> Duration {
-        Duration::from_secs_f64(self.ctx.boom.dt_s * self.ctx.config.stack.input_deadline_periods)
+        Duration::from_secs_f64(self.ctx.boom.dt_s * self.stack.input_deadline_periods)
     }
 }
 
-/// The real-time request of stage `name` under `config`: its priority and
+/// The real-time request of stage `name` under `stack`: its priority and
 /// CPU (`[stack] priorities` and `cpus` for a built-in stage, its
 /// `[[stack.stage]]` for an extra one); `rt_on` says whether real time is
 /// asked for at all (`--rt`, or `[stack] realtime` without `--no-rt`). A
 /// clock loop adds its own settings ([`RtRequest::for_clock`]).
-pub fn rt_request(config: &Config, name: &str, rt_on: bool) -> RtRequest {
-    let (priority, cpu) = config.stack.priority_and_cpu(name);
+pub fn rt_request(stack: &StackConfig, name: &str, rt_on: bool) -> RtRequest {
+    let (priority, cpu) = stack.priority_and_cpu(name);
     RtRequest {
         fifo_priority: rt_on.then_some(priority),
         lock_memory: rt_on,
@@ -601,7 +613,7 @@ impl Period {
     /// start-up: opening a service takes milliseconds, which must not fall
     /// inside the first period.
     pub(crate) fn new(
-        config: &Config,
+        overrun: Overrun,
         period_ns: u64,
         watchdog: Watchdog,
         ticks: StampedSender<PlantTick>,
@@ -611,7 +623,7 @@ impl Period {
             tick: 0,
             deadline: monotonic_ns(),
             period_ns,
-            overrun: config.stack.overrun,
+            overrun,
             watchdog,
             ticks,
             stop,
@@ -696,15 +708,15 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let mut names: Vec<&'static str> = vec!["loop_lateness", "end_to_end"];
     names.extend_from_slice(io.histogram_names());
     let mut meter = LoopStats::new(&env.name, &names, warnings);
-    let config = &env.ctx.config;
+    let stack = &env.stack;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
     // Wake slightly before the deadline to stop listening, then sleep to it exactly.
     let guard_ns = 30_000.min(period_ns / 4);
-    let mut watchdog = Watchdog::new(config.stack.command_timeout_periods);
+    let mut watchdog = Watchdog::new(stack.command_timeout_periods);
     mark_ready(&env.out, &env.name)?;
-    if config.stack.warmup_periods > 0 {
+    if stack.warmup_periods > 0 {
         let w = warm_up(
-            config.stack.warmup_periods as u64,
+            stack.warmup_periods as u64,
             period_ns,
             guard_ns,
             io,
@@ -721,7 +733,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
         }
     }
     handshake(io, (&mut tx, &mut rx), &mut meter, &mut watchdog, &env.stop)?;
-    let mut period = Period::new(config, period_ns, watchdog, ticks, env.stop);
+    let mut period = Period::new(stack.overrun, period_ns, watchdog, ticks, env.stop);
     let mut frame = SensorFrame::default();
     let mut first = true;
     while !env.stop.is_requested() {
@@ -1060,8 +1072,8 @@ mod tests {
 
     #[test]
     fn rt_request_resolves_built_in_and_extra_stages() {
-        let mut c = Config::embedded_default();
-        c.stack.stage.push(flowbound_model::config::ExtraStage {
+        let mut c = StackConfig::default();
+        c.stage.push(crate::config::ExtraStage {
             name: "guard".into(),
             binary: "x".into(),
             priority: 42,

@@ -95,7 +95,14 @@ pub struct StageContext {
     /// Arguments after `--` on the stage's command line (extra stages' own
     /// options, from `[[stack.stage]] args`).
     pub args: Vec<String>,
+    /// With no valid command for this many periods the stack goes neutral
+    /// (`[stack] command_timeout_periods`, which the runtime owns and sets
+    /// here; [`DEFAULT_COMMAND_TIMEOUT_PERIODS`] otherwise).
+    pub command_timeout_periods: u32,
 }
+
+/// The default of `[stack] command_timeout_periods`.
+pub const DEFAULT_COMMAND_TIMEOUT_PERIODS: u32 = 2;
 
 impl StageContext {
     /// A context for `config` with default options.
@@ -106,6 +113,7 @@ impl StageContext {
             boom,
             unscaled: false,
             args: Vec::new(),
+            command_timeout_periods: DEFAULT_COMMAND_TIMEOUT_PERIODS,
         }
     }
 }

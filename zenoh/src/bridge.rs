@@ -19,13 +19,14 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use crate::config::ZenohConfig;
 use crossbeam::channel::{self, RecvTimeoutError};
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
     FlowDiagnostics, Header, JointState, PathProgress, SensorFrame, SupplyLimit, Topic,
     ValveCommand, VelocityCommand, VelocityDemand,
 };
-use flowbound_model::config::{Config, ZenohConfig};
+use flowbound_model::config::Config;
 use flowbound_model::units::{lpm_to_m3s, m3s_to_lpm};
 use flowbound_record::json::{self, JsonValue};
 use flowbound_runtime::ports::{SendStats, StampedSender};

@@ -5,8 +5,10 @@
 use std::process::ExitCode;
 
 use crate::bridge::{self, BridgeOptions};
+use crate::config::{ZenohConfig, check_run_name};
 use clap::Parser;
-use flowbound_model::config::{Config, check_run_name};
+use flowbound_model::config::{Config, DEFAULT_NAME, DEFAULT_TOML};
+use flowbound_model::document::Document;
 use flowbound_runtime::runner::StageArgs;
 
 /// Command line: the stage arguments every process of the stack gets, plus
@@ -37,17 +39,22 @@ where
 {
     let args = Args::parse_from(args);
     let stop = flowbound_runtime::runner::process_start(&args.stage);
-    let config = match &args.stage.config {
-        Some(p) => match Config::from_file(p) {
-            Ok(c) => c,
-            Err(e) => {
-                eprintln!("flowbound-zenoh-bridge: {e}");
-                return ExitCode::from(2);
-            }
-        },
-        None => Config::embedded_default(),
+    let loaded = match &args.stage.config {
+        Some(p) => Document::read(p),
+        None => Document::parse(DEFAULT_TOML, DEFAULT_NAME),
+    }
+    .and_then(|doc| {
+        let config = Config::from_document(&doc)?;
+        let zenoh = ZenohConfig::from_document(&doc, config.control.rate_hz)?;
+        Ok((config, zenoh))
+    });
+    let (config, mut zenoh) = match loaded {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("flowbound-zenoh-bridge: {e}");
+            return ExitCode::from(2);
+        }
     };
-    let mut zenoh = config.zenoh.clone();
     if !args.connect.is_empty() {
         zenoh.connect = args.connect.clone();
     }

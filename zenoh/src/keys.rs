@@ -84,7 +84,7 @@ mod tests {
         assert_eq!(k, "flowbound/x88-site/status");
         assert_eq!(run_of(&k), Some("x88-site"));
         assert_eq!(run_of("other/x/status"), None);
-        for t in flowbound_model::config::ZENOH_TOPICS {
+        for t in crate::config::ZENOH_TOPICS {
             assert!(!schema_title(t).is_empty(), "{t}");
         }
     }

@@ -6,6 +6,7 @@
 //! lower supply limit and a stop request. Both are validated, counted and
 //! rate-limited here before anything reaches the stack.
 //!
+//! - [`config`]: `[zenoh]`, the configuration section the bridge owns.
 //! - [`keys`]: the key expressions (`flowbound/<run name>/<topic>`) and the
 //!   payload encodings, in one place for the bridge and its clients.
 //! - [`guard`]: the remote-input guard: parse, validate, rate-limit, count.
@@ -22,6 +23,7 @@
 
 pub mod bridge;
 pub mod cli;
+pub mod config;
 pub mod guard;
 pub mod keys;
 pub mod monitor;

@@ -38,7 +38,7 @@ pub struct MonitorOptions {
 impl Default for MonitorOptions {
     fn default() -> Self {
         MonitorOptions {
-            connect: vec![flowbound_model::config::ZENOH_DEFAULT_LISTEN.to_string()],
+            connect: vec![crate::config::ZENOH_DEFAULT_LISTEN.to_string()],
             run: None,
             refresh_hz: 5.0,
             wait_s: 30.0,
@@ -151,7 +151,7 @@ pub fn monitor(
     stop: &dyn Fn() -> bool,
 ) -> Result<MonitorEnd, ZenohError> {
     if let Some(r) = &opts.run {
-        flowbound_model::config::check_run_name(r, false)
+        crate::config::check_run_name(r, false)
             .map_err(|p| ZenohError::Usage(format!("run name: {p}")))?;
     }
     let session = Network::connecting(opts.connect.clone()).open()?;

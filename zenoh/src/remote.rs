@@ -20,7 +20,7 @@ pub struct Remote {
 impl Remote {
     /// Joins the network at `connect` (listening nowhere) for run `run`.
     pub fn connect(connect: Vec<String>, run: &str) -> Result<Self, ZenohError> {
-        flowbound_model::config::check_run_name(run, false)
+        crate::config::check_run_name(run, false)
             .map_err(|p| ZenohError::Usage(format!("run name: {p}")))?;
         let session = Network::connecting(connect).open()?;
         Ok(Remote {

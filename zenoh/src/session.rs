@@ -3,7 +3,7 @@
 //! multicast scouting off unless enabled, and a peer listening on loopback
 //! unless told otherwise (never Zenoh's own default of every interface).
 
-use flowbound_model::config::{ZenohConfig, ZenohMode, check_endpoint};
+use crate::config::{ZenohConfig, ZenohMode, check_endpoint};
 
 use crate::ZenohError;
 

@@ -25,6 +25,7 @@ use flowbound_ipc::IpcConfig;
 use flowbound_model::config::{Boom, Config};
 use flowbound_record::events::Level;
 use flowbound_runtime::cleanup;
+use flowbound_runtime::config::StackConfig;
 use flowbound_runtime::runner::{StageReport, ready_path};
 use flowbound_runtime::signals::StopToken;
 use flowbound_runtime::supervise::{Supervised, describe, stop_all};
@@ -53,6 +54,7 @@ use recorder::Recorder;
 /// as given (written into the run folder for the stages).
 pub fn launch(
     config: &Config,
+    stack: &StackConfig,
     config_text: &str,
     opts: &LaunchOptions,
     stop: &StopToken,
@@ -77,7 +79,7 @@ pub fn launch(
     }
     let rt_refused = if opts.rt {
         flowbound_runtime::rt::probe(
-            &flowbound_runtime::runner::rt_request(config, StageId::Plant.name(), true).for_clock(),
+            &flowbound_runtime::runner::rt_request(stack, StageId::Plant.name(), true).for_clock(),
         )
     } else {
         Vec::new()
@@ -88,8 +90,7 @@ pub fn launch(
         (false, _) => "off".to_string(),
         (true, true) => format!(
             "on (SCHED_FIFO {}, mlockall)",
-            config
-                .stack
+            stack
                 .priorities
                 .iter()
                 .map(|p| p.to_string())
@@ -115,8 +116,8 @@ pub fn launch(
     // Clean once, before anything starts: stale resources of dead nodes from
     // earlier runs (a fresh prefix has none of its own).
     let _ = flowbound_ipc::clean_stale(&ipc);
-    let result = run_stack(config, config_text, &boom, &ipc, &config_file, opts, stop);
-    for name in processes::ready_markers(config) {
+    let result = run_stack(stack, config_text, &boom, &ipc, &config_file, opts, stop);
+    for name in processes::ready_markers(stack) {
         let _ = std::fs::remove_file(ready_path(out, &name));
     }
     let _ = flowbound_ipc::remove_shm(&prefix);
@@ -178,7 +179,7 @@ impl RunEnd {
 /// Starts every process of the run in order, each ready before the next;
 /// on a failure stops those already started.
 fn start_processes(
-    config: &Config,
+    stack: &StackConfig,
     config_file: &Path,
     prefix: &str,
     opts: &LaunchOptions,
@@ -187,7 +188,7 @@ fn start_processes(
     let dir = processes::bin_dir(opts)?;
     let mut procs: Vec<Supervised> = Vec::new();
     // Downstream first; the clock (plant) last, once every stage is connected.
-    for unit in processes::units(config, &dir, opts) {
+    for unit in processes::units(stack, &dir, opts) {
         let started = processes::spawn(unit, config_file, prefix, opts).and_then(|mut p| {
             let ready = p.wait_ready(&opts.out, stop).map_err(LaunchError::Start);
             procs.push(p);
@@ -268,7 +269,7 @@ fn supervise(
 }
 
 fn run_stack(
-    config: &Config,
+    stack: &StackConfig,
     config_text: &str,
     boom: &Boom,
     ipc: &IpcConfig,
@@ -277,9 +278,9 @@ fn run_stack(
     stop: &StopToken,
 ) -> Result<LaunchReport, LaunchError> {
     let out = &opts.out;
-    processes::keep_off_rt_cpus(config);
+    processes::keep_off_rt_cpus(stack);
     let mut recorder = Recorder::new(ipc, config_text, boom, opts)?;
-    let mut procs = start_processes(config, config_file, &ipc.prefix, opts, stop)?;
+    let mut procs = start_processes(stack, config_file, &ipc.prefix, opts, stop)?;
     let started = Instant::now();
     let drain_cpu_start = crate::sinks::thread_cpu_s();
     let mut end = supervise(&mut recorder, &mut procs, opts, stop)?;
@@ -294,7 +295,7 @@ fn run_stack(
     for _ in 0..3 {
         recorder.poll(Duration::from_millis(1), opts.duration_s.is_some())?;
     }
-    let stages = report::read_stage_reports(out, config);
+    let stages = report::read_stage_reports(out, stack);
     end.note_exit_failures(&procs);
     report_stage_events(&mut recorder, &stages);
     let histograms = report::all_histograms(&stages);

@@ -3,7 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use flowbound_model::config::{Deployment, PlantKind};
+use flowbound_model::config::PlantKind;
+use flowbound_runtime::config::Deployment;
 
 use crate::sinks::SinkError;
 use crate::stages::StageId;

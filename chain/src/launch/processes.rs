@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use flowbound_model::config::{Config, Deployment, ExtraStage};
+use flowbound_runtime::config::{Deployment, ExtraStage, StackConfig};
 use flowbound_runtime::supervise::{Supervised, supervisor_args};
 
 use super::options::{
@@ -51,9 +51,9 @@ pub(super) fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
 /// The processes of `deployment`, in start order: the Zenoh bridge (so it
 /// is subscribed before the first frame), extra and downstream stages, the
 /// clock last, once every stage is connected.
-pub(super) fn units(config: &Config, dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
+pub(super) fn units(stack: &StackConfig, dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
     let bridge = opts.zenoh.as_ref().map(|z| zenoh_unit(z, dir));
-    let extras = config.stack.stage.iter().map(|x| extra_unit(x, dir));
+    let extras = stack.stage.iter().map(|x| extra_unit(x, dir));
     bridge
         .into_iter()
         .chain(extras)
@@ -224,8 +224,7 @@ pub(super) fn spawn(
 /// Moves the launcher (recorder, status line, report) off the CPUs the
 /// stages are pinned to, so its work never lands on a real-time CPU. Where
 /// nothing is pinned, or nothing would be left, it stays where it is.
-pub(super) fn keep_off_rt_cpus(config: &Config) {
-    let st = &config.stack;
+pub(super) fn keep_off_rt_cpus(st: &StackConfig) {
     let pinned: Vec<usize> = st
         .cpus
         .iter()
@@ -255,11 +254,11 @@ pub(super) fn keep_off_rt_cpus(config: &Config) {
 
 /// The ready markers a run's processes may leave in the run folder: every
 /// built-in stage's, every extra stage's, the Zenoh bridge's.
-pub(super) fn ready_markers(config: &Config) -> Vec<String> {
+pub(super) fn ready_markers(stack: &StackConfig) -> Vec<String> {
     StageId::ALL
         .iter()
         .map(|s| s.name().to_string())
-        .chain(config.stack.stage.iter().map(|x| x.name.clone()))
+        .chain(stack.stage.iter().map(|x| x.name.clone()))
         .chain(std::iter::once(ZENOH_BRIDGE_NAME.to_string()))
         .collect()
 }
@@ -267,7 +266,7 @@ pub(super) fn ready_markers(config: &Config) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use flowbound_model::config::{ExtraStage, PlantKind};
+    use flowbound_model::config::PlantKind;
 
     fn opts(deployment: Deployment) -> LaunchOptions {
         LaunchOptions {
@@ -295,8 +294,8 @@ mod tests {
 
     #[test]
     fn only_the_plant_gets_the_udp_addresses() {
-        let mut config = Config::embedded_default();
-        config.stack.stage.push(ExtraStage {
+        let mut config = StackConfig::default();
+        config.stage.push(ExtraStage {
             name: "guard".into(),
             binary: "guard-bin".into(),
             priority: 70,

@@ -4,8 +4,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use flowbound_model::config::Config;
 use flowbound_rundir::{LaunchReport, StageReport};
+use flowbound_runtime::config::StackConfig;
 
 use super::options::REMOTE_STOP_FILE;
 use crate::stages::StageId;
@@ -47,11 +47,11 @@ pub fn histogram_table(report: &LaunchReport) -> String {
 
 /// The reports every stage of the run wrote (`stage-<name>.json`), by
 /// name; a stage that died without one is absent.
-pub(super) fn read_stage_reports(out: &Path, config: &Config) -> BTreeMap<String, StageReport> {
+pub(super) fn read_stage_reports(out: &Path, stack: &StackConfig) -> BTreeMap<String, StageReport> {
     StageId::ALL
         .iter()
         .map(|s| s.name().to_string())
-        .chain(config.stack.stage.iter().map(|x| x.name.clone()))
+        .chain(stack.stage.iter().map(|x| x.name.clone()))
         .filter_map(|name| {
             let path = flowbound_rundir::stage_report_path(out, &name);
             flowbound_rundir::read_json::<StageReport>(&path)

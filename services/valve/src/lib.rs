@@ -173,7 +173,7 @@ impl Stage for ValveStage {
         let c = &ctx.config;
         Ok(
             ValveStage::new(&ctx.boom, &c.valve_control, c.valves.dead_zone)
-                .with_reset_after(c.stack.command_timeout_periods as u64),
+                .with_reset_after(ctx.command_timeout_periods as u64),
         )
     }
 

@@ -1,0 +1,232 @@
+//! `[udp]` and `[can]`: the sections of the configuration file the bridges
+//! own. Each is parsed from the run's [`flowbound_model::Document`] and validated here; the
+//! machine's sections are `flowbound_model`'s.
+
+use flowbound_model::document::{ConfigError, Section};
+use serde::Deserialize;
+
+/// How the UDP bridge paces the loop.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum UdpClock {
+    /// Tick on the bridge's own clock (absolute deadlines) and take the
+    /// newest sensor datagram at each tick.
+    #[default]
+    Own,
+    /// Publish a frame as each sensor datagram arrives (the remote is the clock).
+    Remote,
+}
+
+/// `[udp]`: the hardware-in-the-loop bridge.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct UdpConfig {
+    /// Local address the bridge receives sensor datagrams on.
+    pub bind: String,
+    /// Address valve-command datagrams go to.
+    pub peer: String,
+    /// Who paces the loop.
+    pub clock: UdpClock,
+    /// With no valid sensor datagram for this many periods the frame goes
+    /// out marked invalid and neutral commands are sent.
+    pub timeout_periods: u32,
+}
+
+impl Default for UdpConfig {
+    fn default() -> Self {
+        UdpConfig {
+            bind: "127.0.0.1:7300".into(),
+            peer: "127.0.0.1:7301".into(),
+            clock: UdpClock::Own,
+            timeout_periods: 3,
+        }
+    }
+}
+
+/// `[can]`: CANopen encoders and CAN valve electronics.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CanConfig {
+    /// SocketCAN interface, e.g. `can0`.
+    pub interface: String,
+    /// CANopen node ID of each joint's absolute encoder (1..=127), joint order.
+    pub encoder_node_ids: [u8; 4],
+    /// An encoder whose position PDO is older than this is stale, ms.
+    pub encoder_timeout_ms: f64,
+    /// A node whose heartbeat is older than this is lost, ms.
+    pub heartbeat_timeout_ms: f64,
+    /// CAN ID of the spool command frame (11-bit).
+    pub valve_command_id: u32,
+    /// Byte offset of each section's signed 16-bit little-endian command in
+    /// the frame, joint order.
+    pub valve_command_offsets: [u8; 4],
+    /// Command value at full spool (±1.0 ↦ ±full_scale).
+    pub valve_command_full_scale: i16,
+    /// CAN ID of the command-timeout heartbeat the valve electronics watch.
+    pub valve_heartbeat_id: u32,
+    /// Period of that heartbeat, ms.
+    pub valve_heartbeat_period_ms: f64,
+}
+
+impl Default for CanConfig {
+    fn default() -> Self {
+        CanConfig {
+            interface: "can0".into(),
+            encoder_node_ids: [1, 2, 3, 4],
+            encoder_timeout_ms: 20.0,
+            heartbeat_timeout_ms: 500.0,
+            valve_command_id: 0x210,
+            valve_command_offsets: [0, 2, 4, 6],
+            valve_command_full_scale: 1000,
+            valve_heartbeat_id: 0x710,
+            valve_heartbeat_period_ms: 50.0,
+        }
+    }
+}
+
+impl Section for UdpConfig {
+    const NAME: &'static str = "udp";
+
+    fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let e = |key: &str, problem: String| ConfigError::new(file, key, problem);
+        let u = self;
+        for (key, addr) in [("udp.bind", &u.bind), ("udp.peer", &u.peer)] {
+            if addr.parse::<std::net::SocketAddr>().is_err() {
+                return Err(e(key, format!("`{addr}` is not an IP:port address")));
+            }
+        }
+        if u.timeout_periods == 0 {
+            return Err(e("udp.timeout_periods", "must be at least 1".into()));
+        }
+        Ok(())
+    }
+}
+
+impl Section for CanConfig {
+    const NAME: &'static str = "can";
+
+    fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let e = |key: &str, problem: String| ConfigError::new(file, key, problem);
+        let positive = |key: &str, v: f64| -> Result<(), ConfigError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(e(key, format!("must be a finite number > 0, got {v}")))
+            }
+        };
+        let c = self;
+        if c.interface.is_empty() || c.interface.len() > 15 {
+            return Err(e(
+                "can.interface",
+                format!(
+                    "`{}` is not an interface name (1–15 characters)",
+                    c.interface
+                ),
+            ));
+        }
+        for (i, id) in c.encoder_node_ids.iter().enumerate() {
+            if !(1..=127).contains(id) {
+                return Err(e(
+                    "can.encoder_node_ids",
+                    format!("node {i}: CANopen node IDs are 1..=127, got {id}"),
+                ));
+            }
+            if c.encoder_node_ids[..i].contains(id) {
+                return Err(e(
+                    "can.encoder_node_ids",
+                    format!("node ID {id} appears twice"),
+                ));
+            }
+        }
+        positive("can.encoder_timeout_ms", c.encoder_timeout_ms)?;
+        positive("can.heartbeat_timeout_ms", c.heartbeat_timeout_ms)?;
+        positive("can.valve_heartbeat_period_ms", c.valve_heartbeat_period_ms)?;
+        for (key, id) in [
+            ("can.valve_command_id", c.valve_command_id),
+            ("can.valve_heartbeat_id", c.valve_heartbeat_id),
+        ] {
+            if id > 0x7FF {
+                return Err(e(key, format!("{id:#x} is not an 11-bit CAN ID")));
+            }
+        }
+        if c.valve_command_id == c.valve_heartbeat_id {
+            return Err(e(
+                "can.valve_heartbeat_id",
+                "must differ from valve_command_id".into(),
+            ));
+        }
+        for (i, off) in c.valve_command_offsets.iter().enumerate() {
+            if *off > 6 {
+                return Err(e(
+                    "can.valve_command_offsets",
+                    format!("section {i}: a 16-bit value at byte {off} does not fit 8 bytes"),
+                ));
+            }
+            for (j, other) in c.valve_command_offsets[..i].iter().enumerate() {
+                if off.abs_diff(*other) < 2 {
+                    return Err(e(
+                        "can.valve_command_offsets",
+                        format!("sections {j} and {i} overlap"),
+                    ));
+                }
+            }
+        }
+        if c.valve_command_full_scale <= 0 {
+            return Err(e(
+                "can.valve_command_full_scale",
+                format!("must be > 0, got {}", c.valve_command_full_scale),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::document::Document;
+
+    #[test]
+    fn absent_is_the_defaults_and_each_key_is_checked() {
+        let doc = Document::parse("[control]\nrate_hz = 1.0\n", "t.toml").unwrap();
+        assert_eq!(doc.take::<UdpConfig>().unwrap(), UdpConfig::default());
+        assert_eq!(doc.take::<CanConfig>().unwrap(), CanConfig::default());
+        let udp = |text: &str| Document::parse(text, "t.toml").unwrap().take::<UdpConfig>();
+        let can = |text: &str| Document::parse(text, "t.toml").unwrap().take::<CanConfig>();
+        for (e, key) in [
+            (udp("[udp]\nbind = \"here\"\n").unwrap_err(), "udp.bind"),
+            (
+                udp("[udp]\ntimeout_periods = 0\n").unwrap_err(),
+                "udp.timeout_periods",
+            ),
+            (udp("[udp]\nclock = \"gps\"\n").unwrap_err(), "udp.clock"),
+            (
+                can("[can]\ninterface = \"\"\n").unwrap_err(),
+                "can.interface",
+            ),
+            (
+                can("[can]\nencoder_node_ids = [1, 2, 2, 4]\n").unwrap_err(),
+                "can.encoder_node_ids",
+            ),
+            (
+                can("[can]\nencoder_timeout_ms = -1.0\n").unwrap_err(),
+                "can.encoder_timeout_ms",
+            ),
+            (
+                can("[can]\nvalve_command_id = 0x800\n").unwrap_err(),
+                "can.valve_command_id",
+            ),
+            (
+                can("[can]\nvalve_command_offsets = [0, 1, 4, 6]\n").unwrap_err(),
+                "can.valve_command_offsets",
+            ),
+            (
+                can("[can]\nvalve_command_full_scale = 0\n").unwrap_err(),
+                "can.valve_command_full_scale",
+            ),
+        ] {
+            assert_eq!(e.key, key, "{e}");
+            assert!(e.line.is_some(), "{e}");
+        }
+    }
+}
