@@ -529,8 +529,14 @@ fn launch_options(
         Some(spec) => {
             let (name, what) = spec.split_once(':').context("--fault wants STAGE:SPEC")?;
             let stage = StageId::from_name(name).context("--fault: unknown stage")?;
-            flowbound_stage::fault::Fault::parse(what)
-                .context("--fault: SPEC is nan@TICK or telemetry-nan@TICK")?;
+            let fault = flowbound_stage::fault::Fault::parse(what).with_context(|| {
+                format!("--fault: SPEC is {}", flowbound_stage::fault::FAULT_SPECS)
+            })?;
+            if fault.kind.is_input() && stage != StageId::Sensing {
+                anyhow::bail!(
+                    "--fault {spec}: a sensor fault is injected into the sensing stage (sensing:{what})"
+                );
+            }
             Some((stage, what.to_string()))
         }
     };

@@ -598,6 +598,7 @@ where
     };
     let mut stampers = [Stamper::default(); 3];
     let mut out = S::Outputs::default();
+    let mut input_faults = fault::InputReplay::default();
     for (expected_seq, rec) in (1..).zip(inputs.steps_of(name)) {
         let tick = rec.header.tick;
         if rec.header.seq != expected_seq {
@@ -623,7 +624,10 @@ where
         let call = StepCall::from_u32(rec.call);
         let outcome = match call {
             Some(StepCall::Step) | Some(StepCall::Stale) => match trigger::<S>(&rec, ix) {
-                Ok(t) if call == Some(StepCall::Step) => Some(stage.step(&t, &aux, &mut out)),
+                Ok(mut t) if call == Some(StepCall::Step) => {
+                    input_faults.reapply::<S>(rec.fault_injected, &mut t);
+                    Some(stage.step(&t, &aux, &mut out))
+                }
                 Ok(t) => Some(stage.on_stale(&t, &mut out)),
                 Err(r) => {
                     res.mismatch(missing_input(name, tick, &r));

@@ -15,6 +15,7 @@ mod lookahead;
 mod path;
 mod recording;
 mod resim;
+mod sensors;
 mod simulate;
 mod toy_chain;
 mod udp;

@@ -76,7 +76,10 @@ impl Chain {
     /// One control cycle on `frame` (stamped), every output stamped at
     /// `now_ns`. No allocation.
     pub fn cycle(&mut self, frame: &SensorFrame, now_ns: u64) -> Published {
-        let sensed = self.sensing.run(Some(frame), &(), now_ns);
+        // The valve command of the previous cycle, as in the stack: what the
+        // joints were commanded to do (the stuck-encoder check).
+        let commanded = self.valve.out.0;
+        let sensed = self.sensing.run(Some(frame), &(commanded,), now_ns);
         let state = self.sensing.out.0;
         // The progress of the previous cycle, as in the stack.
         let progress = self.flow.out.1;

@@ -193,10 +193,10 @@ impl LockstepChain for LockstepStack {
 
     fn reports(&self) -> Vec<StageReport> {
         vec![
-            self.chain.sensing.report.clone(),
-            self.chain.ik.report.clone(),
-            self.chain.flow.report.clone(),
-            self.chain.valve.report.clone(),
+            self.chain.sensing.final_report(),
+            self.chain.ik.final_report(),
+            self.chain.flow.final_report(),
+            self.chain.valve.final_report(),
         ]
     }
 }

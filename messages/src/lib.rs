@@ -459,11 +459,15 @@ pub struct StepRecord {
     pub trigger: InputRef,
     /// The latest value in each auxiliary slot, in the stage's `Aux` order.
     pub aux: [InputRef; MAX_AUX],
-    /// A test fault injected into this call's outputs: 0 none, 1 a
-    /// non-finite control value, 2 a non-finite telemetry value.
+    /// A test fault injected into this call: 0 none; into its outputs 1 a
+    /// non-finite control value, 2 a non-finite telemetry value; into its
+    /// trigger (a failing sensor) 3 an encoder jump, 4 stuck encoders, 5 a
+    /// pressure reading zero.
     pub fault_injected: u32,
-    /// Padding to a multiple of 8 bytes; always 0.
-    pub reserved: u32,
+    /// Why the input was not used as it came: 0 it was; 1 missing, 2 stale,
+    /// 3 mismatched, 4 non-finite, 5 invalid, 6 implausible (the stage's
+    /// `InputFault`).
+    pub input_fault: u32,
 }
 
 impl StepRecord {

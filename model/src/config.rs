@@ -283,6 +283,41 @@ pub struct SensorsConfig {
     pub pressure_full_scale_bar: f64,
     /// Cut-off of the velocity estimate's low-pass filter, Hz.
     pub velocity_filter_hz: f64,
+    /// Plausibility: an angle step larger than the joint's fastest speed
+    /// times the period times this (≥ 1) is a jump (optional; 2).
+    #[serde(default = "default_rate_margin")]
+    pub rate_margin: f64,
+    /// Plausibility: encoder counts unchanged this many periods while the
+    /// joint's spool is open by `stuck_min_opening` are a stuck encoder
+    /// (optional; 200; 0: off).
+    #[serde(default = "default_stuck_periods")]
+    pub stuck_periods: u32,
+    /// Plausibility: the spool opening from which a joint counts as
+    /// commanded to move, as a fraction of the travel past the valves' dead
+    /// zone (optional; 0.2; in (0, 1]).
+    #[serde(default = "default_stuck_min_opening")]
+    pub stuck_min_opening: f64,
+    /// Plausibility: a chamber reading below this has failed: the lowest
+    /// pressure the circuit holds in any chamber (its back pressure), bar
+    /// (optional; 0.5; 0: no floor).
+    #[serde(default = "default_pressure_min_bar")]
+    pub pressure_min_bar: f64,
+}
+
+fn default_rate_margin() -> f64 {
+    2.0
+}
+
+fn default_stuck_periods() -> u32 {
+    200
+}
+
+fn default_stuck_min_opening() -> f64 {
+    0.2
+}
+
+fn default_pressure_min_bar() -> f64 {
+    0.5
 }
 
 /// Which first process of the stack talks to the boom.
@@ -308,6 +343,15 @@ impl PlantKind {
             PlantKind::Sim => "sim",
             PlantKind::Udp => "udp",
             PlantKind::Socketcan => "socketcan",
+        }
+    }
+
+    /// Whether its frames carry chamber pressures (the CAN bridge reads
+    /// encoders only), so that sensing range-checks them.
+    pub fn measures_pressure(self) -> bool {
+        match self {
+            PlantKind::Sim | PlantKind::Udp => true,
+            PlantKind::Socketcan => false,
         }
     }
 
@@ -845,6 +889,28 @@ impl SensorsConfig {
                 format!("must be below half the control rate ({} Hz)", rate_hz / 2.0),
             ));
         }
+        if !(s.rate_margin.is_finite() && s.rate_margin >= 1.0) {
+            return Err(c.err(
+                "sensors.rate_margin",
+                format!("must be a finite number ≥ 1, got {}", s.rate_margin),
+            ));
+        }
+        if !(s.stuck_min_opening > 0.0 && s.stuck_min_opening <= 1.0) {
+            return Err(c.err(
+                "sensors.stuck_min_opening",
+                format!("must be in (0, 1], got {}", s.stuck_min_opening),
+            ));
+        }
+        c.non_negative("sensors.pressure_min_bar", s.pressure_min_bar)?;
+        if s.pressure_min_bar >= s.pressure_full_scale_bar {
+            return Err(c.err(
+                "sensors.pressure_min_bar",
+                format!(
+                    "must be below the full scale ({} bar), got {}",
+                    s.pressure_full_scale_bar, s.pressure_min_bar
+                ),
+            ));
+        }
         Ok(())
     }
 }
@@ -1133,6 +1199,17 @@ impl Config {
         self.valve_control.validate(&c)?;
         self.sensors.validate(self.control.rate_hz, &c)?;
         self.plant.validate(&c)?;
+        if self.plant.kind == PlantKind::Sim
+            && self.plant.friction_pressure_bar < self.sensors.pressure_min_bar
+        {
+            return Err(c.err(
+                "sensors.pressure_min_bar",
+                format!(
+                    "the simulator's chambers rest at plant.friction_pressure_bar ({} bar), below this floor ({} bar)",
+                    self.plant.friction_pressure_bar, self.sensors.pressure_min_bar
+                ),
+            ));
+        }
         self.validate_trajectory(file)?;
         self.scaling.validate(&c)
     }

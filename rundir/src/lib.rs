@@ -219,6 +219,10 @@ pub struct StageReport {
     pub rt_warnings: Vec<String>,
     /// Plant only: the I/O's own counters (a bridge's drops and timeouts).
     pub io_counters: Vec<(String, u64)>,
+    /// The stage's own counters (`Stage::counters`), e.g. sensing's
+    /// `implausible.<joint>.<reason>` frames.
+    #[serde(default)]
+    pub stage_counters: Vec<(String, u64)>,
     /// Histograms by name.
     pub histograms: Vec<(String, HistogramSummary)>,
     /// Wall time of the loop, s.

@@ -34,7 +34,7 @@ pub struct InlineStage<S: Stage> {
     /// Its counters, in the stage-report format.
     pub report: StageReport,
     /// A fault armed by the tests, if any.
-    pub fault: Option<Injector<S::Outputs>>,
+    pub fault: Option<Injector<S::Trigger, S::Outputs>>,
     log: StepLog,
     /// The record of the latest call (what the lockstep deployment
     /// republishes for the recording).
@@ -65,14 +65,24 @@ where
     /// publishes at `now_ns`, counts faults. `true` if it published. No
     /// allocation.
     pub fn run(&mut self, input: Option<&S::Trigger>, aux: &S::Aux, now_ns: u64) -> bool {
+        let mut injected = 0;
         let (outcome, call) = match input {
-            Some(m) => (self.stage.step(m, aux, &mut self.out), StepCall::Step),
+            Some(m) => match self.fault.as_mut() {
+                Some(i) if i.corrupts_input(m.header().tick) => {
+                    let mut corrupted = *m;
+                    injected = i.apply_input(m.header().tick, &mut corrupted);
+                    (
+                        self.stage.step(&corrupted, aux, &mut self.out),
+                        StepCall::Step,
+                    )
+                }
+                _ => (self.stage.step(m, aux, &mut self.out), StepCall::Step),
+            },
             None => (self.stage.on_missing(aux, &mut self.out), StepCall::Missing),
         };
         count_outcome(&mut self.report, &outcome);
-        let mut injected = 0;
         if let Some(source) = outcome.source() {
-            injected = fault::apply(self.fault.as_ref(), source.tick, &mut self.out);
+            injected |= fault::apply(self.fault.as_ref(), source.tick, &mut self.out);
             self.out.stamp_all(&mut self.stampers, &source, now_ns);
             self.report.cycles += 1;
         }
@@ -85,6 +95,15 @@ where
             now_ns,
         );
         outcome.source().is_some()
+    }
+
+    /// Its report: the counters so far, with the stage's own
+    /// (`Stage::counters`). Allocates: for the end of the run.
+    pub fn final_report(&self) -> StageReport {
+        StageReport {
+            stage_counters: self.stage.counters(),
+            ..self.report.clone()
+        }
     }
 
     /// The run is stopping: the stage's last safe output (`on_stop`),

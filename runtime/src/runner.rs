@@ -141,9 +141,7 @@ impl StageEnv {
             fault: match args.fault.as_deref() {
                 None => None,
                 Some(spec) => Some(Fault::parse(spec).ok_or_else(|| {
-                    StageError::Setup(format!(
-                        "--fault `{spec}`: expected nan@TICK or telemetry-nan@TICK"
-                    ))
+                    StageError::Setup(format!("--fault `{spec}`: expected {}", fault::FAULT_SPECS))
                 })?),
             },
             stop,
@@ -284,7 +282,9 @@ pub(crate) fn count_outcome(r: &mut StageReport, outcome: &Outcome) {
         Some(InputFault::Missing) => r.missed_inputs += 1,
         Some(InputFault::Stale) => r.stale_inputs += 1,
         Some(InputFault::Mismatched) => r.mismatched_inputs += 1,
-        Some(InputFault::NonFinite | InputFault::Invalid) => r.rejected_inputs += 1,
+        Some(InputFault::NonFinite | InputFault::Invalid | InputFault::Implausible) => {
+            r.rejected_inputs += 1
+        }
     }
     if matches!(outcome, Outcome::Fallback(..)) {
         r.neutral_commands += 1;
@@ -446,7 +446,7 @@ where
 
 fn run_stage_armed<S>(
     env: &StageEnv,
-    injector: Option<Injector<S::Outputs>>,
+    mut injector: Option<Injector<S::Trigger, S::Outputs>>,
 ) -> Result<StageReport, StageError>
 where
     S: Stage,
@@ -475,17 +475,23 @@ where
         let arrival = input.next(&mut meter.hists[hist_index::INPUT_LATENCY], &env.stop)?;
         let woke = monotonic_ns();
         S::Aux::poll(&mut aux_rx, &mut aux)?;
+        let mut injected = 0;
         let (outcome, call, trigger) = match arrival {
             Arrival::Nothing => continue,
             Arrival::Warmup(msg) => {
                 S::Outputs::publish_warmup(&mut tx, msg.header(), &mut meter.send)?;
                 continue;
             }
-            Arrival::New(msg) => (
-                stage.step(&msg, &aux, &mut out),
-                StepCall::Step,
-                Some(*msg.header()),
-            ),
+            Arrival::New(mut msg) => {
+                if let Some(i) = injector.as_mut() {
+                    injected = i.apply_input(msg.header().tick, &mut msg);
+                }
+                (
+                    stage.step(&msg, &aux, &mut out),
+                    StepCall::Step,
+                    Some(*msg.header()),
+                )
+            }
             Arrival::Stale(msg) => (
                 stage.on_stale(&msg, &mut out),
                 StepCall::Stale,
@@ -494,13 +500,12 @@ where
             Arrival::Missed => (stage.on_missing(&aux, &mut out), StepCall::Missing, None),
         };
         meter.count(&outcome);
-        let mut injected = 0;
         if let Some(source) = outcome.source() {
             if call == StepCall::Missing {
                 // The stage keeps acting without input: once a period.
                 input.rearm(period);
             }
-            injected = fault::apply(injector.as_ref(), source.tick, &mut out);
+            injected |= fault::apply(injector.as_ref(), source.tick, &mut out);
             meter.hists[hist_index::COMPUTE].record(monotonic_ns().saturating_sub(woke));
             S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
             meter.cycle();
@@ -517,6 +522,7 @@ where
         steps.send_stamped(&record, &mut meter.send)?;
     }
     meter.stop_counting();
+    meter.report.stage_counters = stage.counters();
     let last = stage.on_stop(&mut out);
     if let Some(source) = last {
         S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;

@@ -35,6 +35,32 @@ pub enum InputFault {
     NonFinite,
     /// The data is marked invalid (e.g. the plant could not read its sensors).
     Invalid,
+    /// The values are not what a healthy sensor could have produced (a
+    /// jump faster than the joint can move, a stuck encoder, a pressure
+    /// outside the transducer's range).
+    Implausible,
+}
+
+impl InputFault {
+    /// Every fault, in code order.
+    pub const ALL: [InputFault; 6] = [
+        InputFault::Missing,
+        InputFault::Stale,
+        InputFault::Mismatched,
+        InputFault::NonFinite,
+        InputFault::Invalid,
+        InputFault::Implausible,
+    ];
+
+    /// Its code in a [`StepRecord`]'s `input_fault` (1–6; 0 is "none").
+    pub fn code(self) -> u32 {
+        self as u32 + 1
+    }
+
+    /// The fault a recorded code stands for (`None` for 0 or an unknown code).
+    pub fn from_code(code: u32) -> Option<InputFault> {
+        Self::ALL.get((code as usize).wrapping_sub(1)).copied()
+    }
 }
 
 /// What one call of a stage did; the runtime publishes and counts accordingly.
@@ -162,6 +188,13 @@ pub trait Stage: Sized {
         let _ = out;
         None
     }
+
+    /// The stage's own counters for its report, by name (e.g. sensing's
+    /// implausible frames per joint and reason); called once, after the
+    /// loop (allocation allowed).
+    fn counters(&self) -> Vec<(String, u64)> {
+        Vec::new()
+    }
 }
 
 /// A tuple of latest-value inputs that can say which message each slot
@@ -245,7 +278,7 @@ impl StepLog {
             trigger: trigger.map(InputRef::of).unwrap_or_default(),
             aux: aux.refs(),
             fault_injected,
-            reserved: 0,
+            input_fault: outcome.and_then(|o| o.fault()).map_or(0, InputFault::code),
         };
         self.stamper.stamp_origin(&mut rec, tick, now_ns);
         rec

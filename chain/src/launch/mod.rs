@@ -386,6 +386,15 @@ fn report_stage_events(recorder: &mut Recorder, stages: &BTreeMap<String, StageR
                 format!("inputs not used: {}", list.join(", ")),
             );
         }
+        let own: Vec<String> = r
+            .stage_counters
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(what, n)| format!("{what} {n}"))
+            .collect();
+        if !own.is_empty() {
+            recorder.event(Level::Warning, name, own.join(", "));
+        }
         if r.final_safe_output || r.final_command_neutral {
             recorder.event(
                 Level::Info,

@@ -14,6 +14,7 @@ use flowbound_model::config::Boom;
 use flowbound_record::channels::{Cycle, Record, RunMeta};
 use flowbound_record::events::{Event, Level};
 use flowbound_record::raw::RawMessage;
+use flowbound_stage::{InputFault, Outcome};
 
 use super::options::{LaunchError, LaunchOptions};
 use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, Sinks};
@@ -62,6 +63,8 @@ pub(super) struct Recorder {
     peak_cmd_lpm: f64,
     max_err_mm: f64,
     late_commands: u64,
+    /// Stages whose inputs are implausible, since which tick.
+    implausible_since: BTreeMap<String, u64>,
 }
 
 /// What the recorder took in over the run.
@@ -164,6 +167,7 @@ impl Recorder {
             peak_cmd_lpm: 0.0,
             max_err_mm: 0.0,
             late_commands: 0,
+            implausible_since: BTreeMap::new(),
         })
     }
 
@@ -203,8 +207,16 @@ impl Recorder {
         into_rows!(diagnostics, Diagnostics, diagnostics);
         into_rows!(progress, Progress, progress);
         // Step records and the clock's decisions: every one, warm-up included.
-        self.steps
-            .drain(|m, _| sinks.send(&Record::Raw(RawMessage::Step(m))))?;
+        let (since, mut changes) = (&mut self.implausible_since, Vec::new());
+        self.steps.drain(|m, _| {
+            sinks.send(&Record::Raw(RawMessage::Step(m)));
+            if let Some(change) = implausible_change(since, &m) {
+                changes.push((m.stage_name().to_string(), change));
+            }
+        })?;
+        for (stage, (level, message)) in changes {
+            sinks.send(&event(level, &stage, message));
+        }
         let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
         self.ticks.drain(|m, _| {
             sinks.send(&Record::Raw(RawMessage::Tick(m)));
@@ -298,12 +310,7 @@ impl Recorder {
 
     /// Something the launcher saw, for `/events`.
     pub(super) fn event(&mut self, level: Level, name: &str, message: String) {
-        self.sinks.send(&Record::Event(Event {
-            time_ns: flowbound_sys::clock::monotonic_ns(),
-            level,
-            name: name.to_string(),
-            message,
-        }));
+        self.sinks.send(&event(level, name, message));
     }
 
     /// Stops every sink once everything queued is written; returns the
@@ -325,4 +332,48 @@ impl Recorder {
     pub(super) fn finish(self) -> Result<BTreeMap<String, crate::sinks::SinkStats>, LaunchError> {
         Ok(self.sinks.finish()?)
     }
+}
+
+/// The event of a step record that starts or ends a run of implausible
+/// inputs of its stage (a failing sensor: the stage's fallback, valves
+/// neutral, from that tick; plausible again from a later one), tracked in
+/// `since`.
+fn implausible_change(
+    since: &mut BTreeMap<String, u64>,
+    m: &StepRecord,
+) -> Option<(Level, String)> {
+    let implausible = m.input_fault == InputFault::Implausible.code();
+    let tick = m.header.tick;
+    match since.get(m.stage_name()).copied() {
+        None if implausible => {
+            since.insert(m.stage_name().to_string(), tick);
+            Some((
+                Level::Warning,
+                format!(
+                    "implausible sensor values from tick {tick}: frames rejected, valves neutral"
+                ),
+            ))
+        }
+        Some(from) if !implausible && m.outcome == Outcome::Publish(Default::default()).code() => {
+            since.remove(m.stage_name());
+            Some((
+                Level::Info,
+                format!(
+                    "sensor values plausible again at tick {tick}, after {} periods",
+                    tick - from
+                ),
+            ))
+        }
+        _ => None,
+    }
+}
+
+/// An event of `name` now.
+fn event(level: Level, name: &str, message: String) -> Record {
+    Record::Event(Event {
+        time_ns: flowbound_sys::clock::monotonic_ns(),
+        level,
+        name: name.to_string(),
+        message,
+    })
 }

@@ -286,6 +286,8 @@ impl flowbound_stage::fault::Corruptible for FlowStage {
         match kind {
             flowbound_stage::fault::FaultKind::Control => out.0.qd_cmd[1] = f64::INFINITY,
             flowbound_stage::fault::FaultKind::Telemetry => out.2.flow_req_m3s[1] = f64::NAN,
+            // Input faults are the sensing stage's.
+            _ => {}
         }
     }
 }

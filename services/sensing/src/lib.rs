@@ -5,13 +5,21 @@
 //! Velocity is a first-order low-pass of the count-to-count difference: at
 //! 1 kHz one 14-bit count is 0.38 rad/s of raw difference, far too noisy to use
 //! unfiltered.
+//!
+//! Before a frame is used its values are checked against what a healthy
+//! sensor on this machine could produce ([`plausibility`]): an implausible
+//! frame is treated as an invalid one.
 #![deny(missing_docs)]
 
-use flowbound_messages::{JOINTS, JointState, SensorFrame};
-use flowbound_model::config::{Boom, SensorsConfig};
+pub mod plausibility;
+
+use flowbound_messages::{JOINTS, JointState, SensorFrame, ValveCommand};
+use flowbound_model::config::{Boom, JOINT_NAMES, SensorsConfig};
 use flowbound_model::kinematics::Geometry;
 use flowbound_model::sensors::{Encoder, PressureSensor};
+use flowbound_stage::fault::FaultKind;
 use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
+use plausibility::{Implausible, Plausibility};
 
 /// The sensing stage.
 #[derive(Debug, Clone)]
@@ -23,11 +31,18 @@ pub struct SensingStage {
     alpha: f64,
     previous: Option<[f64; JOINTS]>,
     qd: [f64; JOINTS],
+    plausibility: Plausibility,
 }
 
 impl SensingStage {
-    /// A stage for `boom` with the `[sensors]` parameters.
-    pub fn new(boom: &Boom, sensors: &SensorsConfig) -> Self {
+    /// A stage for `boom` with the `[sensors]` parameters and the valves'
+    /// `dead_zone`; `measures_pressure`: the plant's frames carry pressures.
+    pub fn new(
+        boom: &Boom,
+        sensors: &SensorsConfig,
+        dead_zone: f64,
+        measures_pressure: bool,
+    ) -> Self {
         let (encoder, pressure) = PressureSensor::from_config(sensors);
         SensingStage {
             geometry: boom.geometry,
@@ -38,6 +53,7 @@ impl SensingStage {
                 - (-2.0 * std::f64::consts::PI * sensors.velocity_filter_hz * boom.dt_s).exp(),
             previous: None,
             qd: [0.0; JOINTS],
+            plausibility: Plausibility::new(boom, sensors, dead_zone, measures_pressure),
         }
     }
 
@@ -47,21 +63,40 @@ impl SensingStage {
         self.qd = [0.0; JOINTS];
     }
 
-    /// One cycle. An invalid frame produces an invalid state and resets the
-    /// velocity filter; no allocation.
-    /// The header is left for the runtime to stamp.
-    pub fn compute(&mut self, frame: &SensorFrame, out: &mut JointState) {
-        let header = Default::default();
+    /// One cycle on `frame`, with `spool` the latest valve command (for
+    /// the stuck-encoder check). An invalid frame, or one that fails a
+    /// plausibility check, produces an invalid state and resets the
+    /// velocity filter; the implausible finding is returned. No
+    /// allocation. The header is left for the runtime to stamp.
+    pub fn compute(
+        &mut self,
+        frame: &SensorFrame,
+        spool: &[f64; JOINTS],
+        out: &mut JointState,
+    ) -> Option<(usize, Implausible)> {
+        let invalid = JointState {
+            valid: 0,
+            ..Default::default()
+        };
         if frame.valid == 0 || !frame.pump_flow_m3s.is_finite() {
             self.reset();
-            *out = JointState {
-                header,
-                valid: 0,
-                ..Default::default()
-            };
-            return;
+            *out = invalid;
+            return None;
         }
         let q: [f64; JOINTS] = std::array::from_fn(|i| self.encoder.angle(frame.encoder_counts[i]));
+        let pressures = (&frame.pressure_a_raw, &frame.pressure_b_raw);
+        let implausible = self.plausibility.check(
+            frame.header.tick,
+            &frame.encoder_counts,
+            &q,
+            pressures,
+            spool,
+        );
+        if implausible.is_some() {
+            self.reset();
+            *out = invalid;
+            return implausible;
+        }
         if let Some(prev) = self.previous {
             for i in 0..JOINTS {
                 let raw = (q[i] - prev[i]) / self.dt_s;
@@ -70,7 +105,7 @@ impl SensingStage {
         }
         self.previous = Some(q);
         *out = JointState {
-            header,
+            header: Default::default(),
             q,
             qd: self.qd,
             pressure_a_pa: frame.pressure_a_raw.map(|r| self.pressure.pressure(r)),
@@ -84,40 +119,99 @@ impl SensingStage {
             valid: 1,
             reserved: 0,
         };
+        None
+    }
+
+    /// Implausible frames so far, by joint and reason.
+    pub fn implausible(&self) -> &[[u64; 3]; JOINTS] {
+        self.plausibility.found()
     }
 }
 
-/// Policy: an invalid or non-finite frame yields an *invalid* joint state
-/// (published, so the stages downstream see the gap at once and treat it as
-/// missing) and resets the velocity filter. A missing frame publishes
-/// nothing: the next stages' own deadlines take over.
+/// Policy: an invalid, non-finite or implausible frame yields an *invalid*
+/// joint state (published, so the stages downstream see the gap at once and
+/// treat it as missing: the valves go neutral) and resets the velocity
+/// filter. A missing frame publishes nothing: the next stages' own
+/// deadlines take over. The auxiliary valve command is the latest one
+/// (the previous period's): what the joints were commanded to do.
 impl Stage for SensingStage {
     const NAME: &'static str = "sensing";
     type Trigger = SensorFrame;
-    type Aux = ();
+    type Aux = (ValveCommand,);
     type Outputs = (JointState,);
 
     fn build(ctx: &StageContext) -> Result<Self, BuildError> {
-        Ok(SensingStage::new(&ctx.boom, &ctx.config.sensors))
+        let measures_pressure = ctx.config.plant.kind.measures_pressure();
+        let c = &ctx.config;
+        Ok(SensingStage::new(
+            &ctx.boom,
+            &c.sensors,
+            c.valves.dead_zone,
+            measures_pressure,
+        ))
     }
 
-    fn step(&mut self, frame: &SensorFrame, _: &(), out: &mut (JointState,)) -> Outcome {
-        self.compute(frame, &mut out.0);
+    fn step(
+        &mut self,
+        frame: &SensorFrame,
+        aux: &(ValveCommand,),
+        out: &mut (JointState,),
+    ) -> Outcome {
+        let command = &aux.0;
+        let spool = if command.valid != 0 {
+            command.spool
+        } else {
+            [0.0; JOINTS]
+        };
+        let implausible = self.compute(frame, &spool, &mut out.0);
         if !frame.pump_flow_m3s.is_finite() {
             Outcome::Fallback(frame.header, InputFault::NonFinite)
         } else if frame.valid == 0 {
             Outcome::Fallback(frame.header, InputFault::Invalid)
+        } else if implausible.is_some() {
+            Outcome::Fallback(frame.header, InputFault::Implausible)
         } else {
             Outcome::Publish(frame.header)
         }
     }
+
+    fn counters(&self) -> Vec<(String, u64)> {
+        let mut all = Vec::new();
+        for (joint, found) in JOINT_NAMES.iter().zip(self.implausible()) {
+            for why in Implausible::ALL {
+                all.push((
+                    format!("implausible.{joint}.{}", why.name()),
+                    found[why as usize],
+                ));
+            }
+        }
+        all
+    }
 }
 
-/// The tests' fault: a NaN joint angle (sensing has no telemetry-only output).
+/// The `jump` fault's step, counts: 10° of a 14-bit encoder (the X88's);
+/// an encoder of more bits sees a smaller step, still hundreds of times what
+/// one period of motion can give.
+const JUMP_COUNTS: u32 = 455;
+
+/// The tests' faults: a NaN joint angle in the output (sensing has no
+/// telemetry-only output), and the input faults of a failing sensor — the
+/// lift encoder 10° off (`jump`), every encoder repeating the frame of the
+/// fault's first tick (`stuck`), the lift cylinder's A-side pressure
+/// transducer reading zero (`pressure_zero`).
 impl flowbound_stage::fault::Corruptible for SensingStage {
-    fn corrupt(kind: flowbound_stage::fault::FaultKind, out: &mut (JointState,)) {
-        if kind == flowbound_stage::fault::FaultKind::Control {
+    fn corrupt(kind: FaultKind, out: &mut (JointState,)) {
+        if kind == FaultKind::Control {
             out.0.q[1] = f64::NAN;
+        }
+    }
+
+    fn corrupt_input(kind: FaultKind, held: &SensorFrame, frame: &mut SensorFrame) {
+        match kind {
+            FaultKind::EncoderJump => frame.encoder_counts[1] += JUMP_COUNTS,
+            FaultKind::EncoderStuck => frame.encoder_counts = held.encoder_counts,
+            FaultKind::PressureZero => frame.pressure_a_raw[1] = 0,
+            FaultKind::Control | FaultKind::Telemetry => {}
         }
     }
 }
@@ -132,7 +226,7 @@ mod tests {
     fn decodes_and_estimates_velocity() {
         let c = Config::embedded_default();
         let boom = c.boom();
-        let mut stage = SensingStage::new(&boom, &c.sensors);
+        let mut stage = SensingStage::new(&boom, &c.sensors, c.valves.dead_zone, true);
         let enc = Encoder::new(c.sensors.encoder_bits);
         let mut out = JointState::default();
         let qd = 0.1;
@@ -151,12 +245,14 @@ mod tests {
                     ..Default::default()
                 },
                 encoder_counts: q.map(|a| enc.counts(a)),
+                pressure_a_raw: [400; JOINTS],
+                pressure_b_raw: [400; JOINTS],
                 valid: 1,
                 ..Default::default()
             };
             let mut outs = (JointState::default(),);
             assert_eq!(
-                Stage::step(&mut stage, &frame, &(), &mut outs),
+                Stage::step(&mut stage, &frame, &(ValveCommand::default(),), &mut outs),
                 Outcome::Publish(frame.header)
             );
             out = outs.0;
@@ -171,9 +267,67 @@ mod tests {
         let mut outs = (out,);
         let bad = SensorFrame::default();
         assert_eq!(
-            Stage::step(&mut stage, &bad, &(), &mut outs),
+            Stage::step(&mut stage, &bad, &(ValveCommand::default(),), &mut outs),
             Outcome::Fallback(bad.header, InputFault::Invalid)
         );
         assert_eq!(outs.0.valid, 0);
+    }
+
+    #[test]
+    fn an_implausible_frame_is_a_fallback_counted_by_joint_and_reason_and_the_stage_recovers() {
+        let c = Config::embedded_default();
+        let boom = c.boom();
+        let mut stage = SensingStage::build(&StageContext::new(c.clone())).unwrap();
+        let enc = Encoder::new(c.sensors.encoder_bits);
+        let frame = |tick: u64, q: [f64; JOINTS], p: u16| SensorFrame {
+            header: Header {
+                tick,
+                ..Default::default()
+            },
+            encoder_counts: q.map(|a| enc.counts(a)),
+            pressure_a_raw: [p; JOINTS],
+            pressure_b_raw: [400; JOINTS],
+            valid: 1,
+            ..Default::default()
+        };
+        let mut outs = (JointState::default(),);
+        let home = boom.q_home;
+        for tick in 0..5 {
+            let f = frame(tick, home, 400);
+            assert_eq!(
+                stage.step(&f, &(ValveCommand::default(),), &mut outs),
+                Outcome::Publish(f.header)
+            );
+        }
+        let mut jumped = home;
+        jumped[1] += 10f64.to_radians();
+        let f = frame(5, jumped, 400);
+        assert_eq!(
+            stage.step(&f, &(ValveCommand::default(),), &mut outs),
+            Outcome::Fallback(f.header, InputFault::Implausible)
+        );
+        assert_eq!(
+            outs.0.valid, 0,
+            "an implausible frame gives an invalid state"
+        );
+        let f = frame(6, home, 0);
+        assert_eq!(
+            stage.step(&f, &(ValveCommand::default(),), &mut outs),
+            Outcome::Fallback(f.header, InputFault::Implausible)
+        );
+        // Plausible again: published, from the next frame on.
+        let f = frame(7, home, 400);
+        assert_eq!(
+            stage.step(&f, &(ValveCommand::default(),), &mut outs),
+            Outcome::Publish(f.header)
+        );
+        assert_eq!(outs.0.valid, 1);
+        let counters = stage.counters();
+        let get = |name: &str| counters.iter().find(|(n, _)| n == name).unwrap().1;
+        assert_eq!(get("implausible.lift.jump"), 1);
+        assert_eq!(get("implausible.slew.pressure"), 1);
+        assert_eq!(get("implausible.tilt.pressure"), 1);
+        assert_eq!(get("implausible.dipper.stuck"), 0);
+        assert_eq!(counters.len(), JOINTS * 3);
     }
 }
