@@ -7,6 +7,7 @@
 //! | `[stack]` | `flowbound_runtime::config::StackConfig` |
 //! | `[udp]`, `[can]` | `flowbound_bridges::config` |
 //! | `[zenoh]` | `flowbound_zenoh::config::ZenohConfig` |
+//! | `[record]` | `flowbound_record::config::RecordConfig` |
 //!
 //! `check-config`, `simulate`, `launch`, `plan` and `machine-sim` load the
 //! whole file here, so a misspelt section is an error; the processes of a
@@ -16,6 +17,7 @@
 use flowbound_bridges::{CanConfig, UdpConfig};
 use flowbound_model::config::{Config, DEFAULT_NAME, DEFAULT_TOML};
 use flowbound_model::document::{ConfigError, Document, Section};
+use flowbound_record::config::RecordConfig;
 use flowbound_runtime::config::StackConfig;
 use flowbound_zenoh::config::ZenohConfig;
 use std::path::Path;
@@ -33,6 +35,8 @@ pub struct FileConfig {
     pub can: CanConfig,
     /// `[zenoh]`: the bridge to Zenoh.
     pub zenoh: ZenohConfig,
+    /// `[record]`: the recording's bound, and what happens at it.
+    pub record: RecordConfig,
 }
 
 /// The top-level sections `flowbound` knows.
@@ -43,6 +47,7 @@ pub fn sections() -> Vec<&'static str> {
         UdpConfig::NAME,
         CanConfig::NAME,
         ZenohConfig::SECTION,
+        RecordConfig::NAME,
     ]);
     all
 }
@@ -57,6 +62,7 @@ impl FileConfig {
             stack: doc.take()?,
             udp: doc.take()?,
             can: doc.take()?,
+            record: doc.take()?,
             zenoh: ZenohConfig::from_document(doc, machine.control.rate_hz)?,
             machine,
         })
@@ -83,6 +89,7 @@ mod tests {
         assert_eq!(c.stack, StackConfig::default());
         assert_eq!(c.udp, UdpConfig::default());
         assert_eq!(c.can, CanConfig::default());
+        assert_eq!(c.record, RecordConfig::default());
         let doc = Document::parse(DEFAULT_TOML, DEFAULT_NAME).unwrap();
         let mut listed: Vec<&str> = doc.sections().iter().map(String::as_str).collect();
         let mut known = sections();

@@ -478,7 +478,11 @@ fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::
 fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Result<bool> {
     let opts = launch_options(args, file)?;
     let stop = flowbound_runtime::signals::install();
-    let config = &file.machine;
+    // The stages (and a replay) are told the plant `--plant` chose.
+    let config_text = &file.machine.text_with_plant_kind(config_text, opts.plant);
+    let mut config = file.machine.clone();
+    config.plant.kind = opts.plant;
+    let config = &config;
     let report = flowbound_chain::launch::launch(config, &file.stack, config_text, &opts, &stop)?;
     // The run's summary and plots, from the trace it wrote (`flowbound
     // report` rebuilds the same from run.mcap).
@@ -570,6 +574,7 @@ fn launch_options(
         },
         live: args.live,
         record: !args.no_record,
+        record_limits: config.record.clone(),
         config_name: args
             .config
             .as_ref()

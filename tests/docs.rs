@@ -286,6 +286,10 @@ fn the_configuration_reference_documents_exactly_the_keys_of_each_section() {
             "zenoh",
             struct_keys::<flowbound_zenoh::config::ZenohConfig>(),
         ),
+        (
+            "record",
+            struct_keys::<flowbound_record::config::RecordConfig>(),
+        ),
     ];
     let docs = documented_keys();
     let tables: BTreeSet<&str> = structs.iter().map(|(t, _)| *t).collect();

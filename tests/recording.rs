@@ -263,3 +263,124 @@ fn replay_streams_a_recording_to_a_viewer() {
     assert!(o.status.success());
     assert!(String::from_utf8_lossy(&o.stdout).contains("replayed"));
 }
+
+/// A 5 MB tmpfs, unmounted when dropped (also when a test panics).
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    fn mount(at: std::path::PathBuf) -> SmallDisk {
+        std::fs::create_dir_all(&at).unwrap();
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", "size=5m", "tmpfs"])
+            .arg(&at)
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "mounting a 5 MB tmpfs failed (needs root, as CI runs)");
+        SmallDisk(at)
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// `--out` on a 5 MB disk: the recording stops at `[record] reserve_mb`
+/// (4 MB) free, closed and valid, with an event; the run's report and
+/// histograms are all written; the run goes on to its end (exit 0), or,
+/// with `on_full = "stop_run"`, stops safely and exits 1.
+#[test]
+fn a_full_disk_stops_the_recording_not_the_loop_and_the_report_is_written() {
+    let _serial = serial();
+    let dir = TempDir::new("disk-full");
+    let disk = SmallDisk::mount(dir.join("disk"));
+    let out = disk.0.join("run");
+    let o = launch_cmd(&out, &["--deployment", "lockstep", "--duration", "5"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("recording stopped"), "{stderr}");
+    let r = report(&out);
+    let stopped = r
+        .recording_stopped
+        .as_ref()
+        .expect("the report says it stopped");
+    assert!(
+        stopped.reason.contains("free on the run's disk"),
+        "{stopped:?}"
+    );
+    assert_eq!(stopped.on_full, "stop_recording");
+    assert!(stopped.bytes > 0 && stopped.after_s < 5.0, "{stopped:?}");
+    assert!(r.failure.is_none(), "{:?}", r.failure);
+    // The loop went on to the end of the 5 s: the plant's own count.
+    assert!(r.cycles >= 5000, "{} cycles", r.cycles);
+    // Every stage's report and histograms, and the run's, were written.
+    for stage in ["plant", "sensing", "ik", "flow", "valve"] {
+        assert!(r.stages.contains_key(stage), "stage-{stage}.json");
+    }
+    assert!(!r.histograms.is_empty());
+    let hlogs = std::fs::read_dir(&out)
+        .unwrap()
+        .filter(|e| {
+            let p = e.as_ref().unwrap().path();
+            p.extension().is_some_and(|x| x == "hlog") && p.metadata().unwrap().len() > 0
+        })
+        .count();
+    // Lockstep: the loop's lateness, end to end, and the chain's compute.
+    assert!(hlogs >= 3, "{hlogs} histogram logs");
+    // What was recorded is a valid MCAP, with the event in it.
+    let rec = flowbound_record::mcap_in::read(&out.join("run.mcap")).unwrap();
+    assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
+    assert!(
+        rec.topic("/events")
+            .any(|m| String::from_utf8_lossy(&m.data).contains("recording stopped")),
+        "the event is in the recording"
+    );
+    assert!(run(&["report", out.to_str().unwrap()]).status.success());
+
+    // `on_full = "stop_run"`: the run stops, safely, exit 1.
+    let config = dir.join("stop_run.toml");
+    std::fs::write(
+        &config,
+        crate::common::default_config_with(
+            "on_full = \"stop_recording\"",
+            "on_full = \"stop_run\"",
+        ),
+    )
+    .unwrap();
+    let out = disk.0.join("run2");
+    std::fs::remove_dir_all(disk.0.join("run")).unwrap();
+    let o = launch_cmd(
+        &out,
+        &[
+            "--deployment",
+            "lockstep",
+            "--duration",
+            "5",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let r = report(&out);
+    assert_eq!(r.recording_stopped.as_ref().unwrap().on_full, "stop_run");
+    assert!(
+        r.failure.as_deref().unwrap_or("").contains("stop_run"),
+        "{:?}",
+        r.failure
+    );
+    assert!(r.cycles < 5000, "stopped early: {} cycles", r.cycles);
+    assert!(
+        r.stages["valve"].final_safe_output,
+        "valves neutral at the stop"
+    );
+}

@@ -30,7 +30,7 @@ use flowbound_record::mcap_out::McapRecorder;
 use crate::trace::{self, TraceRow};
 
 /// A sink failed.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 #[error("{path}: {message}")]
 pub struct SinkError {
     /// The file (or address) it writes.
@@ -61,6 +61,8 @@ pub trait Sink: Send + 'static {
 /// A sink's thread and the channels that feed it.
 pub struct SinkThread {
     name: String,
+    /// It writes the run's bulk files (stopped when the recording must be).
+    bulk: bool,
     records: Sender<Batch>,
     stop: Sender<()>,
     thread: JoinHandle<Result<f64, SinkError>>,
@@ -121,6 +123,7 @@ impl SinkThread {
             .map_err(|e| SinkError::io(Path::new(name), e))?;
         Ok(SinkThread {
             name: name.to_string(),
+            bulk: false,
             records,
             stop,
             thread,
@@ -137,6 +140,11 @@ impl SinkThread {
                 self.dropped += b.len() as u64
             }
         }
+    }
+
+    /// Whether its thread has ended before being stopped: it failed.
+    pub fn failed(&self) -> bool {
+        self.thread.is_finished()
     }
 
     /// Stops the sink once it has written everything queued; returns the
@@ -170,6 +178,8 @@ pub struct SinkStats {
 pub struct Sinks {
     threads: Vec<SinkThread>,
     pending: Vec<Record>,
+    /// Sinks already stopped ([`Sinks::stop_bulk`]), with what they did.
+    stopped: BTreeMap<String, SinkStats>,
 }
 
 impl Sinks {
@@ -182,6 +192,53 @@ impl Sinks {
     ) -> Result<(), SinkError> {
         self.threads.push(SinkThread::start(name, sink, capacity)?);
         Ok(())
+    }
+
+    /// Adds a started sink that writes the run's bulk files: the one
+    /// [`Sinks::stop_bulk`] stops.
+    pub fn add_bulk(
+        &mut self,
+        name: &str,
+        sink: Box<dyn Sink>,
+        capacity: usize,
+    ) -> Result<(), SinkError> {
+        let mut t = SinkThread::start(name, sink, capacity)?;
+        t.bulk = true;
+        self.threads.push(t);
+        Ok(())
+    }
+
+    /// The first bulk sink that has failed (its thread ended), by name.
+    pub fn failed_bulk(&self) -> Option<&str> {
+        self.threads
+            .iter()
+            .find(|t| t.bulk && t.failed())
+            .map(|t| t.name.as_str())
+    }
+
+    /// Stops every bulk sink now, once it has written what is queued;
+    /// the others go on. Returns the first error of one (the reason the
+    /// caller reports; a stopped sink's error does not fail
+    /// [`Sinks::finish`]).
+    pub fn stop_bulk(&mut self) -> Option<SinkError> {
+        self.flush();
+        let (bulk, rest): (Vec<_>, Vec<_>) = std::mem::take(&mut self.threads)
+            .into_iter()
+            .partition(|t| t.bulk);
+        self.threads = rest;
+        let mut first = None;
+        for t in bulk {
+            let (name, dropped) = (t.name.clone(), t.dropped);
+            let stats = t.finish().unwrap_or_else(|e| {
+                first.get_or_insert(e);
+                SinkStats {
+                    dropped,
+                    cpu_s: 0.0,
+                }
+            });
+            self.stopped.insert(name, stats);
+        }
+        first
     }
 
     /// Adds `record` to the next batch.
@@ -207,9 +264,13 @@ impl Sinks {
         self.flush();
         let mut dropped = BTreeMap::new();
         let mut first_error = None;
-        for t in self.threads {
-            let name = t.name.clone();
-            match t.finish() {
+        let finished = self
+            .threads
+            .into_iter()
+            .map(|t| (t.name.clone(), t.finish()));
+        let stopped = self.stopped.into_iter().map(|(n, s)| (n, Ok(s)));
+        for (name, result) in stopped.chain(finished) {
+            match result {
                 Ok(stats) => {
                     dropped.insert(name, stats);
                 }

@@ -1050,6 +1050,25 @@ impl Config {
         toml::to_string(&table).unwrap_or_else(|_| text.to_string())
     }
 
+    /// `text` (this configuration's) with `[plant] kind` set to `kind`: what
+    /// a run started with `--plant KIND` hands its stages and records, so
+    /// that they, and a replay, know which plant they run against (the
+    /// sensing stage checks pressures only where the plant measures them).
+    /// `text` itself when it already says so; comments are not kept
+    /// otherwise.
+    pub fn text_with_plant_kind(&self, text: &str, kind: PlantKind) -> String {
+        if self.plant.kind == kind {
+            return text.to_string();
+        }
+        let Ok(mut table) = text.parse::<toml::Table>() else {
+            return text.to_string();
+        };
+        if let Some(toml::Value::Table(p)) = table.get_mut("plant") {
+            p.insert("kind".into(), toml::Value::String(kind.name().into()));
+        }
+        toml::to_string(&table).unwrap_or_else(|_| text.to_string())
+    }
+
     /// Checks `[trajectory]`: the keys of its kind, and only those.
     fn validate_trajectory(&self, file: &str) -> Result<(), ConfigError> {
         let t = &self.trajectory;

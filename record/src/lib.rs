@@ -8,6 +8,8 @@
 //! stack runs, or replayed from a recording.
 //!
 //! Module map:
+//! - [`config`]: `[record]`, the size bound of a run's recording and what
+//!   happens when it is reached or the disk fills.
 //! - [`json`]: the JSON encoding of every topic and its JSON schema (exact:
 //!   every float reads back to the same bits).
 //! - [`scene`]: the boom as Foxglove `SceneUpdate` / `FrameTransforms`.
@@ -23,6 +25,7 @@
 #![deny(missing_docs)]
 
 pub mod channels;
+pub mod config;
 pub mod events;
 pub mod json;
 pub mod latency;

@@ -154,10 +154,30 @@ pub struct LaunchReport {
     pub zenoh_bridge_failure: Option<String>,
     /// The reason of a remote stop request that ended the run, if one did.
     pub remote_stop: Option<String>,
+    /// The recording stopped before the run did (`[record] max_mb`
+    /// reached, the disk nearly full, a file that could not be written):
+    /// when and why. What it wrote up to then is kept and valid.
+    #[serde(default)]
+    pub recording_stopped: Option<RecordingStopped>,
     /// The iceoryx2 prefix used (removed at the end).
     pub prefix: String,
     /// Shared-memory files left behind for the prefix after clean-up (0 expected).
     pub shm_left: usize,
+}
+
+/// Why and when a run's recording stopped early.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RecordingStopped {
+    /// Seconds after the launch started.
+    pub after_s: f64,
+    /// Why, in words (`run.mcap: No space left on device`, `only 3.9 MB
+    /// free…`).
+    pub reason: String,
+    /// Bytes the bulk files held when it stopped.
+    pub bytes: u64,
+    /// What the run did then (`[record] on_full`): `stop_recording` or
+    /// `stop_run`.
+    pub on_full: String,
 }
 
 /// What a stage reports when it stops (`stage-<name>.json`).
@@ -364,6 +384,7 @@ mod tests {
             }),
             zenoh_bridge_failure: None,
             remote_stop: None,
+            recording_stopped: None,
             prefix: "fbx_1_2_3_".into(),
             shm_left: 0,
         };

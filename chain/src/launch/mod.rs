@@ -248,6 +248,13 @@ fn supervise(
             // Let the survivors reach and record their safe state.
             stop_after = Some(Instant::now() + Duration::from_millis(100));
         }
+        if end.failure.is_none()
+            && let Some(why) = recorder.stop_run_requested()
+        {
+            recorder.event(Level::Error, "launcher", format!("{why}: stopping the run"));
+            end.failure = Some(why);
+            stop_after = Some(Instant::now());
+        }
         if let Some(t) = stop_after {
             if Instant::now() >= t {
                 return Ok(end);
@@ -301,6 +308,7 @@ fn run_stack(
     let histograms = report::all_histograms(&stages);
     recorder.sinks.send(&report::latency_record(&histograms));
     let taken = recorder.summary();
+    let recording_stopped = recorder.stopped.clone();
     let live_counter = recorder.live_dropped.clone();
     let drain_cpu_s = crate::sinks::thread_cpu_s() - drain_cpu_start;
     let sink_stats = recorder.finish()?;
@@ -359,6 +367,7 @@ fn run_stack(
         zenoh_bridge: flowbound_rundir::read_json(&out.join(ZENOH_BRIDGE_REPORT)).ok(),
         zenoh_bridge_failure: end.zenoh_failure,
         remote_stop,
+        recording_stopped,
         prefix: String::new(),
         shm_left: 0,
     })

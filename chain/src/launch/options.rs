@@ -40,6 +40,9 @@ pub struct LaunchOptions {
     pub config_name: String,
     /// Write `run.mcap` (`--no-record` turns it off, for comparisons).
     pub record: bool,
+    /// `[record]`: the recording's bound and what happens when it is
+    /// reached or the disk fills.
+    pub record_limits: flowbound_record::config::RecordConfig,
     /// Start the Zenoh bridge (`[zenoh] enabled`, `--zenoh`).
     pub zenoh: Option<ZenohLaunch>,
 }

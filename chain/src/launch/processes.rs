@@ -270,6 +270,7 @@ mod tests {
 
     fn opts(deployment: Deployment) -> LaunchOptions {
         LaunchOptions {
+            record_limits: Default::default(),
             out: PathBuf::from("/tmp/unused"),
             rt: false,
             duration_s: None,

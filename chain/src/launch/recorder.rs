@@ -12,8 +12,10 @@ use flowbound_messages::{
 };
 use flowbound_model::config::Boom;
 use flowbound_record::channels::{Cycle, Record, RunMeta};
+use flowbound_record::config::{OnFull, RecordConfig};
 use flowbound_record::events::{Event, Level};
 use flowbound_record::raw::RawMessage;
+use flowbound_rundir::RecordingStopped;
 use flowbound_stage::{InputFault, Outcome};
 
 use super::options::{LaunchError, LaunchOptions};
@@ -65,6 +67,12 @@ pub(super) struct Recorder {
     late_commands: u64,
     /// Stages whose inputs are implausible, since which tick.
     implausible_since: BTreeMap<String, u64>,
+    /// The bound of the recording, and the run folder it is checked in.
+    limits: RecordConfig,
+    out: std::path::PathBuf,
+    started: Instant,
+    /// The recording stopped early: when and why.
+    pub(super) stopped: Option<RecordingStopped>,
 }
 
 /// What the recorder took in over the run.
@@ -105,7 +113,7 @@ impl Recorder {
         let dt_s = boom.dt_s;
         let node = IpcNode::new(ipc, "launcher")?;
         let mut sinks = Sinks::default();
-        sinks.add(
+        sinks.add_bulk(
             "files",
             Box::new(FileSink::create(out, dt_s)?),
             SINK_CAPACITY,
@@ -118,7 +126,7 @@ impl Recorder {
             plant: opts.plant.name().into(),
         };
         if opts.record {
-            sinks.add(
+            sinks.add_bulk(
                 "mcap",
                 Box::new(McapSink::create(&out.join("run.mcap"), boom, &meta)?),
                 SINK_CAPACITY,
@@ -168,6 +176,10 @@ impl Recorder {
             max_err_mm: 0.0,
             late_commands: 0,
             implausible_since: BTreeMap::new(),
+            limits: opts.record_limits.clone(),
+            out: out.to_path_buf(),
+            started: Instant::now(),
+            stopped: None,
         })
     }
 
@@ -244,7 +256,78 @@ impl Recorder {
         })?;
         self.emit(record_past_completion)?;
         self.sinks.flush();
+        self.bound_recording();
         Ok(())
+    }
+
+    /// The bulk files' bytes so far.
+    fn recorded_bytes(&self) -> u64 {
+        BULK_FILES
+            .iter()
+            .filter_map(|f| std::fs::metadata(self.out.join(f)).ok())
+            .map(|m| m.len())
+            .sum()
+    }
+
+    /// Stops the recording (closing its files, so what they hold stays
+    /// valid) if a bulk sink has failed, the files reached `max_mb`, or the
+    /// disk has less than `reserve_mb` free; says so in an event, first,
+    /// where it can still be written. Called once per poll (50 Hz): two
+    /// `stat`s and a `statvfs`.
+    fn bound_recording(&mut self) {
+        if self.stopped.is_some() {
+            return;
+        }
+        let bytes = self.recorded_bytes();
+        let free = free_bytes(&self.out);
+        let reason = if let Some(name) = self.sinks.failed_bulk() {
+            format!("the {name} sink failed")
+        } else if bytes >= self.limits.max_bytes() {
+            format!(
+                "the recording reached [record] max_mb = {} ({bytes} bytes)",
+                self.limits.max_mb
+            )
+        } else if free.is_some_and(|f| f < self.limits.reserve_bytes()) {
+            format!(
+                "only {:.1} MB free on the run's disk, below the [record] reserve_mb = {} kept for the reports",
+                free.unwrap_or(0) as f64 / 1e6,
+                self.limits.reserve_mb
+            )
+        } else {
+            return;
+        };
+        let on_full = self.limits.on_full;
+        let then = match on_full {
+            OnFull::StopRecording => "the run goes on",
+            OnFull::StopRun => "stopping the run ([record] on_full = \"stop_run\")",
+        };
+        self.event(
+            Level::Warning,
+            "recorder",
+            format!("recording stopped: {reason}; {then}"),
+        );
+        let reason = match self.sinks.stop_bulk() {
+            Some(e) => format!("{reason}: {e}"),
+            None => reason,
+        };
+        eprintln!("flowbound: warning: recording stopped: {reason}; {then}");
+        self.stopped = Some(RecordingStopped {
+            after_s: self.started.elapsed().as_secs_f64(),
+            reason,
+            bytes,
+            on_full: on_full.name().into(),
+        });
+    }
+
+    /// The recording stopped and `[record] on_full` asks to stop the run.
+    pub(super) fn stop_run_requested(&self) -> Option<String> {
+        let s = self.stopped.as_ref()?;
+        (self.limits.on_full == OnFull::StopRun).then(|| {
+            format!(
+                "recording stopped ({}); [record] on_full = \"stop_run\"",
+                s.reason
+            )
+        })
     }
 
     /// Writes complete rows in tick order; a tick that never completes (a
@@ -376,4 +459,23 @@ fn event(level: Level, name: &str, message: String) -> Record {
         name: name.to_string(),
         message,
     })
+}
+
+/// The run's bulk files, whose sizes `[record] max_mb` bounds.
+const BULK_FILES: [&str; 4] = [
+    "run.mcap",
+    "trace.csv",
+    "valve_commands.csv",
+    "supply_limits.csv",
+];
+
+/// Bytes free to an unprivileged writer on the filesystem of `dir`, if it
+/// can be asked.
+fn free_bytes(dir: &std::path::Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: statvfs fills the struct we own from a NUL-terminated path.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::statvfs(path.as_ptr(), &mut st) };
+    (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
 }

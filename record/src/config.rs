@@ -1,0 +1,121 @@
+//! `[record]`: how much a run may record, and what happens when it cannot
+//! record more — the section of the configuration file the recorder owns.
+//!
+//! A run records its bulk files (`run.mcap`, `trace.csv`,
+//! `valve_commands.csv`, `supply_limits.csv`) until they reach `max_mb`, or
+//! until the run's disk has less than `reserve_mb` free: what is kept back
+//! is for the files every run must end with (`report.json`, the stages'
+//! reports and histograms, the plots). Then the recording stops — closed,
+//! so what was written stays valid — an event says why, the report says
+//! so, and the control loop goes on (`on_full = "stop_recording"`) or
+//! stops safely (`"stop_run"`: neutral valves, exit 1).
+
+use flowbound_model::document::{ConfigError, Section};
+use serde::Deserialize;
+
+/// What a run does when its recording cannot grow.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum OnFull {
+    /// Stop recording, keep controlling (the default).
+    #[default]
+    StopRecording,
+    /// Stop the run safely (valves neutral), exit 1.
+    StopRun,
+}
+
+impl OnFull {
+    /// Its name in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            OnFull::StopRecording => "stop_recording",
+            OnFull::StopRun => "stop_run",
+        }
+    }
+}
+
+/// `[record]`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    /// The bulk files of one run together may reach this, MB (10⁶ bytes).
+    pub max_mb: f64,
+    /// The recording stops while the run's disk has less than this free,
+    /// MB: room for the reports, histograms and plots.
+    pub reserve_mb: f64,
+    /// What happens then.
+    pub on_full: OnFull,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        RecordConfig {
+            max_mb: 1024.0,
+            reserve_mb: 4.0,
+            on_full: OnFull::StopRecording,
+        }
+    }
+}
+
+impl RecordConfig {
+    /// `max_mb` in bytes.
+    pub fn max_bytes(&self) -> u64 {
+        (self.max_mb * 1e6) as u64
+    }
+
+    /// `reserve_mb` in bytes.
+    pub fn reserve_bytes(&self) -> u64 {
+        (self.reserve_mb * 1e6) as u64
+    }
+}
+
+impl Section for RecordConfig {
+    const NAME: &'static str = "record";
+
+    fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        if !(self.max_mb.is_finite() && self.max_mb > 0.0) {
+            return Err(ConfigError::new(
+                file,
+                "record.max_mb",
+                format!("must be a finite number > 0, got {}", self.max_mb),
+            ));
+        }
+        if !(self.reserve_mb.is_finite() && self.reserve_mb >= 0.0) {
+            return Err(ConfigError::new(
+                file,
+                "record.reserve_mb",
+                format!("must be a finite number ≥ 0, got {}", self.reserve_mb),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use flowbound_model::document::Document;
+
+    #[test]
+    fn absent_is_the_defaults_and_each_key_is_checked() {
+        let doc = Document::parse("[control]\nrate_hz = 1.0\n", "t.toml").unwrap();
+        assert_eq!(doc.take::<RecordConfig>().unwrap(), RecordConfig::default());
+        let take = |text: &str| {
+            Document::parse(text, "t.toml")
+                .unwrap()
+                .take::<RecordConfig>()
+        };
+        let r = take("[record]\nmax_mb = 5\non_full = \"stop_run\"\n").unwrap();
+        assert_eq!((r.max_bytes(), r.on_full), (5_000_000, OnFull::StopRun));
+        for (text, key) in [
+            ("[record]\nmax_mb = 0.0\n", "record.max_mb"),
+            ("[record]\nreserve_mb = -1.0\n", "record.reserve_mb"),
+            ("[record]\non_full = \"panic\"\n", "record.on_full"),
+            ("[record]\nrotate = true\n", "record.rotate"),
+        ] {
+            let e = take(text).unwrap_err();
+            assert_eq!(e.key, key, "{e}");
+            assert!(e.line.is_some(), "{e}");
+        }
+    }
+}
