@@ -4,6 +4,7 @@
 //!
 //! - `flowbound_root_netns`: root and iproute2 (network namespaces, veth);
 //! - `flowbound_root_runuser`: root and `runuser` (switching to `nobody`);
+//! - `flowbound_root_mount`: root and `mount` (a small tmpfs for a full disk);
 //! - `flowbound_ci`: `CI=true` — every such test runs, and a missing
 //!   precondition fails it.
 
@@ -34,7 +35,7 @@ fn main() {
     println!("cargo::rerun-if-env-changed=CI");
     println!("cargo::rerun-if-changed=build.rs");
     println!(
-        "cargo::rustc-check-cfg=cfg(flowbound_ci, flowbound_root_netns, flowbound_root_runuser)"
+        "cargo::rustc-check-cfg=cfg(flowbound_ci, flowbound_root_netns, flowbound_root_runuser, flowbound_root_mount)"
     );
     if std::env::var("CI").is_ok_and(|v| v == "true" || v == "1") {
         println!("cargo::rustc-cfg=flowbound_ci");
@@ -42,6 +43,9 @@ fn main() {
     let root = root();
     if root && ok("ip", &["netns", "list"]) {
         println!("cargo::rustc-cfg=flowbound_root_netns");
+    }
+    if root && ok("mount", &["--version"]) {
+        println!("cargo::rustc-cfg=flowbound_root_mount");
     }
     if root && ok("runuser", &["--version"]) {
         println!("cargo::rustc-cfg=flowbound_root_runuser");

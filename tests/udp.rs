@@ -1,6 +1,7 @@
 //! The UDP hardware-in-the-loop bridge with the real binaries: the whole loop
 //! through `flowbound machine-sim` over loopback and across two network
-//! namespaces, and what happens when the link drops.
+//! namespaces, and what happens when the link drops or loses, delays,
+//! reorders and duplicates datagrams.
 
 use flowbound_rundir::LaunchReport;
 use std::process::{Child, Stdio};
@@ -324,4 +325,198 @@ fn junk_datagrams_are_counted_and_dropped_during_a_run() {
         rows.iter()
             .all(|r| r.q.iter().chain(&r.tcp).all(|v| v.is_finite()))
     );
+}
+
+/// What a [`Relay`] does to the datagrams it forwards. `tc netem` would do
+/// this on a veth pair; this kernel has no `sch_netem`, so a userspace relay
+/// on loopback stands in for it.
+#[derive(Clone, Copy)]
+struct Impairment {
+    /// Dropped at random.
+    loss: f64,
+    /// Sent twice.
+    duplicate: f64,
+    /// Held back and sent after the next one.
+    reorder: f64,
+    /// Delayed by `delay`.
+    delayed: f64,
+    delay: std::time::Duration,
+    /// Everything dropped from this long after the first datagram, for `.1`.
+    outage: (std::time::Duration, std::time::Duration),
+}
+
+/// What a relay did, by kind.
+#[derive(Debug, Default, Clone, Copy)]
+struct RelayStats {
+    forwarded: u64,
+    lost: u64,
+    duplicated: u64,
+    reordered: u64,
+    delayed: u64,
+    outage_dropped: u64,
+}
+
+/// A UDP relay from `listen` to `to`, impairing as told (seeded, so a run
+/// is repeatable), until `stop`.
+fn relay(
+    listen: &str,
+    to: &str,
+    imp: Impairment,
+    seed: u64,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> std::thread::JoinHandle<RelayStats> {
+    use rand::{Rng, SeedableRng};
+    use std::time::Instant;
+    let socket = std::net::UdpSocket::bind(listen).unwrap();
+    socket
+        .set_read_timeout(Some(std::time::Duration::from_micros(200)))
+        .unwrap();
+    let to: std::net::SocketAddr = to.parse().unwrap();
+    std::thread::spawn(move || {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut s = RelayStats::default();
+        let mut held: Option<Vec<u8>> = None;
+        let mut later: Vec<(Instant, Vec<u8>)> = Vec::new();
+        let mut first: Option<Instant> = None;
+        let mut buf = [0u8; 2048];
+        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            let now = Instant::now();
+            later.retain(|(at, d)| {
+                let due = *at <= now;
+                if due {
+                    let _ = socket.send_to(d, to);
+                }
+                !due
+            });
+            let Ok(n) = socket.recv(&mut buf) else {
+                continue;
+            };
+            let d = buf[..n].to_vec();
+            let since = now - *first.get_or_insert(now);
+            if since >= imp.outage.0 && since < imp.outage.0 + imp.outage.1 {
+                s.outage_dropped += 1;
+                continue;
+            }
+            let roll: f64 = rng.random();
+            if roll < imp.loss {
+                s.lost += 1;
+                continue;
+            }
+            s.forwarded += 1;
+            if roll < imp.loss + imp.duplicate {
+                s.duplicated += 1;
+                let _ = socket.send_to(&d, to);
+                let _ = socket.send_to(&d, to);
+            } else if roll < imp.loss + imp.duplicate + imp.reorder && held.is_none() {
+                s.reordered += 1;
+                held = Some(d);
+                continue;
+            } else if roll < imp.loss + imp.duplicate + imp.reorder + imp.delayed {
+                s.delayed += 1;
+                later.push((now + imp.delay, d));
+            } else {
+                let _ = socket.send_to(&d, to);
+            }
+            if let Some(h) = held.take() {
+                let _ = socket.send_to(&h, to);
+            }
+        }
+        s
+    })
+}
+
+/// The link as real ones are: 1 % loss, 2 % duplicated, 2 % reordered, 20 %
+/// delayed 5 ms, both ways, and a 200 ms outage. The bridge counts each
+/// kind, applies nothing out of order (a late datagram is dropped, never
+/// used), goes neutral within `[udp] timeout_periods` of the outage and
+/// resumes after it.
+#[test]
+fn link_faults_are_counted_never_applied_out_of_order_and_an_outage_goes_neutral() {
+    let _serial = serial();
+    let dir = TempDir::new("udp-link-faults");
+    let out = dir.join("run");
+    let imp = Impairment {
+        loss: 0.01,
+        duplicate: 0.02,
+        reorder: 0.02,
+        delayed: 0.2,
+        delay: std::time::Duration::from_millis(5),
+        outage: (
+            std::time::Duration::from_secs(3),
+            std::time::Duration::from_millis(200),
+        ),
+    };
+    let halt = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // machine-sim → 7331 → bridge at 7330; bridge → 7333 → machine-sim at 7332.
+    let sensors = relay("127.0.0.1:7331", "127.0.0.1:7330", imp, 1, halt.clone());
+    let commands = relay("127.0.0.1:7333", "127.0.0.1:7332", imp, 2, halt.clone());
+    let sim = machine_sim("127.0.0.1:7332", "127.0.0.1:7331", "120");
+    let o = udp_launch("127.0.0.1:7330", "127.0.0.1:7333")
+        .args(["--duration", "6", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    stop(sim);
+    halt.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (sensors, commands) = (sensors.join().unwrap(), commands.join().unwrap());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_eq!(r.shm_left, 0);
+    let io = io_counters(&r);
+    let msg = format!("bridge {io:?}\nsensor path {sensors:?}\ncommand path {commands:?}");
+    // Every duplicate the relay sent on the sensor path is counted (a
+    // duplicate of the datagram just accepted), none is applied twice.
+    assert!(get(&io, "udp_duplicate") >= 1, "{msg}");
+    assert!(get(&io, "udp_duplicate") <= sensors.duplicated, "{msg}");
+    // Reordered and delayed ones that arrive after a newer one are dropped.
+    assert!(get(&io, "udp_out_of_order") >= 1, "{msg}");
+    assert!(
+        get(&io, "udp_out_of_order") <= sensors.reordered + sensors.delayed,
+        "{msg}"
+    );
+    // Losses are seen as gaps in the numbering, the outage's too (a timeout
+    // does not forget where the numbering was).
+    let lost = get(&io, "udp_lost");
+    assert!(
+        lost >= sensors.lost / 2 + sensors.outage_dropped / 2,
+        "{msg}"
+    );
+    assert!(
+        lost <= sensors.lost + sensors.outage_dropped + sensors.delayed + sensors.reordered,
+        "{msg}"
+    );
+    assert!(sensors.outage_dropped >= 150, "{msg}");
+    // The outage: invalid frames, neutral commands, then valid again.
+    assert!(get(&io, "invalid_frames") >= 150, "{msg}");
+    let inputs = crate::common::recorded_inputs(&out);
+    let valid: Vec<(u64, bool)> = inputs
+        .frames
+        .iter()
+        .filter(|f| f.header.tick < flowbound_messages::WARMUP_TICK)
+        .map(|f| (f.header.tick, f.valid != 0))
+        .collect();
+    let (mut best, mut best_end, mut run) = (0usize, 0usize, 0usize);
+    for (i, (_, v)) in valid.iter().enumerate() {
+        run = if *v { 0 } else { run + 1 };
+        if run > best {
+            (best, best_end) = (run, i);
+        }
+    }
+    let timeout = 3; // `[udp] timeout_periods` of the default file
+    assert!(
+        best + timeout + 20 >= 200 && best <= 200 + 20,
+        "invalid for the outage less the timeout: {best} frames\n{msg}"
+    );
+    let (first_bad, last_bad) = (valid[best_end + 1 - best].0, valid[best_end].0);
+    let cmds = crate::common::valve_commands(&out);
+    assert!(
+        !cmds
+            .iter()
+            .any(|c| c.2 == 1 && (first_bad..=last_bad).contains(&c.0)),
+        "no valid command from the outage's frames"
+    );
+    assert!(
+        cmds.iter().any(|c| c.2 == 1 && c.0 > last_bad + 100),
+        "the loop resumed after the outage"
+    );
+    eprintln!("{msg}\noutage: {best} invalid frames, ticks {first_bad}..={last_bad}");
 }

@@ -418,6 +418,14 @@ pub struct WireCounters {
     pub out_of_range: u64,
     /// Dropped: [`DropReason::Stale`].
     pub stale: u64,
+    /// Of `stale`: the same sequence number again (a duplicated datagram).
+    pub duplicate: u64,
+    /// Of `stale`: older than the last accepted (reordered or delayed past
+    /// a newer one); never applied.
+    pub out_of_order: u64,
+    /// Sequence numbers skipped between accepted datagrams (lost, or
+    /// overtaken and then dropped as `out_of_order`).
+    pub gaps: u64,
 }
 
 impl WireCounters {
@@ -436,6 +444,12 @@ impl WireCounters {
     /// All datagrams seen: accepted plus dropped.
     pub fn seen(&self) -> u64 {
         self.accepted + self.dropped()
+    }
+
+    /// Datagrams that never arrived: the gaps not filled by a late,
+    /// out-of-order arrival.
+    pub fn lost(&self) -> u64 {
+        self.gaps.saturating_sub(self.out_of_order)
     }
 
     /// The drop counter of one reason.
@@ -474,18 +488,48 @@ pub fn seq_newer(seq: u32, last: u32) -> bool {
     (seq.wrapping_sub(last) as i32) > 0
 }
 
+/// After a link timeout, a datagram more than this many numbers behind the
+/// last accepted one is a restarted peer counting again (taken, and the
+/// numbering follows it); one within it is a straggler of the old stream
+/// (dropped as out of order: never applied after newer data).
+pub const RESTART_WINDOW: u32 = 64;
+
 /// The sequence-number filter both receivers share.
 #[derive(Debug, Clone, Copy, Default)]
 struct SeqFilter {
     last: Option<u32>,
+    /// A link timeout happened since `last`: a restarted peer may be taken.
+    resync: bool,
 }
 
 impl SeqFilter {
-    fn check(&self, seq: u32) -> Result<(), DropReason> {
+    /// A datagram numbered `seq` is newer than the last accepted one; a
+    /// stale one is counted as a duplicate or out of order.
+    fn check(&self, seq: u32, counters: &mut WireCounters) -> Result<(), DropReason> {
         match self.last {
-            Some(last) if !seq_newer(seq, last) => Err(DropReason::Stale),
+            Some(last) if self.resync && last.wrapping_sub(seq) > RESTART_WINDOW => Ok(()),
+            Some(last) if !seq_newer(seq, last) => {
+                let c = if seq == last {
+                    &mut counters.duplicate
+                } else {
+                    &mut counters.out_of_order
+                };
+                *c = c.wrapping_add(1);
+                Err(DropReason::Stale)
+            }
             _ => Ok(()),
         }
+    }
+
+    /// Takes `seq` as the last accepted, counting the numbers it skipped
+    /// (none across a peer's restart).
+    fn accepted(&mut self, seq: u32, counters: &mut WireCounters) {
+        if let Some(last) = self.last.filter(|&l| seq_newer(seq, l)) {
+            let skipped = seq.wrapping_sub(last).wrapping_sub(1);
+            counters.gaps = counters.gaps.wrapping_add(u64::from(skipped));
+        }
+        self.last = Some(seq);
+        self.resync = false;
     }
 }
 
@@ -528,21 +572,21 @@ impl SensorReceiver {
             if !(counts_ok && pressures_ok) {
                 return Err(DropReason::OutOfRange);
             }
-            self.seq.check(d.seq)?;
+            self.seq.check(d.seq, &mut self.counters)?;
             Ok(d)
         });
         if let Ok(d) = &result {
-            self.seq.last = Some(d.seq);
+            self.seq.accepted(d.seq, &mut self.counters);
         }
         self.counters.count(&result);
         result
     }
 
-    /// Forgets the last sequence number: the next valid datagram is accepted
-    /// whatever its number (after a link timeout, so a restarted peer whose
-    /// numbers start again is picked up).
+    /// After a link timeout: a restarted peer, whose numbers start again
+    /// (more than [`RESTART_WINDOW`] behind the last accepted), is picked
+    /// up; a late datagram of the old stream is still dropped.
     pub fn reset_sequence(&mut self) {
-        self.seq.last = None;
+        self.seq.resync = true;
     }
 
     /// The sequence number of the last accepted datagram.
@@ -574,19 +618,19 @@ impl CommandReceiver {
     /// the last accepted one. Every call is counted once.
     pub fn accept(&mut self, bytes: &[u8]) -> Result<CommandDatagram, DropReason> {
         let result = CommandDatagram::decode(bytes).and_then(|d| {
-            self.seq.check(d.seq)?;
+            self.seq.check(d.seq, &mut self.counters)?;
             Ok(d)
         });
         if let Ok(d) = &result {
-            self.seq.last = Some(d.seq);
+            self.seq.accepted(d.seq, &mut self.counters);
         }
         self.counters.count(&result);
         result
     }
 
-    /// Forgets the last sequence number (see [`SensorReceiver::reset_sequence`]).
+    /// After a link timeout (see [`SensorReceiver::reset_sequence`]).
     pub fn reset_sequence(&mut self) {
-        self.seq.last = None;
+        self.seq.resync = true;
     }
 
     /// The sequence number of the last accepted datagram.
@@ -968,6 +1012,13 @@ mod tests {
         assert_eq!(k.stale, 2);
         assert_eq!(k.seen(), 6);
         assert_eq!(k.drops(DropReason::Stale), 2);
+        // 1 came twice, 3 overtook 2, which then came late: nothing lost.
+        assert_eq!(
+            (k.duplicate, k.out_of_order, k.gaps, k.lost()),
+            (1, 1, 1, 0)
+        );
+        assert!(rx.accept(&sensor_bytes(&sample_sensor(7))).is_ok());
+        assert_eq!((rx.counters().gaps, rx.counters().lost()), (4, 3));
     }
 
     #[test]
@@ -996,11 +1047,22 @@ mod tests {
             rx.accept(&command_bytes(&sample_command(0))),
             Err(DropReason::Stale)
         );
+        let mut rx = CommandReceiver::new();
+        for seq in 1..=1000 {
+            assert!(rx.accept(&command_bytes(&sample_command(seq))).is_ok());
+        }
         rx.reset_sequence();
-        assert_eq!(rx.last_seq(), None);
-        assert!(rx.accept(&command_bytes(&sample_command(0))).is_ok());
-        assert_eq!(rx.counters().accepted, 7);
-        assert_eq!(rx.counters().stale, 2);
+        // After the timeout a straggler of the old stream is still dropped…
+        assert_eq!(
+            rx.accept(&command_bytes(&sample_command(990))),
+            Err(DropReason::Stale)
+        );
+        // …and a peer counting from 1 again is taken, without a gap.
+        assert!(rx.accept(&command_bytes(&sample_command(1))).is_ok());
+        assert_eq!(rx.last_seq(), Some(1));
+        assert!(rx.accept(&command_bytes(&sample_command(2))).is_ok());
+        let k = rx.counters();
+        assert_eq!((k.accepted, k.out_of_order, k.gaps), (1002, 1, 0));
     }
 
     /// The tables in the documentation agree with the code: rows are
