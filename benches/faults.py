@@ -93,6 +93,14 @@ def counters(report, stage, key):
     return dict((report or {}).get("stages", {}).get(stage, {}).get(key, []))
 
 
+def ran_through(report, rc):
+    """What a run under load did, from its report."""
+    if not report:
+        return f"no report, exit {rc}"
+    return (f"ran its {report.get('cycles', 0)} cycles to the end, exit {rc}, "
+            f"{report.get('skipped_periods', 0)} periods skipped")
+
+
 def case_cpu_hog(seconds):
     hogs = [subprocess.Popen(["sh", "-c", "exec yes > /dev/null"]) for _ in range(2)]
     try:
@@ -100,7 +108,7 @@ def case_cpu_hog(seconds):
     finally:
         for h in hogs:
             h.kill()
-    return rc, r, run, "2 × `yes` at normal priority", "SCHED_FIFO stages keep the CPU", "–", "none"
+    return rc, r, run, "2 × `yes` at normal priority", ran_through(r, rc), "–", "none"
 
 
 def case_io_hog(seconds):
@@ -118,7 +126,7 @@ def case_io_hog(seconds):
         if "dd" in holder:
             holder["dd"].kill()
     dropped = sum((r or {}).get("recorder_dropped", {}).values())
-    return rc, r, run, "`dd` 64 MB blocks + fsync into the run folder", "the recorder's own threads absorb it", "–", f"{dropped} records dropped"
+    return rc, r, run, "`dd` 64 MB blocks + fsync into the run folder", ran_through(r, rc), "–", f"{dropped} records dropped by the recorder"
 
 
 def case_kill_ik(seconds):
@@ -189,6 +197,15 @@ def main():
         print(" | ".join(map(str, row)), flush=True)
         rows.append(row)
     uname = os.uname()
+    # What a person wrote below the table (from `## Reading` on) is kept.
+    kept = ""
+    try:
+        with open(a.out) as f:
+            old = f.read()
+        if "\n## Reading" in old:
+            kept = old[old.index("\n## Reading"):]
+    except OSError:
+        pass
     with open(a.out, "w") as f:
         f.write("# The fault campaign\n\n")
         f.write(f"`python3 benches/faults.py --seconds {s:g}` on {uname.nodename} ({os.cpu_count()} CPUs, "
@@ -201,6 +218,7 @@ def main():
         f.write("| --- | --- | --- | --- | --- | --- | --- |\n")
         for row in rows:
             f.write("| " + " | ".join(map(str, row)) + " |\n")
+        f.write(kept)
     print(f"wrote {a.out}")
 
 

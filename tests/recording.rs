@@ -394,3 +394,76 @@ fn a_full_disk_stops_the_recording_not_the_loop_and_the_report_is_written() {
         "valves neutral at the stop"
     );
 }
+
+/// The launcher's open file descriptors and threads.
+fn fds_and_threads(pid: u32) -> (usize, usize) {
+    let count = |d: &str| {
+        std::fs::read_dir(format!("/proc/{pid}/{d}"))
+            .unwrap()
+            .count()
+    };
+    (count("fd"), count("task"))
+}
+
+/// 50 Foxglove viewers connecting, subscribing, reading and leaving one
+/// after another during a run: the launcher ends with the file
+/// descriptors and threads it had before them, and the run is unharmed
+/// (its recording says what the host did: `resim` equal).
+#[test]
+fn viewers_that_come_and_go_leave_nothing_behind() {
+    let _paired = crate::common::paired();
+    let dir = TempDir::new("rec-viewers");
+    let out = dir.join("run");
+    let mut child = launch_cmd(
+        &out,
+        &[
+            "--live",
+            "127.0.0.1:0",
+            "--deployment",
+            "lockstep",
+            "--duration",
+            "8",
+        ],
+    )
+    .stderr(Stdio::piped())
+    .stdout(Stdio::null())
+    .spawn()
+    .unwrap();
+    let (addr, _lines) = announced_address(&mut child);
+    crate::common::wait_until_recorded(&out, 200);
+    // A first viewer, come and gone, so the server's own lazy set-up is
+    // in the baseline.
+    let (mut first, channels) = viewer(addr);
+    subscribe(&mut first, &channels, &["/boom"]);
+    receive(&mut first, |_, _| true);
+    drop(first);
+    std::thread::sleep(Duration::from_millis(200));
+    let before = fds_and_threads(child.id());
+    for _ in 0..50 {
+        let (mut v, channels) = viewer(addr);
+        subscribe(&mut v, &channels, &["/boom", "/flow_diagnostics"]);
+        let mut got = 0;
+        receive(&mut v, |_, _| {
+            got += 1;
+            got >= 3
+        });
+        let _ = v.close(None);
+        let _ = v.flush();
+    }
+    // The server notices each close within its next write or read.
+    let after = crate::common::wait_for(5.0, || {
+        let now = fds_and_threads(child.id());
+        (now == before).then_some(now)
+    });
+    let now = fds_and_threads(child.id());
+    assert_eq!(
+        after,
+        Some(before),
+        "fds and threads back to {before:?}, now {now:?}"
+    );
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success());
+    let r = report(&out);
+    assert_eq!(r.shm_left, 0);
+    crate::common::assert_resim_equal(&out);
+}
