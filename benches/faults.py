@@ -145,16 +145,21 @@ def case_kill_ik(seconds):
 
 
 def case_fault(seconds, spec, what, joint_key):
-    tick = int(spec.split("@")[1].split("..")[0])
+    ticks = spec.split("@")[1].split("..")
+    tick, until = int(ticks[0]), int(ticks[-1])
     rc, r, run, _ = launch(seconds, ["--fault", spec])
     latency = first_neutral_after(run, tick)
+    cmds = valve_commands(run)
+    neutral = "valves neutral" if latency is not None else "valves never neutral"
+    resumed = any(valid and t > until + 100 for t, valid in cmds)
+    then = "valid commands again after it" if resumed else "no valid command after it"
     if spec.startswith("sensing"):
         c = counters(r, "sensing", "stage_counters")
         n = sum(v for k, v in c.items() if v)
-        did = f"{n} frames implausible ({', '.join(k for k, v in c.items() if v)}), valves neutral for them, resumed"
+        did = f"{n} frames implausible ({', '.join(k for k, v in c.items() if v)}); {neutral}; {then}"
     else:
         rej = (r or {}).get("stages", {}).get("flow", {}).get("rejected_inputs", "?")
-        did = f"flow rejected {rej}, valves neutral, resumed"
+        did = f"flow rejected {rej}; {neutral}; {then}"
     return rc, r, run, what, did, latency, "none"
 
 
@@ -165,7 +170,9 @@ def case_disk_full(seconds):
     try:
         rc, r, run, _ = launch(seconds, out=mnt)
         stopped = (r or {}).get("recording_stopped") or {}
-        did = f"recording stopped after {stopped.get('after_s', float('nan')):.1f} s, loop went on, report + histograms written, exit {rc}"
+        hlogs = len([f for f in os.listdir(run) if f.endswith(".hlog")]) if os.path.isdir(run) else 0
+        did = (f"recording stopped after {stopped.get('after_s', float('nan')):.1f} s ({stopped.get('reason', '?')}); "
+               f"{(r or {}).get('cycles', 0)} cycles run; report.json and {hlogs} .hlog written; exit {rc}")
         lost = f"recording after {stopped.get('bytes', 0) / 1e6:.1f} MB"
         return rc, r, run, "`--out` on a 5 MB tmpfs", did, "–", lost
     finally:
