@@ -451,14 +451,14 @@ fn viewers_that_come_and_go_leave_nothing_behind() {
         let _ = v.flush();
     }
     // The server notices each close within its next write or read.
-    let after = crate::common::wait_for(5.0, || {
+    // A runtime may also retire idle threads: no more than before.
+    let back = crate::common::wait_for(5.0, || {
         let now = fds_and_threads(child.id());
-        (now == before).then_some(now)
+        (now.0 <= before.0 && now.1 <= before.1).then_some(now)
     });
     let now = fds_and_threads(child.id());
-    assert_eq!(
-        after,
-        Some(before),
+    assert!(
+        back.is_some(),
         "fds and threads back to {before:?}, now {now:?}"
     );
     let o = child.wait_with_output().unwrap();

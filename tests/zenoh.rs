@@ -490,3 +490,45 @@ fn bad_zenoh_settings_exit_2_naming_the_flag_or_key() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// A Zenoh peer reconnecting 50 times during a run (an operator station on
+/// a flaky network): the bridge ends with the file descriptors and threads
+/// it had before, and the run completes unharmed.
+#[test]
+fn a_peer_reconnecting_50_times_leaves_the_bridge_as_it_was() {
+    let _paired = crate::common::paired();
+    let run = Run::start("zenoh-reconnect", &["--deployment", "lockstep"]);
+    let first = run.client();
+    first.close();
+    let out = run.out();
+    let pids = find_processes(&["stage zenoh-bridge", out.to_str().unwrap()]);
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    let count = |d: &str| {
+        std::fs::read_dir(format!("/proc/{}/{d}", pids[0]))
+            .map(|r| r.count())
+            .unwrap_or(0)
+    };
+    // Settled after the first client's visit.
+    std::thread::sleep(Duration::from_millis(500));
+    let before = (count("fd"), count("task"));
+    for _ in 0..50 {
+        run.client().close();
+    }
+    // A runtime may also retire idle threads: no more than before.
+    let back = wait_for(10.0, || {
+        let now = (count("fd"), count("task"));
+        (now.0 <= before.0 && now.1 <= before.1).then_some(now)
+    });
+    let now = (count("fd"), count("task"));
+    assert!(
+        back.is_some(),
+        "fds and threads back to {before:?}, now {now:?}"
+    );
+    let (r, _dir) = run.finish();
+    assert!(r.completed, "the loop completed its path");
+    assert!(
+        r.zenoh_bridge_failure.is_none(),
+        "{:?}",
+        r.zenoh_bridge_failure
+    );
+}
