@@ -492,10 +492,10 @@ fn bad_zenoh_settings_exit_2_naming_the_flag_or_key() {
 }
 
 /// A Zenoh peer reconnecting 50 times during a run (an operator station on
-/// a flaky network): the bridge ends with the file descriptors and threads
-/// it had before, and the run completes unharmed.
+/// a flaky network): the bridge's file descriptors and threads do not grow
+/// with the visits, and the run completes unharmed.
 #[test]
-fn a_peer_reconnecting_50_times_leaves_the_bridge_as_it_was() {
+fn a_peer_reconnecting_50_times_does_not_grow_the_bridge() {
     let _paired = crate::common::paired();
     let run = Run::start("zenoh-reconnect", &["--deployment", "lockstep"]);
     let first = run.client();
@@ -508,21 +508,26 @@ fn a_peer_reconnecting_50_times_leaves_the_bridge_as_it_was() {
             .map(|r| r.count())
             .unwrap_or(0)
     };
-    // Settled after the first client's visit.
-    std::thread::sleep(Duration::from_millis(500));
+    // The baseline after ten visits (what Zenoh keeps for a while after a
+    // peer leaves is in it); then fifty more: a leak per connection would
+    // show fifty times over, a lingering transport or two would not.
+    for _ in 0..10 {
+        run.client().close();
+    }
     let before = (count("fd"), count("task"));
+    assert!(before.0 > 0, "the bridge runs");
     for _ in 0..50 {
         run.client().close();
     }
-    // A runtime may also retire idle threads: no more than before.
-    let back = wait_for(10.0, || {
+    let settled = wait_for(10.0, || {
         let now = (count("fd"), count("task"));
-        (now.0 <= before.0 && now.1 <= before.1).then_some(now)
+        (now.0 <= before.0 + 2 && now.1 <= before.1 + 2).then_some(now)
     });
     let now = (count("fd"), count("task"));
+    assert!(now.0 > 0, "the bridge still runs: the check saw it");
     assert!(
-        back.is_some(),
-        "fds and threads back to {before:?}, now {now:?}"
+        settled.is_some(),
+        "fds and threads after 50 more visits {now:?}, after 10 {before:?}"
     );
     let (r, _dir) = run.finish();
     assert!(r.completed, "the loop completed its path");
