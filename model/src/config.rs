@@ -590,6 +590,19 @@ fn err(file: &str, key: impl Into<String>, problem: impl Into<String>) -> Config
     ConfigError::new(file, key, problem)
 }
 
+/// `text` with its section `name` changed by `edit` (comments are not
+/// kept); `text` itself if it does not parse or has no such section.
+fn edit_section(text: &str, name: &str, edit: impl FnOnce(&mut toml::Table)) -> String {
+    let Ok(mut table) = text.parse::<toml::Table>() else {
+        return text.to_string();
+    };
+    match table.get_mut(name) {
+        Some(toml::Value::Table(t)) => edit(t),
+        _ => return text.to_string(),
+    }
+    toml::to_string(&table).unwrap_or_else(|_| text.to_string())
+}
+
 /// `name` as given, if absolute; else beside the configuration file `file`
 /// (for the embedded default, the working directory).
 fn resolve_beside(file: &str, name: &str) -> std::path::PathBuf {
@@ -1038,16 +1051,12 @@ impl Config {
         if self.trajectory.file.is_none() {
             return text.to_string();
         }
-        let Ok(mut table) = text.parse::<toml::Table>() else {
-            return text.to_string();
-        };
-        if let Some(toml::Value::Table(t)) = table.get_mut("trajectory") {
+        edit_section(text, "trajectory", |t| {
             t.remove("file");
             let rows =
                 toml::Value::try_from(&self.trajectory.waypoints).expect("waypoints serialize");
             t.insert("waypoints".into(), rows);
-        }
-        toml::to_string(&table).unwrap_or_else(|_| text.to_string())
+        })
     }
 
     /// `text` (this configuration's) with `[plant] kind` set to `kind`: what
@@ -1060,13 +1069,9 @@ impl Config {
         if self.plant.kind == kind {
             return text.to_string();
         }
-        let Ok(mut table) = text.parse::<toml::Table>() else {
-            return text.to_string();
-        };
-        if let Some(toml::Value::Table(p)) = table.get_mut("plant") {
+        edit_section(text, "plant", |p| {
             p.insert("kind".into(), toml::Value::String(kind.name().into()));
-        }
-        toml::to_string(&table).unwrap_or_else(|_| text.to_string())
+        })
     }
 
     /// Checks `[trajectory]`: the keys of its kind, and only those.
