@@ -393,7 +393,8 @@ fn load_config(path: Option<&Path>) -> Result<(FileConfig, String), ConfigError>
         let problem = format!("unreachable: {u}");
         let t = &config.trajectory;
         return Err(match t.kind {
-            flowbound_model::config::TrajectoryKind::Waypoints => {
+            flowbound_model::config::TrajectoryKind::Waypoints
+            | flowbound_model::config::TrajectoryKind::Joints => {
                 t.waypoint_error(doc.file(), u.index, problem)
             }
             flowbound_model::config::TrajectoryKind::Polygon => ConfigError::new(

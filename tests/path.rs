@@ -4,6 +4,8 @@
 //! row or an unreachable point gives.
 
 use crate::common::{TempDir, assert_resim_equal, launch, paired, report, run, trace};
+use flowbound::trace::TraceRow;
+use flowbound_rundir::LaunchReport;
 
 /// The default configuration with its `[trajectory]` section replaced by `section`.
 fn with_trajectory(section: &str) -> String {
@@ -25,20 +27,77 @@ fn doc_block(lang: &str, n: usize) -> String {
     doc[start..start + len].to_string()
 }
 
-/// (s at arrival, position, dwell) of each waypoint of the documented CSV.
-fn documented_waypoints() -> Vec<(f64, [f64; 3], f64)> {
+/// (s at arrival, the coordinates, dwell) of each row of the documented
+/// CSV number `n` (its columns: `duration_s`, the coordinates, `dwell_s`).
+fn documented_rows(n: usize) -> Vec<(f64, Vec<f64>, f64)> {
     let mut s = 0.0;
-    doc_block("text", 0)
+    doc_block("text", n)
         .lines()
         .skip(1)
         .map(|l| {
             let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            let dwell = v[v.len() - 1];
             s += v[0];
             let arrival = s;
-            s += v[4];
-            (arrival, [v[1], v[2], v[3]], v[4])
+            s += dwell;
+            (arrival, v[1..v.len() - 1].to_vec(), dwell)
         })
         .collect()
+}
+
+/// (s at arrival, position, dwell) of each waypoint of the documented CSV.
+fn documented_waypoints() -> Vec<(f64, [f64; 3], f64)> {
+    documented_rows(0)
+        .into_iter()
+        .map(|(arrival, at, dwell)| (arrival, [at[0], at[1], at[2]], dwell))
+        .collect()
+}
+
+/// Launches (lockstep) the default configuration with the `[trajectory]`
+/// of docs/path.md's TOML block `toml`, reading the CSV block `csv` from
+/// `csv_name` beside it; checks that it completed, that the run folder's
+/// configuration has the rows inline, and that it replays equal once the
+/// CSV is gone. The run's report and trace.
+fn launch_from_csv(csv_name: &str, csv: usize, toml: usize) -> (LaunchReport, Vec<TraceRow>) {
+    let dir = TempDir::new("csv-path");
+    std::fs::write(dir.join(csv_name), doc_block("text", csv)).unwrap();
+    let config = dir.join("path.toml");
+    std::fs::write(&config, with_trajectory(&doc_block("toml", toml))).unwrap();
+    let out = dir.join("run");
+    let o = launch(
+        &out,
+        &[
+            "--deployment",
+            "lockstep",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert!(r.completed);
+    // The run folder's configuration is self-contained: the rows inline.
+    let copied = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(copied.contains("[[trajectory.waypoints]]") && !copied.contains(csv_name));
+    std::fs::remove_file(dir.join(csv_name)).unwrap();
+    assert_resim_equal(&out);
+    let rows = trace(&out);
+    for row in &rows {
+        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
+    }
+    (r, rows)
+}
+
+/// `check-config` on docs/path.md's TOML block `toml` with `csv` as its
+/// file `csv_name`: exit 2, and stderr.
+fn check_with_csv(csv_name: &str, csv: &str, toml: usize) -> String {
+    let dir = TempDir::new("bad-csv");
+    std::fs::write(dir.join(csv_name), csv).unwrap();
+    let config = dir.join("path.toml");
+    std::fs::write(&config, with_trajectory(&doc_block("toml", toml))).unwrap();
+    let o = run(&["check-config", config.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{csv}");
+    String::from_utf8_lossy(&o.stderr).to_string()
 }
 
 #[test]
@@ -100,43 +159,13 @@ fn the_documented_waypoints_are_passed_at_speed_or_dwelt_at() {
 #[test]
 fn waypoints_from_a_csv_beside_the_config_launch_and_replay_without_it() {
     let _paired = paired();
-    let dir = TempDir::new("csv-path");
-    std::fs::write(dir.join("dig.csv"), doc_block("text", 0)).unwrap();
-    let config = dir.join("dig.toml");
-    std::fs::write(&config, with_trajectory(&doc_block("toml", 1))).unwrap();
-    let out = dir.join("run");
-    let o = launch(
-        &out,
-        &[
-            "--deployment",
-            "lockstep",
-            "--config",
-            config.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r = report(&out);
-    assert!(r.completed);
-    // The run folder's configuration is self-contained: the waypoints inline.
-    let copied = std::fs::read_to_string(out.join("config.toml")).unwrap();
-    assert!(copied.contains("[[trajectory.waypoints]]") && !copied.contains("dig.csv"));
-    std::fs::remove_file(dir.join("dig.csv")).unwrap();
-    assert_resim_equal(&out);
-    for row in trace(&out) {
-        assert!(row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9));
-    }
+    launch_from_csv("dig.csv", 0, 1);
 }
 
 /// `check-config` on the documented CSV path with `csv` as the file: exit 2,
 /// and stderr.
 fn check_csv(csv: &str) -> String {
-    let dir = TempDir::new("bad-csv");
-    std::fs::write(dir.join("dig.csv"), csv).unwrap();
-    let config = dir.join("dig.toml");
-    std::fs::write(&config, with_trajectory(&doc_block("toml", 1))).unwrap();
-    let o = run(&["check-config", config.to_str().unwrap()]);
-    assert_eq!(o.status.code(), Some(2), "{csv}");
-    String::from_utf8_lossy(&o.stderr).to_string()
+    check_with_csv("dig.csv", csv, 1)
 }
 
 #[test]
@@ -219,5 +248,92 @@ fn each_kind_takes_its_own_keys_only() {
         1,
     ));
     assert_eq!(code, Some(2));
+    assert!(err.contains("the last waypoint must be the first"), "{err}");
+}
+
+#[test]
+fn a_taught_joint_path_launches_each_joint_through_its_poses_and_replays_without_its_csv() {
+    let _paired = paired();
+    let (r, rows) = launch_from_csv("taught.csv", 1, 2);
+    for (stage, s) in &r.stages {
+        assert_eq!(s.steady_state_allocations, 0, "{stage}");
+    }
+    // The reference is slowed, not cut: the run reaches the end.
+    let poses = documented_rows(1);
+    let end = poses[poses.len() - 1].0;
+    assert!(rows.last().unwrap().s >= end - 2e-3);
+    // Every joint reaches every pose (to a tenth of a degree: the encoders'
+    // counts and the loop's lag), and holds it through a dwell.
+    let near = |s: f64| {
+        rows.iter()
+            .min_by(|a, b| (a.s - s).abs().total_cmp(&(b.s - s).abs()))
+            .unwrap()
+    };
+    for (i, (arrival, pose, dwell)) in poses.into_iter().enumerate() {
+        for s in [arrival, arrival + dwell] {
+            let q = near(s).q;
+            for j in 0..4 {
+                assert!(
+                    (q[j] - pose[j].to_radians()).abs() < 0.1f64.to_radians(),
+                    "pose {i}, joint {j} at s = {s}: {:?}",
+                    q
+                );
+            }
+        }
+    }
+}
+
+/// `check-config` on the documented taught loop with `csv` as its file:
+/// exit 2, and stderr.
+fn check_taught(csv: &str) -> String {
+    check_with_csv("taught.csv", csv, 2)
+}
+
+#[test]
+fn a_bad_pose_exits_2_naming_the_file_row_and_joint() {
+    let good = doc_block("text", 1);
+    // The documented error: lift 40° is past its 37° limit.
+    let err = check_taught(&good.replacen("2.5,45.0,0.0,", "2.5,45.0,40.0,", 1));
+    assert!(
+        err.contains(
+            "taught.csv:4: key `row 3`: lift_deg: 40° is outside the lift joint's range [-35, 37]°"
+        ),
+        "{err}"
+    );
+    // A tool-space column in a joint path.
+    let err = check_taught(&good.replacen("slew_deg", "x_m", 1));
+    assert!(
+        err.contains("taught.csv:1") && err.contains("`x_m`: unknown column"),
+        "{err}"
+    );
+    // A joint's column missing.
+    let without_tilt: Vec<String> = good
+        .lines()
+        .map(|l| {
+            let mut cells: Vec<&str> = l.split(',').collect();
+            cells.remove(4);
+            cells.join(",")
+        })
+        .collect();
+    let err = check_taught(&without_tilt.join("\n"));
+    assert!(
+        err.contains("taught.csv:1") && err.contains("`tilt_deg`") && err.contains("missing"),
+        "{err}"
+    );
+    // Each pose within range, but the lift passes its limit at speed on the
+    // way through 37° (its neighbours are lower): found between the poses.
+    let err = check_taught(&good.replacen(
+        "3.0,10.0,20.0,-60.0,-40.0,0",
+        "0.5,10.0,37.0,-60.0,-40.0,0",
+        1,
+    ));
+    assert!(
+        err.contains("taught.csv:6") && err.contains("the lift joint reaches 37.0"),
+        "{err}"
+    );
+    // Closed: the last pose must be the first.
+    let mut open: Vec<&str> = good.lines().collect();
+    open.pop();
+    let err = check_taught(&open.join("\n"));
     assert!(err.contains("the last waypoint must be the first"), "{err}");
 }

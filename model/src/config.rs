@@ -18,7 +18,9 @@ use crate::JOINTS;
 use crate::hydraulics::{Actuator, Cylinder, Motor};
 use crate::kinematics::Geometry;
 use crate::schedule::PumpSchedule;
-use crate::trajectory::{Path as TrajectoryPath, SquarePath, Waypoint, WaypointPath};
+use crate::trajectory::{
+    JointPath, Path as TrajectoryPath, PoseWaypoint, SquarePath, Waypoint, WaypointPath,
+};
 use crate::units::{bar_to_pa, cm3_to_m3, deg_to_rad, lpm_to_m3s, mm_to_m};
 
 /// The default configuration: the RamBooms X88-series boom, embedded so that
@@ -54,7 +56,7 @@ pub struct Config {
     pub sensors: SensorsConfig,
     /// Simulated plant parameters (ignored by real I/O).
     pub plant: PlantConfig,
-    /// The square path.
+    /// The path: a polygon, waypoints or taught joint poses.
     pub trajectory: TrajectoryConfig,
     /// How `s_dot` is chosen (optional; default: the paper's pointwise rule).
     #[serde(default)]
@@ -390,13 +392,16 @@ pub enum TrajectoryKind {
     Polygon,
     /// Waypoints, inline (`[[trajectory.waypoints]]`) or from a CSV `file`.
     Waypoints,
+    /// A taught sequence of joint poses: rows like waypoints with one
+    /// `<joint>_deg` column per joint instead of `x_m, y_m, z_m`.
+    Joints,
 }
 
-/// `[trajectory]`: the path, a polygon or waypoints.
+/// `[trajectory]`: the path, a polygon, waypoints or taught joint poses.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryConfig {
-    /// `polygon` (default) or `waypoints`.
+    /// `polygon` (default), `waypoints` or `joints`.
     #[serde(default)]
     pub kind: TrajectoryKind,
     /// Polygon: the corners `[x, y, z]`, m, in the base frame (y away from
@@ -407,14 +412,15 @@ pub struct TrajectoryConfig {
     pub segment_time_s: Option<f64>,
     /// Polygon: rest after each segment, s.
     pub rest_time_s: Option<f64>,
-    /// Waypoints: the tool returns to its start (the last waypoint repeats
-    /// the first).
+    /// Waypoints, joints: the path returns to its start (the last row
+    /// repeats the first).
     #[serde(default)]
     pub closed: bool,
-    /// Waypoints: a CSV file (absolute, or relative to the configuration
-    /// file) with the header `duration_s,x_m,y_m,z_m,dwell_s`.
+    /// Waypoints, joints: a CSV file (absolute, or relative to the
+    /// configuration file) with the header `duration_s,x_m,y_m,z_m,dwell_s`
+    /// (for joints, `duration_s,<joint>_deg…,dwell_s`).
     pub file: Option<String>,
-    /// Waypoints, inline (`[[trajectory.waypoints]]`), or as read from `file`.
+    /// The rows, inline (`[[trajectory.waypoints]]`), or as read from `file`.
     #[serde(default)]
     pub waypoints: Vec<WaypointConfig>,
     /// Where each waypoint was read from, for errors: the CSV file and line
@@ -423,37 +429,66 @@ pub struct TrajectoryConfig {
     pub waypoint_lines: Vec<SourceLine>,
 }
 
-/// One waypoint: reached `duration_s` after the previous one (after its
-/// dwell), at `x_m, y_m, z_m`, held `dwell_s` (0: passed at speed).
-#[derive(Debug, Clone, Copy, Deserialize, serde::Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
+/// One row of a waypoint or joint path: reached `duration_s` after the
+/// previous one (after its dwell), at its coordinates, held `dwell_s` (0:
+/// passed at speed).
+#[derive(Debug, Clone, Deserialize, serde::Serialize, PartialEq)]
 pub struct WaypointConfig {
-    /// Travel time from the previous waypoint at `s_dot = 1`, s; 0 for the first.
+    /// Travel time from the previous row at `s_dot = 1`, s; 0 for the first.
     pub duration_s: f64,
-    /// Base-frame x, m.
-    pub x_m: f64,
-    /// Base-frame y (away from the base), m.
-    pub y_m: f64,
-    /// Base-frame z (up), m.
-    pub z_m: f64,
     /// Stop here this long, s; 0 passes through with continuous velocity.
     #[serde(default)]
     pub dwell_s: f64,
+    /// The coordinates by column name: `x_m`, `y_m`, `z_m` for
+    /// `kind = "waypoints"`, `<joint>_deg` for `kind = "joints"`
+    /// ([`TrajectoryKind::coordinates`]); checked by the configuration.
+    #[serde(flatten)]
+    pub coordinates: std::collections::BTreeMap<String, f64>,
+}
+
+impl WaypointConfig {
+    /// The value of column `name` (NaN when the row lacks it; the
+    /// configuration's check rejects such a row first).
+    pub fn get(&self, name: &str) -> f64 {
+        self.coordinates.get(name).copied().unwrap_or(f64::NAN)
+    }
 }
 
 /// Where a value was read: a file and a 1-based line.
 pub type SourceLine = (String, usize);
 
-/// The CSV columns of a waypoint file, in their usual order.
-pub const WAYPOINT_COLUMNS: [&str; 5] = ["duration_s", "x_m", "y_m", "z_m", "dwell_s"];
+/// The coordinate columns of a waypoint file.
+pub const WAYPOINT_COLUMNS: [&str; 3] = ["x_m", "y_m", "z_m"];
 
-/// Reads a waypoint CSV (`file` names it in errors): a header naming the
-/// columns of [`WAYPOINT_COLUMNS`] (any order; `dwell_s` may be left out),
-/// then one waypoint per line. A bad row is an error naming the file, the
-/// line and the column.
+impl TrajectoryKind {
+    /// The coordinate columns of a row of this kind: `x_m, y_m, z_m`, or
+    /// one `<joint>_deg` per joint in kinematic order; none for a polygon.
+    pub fn coordinates(self) -> Vec<String> {
+        match self {
+            TrajectoryKind::Polygon => Vec::new(),
+            TrajectoryKind::Waypoints => WAYPOINT_COLUMNS.iter().map(|c| c.to_string()).collect(),
+            TrajectoryKind::Joints => JOINT_NAMES.iter().map(|j| format!("{j}_deg")).collect(),
+        }
+    }
+
+    /// The name as written in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            TrajectoryKind::Polygon => "polygon",
+            TrajectoryKind::Waypoints => "waypoints",
+            TrajectoryKind::Joints => "joints",
+        }
+    }
+}
+
+/// Reads a waypoint or pose CSV (`file` names it in errors): a header
+/// naming `duration_s`, the `coordinates` columns and optionally
+/// `dwell_s` (any order), then one row per line. A bad row is an error
+/// naming the file, the line and the column.
 pub fn parse_waypoints_csv(
     text: &str,
     file: &str,
+    coordinates: &[String],
 ) -> Result<(Vec<WaypointConfig>, Vec<SourceLine>), ConfigError> {
     let at = |line: usize, key: &str, problem: String| ConfigError {
         file: file.to_string(),
@@ -461,6 +496,10 @@ pub fn parse_waypoints_csv(
         line: Some(line),
         problem,
     };
+    let mut required: Vec<&str> = vec!["duration_s"];
+    required.extend(coordinates.iter().map(String::as_str));
+    let mut known = required.clone();
+    known.push("dwell_s");
     let mut lines = text
         .lines()
         .enumerate()
@@ -470,26 +509,23 @@ pub fn parse_waypoints_csv(
         return Err(at(
             1,
             "",
-            "empty file: expected a header `duration_s,x_m,y_m,z_m,dwell_s`".into(),
+            format!("empty file: expected a header `{}`", known.join(",")),
         ));
     };
     let names: Vec<&str> = header.split(',').map(str::trim).collect();
     for n in &names {
-        if !WAYPOINT_COLUMNS.contains(n) {
+        if !known.contains(n) {
             return Err(at(
                 header_line,
                 n,
-                format!(
-                    "unknown column (the columns are {})",
-                    WAYPOINT_COLUMNS.join(",")
-                ),
+                format!("unknown column (the columns are {})", known.join(",")),
             ));
         }
     }
     let column = |name: &str| names.iter().position(|n| *n == name);
-    for required in &WAYPOINT_COLUMNS[..4] {
-        if column(required).is_none() {
-            return Err(at(header_line, required, "missing column".into()));
+    for r in &required {
+        if column(r).is_none() {
+            return Err(at(header_line, r, "missing column".into()));
         }
     }
     let (mut rows, mut where_) = (Vec::new(), Vec::new());
@@ -514,12 +550,14 @@ pub fn parse_waypoints_csv(
             }
             Ok(v)
         };
+        let mut coordinates_of_row = std::collections::BTreeMap::new();
+        for c in coordinates {
+            coordinates_of_row.insert(c.clone(), value(c)?);
+        }
         rows.push(WaypointConfig {
             duration_s: value("duration_s")?,
-            x_m: value("x_m")?,
-            y_m: value("y_m")?,
-            z_m: value("z_m")?,
             dwell_s: value("dwell_s")?,
+            coordinates: coordinates_of_row,
         });
         where_.push((file.to_string(), line));
     }
@@ -527,13 +565,26 @@ pub fn parse_waypoints_csv(
 }
 
 impl TrajectoryConfig {
-    /// The waypoints for the path.
+    /// The waypoints for a tool-space path.
     pub fn waypoint_list(&self) -> Vec<Waypoint> {
         self.waypoints
             .iter()
             .map(|w| Waypoint {
                 duration_s: w.duration_s,
-                position: [w.x_m, w.y_m, w.z_m],
+                position: [w.get("x_m"), w.get("y_m"), w.get("z_m")],
+                dwell_s: w.dwell_s,
+            })
+            .collect()
+    }
+
+    /// The taught poses for a joint path, in SI.
+    pub fn pose_list(&self) -> Vec<PoseWaypoint> {
+        let columns = TrajectoryKind::Joints.coordinates();
+        self.waypoints
+            .iter()
+            .map(|w| PoseWaypoint {
+                duration_s: w.duration_s,
+                q: std::array::from_fn(|j| deg_to_rad(w.get(&columns[j]))),
                 dwell_s: w.dwell_s,
             })
             .collect()
@@ -1025,8 +1076,10 @@ impl Config {
             line: find_key_line(text, "trajectory.file"),
             ..err(file, "trajectory.file", problem)
         };
-        if t.kind != TrajectoryKind::Waypoints {
-            return Err(at_key("is for kind = \"waypoints\", not this kind".into()));
+        if t.kind == TrajectoryKind::Polygon {
+            return Err(at_key(
+                "is for kind = \"waypoints\" or \"joints\", not this kind".into(),
+            ));
         }
         if !t.waypoints.is_empty() {
             return Err(at_key(
@@ -1037,7 +1090,7 @@ impl Config {
         let shown = path.display().to_string();
         let csv = std::fs::read_to_string(&path)
             .map_err(|e| at_key(format!("cannot read `{shown}`: {e}")))?;
-        let (rows, lines) = parse_waypoints_csv(&csv, &shown)?;
+        let (rows, lines) = parse_waypoints_csv(&csv, &shown, &t.kind.coordinates())?;
         t.waypoints = rows;
         t.waypoint_lines = lines;
         Ok(())
@@ -1087,13 +1140,13 @@ impl Config {
         match t.kind {
             TrajectoryKind::Polygon => {
                 if t.file.is_some() {
-                    return Err(unused("file", "waypoints"));
+                    return Err(unused("file", "waypoints\" or \"joints"));
                 }
                 if !t.waypoints.is_empty() {
-                    return Err(unused("waypoints", "waypoints"));
+                    return Err(unused("waypoints", "waypoints\" or \"joints"));
                 }
                 if t.closed {
-                    return Err(unused("closed", "waypoints"));
+                    return Err(unused("closed", "waypoints\" or \"joints"));
                 }
                 if t.corners_m.len() < 2 {
                     return Err(e(
@@ -1137,7 +1190,7 @@ impl Config {
                     }
                 }
             }
-            TrajectoryKind::Waypoints => self.validate_waypoints(file)?,
+            TrajectoryKind::Waypoints | TrajectoryKind::Joints => self.validate_waypoints(file)?,
         }
         Ok(())
     }
@@ -1168,10 +1221,28 @@ impl Config {
                 format!("needs at least 2 waypoints, got {}", t.waypoints.len()),
             ));
         }
+        let columns = t.kind.coordinates();
+        let limits = self.joints.as_array().map(|j| (j.min_deg, j.max_deg));
         for (i, w) in t.waypoints.iter().enumerate() {
             let bad = |problem: String| t.waypoint_error(file, i, problem);
-            let values = [w.duration_s, w.x_m, w.y_m, w.z_m, w.dwell_s];
-            if !values.iter().all(|v| v.is_finite()) {
+            for name in w.coordinates.keys() {
+                if !columns.contains(name) {
+                    return Err(bad(format!(
+                        "`{name}`: unknown column for kind = \"{}\" (the columns are duration_s,{},dwell_s)",
+                        t.kind.name(),
+                        columns.join(",")
+                    )));
+                }
+            }
+            for name in &columns {
+                if !w.coordinates.contains_key(name) {
+                    return Err(bad(format!("`{name}`: missing")));
+                }
+            }
+            let values = [w.duration_s, w.dwell_s]
+                .into_iter()
+                .chain(w.coordinates.values().copied());
+            if !values.into_iter().all(f64::is_finite) {
                 return Err(bad("every value must be finite".into()));
             }
             if i == 0 && w.duration_s != 0.0 {
@@ -1189,23 +1260,90 @@ impl Config {
             if w.dwell_s < 0.0 {
                 return Err(bad(format!("dwell_s: must be ≥ 0, got {}", w.dwell_s)));
             }
+            if t.kind == TrajectoryKind::Joints {
+                for ((name, column), (min, max)) in JOINT_NAMES.iter().zip(&columns).zip(limits) {
+                    let v = w.get(column);
+                    if !(min..=max).contains(&v) {
+                        return Err(bad(format!(
+                            "{column}: {v}° is outside the {name} joint's range [{min}, {max}]°"
+                        )));
+                    }
+                }
+            }
         }
         let (first, last) = (&t.waypoints[0], &t.waypoints[t.waypoints.len() - 1]);
-        let gap = ((first.x_m - last.x_m).powi(2)
-            + (first.y_m - last.y_m).powi(2)
-            + (first.z_m - last.z_m).powi(2))
-        .sqrt();
+        let differences = columns.iter().map(|c| first.get(c) - last.get(c));
+        // Joint rows close to a millionth of a degree, tool rows to a micrometre.
+        let (gap, shown) = match t.kind {
+            TrajectoryKind::Joints => {
+                let most = differences.map(f64::abs).fold(0.0, f64::max);
+                (most, format!("{most}° away"))
+            }
+            _ => {
+                let gap = differences.map(|d| d * d).sum::<f64>().sqrt();
+                (gap, format!("{:.1} mm away", gap * 1e3))
+            }
+        };
         if t.closed && gap > 1e-6 {
             return Err(t.waypoint_error(
                 file,
                 t.waypoints.len() - 1,
-                format!(
-                    "closed = true: the last waypoint must be the first again, it is {:.1} mm away",
-                    gap * 1e3
-                ),
+                format!("closed = true: the last waypoint must be the first again, it is {shown}"),
             ));
         }
+        if t.kind == TrajectoryKind::Joints {
+            self.check_joint_motion(file)?;
+        }
         Ok(())
+    }
+
+    /// Checks that a joint path stays within the joint limits between its
+    /// poses too (a joint passed at speed can overshoot a pose near its
+    /// limit): sampled every millisecond of `s`. Start-up only.
+    fn check_joint_motion(&self, file: &str) -> Result<(), ConfigError> {
+        let t = &self.trajectory;
+        let path = JointPath::new(&t.pose_list(), t.closed, self.geometry_si());
+        let joints = self.joints.as_array();
+        let end = path.end_s();
+        let steps = (end / 1e-3).ceil() as usize;
+        for k in 0..=steps {
+            let sample = path.sample(end * k as f64 / steps as f64);
+            let Some(target) = sample.joints else {
+                continue;
+            };
+            for (j, joint) in joints.iter().enumerate() {
+                let v = crate::units::rad_to_deg(target.q[j]);
+                let past = (joint.min_deg - v).max(v - joint.max_deg);
+                // A ten-thousandth of a degree: below any encoder's count.
+                if past > 1e-4 {
+                    return Err(t.waypoint_error(
+                        file,
+                        sample.segment + 1,
+                        format!(
+                            "on the way here from row {}, the {} joint reaches {v:.4}°, {past:.4}° outside its range [{}, {}]° (move a pose away from the limit, or dwell there)",
+                            sample.segment + 1,
+                            JOINT_NAMES[j],
+                            joint.min_deg,
+                            joint.max_deg
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The kinematic geometry in SI.
+    fn geometry_si(&self) -> Geometry {
+        Geometry {
+            base_height_m: self.geometry.base_height_m,
+            base_radial_m: self.geometry.base_radial_m,
+            links_m: [
+                self.geometry.boom_m,
+                self.geometry.dipper_m,
+                self.geometry.tool_m,
+            ],
+        }
     }
 
     /// Checks every value, section by section; the first problem found is
@@ -1254,17 +1392,10 @@ impl Config {
             Some(points) => PumpSchedule::from_points_lpm(points),
             None => PumpSchedule::constant_lpm(self.pump.limit_lpm),
         };
+        let geometry = self.geometry_si();
         Boom {
             dt_s: 1.0 / self.control.rate_hz,
-            geometry: Geometry {
-                base_height_m: self.geometry.base_height_m,
-                base_radial_m: self.geometry.base_radial_m,
-                links_m: [
-                    self.geometry.boom_m,
-                    self.geometry.dipper_m,
-                    self.geometry.tool_m,
-                ],
-            },
+            geometry,
             actuators,
             q_min: joints.map(|j| deg_to_rad(j.min_deg)),
             q_max: joints.map(|j| deg_to_rad(j.max_deg)),
@@ -1284,6 +1415,11 @@ impl Config {
                 TrajectoryKind::Waypoints => TrajectoryPath::Waypoints(WaypointPath::new(
                     &self.trajectory.waypoint_list(),
                     self.trajectory.closed,
+                )),
+                TrajectoryKind::Joints => TrajectoryPath::Joints(JointPath::new(
+                    &self.trajectory.pose_list(),
+                    self.trajectory.closed,
+                    geometry,
                 )),
             },
         }

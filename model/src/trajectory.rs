@@ -7,9 +7,12 @@
 //! - [`WaypointPath`] (`kind = "waypoints"`): an open or closed path through
 //!   via points, each reached a given time after the previous one; the tool
 //!   passes a point with `dwell_s = 0` at speed (continuous velocity) and
-//!   stops at one with `dwell_s > 0` for that long.
+//!   stops at one with `dwell_s > 0` for that long;
+//! - [`JointPath`] (`kind = "joints"`): a taught sequence of joint poses on
+//!   the same timeline, each joint its own quintic; the tool's reference is
+//!   the forward kinematics of the joints'.
 //!
-//! [`Path`] is either; the stages see only it. Both are built at start-up;
+//! [`Path`] is any of them; the stages see only it. Both are built at start-up;
 //! sampling never allocates.
 //!
 //! Replacing time by `s` is what lets the flow stage slow the path: the
@@ -18,6 +21,9 @@
 
 use glam::DVec3;
 use nalgebra::{SMatrix, SVector};
+
+use crate::JOINTS;
+use crate::kinematics::Geometry;
 
 /// A quintic polynomial `x(t) = Σ a_i t^i`, eq. (8).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -78,6 +84,9 @@ pub struct PathSample {
     pub segment: usize,
     /// `false` during the rest after a segment (and past the end).
     pub moving: bool,
+    /// A joint path's joint reference (`None` for a tool-space path): the
+    /// inverse kinematics then track the joints, not the tool.
+    pub joints: Option<JointTarget>,
 }
 
 /// A closed polygon of rest-to-rest quintic segments.
@@ -140,6 +149,7 @@ impl SquarePath {
                 velocity: DVec3::ZERO,
                 segment,
                 moving: false,
+                joints: None,
             };
         }
         let u = self.blend.position(local);
@@ -149,6 +159,7 @@ impl SquarePath {
             velocity: (b - a) * du,
             segment,
             moving: true,
+            joints: None,
         }
     }
 }
@@ -165,114 +176,113 @@ pub struct Waypoint {
     pub dwell_s: f64,
 }
 
-/// One piece of a [`WaypointPath`]'s timeline.
-#[derive(Debug, Clone, PartialEq)]
-enum Phase {
-    /// At rest at `at`.
-    Dwell { at: DVec3 },
-    /// Moving: one quintic per axis over `duration_s`.
-    Travel { axes: [Quintic; 3] },
+/// One taught pose as configured: reached `duration_s` after the previous
+/// one (after its dwell), held for `dwell_s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseWaypoint {
+    /// Travel time from the previous pose at `s_dot = 1`, s (0 for the first).
+    pub duration_s: f64,
+    /// The joint values, rad (m for a prismatic joint).
+    pub q: [f64; JOINTS],
+    /// Stop here this long, s; 0 passes through at speed.
+    pub dwell_s: f64,
 }
 
-/// A path through waypoints: per-segment travel times, pass-through or
-/// dwell at each, quintic segments with continuous position, velocity and
-/// (zero) acceleration at every waypoint.
+/// One piece of a [`Spline`]'s timeline.
 #[derive(Debug, Clone, PartialEq)]
-pub struct WaypointPath {
-    points: Vec<DVec3>,
-    closed: bool,
+enum Phase<const D: usize> {
+    /// At rest at `at`.
+    Dwell { at: [f64; D] },
+    /// Moving: one quintic per coordinate over the segment's duration.
+    Travel { axes: [Quintic; D] },
+}
+
+/// A [`Spline`] evaluated at one `s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SplineSample<const D: usize> {
+    position: [f64; D],
+    velocity: [f64; D],
+    segment: usize,
+    moving: bool,
+}
+
+/// The timeline shared by the waypoint and the joint paths: `D`
+/// coordinates through via points, per-segment travel times, pass-through
+/// or dwell at each, a quintic per coordinate and segment with continuous
+/// position, velocity and (zero) acceleration at every via point.
+#[derive(Debug, Clone, PartialEq)]
+struct Spline<const D: usize> {
+    points: Vec<[f64; D]>,
     /// Start `s` of each phase, increasing; the phase, and its segment.
-    phases: Vec<(f64, Phase, usize)>,
+    phases: Vec<(f64, Phase<D>, usize)>,
     end_s: f64,
 }
 
-impl WaypointPath {
-    /// Builds the path. `closed`: the last waypoint is the first again (the
-    /// tool returns to its start). At least two waypoints, the first with
-    /// `duration_s = 0`, the others with `duration_s > 0`, all finite;
-    /// checked by the configuration.
-    pub fn new(waypoints: &[Waypoint], closed: bool) -> Self {
-        let points: Vec<DVec3> = waypoints
-            .iter()
-            .map(|w| DVec3::from_array(w.position))
-            .collect();
+impl<const D: usize> Spline<D> {
+    /// Through `points`, point `i` reached `durations[i]` after the one
+    /// before (after its dwell) and held `dwells[i]`. At least two points,
+    /// the first duration 0, the others > 0, all finite: checked by the
+    /// configuration.
+    fn new(points: Vec<[f64; D]>, durations: &[f64], dwells: &[f64]) -> Self {
         let n = points.len();
-        // The velocity at each waypoint: zero at the ends and where the tool
+        // The velocity at each point: zero at the ends and where the path
         // dwells; elsewhere the chord through its neighbours over the time
         // between them (a Catmull–Rom tangent), so it passes at speed.
-        let velocity = |i: usize| -> DVec3 {
-            if i == 0 || i + 1 == n || waypoints[i].dwell_s > 0.0 {
-                return DVec3::ZERO;
+        let velocity = |i: usize| -> [f64; D] {
+            if i == 0 || i + 1 == n || dwells[i] > 0.0 {
+                return [0.0; D];
             }
-            let span = waypoints[i].duration_s + waypoints[i + 1].duration_s;
-            (points[i + 1] - points[i - 1]) / span
+            let span = durations[i] + durations[i + 1];
+            std::array::from_fn(|k| (points[i + 1][k] - points[i - 1][k]) / span)
         };
         let mut phases = Vec::with_capacity(2 * n);
         let mut s = 0.0;
-        for (i, w) in waypoints.iter().enumerate() {
+        for i in 0..n {
             if i > 0 {
                 let (a, b) = (points[i - 1], points[i]);
                 let (va, vb) = (velocity(i - 1), velocity(i));
                 let axes = std::array::from_fn(|k| {
-                    Quintic::solve(0.0, w.duration_s, [a[k], va[k], 0.0], [b[k], vb[k], 0.0])
+                    Quintic::solve(0.0, durations[i], [a[k], va[k], 0.0], [b[k], vb[k], 0.0])
                         .expect("segment time is positive")
                 });
                 phases.push((s, Phase::Travel { axes }, i - 1));
-                s += w.duration_s;
+                s += durations[i];
             }
-            if w.dwell_s > 0.0 {
+            if dwells[i] > 0.0 {
                 phases.push((s, Phase::Dwell { at: points[i] }, i.saturating_sub(1)));
-                s += w.dwell_s;
+                s += dwells[i];
             }
         }
-        WaypointPath {
+        Spline {
             points,
-            closed,
             phases,
             end_s: s,
         }
     }
 
-    /// Evaluates the path at `s`, clamped to `[0, end]`. No allocation.
-    pub fn sample(&self, s: f64) -> PathSample {
+    /// Evaluates the timeline at `s`, clamped to `[0, end]`. No allocation.
+    fn sample(&self, s: f64) -> SplineSample<D> {
         let s = s.clamp(0.0, self.end_s);
         let last = self.points.len() - 1;
+        let at_rest = |position: [f64; D], segment: usize| SplineSample {
+            position,
+            velocity: [0.0; D],
+            segment,
+            moving: false,
+        };
         let k = self.phases.partition_point(|(start, _, _)| *start <= s);
         let Some((start, phase, segment)) = k.checked_sub(1).map(|k| &self.phases[k]) else {
-            return PathSample {
-                position: self.points[0],
-                velocity: DVec3::ZERO,
-                segment: 0,
-                moving: false,
-            };
+            return at_rest(self.points[0], 0);
         };
         match phase {
-            Phase::Dwell { at } => PathSample {
-                position: *at,
-                velocity: DVec3::ZERO,
-                segment: *segment,
-                moving: false,
-            },
-            // At the very end: at rest on the last waypoint.
-            Phase::Travel { .. } if s >= self.end_s => PathSample {
-                position: self.points[last],
-                velocity: DVec3::ZERO,
-                segment: *segment,
-                moving: false,
-            },
+            Phase::Dwell { at } => at_rest(*at, *segment),
+            // At the very end: at rest on the last point.
+            Phase::Travel { .. } if s >= self.end_s => at_rest(self.points[last], *segment),
             Phase::Travel { axes } => {
                 let t = s - start;
-                PathSample {
-                    position: DVec3::new(
-                        axes[0].position(t),
-                        axes[1].position(t),
-                        axes[2].position(t),
-                    ),
-                    velocity: DVec3::new(
-                        axes[0].velocity(t),
-                        axes[1].velocity(t),
-                        axes[2].velocity(t),
-                    ),
+                SplineSample {
+                    position: std::array::from_fn(|k| axes[k].position(t)),
+                    velocity: std::array::from_fn(|k| axes[k].velocity(t)),
                     segment: *segment,
                     moving: true,
                 }
@@ -281,13 +291,136 @@ impl WaypointPath {
     }
 }
 
-/// The path the stages follow: a polygon or waypoints.
+/// A path through waypoints: per-segment travel times, pass-through or
+/// dwell at each, quintic segments with continuous position, velocity and
+/// (zero) acceleration at every waypoint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WaypointPath {
+    spline: Spline<3>,
+    points: Vec<DVec3>,
+    closed: bool,
+}
+
+impl WaypointPath {
+    /// Builds the path. `closed`: the last waypoint is the first again (the
+    /// tool returns to its start). At least two waypoints, the first with
+    /// `duration_s = 0`, the others with `duration_s > 0`, all finite;
+    /// checked by the configuration.
+    pub fn new(waypoints: &[Waypoint], closed: bool) -> Self {
+        let durations: Vec<f64> = waypoints.iter().map(|w| w.duration_s).collect();
+        let dwells: Vec<f64> = waypoints.iter().map(|w| w.dwell_s).collect();
+        let spline = Spline::new(
+            waypoints.iter().map(|w| w.position).collect(),
+            &durations,
+            &dwells,
+        );
+        WaypointPath {
+            points: spline
+                .points
+                .iter()
+                .map(|p| DVec3::from_array(*p))
+                .collect(),
+            spline,
+            closed,
+        }
+    }
+
+    /// Evaluates the path at `s`, clamped to `[0, end]`. No allocation.
+    pub fn sample(&self, s: f64) -> PathSample {
+        let x = self.spline.sample(s);
+        PathSample {
+            position: DVec3::from_array(x.position),
+            velocity: DVec3::from_array(x.velocity),
+            segment: x.segment,
+            moving: x.moving,
+            joints: None,
+        }
+    }
+}
+
+/// The joint-space reference of a [`JointPath`] at one `s`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointTarget {
+    /// The joint values, rad (m for a prismatic joint).
+    pub q: [f64; JOINTS],
+    /// Their rates at `s_dot = 1`, rad/s (m/s).
+    pub qd: [f64; JOINTS],
+}
+
+/// A taught sequence of joint poses (`kind = "joints"`): the same timeline
+/// as a [`WaypointPath`], one quintic per joint, so every joint moves
+/// smoothly from pose to pose; the tool's reference is where the forward
+/// kinematics put it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointPath {
+    spline: Spline<JOINTS>,
+    geometry: Geometry,
+    /// The tool at each pose, m.
+    points: Vec<DVec3>,
+    closed: bool,
+}
+
+impl JointPath {
+    /// Builds the path for a boom of `geometry`. `closed`: the last pose is
+    /// the first again. At least two poses, the first with `duration_s = 0`,
+    /// the others with `duration_s > 0`, all within the joint limits:
+    /// checked by the configuration.
+    pub fn new(poses: &[PoseWaypoint], closed: bool, geometry: Geometry) -> Self {
+        let durations: Vec<f64> = poses.iter().map(|w| w.duration_s).collect();
+        let dwells: Vec<f64> = poses.iter().map(|w| w.dwell_s).collect();
+        let spline = Spline::new(poses.iter().map(|w| w.q).collect(), &durations, &dwells);
+        JointPath {
+            points: spline.points.iter().map(|q| geometry.forward(q)).collect(),
+            spline,
+            geometry,
+            closed,
+        }
+    }
+
+    /// The pose at which the path starts.
+    pub fn start_pose(&self) -> [f64; JOINTS] {
+        self.spline.points[0]
+    }
+
+    /// The taught poses, in order.
+    pub fn poses(&self) -> &[[f64; JOINTS]] {
+        &self.spline.points
+    }
+
+    /// Length of the path in `s`.
+    pub fn end_s(&self) -> f64 {
+        self.spline.end_s
+    }
+
+    /// Evaluates the path at `s`, clamped to `[0, end]`: the joints'
+    /// reference, and the tool's (`p = fk(q)`, `p' = J(q) q'`). No
+    /// allocation.
+    pub fn sample(&self, s: f64) -> PathSample {
+        let x = self.spline.sample(s);
+        let qd = SVector::<f64, JOINTS>::from_column_slice(&x.velocity);
+        let v = self.geometry.jacobian(&x.position) * qd;
+        PathSample {
+            position: self.geometry.forward(&x.position),
+            velocity: DVec3::new(v[0], v[1], v[2]),
+            segment: x.segment,
+            moving: x.moving,
+            joints: Some(JointTarget {
+                q: x.position,
+                qd: x.velocity,
+            }),
+        }
+    }
+}
+
+/// The path the stages follow: a polygon, waypoints or taught poses.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Path {
     /// `[trajectory] kind = "polygon"`.
     Polygon(SquarePath),
     /// `[trajectory] kind = "waypoints"`.
     Waypoints(WaypointPath),
+    /// `[trajectory] kind = "joints"`.
+    Joints(JointPath),
 }
 
 impl Path {
@@ -296,6 +429,7 @@ impl Path {
         match self {
             Path::Polygon(p) => p.sample(s),
             Path::Waypoints(p) => p.sample(s),
+            Path::Joints(p) => p.sample(s),
         }
     }
 
@@ -303,7 +437,8 @@ impl Path {
     pub fn end_s(&self) -> f64 {
         match self {
             Path::Polygon(p) => p.end_s(),
-            Path::Waypoints(p) => p.end_s,
+            Path::Waypoints(p) => p.spline.end_s,
+            Path::Joints(p) => p.end_s(),
         }
     }
 
@@ -312,11 +447,22 @@ impl Path {
         self.points()[0]
     }
 
-    /// The corners, or the waypoints, in order.
+    /// The pose a joint path starts at (`None` for a tool-space path,
+    /// whose start pose the inverse kinematics solve).
+    pub fn start_pose(&self) -> Option<[f64; JOINTS]> {
+        match self {
+            Path::Joints(p) => Some(p.start_pose()),
+            _ => None,
+        }
+    }
+
+    /// The corners, the waypoints, or the tool at each taught pose, in
+    /// order.
     pub fn points(&self) -> &[DVec3] {
         match self {
             Path::Polygon(p) => p.corners(),
             Path::Waypoints(p) => &p.points,
+            Path::Joints(p) => &p.points,
         }
     }
 
@@ -325,6 +471,7 @@ impl Path {
         match self {
             Path::Polygon(_) => true,
             Path::Waypoints(p) => p.closed,
+            Path::Joints(p) => p.closed,
         }
     }
 
@@ -333,6 +480,7 @@ impl Path {
         match self {
             Path::Polygon(p) => p.segments(),
             Path::Waypoints(p) => p.points.len() - 1,
+            Path::Joints(p) => p.points.len() - 1,
         }
     }
 }
@@ -413,7 +561,7 @@ mod tests {
             (3.0, [0.0, 4.0, -0.5], 0.0),
         ]);
         let p = WaypointPath::new(&w, false);
-        assert!((p.end_s - (0.5 + 2.0 + 1.5 + 1.0 + 3.0)).abs() < 1e-12);
+        assert!((p.spline.end_s - (0.5 + 2.0 + 1.5 + 1.0 + 3.0)).abs() < 1e-12);
         let path = Path::Waypoints(p.clone());
         assert_eq!(path.segments(), 3);
         assert!(!path.closed());
@@ -457,5 +605,65 @@ mod tests {
             let s = i as f64 * 0.1;
             assert_eq!(path.sample(s), square.sample(s));
         }
+    }
+
+    #[test]
+    fn a_joint_path_moves_every_joint_through_its_poses_and_the_tool_with_them() {
+        let deg = |d: [f64; JOINTS]| d.map(f64::to_radians);
+        let poses = [
+            (0.0, deg([0.0, 5.0, -90.0, -20.0]), 0.5),
+            (3.0, deg([25.0, 15.0, -70.0, -30.0]), 0.0),
+            (2.5, deg([45.0, 0.0, -100.0, -10.0]), 1.0),
+            (3.0, deg([0.0, 5.0, -90.0, -20.0]), 0.0),
+        ]
+        .map(|(duration_s, q, dwell_s)| PoseWaypoint {
+            duration_s,
+            q,
+            dwell_s,
+        });
+        let g = crate::Config::embedded_default().boom().geometry;
+        let p = JointPath::new(&poses, true, g);
+        let path = Path::Joints(p.clone());
+        assert_eq!(path.end_s(), 0.5 + 3.0 + 2.5 + 1.0 + 3.0);
+        assert_eq!(path.start_pose(), Some(poses[0].q));
+        assert_eq!(path.segments(), 3);
+        assert!(path.closed());
+        assert_eq!(path.points()[2], g.forward(&poses[2].q));
+        // Each pose at its time, joints and tool.
+        for (s, pose) in [(0.0, 0), (3.5, 1), (6.0, 2), (10.0, 3)] {
+            let x = p.sample(s);
+            let target = x.joints.expect("a joint path has a joint reference");
+            for j in 0..JOINTS {
+                assert!((target.q[j] - poses[pose].q[j]).abs() < 1e-12, "s={s}");
+            }
+            assert!((x.position - g.forward(&poses[pose].q)).length() < 1e-12);
+        }
+        // Passed at speed at pose 1; still through the dwell at pose 2.
+        assert!(p.sample(3.5).moving && p.sample(3.5).velocity.length() > 0.1);
+        let dwell = p.sample(6.5);
+        assert!(!dwell.moving && dwell.velocity == DVec3::ZERO);
+        assert_eq!(dwell.joints.unwrap().qd, [0.0; JOINTS]);
+        // q' is the derivative of q, and the tool's velocity that of its position.
+        let h = 1e-6;
+        for i in 1..100 {
+            let s = i as f64 * 0.1 + 0.013;
+            let (a, b, x) = (p.sample(s - h), p.sample(s + h), p.sample(s));
+            let (qa, qb, t) = (a.joints.unwrap(), b.joints.unwrap(), x.joints.unwrap());
+            for j in 0..JOINTS {
+                assert!(
+                    ((qb.q[j] - qa.q[j]) / (2.0 * h) - t.qd[j]).abs() < 1e-6,
+                    "s={s}"
+                );
+            }
+            let d = (b.position - a.position) / (2.0 * h);
+            assert!((d - x.velocity).length() < 1e-5, "s={s}");
+        }
+    }
+
+    #[test]
+    fn a_tool_space_path_has_no_joint_reference() {
+        let square = SquarePath::new(&[[0.0, 4.0, 0.0], [0.0, 5.0, 0.0]], 2.0, 0.5);
+        assert!(square.sample(1.0).joints.is_none());
+        assert_eq!(Path::Polygon(square).start_pose(), None);
     }
 }

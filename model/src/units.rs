@@ -21,6 +21,11 @@ pub fn deg_to_rad(deg: f64) -> f64 {
     deg.to_radians()
 }
 
+/// Radians to degrees.
+pub fn rad_to_deg(rad: f64) -> f64 {
+    rad.to_degrees()
+}
+
 /// bar to Pa.
 pub fn bar_to_pa(bar: f64) -> f64 {
     bar * PA_PER_BAR

@@ -41,11 +41,13 @@ pub struct SceneBuilder {
 const LINK_WIDTH_M: f64 = 0.12;
 
 /// Points along `path` to draw it by: a polygon's corners (its edges are
-/// straight), or 200 samples of a waypoint path (its segments are curves).
+/// straight), or 200 samples of a waypoint or joint path (its segments are
+/// curves).
 fn reference_points(path: &flowbound_model::trajectory::Path) -> Vec<DVec3> {
     match path {
         flowbound_model::trajectory::Path::Polygon(p) => p.corners().to_vec(),
-        flowbound_model::trajectory::Path::Waypoints(_) => {
+        flowbound_model::trajectory::Path::Waypoints(_)
+        | flowbound_model::trajectory::Path::Joints(_) => {
             let n = 200;
             (0..=n)
                 .map(|i| path.sample(path.end_s() * i as f64 / n as f64).position)

@@ -6,7 +6,9 @@
 //! asks for the TCP velocity `f'(s) + K_p (f(s) − p_measured)` — the path
 //! velocity at full speed plus a correction toward the path — and turns it
 //! into joint velocities. The flow stage then scales the whole vector by
-//! `s_dot`, as Algorithm 1 does.
+//! `s_dot`, as Algorithm 1 does. On a taught joint path (`[trajectory]
+//! kind = "joints"`) each joint follows its own reference the same way,
+//! `q'(s) + K_p (q(s) − q_measured)`, and the pseudo-inverse is not used.
 //!
 //! # Correction to the paper (eq. (10), upper-limit term)
 //!
@@ -127,11 +129,24 @@ impl IkStage {
         demand: &mut VelocityDemand,
     ) {
         let sample = self.path.sample(progress.s);
-        let tcp = DVec3::from_array(state.tcp);
-        let v = sample.velocity + (sample.position - tcp) * self.params.position_gain_per_s;
+        let qd_req = match &sample.joints {
+            // A taught joint path: each joint tracks its own reference,
+            // the same closed loop in joint space, and the redundancy is
+            // the teacher's (no pseudo-inverse, no limit weights: the
+            // poses and the motion between them are within the limits,
+            // checked at load).
+            Some(target) => std::array::from_fn(|i| {
+                target.qd[i] + (target.q[i] - state.q[i]) * self.params.position_gain_per_s
+            }),
+            None => {
+                let tcp = DVec3::from_array(state.tcp);
+                let v = sample.velocity + (sample.position - tcp) * self.params.position_gain_per_s;
+                self.joint_velocities(&state.q, v)
+            }
+        };
         *demand = VelocityDemand {
             header: Default::default(),
-            qd_req: self.joint_velocities(&state.q, v),
+            qd_req,
             tcp_ref: sample.position.to_array(),
             tcp: state.tcp,
             s: progress.s,
@@ -170,9 +185,13 @@ pub struct UnreachableStart {
     pub error_mm: f64,
 }
 
-/// The pose at which the boom starts: the home pose moved onto the path start
-/// by the inverse kinematics' own pseudo-inverse.
+/// The pose at which the boom starts: a joint path's first pose, or the
+/// home pose moved onto the path start by the inverse kinematics' own
+/// pseudo-inverse.
 pub fn start_pose(boom: &Boom, params: &IkConfig) -> Result<[f64; JOINTS], UnreachableStart> {
+    if let Some(q) = boom.path.start_pose() {
+        return Ok(q);
+    }
     let ik = IkStage::new(boom, params);
     let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
     if err > 1e-4 {
@@ -198,8 +217,13 @@ pub struct UnreachablePoint {
 
 /// Checks that every corner or waypoint of the path can be reached, each
 /// solved from the pose of the one before (the first from the home pose),
-/// as the boom would move between them. Start-up only.
+/// as the boom would move between them. Start-up only. A joint path's
+/// poses are the boom's own (their limits are checked with the
+/// configuration).
 pub fn check_path_reachable(boom: &Boom, params: &IkConfig) -> Result<(), UnreachablePoint> {
+    if boom.path.start_pose().is_some() {
+        return Ok(());
+    }
     let ik = IkStage::new(boom, params);
     let mut q = boom.q_home;
     for (index, point) in boom.path.points().iter().enumerate() {
