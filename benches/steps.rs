@@ -52,7 +52,7 @@ fn main() {
     let q = sim.plant().q();
     let state = JointState {
         q,
-        tcp: boom.geometry.forward(&q).to_array(),
+        tcp: boom.chain.forward(&q).to_array(),
         valid: 1,
         ..Default::default()
     };

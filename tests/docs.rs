@@ -254,7 +254,7 @@ fn the_configuration_reference_documents_exactly_the_keys_of_each_section() {
     use flowbound_model::config as m;
     let structs: Vec<(&str, BTreeSet<String>)> = vec![
         ("control", struct_keys::<Probe<m::ControlConfig>>()),
-        ("geometry", struct_keys::<Probe<m::GeometryConfig>>()),
+        ("tool", struct_keys::<Probe<m::ToolConfig>>()),
         ("joints.<j>", struct_keys::<Probe<m::JointConfig>>()),
         ("joints.<j>.motor", struct_keys::<Probe<m::MotorConfig>>()),
         (

@@ -38,19 +38,9 @@ fn with_mode(c: &Config, mode: ScalingMode, factor: f64, accel: f64) -> Config {
 /// The flow bound on every row: the total within the pump limit, each valve
 /// side within its limit.
 fn assert_flow_bound(c: &Config, r: &Run) {
-    let j = &c.joints;
-    let a = [
-        j.slew.valve_a_limit_lpm,
-        j.lift.valve_a_limit_lpm,
-        j.dipper.valve_a_limit_lpm,
-        j.tilt.valve_a_limit_lpm,
-    ];
-    let b = [
-        j.slew.valve_b_limit_lpm,
-        j.lift.valve_b_limit_lpm,
-        j.dipper.valve_b_limit_lpm,
-        j.tilt.valve_b_limit_lpm,
-    ];
+    let j = c.joints.as_array();
+    let a = j.map(|j| j.valve_a_limit_lpm);
+    let b = j.map(|j| j.valve_b_limit_lpm);
     for row in &r.rows {
         assert!(
             row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9),

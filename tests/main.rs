@@ -12,6 +12,7 @@ mod docs;
 mod framework;
 mod launch;
 mod lookahead;
+mod machines;
 mod path;
 mod recording;
 mod resim;

@@ -15,22 +15,21 @@ pub use crate::document::ConfigError;
 use crate::document::{Document, find_key_line};
 
 use crate::JOINTS;
+use crate::chain::{Chain, ChainJoint, JointKind};
 use crate::hydraulics::{Actuator, Cylinder, Motor};
-use crate::kinematics::Geometry;
+use crate::hydraulics::{Linkage, TABLE_POINTS};
 use crate::schedule::PumpSchedule;
 use crate::trajectory::{
     JointPath, Path as TrajectoryPath, PoseWaypoint, SquarePath, Waypoint, WaypointPath,
 };
 use crate::units::{bar_to_pa, cm3_to_m3, deg_to_rad, lpm_to_m3s, mm_to_m};
+use glam::DVec3;
 
 /// The default configuration: the RamBooms X88-series boom, embedded so that
 /// every command runs with no arguments.
 pub const DEFAULT_TOML: &str = include_str!("../../config/x88.toml");
 /// The name reported for the embedded default in error messages.
 pub const DEFAULT_NAME: &str = "<embedded config/x88.toml>";
-
-/// Joint names in order; also the keys under `[joints]`.
-pub const JOINT_NAMES: [&str; JOINTS] = ["slew", "lift", "dipper", "tilt"];
 
 /// The machine and the algorithms' parameters: the sections of the
 /// configuration file this crate owns ([`Config::SECTIONS`]). The file's
@@ -41,7 +40,7 @@ pub struct Config {
     /// Loop rate.
     pub control: ControlConfig,
     /// Base and link lengths.
-    pub geometry: GeometryConfig,
+    pub tool: ToolConfig,
     /// The four joints with their actuators and valve sections.
     pub joints: JointsConfig,
     /// Valve sections, common to all.
@@ -115,62 +114,139 @@ pub struct ControlConfig {
     pub rate_hz: f64,
 }
 
-/// `[geometry]`: the planar chain in the boom's vertical plane.
+/// `[tool]`: where the tool tip (TCP) is on the last link.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
-pub struct GeometryConfig {
-    /// Height of the lift pivot above the slew bearing, m.
-    pub base_height_m: f64,
-    /// Radial offset of the lift pivot from the slew axis, m.
-    pub base_radial_m: f64,
-    /// Lift pivot to dipper pivot, m.
-    pub boom_m: f64,
-    /// Dipper pivot to tool pivot, m.
-    pub dipper_m: f64,
-    /// Tool pivot to tool tip (TCP), m.
-    pub tool_m: f64,
+pub struct ToolConfig {
+    /// The tip in the last joint's frame, m.
+    pub origin_m: [f64; 3],
 }
 
-/// `[joints]`: one table per joint, in kinematic order.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct JointsConfig {
-    /// Slew (rotation about the vertical axis), driven by a motor.
-    pub slew: JointConfig,
-    /// Lift (boom), driven by two parallel cylinders.
-    pub lift: JointConfig,
-    /// Dipper (stick).
-    pub dipper: JointConfig,
-    /// Tool tilt (the hammer).
-    pub tilt: JointConfig,
-}
+/// `[joints]`: one table per joint, base to tool in the file's order,
+/// named as the user likes (`[joints.slew]`, `[joints.boom]`, …).
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointsConfig(pub Vec<(String, JointConfig)>);
 
-impl JointsConfig {
-    /// The joints in kinematic order.
-    pub fn as_array(&self) -> [&JointConfig; JOINTS] {
-        [&self.slew, &self.lift, &self.dipper, &self.tilt]
+impl<'de> Deserialize<'de> for JointsConfig {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct InOrder;
+        impl<'de> serde::de::Visitor<'de> for InOrder {
+            type Value = JointsConfig;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a table of joint tables, base to tool")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut map: A,
+            ) -> Result<JointsConfig, A::Error> {
+                let mut joints = Vec::new();
+                while let Some(entry) = map.next_entry::<String, JointConfig>()? {
+                    joints.push(entry);
+                }
+                Ok(JointsConfig(joints))
+            }
+        }
+        d.deserialize_map(InOrder)
     }
 }
 
-/// One joint: limits, home pose, its valve section and its actuator.
+impl JointsConfig {
+    /// The joints in kinematic order (the configuration has checked that
+    /// there are [`JOINTS`]).
+    pub fn as_array(&self) -> [&JointConfig; JOINTS] {
+        std::array::from_fn(|i| &self.0[i].1)
+    }
+
+    /// Their names, in kinematic order.
+    pub fn names(&self) -> [&str; JOINTS] {
+        std::array::from_fn(|i| self.0[i].0.as_str())
+    }
+}
+
+/// One joint: where it is and how it moves (as a URDF joint), its limits
+/// and home, the link it carries, its valve section and its actuator.
+/// Values of a revolute joint are in degrees (`min_deg`, …), of a
+/// prismatic one in metres (`min_m`, …).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct JointConfig {
-    /// Lower joint limit, degrees.
-    pub min_deg: f64,
-    /// Upper joint limit, degrees.
-    pub max_deg: f64,
-    /// Home pose, degrees: where the simulated boom rests and the seed of the
-    /// start-pose solution.
-    pub home_deg: f64,
+    /// `revolute` (default) or `prismatic`.
+    #[serde(rename = "type", default)]
+    pub kind: JointKind,
+    /// The joint's origin in the previous joint's frame (the base's for
+    /// the first), m.
+    pub origin_m: [f64; 3],
+    /// The joint frame's roll, pitch, yaw in the previous one's, degrees
+    /// (default 0, 0, 0).
+    #[serde(default)]
+    pub rpy_deg: [f64; 3],
+    /// The axis it turns about or slides along, in its own frame.
+    pub axis: [f64; 3],
+    /// Revolute: lower limit, degrees.
+    pub min_deg: Option<f64>,
+    /// Revolute: upper limit, degrees.
+    pub max_deg: Option<f64>,
+    /// Revolute: home pose, degrees: where the simulated boom rests and the
+    /// seed of the start-pose solution.
+    pub home_deg: Option<f64>,
+    /// Prismatic: lower limit, m.
+    pub min_m: Option<f64>,
+    /// Prismatic: upper limit, m.
+    pub max_m: Option<f64>,
+    /// Prismatic: home, m.
+    pub home_m: Option<f64>,
     /// Valve section flow at full spool toward the A side, l/min.
     pub valve_a_limit_lpm: f64,
     /// Valve section flow at full spool toward the B side, l/min.
     pub valve_b_limit_lpm: f64,
+    /// Mass of the link this joint moves (up to the next joint), kg: the
+    /// simulated plant's gravity load.
+    #[serde(default)]
+    pub link_mass_kg: f64,
+    /// Its centre of mass in this joint's frame, m.
+    #[serde(default)]
+    pub link_com_m: [f64; 3],
     /// Hydraulic motor (exactly one of `motor` and `cylinder`).
     pub motor: Option<MotorConfig>,
-    /// Cylinder in a closed chain (exactly one of `motor` and `cylinder`).
+    /// Cylinder and its linkage (exactly one of `motor` and `cylinder`).
     pub cylinder: Option<CylinderConfig>,
+}
+
+impl JointConfig {
+    /// `(min, max, home)` as written: degrees for a revolute joint, m for
+    /// a prismatic one (NaN where missing; the check rejects that first).
+    pub fn limits(&self) -> (f64, f64, f64) {
+        let (min, max, home) = match self.kind {
+            JointKind::Revolute => (self.min_deg, self.max_deg, self.home_deg),
+            JointKind::Prismatic => (self.min_m, self.max_m, self.home_m),
+        };
+        let v = |x: Option<f64>| x.unwrap_or(f64::NAN);
+        (v(min), v(max), v(home))
+    }
+
+    /// A value as written (degrees or m) in SI (rad or m).
+    pub fn to_si(&self, value: f64) -> f64 {
+        match self.kind {
+            JointKind::Revolute => deg_to_rad(value),
+            JointKind::Prismatic => value,
+        }
+    }
+
+    /// A value in SI as written (degrees or m).
+    pub fn from_si(&self, value: f64) -> f64 {
+        match self.kind {
+            JointKind::Revolute => crate::units::rad_to_deg(value),
+            JointKind::Prismatic => value,
+        }
+    }
+
+    /// The unit its values are written in: `°` or ` m`.
+    pub fn unit(&self) -> &'static str {
+        match self.kind {
+            JointKind::Revolute => "°",
+            JointKind::Prismatic => " m",
+        }
+    }
 }
 
 /// A slew motor with gearing, eq. (5).
@@ -185,7 +261,11 @@ pub struct MotorConfig {
     pub volumetric_efficiency: f64,
 }
 
-/// A cylinder (or set of identical parallel cylinders) in a closed chain.
+/// A cylinder (or set of identical parallel cylinders) and how its length
+/// follows its joint: exactly one of a triangle by its sides (`l1_m`,
+/// `l2_m`, `qcc_offset_deg`, `qcc_sign`), a triangle by its pins
+/// (`pin_base_m`, `pin_rod_m`), a direct cylinder along a prismatic joint
+/// (`direct_ratio`), or a table (`table`).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct CylinderConfig {
@@ -195,18 +275,33 @@ pub struct CylinderConfig {
     pub rod_mm: f64,
     /// Number of identical cylinders in parallel on one valve section.
     pub count: u32,
-    /// Closed-chain length L1 (joint to one cylinder mount), m.
-    pub l1_m: f64,
-    /// Closed-chain length L2 (joint to the other mount), m.
-    pub l2_m: f64,
-    /// Fully retracted pin-to-pin length x0, m.
-    pub x0_m: f64,
+    /// Fully retracted pin-to-pin length x0, m (a direct cylinder may
+    /// leave it out).
+    pub x0_m: Option<f64>,
     /// Stroke, m.
     pub stroke_m: f64,
-    /// Closed-chain angle at joint angle 0, degrees: `q_cc = offset + sign·q`.
-    pub qcc_offset_deg: f64,
-    /// +1 or −1: `q_cc = offset + sign·q`.
-    pub qcc_sign: f64,
+    /// Triangle by sides: closed-chain length L1 (joint to one mount), m.
+    pub l1_m: Option<f64>,
+    /// Triangle by sides: closed-chain length L2 (joint to the other mount), m.
+    pub l2_m: Option<f64>,
+    /// Triangle by sides: closed-chain angle at joint angle 0, degrees:
+    /// `q_cc = offset + sign·q`.
+    pub qcc_offset_deg: Option<f64>,
+    /// Triangle by sides: +1 or −1.
+    pub qcc_sign: Option<f64>,
+    /// Triangle by pins: the barrel's pin (on the link before the joint) in
+    /// the joint's frame at zero joint value, m.
+    pub pin_base_m: Option<[f64; 3]>,
+    /// Triangle by pins: the rod's pin (on the link the joint moves), in the
+    /// same frame, m.
+    pub pin_rod_m: Option<[f64; 3]>,
+    /// Direct (prismatic joint): cylinder travel per metre of joint travel;
+    /// the cylinder is retracted at the joint's `min_m`.
+    pub direct_ratio: Option<f64>,
+    /// Table: `[joint value, pin-to-pin length m]` pairs (joint value in
+    /// the joint's unit), joint values increasing, lengths strictly
+    /// monotonic; interpolated linearly (a four-bar linkage).
+    pub table: Option<Vec<[f64; 2]>>,
 }
 
 /// `[valves]`.
@@ -370,12 +465,6 @@ pub struct PlantConfig {
     /// `sim` (default), `udp` or `socketcan`.
     #[serde(default)]
     pub kind: PlantKind,
-    /// Boom mass (centre at mid-link), kg.
-    pub boom_mass_kg: f64,
-    /// Dipper mass (centre at mid-link), kg.
-    pub dipper_mass_kg: f64,
-    /// Tool (hammer) mass (centre at mid-link), kg.
-    pub tool_mass_kg: f64,
     /// Pressure drop across each valve's pressure compensator, bar.
     pub compensator_dp_bar: f64,
     /// Friction and back-pressure added to every load pressure, bar.
@@ -393,7 +482,8 @@ pub enum TrajectoryKind {
     /// Waypoints, inline (`[[trajectory.waypoints]]`) or from a CSV `file`.
     Waypoints,
     /// A taught sequence of joint poses: rows like waypoints with one
-    /// `<joint>_deg` column per joint instead of `x_m, y_m, z_m`.
+    /// `<joint>_deg` (`<joint>_m` for a prismatic joint) column per joint
+    /// instead of `x_m, y_m, z_m`.
     Joints,
 }
 
@@ -461,16 +551,6 @@ pub type SourceLine = (String, usize);
 pub const WAYPOINT_COLUMNS: [&str; 3] = ["x_m", "y_m", "z_m"];
 
 impl TrajectoryKind {
-    /// The coordinate columns of a row of this kind: `x_m, y_m, z_m`, or
-    /// one `<joint>_deg` per joint in kinematic order; none for a polygon.
-    pub fn coordinates(self) -> Vec<String> {
-        match self {
-            TrajectoryKind::Polygon => Vec::new(),
-            TrajectoryKind::Waypoints => WAYPOINT_COLUMNS.iter().map(|c| c.to_string()).collect(),
-            TrajectoryKind::Joints => JOINT_NAMES.iter().map(|j| format!("{j}_deg")).collect(),
-        }
-    }
-
     /// The name as written in the file.
     pub fn name(self) -> &'static str {
         match self {
@@ -577,19 +657,6 @@ impl TrajectoryConfig {
             .collect()
     }
 
-    /// The taught poses for a joint path, in SI.
-    pub fn pose_list(&self) -> Vec<PoseWaypoint> {
-        let columns = TrajectoryKind::Joints.coordinates();
-        self.waypoints
-            .iter()
-            .map(|w| PoseWaypoint {
-                duration_s: w.duration_s,
-                q: std::array::from_fn(|j| deg_to_rad(w.get(&columns[j]))),
-                dwell_s: w.dwell_s,
-            })
-            .collect()
-    }
-
     /// The error for waypoint `i` (0-based): at its CSV line, or at
     /// `trajectory.waypoints` of the configuration `file`.
     pub fn waypoint_error(&self, file: &str, i: usize, problem: String) -> ConfigError {
@@ -610,15 +677,23 @@ impl TrajectoryConfig {
 pub struct Boom {
     /// Control period, s.
     pub dt_s: f64,
-    /// Kinematic geometry.
-    pub geometry: Geometry,
+    /// The kinematic chain, base to tool.
+    pub chain: Chain,
+    /// The joints' names, in order.
+    pub joint_names: [String; JOINTS],
+    /// Revolute or prismatic, per joint.
+    pub joint_kinds: [JointKind; JOINTS],
+    /// The mass of the link each joint moves, kg.
+    pub link_mass_kg: [f64; JOINTS],
+    /// Its centre of mass in the joint's frame, m.
+    pub link_com_m: [DVec3; JOINTS],
     /// Actuator per joint.
     pub actuators: [Actuator; JOINTS],
-    /// Lower joint limits, rad.
+    /// Lower joint limits, rad (m for a prismatic joint).
     pub q_min: [f64; JOINTS],
-    /// Upper joint limits, rad.
+    /// Upper joint limits, rad (m).
     pub q_max: [f64; JOINTS],
-    /// Home pose, rad.
+    /// Home pose, rad (m).
     pub q_home: [f64; JOINTS],
     /// Valve flow at full spool, A side, m³/s.
     pub valve_a_limit_m3s: [f64; JOINTS],
@@ -677,6 +752,13 @@ impl Checker<'_> {
         err(self.file, key, problem)
     }
 
+    fn finite_all(&self, key: &str, values: &[f64]) -> Result<(), ConfigError> {
+        match values.iter().find(|v| !v.is_finite()) {
+            Some(v) => Err(self.err(key, format!("must be finite, got {v}"))),
+            None => Ok(()),
+        }
+    }
+
     fn finite(&self, key: &str, v: f64) -> Result<(), ConfigError> {
         if v.is_finite() {
             Ok(())
@@ -717,45 +799,102 @@ impl ControlConfig {
     }
 }
 
-impl GeometryConfig {
+impl ToolConfig {
     fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
-        c.non_negative("geometry.base_height_m", self.base_height_m)?;
-        c.non_negative("geometry.base_radial_m", self.base_radial_m)?;
-        c.positive("geometry.boom_m", self.boom_m)?;
-        c.positive("geometry.dipper_m", self.dipper_m)?;
-        c.positive("geometry.tool_m", self.tool_m)
+        c.finite_all("tool.origin_m", &self.origin_m)
+    }
+}
+
+impl JointsConfig {
+    /// Checks `[joints]`: their number, then each joint.
+    fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
+        if self.0.len() != JOINTS {
+            let names: Vec<&str> = self.0.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(c.err(
+                "joints",
+                format!(
+                    "{} joints given ({}): this build's messages carry exactly {JOINTS}",
+                    self.0.len(),
+                    names.join(", ")
+                ),
+            ));
+        }
+        for (name, j) in &self.0 {
+            j.validate(name, c)?;
+        }
+        Ok(())
     }
 }
 
 impl JointConfig {
-    /// Checks `[joints.<name>]`: limits, home, valve limits, its actuator.
+    /// Checks `[joints.<name>]`: its frame and axis, limits, home, link,
+    /// valve limits, its actuator.
     fn validate(&self, name: &str, c: &Checker) -> Result<(), ConfigError> {
         let j = self;
         let k = |leaf: &str| format!("joints.{name}.{leaf}");
-        c.finite(&k("min_deg"), j.min_deg)?;
-        c.finite(&k("max_deg"), j.max_deg)?;
-        c.finite(&k("home_deg"), j.home_deg)?;
-        if j.min_deg >= j.max_deg {
-            return Err(c.err(
-                &k("max_deg"),
-                format!("must be above min_deg ({} ≥ {})", j.min_deg, j.max_deg),
-            ));
+        c.finite_all(&k("origin_m"), &j.origin_m)?;
+        c.finite_all(&k("rpy_deg"), &j.rpy_deg)?;
+        c.finite_all(&k("axis"), &j.axis)?;
+        if j.axis.iter().map(|v| v * v).sum::<f64>().sqrt() < 1e-9 {
+            return Err(c.err(&k("axis"), "must not be zero".into()));
         }
-        if j.min_deg < -180.0 || j.max_deg > 180.0 {
-            return Err(c.err(&k("min_deg"), "joint limits must lie within ±180°".into()));
+        let (suffix, other) = match j.kind {
+            JointKind::Revolute => ("_deg", "_m"),
+            JointKind::Prismatic => ("_m", "_deg"),
+        };
+        let kind = match j.kind {
+            JointKind::Revolute => "revolute",
+            JointKind::Prismatic => "prismatic",
+        };
+        let given = [
+            ("min_deg", j.min_deg),
+            ("max_deg", j.max_deg),
+            ("home_deg", j.home_deg),
+            ("min_m", j.min_m),
+            ("max_m", j.max_m),
+            ("home_m", j.home_m),
+        ];
+        for (leaf, value) in given {
+            match (leaf.ends_with(suffix), value) {
+                (true, None) => return Err(c.err(&k(leaf), format!("missing (a {kind} joint)"))),
+                (false, Some(_)) if leaf.ends_with(other) => {
+                    return Err(c.err(
+                        &k(leaf),
+                        format!(
+                            "is for a joint of the other type; a {kind} joint takes `{}`",
+                            leaf.replace(other, suffix)
+                        ),
+                    ));
+                }
+                _ => {}
+            }
         }
-        if j.home_deg < j.min_deg || j.home_deg > j.max_deg {
-            return Err(c.err(
-                &k("home_deg"),
-                format!("{} is outside [{}, {}]", j.home_deg, j.min_deg, j.max_deg),
-            ));
+        let [min, max, home] = [0, 1, 2].map(|i| format!("{}{suffix}", ["min", "max", "home"][i]));
+        let (lo, hi, at) = j.limits();
+        c.finite(&k(&min), lo)?;
+        c.finite(&k(&max), hi)?;
+        c.finite(&k(&home), at)?;
+        if lo >= hi {
+            return Err(c.err(&k(&max), format!("must be above {min} ({lo} ≥ {hi})")));
         }
+        if j.kind == JointKind::Revolute && (lo < -180.0 || hi > 180.0) {
+            return Err(c.err(&k(&min), "joint limits must lie within ±180°".into()));
+        }
+        if at < lo || at > hi {
+            return Err(c.err(&k(&home), format!("{at} is outside [{lo}, {hi}]")));
+        }
+        c.non_negative(&k("link_mass_kg"), j.link_mass_kg)?;
+        c.finite_all(&k("link_com_m"), &j.link_com_m)?;
         c.positive(&k("valve_a_limit_lpm"), j.valve_a_limit_lpm)?;
         c.positive(&k("valve_b_limit_lpm"), j.valve_b_limit_lpm)?;
         match (&j.motor, &j.cylinder) {
             (Some(_), Some(_)) | (None, None) => Err(c.err(
                 &format!("joints.{name}"),
                 "needs exactly one of `motor` and `cylinder`".into(),
+            )),
+            (Some(_), None) if j.kind == JointKind::Prismatic => Err(c.err(
+                &k("motor"),
+                "a motor drives a revolute joint; a prismatic one takes a cylinder".into(),
             )),
             (Some(m), None) => m.validate(name, c),
             (None, Some(cyl)) => cyl.validate(name, j, c),
@@ -780,8 +919,10 @@ impl MotorConfig {
 }
 
 impl CylinderConfig {
-    /// Checks the cylinder of joint `name` (`j`): its areas, its triangle,
-    /// and that the joint's limits map into its stroke.
+    /// Checks the cylinder of joint `name` (`j`): its areas, its linkage,
+    /// and that the joint's range maps into its stroke, one way (the
+    /// length must grow or shrink monotonically over the whole range, or
+    /// the cylinder passes a dead point).
     fn validate(&self, name: &str, j: &JointConfig, c: &Checker) -> Result<(), ConfigError> {
         let cy = self;
         let k = |leaf: &str| format!("joints.{name}.cylinder.{leaf}");
@@ -799,51 +940,199 @@ impl CylinderConfig {
         if cy.count == 0 {
             return Err(c.err(&k("count"), "must be at least 1".into()));
         }
-        c.positive(&k("l1_m"), cy.l1_m)?;
-        c.positive(&k("l2_m"), cy.l2_m)?;
-        c.positive(&k("x0_m"), cy.x0_m)?;
         c.positive(&k("stroke_m"), cy.stroke_m)?;
-        c.finite(&k("qcc_offset_deg"), cy.qcc_offset_deg)?;
-        if cy.qcc_sign != 1.0 && cy.qcc_sign != -1.0 {
+        let sides = [cy.l1_m, cy.l2_m, cy.qcc_offset_deg, cy.qcc_sign];
+        let forms = [
+            (
+                "l1_m, l2_m, qcc_offset_deg, qcc_sign",
+                sides.iter().any(Option::is_some),
+            ),
+            (
+                "pin_base_m, pin_rod_m",
+                cy.pin_base_m.is_some() || cy.pin_rod_m.is_some(),
+            ),
+            ("direct_ratio", cy.direct_ratio.is_some()),
+            ("table", cy.table.is_some()),
+        ];
+        let chosen: Vec<&str> = forms.iter().filter(|f| f.1).map(|f| f.0).collect();
+        if chosen.len() != 1 {
             return Err(c.err(
-                &k("qcc_sign"),
-                format!("must be 1 or -1, got {}", cy.qcc_sign),
-            ));
-        }
-        let lo = (cy.l1_m - cy.l2_m).abs();
-        let hi = cy.l1_m + cy.l2_m;
-        let (len_min, len_max) = (cy.x0_m, cy.x0_m + cy.stroke_m);
-        if len_min <= lo || len_max >= hi {
-            return Err(c.err(
-                &k("stroke_m"),
+                &format!("joints.{name}.cylinder"),
                 format!(
-                    "cylinder length {len_min:.3}…{len_max:.3} m does not fit strictly between |L1−L2| = {lo:.3} and L1+L2 = {hi:.3} m"
+                    "needs exactly one linkage: a triangle by sides (l1_m, l2_m, qcc_offset_deg, qcc_sign), by pins (pin_base_m, pin_rod_m), direct_ratio (a prismatic joint) or table; got {}",
+                    if chosen.is_empty() { "none".to_string() } else { chosen.join(" and ") }
                 ),
             ));
         }
-        let cyl = Cylinder::from_config(cy);
-        // 1 mm of tolerance: limits are given in degrees with few decimals.
+        let revolute_only = |leaf: &str| -> Result<(), ConfigError> {
+            if j.kind == JointKind::Prismatic {
+                return Err(c.err(&k(leaf), "is for a revolute joint".into()));
+            }
+            Ok(())
+        };
+        let x0 = || -> Result<f64, ConfigError> {
+            let x0 = cy.x0_m.ok_or_else(|| {
+                c.err(
+                    &k("x0_m"),
+                    "missing (the retracted pin-to-pin length)".into(),
+                )
+            })?;
+            c.positive(&k("x0_m"), x0)?;
+            Ok(x0)
+        };
+        if cy.l1_m.is_some()
+            || cy.qcc_offset_deg.is_some()
+            || cy.l2_m.is_some()
+            || cy.qcc_sign.is_some()
+        {
+            revolute_only("l1_m")?;
+            let get = |leaf: &str, v: Option<f64>| {
+                v.ok_or_else(|| {
+                    c.err(
+                        &k(leaf),
+                        "missing (a triangle by sides takes l1_m, l2_m, qcc_offset_deg, qcc_sign)"
+                            .into(),
+                    )
+                })
+            };
+            let (l1, l2) = (get("l1_m", cy.l1_m)?, get("l2_m", cy.l2_m)?);
+            c.positive(&k("l1_m"), l1)?;
+            c.positive(&k("l2_m"), l2)?;
+            c.finite(
+                &k("qcc_offset_deg"),
+                get("qcc_offset_deg", cy.qcc_offset_deg)?,
+            )?;
+            let sign = get("qcc_sign", cy.qcc_sign)?;
+            if sign != 1.0 && sign != -1.0 {
+                return Err(c.err(&k("qcc_sign"), format!("must be 1 or -1, got {sign}")));
+            }
+            let (lo, hi) = ((l1 - l2).abs(), l1 + l2);
+            let x0 = x0()?;
+            let (len_min, len_max) = (x0, x0 + cy.stroke_m);
+            if len_min <= lo || len_max >= hi {
+                return Err(c.err(
+                    &k("stroke_m"),
+                    format!(
+                        "cylinder length {len_min:.3}…{len_max:.3} m does not fit strictly between |L1−L2| = {lo:.3} and L1+L2 = {hi:.3} m"
+                    ),
+                ));
+            }
+            let cyl = Cylinder::from_config(cy, j);
+            let (min, max, _) = j.limits();
+            for (leaf, deg) in [("min_deg", min), ("max_deg", max)] {
+                let qcc = cyl.qcc(deg_to_rad(deg));
+                if !(qcc > 0.0 && qcc < std::f64::consts::PI) {
+                    return Err(c.err(
+                        &format!("joints.{name}.{leaf}"),
+                        format!(
+                            "closed-chain angle {:.1}° at this limit is outside (0°, 180°)",
+                            qcc.to_degrees()
+                        ),
+                    ));
+                }
+            }
+        } else if cy.pin_base_m.is_some() || cy.pin_rod_m.is_some() {
+            revolute_only("pin_base_m")?;
+            for (leaf, pin) in [("pin_base_m", cy.pin_base_m), ("pin_rod_m", cy.pin_rod_m)] {
+                let pin = pin.ok_or_else(|| {
+                    c.err(
+                        &k(leaf),
+                        "missing (a triangle by pins takes pin_base_m and pin_rod_m)".into(),
+                    )
+                })?;
+                c.finite_all(&k(leaf), &pin)?;
+            }
+            x0()?;
+        } else if let Some(ratio) = cy.direct_ratio {
+            if j.kind == JointKind::Revolute {
+                return Err(c.err(
+                    &k("direct_ratio"),
+                    "is for a prismatic joint (a telescope)".into(),
+                ));
+            }
+            c.positive(&k("direct_ratio"), ratio)?;
+            if let Some(x0) = cy.x0_m {
+                c.positive(&k("x0_m"), x0)?;
+            }
+        } else if let Some(table) = &cy.table {
+            if !(2..=TABLE_POINTS).contains(&table.len()) {
+                return Err(c.err(
+                    &k("table"),
+                    format!("needs 2 to {TABLE_POINTS} points, got {}", table.len()),
+                ));
+            }
+            for (i, [q, len]) in table.iter().enumerate() {
+                c.finite(&format!("{}[{i}]", k("table")), *q)?;
+                c.positive(&format!("{}[{i}]", k("table")), *len)?;
+            }
+            let rising = |w: &[[f64; 2]]| w[1][1] > w[0][1];
+            for (i, w) in table.windows(2).enumerate() {
+                if w[1][0] <= w[0][0] {
+                    return Err(c.err(
+                        &format!("{}[{}]", k("table"), i + 1),
+                        format!("joint values must increase: {} after {}", w[1][0], w[0][0]),
+                    ));
+                }
+                if w[1][1] == w[0][1] || rising(w) != rising(&table[..2]) {
+                    return Err(c.err(
+                        &format!("{}[{}]", k("table"), i + 1),
+                        "lengths must rise, or fall, strictly along the table (not monotonic)"
+                            .into(),
+                    ));
+                }
+            }
+            let (min, max, _) = j.limits();
+            if min < table[0][0] - 1e-9 || max > table[table.len() - 1][0] + 1e-9 {
+                return Err(c.err(
+                    &k("table"),
+                    format!(
+                        "covers {}…{}{u}, not the joint's range {min}…{max}{u}",
+                        table[0][0],
+                        table[table.len() - 1][0],
+                        u = j.unit()
+                    ),
+                ));
+            }
+            x0()?;
+        }
+        // Every form: the range in the stroke, the length monotonic.
+        let cyl = Cylinder::from_config(cy, j);
+        let (min, max, _) = j.limits();
+        let (len_min, len_max) = (cyl.x0_m, cyl.x0_m + cy.stroke_m);
+        // 1 mm of tolerance: limits are given with few decimals.
         const TOL_M: f64 = 1.0e-3;
-        for (leaf, deg) in [("min_deg", j.min_deg), ("max_deg", j.max_deg)] {
-            let qcc = cyl.qcc(deg_to_rad(deg));
-            let len = cyl.length(deg_to_rad(deg));
-            if !(qcc > 0.0 && qcc < std::f64::consts::PI) {
+        const STEPS: usize = 200;
+        let mut sign = 0.0;
+        for i in 0..=STEPS {
+            let v = min + (max - min) * i as f64 / STEPS as f64;
+            let q = j.to_si(v);
+            let (len, ratio) = (cyl.length(q), cyl.velocity_ratio(q));
+            // The key of the limit nearer the trouble: that is the one to move.
+            let end = if v - min <= max - v { "min" } else { "max" };
+            let key = format!(
+                "joints.{name}.{end}{}",
+                if j.kind == JointKind::Revolute {
+                    "_deg"
+                } else {
+                    "_m"
+                }
+            );
+            if !len.is_finite() || len < len_min - TOL_M || len > len_max + TOL_M {
                 return Err(c.err(
-                    &format!("joints.{name}.{leaf}"),
+                    &key,
                     format!(
-                        "closed-chain angle {:.1}° at this limit is outside (0°, 180°)",
-                        qcc.to_degrees()
+                        "{v:.2}{u} needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m",
+                        u = j.unit()
                     ),
                 ));
             }
-            if len < len_min - TOL_M || len > len_max + TOL_M {
+            if ratio.abs() < 1e-6 || (sign != 0.0 && ratio.signum() != sign) {
                 return Err(c.err(
-                    &format!("joints.{name}.{leaf}"),
-                    format!(
-                        "{deg}° needs a cylinder length of {len:.4} m, outside the stroke {len_min:.4}…{len_max:.4} m"
-                    ),
+                    &key,
+                    format!("at {v:.2}{u} the cylinder passes a dead point (its length stops following the joint)", u = j.unit()),
                 ));
             }
+            sign = ratio.signum();
         }
         Ok(())
     }
@@ -981,9 +1270,6 @@ impl SensorsConfig {
 
 impl PlantConfig {
     fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
-        c.non_negative("plant.boom_mass_kg", self.boom_mass_kg)?;
-        c.non_negative("plant.dipper_mass_kg", self.dipper_mass_kg)?;
-        c.non_negative("plant.tool_mass_kg", self.tool_mass_kg)?;
         c.positive("plant.compensator_dp_bar", self.compensator_dp_bar)?;
         c.non_negative("plant.friction_pressure_bar", self.friction_pressure_bar)
     }
@@ -1032,7 +1318,7 @@ impl Config {
     /// other crates.
     pub const SECTIONS: [&'static str; 11] = [
         "control",
-        "geometry",
+        "tool",
         "joints",
         "valves",
         "pump",
@@ -1068,6 +1354,7 @@ impl Config {
     /// `[trajectory] file`: reads the waypoints from it (relative to the
     /// configuration file `file`). Inline waypoints beside it are an error.
     fn read_waypoint_file(&mut self, text: &str, file: &str) -> Result<(), ConfigError> {
+        let columns = self.row_columns();
         let t = &mut self.trajectory;
         let Some(name) = t.file.clone() else {
             return Ok(());
@@ -1090,7 +1377,7 @@ impl Config {
         let shown = path.display().to_string();
         let csv = std::fs::read_to_string(&path)
             .map_err(|e| at_key(format!("cannot read `{shown}`: {e}")))?;
-        let (rows, lines) = parse_waypoints_csv(&csv, &shown, &t.kind.coordinates())?;
+        let (rows, lines) = parse_waypoints_csv(&csv, &shown, &columns)?;
         t.waypoints = rows;
         t.waypoint_lines = lines;
         Ok(())
@@ -1221,8 +1508,7 @@ impl Config {
                 format!("needs at least 2 waypoints, got {}", t.waypoints.len()),
             ));
         }
-        let columns = t.kind.coordinates();
-        let limits = self.joints.as_array().map(|j| (j.min_deg, j.max_deg));
+        let columns = self.row_columns();
         for (i, w) in t.waypoints.iter().enumerate() {
             let bad = |problem: String| t.waypoint_error(file, i, problem);
             for name in w.coordinates.keys() {
@@ -1261,26 +1547,30 @@ impl Config {
                 return Err(bad(format!("dwell_s: must be ≥ 0, got {}", w.dwell_s)));
             }
             if t.kind == TrajectoryKind::Joints {
-                for ((name, column), (min, max)) in JOINT_NAMES.iter().zip(&columns).zip(limits) {
+                for ((name, joint), column) in self.joints.0.iter().zip(&columns) {
                     let v = w.get(column);
+                    let (min, max, _) = joint.limits();
                     if !(min..=max).contains(&v) {
                         return Err(bad(format!(
-                            "{column}: {v}° is outside the {name} joint's range [{min}, {max}]°"
+                            "{column}: {v}{u} is outside the {name} joint's range [{min}, {max}]{u}",
+                            u = joint.unit()
                         )));
                     }
                 }
             }
         }
         let (first, last) = (&t.waypoints[0], &t.waypoints[t.waypoints.len() - 1]);
-        let differences = columns.iter().map(|c| first.get(c) - last.get(c));
-        // Joint rows close to a millionth of a degree, tool rows to a micrometre.
+        let differences = columns.iter().map(|c| (c, first.get(c) - last.get(c)));
+        // Joint rows close to a millionth of their unit, tool rows to a micrometre.
         let (gap, shown) = match t.kind {
             TrajectoryKind::Joints => {
-                let most = differences.map(f64::abs).fold(0.0, f64::max);
-                (most, format!("{most}° away"))
+                let (column, most) = differences
+                    .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                    .expect("a joint path has columns");
+                (most.abs(), format!("{column} differs by {}", most.abs()))
             }
             _ => {
-                let gap = differences.map(|d| d * d).sum::<f64>().sqrt();
+                let gap = differences.map(|(_, d)| d * d).sum::<f64>().sqrt();
                 (gap, format!("{:.1} mm away", gap * 1e3))
             }
         };
@@ -1302,8 +1592,7 @@ impl Config {
     /// limit): sampled every millisecond of `s`. Start-up only.
     fn check_joint_motion(&self, file: &str) -> Result<(), ConfigError> {
         let t = &self.trajectory;
-        let path = JointPath::new(&t.pose_list(), t.closed, self.geometry_si());
-        let joints = self.joints.as_array();
+        let path = JointPath::new(&self.pose_list(), t.closed, self.chain());
         let end = path.end_s();
         let steps = (end / 1e-3).ceil() as usize;
         for k in 0..=steps {
@@ -1311,20 +1600,20 @@ impl Config {
             let Some(target) = sample.joints else {
                 continue;
             };
-            for (j, joint) in joints.iter().enumerate() {
-                let v = crate::units::rad_to_deg(target.q[j]);
-                let past = (joint.min_deg - v).max(v - joint.max_deg);
-                // A ten-thousandth of a degree: below any encoder's count.
+            for (j, (name, joint)) in self.joints.0.iter().enumerate() {
+                let v = joint.from_si(target.q[j]);
+                let (min, max, _) = joint.limits();
+                let past = (min - v).max(v - max);
+                // A ten-thousandth of a degree (or of a millimetre): below
+                // any encoder's count.
                 if past > 1e-4 {
                     return Err(t.waypoint_error(
                         file,
                         sample.segment + 1,
                         format!(
-                            "on the way here from row {}, the {} joint reaches {v:.4}°, {past:.4}° outside its range [{}, {}]° (move a pose away from the limit, or dwell there)",
+                            "on the way here from row {}, the {name} joint reaches {v:.4}{u}, {past:.4}{u} outside its range [{min}, {max}]{u} (move a pose away from the limit, or dwell there)",
                             sample.segment + 1,
-                            JOINT_NAMES[j],
-                            joint.min_deg,
-                            joint.max_deg
+                            u = joint.unit()
                         ),
                     ));
                 }
@@ -1333,16 +1622,49 @@ impl Config {
         Ok(())
     }
 
-    /// The kinematic geometry in SI.
-    fn geometry_si(&self) -> Geometry {
-        Geometry {
-            base_height_m: self.geometry.base_height_m,
-            base_radial_m: self.geometry.base_radial_m,
-            links_m: [
-                self.geometry.boom_m,
-                self.geometry.dipper_m,
-                self.geometry.tool_m,
-            ],
+    /// The kinematic chain in SI.
+    pub fn chain(&self) -> Chain {
+        Chain {
+            joints: self
+                .joints
+                .as_array()
+                .map(|j| ChainJoint::new(j.kind, j.origin_m, j.rpy_deg.map(deg_to_rad), j.axis)),
+            tool: DVec3::from_array(self.tool.origin_m),
+        }
+    }
+
+    /// The taught poses of a joint path, in SI.
+    pub fn pose_list(&self) -> Vec<PoseWaypoint> {
+        let columns = self.pose_columns();
+        let joints = self.joints.as_array();
+        self.trajectory
+            .waypoints
+            .iter()
+            .map(|w| PoseWaypoint {
+                duration_s: w.duration_s,
+                q: std::array::from_fn(|j| joints[j].to_si(w.get(&columns[j]))),
+                dwell_s: w.dwell_s,
+            })
+            .collect()
+    }
+
+    /// The columns of a joint path's rows: `<joint>_deg` for a revolute
+    /// joint, `<joint>_m` for a prismatic one, in kinematic order.
+    pub fn pose_columns(&self) -> Vec<String> {
+        self.joints
+            .0
+            .iter()
+            .map(|(name, j)| format!("{name}{}", j.kind.unit_suffix()))
+            .collect()
+    }
+
+    /// The coordinate columns of the trajectory's rows: `x_m, y_m, z_m`,
+    /// or the joints' (none for a polygon).
+    pub fn row_columns(&self) -> Vec<String> {
+        match self.trajectory.kind {
+            TrajectoryKind::Polygon => Vec::new(),
+            TrajectoryKind::Waypoints => WAYPOINT_COLUMNS.iter().map(|c| c.to_string()).collect(),
+            TrajectoryKind::Joints => self.pose_columns(),
         }
     }
 
@@ -1351,10 +1673,8 @@ impl Config {
     pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
         let c = Checker { file };
         self.control.validate(&c)?;
-        self.geometry.validate(&c)?;
-        for (name, j) in JOINT_NAMES.iter().zip(self.joints.as_array()) {
-            j.validate(name, &c)?;
-        }
+        self.joints.validate(&c)?;
+        self.tool.validate(&c)?;
         self.valves.validate(&c)?;
         self.pump.validate(&c)?;
         self.ik.validate(&c)?;
@@ -1385,21 +1705,26 @@ impl Config {
                 gear_ratio: m.gear_ratio,
                 volumetric_efficiency: m.volumetric_efficiency,
             }),
-            (None, Some(c)) => Actuator::Cylinder(Cylinder::from_config(c)),
+            (None, Some(c)) => Actuator::Cylinder(Cylinder::from_config(c, j)),
             (None, None) => unreachable!("validated: every joint has an actuator"),
         });
+        let si = |pick: fn(&JointConfig) -> f64| joints.map(|j| j.to_si(pick(j)));
         let pump_limit = match &self.pump.limit_schedule {
             Some(points) => PumpSchedule::from_points_lpm(points),
             None => PumpSchedule::constant_lpm(self.pump.limit_lpm),
         };
-        let geometry = self.geometry_si();
+        let chain = self.chain();
         Boom {
             dt_s: 1.0 / self.control.rate_hz,
-            geometry,
+            chain,
+            joint_names: self.joints.names().map(str::to_string),
+            joint_kinds: joints.map(|j| j.kind),
+            link_mass_kg: joints.map(|j| j.link_mass_kg),
+            link_com_m: joints.map(|j| DVec3::from_array(j.link_com_m)),
             actuators,
-            q_min: joints.map(|j| deg_to_rad(j.min_deg)),
-            q_max: joints.map(|j| deg_to_rad(j.max_deg)),
-            q_home: joints.map(|j| deg_to_rad(j.home_deg)),
+            q_min: si(|j| j.limits().0),
+            q_max: si(|j| j.limits().1),
+            q_home: si(|j| j.limits().2),
             valve_a_limit_m3s: joints.map(|j| lpm_to_m3s(j.valve_a_limit_lpm)),
             valve_b_limit_m3s: joints.map(|j| lpm_to_m3s(j.valve_b_limit_lpm)),
             pump_limit,
@@ -1417,9 +1742,9 @@ impl Config {
                     self.trajectory.closed,
                 )),
                 TrajectoryKind::Joints => TrajectoryPath::Joints(JointPath::new(
-                    &self.trajectory.pose_list(),
+                    &self.pose_list(),
                     self.trajectory.closed,
-                    geometry,
+                    chain,
                 )),
             },
         }
@@ -1427,22 +1752,52 @@ impl Config {
 }
 
 impl Cylinder {
-    /// SI cylinder parameters from the file's units.
-    pub fn from_config(c: &CylinderConfig) -> Self {
+    /// SI cylinder parameters of joint `j` from the file's units (checked
+    /// by the configuration; a missing value is NaN).
+    pub fn from_config(c: &CylinderConfig, j: &JointConfig) -> Self {
         let bore = mm_to_m(c.bore_mm);
         let rod = mm_to_m(c.rod_mm);
         let area_a = std::f64::consts::FRAC_PI_4 * bore * bore;
         let area_b = std::f64::consts::FRAC_PI_4 * (bore * bore - rod * rod);
+        let v = |x: Option<f64>| x.unwrap_or(f64::NAN);
+        let nan3 = [f64::NAN; 3];
+        let (min, _, _) = j.limits();
+        let linkage = if let Some(ratio) = c.direct_ratio {
+            Linkage::Direct {
+                ratio,
+                q_retracted: j.to_si(min),
+            }
+        } else if c.pin_base_m.is_some() || c.pin_rod_m.is_some() {
+            Linkage::Pins {
+                base_m: c.pin_base_m.unwrap_or(nan3),
+                rod_m: c.pin_rod_m.unwrap_or(nan3),
+                axis: glam::DVec3::from_array(j.axis).normalize().to_array(),
+            }
+        } else if let Some(table) = &c.table {
+            let mut q = [0.0; TABLE_POINTS];
+            let mut length_m = [0.0; TABLE_POINTS];
+            let len = table.len().min(TABLE_POINTS);
+            for (i, [value, length]) in table.iter().take(len).enumerate() {
+                q[i] = j.to_si(*value);
+                length_m[i] = *length;
+            }
+            Linkage::Table { len, q, length_m }
+        } else {
+            Linkage::Triangle {
+                l1_m: v(c.l1_m),
+                l2_m: v(c.l2_m),
+                qcc_offset_rad: deg_to_rad(v(c.qcc_offset_deg)),
+                qcc_sign: v(c.qcc_sign),
+            }
+        };
         Cylinder {
             area_a_m2: area_a,
             area_b_m2: area_b,
             count: c.count as f64,
-            l1_m: c.l1_m,
-            l2_m: c.l2_m,
-            x0_m: c.x0_m,
+            // A direct cylinder without x0 is measured from its retracted end.
+            x0_m: c.x0_m.unwrap_or(0.0),
             stroke_m: c.stroke_m,
-            qcc_offset_rad: deg_to_rad(c.qcc_offset_deg),
-            qcc_sign: c.qcc_sign,
+            linkage,
         }
     }
 }

@@ -7,8 +7,63 @@
 
 use crate::JOINTS;
 
+/// Most points of a [`Linkage::Table`].
+pub const TABLE_POINTS: usize = 32;
+
+/// How a cylinder's pin-to-pin length follows its joint.
+// A table is held inline, fixed capacity, so that an actuator stays `Copy`
+// and its evaluation in the loop follows no pointer: the size is the point.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Linkage {
+    /// In a triangle with a revolute joint, by its two sides (Fig. 1 of
+    /// the paper): `length² = L1² + L2² + 2 L1 L2 cos q_cc`,
+    /// `q_cc = offset + sign·q`.
+    Triangle {
+        /// Closed-chain length L1, m.
+        l1_m: f64,
+        /// Closed-chain length L2, m.
+        l2_m: f64,
+        /// `q_cc` at joint angle 0, rad.
+        qcc_offset_rad: f64,
+        /// ±1.
+        qcc_sign: f64,
+    },
+    /// In a triangle with a revolute joint, by its pins: the barrel's pin
+    /// fixed to the link before the joint, the rod's to the link the joint
+    /// moves, both in the joint's frame at zero joint value; `length =
+    /// |R(axis, q)·rod − base|` (an axial offset between the pins is kept).
+    Pins {
+        /// The barrel's pin, m.
+        base_m: [f64; 3],
+        /// The rod's pin, m.
+        rod_m: [f64; 3],
+        /// The joint's axis in its frame, unit length.
+        axis: [f64; 3],
+    },
+    /// Along a prismatic joint (a telescope): `length = x0 + ratio·(q −
+    /// q_retracted)`.
+    Direct {
+        /// Cylinder travel per unit of joint travel (1 for a cylinder that
+        /// pushes the extension itself; 0.5 where a chain doubles it).
+        ratio: f64,
+        /// The joint value at which the cylinder is retracted.
+        q_retracted: f64,
+    },
+    /// Through a linkage given by points (a four-bar): the length at
+    /// increasing joint values, strictly monotonic, interpolated linearly.
+    Table {
+        /// Points in use.
+        len: usize,
+        /// Joint values, increasing.
+        q: [f64; TABLE_POINTS],
+        /// Pin-to-pin lengths there, m.
+        length_m: [f64; TABLE_POINTS],
+    },
+}
+
 /// A cylinder, or a set of identical cylinders in parallel on one valve
-/// section, in a triangle with the joint (Fig. 1 of the paper).
+/// section, and the linkage that ties its length to its joint.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cylinder {
     /// Piston (A-side) area of one cylinder, m².
@@ -17,30 +72,72 @@ pub struct Cylinder {
     pub area_b_m2: f64,
     /// Cylinders in parallel (2 for the lift).
     pub count: f64,
-    /// Closed-chain length L1, m.
-    pub l1_m: f64,
-    /// Closed-chain length L2, m.
-    pub l2_m: f64,
     /// Retracted pin-to-pin length x0, m.
     pub x0_m: f64,
     /// Stroke, m.
     pub stroke_m: f64,
-    /// `q_cc` at joint angle 0, rad.
-    pub qcc_offset_rad: f64,
-    /// ±1: `q_cc = offset + sign·q`.
-    pub qcc_sign: f64,
+    /// How the length follows the joint.
+    pub linkage: Linkage,
 }
 
 impl Cylinder {
-    /// The closed-chain angle for joint angle `q`.
+    /// The closed-chain angle for joint angle `q` (a [`Linkage::Triangle`]
+    /// only; NaN otherwise).
     pub fn qcc(&self, q: f64) -> f64 {
-        self.qcc_offset_rad + self.qcc_sign * q
+        match self.linkage {
+            Linkage::Triangle {
+                qcc_offset_rad,
+                qcc_sign,
+                ..
+            } => qcc_offset_rad + qcc_sign * q,
+            _ => f64::NAN,
+        }
+    }
+
+    /// Pin-to-pin length `x + x0` and its rate `d(length)/dq`, m and m per
+    /// joint unit.
+    fn length_and_ratio(&self, q: f64) -> (f64, f64) {
+        match self.linkage {
+            Linkage::Triangle {
+                l1_m: l1,
+                l2_m: l2,
+                qcc_sign,
+                ..
+            } => {
+                let qcc = self.qcc(q);
+                let length = (l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * qcc.cos()).sqrt();
+                (length, -l1 * l2 * qcc.sin() / length * qcc_sign)
+            }
+            Linkage::Pins {
+                base_m,
+                rod_m,
+                axis,
+            } => {
+                let axis = glam::DVec3::from_array(axis);
+                let rod = glam::DQuat::from_axis_angle(axis, q) * glam::DVec3::from_array(rod_m);
+                let d = rod - glam::DVec3::from_array(base_m);
+                let length = d.length();
+                (length, axis.cross(rod).dot(d) / length)
+            }
+            Linkage::Direct { ratio, q_retracted } => {
+                (self.x0_m + ratio * (q - q_retracted), ratio)
+            }
+            Linkage::Table {
+                len,
+                q: qs,
+                length_m,
+            } => {
+                // The segment holding q (the end segments extend the line).
+                let k = qs[1..len - 1].partition_point(|&x| x <= q);
+                let ratio = (length_m[k + 1] - length_m[k]) / (qs[k + 1] - qs[k]);
+                (length_m[k] + ratio * (q - qs[k]), ratio)
+            }
+        }
     }
 
     /// Pin-to-pin length `x + x0`, m.
     pub fn length(&self, q: f64) -> f64 {
-        let (l1, l2) = (self.l1_m, self.l2_m);
-        (l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * self.qcc(q).cos()).sqrt()
+        self.length_and_ratio(q).0
     }
 
     /// Piston displacement `x`, eq. (2), m (0 fully retracted).
@@ -48,9 +145,10 @@ impl Cylinder {
         self.length(q) - self.x0_m
     }
 
-    /// `dx/dq`, m/rad: eq. (3) with the chain rule `dq_cc/dq = sign`.
+    /// `dx/dq`, m per joint unit: eq. (3) with the chain rule `dq_cc/dq =
+    /// sign` for a triangle.
     pub fn velocity_ratio(&self, q: f64) -> f64 {
-        -self.l1_m * self.l2_m * self.qcc(q).sin() / self.length(q) * self.qcc_sign
+        self.length_and_ratio(q).1
     }
 
     /// Piston velocity `x_dot` for joint velocity `qd`, eq. (3), m/s.
@@ -100,6 +198,8 @@ impl Motor {
 }
 
 /// The actuator of one joint.
+// Inline, as `Linkage` is: `Copy`, no pointer in the loop.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Actuator {
     /// A cylinder set in a closed chain.
@@ -164,12 +264,18 @@ mod tests {
             area_a_m2: std::f64::consts::FRAC_PI_4 * bore * bore,
             area_b_m2: std::f64::consts::FRAC_PI_4 * (bore * bore - rod * rod),
             count: 2.0,
-            l1_m: 0.9,
-            l2_m: 1.8,
             x0_m: 1.4,
             stroke_m: 1.0,
+            linkage: triangle(-1.0),
+        }
+    }
+
+    fn triangle(qcc_sign: f64) -> Linkage {
+        Linkage::Triangle {
+            l1_m: 0.9,
+            l2_m: 1.8,
             qcc_offset_rad: 95.170f64.to_radians(),
-            qcc_sign: -1.0,
+            qcc_sign,
         }
     }
 
@@ -184,7 +290,7 @@ mod tests {
     fn velocity_matches_numerical_derivative() {
         for sign in [-1.0, 1.0] {
             let c = Cylinder {
-                qcc_sign: sign,
+                linkage: triangle(sign),
                 ..lift()
             };
             let h = 1e-6;
@@ -229,5 +335,77 @@ mod tests {
         let expected = 0.1 * 200e-6 / (2.0 * std::f64::consts::PI * 0.01 * 0.95);
         assert!((flow - expected).abs() < 1e-15);
         assert!((act.joint_velocity(0.0, flow) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pins_in_the_joint_plane_are_the_triangle_and_every_linkage_rate_is_its_derivative() {
+        // The lift's triangle drawn as pins about x: the barrel's pin L1 from
+        // the joint, the rod's L2, at the angle that gives q_cc at q = 0.
+        let c = lift();
+        let Linkage::Triangle {
+            l1_m,
+            l2_m,
+            qcc_offset_rad,
+            ..
+        } = c.linkage
+        else {
+            unreachable!()
+        };
+        // length² = L1² + L2² + 2 L1 L2 cos q_cc: the pins are π − q_cc
+        // apart, and q_cc falls as q grows (sign −1): turning about +x
+        // (y toward z) opens the angle from the barrel's pin to the rod's.
+        let gap = std::f64::consts::PI - qcc_offset_rad;
+        let pins = Cylinder {
+            linkage: Linkage::Pins {
+                base_m: [0.0, l1_m, 0.0],
+                rod_m: [0.0, l2_m * gap.cos(), l2_m * gap.sin()],
+                axis: [1.0, 0.0, 0.0],
+            },
+            ..c
+        };
+        let mut q = -0.6;
+        while q < 0.6 {
+            assert!((pins.length(q) - c.length(q)).abs() < 1e-12, "q={q}");
+            assert!((pins.velocity_ratio(q) - c.velocity_ratio(q)).abs() < 1e-12);
+            q += 0.01;
+        }
+        let mut table = Linkage::Table {
+            len: 4,
+            q: [0.0; TABLE_POINTS],
+            length_m: [0.0; TABLE_POINTS],
+        };
+        if let Linkage::Table { q, length_m, .. } = &mut table {
+            q[..4].copy_from_slice(&[-1.0, -0.2, 0.4, 1.0]);
+            length_m[..4].copy_from_slice(&[1.2, 1.5, 1.6, 2.0]);
+        }
+        let h = 1e-7;
+        for linkage in [
+            pins.linkage,
+            Linkage::Pins {
+                base_m: [0.1, 0.9, -0.2],
+                rod_m: [0.3, 0.2, 1.1],
+                axis: [0.6, 0.0, 0.8],
+            },
+            Linkage::Direct {
+                ratio: 0.5,
+                q_retracted: 0.2,
+            },
+            table,
+        ] {
+            let c = Cylinder { linkage, ..c };
+            for q in [-0.9, -0.5, 0.05, 0.3, 0.7] {
+                let numeric = (c.length(q + h) - c.length(q - h)) / (2.0 * h);
+                assert!(
+                    (c.velocity_ratio(q) - numeric).abs() < 1e-6,
+                    "{linkage:?} q={q}"
+                );
+            }
+        }
+        // The table meets its points.
+        let c = Cylinder {
+            linkage: table,
+            ..c
+        };
+        assert!((c.length(-0.2) - 1.5).abs() < 1e-12 && (c.length(1.0) - 2.0).abs() < 1e-12);
     }
 }

@@ -11,7 +11,10 @@
 //! - [`document`]: the configuration file as sections, each parsed by the
 //!   crate that owns it; [`ConfigError`].
 //! - [`units`]: the one place where l/min, degrees and bar become SI.
-//! - [`kinematics`]: forward kinematics and the analytic Jacobian.
+//! - [`chain`]: a serial chain of revolute and prismatic joints, as URDF
+//!   describes one: forward kinematics and the geometric Jacobian.
+//! - [`kinematics`]: forward kinematics and the analytic Jacobian of the
+//!   slew-and-planar boom, the chain's oracle.
 //! - [`hydraulics`]: closed-chain cylinder geometry, eqs. (2)–(3), and
 //!   pump-side actuator flows, eqs. (4)–(5).
 //! - [`trajectory`]: quintic rest-to-rest segments, eqs. (8)–(9), chained into
@@ -20,6 +23,7 @@
 //! - [`schedule`]: the (optionally time-varying) pump flow limit.
 #![deny(missing_docs)]
 
+pub mod chain;
 pub mod config;
 pub mod document;
 pub mod hydraulics;

@@ -2,39 +2,77 @@
 //! sensing stage (which turns them back into SI), so both agree by
 //! construction.
 
-use crate::config::SensorsConfig;
+use crate::JOINTS;
+use crate::chain::JointKind;
+use crate::config::{Boom, SensorsConfig};
 use crate::units::bar_to_pa;
 use std::f64::consts::PI;
 
-/// An absolute single-turn encoder mapping `[−π, π)` onto `0 … 2^bits − 1`.
+/// An absolute encoder: single-turn, mapping `[−π, π)` onto `0 … 2^bits −
+/// 1` (a revolute joint), or linear (a wire-draw sensor on a prismatic
+/// joint), mapping a span of metres onto the same counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Encoder {
-    counts_per_turn: u32,
+    counts: u32,
+    low: f64,
+    span: f64,
+    wraps: bool,
 }
 
 impl Encoder {
-    /// An encoder of `bits` resolution.
+    /// A single-turn encoder of `bits` resolution.
     pub fn new(bits: u32) -> Self {
         Encoder {
-            counts_per_turn: 1 << bits,
+            counts: 1 << bits,
+            low: -PI,
+            span: 2.0 * PI,
+            wraps: true,
         }
     }
 
-    /// One count, rad.
+    /// A linear encoder of `bits` resolution over `low … high`, m.
+    pub fn linear(bits: u32, low: f64, high: f64) -> Self {
+        Encoder {
+            counts: 1 << bits,
+            low,
+            span: high - low,
+            wraps: false,
+        }
+    }
+
+    /// One encoder per joint of `boom`, `bits` each: single-turn on a
+    /// revolute joint, linear on a prismatic one over its range and a
+    /// twentieth of it beyond each end (so an overrun shows).
+    pub fn for_joints(bits: u32, boom: &Boom) -> [Encoder; JOINTS] {
+        std::array::from_fn(|j| match boom.joint_kinds[j] {
+            JointKind::Revolute => Encoder::new(bits),
+            JointKind::Prismatic => {
+                let margin = 0.05 * (boom.q_max[j] - boom.q_min[j]);
+                Encoder::linear(bits, boom.q_min[j] - margin, boom.q_max[j] + margin)
+            }
+        })
+    }
+
+    /// One count, rad (m for a linear encoder).
     pub fn resolution_rad(&self) -> f64 {
-        2.0 * PI / self.counts_per_turn as f64
+        self.span / self.counts as f64
     }
 
-    /// The count the encoder reports at angle `q` (nearest count, wrapped).
+    /// The count the encoder reports at `q` (nearest count; wrapped on a
+    /// turn, clamped to the ends of a linear one).
     pub fn counts(&self, q: f64) -> u32 {
-        let n = self.counts_per_turn as f64;
-        let c = ((q + PI) / (2.0 * PI) * n).round().rem_euclid(n);
-        c as u32 % self.counts_per_turn
+        let n = self.counts as f64;
+        let x = ((q - self.low) / self.span * n).round();
+        if self.wraps {
+            x.rem_euclid(n) as u32 % self.counts
+        } else {
+            x.clamp(0.0, n - 1.0) as u32
+        }
     }
 
-    /// The angle a count stands for, rad, in `[−π, π)`.
+    /// The value a count stands for: rad in `[−π, π)`, or m.
     pub fn angle(&self, counts: u32) -> f64 {
-        (counts % self.counts_per_turn) as f64 * self.resolution_rad() - PI
+        (counts % self.counts) as f64 * self.resolution_rad() + self.low
     }
 }
 
@@ -54,12 +92,9 @@ impl PressureSensor {
         }
     }
 
-    /// Both sensors from the configuration.
-    pub fn from_config(c: &SensorsConfig) -> (Encoder, PressureSensor) {
-        (
-            Encoder::new(c.encoder_bits),
-            PressureSensor::new(bar_to_pa(c.pressure_full_scale_bar), c.pressure_bits),
-        )
+    /// The transducer of the configuration.
+    pub fn from_config(c: &SensorsConfig) -> PressureSensor {
+        PressureSensor::new(bar_to_pa(c.pressure_full_scale_bar), c.pressure_bits)
     }
 
     /// The raw reading at pressure `p_pa` (clamped to the range).
@@ -92,6 +127,17 @@ mod tests {
             q += 0.000_37;
         }
         assert!(e.counts(PI - 1e-9) < 16384);
+    }
+
+    #[test]
+    fn a_linear_encoder_quantizes_its_span_and_clamps_at_its_ends() {
+        let e = Encoder::linear(12, 0.0, 2.0);
+        assert!((e.resolution_rad() - 2.0 / 4096.0).abs() < 1e-15);
+        for x in [0.0, 0.3, 1.234, 1.999] {
+            assert!((e.angle(e.counts(x)) - x).abs() <= e.resolution_rad() / 2.0 + 1e-12);
+        }
+        assert_eq!(e.counts(-1.0), 0);
+        assert_eq!(e.counts(5.0), 4095);
     }
 
     #[test]

@@ -23,7 +23,7 @@ use glam::DVec3;
 use nalgebra::{SMatrix, SVector};
 
 use crate::JOINTS;
-use crate::kinematics::Geometry;
+use crate::chain::Chain;
 
 /// A quintic polynomial `x(t) = Σ a_i t^i`, eq. (8).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -354,25 +354,25 @@ pub struct JointTarget {
 #[derive(Debug, Clone, PartialEq)]
 pub struct JointPath {
     spline: Spline<JOINTS>,
-    geometry: Geometry,
+    chain: Chain,
     /// The tool at each pose, m.
     points: Vec<DVec3>,
     closed: bool,
 }
 
 impl JointPath {
-    /// Builds the path for a boom of `geometry`. `closed`: the last pose is
+    /// Builds the path for a boom of `chain`. `closed`: the last pose is
     /// the first again. At least two poses, the first with `duration_s = 0`,
     /// the others with `duration_s > 0`, all within the joint limits:
     /// checked by the configuration.
-    pub fn new(poses: &[PoseWaypoint], closed: bool, geometry: Geometry) -> Self {
+    pub fn new(poses: &[PoseWaypoint], closed: bool, chain: Chain) -> Self {
         let durations: Vec<f64> = poses.iter().map(|w| w.duration_s).collect();
         let dwells: Vec<f64> = poses.iter().map(|w| w.dwell_s).collect();
         let spline = Spline::new(poses.iter().map(|w| w.q).collect(), &durations, &dwells);
         JointPath {
-            points: spline.points.iter().map(|q| geometry.forward(q)).collect(),
+            points: spline.points.iter().map(|q| chain.forward(q)).collect(),
             spline,
-            geometry,
+            chain,
             closed,
         }
     }
@@ -398,9 +398,9 @@ impl JointPath {
     pub fn sample(&self, s: f64) -> PathSample {
         let x = self.spline.sample(s);
         let qd = SVector::<f64, JOINTS>::from_column_slice(&x.velocity);
-        let v = self.geometry.jacobian(&x.position) * qd;
+        let v = self.chain.jacobian(&x.position) * qd;
         PathSample {
-            position: self.geometry.forward(&x.position),
+            position: self.chain.forward(&x.position),
             velocity: DVec3::new(v[0], v[1], v[2]),
             segment: x.segment,
             moving: x.moving,
@@ -413,6 +413,8 @@ impl JointPath {
 }
 
 /// The path the stages follow: a polygon, waypoints or taught poses.
+// Built once per stage at start-up; a joint path carries its chain inline.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Path {
     /// `[trajectory] kind = "polygon"`.
@@ -621,7 +623,7 @@ mod tests {
             q,
             dwell_s,
         });
-        let g = crate::Config::embedded_default().boom().geometry;
+        let g = crate::Config::embedded_default().boom().chain;
         let p = JointPath::new(&poses, true, g);
         let path = Path::Joints(p.clone());
         assert_eq!(path.end_s(), 0.5 + 3.0 + 2.5 + 1.0 + 3.0);

@@ -1,9 +1,11 @@
-//! The boom as a Foxglove 3D scene, from forward kinematics of the measured
-//! joint angles: the slew base, boom, dipper and tool as solid primitives,
-//! the tool tip, the reference square with the current reference point, and
-//! the tool tip's trail; plus one `FrameTransform` per joint (base → slew →
-//! boom → dipper → tool → tcp), so Foxglove's transform tree follows the
-//! machine too.
+//! The machine as a Foxglove 3D scene, from forward kinematics of the
+//! measured joint values: a pedestal up to the second joint and a box per
+//! link between the joints' origins (whatever the chain: the X88's boom,
+//! dipper and tool, an excavator's, a crane's telescope), the tool tip, the
+//! reference path with the current reference point, and the tool tip's
+//! trail; plus one `FrameTransform` per joint, named after it (base → slew →
+//! lift → dipper → tilt → tcp on the X88), so Foxglove's transform tree
+//! follows the machine too.
 //!
 //! Scenes are built at [`SCENE_PERIOD_TICKS`] (25 Hz at 1 kHz), far below the
 //! control rate: a viewer needs no more, and a recording stays small.
@@ -12,8 +14,8 @@ use std::collections::VecDeque;
 use std::fmt::Write as _;
 
 use flowbound_messages::JOINTS;
+use flowbound_model::chain::{Chain, JointKind};
 use flowbound_model::config::Boom;
-use flowbound_model::kinematics::Geometry;
 use glam::{DQuat, DVec3};
 
 use crate::channels::Cycle;
@@ -27,7 +29,8 @@ const TRAIL_POINTS: usize = 250;
 
 /// Builds scenes and transforms from cycles.
 pub struct SceneBuilder {
-    geometry: Geometry,
+    chain: Chain,
+    joint_names: [String; JOINTS],
     /// The reference path as drawn: a polygon's corners, or a waypoint
     /// path sampled along its length.
     corners: Vec<DVec3>,
@@ -60,7 +63,8 @@ impl SceneBuilder {
     /// A builder for `boom`'s geometry and path.
     pub fn new(boom: &Boom) -> Self {
         SceneBuilder {
-            geometry: boom.geometry,
+            chain: boom.chain,
+            joint_names: boom.joint_names.clone(),
             corners: reference_points(&boom.path),
             closed: boom.path.closed(),
             trail: VecDeque::with_capacity(TRAIL_POINTS),
@@ -83,19 +87,10 @@ impl SceneBuilder {
         true
     }
 
-    /// The chain's points in the world: slew bearing top, lift pivot, dipper
-    /// pivot, tool pivot, tip.
-    fn points(&self, q: &[f64; JOINTS]) -> [DVec3; 5] {
-        let planar = self.geometry.planar_points(q);
-        let (s, c) = q[0].sin_cos();
-        let world = |(r, z): (f64, f64)| DVec3::new(-r * s, r * c, z);
-        [
-            DVec3::new(0.0, 0.0, self.geometry.base_height_m),
-            world(planar[0]),
-            world(planar[1]),
-            world(planar[2]),
-            world(planar[3]),
-        ]
+    /// The chain's points in the world: each joint's origin, then the tip.
+    fn points(&self, q: &[f64; JOINTS]) -> [DVec3; JOINTS + 1] {
+        let (frames, tip) = self.chain.frames(q);
+        std::array::from_fn(|i| if i < JOINTS { frames[i].origin } else { tip })
     }
 
     /// The `foxglove.SceneUpdate` JSON of `cycle` into `out`.
@@ -104,7 +99,8 @@ impl SceneBuilder {
         let t = cycle.state.header.published_ns;
         let p = self.points(&cycle.state.q);
         out.push_str("{\"deletions\":[],\"entities\":[");
-        // The machine: base column, boom, dipper, tool, tip.
+        // The machine: the pedestal (the first joint's link, up to the
+        // second joint), a box per later link, the tip.
         entity_open(out, t, "machine");
         out.push_str(",\"cubes\":[");
         let colors = [
@@ -112,20 +108,21 @@ impl SceneBuilder {
             [0.95, 0.75, 0.2, 1.0],
             [0.35, 0.35, 0.4, 1.0],
         ];
-        for i in 0..3 {
-            if i > 0 {
+        for i in 1..JOINTS {
+            if i > 1 {
                 out.push(',');
             }
+            let k = i - 1;
             link_cube(
                 out,
+                p[i],
                 p[i + 1],
-                p[i + 2],
-                LINK_WIDTH_M * (1.4 - 0.2 * i as f64),
-                colors[i],
+                LINK_WIDTH_M * (1.4 - 0.2 * (k % 3) as f64),
+                colors[k % colors.len()],
             );
         }
         out.push_str("],\"cylinders\":[");
-        let h = self.geometry.base_height_m.max(0.05);
+        let h = p[1].z.max(0.05);
         out.push_str("{\"pose\":");
         pose(out, DVec3::new(0.0, 0.0, h / 2.0), DQuat::IDENTITY);
         out.push_str(",\"size\":");
@@ -168,35 +165,7 @@ impl SceneBuilder {
     pub fn frame_transforms(&self, cycle: &Cycle, out: &mut String) {
         out.clear();
         let t = cycle.state.header.published_ns;
-        let q = cycle.state.q;
-        let g = &self.geometry;
-        let frames: [(&str, &str, DVec3, DQuat); 5] = [
-            ("base", "slew", DVec3::ZERO, DQuat::from_rotation_z(q[0])),
-            (
-                "slew",
-                "boom",
-                DVec3::new(0.0, g.base_radial_m, g.base_height_m),
-                DQuat::from_rotation_x(q[1]),
-            ),
-            (
-                "boom",
-                "dipper",
-                DVec3::new(0.0, g.links_m[0], 0.0),
-                DQuat::from_rotation_x(q[2]),
-            ),
-            (
-                "dipper",
-                "tool",
-                DVec3::new(0.0, g.links_m[1], 0.0),
-                DQuat::from_rotation_x(q[3]),
-            ),
-            (
-                "tool",
-                "tcp",
-                DVec3::new(0.0, g.links_m[2], 0.0),
-                DQuat::IDENTITY,
-            ),
-        ];
+        let frames = self.transforms(&cycle.state.q);
         out.push_str("{\"transforms\":[");
         for (i, (parent, child, tr, rot)) in frames.iter().enumerate() {
             if i > 0 {
@@ -217,17 +186,41 @@ impl SceneBuilder {
         out.push_str("]}");
     }
 
+    /// Each joint's transform from its parent's frame at `q` (parent,
+    /// child, translation, rotation), as URDF composes them: the joint's
+    /// origin, then its motion; and the tool tip's on the last.
+    fn transforms(&self, q: &[f64; JOINTS]) -> [(&str, &str, DVec3, DQuat); JOINTS + 1] {
+        std::array::from_fn(|i| {
+            if i == JOINTS {
+                let last = self.joint_names[JOINTS - 1].as_str();
+                return (last, "tcp", self.chain.tool, DQuat::IDENTITY);
+            }
+            let joint = &self.chain.joints[i];
+            let parent = if i == 0 {
+                "base"
+            } else {
+                self.joint_names[i - 1].as_str()
+            };
+            let turn = DQuat::from_mat3(&joint.rotation);
+            let (translation, rotation) = match joint.kind {
+                JointKind::Revolute => (
+                    joint.origin,
+                    turn * DQuat::from_axis_angle(joint.axis, q[i]),
+                ),
+                JointKind::Prismatic => (joint.origin + joint.rotation * joint.axis * q[i], turn),
+            };
+            (parent, self.joint_names[i].as_str(), translation, rotation)
+        })
+    }
+
     /// The tool tip of `q` through the transform chain, for tests.
     pub fn tcp_through_frames(&self, q: &[f64; JOINTS]) -> DVec3 {
-        let g = &self.geometry;
-        let slew = DQuat::from_rotation_z(q[0]);
-        let r1 = slew * DQuat::from_rotation_x(q[1]);
-        let r2 = r1 * DQuat::from_rotation_x(q[2]);
-        let r3 = r2 * DQuat::from_rotation_x(q[3]);
-        slew * DVec3::new(0.0, g.base_radial_m, g.base_height_m)
-            + r1 * DVec3::new(0.0, g.links_m[0], 0.0)
-            + r2 * DVec3::new(0.0, g.links_m[1], 0.0)
-            + r3 * DVec3::new(0.0, g.links_m[2], 0.0)
+        let (mut at, mut turn) = (DVec3::ZERO, DQuat::IDENTITY);
+        for (_, _, translation, rotation) in self.transforms(q) {
+            at += turn * translation;
+            turn *= rotation;
+        }
+        at
     }
 }
 
@@ -485,7 +478,7 @@ mod tests {
     fn cycle(q: [f64; JOINTS], tick: u64, boom: &Boom) -> Cycle {
         let mut c = Cycle::default();
         c.state.q = q;
-        c.state.tcp = boom.geometry.forward(&q).to_array();
+        c.state.tcp = boom.chain.forward(&q).to_array();
         c.state.header.tick = tick;
         c.state.header.published_ns = 1_500_000_000 + tick * 1_000_000;
         c
@@ -496,7 +489,7 @@ mod tests {
         let boom = Config::embedded_default().boom();
         let b = SceneBuilder::new(&boom);
         let q = [0.3, 0.6, -1.1, -0.4];
-        let fk = boom.geometry.forward(&q);
+        let fk = boom.chain.forward(&q);
         assert!((b.points(&q)[4] - fk).length() < 1e-12);
         assert!((b.tcp_through_frames(&q) - fk).length() < 1e-12);
     }

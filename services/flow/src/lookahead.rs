@@ -81,7 +81,7 @@ pub fn limit_curve(
         let s = (k as f64 * ds).min(end);
         let state = JointState {
             q,
-            tcp: boom.geometry.forward(&q).to_array(),
+            tcp: boom.chain.forward(&q).to_array(),
             valid: 1,
             ..Default::default()
         };

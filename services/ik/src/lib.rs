@@ -25,8 +25,9 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{JOINTS, JointState, PathProgress, Topic, VelocityDemand};
+use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, IkConfig};
-use flowbound_model::kinematics::{Geometry, Jacobian};
+use flowbound_model::kinematics::Jacobian;
 use flowbound_model::trajectory::Path;
 use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 use glam::DVec3;
@@ -76,7 +77,7 @@ pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; JOINTS], v: DVec3) ->
 /// The inverse-kinematics stage.
 #[derive(Debug, Clone)]
 pub struct IkStage {
-    geometry: Geometry,
+    chain: Chain,
     path: Path,
     q_min: [f64; JOINTS],
     q_max: [f64; JOINTS],
@@ -91,7 +92,7 @@ impl IkStage {
     /// A stage for `boom` with the `[ik]` parameters.
     pub fn new(boom: &Boom, params: &IkConfig) -> Self {
         IkStage {
-            geometry: boom.geometry,
+            chain: boom.chain,
             path: boom.path.clone(),
             q_min: boom.q_min,
             q_max: boom.q_max,
@@ -104,7 +105,7 @@ impl IkStage {
     /// The joint velocities that move the TCP at `v` from pose `q`, with the
     /// joint-limit weights.
     pub fn joint_velocities(&self, q: &[f64; JOINTS], v: DVec3) -> [f64; JOINTS] {
-        let jac = self.geometry.jacobian(q);
+        let jac = self.chain.jacobian(q);
         let free = weighted_pinv_solve(&jac, &[1.0; JOINTS], v);
         let weights: [f64; JOINTS] = std::array::from_fn(|i| {
             limit_weight(
@@ -160,7 +161,7 @@ impl IkStage {
 pub fn solve_pose(stage: &IkStage, seed: [f64; JOINTS], target: DVec3) -> ([f64; JOINTS], f64) {
     let mut q = seed;
     for _ in 0..200 {
-        let err = target - stage.geometry.forward(&q);
+        let err = target - stage.chain.forward(&q);
         if err.length() < 1e-10 {
             break;
         }
@@ -169,7 +170,7 @@ pub fn solve_pose(stage: &IkStage, seed: [f64; JOINTS], target: DVec3) -> ([f64;
             q[i] = (q[i] + dq[i]).clamp(stage.q_min[i], stage.q_max[i]);
         }
     }
-    let err = (target - stage.geometry.forward(&q)).length();
+    let err = (target - stage.chain.forward(&q)).length();
     (q, err)
 }
 
@@ -348,7 +349,7 @@ mod tests {
                 rng.random_range(-1.0..1.0),
             );
             let weights: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(1.0..50.0));
-            let jac = boom.geometry.jacobian(&q);
+            let jac = boom.chain.jacobian(&q);
             let qd = weighted_pinv_solve(&jac, &weights, v);
             let achieved = jac * SVector::<f64, JOINTS>::from_column_slice(&qd);
             for r in 0..3 {
@@ -384,7 +385,7 @@ mod tests {
     fn heavier_weight_moves_a_joint_less() {
         let (ik, boom) = stage();
         let q = boom.q_home;
-        let jac = boom.geometry.jacobian(&q);
+        let jac = boom.chain.jacobian(&q);
         let v = DVec3::new(0.0, 0.0, 0.5);
         let light = weighted_pinv_solve(&jac, &[1.0; JOINTS], v);
         let heavy = weighted_pinv_solve(&jac, &[1.0, 1.0, 1.0, 30.0], v);
@@ -397,7 +398,7 @@ mod tests {
         let (mut ik, boom) = stage();
         let (q, err) = solve_pose(&ik, boom.q_home, boom.path.start());
         assert!(err < 1e-6, "start pose error {err}");
-        let tcp = boom.geometry.forward(&q);
+        let tcp = boom.chain.forward(&q);
         let state = JointState {
             q,
             tcp: tcp.to_array(),
@@ -412,7 +413,7 @@ mod tests {
         ik.compute(&state, &progress, &mut demand);
         let sample = boom.path.sample(2.0);
         assert_eq!(demand.tcp_ref, sample.position.to_array());
-        let jac = boom.geometry.jacobian(&q);
+        let jac = boom.chain.jacobian(&q);
         let v = jac * SVector::<f64, JOINTS>::from_column_slice(&demand.qd_req);
         let expected = sample.velocity + (sample.position - tcp) * 2.0;
         assert!((DVec3::new(v[0], v[1], v[2]) - expected).length() < 1e-9);
@@ -437,7 +438,7 @@ mod policy_tests {
                 ..Default::default()
             },
             q,
-            tcp: boom.geometry.forward(&q).to_array(),
+            tcp: boom.chain.forward(&q).to_array(),
             valid: 1,
             ..Default::default()
         };

@@ -17,11 +17,12 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{Header, JOINTS, SensorFrame, ValveCommand};
+use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, Config};
 use flowbound_model::hydraulics::Actuator;
-use flowbound_model::kinematics::Geometry;
 use flowbound_model::sensors::{Encoder, PressureSensor};
 use flowbound_model::units::bar_to_pa;
+use glam::DVec3;
 
 /// Standard gravity, m/s².
 const GRAVITY: f64 = 9.80665;
@@ -77,13 +78,14 @@ pub fn divide_flow(
 /// The simulated boom.
 #[derive(Debug, Clone)]
 pub struct PlantSim {
-    geometry: Geometry,
+    chain: Chain,
+    link_mass_kg: [f64; JOINTS],
+    link_com_m: [DVec3; JOINTS],
     actuators: [Actuator; JOINTS],
     q_min: [f64; JOINTS],
     q_max: [f64; JOINTS],
     a_limits: [f64; JOINTS],
     b_limits: [f64; JOINTS],
-    masses: [f64; 3],
     dead_zone: f64,
     spool_alpha: f64,
     supply: f64,
@@ -92,7 +94,7 @@ pub struct PlantSim {
     friction: f64,
     max_pressure: f64,
     dt_s: f64,
-    encoder: Encoder,
+    encoders: [Encoder; JOINTS],
     pressure_sensor: PressureSensor,
     q: [f64; JOINTS],
     spool: [f64; JOINTS],
@@ -105,19 +107,16 @@ pub struct PlantSim {
 impl PlantSim {
     /// A boom at rest at pose `q0`.
     pub fn new(config: &Config, boom: &Boom, q0: [f64; JOINTS]) -> Self {
-        let (encoder, pressure_sensor) = PressureSensor::from_config(&config.sensors);
+        let pressure_sensor = PressureSensor::from_config(&config.sensors);
         PlantSim {
-            geometry: boom.geometry,
+            chain: boom.chain,
+            link_mass_kg: boom.link_mass_kg,
+            link_com_m: boom.link_com_m,
             actuators: boom.actuators,
             q_min: boom.q_min,
             q_max: boom.q_max,
             a_limits: boom.valve_a_limit_m3s,
             b_limits: boom.valve_b_limit_m3s,
-            masses: [
-                config.plant.boom_mass_kg,
-                config.plant.dipper_mass_kg,
-                config.plant.tool_mass_kg,
-            ],
             dead_zone: config.valves.dead_zone,
             spool_alpha: 1.0 - (-boom.dt_s / config.valves.spool_time_constant_s).exp(),
             supply: boom.supply_m3s,
@@ -126,7 +125,7 @@ impl PlantSim {
             friction: bar_to_pa(config.plant.friction_pressure_bar),
             max_pressure: boom.max_pressure_pa,
             dt_s: boom.dt_s,
-            encoder,
+            encoders: Encoder::for_joints(config.sensors.encoder_bits, boom),
             pressure_sensor,
             q: q0,
             spool: [0.0; JOINTS],
@@ -157,21 +156,30 @@ impl PlantSim {
         self.pump_pressure_pa
     }
 
-    /// Gravity force each actuator must push to hold the pose (cylinders, N;
-    /// + pushes toward extension) — 0 for the slew motor.
+    /// Gravity force each actuator must push to hold the pose, N
+    /// (positive pushes toward extension; 0 for a motor, whose pressure is
+    /// not modelled). The holding torque (or force) of joint `i` is
+    /// `Σ_k m_k g ∂z_k/∂q_i` over the links' centres of mass `z_k`; the
+    /// cylinder pushes it through its ratio `dx/dq`.
     pub fn holding_forces(&self) -> [f64; JOINTS] {
-        let pts = self.geometry.planar_points(&self.q);
+        let (frames, _) = self.chain.frames(&self.q);
+        let mut torque = [0.0; JOINTS];
+        for k in 0..JOINTS {
+            if self.link_mass_kg[k] == 0.0 {
+                continue;
+            }
+            let com = frames[k].origin + frames[k].rotation * self.link_com_m[k];
+            let jac = self.chain.point_jacobian(&frames, com, k + 1);
+            for (i, t) in torque.iter_mut().enumerate().take(k + 1) {
+                *t += GRAVITY * self.link_mass_kg[k] * jac[(2, i)];
+            }
+        }
         let mut forces = [0.0; JOINTS];
-        // Joint j (1..=3) carries links j-1.. ; link i spans pts[i]..pts[i+1].
-        for j in 1..JOINTS {
-            let pivot_r = pts[j - 1].0;
-            let torque: f64 = (j - 1..3)
-                .map(|i| GRAVITY * self.masses[i] * (0.5 * (pts[i].0 + pts[i + 1].0) - pivot_r))
-                .sum();
+        for j in 0..JOINTS {
             if let Actuator::Cylinder(c) = &self.actuators[j] {
                 let ratio = c.velocity_ratio(self.q[j]);
                 forces[j] = if ratio.abs() > 1e-9 {
-                    torque / ratio
+                    torque[j] / ratio
                 } else {
                     0.0
                 };
@@ -206,7 +214,7 @@ impl PlantSim {
                 published_ns: 0,
                 source_frame_ns: 0,
             },
-            encoder_counts: self.q.map(|q| self.encoder.counts(q)),
+            encoder_counts: std::array::from_fn(|j| self.encoders[j].counts(self.q[j])),
             pressure_a_raw: pa.map(|p| self.pressure_sensor.raw(p)),
             pressure_b_raw: pb.map(|p| self.pressure_sensor.raw(p)),
             valid: 1,

@@ -14,8 +14,8 @@
 pub mod plausibility;
 
 use flowbound_messages::{JOINTS, JointState, SensorFrame, ValveCommand};
-use flowbound_model::config::{Boom, JOINT_NAMES, SensorsConfig};
-use flowbound_model::kinematics::Geometry;
+use flowbound_model::chain::Chain;
+use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::sensors::{Encoder, PressureSensor};
 use flowbound_stage::fault::FaultKind;
 use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
@@ -24,14 +24,16 @@ use plausibility::{Implausible, Plausibility};
 /// The sensing stage.
 #[derive(Debug, Clone)]
 pub struct SensingStage {
-    geometry: Geometry,
-    encoder: Encoder,
+    chain: Chain,
+    encoders: [Encoder; JOINTS],
     pressure: PressureSensor,
     dt_s: f64,
     alpha: f64,
     previous: Option<[f64; JOINTS]>,
     qd: [f64; JOINTS],
     plausibility: Plausibility,
+    /// For the counters' names.
+    joint_names: [String; JOINTS],
 }
 
 impl SensingStage {
@@ -43,10 +45,10 @@ impl SensingStage {
         dead_zone: f64,
         measures_pressure: bool,
     ) -> Self {
-        let (encoder, pressure) = PressureSensor::from_config(sensors);
+        let pressure = PressureSensor::from_config(sensors);
         SensingStage {
-            geometry: boom.geometry,
-            encoder,
+            chain: boom.chain,
+            encoders: Encoder::for_joints(sensors.encoder_bits, boom),
             pressure,
             dt_s: boom.dt_s,
             alpha: 1.0
@@ -54,6 +56,7 @@ impl SensingStage {
             previous: None,
             qd: [0.0; JOINTS],
             plausibility: Plausibility::new(boom, sensors, dead_zone, measures_pressure),
+            joint_names: boom.joint_names.clone(),
         }
     }
 
@@ -83,7 +86,8 @@ impl SensingStage {
             *out = invalid;
             return None;
         }
-        let q: [f64; JOINTS] = std::array::from_fn(|i| self.encoder.angle(frame.encoder_counts[i]));
+        let q: [f64; JOINTS] =
+            std::array::from_fn(|i| self.encoders[i].angle(frame.encoder_counts[i]));
         let pressures = (&frame.pressure_a_raw, &frame.pressure_b_raw);
         let implausible = self.plausibility.check(
             frame.header.tick,
@@ -110,7 +114,7 @@ impl SensingStage {
             qd: self.qd,
             pressure_a_pa: frame.pressure_a_raw.map(|r| self.pressure.pressure(r)),
             pressure_b_pa: frame.pressure_b_raw.map(|r| self.pressure.pressure(r)),
-            tcp: self.geometry.forward(&q).to_array(),
+            tcp: self.chain.forward(&q).to_array(),
             pump_flow_m3s: if frame.pump_flow_valid != 0 {
                 frame.pump_flow_m3s
             } else {
@@ -177,7 +181,7 @@ impl Stage for SensingStage {
 
     fn counters(&self) -> Vec<(String, u64)> {
         let mut all = Vec::new();
-        for (joint, found) in JOINT_NAMES.iter().zip(self.implausible()) {
+        for (joint, found) in self.joint_names.iter().zip(self.implausible()) {
             for why in Implausible::ALL {
                 all.push((
                     format!("implausible.{joint}.{}", why.name()),
@@ -262,7 +266,7 @@ mod tests {
         }
         assert!((out.qd[1] - qd).abs() < 0.02, "{}", out.qd[1]);
         assert!(out.qd[0].abs() < 1e-12);
-        let tcp = boom.geometry.forward(&out.q);
+        let tcp = boom.chain.forward(&out.q);
         assert_eq!(out.tcp, tcp.to_array());
         let mut outs = (out,);
         let bad = SensorFrame::default();

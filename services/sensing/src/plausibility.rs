@@ -74,7 +74,7 @@ pub struct Plausibility {
     /// Largest plausible angle change per period, rad.
     max_step_rad: [f64; JOINTS],
     /// Quantization slack, rad (two counts).
-    slack_rad: f64,
+    slack_rad: [f64; JOINTS],
     stuck_periods: u32,
     /// The spool command from which a joint counts as commanded to move.
     stuck_min_spool: f64,
@@ -101,12 +101,12 @@ impl Plausibility {
         dead_zone: f64,
         measures_pressure: bool,
     ) -> Self {
-        let encoder = Encoder::new(sensors.encoder_bits);
-        let (_, pressure) = PressureSensor::from_config(sensors);
+        let encoders = Encoder::for_joints(sensors.encoder_bits, boom);
+        let pressure = PressureSensor::from_config(sensors);
         let rates = max_joint_rates(boom);
         Plausibility {
             max_step_rad: rates.map(|r| r * boom.dt_s * sensors.rate_margin),
-            slack_rad: 2.0 * encoder.resolution_rad(),
+            slack_rad: encoders.map(|e| 2.0 * e.resolution_rad()),
             stuck_periods: sensors.stuck_periods,
             stuck_min_spool: dead_zone + sensors.stuck_min_opening * (1.0 - dead_zone),
             pressure_min_raw: pressure.raw(bar_to_pa(sensors.pressure_min_bar)),
@@ -155,7 +155,7 @@ impl Plausibility {
         for i in 0..JOINTS {
             if let Some((good_tick, good_q)) = self.last_good {
                 let periods = tick.saturating_sub(good_tick).max(1) as f64;
-                if (q[i] - good_q[i]).abs() > self.max_step_rad[i] * periods + self.slack_rad {
+                if (q[i] - good_q[i]).abs() > self.max_step_rad[i] * periods + self.slack_rad[i] {
                     note(&mut self.found, i, Implausible::Jump);
                 }
             }
@@ -245,7 +245,7 @@ mod tests {
             }
         }
         // Two counts of slack let it through a few periods early.
-        let slack_periods = (p.slack_rad / step).ceil() as u64;
+        let slack_periods = (p.slack_rad[1] / step).ceil() as u64;
         assert!(
             implausible + slack_periods + 1 >= periods_needed && implausible <= periods_needed,
             "{implausible} of {periods_needed}"

@@ -1,0 +1,261 @@
+//! A serial chain of revolute and prismatic joints, base to tool, described
+//! as URDF describes one: each joint's origin (a translation and a
+//! roll–pitch–yaw rotation from the previous joint's frame, at zero joint
+//! value) and its axis in its own frame. Forward kinematics, the points a
+//! scene or a gravity model needs, and the geometric Jacobian of the tool
+//! tip: for a revolute joint `a × (p − o)`, for a prismatic one `a`.
+//!
+//! This is what lets any hydraulic manipulator be given by configuration:
+//! a slew-and-planar boom (the X88), an excavator, a crane with a
+//! telescope. Vectors and rotations are `glam` (`DVec3`, `DMat3`); the
+//! Jacobian is the `nalgebra` matrix the pseudo-inverse takes.
+
+use glam::{DMat3, DVec3};
+
+use crate::JOINTS;
+use crate::kinematics::Jacobian;
+
+/// How a joint moves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JointKind {
+    /// Rotation about its axis; the joint value is an angle, rad.
+    #[default]
+    Revolute,
+    /// Translation along its axis; the joint value is a length, m.
+    Prismatic,
+}
+
+impl JointKind {
+    /// The suffix of a joint value's name in the files: `_deg` or `_m`.
+    pub fn unit_suffix(self) -> &'static str {
+        match self {
+            JointKind::Revolute => "_deg",
+            JointKind::Prismatic => "_m",
+        }
+    }
+}
+
+/// One joint of a [`Chain`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChainJoint {
+    /// Revolute or prismatic.
+    pub kind: JointKind,
+    /// The joint's frame origin in the previous joint's frame (the base's
+    /// for the first), m.
+    pub origin: DVec3,
+    /// The joint's frame orientation in the previous one's, at zero joint
+    /// value.
+    pub rotation: DMat3,
+    /// The axis in the joint's own frame, unit length.
+    pub axis: DVec3,
+}
+
+impl ChainJoint {
+    /// A joint from URDF-style values: origin `xyz` (m) and `rpy` (rad:
+    /// roll about x, then pitch about y, then yaw about z, fixed axes),
+    /// and an axis (normalized here; non-zero, checked by the
+    /// configuration).
+    pub fn new(kind: JointKind, xyz: [f64; 3], rpy: [f64; 3], axis: [f64; 3]) -> Self {
+        let rotation = DMat3::from_rotation_z(rpy[2])
+            * DMat3::from_rotation_y(rpy[1])
+            * DMat3::from_rotation_x(rpy[0]);
+        ChainJoint {
+            kind,
+            origin: DVec3::from_array(xyz),
+            rotation,
+            axis: DVec3::from_array(axis).normalize(),
+        }
+    }
+}
+
+/// A joint's frame in the base frame at some pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Frame {
+    /// Origin, m.
+    pub origin: DVec3,
+    /// Orientation (columns: the frame's x, y, z axes in the base frame),
+    /// after the joint's own motion.
+    pub rotation: DMat3,
+    /// The joint's axis in the base frame.
+    pub axis: DVec3,
+}
+
+/// A serial chain of [`JOINTS`] joints and the tool tip.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Chain {
+    /// Base to tool.
+    pub joints: [ChainJoint; JOINTS],
+    /// The tool tip in the last joint's frame, m.
+    pub tool: DVec3,
+}
+
+impl Chain {
+    /// Every joint's frame at pose `q`, and the tool tip. No allocation.
+    pub fn frames(&self, q: &[f64; JOINTS]) -> ([Frame; JOINTS], DVec3) {
+        let mut origin = DVec3::ZERO;
+        let mut rotation = DMat3::IDENTITY;
+        let mut frames = [Frame {
+            origin,
+            rotation,
+            axis: DVec3::Z,
+        }; JOINTS];
+        for (j, joint) in self.joints.iter().enumerate() {
+            origin += rotation * joint.origin;
+            rotation *= joint.rotation;
+            let axis = rotation * joint.axis;
+            let at = origin;
+            match joint.kind {
+                JointKind::Revolute => rotation *= DMat3::from_axis_angle(joint.axis, q[j]),
+                JointKind::Prismatic => origin += axis * q[j],
+            }
+            frames[j] = Frame {
+                origin: at,
+                rotation,
+                axis,
+            };
+            // A prismatic joint's frame moves with it: what it carries
+            // starts at the moved origin.
+            if joint.kind == JointKind::Prismatic {
+                frames[j].origin = origin;
+            }
+        }
+        (frames, origin + rotation * self.tool)
+    }
+
+    /// The tool tip at pose `q`, m.
+    pub fn forward(&self, q: &[f64; JOINTS]) -> DVec3 {
+        self.frames(q).1
+    }
+
+    /// The geometric Jacobian `∂p/∂q` of the tool tip at `q`.
+    pub fn jacobian(&self, q: &[f64; JOINTS]) -> Jacobian {
+        let (frames, tip) = self.frames(q);
+        self.point_jacobian(&frames, tip, JOINTS)
+    }
+
+    /// `∂p/∂q` of a point `p` that the first `moved_by` joints move (a
+    /// point on link `k`, carried by joint `k`, is moved by `k + 1`), given
+    /// the frames at the pose.
+    pub fn point_jacobian(&self, frames: &[Frame; JOINTS], p: DVec3, moved_by: usize) -> Jacobian {
+        let mut jac = Jacobian::zeros();
+        for (j, (joint, frame)) in self.joints.iter().zip(frames).enumerate().take(moved_by) {
+            let column = match joint.kind {
+                JointKind::Revolute => frame.axis.cross(p - frame.origin),
+                JointKind::Prismatic => frame.axis,
+            };
+            jac[(0, j)] = column.x;
+            jac[(1, j)] = column.y;
+            jac[(2, j)] = column.z;
+        }
+        jac
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::Geometry;
+    use rand::{Rng, SeedableRng};
+
+    /// Today's analytic X88 (design.md §3).
+    fn x88_geometry() -> Geometry {
+        Geometry {
+            base_height_m: 1.2,
+            base_radial_m: 0.4,
+            links_m: [3.4, 2.3, 1.5],
+        }
+    }
+
+    /// Today's slew-and-planar boom as a chain: slew about z at the base,
+    /// then three joints about x (positive lifts +y toward +z), each link
+    /// along its frame's y.
+    fn as_chain(g: &Geometry) -> Chain {
+        let x = [1.0, 0.0, 0.0];
+        Chain {
+            joints: [
+                ChainJoint::new(JointKind::Revolute, [0.0; 3], [0.0; 3], [0.0, 0.0, 1.0]),
+                ChainJoint::new(
+                    JointKind::Revolute,
+                    [0.0, g.base_radial_m, g.base_height_m],
+                    [0.0; 3],
+                    x,
+                ),
+                ChainJoint::new(JointKind::Revolute, [0.0, g.links_m[0], 0.0], [0.0; 3], x),
+                ChainJoint::new(JointKind::Revolute, [0.0, g.links_m[1], 0.0], [0.0; 3], x),
+            ],
+            tool: DVec3::new(0.0, g.links_m[2], 0.0),
+        }
+    }
+
+    #[test]
+    fn the_chain_is_todays_geometry_to_1e_12_over_2000_random_poses() {
+        let g = x88_geometry();
+        let chain = as_chain(&g);
+        // config/x88.toml, in the chain's form, is that boom.
+        assert_eq!(crate::Config::embedded_default().chain(), chain);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..2000 {
+            let q: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(-3.2..3.2));
+            let (p, p_ref) = (chain.forward(&q), g.forward(&q));
+            assert!((p - p_ref).length() < 1e-12, "q={q:?}: {p} vs {p_ref}");
+            let (jac, jac_ref) = (chain.jacobian(&q), g.jacobian(&q));
+            assert!((jac - jac_ref).abs().max() < 1e-12, "q={q:?}");
+        }
+    }
+
+    #[test]
+    fn prismatic_and_rotated_joints_match_finite_differences() {
+        // A crane: slew about z, lift about a rotated axis, a telescope
+        // along the boom, a tilt about x.
+        let chain = Chain {
+            joints: [
+                ChainJoint::new(
+                    JointKind::Revolute,
+                    [0.0, 0.0, 0.5],
+                    [0.0; 3],
+                    [0.0, 0.0, 1.0],
+                ),
+                ChainJoint::new(
+                    JointKind::Revolute,
+                    [0.2, 0.3, 1.5],
+                    [0.1, -0.2, 0.3],
+                    [1.0, 0.1, 0.0],
+                ),
+                ChainJoint::new(
+                    JointKind::Prismatic,
+                    [0.0, 2.0, 0.1],
+                    [0.0; 3],
+                    [0.0, 1.0, 0.0],
+                ),
+                ChainJoint::new(
+                    JointKind::Revolute,
+                    [0.0, 0.4, 0.0],
+                    [0.0, 0.0, 0.2],
+                    [1.0, 0.0, 0.0],
+                ),
+            ],
+            tool: DVec3::new(0.0, 1.1, -0.3),
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let h = 1e-6;
+        for _ in 0..500 {
+            let q: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(-2.0..2.0));
+            let jac = chain.jacobian(&q);
+            for j in 0..JOINTS {
+                let (mut qp, mut qm) = (q, q);
+                qp[j] += h;
+                qm[j] -= h;
+                let d = (chain.forward(&qp) - chain.forward(&qm)) / (2.0 * h);
+                for row in 0..3 {
+                    assert!((jac[(row, j)] - d[row]).abs() < 1e-6, "q={q:?} j={j}");
+                }
+            }
+        }
+        // The telescope moves the tip along the boom's axis one for one.
+        let q = [0.3, 0.2, 0.0, 0.1];
+        let (frames, _) = chain.frames(&q);
+        let d = chain.forward(&[0.3, 0.2, 0.5, 0.1]) - chain.forward(&q);
+        assert!((d - frames[2].axis * 0.5).length() < 1e-12);
+    }
+}
