@@ -124,7 +124,8 @@ pub enum PlotError {
 ///    a central difference over ±10 rows of the positions.
 /// 3. `scaling.png`: `s_dot` and normalized path parameter `s / end_s`.
 /// 4. `path_yz.png`: measured TCP path against the reference path in the y–z
-///    plane, with equal axis scaling.
+///    plane, with equal axis scaling (`path_rz.png`, radius against height,
+///    when the path leaves the plane x = 0: a slewing machine).
 /// 5. `error.png`: tracking error, mm.
 ///
 /// Every figure is titled with `label`. `end_s` is the path parameter at the
@@ -238,28 +239,91 @@ fn run_scaling(
     Ok(path)
 }
 
-/// The TCP path against the reference in the y–z plane.
+/// The plane a path is drawn in: the y–z plane when it stays in a
+/// vertical plane x = const (the X88's square), else radius from the base's
+/// vertical axis against height — the boom's own plane at any slew (an
+/// excavator's swing to the truck, a crane's slew).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SideView {
+    /// (y, z).
+    Yz,
+    /// (√(x² + y²), z).
+    RadiusHeight,
+}
+
+impl SideView {
+    /// The view for a run whose reference is `rows`' (x within a millimetre
+    /// throughout: the y–z plane).
+    fn of(rows: &[TraceRow]) -> Self {
+        let (lo, hi) = rows
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| {
+                (lo.min(r.reference[0]), hi.max(r.reference[0]))
+            });
+        if hi - lo <= 1e-3 || rows.is_empty() {
+            SideView::Yz
+        } else {
+            SideView::RadiusHeight
+        }
+    }
+
+    /// The figure's file name for `stem` (`path`, `comparison_path`).
+    fn file(self, stem: &str) -> String {
+        match self {
+            SideView::Yz => format!("{stem}_yz.png"),
+            SideView::RadiusHeight => format!("{stem}_rz.png"),
+        }
+    }
+
+    /// The plane, for a title.
+    fn plane(self) -> &'static str {
+        match self {
+            SideView::Yz => "in the y–z plane",
+            SideView::RadiusHeight => "radius against height (the boom's plane at any slew)",
+        }
+    }
+
+    /// The horizontal axis' label.
+    fn x_label(self) -> &'static str {
+        match self {
+            SideView::Yz => "y (m)",
+            SideView::RadiusHeight => "radius from the base's z axis (m)",
+        }
+    }
+
+    /// The (horizontal, vertical) coordinates of `p`.
+    fn project(self, p: [f64; 3]) -> (f64, f64) {
+        match self {
+            SideView::Yz => (p[1], p[2]),
+            SideView::RadiusHeight => (p[0].hypot(p[1]), p[2]),
+        }
+    }
+}
+
+/// The TCP path against the reference, in the run's [`SideView`].
 fn run_path_yz(dir: &Path, label: &str, rows: &[TraceRow]) -> Result<PathBuf, PlotError> {
-    let path = dir.join("path_yz.png");
+    let view = SideView::of(rows);
+    let path = dir.join(view.file("path"));
     let curves = vec![
         Curve::new(
             "reference",
             DARK_C,
             2,
             Line::Dashed,
-            yz_path(rows, |r| r.reference),
+            side_path(view, rows, |r| r.reference),
         ),
         Curve::new(
             "TCP (measured)",
             BLUE_C,
             2,
             Line::Solid,
-            yz_path(rows, |r| r.tcp),
+            side_path(view, rows, |r| r.tcp),
         ),
     ];
-    yz_plot(
+    side_plot(
         &path,
-        &format!("{label}: TCP path in the y–z plane"),
+        &format!("{label}: TCP path {}", view.plane()),
+        view,
         &curves,
     )?;
     Ok(path)
@@ -293,7 +357,8 @@ fn run_error(dir: &Path, label: &str, rows: &[TraceRow]) -> Result<PathBuf, Plot
 /// into `dir` (created if missing) and returns their paths, in this order:
 ///
 /// 1. `comparison_path_yz.png`: reference, scaled and unscaled TCP paths in the
-///    y–z plane (like the paper's Fig. 9).
+///    y–z plane (like the paper's Fig. 9; `comparison_path_rz.png` for a
+///    slewing path, as `path_rz.png`).
 /// 2. `comparison_error.png`: both tracking errors over time (like Fig. 10).
 /// 3. `comparison_flow.png`: required and commanded total flow of both runs
 ///    against the pump limit (the scaled run's `pump_limit_lpm`).
@@ -315,33 +380,35 @@ pub fn plot_comparison(
     prepare(dir)?;
     let mut out = Vec::with_capacity(3);
 
-    let path = dir.join("comparison_path_yz.png");
+    let view = SideView::of(scaled);
+    let path = dir.join(view.file("comparison_path"));
     let curves = vec![
         Curve::new(
             "reference",
             DARK_C,
             2,
             Line::Dashed,
-            yz_path(scaled, |r| r.reference),
+            side_path(view, scaled, |r| r.reference),
         ),
         Curve::new(
             "unscaled TCP",
             RED_C,
             2,
             Line::Solid,
-            yz_path(unscaled, |r| r.tcp),
+            side_path(view, unscaled, |r| r.tcp),
         ),
         Curve::new(
             "scaled TCP",
             BLUE_C,
             2,
             Line::Solid,
-            yz_path(scaled, |r| r.tcp),
+            side_path(view, scaled, |r| r.tcp),
         ),
     ];
-    yz_plot(
+    side_plot(
         &path,
-        "Scaled vs unscaled: TCP path in the y–z plane",
+        &format!("Scaled vs unscaled: TCP path {}", view.plane()),
+        view,
         &curves,
     )?;
     out.push(path);
@@ -570,15 +637,9 @@ fn mean(pts: &[(f64, f64)]) -> Segments {
     segs
 }
 
-/// The (y, z) coordinates of a position over the rows, decimated.
-fn yz_path(rows: &[TraceRow], pos: impl Fn(&TraceRow) -> [f64; 3]) -> Segments {
-    let pts: Vec<(f64, f64)> = rows
-        .iter()
-        .map(|r| {
-            let p = pos(r);
-            (p[1], p[2])
-        })
-        .collect();
+/// A position over the rows in `view`'s plane, decimated.
+fn side_path(view: SideView, rows: &[TraceRow], pos: impl Fn(&TraceRow) -> [f64; 3]) -> Segments {
+    let pts: Vec<(f64, f64)> = rows.iter().map(|r| view.project(pos(r))).collect();
     mean(&pts)
 }
 
@@ -1059,7 +1120,7 @@ fn time_plot(
 }
 
 /// A figure of paths in the y–z plane, with equal scaling on both axes.
-fn yz_plot(path: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> {
+fn side_plot(path: &Path, title: &str, view: SideView, curves: &[Curve]) -> Result<(), PlotError> {
     let Some(((y_lo, y_hi), (z_lo, z_hi))) = bounds(curves) else {
         return Err(PlotError::Draw {
             path: path.to_path_buf(),
@@ -1102,7 +1163,7 @@ fn yz_plot(path: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> 
         let f = ticks(2.0 * hy, nx);
         chart
             .configure_mesh()
-            .x_desc("y (m)")
+            .x_desc(view.x_label())
             .y_desc("z (m)")
             .x_labels(nx)
             .y_labels(ny)
@@ -1132,7 +1193,7 @@ fn yz_plot(path: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> 
             note.clone(),
         ))?;
         legend_area.draw(&Text::new(
-            "equal scale on y and z",
+            "equal scale on both axes",
             (pxi(50), lh as i32 - pxi(30)),
             note,
         ))?;
@@ -1491,6 +1552,31 @@ mod tests {
                 "comparison_flow.png",
             ],
         );
+    }
+
+    #[test]
+    fn a_slewing_path_is_drawn_radius_against_height() {
+        // The synthetic square turned 40° about z: it leaves the plane x = 0.
+        let (sin, cos) = 40f64.to_radians().sin_cos();
+        let turn = |p: [f64; 3]| [-p[1] * sin, p[1] * cos, p[2]];
+        let rows: Vec<TraceRow> = trace(5000, true)
+            .into_iter()
+            .map(|r| TraceRow {
+                tcp: turn(r.tcp),
+                reference: turn(r.reference),
+                ..r
+            })
+            .collect();
+        assert_eq!(SideView::of(&rows), SideView::RadiusHeight);
+        assert_eq!(SideView::of(&trace(100, true)), SideView::Yz);
+        // The boom's plane: the radius is the turned square's y.
+        let (r, z) = SideView::RadiusHeight.project(turn([0.0, 4.5, -1.0]));
+        assert!((r - 4.5).abs() < 1e-12 && z == -1.0);
+        let dir = TempDir::new("slewing");
+        let paths = plot_run(&dir.0, "slewing run", &rows, 5.0).unwrap();
+        assert_eq!(paths[3], dir.0.join("path_rz.png"));
+        let paths = plot_comparison(&dir.0, &rows, &rows).unwrap();
+        assert_eq!(paths[0], dir.0.join("comparison_path_rz.png"));
     }
 
     #[test]

@@ -5,7 +5,8 @@
 //! gears and areas (the linkage's ratio by a finite difference of its
 //! length, not the model's analytic one), and the pump's total and each
 //! valve side's limit are asserted: in `simulate`, pointwise and look-ahead,
-//! and in a launch of each machine, one per deployment.
+//! and in a launch of each machine, one per deployment (whose Foxglove
+//! layout names the machine's joints).
 
 use crate::common::{TempDir, assert_resim_equal, launch, paired, report, run, trace};
 use flowbound::trace::TraceRow;
@@ -280,5 +281,19 @@ fn every_shipped_machine_launches_within_its_limits_and_replays() {
         assert_resim_equal(&out);
         let text = std::fs::read_to_string(config_path(machine)).unwrap();
         assert_bounds(&text, &trace(&out), &what);
+        // The run's Foxglove layout names this machine's joints.
+        let file: toml::Table = text.parse().unwrap();
+        let names: Vec<&String> = file["joints"].as_table().unwrap().keys().collect();
+        let layout: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("foxglove-layout.json")).unwrap(),
+        )
+        .unwrap();
+        let labels: Vec<&str> = layout["configById"]["Plot!joints"]["paths"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["label"].as_str().unwrap())
+            .collect();
+        assert_eq!(labels, names, "{what}");
     }
 }

@@ -16,6 +16,8 @@
 //! - [`events`]: `Log` entries derived from the messages (missed deadlines,
 //!   safe-state entries, limit changes) and from the launcher.
 //! - [`latency`]: per-topic latency histograms, summarized once a second.
+//! - [`layout`]: the run's Foxglove layout, labelled with the machine's
+//!   joints.
 //! - [`channels`]: the recording's channel list, shared by the MCAP writer,
 //!   the live server and replay.
 //! - [`raw`]: the raw channels (every message as its bytes, for resim).
@@ -29,6 +31,7 @@ pub mod config;
 pub mod events;
 pub mod json;
 pub mod latency;
+pub mod layout;
 pub mod live;
 pub mod mcap_in;
 pub mod mcap_out;

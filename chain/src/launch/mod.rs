@@ -68,6 +68,12 @@ pub fn launch(
         let _ = std::fs::remove_file(out.join(stale));
     }
     let boom = config.boom();
+    let layout_file = out.join(flowbound_record::layout::FILE);
+    std::fs::write(
+        &layout_file,
+        flowbound_record::layout::for_machine(&boom.joint_names),
+    )
+    .map_err(write_error(&layout_file))?;
     // Everything dead runs left behind (a launcher killed before it could
     // clean up), whoever ran them; live runs are not touched.
     let dead_runs_removed = cleanup::clean_dead_runs();

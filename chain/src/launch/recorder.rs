@@ -138,7 +138,7 @@ impl Recorder {
             let live = LiveSink::bind(addr, boom, &format!("flowbound {}", opts.config_name))?;
             let bound = live.local_addr();
             eprintln!(
-                "flowbound: live view at ws://{bound} (Foxglove: Open connection → Foxglove WebSocket; layout docs/foxglove-layout.json)"
+                "flowbound: live view at ws://{bound} (Foxglove: Open connection → Foxglove WebSocket; layout: foxglove-layout.json in the run folder)"
             );
             live_addr = Some(bound);
             live_dropped = Some(live.dropped_counter());
