@@ -40,15 +40,12 @@ fn report(name: &str, (median, min, max): (f64, f64, f64)) -> f64 {
     median
 }
 
-fn main() {
-    let config = Config::embedded_default();
+/// Median, min and max ns of one ik + flow step of `config`'s machine at a
+/// pose its offline run reaches by path parameter `at_s`.
+fn ik_flow_step(config: &Config, at_s: f64) -> (f64, f64, f64) {
     let boom = config.boom();
-
-    // One ik + flow step at a pose on the path, mid-segment 2.
-    let mut sim = Lockstep::new(&config, Mode::Scaled).unwrap();
-    for _ in 0..6500 {
-        sim.step();
-    }
+    let mut sim = Lockstep::new(config, Mode::Scaled).unwrap();
+    while sim.step().0.s < at_s {}
     let q = sim.plant().q();
     let state = JointState {
         q,
@@ -57,7 +54,7 @@ fn main() {
         ..Default::default()
     };
     let progress = PathProgress {
-        s: 6.5,
+        s: at_s,
         ..Default::default()
     };
     let mut ik = IkStage::new(&boom, &config.ik);
@@ -68,20 +65,66 @@ fn main() {
         PathProgress::default(),
         FlowDiagnostics::default(),
     );
-    report(
-        "ik + flow step (4 joints)",
-        measure(200_000, || {
-            ik.compute(black_box(&state), black_box(&progress), &mut demand);
-            flow.compute(
-                &state,
-                &demand,
-                &mut command,
-                &mut out_progress,
-                &mut diagnostics,
-            );
-            black_box(&command);
-        }),
-    );
+    measure(200_000, || {
+        ik.compute(black_box(&state), black_box(&progress), &mut demand);
+        flow.compute(
+            &state,
+            &demand,
+            &mut command,
+            &mut out_progress,
+            &mut diagnostics,
+        );
+        black_box(&command);
+    })
+}
+
+fn main() {
+    let config = Config::embedded_default();
+    let boom = config.boom();
+
+    // One ik + flow step at a pose on the path (the X88: mid-segment 2),
+    // for each shipped machine.
+    for (name, file, at_s) in [
+        ("x88", None, 6.5),
+        ("excavator", Some("config/excavator.toml"), 6.0),
+        ("patu", Some("config/patu.toml"), 2.0),
+    ] {
+        let config = match file {
+            None => Config::embedded_default(),
+            Some(f) => Config::from_file(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(f))
+                .expect("a shipped machine"),
+        };
+        report(
+            &format!("ik + flow step, {name} (4 joints)"),
+            ik_flow_step(&config, at_s),
+        );
+    }
+
+    // The kinematics alone: the generic chain against the X88's closed form.
+    {
+        use flowbound_model::kinematics::Geometry;
+        let analytic = Geometry {
+            base_height_m: 1.2,
+            base_radial_m: 0.4,
+            links_m: [3.4, 2.3, 1.5],
+        };
+        let q = [0.3, 0.2, -1.4, -0.3];
+        let chain = report(
+            "forward + jacobian, generic chain",
+            measure(1_000_000, || {
+                black_box(boom.chain.forward(black_box(&q)));
+                black_box(boom.chain.jacobian(black_box(&q)));
+            }),
+        );
+        let closed = report(
+            "forward + jacobian, X88 closed form",
+            measure(1_000_000, || {
+                black_box(analytic.forward(black_box(&q)));
+                black_box(analytic.jacobian(black_box(&q)));
+            }),
+        );
+        println!("{:<40} {:>19.2}", "  chain / closed form", chain / closed);
+    }
 
     // The look-ahead decision at the default horizon (1 s of path = 1000 grid
     // points at 1 kHz), on the default path's flow-limited curve.
