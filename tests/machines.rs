@@ -284,16 +284,8 @@ fn every_shipped_machine_launches_within_its_limits_and_replays() {
         // The run's Foxglove layout names this machine's joints.
         let file: toml::Table = text.parse().unwrap();
         let names: Vec<&String> = file["joints"].as_table().unwrap().keys().collect();
-        let layout: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(out.join("foxglove-layout.json")).unwrap(),
-        )
-        .unwrap();
-        let labels: Vec<&str> = layout["configById"]["Plot!joints"]["paths"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|p| p["label"].as_str().unwrap())
-            .collect();
-        assert_eq!(labels, names, "{what}");
+        let layout = std::fs::read_to_string(out.join("foxglove-layout.json")).unwrap();
+        let labels = flowbound_record::layout::joint_labels(&layout);
+        assert_eq!(labels.iter().collect::<Vec<_>>(), names, "{what}");
     }
 }

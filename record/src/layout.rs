@@ -34,6 +34,21 @@ pub fn for_machine(joint_names: &[String]) -> String {
     serde_json::to_string_pretty(&layout).expect("JSON serializes")
 }
 
+/// The labels of a layout's per-joint plot, in order (empty if it has
+/// none, or `layout` is not JSON): what a run's layout file says its joints
+/// are.
+pub fn joint_labels(layout: &str) -> Vec<String> {
+    let Ok(layout) = serde_json::from_str::<Value>(layout) else {
+        return Vec::new();
+    };
+    let paths = layout["configById"]["Plot!joints"]["paths"].as_array();
+    paths
+        .into_iter()
+        .flatten()
+        .filter_map(|p| p["label"].as_str().map(str::to_string))
+        .collect()
+}
+
 /// The joint (0-based) a per-joint field such as
 /// `/flow_diagnostics.flow_cmd_3_lpm` is of.
 fn joint_of(path: &str) -> Option<usize> {
@@ -51,15 +66,8 @@ mod tests {
         let names: Vec<String> = ["swing", "boom", "stick", "bucket"]
             .map(String::from)
             .into();
-        let layout: Value = serde_json::from_str(&for_machine(&names)).unwrap();
         let template: Value = serde_json::from_str(TEMPLATE).unwrap();
-        let labels: Vec<&str> = layout["configById"]["Plot!joints"]["paths"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|p| p["label"].as_str().unwrap())
-            .collect();
-        assert_eq!(labels, ["swing", "boom", "stick", "bucket"]);
+        assert_eq!(joint_labels(&for_machine(&names)), names);
         // The X88's names give the template back.
         let x88: Vec<String> = ["slew", "lift", "dipper", "tilt"].map(String::from).into();
         let same: Value = serde_json::from_str(&for_machine(&x88)).unwrap();

@@ -769,12 +769,22 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
 }
 
 /// A valve command the clock may apply for `tick`: computed from that
-/// tick's frame, valid, every value finite. The one test, wherever a
-/// command comes back (handshake, clock loop, lockstep thread).
+/// tick's frame, every value finite, and valid — or the valve stage's
+/// explicit neutral (not valid, every spool 0), its decision for an invalid
+/// or implausible frame, applied at once rather than holding the last
+/// moving command until the watchdog's timeout. The one test of the clock
+/// loop and the lockstep thread.
 // Called every cycle from loops instantiated in other crates.
 #[inline]
 pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64) -> bool {
-    cmd.header.tick == tick && cmd.valid != 0 && cmd.is_finite()
+    let neutral = cmd.valid == 0 && cmd.spool.iter().all(|&s| s == 0.0);
+    cmd.header.tick == tick && cmd.is_finite() && (cmd.valid != 0 || neutral)
+}
+
+/// The handshake's test: a valid command for frame 0 (the chain is
+/// connected and the machine answers), not a neutral one.
+fn valid_command(cmd: &ValveCommand, tick: u64) -> bool {
+    cmd.valid != 0 && usable_command(cmd, tick)
 }
 
 /// Takes in a usable command for `tick` at `now_ns`: its end-to-end
@@ -813,7 +823,7 @@ fn handshake(
         let until = Instant::now() + Duration::from_millis(100);
         loop {
             match rx.wait_until(until) {
-                Ok(Some(cmd)) if usable_command(&cmd, 0) => {
+                Ok(Some(cmd)) if valid_command(&cmd, 0) => {
                     take_command(
                         &cmd,
                         0,

@@ -133,6 +133,45 @@ impl FlowStage {
         self.live_limit
     }
 
+    /// The cycle of an invalid frame: the path holds where it is (`s_dot =
+    /// 0`, zero velocities), so the safe state reaches the valve stage on
+    /// time (it commands neutral for the frame's invalid state) and the path
+    /// resumes from here, from rest, when the frames are valid again.
+    pub fn hold(
+        &mut self,
+        demand: &VelocityDemand,
+        command: &mut VelocityCommand,
+        progress: &mut PathProgress,
+        diagnostics: &mut FlowDiagnostics,
+    ) {
+        let t_s = demand.header.tick as f64 * self.dt_s;
+        let pump_limit = match self.live_limit {
+            Some(live) => self.pump_limit.at(t_s).min(live),
+            None => self.pump_limit.at(t_s),
+        };
+        if let Some(la) = self.lookahead.as_mut() {
+            la.stopped();
+        }
+        *command = VelocityCommand {
+            header: Default::default(),
+            qd_cmd: [0.0; JOINTS],
+            s_dot: 0.0,
+            s: demand.s,
+        };
+        *diagnostics = FlowDiagnostics {
+            pump_limit_m3s: pump_limit,
+            ..Default::default()
+        };
+        self.s = demand.s.min(self.end_s);
+        *progress = PathProgress {
+            header: Default::default(),
+            s: self.s,
+            s_dot: 0.0,
+            complete: (self.s >= self.end_s) as u32,
+            reserved: 0,
+        };
+    }
+
     /// One cycle: `state` and `demand` of the same tick in, the limited
     /// velocities, the path progress and the flows behind them out (headers
     /// left for the runtime to stamp). The pump limit is the smaller of the
@@ -216,9 +255,11 @@ impl FlowStage {
     }
 }
 
-/// Policy: a demand or joint state that is not finite, an invalid state, or
-/// a state of another tick than the demand publishes nothing (the valve
-/// stage's deadline then puts the spools to neutral). A live supply limit
+/// Policy: a demand or joint state that is not finite, or a state of another
+/// tick than the demand, publishes nothing (the valve stage's deadline then
+/// puts the spools to neutral). An invalid (or implausible) state holds the
+/// path ([`FlowStage::hold`]): published at once, so the valve stage, which
+/// sees the same invalid state, commands neutral in the same period. A live supply limit
 /// that is not finite or negative is ignored and counted; the last good one
 /// stays in force (it can only ever lower the configured limit).
 impl Stage for FlowStage {
@@ -263,13 +304,14 @@ impl Stage for FlowStage {
         if !demand.is_finite() || !state.is_finite() {
             return Outcome::Drop(InputFault::NonFinite);
         }
-        if state.valid == 0 {
-            return Outcome::Drop(InputFault::Invalid);
-        }
         if state.header.tick != demand.header.tick {
             return Outcome::Drop(InputFault::Mismatched);
         }
         let (command, progress, diagnostics) = out;
+        if state.valid == 0 {
+            self.hold(demand, command, progress, diagnostics);
+            return Outcome::Fallback(demand.header, InputFault::Invalid);
+        }
         self.compute(state, demand, command, progress, diagnostics);
         if supply_ok {
             Outcome::Publish(demand.header)
@@ -440,7 +482,7 @@ mod tests {
     }
 
     #[test]
-    fn policy_drops_bad_and_mismatched_inputs() {
+    fn policy_drops_bad_and_mismatched_inputs_and_holds_on_invalid_ones() {
         let (mut stage, mut demand, mut state) = policy_inputs();
         let mut out = Default::default();
         let supply = SupplyLimit::default();
@@ -455,10 +497,13 @@ mod tests {
         );
         demand.qd_req[0] = 0.0;
         state.valid = 0;
+        // An invalid frame holds the path: nothing moves, s stays.
         assert_eq!(
             stage.step(&demand, &(state, supply), &mut out),
-            Outcome::Drop(InputFault::Invalid)
+            Outcome::Fallback(demand.header, InputFault::Invalid)
         );
+        assert_eq!((out.0.qd_cmd, out.0.s_dot), ([0.0; JOINTS], 0.0));
+        assert_eq!((out.1.s, out.1.s_dot), (demand.s, 0.0));
         state.valid = 1;
         state.header.tick = 4;
         assert_eq!(

@@ -255,6 +255,12 @@ impl Lookahead {
         best.max(0.0).sqrt()
     }
 
+    /// The path stopped (the flow stage held it for an invalid frame): the
+    /// next decision ramps up from rest, within `max_path_accel`.
+    pub fn stopped(&mut self) {
+        self.previous = 0.0;
+    }
+
     /// One cycle at path parameter `s`, with `safety` the uncapped Algorithm 1
     /// bound of the measured state. No allocation.
     pub fn decide(&mut self, s: f64, safety: f64) -> Decision {

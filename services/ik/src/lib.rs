@@ -120,6 +120,24 @@ impl IkStage {
         weighted_pinv_solve(&jac, &weights, v)
     }
 
+    /// The cycle of an invalid frame: no motion asked for (`qd_req = 0`) at
+    /// the current path parameter; nothing of the frame's joint values is
+    /// used.
+    pub fn hold(&self, state: &JointState, demand: &mut VelocityDemand) {
+        let s = self.progress.s;
+        *demand = VelocityDemand {
+            header: Default::default(),
+            qd_req: [0.0; JOINTS],
+            tcp_ref: self.path.sample(s).position.to_array(),
+            tcp: if state.is_finite() {
+                state.tcp
+            } else {
+                [0.0; 3]
+            },
+            s,
+        };
+    }
+
     /// One cycle: the joint state and the latest path progress in, the
     /// velocity demand out (its header left for the runtime to stamp). No
     /// allocation.
@@ -241,8 +259,11 @@ pub fn check_path_reachable(boom: &Boom, params: &IkConfig) -> Result<(), Unreac
     Ok(())
 }
 
-/// Policy: an invalid or non-finite joint state publishes nothing (nothing
-/// goes on toward the valves; the valve stage's deadline takes over). A
+/// Policy: a non-finite joint state publishes nothing (nothing goes on
+/// toward the valves; the valve stage's deadline takes over). An invalid (or
+/// implausible) one publishes a zero demand at once ([`IkStage::hold`]), so
+/// the flow stage holds the path and the valve stage commands neutral in the
+/// same period, not a deadline later. A
 /// non-finite path progress is ignored — the last good one is kept — and
 /// counted. A progress that is not from the previous tick (after a gap) is
 /// counted as mismatched and used anyway: the path parameter is the flow
@@ -277,7 +298,8 @@ impl Stage for IkStage {
             return Outcome::Drop(InputFault::NonFinite);
         }
         if state.valid == 0 {
-            return Outcome::Drop(InputFault::Invalid);
+            self.hold(state, &mut out.0);
+            return Outcome::Fallback(state.header, InputFault::Invalid);
         }
         if fault.is_none()
             && state.header.tick > 0
@@ -446,9 +468,9 @@ mod policy_tests {
     }
 
     #[test]
-    fn bad_state_publishes_nothing() {
+    fn a_non_finite_state_publishes_nothing_an_invalid_one_a_zero_demand() {
         let (mut ik, mut state) = setup();
-        let mut out = Default::default();
+        let mut out: (VelocityDemand,) = Default::default();
         state.q[2] = f64::NAN;
         assert_eq!(
             ik.step(&state, &Default::default(), &mut out),
@@ -456,10 +478,13 @@ mod policy_tests {
         );
         state.q[2] = 0.0;
         state.valid = 0;
+        out.0.qd_req = [1.0; JOINTS];
         assert_eq!(
             ik.step(&state, &Default::default(), &mut out),
-            Outcome::Drop(InputFault::Invalid)
+            Outcome::Fallback(state.header, InputFault::Invalid)
         );
+        assert_eq!(out.0.qd_req, [0.0; JOINTS]);
+        assert!(out.0.is_finite());
     }
 
     #[test]
