@@ -1869,6 +1869,88 @@ mod tests {
         assert!(e.problem.contains("outside the stroke"), "{e}");
     }
 
+    /// `config/<name>.toml`, with `replace` replaced by `by`.
+    fn machine_with(name: &str, replace: &str, by: &str) -> Result<Config, ConfigError> {
+        let path = format!("{}/../config/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains(replace), "{name} has `{replace}`");
+        Config::from_toml_str(&text.replacen(replace, by, 1), &path)
+    }
+
+    #[test]
+    fn every_shipped_machine_is_valid_and_a_bad_machine_names_its_key() {
+        for name in ["x88", "excavator", "patu"] {
+            machine_with(name, "[control]", "[control]").unwrap();
+        }
+        let check = |name, replace, by, key: &str, says: &str| {
+            let e = machine_with(name, replace, by).unwrap_err();
+            assert_eq!(e.key, key, "{e}");
+            assert!(e.problem.contains(says), "{e}");
+        };
+        // A table that turns back on itself.
+        check(
+            "excavator",
+            "[-63.51, 2.6117]",
+            "[-63.51, 2.7500]",
+            "joints.bucket.cylinder.table[4]",
+            "not monotonic",
+        );
+        // A table short of the joint's range.
+        check(
+            "excavator",
+            "min_deg = -103.5 ",
+            "min_deg = -110.0 ",
+            "joints.bucket.cylinder.table",
+            "not the joint's range",
+        );
+        // Pins whose stroke cannot reach the range.
+        check(
+            "excavator",
+            "stroke_m = 1.300 ",
+            "stroke_m = 1.000 ",
+            "joints.boom.max_deg",
+            "outside the stroke",
+        );
+        // A motor on a prismatic joint; limits in the other unit.
+        check(
+            "patu",
+            "direct_ratio = 1.0",
+            "direct_ratio = 1.0\n[joints.telescope.motor]\ndisplacement_cm3 = 10.0\ngear_ratio = 0.1\nvolumetric_efficiency = 0.9",
+            "joints.telescope",
+            "exactly one of",
+        );
+        check(
+            "patu",
+            "min_m = 0.0",
+            "min_deg = 0.0",
+            "joints.telescope.min_deg",
+            "other type",
+        );
+        // A direct cylinder on a revolute joint; a zero axis.
+        check(
+            "patu",
+            "pin_base_m = [0.0, 0.260, -1.040]",
+            "direct_ratio = 1.0\npin_base_m = [0.0, 0.260, -1.040]",
+            "joints.lift.cylinder",
+            "exactly one linkage",
+        );
+        check(
+            "patu",
+            "axis = [0.0, 1.0, 0.0]",
+            "axis = [0.0, 0.0, 0.0]",
+            "joints.telescope.axis",
+            "zero",
+        );
+        // One joint too many for this build.
+        check(
+            "x88",
+            "[tool]",
+            "[joints.extra]\norigin_m = [0.0, 1.0, 0.0]\naxis = [1.0, 0.0, 0.0]\nmin_deg = -1.0\nmax_deg = 1.0\nhome_deg = 0.0\nvalve_a_limit_lpm = 1.0\nvalve_b_limit_lpm = 1.0\n[joints.extra.motor]\ndisplacement_cm3 = 1.0\ngear_ratio = 0.1\nvolumetric_efficiency = 0.9\n\n[tool]",
+            "joints",
+            "5 joints given",
+        );
+    }
+
     #[test]
     fn wrong_type_and_syntax_errors_have_lines() {
         let e = with("rate_hz = 1000.0", "rate_hz = \"fast\"").unwrap_err();
