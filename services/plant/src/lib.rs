@@ -17,7 +17,7 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{Header, JOINTS, SensorFrame, ValveCommand};
-use flowbound_model::chain::Chain;
+use flowbound_model::chain::{Chain, JointKind};
 use flowbound_model::config::{Boom, Config};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::sensors::{Encoder, PressureSensor};
@@ -169,9 +169,16 @@ impl PlantSim {
                 continue;
             }
             let com = frames[k].origin + frames[k].rotation * self.link_com_m[k];
-            let jac = self.chain.point_jacobian(&frames, com, k + 1);
-            for (i, t) in torque.iter_mut().enumerate().take(k + 1) {
-                *t += GRAVITY * self.link_mass_kg[k] * jac[(2, i)];
+            let weight = GRAVITY * self.link_mass_kg[k];
+            // ∂z/∂q_i of the centre of mass: the z row of its Jacobian
+            // column, for every joint that moves it.
+            for i in 0..=k {
+                let f = &frames[i];
+                let dz_dq = match self.chain.joints[i].kind {
+                    JointKind::Revolute => f.axis.cross(com - f.origin).z,
+                    JointKind::Prismatic => f.axis.z,
+                };
+                torque[i] += weight * dz_dq;
             }
         }
         let mut forces = [0.0; JOINTS];
@@ -274,6 +281,45 @@ impl PlantSim {
 mod tests {
     use super::*;
     use flowbound_model::units::lpm_to_m3s;
+
+    #[test]
+    fn holding_forces_are_the_potential_energys_gradient_through_each_cylinder() {
+        for name in ["x88", "excavator", "patu"] {
+            let path = format!("{}/../../config/{name}.toml", env!("CARGO_MANIFEST_DIR"));
+            let config = Config::from_file(std::path::Path::new(&path)).unwrap();
+            let boom = config.boom();
+            // Gravity's potential energy of the links at q, J.
+            let energy = |q: &[f64; JOINTS]| -> f64 {
+                let (frames, _) = boom.chain.frames(q);
+                (0..JOINTS)
+                    .map(|k| {
+                        let com = frames[k].origin + frames[k].rotation * boom.link_com_m[k];
+                        boom.link_mass_kg[k] * GRAVITY * com.z
+                    })
+                    .sum()
+            };
+            let q: [f64; JOINTS] =
+                std::array::from_fn(|j| 0.3 * boom.q_min[j] + 0.7 * boom.q_max[j]);
+            let plant = PlantSim::new(&config, &boom, q);
+            let forces = plant.holding_forces();
+            let h = 1e-6;
+            for j in 0..JOINTS {
+                let (mut up, mut down) = (q, q);
+                up[j] += h;
+                down[j] -= h;
+                let torque = (energy(&up) - energy(&down)) / (2.0 * h);
+                let expected = match &boom.actuators[j] {
+                    Actuator::Cylinder(c) => torque / c.velocity_ratio(q[j]),
+                    Actuator::Motor(_) => 0.0,
+                };
+                assert!(
+                    (forces[j] - expected).abs() <= 1e-5 * expected.abs().max(1.0),
+                    "{name} joint {j}: {} N, expected {expected} N",
+                    forces[j]
+                );
+            }
+        }
+    }
 
     #[test]
     fn flow_division_starves_the_most_loaded() {
