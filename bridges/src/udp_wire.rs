@@ -387,7 +387,7 @@ impl CommandDatagram {
                 header,
                 spool: self.effective_spool(),
                 valid: 1,
-                reserved: 0,
+                cause: 0,
             }
         } else {
             ValveCommand::neutral(header)
@@ -782,7 +782,7 @@ mod tests {
             header,
             spool: [0.25, -0.5, 2.0, -3.0],
             valid: 1,
-            reserved: 0,
+            cause: 0,
         };
         let d = CommandDatagram::from_command(&cmd, 8);
         assert_eq!(d.seq, 8);

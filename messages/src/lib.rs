@@ -335,7 +335,7 @@ impl Topic for SupplyLimit {
 /// Spool commands for the valve sections, the last stage's output.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.ValveCommand.v1")]
+#[type_name("flowbound.ValveCommand.v2")]
 pub struct ValveCommand {
     /// Header, derived from the velocity command.
     pub header: Header,
@@ -344,19 +344,42 @@ pub struct ValveCommand {
     /// 1 when the stage had valid inputs; 0 means the spools are neutral
     /// because an input was missing, late or invalid.
     pub valid: u32,
-    /// Padding; always 0.
-    pub reserved: u32,
+    /// Why the spools are neutral when `valid` is 0: [`NEUTRAL_DECIDED`]
+    /// or [`NEUTRAL_LATE`] (0 otherwise).
+    pub cause: u32,
 }
 
+/// [`ValveCommand::cause`]: an input of this tick was invalid, implausible
+/// or not finite, and the valve stage decided neutral on time — the clock
+/// applies it at once.
+pub const NEUTRAL_DECIDED: u32 = 1;
+/// [`ValveCommand::cause`]: an input was missing, late or of another tick —
+/// the chain did not answer in time; the clock counts the deadline missed
+/// and its watchdog decides.
+pub const NEUTRAL_LATE: u32 = 2;
+
 impl ValveCommand {
-    /// All spools neutral, marked as a safe-state command.
+    /// All spools neutral, marked as a safe-state command (no cause).
     pub fn neutral(header: Header) -> Self {
         ValveCommand {
             header,
             spool: [0.0; JOINTS],
             valid: 0,
-            reserved: 0,
+            cause: 0,
         }
+    }
+
+    /// All spools neutral for `cause` ([`NEUTRAL_DECIDED`], [`NEUTRAL_LATE`]).
+    pub fn neutral_for(header: Header, cause: u32) -> Self {
+        ValveCommand {
+            cause,
+            ..ValveCommand::neutral(header)
+        }
+    }
+
+    /// The valve stage's on-time neutral for an invalid frame.
+    pub fn is_decided_neutral(&self) -> bool {
+        self.valid == 0 && self.cause == NEUTRAL_DECIDED && self.spool.iter().all(|&s| s == 0.0)
     }
 }
 

@@ -315,7 +315,7 @@ json_struct!(
 json_struct!(
     ValveCommand,
     "flowbound.ValveCommand",
-    [header, spool, valid, reserved]
+    [header, spool, valid, cause]
 );
 
 /// A whole message as JSON bytes.

@@ -770,15 +770,15 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
 
 /// A valve command the clock may apply for `tick`: computed from that
 /// tick's frame, every value finite, and valid — or the valve stage's
-/// explicit neutral (not valid, every spool 0), its decision for an invalid
-/// or implausible frame, applied at once rather than holding the last
-/// moving command until the watchdog's timeout. The one test of the clock
-/// loop and the lockstep thread.
+/// neutral decided for an invalid or implausible frame
+/// ([`ValveCommand::is_decided_neutral`]), applied at once rather than
+/// holding the last moving command until the watchdog's timeout. A neutral
+/// for a missing or late input is not: the chain missed the deadline. The
+/// one test of the clock loop and the lockstep thread.
 // Called every cycle from loops instantiated in other crates.
 #[inline]
 pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64) -> bool {
-    let neutral = cmd.valid == 0 && cmd.spool.iter().all(|&s| s == 0.0);
-    cmd.header.tick == tick && cmd.is_finite() && (cmd.valid != 0 || neutral)
+    cmd.header.tick == tick && cmd.is_finite() && (cmd.valid != 0 || cmd.is_decided_neutral())
 }
 
 /// The handshake's test: a valid command for frame 0 (the chain is
@@ -1049,6 +1049,28 @@ pub fn exit_code(name: &str, result: Result<StageReport, StageError>) -> std::pr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_decided_neutral_is_applied_at_once_a_late_one_is_a_miss() {
+        let header = Header {
+            tick: 7,
+            ..Default::default()
+        };
+        let decided = ValveCommand::neutral_for(header, flowbound_messages::NEUTRAL_DECIDED);
+        let late = ValveCommand::neutral_for(header, flowbound_messages::NEUTRAL_LATE);
+        assert!(usable_command(&decided, 7));
+        assert!(!usable_command(&decided, 8), "another tick's");
+        assert!(!usable_command(&late, 7));
+        assert!(!usable_command(&ValveCommand::neutral(header), 7));
+        // Not a neutral: a spool open without `valid`.
+        let mut open = decided;
+        open.spool[1] = 0.3;
+        assert!(!usable_command(&open, 7));
+        // The handshake wants a valid command.
+        assert!(!valid_command(&decided, 7));
+        let valid = ValveCommand { valid: 1, ..open };
+        assert!(usable_command(&valid, 7) && valid_command(&valid, 7));
+    }
 
     #[test]
     fn skip_counts_whole_lost_periods_only() {

@@ -142,7 +142,7 @@ impl ValveStage {
             header: Header::default(),
             spool,
             valid: 1,
-            reserved: 0,
+            cause: 0,
         };
     }
 }
@@ -157,7 +157,17 @@ impl ValveStage {
         if self.consecutive_neutral >= self.reset_after {
             self.reset();
         }
-        *out = ValveCommand::neutral(Header::default());
+        // A decision on this tick's frame reaches the valves at once; a
+        // missing or late input is the chain's miss, the clock's to count.
+        let cause = match fault {
+            InputFault::NonFinite | InputFault::Invalid | InputFault::Implausible => {
+                flowbound_messages::NEUTRAL_DECIDED
+            }
+            InputFault::Missing | InputFault::Stale | InputFault::Mismatched => {
+                flowbound_messages::NEUTRAL_LATE
+            }
+        };
+        *out = ValveCommand::neutral_for(Header::default(), cause);
         self.last_source = source;
         Outcome::Fallback(source, fault)
     }
