@@ -158,7 +158,8 @@ impl Chain {
                 rotation *= joint.rotation;
             }
             let axis = rotation * joint.axis;
-            let at = origin;
+            // A revolute joint turns its frame about its origin; a
+            // prismatic one carries its frame (and what it moves) along.
             match joint.kind {
                 JointKind::Revolute => {
                     rotation = turned(rotation, joint.axis, joint.principal, q[j]);
@@ -166,15 +167,10 @@ impl Chain {
                 JointKind::Prismatic => origin += axis * q[j],
             }
             frames[j] = Frame {
-                origin: at,
+                origin,
                 rotation,
                 axis,
             };
-            // A prismatic joint's frame moves with it: what it carries
-            // starts at the moved origin.
-            if joint.kind == JointKind::Prismatic {
-                frames[j].origin = origin;
-            }
         }
         (frames, origin + rotation * self.tool)
     }

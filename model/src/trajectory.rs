@@ -382,11 +382,6 @@ impl JointPath {
         self.spline.points[0]
     }
 
-    /// The taught poses, in order.
-    pub fn poses(&self) -> &[[f64; JOINTS]] {
-        &self.spline.points
-    }
-
     /// Length of the path in `s`.
     pub fn end_s(&self) -> f64 {
         self.spline.end_s

@@ -133,6 +133,16 @@ impl FlowStage {
         self.live_limit
     }
 
+    /// The pump limit in force for `demand`'s tick: the configured
+    /// schedule's, lowered by the live supply limit if one came, m³/s.
+    fn pump_limit_at(&self, demand: &VelocityDemand) -> f64 {
+        let scheduled = self.pump_limit.at(demand.header.tick as f64 * self.dt_s);
+        match self.live_limit {
+            Some(live) => scheduled.min(live),
+            None => scheduled,
+        }
+    }
+
     /// The cycle of an invalid frame: the path holds where it is (`s_dot =
     /// 0`, zero velocities), so the safe state reaches the valve stage on
     /// time (it commands neutral for the frame's invalid state) and the path
@@ -144,11 +154,7 @@ impl FlowStage {
         progress: &mut PathProgress,
         diagnostics: &mut FlowDiagnostics,
     ) {
-        let t_s = demand.header.tick as f64 * self.dt_s;
-        let pump_limit = match self.live_limit {
-            Some(live) => self.pump_limit.at(t_s).min(live),
-            None => self.pump_limit.at(t_s),
-        };
+        let pump_limit = self.pump_limit_at(demand);
         if let Some(la) = self.lookahead.as_mut() {
             la.stopped();
         }
@@ -185,12 +191,7 @@ impl FlowStage {
         progress: &mut PathProgress,
         diagnostics: &mut FlowDiagnostics,
     ) {
-        let t_s = demand.header.tick as f64 * self.dt_s;
-        let scheduled = self.pump_limit.at(t_s);
-        let pump_limit = match self.live_limit {
-            Some(live) => scheduled.min(live),
-            None => scheduled,
-        };
+        let pump_limit = self.pump_limit_at(demand);
         let flows = pump_flows(&self.actuators, &state.q, &demand.qd_req);
         let mut safety_event = false;
         let (s_dot, required) = match (self.mode, self.lookahead.as_mut()) {
