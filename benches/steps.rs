@@ -108,7 +108,7 @@ fn main() {
             base_radial_m: 0.4,
             links_m: [3.4, 2.3, 1.5],
         };
-        let q = [0.3, 0.2, -1.4, -0.3];
+        let q = [0.3, 0.2, -1.4, -0.3, 0.0, 0.0, 0.0, 0.0];
         let chain = report(
             "forward + jacobian, generic chain",
             measure(1_000_000, || {

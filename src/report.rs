@@ -39,7 +39,8 @@ fn io_err(path: &Path) -> impl FnOnce(io::Error) -> ReportError + '_ {
 pub fn write_trace(path: &Path, rows: &[trace::TraceRow]) -> Result<(), ReportError> {
     let file = File::create(path).map_err(io_err(path))?;
     let mut w = BufWriter::new(file);
-    trace::write_header(&mut w).map_err(io_err(path))?;
+    let joints = rows.first().map_or(0, |r| r.joints);
+    trace::write_header(&mut w, joints).map_err(io_err(path))?;
     for row in rows {
         row.write_csv(&mut w).map_err(io_err(path))?;
     }

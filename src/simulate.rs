@@ -9,7 +9,7 @@
 
 use flowbound_chain::chain::Chain;
 use flowbound_flow::Mode;
-use flowbound_messages::{JOINTS, SensorFrame};
+use flowbound_messages::{MAX_JOINTS, SensorFrame};
 use flowbound_model::config::{Boom, Config};
 use flowbound_plant::PlantSim;
 use flowbound_stage::{StageContext, Stamper};
@@ -34,7 +34,7 @@ pub enum SimError {
 
 /// The pose at which the boom starts: the home pose moved onto the path start
 /// by the inverse kinematics' own pseudo-inverse.
-pub fn start_pose(config: &Config, boom: &Boom) -> Result<[f64; JOINTS], SimError> {
+pub fn start_pose(config: &Config, boom: &Boom) -> Result<[f64; MAX_JOINTS], SimError> {
     Ok(flowbound_ik::start_pose(boom, &config.ik)?)
 }
 

@@ -38,9 +38,9 @@ fn with_mode(c: &Config, mode: ScalingMode, factor: f64, accel: f64) -> Config {
 /// The flow bound on every row: the total within the pump limit, each valve
 /// side within its limit.
 fn assert_flow_bound(c: &Config, r: &Run) {
-    let j = c.joints.as_array();
-    let a = j.map(|j| j.valve_a_limit_lpm);
-    let b = j.map(|j| j.valve_b_limit_lpm);
+    let j = c.joints.list();
+    let a: Vec<f64> = j.iter().map(|j| j.valve_a_limit_lpm).collect();
+    let b: Vec<f64> = j.iter().map(|j| j.valve_b_limit_lpm).collect();
     for row in &r.rows {
         assert!(
             row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9),

@@ -263,8 +263,14 @@ fn junk_datagrams_are_counted_and_dropped_during_a_run() {
     // Random bytes, and valid-looking datagrams cut, grown or with bits flipped.
     let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-    let mut template = [0u8; flowbound_bridges::udp_wire::SENSOR_LEN];
-    flowbound_bridges::SensorDatagram::default().encode(&mut template);
+    let mut buf = [0u8; flowbound_bridges::udp_wire::SENSOR_MAX_LEN];
+    let machine = flowbound_bridges::udp_wire::WireMachine::of(&flowbound_model::Config::embedded_default().boom());
+    let n = flowbound_bridges::SensorDatagram {
+        machine,
+        ..Default::default()
+    }
+    .encode(&mut buf);
+    let template = &buf[..n];
     let sent = 20_000;
     for i in 0..sent {
         let mut bytes: Vec<u8> = match i % 3 {

@@ -26,14 +26,17 @@
 //!
 //! | frame | ID | len | data |
 //! | --- | --- | ---: | --- |
-//! | spool command | `valve_command_id` (default `0x210`) | 8 | section `i`'s command as `i16` LE at byte `valve_command_offsets[i]` (default `[0, 2, 4, 6]`); value = round(spool × `valve_command_full_scale`) (default 1000), spool clamped to [−1, 1]; neutral = 0; bytes not covered by a section are 0 |
+//! | spool command frames, one per distinct ID of `valve_command_ids` (default: four sections per frame, `0x210`, `0x211`, …) | `valve_command_ids[k]` for joint `k` | 8 | joint `k`'s section command as `i16` LE at byte `valve_command_offsets[k]` (default `2 · (k mod 4)`) of its frame; value = round(spool × `valve_command_full_scale`) (default 1000), spool clamped to [−1, 1]; neutral = 0; bytes not covered by a section are 0 |
 //! | command-timeout heartbeat | `valve_heartbeat_id` (default `0x710`) | 1 | `[counter]`, a rolling `u8` incremented by 1 (wrapping) every `valve_heartbeat_period_ms` (default 50 ms) |
 //!
-//! Example with the defaults: spools `[0.5, −0.25, 0, 1]` are ID `0x210`,
-//! data `[0xF4, 0x01, 0x06, 0xFF, 0x00, 0x00, 0xE8, 0x03]`.
+//! Every command frame goes out every period, in the order its ID first
+//! appears. Example with the defaults: the four spools `[0.5, −0.25, 0, 1]`
+//! of the X88 are one frame, ID `0x210`, data
+//! `[0xF4, 0x01, 0x06, 0xFF, 0x00, 0x00, 0xE8, 0x03]`; a machine of six
+//! joints adds frame `0x211` with sections 4 and 5 at bytes 0 and 2.
 
 use crate::config::CanConfig;
-use flowbound_messages::JOINTS;
+use flowbound_messages::MAX_JOINTS;
 
 /// Largest 11-bit standard identifier.
 pub const MAX_STANDARD_ID: u32 = 0x7FF;
@@ -294,13 +297,19 @@ pub fn node_of(id: u32, base: u32) -> Option<u8> {
     (1..=127).contains(&node).then_some(node as u8)
 }
 
-/// The valve electronics' frame layout, from [`CanConfig`], validated.
+/// The valve electronics' frame layout, from [`CanConfig`] and the
+/// machine's joint count, validated: a list of command frames, each
+/// carrying the sections of some joints.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValveLayout {
-    /// ID of the spool command frame.
-    pub command_id: u32,
-    /// Byte offset of each section's `i16` LE command.
-    pub offsets: [u8; JOINTS],
+    /// The command frames' IDs, in the order they are sent (the first
+    /// `frame_count`).
+    frame_ids: [u32; MAX_JOINTS],
+    frame_count: usize,
+    /// Per joint: the index of its section's frame and the byte of its
+    /// `i16` LE command there (the first `joints`).
+    sections: [(usize, usize); MAX_JOINTS],
+    joints: usize,
     /// Command value at full spool.
     pub full_scale: i16,
     /// ID of the command-timeout heartbeat.
@@ -310,30 +319,58 @@ pub struct ValveLayout {
 }
 
 impl ValveLayout {
-    /// The layout of a configuration; checks what the frames need (11-bit,
-    /// distinct IDs, non-overlapping offsets within 8 bytes, positive full
-    /// scale and period) so encoding and decoding cannot fail later.
-    pub fn new(config: &CanConfig) -> Result<Self, CanError> {
-        for id in [config.valve_command_id, config.valve_heartbeat_id] {
+    /// The layout of a configuration for a machine of `joints` joints;
+    /// checks what the frames need (11-bit IDs, the heartbeat's apart, one
+    /// entry per joint in each list given, non-overlapping offsets within 8
+    /// bytes of each frame, positive full scale and period) so encoding and
+    /// decoding cannot fail later.
+    pub fn new(config: &CanConfig, joints: usize) -> Result<Self, CanError> {
+        if !(1..=MAX_JOINTS).contains(&joints) {
+            return Err(CanError::BadLayout("a machine has 1 to 8 valve sections"));
+        }
+        if config.check_joints("", joints).is_err() {
+            return Err(CanError::BadLayout(
+                "the valve and encoder lists need one entry per joint",
+            ));
+        }
+        if config.valve_heartbeat_id > MAX_STANDARD_ID {
+            return Err(CanError::IdOutOfRange(config.valve_heartbeat_id));
+        }
+        let mut frame_ids = [0u32; MAX_JOINTS];
+        let mut frame_count = 0;
+        let mut sections = [(0usize, 0usize); MAX_JOINTS];
+        for (k, section) in sections.iter_mut().enumerate().take(joints) {
+            let id = config.valve_command_id(k);
             if id > MAX_STANDARD_ID {
                 return Err(CanError::IdOutOfRange(id));
             }
+            if id == config.valve_heartbeat_id {
+                return Err(CanError::IdConflict {
+                    id,
+                    first: "a valve command",
+                    second: "the valve heartbeat",
+                });
+            }
+            let frame = match frame_ids[..frame_count].iter().position(|&f| f == id) {
+                Some(f) => f,
+                None => {
+                    frame_ids[frame_count] = id;
+                    frame_count += 1;
+                    frame_count - 1
+                }
+            };
+            *section = (frame, usize::from(config.valve_command_offset(k)));
         }
-        if config.valve_command_id == config.valve_heartbeat_id {
-            return Err(CanError::IdConflict {
-                id: config.valve_command_id,
-                first: "the valve command",
-                second: "the valve heartbeat",
-            });
-        }
-        let offsets = config.valve_command_offsets;
-        for (i, &off) in offsets.iter().enumerate() {
+        for (k, &(frame, off)) in sections.iter().enumerate().take(joints) {
             if off > 6 {
                 return Err(CanError::BadLayout(
                     "a section's 16-bit command must start at byte 0..=6",
                 ));
             }
-            if offsets[..i].iter().any(|&o| o.abs_diff(off) < 2) {
+            if sections[..k]
+                .iter()
+                .any(|&(f, o)| f == frame && o.abs_diff(off) < 2)
+            {
                 return Err(CanError::BadLayout("two sections' commands overlap"));
             }
         }
@@ -347,12 +384,24 @@ impl ValveLayout {
             ));
         }
         Ok(ValveLayout {
-            command_id: config.valve_command_id,
-            offsets,
+            frame_ids,
+            frame_count,
+            sections,
+            joints,
             full_scale: config.valve_command_full_scale,
             heartbeat_id: config.valve_heartbeat_id,
             heartbeat_period_ns: ms_to_ns(period_ms),
         })
+    }
+
+    /// The command frames' IDs, in the order they are sent.
+    pub fn command_ids(&self) -> &[u32] {
+        &self.frame_ids[..self.frame_count]
+    }
+
+    /// The index of the command frame of `id`, if it is one.
+    pub fn command_frame_of(&self, id: u32) -> Option<usize> {
+        self.command_ids().iter().position(|&f| f == id)
     }
 
     /// The raw command of a spool: round(clamp(spool, −1, 1) × full scale);
@@ -365,29 +414,36 @@ impl ValveLayout {
         (spool.clamp(-1.0, 1.0) * f64::from(self.full_scale)).round() as i16
     }
 
-    /// The spool command frame (neutral: all spools 0).
-    pub fn encode_command(&self, spool: &[f64; JOINTS]) -> CanFrame {
+    /// Command frame `frame` (index into [`ValveLayout::command_ids`]) for
+    /// the spools of every joint (neutral: all 0); bytes no section covers
+    /// are 0.
+    pub fn encode_command(&self, frame: usize, spool: &[f64; MAX_JOINTS]) -> CanFrame {
         let mut data = [0u8; 8];
-        for (i, &s) in spool.iter().enumerate() {
-            let off = usize::from(self.offsets[i]);
-            data[off..off + 2].copy_from_slice(&self.raw_command(s).to_le_bytes());
+        for (k, &(f, off)) in self.sections.iter().enumerate().take(self.joints) {
+            if f == frame {
+                data[off..off + 2].copy_from_slice(&self.raw_command(spool[k]).to_le_bytes());
+            }
         }
         CanFrame {
-            id: self.command_id,
+            id: self.frame_ids[frame.min(MAX_JOINTS - 1)],
             len: 8,
             data,
         }
     }
 
-    /// The raw section commands of a command frame (ID and length checked,
-    /// every value within ± full scale).
-    pub fn decode_command_raw(&self, frame: &CanFrame) -> Result<[i16; JOINTS], CanError> {
-        if frame.id != self.command_id {
+    /// The frame index and the raw section commands of a command frame
+    /// (ID and length checked, every value within ± full scale); the
+    /// sections of other frames are 0.
+    pub fn decode_command_raw(
+        &self,
+        frame: &CanFrame,
+    ) -> Result<(usize, [i16; MAX_JOINTS]), CanError> {
+        let Some(index) = self.command_frame_of(frame.id) else {
             return Err(CanError::UnexpectedId {
-                expected: "the valve command ID",
+                expected: "a valve command ID",
                 got: frame.id,
             });
-        }
+        };
         if frame.len != 8 {
             return Err(CanError::BadLength {
                 id: frame.id,
@@ -395,25 +451,46 @@ impl ValveLayout {
                 got: frame.len,
             });
         }
-        let mut raw = [0i16; JOINTS];
-        for (i, r) in raw.iter_mut().enumerate() {
-            let off = usize::from(self.offsets[i]);
-            *r = i16::from_le_bytes([frame.data[off], frame.data[off + 1]]);
+        let mut raw = [0i16; MAX_JOINTS];
+        for (k, &(f, off)) in self.sections.iter().enumerate().take(self.joints) {
+            if f != index {
+                continue;
+            }
+            let r = i16::from_le_bytes([frame.data[off], frame.data[off + 1]]);
             if r.unsigned_abs() > self.full_scale.unsigned_abs() {
                 return Err(CanError::CommandOutOfRange {
-                    section: i,
-                    value: *r,
+                    section: k,
+                    value: r,
                     full_scale: self.full_scale,
                 });
             }
+            raw[k] = r;
         }
-        Ok(raw)
+        Ok((index, raw))
     }
 
-    /// The spools of a command frame, in [−1, 1].
-    pub fn decode_command(&self, frame: &CanFrame) -> Result<[f64; JOINTS], CanError> {
-        let raw = self.decode_command_raw(frame)?;
-        Ok(raw.map(|r| f64::from(r) / f64::from(self.full_scale)))
+    /// Writes the spools a command frame carries into `spool` (in [−1, 1];
+    /// the other frames' sections untouched) and returns the frame's index.
+    pub fn decode_into(
+        &self,
+        frame: &CanFrame,
+        spool: &mut [f64; MAX_JOINTS],
+    ) -> Result<usize, CanError> {
+        let (index, raw) = self.decode_command_raw(frame)?;
+        for (k, &(f, _)) in self.sections.iter().enumerate().take(self.joints) {
+            if f == index {
+                spool[k] = f64::from(raw[k]) / f64::from(self.full_scale);
+            }
+        }
+        Ok(index)
+    }
+
+    /// The spools of a command frame, in [−1, 1] (the other frames'
+    /// sections 0).
+    pub fn decode_command(&self, frame: &CanFrame) -> Result<[f64; MAX_JOINTS], CanError> {
+        let mut spool = [0.0; MAX_JOINTS];
+        self.decode_into(frame, &mut spool)?;
+        Ok(spool)
     }
 
     /// The command-timeout heartbeat with `counter`.
@@ -588,19 +665,31 @@ mod tests {
         assert!(decode_position(&lying).is_err());
     }
 
+    fn spools(v: &[f64]) -> [f64; MAX_JOINTS] {
+        std::array::from_fn(|k| v.get(k).copied().unwrap_or(0.0))
+    }
+
     #[test]
     fn valve_frames_by_hand() {
-        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
-        let f = layout.encode_command(&[0.5, -0.25, 0.0, 1.0]);
+        let layout = ValveLayout::new(&CanConfig::default(), 4).unwrap();
+        assert_eq!(layout.command_ids(), [0x210]);
+        let f = layout.encode_command(0, &spools(&[0.5, -0.25, 0.0, 1.0]));
         assert_eq!(
             f,
             frame(0x210, &[0xF4, 0x01, 0x06, 0xFF, 0x00, 0x00, 0xE8, 0x03])
         );
-        assert_eq!(layout.decode_command(&f), Ok([0.5, -0.25, 0.0, 1.0]));
-        assert_eq!(layout.decode_command_raw(&f), Ok([500, -250, 0, 1000]));
+        assert_eq!(
+            layout.decode_command(&f),
+            Ok(spools(&[0.5, -0.25, 0.0, 1.0]))
+        );
+        let (index, raw) = layout.decode_command_raw(&f).unwrap();
+        assert_eq!((index, &raw[..4]), (0, &[500, -250, 0, 1000][..]));
         // Neutral, clamping, rounding and non-finite.
-        assert_eq!(layout.encode_command(&[0.0; 4]), frame(0x210, &[0; 8]));
-        let f = layout.encode_command(&[2.0, -7.0, f64::NAN, 0.0004_9]);
+        assert_eq!(
+            layout.encode_command(0, &[0.0; MAX_JOINTS]),
+            frame(0x210, &[0; 8])
+        );
+        let f = layout.encode_command(0, &spools(&[2.0, -7.0, f64::NAN, 0.0004_9]));
         assert_eq!(
             f,
             frame(0x210, &[0xE8, 0x03, 0x18, 0xFC, 0x00, 0x00, 0x00, 0x00])
@@ -631,29 +720,61 @@ mod tests {
         assert_eq!(layout.heartbeat_period_ns, 50_000_000);
     }
 
+    /// Six joints on the defaults: two frames, the second with sections 4
+    /// and 5 at bytes 0 and 2; each frame decodes its own sections only.
+    #[test]
+    fn more_than_four_sections_take_more_frames() {
+        let layout = ValveLayout::new(&CanConfig::default(), 6).unwrap();
+        assert_eq!(layout.command_ids(), [0x210, 0x211]);
+        let spool = spools(&[0.5, -0.25, 0.0, 1.0, -1.0, 0.125]);
+        let first = layout.encode_command(0, &spool);
+        let second = layout.encode_command(1, &spool);
+        assert_eq!(
+            first,
+            frame(0x210, &[0xF4, 0x01, 0x06, 0xFF, 0x00, 0x00, 0xE8, 0x03])
+        );
+        // −1000 = 0xFC18, 125 = 0x007D.
+        assert_eq!(second, frame(0x211, &[0x18, 0xFC, 0x7D, 0x00, 0, 0, 0, 0]));
+        let mut applied = [0.0; MAX_JOINTS];
+        assert_eq!(layout.decode_into(&second, &mut applied), Ok(1));
+        assert_eq!(applied, spools(&[0.0, 0.0, 0.0, 0.0, -1.0, 0.125]));
+        assert_eq!(layout.decode_into(&first, &mut applied), Ok(0));
+        assert_eq!(applied, spool);
+    }
+
     #[test]
     fn custom_valve_layout() {
         let config = CanConfig {
-            valve_command_id: 0x1A5,
-            valve_command_offsets: [6, 0, 4, 2],
+            valve_command_ids: vec![0x1A5, 0x1A5, 0x1A5, 0x1A5],
+            valve_command_offsets: vec![6, 0, 4, 2],
             valve_command_full_scale: 0x7FFF,
             ..CanConfig::default()
         };
-        let layout = ValveLayout::new(&config).unwrap();
-        let f = layout.encode_command(&[1.0, -1.0, 0.5, 0.0]);
+        let layout = ValveLayout::new(&config, 4).unwrap();
+        let f = layout.encode_command(0, &spools(&[1.0, -1.0, 0.5, 0.0]));
         // 0x7FFF, −0x7FFF = 0x8001, round(0.5 × 32767) = 16384 = 0x4000.
         assert_eq!(
             f,
             frame(0x1A5, &[0x01, 0x80, 0x00, 0x00, 0x00, 0x40, 0xFF, 0x7F])
         );
-        let raw = layout.decode_command_raw(&f).unwrap();
-        assert_eq!(raw, [0x7FFF, -0x7FFF, 0x4000, 0]);
+        let (_, raw) = layout.decode_command_raw(&f).unwrap();
+        assert_eq!(raw[..4], [0x7FFF, -0x7FFF, 0x4000, 0]);
         // i16::MIN is beyond −full scale.
         assert!(
             layout
                 .decode_command(&frame(0x1A5, &[0, 0x80, 0, 0, 0, 0, 0, 0]))
                 .is_err()
         );
+        // One section per frame, as separate valve nodes have it.
+        let config = CanConfig {
+            valve_command_ids: vec![0x201, 0x202, 0x203],
+            valve_command_offsets: vec![0, 0, 0],
+            ..CanConfig::default()
+        };
+        let layout = ValveLayout::new(&config, 3).unwrap();
+        assert_eq!(layout.command_ids(), [0x201, 0x202, 0x203]);
+        let f = layout.encode_command(2, &spools(&[0.1, 0.2, 0.5]));
+        assert_eq!(f, frame(0x203, &[0xF4, 0x01, 0, 0, 0, 0, 0, 0]));
     }
 
     #[test]
@@ -661,21 +782,24 @@ mod tests {
         let bad = |f: fn(&mut CanConfig)| {
             let mut c = CanConfig::default();
             f(&mut c);
-            ValveLayout::new(&c)
+            ValveLayout::new(&c, 4)
         };
         assert_eq!(
-            bad(|c| c.valve_command_id = 0x800),
+            bad(|c| c.valve_command_ids = vec![0x210, 0x210, 0x800, 0x210]),
             Err(CanError::IdOutOfRange(0x800))
         );
         assert!(matches!(
             bad(|c| c.valve_heartbeat_id = 0x210),
             Err(CanError::IdConflict { .. })
         ));
-        assert!(bad(|c| c.valve_command_offsets = [0, 2, 4, 7]).is_err());
-        assert!(bad(|c| c.valve_command_offsets = [0, 1, 4, 6]).is_err());
+        assert!(bad(|c| c.valve_command_offsets = vec![0, 2, 4, 7]).is_err());
+        assert!(bad(|c| c.valve_command_offsets = vec![0, 1, 4, 6]).is_err());
+        assert!(bad(|c| c.valve_command_offsets = vec![0, 2, 4]).is_err());
         assert!(bad(|c| c.valve_command_full_scale = 0).is_err());
         assert!(bad(|c| c.valve_command_full_scale = -5).is_err());
         assert!(bad(|c| c.valve_heartbeat_period_ms = f64::NAN).is_err());
         assert!(bad(|c| c.valve_heartbeat_period_ms = 0.0).is_err());
+        assert!(ValveLayout::new(&CanConfig::default(), 9).is_err());
+        assert!(ValveLayout::new(&CanConfig::default(), 0).is_err());
     }
 }

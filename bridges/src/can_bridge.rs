@@ -22,7 +22,7 @@
 //!   and dropped.
 
 use crate::config::CanConfig;
-use flowbound_messages::{JOINTS, SensorFrame, ValveCommand};
+use flowbound_messages::{MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::config::SensorsConfig;
 
 use crate::BridgeError;
@@ -87,7 +87,9 @@ struct Node {
 #[derive(Debug)]
 pub struct CanBridge<B: Bus> {
     bus: B,
-    nodes: [Node; JOINTS],
+    nodes: [Node; MAX_JOINTS],
+    /// The machine's joints: the first `joints` nodes and sections.
+    joints: usize,
     layout: ValveLayout,
     encoder_limit: u64,
     encoder_timeout_ns: u64,
@@ -109,8 +111,8 @@ fn positive_ms(key: &str, ms: f64) -> Result<u64, BridgeError> {
 }
 
 /// Checks node IDs and that no two frame types share an ID.
-fn check_ids(config: &CanConfig, layout: &ValveLayout) -> Result<(), BridgeError> {
-    let ids = config.encoder_node_ids;
+fn check_ids(config: &CanConfig, layout: &ValveLayout, joints: usize) -> Result<(), BridgeError> {
+    let ids: Vec<u8> = (0..joints).map(|k| config.encoder_node(k)).collect();
     for (i, &id) in ids.iter().enumerate() {
         if !(1..=127).contains(&id) {
             return Err(CanError::BadNodeId(id).into());
@@ -121,10 +123,12 @@ fn check_ids(config: &CanConfig, layout: &ValveLayout) -> Result<(), BridgeError
             )));
         }
     }
-    for (valve_id, what) in [
-        (layout.command_id, "the valve command"),
-        (layout.heartbeat_id, "the valve heartbeat"),
-    ] {
+    let valve_ids = layout
+        .command_ids()
+        .iter()
+        .map(|&id| (id, "a valve command"))
+        .chain(std::iter::once((layout.heartbeat_id, "the valve heartbeat")));
+    for (valve_id, what) in valve_ids {
         if valve_id == NMT_ID {
             return Err(CanError::IdConflict {
                 id: valve_id,
@@ -153,12 +157,18 @@ fn check_ids(config: &CanConfig, layout: &ValveLayout) -> Result<(), BridgeError
 }
 
 impl<B: Bus> CanBridge<B> {
-    /// A bridge for the configured nodes and valve layout on `bus`; encoder
-    /// positions at or above 2^`sensors.encoder_bits` are dropped as
-    /// impossible. Sends nothing yet (see [`CanBridge::start`]).
-    pub fn new(config: &CanConfig, sensors: &SensorsConfig, bus: B) -> Result<Self, BridgeError> {
-        let layout = ValveLayout::new(config)?;
-        check_ids(config, &layout)?;
+    /// A bridge for a machine of `joints` joints with the configured nodes
+    /// and valve layout on `bus`; encoder positions at or above
+    /// 2^`sensors.encoder_bits` are dropped as impossible. Sends nothing yet
+    /// (see [`CanBridge::start`]).
+    pub fn new(
+        config: &CanConfig,
+        sensors: &SensorsConfig,
+        joints: usize,
+        bus: B,
+    ) -> Result<Self, BridgeError> {
+        let layout = ValveLayout::new(config, joints)?;
+        check_ids(config, &layout, joints)?;
         if !(1..=32).contains(&sensors.encoder_bits) {
             return Err(BridgeError::Config(format!(
                 "sensors.encoder_bits must be 1..=32, got {}",
@@ -167,10 +177,11 @@ impl<B: Bus> CanBridge<B> {
         }
         Ok(CanBridge {
             bus,
-            nodes: config.encoder_node_ids.map(|id| Node {
-                id,
+            nodes: std::array::from_fn(|k| Node {
+                id: if k < joints { config.encoder_node(k) } else { 0 },
                 ..Node::default()
             }),
+            joints,
             layout,
             encoder_limit: 1u64 << sensors.encoder_bits,
             encoder_timeout_ns: positive_ms("encoder_timeout_ms", config.encoder_timeout_ms)?,
@@ -186,7 +197,7 @@ impl<B: Bus> CanBridge<B> {
     /// returns the first failure.
     pub fn start(&mut self) -> Result<(), BusError> {
         let mut result = Ok(());
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             if let Err(e) = self.send_nmt_start(i) {
                 result = result.and(Err(e));
             }
@@ -210,7 +221,7 @@ impl<B: Bus> CanBridge<B> {
 
     fn joint_of(&self, id: u32, base: u32) -> Option<usize> {
         let node = can::node_of(id, base)?;
-        self.nodes.iter().position(|n| n.id == node)
+        self.nodes[..self.joints].iter().position(|n| n.id == node)
     }
 
     fn handle(&mut self, frame: &CanFrame, now_ns: u64) {
@@ -272,7 +283,7 @@ impl<B: Bus> CanBridge<B> {
         }
         let fresh =
             |t: Option<u64>, timeout: u64| t.is_some_and(|t| now_ns.saturating_sub(t) <= timeout);
-        let valid = self.nodes.iter().all(|n| {
+        let valid = self.nodes[..self.joints].iter().all(|n| {
             fresh(n.position_ns, self.encoder_timeout_ns)
                 && (n.heartbeat_ns.is_none() || fresh(n.heartbeat_ns, self.heartbeat_timeout_ns))
         });
@@ -283,25 +294,29 @@ impl<B: Bus> CanBridge<B> {
         for (count, node) in out.encoder_counts.iter_mut().zip(&self.nodes) {
             *count = node.position;
         }
-        out.pressure_a_raw = [0; JOINTS];
-        out.pressure_b_raw = [0; JOINTS];
+        out.pressure_a_raw = [0; MAX_JOINTS];
+        out.pressure_b_raw = [0; MAX_JOINTS];
         out.valid = u32::from(valid);
         out.pump_flow_valid = 0;
         out.pump_flow_m3s = 0.0;
         result
     }
 
-    /// Sends the spool command frame (neutral when `cmd.valid == 0`, a spool
-    /// is not finite, or the last polled frame was invalid) and, when due,
-    /// the valve command-timeout heartbeat. When the command frame cannot be
-    /// sent the heartbeat is withheld, so the valves time out to neutral.
+    /// Sends every spool command frame (neutral when `cmd.valid == 0`, a
+    /// spool is not finite, or the last polled frame was invalid) and, when
+    /// due, the valve command-timeout heartbeat. When a command frame cannot
+    /// be sent the heartbeat is withheld, so the valves time out to neutral.
     pub fn send_command(&mut self, cmd: &ValveCommand, now_ns: u64) -> Result<(), BusError> {
-        let usable = cmd.valid != 0 && cmd.spool.iter().all(|s| s.is_finite()) && self.frame_valid;
-        let spool = if usable { cmd.spool } else { [0.0; JOINTS] };
-        let frame = self.layout.encode_command(&spool);
-        if let Err(e) = self.bus.send(&frame) {
-            self.counters.send_errors += 1;
-            return Err(e);
+        let n = self.joints;
+        let usable =
+            cmd.valid != 0 && cmd.spool[..n].iter().all(|s| s.is_finite()) && self.frame_valid;
+        let spool = if usable { cmd.spool } else { [0.0; MAX_JOINTS] };
+        for frame in 0..self.layout.command_ids().len() {
+            let frame = self.layout.encode_command(frame, &spool);
+            if let Err(e) = self.bus.send(&frame) {
+                self.counters.send_errors += 1;
+                return Err(e);
+            }
         }
         self.counters.commands_sent += 1;
         if !usable {
@@ -332,7 +347,7 @@ impl<B: Bus> CanBridge<B> {
     }
 
     /// The last heartbeat state of each encoder node (`None`: none seen).
-    pub fn node_states(&self) -> [Option<NmtState>; JOINTS] {
+    pub fn node_states(&self) -> [Option<NmtState>; MAX_JOINTS] {
         self.nodes.map(|n| n.state)
     }
 
@@ -374,8 +389,8 @@ mod tests {
     fn setup() -> (CanBridge<MemBus>, MemBus, ValveLayout) {
         let config = Config::embedded_default();
         let (a, b) = MemBus::pair();
-        let bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
-        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
+        let bridge = CanBridge::new(&CanConfig::default(), &config.sensors, 4, a).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default(), 4).unwrap();
         (bridge, b, layout)
     }
 
@@ -390,9 +405,13 @@ mod tests {
         }
     }
 
+    fn slots<T: Copy + Default, const N: usize>(v: [T; N]) -> [T; MAX_JOINTS] {
+        std::array::from_fn(|j| v.get(j).copied().unwrap_or_default())
+    }
+
     fn moving() -> ValveCommand {
         ValveCommand {
-            spool: [0.5, -0.25, 0.0, 1.0],
+            spool: slots([0.5, -0.25, 0.0, 1.0]),
             valid: 1,
             ..ValveCommand::default()
         }
@@ -414,7 +433,7 @@ mod tests {
     fn positions_make_a_valid_frame_until_they_go_stale() {
         let (mut bridge, mut machine, _) = setup();
         let mut out = SensorFrame {
-            pressure_a_raw: [9; 4],
+            pressure_a_raw: [9; MAX_JOINTS],
             pump_flow_valid: 1,
             ..SensorFrame::default()
         };
@@ -423,8 +442,8 @@ mod tests {
         positions(&mut machine, [10, 20, 30, 40]);
         bridge.poll(MS, &mut out).unwrap();
         assert_eq!(out.valid, 1);
-        assert_eq!(out.encoder_counts, [10, 20, 30, 40]);
-        assert_eq!(out.pressure_a_raw, [0; 4]);
+        assert_eq!(out.encoder_counts, slots([10, 20, 30, 40]));
+        assert_eq!(out.pressure_a_raw, [0; MAX_JOINTS]);
         assert_eq!(out.pump_flow_valid, 0);
         // 20 ms old is still fresh; 21 ms is stale.
         bridge.poll(21 * MS, &mut out).unwrap();
@@ -440,7 +459,7 @@ mod tests {
         }
         bridge.poll(51 * MS, &mut out).unwrap();
         assert_eq!(out.valid, 0);
-        assert_eq!(out.encoder_counts, [5, 5, 5, 41]);
+        assert_eq!(out.encoder_counts, slots([5, 5, 5, 41]));
         assert_eq!(bridge.counters().positions, 11);
     }
 
@@ -464,7 +483,10 @@ mod tests {
         positions(&mut machine, [1, 2, 3, 4]);
         bridge.poll(t, &mut out).unwrap();
         assert_eq!(out.valid, 0, "heartbeat lost after 500 ms");
-        assert_eq!(bridge.node_states(), [Some(NmtState::Operational); 4]);
+        assert_eq!(
+            bridge.node_states()[..4],
+            [Some(NmtState::Operational); 4]
+        );
         assert_eq!(bridge.counters().heartbeats, 4);
     }
 
@@ -519,7 +541,7 @@ mod tests {
             k.positions + k.heartbeats + k.unknown_id + k.bad_length + k.bad_value
         );
         assert_eq!(out.valid, 1, "junk does not disturb good data");
-        assert_eq!(out.encoder_counts, [1, 2, 3, 4]);
+        assert_eq!(out.encoder_counts, slots([1, 2, 3, 4]));
     }
 
     #[test]
@@ -530,7 +552,7 @@ mod tests {
         bridge.send_command(&moving(), 0).unwrap();
         let frames = drain(&mut machine);
         assert_eq!(frames.len(), 2, "command and the first heartbeat");
-        assert_eq!(layout.decode_command(&frames[0]), Ok([0.0; 4]));
+        assert_eq!(layout.decode_command(&frames[0]), Ok([0.0; MAX_JOINTS]));
         assert_eq!(layout.decode_heartbeat(&frames[1]), Ok(0));
 
         positions(&mut machine, [1, 2, 3, 4]);
@@ -540,7 +562,7 @@ mod tests {
         assert_eq!(frames.len(), 1, "heartbeat not due yet");
         assert_eq!(
             layout.decode_command(&frames[0]),
-            Ok([0.5, -0.25, 0.0, 1.0])
+            Ok(slots([0.5, -0.25, 0.0, 1.0]))
         );
 
         for cmd in [
@@ -549,13 +571,13 @@ mod tests {
                 ..moving()
             },
             ValveCommand {
-                spool: [0.5, f64::INFINITY, 0.0, 0.0],
+                spool: slots([0.5, f64::INFINITY, 0.0, 0.0]),
                 ..moving()
             },
         ] {
             bridge.send_command(&cmd, 2 * MS).unwrap();
             let frames = drain(&mut machine);
-            assert_eq!(layout.decode_command(&frames[0]), Ok([0.0; 4]));
+            assert_eq!(layout.decode_command(&frames[0]), Ok([0.0; MAX_JOINTS]));
         }
         assert_eq!(bridge.counters().neutral_commands, 3);
         assert_eq!(bridge.counters().commands_sent, 4);
@@ -585,7 +607,7 @@ mod tests {
     fn a_failed_command_withholds_the_heartbeat() {
         let config = Config::embedded_default();
         let (a, mut b) = MemBus::pair_with_capacity(1);
-        let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
+        let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, 4, a).unwrap();
         // The queue is full: the command cannot go, so no heartbeat is tried.
         bridge.bus_mut().send(&CanFrame::default()).unwrap();
         assert!(matches!(
@@ -669,14 +691,15 @@ mod tests {
         let bad = |f: fn(&mut CanConfig)| {
             let mut c = CanConfig::default();
             f(&mut c);
-            CanBridge::new(&c, &config.sensors, MemBus::pair().0).map(|_| ())
+            CanBridge::new(&c, &config.sensors, 4, MemBus::pair().0).map(|_| ())
         };
-        assert!(bad(|c| c.encoder_node_ids = [1, 2, 2, 4]).is_err());
-        assert!(bad(|c| c.encoder_node_ids = [0, 2, 3, 4]).is_err());
-        assert!(bad(|c| c.encoder_node_ids = [1, 2, 3, 200]).is_err());
-        assert!(bad(|c| c.valve_command_id = 0x182).is_err());
+        assert!(bad(|c| c.encoder_node_ids = vec![1, 2, 2, 4]).is_err());
+        assert!(bad(|c| c.encoder_node_ids = vec![0, 2, 3, 4]).is_err());
+        assert!(bad(|c| c.encoder_node_ids = vec![1, 2, 3, 200]).is_err());
+        assert!(bad(|c| c.encoder_node_ids = vec![1, 2, 3]).is_err());
+        assert!(bad(|c| c.valve_command_ids = vec![0x182; 4]).is_err());
         assert!(bad(|c| c.valve_heartbeat_id = 0x704).is_err());
-        assert!(bad(|c| c.valve_command_id = 0x000).is_err());
+        assert!(bad(|c| c.valve_command_ids = vec![0x210, 0x210, 0x210, 0x000]).is_err());
         assert!(bad(|c| c.encoder_timeout_ms = -1.0).is_err());
         assert!(bad(|c| c.heartbeat_timeout_ms = f64::INFINITY).is_err());
         let e = bad(|c| c.valve_heartbeat_id = 0x704)
@@ -684,5 +707,41 @@ mod tests {
             .to_string();
         assert!(e.contains("0x704"), "{e}");
         assert!(bad(|_| {}).is_ok());
+    }
+
+    /// Eight joints on the defaults: eight nodes started, two command
+    /// frames a period, each section where the layout puts it.
+    #[test]
+    fn eight_joints_take_eight_nodes_and_two_command_frames() {
+        let config = Config::embedded_default();
+        let (a, mut machine) = MemBus::pair();
+        let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, 8, a).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default(), 8).unwrap();
+        bridge.start().unwrap();
+        assert_eq!(drain(&mut machine).len(), 8);
+        let mut out = SensorFrame::default();
+        for n in 1..=8u8 {
+            machine
+                .send(&can::encode_position(n, 100 + u32::from(n)).unwrap())
+                .unwrap();
+        }
+        bridge.poll(0, &mut out).unwrap();
+        assert_eq!(out.valid, 1);
+        assert_eq!(out.encoder_counts, std::array::from_fn(|k| 101 + k as u32));
+        let cmd = ValveCommand {
+            spool: std::array::from_fn(|k| 0.1 * k as f64 - 0.3),
+            valid: 1,
+            ..ValveCommand::default()
+        };
+        bridge.send_command(&cmd, 0).unwrap();
+        let frames = drain(&mut machine);
+        assert_eq!(frames.len(), 3, "two command frames and the heartbeat");
+        assert_eq!((frames[0].id, frames[1].id, frames[2].id), (0x210, 0x211, 0x710));
+        let mut applied = [0.0; MAX_JOINTS];
+        layout.decode_into(&frames[0], &mut applied).unwrap();
+        layout.decode_into(&frames[1], &mut applied).unwrap();
+        for k in 0..8 {
+            assert!((applied[k] - cmd.spool[k]).abs() <= 0.5e-3, "section {k}");
+        }
     }
 }

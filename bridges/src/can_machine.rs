@@ -11,16 +11,17 @@
 //!   position every step, and its heartbeat (with its NMT state) every
 //!   `heartbeat_timeout_ms / 5`; NMT stop, enter-pre-operational and the two
 //!   resets behave as CiA 301 says (a reset node boots again);
-//! - the valve node applies the latest spool command frame; it goes neutral
-//!   when no command frame or no *changing* heartbeat counter has arrived
-//!   for more than 3 × `valve_heartbeat_period_ms` (a real PVED's command
-//!   timeout), and immediately on a malformed command frame.
+//! - the valve node applies the sections of each spool command frame as
+//!   it arrives; it goes neutral when any of its command frames or a
+//!   *changing* heartbeat counter has not arrived for more than
+//!   3 × `valve_heartbeat_period_ms` (a real PVED's command timeout), and
+//!   immediately on a malformed command frame.
 //!
 //! [`CanMachine::step`] reads the bus, advances the plant one control
 //! period with the current spools and sends the TPDOs; it never allocates.
 
 use crate::config::CanConfig;
-use flowbound_messages::{JOINTS, SensorFrame, ValveCommand};
+use flowbound_messages::{MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::config::Config;
 use flowbound_plant::PlantSim;
 
@@ -92,15 +93,18 @@ pub struct CanMachine<B: Bus> {
     bus: B,
     plant: PlantSim,
     frame: SensorFrame,
-    node_ids: [u8; JOINTS],
-    states: [NodeState; JOINTS],
-    muted: [bool; JOINTS],
+    /// The machine's joints: the first `joints` nodes and sections.
+    joints: usize,
+    node_ids: [u8; MAX_JOINTS],
+    states: [NodeState; MAX_JOINTS],
+    muted: [bool; MAX_JOINTS],
     layout: ValveLayout,
     encoder_heartbeat_ns: u64,
     next_encoder_heartbeat_ns: Option<u64>,
     valve_timeout_ns: u64,
-    command: [f64; JOINTS],
-    last_command_ns: Option<u64>,
+    command: [f64; MAX_JOINTS],
+    /// When each command frame last arrived.
+    last_command_ns: [Option<u64>; MAX_JOINTS],
     last_valve_heartbeat_ns: Option<u64>,
     last_counter: Option<u8>,
     valve_active: bool,
@@ -113,11 +117,14 @@ impl<B: Bus> CanMachine<B> {
     pub fn new(
         config: &Config,
         can: &CanConfig,
-        q0: [f64; JOINTS],
+        q0: [f64; MAX_JOINTS],
         bus: B,
     ) -> Result<Self, BridgeError> {
-        let layout = ValveLayout::new(can)?;
-        for &id in &can.encoder_node_ids {
+        let boom = config.boom();
+        let joints = boom.joint_count;
+        let layout = ValveLayout::new(can, joints)?;
+        for k in 0..joints {
+            let id = can.encoder_node(k);
             if !(1..=127).contains(&id) {
                 return Err(can::CanError::BadNodeId(id).into());
             }
@@ -133,23 +140,24 @@ impl<B: Bus> CanMachine<B> {
                 "can.heartbeat_timeout_ms must be positive, got {hb_timeout}"
             )));
         }
-        let plant = PlantSim::new(config, &config.boom(), q0);
+        let plant = PlantSim::new(config, &boom, q0);
         let frame = plant.frame();
         Ok(CanMachine {
             bus,
             plant,
             frame,
-            node_ids: can.encoder_node_ids,
-            states: [NodeState::Initialising; JOINTS],
-            muted: [false; JOINTS],
+            joints,
+            node_ids: std::array::from_fn(|k| if k < joints { can.encoder_node(k) } else { 0 }),
+            states: [NodeState::Initialising; MAX_JOINTS],
+            muted: [false; MAX_JOINTS],
             encoder_heartbeat_ns: can::ms_to_ns(hb_timeout / ENCODER_HEARTBEATS_PER_TIMEOUT).max(1),
             next_encoder_heartbeat_ns: None,
             valve_timeout_ns: layout
                 .heartbeat_period_ns
                 .saturating_mul(VALVE_TIMEOUT_PERIODS as u64),
             layout,
-            command: [0.0; JOINTS],
-            last_command_ns: None,
+            command: [0.0; MAX_JOINTS],
+            last_command_ns: [None; MAX_JOINTS],
             last_valve_heartbeat_ns: None,
             last_counter: None,
             valve_active: false,
@@ -178,7 +186,7 @@ impl<B: Bus> CanMachine<B> {
             return;
         };
         let mut applied = false;
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             if node != 0 && node != self.node_ids[i] {
                 continue;
             }
@@ -206,16 +214,15 @@ impl<B: Bus> CanMachine<B> {
         self.counters.received += 1;
         if frame.id == NMT_ID {
             self.apply_nmt(frame);
-        } else if frame.id == self.layout.command_id {
-            match self.layout.decode_command(frame) {
-                Ok(spool) => {
-                    self.command = spool;
-                    self.last_command_ns = Some(now_ns);
+        } else if self.layout.command_frame_of(frame.id).is_some() {
+            match self.layout.decode_into(frame, &mut self.command) {
+                Ok(index) => {
+                    self.last_command_ns[index] = Some(now_ns);
                     self.counters.commands += 1;
                 }
                 Err(_) => {
                     // A real valve faults to neutral on a bad command.
-                    self.command = [0.0; JOINTS];
+                    self.command = [0.0; MAX_JOINTS];
                     self.counters.bad_frames += 1;
                 }
             }
@@ -240,7 +247,7 @@ impl<B: Bus> CanMachine<B> {
     /// Returns the plant's sensor frame after the step.
     pub fn step(&mut self, now_ns: u64) -> SensorFrame {
         self.counters.steps += 1;
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             if self.states[i] == NodeState::Initialising {
                 if self.send(can::encode_heartbeat(self.node_ids[i], NmtState::BootUp)) {
                     self.counters.heartbeats_sent += 1;
@@ -258,19 +265,25 @@ impl<B: Bus> CanMachine<B> {
 
         let alive =
             |t: Option<u64>| t.is_some_and(|t| now_ns.saturating_sub(t) <= self.valve_timeout_ns);
-        let active = alive(self.last_command_ns) && alive(self.last_valve_heartbeat_ns);
+        let frames = self.layout.command_ids().len();
+        let active = self.last_command_ns[..frames].iter().all(|&t| alive(t))
+            && alive(self.last_valve_heartbeat_ns);
         if self.valve_active && !active {
             self.counters.valve_timeouts += 1;
         }
         self.valve_active = active;
         let command = ValveCommand {
-            spool: if active { self.command } else { [0.0; JOINTS] },
+            spool: if active {
+                self.command
+            } else {
+                [0.0; MAX_JOINTS]
+            },
             valid: u32::from(active),
             ..ValveCommand::default()
         };
         self.frame = self.plant.step(&command);
 
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             if self.states[i] == NodeState::Operational
                 && !self.muted[i]
                 && self.send(can::encode_position(
@@ -282,7 +295,7 @@ impl<B: Bus> CanMachine<B> {
             }
         }
         if self.next_encoder_heartbeat_ns.is_none_or(|t| now_ns >= t) {
-            for i in 0..JOINTS {
+            for i in 0..self.joints {
                 if self.muted[i] {
                     continue;
                 }
@@ -307,7 +320,7 @@ impl<B: Bus> CanMachine<B> {
     }
 
     /// The encoders' NMT states.
-    pub fn encoder_states(&self) -> [NmtState; JOINTS] {
+    pub fn encoder_states(&self) -> [NmtState; MAX_JOINTS] {
         self.states.map(NodeState::nmt)
     }
 
@@ -317,11 +330,11 @@ impl<B: Bus> CanMachine<B> {
     }
 
     /// The spools the valve applied in the last step (0 when neutral).
-    pub fn applied_spool(&self) -> [f64; JOINTS] {
+    pub fn applied_spool(&self) -> [f64; MAX_JOINTS] {
         if self.valve_active {
             self.command
         } else {
-            [0.0; JOINTS]
+            [0.0; MAX_JOINTS]
         }
     }
 
@@ -356,7 +369,7 @@ mod tests {
 
     const MS: u64 = 1_000_000;
 
-    fn home(config: &Config) -> [f64; JOINTS] {
+    fn home(config: &Config) -> [f64; MAX_JOINTS] {
         config.boom().q_home
     }
 
@@ -369,7 +382,7 @@ mod tests {
         let config = Config::embedded_default();
         let (a, mut master) = MemBus::pair();
         let mut m = CanMachine::new(&config, &CanConfig::default(), home(&config), a).unwrap();
-        assert_eq!(m.encoder_states(), [NmtState::BootUp; 4]);
+        assert_eq!(m.encoder_states()[..4], [NmtState::BootUp; 4]);
         m.step(0);
         let frames = drain(&mut master);
         // Boot-ups, then the first heartbeats (pre-operational), no TPDOs.
@@ -409,7 +422,7 @@ mod tests {
         let frames = drain(&mut master);
         assert_eq!(frames[0], CanFrame::new(0x701, &[0x00]).unwrap());
         assert_eq!(
-            m.encoder_states(),
+            m.encoder_states()[..4],
             [
                 NmtState::PreOperational,
                 NmtState::Operational,
@@ -438,10 +451,11 @@ mod tests {
     #[test]
     fn valve_times_out_and_faults_to_neutral() {
         let config = Config::embedded_default();
-        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default(), 4).unwrap();
         let (a, mut master) = MemBus::pair();
         let mut m = CanMachine::new(&config, &CanConfig::default(), home(&config), a).unwrap();
-        let cmd = layout.encode_command(&[0.0, 0.0, 0.7, 0.0]);
+        let open: [f64; MAX_JOINTS] = std::array::from_fn(|k| if k == 2 { 0.7 } else { 0.0 });
+        let cmd = layout.encode_command(0, &open);
         master.send(&cmd).unwrap();
         m.step(0);
         assert!(!m.valve_active(), "no heartbeat yet");
@@ -449,7 +463,7 @@ mod tests {
         master.send(&layout.encode_heartbeat(9)).unwrap();
         m.step(MS);
         assert!(m.valve_active());
-        assert_eq!(m.applied_spool(), [0.0, 0.0, 0.7, 0.0]);
+        assert_eq!(m.applied_spool(), open);
         // Commands keep coming but the heartbeat repeats its counter: 150 ms
         // after the last real heartbeat the valve goes neutral.
         let mut t = 2;
@@ -465,7 +479,7 @@ mod tests {
         master.send(&cmd).unwrap();
         m.step(152 * MS);
         assert!(!m.valve_active());
-        assert_eq!(m.applied_spool(), [0.0; 4]);
+        assert_eq!(m.applied_spool(), [0.0; MAX_JOINTS]);
         assert_eq!(m.counters().valve_timeouts, 1);
         assert_eq!(m.counters().stuck_heartbeats, 3);
         // Alive again; then a malformed command frame: neutral at once.
@@ -474,10 +488,10 @@ mod tests {
         m.step(153 * MS);
         assert!(m.valve_active());
         master
-            .send(&CanFrame::new(layout.command_id, &[0; 4]).unwrap())
+            .send(&CanFrame::new(layout.command_ids()[0], &[0; 4]).unwrap())
             .unwrap();
         m.step(154 * MS);
-        assert_eq!(m.applied_spool(), [0.0; 4]);
+        assert_eq!(m.applied_spool(), [0.0; MAX_JOINTS]);
         assert_eq!(m.counters().bad_frames, 1);
     }
 
@@ -486,7 +500,7 @@ mod tests {
     fn fuzz_random_frames_at_the_machine() {
         use rand::{Rng, SeedableRng};
         let config = Config::embedded_default();
-        let layout = ValveLayout::new(&CanConfig::default()).unwrap();
+        let layout = ValveLayout::new(&CanConfig::default(), 4).unwrap();
         let (a, mut master) = MemBus::pair();
         let mut m = CanMachine::new(&config, &CanConfig::default(), home(&config), a).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x0B00);
@@ -495,7 +509,7 @@ mod tests {
             for _ in 0..rng.random_range(0..6) {
                 let id = [
                     0,
-                    layout.command_id,
+                    layout.command_ids()[0],
                     layout.heartbeat_id,
                     rng.random_range(0..0x800),
                 ][rng.random_range(0..4)];
@@ -534,7 +548,9 @@ mod tests {
     impl Rig {
         fn new(config: &Config) -> Rig {
             let (a, b) = MemBus::pair();
-            let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
+            let joints = config.boom().joint_count;
+            let mut bridge =
+                CanBridge::new(&CanConfig::default(), &config.sensors, joints, a).unwrap();
             let machine = CanMachine::new(config, &CanConfig::default(), home(config), b).unwrap();
             bridge.start().unwrap();
             Rig {
@@ -563,7 +579,7 @@ mod tests {
         let mut rig = Rig::new(&config);
         let joint = 2; // dipper
         let cmd = ValveCommand {
-            spool: [0.0, 0.0, 0.8, 0.0],
+            spool: std::array::from_fn(|k| if k == 2 { 0.8 } else { 0.0 }),
             valid: 1,
             ..ValveCommand::default()
         };
@@ -572,7 +588,7 @@ mod tests {
             rig.period(Some(&cmd));
         }
         assert_eq!(rig.frame.valid, 1);
-        assert_eq!(rig.machine.encoder_states(), [NmtState::Operational; 4]);
+        assert_eq!(rig.machine.encoder_states()[..4], [NmtState::Operational; 4]);
         assert_eq!(rig.frame.encoder_counts, rig.machine.frame().encoder_counts);
         let q_start = rig.machine.plant().q();
 
@@ -595,7 +611,7 @@ mod tests {
             (dq - ref_dq).abs() < 0.05 * ref_dq.abs(),
             "{dq} vs {ref_dq}"
         );
-        for i in (0..JOINTS).filter(|&i| i != joint) {
+        for i in (0..4).filter(|&i| i != joint) {
             assert!((q[i] - q_start[i]).abs() < 1e-9, "joint {i} stays");
         }
         // The bridged counts follow the plant's.
@@ -621,7 +637,7 @@ mod tests {
         }
         assert!(!rig.machine.valve_active());
         assert_eq!(rig.machine.counters().valve_timeouts, 1);
-        assert_eq!(rig.machine.applied_spool(), [0.0; 4]);
+        assert_eq!(rig.machine.applied_spool(), [0.0; MAX_JOINTS]);
         // The spool closes with its lag; after 1 s the boom is at rest.
         for _ in 0..1000 {
             rig.period(None);
@@ -644,7 +660,7 @@ mod tests {
             rig.period(Some(&cmd));
         }
         assert_eq!(rig.frame.valid, 0);
-        assert_eq!(rig.machine.applied_spool(), [0.0; 4]);
+        assert_eq!(rig.machine.applied_spool(), [0.0; MAX_JOINTS]);
         let k = rig.bridge.counters();
         assert_eq!(
             k.received,

@@ -49,17 +49,24 @@ impl Default for UdpConfig {
 pub struct CanConfig {
     /// SocketCAN interface, e.g. `can0`.
     pub interface: String,
-    /// CANopen node ID of each joint's absolute encoder (1..=127), joint order.
-    pub encoder_node_ids: [u8; 4],
+    /// CANopen node ID of each joint's absolute encoder (1..=127), joint
+    /// order, one per joint; empty (the default): joint `k` (from 0) on
+    /// node `k + 1`.
+    pub encoder_node_ids: Vec<u8>,
     /// An encoder whose position PDO is older than this is stale, ms.
     pub encoder_timeout_ms: f64,
     /// A node whose heartbeat is older than this is lost, ms.
     pub heartbeat_timeout_ms: f64,
-    /// CAN ID of the spool command frame (11-bit).
-    pub valve_command_id: u32,
+    /// CAN ID (11-bit) of the command frame that carries each joint's
+    /// valve section, joint order, one per joint: the distinct IDs are the
+    /// command frames, sent in the order they first appear. Empty (the
+    /// default): four sections per frame, joint `k` in frame
+    /// `0x210 + k / 4`.
+    pub valve_command_ids: Vec<u32>,
     /// Byte offset of each section's signed 16-bit little-endian command in
-    /// the frame, joint order.
-    pub valve_command_offsets: [u8; 4],
+    /// its frame, joint order, one per joint. Empty (the default): joint `k`
+    /// at byte `2 · (k mod 4)`.
+    pub valve_command_offsets: Vec<u8>,
     /// Command value at full spool (±1.0 ↦ ±full_scale).
     pub valve_command_full_scale: i16,
     /// CAN ID of the command-timeout heartbeat the valve electronics watch.
@@ -72,15 +79,72 @@ impl Default for CanConfig {
     fn default() -> Self {
         CanConfig {
             interface: "can0".into(),
-            encoder_node_ids: [1, 2, 3, 4],
+            encoder_node_ids: Vec::new(),
             encoder_timeout_ms: 20.0,
             heartbeat_timeout_ms: 500.0,
-            valve_command_id: 0x210,
-            valve_command_offsets: [0, 2, 4, 6],
+            valve_command_ids: Vec::new(),
+            valve_command_offsets: Vec::new(),
             valve_command_full_scale: 1000,
             valve_heartbeat_id: 0x710,
             valve_heartbeat_period_ms: 50.0,
         }
+    }
+}
+
+/// The first command frame's ID when `valve_command_ids` is not given.
+pub const DEFAULT_VALVE_COMMAND_ID: u32 = 0x210;
+/// Valve sections per command frame when `valve_command_ids` is not given.
+pub const DEFAULT_SECTIONS_PER_FRAME: usize = 4;
+
+impl CanConfig {
+    /// The CANopen node of joint `joint`'s encoder.
+    pub fn encoder_node(&self, joint: usize) -> u8 {
+        self.encoder_node_ids
+            .get(joint)
+            .copied()
+            .unwrap_or(joint as u8 + 1)
+    }
+
+    /// The ID of the command frame that carries joint `joint`'s section.
+    pub fn valve_command_id(&self, joint: usize) -> u32 {
+        self.valve_command_ids.get(joint).copied().unwrap_or(
+            DEFAULT_VALVE_COMMAND_ID + (joint / DEFAULT_SECTIONS_PER_FRAME) as u32,
+        )
+    }
+
+    /// The byte of joint `joint`'s section in its command frame.
+    pub fn valve_command_offset(&self, joint: usize) -> u8 {
+        self.valve_command_offsets
+            .get(joint)
+            .copied()
+            .unwrap_or((2 * (joint % DEFAULT_SECTIONS_PER_FRAME)) as u8)
+    }
+
+    /// Checks the per-joint lists against a machine of `joints` joints:
+    /// each list given has one entry per joint (`file` names the
+    /// configuration in the error).
+    pub fn check_joints(&self, file: &str, joints: usize) -> Result<(), ConfigError> {
+        for (key, len) in [
+            ("can.encoder_node_ids", self.encoder_node_ids.len()),
+            ("can.valve_command_ids", self.valve_command_ids.len()),
+            ("can.valve_command_offsets", self.valve_command_offsets.len()),
+        ] {
+            if len != 0 && len != joints {
+                return Err(ConfigError::new(
+                    file,
+                    key,
+                    format!("{len} entries for a machine of {joints} joints (one per joint)"),
+                ));
+            }
+        }
+        if joints > 127 {
+            return Err(ConfigError::new(
+                file,
+                "can.encoder_node_ids",
+                "more joints than CANopen node IDs".to_string(),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -141,32 +205,57 @@ impl Section for CanConfig {
         positive("can.encoder_timeout_ms", c.encoder_timeout_ms)?;
         positive("can.heartbeat_timeout_ms", c.heartbeat_timeout_ms)?;
         positive("can.valve_heartbeat_period_ms", c.valve_heartbeat_period_ms)?;
-        for (key, id) in [
-            ("can.valve_command_id", c.valve_command_id),
-            ("can.valve_heartbeat_id", c.valve_heartbeat_id),
-        ] {
-            if id > 0x7FF {
-                return Err(e(key, format!("{id:#x} is not an 11-bit CAN ID")));
-            }
-        }
-        if c.valve_command_id == c.valve_heartbeat_id {
+        if c.valve_heartbeat_id > 0x7FF {
             return Err(e(
                 "can.valve_heartbeat_id",
-                "must differ from valve_command_id".into(),
+                format!("{:#x} is not an 11-bit CAN ID", c.valve_heartbeat_id),
             ));
         }
-        for (i, off) in c.valve_command_offsets.iter().enumerate() {
-            if *off > 6 {
+        for id in &c.valve_command_ids {
+            if *id > 0x7FF {
+                return Err(e(
+                    "can.valve_command_ids",
+                    format!("{id:#x} is not an 11-bit CAN ID"),
+                ));
+            }
+            if *id == c.valve_heartbeat_id {
+                return Err(e(
+                    "can.valve_heartbeat_id",
+                    format!("{id:#x} is also a valve command frame's ID"),
+                ));
+            }
+        }
+        if c.valve_command_ids.is_empty() {
+            let first = DEFAULT_VALVE_COMMAND_ID;
+            let frames = (flowbound_messages::MAX_JOINTS / DEFAULT_SECTIONS_PER_FRAME) as u32;
+            if (first..first + frames).contains(&c.valve_heartbeat_id) {
+                return Err(e(
+                    "can.valve_heartbeat_id",
+                    format!(
+                        "{:#x} is a default valve command frame's ID ({first:#x}…)",
+                        c.valve_heartbeat_id
+                    ),
+                ));
+            }
+        }
+        let listed = c.valve_command_ids.len().max(c.valve_command_offsets.len());
+        for i in 0..listed {
+            let off = c.valve_command_offset(i);
+            if off > 6 {
                 return Err(e(
                     "can.valve_command_offsets",
                     format!("section {i}: a 16-bit value at byte {off} does not fit 8 bytes"),
                 ));
             }
-            for (j, other) in c.valve_command_offsets[..i].iter().enumerate() {
-                if off.abs_diff(*other) < 2 {
+            for j in 0..i {
+                let same_frame = c.valve_command_id(i) == c.valve_command_id(j);
+                if same_frame && off.abs_diff(c.valve_command_offset(j)) < 2 {
                     return Err(e(
                         "can.valve_command_offsets",
-                        format!("sections {j} and {i} overlap"),
+                        format!(
+                            "sections {j} and {i} overlap in frame {:#x}",
+                            c.valve_command_id(i)
+                        ),
                     ));
                 }
             }
@@ -213,8 +302,21 @@ mod tests {
                 "can.encoder_timeout_ms",
             ),
             (
-                can("[can]\nvalve_command_id = 0x800\n").unwrap_err(),
-                "can.valve_command_id",
+                can("[can]\nvalve_command_ids = [0x210, 0x800]\n").unwrap_err(),
+                "can.valve_command_ids",
+            ),
+            (
+                can("[can]\nvalve_command_ids = [0x210, 0x710]\n").unwrap_err(),
+                "can.valve_heartbeat_id",
+            ),
+            (
+                can("[can]\nvalve_heartbeat_id = 0x211\n").unwrap_err(),
+                "can.valve_heartbeat_id",
+            ),
+            (
+                can("[can]\nvalve_command_ids = [0x300, 0x300]\nvalve_command_offsets = [2, 3]\n")
+                    .unwrap_err(),
+                "can.valve_command_offsets",
             ),
             (
                 can("[can]\nvalve_command_offsets = [0, 1, 4, 6]\n").unwrap_err(),
@@ -228,5 +330,26 @@ mod tests {
             assert_eq!(e.key, key, "{e}");
             assert!(e.line.is_some(), "{e}");
         }
+        // Two frames of one ID may share byte offsets across frames.
+        let c = can("[can]\nvalve_command_ids = [0x300, 0x301]\nvalve_command_offsets = [0, 0]\n")
+            .unwrap();
+        assert_eq!((c.valve_command_id(1), c.valve_command_offset(1)), (0x301, 0));
+        // The defaults: four sections a frame, nodes from 1.
+        let d = CanConfig::default();
+        assert_eq!(
+            (0..8).map(|k| d.valve_command_id(k)).collect::<Vec<_>>(),
+            [0x210, 0x210, 0x210, 0x210, 0x211, 0x211, 0x211, 0x211]
+        );
+        assert_eq!(
+            (0..8).map(|k| d.valve_command_offset(k)).collect::<Vec<_>>(),
+            [0, 2, 4, 6, 0, 2, 4, 6]
+        );
+        assert_eq!(d.encoder_node(5), 6);
+        // Lists follow the machine's joint count.
+        let three = can("[can]\nencoder_node_ids = [4, 5, 6]\n").unwrap();
+        assert!(three.check_joints("t.toml", 3).is_ok());
+        let e = three.check_joints("t.toml", 4).unwrap_err();
+        assert_eq!(e.key, "can.encoder_node_ids", "{e}");
+        assert!(d.check_joints("t.toml", 8).is_ok());
     }
 }

@@ -23,13 +23,14 @@
 use std::io::ErrorKind;
 use std::net::{SocketAddr, UdpSocket};
 
-use flowbound_messages::{Header, JOINTS, ValveCommand};
+use flowbound_messages::{Header, MAX_JOINTS, ValveCommand};
 use flowbound_model::config::Config;
 use flowbound_plant::PlantSim;
 
 use crate::BridgeError;
 use crate::udp_wire::{
-    CommandDatagram, CommandReceiver, RECV_BUFFER_LEN, SENSOR_LEN, SensorDatagram, WireCounters,
+    CommandDatagram, CommandReceiver, RECV_BUFFER_LEN, SENSOR_MAX_LEN, SensorDatagram,
+    WireCounters, WireMachine,
 };
 use flowbound_sys::clock::{monotonic_ns, sleep_until};
 
@@ -62,7 +63,7 @@ pub struct MachineStats {
     /// Periods that ended after their successor's deadline.
     pub overruns: u64,
     /// The true joint angles at the end, rad.
-    pub final_q: [f64; JOINTS],
+    pub final_q: [f64; MAX_JOINTS],
 }
 
 /// Runs the boom simulator at `config.control.rate_hz` behind a UDP socket
@@ -70,7 +71,7 @@ pub struct MachineStats {
 /// `q0` (rad), until `stop()` returns `true` (checked every period).
 pub fn run_machine_sim(
     config: &Config,
-    q0: [f64; JOINTS],
+    q0: [f64; MAX_JOINTS],
     bind: SocketAddr,
     peer: SocketAddr,
     stop: &dyn Fn() -> bool,
@@ -87,14 +88,16 @@ pub fn run_machine_sim(
         )));
     }
     let period_ns = (1.0e9 / rate).round() as u64;
-    let mut plant = PlantSim::new(config, &config.boom(), q0);
+    let boom = config.boom();
+    let mut plant = PlantSim::new(config, &boom, q0);
     let socket =
         UdpSocket::bind(bind).map_err(|source| BridgeError::Bind { addr: bind, source })?;
     socket.set_nonblocking(true).map_err(BridgeError::Socket)?;
 
-    let mut rx = CommandReceiver::new();
+    let machine = WireMachine::of(&boom);
+    let mut rx = CommandReceiver::new(machine);
     let mut inbox = [0u8; RECV_BUFFER_LEN];
-    let mut outbox = [0u8; SENSOR_LEN];
+    let mut outbox = [0u8; SENSOR_MAX_LEN];
     let mut latest: Option<CommandDatagram> = None;
     let mut idle_periods = u64::MAX; // periods since the last accepted command
     let mut was_active = false;
@@ -156,8 +159,8 @@ pub fn run_machine_sim(
         let frame = plant.step(&command);
 
         seq = seq.wrapping_add(1);
-        SensorDatagram::from_frame(&frame, seq, monotonic_ns()).encode(&mut outbox);
-        match socket.send_to(&outbox, peer) {
+        let len = SensorDatagram::from_frame(&frame, machine, seq, monotonic_ns()).encode(&mut outbox);
+        match socket.send_to(&outbox[..len], peer) {
             Ok(_) => stats.sensors_sent += 1,
             Err(_) => stats.send_errors += 1,
         }
@@ -182,7 +185,7 @@ pub fn run_machine_sim(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::udp_wire::{COMMAND_LEN, SensorReceiver};
+    use crate::udp_wire::{COMMAND_MAX_LEN, SensorReceiver};
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::time::{Duration, Instant};
@@ -222,7 +225,7 @@ mod tests {
         let mut reference = PlantSim::new(&config, &boom, q0);
         let cmd = ValveCommand {
             spool: {
-                let mut s = [0.0; JOINTS];
+                let mut s = [0.0; MAX_JOINTS];
                 s[joint] = spool;
                 s
             },
@@ -234,9 +237,10 @@ mod tests {
         }
         let ref_sign = (reference.q()[joint] - q0[joint]).signum();
 
-        let mut rx = SensorReceiver::new(&config.sensors);
+        let mut rx = SensorReceiver::new(&config.sensors, WireMachine::of(&boom));
         let mut buf = [0u8; RECV_BUFFER_LEN];
-        let mut out = [0u8; COMMAND_LEN];
+        let mut out = [0u8; COMMAND_MAX_LEN];
+        let mut out_len = 0;
         let mut seq = 0u32;
         let mut first: Option<SensorDatagram> = None;
         let mut last: Option<SensorDatagram> = None;
@@ -253,13 +257,14 @@ mod tests {
                 seq += 1;
                 let mut c = cmd;
                 c.header.tick = u64::from(d.seq);
-                CommandDatagram::from_command(&c, seq).encode(&mut out);
-                bridge.send_to(&out, machine_addr).unwrap();
+                out_len = CommandDatagram::from_command(&c, WireMachine::of(&boom), seq)
+                    .encode(&mut out);
+                bridge.send_to(&out[..out_len], machine_addr).unwrap();
             }
         }
         // A burst of junk and a replayed command: counted and dropped.
         bridge.send_to(b"not a datagram", machine_addr).unwrap();
-        bridge.send_to(&out, machine_addr).unwrap();
+        bridge.send_to(&out[..out_len], machine_addr).unwrap();
         // Phase 2: silence for 100 ms (the machine must go neutral).
         let t1 = Instant::now();
         while t1.elapsed() < Duration::from_millis(100) {
@@ -279,7 +284,7 @@ mod tests {
             ref_sign,
             "in the commanded direction"
         );
-        for i in (0..JOINTS).filter(|&i| i != joint) {
+        for i in boom.joints().filter(|&i| i != joint) {
             assert_eq!(
                 last.encoder_counts[i], first.encoder_counts[i],
                 "joint {i} stays"
@@ -300,7 +305,7 @@ mod tests {
         assert!(stats.timeouts >= 1, "{stats:?}");
         assert!(stats.neutral_periods > 20, "{stats:?}");
         assert_eq!(stats.foreign_source, 0);
-        assert_eq!(stats.final_q.map(f64::is_finite), [true; JOINTS]);
+        assert_eq!(stats.final_q.map(f64::is_finite), [true; MAX_JOINTS]);
     }
 
     #[test]

@@ -16,23 +16,34 @@
 //!
 #![doc = include_str!("wire_format.md")]
 
-use flowbound_messages::{Header, JOINTS, SensorFrame, ValveCommand};
-use flowbound_model::config::SensorsConfig;
+use flowbound_messages::{Header, MAX_JOINTS, SensorFrame, ValveCommand};
+use flowbound_model::config::{Boom, SensorsConfig};
 
 /// The wire-format description (the byte tables above), as Markdown, for
 /// documentation and `--help` output.
 pub const WIRE_FORMAT: &str = include_str!("wire_format.md");
 
 /// Wire-format version carried in byte 4 of both datagrams.
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 /// Magic of a sensor datagram.
 pub const SENSOR_MAGIC: [u8; 4] = *b"FBSN";
 /// Magic of a command datagram.
 pub const COMMAND_MAGIC: [u8; 4] = *b"FBVC";
-/// Length of a sensor datagram, bytes.
-pub const SENSOR_LEN: usize = 64;
-/// Length of a command datagram, bytes.
-pub const COMMAND_LEN: usize = 48;
+
+/// Length of a sensor datagram of a machine of `joints` joints, bytes.
+pub const fn sensor_len(joints: usize) -> usize {
+    S_OFF_ENCODERS + 8 * joints + 8 + 4
+}
+
+/// Length of a command datagram of a machine of `joints` joints, bytes.
+pub const fn command_len(joints: usize) -> usize {
+    C_OFF_SPOOL + 4 * joints + 4
+}
+
+/// The longest sensor datagram (eight joints), bytes: an encode buffer.
+pub const SENSOR_MAX_LEN: usize = sensor_len(MAX_JOINTS);
+/// The longest command datagram (eight joints), bytes: an encode buffer.
+pub const COMMAND_MAX_LEN: usize = command_len(MAX_JOINTS);
 /// A receive buffer this large holds any datagram of ours with room to spare,
 /// so an oversized one is seen as [`DropReason::TooLong`] rather than being
 /// silently truncated to a plausible length.
@@ -43,30 +54,72 @@ const SENSOR_FLAG_FLOW_VALID: u8 = 0x01;
 /// Command flags, bit 0: the spools are valid (clear: neutral).
 const COMMAND_FLAG_VALID: u8 = 0x01;
 
-// Field offsets (see the tables in the module documentation).
+// Field offsets (see the tables in the module documentation); those after
+// the per-joint arrays depend on the joint count `n`.
 const OFF_MAGIC: usize = 0;
 const OFF_VERSION: usize = 4;
 const OFF_FLAGS: usize = 5;
-const OFF_RESERVED: usize = 6;
+const OFF_JOINTS: usize = 6;
+const OFF_RESERVED: usize = 7;
 const OFF_SEQ: usize = 8;
 const S_OFF_TIMESTAMP: usize = 12;
-const S_OFF_ENCODERS: usize = 20;
-const S_OFF_PRESSURE_A: usize = 36;
-const S_OFF_PRESSURE_B: usize = 44;
-const S_OFF_FLOW: usize = 52;
-const S_OFF_CRC: usize = 60;
+const S_OFF_MACHINE: usize = 20;
+const S_OFF_ENCODERS: usize = 28;
+const fn s_off_pressure_a(n: usize) -> usize {
+    S_OFF_ENCODERS + 4 * n
+}
+const fn s_off_pressure_b(n: usize) -> usize {
+    S_OFF_ENCODERS + 6 * n
+}
+const fn s_off_flow(n: usize) -> usize {
+    S_OFF_ENCODERS + 8 * n
+}
 const C_OFF_TICK: usize = 12;
 const C_OFF_SOURCE_NS: usize = 20;
-const C_OFF_SPOOL: usize = 28;
-const C_OFF_CRC: usize = 44;
+const C_OFF_MACHINE: usize = 28;
+const C_OFF_SPOOL: usize = 36;
 
-const _: () = assert!(S_OFF_CRC + 4 == SENSOR_LEN && C_OFF_CRC + 4 == COMMAND_LEN);
-const _: () = assert!(SENSOR_LEN <= RECV_BUFFER_LEN && COMMAND_LEN <= RECV_BUFFER_LEN);
+const _: () = assert!(SENSOR_MAX_LEN <= RECV_BUFFER_LEN && COMMAND_MAX_LEN <= RECV_BUFFER_LEN);
+const _: () = assert!(sensor_len(4) == 72 && command_len(4) == 56);
+
+/// The machine a receiver speaks for: its joint count and fingerprint
+/// ([`Boom::machine_hash`]). A datagram of another machine is
+/// [`DropReason::OtherMachine`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct WireMachine {
+    /// Joints, 1 … 8.
+    pub joints: u8,
+    /// The machine's fingerprint.
+    pub hash: u64,
+}
+
+impl WireMachine {
+    /// The machine of `boom`.
+    pub fn of(boom: &Boom) -> Self {
+        WireMachine {
+            joints: boom.joint_count as u8,
+            hash: boom.machine_hash,
+        }
+    }
+
+    fn n(&self) -> usize {
+        (self.joints as usize).min(MAX_JOINTS)
+    }
+
+    /// A header for this machine (the rest zero).
+    fn header(&self) -> Header {
+        Header {
+            machine_hash: self.hash,
+            joint_count: u32::from(self.joints),
+            ..Header::default()
+        }
+    }
+}
 
 /// Why a datagram was dropped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
 pub enum DropReason {
-    /// Shorter than the fixed length (or too short to hold magic and version).
+    /// Shorter than the fixed length (or too short to hold the preamble).
     #[error("datagram too short")]
     TooShort,
     /// Longer than the fixed length (oversized).
@@ -84,11 +137,16 @@ pub enum DropReason {
     /// A floating-point field is NaN or infinite.
     #[error("non-finite value")]
     NonFinite,
-    /// A field holds a value the format does not allow (undefined flag bits,
-    /// non-zero reserved bytes, a count above the sensor's resolution, a
-    /// negative flow, a spool outside [−1, 1]).
+    /// A field holds a value the format does not allow (a joint count
+    /// outside 1 … 8, undefined flag bits, a non-zero reserved byte, a count
+    /// above the sensor's resolution, a negative flow, a spool outside
+    /// [−1, 1]).
     #[error("value out of range")]
     OutOfRange,
+    /// Another machine's datagram: its joint count or fingerprint is not
+    /// the receiver's machine's.
+    #[error("another machine's datagram")]
+    OtherMachine,
     /// The sequence number is not newer than the last accepted one: repeated
     /// or out of order.
     #[error("stale sequence number (repeated or out of order)")]
@@ -135,8 +193,13 @@ fn get<const N: usize>(buf: &[u8], offset: usize) -> [u8; N] {
     out
 }
 
-/// Checks preamble, length and CRC; on success returns the fixed-size view.
-fn check_frame<const LEN: usize>(bytes: &[u8], magic: [u8; 4]) -> Result<&[u8; LEN], DropReason> {
+/// Checks preamble, joint count, length and CRC; on success returns the
+/// datagram's bytes (without the CRC) and its joint count.
+fn check_frame(
+    bytes: &[u8],
+    magic: [u8; 4],
+    len_for: fn(usize) -> usize,
+) -> Result<(&[u8], usize), DropReason> {
     if bytes.len() <= OFF_VERSION {
         return Err(DropReason::TooShort);
     }
@@ -146,29 +209,40 @@ fn check_frame<const LEN: usize>(bytes: &[u8], magic: [u8; 4]) -> Result<&[u8; L
     if bytes[OFF_VERSION] != VERSION {
         return Err(DropReason::BadVersion);
     }
-    let fixed: &[u8; LEN] = match bytes.len() {
-        n if n < LEN => return Err(DropReason::TooShort),
-        n if n > LEN => return Err(DropReason::TooLong),
-        _ => bytes.try_into().map_err(|_| DropReason::TooShort)?,
-    };
-    let crc = u32::from_le_bytes(get(fixed, LEN - 4));
-    if crc != crc32(&fixed[..LEN - 4]) {
+    if bytes.len() <= OFF_JOINTS {
+        return Err(DropReason::TooShort);
+    }
+    let n = bytes[OFF_JOINTS] as usize;
+    if !(1..=MAX_JOINTS).contains(&n) {
+        return Err(DropReason::OutOfRange);
+    }
+    let len = len_for(n);
+    match bytes.len() {
+        l if l < len => return Err(DropReason::TooShort),
+        l if l > len => return Err(DropReason::TooLong),
+        _ => {}
+    }
+    let crc = u32::from_le_bytes(get(bytes, len - 4));
+    if crc != crc32(&bytes[..len - 4]) {
         return Err(DropReason::BadChecksum);
     }
-    Ok(fixed)
+    Ok((&bytes[..len - 4], n))
 }
 
-fn write_preamble(buf: &mut [u8], magic: [u8; 4], flags: u8, seq: u32) {
+fn write_preamble(buf: &mut [u8], magic: [u8; 4], flags: u8, joints: u8, seq: u32) {
     put(buf, OFF_MAGIC, magic);
     buf[OFF_VERSION] = VERSION;
     buf[OFF_FLAGS] = flags;
-    put(buf, OFF_RESERVED, [0u8; 2]);
+    buf[OFF_JOINTS] = joints;
+    buf[OFF_RESERVED] = 0;
     put(buf, OFF_SEQ, seq.to_le_bytes());
 }
 
-fn write_crc<const LEN: usize>(buf: &mut [u8; LEN]) {
-    let crc = crc32(&buf[..LEN - 4]);
-    put(buf, LEN - 4, crc.to_le_bytes());
+/// Seals the first `len` bytes of `buf` with their CRC; returns `len`.
+fn write_crc(buf: &mut [u8], len: usize) -> usize {
+    let crc = crc32(&buf[..len - 4]);
+    put(buf, len - 4, crc.to_le_bytes());
+    len
 }
 
 /// One sensor datagram: what the machine's sensors reported in one period.
@@ -178,46 +252,67 @@ pub struct SensorDatagram {
     pub seq: u32,
     /// The machine's clock when the sensors were sampled, ns.
     pub timestamp_ns: u64,
-    /// Absolute encoder counts, joint order.
-    pub encoder_counts: [u32; JOINTS],
+    /// The machine it is from.
+    pub machine: WireMachine,
+    /// Absolute encoder counts, joint order (the first `machine.joints`
+    /// travel; the rest are 0).
+    pub encoder_counts: [u32; MAX_JOINTS],
     /// A-side pressure per actuator, ADC counts.
-    pub pressure_a_raw: [u16; JOINTS],
+    pub pressure_a_raw: [u16; MAX_JOINTS],
     /// B-side pressure per actuator, ADC counts.
-    pub pressure_b_raw: [u16; JOINTS],
+    pub pressure_b_raw: [u16; MAX_JOINTS],
     /// Supply flow, m³/s, when the machine measures it.
     pub supply_flow_m3s: Option<f64>,
 }
 
 impl SensorDatagram {
-    /// The datagram for a sensor frame (the machine side): `seq` and
-    /// `timestamp_ns` are the machine's. A flow that is not a finite,
-    /// non-negative measurement is sent as "no flow measurement".
-    pub fn from_frame(frame: &SensorFrame, seq: u32, timestamp_ns: u64) -> Self {
+    /// The datagram for a sensor frame of `machine` (the machine side):
+    /// `seq` and `timestamp_ns` are the machine's. A flow that is not a
+    /// finite, non-negative measurement is sent as "no flow measurement".
+    pub fn from_frame(
+        frame: &SensorFrame,
+        machine: WireMachine,
+        seq: u32,
+        timestamp_ns: u64,
+    ) -> Self {
         let flow = frame.pump_flow_m3s;
+        let n = machine.n();
+        let used = |j: usize| j < n;
         SensorDatagram {
             seq,
             timestamp_ns,
-            encoder_counts: frame.encoder_counts,
-            pressure_a_raw: frame.pressure_a_raw,
-            pressure_b_raw: frame.pressure_b_raw,
+            machine,
+            encoder_counts: std::array::from_fn(|j| {
+                if used(j) { frame.encoder_counts[j] } else { 0 }
+            }),
+            pressure_a_raw: std::array::from_fn(|j| {
+                if used(j) { frame.pressure_a_raw[j] } else { 0 }
+            }),
+            pressure_b_raw: std::array::from_fn(|j| {
+                if used(j) { frame.pressure_b_raw[j] } else { 0 }
+            }),
             supply_flow_m3s: (frame.pump_flow_valid != 0 && flow.is_finite() && flow >= 0.0)
                 .then_some(flow),
         }
     }
 
-    /// Writes the datagram (including its CRC) into `buf`.
+    /// Writes the datagram (including its CRC) into `buf` and returns its
+    /// length, [`sensor_len`] of its joint count.
     ///
     /// Infallible; a datagram built from out-of-range values encodes as
-    /// given and is then dropped by the receiver.
-    pub fn encode(&self, buf: &mut [u8; SENSOR_LEN]) {
+    /// given (a joint count above 8 as 8) and is then dropped by the
+    /// receiver.
+    pub fn encode(&self, buf: &mut [u8; SENSOR_MAX_LEN]) -> usize {
         let flags = if self.supply_flow_m3s.is_some() {
             SENSOR_FLAG_FLOW_VALID
         } else {
             0
         };
-        write_preamble(buf, SENSOR_MAGIC, flags, self.seq);
+        let n = self.machine.n();
+        write_preamble(buf, SENSOR_MAGIC, flags, self.machine.joints, self.seq);
         put(buf, S_OFF_TIMESTAMP, self.timestamp_ns.to_le_bytes());
-        for i in 0..JOINTS {
+        put(buf, S_OFF_MACHINE, self.machine.hash.to_le_bytes());
+        for i in 0..n {
             put(
                 buf,
                 S_OFF_ENCODERS + 4 * i,
@@ -225,33 +320,34 @@ impl SensorDatagram {
             );
             put(
                 buf,
-                S_OFF_PRESSURE_A + 2 * i,
+                s_off_pressure_a(n) + 2 * i,
                 self.pressure_a_raw[i].to_le_bytes(),
             );
             put(
                 buf,
-                S_OFF_PRESSURE_B + 2 * i,
+                s_off_pressure_b(n) + 2 * i,
                 self.pressure_b_raw[i].to_le_bytes(),
             );
         }
         let flow = self.supply_flow_m3s.unwrap_or(0.0);
-        put(buf, S_OFF_FLOW, flow.to_le_bytes());
-        write_crc(buf);
+        put(buf, s_off_flow(n), flow.to_le_bytes());
+        write_crc(buf, sensor_len(n))
     }
 
-    /// Decodes and validates one datagram (everything but the sequence
-    /// number, which needs state: see [`SensorReceiver`]). Encoder counts
-    /// and pressures are not range-checked here (that needs the sensor
-    /// resolution; [`SensorReceiver`] does it).
+    /// Decodes and validates one datagram (everything but the machine and
+    /// the sequence number, which need the receiver: see
+    /// [`SensorReceiver`]). Encoder counts and pressures are not
+    /// range-checked here (that needs the sensor resolution;
+    /// [`SensorReceiver`] does it).
     pub fn decode(bytes: &[u8]) -> Result<SensorDatagram, DropReason> {
-        let b = check_frame::<SENSOR_LEN>(bytes, SENSOR_MAGIC)?;
+        let (b, n) = check_frame(bytes, SENSOR_MAGIC, sensor_len)?;
         let flags = b[OFF_FLAGS];
-        let flow_bits = u64::from_le_bytes(get(b, S_OFF_FLOW));
+        let flow_bits = u64::from_le_bytes(get(b, s_off_flow(n)));
         let flow = f64::from_bits(flow_bits);
         if !flow.is_finite() {
             return Err(DropReason::NonFinite);
         }
-        if flags & !SENSOR_FLAG_FLOW_VALID != 0 || get::<2>(b, OFF_RESERVED) != [0, 0] {
+        if flags & !SENSOR_FLAG_FLOW_VALID != 0 || b[OFF_RESERVED] != 0 {
             return Err(DropReason::OutOfRange);
         }
         let flow_valid = flags & SENSOR_FLAG_FLOW_VALID != 0;
@@ -261,22 +357,27 @@ impl SensorDatagram {
         let mut d = SensorDatagram {
             seq: u32::from_le_bytes(get(b, OFF_SEQ)),
             timestamp_ns: u64::from_le_bytes(get(b, S_OFF_TIMESTAMP)),
+            machine: WireMachine {
+                joints: n as u8,
+                hash: u64::from_le_bytes(get(b, S_OFF_MACHINE)),
+            },
             supply_flow_m3s: flow_valid.then_some(flow),
             ..SensorDatagram::default()
         };
-        for i in 0..JOINTS {
+        for i in 0..n {
             d.encoder_counts[i] = u32::from_le_bytes(get(b, S_OFF_ENCODERS + 4 * i));
-            d.pressure_a_raw[i] = u16::from_le_bytes(get(b, S_OFF_PRESSURE_A + 2 * i));
-            d.pressure_b_raw[i] = u16::from_le_bytes(get(b, S_OFF_PRESSURE_B + 2 * i));
+            d.pressure_a_raw[i] = u16::from_le_bytes(get(b, s_off_pressure_a(n) + 2 * i));
+            d.pressure_b_raw[i] = u16::from_le_bytes(get(b, s_off_pressure_b(n) + 2 * i));
         }
         Ok(d)
     }
 
     /// The sensor frame this datagram stands for: `valid = 1`, the header
-    /// left at its default for the caller (the plant process) to fill.
+    /// naming the datagram's machine, the rest of it left for the caller
+    /// (the plant process) to fill.
     pub fn to_frame(&self) -> SensorFrame {
         SensorFrame {
-            header: Header::default(),
+            header: self.machine.header(),
             encoder_counts: self.encoder_counts,
             pressure_a_raw: self.pressure_a_raw,
             pressure_b_raw: self.pressure_b_raw,
@@ -296,51 +397,62 @@ pub struct CommandDatagram {
     pub tick: u64,
     /// Timestamp of the sensor frame the command derives from, ns.
     pub source_frame_ns: u64,
+    /// The machine it is for.
+    pub machine: WireMachine,
     /// `true` when the spools apply; `false` means neutral.
     pub valid: bool,
-    /// Spool command per section, in [−1, 1].
-    pub spool: [f32; JOINTS],
+    /// Spool command per section, in [−1, 1] (the first `machine.joints`
+    /// travel; the rest are 0).
+    pub spool: [f32; MAX_JOINTS],
 }
 
 impl CommandDatagram {
-    /// The datagram for a valve command. A command that is marked invalid
-    /// or has a non-finite spool goes out as neutral (flag clear, spools 0);
-    /// finite spools are clamped to [−1, 1].
-    pub fn from_command(cmd: &ValveCommand, seq: u32) -> Self {
-        let valid = cmd.valid != 0 && cmd.spool.iter().all(|s| s.is_finite());
+    /// The datagram of a valve command to `machine` (the bridge's: the
+    /// clock has checked the command is for it). A command that is marked
+    /// invalid or has a non-finite spool goes out as neutral (flag clear,
+    /// spools 0); finite spools are clamped to [−1, 1].
+    pub fn from_command(cmd: &ValveCommand, machine: WireMachine, seq: u32) -> Self {
+        let n = machine.n();
+        let valid = cmd.valid != 0 && cmd.spool[..n].iter().all(|s| s.is_finite());
         CommandDatagram {
             seq,
             tick: cmd.header.tick,
             source_frame_ns: cmd.header.source_frame_ns,
+            machine,
             valid,
-            spool: if valid {
-                cmd.spool.map(|s| (s as f32).clamp(-1.0, 1.0))
-            } else {
-                [0.0; JOINTS]
-            },
+            spool: std::array::from_fn(|j| {
+                if valid && j < n {
+                    (cmd.spool[j] as f32).clamp(-1.0, 1.0)
+                } else {
+                    0.0
+                }
+            }),
         }
     }
 
-    /// Writes the datagram (including its CRC) into `buf`.
-    pub fn encode(&self, buf: &mut [u8; COMMAND_LEN]) {
+    /// Writes the datagram (including its CRC) into `buf` and returns its
+    /// length, [`command_len`] of its joint count.
+    pub fn encode(&self, buf: &mut [u8; COMMAND_MAX_LEN]) -> usize {
         let flags = if self.valid { COMMAND_FLAG_VALID } else { 0 };
-        write_preamble(buf, COMMAND_MAGIC, flags, self.seq);
+        let n = self.machine.n();
+        write_preamble(buf, COMMAND_MAGIC, flags, self.machine.joints, self.seq);
         put(buf, C_OFF_TICK, self.tick.to_le_bytes());
         put(buf, C_OFF_SOURCE_NS, self.source_frame_ns.to_le_bytes());
-        for i in 0..JOINTS {
+        put(buf, C_OFF_MACHINE, self.machine.hash.to_le_bytes());
+        for i in 0..n {
             put(buf, C_OFF_SPOOL + 4 * i, self.spool[i].to_le_bytes());
         }
-        write_crc(buf);
+        write_crc(buf, command_len(n))
     }
 
-    /// Decodes and validates one datagram (everything but the sequence
-    /// number: see [`CommandReceiver`]). Any non-finite spool is
-    /// [`DropReason::NonFinite`], any outside [−1, 1] is
+    /// Decodes and validates one datagram (everything but the machine and
+    /// the sequence number: see [`CommandReceiver`]). Any non-finite spool
+    /// is [`DropReason::NonFinite`], any outside [−1, 1] is
     /// [`DropReason::OutOfRange`], whether or not the valid flag is set.
     pub fn decode(bytes: &[u8]) -> Result<CommandDatagram, DropReason> {
-        let b = check_frame::<COMMAND_LEN>(bytes, COMMAND_MAGIC)?;
-        let mut spool = [0.0f32; JOINTS];
-        for (i, s) in spool.iter_mut().enumerate() {
+        let (b, n) = check_frame(bytes, COMMAND_MAGIC, command_len)?;
+        let mut spool = [0.0f32; MAX_JOINTS];
+        for (i, s) in spool.iter_mut().enumerate().take(n) {
             *s = f32::from_le_bytes(get(b, C_OFF_SPOOL + 4 * i));
         }
         if !spool.iter().all(|s| s.is_finite()) {
@@ -348,7 +460,7 @@ impl CommandDatagram {
         }
         let flags = b[OFF_FLAGS];
         if flags & !COMMAND_FLAG_VALID != 0
-            || get::<2>(b, OFF_RESERVED) != [0, 0]
+            || b[OFF_RESERVED] != 0
             || !spool.iter().all(|s| (-1.0..=1.0).contains(s))
         {
             return Err(DropReason::OutOfRange);
@@ -357,6 +469,10 @@ impl CommandDatagram {
             seq: u32::from_le_bytes(get(b, OFF_SEQ)),
             tick: u64::from_le_bytes(get(b, C_OFF_TICK)),
             source_frame_ns: u64::from_le_bytes(get(b, C_OFF_SOURCE_NS)),
+            machine: WireMachine {
+                joints: n as u8,
+                hash: u64::from_le_bytes(get(b, C_OFF_MACHINE)),
+            },
             valid: flags & COMMAND_FLAG_VALID != 0,
             spool,
         })
@@ -364,23 +480,23 @@ impl CommandDatagram {
 
     /// The spools to apply: the commanded ones when valid, all 0 (neutral)
     /// otherwise.
-    pub fn effective_spool(&self) -> [f64; JOINTS] {
+    pub fn effective_spool(&self) -> [f64; MAX_JOINTS] {
         if self.valid {
             self.spool.map(f64::from)
         } else {
-            [0.0; JOINTS]
+            [0.0; MAX_JOINTS]
         }
     }
 
     /// The valve command this datagram stands for (`ValveCommand::neutral`
-    /// when the flag is clear); the header carries `tick` and
-    /// `source_frame_ns`, `seq` is the datagram's.
+    /// when the flag is clear); the header carries `tick`,
+    /// `source_frame_ns` and the machine, `seq` is the datagram's.
     pub fn to_command(&self) -> ValveCommand {
         let header = Header {
             seq: u64::from(self.seq),
             tick: self.tick,
-            published_ns: 0,
             source_frame_ns: self.source_frame_ns,
+            ..self.machine.header()
         };
         if self.valid {
             ValveCommand {
@@ -416,6 +532,8 @@ pub struct WireCounters {
     pub non_finite: u64,
     /// Dropped: [`DropReason::OutOfRange`].
     pub out_of_range: u64,
+    /// Dropped: [`DropReason::OtherMachine`].
+    pub other_machine: u64,
     /// Dropped: [`DropReason::Stale`].
     pub stale: u64,
     /// Of `stale`: the same sequence number again (a duplicated datagram).
@@ -438,6 +556,7 @@ impl WireCounters {
             + self.bad_checksum
             + self.non_finite
             + self.out_of_range
+            + self.other_machine
             + self.stale
     }
 
@@ -462,6 +581,7 @@ impl WireCounters {
             DropReason::BadChecksum => self.bad_checksum,
             DropReason::NonFinite => self.non_finite,
             DropReason::OutOfRange => self.out_of_range,
+            DropReason::OtherMachine => self.other_machine,
             DropReason::Stale => self.stale,
         }
     }
@@ -476,6 +596,7 @@ impl WireCounters {
             Err(DropReason::BadChecksum) => &mut self.bad_checksum,
             Err(DropReason::NonFinite) => &mut self.non_finite,
             Err(DropReason::OutOfRange) => &mut self.out_of_range,
+            Err(DropReason::OtherMachine) => &mut self.other_machine,
             Err(DropReason::Stale) => &mut self.stale,
         };
         *c = c.wrapping_add(1);
@@ -537,6 +658,7 @@ impl SeqFilter {
 /// checks, strictly increasing sequence numbers, and counters.
 #[derive(Debug, Clone, Copy)]
 pub struct SensorReceiver {
+    machine: WireMachine,
     encoder_limit: u64,
     pressure_limit: u32,
     seq: SeqFilter,
@@ -544,11 +666,12 @@ pub struct SensorReceiver {
 }
 
 impl SensorReceiver {
-    /// A receiver for sensors of the configured resolution: an encoder count
-    /// ≥ 2^`encoder_bits` or a pressure ≥ 2^`pressure_bits` is
-    /// [`DropReason::OutOfRange`] (bits are capped at 32 and 16).
-    pub fn new(sensors: &SensorsConfig) -> Self {
+    /// A receiver for `machine`'s sensors of the configured resolution: an
+    /// encoder count ≥ 2^`encoder_bits` or a pressure ≥ 2^`pressure_bits`
+    /// is [`DropReason::OutOfRange`] (bits are capped at 32 and 16).
+    pub fn new(sensors: &SensorsConfig, machine: WireMachine) -> Self {
         SensorReceiver {
+            machine,
             encoder_limit: 1u64 << sensors.encoder_bits.min(32),
             pressure_limit: 1u32 << sensors.pressure_bits.min(16),
             seq: SeqFilter::default(),
@@ -571,6 +694,9 @@ impl SensorReceiver {
                 .all(|&p| u32::from(p) < self.pressure_limit);
             if !(counts_ok && pressures_ok) {
                 return Err(DropReason::OutOfRange);
+            }
+            if d.machine != self.machine {
+                return Err(DropReason::OtherMachine);
             }
             self.seq.check(d.seq, &mut self.counters)?;
             Ok(d)
@@ -601,23 +727,31 @@ impl SensorReceiver {
 }
 
 /// The machine side's stateful command-datagram decoder: validation,
-/// strictly increasing sequence numbers, and counters.
-#[derive(Debug, Clone, Copy, Default)]
+/// the machine, strictly increasing sequence numbers, and counters.
+#[derive(Debug, Clone, Copy)]
 pub struct CommandReceiver {
+    machine: WireMachine,
     seq: SeqFilter,
     counters: WireCounters,
 }
 
 impl CommandReceiver {
-    /// A fresh receiver.
-    pub fn new() -> Self {
-        Self::default()
+    /// A fresh receiver of `machine`'s commands.
+    pub fn new(machine: WireMachine) -> Self {
+        CommandReceiver {
+            machine,
+            seq: SeqFilter::default(),
+            counters: WireCounters::default(),
+        }
     }
 
     /// Decodes one datagram; accepts it only if it is valid and newer than
     /// the last accepted one. Every call is counted once.
     pub fn accept(&mut self, bytes: &[u8]) -> Result<CommandDatagram, DropReason> {
         let result = CommandDatagram::decode(bytes).and_then(|d| {
+            if d.machine != self.machine {
+                return Err(DropReason::OtherMachine);
+            }
             self.seq.check(d.seq, &mut self.counters)?;
             Ok(d)
         });
@@ -672,13 +806,26 @@ mod tests {
         Config::embedded_default().sensors
     }
 
+    /// A four-joint machine (the tests' datagrams are its).
+    const MACHINE: WireMachine = WireMachine {
+        joints: 4,
+        hash: 0x0123_4567_89AB_CDEF,
+    };
+    const SENSOR_LEN: usize = sensor_len(4);
+    const COMMAND_LEN: usize = command_len(4);
+
+    fn slots<T: Copy + Default, const N: usize>(v: [T; N]) -> [T; MAX_JOINTS] {
+        std::array::from_fn(|j| v.get(j).copied().unwrap_or_default())
+    }
+
     fn sample_sensor(seq: u32) -> SensorDatagram {
         SensorDatagram {
             seq,
             timestamp_ns: 1_234_567_890_123,
-            encoder_counts: [0, 8192, 16383, 4321],
-            pressure_a_raw: [0, 1000, 4095, 7],
-            pressure_b_raw: [12, 0, 300, 2048],
+            machine: MACHINE,
+            encoder_counts: slots([0, 8192, 16383, 4321]),
+            pressure_a_raw: slots([0, 1000, 4095, 7]),
+            pressure_b_raw: slots([12, 0, 300, 2048]),
             supply_flow_m3s: Some(0.002),
         }
     }
@@ -688,21 +835,22 @@ mod tests {
             seq,
             tick: 42,
             source_frame_ns: 9_000_000_001,
+            machine: MACHINE,
             valid: true,
-            spool: [0.5, -1.0, 1.0, -0.125],
+            spool: slots([0.5, -1.0, 1.0, -0.125]),
         }
     }
 
-    fn sensor_bytes(d: &SensorDatagram) -> [u8; SENSOR_LEN] {
-        let mut b = [0u8; SENSOR_LEN];
-        d.encode(&mut b);
-        b
+    fn sensor_bytes(d: &SensorDatagram) -> Vec<u8> {
+        let mut b = [0u8; SENSOR_MAX_LEN];
+        let n = d.encode(&mut b);
+        b[..n].to_vec()
     }
 
-    fn command_bytes(d: &CommandDatagram) -> [u8; COMMAND_LEN] {
-        let mut b = [0u8; COMMAND_LEN];
-        d.encode(&mut b);
-        b
+    fn command_bytes(d: &CommandDatagram) -> Vec<u8> {
+        let mut b = [0u8; COMMAND_MAX_LEN];
+        let n = d.encode(&mut b);
+        b[..n].to_vec()
     }
 
     /// Recomputes the CRC after a deliberate edit, to reach the field checks.
@@ -738,31 +886,60 @@ mod tests {
         assert_eq!(CommandDatagram::decode(&command_bytes(&c)), Ok(c));
         let neutral = CommandDatagram {
             valid: false,
-            spool: [0.0; JOINTS],
+            spool: [0.0; MAX_JOINTS],
             ..c
         };
         assert_eq!(
             CommandDatagram::decode(&command_bytes(&neutral)),
             Ok(neutral)
         );
+        // Every joint count, with its own length.
+        for n in 1..=MAX_JOINTS {
+            let machine = WireMachine {
+                joints: n as u8,
+                ..MACHINE
+            };
+            let mut s = sample_sensor(1);
+            s.machine = machine;
+            s.encoder_counts = std::array::from_fn(|j| if j < n { 100 + j as u32 } else { 0 });
+            s.pressure_a_raw = std::array::from_fn(|j| if j < n { 7 * j as u16 } else { 0 });
+            s.pressure_b_raw = std::array::from_fn(|j| if j < n { 9 + j as u16 } else { 0 });
+            let b = sensor_bytes(&s);
+            assert_eq!(b.len(), sensor_len(n));
+            assert_eq!(SensorDatagram::decode(&b), Ok(s));
+            let mut c = sample_command(1);
+            c.machine = machine;
+            c.spool = std::array::from_fn(|j| if j < n { 0.1 * j as f32 } else { 0.0 });
+            let b = command_bytes(&c);
+            assert_eq!(b.len(), command_len(n));
+            assert_eq!(CommandDatagram::decode(&b), Ok(c));
+        }
+        assert_eq!((sensor_len(8), command_len(8)), (104, 72));
     }
 
     #[test]
     fn frame_and_command_conversions() {
         let f = sample_sensor(3).to_frame();
-        assert_eq!(f.header, Header::default());
+        assert_eq!(
+            f.header,
+            Header {
+                machine_hash: MACHINE.hash,
+                joint_count: 4,
+                ..Header::default()
+            }
+        );
         assert_eq!(f.valid, 1);
         assert_eq!(f.pump_flow_valid, 1);
         assert_eq!(f.pump_flow_m3s, 0.002);
-        assert_eq!(f.encoder_counts, [0, 8192, 16383, 4321]);
-        let back = SensorDatagram::from_frame(&f, 3, 1_234_567_890_123);
+        assert_eq!(f.encoder_counts, slots([0, 8192, 16383, 4321]));
+        let back = SensorDatagram::from_frame(&f, MACHINE, 3, 1_234_567_890_123);
         assert_eq!(back, sample_sensor(3));
         let bad_flow = SensorFrame {
             pump_flow_m3s: f64::NAN,
             ..f
         };
         assert_eq!(
-            SensorDatagram::from_frame(&bad_flow, 0, 0).supply_flow_m3s,
+            SensorDatagram::from_frame(&bad_flow, MACHINE, 0, 0).supply_flow_m3s,
             None
         );
         let no_flow = SensorDatagram {
@@ -777,64 +954,74 @@ mod tests {
             tick: 77,
             published_ns: 1,
             source_frame_ns: 99,
+            machine_hash: MACHINE.hash,
+            joint_count: 4,
+            reserved: 0,
         };
+        let mut spool = slots([0.25, -0.5, 2.0, -3.0]);
+        // A slot the machine does not have does not travel.
+        spool[5] = 0.7;
         let cmd = ValveCommand {
             header,
-            spool: [0.25, -0.5, 2.0, -3.0],
+            spool,
             valid: 1,
             cause: 0,
         };
-        let d = CommandDatagram::from_command(&cmd, 8);
+        let d = CommandDatagram::from_command(&cmd, MACHINE, 8);
         assert_eq!(d.seq, 8);
         assert_eq!(d.tick, 77);
         assert_eq!(d.source_frame_ns, 99);
+        assert_eq!(d.machine, MACHINE);
         assert!(d.valid);
-        assert_eq!(d.spool, [0.25, -0.5, 1.0, -1.0]);
-        assert_eq!(d.to_command().spool, [0.25, -0.5, 1.0, -1.0]);
+        assert_eq!(d.spool, slots([0.25, -0.5, 1.0, -1.0]));
+        assert_eq!(d.to_command().spool, slots([0.25, -0.5, 1.0, -1.0]));
         assert_eq!(d.to_command().valid, 1);
+        assert_eq!(d.to_command().header.machine_hash, MACHINE.hash);
         for bad in [
             ValveCommand { valid: 0, ..cmd },
             ValveCommand {
-                spool: [0.1, f64::NAN, 0.0, 0.0],
+                spool: slots([0.1, f64::NAN, 0.0, 0.0]),
                 ..cmd
             },
         ] {
-            let d = CommandDatagram::from_command(&bad, 9);
+            let d = CommandDatagram::from_command(&bad, MACHINE, 9);
             assert!(!d.valid);
-            assert_eq!(d.spool, [0.0; JOINTS]);
+            assert_eq!(d.spool, [0.0; MAX_JOINTS]);
             assert_eq!(d.to_command().valid, 0);
-            assert_eq!(d.to_command().spool, [0.0; JOINTS]);
+            assert_eq!(d.to_command().spool, [0.0; MAX_JOINTS]);
         }
         // An invalid flag means neutral whatever the spools say.
         let odd = CommandDatagram {
             valid: false,
             ..sample_command(1)
         };
-        assert_eq!(odd.effective_spool(), [0.0; JOINTS]);
-        assert_eq!(odd.to_command().spool, [0.0; JOINTS]);
+        assert_eq!(odd.effective_spool(), [0.0; MAX_JOINTS]);
+        assert_eq!(odd.to_command().spool, [0.0; MAX_JOINTS]);
     }
 
-    /// A sensor datagram written out by hand from the table.
+    /// A sensor datagram written out by hand from the table (four joints).
     #[test]
     fn hand_written_sensor_datagram() {
         let mut b: Vec<u8> = Vec::new();
         b.extend_from_slice(b"FBSN"); // 0: magic
-        b.push(0x01); // 4: version
+        b.push(0x02); // 4: version
         b.push(0x01); // 5: flags: flow valid
-        b.extend_from_slice(&[0x00, 0x00]); // 6: reserved
+        b.push(0x04); // 6: joint count
+        b.push(0x00); // 7: reserved
         b.extend_from_slice(&[0x78, 0x56, 0x34, 0x12]); // 8: seq 0x12345678
         b.extend_from_slice(&[0x08, 0x07, 0x06, 0x05, 0x04, 0x03, 0x02, 0x01]); // 12: ts
-        b.extend_from_slice(&[0x01, 0x00, 0x00, 0x00]); // 20: encoder 0 = 1
-        b.extend_from_slice(&[0x00, 0x20, 0x00, 0x00]); // 24: encoder 1 = 8192
-        b.extend_from_slice(&[0xFF, 0x3F, 0x00, 0x00]); // 28: encoder 2 = 16383
-        b.extend_from_slice(&[0x34, 0x12, 0x00, 0x00]); // 32: encoder 3 = 0x1234
-        b.extend_from_slice(&[0x00, 0x00, 0xFF, 0x0F, 0x10, 0x00, 0x00, 0x08]); // 36: pA
-        b.extend_from_slice(&[0x01, 0x00, 0x02, 0x00, 0x03, 0x00, 0x04, 0x00]); // 44: pB
-        // 52: flow 0.5 m³/s = 0x3FE0_0000_0000_0000
+        b.extend_from_slice(&[0xEF, 0xCD, 0xAB, 0x89, 0x67, 0x45, 0x23, 0x01]); // 20: machine
+        b.extend_from_slice(&[0x01, 0x00, 0x00, 0x00]); // 28: encoder 0 = 1
+        b.extend_from_slice(&[0x00, 0x20, 0x00, 0x00]); // 32: encoder 1 = 8192
+        b.extend_from_slice(&[0xFF, 0x3F, 0x00, 0x00]); // 36: encoder 2 = 16383
+        b.extend_from_slice(&[0x34, 0x12, 0x00, 0x00]); // 40: encoder 3 = 0x1234
+        b.extend_from_slice(&[0x00, 0x00, 0xFF, 0x0F, 0x10, 0x00, 0x00, 0x08]); // 44: pA
+        b.extend_from_slice(&[0x01, 0x00, 0x02, 0x00, 0x03, 0x00, 0x04, 0x00]); // 52: pB
+        // 60: flow 0.5 m³/s = 0x3FE0_0000_0000_0000
         b.extend_from_slice(&[0, 0, 0, 0, 0, 0, 0xE0, 0x3F]);
-        assert_eq!(b.len(), 60);
+        assert_eq!(b.len(), 68);
         let crc = crc32_bitwise(&b);
-        b.extend_from_slice(&crc.to_le_bytes()); // 60: CRC
+        b.extend_from_slice(&crc.to_le_bytes()); // 68: CRC
         assert_eq!(b.len(), SENSOR_LEN);
 
         let d = SensorDatagram::decode(&b).unwrap();
@@ -843,35 +1030,38 @@ mod tests {
             SensorDatagram {
                 seq: 0x1234_5678,
                 timestamp_ns: 0x0102_0304_0506_0708,
-                encoder_counts: [1, 8192, 16383, 0x1234],
-                pressure_a_raw: [0, 4095, 16, 2048],
-                pressure_b_raw: [1, 2, 3, 4],
+                machine: MACHINE,
+                encoder_counts: slots([1, 8192, 16383, 0x1234]),
+                pressure_a_raw: slots([0, 4095, 16, 2048]),
+                pressure_b_raw: slots([1, 2, 3, 4]),
                 supply_flow_m3s: Some(0.5),
             }
         );
         assert_eq!(sensor_bytes(&d).as_slice(), b.as_slice());
-        let mut rx = SensorReceiver::new(&sensors());
+        let mut rx = SensorReceiver::new(&sensors(), MACHINE);
         assert_eq!(rx.accept(&b), Ok(d));
     }
 
-    /// A command datagram written out by hand from the table.
+    /// A command datagram written out by hand from the table (four joints).
     #[test]
     fn hand_written_command_datagram() {
         let mut b: Vec<u8> = Vec::new();
         b.extend_from_slice(&[0x46, 0x42, 0x56, 0x43]); // 0: magic "FBVC"
-        b.push(0x01); // 4: version
+        b.push(0x02); // 4: version
         b.push(0x01); // 5: flags: valid
-        b.extend_from_slice(&[0x00, 0x00]); // 6: reserved
+        b.push(0x04); // 6: joint count
+        b.push(0x00); // 7: reserved
         b.extend_from_slice(&[0x02, 0x00, 0x00, 0x00]); // 8: seq 2
         b.extend_from_slice(&[0xE8, 0x03, 0, 0, 0, 0, 0, 0]); // 12: tick 1000
         b.extend_from_slice(&[0x00, 0xCA, 0x9A, 0x3B, 0, 0, 0, 0]); // 20: 1e9 ns
-        b.extend_from_slice(&[0x00, 0x00, 0x00, 0x3F]); // 28: spool 0 = 0.5
-        b.extend_from_slice(&[0x00, 0x00, 0x80, 0xBF]); // 32: spool 1 = -1.0
-        b.extend_from_slice(&[0x00, 0x00, 0x00, 0x00]); // 36: spool 2 = 0.0
-        b.extend_from_slice(&[0x00, 0x00, 0x80, 0x3E]); // 40: spool 3 = 0.25
-        assert_eq!(b.len(), 44);
+        b.extend_from_slice(&[0xEF, 0xCD, 0xAB, 0x89, 0x67, 0x45, 0x23, 0x01]); // 28: machine
+        b.extend_from_slice(&[0x00, 0x00, 0x00, 0x3F]); // 36: spool 0 = 0.5
+        b.extend_from_slice(&[0x00, 0x00, 0x80, 0xBF]); // 40: spool 1 = -1.0
+        b.extend_from_slice(&[0x00, 0x00, 0x00, 0x00]); // 44: spool 2 = 0.0
+        b.extend_from_slice(&[0x00, 0x00, 0x80, 0x3E]); // 48: spool 3 = 0.25
+        assert_eq!(b.len(), 52);
         let crc = crc32_bitwise(&b);
-        b.extend_from_slice(&crc.to_le_bytes()); // 44: CRC
+        b.extend_from_slice(&crc.to_le_bytes()); // 52: CRC
         assert_eq!(b.len(), COMMAND_LEN);
 
         let d = CommandDatagram::decode(&b).unwrap();
@@ -881,8 +1071,9 @@ mod tests {
                 seq: 2,
                 tick: 1000,
                 source_frame_ns: 1_000_000_000,
+                machine: MACHINE,
                 valid: true,
-                spool: [0.5, -1.0, 0.0, 0.25],
+                spool: slots([0.5, -1.0, 0.0, 0.25]),
             }
         );
         assert_eq!(command_bytes(&d).as_slice(), b.as_slice());
@@ -892,7 +1083,7 @@ mod tests {
         reseal(&mut b);
         let d = CommandDatagram::decode(&b).unwrap();
         assert!(!d.valid);
-        assert_eq!(d.effective_spool(), [0.0; JOINTS]);
+        assert_eq!(d.effective_spool(), [0.0; MAX_JOINTS]);
     }
 
     #[test]
@@ -910,6 +1101,8 @@ mod tests {
         // Too long: one byte extra, and a large datagram.
         let mut long = [0u8; RECV_BUFFER_LEN];
         long[..SENSOR_LEN].copy_from_slice(&s);
+        // The preamble cut after the version.
+        assert_eq!(sd(&s[..7]), Err(DropReason::TooShort));
         assert_eq!(sd(&long[..SENSOR_LEN + 1]), Err(DropReason::TooLong));
         assert_eq!(sd(&long), Err(DropReason::TooLong));
         long[..COMMAND_LEN].copy_from_slice(&c);
@@ -918,33 +1111,50 @@ mod tests {
         assert_eq!(sd(&c), Err(DropReason::BadMagic));
         assert_eq!(cd(&s), Err(DropReason::BadMagic));
         assert_eq!(sd(b"HELLO, WORLD"), Err(DropReason::BadMagic));
-        // Bad version.
-        let mut v2 = s;
-        v2[4] = 2;
-        reseal(&mut v2);
-        assert_eq!(sd(&v2), Err(DropReason::BadVersion));
-        let mut v0 = c;
-        v0[4] = 0;
-        assert_eq!(cd(&v0), Err(DropReason::BadVersion));
+        // Bad version: 1 (the four-joint format before the joint count), 0, 3.
+        for version in [1, 0, 3] {
+            let mut v = s.clone();
+            v[4] = version;
+            reseal(&mut v);
+            assert_eq!(sd(&v), Err(DropReason::BadVersion));
+            let mut v = c.clone();
+            v[4] = version;
+            assert_eq!(cd(&v), Err(DropReason::BadVersion));
+        }
+        // A joint count the format does not have.
+        for joints in [0, 9, 255] {
+            let mut x = s.clone();
+            x[6] = joints;
+            assert_eq!(sd(&x), Err(DropReason::OutOfRange));
+            let mut x = c.clone();
+            x[6] = joints;
+            assert_eq!(cd(&x), Err(DropReason::OutOfRange));
+        }
+        // Another joint count than the length says: the length is wrong.
+        let mut x = s.clone();
+        x[6] = 3;
+        assert_eq!(sd(&x), Err(DropReason::TooLong));
+        x[6] = 5;
+        assert_eq!(sd(&x), Err(DropReason::TooShort));
         // Bad checksum: a flipped bit anywhere, including the CRC itself.
-        for byte in [5, 9, 30, 59, 62] {
-            let mut x = s;
+        for byte in [5, 9, 22, 30, 59, 62, 70] {
+            let mut x = s.clone();
             x[byte] ^= 0x10;
             assert_eq!(sd(&x), Err(DropReason::BadChecksum), "byte {byte}");
         }
-        let mut x = c;
+        let mut x = c.clone();
         x[30] ^= 0x01;
         assert_eq!(cd(&x), Err(DropReason::BadChecksum));
         // Non-finite.
         for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
-            let mut x = s;
-            x[52..60].copy_from_slice(&bad.to_le_bytes());
+            let mut x = s.clone();
+            x[60..68].copy_from_slice(&bad.to_le_bytes());
             reseal(&mut x);
             assert_eq!(sd(&x), Err(DropReason::NonFinite));
         }
         for bad in [f32::NAN, f32::INFINITY] {
-            let mut x = c;
-            x[36..40].copy_from_slice(&bad.to_le_bytes());
+            let mut x = c.clone();
+            x[44..48].copy_from_slice(&bad.to_le_bytes());
             reseal(&mut x);
             assert_eq!(cd(&x), Err(DropReason::NonFinite));
             x[5] = 0; // even when not valid
@@ -964,10 +1174,10 @@ mod tests {
             CommandDatagram::decode(b).map(|_| ())
         }
         let mut x = c.to_vec();
-        x[28..32].copy_from_slice(&1.0001f32.to_le_bytes());
+        x[36..40].copy_from_slice(&1.0001f32.to_le_bytes());
         oor(x, cdu);
         let mut x = c.to_vec();
-        x[40..44].copy_from_slice(&(-1.5f32).to_le_bytes());
+        x[48..52].copy_from_slice(&(-1.5f32).to_le_bytes());
         oor(x, cdu);
         let mut x = c.to_vec();
         x[5] = 0x03;
@@ -979,15 +1189,29 @@ mod tests {
         x[5] = 0x80;
         oor(x, sdu);
         let mut x = s.to_vec();
-        x[6] = 1;
+        x[7] = 1;
         oor(x, sdu);
         let mut x = s.to_vec();
-        x[52..60].copy_from_slice(&(-0.001f64).to_le_bytes());
+        x[60..68].copy_from_slice(&(-0.001f64).to_le_bytes());
         oor(x, sdu);
         let mut x = s.to_vec();
         x[5] = 0; // flow not valid but the field is not zero
         oor(x, sdu);
-        let mut rx = SensorReceiver::new(&sensors());
+        // Another machine: another fingerprint, or another joint count.
+        let mut rx = SensorReceiver::new(&sensors(), MACHINE);
+        let mut crx = CommandReceiver::new(MACHINE);
+        let mut other = sample_sensor(1);
+        other.machine.hash ^= 1;
+        assert_eq!(rx.accept(&sensor_bytes(&other)), Err(DropReason::OtherMachine));
+        other.machine = WireMachine {
+            joints: 3,
+            ..MACHINE
+        };
+        assert_eq!(rx.accept(&sensor_bytes(&other)), Err(DropReason::OtherMachine));
+        let mut other = sample_command(1);
+        other.machine.hash = 0;
+        assert_eq!(crx.accept(&command_bytes(&other)), Err(DropReason::OtherMachine));
+        assert_eq!(crx.counters().other_machine, 1);
         let mut big = sample_sensor(1);
         big.encoder_counts[2] = 16384;
         assert_eq!(rx.accept(&sensor_bytes(&big)), Err(DropReason::OutOfRange));
@@ -1009,8 +1233,9 @@ mod tests {
         let k = rx.counters();
         assert_eq!(k.accepted, 2);
         assert_eq!(k.out_of_range, 2);
+        assert_eq!(k.other_machine, 2);
         assert_eq!(k.stale, 2);
-        assert_eq!(k.seen(), 6);
+        assert_eq!(k.seen(), 8);
         assert_eq!(k.drops(DropReason::Stale), 2);
         // 1 came twice, 3 overtook 2, which then came late: nothing lost.
         assert_eq!(
@@ -1031,7 +1256,7 @@ mod tests {
         assert!(seq_newer(0x7FFF_FFFF, 0));
         assert!(!seq_newer(0x8000_0000, 0));
 
-        let mut rx = CommandReceiver::new();
+        let mut rx = CommandReceiver::new(MACHINE);
         for seq in [u32::MAX - 2, u32::MAX - 1, u32::MAX, 0, 1, 2] {
             assert!(
                 rx.accept(&command_bytes(&sample_command(seq))).is_ok(),
@@ -1047,7 +1272,7 @@ mod tests {
             rx.accept(&command_bytes(&sample_command(0))),
             Err(DropReason::Stale)
         );
-        let mut rx = CommandReceiver::new();
+        let mut rx = CommandReceiver::new(MACHINE);
         for seq in 1..=1000 {
             assert!(rx.accept(&command_bytes(&sample_command(seq))).is_ok());
         }
@@ -1065,89 +1290,103 @@ mod tests {
         assert_eq!((k.accepted, k.out_of_order, k.gaps), (1002, 1, 0));
     }
 
-    /// The tables in the documentation agree with the code: rows are
-    /// contiguous, sizes match their types, and they end at the lengths.
+    /// `28 + 4n`, `4n`, `8` for `n` joints.
+    fn eval(expr: &str, n: usize) -> Option<usize> {
+        expr.split('+')
+            .map(str::trim)
+            .map(|term| match term.strip_suffix('n') {
+                Some("") => Some(n),
+                Some(k) => k.parse::<usize>().ok().map(|k| k * n),
+                None => term.parse::<usize>().ok(),
+            })
+            .sum()
+    }
+
+    /// The tables in the documentation agree with the code for every joint
+    /// count: rows are contiguous, sizes match their types, and they end at
+    /// the lengths.
     #[test]
     fn documented_tables_match_the_layout() {
-        let mut tables: Vec<Vec<(usize, usize, String)>> = Vec::new();
-        let mut in_table = false;
-        for line in WIRE_FORMAT.lines() {
-            let cells: Vec<&str> = line.split('|').map(str::trim).collect();
-            let row = (cells.len() > 4)
-                .then(|| {
-                    Some((
-                        cells[1].parse::<usize>().ok()?,
-                        cells[2].parse::<usize>().ok()?,
-                    ))
-                })
-                .flatten();
-            match row {
-                Some((offset, size)) => {
-                    if !in_table {
-                        tables.push(Vec::new());
-                        in_table = true;
+        for n in 1..=MAX_JOINTS {
+            let mut tables: Vec<Vec<(usize, usize, String)>> = Vec::new();
+            let mut in_table = false;
+            for line in WIRE_FORMAT.lines() {
+                let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+                let row = (cells.len() > 4)
+                    .then(|| Some((eval(cells[1], n)?, eval(cells[2], n)?)))
+                    .flatten();
+                match row {
+                    Some((offset, size)) => {
+                        if !in_table {
+                            tables.push(Vec::new());
+                            in_table = true;
+                        }
+                        if let Some(t) = tables.last_mut() {
+                            t.push((offset, size, cells[3].trim_matches('`').to_string()));
+                        }
                     }
-                    if let Some(t) = tables.last_mut() {
-                        t.push((offset, size, cells[3].trim_matches('`').to_string()));
-                    }
+                    None => in_table = in_table && line.starts_with("| ---"),
                 }
-                None => in_table = in_table && line.starts_with("| ---"),
             }
-        }
-        assert_eq!(tables.len(), 2);
-        for (table, len) in tables.iter().zip([SENSOR_LEN, COMMAND_LEN]) {
-            let mut next = 0;
-            for (offset, size, ty) in table {
-                assert_eq!(*offset, next, "{ty} at {offset}");
-                let elem = match ty.trim_start_matches('[').split(';').next() {
-                    Some("u8") => 1,
-                    Some("u16") => 2,
-                    Some("u32") | Some("f32") => 4,
-                    Some("u64") | Some("f64") => 8,
-                    other => panic!("unknown type {other:?}"),
-                };
-                let count = ty
-                    .split(';')
-                    .nth(1)
-                    .map(|n| n.trim().trim_end_matches(']').parse::<usize>().unwrap())
-                    .unwrap_or(1);
-                assert_eq!(elem * count, *size, "{ty}");
-                next = offset + size;
+            assert_eq!(tables.len(), 2);
+            for (table, len) in tables.iter().zip([sensor_len(n), command_len(n)]) {
+                let mut next = 0;
+                for (offset, size, ty) in table {
+                    assert_eq!(*offset, next, "{ty} at {offset}, n = {n}");
+                    let elem = match ty.trim_start_matches('[').split(';').next() {
+                        Some("u8") => 1,
+                        Some("u16") => 2,
+                        Some("u32") | Some("f32") => 4,
+                        Some("u64") | Some("f64") => 8,
+                        other => panic!("unknown type {other:?}"),
+                    };
+                    let count = ty
+                        .split(';')
+                        .nth(1)
+                        .map(|c| eval(c.trim().trim_end_matches(']'), n).unwrap())
+                        .unwrap_or(1);
+                    assert_eq!(elem * count, *size, "{ty}");
+                    next = offset + size;
+                }
+                assert_eq!(next, len, "n = {n}");
             }
-            assert_eq!(next, len);
+            let offsets: Vec<usize> = tables[0].iter().map(|r| r.0).collect();
+            assert_eq!(
+                offsets,
+                [
+                    OFF_MAGIC,
+                    OFF_VERSION,
+                    OFF_FLAGS,
+                    OFF_JOINTS,
+                    OFF_RESERVED,
+                    OFF_SEQ,
+                    S_OFF_TIMESTAMP,
+                    S_OFF_MACHINE,
+                    S_OFF_ENCODERS,
+                    s_off_pressure_a(n),
+                    s_off_pressure_b(n),
+                    s_off_flow(n),
+                    sensor_len(n) - 4
+                ]
+            );
+            let offsets: Vec<usize> = tables[1].iter().map(|r| r.0).collect();
+            assert_eq!(
+                offsets,
+                [
+                    OFF_MAGIC,
+                    OFF_VERSION,
+                    OFF_FLAGS,
+                    OFF_JOINTS,
+                    OFF_RESERVED,
+                    OFF_SEQ,
+                    C_OFF_TICK,
+                    C_OFF_SOURCE_NS,
+                    C_OFF_MACHINE,
+                    C_OFF_SPOOL,
+                    command_len(n) - 4
+                ]
+            );
         }
-        let offsets: Vec<usize> = tables[0].iter().map(|r| r.0).collect();
-        assert_eq!(
-            offsets,
-            [
-                OFF_MAGIC,
-                OFF_VERSION,
-                OFF_FLAGS,
-                OFF_RESERVED,
-                OFF_SEQ,
-                S_OFF_TIMESTAMP,
-                S_OFF_ENCODERS,
-                S_OFF_PRESSURE_A,
-                S_OFF_PRESSURE_B,
-                S_OFF_FLOW,
-                S_OFF_CRC
-            ]
-        );
-        let offsets: Vec<usize> = tables[1].iter().map(|r| r.0).collect();
-        assert_eq!(
-            offsets,
-            [
-                OFF_MAGIC,
-                OFF_VERSION,
-                OFF_FLAGS,
-                OFF_RESERVED,
-                OFF_SEQ,
-                C_OFF_TICK,
-                C_OFF_SOURCE_NS,
-                C_OFF_SPOOL,
-                C_OFF_CRC
-            ]
-        );
     }
 
     /// One fuzz input: random, or a mutation of a valid datagram.
@@ -1214,7 +1453,7 @@ mod tests {
                 if width == 8 {
                     out[offset..offset + 8].copy_from_slice(&bad.to_le_bytes());
                 } else {
-                    let k = rng.random_range(0..JOINTS);
+                    let k = rng.random_range(0..4);
                     out[offset + 4 * k..offset + 4 * k + 4]
                         .copy_from_slice(&(bad as f32).to_le_bytes());
                 }
@@ -1239,13 +1478,13 @@ mod tests {
     fn fuzz_sensor_and_command_receivers() {
         const PACKETS: u64 = 100_000;
         let mut rng = ChaCha8Rng::seed_from_u64(0x00F1_0B0D);
-        let mut srx = SensorReceiver::new(&sensors());
-        let mut crx = CommandReceiver::new();
+        let mut srx = SensorReceiver::new(&sensors(), MACHINE);
+        let mut crx = CommandReceiver::new(MACHINE);
         let mut buf = [0u8; RECV_BUFFER_LEN];
         let (mut s_seq, mut c_seq) = (u32::MAX - 1000, 0u32);
         let (mut s_last, mut c_last): (Option<u32>, Option<u32>) = (None, None);
-        let mut reencoded = [0u8; SENSOR_LEN];
-        let mut reencoded_c = [0u8; COMMAND_LEN];
+        let mut reencoded = [0u8; SENSOR_MAX_LEN];
+        let mut reencoded_c = [0u8; COMMAND_MAX_LEN];
         for i in 0..PACKETS {
             let mut base = sample_sensor(0);
             base.encoder_counts[0] = rng.random_range(0..16384);
@@ -1263,7 +1502,7 @@ mod tests {
                     &mut rng,
                     &valid_s,
                     OFF_SEQ,
-                    (S_OFF_FLOW, 8),
+                    (s_off_flow(4), 8),
                     &mut s_seq,
                     &mut buf,
                 )
@@ -1279,8 +1518,8 @@ mod tests {
             };
             let packet = &buf[..n];
             if let Ok(d) = srx.accept(packet) {
-                d.encode(&mut reencoded);
-                assert_eq!(&reencoded[..], packet);
+                let len = d.encode(&mut reencoded);
+                assert_eq!(&reencoded[..len], packet);
                 assert!(d.supply_flow_m3s.is_none_or(|f| f.is_finite() && f >= 0.0));
                 assert!(d.encoder_counts.iter().all(|&c| c < 16384));
                 if let Some(last) = s_last {
@@ -1289,8 +1528,8 @@ mod tests {
                 s_last = Some(d.seq);
             }
             if let Ok(d) = crx.accept(packet) {
-                d.encode(&mut reencoded_c);
-                assert_eq!(&reencoded_c[..], packet);
+                let len = d.encode(&mut reencoded_c);
+                assert_eq!(&reencoded_c[..len], packet);
                 assert!(d.spool.iter().all(|s| s.is_finite() && s.abs() <= 1.0));
                 if let Some(last) = c_last {
                     assert!(seq_newer(d.seq, last));
@@ -1310,6 +1549,7 @@ mod tests {
                 DropReason::BadChecksum,
                 DropReason::NonFinite,
                 DropReason::OutOfRange,
+                DropReason::OtherMachine,
                 DropReason::Stale,
             ] {
                 assert!(k.drops(reason) > 0, "{reason:?}: {k:?}");

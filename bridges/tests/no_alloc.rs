@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use flowbound_bridges::CanConfig;
-use flowbound_bridges::udp_wire::{COMMAND_LEN, RECV_BUFFER_LEN, SENSOR_LEN};
+use flowbound_bridges::udp_wire::{COMMAND_MAX_LEN, RECV_BUFFER_LEN, SENSOR_MAX_LEN, WireMachine};
 use flowbound_bridges::{
     Bus, CanBridge, CanFrame, CanMachine, CommandDatagram, CommandReceiver, MemBus, SensorDatagram,
     SensorReceiver, run_machine_sim,
@@ -28,7 +28,7 @@ fn allocations() -> u64 {
 
 fn moving() -> ValveCommand {
     ValveCommand {
-        spool: [0.3, -0.4, 0.8, 0.0],
+        spool: [0.3, -0.4, 0.8, 0.0, 0.0, 0.0, 0.0, 0.0],
         valid: 1,
         ..ValveCommand::default()
     }
@@ -45,10 +45,11 @@ fn the_counter_sees_allocations() {
 #[test]
 fn wire_format_does_not_allocate() {
     let config = Config::embedded_default();
-    let mut srx = SensorReceiver::new(&config.sensors);
-    let mut crx = CommandReceiver::new();
-    let mut sbuf = [0u8; SENSOR_LEN];
-    let mut cbuf = [0u8; COMMAND_LEN];
+    let machine = WireMachine::of(&config.boom());
+    let mut srx = SensorReceiver::new(&config.sensors, machine);
+    let mut crx = CommandReceiver::new(machine);
+    let mut sbuf = [0u8; SENSOR_MAX_LEN];
+    let mut cbuf = [0u8; COMMAND_MAX_LEN];
     let garbage = [0xA5u8; RECV_BUFFER_LEN];
     let frame = SensorFrame {
         valid: 1,
@@ -58,16 +59,18 @@ fn wire_format_does_not_allocate() {
     };
     let before = allocations();
     for seq in 1..10_000u32 {
-        SensorDatagram::from_frame(&frame, seq, u64::from(seq)).encode(&mut sbuf);
-        assert!(srx.accept(&sbuf).is_ok());
-        assert!(srx.accept(&sbuf).is_err()); // stale
+        let n = SensorDatagram::from_frame(&frame, machine, seq, u64::from(seq)).encode(&mut sbuf);
+        let sensor = &sbuf[..n];
+        assert!(srx.accept(sensor).is_ok());
+        assert!(srx.accept(sensor).is_err()); // stale
         assert!(srx.accept(&garbage).is_err());
-        assert!(srx.accept(&sbuf[..10]).is_err());
-        CommandDatagram::from_command(&moving(), seq).encode(&mut cbuf);
-        let d = crx.accept(&cbuf).unwrap();
+        assert!(srx.accept(&sensor[..10]).is_err());
+        let n = CommandDatagram::from_command(&moving(), machine, seq).encode(&mut cbuf);
+        let command = &cbuf[..n];
+        let d = crx.accept(command).unwrap();
         assert_eq!(d.to_command().valid, 1);
-        assert!(crx.accept(&sbuf).is_err());
-        let _ = srx.accept(&cbuf).map(|d| d.to_frame());
+        assert!(crx.accept(sensor).is_err());
+        let _ = srx.accept(command).map(|d| d.to_frame());
     }
     assert_eq!(allocations() - before, 0);
 }
@@ -77,7 +80,7 @@ fn can_bridge_and_machine_do_not_allocate() {
     let config = Config::embedded_default();
     let (a, b) = MemBus::pair();
     let mut injector = b.clone();
-    let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, a).unwrap();
+    let mut bridge = CanBridge::new(&CanConfig::default(), &config.sensors, 4, a).unwrap();
     let mut machine =
         CanMachine::new(&config, &CanConfig::default(), config.boom().q_home, b).unwrap();
     let mut frame = SensorFrame::default();
@@ -141,14 +144,15 @@ fn udp_machine_loop_does_not_allocate() {
         })
     };
     let mut buf = [0u8; RECV_BUFFER_LEN];
-    let mut out = [0u8; COMMAND_LEN];
+    let mut out = [0u8; COMMAND_MAX_LEN];
+    let machine = WireMachine::of(&config.boom());
     let mut seq = 0;
     let start = Instant::now();
     while start.elapsed() < Duration::from_millis(300) {
         if peer.recv_from(&mut buf).is_ok() {
             seq += 1;
-            CommandDatagram::from_command(&moving(), seq).encode(&mut out);
-            peer.send_to(&out, machine_addr).unwrap();
+            let n = CommandDatagram::from_command(&moving(), machine, seq).encode(&mut out);
+            peer.send_to(&out[..n], machine_addr).unwrap();
             if seq % 50 == 0 {
                 peer.send_to(b"junk datagram", machine_addr).unwrap();
             }

@@ -9,7 +9,9 @@
 use std::net::{SocketAddr, UdpSocket};
 use std::os::fd::AsRawFd;
 
-use flowbound_bridges::udp_wire::{COMMAND_LEN, CommandDatagram, RECV_BUFFER_LEN, SensorReceiver};
+use flowbound_bridges::udp_wire::{
+    COMMAND_MAX_LEN, CommandDatagram, RECV_BUFFER_LEN, SensorReceiver, WireMachine,
+};
 use flowbound_bridges::{Bus, BusError, CanBridge, CanFrame, CanMachine, MemBus, SocketCanBus};
 use flowbound_bridges::{CanConfig, UdpClock, UdpConfig};
 use flowbound_messages::{Header, SensorFrame, ValveCommand};
@@ -62,7 +64,8 @@ pub struct UdpIo {
     peer: SocketAddr,
     receiver: SensorReceiver,
     buf: [u8; RECV_BUFFER_LEN],
-    out: [u8; COMMAND_LEN],
+    out: [u8; COMMAND_MAX_LEN],
+    machine: WireMachine,
     seq: u32,
     clock: UdpClock,
     timeout_ns: u64,
@@ -88,12 +91,14 @@ impl UdpIo {
             .set_nonblocking(true)
             .map_err(|e| StageError::Setup(format!("UDP {bind}: {e}")))?;
         let period_ns = (1e9 / config.control.rate_hz).round() as u64;
+        let machine = WireMachine::of(&config.boom());
         Ok(UdpIo {
             socket,
             peer,
-            receiver: SensorReceiver::new(&config.sensors),
+            receiver: SensorReceiver::new(&config.sensors, machine),
             buf: [0; RECV_BUFFER_LEN],
-            out: [0; COMMAND_LEN],
+            out: [0; COMMAND_MAX_LEN],
+            machine,
             seq: 0,
             clock: udp.clock,
             timeout_ns: period_ns * udp.timeout_periods as u64,
@@ -108,12 +113,12 @@ impl UdpIo {
 
     fn send(&mut self, cmd: &ValveCommand) {
         self.seq = self.seq.wrapping_add(1);
-        let datagram = CommandDatagram::from_command(cmd, self.seq);
+        let datagram = CommandDatagram::from_command(cmd, self.machine, self.seq);
         if !datagram.valid {
             self.neutral_sent += 1;
         }
-        datagram.encode(&mut self.out);
-        if self.socket.send_to(&self.out, self.peer).is_err() {
+        let len = datagram.encode(&mut self.out);
+        if self.socket.send_to(&self.out[..len], self.peer).is_err() {
             // The link is down (e.g. ICMP unreachable): the frame timeout handles it.
             self.send_errors += 1;
         }
@@ -293,7 +298,8 @@ impl CanIo {
             )
         };
         let mut bridge =
-            CanBridge::new(can, &config.sensors, bus).map_err(|e| setup(e.to_string()))?;
+            CanBridge::new(can, &config.sensors, config.boom().joint_count, bus)
+                .map_err(|e| setup(e.to_string()))?;
         bridge
             .start()
             .map_err(|e| setup(format!("CAN: NMT start: {e}")))?;

@@ -289,6 +289,8 @@ impl Sinks {
 /// `trace.csv`, `valve_commands.csv` and `supply_limits.csv`.
 pub struct FileSink {
     dt_s: f64,
+    /// The machine's joints: the per-joint columns written.
+    joints: usize,
     trace: (PathBuf, BufWriter<File>),
     valves: (PathBuf, BufWriter<File>),
     supplies: (PathBuf, BufWriter<File>),
@@ -301,14 +303,17 @@ fn create(path: PathBuf, header: &str) -> Result<(PathBuf, BufWriter<File>), Sin
 }
 
 impl FileSink {
-    /// Creates the files in `out` (errors here, before anything runs).
-    pub fn create(out: &Path, dt_s: f64) -> Result<Self, SinkError> {
+    /// Creates the files in `out` for a machine of `joints` joints (errors
+    /// here, before anything runs).
+    pub fn create(out: &Path, dt_s: f64, joints: usize) -> Result<Self, SinkError> {
+        let spools: String = (1..=joints).map(|k| format!(",spool_{k}")).collect();
         Ok(FileSink {
             dt_s,
-            trace: create(out.join("trace.csv"), &trace::header())?,
+            joints,
+            trace: create(out.join("trace.csv"), &trace::header(joints))?,
             valves: create(
                 out.join("valve_commands.csv"),
-                "tick,seq,published_ns,valid,spool_1,spool_2,spool_3,spool_4",
+                &format!("tick,seq,published_ns,valid{spools}"),
             )?,
             supplies: create(
                 out.join("supply_limits.csv"),
@@ -322,14 +327,18 @@ impl Sink for FileSink {
     fn write(&mut self, r: &Record) -> Result<(), SinkError> {
         let (path, result) = match r {
             Record::Cycle(c) => {
-                let row = TraceRow::from_messages(
-                    self.dt_s,
-                    &c.state,
-                    &c.demand,
-                    &c.command,
-                    &c.diagnostics,
-                    &c.valve,
-                );
+                let row = TraceRow {
+                    // The file's columns, whatever a message claims.
+                    joints: self.joints,
+                    ..TraceRow::from_messages(
+                        self.dt_s,
+                        &c.state,
+                        &c.demand,
+                        &c.command,
+                        &c.diagnostics,
+                        &c.valve,
+                    )
+                };
                 (&self.trace.0, row.write_csv(&mut self.trace.1))
             }
             Record::Valve(v) => {
@@ -340,7 +349,7 @@ impl Sink for FileSink {
                         "{},{},{},{}",
                         v.header.tick, v.header.seq, v.header.published_ns, v.valid
                     )?;
-                    for s in v.spool {
+                    for s in &v.spool[..self.joints.min(v.spool.len())] {
                         write!(w, ",{s:?}")?;
                     }
                     writeln!(w)
@@ -607,7 +616,7 @@ mod tests {
         sinks
             .add(
                 "files",
-                Box::new(FileSink::create(&dir, 0.001).unwrap()),
+                Box::new(FileSink::create(&dir, 0.001, 4).unwrap()),
                 10_000,
             )
             .unwrap();
@@ -647,7 +656,7 @@ mod tests {
         sinks
             .add(
                 "files",
-                Box::new(FileSink::create(&dir, 0.001).unwrap()),
+                Box::new(FileSink::create(&dir, 0.001, 4).unwrap()),
                 1 << 17,
             )
             .unwrap();

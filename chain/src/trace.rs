@@ -4,17 +4,22 @@
 //! The offline simulation and the multi-process stack both build rows with
 //! [`TraceRow::from_messages`] and write them with [`write_header`] and
 //! [`TraceRow::write_csv`], so their files can be compared value for value.
+//! The per-joint columns (`q_1` …) follow the machine: one per joint it has
+//! (the messages' `joint_count`), not one per slot of the messages.
 
 use std::io::{self, Write};
 
 use flowbound_messages::{
-    FlowDiagnostics, JOINTS, JointState, ValveCommand, VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, MAX_JOINTS, ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::units::m3s_to_lpm;
 
 /// One control cycle. Angles rad, joint velocities rad/s, positions m, flows l/min.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TraceRow {
+    /// The machine's joints: how many of each per-joint array are its (and
+    /// written; the rest are 0).
+    pub joints: usize,
     /// Control tick.
     pub tick: u64,
     /// Time of the sensor frame, s.
@@ -24,13 +29,13 @@ pub struct TraceRow {
     /// Scaling factor applied.
     pub s_dot: f64,
     /// Measured joint angles.
-    pub q: [f64; JOINTS],
+    pub q: [f64; MAX_JOINTS],
     /// Required joint velocities at `s_dot = 1`.
-    pub qd_req: [f64; JOINTS],
+    pub qd_req: [f64; MAX_JOINTS],
     /// Commanded (limited) joint velocities.
-    pub qd_cmd: [f64; JOINTS],
+    pub qd_cmd: [f64; MAX_JOINTS],
     /// Signed pump-side flow per actuator at `s_dot = 1`, l/min (+ A side).
-    pub flow_req_lpm: [f64; JOINTS],
+    pub flow_req_lpm: [f64; MAX_JOINTS],
     /// Total required flow, l/min.
     pub flow_req_total_lpm: f64,
     /// Total flow after scaling, l/min.
@@ -46,7 +51,7 @@ pub struct TraceRow {
     /// Tracking error |tcp − ref|, mm.
     pub err_mm: f64,
     /// Spool commands sent for the next tick.
-    pub spool: [f64; JOINTS],
+    pub spool: [f64; MAX_JOINTS],
     /// The measured-state bound forced a deceleration beyond
     /// `max_path_accel` (look-ahead scaling; always false pointwise).
     pub safety_event: bool,
@@ -68,6 +73,7 @@ impl TraceRow {
             .sum::<f64>()
             .sqrt();
         TraceRow {
+            joints: (state.header.joint_count as usize).min(MAX_JOINTS),
             tick,
             t_s: tick as f64 * dt_s,
             s: demand.s,
@@ -102,8 +108,9 @@ impl TraceRow {
         for x in [self.t_s, self.s, self.s_dot] {
             put(w, x)?;
         }
+        let n = self.joints.min(MAX_JOINTS);
         for group in [&self.q, &self.qd_req, &self.qd_cmd, &self.flow_req_lpm] {
-            for v in group {
+            for v in &group[..n] {
                 put(w, *v)?;
             }
         }
@@ -119,18 +126,19 @@ impl TraceRow {
             put(w, *v)?;
         }
         put(w, self.err_mm)?;
-        for v in &self.spool {
+        for v in &self.spool[..n] {
             put(w, *v)?;
         }
         writeln!(w, ",{}", self.safety_event as u8)
     }
 }
 
-/// The CSV header line matching [`TraceRow::write_csv`].
-pub fn header() -> String {
+/// The CSV header line matching [`TraceRow::write_csv`] for a machine of
+/// `joints` joints.
+pub fn header(joints: usize) -> String {
     let mut cols: Vec<String> = vec!["tick".into(), "t_s".into(), "s".into(), "s_dot".into()];
     for prefix in ["q", "qd_req", "qd_cmd", "flow_req"] {
-        cols.extend((1..=JOINTS).map(|i| format!("{prefix}_{i}")));
+        cols.extend((1..=joints).map(|i| format!("{prefix}_{i}")));
     }
     cols.extend(
         [
@@ -148,21 +156,22 @@ pub fn header() -> String {
         ]
         .map(String::from),
     );
-    cols.extend((1..=JOINTS).map(|i| format!("spool_{i}")));
+    cols.extend((1..=joints).map(|i| format!("spool_{i}")));
     cols.push("safety_event".into());
     cols.join(",")
 }
 
-/// Writes the header line.
-pub fn write_header<W: Write>(w: &mut W) -> io::Result<()> {
-    writeln!(w, "{}", header())
+/// Writes the header line for a machine of `joints` joints.
+pub fn write_header<W: Write>(w: &mut W, joints: usize) -> io::Result<()> {
+    writeln!(w, "{}", header(joints))
 }
 
 /// Reads a trace written by [`TraceRow::write_csv`] back (for tests and tools).
 pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
     let mut lines = text.lines();
     let head = lines.next().ok_or("empty trace")?;
-    if head != header() {
+    let j = head.split(',').filter(|c| c.starts_with("q_")).count();
+    if j == 0 || j > MAX_JOINTS || head != header(j) {
         return Err("unexpected trace header".into());
     }
     let mut rows = Vec::new();
@@ -174,16 +183,16 @@ pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
                 .parse::<f64>()
                 .map_err(|e| format!("row {n}: column {i}: {e}"))
         };
-        let arr = |start: usize| -> Result<[f64; JOINTS], String> {
-            let mut a = [0.0; JOINTS];
-            for (k, v) in a.iter_mut().enumerate() {
+        let arr = |start: usize| -> Result<[f64; MAX_JOINTS], String> {
+            let mut a = [0.0; MAX_JOINTS];
+            for (k, v) in a.iter_mut().enumerate().take(j) {
                 *v = num(start + k)?;
             }
             Ok(a)
         };
-        let j = JOINTS;
         let b = 4 + 4 * j;
         rows.push(TraceRow {
+            joints: j,
             tick: f[0].parse().map_err(|e| format!("row {n}: tick: {e}"))?,
             t_s: num(1)?,
             s: num(2)?,
@@ -213,12 +222,13 @@ mod tests {
     #[test]
     fn csv_round_trip_is_exact() {
         let row = TraceRow {
+            joints: 4,
             tick: 7,
             t_s: 0.007,
             s: 0.1 + 0.2,
             s_dot: 1.0 / 3.0,
-            q: [0.1, -0.2, 1e-17, std::f64::consts::PI],
-            flow_req_lpm: [-12.5, 130.0, 0.0, -0.0],
+            q: [0.1, -0.2, 1e-17, std::f64::consts::PI, 0.0, 0.0, 0.0, 0.0],
+            flow_req_lpm: [-12.5, 130.0, 0.0, -0.0, 0.0, 0.0, 0.0, 0.0],
             err_mm: 72.999999,
             flow_req_total_lpm: f64::NAN,
             pump_limit_lpm: f64::INFINITY,
@@ -227,7 +237,7 @@ mod tests {
             ..Default::default()
         };
         let mut buf = Vec::new();
-        write_header(&mut buf).unwrap();
+        write_header(&mut buf, 4).unwrap();
         row.write_csv(&mut buf).unwrap();
         let back = parse_csv(std::str::from_utf8(&buf).unwrap()).unwrap();
         assert!(back[0].flow_req_total_lpm.is_nan());
@@ -236,7 +246,22 @@ mod tests {
         row.flow_req_total_lpm = 0.0;
         assert_eq!(back, row);
         assert!(
-            header().contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm")
+            header(4).contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm")
         );
+        assert!(header(4).contains(",q_4,qd_req_1,") && !header(4).contains("q_5"));
+        // Eight joints: eight of each, read back as eight.
+        let wide = TraceRow {
+            joints: 8,
+            q: std::array::from_fn(|k| k as f64 * 0.25),
+            spool: std::array::from_fn(|k| -(k as f64) / 8.0),
+            ..row
+        };
+        let mut buf = Vec::new();
+        write_header(&mut buf, 8).unwrap();
+        wide.write_csv(&mut buf).unwrap();
+        let back = parse_csv(std::str::from_utf8(&buf).unwrap()).unwrap();
+        assert_eq!((back[0].joints, back[0].q, back[0].spool), (8, wide.q, wide.spool));
+        // A header that is not a trace's.
+        assert!(parse_csv("tick,t_s\n").is_err());
     }
 }

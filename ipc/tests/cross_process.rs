@@ -64,8 +64,11 @@ fn publisher_child(config: &IpcConfig) {
                 tick: seq - 1,
                 published_ns: flowbound_ipc::monotonic_ns(),
                 source_frame_ns: flowbound_ipc::monotonic_ns(),
+                machine_hash: 0x5EED,
+                joint_count: 4,
+                reserved: 0,
             },
-            encoder_counts: [seq as u32, 2, 3, 4],
+            encoder_counts: [seq as u32, 2, 3, 4, 0, 0, 0, 0],
             pump_flow_m3s: seq as f64 * 1e-4,
             valid: 1,
             ..SensorFrame::default()
@@ -100,7 +103,8 @@ fn child_process_publishes_100_messages() {
                 .unwrap()
                 .unwrap_or_else(|| panic!("timed out waiting for frame {expected}"));
             assert_eq!(frame.header.seq, expected);
-            assert_eq!(frame.encoder_counts, [expected as u32, 2, 3, 4]);
+            assert_eq!(frame.encoder_counts, [expected as u32, 2, 3, 4, 0, 0, 0, 0]);
+            assert_eq!((frame.header.machine_hash, frame.header.joint_count), (0x5EED, 4));
             assert_eq!(frame.pump_flow_m3s, expected as f64 * 1e-4);
             assert_eq!(frame.valid, 1);
             let mut reply = ValveCommand::neutral(Header::derived(&frame.header, expected));

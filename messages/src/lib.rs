@@ -4,7 +4,7 @@
 //! simulation (all stages called in order in one process) and the multi-process
 //! stack (one process per stage, over shared memory) run the same stage code on
 //! the same bytes. Each type is `#[repr(C)]`, `Copy`, has a fixed size (arrays
-//! sized by [`JOINTS`], no pointers), and names its service beside it
+//! sized by [`MAX_JOINTS`], no pointers), and names its service beside it
 //! ([`Topic::SERVICE`]).
 //!
 //! Units are SI throughout: m, rad, s, m³/s, Pa. Conversions to l/min, degrees
@@ -17,10 +17,10 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Number of joints (and actuators) of the boom: slew, lift, dipper, tilt.
-///
-/// This is the fixed capacity of every per-joint array in the messages.
-pub const JOINTS: usize = 4;
+/// Most joints (and actuators) a machine may have: the fixed capacity of
+/// every per-joint array in the messages. A machine of fewer joints uses
+/// the first [`Header::joint_count`] slots; the rest stay zero.
+pub const MAX_JOINTS: usize = 8;
 
 /// A topic of the stack: the message type and the service it travels on.
 pub trait Topic: Copy + Default {
@@ -46,7 +46,7 @@ pub trait Topic: Copy + Default {
 /// Bookkeeping carried by every message.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("flowbound.Header.v1")]
+#[type_name("flowbound.Header.v2")]
 pub struct Header {
     /// Per-publisher sequence number, starting at 1 (0 means "never written").
     pub seq: u64,
@@ -57,6 +57,16 @@ pub struct Header {
     /// CLOCK_MONOTONIC time at which the originating sensor frame was
     /// published, ns: end-to-end latency is `now - source_frame_ns`.
     pub source_frame_ns: u64,
+    /// The machine the message is for: the fingerprint of its description
+    /// (`Boom::machine_hash`), set by the plant on every sensor frame and
+    /// carried by everything derived from it. A stage counts a message of
+    /// another machine as mismatched (0: no machine, e.g. never written).
+    pub machine_hash: u64,
+    /// How many of the [`MAX_JOINTS`] slots of the per-joint arrays the
+    /// machine uses.
+    pub joint_count: u32,
+    /// Padding; always 0.
+    pub reserved: u32,
 }
 
 /// The bit that marks a warm-up tick: before the path starts, the clock
@@ -72,15 +82,20 @@ impl Header {
         self.tick & WARMUP_TICK != 0
     }
 
-    /// A header for a message derived from `source`: same tick and source
-    /// frame time, with the given sequence number.
+    /// A header for a message derived from `source`: same tick, source
+    /// frame time and machine, with the given sequence number.
     pub fn derived(source: &Header, seq: u64) -> Self {
         Header {
             seq,
-            tick: source.tick,
             published_ns: 0,
-            source_frame_ns: source.source_frame_ns,
+            ..*source
         }
+    }
+
+    /// `true` when the message is for the machine `machine_hash` (a stage
+    /// compares its inputs with its own machine).
+    pub fn is_for(&self, machine_hash: u64) -> bool {
+        self.machine_hash == machine_hash
     }
 }
 
@@ -92,16 +107,16 @@ fn all_finite(values: &[f64]) -> bool {
 /// sensors report, quantized as they report it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.SensorFrame.v1")]
+#[type_name("flowbound.SensorFrame.v2")]
 pub struct SensorFrame {
     /// Header; `tick` counts plant periods from 0.
     pub header: Header,
     /// Absolute encoder counts per joint (14-bit: 0..16383).
-    pub encoder_counts: [u32; JOINTS],
+    pub encoder_counts: [u32; MAX_JOINTS],
     /// Raw A-side (cap end) pressure per actuator, in sensor counts.
-    pub pressure_a_raw: [u16; JOINTS],
+    pub pressure_a_raw: [u16; MAX_JOINTS],
     /// Raw B-side (rod end) pressure per actuator, in sensor counts.
-    pub pressure_b_raw: [u16; JOINTS],
+    pub pressure_b_raw: [u16; MAX_JOINTS],
     /// 1 when the frame holds fresh data from the machine; 0 when the plant
     /// could not read its sensors this period (the frame must not be used).
     pub valid: u32,
@@ -127,18 +142,18 @@ impl Topic for SensorFrame {
 /// Joint-space state estimated from a sensor frame.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.JointState.v1")]
+#[type_name("flowbound.JointState.v2")]
 pub struct JointState {
     /// Header, derived from the sensor frame.
     pub header: Header,
     /// Joint angles, rad.
-    pub q: [f64; JOINTS],
+    pub q: [f64; MAX_JOINTS],
     /// Estimated joint velocities (filtered difference), rad/s.
-    pub qd: [f64; JOINTS],
+    pub qd: [f64; MAX_JOINTS],
     /// A-side pressure per actuator, Pa.
-    pub pressure_a_pa: [f64; JOINTS],
+    pub pressure_a_pa: [f64; MAX_JOINTS],
     /// B-side pressure per actuator, Pa.
-    pub pressure_b_pa: [f64; JOINTS],
+    pub pressure_b_pa: [f64; MAX_JOINTS],
     /// Tool tip position (forward kinematics of `q`), m.
     pub tcp: [f64; 3],
     /// Flow delivered by the supply unit, m³/s (copied from the frame).
@@ -171,12 +186,12 @@ impl Topic for JointState {
 /// full speed (`s_dot = 1`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.VelocityDemand.v1")]
+#[type_name("flowbound.VelocityDemand.v2")]
 pub struct VelocityDemand {
     /// Header, derived from the joint state.
     pub header: Header,
     /// Required joint velocities at `s_dot = 1`, rad/s.
-    pub qd_req: [f64; JOINTS],
+    pub qd_req: [f64; MAX_JOINTS],
     /// Path position `f(s)` the demand was computed for, m.
     pub tcp_ref: [f64; 3],
     /// Measured tool tip position used, m.
@@ -204,7 +219,7 @@ impl Topic for VelocityDemand {
 /// The path parameter and its rate, published by the flow stage.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.PathProgress.v1")]
+#[type_name("flowbound.PathProgress.v2")]
 pub struct PathProgress {
     /// Header, derived from the demand it answers.
     pub header: Header,
@@ -237,12 +252,12 @@ impl Topic for PathProgress {
 /// force the valves neutral.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.VelocityCommand.v2")]
+#[type_name("flowbound.VelocityCommand.v3")]
 pub struct VelocityCommand {
     /// Header, derived from the demand.
     pub header: Header,
     /// Limited joint velocities `s_dot · qd_req`, rad/s.
-    pub qd_cmd: [f64; JOINTS],
+    pub qd_cmd: [f64; MAX_JOINTS],
     /// Scaling factor applied, in [0, `max_speed_factor`].
     pub s_dot: f64,
     /// Path parameter the demand was computed at, s.
@@ -266,13 +281,13 @@ impl Topic for VelocityCommand {
 /// decision. Read by the recorder and the trace, never by a control stage.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.FlowDiagnostics.v2")]
+#[type_name("flowbound.FlowDiagnostics.v3")]
 pub struct FlowDiagnostics {
     /// Header, derived from the demand.
     pub header: Header,
     /// Pump-side flow each actuator needs at `s_dot = 1`, m³/s; signed:
     /// + feeds the A side (extension, positive rotation), − the B side.
-    pub flow_req_m3s: [f64; JOINTS],
+    pub flow_req_m3s: [f64; MAX_JOINTS],
     /// Sum of `|flow_req_m3s|`, m³/s.
     pub flow_req_total_m3s: f64,
     /// Total flow after scaling, `s_dot · flow_req_total`, m³/s.
@@ -311,7 +326,7 @@ impl Topic for FlowDiagnostics {
 /// enforces the smaller of the two.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.SupplyLimit.v1")]
+#[type_name("flowbound.SupplyLimit.v2")]
 pub struct SupplyLimit {
     /// Header, derived from the message the limit was computed from.
     pub header: Header,
@@ -335,12 +350,12 @@ impl Topic for SupplyLimit {
 /// Spool commands for the valve sections, the last stage's output.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.ValveCommand.v2")]
+#[type_name("flowbound.ValveCommand.v3")]
 pub struct ValveCommand {
     /// Header, derived from the velocity command.
     pub header: Header,
     /// Spool command per section in [-1, 1]; + opens toward the A side.
-    pub spool: [f64; JOINTS],
+    pub spool: [f64; MAX_JOINTS],
     /// 1 when the stage had valid inputs; 0 means the spools are neutral
     /// because an input was missing, late or invalid.
     pub valid: u32,
@@ -363,7 +378,7 @@ impl ValveCommand {
     pub fn neutral(header: Header) -> Self {
         ValveCommand {
             header,
-            spool: [0.0; JOINTS],
+            spool: [0.0; MAX_JOINTS],
             valid: 0,
             cause: 0,
         }
@@ -466,7 +481,7 @@ impl StepCall {
 /// decision the host's timing made and `flowbound resim` can replay it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.StepRecord.v1")]
+#[type_name("flowbound.StepRecord.v2")]
 pub struct StepRecord {
     /// Header: `seq` counts the stage's calls; `tick` is the trigger's (or
     /// the published output's) tick.
@@ -546,7 +561,7 @@ pub enum AppliedSource {
 /// this is everything the host's timing decided on the plant side.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.PlantTick.v1")]
+#[type_name("flowbound.PlantTick.v2")]
 pub struct PlantTick {
     /// Header: `tick` is the tick whose period ended.
     pub header: Header,
@@ -615,17 +630,20 @@ macro_rules! raw {
     )*};
 }
 
+const HEADER: usize = 48;
+const J: usize = MAX_JOINTS;
 raw!(
-    SensorFrame = 32 + 16 + 8 + 8 + 4 + 4 + 8,
-    JointState = 32 + 4 * 4 * 8 + 24 + 8 + 4 + 4,
-    VelocityDemand = 32 + 4 * 8 + 24 + 24 + 8,
-    PathProgress = 32 + 8 + 8 + 4 + 4,
-    VelocityCommand = 32 + 4 * 8 + 8 + 8,
-    FlowDiagnostics = 32 + 4 * 8 + 4 * 8 + 4 + 4,
-    SupplyLimit = 32 + 8,
-    ValveCommand = 32 + 4 * 8 + 4 + 4,
-    StepRecord = 32 + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
-    PlantTick = 32 + (32 + 4 * 8 + 4 + 4) + 4 + 4 + 8 + 8,
+    Header = HEADER,
+    SensorFrame = HEADER + J * 4 + J * 2 + J * 2 + 4 + 4 + 8,
+    JointState = HEADER + 4 * J * 8 + 24 + 8 + 4 + 4,
+    VelocityDemand = HEADER + J * 8 + 24 + 24 + 8,
+    PathProgress = HEADER + 8 + 8 + 4 + 4,
+    VelocityCommand = HEADER + J * 8 + 8 + 8,
+    FlowDiagnostics = HEADER + J * 8 + 4 * 8 + 4 + 4,
+    SupplyLimit = HEADER + 8,
+    ValveCommand = HEADER + J * 8 + 4 + 4,
+    StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
+    PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8,
 );
 
 #[cfg(test)]

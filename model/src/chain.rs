@@ -12,7 +12,7 @@
 
 use glam::{DMat3, DVec3};
 
-use crate::JOINTS;
+use crate::MAX_JOINTS;
 use crate::kinematics::Jacobian;
 
 /// How a joint moves.
@@ -133,26 +133,48 @@ pub struct Frame {
     pub axis: DVec3,
 }
 
-/// A serial chain of [`JOINTS`] joints and the tool tip.
+/// A serial chain of up to [`MAX_JOINTS`] joints and the tool tip.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Chain {
-    /// Base to tool.
-    pub joints: [ChainJoint; JOINTS],
+    /// Base to tool; the first `count` are the machine's, the rest unused.
+    pub joints: [ChainJoint; MAX_JOINTS],
+    /// How many joints the chain has (1..=[`MAX_JOINTS`]).
+    pub count: usize,
     /// The tool tip in the last joint's frame, m.
     pub tool: DVec3,
 }
 
 impl Chain {
-    /// Every joint's frame at pose `q`, and the tool tip. No allocation.
-    pub fn frames(&self, q: &[f64; JOINTS]) -> ([Frame; JOINTS], DVec3) {
+    /// The chain of `joints` (1..=[`MAX_JOINTS`], checked by the
+    /// configuration) and its tool tip.
+    ///
+    /// # Panics
+    /// With no joint or more than [`MAX_JOINTS`].
+    pub fn new(joints: &[ChainJoint], tool: DVec3) -> Self {
+        assert!(
+            (1..=MAX_JOINTS).contains(&joints.len()),
+            "a chain has 1 to {MAX_JOINTS} joints, not {}",
+            joints.len()
+        );
+        let unused = ChainJoint::new(JointKind::Revolute, [0.0; 3], [0.0; 3], [0.0, 0.0, 1.0]);
+        Chain {
+            joints: std::array::from_fn(|j| joints.get(j).copied().unwrap_or(unused)),
+            count: joints.len(),
+            tool,
+        }
+    }
+
+    /// Every joint's frame at pose `q`, and the tool tip (the slots past
+    /// `count` repeat the last frame). No allocation.
+    pub fn frames(&self, q: &[f64; MAX_JOINTS]) -> ([Frame; MAX_JOINTS], DVec3) {
         let mut origin = DVec3::ZERO;
         let mut rotation = DMat3::IDENTITY;
         let mut frames = [Frame {
             origin,
             rotation,
             axis: DVec3::Z,
-        }; JOINTS];
-        for (j, joint) in self.joints.iter().enumerate() {
+        }; MAX_JOINTS];
+        for (j, joint) in self.joints.iter().enumerate().take(self.count) {
             origin += rotation * joint.origin;
             if joint.turns {
                 rotation *= joint.rotation;
@@ -172,25 +194,34 @@ impl Chain {
                 axis,
             };
         }
+        let last = frames[self.count - 1];
+        frames[self.count..].fill(last);
         (frames, origin + rotation * self.tool)
     }
 
     /// The tool tip at pose `q`, m.
-    pub fn forward(&self, q: &[f64; JOINTS]) -> DVec3 {
+    pub fn forward(&self, q: &[f64; MAX_JOINTS]) -> DVec3 {
         self.frames(q).1
     }
 
-    /// The geometric Jacobian `∂p/∂q` of the tool tip at `q`.
-    pub fn jacobian(&self, q: &[f64; JOINTS]) -> Jacobian {
+    /// The geometric Jacobian `∂p/∂q` of the tool tip at `q` (the columns
+    /// past `count` are zero).
+    pub fn jacobian(&self, q: &[f64; MAX_JOINTS]) -> Jacobian {
         let (frames, tip) = self.frames(q);
-        self.point_jacobian(&frames, tip, JOINTS)
+        self.point_jacobian(&frames, tip, self.count)
     }
 
     /// `∂p/∂q` of a point `p` that the first `moved_by` joints move (a
     /// point on link `k`, carried by joint `k`, is moved by `k + 1`), given
     /// the frames at the pose.
-    pub fn point_jacobian(&self, frames: &[Frame; JOINTS], p: DVec3, moved_by: usize) -> Jacobian {
+    pub fn point_jacobian(
+        &self,
+        frames: &[Frame; MAX_JOINTS],
+        p: DVec3,
+        moved_by: usize,
+    ) -> Jacobian {
         let mut jac = Jacobian::zeros();
+        let moved_by = moved_by.min(self.count);
         for (j, (joint, frame)) in self.joints.iter().zip(frames).enumerate().take(moved_by) {
             let column = match joint.kind {
                 JointKind::Revolute => frame.axis.cross(p - frame.origin),
@@ -224,8 +255,8 @@ mod tests {
     /// along its frame's y.
     fn as_chain(g: &Geometry) -> Chain {
         let x = [1.0, 0.0, 0.0];
-        Chain {
-            joints: [
+        Chain::new(
+            &[
                 ChainJoint::new(JointKind::Revolute, [0.0; 3], [0.0; 3], [0.0, 0.0, 1.0]),
                 ChainJoint::new(
                     JointKind::Revolute,
@@ -236,8 +267,8 @@ mod tests {
                 ChainJoint::new(JointKind::Revolute, [0.0, g.links_m[0], 0.0], [0.0; 3], x),
                 ChainJoint::new(JointKind::Revolute, [0.0, g.links_m[1], 0.0], [0.0; 3], x),
             ],
-            tool: DVec3::new(0.0, g.links_m[2], 0.0),
-        }
+            DVec3::new(0.0, g.links_m[2], 0.0),
+        )
     }
 
     #[test]
@@ -248,7 +279,7 @@ mod tests {
         assert_eq!(crate::Config::embedded_default().chain(), chain);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         for _ in 0..2000 {
-            let q: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(-3.2..3.2));
+            let q = random_pose(&mut rng, 4, 3.2);
             let (p, p_ref) = (chain.forward(&q), g.forward(&q));
             assert!((p - p_ref).length() < 1e-12, "q={q:?}: {p} vs {p_ref}");
             let (jac, jac_ref) = (chain.jacobian(&q), g.jacobian(&q));
@@ -260,8 +291,8 @@ mod tests {
     fn prismatic_and_rotated_joints_match_finite_differences() {
         // A crane: slew about z, lift about a rotated axis, a telescope
         // along the boom, a tilt about x.
-        let chain = Chain {
-            joints: [
+        let chain = Chain::new(
+            &[
                 ChainJoint::new(
                     JointKind::Revolute,
                     [0.0, 0.0, 0.5],
@@ -287,14 +318,14 @@ mod tests {
                     [1.0, 0.0, 0.0],
                 ),
             ],
-            tool: DVec3::new(0.0, 1.1, -0.3),
-        };
+            DVec3::new(0.0, 1.1, -0.3),
+        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let h = 1e-6;
         for _ in 0..500 {
-            let q: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(-2.0..2.0));
+            let q = random_pose(&mut rng, chain.count, 2.0);
             let jac = chain.jacobian(&q);
-            for j in 0..JOINTS {
+            for j in 0..MAX_JOINTS {
                 let (mut qp, mut qm) = (q, q);
                 qp[j] += h;
                 qm[j] -= h;
@@ -305,9 +336,66 @@ mod tests {
             }
         }
         // The telescope moves the tip along the boom's axis one for one.
-        let q = [0.3, 0.2, 0.0, 0.1];
+        let q = pose(&[0.3, 0.2, 0.0, 0.1]);
         let (frames, _) = chain.frames(&q);
-        let d = chain.forward(&[0.3, 0.2, 0.5, 0.1]) - chain.forward(&q);
+        let d = chain.forward(&pose(&[0.3, 0.2, 0.5, 0.1])) - chain.forward(&q);
         assert!((d - frames[2].axis * 0.5).length() < 1e-12);
+    }
+
+    fn pose(values: &[f64]) -> [f64; MAX_JOINTS] {
+        std::array::from_fn(|j| values.get(j).copied().unwrap_or(0.0))
+    }
+
+    fn random_pose(rng: &mut impl Rng, joints: usize, range: f64) -> [f64; MAX_JOINTS] {
+        std::array::from_fn(|j| {
+            if j < joints {
+                rng.random_range(-range..range)
+            } else {
+                0.0
+            }
+        })
+    }
+
+    #[test]
+    fn eight_joints_match_finite_differences_and_unused_slots_do_nothing() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let joints: Vec<ChainJoint> = (0..MAX_JOINTS)
+            .map(|j| {
+                let kind = if j % 3 == 2 {
+                    JointKind::Prismatic
+                } else {
+                    JointKind::Revolute
+                };
+                let v = |rng: &mut rand_chacha::ChaCha8Rng| rng.random_range(-1.0..1.0);
+                ChainJoint::new(
+                    kind,
+                    [v(&mut rng), v(&mut rng), v(&mut rng)],
+                    [v(&mut rng), v(&mut rng), v(&mut rng)],
+                    [v(&mut rng), v(&mut rng), 1.0],
+                )
+            })
+            .collect();
+        let chain = Chain::new(&joints, DVec3::new(0.1, 0.5, 0.2));
+        let h = 1e-6;
+        for _ in 0..200 {
+            let q = random_pose(&mut rng, MAX_JOINTS, 1.5);
+            let jac = chain.jacobian(&q);
+            for j in 0..MAX_JOINTS {
+                let (mut qp, mut qm) = (q, q);
+                qp[j] += h;
+                qm[j] -= h;
+                let d = (chain.forward(&qp) - chain.forward(&qm)) / (2.0 * h);
+                for row in 0..3 {
+                    assert!((jac[(row, j)] - d[row]).abs() < 1e-6, "j={j}");
+                }
+            }
+        }
+        // Three of them: the rest of `q` moves nothing, its columns are zero.
+        let short = Chain::new(&joints[..3], DVec3::new(0.1, 0.5, 0.2));
+        let mut q = random_pose(&mut rng, 3, 1.5);
+        let (tip, jac) = (short.forward(&q), short.jacobian(&q));
+        q[5] = 0.7;
+        assert_eq!(short.forward(&q), tip);
+        assert!(jac.columns(3, MAX_JOINTS - 3).iter().all(|v| *v == 0.0));
     }
 }

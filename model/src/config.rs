@@ -14,7 +14,7 @@ use std::path::Path;
 pub use crate::document::ConfigError;
 use crate::document::{Document, find_key_line};
 
-use crate::JOINTS;
+use crate::{MAX_JOINTS, per_joint};
 use crate::chain::{Chain, ChainJoint, JointKind};
 use crate::hydraulics::{Actuator, Cylinder, Motor};
 use crate::hydraulics::{Linkage, TABLE_POINTS};
@@ -151,15 +151,15 @@ impl<'de> Deserialize<'de> for JointsConfig {
 }
 
 impl JointsConfig {
-    /// The joints in kinematic order (the configuration has checked that
-    /// there are [`JOINTS`]).
-    pub fn as_array(&self) -> [&JointConfig; JOINTS] {
-        std::array::from_fn(|i| &self.0[i].1)
+    /// The joints in kinematic order (1 to [`MAX_JOINTS`], checked by the
+    /// configuration).
+    pub fn list(&self) -> Vec<&JointConfig> {
+        self.0.iter().map(|(_, j)| j).collect()
     }
 
     /// Their names, in kinematic order.
-    pub fn names(&self) -> [&str; JOINTS] {
-        std::array::from_fn(|i| self.0[i].0.as_str())
+    pub fn names(&self) -> Vec<&str> {
+        self.0.iter().map(|(n, _)| n.as_str()).collect()
     }
 }
 
@@ -679,26 +679,36 @@ pub struct Boom {
     pub dt_s: f64,
     /// The kinematic chain, base to tool.
     pub chain: Chain,
-    /// The joints' names, in order.
-    pub joint_names: [String; JOINTS],
+    /// How many joints the machine has (1..=[`MAX_JOINTS`]): the slots of
+    /// every per-joint array it uses. The arrays below have the messages'
+    /// fixed capacity; the unused slots hold an inert value (zero limits,
+    /// [`Actuator::UNUSED`], unit valve limits).
+    pub joint_count: usize,
+    /// The fingerprint of the machine (joint names, kinds, chain,
+    /// actuators, limits, valves; see [`Boom::machine_hash_of`]): every
+    /// message carries it, and a stage counts a message of another machine
+    /// as mismatched.
+    pub machine_hash: u64,
+    /// The joints' names, in order (`joint_count` of them).
+    pub joint_names: Vec<String>,
     /// Revolute or prismatic, per joint.
-    pub joint_kinds: [JointKind; JOINTS],
+    pub joint_kinds: [JointKind; MAX_JOINTS],
     /// The mass of the link each joint moves, kg.
-    pub link_mass_kg: [f64; JOINTS],
+    pub link_mass_kg: [f64; MAX_JOINTS],
     /// Its centre of mass in the joint's frame, m.
-    pub link_com_m: [DVec3; JOINTS],
+    pub link_com_m: [DVec3; MAX_JOINTS],
     /// Actuator per joint.
-    pub actuators: [Actuator; JOINTS],
+    pub actuators: [Actuator; MAX_JOINTS],
     /// Lower joint limits, rad (m for a prismatic joint).
-    pub q_min: [f64; JOINTS],
+    pub q_min: [f64; MAX_JOINTS],
     /// Upper joint limits, rad (m).
-    pub q_max: [f64; JOINTS],
+    pub q_max: [f64; MAX_JOINTS],
     /// Home pose, rad (m).
-    pub q_home: [f64; JOINTS],
+    pub q_home: [f64; MAX_JOINTS],
     /// Valve flow at full spool, A side, m³/s.
-    pub valve_a_limit_m3s: [f64; JOINTS],
+    pub valve_a_limit_m3s: [f64; MAX_JOINTS],
     /// Valve flow at full spool, B side, m³/s.
-    pub valve_b_limit_m3s: [f64; JOINTS],
+    pub valve_b_limit_m3s: [f64; MAX_JOINTS],
     /// The pump flow limit over time.
     pub pump_limit: PumpSchedule,
     /// Supply flow, m³/s.
@@ -808,12 +818,15 @@ impl ToolConfig {
 impl JointsConfig {
     /// Checks `[joints]`: their number, then each joint.
     fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
-        if self.0.len() != JOINTS {
+        if self.0.is_empty() {
+            return Err(c.err("joints", "no joint given: a machine has 1 to 8 joints".into()));
+        }
+        if self.0.len() > MAX_JOINTS {
             let names: Vec<&str> = self.0.iter().map(|(n, _)| n.as_str()).collect();
             return Err(c.err(
-                "joints",
+                &format!("joints.{}", names[MAX_JOINTS]),
                 format!(
-                    "{} joints given ({}): this build's messages carry exactly {JOINTS}",
+                    "{} joints given ({}): the messages carry at most {MAX_JOINTS}",
                     self.0.len(),
                     names.join(", ")
                 ),
@@ -1624,25 +1637,28 @@ impl Config {
 
     /// The kinematic chain in SI.
     pub fn chain(&self) -> Chain {
-        Chain {
-            joints: self
-                .joints
-                .as_array()
-                .map(|j| ChainJoint::new(j.kind, j.origin_m, j.rpy_deg.map(deg_to_rad), j.axis)),
-            tool: DVec3::from_array(self.tool.origin_m),
-        }
+        let joints: Vec<ChainJoint> = self
+            .joints
+            .list()
+            .iter()
+            .map(|j| ChainJoint::new(j.kind, j.origin_m, j.rpy_deg.map(deg_to_rad), j.axis))
+            .collect();
+        Chain::new(&joints, DVec3::from_array(self.tool.origin_m))
     }
 
     /// The taught poses of a joint path, in SI.
     pub fn pose_list(&self) -> Vec<PoseWaypoint> {
         let columns = self.pose_columns();
-        let joints = self.joints.as_array();
+        let joints = self.joints.list();
         self.trajectory
             .waypoints
             .iter()
             .map(|w| PoseWaypoint {
                 duration_s: w.duration_s,
-                q: std::array::from_fn(|j| joints[j].to_si(w.get(&columns[j]))),
+                q: std::array::from_fn(|j| match joints.get(j) {
+                    Some(joint) => joint.to_si(w.get(&columns[j])),
+                    None => 0.0,
+                }),
                 dwell_s: w.dwell_s,
             })
             .collect()
@@ -1698,35 +1714,48 @@ impl Config {
 
     /// The configuration in SI units, ready for the stages.
     pub fn boom(&self) -> Boom {
-        let joints = self.joints.as_array();
-        let actuators = joints.map(|j| match (&j.motor, &j.cylinder) {
-            (Some(m), _) => Actuator::Motor(Motor {
-                displacement_m3: cm3_to_m3(m.displacement_cm3),
-                gear_ratio: m.gear_ratio,
-                volumetric_efficiency: m.volumetric_efficiency,
-            }),
-            (None, Some(c)) => Actuator::Cylinder(Cylinder::from_config(c, j)),
-            (None, None) => unreachable!("validated: every joint has an actuator"),
-        });
-        let si = |pick: fn(&JointConfig) -> f64| joints.map(|j| j.to_si(pick(j)));
+        let joints = self.joints.list();
+        let each = |f: &dyn Fn(&JointConfig) -> f64, unused: f64| {
+            per_joint(&joints.iter().map(|j| f(j)).collect::<Vec<_>>(), unused)
+        };
+        let actuators: Vec<Actuator> = joints
+            .iter()
+            .map(|j| match (&j.motor, &j.cylinder) {
+                (Some(m), _) => Actuator::Motor(Motor {
+                    displacement_m3: cm3_to_m3(m.displacement_cm3),
+                    gear_ratio: m.gear_ratio,
+                    volumetric_efficiency: m.volumetric_efficiency,
+                }),
+                (None, Some(c)) => Actuator::Cylinder(Cylinder::from_config(c, j)),
+                (None, None) => unreachable!("validated: every joint has an actuator"),
+            })
+            .collect();
+        let si = |pick: fn(&JointConfig) -> f64| each(&|j| j.to_si(pick(j)), 0.0);
         let pump_limit = match &self.pump.limit_schedule {
             Some(points) => PumpSchedule::from_points_lpm(points),
             None => PumpSchedule::constant_lpm(self.pump.limit_lpm),
         };
         let chain = self.chain();
-        Boom {
+        let kinds: Vec<JointKind> = joints.iter().map(|j| j.kind).collect();
+        let coms: Vec<DVec3> = joints
+            .iter()
+            .map(|j| DVec3::from_array(j.link_com_m))
+            .collect();
+        let mut boom = Boom {
             dt_s: 1.0 / self.control.rate_hz,
             chain,
-            joint_names: self.joints.names().map(str::to_string),
-            joint_kinds: joints.map(|j| j.kind),
-            link_mass_kg: joints.map(|j| j.link_mass_kg),
-            link_com_m: joints.map(|j| DVec3::from_array(j.link_com_m)),
-            actuators,
+            joint_count: joints.len(),
+            machine_hash: 0,
+            joint_names: self.joints.names().into_iter().map(str::to_string).collect(),
+            joint_kinds: per_joint(&kinds, JointKind::Revolute),
+            link_mass_kg: each(&|j| j.link_mass_kg, 0.0),
+            link_com_m: per_joint(&coms, DVec3::ZERO),
+            actuators: per_joint(&actuators, Actuator::UNUSED),
             q_min: si(|j| j.limits().0),
             q_max: si(|j| j.limits().1),
             q_home: si(|j| j.limits().2),
-            valve_a_limit_m3s: joints.map(|j| lpm_to_m3s(j.valve_a_limit_lpm)),
-            valve_b_limit_m3s: joints.map(|j| lpm_to_m3s(j.valve_b_limit_lpm)),
+            valve_a_limit_m3s: each(&|j| lpm_to_m3s(j.valve_a_limit_lpm), 1.0),
+            valve_b_limit_m3s: each(&|j| lpm_to_m3s(j.valve_b_limit_lpm), 1.0),
             pump_limit,
             supply_m3s: lpm_to_m3s(self.pump.supply_lpm),
             ls_margin_pa: bar_to_pa(self.pump.ls_margin_bar),
@@ -1747,7 +1776,45 @@ impl Config {
                     chain,
                 )),
             },
+        };
+        boom.machine_hash = boom.machine_hash_of();
+        boom
+    }
+}
+
+impl Boom {
+    /// The fingerprint of the machine: FNV-1a (64 bit) over the joint
+    /// count, each joint's name and kind, and every number of the chain,
+    /// the actuators, the limits, the link masses and the valve limits, as
+    /// loaded (exact bits, in the order of their `Debug` form). The path,
+    /// the pump and the control rate are not part of it: two runs of one
+    /// machine on different tasks share it. Never 0.
+    pub fn machine_hash_of(&self) -> u64 {
+        let n = self.joint_count;
+        let description = format!(
+            "{n};{:?};{:?};{:?};{:?};{:?};{:?};{:?};{:?};{:?};{:?}",
+            self.joint_names,
+            &self.joint_kinds[..n],
+            &self.chain.joints[..n],
+            self.chain.tool,
+            &self.actuators[..n],
+            &self.q_min[..n],
+            &self.q_max[..n],
+            &self.link_mass_kg[..n],
+            &self.link_com_m[..n],
+            (&self.valve_a_limit_m3s[..n], &self.valve_b_limit_m3s[..n]),
+        );
+        let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in description.bytes() {
+            hash ^= b as u64;
+            hash = hash.wrapping_mul(0x0100_0000_01b3);
         }
+        hash.max(1)
+    }
+
+    /// The machine's joint slots: `0..joint_count`.
+    pub fn joints(&self) -> std::ops::Range<usize> {
+        0..self.joint_count
     }
 }
 

@@ -5,7 +5,7 @@
 //! extension, positive motor rotation), a negative one the B side. Magnitudes
 //! are what the pump must deliver.
 
-use crate::JOINTS;
+use crate::MAX_JOINTS;
 
 /// Most points of a [`Linkage::Table`].
 pub const TABLE_POINTS: usize = 32;
@@ -209,6 +209,14 @@ pub enum Actuator {
 }
 
 impl Actuator {
+    /// The actuator of an unused joint slot: a motor of 1 m³ per rad, so
+    /// that no velocity is no flow and no flow is no velocity, both finite.
+    pub const UNUSED: Actuator = Actuator::Motor(Motor {
+        displacement_m3: 2.0 * std::f64::consts::PI,
+        gear_ratio: 1.0,
+        volumetric_efficiency: 1.0,
+    });
+
     /// Signed pump-side flow the actuator needs to move its joint at `qd`
     /// from angle `q`, m³/s; eqs. (2)–(5).
     pub fn pump_flow(&self, q: f64, qd: f64) -> f64 {
@@ -244,13 +252,19 @@ impl Actuator {
     }
 }
 
-/// Signed pump-side flow of every actuator, m³/s.
+/// Signed pump-side flow of the first `joints` actuators, m³/s (0 in the
+/// unused slots).
 pub fn pump_flows(
-    actuators: &[Actuator; JOINTS],
-    q: &[f64; JOINTS],
-    qd: &[f64; JOINTS],
-) -> [f64; JOINTS] {
-    std::array::from_fn(|i| actuators[i].pump_flow(q[i], qd[i]))
+    actuators: &[Actuator; MAX_JOINTS],
+    joints: usize,
+    q: &[f64; MAX_JOINTS],
+    qd: &[f64; MAX_JOINTS],
+) -> [f64; MAX_JOINTS] {
+    let mut flows = [0.0; MAX_JOINTS];
+    for i in 0..joints {
+        flows[i] = actuators[i].pump_flow(q[i], qd[i]);
+    }
+    flows
 }
 
 #[cfg(test)]

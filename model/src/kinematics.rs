@@ -13,10 +13,11 @@
 use glam::DVec3;
 use nalgebra::SMatrix;
 
-use crate::JOINTS;
+use crate::MAX_JOINTS;
 
-/// The 3×n Jacobian `∂p/∂q` of the tool tip position.
-pub type Jacobian = SMatrix<f64, 3, JOINTS>;
+/// The 3×n Jacobian `∂p/∂q` of the tool tip position, one column per
+/// joint slot (a machine of fewer joints leaves the rest zero).
+pub type Jacobian = SMatrix<f64, 3, MAX_JOINTS>;
 
 /// Kinematic geometry in SI.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,12 +36,12 @@ pub type PlanarPoints = [(f64, f64); 4];
 
 impl Geometry {
     /// Absolute link angles in the plane: lift, lift+dipper, lift+dipper+tilt.
-    fn link_angles(q: &[f64; JOINTS]) -> [f64; 3] {
+    fn link_angles(q: &[f64; MAX_JOINTS]) -> [f64; 3] {
         [q[1], q[1] + q[2], q[1] + q[2] + q[3]]
     }
 
     /// The chain's points in the boom's vertical plane.
-    pub fn planar_points(&self, q: &[f64; JOINTS]) -> PlanarPoints {
+    pub fn planar_points(&self, q: &[f64; MAX_JOINTS]) -> PlanarPoints {
         let phi = Self::link_angles(q);
         let mut pts = [(self.base_radial_m, self.base_height_m); 4];
         for i in 0..3 {
@@ -54,14 +55,14 @@ impl Geometry {
     }
 
     /// Tool tip position, m.
-    pub fn forward(&self, q: &[f64; JOINTS]) -> DVec3 {
+    pub fn forward(&self, q: &[f64; MAX_JOINTS]) -> DVec3 {
         let (r, z) = self.planar_points(q)[3];
         let (s1, c1) = q[0].sin_cos();
         DVec3::new(-r * s1, r * c1, z)
     }
 
     /// The analytic Jacobian `∂p/∂q` at `q`.
-    pub fn jacobian(&self, q: &[f64; JOINTS]) -> Jacobian {
+    pub fn jacobian(&self, q: &[f64; MAX_JOINTS]) -> Jacobian {
         let phi = Self::link_angles(q);
         let (s1, c1) = q[0].sin_cos();
         let r = self.planar_points(q)[3].0;
@@ -69,7 +70,7 @@ impl Geometry {
         jac[(0, 0)] = -r * c1;
         jac[(1, 0)] = -r * s1;
         // Planar joint j moves every link from j on: sum their contributions.
-        for j in 1..JOINTS {
+        for j in 1..4 {
             let (mut dr, mut dz) = (0.0, 0.0);
             for (link, angle) in self.links_m.iter().zip(&phi).skip(j - 1) {
                 dr -= link * angle.sin();
@@ -98,9 +99,9 @@ mod tests {
 
     #[test]
     fn straight_boom_reach() {
-        let p = x88().forward(&[0.0; JOINTS]);
+        let p = x88().forward(&[0.0; MAX_JOINTS]);
         assert!((p - DVec3::new(0.0, 0.4 + 3.4 + 2.3 + 1.5, 1.2)).length() < 1e-12);
-        let p = x88().forward(&[std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0]);
+        let p = x88().forward(&[std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         assert!((p - DVec3::new(-7.6, 0.0, 1.2)).length() < 1e-12);
     }
 
@@ -110,9 +111,9 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let h = 1e-6;
         for _ in 0..2000 {
-            let q: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(-3.0..3.0));
+            let q: [f64; MAX_JOINTS] = std::array::from_fn(|_| rng.random_range(-3.0..3.0));
             let jac = g.jacobian(&q);
-            for j in 0..JOINTS {
+            for j in 0..4 {
                 let (mut qp, mut qm) = (q, q);
                 qp[j] += h;
                 qm[j] -= h;

@@ -35,4 +35,11 @@ pub mod units;
 
 pub use config::Config;
 pub use document::{ConfigError, Document, Section};
-pub use flowbound_messages::JOINTS;
+pub use flowbound_messages::MAX_JOINTS;
+
+/// A per-joint array of the messages' fixed capacity from a machine's
+/// values (at most [`MAX_JOINTS`]), the unused slots `unused`.
+pub fn per_joint<T: Copy>(values: &[T], unused: T) -> [T; MAX_JOINTS] {
+    debug_assert!(values.len() <= MAX_JOINTS);
+    std::array::from_fn(|j| values.get(j).copied().unwrap_or(unused))
+}

@@ -2,7 +2,7 @@
 //! sensing stage (which turns them back into SI), so both agree by
 //! construction.
 
-use crate::JOINTS;
+use crate::MAX_JOINTS;
 use crate::chain::JointKind;
 use crate::config::{Boom, SensorsConfig};
 use crate::units::bar_to_pa;
@@ -43,7 +43,7 @@ impl Encoder {
     /// One encoder per joint of `boom`, `bits` each: single-turn on a
     /// revolute joint, linear on a prismatic one over its range and a
     /// twentieth of it beyond each end (so an overrun shows).
-    pub fn for_joints(bits: u32, boom: &Boom) -> [Encoder; JOINTS] {
+    pub fn for_joints(bits: u32, boom: &Boom) -> [Encoder; MAX_JOINTS] {
         std::array::from_fn(|j| match boom.joint_kinds[j] {
             JointKind::Revolute => Encoder::new(bits),
             JointKind::Prismatic => {

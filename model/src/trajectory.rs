@@ -22,7 +22,7 @@
 use glam::DVec3;
 use nalgebra::{SMatrix, SVector};
 
-use crate::JOINTS;
+use crate::MAX_JOINTS;
 use crate::chain::Chain;
 
 /// A quintic polynomial `x(t) = Σ a_i t^i`, eq. (8).
@@ -183,7 +183,7 @@ pub struct PoseWaypoint {
     /// Travel time from the previous pose at `s_dot = 1`, s (0 for the first).
     pub duration_s: f64,
     /// The joint values, rad (m for a prismatic joint).
-    pub q: [f64; JOINTS],
+    pub q: [f64; MAX_JOINTS],
     /// Stop here this long, s; 0 passes through at speed.
     pub dwell_s: f64,
 }
@@ -342,9 +342,9 @@ impl WaypointPath {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct JointTarget {
     /// The joint values, rad (m for a prismatic joint).
-    pub q: [f64; JOINTS],
+    pub q: [f64; MAX_JOINTS],
     /// Their rates at `s_dot = 1`, rad/s (m/s).
-    pub qd: [f64; JOINTS],
+    pub qd: [f64; MAX_JOINTS],
 }
 
 /// A taught sequence of joint poses (`kind = "joints"`): the same timeline
@@ -353,7 +353,7 @@ pub struct JointTarget {
 /// kinematics put it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JointPath {
-    spline: Spline<JOINTS>,
+    spline: Spline<MAX_JOINTS>,
     chain: Chain,
     /// The tool at each pose, m.
     points: Vec<DVec3>,
@@ -378,7 +378,7 @@ impl JointPath {
     }
 
     /// The pose at which the path starts.
-    pub fn start_pose(&self) -> [f64; JOINTS] {
+    pub fn start_pose(&self) -> [f64; MAX_JOINTS] {
         self.spline.points[0]
     }
 
@@ -392,7 +392,7 @@ impl JointPath {
     /// allocation.
     pub fn sample(&self, s: f64) -> PathSample {
         let x = self.spline.sample(s);
-        let qd = SVector::<f64, JOINTS>::from_column_slice(&x.velocity);
+        let qd = SVector::<f64, MAX_JOINTS>::from_column_slice(&x.velocity);
         let v = self.chain.jacobian(&x.position) * qd;
         PathSample {
             position: self.chain.forward(&x.position),
@@ -446,7 +446,7 @@ impl Path {
 
     /// The pose a joint path starts at (`None` for a tool-space path,
     /// whose start pose the inverse kinematics solve).
-    pub fn start_pose(&self) -> Option<[f64; JOINTS]> {
+    pub fn start_pose(&self) -> Option<[f64; MAX_JOINTS]> {
         match self {
             Path::Joints(p) => Some(p.start_pose()),
             _ => None,
@@ -606,7 +606,7 @@ mod tests {
 
     #[test]
     fn a_joint_path_moves_every_joint_through_its_poses_and_the_tool_with_them() {
-        let deg = |d: [f64; JOINTS]| d.map(f64::to_radians);
+        let deg = |d: [f64; 4]| crate::per_joint(&d.map(f64::to_radians), 0.0);
         let poses = [
             (0.0, deg([0.0, 5.0, -90.0, -20.0]), 0.5),
             (3.0, deg([25.0, 15.0, -70.0, -30.0]), 0.0),
@@ -630,7 +630,7 @@ mod tests {
         for (s, pose) in [(0.0, 0), (3.5, 1), (6.0, 2), (10.0, 3)] {
             let x = p.sample(s);
             let target = x.joints.expect("a joint path has a joint reference");
-            for j in 0..JOINTS {
+            for j in 0..MAX_JOINTS {
                 assert!((target.q[j] - poses[pose].q[j]).abs() < 1e-12, "s={s}");
             }
             assert!((x.position - g.forward(&poses[pose].q)).length() < 1e-12);
@@ -639,14 +639,14 @@ mod tests {
         assert!(p.sample(3.5).moving && p.sample(3.5).velocity.length() > 0.1);
         let dwell = p.sample(6.5);
         assert!(!dwell.moving && dwell.velocity == DVec3::ZERO);
-        assert_eq!(dwell.joints.unwrap().qd, [0.0; JOINTS]);
+        assert_eq!(dwell.joints.unwrap().qd, [0.0; MAX_JOINTS]);
         // q' is the derivative of q, and the tool's velocity that of its position.
         let h = 1e-6;
         for i in 1..100 {
             let s = i as f64 * 0.1 + 0.013;
             let (a, b, x) = (p.sample(s - h), p.sample(s + h), p.sample(s));
             let (qa, qb, t) = (a.joints.unwrap(), b.joints.unwrap(), x.joints.unwrap());
-            for j in 0..JOINTS {
+            for j in 0..MAX_JOINTS {
                 assert!(
                     ((qb.q[j] - qa.q[j]) / (2.0 * h) - t.qd[j]).abs() < 1e-6,
                     "s={s}"

@@ -16,7 +16,7 @@
 use std::fmt::Write as _;
 
 use flowbound_messages::{
-    FlowDiagnostics, Header, JointState, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
+    FlowDiagnostics, Header, JointState, MAX_JOINTS, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
     VelocityCommand, VelocityDemand,
 };
 use flowbound_model::units::m3s_to_lpm;
@@ -197,8 +197,11 @@ macro_rules! json_struct {
                     let _ = write!(required, "\"{}\"", stringify!($field));
                 )*
                 $({
+                    // Every derived field a machine of the most joints has.
+                    let mut widest = <$ty>::default();
+                    widest.header.joint_count = MAX_JOINTS as u32;
                     let extra: fn(&$ty, &mut dyn FnMut(&str, f64)) = $extra;
-                    extra(&<$ty>::default(), &mut |name, _| {
+                    extra(&widest, &mut |name, _| {
                         let _ = write!(props, ",\"{name}\":{}", f64::schema());
                     });
                 })?
@@ -211,6 +214,29 @@ macro_rules! json_struct {
     };
 }
 
+/// The derived per-joint fields of [`FlowDiagnostics`], l/min: the flow
+/// joint `k` (from 1) requires at full speed, and the flow commanded.
+const PER_JOINT_REQ_LPM: [&str; MAX_JOINTS] = [
+    "flow_req_1_lpm",
+    "flow_req_2_lpm",
+    "flow_req_3_lpm",
+    "flow_req_4_lpm",
+    "flow_req_5_lpm",
+    "flow_req_6_lpm",
+    "flow_req_7_lpm",
+    "flow_req_8_lpm",
+];
+const PER_JOINT_CMD_LPM: [&str; MAX_JOINTS] = [
+    "flow_cmd_1_lpm",
+    "flow_cmd_2_lpm",
+    "flow_cmd_3_lpm",
+    "flow_cmd_4_lpm",
+    "flow_cmd_5_lpm",
+    "flow_cmd_6_lpm",
+    "flow_cmd_7_lpm",
+    "flow_cmd_8_lpm",
+];
+
 /// A field's schema from a value of it, so the macro needs no field types.
 fn schema_of<T: JsonValue>(_: &T) -> String {
     T::schema()
@@ -219,7 +245,15 @@ fn schema_of<T: JsonValue>(_: &T) -> String {
 json_struct!(
     Header,
     "flowbound.Header",
-    [seq, tick, published_ns, source_frame_ns]
+    [
+        seq,
+        tick,
+        published_ns,
+        source_frame_ns,
+        machine_hash,
+        joint_count,
+        reserved
+    ]
 );
 json_struct!(
     JointState,
@@ -266,27 +300,14 @@ json_struct!(
         reserved
     ],
     extra = |m, put| {
-        for (i, f) in m.flow_req_m3s.iter().enumerate() {
-            put(
-                [
-                    "flow_req_1_lpm",
-                    "flow_req_2_lpm",
-                    "flow_req_3_lpm",
-                    "flow_req_4_lpm",
-                ][i],
-                m3s_to_lpm(*f),
-            );
+        // One per joint of the machine (`header.joint_count`), numbered
+        // from 1; the run's Foxglove layout labels them with the names.
+        let joints = (m.header.joint_count as usize).min(MAX_JOINTS);
+        for (i, f) in m.flow_req_m3s.iter().enumerate().take(joints) {
+            put(PER_JOINT_REQ_LPM[i], m3s_to_lpm(*f));
         }
-        for (i, f) in m.flow_req_m3s.iter().enumerate() {
-            put(
-                [
-                    "flow_cmd_1_lpm",
-                    "flow_cmd_2_lpm",
-                    "flow_cmd_3_lpm",
-                    "flow_cmd_4_lpm",
-                ][i],
-                m3s_to_lpm(*f * m.s_dot),
-            );
+        for (i, f) in m.flow_req_m3s.iter().enumerate().take(joints) {
+            put(PER_JOINT_CMD_LPM[i], m3s_to_lpm(*f * m.s_dot));
         }
         put("flow_req_total_lpm", m3s_to_lpm(m.flow_req_total_m3s));
         put("flow_cmd_total_lpm", m3s_to_lpm(m.flow_cmd_total_m3s));
@@ -369,7 +390,8 @@ mod tests {
         let mut d = FlowDiagnostics::default();
         d.header.tick = 1234;
         d.header.published_ns = 987_654_321_012_345;
-        d.flow_req_m3s = [0.1 + 0.2, -1.0 / 3.0, 1e-300, f64::MIN_POSITIVE];
+        d.header.joint_count = 3;
+        d.flow_req_m3s[..4].copy_from_slice(&[0.1 + 0.2, -1.0 / 3.0, 1e-300, f64::MIN_POSITIVE]);
         d.flow_req_total_m3s = f64::NAN;
         d.flow_cmd_total_m3s = f64::INFINITY;
         d.pump_limit_m3s = f64::NEG_INFINITY;
@@ -388,6 +410,8 @@ mod tests {
         assert_eq!(back.s_dot.to_bits(), d.s_dot.to_bits());
         assert_eq!(back.header, d.header);
         assert!(s.contains("\"pump_limit_lpm\":\"-Infinity\""), "{s}");
+        // The derived per-joint fields follow the machine's joint count.
+        assert!(s.contains("\"flow_req_3_lpm\"") && !s.contains("\"flow_req_4_lpm\""));
         let _: Value = serde_json::from_str(&s).expect("valid JSON");
     }
 
@@ -400,7 +424,7 @@ mod tests {
             ),
             (
                 FlowDiagnostics::schema(),
-                &["flow_cmd_total_lpm", "safety_event"][..],
+                &["flow_cmd_total_lpm", "safety_event", "flow_req_8_lpm"][..],
             ),
             (ValveCommand::schema(), &["spool", "valid"][..]),
         ] {
@@ -415,10 +439,7 @@ mod tests {
     fn errors_name_the_field() {
         let mut s = String::new();
         encode(&ValveCommand::default(), &mut s);
-        let broken = s.replace(
-            "\"spool\":[0.0,0.0,0.0,0.0]",
-            "\"spool\":[0.0,true,0.0,0.0]",
-        );
+        let broken = s.replace("\"spool\":[0.0,0.0,", "\"spool\":[0.0,true,");
         let e = decode::<ValveCommand>(broken.as_bytes()).unwrap_err();
         assert_eq!(e.field, "spool[1]");
         let e = decode::<ValveCommand>(br#"{"header":{}}"#).unwrap_err();

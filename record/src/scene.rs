@@ -13,7 +13,7 @@
 use std::collections::VecDeque;
 use std::fmt::Write as _;
 
-use flowbound_messages::JOINTS;
+use flowbound_messages::MAX_JOINTS;
 use flowbound_model::chain::{Chain, JointKind};
 use flowbound_model::config::Boom;
 use glam::{DQuat, DVec3};
@@ -30,7 +30,7 @@ const TRAIL_POINTS: usize = 250;
 /// Builds scenes and transforms from cycles.
 pub struct SceneBuilder {
     chain: Chain,
-    joint_names: [String; JOINTS],
+    joint_names: Vec<String>,
     /// The reference path as drawn: a polygon's corners, or a waypoint
     /// path sampled along its length.
     corners: Vec<DVec3>,
@@ -87,10 +87,12 @@ impl SceneBuilder {
         true
     }
 
-    /// The chain's points in the world: each joint's origin, then the tip.
-    fn points(&self, q: &[f64; JOINTS]) -> [DVec3; JOINTS + 1] {
+    /// The chain's points in the world: each joint's origin, then the tip
+    /// (at `chain.count`; the slots after it repeat the tip).
+    fn points(&self, q: &[f64; MAX_JOINTS]) -> [DVec3; MAX_JOINTS + 1] {
         let (frames, tip) = self.chain.frames(q);
-        std::array::from_fn(|i| if i < JOINTS { frames[i].origin } else { tip })
+        let n = self.chain.count;
+        std::array::from_fn(|i| if i < n { frames[i].origin } else { tip })
     }
 
     /// The `foxglove.SceneUpdate` JSON of `cycle` into `out`.
@@ -108,7 +110,8 @@ impl SceneBuilder {
             [0.95, 0.75, 0.2, 1.0],
             [0.35, 0.35, 0.4, 1.0],
         ];
-        for i in 1..JOINTS {
+        let n = self.chain.count;
+        for i in 1..n {
             if i > 1 {
                 out.push(',');
             }
@@ -130,7 +133,7 @@ impl SceneBuilder {
         out.push_str(",\"bottom_scale\":1.0,\"top_scale\":0.8,\"color\":");
         color(out, [0.3, 0.3, 0.3, 1.0]);
         out.push_str("}],\"spheres\":[");
-        sphere(out, p[4], 0.08, [0.9, 0.1, 0.1, 1.0]);
+        sphere(out, p[n], 0.08, [0.9, 0.1, 0.1, 1.0]);
         out.push(',');
         sphere(
             out,
@@ -167,7 +170,8 @@ impl SceneBuilder {
         let t = cycle.state.header.published_ns;
         let frames = self.transforms(&cycle.state.q);
         out.push_str("{\"transforms\":[");
-        for (i, (parent, child, tr, rot)) in frames.iter().enumerate() {
+        let n = self.chain.count;
+        for (i, (parent, child, tr, rot)) in frames.iter().take(n + 1).enumerate() {
             if i > 0 {
                 out.push(',');
             }
@@ -188,11 +192,13 @@ impl SceneBuilder {
 
     /// Each joint's transform from its parent's frame at `q` (parent,
     /// child, translation, rotation), as URDF composes them: the joint's
-    /// origin, then its motion; and the tool tip's on the last.
-    fn transforms(&self, q: &[f64; JOINTS]) -> [(&str, &str, DVec3, DQuat); JOINTS + 1] {
+    /// origin, then its motion; and the tool tip's on the last (at
+    /// `chain.count`; the slots after it repeat it).
+    fn transforms(&self, q: &[f64; MAX_JOINTS]) -> [(&str, &str, DVec3, DQuat); MAX_JOINTS + 1] {
+        let n = self.chain.count;
         std::array::from_fn(|i| {
-            if i == JOINTS {
-                let last = self.joint_names[JOINTS - 1].as_str();
+            if i >= n {
+                let last = self.joint_names[n - 1].as_str();
                 return (last, "tcp", self.chain.tool, DQuat::IDENTITY);
             }
             let joint = &self.chain.joints[i];
@@ -214,9 +220,9 @@ impl SceneBuilder {
     }
 
     /// The tool tip of `q` through the transform chain, for tests.
-    pub fn tcp_through_frames(&self, q: &[f64; JOINTS]) -> DVec3 {
+    pub fn tcp_through_frames(&self, q: &[f64; MAX_JOINTS]) -> DVec3 {
         let (mut at, mut turn) = (DVec3::ZERO, DQuat::IDENTITY);
-        for (_, _, translation, rotation) in self.transforms(q) {
+        for (_, _, translation, rotation) in self.transforms(q).into_iter().take(self.chain.count + 1) {
             at += turn * translation;
             turn *= rotation;
         }
@@ -475,7 +481,7 @@ mod tests {
     use flowbound_model::config::Config;
     use serde_json::Value;
 
-    fn cycle(q: [f64; JOINTS], tick: u64, boom: &Boom) -> Cycle {
+    fn cycle(q: [f64; MAX_JOINTS], tick: u64, boom: &Boom) -> Cycle {
         let mut c = Cycle::default();
         c.state.q = q;
         c.state.tcp = boom.chain.forward(&q).to_array();
@@ -488,7 +494,7 @@ mod tests {
     fn the_scene_tip_and_the_transform_chain_agree_with_forward_kinematics() {
         let boom = Config::embedded_default().boom();
         let b = SceneBuilder::new(&boom);
-        let q = [0.3, 0.6, -1.1, -0.4];
+        let q = flowbound_model::per_joint(&[0.3, 0.6, -1.1, -0.4], 0.0);
         let fk = boom.chain.forward(&q);
         assert!((b.points(&q)[4] - fk).length() < 1e-12);
         assert!((b.tcp_through_frames(&q) - fk).length() < 1e-12);

@@ -27,7 +27,7 @@ fn cycle(tick: u64) -> Cycle {
         h.source_frame_ns = t;
         h.published_ns = t + 20_000;
     }
-    c.state.q = [0.001 * tick as f64, 0.7, -1.2, 1.0 / (tick as f64 + 3.0)];
+    c.state.q[..4].copy_from_slice(&[0.001 * tick as f64, 0.7, -1.2, 1.0 / (tick as f64 + 3.0)]);
     c.state.valid = 1;
     c.diagnostics.pump_limit_m3s = if tick < 1500 { 0.002 } else { 0.0015 };
     c.diagnostics.flow_req_total_m3s = 0.1 + 0.2;

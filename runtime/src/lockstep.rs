@@ -160,7 +160,9 @@ pub fn run_lockstep<C: LockstepChain>(
 ) -> Result<StageReport, StageError> {
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), "lockstep")?;
     let mut chain = build(&node)?;
-    let mut frames = StampedSender::<SensorFrame>::new(&node)?;
+    let boom = &env.ctx.boom;
+    let mut frames = StampedSender::<SensorFrame>::new(&node)?
+        .with_machine(boom.machine_hash, boom.joint_count as u32);
     let ticks = StampedSender::new(&node)?;
     let (warnings, _rt_guard) = apply_rt(env, &env.rt.for_clock());
     let mut names: Vec<&'static str> =
@@ -169,7 +171,7 @@ pub fn run_lockstep<C: LockstepChain>(
     let mut meter = LoopStats::new(&env.name, &names, warnings);
     let stack = &env.stack;
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
-    let mut frame_stamper = Stamper::default();
+    let mut frame_stamper = Stamper::for_machine(boom.machine_hash, boom.joint_count as u32);
     for name in std::iter::once(env.name.clone()).chain(chain.stage_names()) {
         let path = ready_path(&env.out, &name);
         std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })?;
@@ -199,7 +201,7 @@ pub fn run_lockstep<C: LockstepChain>(
     let mut period = Period::new(
         stack.overrun,
         period_ns,
-        Watchdog::new(stack.command_timeout_periods),
+        Watchdog::new(stack.command_timeout_periods, boom.machine_hash),
         ticks,
         env.stop,
     );
@@ -213,7 +215,7 @@ pub fn run_lockstep<C: LockstepChain>(
         let command = chain.cycle(&frame, start);
         let done = monotonic_ns();
         meter.hists[hist_index::CHAIN_COMPUTE].record(done - start);
-        if let Some(cmd) = command.filter(|c| usable_command(c, tick)) {
+        if let Some(cmd) = command.filter(|c| usable_command(c, tick, boom.machine_hash)) {
             let io_hists = hist_index::LOCKSTEP_IO;
             take_command(
                 &cmd,

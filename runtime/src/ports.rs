@@ -123,6 +123,14 @@ impl<T: Port> StampedSender<T> {
         })
     }
 
+    /// The sender, marking every message it originates as the machine's
+    /// ([`Stamper::for_machine`]): the clock's sensor frames.
+    pub fn with_machine(mut self, machine_hash: u64, joint_count: u32) -> Self {
+        self.stamper = Stamper::for_machine(machine_hash, joint_count);
+        self.warmup = Stamper::for_machine(machine_hash, joint_count);
+        self
+    }
+
     /// Sends an empty message for warm-up tick `source.tick`, derived from
     /// `source` (or, with `origin`, originating the tick: a sensor frame).
     pub fn send_warmup(

@@ -544,6 +544,8 @@ where
 /// The clock's watchdog and deadline bookkeeping, shared by the clock
 /// process and the lockstep thread.
 pub(crate) struct Watchdog {
+    /// The machine whose commands it takes (`Boom::machine_hash`).
+    pub(crate) machine_hash: u64,
     timeout: u64,
     last_command: ValveCommand,
     last_valid_tick: Option<u64>,
@@ -551,8 +553,9 @@ pub(crate) struct Watchdog {
 }
 
 impl Watchdog {
-    pub(crate) fn new(timeout_periods: u32) -> Self {
+    pub(crate) fn new(timeout_periods: u32, machine_hash: u64) -> Self {
         Watchdog {
+            machine_hash,
             timeout: timeout_periods as u64,
             last_command: ValveCommand::neutral(Header::default()),
             last_valid_tick: None,
@@ -707,7 +710,9 @@ pub(crate) fn periods_to_skip(
 /// The clock loop of the first stage, over any [`PlantIo`].
 pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, StageError> {
     let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), &env.name)?;
-    let mut tx = StampedSender::<SensorFrame>::new(&node)?;
+    let boom = &env.ctx.boom;
+    let mut tx = StampedSender::<SensorFrame>::new(&node)?
+        .with_machine(boom.machine_hash, boom.joint_count as u32);
     let mut rx = node.receiver::<ValveCommand>()?;
     let ticks = StampedSender::<PlantTick>::new(&node)?;
     let (warnings, _rt_guard) = apply_rt(env, &env.rt.for_clock());
@@ -718,7 +723,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let period_ns = (env.ctx.boom.dt_s * 1e9).round() as u64;
     // Wake slightly before the deadline to stop listening, then sleep to it exactly.
     let guard_ns = 30_000.min(period_ns / 4);
-    let mut watchdog = Watchdog::new(stack.command_timeout_periods);
+    let mut watchdog = Watchdog::new(stack.command_timeout_periods, boom.machine_hash);
     mark_ready(&env.out, &env.name)?;
     if stack.warmup_periods > 0 {
         let w = warm_up(
@@ -777,14 +782,17 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
 /// one test of the clock loop and the lockstep thread.
 // Called every cycle from loops instantiated in other crates.
 #[inline]
-pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64) -> bool {
-    cmd.header.tick == tick && cmd.is_finite() && (cmd.valid != 0 || cmd.is_decided_neutral())
+pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64, machine_hash: u64) -> bool {
+    cmd.header.tick == tick
+        && cmd.header.is_for(machine_hash)
+        && cmd.is_finite()
+        && (cmd.valid != 0 || cmd.is_decided_neutral())
 }
 
 /// The handshake's test: a valid command for frame 0 (the chain is
 /// connected and the machine answers), not a neutral one.
-fn valid_command(cmd: &ValveCommand, tick: u64) -> bool {
-    cmd.valid != 0 && usable_command(cmd, tick)
+fn valid_command(cmd: &ValveCommand, tick: u64, machine_hash: u64) -> bool {
+    cmd.valid != 0 && usable_command(cmd, tick, machine_hash)
 }
 
 /// Takes in a usable command for `tick` at `now_ns`: its end-to-end
@@ -823,7 +831,7 @@ fn handshake(
         let until = Instant::now() + Duration::from_millis(100);
         loop {
             match rx.wait_until(until) {
-                Ok(Some(cmd)) if valid_command(&cmd, 0) => {
+                Ok(Some(cmd)) if valid_command(&cmd, 0, watchdog.machine_hash) => {
                     take_command(
                         &cmd,
                         0,
@@ -864,7 +872,7 @@ fn listen(
         }
         let until = Instant::now() + Duration::from_nanos(deadline - guard_ns - now);
         match rx.wait_until(until) {
-            Ok(Some(cmd)) if usable_command(&cmd, tick) => {
+            Ok(Some(cmd)) if usable_command(&cmd, tick, period.watchdog.machine_hash) => {
                 let now = monotonic_ns();
                 take_command(
                     &cmd,
@@ -1052,24 +1060,28 @@ mod tests {
 
     #[test]
     fn a_decided_neutral_is_applied_at_once_a_late_one_is_a_miss() {
+        let m = 0xAB;
         let header = Header {
             tick: 7,
+            machine_hash: m,
             ..Default::default()
         };
         let decided = ValveCommand::neutral_for(header, flowbound_messages::NEUTRAL_DECIDED);
         let late = ValveCommand::neutral_for(header, flowbound_messages::NEUTRAL_LATE);
-        assert!(usable_command(&decided, 7));
-        assert!(!usable_command(&decided, 8), "another tick's");
-        assert!(!usable_command(&late, 7));
-        assert!(!usable_command(&ValveCommand::neutral(header), 7));
+        assert!(usable_command(&decided, 7, m));
+        assert!(!usable_command(&decided, 8, m), "another tick's");
+        assert!(!usable_command(&late, 7, m));
+        assert!(!usable_command(&ValveCommand::neutral(header), 7, m));
         // Not a neutral: a spool open without `valid`.
         let mut open = decided;
         open.spool[1] = 0.3;
-        assert!(!usable_command(&open, 7));
+        assert!(!usable_command(&open, 7, m));
         // The handshake wants a valid command.
-        assert!(!valid_command(&decided, 7));
+        assert!(!valid_command(&decided, 7, m));
         let valid = ValveCommand { valid: 1, ..open };
-        assert!(usable_command(&valid, 7) && valid_command(&valid, 7));
+        assert!(usable_command(&valid, 7, m) && valid_command(&valid, 7, m));
+        // Another machine's command is never applied.
+        assert!(!usable_command(&valid, 7, m + 1) && !valid_command(&valid, 7, m + 1));
     }
 
     #[test]
@@ -1090,10 +1102,10 @@ mod tests {
 
     #[test]
     fn watchdog_goes_neutral_after_the_timeout() {
-        let mut w = Watchdog::new(2);
+        let mut w = Watchdog::new(2, 0);
         let mut r = StageReport::default();
         let cmd = ValveCommand {
-            spool: [0.5; 4],
+            spool: [0.5; flowbound_messages::MAX_JOINTS],
             valid: 1,
             ..Default::default()
         };

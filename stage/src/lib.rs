@@ -292,30 +292,49 @@ impl StepLog {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Stamper {
     seq: u64,
+    /// The machine a message that originates a tick is for, if the
+    /// stamper knows (the clock's); otherwise the message's own is kept.
+    machine: Option<(u64, u32)>,
 }
 
 impl Stamper {
-    /// Stamps `msg` as derived from `source` (same tick and source-frame
-    /// time), published at `now_ns`, with the next sequence number.
+    /// A stamper that marks every message it originates as `machine_hash`'s,
+    /// a machine of `joint_count` joints (the clock's, for sensor frames:
+    /// whatever the plant I/O produced, it is this machine's frame).
+    pub fn for_machine(machine_hash: u64, joint_count: u32) -> Self {
+        Stamper {
+            seq: 0,
+            machine: Some((machine_hash, joint_count)),
+        }
+    }
+
+    /// Stamps `msg` as derived from `source` (same tick, source-frame
+    /// time and machine), published at `now_ns`, with the next sequence
+    /// number.
     pub fn stamp<T: Topic>(&mut self, msg: &mut T, source: &Header, now_ns: u64) {
         self.seq += 1;
         *msg.header_mut() = Header {
             seq: self.seq,
-            tick: source.tick,
             published_ns: now_ns,
-            source_frame_ns: source.source_frame_ns,
+            ..*source
         };
     }
 
     /// Stamps a message that originates a tick (a sensor frame): its source
-    /// frame is itself.
+    /// frame is itself; its machine, the stamper's ([`Stamper::for_machine`])
+    /// or else as the message says.
     pub fn stamp_origin<T: Topic>(&mut self, msg: &mut T, tick: u64, now_ns: u64) {
         self.seq += 1;
-        *msg.header_mut() = Header {
+        let h = msg.header_mut();
+        let (machine_hash, joint_count) = self.machine.unwrap_or((h.machine_hash, h.joint_count));
+        *h = Header {
             seq: self.seq,
             tick,
             published_ns: now_ns,
             source_frame_ns: now_ns,
+            machine_hash,
+            joint_count,
+            reserved: 0,
         };
     }
 
@@ -375,6 +394,9 @@ mod tests {
             tick: 41,
             published_ns: 5,
             source_frame_ns: 3,
+            machine_hash: 77,
+            joint_count: 3,
+            reserved: 0,
         };
         let mut m = JointState::default();
         st.stamp(&mut m, &source, 100);
@@ -384,7 +406,10 @@ mod tests {
                 seq: 1,
                 tick: 41,
                 published_ns: 100,
-                source_frame_ns: 3
+                source_frame_ns: 3,
+                machine_hash: 77,
+                joint_count: 3,
+                reserved: 0,
             }
         );
         st.stamp(&mut m, &source, 101);

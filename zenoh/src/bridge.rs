@@ -403,7 +403,15 @@ pub fn run(
             .min(poll);
         match input_rx.recv_timeout(wait) {
             Ok(Remote::Limit { lpm, received_ns }) => {
-                forward_limit(lpm, received_ns, &mut taps, &mut supply_tx, &mut report)?;
+                let machine = (boom.machine_hash, boom.joint_count as u32);
+                forward_limit(
+                    lpm,
+                    received_ns,
+                    machine,
+                    &mut taps,
+                    &mut supply_tx,
+                    &mut report,
+                )?;
                 continue;
             }
             Ok(Remote::Stop { reason }) => {
@@ -567,10 +575,12 @@ fn subscribe_remote_input(
 }
 
 /// Forwards a remote supply limit into the stack, in force from the tick
-/// of the newest frame now.
+/// of the newest frame now, for `machine` (its hash and joint count: the
+/// stack's, or the flow stage ignores the limit).
 fn forward_limit(
     lpm: f64,
     received_ns: u64,
+    (machine_hash, joint_count): (u64, u32),
     taps: &mut StackTopics,
     supply_tx: &mut StampedSender<SupplyLimit>,
     report: &mut BridgeReport,
@@ -581,6 +591,9 @@ fn forward_limit(
         tick: taps.deadlines.newest_tick().unwrap_or(0),
         published_ns: received_ns,
         source_frame_ns: received_ns,
+        machine_hash,
+        joint_count,
+        reserved: 0,
     };
     let mut msg = SupplyLimit {
         header: Header::default(),

@@ -115,7 +115,7 @@ impl Recorder {
         let mut sinks = Sinks::default();
         sinks.add_bulk(
             "files",
-            Box::new(FileSink::create(out, dt_s)?),
+            Box::new(FileSink::create(out, dt_s, boom.joint_count)?),
             SINK_CAPACITY,
         )?;
         let meta = RunMeta {

@@ -20,7 +20,7 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{
-    FlowDiagnostics, JOINTS, JointState, PathProgress, SupplyLimit, Topic, VelocityCommand,
+    FlowDiagnostics, MAX_JOINTS, JointState, PathProgress, SupplyLimit, Topic, VelocityCommand,
     VelocityDemand,
 };
 use flowbound_model::config::{Boom, ScalingMode};
@@ -74,9 +74,11 @@ pub enum Mode {
 /// The flow stage's state and parameters.
 #[derive(Debug, Clone)]
 pub struct FlowStage {
-    actuators: [Actuator; JOINTS],
-    a_limits: [f64; JOINTS],
-    b_limits: [f64; JOINTS],
+    joints: usize,
+    machine_hash: u64,
+    actuators: [Actuator; MAX_JOINTS],
+    a_limits: [f64; MAX_JOINTS],
+    b_limits: [f64; MAX_JOINTS],
     pump_limit: PumpSchedule,
     dt_s: f64,
     end_s: f64,
@@ -95,6 +97,8 @@ impl FlowStage {
     /// A stage at the start of the path.
     pub fn new(boom: &Boom, mode: Mode) -> Self {
         FlowStage {
+            joints: boom.joint_count,
+            machine_hash: boom.machine_hash,
             actuators: boom.actuators,
             a_limits: boom.valve_a_limit_m3s,
             b_limits: boom.valve_b_limit_m3s,
@@ -160,7 +164,7 @@ impl FlowStage {
         }
         *command = VelocityCommand {
             header: Default::default(),
-            qd_cmd: [0.0; JOINTS],
+            qd_cmd: [0.0; MAX_JOINTS],
             s_dot: 0.0,
             s: demand.s,
         };
@@ -192,7 +196,7 @@ impl FlowStage {
         diagnostics: &mut FlowDiagnostics,
     ) {
         let pump_limit = self.pump_limit_at(demand);
-        let flows = pump_flows(&self.actuators, &state.q, &demand.qd_req);
+        let flows = pump_flows(&self.actuators, self.joints, &state.q, &demand.qd_req);
         let mut safety_event = false;
         let (s_dot, required) = match (self.mode, self.lookahead.as_mut()) {
             (Mode::Scaled, Some(la)) => {
@@ -240,18 +244,21 @@ impl FlowStage {
         };
     }
 
-    /// Takes in the latest `SupplyLimit`; `false` if it was unusable (not
-    /// finite, or negative) and the previous live limit stays in force.
-    fn take_supply_limit(&mut self, latest: &SupplyLimit) -> bool {
+    /// Takes in the latest `SupplyLimit`; the fault if it was unusable (not
+    /// finite or negative, or another machine's) and the previous live limit
+    /// stays in force.
+    fn take_supply_limit(&mut self, latest: &SupplyLimit) -> Option<InputFault> {
         if latest.header.seq == 0 || latest.header.seq == self.live_seen {
-            return true;
+            return None;
         }
         self.live_seen = latest.header.seq;
-        if latest.is_finite() && latest.limit_m3s >= 0.0 {
+        if !latest.header.is_for(self.machine_hash) {
+            Some(InputFault::Mismatched)
+        } else if latest.is_finite() && latest.limit_m3s >= 0.0 {
             self.live_limit = Some(latest.limit_m3s);
-            true
+            None
         } else {
-            false
+            Some(InputFault::NonFinite)
         }
     }
 }
@@ -301,7 +308,10 @@ impl Stage for FlowStage {
         out: &mut Self::Outputs,
     ) -> Outcome {
         let (state, supply) = aux;
-        let supply_ok = self.take_supply_limit(supply);
+        let supply_fault = self.take_supply_limit(supply);
+        if !demand.header.is_for(self.machine_hash) || !state.header.is_for(self.machine_hash) {
+            return Outcome::Drop(InputFault::Mismatched);
+        }
         if !demand.is_finite() || !state.is_finite() {
             return Outcome::Drop(InputFault::NonFinite);
         }
@@ -314,10 +324,9 @@ impl Stage for FlowStage {
             return Outcome::Fallback(demand.header, InputFault::Invalid);
         }
         self.compute(state, demand, command, progress, diagnostics);
-        if supply_ok {
-            Outcome::Publish(demand.header)
-        } else {
-            Outcome::PublishDespite(demand.header, InputFault::NonFinite)
+        match supply_fault {
+            None => Outcome::Publish(demand.header),
+            Some(fault) => Outcome::PublishDespite(demand.header, fault),
         }
     }
 }
@@ -386,26 +395,31 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
         let rel = 1e-9;
         for case in 0..100_000 {
-            let q: [f64; JOINTS] =
-                std::array::from_fn(|i| rng.random_range(boom.q_min[i]..boom.q_max[i]));
-            let qd: [f64; JOINTS] = std::array::from_fn(|_| {
+            let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
+                if i < boom.joint_count {
+                    rng.random_range(boom.q_min[i]..boom.q_max[i])
+                } else {
+                    0.0
+                }
+            });
+            let qd: [f64; MAX_JOINTS] = std::array::from_fn(|_| {
                 if rng.random_bool(0.1) {
                     0.0
                 } else {
                     rng.random_range(-1.0..1.0)
                 }
             });
-            let a: [f64; JOINTS] =
+            let a: [f64; MAX_JOINTS] =
                 std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
-            let b: [f64; JOINTS] =
+            let b: [f64; MAX_JOINTS] =
                 std::array::from_fn(|_| lpm_to_m3s(rng.random_range(0.0..200.0)));
             let qp = lpm_to_m3s(rng.random_range(0.0..300.0));
-            let flows = pump_flows(&boom.actuators, &q, &qd);
+            let flows = pump_flows(&boom.actuators, boom.joint_count, &q, &qd);
             let s = scale(&flows, &a, &b, qp);
             assert!((0.0..=1.0).contains(&s.s_dot), "case {case}");
             let mut tight = s.s_dot == 1.0;
             let mut total = 0.0;
-            for i in 0..JOINTS {
+            for i in 0..MAX_JOINTS {
                 let limit = if flows[i] > 0.0 { a[i] } else { b[i] };
                 let scaled = (flows[i] * s.s_dot).abs();
                 total += scaled;
@@ -437,7 +451,7 @@ mod tests {
             ..Default::default()
         };
         let mut demand = VelocityDemand {
-            qd_req: [0.0, 0.5, 0.0, 0.0],
+            qd_req: lift(0.5),
             s: 1.0,
             ..Default::default()
         };
@@ -449,14 +463,19 @@ mod tests {
         assert!((prog.s - (1.0 + cmd.s_dot * boom.dt_s)).abs() < 1e-15);
         assert_eq!(cmd.qd_cmd[1], 0.5 * cmd.s_dot);
         demand.s = boom.path.end_s();
-        demand.qd_req = [0.0; JOINTS];
+        demand.qd_req = [0.0; MAX_JOINTS];
         stage.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
         assert_eq!(prog.s, boom.path.end_s());
         assert_eq!(prog.complete, 1);
         let mut unscaled = FlowStage::new(&boom, Mode::Unscaled);
-        demand.qd_req = [0.0, 0.5, 0.0, 0.0];
+        demand.qd_req = lift(0.5);
         unscaled.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
         assert_eq!(cmd.s_dot, 1.0);
+    }
+
+    /// The lift joint alone at `qd`, rad/s.
+    fn lift(qd: f64) -> [f64; MAX_JOINTS] {
+        flowbound_model::per_joint(&[0.0, qd], 0.0)
     }
 
     fn policy_inputs() -> (FlowStage, VelocityDemand, JointState) {
@@ -465,6 +484,7 @@ mod tests {
         let header = flowbound_messages::Header {
             seq: 1,
             tick: 5,
+            machine_hash: boom.machine_hash,
             ..Default::default()
         };
         let state = JointState {
@@ -475,7 +495,7 @@ mod tests {
         };
         let demand = VelocityDemand {
             header,
-            qd_req: [0.0, 0.5, 0.0, 0.0],
+            qd_req: lift(0.5),
             s: 1.0,
             ..Default::default()
         };
@@ -503,10 +523,17 @@ mod tests {
             stage.step(&demand, &(state, supply), &mut out),
             Outcome::Fallback(demand.header, InputFault::Invalid)
         );
-        assert_eq!((out.0.qd_cmd, out.0.s_dot), ([0.0; JOINTS], 0.0));
+        assert_eq!((out.0.qd_cmd, out.0.s_dot), ([0.0; MAX_JOINTS], 0.0));
         assert_eq!((out.1.s, out.1.s_dot), (demand.s, 0.0));
         state.valid = 1;
         state.header.tick = 4;
+        assert_eq!(
+            stage.step(&demand, &(state, supply), &mut out),
+            Outcome::Drop(InputFault::Mismatched)
+        );
+        // Of another machine.
+        state.header.tick = 5;
+        demand.header.machine_hash ^= 1;
         assert_eq!(
             stage.step(&demand, &(state, supply), &mut out),
             Outcome::Drop(InputFault::Mismatched)
@@ -518,8 +545,10 @@ mod tests {
         let (mut stage, demand, state) = policy_inputs();
         let mut out: <FlowStage as Stage>::Outputs = Default::default();
         let configured = stage.pump_limit.at(0.0);
+        let machine = stage.machine_hash;
         let header = |seq| flowbound_messages::Header {
             seq,
+            machine_hash: machine,
             ..Default::default()
         };
         // Lower: enforced.
@@ -556,5 +585,18 @@ mod tests {
             stage.step(&demand, &(state, neg), &mut out),
             Outcome::PublishDespite(..)
         ));
+        // Another machine's: ignored, counted as mismatched.
+        let foreign = SupplyLimit {
+            header: flowbound_messages::Header {
+                machine_hash: machine ^ 1,
+                ..header(5)
+            },
+            limit_m3s: configured / 8.0,
+        };
+        assert_eq!(
+            stage.step(&demand, &(state, foreign), &mut out),
+            Outcome::PublishDespite(demand.header, InputFault::Mismatched)
+        );
+        assert_eq!(out.2.pump_limit_m3s, configured);
     }
 }

@@ -26,7 +26,7 @@
 //! rarely has to cut in.
 
 use flowbound_ik::IkStage;
-use flowbound_messages::{JOINTS, JointState, PathProgress, VelocityDemand};
+use flowbound_messages::{MAX_JOINTS, JointState, PathProgress, VelocityDemand};
 use flowbound_model::config::{Boom, IkConfig, ScalingConfig};
 use flowbound_model::hydraulics::pump_flows;
 
@@ -67,7 +67,7 @@ pub fn speed_bound(
 pub fn limit_curve(
     boom: &Boom,
     ik_params: &IkConfig,
-    q0: [f64; JOINTS],
+    q0: [f64; MAX_JOINTS],
     pump_limit_m3s: f64,
     ds: f64,
 ) -> Vec<f64> {
@@ -90,7 +90,7 @@ pub fn limit_curve(
             ..Default::default()
         };
         ik.compute(&state, &progress, &mut demand);
-        let flows = pump_flows(&boom.actuators, &q, &demand.qd_req);
+        let flows = pump_flows(&boom.actuators, boom.joint_count, &q, &demand.qd_req);
         let (bound, _) = speed_bound(
             &flows,
             &boom.valve_a_limit_m3s,
@@ -100,7 +100,7 @@ pub fn limit_curve(
         curve.push(bound);
         // Follow the reference at s_dot = 1 (path time): the pose the boom
         // has there when it tracks the path.
-        for i in 0..JOINTS {
+        for i in boom.joints() {
             q[i] += demand.qd_req[i] * ds;
         }
     }

@@ -24,7 +24,7 @@
 //! of the same cycle, so the stage stays a pure function of its inputs.
 #![deny(missing_docs)]
 
-use flowbound_messages::{JOINTS, JointState, PathProgress, Topic, VelocityDemand};
+use flowbound_messages::{MAX_JOINTS, JointState, PathProgress, Topic, VelocityDemand};
 use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::Jacobian;
@@ -56,8 +56,8 @@ pub fn limit_weight(q: f64, moving: f64, q_min: f64, q_max: f64, w: f64, lambda:
 ///
 /// When `J W⁻¹ Jᵀ` cannot be inverted (a singular pose) a tiny damping term
 /// is added, which gives the least-squares answer instead of a blow-up.
-pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; JOINTS], v: DVec3) -> [f64; JOINTS] {
-    let w_inv = SVector::<f64, JOINTS>::from_fn(|i, _| 1.0 / weights[i]);
+pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; MAX_JOINTS], v: DVec3) -> [f64; MAX_JOINTS] {
+    let w_inv = SVector::<f64, MAX_JOINTS>::from_fn(|i, _| 1.0 / weights[i]);
     let jw = Jacobian::from_fn(|r, c| jac[(r, c)] * w_inv[c]);
     let a: Matrix3<f64> = jw * jac.transpose();
     let rhs = Vector3::new(v.x, v.y, v.z);
@@ -78,9 +78,11 @@ pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; JOINTS], v: DVec3) ->
 #[derive(Debug, Clone)]
 pub struct IkStage {
     chain: Chain,
+    joints: usize,
+    machine_hash: u64,
     path: Path,
-    q_min: [f64; JOINTS],
-    q_max: [f64; JOINTS],
+    q_min: [f64; MAX_JOINTS],
+    q_max: [f64; MAX_JOINTS],
     params: IkConfig,
     /// The last good path progress, and the sequence number of the last
     /// progress message looked at.
@@ -93,6 +95,8 @@ impl IkStage {
     pub fn new(boom: &Boom, params: &IkConfig) -> Self {
         IkStage {
             chain: boom.chain,
+            joints: boom.joint_count,
+            machine_hash: boom.machine_hash,
             path: boom.path.clone(),
             q_min: boom.q_min,
             q_max: boom.q_max,
@@ -104,10 +108,13 @@ impl IkStage {
 
     /// The joint velocities that move the TCP at `v` from pose `q`, with the
     /// joint-limit weights.
-    pub fn joint_velocities(&self, q: &[f64; JOINTS], v: DVec3) -> [f64; JOINTS] {
+    pub fn joint_velocities(&self, q: &[f64; MAX_JOINTS], v: DVec3) -> [f64; MAX_JOINTS] {
         let jac = self.chain.jacobian(q);
-        let free = weighted_pinv_solve(&jac, &[1.0; JOINTS], v);
-        let weights: [f64; JOINTS] = std::array::from_fn(|i| {
+        let free = weighted_pinv_solve(&jac, &[1.0; MAX_JOINTS], v);
+        let weights: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
+            if i >= self.joints {
+                return 1.0;
+            }
             limit_weight(
                 q[i],
                 free[i],
@@ -127,7 +134,7 @@ impl IkStage {
         let s = self.progress.s;
         *demand = VelocityDemand {
             header: Default::default(),
-            qd_req: [0.0; JOINTS],
+            qd_req: [0.0; MAX_JOINTS],
             tcp_ref: self.path.sample(s).position.to_array(),
             tcp: if state.is_finite() {
                 state.tcp
@@ -154,9 +161,14 @@ impl IkStage {
             // the teacher's (no pseudo-inverse, no limit weights: the
             // poses and the motion between them are within the limits,
             // checked at load).
-            Some(target) => std::array::from_fn(|i| {
-                target.qd[i] + (target.q[i] - state.q[i]) * self.params.position_gain_per_s
-            }),
+            Some(target) => {
+                let mut qd = [0.0; MAX_JOINTS];
+                for i in 0..self.joints {
+                    qd[i] = target.qd[i]
+                        + (target.q[i] - state.q[i]) * self.params.position_gain_per_s;
+                }
+                qd
+            }
             None => {
                 let tcp = DVec3::from_array(state.tcp);
                 let v = sample.velocity + (sample.position - tcp) * self.params.position_gain_per_s;
@@ -176,7 +188,7 @@ impl IkStage {
 /// Solves the pose at which the TCP is at `target`, starting from `seed`, by
 /// iterating the same weighted pseudo-inverse (used to place the simulated
 /// boom at the start of the path). Returns the pose and the remaining error, m.
-pub fn solve_pose(stage: &IkStage, seed: [f64; JOINTS], target: DVec3) -> ([f64; JOINTS], f64) {
+pub fn solve_pose(stage: &IkStage, seed: [f64; MAX_JOINTS], target: DVec3) -> ([f64; MAX_JOINTS], f64) {
     let mut q = seed;
     for _ in 0..200 {
         let err = target - stage.chain.forward(&q);
@@ -184,7 +196,7 @@ pub fn solve_pose(stage: &IkStage, seed: [f64; JOINTS], target: DVec3) -> ([f64;
             break;
         }
         let dq = stage.joint_velocities(&q, err);
-        for i in 0..JOINTS {
+        for i in 0..stage.joints {
             q[i] = (q[i] + dq[i]).clamp(stage.q_min[i], stage.q_max[i]);
         }
     }
@@ -207,7 +219,7 @@ pub struct UnreachableStart {
 /// The pose at which the boom starts: a joint path's first pose, or the
 /// home pose moved onto the path start by the inverse kinematics' own
 /// pseudo-inverse.
-pub fn start_pose(boom: &Boom, params: &IkConfig) -> Result<[f64; JOINTS], UnreachableStart> {
+pub fn start_pose(boom: &Boom, params: &IkConfig) -> Result<[f64; MAX_JOINTS], UnreachableStart> {
     if let Some(q) = boom.path.start_pose() {
         return Ok(q);
     }
@@ -288,11 +300,17 @@ impl Stage for IkStage {
         let mut fault = None;
         if latest.header.seq != 0 && latest.header.seq != self.progress_seen {
             self.progress_seen = latest.header.seq;
-            if latest.is_finite() {
+            if !latest.header.is_for(self.machine_hash) {
+                fault = Some(InputFault::Mismatched);
+            } else if latest.is_finite() {
                 self.progress = latest;
             } else {
                 fault = Some(InputFault::NonFinite);
             }
+        }
+        if !state.header.is_for(self.machine_hash) {
+            // Another machine's joints: nothing of it goes on.
+            return Outcome::Drop(InputFault::Mismatched);
         }
         if !state.is_finite() {
             return Outcome::Drop(InputFault::NonFinite);
@@ -362,25 +380,34 @@ mod tests {
         let (ik, boom) = stage();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..2000 {
-            let q: [f64; JOINTS] = std::array::from_fn(|i| {
-                rng.random_range(boom.q_min[i] + 0.05..boom.q_max[i] - 0.05)
+            let n = boom.joint_count;
+            let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
+                if i < n {
+                    rng.random_range(boom.q_min[i] + 0.05..boom.q_max[i] - 0.05)
+                } else {
+                    0.0
+                }
             });
             let v = DVec3::new(
                 rng.random_range(-1.0..1.0),
                 rng.random_range(-1.0..1.0),
                 rng.random_range(-1.0..1.0),
             );
-            let weights: [f64; JOINTS] = std::array::from_fn(|_| rng.random_range(1.0..50.0));
+            let weights: [f64; MAX_JOINTS] = std::array::from_fn(|_| rng.random_range(1.0..50.0));
             let jac = boom.chain.jacobian(&q);
             let qd = weighted_pinv_solve(&jac, &weights, v);
-            let achieved = jac * SVector::<f64, JOINTS>::from_column_slice(&qd);
+            let achieved = jac * SVector::<f64, MAX_JOINTS>::from_column_slice(&qd);
             for r in 0..3 {
                 assert!((achieved[r] - v[r]).abs() < 1e-8, "q={q:?}");
             }
             // It is the weighted minimum-norm solution: W-orthogonal to the
             // null space of J (n_j = (−1)^j det of J without column j).
-            let null: [f64; JOINTS] = std::array::from_fn(|j| {
-                let cols: Vec<usize> = (0..JOINTS).filter(|&c| c != j).collect();
+            // (The X88 has four joints: a one-dimensional null space.)
+            let null: [f64; MAX_JOINTS] = std::array::from_fn(|j| {
+                if j >= n {
+                    return 0.0;
+                }
+                let cols: Vec<usize> = (0..n).filter(|&c| c != j).collect();
                 let m = Matrix3::from_fn(|r, c| jac[(r, cols[c])]);
                 if j % 2 == 0 {
                     m.determinant()
@@ -388,10 +415,10 @@ mod tests {
                     -m.determinant()
                 }
             });
-            let jn = jac * SVector::<f64, JOINTS>::from_column_slice(&null);
+            let jn = jac * SVector::<f64, MAX_JOINTS>::from_column_slice(&null);
             assert!(jn.norm() < 1e-9);
-            let inner: f64 = (0..JOINTS).map(|i| weights[i] * qd[i] * null[i]).sum();
-            let scale: f64 = (0..JOINTS)
+            let inner: f64 = (0..MAX_JOINTS).map(|i| weights[i] * qd[i] * null[i]).sum();
+            let scale: f64 = (0..MAX_JOINTS)
                 .map(|i| (weights[i] * qd[i] * null[i]).abs())
                 .sum::<f64>()
                 + 1e-12;
@@ -409,8 +436,8 @@ mod tests {
         let q = boom.q_home;
         let jac = boom.chain.jacobian(&q);
         let v = DVec3::new(0.0, 0.0, 0.5);
-        let light = weighted_pinv_solve(&jac, &[1.0; JOINTS], v);
-        let heavy = weighted_pinv_solve(&jac, &[1.0, 1.0, 1.0, 30.0], v);
+        let light = weighted_pinv_solve(&jac, &[1.0; MAX_JOINTS], v);
+        let heavy = weighted_pinv_solve(&jac, &[1.0, 1.0, 1.0, 30.0, 1.0, 1.0, 1.0, 1.0], v);
         assert!(heavy[3].abs() < light[3].abs());
         let _ = ik;
     }
@@ -436,7 +463,7 @@ mod tests {
         let sample = boom.path.sample(2.0);
         assert_eq!(demand.tcp_ref, sample.position.to_array());
         let jac = boom.chain.jacobian(&q);
-        let v = jac * SVector::<f64, JOINTS>::from_column_slice(&demand.qd_req);
+        let v = jac * SVector::<f64, MAX_JOINTS>::from_column_slice(&demand.qd_req);
         let expected = sample.velocity + (sample.position - tcp) * 2.0;
         assert!((DVec3::new(v[0], v[1], v[2]) - expected).length() < 1e-9);
     }
@@ -448,6 +475,10 @@ mod policy_tests {
     use flowbound_messages::Header;
     use flowbound_model::Config;
 
+    fn machine() -> u64 {
+        Config::embedded_default().boom().machine_hash
+    }
+
     fn setup() -> (IkStage, JointState) {
         let c = Config::embedded_default();
         let boom = c.boom();
@@ -457,6 +488,7 @@ mod policy_tests {
             header: Header {
                 seq: 1,
                 tick: 1,
+                machine_hash: machine(),
                 ..Default::default()
             },
             q,
@@ -478,12 +510,12 @@ mod policy_tests {
         );
         state.q[2] = 0.0;
         state.valid = 0;
-        out.0.qd_req = [1.0; JOINTS];
+        out.0.qd_req = [1.0; MAX_JOINTS];
         assert_eq!(
             ik.step(&state, &Default::default(), &mut out),
             Outcome::Fallback(state.header, InputFault::Invalid)
         );
-        assert_eq!(out.0.qd_req, [0.0; JOINTS]);
+        assert_eq!(out.0.qd_req, [0.0; MAX_JOINTS]);
         assert!(out.0.is_finite());
     }
 
@@ -495,6 +527,7 @@ mod policy_tests {
             header: Header {
                 seq: 1,
                 tick: 0,
+                machine_hash: machine(),
                 ..Default::default()
             },
             s: 1.5,
@@ -509,6 +542,7 @@ mod policy_tests {
             header: Header {
                 seq: 2,
                 tick: 1,
+                machine_hash: machine(),
                 ..Default::default()
             },
             s: f64::NAN,
@@ -532,6 +566,7 @@ mod policy_tests {
             header: Header {
                 seq: 1,
                 tick: 3,
+                machine_hash: machine(),
                 ..Default::default()
             },
             s: 2.0,
@@ -543,5 +578,32 @@ mod policy_tests {
             Outcome::PublishDespite(state.header, InputFault::Mismatched)
         );
         assert_eq!(out.0.s, 2.0);
+    }
+
+    #[test]
+    fn another_machines_state_or_progress_is_mismatched() {
+        let (mut ik, state) = setup();
+        let mut out = Default::default();
+        let mut foreign = state;
+        foreign.header.machine_hash ^= 1;
+        assert_eq!(
+            ik.step(&foreign, &Default::default(), &mut out),
+            Outcome::Drop(InputFault::Mismatched)
+        );
+        let progress = PathProgress {
+            header: Header {
+                seq: 1,
+                tick: 0,
+                machine_hash: machine() ^ 1,
+                ..Default::default()
+            },
+            s: 1.5,
+            ..Default::default()
+        };
+        assert_eq!(
+            ik.step(&state, &(progress,), &mut out),
+            Outcome::PublishDespite(state.header, InputFault::Mismatched)
+        );
+        assert_eq!(out.0.s, 0.0, "another machine's progress is not taken");
     }
 }

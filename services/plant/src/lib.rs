@@ -16,7 +16,7 @@
 //! ones (14-bit encoders, 12-bit pressures). Everything is deterministic.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JOINTS, SensorFrame, ValveCommand};
+use flowbound_messages::{Header, MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::chain::{Chain, JointKind};
 use flowbound_model::config::{Boom, Config};
 use flowbound_model::hydraulics::Actuator;
@@ -36,24 +36,24 @@ const PRESSURE_ITERATIONS: usize = 60;
 /// `compensator` the compensator Δp, `max_pressure` the relief. Returns the
 /// pump pressure and writes the delivered flows. Allocation-free.
 pub fn divide_flow(
-    demand: &[f64; JOINTS],
-    load: &[f64; JOINTS],
+    demand: &[f64; MAX_JOINTS],
+    load: &[f64; MAX_JOINTS],
     supply: f64,
     margin: f64,
     compensator: f64,
     max_pressure: f64,
-    delivered: &mut [f64; JOINTS],
+    delivered: &mut [f64; MAX_JOINTS],
 ) -> f64 {
-    let flows_at = |p_s: f64, out: &mut [f64; JOINTS]| -> f64 {
+    let flows_at = |p_s: f64, out: &mut [f64; MAX_JOINTS]| -> f64 {
         let mut total = 0.0;
-        for i in 0..JOINTS {
+        for i in 0..MAX_JOINTS {
             let ratio = ((p_s - load[i]).max(0.0) / compensator).sqrt().min(1.0);
             out[i] = demand[i] * ratio;
             total += out[i];
         }
         total
     };
-    let max_load = (0..JOINTS)
+    let max_load = (0..MAX_JOINTS)
         .filter(|&i| demand[i] > 0.0)
         .map(|i| load[i])
         .fold(0.0, f64::max);
@@ -79,13 +79,15 @@ pub fn divide_flow(
 #[derive(Debug, Clone)]
 pub struct PlantSim {
     chain: Chain,
-    link_mass_kg: [f64; JOINTS],
-    link_com_m: [DVec3; JOINTS],
-    actuators: [Actuator; JOINTS],
-    q_min: [f64; JOINTS],
-    q_max: [f64; JOINTS],
-    a_limits: [f64; JOINTS],
-    b_limits: [f64; JOINTS],
+    joints: usize,
+    machine_hash: u64,
+    link_mass_kg: [f64; MAX_JOINTS],
+    link_com_m: [DVec3; MAX_JOINTS],
+    actuators: [Actuator; MAX_JOINTS],
+    q_min: [f64; MAX_JOINTS],
+    q_max: [f64; MAX_JOINTS],
+    a_limits: [f64; MAX_JOINTS],
+    b_limits: [f64; MAX_JOINTS],
     dead_zone: f64,
     spool_alpha: f64,
     supply: f64,
@@ -94,11 +96,11 @@ pub struct PlantSim {
     friction: f64,
     max_pressure: f64,
     dt_s: f64,
-    encoders: [Encoder; JOINTS],
+    encoders: [Encoder; MAX_JOINTS],
     pressure_sensor: PressureSensor,
-    q: [f64; JOINTS],
-    spool: [f64; JOINTS],
-    delivered: [f64; JOINTS],
+    q: [f64; MAX_JOINTS],
+    spool: [f64; MAX_JOINTS],
+    delivered: [f64; MAX_JOINTS],
     pump_pressure_pa: f64,
     tick: u64,
     seq: u64,
@@ -106,10 +108,12 @@ pub struct PlantSim {
 
 impl PlantSim {
     /// A boom at rest at pose `q0`.
-    pub fn new(config: &Config, boom: &Boom, q0: [f64; JOINTS]) -> Self {
+    pub fn new(config: &Config, boom: &Boom, q0: [f64; MAX_JOINTS]) -> Self {
         let pressure_sensor = PressureSensor::from_config(&config.sensors);
         PlantSim {
             chain: boom.chain,
+            joints: boom.joint_count,
+            machine_hash: boom.machine_hash,
             link_mass_kg: boom.link_mass_kg,
             link_com_m: boom.link_com_m,
             actuators: boom.actuators,
@@ -128,8 +132,8 @@ impl PlantSim {
             encoders: Encoder::for_joints(config.sensors.encoder_bits, boom),
             pressure_sensor,
             q: q0,
-            spool: [0.0; JOINTS],
-            delivered: [0.0; JOINTS],
+            spool: [0.0; MAX_JOINTS],
+            delivered: [0.0; MAX_JOINTS],
             pump_pressure_pa: 0.0,
             tick: 0,
             seq: 0,
@@ -137,17 +141,17 @@ impl PlantSim {
     }
 
     /// The true joint angles (not quantized).
-    pub fn q(&self) -> [f64; JOINTS] {
+    pub fn q(&self) -> [f64; MAX_JOINTS] {
         self.q
     }
 
     /// The spool openings after dead-zone and lag, in [−1, 1].
-    pub fn spool_openings(&self) -> [f64; JOINTS] {
+    pub fn spool_openings(&self) -> [f64; MAX_JOINTS] {
         self.spool
     }
 
     /// Signed flows delivered in the last step, m³/s.
-    pub fn delivered_flows(&self) -> [f64; JOINTS] {
+    pub fn delivered_flows(&self) -> [f64; MAX_JOINTS] {
         self.delivered
     }
 
@@ -161,10 +165,10 @@ impl PlantSim {
     /// not modelled). The holding torque (or force) of joint `i` is
     /// `Σ_k m_k g ∂z_k/∂q_i` over the links' centres of mass `z_k`; the
     /// cylinder pushes it through its ratio `dx/dq`.
-    pub fn holding_forces(&self) -> [f64; JOINTS] {
+    pub fn holding_forces(&self) -> [f64; MAX_JOINTS] {
         let (frames, _) = self.chain.frames(&self.q);
-        let mut torque = [0.0; JOINTS];
-        for k in 0..JOINTS {
+        let mut torque = [0.0; MAX_JOINTS];
+        for k in 0..self.joints {
             if self.link_mass_kg[k] == 0.0 {
                 continue;
             }
@@ -181,8 +185,8 @@ impl PlantSim {
                 torque[i] += weight * dz_dq;
             }
         }
-        let mut forces = [0.0; JOINTS];
-        for j in 0..JOINTS {
+        let mut forces = [0.0; MAX_JOINTS];
+        for j in 0..self.joints {
             if let Actuator::Cylinder(c) = &self.actuators[j] {
                 let ratio = c.velocity_ratio(self.q[j]);
                 forces[j] = if ratio.abs() > 1e-9 {
@@ -196,10 +200,12 @@ impl PlantSim {
     }
 
     /// Chamber pressures from the holding forces (A, B), Pa.
-    fn chamber_pressures(&self, forces: &[f64; JOINTS]) -> ([f64; JOINTS], [f64; JOINTS]) {
-        let mut pa = [self.friction; JOINTS];
-        let mut pb = [self.friction; JOINTS];
-        for i in 0..JOINTS {
+    fn chamber_pressures(&self, forces: &[f64; MAX_JOINTS]) -> ([f64; MAX_JOINTS], [f64; MAX_JOINTS]) {
+        let mut pa = [0.0; MAX_JOINTS];
+        let mut pb = [0.0; MAX_JOINTS];
+        pa[..self.joints].fill(self.friction);
+        pb[..self.joints].fill(self.friction);
+        for i in 0..self.joints {
             if let Actuator::Cylinder(c) = &self.actuators[i] {
                 let f = forces[i];
                 // The holding chamber carries the load; the other sees back-pressure.
@@ -210,20 +216,36 @@ impl PlantSim {
         (pa, pb)
     }
 
-    /// The sensor frame for the current state.
+    /// The sensor frame for the current state (the unused joint slots
+    /// zero), for this machine.
     pub fn frame(&self) -> SensorFrame {
         let forces = self.holding_forces();
         let (pa, pb) = self.chamber_pressures(&forces);
+        let n = self.joints;
+        let raw = |p: &[f64; MAX_JOINTS], j: usize| {
+            if j < n {
+                self.pressure_sensor.raw(p[j])
+            } else {
+                0
+            }
+        };
         SensorFrame {
             header: Header {
                 seq: self.seq,
                 tick: self.tick,
-                published_ns: 0,
-                source_frame_ns: 0,
+                machine_hash: self.machine_hash,
+                joint_count: n as u32,
+                ..Header::default()
             },
-            encoder_counts: std::array::from_fn(|j| self.encoders[j].counts(self.q[j])),
-            pressure_a_raw: pa.map(|p| self.pressure_sensor.raw(p)),
-            pressure_b_raw: pb.map(|p| self.pressure_sensor.raw(p)),
+            encoder_counts: std::array::from_fn(|j| {
+                if j < n {
+                    self.encoders[j].counts(self.q[j])
+                } else {
+                    0
+                }
+            }),
+            pressure_a_raw: std::array::from_fn(|j| raw(&pa, j)),
+            pressure_b_raw: std::array::from_fn(|j| raw(&pb, j)),
             valid: 1,
             pump_flow_valid: 1,
             pump_flow_m3s: self.delivered.iter().map(|f| f.abs()).sum(),
@@ -236,9 +258,10 @@ impl PlantSim {
         let usable = command.valid != 0 && command.spool.iter().all(|s| s.is_finite());
         let forces = self.holding_forces();
         let (pa, pb) = self.chamber_pressures(&forces);
-        let mut demand = [0.0; JOINTS];
-        let mut load = [0.0; JOINTS];
-        for i in 0..JOINTS {
+        let mut demand = [0.0; MAX_JOINTS];
+        let mut load = [0.0; MAX_JOINTS];
+        // Only the machine's sections: a value in an unused slot opens nothing.
+        for i in 0..self.joints {
             let u = if usable {
                 command.spool[i].clamp(-1.0, 1.0)
             } else {
@@ -255,7 +278,7 @@ impl PlantSim {
                 };
             load[i] = if s >= 0.0 { pa[i] } else { pb[i] };
         }
-        let mut magnitude = [0.0; JOINTS];
+        let mut magnitude = [0.0; MAX_JOINTS];
         self.pump_pressure_pa = divide_flow(
             &demand,
             &load,
@@ -265,7 +288,7 @@ impl PlantSim {
             self.max_pressure,
             &mut magnitude,
         );
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             let flow = magnitude[i] * self.spool[i].signum();
             self.delivered[i] = flow;
             let qd = self.actuators[i].joint_velocity(self.q[i], flow);
@@ -280,6 +303,7 @@ impl PlantSim {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use flowbound_model::per_joint as slots;
     use flowbound_model::units::lpm_to_m3s;
 
     #[test]
@@ -289,21 +313,22 @@ mod tests {
             let config = Config::from_file(std::path::Path::new(&path)).unwrap();
             let boom = config.boom();
             // Gravity's potential energy of the links at q, J.
-            let energy = |q: &[f64; JOINTS]| -> f64 {
+            let energy = |q: &[f64; MAX_JOINTS]| -> f64 {
                 let (frames, _) = boom.chain.frames(q);
-                (0..JOINTS)
+                boom.joints()
                     .map(|k| {
                         let com = frames[k].origin + frames[k].rotation * boom.link_com_m[k];
                         boom.link_mass_kg[k] * GRAVITY * com.z
                     })
                     .sum()
             };
-            let q: [f64; JOINTS] =
+            let q: [f64; MAX_JOINTS] =
                 std::array::from_fn(|j| 0.3 * boom.q_min[j] + 0.7 * boom.q_max[j]);
+            assert_eq!(boom.q_min[boom.joint_count..], boom.q_max[boom.joint_count..]);
             let plant = PlantSim::new(&config, &boom, q);
             let forces = plant.holding_forces();
             let h = 1e-6;
-            for j in 0..JOINTS {
+            for j in boom.joints() {
                 let (mut up, mut down) = (q, q);
                 up[j] += h;
                 down[j] -= h;
@@ -323,20 +348,10 @@ mod tests {
 
     #[test]
     fn flow_division_starves_the_most_loaded() {
-        let demand = [
-            lpm_to_m3s(60.0),
-            lpm_to_m3s(130.0),
-            lpm_to_m3s(100.0),
-            lpm_to_m3s(40.0),
-        ];
-        let load = [
-            bar_to_pa(30.0),
-            bar_to_pa(150.0),
-            bar_to_pa(90.0),
-            bar_to_pa(50.0),
-        ];
+        let demand = slots(&[60.0, 130.0, 100.0, 40.0].map(lpm_to_m3s), 0.0);
+        let load = slots(&[30.0, 150.0, 90.0, 50.0].map(bar_to_pa), 0.0);
         let supply = lpm_to_m3s(180.0);
-        let mut q = [0.0; JOINTS];
+        let mut q = [0.0; MAX_JOINTS];
         let p_s = divide_flow(
             &demand,
             &load,
@@ -352,7 +367,7 @@ mod tests {
             total >= supply * (1.0 - 1e-9),
             "a saturated pump delivers all it has"
         );
-        let fraction: [f64; JOINTS] = std::array::from_fn(|i| q[i] / demand[i]);
+        let fraction: [f64; 4] = std::array::from_fn(|i| q[i] / demand[i]);
         // The most loaded section (1) gets the smallest fraction of its demand;
         // fractions fall with load.
         assert!(
@@ -363,14 +378,9 @@ mod tests {
 
     #[test]
     fn demand_within_supply_is_met() {
-        let demand = [lpm_to_m3s(20.0), lpm_to_m3s(50.0), 0.0, lpm_to_m3s(10.0)];
-        let load = [
-            bar_to_pa(30.0),
-            bar_to_pa(150.0),
-            bar_to_pa(300.0),
-            bar_to_pa(50.0),
-        ];
-        let mut q = [0.0; JOINTS];
+        let demand = slots(&[20.0, 50.0, 0.0, 10.0].map(lpm_to_m3s), 0.0);
+        let load = slots(&[30.0, 150.0, 300.0, 50.0].map(bar_to_pa), 0.0);
+        let mut q = [0.0; MAX_JOINTS];
         let p_s = divide_flow(
             &demand,
             &load,
@@ -394,7 +404,7 @@ mod tests {
         }
         assert_eq!(plant.q(), boom.q_home);
         let open = ValveCommand {
-            spool: [0.0, 1.0, 0.0, 0.0],
+            spool: slots(&[0.0, 1.0], 0.0),
             valid: 1,
             ..Default::default()
         };
@@ -410,7 +420,7 @@ mod tests {
         assert!(plant.q()[1] > boom.q_home[1]);
         // A NaN command is neutral.
         let nan = ValveCommand {
-            spool: [f64::NAN; JOINTS],
+            spool: [f64::NAN; MAX_JOINTS],
             valid: 1,
             ..Default::default()
         };

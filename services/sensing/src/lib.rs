@@ -13,7 +13,7 @@
 
 pub mod plausibility;
 
-use flowbound_messages::{JOINTS, JointState, SensorFrame, ValveCommand};
+use flowbound_messages::{MAX_JOINTS, JointState, SensorFrame, ValveCommand};
 use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::sensors::{Encoder, PressureSensor};
@@ -25,15 +25,17 @@ use plausibility::{Implausible, Plausibility};
 #[derive(Debug, Clone)]
 pub struct SensingStage {
     chain: Chain,
-    encoders: [Encoder; JOINTS],
+    joints: usize,
+    machine_hash: u64,
+    encoders: [Encoder; MAX_JOINTS],
     pressure: PressureSensor,
     dt_s: f64,
     alpha: f64,
-    previous: Option<[f64; JOINTS]>,
-    qd: [f64; JOINTS],
+    previous: Option<[f64; MAX_JOINTS]>,
+    qd: [f64; MAX_JOINTS],
     plausibility: Plausibility,
     /// For the counters' names.
-    joint_names: [String; JOINTS],
+    joint_names: Vec<String>,
 }
 
 impl SensingStage {
@@ -48,13 +50,15 @@ impl SensingStage {
         let pressure = PressureSensor::from_config(sensors);
         SensingStage {
             chain: boom.chain,
+            joints: boom.joint_count,
+            machine_hash: boom.machine_hash,
             encoders: Encoder::for_joints(sensors.encoder_bits, boom),
             pressure,
             dt_s: boom.dt_s,
             alpha: 1.0
                 - (-2.0 * std::f64::consts::PI * sensors.velocity_filter_hz * boom.dt_s).exp(),
             previous: None,
-            qd: [0.0; JOINTS],
+            qd: [0.0; MAX_JOINTS],
             plausibility: Plausibility::new(boom, sensors, dead_zone, measures_pressure),
             joint_names: boom.joint_names.clone(),
         }
@@ -63,7 +67,7 @@ impl SensingStage {
     /// Forgets the velocity history (after a gap in the frames).
     pub fn reset(&mut self) {
         self.previous = None;
-        self.qd = [0.0; JOINTS];
+        self.qd = [0.0; MAX_JOINTS];
     }
 
     /// One cycle on `frame`, with `spool` the latest valve command (for
@@ -74,7 +78,7 @@ impl SensingStage {
     pub fn compute(
         &mut self,
         frame: &SensorFrame,
-        spool: &[f64; JOINTS],
+        spool: &[f64; MAX_JOINTS],
         out: &mut JointState,
     ) -> Option<(usize, Implausible)> {
         let invalid = JointState {
@@ -86,8 +90,24 @@ impl SensingStage {
             *out = invalid;
             return None;
         }
-        let q: [f64; JOINTS] =
-            std::array::from_fn(|i| self.encoders[i].angle(frame.encoder_counts[i]));
+        let n = self.joints;
+        // The unused slots stay zero whatever the frame holds there.
+        let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
+            if i < n {
+                self.encoders[i].angle(frame.encoder_counts[i])
+            } else {
+                0.0
+            }
+        });
+        let pressure = |raw: &[u16; MAX_JOINTS]| -> [f64; MAX_JOINTS] {
+            std::array::from_fn(|i| {
+                if i < n {
+                    self.pressure.pressure(raw[i])
+                } else {
+                    0.0
+                }
+            })
+        };
         let pressures = (&frame.pressure_a_raw, &frame.pressure_b_raw);
         let implausible = self.plausibility.check(
             frame.header.tick,
@@ -102,7 +122,7 @@ impl SensingStage {
             return implausible;
         }
         if let Some(prev) = self.previous {
-            for i in 0..JOINTS {
+            for i in 0..n {
                 let raw = (q[i] - prev[i]) / self.dt_s;
                 self.qd[i] += self.alpha * (raw - self.qd[i]);
             }
@@ -112,8 +132,8 @@ impl SensingStage {
             header: Default::default(),
             q,
             qd: self.qd,
-            pressure_a_pa: frame.pressure_a_raw.map(|r| self.pressure.pressure(r)),
-            pressure_b_pa: frame.pressure_b_raw.map(|r| self.pressure.pressure(r)),
+            pressure_a_pa: pressure(&frame.pressure_a_raw),
+            pressure_b_pa: pressure(&frame.pressure_b_raw),
             tcp: self.chain.forward(&q).to_array(),
             pump_flow_m3s: if frame.pump_flow_valid != 0 {
                 frame.pump_flow_m3s
@@ -127,7 +147,7 @@ impl SensingStage {
     }
 
     /// Implausible frames so far, by joint and reason.
-    pub fn implausible(&self) -> &[[u64; 3]; JOINTS] {
+    pub fn implausible(&self) -> &[[u64; 3]; MAX_JOINTS] {
         self.plausibility.found()
     }
 }
@@ -162,11 +182,17 @@ impl Stage for SensingStage {
         out: &mut (JointState,),
     ) -> Outcome {
         let command = &aux.0;
-        let spool = if command.valid != 0 {
+        let spool = if command.valid != 0 && command.header.is_for(self.machine_hash) {
             command.spool
         } else {
-            [0.0; JOINTS]
+            [0.0; MAX_JOINTS]
         };
+        if !frame.header.is_for(self.machine_hash) {
+            // Another machine's frame: its slots mean other joints.
+            self.reset();
+            out.0 = JointState::default();
+            return Outcome::Fallback(frame.header, InputFault::Mismatched);
+        }
         let implausible = self.compute(frame, &spool, &mut out.0);
         if !frame.pump_flow_m3s.is_finite() {
             Outcome::Fallback(frame.header, InputFault::NonFinite)
@@ -235,7 +261,7 @@ mod tests {
         let mut out = JointState::default();
         let qd = 0.1;
         for k in 0..2000u64 {
-            let q: [f64; JOINTS] = std::array::from_fn(|i| {
+            let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
                 boom.q_home[i]
                     + if i == 1 {
                         qd * k as f64 * boom.dt_s
@@ -246,11 +272,12 @@ mod tests {
             let frame = SensorFrame {
                 header: Header {
                     tick: k,
+                    machine_hash: boom.machine_hash,
                     ..Default::default()
                 },
                 encoder_counts: q.map(|a| enc.counts(a)),
-                pressure_a_raw: [400; JOINTS],
-                pressure_b_raw: [400; JOINTS],
+                pressure_a_raw: [400; MAX_JOINTS],
+                pressure_b_raw: [400; MAX_JOINTS],
                 valid: 1,
                 ..Default::default()
             };
@@ -260,9 +287,10 @@ mod tests {
                 Outcome::Publish(frame.header)
             );
             out = outs.0;
-            for i in 0..JOINTS {
+            for i in boom.joints() {
                 assert!((out.q[i] - q[i]).abs() <= enc.resolution_rad() / 2.0 + 1e-12);
             }
+            assert_eq!(out.q[boom.joint_count..], [0.0; MAX_JOINTS - 4]);
         }
         assert!((out.qd[1] - qd).abs() < 0.02, "{}", out.qd[1]);
         assert!(out.qd[0].abs() < 1e-12);
@@ -283,14 +311,15 @@ mod tests {
         let boom = c.boom();
         let mut stage = SensingStage::build(&StageContext::new(c.clone())).unwrap();
         let enc = Encoder::new(c.sensors.encoder_bits);
-        let frame = |tick: u64, q: [f64; JOINTS], p: u16| SensorFrame {
+        let frame = |tick: u64, q: [f64; MAX_JOINTS], p: u16| SensorFrame {
             header: Header {
                 tick,
+                machine_hash: boom.machine_hash,
                 ..Default::default()
             },
             encoder_counts: q.map(|a| enc.counts(a)),
-            pressure_a_raw: [p; JOINTS],
-            pressure_b_raw: [400; JOINTS],
+            pressure_a_raw: [p; MAX_JOINTS],
+            pressure_b_raw: [400; MAX_JOINTS],
             valid: 1,
             ..Default::default()
         };
@@ -332,6 +361,6 @@ mod tests {
         assert_eq!(get("implausible.slew.pressure"), 1);
         assert_eq!(get("implausible.tilt.pressure"), 1);
         assert_eq!(get("implausible.dipper.stuck"), 0);
-        assert_eq!(counters.len(), JOINTS * 3);
+        assert_eq!(counters.len(), boom.joint_count * 3);
     }
 }

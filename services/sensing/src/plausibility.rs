@@ -22,7 +22,7 @@
 //!
 //! Allocation-free; the state is fixed-size.
 
-use flowbound_messages::JOINTS;
+use flowbound_messages::MAX_JOINTS;
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::sensors::{Encoder, PressureSensor};
 use flowbound_model::units::bar_to_pa;
@@ -56,8 +56,11 @@ impl Implausible {
 /// The fastest each joint can move, rad/s: its valve's larger side limit
 /// through its actuator, at the pose (of 256 across its range) where that
 /// flow moves it fastest.
-pub fn max_joint_rates(boom: &Boom) -> [f64; JOINTS] {
+pub fn max_joint_rates(boom: &Boom) -> [f64; MAX_JOINTS] {
     std::array::from_fn(|i| {
+        if i >= boom.joint_count {
+            return 0.0;
+        }
         let flow = boom.valve_a_limit_m3s[i].max(boom.valve_b_limit_m3s[i]);
         (0..=255)
             .map(|k| {
@@ -71,10 +74,12 @@ pub fn max_joint_rates(boom: &Boom) -> [f64; JOINTS] {
 /// The plausibility checks of one sensing stage, with their state.
 #[derive(Debug, Clone)]
 pub struct Plausibility {
+    /// The machine's joints: the slots checked.
+    joints: usize,
     /// Largest plausible angle change per period, rad.
-    max_step_rad: [f64; JOINTS],
+    max_step_rad: [f64; MAX_JOINTS],
     /// Quantization slack, rad (two counts).
-    slack_rad: [f64; JOINTS],
+    slack_rad: [f64; MAX_JOINTS],
     stuck_periods: u32,
     /// The spool command from which a joint counts as commanded to move.
     stuck_min_spool: f64,
@@ -84,11 +89,11 @@ pub struct Plausibility {
     pressure_max_raw: u16,
     check_pressure: bool,
     /// The last plausible frame's tick and angles.
-    last_good: Option<(u64, [f64; JOINTS])>,
-    last_counts: Option<[u32; JOINTS]>,
-    unchanged: [u32; JOINTS],
-    stuck: [bool; JOINTS],
-    found: [[u64; 3]; JOINTS],
+    last_good: Option<(u64, [f64; MAX_JOINTS])>,
+    last_counts: Option<[u32; MAX_JOINTS]>,
+    unchanged: [u32; MAX_JOINTS],
+    stuck: [bool; MAX_JOINTS],
+    found: [[u64; 3]; MAX_JOINTS],
 }
 
 impl Plausibility {
@@ -105,6 +110,7 @@ impl Plausibility {
         let pressure = PressureSensor::from_config(sensors);
         let rates = max_joint_rates(boom);
         Plausibility {
+            joints: boom.joint_count,
             max_step_rad: rates.map(|r| r * boom.dt_s * sensors.rate_margin),
             slack_rad: encoders.map(|e| 2.0 * e.resolution_rad()),
             stuck_periods: sensors.stuck_periods,
@@ -114,9 +120,9 @@ impl Plausibility {
             check_pressure: measures_pressure,
             last_good: None,
             last_counts: None,
-            unchanged: [0; JOINTS],
-            stuck: [false; JOINTS],
-            found: [[0; 3]; JOINTS],
+            unchanged: [0; MAX_JOINTS],
+            stuck: [false; MAX_JOINTS],
+            found: [[0; 3]; MAX_JOINTS],
         }
     }
 
@@ -127,17 +133,17 @@ impl Plausibility {
     pub fn check(
         &mut self,
         tick: u64,
-        counts: &[u32; JOINTS],
-        q: &[f64; JOINTS],
-        pressures: (&[u16; JOINTS], &[u16; JOINTS]),
-        spool: &[f64; JOINTS],
+        counts: &[u32; MAX_JOINTS],
+        q: &[f64; MAX_JOINTS],
+        pressures: (&[u16; MAX_JOINTS], &[u16; MAX_JOINTS]),
+        spool: &[f64; MAX_JOINTS],
     ) -> Option<(usize, Implausible)> {
         let mut first = None;
-        let mut note = |found: &mut [[u64; 3]; JOINTS], i: usize, why: Implausible| {
+        let mut note = |found: &mut [[u64; 3]; MAX_JOINTS], i: usize, why: Implausible| {
             found[i][why as usize] += 1;
             first.get_or_insert((i, why));
         };
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             let same = self.last_counts.is_some_and(|c| c[i] == counts[i]);
             if !same {
                 self.unchanged[i] = 0;
@@ -152,7 +158,7 @@ impl Plausibility {
             }
         }
         self.last_counts = Some(*counts);
-        for i in 0..JOINTS {
+        for i in 0..self.joints {
             if let Some((good_tick, good_q)) = self.last_good {
                 let periods = tick.saturating_sub(good_tick).max(1) as f64;
                 if (q[i] - good_q[i]).abs() > self.max_step_rad[i] * periods + self.slack_rad[i] {
@@ -175,7 +181,7 @@ impl Plausibility {
 
     /// Implausible frames found so far, by joint and reason
     /// ([`Implausible`] as the index).
-    pub fn found(&self) -> &[[u64; 3]; JOINTS] {
+    pub fn found(&self) -> &[[u64; 3]; MAX_JOINTS] {
         &self.found
     }
 }
@@ -197,13 +203,13 @@ mod tests {
         )
     }
 
-    const OK_P: [u16; JOINTS] = [400; JOINTS];
+    const OK_P: [u16; MAX_JOINTS] = [400; MAX_JOINTS];
 
     #[test]
     fn the_fastest_joint_rates_follow_the_valves() {
         let (boom, ..) = setup();
         let rates = max_joint_rates(&boom);
-        for (i, r) in rates.iter().enumerate() {
+        for (i, r) in rates.iter().enumerate().take(boom.joint_count) {
             assert!(
                 r.is_finite() && *r > 0.05 && *r < 5.0,
                 "joint {i}: {r} rad/s"
@@ -219,7 +225,7 @@ mod tests {
     fn a_jump_is_implausible_until_the_joint_could_have_got_there() {
         let (boom, sensors, mut p, enc) = setup();
         let mut q = boom.q_home;
-        let spool = [0.0; JOINTS];
+        let spool = [0.0; MAX_JOINTS];
         for tick in 0..10 {
             let counts = q.map(|a| enc.counts(a));
             let q_read = counts.map(|c| enc.angle(c));
@@ -260,7 +266,7 @@ mod tests {
         let (boom, sensors, mut p, enc) = setup();
         let counts = boom.q_home.map(|a| enc.counts(a));
         let q = counts.map(|c| enc.angle(c));
-        let mut open = [0.0; JOINTS];
+        let mut open = [0.0; MAX_JOINTS];
         // At rest, spools closed: never stuck.
         for tick in 0..1000 {
             assert_eq!(p.check(tick, &counts, &q, (&OK_P, &OK_P), &open), None);
@@ -282,7 +288,7 @@ mod tests {
         // Latched, also once the spool is closed again (neutral).
         let tick = 1000 + 2 * sensors.stuck_periods as u64;
         assert!(
-            p.check(tick, &counts, &q, (&OK_P, &OK_P), &[0.0; JOINTS])
+            p.check(tick, &counts, &q, (&OK_P, &OK_P), &[0.0; MAX_JOINTS])
                 .is_some()
         );
         // The counts move: plausible again.
@@ -297,7 +303,7 @@ mod tests {
         let (boom, sensors, mut p, enc) = setup();
         let counts = boom.q_home.map(|a| enc.counts(a));
         let q = counts.map(|c| enc.angle(c));
-        let spool = [0.0; JOINTS];
+        let spool = [0.0; MAX_JOINTS];
         let mut zero = OK_P;
         zero[3] = 0;
         assert_eq!(

@@ -24,7 +24,7 @@
 //! command from a bad input, and sends neutral once more when the run stops.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, JOINTS, JointState, Topic, ValveCommand, VelocityCommand};
+use flowbound_messages::{Header, MAX_JOINTS, JointState, Topic, ValveCommand, VelocityCommand};
 use flowbound_model::config::{Boom, ValveControlConfig};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::units::deg_to_rad;
@@ -49,9 +49,11 @@ pub fn invert_dead_zone(u: f64, dead_zone: f64, blend: f64) -> f64 {
 /// The valve stage.
 #[derive(Debug, Clone)]
 pub struct ValveStage {
-    actuators: [Actuator; JOINTS],
-    a_limits: [f64; JOINTS],
-    b_limits: [f64; JOINTS],
+    joints: usize,
+    machine_hash: u64,
+    actuators: [Actuator; MAX_JOINTS],
+    a_limits: [f64; MAX_JOINTS],
+    b_limits: [f64; MAX_JOINTS],
     dead_zone: f64,
     dt_s: f64,
     gain: f64,
@@ -60,9 +62,9 @@ pub struct ValveStage {
     lead_s: f64,
     lead_alpha: f64,
     /// The last command and the filtered rate of the command, for the lead.
-    qd_prev: Option<[f64; JOINTS]>,
-    qd_rate: [f64; JOINTS],
-    q_ref: Option<[f64; JOINTS]>,
+    qd_prev: Option<[f64; MAX_JOINTS]>,
+    qd_rate: [f64; MAX_JOINTS],
+    q_ref: Option<[f64; MAX_JOINTS]>,
     /// Neutral periods in a row, and after how many the reference is reset.
     consecutive_neutral: u64,
     reset_after: u64,
@@ -74,6 +76,8 @@ impl ValveStage {
     /// A stage for `boom` with the `[valve_control]` gains and the valves' dead-zone.
     pub fn new(boom: &Boom, control: &ValveControlConfig, dead_zone: f64) -> Self {
         ValveStage {
+            joints: boom.joint_count,
+            machine_hash: boom.machine_hash,
             actuators: boom.actuators,
             a_limits: boom.valve_a_limit_m3s,
             b_limits: boom.valve_b_limit_m3s,
@@ -85,7 +89,7 @@ impl ValveStage {
             lead_s: control.lead_time_s,
             lead_alpha: 1.0 - (-boom.dt_s / control.lead_filter_s).exp(),
             qd_prev: None,
-            qd_rate: [0.0; JOINTS],
+            qd_rate: [0.0; MAX_JOINTS],
             q_ref: None,
             consecutive_neutral: 0,
             reset_after: 2,
@@ -105,7 +109,7 @@ impl ValveStage {
     pub fn reset(&mut self) {
         self.q_ref = None;
         self.qd_prev = None;
-        self.qd_rate = [0.0; JOINTS];
+        self.qd_rate = [0.0; MAX_JOINTS];
     }
 
     /// One cycle: the joint state and velocity command of the same tick in,
@@ -119,8 +123,8 @@ impl ValveStage {
     ) {
         let q_ref = self.q_ref.get_or_insert(state.q);
         let qd_prev = self.qd_prev.get_or_insert(command.qd_cmd);
-        let mut spool = [0.0; JOINTS];
-        for i in 0..JOINTS {
+        let mut spool = [0.0; MAX_JOINTS];
+        for i in 0..self.joints {
             let q = state.q[i];
             let rate = (command.qd_cmd[i] - qd_prev[i]) / self.dt_s;
             self.qd_rate[i] += self.lead_alpha * (rate - self.qd_rate[i]);
@@ -194,6 +198,9 @@ impl Stage for ValveStage {
         out: &mut (ValveCommand,),
     ) -> Outcome {
         let state = &aux.0;
+        if !cmd.header.is_for(self.machine_hash) || !state.header.is_for(self.machine_hash) {
+            return self.neutral(cmd.header, InputFault::Mismatched, &mut out.0);
+        }
         if !cmd.is_finite() || !state.is_finite() {
             return self.neutral(cmd.header, InputFault::NonFinite, &mut out.0);
         }
@@ -271,7 +278,7 @@ mod tests {
         let per_rad = boom.actuators[1].pump_flow(boom.q_home[1], 1.0);
         let qd = 0.5 * boom.valve_a_limit_m3s[1] / per_rad;
         let cmd = VelocityCommand {
-            qd_cmd: [0.0, qd, 0.0, 0.0],
+            qd_cmd: flowbound_model::per_joint(&[0.0, qd], 0.0),
             ..Default::default()
         };
         let mut out = ValveCommand::default();
@@ -285,13 +292,18 @@ mod tests {
         assert_eq!(out.valid, 1);
         // Huge demands saturate.
         let cmd = VelocityCommand {
-            qd_cmd: [5.0, -5.0, 5.0, -5.0],
+            qd_cmd: flowbound_model::per_joint(&[5.0, -5.0, 5.0, -5.0], 0.0),
             ..Default::default()
         };
         stage.compute(&state, &cmd, &mut out);
         assert!(out.spool.iter().all(|s| s.abs() <= 1.0));
         assert_eq!(out.spool[0], 1.0);
         assert_eq!(out.spool[1], -1.0);
+        // A slot the machine does not have stays closed, whatever it is sent.
+        let mut cmd = VelocityCommand::default();
+        cmd.qd_cmd[boom.joint_count] = 5.0;
+        stage.compute(&state, &cmd, &mut out);
+        assert_eq!(out.spool[boom.joint_count], 0.0);
     }
 
     #[test]
@@ -371,6 +383,7 @@ mod policy_tests {
         let header = Header {
             seq: 1,
             tick: 7,
+            machine_hash: boom.machine_hash,
             ..Default::default()
         };
         let state = JointState {
@@ -381,7 +394,7 @@ mod policy_tests {
         };
         let cmd = VelocityCommand {
             header,
-            qd_cmd: [0.0, 0.2, -0.1, 0.0],
+            qd_cmd: flowbound_model::per_joint(&[0.0, 0.2, -0.1, 0.0], 0.0),
             s_dot: 1.0,
             s: 1.0,
         };
@@ -389,7 +402,7 @@ mod policy_tests {
     }
 
     fn is_neutral(v: &ValveCommand) -> bool {
-        v.valid == 0 && v.spool == [0.0; JOINTS]
+        v.valid == 0 && v.spool == [0.0; MAX_JOINTS]
     }
 
     #[test]
@@ -426,6 +439,13 @@ mod policy_tests {
         other_tick.header.tick = 6;
         assert!(matches!(
             stage.step(&cmd, &(other_tick,), &mut out),
+            Outcome::Fallback(_, InputFault::Mismatched)
+        ));
+        assert!(is_neutral(&out.0));
+        let mut other_machine = cmd;
+        other_machine.header.machine_hash ^= 1;
+        assert!(matches!(
+            stage.step(&other_machine, &(state,), &mut out),
             Outcome::Fallback(_, InputFault::Mismatched)
         ));
         assert!(is_neutral(&out.0));
