@@ -220,8 +220,8 @@ impl Section for CanConfig {
             }
             if *id == c.valve_heartbeat_id {
                 return Err(e(
-                    "can.valve_heartbeat_id",
-                    format!("{id:#x} is also a valve command frame's ID"),
+                    "can.valve_command_ids",
+                    format!("{id:#x} is also the valve heartbeat's ID (valve_heartbeat_id)"),
                 ));
             }
         }
@@ -307,7 +307,7 @@ mod tests {
             ),
             (
                 can("[can]\nvalve_command_ids = [0x210, 0x710]\n").unwrap_err(),
-                "can.valve_heartbeat_id",
+                "can.valve_command_ids",
             ),
             (
                 can("[can]\nvalve_heartbeat_id = 0x211\n").unwrap_err(),

@@ -2008,14 +2008,49 @@ mod tests {
             "joints.telescope.axis",
             "zero",
         );
-        // One joint too many for this build.
+        // A fifth joint (a motor-driven wrist on the tool) is a machine of
+        // five; a ninth is one too many for the messages.
+        let extra = |k: usize| {
+            format!(
+                "[joints.extra{k}]\norigin_m = [0.0, 0.1, 0.0]\naxis = [1.0, 0.0, 0.0]\nmin_deg = -1.0\nmax_deg = 1.0\nhome_deg = 0.0\nvalve_a_limit_lpm = 1.0\nvalve_b_limit_lpm = 1.0\n[joints.extra{k}.motor]\ndisplacement_cm3 = 1.0\ngear_ratio = 0.1\nvolumetric_efficiency = 0.9\n\n"
+            )
+        };
+        let five = machine_with("x88", "[tool]", &format!("{}[tool]", extra(5))).unwrap();
+        assert_eq!(five.joints.0.len(), 5);
+        let boom = five.boom();
+        assert_eq!((boom.joint_count, boom.chain.count), (5, 5));
+        assert_ne!(boom.machine_hash, Config::embedded_default().boom().machine_hash);
+        let nine: String = (5..=9).map(extra).collect();
         check(
             "x88",
             "[tool]",
-            "[joints.extra]\norigin_m = [0.0, 1.0, 0.0]\naxis = [1.0, 0.0, 0.0]\nmin_deg = -1.0\nmax_deg = 1.0\nhome_deg = 0.0\nvalve_a_limit_lpm = 1.0\nvalve_b_limit_lpm = 1.0\n[joints.extra.motor]\ndisplacement_cm3 = 1.0\ngear_ratio = 0.1\nvolumetric_efficiency = 0.9\n\n[tool]",
-            "joints",
-            "5 joints given",
+            &format!("{nine}[tool]"),
+            "joints.extra9",
+            "9 joints given",
         );
+    }
+
+    #[test]
+    fn the_machine_hash_is_the_machines_not_the_tasks() {
+        let x88 = Config::embedded_default().boom();
+        assert_eq!(x88.machine_hash, x88.machine_hash_of());
+        assert_ne!(x88.machine_hash, 0);
+        // Another pump or another path: the same machine.
+        let pump = machine_with("x88", "limit_lpm = 120.0", "limit_lpm = 100.0").unwrap();
+        assert_eq!(pump.boom().machine_hash, x88.machine_hash);
+        // Another link length or valve: another machine.
+        for (from, to) in [
+            ("valve_a_limit_lpm = 130.0", "valve_a_limit_lpm = 131.0"),
+            ("origin_m = [0.0, 2.30, 0.0]", "origin_m = [0.0, 2.35, 0.0]"),
+        ] {
+            let other = machine_with("x88", from, to).unwrap().boom();
+            assert_ne!(other.machine_hash, x88.machine_hash, "{from}");
+        }
+        let names: Vec<u64> = ["x88", "excavator", "patu"]
+            .iter()
+            .map(|n| machine_with(n, "[control]", "[control]").unwrap().boom().machine_hash)
+            .collect();
+        assert!(names[0] != names[1] && names[1] != names[2] && names[0] != names[2]);
     }
 
     #[test]

@@ -297,10 +297,23 @@ mod tests {
         let tcp = boom.chain.forward(&out.q);
         assert_eq!(out.tcp, tcp.to_array());
         let mut outs = (out,);
-        let bad = SensorFrame::default();
+        let mut bad = SensorFrame::default();
+        bad.header.machine_hash = boom.machine_hash;
         assert_eq!(
             Stage::step(&mut stage, &bad, &(ValveCommand::default(),), &mut outs),
             Outcome::Fallback(bad.header, InputFault::Invalid)
+        );
+        assert_eq!(outs.0.valid, 0);
+        // Another machine's frame (or one that names none): its slots are
+        // other joints; an invalid state, counted as mismatched.
+        let mut outs = (out,);
+        let foreign = SensorFrame {
+            valid: 1,
+            ..SensorFrame::default()
+        };
+        assert_eq!(
+            Stage::step(&mut stage, &foreign, &(ValveCommand::default(),), &mut outs),
+            Outcome::Fallback(foreign.header, InputFault::Mismatched)
         );
         assert_eq!(outs.0.valid, 0);
     }
