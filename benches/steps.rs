@@ -84,18 +84,22 @@ fn main() {
 
     // One ik + flow step at a pose on the path (the X88: mid-segment 2),
     // for each shipped machine.
+    // The eight-joint test machine is the messages' widest: its step is
+    // the bound (≤ 1 µs) the issue sets.
     for (name, file, at_s) in [
         ("x88", None, 6.5),
         ("excavator", Some("config/excavator.toml"), 6.0),
         ("patu", Some("config/patu.toml"), 2.0),
+        ("eight-joints", Some("tests/data/eight-joints.toml"), 3.0),
     ] {
         let config = match file {
             None => Config::embedded_default(),
             Some(f) => Config::from_file(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(f))
                 .expect("a shipped machine"),
         };
+        let joints = config.joints.0.len();
         report(
-            &format!("ik + flow step, {name} (4 joints)"),
+            &format!("ik + flow step, {name} ({joints} joints)"),
             ik_flow_step(&config, at_s),
         );
     }

@@ -58,10 +58,13 @@ impl FileConfig {
     pub fn from_document(doc: &Document) -> Result<FileConfig, ConfigError> {
         doc.deny_unknown_sections(&sections())?;
         let machine = Config::from_document(doc)?;
+        let can: CanConfig = doc.take()?;
+        can.check_joints(doc.file(), machine.joints.0.len())
+            .map_err(|e| doc.locate(e))?;
         Ok(FileConfig {
             stack: doc.take()?,
             udp: doc.take()?,
-            can: doc.take()?,
+            can,
             record: doc.take()?,
             zenoh: ZenohConfig::from_document(doc, machine.control.rate_hz)?,
             machine,

@@ -920,7 +920,14 @@ fn main() -> ExitCode {
         Command::MachineSim(args) => machine_sim(args, &config.machine),
         Command::Plan(args) => plan(args, &config.machine),
         Command::CheckConfig { file } => {
+            let boom = config.machine.boom();
             println!("{}: valid", file.display());
+            println!(
+                "machine: {} joints ({}), machine hash {:#018x}",
+                boom.joint_count,
+                boom.joint_names.join(", "),
+                boom.machine_hash
+            );
             Ok(())
         }
         Command::PrintConfig

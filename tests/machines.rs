@@ -1,5 +1,7 @@
 //! The three shipped machines — `config/x88.toml`, `config/excavator.toml`,
-//! `config/patu.toml` — checked by a checker of their own. Each file is read
+//! `config/patu.toml` — and the eight-joint test machine
+//! (`tests/data/eight-joints.toml`, the messages' widest) checked by a
+//! checker of their own. Each file is read
 //! here with `toml` alone (not `flowbound_model`); every actuator's flow is
 //! recomputed for every trace row from the file's pins, sides, tables,
 //! gears and areas (the linkage's ratio by a finite difference of its
@@ -11,11 +13,16 @@
 use crate::common::{TempDir, assert_resim_equal, launch, paired, report, run, trace};
 use flowbound::trace::TraceRow;
 
-const MACHINES: [&str; 3] = ["x88", "excavator", "patu"];
+const MACHINES: [&str; 4] = ["x88", "excavator", "patu", "eight-joints"];
 
-/// A file of `config/`.
+/// A shipped machine's file in `config/`, or the test machine's.
 fn config_path(machine: &str) -> String {
-    format!("{}/config/{machine}.toml", env!("CARGO_MANIFEST_DIR"))
+    let dir = env!("CARGO_MANIFEST_DIR");
+    if machine == "eight-joints" {
+        format!("{dir}/tests/data/{machine}.toml")
+    } else {
+        format!("{dir}/config/{machine}.toml")
+    }
 }
 
 /// How one actuator turns joint motion into flow, as the file says.
@@ -158,12 +165,13 @@ fn flow(joint: &Joint, q: f64, qd: f64) -> f64 {
 /// recomputed total equal to the one the flow stage reported.
 fn assert_bounds(text: &str, rows: &[TraceRow], what: &str) {
     let (joints, limit) = machine(text);
-    assert_eq!(joints.len(), 4, "{what}");
     assert!(rows.len() > 1000, "{what}: {} rows", rows.len());
     let tol = 1e-6;
     let mut busiest = 0.0f64;
     for row in rows {
-        let flows: Vec<f64> = (0..4)
+        // The trace has a column per joint of the machine, no more.
+        assert_eq!(row.joints, joints.len(), "{what}");
+        let flows: Vec<f64> = (0..joints.len())
             .map(|j| flow(&joints[j], row.q[j], row.qd_cmd[j]))
             .collect();
         let total: f64 = flows.iter().map(|q| q.abs()).sum();
@@ -253,9 +261,10 @@ fn every_shipped_machine_keeps_the_pump_and_valve_limits_in_simulate() {
 fn every_shipped_machine_launches_within_its_limits_and_replays() {
     let _paired = paired();
     let dir = TempDir::new("machines-launch");
-    for (machine, deployment) in MACHINES
-        .into_iter()
-        .zip(["lockstep", "threads", "processes"])
+    for (machine, deployment) in
+        MACHINES
+            .into_iter()
+            .zip(["lockstep", "threads", "processes", "processes"])
     {
         let out = dir.join(machine);
         let o = launch(

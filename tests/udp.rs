@@ -264,7 +264,9 @@ fn junk_datagrams_are_counted_and_dropped_during_a_run() {
     let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut buf = [0u8; flowbound_bridges::udp_wire::SENSOR_MAX_LEN];
-    let machine = flowbound_bridges::udp_wire::WireMachine::of(&flowbound_model::Config::embedded_default().boom());
+    let machine = flowbound_bridges::udp_wire::WireMachine::of(
+        &flowbound_model::Config::embedded_default().boom(),
+    );
     let n = flowbound_bridges::SensorDatagram {
         machine,
         ..Default::default()

@@ -127,7 +127,10 @@ fn check_ids(config: &CanConfig, layout: &ValveLayout, joints: usize) -> Result<
         .command_ids()
         .iter()
         .map(|&id| (id, "a valve command"))
-        .chain(std::iter::once((layout.heartbeat_id, "the valve heartbeat")));
+        .chain(std::iter::once((
+            layout.heartbeat_id,
+            "the valve heartbeat",
+        )));
     for (valve_id, what) in valve_ids {
         if valve_id == NMT_ID {
             return Err(CanError::IdConflict {
@@ -178,7 +181,11 @@ impl<B: Bus> CanBridge<B> {
         Ok(CanBridge {
             bus,
             nodes: std::array::from_fn(|k| Node {
-                id: if k < joints { config.encoder_node(k) } else { 0 },
+                id: if k < joints {
+                    config.encoder_node(k)
+                } else {
+                    0
+                },
                 ..Node::default()
             }),
             joints,
@@ -483,10 +490,7 @@ mod tests {
         positions(&mut machine, [1, 2, 3, 4]);
         bridge.poll(t, &mut out).unwrap();
         assert_eq!(out.valid, 0, "heartbeat lost after 500 ms");
-        assert_eq!(
-            bridge.node_states()[..4],
-            [Some(NmtState::Operational); 4]
-        );
+        assert_eq!(bridge.node_states()[..4], [Some(NmtState::Operational); 4]);
         assert_eq!(bridge.counters().heartbeats, 4);
     }
 
@@ -736,7 +740,10 @@ mod tests {
         bridge.send_command(&cmd, 0).unwrap();
         let frames = drain(&mut machine);
         assert_eq!(frames.len(), 3, "two command frames and the heartbeat");
-        assert_eq!((frames[0].id, frames[1].id, frames[2].id), (0x210, 0x211, 0x710));
+        assert_eq!(
+            (frames[0].id, frames[1].id, frames[2].id),
+            (0x210, 0x211, 0x710)
+        );
         let mut applied = [0.0; MAX_JOINTS];
         layout.decode_into(&frames[0], &mut applied).unwrap();
         layout.decode_into(&frames[1], &mut applied).unwrap();

@@ -588,7 +588,10 @@ mod tests {
             rig.period(Some(&cmd));
         }
         assert_eq!(rig.frame.valid, 1);
-        assert_eq!(rig.machine.encoder_states()[..4], [NmtState::Operational; 4]);
+        assert_eq!(
+            rig.machine.encoder_states()[..4],
+            [NmtState::Operational; 4]
+        );
         assert_eq!(rig.frame.encoder_counts, rig.machine.frame().encoder_counts);
         let q_start = rig.machine.plant().q();
 

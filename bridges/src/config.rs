@@ -107,9 +107,10 @@ impl CanConfig {
 
     /// The ID of the command frame that carries joint `joint`'s section.
     pub fn valve_command_id(&self, joint: usize) -> u32 {
-        self.valve_command_ids.get(joint).copied().unwrap_or(
-            DEFAULT_VALVE_COMMAND_ID + (joint / DEFAULT_SECTIONS_PER_FRAME) as u32,
-        )
+        self.valve_command_ids
+            .get(joint)
+            .copied()
+            .unwrap_or(DEFAULT_VALVE_COMMAND_ID + (joint / DEFAULT_SECTIONS_PER_FRAME) as u32)
     }
 
     /// The byte of joint `joint`'s section in its command frame.
@@ -127,7 +128,10 @@ impl CanConfig {
         for (key, len) in [
             ("can.encoder_node_ids", self.encoder_node_ids.len()),
             ("can.valve_command_ids", self.valve_command_ids.len()),
-            ("can.valve_command_offsets", self.valve_command_offsets.len()),
+            (
+                "can.valve_command_offsets",
+                self.valve_command_offsets.len(),
+            ),
         ] {
             if len != 0 && len != joints {
                 return Err(ConfigError::new(
@@ -333,7 +337,10 @@ mod tests {
         // Two frames of one ID may share byte offsets across frames.
         let c = can("[can]\nvalve_command_ids = [0x300, 0x301]\nvalve_command_offsets = [0, 0]\n")
             .unwrap();
-        assert_eq!((c.valve_command_id(1), c.valve_command_offset(1)), (0x301, 0));
+        assert_eq!(
+            (c.valve_command_id(1), c.valve_command_offset(1)),
+            (0x301, 0)
+        );
         // The defaults: four sections a frame, nodes from 1.
         let d = CanConfig::default();
         assert_eq!(
@@ -341,7 +348,9 @@ mod tests {
             [0x210, 0x210, 0x210, 0x210, 0x211, 0x211, 0x211, 0x211]
         );
         assert_eq!(
-            (0..8).map(|k| d.valve_command_offset(k)).collect::<Vec<_>>(),
+            (0..8)
+                .map(|k| d.valve_command_offset(k))
+                .collect::<Vec<_>>(),
             [0, 2, 4, 6, 0, 2, 4, 6]
         );
         assert_eq!(d.encoder_node(5), 6);

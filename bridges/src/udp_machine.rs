@@ -159,7 +159,8 @@ pub fn run_machine_sim(
         let frame = plant.step(&command);
 
         seq = seq.wrapping_add(1);
-        let len = SensorDatagram::from_frame(&frame, machine, seq, monotonic_ns()).encode(&mut outbox);
+        let len =
+            SensorDatagram::from_frame(&frame, machine, seq, monotonic_ns()).encode(&mut outbox);
         match socket.send_to(&outbox[..len], peer) {
             Ok(_) => stats.sensors_sent += 1,
             Err(_) => stats.send_errors += 1,
@@ -257,8 +258,8 @@ mod tests {
                 seq += 1;
                 let mut c = cmd;
                 c.header.tick = u64::from(d.seq);
-                out_len = CommandDatagram::from_command(&c, WireMachine::of(&boom), seq)
-                    .encode(&mut out);
+                out_len =
+                    CommandDatagram::from_command(&c, WireMachine::of(&boom), seq).encode(&mut out);
                 bridge.send_to(&out[..out_len], machine_addr).unwrap();
             }
         }

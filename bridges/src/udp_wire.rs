@@ -282,15 +282,21 @@ impl SensorDatagram {
             seq,
             timestamp_ns,
             machine,
-            encoder_counts: std::array::from_fn(|j| {
-                if used(j) { frame.encoder_counts[j] } else { 0 }
-            }),
-            pressure_a_raw: std::array::from_fn(|j| {
-                if used(j) { frame.pressure_a_raw[j] } else { 0 }
-            }),
-            pressure_b_raw: std::array::from_fn(|j| {
-                if used(j) { frame.pressure_b_raw[j] } else { 0 }
-            }),
+            encoder_counts: std::array::from_fn(
+                |j| {
+                    if used(j) { frame.encoder_counts[j] } else { 0 }
+                },
+            ),
+            pressure_a_raw: std::array::from_fn(
+                |j| {
+                    if used(j) { frame.pressure_a_raw[j] } else { 0 }
+                },
+            ),
+            pressure_b_raw: std::array::from_fn(
+                |j| {
+                    if used(j) { frame.pressure_b_raw[j] } else { 0 }
+                },
+            ),
             supply_flow_m3s: (frame.pump_flow_valid != 0 && flow.is_finite() && flow >= 0.0)
                 .then_some(flow),
         }
@@ -1202,15 +1208,24 @@ mod tests {
         let mut crx = CommandReceiver::new(MACHINE);
         let mut other = sample_sensor(1);
         other.machine.hash ^= 1;
-        assert_eq!(rx.accept(&sensor_bytes(&other)), Err(DropReason::OtherMachine));
+        assert_eq!(
+            rx.accept(&sensor_bytes(&other)),
+            Err(DropReason::OtherMachine)
+        );
         other.machine = WireMachine {
             joints: 3,
             ..MACHINE
         };
-        assert_eq!(rx.accept(&sensor_bytes(&other)), Err(DropReason::OtherMachine));
+        assert_eq!(
+            rx.accept(&sensor_bytes(&other)),
+            Err(DropReason::OtherMachine)
+        );
         let mut other = sample_command(1);
         other.machine.hash = 0;
-        assert_eq!(crx.accept(&command_bytes(&other)), Err(DropReason::OtherMachine));
+        assert_eq!(
+            crx.accept(&command_bytes(&other)),
+            Err(DropReason::OtherMachine)
+        );
         assert_eq!(crx.counters().other_machine, 1);
         let mut big = sample_sensor(1);
         big.encoder_counts[2] = 16384;

@@ -297,9 +297,8 @@ impl CanIo {
                 None,
             )
         };
-        let mut bridge =
-            CanBridge::new(can, &config.sensors, config.boom().joint_count, bus)
-                .map_err(|e| setup(e.to_string()))?;
+        let mut bridge = CanBridge::new(can, &config.sensors, config.boom().joint_count, bus)
+            .map_err(|e| setup(e.to_string()))?;
         bridge
             .start()
             .map_err(|e| setup(format!("CAN: NMT start: {e}")))?;

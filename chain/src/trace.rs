@@ -246,7 +246,8 @@ mod tests {
         row.flow_req_total_lpm = 0.0;
         assert_eq!(back, row);
         assert!(
-            header(4).contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm")
+            header(4)
+                .contains("flow_req_total_lpm,flow_cmd_total_lpm,pump_limit_lpm,pump_flow_lpm")
         );
         assert!(header(4).contains(",q_4,qd_req_1,") && !header(4).contains("q_5"));
         // Eight joints: eight of each, read back as eight.
@@ -260,7 +261,10 @@ mod tests {
         write_header(&mut buf, 8).unwrap();
         wide.write_csv(&mut buf).unwrap();
         let back = parse_csv(std::str::from_utf8(&buf).unwrap()).unwrap();
-        assert_eq!((back[0].joints, back[0].q, back[0].spool), (8, wide.q, wide.spool));
+        assert_eq!(
+            (back[0].joints, back[0].q, back[0].spool),
+            (8, wide.q, wide.spool)
+        );
         // A header that is not a trace's.
         assert!(parse_csv("tick,t_s\n").is_err());
     }

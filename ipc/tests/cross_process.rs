@@ -104,7 +104,10 @@ fn child_process_publishes_100_messages() {
                 .unwrap_or_else(|| panic!("timed out waiting for frame {expected}"));
             assert_eq!(frame.header.seq, expected);
             assert_eq!(frame.encoder_counts, [expected as u32, 2, 3, 4, 0, 0, 0, 0]);
-            assert_eq!((frame.header.machine_hash, frame.header.joint_count), (0x5EED, 4));
+            assert_eq!(
+                (frame.header.machine_hash, frame.header.joint_count),
+                (0x5EED, 4)
+            );
             assert_eq!(frame.pump_flow_m3s, expected as f64 * 1e-4);
             assert_eq!(frame.valid, 1);
             let mut reply = ValveCommand::neutral(Header::derived(&frame.header, expected));

@@ -14,7 +14,6 @@ use std::path::Path;
 pub use crate::document::ConfigError;
 use crate::document::{Document, find_key_line};
 
-use crate::{MAX_JOINTS, per_joint};
 use crate::chain::{Chain, ChainJoint, JointKind};
 use crate::hydraulics::{Actuator, Cylinder, Motor};
 use crate::hydraulics::{Linkage, TABLE_POINTS};
@@ -23,6 +22,7 @@ use crate::trajectory::{
     JointPath, Path as TrajectoryPath, PoseWaypoint, SquarePath, Waypoint, WaypointPath,
 };
 use crate::units::{bar_to_pa, cm3_to_m3, deg_to_rad, lpm_to_m3s, mm_to_m};
+use crate::{MAX_JOINTS, per_joint};
 use glam::DVec3;
 
 /// The default configuration: the RamBooms X88-series boom, embedded so that
@@ -819,7 +819,10 @@ impl JointsConfig {
     /// Checks `[joints]`: their number, then each joint.
     fn validate(&self, c: &Checker) -> Result<(), ConfigError> {
         if self.0.is_empty() {
-            return Err(c.err("joints", "no joint given: a machine has 1 to 8 joints".into()));
+            return Err(c.err(
+                "joints",
+                "no joint given: a machine has 1 to 8 joints".into(),
+            ));
         }
         if self.0.len() > MAX_JOINTS {
             let names: Vec<&str> = self.0.iter().map(|(n, _)| n.as_str()).collect();
@@ -1746,7 +1749,12 @@ impl Config {
             chain,
             joint_count: joints.len(),
             machine_hash: 0,
-            joint_names: self.joints.names().into_iter().map(str::to_string).collect(),
+            joint_names: self
+                .joints
+                .names()
+                .into_iter()
+                .map(str::to_string)
+                .collect(),
             joint_kinds: per_joint(&kinds, JointKind::Revolute),
             link_mass_kg: each(&|j| j.link_mass_kg, 0.0),
             link_com_m: per_joint(&coms, DVec3::ZERO),
@@ -2019,7 +2027,10 @@ mod tests {
         assert_eq!(five.joints.0.len(), 5);
         let boom = five.boom();
         assert_eq!((boom.joint_count, boom.chain.count), (5, 5));
-        assert_ne!(boom.machine_hash, Config::embedded_default().boom().machine_hash);
+        assert_ne!(
+            boom.machine_hash,
+            Config::embedded_default().boom().machine_hash
+        );
         let nine: String = (5..=9).map(extra).collect();
         check(
             "x88",
@@ -2048,7 +2059,12 @@ mod tests {
         }
         let names: Vec<u64> = ["x88", "excavator", "patu"]
             .iter()
-            .map(|n| machine_with(n, "[control]", "[control]").unwrap().boom().machine_hash)
+            .map(|n| {
+                machine_with(n, "[control]", "[control]")
+                    .unwrap()
+                    .boom()
+                    .machine_hash
+            })
             .collect();
         assert!(names[0] != names[1] && names[1] != names[2] && names[0] != names[2]);
     }

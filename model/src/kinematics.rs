@@ -101,7 +101,16 @@ mod tests {
     fn straight_boom_reach() {
         let p = x88().forward(&[0.0; MAX_JOINTS]);
         assert!((p - DVec3::new(0.0, 0.4 + 3.4 + 2.3 + 1.5, 1.2)).length() < 1e-12);
-        let p = x88().forward(&[std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let p = x88().forward(&[
+            std::f64::consts::FRAC_PI_2,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ]);
         assert!((p - DVec3::new(-7.6, 0.0, 1.2)).length() < 1e-12);
     }
 

@@ -16,8 +16,8 @@
 use std::fmt::Write as _;
 
 use flowbound_messages::{
-    FlowDiagnostics, Header, JointState, MAX_JOINTS, PathProgress, SensorFrame, SupplyLimit, ValveCommand,
-    VelocityCommand, VelocityDemand,
+    FlowDiagnostics, Header, JointState, MAX_JOINTS, PathProgress, SensorFrame, SupplyLimit,
+    ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::units::m3s_to_lpm;
 use serde_json::Value;

@@ -12,10 +12,23 @@ pub const TEMPLATE: &str = include_str!("../../docs/foxglove-layout.json");
 pub const FILE: &str = "foxglove-layout.json";
 
 /// The layout for a machine whose joints are `joint_names` (in order):
-/// every plotted path `…_<k>_lpm` of the per-joint plot labelled with joint
-/// `k`'s name. Pretty JSON.
+/// the per-joint plot gets one path per joint, `…_<k>_lpm` labelled with
+/// joint `k`'s name (the template's first path the pattern for the others),
+/// and any other per-joint path is labelled too. Pretty JSON.
 pub fn for_machine(joint_names: &[String]) -> String {
     let mut layout: Value = serde_json::from_str(TEMPLATE).expect("the shipped layout is JSON");
+    if let Some(paths) = layout["configById"]["Plot!joints"]["paths"].as_array_mut()
+        && let Some(first) = paths.first().cloned()
+    {
+        let pattern = first["value"].as_str().unwrap_or_default().to_string();
+        *paths = (1..=joint_names.len())
+            .map(|k| {
+                let mut path = first.clone();
+                path["value"] = Value::String(pattern.replacen("_1_lpm", &format!("_{k}_lpm"), 1));
+                path
+            })
+            .collect();
+    }
     for config in layout["configById"]
         .as_object_mut()
         .into_iter()
@@ -73,6 +86,15 @@ mod tests {
         let same: Value = serde_json::from_str(&for_machine(&x88)).unwrap();
         assert_eq!(same, template);
         assert_eq!(joint_of("/flow_diagnostics.flow_cmd_3_lpm"), Some(2));
+        // Three joints, eight: one path each, in order.
+        for n in [3, 8] {
+            let names: Vec<String> = (0..n).map(|k| format!("j{k}")).collect();
+            let layout = for_machine(&names);
+            assert_eq!(joint_labels(&layout), names);
+            let v: Value = serde_json::from_str(&layout).unwrap();
+            let last = &v["configById"]["Plot!joints"]["paths"][n - 1]["value"];
+            assert_eq!(last, &format!("/flow_diagnostics.flow_cmd_{n}_lpm"));
+        }
         assert_eq!(joint_of("/flow_diagnostics.flow_cmd_total_lpm"), None);
     }
 }

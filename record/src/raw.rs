@@ -50,52 +50,52 @@ pub enum RawMessage {
 pub const RAW_TOPICS: [(&str, &str, usize); 10] = [
     (
         "/raw/sensor_frame",
-        "flowbound.SensorFrame.v1",
+        "flowbound.SensorFrame.v2",
         size_of::<SensorFrame>(),
     ),
     (
         "/raw/joint_state",
-        "flowbound.JointState.v1",
+        "flowbound.JointState.v2",
         size_of::<JointState>(),
     ),
     (
         "/raw/velocity_demand",
-        "flowbound.VelocityDemand.v1",
+        "flowbound.VelocityDemand.v2",
         size_of::<VelocityDemand>(),
     ),
     (
         "/raw/path_progress",
-        "flowbound.PathProgress.v1",
+        "flowbound.PathProgress.v2",
         size_of::<PathProgress>(),
     ),
     (
         "/raw/velocity_command",
-        "flowbound.VelocityCommand.v2",
+        "flowbound.VelocityCommand.v3",
         size_of::<VelocityCommand>(),
     ),
     (
         "/raw/flow_diagnostics",
-        "flowbound.FlowDiagnostics.v2",
+        "flowbound.FlowDiagnostics.v3",
         size_of::<FlowDiagnostics>(),
     ),
     (
         "/raw/supply_limit",
-        "flowbound.SupplyLimit.v1",
+        "flowbound.SupplyLimit.v2",
         size_of::<SupplyLimit>(),
     ),
     (
         "/raw/valve_command",
-        "flowbound.ValveCommand.v1",
+        "flowbound.ValveCommand.v3",
         size_of::<ValveCommand>(),
     ),
     (
         "/raw/step_record",
-        "flowbound.StepRecord.v1",
+        "flowbound.StepRecord.v2",
         size_of::<StepRecord>(),
     ),
     (
         "/raw/plant_tick",
-        "flowbound.PlantTick.v1",
+        "flowbound.PlantTick.v2",
         size_of::<PlantTick>(),
     ),
 ];

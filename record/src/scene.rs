@@ -222,7 +222,9 @@ impl SceneBuilder {
     /// The tool tip of `q` through the transform chain, for tests.
     pub fn tcp_through_frames(&self, q: &[f64; MAX_JOINTS]) -> DVec3 {
         let (mut at, mut turn) = (DVec3::ZERO, DQuat::IDENTITY);
-        for (_, _, translation, rotation) in self.transforms(q).into_iter().take(self.chain.count + 1) {
+        for (_, _, translation, rotation) in
+            self.transforms(q).into_iter().take(self.chain.count + 1)
+        {
             at += turn * translation;
             turn *= rotation;
         }

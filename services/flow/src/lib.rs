@@ -20,7 +20,7 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{
-    FlowDiagnostics, MAX_JOINTS, JointState, PathProgress, SupplyLimit, Topic, VelocityCommand,
+    FlowDiagnostics, JointState, MAX_JOINTS, PathProgress, SupplyLimit, Topic, VelocityCommand,
     VelocityDemand,
 };
 use flowbound_model::config::{Boom, ScalingMode};

@@ -26,7 +26,7 @@
 //! rarely has to cut in.
 
 use flowbound_ik::IkStage;
-use flowbound_messages::{MAX_JOINTS, JointState, PathProgress, VelocityDemand};
+use flowbound_messages::{JointState, MAX_JOINTS, PathProgress, VelocityDemand};
 use flowbound_model::config::{Boom, IkConfig, ScalingConfig};
 use flowbound_model::hydraulics::pump_flows;
 

@@ -24,7 +24,7 @@
 //! of the same cycle, so the stage stays a pure function of its inputs.
 #![deny(missing_docs)]
 
-use flowbound_messages::{MAX_JOINTS, JointState, PathProgress, Topic, VelocityDemand};
+use flowbound_messages::{JointState, MAX_JOINTS, PathProgress, Topic, VelocityDemand};
 use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::Jacobian;
@@ -56,7 +56,11 @@ pub fn limit_weight(q: f64, moving: f64, q_min: f64, q_max: f64, w: f64, lambda:
 ///
 /// When `J W⁻¹ Jᵀ` cannot be inverted (a singular pose) a tiny damping term
 /// is added, which gives the least-squares answer instead of a blow-up.
-pub fn weighted_pinv_solve(jac: &Jacobian, weights: &[f64; MAX_JOINTS], v: DVec3) -> [f64; MAX_JOINTS] {
+pub fn weighted_pinv_solve(
+    jac: &Jacobian,
+    weights: &[f64; MAX_JOINTS],
+    v: DVec3,
+) -> [f64; MAX_JOINTS] {
     let w_inv = SVector::<f64, MAX_JOINTS>::from_fn(|i, _| 1.0 / weights[i]);
     let jw = Jacobian::from_fn(|r, c| jac[(r, c)] * w_inv[c]);
     let a: Matrix3<f64> = jw * jac.transpose();
@@ -164,8 +168,8 @@ impl IkStage {
             Some(target) => {
                 let mut qd = [0.0; MAX_JOINTS];
                 for i in 0..self.joints {
-                    qd[i] = target.qd[i]
-                        + (target.q[i] - state.q[i]) * self.params.position_gain_per_s;
+                    qd[i] =
+                        target.qd[i] + (target.q[i] - state.q[i]) * self.params.position_gain_per_s;
                 }
                 qd
             }
@@ -188,7 +192,11 @@ impl IkStage {
 /// Solves the pose at which the TCP is at `target`, starting from `seed`, by
 /// iterating the same weighted pseudo-inverse (used to place the simulated
 /// boom at the start of the path). Returns the pose and the remaining error, m.
-pub fn solve_pose(stage: &IkStage, seed: [f64; MAX_JOINTS], target: DVec3) -> ([f64; MAX_JOINTS], f64) {
+pub fn solve_pose(
+    stage: &IkStage,
+    seed: [f64; MAX_JOINTS],
+    target: DVec3,
+) -> ([f64; MAX_JOINTS], f64) {
     let mut q = seed;
     for _ in 0..200 {
         let err = target - stage.chain.forward(&q);

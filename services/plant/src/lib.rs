@@ -200,7 +200,10 @@ impl PlantSim {
     }
 
     /// Chamber pressures from the holding forces (A, B), Pa.
-    fn chamber_pressures(&self, forces: &[f64; MAX_JOINTS]) -> ([f64; MAX_JOINTS], [f64; MAX_JOINTS]) {
+    fn chamber_pressures(
+        &self,
+        forces: &[f64; MAX_JOINTS],
+    ) -> ([f64; MAX_JOINTS], [f64; MAX_JOINTS]) {
         let mut pa = [0.0; MAX_JOINTS];
         let mut pb = [0.0; MAX_JOINTS];
         pa[..self.joints].fill(self.friction);
@@ -324,7 +327,10 @@ mod tests {
             };
             let q: [f64; MAX_JOINTS] =
                 std::array::from_fn(|j| 0.3 * boom.q_min[j] + 0.7 * boom.q_max[j]);
-            assert_eq!(boom.q_min[boom.joint_count..], boom.q_max[boom.joint_count..]);
+            assert_eq!(
+                boom.q_min[boom.joint_count..],
+                boom.q_max[boom.joint_count..]
+            );
             let plant = PlantSim::new(&config, &boom, q);
             let forces = plant.holding_forces();
             let h = 1e-6;

@@ -13,7 +13,7 @@
 
 pub mod plausibility;
 
-use flowbound_messages::{MAX_JOINTS, JointState, SensorFrame, ValveCommand};
+use flowbound_messages::{JointState, MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::sensors::{Encoder, PressureSensor};

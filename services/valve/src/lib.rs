@@ -24,7 +24,7 @@
 //! command from a bad input, and sends neutral once more when the run stops.
 #![deny(missing_docs)]
 
-use flowbound_messages::{Header, MAX_JOINTS, JointState, Topic, ValveCommand, VelocityCommand};
+use flowbound_messages::{Header, JointState, MAX_JOINTS, Topic, ValveCommand, VelocityCommand};
 use flowbound_model::config::{Boom, ValveControlConfig};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::units::deg_to_rad;
