@@ -164,6 +164,12 @@ fn flow(joint: &Joint, q: f64, qd: f64) -> f64 {
 /// of the machine in `text`, as this checker computes the flows; and the
 /// recomputed total equal to the one the flow stage reported.
 fn assert_bounds(text: &str, rows: &[TraceRow], what: &str) {
+    assert_bounds_of(text, rows, what, true);
+}
+
+/// [`assert_bounds`]; `binds`: also that the pump limit bound somewhere
+/// (a whole path does; its first seconds need not).
+fn assert_bounds_of(text: &str, rows: &[TraceRow], what: &str, binds: bool) {
     let (joints, limit) = machine(text);
     assert!(rows.len() > 1000, "{what}: {} rows", rows.len());
     let tol = 1e-6;
@@ -209,7 +215,7 @@ fn assert_bounds(text: &str, rows: &[TraceRow], what: &str) {
     // The bound is met because it binds, not because the path is slow (the
     // look-ahead plans `plan_margin`, 2 %, below it).
     assert!(
-        busiest > 0.95,
+        !binds || busiest > 0.95,
         "{what}: the pump limit never bound ({busiest:.3})"
     );
 }
@@ -296,5 +302,48 @@ fn every_shipped_machine_launches_within_its_limits_and_replays() {
         let layout = std::fs::read_to_string(out.join("foxglove-layout.json")).unwrap();
         let labels = flowbound_record::layout::joint_labels(&layout);
         assert_eq!(labels.iter().collect::<Vec<_>>(), names, "{what}");
+    }
+}
+
+/// Every machine in the two deployments the test above did not run it in,
+/// one of them with look-ahead scaling: 4 s of each, within the limits, no
+/// allocation in any loop, and the recording replays equal.
+#[test]
+fn every_machine_runs_in_every_deployment_and_with_the_lookahead() {
+    let _paired = paired();
+    let dir = TempDir::new("machines-deployments");
+    let all = ["lockstep", "threads", "processes"];
+    for (k, machine) in MACHINES.into_iter().enumerate() {
+        // The full-length launch above ran it in `all[k % 3]`.
+        let others = [all[(k + 1) % 3], all[(k + 2) % 3]];
+        for (deployment, lookahead) in others.into_iter().zip([true, false]) {
+            let text = machine_text(machine, lookahead);
+            let file = dir.join(&format!("{machine}-{deployment}.toml"));
+            std::fs::write(&file, &text).unwrap();
+            let out = dir.join(&format!("{machine}-{deployment}"));
+            let o = launch(
+                &out,
+                &[
+                    "--deployment",
+                    deployment,
+                    "--duration",
+                    "4",
+                    "--config",
+                    file.to_str().unwrap(),
+                ],
+            );
+            let what = format!("{machine} ({deployment}, look-ahead {lookahead})");
+            assert!(
+                o.status.success(),
+                "{what}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            let r = report(&out);
+            for (stage, s) in &r.stages {
+                assert_eq!(s.steady_state_allocations, 0, "{what}: {stage}");
+            }
+            assert_resim_equal(&out);
+            assert_bounds_of(&text, &trace(&out), &what, false);
+        }
     }
 }

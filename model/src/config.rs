@@ -721,6 +721,41 @@ pub struct Boom {
     pub path: TrajectoryPath,
 }
 
+/// FNV-1a, 64 bit: the machine's fingerprint ([`Boom::machine_hash_of`]).
+struct Fnv(u64);
+
+impl Default for Fnv {
+    fn default() -> Self {
+        Fnv(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl Fnv {
+    fn bytes(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+        }
+        // A length ends each field, so "ab","c" and "a","bc" differ.
+        self.0 ^= bytes.len() as u64;
+        self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+    }
+    fn count(&mut self, n: usize) {
+        self.bytes(&(n as u64).to_le_bytes());
+    }
+    fn f64(&mut self, x: f64) {
+        self.bytes(&x.to_bits().to_le_bytes());
+    }
+    fn f64s(&mut self, xs: &[f64]) {
+        for &x in xs {
+            self.f64(x);
+        }
+    }
+    fn vec(&mut self, v: DVec3) {
+        self.f64s(&v.to_array());
+    }
+}
+
 /// An error at `key` of `file`.
 fn err(file: &str, key: impl Into<String>, problem: impl Into<String>) -> ConfigError {
     ConfigError::new(file, key, problem)
@@ -1791,33 +1826,81 @@ impl Config {
 }
 
 impl Boom {
-    /// The fingerprint of the machine: FNV-1a (64 bit) over the joint
-    /// count, each joint's name and kind, and every number of the chain,
-    /// the actuators, the limits, the link masses and the valve limits, as
-    /// loaded (exact bits, in the order of their `Debug` form). The path,
-    /// the pump and the control rate are not part of it: two runs of one
-    /// machine on different tasks share it. Never 0.
+    /// The fingerprint of the machine: FNV-1a (64 bit) over a canonical
+    /// description of it — the joint count; per joint its name, kind,
+    /// origin, frame rotation, axis, limits, link mass and centre of mass,
+    /// valve limits and actuator (every parameter, linkage included); the
+    /// tool — each number as its IEEE-754 bits, little-endian, in that order
+    /// (see the code for the exact bytes). The path, the pump and the control
+    /// rate are not part of it: two runs of one machine on different tasks
+    /// share it. Never 0.
     pub fn machine_hash_of(&self) -> u64 {
-        let n = self.joint_count;
-        let description = format!(
-            "{n};{:?};{:?};{:?};{:?};{:?};{:?};{:?};{:?};{:?};{:?}",
-            self.joint_names,
-            &self.joint_kinds[..n],
-            &self.chain.joints[..n],
-            self.chain.tool,
-            &self.actuators[..n],
-            &self.q_min[..n],
-            &self.q_max[..n],
-            &self.link_mass_kg[..n],
-            &self.link_com_m[..n],
-            (&self.valve_a_limit_m3s[..n], &self.valve_b_limit_m3s[..n]),
-        );
-        let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in description.bytes() {
-            hash ^= b as u64;
-            hash = hash.wrapping_mul(0x0100_0000_01b3);
+        let mut h = Fnv::default();
+        h.count(self.joint_count);
+        for j in self.joints() {
+            let joint = &self.chain.joints[j];
+            h.bytes(self.joint_names[j].as_bytes());
+            h.count(match self.joint_kinds[j] {
+                JointKind::Revolute => 0,
+                JointKind::Prismatic => 1,
+            });
+            h.vec(joint.origin);
+            for column in joint.rotation.to_cols_array() {
+                h.f64(column);
+            }
+            h.vec(joint.axis);
+            h.f64s(&[
+                self.q_min[j],
+                self.q_max[j],
+                self.link_mass_kg[j],
+                self.valve_a_limit_m3s[j],
+                self.valve_b_limit_m3s[j],
+            ]);
+            h.vec(self.link_com_m[j]);
+            match &self.actuators[j] {
+                Actuator::Motor(m) => {
+                    h.count(0);
+                    h.f64s(&[m.displacement_m3, m.gear_ratio, m.volumetric_efficiency]);
+                }
+                Actuator::Cylinder(c) => {
+                    h.count(1);
+                    h.f64s(&[c.area_a_m2, c.area_b_m2, c.count, c.x0_m, c.stroke_m]);
+                    match &c.linkage {
+                        Linkage::Triangle {
+                            l1_m,
+                            l2_m,
+                            qcc_offset_rad,
+                            qcc_sign,
+                        } => {
+                            h.count(0);
+                            h.f64s(&[*l1_m, *l2_m, *qcc_offset_rad, *qcc_sign]);
+                        }
+                        Linkage::Pins {
+                            base_m,
+                            rod_m,
+                            axis,
+                        } => {
+                            h.count(1);
+                            h.f64s(base_m);
+                            h.f64s(rod_m);
+                            h.f64s(axis);
+                        }
+                        Linkage::Direct { ratio, q_retracted } => {
+                            h.count(2);
+                            h.f64s(&[*ratio, *q_retracted]);
+                        }
+                        Linkage::Table { len, q, length_m } => {
+                            h.count(3);
+                            h.count(*len);
+                            h.f64s(&q[..*len]);
+                            h.f64s(&length_m[..*len]);
+                        }
+                    }
+                }
+            }
         }
-        hash.max(1)
+        h.vec(self.chain.tool);
+        h.0.max(1)
     }
 
     /// The machine's joint slots: `0..joint_count`.
@@ -2045,7 +2128,10 @@ mod tests {
     fn the_machine_hash_is_the_machines_not_the_tasks() {
         let x88 = Config::embedded_default().boom();
         assert_eq!(x88.machine_hash, x88.machine_hash_of());
-        assert_ne!(x88.machine_hash, 0);
+        // Pinned: a remote controller is configured with this value
+        // (`check-config` prints it); a change of the fingerprint's bytes
+        // must be deliberate, and said in the docs.
+        assert_eq!(x88.machine_hash, 0x11b3_8ccc_dd64_345e);
         // Another pump or another path: the same machine.
         let pump = machine_with("x88", "limit_lpm = 120.0", "limit_lpm = 100.0").unwrap();
         assert_eq!(pump.boom().machine_hash, x88.machine_hash);
