@@ -24,6 +24,7 @@
 use crate::config::CanConfig;
 use flowbound_messages::{MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::config::SensorsConfig;
+use flowbound_model::sensors::Encoder;
 
 use crate::BridgeError;
 use crate::bus::{Bus, BusError};
@@ -91,7 +92,8 @@ pub struct CanBridge<B: Bus> {
     /// The machine's joints: the first `joints` nodes and sections.
     joints: usize,
     layout: ValveLayout,
-    encoder_limit: u64,
+    /// Per joint: every position is below this.
+    encoder_limit: [u64; MAX_JOINTS],
     encoder_timeout_ns: u64,
     heartbeat_timeout_ns: u64,
     frame_valid: bool,
@@ -190,7 +192,7 @@ impl<B: Bus> CanBridge<B> {
             }),
             joints,
             layout,
-            encoder_limit: 1u64 << sensors.encoder_bits,
+            encoder_limit: [1u64 << sensors.encoder_bits; MAX_JOINTS],
             encoder_timeout_ns: positive_ms("encoder_timeout_ms", config.encoder_timeout_ms)?,
             heartbeat_timeout_ns: positive_ms("heartbeat_timeout_ms", config.heartbeat_timeout_ms)?,
             frame_valid: false,
@@ -198,6 +200,14 @@ impl<B: Bus> CanBridge<B> {
             next_heartbeat_ns: None,
             counters: CanBridgeCounters::default(),
         })
+    }
+
+    /// The bridge with each joint's own encoder resolution
+    /// (`[joints.<j>.sensor]`): a position at or above `encoders[j]`'s
+    /// range is dropped as impossible.
+    pub fn with_encoders(mut self, encoders: &[Encoder; MAX_JOINTS]) -> Self {
+        self.encoder_limit = encoders.map(|e| u64::from(e.count_range()));
+        self
     }
 
     /// Sends NMT "start remote node" to every encoder node. Tries them all;
@@ -235,7 +245,7 @@ impl<B: Bus> CanBridge<B> {
         self.counters.received += 1;
         if let Some(j) = self.joint_of(frame.id, TPDO1_BASE) {
             match can::decode_position(frame) {
-                Ok((_, position)) if u64::from(position) < self.encoder_limit => {
+                Ok((_, position)) if u64::from(position) < self.encoder_limit[j] => {
                     let node = &mut self.nodes[j];
                     node.position = position;
                     node.position_ns = Some(now_ns);

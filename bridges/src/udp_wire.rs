@@ -18,6 +18,7 @@
 
 use flowbound_messages::{Header, MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::config::{Boom, SensorsConfig};
+use flowbound_model::sensors::Encoder;
 
 /// The wire-format description (the byte tables above), as Markdown, for
 /// documentation and `--help` output.
@@ -665,7 +666,8 @@ impl SeqFilter {
 #[derive(Debug, Clone, Copy)]
 pub struct SensorReceiver {
     machine: WireMachine,
-    encoder_limit: u64,
+    /// Per joint: every count is below this.
+    encoder_limit: [u64; MAX_JOINTS],
     pressure_limit: u32,
     seq: SeqFilter,
     counters: WireCounters,
@@ -678,7 +680,7 @@ impl SensorReceiver {
     pub fn new(sensors: &SensorsConfig, machine: WireMachine) -> Self {
         SensorReceiver {
             machine,
-            encoder_limit: 1u64 << sensors.encoder_bits.min(32),
+            encoder_limit: [1u64 << sensors.encoder_bits.min(32); MAX_JOINTS],
             pressure_limit: 1u32 << sensors.pressure_bits.min(16),
             seq: SeqFilter::default(),
             counters: WireCounters::default(),
@@ -692,7 +694,8 @@ impl SensorReceiver {
             let counts_ok = d
                 .encoder_counts
                 .iter()
-                .all(|&c| u64::from(c) < self.encoder_limit);
+                .zip(&self.encoder_limit)
+                .all(|(&c, &limit)| u64::from(c) < limit);
             let pressures_ok = d
                 .pressure_a_raw
                 .iter()
@@ -712,6 +715,14 @@ impl SensorReceiver {
         }
         self.counters.count(&result);
         result
+    }
+
+    /// The receiver with each joint's own encoder resolution
+    /// (`[joints.<j>.sensor]`): a count at or above `encoders[j]`'s range
+    /// is [`DropReason::OutOfRange`].
+    pub fn with_encoders(mut self, encoders: &[Encoder; MAX_JOINTS]) -> Self {
+        self.encoder_limit = encoders.map(|e| u64::from(e.count_range()));
+        self
     }
 
     /// After a link timeout: a restarted peer, whose numbers start again

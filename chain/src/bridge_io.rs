@@ -91,11 +91,12 @@ impl UdpIo {
             .set_nonblocking(true)
             .map_err(|e| StageError::Setup(format!("UDP {bind}: {e}")))?;
         let period_ns = (1e9 / config.control.rate_hz).round() as u64;
-        let machine = WireMachine::of(&config.boom());
+        let boom = config.boom();
+        let machine = WireMachine::of(&boom);
         Ok(UdpIo {
             socket,
             peer,
-            receiver: SensorReceiver::new(&config.sensors, machine),
+            receiver: SensorReceiver::new(&config.sensors, machine).with_encoders(&boom.encoders),
             buf: [0; RECV_BUFFER_LEN],
             out: [0; COMMAND_MAX_LEN],
             machine,
@@ -297,8 +298,10 @@ impl CanIo {
                 None,
             )
         };
-        let mut bridge = CanBridge::new(can, &config.sensors, config.boom().joint_count, bus)
-            .map_err(|e| setup(e.to_string()))?;
+        let boom = config.boom();
+        let mut bridge = CanBridge::new(can, &config.sensors, boom.joint_count, bus)
+            .map_err(|e| setup(e.to_string()))?
+            .with_encoders(&boom.encoders);
         bridge
             .start()
             .map_err(|e| setup(format!("CAN: NMT start: {e}")))?;

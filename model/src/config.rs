@@ -18,6 +18,7 @@ use crate::chain::{Chain, ChainJoint, JointKind};
 use crate::hydraulics::{Actuator, Cylinder, Motor};
 use crate::hydraulics::{Linkage, TABLE_POINTS};
 use crate::schedule::PumpSchedule;
+use crate::sensors::Encoder;
 use crate::trajectory::{
     JointPath, Path as TrajectoryPath, PoseWaypoint, SquarePath, Waypoint, WaypointPath,
 };
@@ -210,6 +211,21 @@ pub struct JointConfig {
     pub motor: Option<MotorConfig>,
     /// Cylinder and its linkage (exactly one of `motor` and `cylinder`).
     pub cylinder: Option<CylinderConfig>,
+    /// Its position sensor, where it differs from `[sensors]`' encoder.
+    pub sensor: Option<JointSensorConfig>,
+}
+
+/// `[joints.<j>.sensor]`: one joint's position sensor. A revolute joint
+/// reads a single-turn absolute encoder over `[−180°, 180°)`; a prismatic
+/// one a linear sensor (a wire-draw encoder) over `range_m`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct JointSensorConfig {
+    /// Its resolution, bits (8..=24; default `[sensors] encoder_bits`).
+    pub encoder_bits: Option<u32>,
+    /// Prismatic: the span its counts cover, m, containing the joint's
+    /// range (default: the range and a twentieth of it beyond each end).
+    pub range_m: Option<[f64; 2]>,
 }
 
 impl JointConfig {
@@ -709,6 +725,9 @@ pub struct Boom {
     pub valve_a_limit_m3s: [f64; MAX_JOINTS],
     /// Valve flow at full spool, B side, m³/s.
     pub valve_b_limit_m3s: [f64; MAX_JOINTS],
+    /// Each joint's position sensor (`[joints.<j>.sensor]`, else
+    /// `[sensors]`' encoder).
+    pub encoders: [Encoder; MAX_JOINTS],
     /// The pump flow limit over time.
     pub pump_limit: PumpSchedule,
     /// Supply flow, m³/s.
@@ -938,6 +957,31 @@ impl JointConfig {
         c.finite_all(&k("link_com_m"), &j.link_com_m)?;
         c.positive(&k("valve_a_limit_lpm"), j.valve_a_limit_lpm)?;
         c.positive(&k("valve_b_limit_lpm"), j.valve_b_limit_lpm)?;
+        if let Some(sensor) = &j.sensor {
+            if let Some(bits) = sensor.encoder_bits
+                && !(8..=24).contains(&bits)
+            {
+                return Err(c.err(
+                    &k("sensor.encoder_bits"),
+                    format!("must be in 8..=24, got {bits}"),
+                ));
+            }
+            if let Some([low, high]) = sensor.range_m {
+                if j.kind != JointKind::Prismatic {
+                    return Err(c.err(
+                        &k("sensor.range_m"),
+                        "is for a prismatic joint's linear sensor; a revolute joint's encoder covers a turn".into(),
+                    ));
+                }
+                c.finite_all(&k("sensor.range_m"), &[low, high])?;
+                if !(low <= lo && hi <= high) {
+                    return Err(c.err(
+                        &k("sensor.range_m"),
+                        format!("[{low}, {high}] m does not contain the joint's range [{lo}, {hi}] m"),
+                    ));
+                }
+            }
+        }
         match (&j.motor, &j.cylinder) {
             (Some(_), Some(_)) | (None, None) => Err(c.err(
                 &format!("joints.{name}"),
@@ -1775,6 +1819,26 @@ impl Config {
         };
         let chain = self.chain();
         let kinds: Vec<JointKind> = joints.iter().map(|j| j.kind).collect();
+        let encoders: Vec<Encoder> = joints
+            .iter()
+            .map(|j| {
+                let sensor = j.sensor.as_ref();
+                let bits = sensor
+                    .and_then(|s| s.encoder_bits)
+                    .unwrap_or(self.sensors.encoder_bits);
+                let (lo, hi, _) = j.limits();
+                match j.kind {
+                    JointKind::Revolute => Encoder::new(bits),
+                    JointKind::Prismatic => {
+                        let margin = 0.05 * (hi - lo);
+                        let [low, high] = sensor
+                            .and_then(|s| s.range_m)
+                            .unwrap_or([lo - margin, hi + margin]);
+                        Encoder::linear(bits, low, high)
+                    }
+                }
+            })
+            .collect();
         let coms: Vec<DVec3> = joints
             .iter()
             .map(|j| DVec3::from_array(j.link_com_m))
@@ -1799,6 +1863,7 @@ impl Config {
             q_home: si(|j| j.limits().2),
             valve_a_limit_m3s: each(&|j| lpm_to_m3s(j.valve_a_limit_lpm), 1.0),
             valve_b_limit_m3s: each(&|j| lpm_to_m3s(j.valve_b_limit_lpm), 1.0),
+            encoders: per_joint(&encoders, Encoder::new(self.sensors.encoder_bits)),
             pump_limit,
             supply_m3s: lpm_to_m3s(self.pump.supply_lpm),
             ls_margin_pa: bar_to_pa(self.pump.ls_margin_bar),
@@ -1857,6 +1922,10 @@ impl Boom {
                 self.valve_b_limit_m3s[j],
             ]);
             h.vec(self.link_com_m[j]);
+            let (counts, low, span, wraps) = self.encoders[j].describe();
+            h.count(counts as usize);
+            h.f64s(&[low, span]);
+            h.count(wraps as usize);
             match &self.actuators[j] {
                 Actuator::Motor(m) => {
                     h.count(0);
@@ -2125,13 +2194,68 @@ mod tests {
     }
 
     #[test]
+    fn a_joint_may_have_its_own_position_sensor() {
+        let path = format!("{}/../tests/data/eight-joints.toml", env!("CARGO_MANIFEST_DIR"));
+        let boom = Config::from_file(std::path::Path::new(&path)).unwrap().boom();
+        assert_eq!(boom.joint_count, 8);
+        // telescope2: 16 bits over 1.04 m; telescope: [sensors]' 14 bits
+        // over its range and a twentieth beyond each end.
+        let fine = boom.encoders[4];
+        assert_eq!(fine.count_range(), 1 << 16);
+        assert!((fine.resolution_rad() - 1.04 / 65536.0).abs() < 1e-15);
+        assert_eq!(fine.counts(-0.02), 0);
+        let coarse = boom.encoders[3];
+        assert_eq!(coarse.count_range(), 1 << 14);
+        assert!((coarse.resolution_rad() - 1.2 * 1.1 / 16384.0).abs() < 1e-15);
+        // A revolute joint's encoder covers a turn.
+        assert_eq!(boom.encoders[0].count_range(), 1 << 14);
+        let check = |by: &str, key: &str, says: &str| {
+            let text = std::fs::read_to_string(&path).unwrap();
+            let text = text.replacen("range_m = [-0.02, 1.02]", by, 1);
+            let e = Config::from_toml_str(&text, &path).unwrap_err();
+            assert_eq!(e.key, key, "{e}");
+            assert!(e.problem.contains(says), "{e}");
+        };
+        check(
+            "range_m = [0.1, 1.02]",
+            "joints.telescope2.sensor.range_m",
+            "does not contain",
+        );
+        let e = machine_with(
+            "x88",
+            "[joints.lift.cylinder]",
+            "[joints.lift.sensor]\nrange_m = [0.0, 1.0]\n[joints.lift.cylinder]",
+        )
+        .unwrap_err();
+        assert_eq!(e.key, "joints.lift.sensor.range_m", "{e}");
+        let e = machine_with(
+            "x88",
+            "[joints.lift.cylinder]",
+            "[joints.lift.sensor]\nencoder_bits = 30\n[joints.lift.cylinder]",
+        )
+        .unwrap_err();
+        assert_eq!(e.key, "joints.lift.sensor.encoder_bits", "{e}");
+        // The sensor is part of the machine.
+        let plain = machine_with("x88", "[control]", "[control]").unwrap().boom();
+        let finer = machine_with(
+            "x88",
+            "[joints.lift.cylinder]",
+            "[joints.lift.sensor]\nencoder_bits = 16\n[joints.lift.cylinder]",
+        )
+        .unwrap()
+        .boom();
+        assert_eq!(finer.encoders[1].count_range(), 1 << 16);
+        assert_ne!(finer.machine_hash, plain.machine_hash);
+    }
+
+    #[test]
     fn the_machine_hash_is_the_machines_not_the_tasks() {
         let x88 = Config::embedded_default().boom();
         assert_eq!(x88.machine_hash, x88.machine_hash_of());
         // Pinned: a remote controller is configured with this value
         // (`check-config` prints it); a change of the fingerprint's bytes
         // must be deliberate, and said in the docs.
-        assert_eq!(x88.machine_hash, 0x11b3_8ccc_dd64_345e);
+        assert_eq!(x88.machine_hash, 0x69bd_07b0_8237_a8a8);
         // Another pump or another path: the same machine.
         let pump = machine_with("x88", "limit_lpm = 120.0", "limit_lpm = 100.0").unwrap();
         assert_eq!(pump.boom().machine_hash, x88.machine_hash);

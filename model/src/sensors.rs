@@ -2,9 +2,7 @@
 //! sensing stage (which turns them back into SI), so both agree by
 //! construction.
 
-use crate::MAX_JOINTS;
-use crate::chain::JointKind;
-use crate::config::{Boom, SensorsConfig};
+use crate::config::SensorsConfig;
 use crate::units::bar_to_pa;
 use std::f64::consts::PI;
 
@@ -40,17 +38,15 @@ impl Encoder {
         }
     }
 
-    /// One encoder per joint of `boom`, `bits` each: single-turn on a
-    /// revolute joint, linear on a prismatic one over its range and a
-    /// twentieth of it beyond each end (so an overrun shows).
-    pub fn for_joints(bits: u32, boom: &Boom) -> [Encoder; MAX_JOINTS] {
-        std::array::from_fn(|j| match boom.joint_kinds[j] {
-            JointKind::Revolute => Encoder::new(bits),
-            JointKind::Prismatic => {
-                let margin = 0.05 * (boom.q_max[j] - boom.q_min[j]);
-                Encoder::linear(bits, boom.q_min[j] - margin, boom.q_max[j] + margin)
-            }
-        })
+    /// Counts, start, span and whether it wraps: what the machine's
+    /// fingerprint takes of it.
+    pub fn describe(&self) -> (u32, f64, f64, bool) {
+        (self.counts, self.low, self.span, self.wraps)
+    }
+
+    /// How many counts it has: every reading is below this.
+    pub fn count_range(&self) -> u32 {
+        self.counts
     }
 
     /// One count, rad (m for a linear encoder).

@@ -129,7 +129,7 @@ impl PlantSim {
             friction: bar_to_pa(config.plant.friction_pressure_bar),
             max_pressure: boom.max_pressure_pa,
             dt_s: boom.dt_s,
-            encoders: Encoder::for_joints(config.sensors.encoder_bits, boom),
+            encoders: boom.encoders,
             pressure_sensor,
             q: q0,
             spool: [0.0; MAX_JOINTS],

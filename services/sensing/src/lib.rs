@@ -52,7 +52,7 @@ impl SensingStage {
             chain: boom.chain,
             joints: boom.joint_count,
             machine_hash: boom.machine_hash,
-            encoders: Encoder::for_joints(sensors.encoder_bits, boom),
+            encoders: boom.encoders,
             pressure,
             dt_s: boom.dt_s,
             alpha: 1.0

@@ -24,7 +24,7 @@
 
 use flowbound_messages::MAX_JOINTS;
 use flowbound_model::config::{Boom, SensorsConfig};
-use flowbound_model::sensors::{Encoder, PressureSensor};
+use flowbound_model::sensors::PressureSensor;
 use flowbound_model::units::bar_to_pa;
 
 /// Why a frame was implausible.
@@ -106,7 +106,7 @@ impl Plausibility {
         dead_zone: f64,
         measures_pressure: bool,
     ) -> Self {
-        let encoders = Encoder::for_joints(sensors.encoder_bits, boom);
+        let encoders = boom.encoders;
         let pressure = PressureSensor::from_config(sensors);
         let rates = max_joint_rates(boom);
         Plausibility {
@@ -190,6 +190,7 @@ impl Plausibility {
 mod tests {
     use super::*;
     use flowbound_model::Config;
+    use flowbound_model::sensors::Encoder;
 
     fn setup() -> (Boom, SensorsConfig, Plausibility, Encoder) {
         let c = Config::embedded_default();
