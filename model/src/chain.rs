@@ -164,16 +164,14 @@ impl Chain {
         }
     }
 
-    /// Every joint's frame at pose `q`, and the tool tip (the slots past
-    /// `count` repeat the last frame). No allocation.
-    pub fn frames(&self, q: &[f64; MAX_JOINTS]) -> ([Frame; MAX_JOINTS], DVec3) {
+    /// Walks the chain at pose `q`, base to tool, calling `visit` with each
+    /// joint's index and frame; returns the tool tip. The one place the
+    /// chain's geometry is evaluated: forward kinematics, the Jacobian and
+    /// the frames all go through it.
+    #[inline(always)]
+    fn walk(&self, q: &[f64; MAX_JOINTS], mut visit: impl FnMut(usize, &Frame)) -> DVec3 {
         let mut origin = DVec3::ZERO;
         let mut rotation = DMat3::IDENTITY;
-        let mut frames = [Frame {
-            origin,
-            rotation,
-            axis: DVec3::Z,
-        }; MAX_JOINTS];
         for (j, joint) in self.joints.iter().enumerate().take(self.count) {
             origin += rotation * joint.origin;
             if joint.turns {
@@ -188,27 +186,58 @@ impl Chain {
                 }
                 JointKind::Prismatic => origin += axis * q[j],
             }
-            frames[j] = Frame {
-                origin,
-                rotation,
-                axis,
-            };
+            visit(
+                j,
+                &Frame {
+                    origin,
+                    rotation,
+                    axis,
+                },
+            );
         }
+        origin + rotation * self.tool
+    }
+
+    /// Every joint's frame at pose `q`, and the tool tip (the slots past
+    /// `count` repeat the last frame). No allocation.
+    pub fn frames(&self, q: &[f64; MAX_JOINTS]) -> ([Frame; MAX_JOINTS], DVec3) {
+        let mut frames = [Frame {
+            origin: DVec3::ZERO,
+            rotation: DMat3::IDENTITY,
+            axis: DVec3::Z,
+        }; MAX_JOINTS];
+        let tip = self.walk(q, |j, f| frames[j] = *f);
         let last = frames[self.count - 1];
         frames[self.count..].fill(last);
-        (frames, origin + rotation * self.tool)
+        (frames, tip)
     }
 
     /// The tool tip at pose `q`, m.
     pub fn forward(&self, q: &[f64; MAX_JOINTS]) -> DVec3 {
-        self.frames(q).1
+        self.walk(q, |_, _| {})
     }
 
     /// The geometric Jacobian `∂p/∂q` of the tool tip at `q` (the columns
     /// past `count` are zero).
     pub fn jacobian(&self, q: &[f64; MAX_JOINTS]) -> Jacobian {
-        let (frames, tip) = self.frames(q);
-        self.point_jacobian(&frames, tip, self.count)
+        // Only each joint's origin and axis are needed, not its rotation.
+        let mut origins = [DVec3::ZERO; MAX_JOINTS];
+        let mut axes = [DVec3::ZERO; MAX_JOINTS];
+        let tip = self.walk(q, |j, f| {
+            origins[j] = f.origin;
+            axes[j] = f.axis;
+        });
+        let mut jac = Jacobian::zeros();
+        for j in 0..self.count {
+            let column = match self.joints[j].kind {
+                JointKind::Revolute => axes[j].cross(tip - origins[j]),
+                JointKind::Prismatic => axes[j],
+            };
+            jac[(0, j)] = column.x;
+            jac[(1, j)] = column.y;
+            jac[(2, j)] = column.z;
+        }
+        jac
     }
 
     /// `∂p/∂q` of a point `p` that the first `moved_by` joints move (a

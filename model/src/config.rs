@@ -977,7 +977,9 @@ impl JointConfig {
                 if !(low <= lo && hi <= high) {
                     return Err(c.err(
                         &k("sensor.range_m"),
-                        format!("[{low}, {high}] m does not contain the joint's range [{lo}, {hi}] m"),
+                        format!(
+                            "[{low}, {high}] m does not contain the joint's range [{lo}, {hi}] m"
+                        ),
                     ));
                 }
             }
@@ -2195,8 +2197,13 @@ mod tests {
 
     #[test]
     fn a_joint_may_have_its_own_position_sensor() {
-        let path = format!("{}/../tests/data/eight-joints.toml", env!("CARGO_MANIFEST_DIR"));
-        let boom = Config::from_file(std::path::Path::new(&path)).unwrap().boom();
+        let path = format!(
+            "{}/../tests/data/eight-joints.toml",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let boom = Config::from_file(std::path::Path::new(&path))
+            .unwrap()
+            .boom();
         assert_eq!(boom.joint_count, 8);
         // telescope2: 16 bits over 1.04 m; telescope: [sensors]' 14 bits
         // over its range and a twentieth beyond each end.
@@ -2236,7 +2243,9 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.key, "joints.lift.sensor.encoder_bits", "{e}");
         // The sensor is part of the machine.
-        let plain = machine_with("x88", "[control]", "[control]").unwrap().boom();
+        let plain = machine_with("x88", "[control]", "[control]")
+            .unwrap()
+            .boom();
         let finer = machine_with(
             "x88",
             "[joints.lift.cylinder]",

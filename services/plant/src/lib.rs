@@ -36,24 +36,25 @@ const PRESSURE_ITERATIONS: usize = 60;
 /// `compensator` the compensator Δp, `max_pressure` the relief. Returns the
 /// pump pressure and writes the delivered flows. Allocation-free.
 pub fn divide_flow(
-    demand: &[f64; MAX_JOINTS],
-    load: &[f64; MAX_JOINTS],
+    demand: &[f64],
+    load: &[f64],
     supply: f64,
     margin: f64,
     compensator: f64,
     max_pressure: f64,
-    delivered: &mut [f64; MAX_JOINTS],
+    delivered: &mut [f64],
 ) -> f64 {
-    let flows_at = |p_s: f64, out: &mut [f64; MAX_JOINTS]| -> f64 {
+    debug_assert!(demand.len() == load.len() && demand.len() == delivered.len());
+    let flows_at = |p_s: f64, out: &mut [f64]| -> f64 {
         let mut total = 0.0;
-        for i in 0..MAX_JOINTS {
+        for i in 0..demand.len() {
             let ratio = ((p_s - load[i]).max(0.0) / compensator).sqrt().min(1.0);
             out[i] = demand[i] * ratio;
             total += out[i];
         }
         total
     };
-    let max_load = (0..MAX_JOINTS)
+    let max_load = (0..demand.len())
         .filter(|&i| demand[i] > 0.0)
         .map(|i| load[i])
         .fold(0.0, f64::max);
@@ -282,14 +283,15 @@ impl PlantSim {
             load[i] = if s >= 0.0 { pa[i] } else { pb[i] };
         }
         let mut magnitude = [0.0; MAX_JOINTS];
+        let n = self.joints;
         self.pump_pressure_pa = divide_flow(
-            &demand,
-            &load,
+            &demand[..n],
+            &load[..n],
             self.supply,
             self.margin,
             self.compensator,
             self.max_pressure,
-            &mut magnitude,
+            &mut magnitude[..n],
         );
         for i in 0..self.joints {
             let flow = magnitude[i] * self.spool[i].signum();
