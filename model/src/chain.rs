@@ -350,25 +350,31 @@ mod tests {
             DVec3::new(0.0, 1.1, -0.3),
         );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let h = 1e-6;
         for _ in 0..500 {
             let q = random_pose(&mut rng, chain.count, 2.0);
-            let jac = chain.jacobian(&q);
-            for j in 0..MAX_JOINTS {
-                let (mut qp, mut qm) = (q, q);
-                qp[j] += h;
-                qm[j] -= h;
-                let d = (chain.forward(&qp) - chain.forward(&qm)) / (2.0 * h);
-                for row in 0..3 {
-                    assert!((jac[(row, j)] - d[row]).abs() < 1e-6, "q={q:?} j={j}");
-                }
-            }
+            assert_jacobian_is_the_derivative(&chain, &q);
         }
         // The telescope moves the tip along the boom's axis one for one.
         let q = pose(&[0.3, 0.2, 0.0, 0.1]);
         let (frames, _) = chain.frames(&q);
         let d = chain.forward(&pose(&[0.3, 0.2, 0.5, 0.1])) - chain.forward(&q);
         assert!((d - frames[2].axis * 0.5).length() < 1e-12);
+    }
+
+    /// Every column of the Jacobian at `q` against a central difference
+    /// of the forward kinematics.
+    fn assert_jacobian_is_the_derivative(chain: &Chain, q: &[f64; MAX_JOINTS]) {
+        let h = 1e-6;
+        let jac = chain.jacobian(q);
+        for j in 0..MAX_JOINTS {
+            let (mut qp, mut qm) = (*q, *q);
+            qp[j] += h;
+            qm[j] -= h;
+            let d = (chain.forward(&qp) - chain.forward(&qm)) / (2.0 * h);
+            for row in 0..3 {
+                assert!((jac[(row, j)] - d[row]).abs() < 1e-6, "q={q:?} j={j}");
+            }
+        }
     }
 
     fn pose(values: &[f64]) -> [f64; MAX_JOINTS] {
@@ -405,19 +411,9 @@ mod tests {
             })
             .collect();
         let chain = Chain::new(&joints, DVec3::new(0.1, 0.5, 0.2));
-        let h = 1e-6;
         for _ in 0..200 {
             let q = random_pose(&mut rng, MAX_JOINTS, 1.5);
-            let jac = chain.jacobian(&q);
-            for j in 0..MAX_JOINTS {
-                let (mut qp, mut qm) = (q, q);
-                qp[j] += h;
-                qm[j] -= h;
-                let d = (chain.forward(&qp) - chain.forward(&qm)) / (2.0 * h);
-                for row in 0..3 {
-                    assert!((jac[(row, j)] - d[row]).abs() < 1e-6, "j={j}");
-                }
-            }
+            assert_jacobian_is_the_derivative(&chain, &q);
         }
         // Three of them: the rest of `q` moves nothing, its columns are zero.
         let short = Chain::new(&joints[..3], DVec3::new(0.1, 0.5, 0.2));
