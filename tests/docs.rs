@@ -261,6 +261,10 @@ fn the_configuration_reference_documents_exactly_the_keys_of_each_section() {
             "joints.<j>.cylinder",
             struct_keys::<Probe<m::CylinderConfig>>(),
         ),
+        (
+            "joints.<j>.sensor",
+            struct_keys::<Probe<m::JointSensorConfig>>(),
+        ),
         ("valves", struct_keys::<Probe<m::ValvesConfig>>()),
         ("pump", struct_keys::<Probe<m::PumpConfig>>()),
         ("ik", struct_keys::<Probe<m::IkConfig>>()),

@@ -311,19 +311,28 @@ fn killed_valve_plant_watchdog_goes_neutral() {
         .rposition(|t| t.source == AppliedSource::Fresh as u32)
         .expect("a fresh command before it");
     let timeout = 2;
-    let periods = neutral - fresh;
+    // Periods by the clock's own count (one plant tick per period, numbered
+    // by its sequence), so a record the recorder lost while the stack came
+    // down (its buffer overflowing as the launcher handled the kill) cannot
+    // hide a period.
+    let periods = ticks[neutral].header.seq - ticks[fresh].header.seq;
     assert!(
         periods <= timeout + 1,
         "watchdog neutral after {periods} periods"
     );
-    // The report's delay is the same gap in ticks: the periods and what was skipped.
+    // The report's delay is the same gap in ticks: the periods and what was
+    // skipped (exactly, when the recording holds every period between).
     let skipped: u64 = ticks[fresh + 1..=neutral]
         .iter()
         .map(|t| t.skipped_periods)
         .sum();
     let in_ticks = ticks[neutral].header.tick - ticks[fresh].header.tick;
-    assert_eq!(in_ticks, periods as u64 + skipped);
-    assert!(plant.watchdog_max_delay_ticks >= in_ticks.min(timeout as u64));
+    if (neutral - fresh) as u64 == periods {
+        assert_eq!(in_ticks, periods + skipped);
+    } else {
+        assert!(in_ticks >= periods + skipped, "{in_ticks} ticks");
+    }
+    assert!(plant.watchdog_max_delay_ticks >= in_ticks.min(timeout));
 }
 
 fn nan_fault(stage: &str, rejecting: &str, deployment: &str) {
