@@ -666,7 +666,7 @@ mod tests {
     }
 
     fn spools(v: &[f64]) -> [f64; MAX_JOINTS] {
-        std::array::from_fn(|k| v.get(k).copied().unwrap_or(0.0))
+        flowbound_model::per_joint(v, 0.0)
     }
 
     #[test]

@@ -423,7 +423,7 @@ mod tests {
     }
 
     fn slots<T: Copy + Default, const N: usize>(v: [T; N]) -> [T; MAX_JOINTS] {
-        std::array::from_fn(|j| v.get(j).copied().unwrap_or_default())
+        flowbound_model::per_joint(&v, T::default())
     }
 
     fn moving() -> ValveCommand {

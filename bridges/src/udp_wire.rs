@@ -832,7 +832,7 @@ mod tests {
     const COMMAND_LEN: usize = command_len(4);
 
     fn slots<T: Copy + Default, const N: usize>(v: [T; N]) -> [T; MAX_JOINTS] {
-        std::array::from_fn(|j| v.get(j).copied().unwrap_or_default())
+        flowbound_model::per_joint(&v, T::default())
     }
 
     fn sample_sensor(seq: u32) -> SensorDatagram {

@@ -158,7 +158,7 @@ impl Chain {
         );
         let unused = ChainJoint::new(JointKind::Revolute, [0.0; 3], [0.0; 3], [0.0, 0.0, 1.0]);
         Chain {
-            joints: std::array::from_fn(|j| joints.get(j).copied().unwrap_or(unused)),
+            joints: crate::per_joint(joints, unused),
             count: joints.len(),
             tool,
         }
@@ -378,7 +378,7 @@ mod tests {
     }
 
     fn pose(values: &[f64]) -> [f64; MAX_JOINTS] {
-        std::array::from_fn(|j| values.get(j).copied().unwrap_or(0.0))
+        crate::per_joint(values, 0.0)
     }
 
     fn random_pose(rng: &mut impl Rng, joints: usize, range: f64) -> [f64; MAX_JOINTS] {
