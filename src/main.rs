@@ -417,7 +417,12 @@ fn default_out(kind: &str) -> PathBuf {
     PathBuf::from("runs").join(format!("{kind}-{secs}-{}", std::process::id()))
 }
 
-fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::Result<()> {
+fn simulate(
+    args: &SimulateArgs,
+    config: &Config,
+    encoding: flowbound_record::config::Encoding,
+    config_text: &str,
+) -> anyhow::Result<()> {
     use flowbound_record::channels::{Record, RunMeta};
     use flowbound_record::mcap_out::McapRecorder;
     let out = args.out.clone().unwrap_or_else(|| default_out("simulate"));
@@ -438,12 +443,27 @@ fn simulate(args: &SimulateArgs, config: &Config, config_text: &str) -> anyhow::
             config_toml: config_text.to_string(),
             plant: "sim".into(),
         };
-        let mut recorder = McapRecorder::create(&dir.join("run.mcap"), &config.boom(), &meta)?;
+        let mut recorder =
+            McapRecorder::create(&dir.join("run.mcap"), &config.boom(), &meta, encoding)?;
         let mut failed = None;
         let run = simulate::run_with(config, mode, &mut |c| {
             if failed.is_none() {
-                let wrote = recorder
-                    .write(&Record::Cycle(*c))
+                // Each message of the cycle as it is (the topic channels of
+                // a protobuf recording, the raw ones of a JSON one), then
+                // the cycle and its valve command for the viewers.
+                use flowbound_record::raw::RawMessage as M;
+                let messages = [
+                    M::State(c.state),
+                    M::Demand(c.demand),
+                    M::Progress(c.progress),
+                    M::Command(c.command),
+                    M::Diagnostics(c.diagnostics),
+                    M::Valve(c.valve),
+                ];
+                let wrote = messages
+                    .iter()
+                    .try_for_each(|m| recorder.write(&Record::Raw(*m)))
+                    .and_then(|()| recorder.write(&Record::Cycle(Box::new(*c))))
                     .and_then(|()| recorder.write(&Record::Valve(c.valve)));
                 failed = wrote.err();
             }
@@ -907,7 +927,9 @@ fn main() -> ExitCode {
         }
     };
     let result = match &cli.command {
-        Command::Simulate(args) => simulate(args, &config.machine, &config_text),
+        Command::Simulate(args) => {
+            simulate(args, &config.machine, config.record.encoding, &config_text)
+        }
         Command::Launch(args) => match launch(args, &config, &config_text) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::from(1),

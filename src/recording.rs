@@ -20,6 +20,7 @@ use flowbound_record::channels::RunMeta;
 use flowbound_record::json::{self, JsonError, JsonValue};
 use flowbound_record::live::{LiveChannel, LiveError, LiveServer};
 use flowbound_record::mcap_in::{self, Damage, ReadError, RecordedMessage, Recording};
+use flowbound_record::proto::{self, CycleRef, ProtoError, ProtoMessage};
 
 use crate::report::{self, ReportError};
 use crate::simulate::{self, Summary};
@@ -58,6 +59,18 @@ pub enum RecordingError {
         index: usize,
         /// Why.
         source: JsonError,
+    },
+    /// A protobuf message does not decode.
+    #[error("{path}: {topic} message {index}: {source}")]
+    DecodeProto {
+        /// The file.
+        path: PathBuf,
+        /// Its topic.
+        topic: String,
+        /// Its position on the topic, from 0.
+        index: usize,
+        /// Why.
+        source: ProtoError,
     },
     /// The cycle topics do not line up.
     #[error("{path}: {problem}")]
@@ -108,6 +121,79 @@ fn decode_topic<T: JsonValue>(
         .collect()
 }
 
+fn decode_proto<T: ProtoMessage>(
+    rec: &Recording,
+    path: &Path,
+    topic: &str,
+) -> Result<Vec<T>, RecordingError> {
+    rec.topic(topic)
+        .enumerate()
+        .map(|(index, m)| {
+            T::decode(&m.data).map_err(|source| RecordingError::DecodeProto {
+                path: path.to_path_buf(),
+                topic: topic.to_string(),
+                index,
+                source,
+            })
+        })
+        .collect()
+}
+
+/// The messages of a protobuf topic by (tick, header seq), the key a
+/// [`CycleRef`] names them by.
+fn by_tick_and_seq<T: ProtoMessage + flowbound_messages::Topic>(
+    rec: &Recording,
+    path: &Path,
+    topic: &str,
+) -> Result<BTreeMap<(u64, u64), T>, RecordingError> {
+    Ok(decode_proto::<T>(rec, path, topic)?
+        .into_iter()
+        .map(|m| ((m.header().tick, m.header().seq), m))
+        .collect())
+}
+
+/// The trace rows of a protobuf recording: one per `/cycle` reference, from
+/// the messages it names.
+fn protobuf_rows(
+    rec: &Recording,
+    path: &Path,
+    dt_s: f64,
+) -> Result<(Vec<TraceRow>, bool), RecordingError> {
+    let cycles: Vec<CycleRef> = decode_proto(rec, path, proto::CYCLE_TOPIC)?;
+    let states = by_tick_and_seq::<JointState>(rec, path, "/joint_state")?;
+    let demands = by_tick_and_seq::<VelocityDemand>(rec, path, "/velocity_demand")?;
+    let progress = by_tick_and_seq::<PathProgress>(rec, path, "/path_progress")?;
+    let commands = by_tick_and_seq::<VelocityCommand>(rec, path, "/velocity_command")?;
+    let diagnostics = by_tick_and_seq::<FlowDiagnostics>(rec, path, "/flow_diagnostics")?;
+    let valves = by_tick_and_seq::<ValveCommand>(rec, path, "/valve_command")?;
+    let mut rows = Vec::with_capacity(cycles.len());
+    let mut completed = false;
+    for (i, c) in cycles.iter().enumerate() {
+        let t = c.tick;
+        let found = (
+            states.get(&(t, c.state_seq)),
+            demands.get(&(t, c.demand_seq)),
+            progress.get(&(t, c.progress_seq)),
+            commands.get(&(t, c.command_seq)),
+            diagnostics.get(&(t, c.diagnostics_seq)),
+            valves.get(&(t, c.valve_seq)),
+        );
+        let (Some(st), Some(de), Some(pr), Some(co), Some(di), Some(va)) = found else {
+            if rec.damage.is_none() {
+                return Err(RecordingError::Inconsistent {
+                    path: path.to_path_buf(),
+                    problem: format!("cycle {i} (tick {t}) names a message the file lacks"),
+                });
+            }
+            // Cut off before one of its messages: the readable part ends here.
+            break;
+        };
+        rows.push(TraceRow::from_messages(dt_s, st, de, co, di, va));
+        completed |= pr.complete != 0;
+    }
+    Ok((rows, completed))
+}
+
 /// Rebuilds the run recorded in `path`.
 pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
     let rec = mcap_in::read(path)?;
@@ -121,6 +207,16 @@ pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
                 source,
             })?;
     let dt_s = config.boom().dt_s;
+    if rec.channel_id(proto::CYCLE_TOPIC).is_some() {
+        let (rows, completed) = protobuf_rows(&rec, path, dt_s)?;
+        return Ok(Rebuilt {
+            meta,
+            config,
+            rows,
+            completed,
+            damage: rec.damage,
+        });
+    }
     let states: Vec<JointState> = decode_topic(&rec, path, "/joint_state")?;
     let demands: Vec<VelocityDemand> = decode_topic(&rec, path, "/velocity_demand")?;
     let progress: Vec<PathProgress> = decode_topic(&rec, path, "/path_progress")?;

@@ -40,6 +40,7 @@ use flowbound_model::document::Document;
 use flowbound_record::channels::RunMeta;
 use flowbound_record::json::{self, JsonValue};
 use flowbound_record::mcap_in::{self, Damage, ReadError};
+use flowbound_record::proto;
 use flowbound_record::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
 use flowbound_runtime::config::StackConfig;
 use flowbound_runtime::plant_io::PlantIo;
@@ -64,9 +65,10 @@ pub enum ResimError {
         /// The file.
         path: PathBuf,
     },
-    /// No raw channels: recorded before resim existed, or by `simulate`.
+    /// No raw or protobuf topic channels, or no step records on them:
+    /// recorded before resim existed, or by `simulate`.
     #[error(
-        "{path}: no raw channels ({RAW_ENCODING}): this recording does not hold the run's inputs (recorded by `simulate`, or by a flowbound without resim)"
+        "{path}: no raw channels ({RAW_ENCODING}) and no protobuf topic channels with step records: this recording does not hold the run's inputs (recorded by `simulate`, or by a flowbound without resim)"
     )]
     NoInputs {
         /// The file.
@@ -129,6 +131,13 @@ pub fn recording_file(target: &Path) -> PathBuf {
     }
 }
 
+/// The index in [`proto::TOPICS`] of a protobuf topic channel.
+fn proto_channel(ch: &flowbound_record::live::LiveChannel) -> Option<usize> {
+    (ch.encoding == proto::ENCODING)
+        .then(|| proto::TOPICS.iter().position(|(t, _)| *t == ch.topic))
+        .flatten()
+}
+
 /// The index in [`RAW_TOPICS`] of a raw channel, or what is wrong with it.
 fn raw_channel(ch: &flowbound_record::live::LiveChannel) -> Result<usize, String> {
     let k = RAW_TOPICS
@@ -145,18 +154,26 @@ fn raw_channel(ch: &flowbound_record::live::LiveChannel) -> Result<usize, String
 }
 
 impl Inputs {
-    /// Reads the raw channels of `target` (a run folder or `.mcap`).
+    /// Reads the run's messages from `target` (a run folder or `.mcap`):
+    /// the topic channels of a protobuf recording, or the raw channels of a
+    /// JSON one.
     pub fn load(target: &Path) -> Result<Inputs, ResimError> {
         let path = recording_file(target);
-        // Only the raw channels, decoded straight from the chunks: the
-        // viewers' JSON is not even decompressed.
+        // Only those channels, decoded straight from the chunks.
         let mut inputs = Inputs::default();
         let mut problem: Option<(String, String)> = None;
         let rec = mcap_in::visit(
             &path,
-            &|c| c.encoding == RAW_ENCODING,
+            &|c| c.encoding == RAW_ENCODING || proto_channel(c).is_some(),
             &mut |_, c, _, data| {
                 if problem.is_some() {
+                    return;
+                }
+                if let Some(k) = proto_channel(c) {
+                    match proto::decode_raw(k, data) {
+                        Ok(m) => inputs.push(m),
+                        Err(e) => problem = Some((c.topic.clone(), e.to_string())),
+                    }
                     return;
                 }
                 match raw_channel(c) {
@@ -185,11 +202,28 @@ impl Inputs {
             .meta
             .clone()
             .ok_or_else(|| ResimError::NoMeta { path: path.clone() })?;
-        let mut raw_channels = 0;
-        for ch in rec.channels.values().filter(|c| c.encoding == RAW_ENCODING) {
-            raw_channels += 1;
-            if let Err(p) = raw_channel(ch) {
-                problem.get_or_insert((ch.topic.clone(), p));
+        let mut input_channels = 0;
+        for (id, ch) in &rec.channels {
+            if ch.encoding == RAW_ENCODING {
+                input_channels += 1;
+                if let Err(p) = raw_channel(ch) {
+                    problem.get_or_insert((ch.topic.clone(), p));
+                }
+            } else if let Some(k) = proto_channel(ch) {
+                // Field numbers decode any version; the type says whether
+                // the fields mean what this flowbound's do.
+                input_channels += 1;
+                let written = rec.channel_types.get(id).map(String::as_str);
+                if written != Some(RAW_TOPICS[k].1) {
+                    problem.get_or_insert((
+                        ch.topic.clone(),
+                        format!(
+                            "written from {} where this flowbound reads {}",
+                            written.unwrap_or("an unnamed type"),
+                            RAW_TOPICS[k].1
+                        ),
+                    ));
+                }
             }
         }
         if let Some((topic, problem)) = problem {
@@ -199,8 +233,8 @@ impl Inputs {
                 problem,
             });
         }
-        // `simulate` writes the raw channels but no run's inputs.
-        if raw_channels == 0 || (inputs.steps.is_empty() && inputs.ticks.is_empty()) {
+        // `simulate` writes the topics but no run's inputs.
+        if input_channels == 0 || (inputs.steps.is_empty() && inputs.ticks.is_empty()) {
             return Err(ResimError::NoInputs { path });
         }
         inputs.meta = Some(meta);

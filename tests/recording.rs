@@ -148,15 +148,15 @@ fn subscribe(client: &mut Client, channels: &BTreeMap<String, u64>, topics: &[&s
         .unwrap();
 }
 
-/// Reads binary message frames until `enough` says so: (subscription, payload).
-fn receive(client: &mut Client, mut enough: impl FnMut(u32, &Value) -> bool) {
+/// Reads binary message frames until `enough` says so: (subscription,
+/// payload bytes).
+fn receive(client: &mut Client, mut enough: impl FnMut(u32, &[u8]) -> bool) {
     loop {
         match client.read() {
             Ok(Message::Binary(b)) => {
                 assert_eq!(b[0], 0x01, "message data opcode");
                 let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
-                let payload: Value = serde_json::from_slice(&b[13..]).expect("JSON payload");
-                if enough(sub, &payload) {
+                if enough(sub, &b[13..]) {
                     return;
                 }
             }
@@ -194,7 +194,8 @@ fn live_launch(out: &std::path::Path, reference: &[flowbound::trace::TraceRow]) 
     let (mut client, channels) = viewer(addr);
     subscribe(&mut client, &channels, &["/boom", "/flow_diagnostics"]);
     let (mut scenes, mut flows) = (0, 0);
-    receive(&mut client, |sub, v| {
+    receive(&mut client, |sub, b| {
+        let v: Value = serde_json::from_slice(b).expect("the live view is JSON");
         if sub == 0 {
             assert!(v["entities"].as_array().unwrap().len() >= 3, "{v}");
             scenes += 1;
@@ -248,11 +249,18 @@ fn replay_streams_a_recording_to_a_viewer() {
     let (mut client, channels) = viewer(addr);
     subscribe(&mut client, &channels, &["/boom", "/joint_state"]);
     let (mut scenes, mut states, mut last_tick) = (0, 0, None::<u64>);
-    receive(&mut client, |sub, v| {
+    // The recording's topics replay as they were recorded: protobuf, with
+    // the schema advertised (the scene stays JSON).
+    receive(&mut client, |sub, b| {
         if sub == 0 {
+            let _: Value = serde_json::from_slice(b).expect("the scene is JSON");
             scenes += 1;
         } else {
-            let tick = v["header"]["tick"].as_u64().unwrap();
+            use flowbound_record::proto::ProtoMessage as _;
+            let tick = flowbound_messages::JointState::decode(b)
+                .expect("a protobuf joint state")
+                .header
+                .tick;
             assert!(last_tick.is_none_or(|t| tick > t), "in order");
             last_tick = Some(tick);
             states += 1;

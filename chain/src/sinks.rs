@@ -242,8 +242,8 @@ impl Sinks {
     }
 
     /// Adds `record` to the next batch.
-    pub fn send(&mut self, record: &Record) {
-        self.pending.push(record.clone());
+    pub fn send(&mut self, record: Record) {
+        self.pending.push(record);
     }
 
     /// Hands the records added since the last flush to every sink (never
@@ -252,7 +252,10 @@ impl Sinks {
         if self.pending.is_empty() {
             return;
         }
-        let batch: Batch = Arc::new(std::mem::take(&mut self.pending));
+        // The next batch starts at this one's size: growing a vector of
+        // thousands of records by doubling costs more than filling it.
+        let next = Vec::with_capacity(self.pending.len() + self.pending.len() / 4);
+        let batch: Batch = Arc::new(std::mem::replace(&mut self.pending, next));
         for t in &mut self.threads {
             t.send(&batch);
         }
@@ -385,8 +388,13 @@ pub struct McapSink(McapRecorder);
 
 impl McapSink {
     /// Creates `path` (errors here, before anything runs).
-    pub fn create(path: &Path, boom: &Boom, meta: &RunMeta) -> Result<Self, SinkError> {
-        McapRecorder::create(path, boom, meta)
+    pub fn create(
+        path: &Path,
+        boom: &Boom,
+        meta: &RunMeta,
+        encoding: flowbound_record::config::Encoding,
+    ) -> Result<Self, SinkError> {
+        McapRecorder::create(path, boom, meta, encoding)
             .map(McapSink)
             .map_err(|e| SinkError {
                 path: e.path,
@@ -605,7 +613,7 @@ mod tests {
     fn cycle(tick: u64) -> Record {
         let mut c = Cycle::default();
         c.state.header.tick = tick;
-        Record::Cycle(c)
+        Record::Cycle(Box::new(c))
     }
 
     #[test]
@@ -621,9 +629,9 @@ mod tests {
             )
             .unwrap();
         for tick in 0..5000 {
-            sinks.send(&cycle(tick));
+            sinks.send(cycle(tick));
         }
-        sinks.send(&Record::Valve(ValveCommand::neutral(Default::default())));
+        sinks.send(Record::Valve(ValveCommand::neutral(Default::default())));
         assert_eq!(sinks.finish().unwrap()["files"].dropped, 0);
         let rows =
             trace::parse_csv(&std::fs::read_to_string(dir.join("trace.csv")).unwrap()).unwrap();
@@ -665,7 +673,7 @@ mod tests {
             .unwrap();
         // Far more than the slow queue holds, as fast as possible: never blocks.
         for tick in 0..100_000 {
-            sinks.send(&cycle(tick));
+            sinks.send(cycle(tick));
             // Batches of 1: the worst case for the queues.
             sinks.flush();
         }

@@ -37,13 +37,15 @@ pub struct Cycle {
 }
 
 /// One thing the recorder's drain hands to its sinks.
-// By value, not boxed: records travel in batches (one allocation per batch
-// of a 20 ms drain), so the size of the largest variant costs nothing extra.
+// A cycle is boxed: records travel in batches, and every record takes the
+// largest variant's room; six messages by value made each of the ten
+// messages a cycle's raw records carry cost a kilobyte of copying. The raw
+// messages, the bulk of the records, stay by value (no allocation each).
 #[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Record {
     /// A complete cycle.
-    Cycle(Cycle),
+    Cycle(Box<Cycle>),
     /// A valve command as sent, valid or not (`valve_commands.csv`).
     Valve(ValveCommand),
     /// A live supply limit (`supply_limits.csv`).

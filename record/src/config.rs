@@ -34,6 +34,30 @@ impl OnFull {
     }
 }
 
+/// How `run.mcap` encodes the stack's topics.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Encoding {
+    /// Protobuf, schemas in the file (the default): every message of every
+    /// topic once, exact, on one channel per topic.
+    #[default]
+    Protobuf,
+    /// JSON text with JSON schemas for the complete cycles, plus the raw
+    /// channels (every message as its bytes) for resim: readable with any
+    /// JSON tool, about three times the bytes and several times the CPU.
+    Json,
+}
+
+impl Encoding {
+    /// Its name in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Encoding::Protobuf => "protobuf",
+            Encoding::Json => "json",
+        }
+    }
+}
+
 /// `[record]`.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -45,6 +69,8 @@ pub struct RecordConfig {
     pub reserve_mb: f64,
     /// What happens then.
     pub on_full: OnFull,
+    /// How `run.mcap` encodes the topics.
+    pub encoding: Encoding,
 }
 
 impl Default for RecordConfig {
@@ -53,6 +79,7 @@ impl Default for RecordConfig {
             max_mb: 1024.0,
             reserve_mb: 4.0,
             on_full: OnFull::StopRecording,
+            encoding: Encoding::Protobuf,
         }
     }
 }
@@ -105,12 +132,17 @@ mod tests {
                 .unwrap()
                 .take::<RecordConfig>()
         };
-        let r = take("[record]\nmax_mb = 5\non_full = \"stop_run\"\n").unwrap();
-        assert_eq!((r.max_bytes(), r.on_full), (5_000_000, OnFull::StopRun));
+        let r =
+            take("[record]\nmax_mb = 5\non_full = \"stop_run\"\nencoding = \"json\"\n").unwrap();
+        assert_eq!(
+            (r.max_bytes(), r.on_full, r.encoding),
+            (5_000_000, OnFull::StopRun, Encoding::Json)
+        );
         for (text, key) in [
             ("[record]\nmax_mb = 0.0\n", "record.max_mb"),
             ("[record]\nreserve_mb = -1.0\n", "record.reserve_mb"),
             ("[record]\non_full = \"panic\"\n", "record.on_full"),
+            ("[record]\nencoding = \"cbor\"\n", "record.encoding"),
             ("[record]\nrotate = true\n", "record.rotate"),
         ] {
             let e = take(text).unwrap_err();

@@ -216,7 +216,7 @@ macro_rules! json_struct {
 
 /// The derived per-joint fields of [`FlowDiagnostics`], l/min: the flow
 /// joint `k` (from 1) requires at full speed, and the flow commanded.
-const PER_JOINT_REQ_LPM: [&str; MAX_JOINTS] = [
+pub(crate) const PER_JOINT_REQ_LPM: [&str; MAX_JOINTS] = [
     "flow_req_1_lpm",
     "flow_req_2_lpm",
     "flow_req_3_lpm",
@@ -226,7 +226,7 @@ const PER_JOINT_REQ_LPM: [&str; MAX_JOINTS] = [
     "flow_req_7_lpm",
     "flow_req_8_lpm",
 ];
-const PER_JOINT_CMD_LPM: [&str; MAX_JOINTS] = [
+pub(crate) const PER_JOINT_CMD_LPM: [&str; MAX_JOINTS] = [
     "flow_cmd_1_lpm",
     "flow_cmd_2_lpm",
     "flow_cmd_3_lpm",

@@ -12,6 +12,8 @@
 //!   happens when it is reached or the disk fills.
 //! - [`json`]: the JSON encoding of every topic and its JSON schema (exact:
 //!   every float reads back to the same bits).
+//! - [`proto`]: the protobuf encoding of every topic, with its schema as a
+//!   `FileDescriptorSet` (the recording's default: exact and compact).
 //! - [`scene`]: the boom as Foxglove `SceneUpdate` / `FrameTransforms`.
 //! - [`events`]: `Log` entries derived from the messages (missed deadlines,
 //!   safe-state entries, limit changes) and from the launcher.
@@ -35,5 +37,6 @@ pub mod layout;
 pub mod live;
 pub mod mcap_in;
 pub mod mcap_out;
+pub mod proto;
 pub mod raw;
 pub mod scene;

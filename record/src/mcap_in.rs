@@ -70,8 +70,13 @@ pub struct RecordedMessage {
 pub struct Recording {
     /// The run's metadata, if the file has it.
     pub meta: Option<RunMeta>,
-    /// Channels by id.
+    /// Channels by id. A protobuf channel's schema (a binary
+    /// `FileDescriptorSet`) is held base64-encoded, as the Foxglove
+    /// WebSocket protocol advertises it.
     pub channels: BTreeMap<u16, LiveChannel>,
+    /// The type each protobuf topic channel was written from
+    /// ([`crate::proto::TYPE_KEY`] of its metadata), by channel id.
+    pub channel_types: BTreeMap<u16, String>,
     /// Messages in file order.
     pub messages: Vec<RecordedMessage>,
     /// Whether the file ended properly (footer and closing magic).
@@ -384,12 +389,18 @@ fn take(
 ) {
     match r {
         Kept::Schema(id, name, encoding, data) => {
-            schemas.insert(
-                id,
-                (name, encoding, String::from_utf8_lossy(&data).into_owned()),
-            );
+            let text = if encoding == crate::proto::ENCODING {
+                use base64::Engine as _;
+                base64::engine::general_purpose::STANDARD.encode(&data)
+            } else {
+                String::from_utf8_lossy(&data).into_owned()
+            };
+            schemas.insert(id, (name, encoding, text));
         }
         Kept::Channel(c) => {
+            if let Some(t) = c.metadata.get(crate::proto::TYPE_KEY) {
+                rec.channel_types.insert(c.id, t.clone());
+            }
             let (schema_name, schema_encoding, schema) =
                 schemas.get(&c.schema_id).cloned().unwrap_or_default();
             rec.channels.insert(

@@ -1,11 +1,22 @@
-//! Writing `run.mcap`: every record of a run, encoded by the shared
-//! [`Encoder`], into an MCAP file with one channel per topic and a JSON
-//! schema each, logged at the messages' publication times, zstd-compressed
-//! in chunks. The run's configuration and mode go in as metadata, so the file
-//! alone is enough for `flowbound report`.
+//! Writing `run.mcap`: every record of a run into an MCAP file, logged at
+//! the messages' publication times, zstd-compressed in chunks. The run's
+//! configuration and mode go in as metadata, so the file alone is enough for
+//! `flowbound report`.
 //!
-//! Chunks are small (256 KiB) so that a launcher killed mid-run leaves a file
-//! readable up to its last fraction of a second.
+//! Two encodings ([`Encoding`]):
+//! - **protobuf** (the default): one channel per topic holding every
+//!   message once ([`proto`]), exact, which viewers and `flowbound resim`
+//!   read alike; `/cycle` names the complete cycles (the trace rows); the
+//!   scene, transforms, events and latency (a few per second) stay JSON.
+//!   No message indexes: they cost 16 uncompressed bytes per message, a
+//!   quarter of the file, and readers find the messages from the chunk
+//!   index.
+//! - **json**: the complete cycles as JSON on the viewers' channels, and
+//!   every message again as its bytes on the raw channels for resim.
+//!
+//! Chunks are small (256 KiB of JSON, 1 MiB of protobuf) so that a launcher
+//! killed mid-run leaves a file readable up to its last fraction of a
+//! second.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -16,6 +27,8 @@ use flowbound_model::config::Boom;
 use mcap::records::{MessageHeader, Metadata};
 
 use crate::channels::{Ch, Encoder, Record, RunMeta, TOPICS, channels};
+use crate::config::Encoding;
+use crate::proto::{self, CycleRef};
 use crate::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
 
 /// The recording could not be written.
@@ -40,7 +53,48 @@ pub struct McapRecorder {
     raw_pending: Vec<RawMessage>,
     raw_pending_bytes: usize,
     encoder: Encoder,
+    encoding: Encoding,
+    /// protobuf: the `/cycle` channel, and the encoding buffer.
+    cycle_id: u16,
+    cycle_count: u64,
+    buf: Vec<u8>,
 }
+
+/// The viewers' channels a protobuf recording keeps as JSON: derived, a
+/// few messages a second.
+fn derived(ch: Ch) -> bool {
+    matches!(ch, Ch::Boom | Ch::Tf | Ch::Events | Ch::Latency)
+}
+
+/// The channels in [`TOPICS`] order.
+const CH_ORDER: [Ch; TOPICS.len()] = [
+    Ch::JointState,
+    Ch::VelocityDemand,
+    Ch::PathProgress,
+    Ch::VelocityCommand,
+    Ch::FlowDiagnostics,
+    Ch::ValveCommand,
+    Ch::SupplyLimit,
+    Ch::Boom,
+    Ch::Tf,
+    Ch::Events,
+    Ch::Latency,
+];
+
+/// The raw (and protobuf topic) channel of each viewers' channel.
+const RAW_OF_CH: [Option<usize>; TOPICS.len()] = [
+    Some(1),
+    Some(2),
+    Some(3),
+    Some(4),
+    Some(5),
+    Some(7),
+    Some(6),
+    None,
+    None,
+    None,
+    None,
+];
 
 /// Bytes of raw messages per raw chunk. The raw channels go in chunks of
 /// their own, so a reader of only the viewers' channels (or only the raw
@@ -48,12 +102,20 @@ pub struct McapRecorder {
 /// that a launcher killed mid-run loses a fraction of a second of them.
 const RAW_CHUNK_BYTES: usize = 128 * 1024;
 
-/// Bytes per chunk.
+/// Bytes per chunk (uncompressed): a JSON recording's, and a protobuf
+/// one's, whose chunks mix every topic and compress 4 % better at this size
+/// (about half a second at 1 kHz, what a launcher killed mid-run loses).
 const CHUNK_BYTES: u64 = 256 * 1024;
+const PROTOBUF_CHUNK_BYTES: u64 = 1024 * 1024;
 
 impl McapRecorder {
     /// Creates `path` with every channel and the run's metadata.
-    pub fn create(path: &Path, boom: &Boom, meta: &RunMeta) -> Result<Self, McapOutError> {
+    pub fn create(
+        path: &Path,
+        boom: &Boom,
+        meta: &RunMeta,
+        encoding: Encoding,
+    ) -> Result<Self, McapOutError> {
         let err = |source| McapOutError {
             path: path.to_path_buf(),
             source,
@@ -63,11 +125,15 @@ impl McapRecorder {
             .profile("")
             .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
             .compression(Some(mcap::Compression::Zstd))
-            .chunk_size(Some(CHUNK_BYTES))
+            .chunk_size(Some(match encoding {
+                Encoding::Json => CHUNK_BYTES,
+                Encoding::Protobuf => PROTOBUF_CHUNK_BYTES,
+            }))
             // The fastest level, on this thread only: zstd's default worker
             // threads would compete with the stages for the CPUs.
             .compression_level(1)
             .compression_threads(0)
+            .emit_message_indexes(encoding == Encoding::Json)
             .create(BufWriter::new(file))
             .map_err(err)?;
         writer
@@ -77,7 +143,10 @@ impl McapRecorder {
             })
             .map_err(err)?;
         let mut ids = [0u16; TOPICS.len()];
-        for (slot, ch) in ids.iter_mut().zip(channels()) {
+        for (k, (slot, ch)) in ids.iter_mut().zip(channels()).enumerate() {
+            if encoding == Encoding::Protobuf && !derived(CH_ORDER[k]) {
+                continue;
+            }
             let schema = writer
                 .add_schema(&ch.schema_name, &ch.schema_encoding, ch.schema.as_bytes())
                 .map_err(err)?;
@@ -86,14 +155,40 @@ impl McapRecorder {
                 .map_err(err)?;
         }
         let mut raw_ids = [0u16; RAW_TOPICS.len()];
-        for (slot, (topic, type_name, size)) in raw_ids.iter_mut().zip(RAW_TOPICS) {
-            let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
-            let schema = writer
-                .add_schema(type_name, RAW_ENCODING, layout.as_bytes())
-                .map_err(err)?;
-            *slot = writer
-                .add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
-                .map_err(err)?;
+        let mut cycle_id = 0;
+        match encoding {
+            Encoding::Json => {
+                for (slot, (topic, type_name, size)) in raw_ids.iter_mut().zip(RAW_TOPICS) {
+                    let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
+                    let schema = writer
+                        .add_schema(type_name, RAW_ENCODING, layout.as_bytes())
+                        .map_err(err)?;
+                    *slot = writer
+                        .add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
+                        .map_err(err)?;
+                }
+            }
+            Encoding::Protobuf => {
+                // One descriptor set holds every type; each channel's
+                // schema names its own.
+                let set = proto::file_descriptor_set();
+                let mut add = |topic: &str, name: &str, rust_type: Option<&str>| {
+                    let schema = writer.add_schema(
+                        &format!("{}.{name}", proto::PACKAGE),
+                        proto::ENCODING,
+                        &set,
+                    )?;
+                    let meta = rust_type
+                        .map(|t| BTreeMap::from([(proto::TYPE_KEY.to_string(), t.to_string())]))
+                        .unwrap_or_default();
+                    writer.add_channel(schema, topic, proto::ENCODING, &meta)
+                };
+                for (k, slot) in raw_ids.iter_mut().enumerate() {
+                    let (topic, name) = proto::TOPICS[k];
+                    *slot = add(topic, name, Some(RAW_TOPICS[k].1)).map_err(err)?;
+                }
+                cycle_id = add(proto::CYCLE_TOPIC, "CycleRef", None).map_err(err)?;
+            }
         }
         Ok(McapRecorder {
             path: path.to_path_buf(),
@@ -105,11 +200,18 @@ impl McapRecorder {
             raw_pending: Vec::with_capacity(2 * RAW_CHUNK_BYTES / 64),
             raw_pending_bytes: 0,
             encoder: Encoder::new(boom),
+            encoding,
+            cycle_id,
+            cycle_count: 0,
+            buf: Vec::with_capacity(1024),
         })
     }
 
     /// Writes the messages of `record`.
     pub fn write(&mut self, record: &Record) -> Result<(), McapOutError> {
+        if self.encoding == Encoding::Protobuf {
+            return self.write_protobuf(record);
+        }
         if let Record::Raw(m) = record {
             self.raw_pending.push(*m);
             self.raw_pending_bytes += m.bytes().len();
@@ -146,6 +248,75 @@ impl McapRecorder {
         }
     }
 
+    /// A record of a protobuf recording: a message on its topic's channel,
+    /// a cycle as its reference on `/cycle`, and the derived channels.
+    fn write_protobuf(&mut self, record: &Record) -> Result<(), McapOutError> {
+        let path = &self.path;
+        let err = |source| McapOutError {
+            path: path.clone(),
+            source,
+        };
+        match record {
+            Record::Raw(m) => {
+                let k = m.channel();
+                proto::encode_raw(m, &mut self.buf);
+                let t = m.published_ns();
+                let header = MessageHeader {
+                    channel_id: self.raw_ids[k],
+                    sequence: self.raw_counts[k] as u32,
+                    log_time: t,
+                    publish_time: t,
+                };
+                self.writer
+                    .write_to_known_channel(&header, &self.buf)
+                    .map_err(err)?;
+                self.raw_counts[k] += 1;
+                return Ok(());
+            }
+            Record::Cycle(c) => {
+                proto::encode(&CycleRef::of(c), &mut self.buf);
+                let t = c.state.header.published_ns;
+                let header = MessageHeader {
+                    channel_id: self.cycle_id,
+                    sequence: self.cycle_count as u32,
+                    log_time: t,
+                    publish_time: t,
+                };
+                self.writer
+                    .write_to_known_channel(&header, &self.buf)
+                    .map_err(err)?;
+                self.cycle_count += 1;
+            }
+            _ => {}
+        }
+        let mut failed = None;
+        let (writer, ids, counts) = (&mut self.writer, &self.ids, &mut self.counts);
+        self.encoder.encode(
+            record,
+            &mut |ch, _| derived(ch),
+            &mut |ch: Ch, t, payload| {
+                if failed.is_some() {
+                    return;
+                }
+                let k = ch as usize;
+                let header = MessageHeader {
+                    channel_id: ids[k],
+                    sequence: counts[k] as u32,
+                    log_time: t,
+                    publish_time: t,
+                };
+                match writer.write_to_known_channel(&header, payload) {
+                    Ok(()) => counts[k] += 1,
+                    Err(e) => failed = Some(e),
+                }
+            },
+        );
+        match failed {
+            None => Ok(()),
+            Some(source) => Err(err(source)),
+        }
+    }
+
     /// Ends the current chunk, writes the pending raw messages as a chunk of
     /// their own, and ends that too.
     fn write_raw_chunk(&mut self) -> Result<(), McapOutError> {
@@ -178,9 +349,19 @@ impl McapRecorder {
         Ok(())
     }
 
-    /// Messages written so far per channel, in [`TOPICS`] order.
+    /// Messages written so far per viewers' channel, in [`TOPICS`] order
+    /// (a protobuf recording's topic channels counted in: each holds every
+    /// message of its topic).
     pub fn counts(&self) -> [u64; TOPICS.len()] {
-        self.counts
+        let mut counts = self.counts;
+        if self.encoding == Encoding::Protobuf {
+            for (k, raw) in RAW_OF_CH.iter().enumerate() {
+                if let Some(r) = raw {
+                    counts[k] = self.raw_counts[*r];
+                }
+            }
+        }
+        counts
     }
 
     /// Writes the summary and closes the file.
@@ -190,6 +371,6 @@ impl McapRecorder {
             path: self.path.clone(),
             source,
         })?;
-        Ok(self.counts)
+        Ok(self.counts())
     }
 }

@@ -1,13 +1,17 @@
-//! `run.mcap` written and read back: every channel has a schema, every
-//! message decodes to exactly what was recorded, log times increase, and a
-//! cut or damaged file yields what precedes the damage and says where.
+//! `run.mcap` written and read back, in both encodings: every channel has a
+//! schema, every message decodes to exactly what was recorded (a protobuf
+//! one by its schema alone, too), log times increase, and a cut or damaged
+//! file yields what precedes the damage and says where.
 
 use flowbound_messages::{JointState, SupplyLimit, ValveCommand};
 use flowbound_model::config::Config;
 use flowbound_record::channels::{Cycle, Record, RunMeta, TOPICS};
+use flowbound_record::config::Encoding;
 use flowbound_record::json;
 use flowbound_record::mcap_in;
 use flowbound_record::mcap_out::McapRecorder;
+use flowbound_record::proto::{self, ProtoMessage};
+use flowbound_record::raw::RawMessage;
 
 const CYCLES: u64 = 3000;
 
@@ -35,7 +39,7 @@ fn cycle(tick: u64) -> Cycle {
     c
 }
 
-fn write(path: &std::path::Path) -> [u64; TOPICS.len()] {
+fn write(path: &std::path::Path, encoding: Encoding) -> [u64; TOPICS.len()] {
     let config = Config::embedded_default();
     let meta = RunMeta {
         source: "test".into(),
@@ -44,16 +48,28 @@ fn write(path: &std::path::Path) -> [u64; TOPICS.len()] {
         config_toml: "# the embedded default\n".into(),
         plant: "sim".into(),
     };
-    let mut rec = McapRecorder::create(path, &config.boom(), &meta).unwrap();
+    let mut rec = McapRecorder::create(path, &config.boom(), &meta, encoding).unwrap();
     for tick in 0..CYCLES {
         let c = cycle(tick);
-        rec.write(&Record::Cycle(c)).unwrap();
+        // As the launcher does: every message as it came, then the cycle.
+        for m in [
+            RawMessage::State(c.state),
+            RawMessage::Demand(c.demand),
+            RawMessage::Progress(c.progress),
+            RawMessage::Command(c.command),
+            RawMessage::Diagnostics(c.diagnostics),
+            RawMessage::Valve(c.valve),
+        ] {
+            rec.write(&Record::Raw(m)).unwrap();
+        }
+        rec.write(&Record::Cycle(Box::new(c))).unwrap();
         rec.write(&Record::Valve(c.valve)).unwrap();
         if tick % 1000 == 10 {
             let s = SupplyLimit {
                 header: c.state.header,
                 limit_m3s: 0.0019,
             };
+            rec.write(&Record::Raw(RawMessage::Supply(s))).unwrap();
             rec.write(&Record::Supply(s)).unwrap();
         }
     }
@@ -70,7 +86,7 @@ fn dir(name: &str) -> std::path::PathBuf {
 fn a_recording_reads_back_exactly() {
     let d = dir("exact");
     let path = d.join("run.mcap");
-    let counts = write(&path);
+    let counts = write(&path, Encoding::Json);
     let rec = mcap_in::read(&path).unwrap();
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
     assert_eq!(rec.meta.as_ref().unwrap().mode, "scaled");
@@ -120,7 +136,7 @@ fn a_recording_reads_back_exactly() {
 fn a_cut_or_damaged_recording_yields_what_precedes_the_damage() {
     let d = dir("cut");
     let path = d.join("run.mcap");
-    write(&path);
+    write(&path, Encoding::Json);
     let whole = std::fs::read(&path).unwrap();
     let full = mcap_in::read(&path).unwrap();
 
@@ -174,5 +190,73 @@ fn a_cut_or_damaged_recording_yields_what_precedes_the_damage() {
         mcap_in::read(&junk),
         Err(mcap_in::ReadError::NotMcap { .. })
     ));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
+    use base64::Engine as _;
+    let d = dir("proto");
+    let path = d.join("run.mcap");
+    let counts = write(&path, Encoding::Protobuf);
+    let rec = mcap_in::read(&path).unwrap();
+    assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
+    // Ten topic channels, /cycle, and the four derived JSON ones; no raw.
+    assert_eq!(rec.channels.len(), proto::TOPICS.len() + 1 + 4);
+    assert!(rec.channels.values().all(|c| c.encoding != "flowbound.raw"));
+    assert_eq!(rec.topic("/joint_state").count() as u64, CYCLES);
+    assert_eq!(counts[0], CYCLES);
+    assert_eq!(rec.topic(proto::CYCLE_TOPIC).count() as u64, CYCLES);
+    assert_eq!(rec.topic("/supply_limit").count(), 3);
+    assert_eq!(rec.topic("/boom").count(), 75, "25 Hz");
+    let ch = &rec.channels[&rec.channel_id("/flow_diagnostics").unwrap()];
+    assert_eq!(
+        (
+            ch.encoding.as_str(),
+            ch.schema_encoding.as_str(),
+            ch.schema_name.as_str()
+        ),
+        ("protobuf", "protobuf", "flowbound.FlowDiagnostics")
+    );
+    let id = rec.channel_id("/joint_state").unwrap();
+    assert_eq!(rec.channel_types[&id], "flowbound.JointState.v2");
+    // The schema as a generic reader has it (base64 over the WebSocket, the
+    // binary FileDescriptorSet in the file) decodes the messages.
+    let set = base64::engine::general_purpose::STANDARD
+        .decode(&ch.schema)
+        .unwrap();
+    assert_eq!(set, proto::file_descriptor_set());
+    let descriptors = proto::read_descriptor_set(&set).unwrap();
+    for (tick, m) in rec.topic("/flow_diagnostics").enumerate() {
+        let want = cycle(tick as u64).diagnostics;
+        assert_eq!(
+            flowbound_messages::FlowDiagnostics::decode(&m.data).unwrap(),
+            want
+        );
+        let fields =
+            proto::decode_with_descriptor(&descriptors, "FlowDiagnostics", &m.data).unwrap();
+        let pump = &fields
+            .iter()
+            .find(|(n, _)| n == "pump_limit_m3s")
+            .unwrap()
+            .1;
+        assert_eq!(pump, &vec![proto::Value::Double(want.pump_limit_m3s)]);
+    }
+    for (tick, m) in rec.topic("/joint_state").enumerate() {
+        let s = JointState::decode(&m.data).unwrap();
+        assert_eq!(s, cycle(tick as u64).state);
+        assert_eq!(m.log_time_ns, s.header.published_ns);
+    }
+    let last = rec.topic(proto::CYCLE_TOPIC).last().unwrap();
+    let r = proto::CycleRef::decode(&last.data).unwrap();
+    assert_eq!((r.tick, r.valve_seq), (CYCLES - 1, CYCLES));
+    // Smaller than the JSON recording of the same run by far.
+    let json_path = d.join("json.mcap");
+    write(&json_path, Encoding::Json);
+    let (p, j) = (
+        std::fs::metadata(&path).unwrap().len(),
+        std::fs::metadata(&json_path).unwrap().len(),
+    );
+    assert!(p * 2 < j, "protobuf {p} bytes, JSON {j}");
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -216,34 +216,59 @@ pub fn csv_rows(dir: &std::path::Path, name: &str) -> usize {
 }
 
 /// The run's `run.mcap` holds what its CSV files hold: every channel with a
-/// schema, one message per trace row on each cycle topic, one per line of
-/// `valve_commands.csv` and `supply_limits.csv` (where the run wrote them),
-/// log times in order on every channel; and `flowbound report` on it
-/// rebuilds the run's own `summary.json` exactly.
+/// schema; in a protobuf recording (the default) one `/cycle` reference per
+/// trace row, each topic channel holding at least those messages (every
+/// message, incomplete cycles' too) and every valve command and supply limit
+/// of the CSV files; in a JSON one, one message per trace row on each cycle
+/// topic and one per CSV line; log times in order on the viewers' JSON
+/// channels; and `flowbound report` on it rebuilds the run's own
+/// `summary.json` exactly.
 pub fn assert_recording_matches(dir: &std::path::Path) {
-    use flowbound_record::channels::TOPICS;
+    use flowbound_record::proto;
     let rec = flowbound_record::mcap_in::read(&dir.join("run.mcap")).expect("run.mcap readable");
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
-    let raw = flowbound_record::raw::RAW_TOPICS.len();
-    assert_eq!(rec.channels.len(), TOPICS.len() + raw);
+    let protobuf = rec.channel_id(proto::CYCLE_TOPIC).is_some();
+    let expected_channels = if protobuf {
+        proto::TOPICS.len() + 1 + 4
+    } else {
+        flowbound_record::channels::TOPICS.len() + flowbound_record::raw::RAW_TOPICS.len()
+    };
+    assert_eq!(rec.channels.len(), expected_channels);
     for c in rec.channels.values() {
         let json = c.schema_encoding == "jsonschema";
         let raw = c.encoding == flowbound_record::raw::RAW_ENCODING;
+        let pb = c.encoding == proto::ENCODING && c.schema_encoding == proto::ENCODING;
         assert!(
-            !c.schema.is_empty() && !c.schema_name.is_empty() && (json || raw),
+            !c.schema.is_empty() && !c.schema_name.is_empty() && (json || raw || pb),
             "{c:?}"
         );
-        // The viewers' channels are in log-time order; a raw channel holds
-        // its topic in the order the recorder drained it (per publisher).
+        // The viewers' JSON channels are in log-time order; a topic channel
+        // holds its topic in the order the recorder drained it (per
+        // publisher).
         let times: Vec<u64> = rec.topic(&c.topic).map(|m| m.log_time_ns).collect();
         assert!(
-            raw || times.windows(2).all(|w| w[0] <= w[1]),
+            !json || times.windows(2).all(|w| w[0] <= w[1]),
             "{}: log times in order",
             c.topic
         );
     }
     let rows = trace(dir).len();
     assert!(rows > 0);
+    let at_least = |topic: &str, n: usize| {
+        let k = rec.topic(topic).count();
+        if protobuf {
+            assert!(k >= n, "{topic}: {k} messages for {n}");
+        } else {
+            assert_eq!(k, n, "{topic}");
+        }
+    };
+    if protobuf {
+        assert_eq!(
+            rec.topic(proto::CYCLE_TOPIC).count(),
+            rows,
+            "/cycle vs trace.csv"
+        );
+    }
     for topic in [
         "/joint_state",
         "/velocity_demand",
@@ -251,20 +276,20 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
         "/velocity_command",
         "/flow_diagnostics",
     ] {
-        assert_eq!(rec.topic(topic).count(), rows, "{topic} vs trace.csv");
+        at_least(topic, rows);
     }
     let valves = if dir.join("valve_commands.csv").exists() {
         csv_rows(dir, "valve_commands.csv")
     } else {
         rows
     };
-    assert_eq!(rec.topic("/valve_command").count(), valves);
+    at_least("/valve_command", valves);
     let supplies = if dir.join("supply_limits.csv").exists() {
         csv_rows(dir, "supply_limits.csv")
     } else {
         0
     };
-    assert_eq!(rec.topic("/supply_limit").count(), supplies);
+    at_least("/supply_limit", supplies);
     // ≥ 25 Hz of scene over the recorded span.
     let boom = rec.topic("/boom").count() as f64;
     let span_s = rows as f64 * 1e-3;

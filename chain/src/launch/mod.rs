@@ -312,7 +312,7 @@ fn run_stack(
     end.note_exit_failures(&procs);
     report_stage_events(&mut recorder, &stages);
     let histograms = report::all_histograms(&stages);
-    recorder.sinks.send(&report::latency_record(&histograms));
+    recorder.sinks.send(report::latency_record(&histograms));
     let taken = recorder.summary();
     let recording_stopped = recorder.stopped.clone();
     let live_counter = recorder.live_dropped.clone();

@@ -128,7 +128,12 @@ impl Recorder {
         if opts.record {
             sinks.add_bulk(
                 "mcap",
-                Box::new(McapSink::create(&out.join("run.mcap"), boom, &meta)?),
+                Box::new(McapSink::create(
+                    &out.join("run.mcap"),
+                    boom,
+                    &meta,
+                    opts.record_limits.encoding,
+                )?),
                 SINK_CAPACITY,
             )?;
         }
@@ -197,7 +202,7 @@ impl Recorder {
         let (sinks, pending) = (&mut self.sinks, &mut self.pending);
         let (path_started, frame_times) = (&mut self.path_started, &mut self.frame_times);
         self.frames.drain(|f, on_path| {
-            sinks.send(&Record::Raw(RawMessage::Frame(f)));
+            sinks.send(Record::Raw(RawMessage::Frame(f)));
             if on_path {
                 path_started.get_or_insert_with(Instant::now);
                 frame_times.insert(f.header.tick, f.header.published_ns);
@@ -206,7 +211,7 @@ impl Recorder {
         macro_rules! into_rows {
             ($rx:ident, $raw:ident, $field:ident) => {
                 self.$rx.drain(|m, on_path| {
-                    sinks.send(&Record::Raw(RawMessage::$raw(m)));
+                    sinks.send(Record::Raw(RawMessage::$raw(m)));
                     if on_path {
                         pending.entry(m.header.tick).or_default().$field = Some(m);
                     }
@@ -221,33 +226,33 @@ impl Recorder {
         // Step records and the clock's decisions: every one, warm-up included.
         let (since, mut changes) = (&mut self.implausible_since, Vec::new());
         self.steps.drain(|m, _| {
-            sinks.send(&Record::Raw(RawMessage::Step(m)));
+            sinks.send(Record::Raw(RawMessage::Step(m)));
             if let Some(change) = implausible_change(since, &m) {
                 changes.push((m.stage_name().to_string(), change));
             }
         })?;
         for (stage, (level, message)) in changes {
-            sinks.send(&event(level, &stage, message));
+            sinks.send(event(level, &stage, message));
         }
         let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
         self.ticks.drain(|m, _| {
-            sinks.send(&Record::Raw(RawMessage::Tick(m)));
+            sinks.send(Record::Raw(RawMessage::Tick(m)));
             if m.header.tick < early_ticks {
                 *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
             }
         })?;
         let supply_count = &mut self.supply_count;
         self.supplies.drain(|m, on_path| {
-            sinks.send(&Record::Raw(RawMessage::Supply(m)));
+            sinks.send(Record::Raw(RawMessage::Supply(m)));
             if on_path {
-                sinks.send(&Record::Supply(m));
+                sinks.send(Record::Supply(m));
                 *supply_count += 1;
             }
         })?;
         self.valves.drain(|v, on_path| {
-            sinks.send(&Record::Raw(RawMessage::Valve(v)));
+            sinks.send(Record::Raw(RawMessage::Valve(v)));
             if on_path {
-                sinks.send(&Record::Valve(v));
+                sinks.send(Record::Valve(v));
                 // Only a valid command completes a row.
                 if v.valid != 0 {
                     pending.entry(v.header.tick).or_default().valve = Some(v);
@@ -372,14 +377,14 @@ impl Recorder {
                 continue;
             }
             let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &di, &va);
-            self.sinks.send(&Record::Cycle(Cycle {
+            self.sinks.send(Record::Cycle(Box::new(Cycle {
                 state: st,
                 demand: de,
                 progress: pr,
                 command: co,
                 diagnostics: di,
                 valve: va,
-            }));
+            })));
             self.rows += 1;
             self.next_tick = tick + 1;
             self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
@@ -393,7 +398,7 @@ impl Recorder {
 
     /// Something the launcher saw, for `/events`.
     pub(super) fn event(&mut self, level: Level, name: &str, message: String) {
-        self.sinks.send(&event(level, name, message));
+        self.sinks.send(event(level, name, message));
     }
 
     /// Stops every sink once everything queued is written; returns the

@@ -1,0 +1,1128 @@
+//! The protobuf encoding of every topic, with its schema as a protobuf
+//! `FileDescriptorSet` (what Foxglove and the official `mcap` readers decode
+//! a `protobuf` channel with).
+//!
+//! A recording at 1 kHz, let alone 10 kHz, cannot afford JSON text: one
+//! float costs ryu's formatting and ~18 bytes before compression. Here a
+//! float is its 8 bytes (`double`, so every bit reads back, NaN payloads
+//! included), an integer a varint, and a zero field is left out as proto3
+//! does. A per-joint array (length [`MAX_JOINTS`]) is written for the
+//! machine's joints (`header.joint_count`) plus any further slot that is not
+//! `+0.0`, so the unused slots of a four-joint machine cost nothing and still
+//! read back exactly.
+//!
+//! Field lists are declared once per type ([`proto_message!`]); the encoder,
+//! the decoder and the descriptor come from the same list, numbered in
+//! order from 1, so they cannot disagree. Derived fields for viewers (flows
+//! in l/min) take numbers from 100 on and are not read back.
+//!
+//! Written by hand rather than with a protobuf code generator: the messages
+//! are the stack's own `#[repr(C)]` structs, and a generator's types would
+//! need converting field by field anyway.
+
+use flowbound_messages::{
+    FlowDiagnostics, Header, InputRef, JointState, MAX_AUX, MAX_JOINTS, PathProgress, PlantTick,
+    STAGE_NAME_LEN, SensorFrame, StepRecord, SupplyLimit, ValveCommand, VelocityCommand,
+    VelocityDemand,
+};
+use flowbound_model::units::m3s_to_lpm;
+
+use crate::json::{PER_JOINT_CMD_LPM, PER_JOINT_REQ_LPM};
+use crate::raw::RawMessage;
+
+/// The MCAP message and schema encoding of a protobuf channel.
+pub const ENCODING: &str = "protobuf";
+
+/// The protobuf package of every message type.
+pub const PACKAGE: &str = "flowbound";
+
+/// A message that does not decode.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}: field {field}: {problem}")]
+pub struct ProtoError {
+    /// The message type.
+    pub message: &'static str,
+    /// The field number (0: the message's framing).
+    pub field: u32,
+    /// What is wrong.
+    pub problem: &'static str,
+}
+
+/// Wire types.
+const VARINT: u8 = 0;
+const FIXED64: u8 = 1;
+const LEN: u8 = 2;
+const FIXED32: u8 = 5;
+
+/// Descriptor `FieldDescriptorProto.Type` values.
+const TYPE_DOUBLE: u64 = 1;
+const TYPE_UINT64: u64 = 4;
+const TYPE_MESSAGE: u64 = 11;
+const TYPE_BYTES: u64 = 12;
+const TYPE_UINT32: u64 = 13;
+/// `FieldDescriptorProto.Label`.
+const LABEL_OPTIONAL: u64 = 1;
+const LABEL_REPEATED: u64 = 3;
+
+fn put_varint(out: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+fn put_key(out: &mut Vec<u8>, field: u32, wire: u8) {
+    put_varint(out, (u64::from(field) << 3) | u64::from(wire));
+}
+
+/// Runs `body` and puts the bytes it appended behind their length, as a
+/// length-delimited field `field` (no allocation: the body is moved up by
+/// the length's few bytes).
+fn put_len(out: &mut Vec<u8>, field: u32, body: impl FnOnce(&mut Vec<u8>)) {
+    put_key(out, field, LEN);
+    let start = out.len();
+    body(out);
+    let len = out.len() - start;
+    let mut tmp = [0u8; 10];
+    let n = {
+        let mut v = len as u64;
+        let mut i = 0;
+        while v >= 0x80 {
+            tmp[i] = (v as u8) | 0x80;
+            v >>= 7;
+            i += 1;
+        }
+        tmp[i] = v as u8;
+        i + 1
+    };
+    out.extend_from_slice(&tmp[..n]);
+    out.copy_within(start..start + len, start + n);
+    out[start..start + n].copy_from_slice(&tmp[..n]);
+}
+
+fn put_bytes(out: &mut Vec<u8>, field: u32, bytes: &[u8]) {
+    put_key(out, field, LEN);
+    put_varint(out, bytes.len() as u64);
+    out.extend_from_slice(bytes);
+}
+
+/// One field as it came off the wire.
+#[derive(Debug, Clone, Copy)]
+pub enum Wire<'a> {
+    /// A varint.
+    Varint(u64),
+    /// Eight bytes.
+    Fixed64(u64),
+    /// Length-delimited bytes.
+    Len(&'a [u8]),
+    /// Four bytes.
+    Fixed32(u32),
+}
+
+/// Reads protobuf fields off a byte slice.
+pub struct Reader<'a> {
+    b: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn new(b: &'a [u8]) -> Self {
+        Reader { b, pos: 0 }
+    }
+
+    fn done(&self) -> bool {
+        self.pos >= self.b.len()
+    }
+
+    fn varint(&mut self) -> Result<u64, &'static str> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let byte = *self.b.get(self.pos).ok_or("truncated varint")?;
+            self.pos += 1;
+            v |= u64::from(byte & 0x7f) << shift;
+            if byte & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err("varint longer than 10 bytes")
+    }
+
+    fn take(&mut self, n: usize) -> Result<&'a [u8], &'static str> {
+        let end = self.pos.checked_add(n).ok_or("length overflows")?;
+        let s = self.b.get(self.pos..end).ok_or("truncated field")?;
+        self.pos = end;
+        Ok(s)
+    }
+
+    fn field(&mut self) -> Result<(u32, Wire<'a>), (u32, &'static str)> {
+        let key = self.varint().map_err(|p| (0, p))?;
+        let field = u32::try_from(key >> 3).map_err(|_| (0, "field number too large"))?;
+        let at = |p| (field, p);
+        let wire = match (key & 7) as u8 {
+            VARINT => Wire::Varint(self.varint().map_err(at)?),
+            FIXED64 => Wire::Fixed64(u64::from_le_bytes(
+                self.take(8).map_err(at)?.try_into().expect("8 bytes"),
+            )),
+            LEN => {
+                let n = self.varint().map_err(at)? as usize;
+                Wire::Len(self.take(n).map_err(at)?)
+            }
+            FIXED32 => Wire::Fixed32(u32::from_le_bytes(
+                self.take(4).map_err(at)?.try_into().expect("4 bytes"),
+            )),
+            _ => return Err(at("unsupported wire type")),
+        };
+        Ok((field, wire))
+    }
+}
+
+/// A scalar field type.
+pub trait ProtoScalar: Copy + Default {
+    /// Its descriptor type.
+    const TYPE: u64;
+    /// Its wire type.
+    const WIRE: u8;
+    /// `true` for the value proto3 leaves out (all bits zero).
+    fn is_zero(&self) -> bool;
+    /// Appends the value (no key).
+    fn put(&self, out: &mut Vec<u8>);
+    /// The value of a wire field.
+    fn from_wire(w: Wire) -> Result<Self, &'static str>;
+    /// The next value of a packed run.
+    fn read_packed(r: &mut Reader) -> Result<Self, &'static str>;
+}
+
+impl ProtoScalar for f64 {
+    const TYPE: u64 = TYPE_DOUBLE;
+    const WIRE: u8 = FIXED64;
+    fn is_zero(&self) -> bool {
+        self.to_bits() == 0
+    }
+    fn put(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_bits().to_le_bytes());
+    }
+    fn from_wire(w: Wire) -> Result<Self, &'static str> {
+        match w {
+            Wire::Fixed64(b) => Ok(f64::from_bits(b)),
+            _ => Err("expected a double"),
+        }
+    }
+    fn read_packed(r: &mut Reader) -> Result<Self, &'static str> {
+        let b = r.take(8)?;
+        Ok(f64::from_bits(u64::from_le_bytes(
+            b.try_into().expect("8 bytes"),
+        )))
+    }
+}
+
+macro_rules! proto_uint {
+    ($t:ty, $ty:expr) => {
+        impl ProtoScalar for $t {
+            const TYPE: u64 = $ty;
+            const WIRE: u8 = VARINT;
+            fn is_zero(&self) -> bool {
+                *self == 0
+            }
+            fn put(&self, out: &mut Vec<u8>) {
+                put_varint(out, u64::from(*self));
+            }
+            fn from_wire(w: Wire) -> Result<Self, &'static str> {
+                match w {
+                    Wire::Varint(v) => <$t>::try_from(v).map_err(|_| "integer out of range"),
+                    _ => Err("expected a varint"),
+                }
+            }
+            fn read_packed(r: &mut Reader) -> Result<Self, &'static str> {
+                <$t>::try_from(r.varint()?).map_err(|_| "integer out of range")
+            }
+        }
+    };
+}
+proto_uint!(u64, TYPE_UINT64);
+proto_uint!(u32, TYPE_UINT32);
+// u16 travels as uint32 (protobuf has no narrower integer); range-checked
+// on the way back.
+proto_uint!(u16, TYPE_UINT32);
+
+/// A field of a message: how it is written, read and described.
+pub trait ProtoField: Sized {
+    /// Appends the field as number `field`; `joints` is the message's joint
+    /// count (how much of a per-joint array to write).
+    fn put_field(&self, field: u32, joints: usize, out: &mut Vec<u8>);
+    /// Takes the `nth` (from 0) wire occurrence of the field.
+    fn take_field(&mut self, w: Wire, nth: usize) -> Result<(), &'static str>;
+    /// Its descriptor: (type, label, type name of a message field).
+    fn describe() -> (u64, u64, Option<&'static str>);
+}
+
+macro_rules! scalar_field {
+    ($($t:ty),*) => {$(
+        impl ProtoField for $t {
+            fn put_field(&self, field: u32, _: usize, out: &mut Vec<u8>) {
+                if !self.is_zero() {
+                    put_key(out, field, <$t as ProtoScalar>::WIRE);
+                    self.put(out);
+                }
+            }
+            fn take_field(&mut self, w: Wire, _: usize) -> Result<(), &'static str> {
+                *self = <$t>::from_wire(w)?;
+                Ok(())
+            }
+            fn describe() -> (u64, u64, Option<&'static str>) {
+                (<$t as ProtoScalar>::TYPE, LABEL_OPTIONAL, None)
+            }
+        }
+    )*};
+}
+scalar_field!(f64, u64, u32, u16);
+
+/// A packed array: the machine's joints of a per-joint array, every element
+/// of another, and further slots only where they are not zero.
+impl<T: ProtoScalar, const N: usize> ProtoField for [T; N] {
+    fn put_field(&self, field: u32, joints: usize, out: &mut Vec<u8>) {
+        let at_least = if N == MAX_JOINTS { joints.min(N) } else { N };
+        let last = self.iter().rposition(|x| !x.is_zero()).map_or(0, |i| i + 1);
+        let n = at_least.max(last);
+        if n == 0 {
+            return;
+        }
+        put_len(out, field, |out| {
+            for x in &self[..n] {
+                x.put(out);
+            }
+        });
+    }
+    fn take_field(&mut self, w: Wire, nth: usize) -> Result<(), &'static str> {
+        // Packed, as written; unpacked elements (one per occurrence) are
+        // read too, as protobuf readers must.
+        match w {
+            Wire::Len(b) if T::WIRE != LEN => {
+                let mut r = Reader::new(b);
+                let mut i = 0;
+                while !r.done() {
+                    let slot = self
+                        .get_mut(i)
+                        .ok_or("more elements than the array holds")?;
+                    *slot = T::read_packed(&mut r)?;
+                    i += 1;
+                }
+                Ok(())
+            }
+            other => {
+                let slot = self
+                    .get_mut(nth)
+                    .ok_or("more elements than the array holds")?;
+                *slot = T::from_wire(other)?;
+                Ok(())
+            }
+        }
+    }
+    fn describe() -> (u64, u64, Option<&'static str>) {
+        (T::TYPE, LABEL_REPEATED, None)
+    }
+}
+
+/// The stage name: its bytes up to the NUL padding.
+impl ProtoField for [u8; STAGE_NAME_LEN] {
+    fn put_field(&self, field: u32, _: usize, out: &mut Vec<u8>) {
+        let n = self.iter().rposition(|b| *b != 0).map_or(0, |i| i + 1);
+        if n > 0 {
+            put_bytes(out, field, &self[..n]);
+        }
+    }
+    fn take_field(&mut self, w: Wire, _: usize) -> Result<(), &'static str> {
+        match w {
+            Wire::Len(b) if b.len() <= STAGE_NAME_LEN => {
+                *self = [0; STAGE_NAME_LEN];
+                self[..b.len()].copy_from_slice(b);
+                Ok(())
+            }
+            Wire::Len(_) => Err("longer than a stage name"),
+            _ => Err("expected bytes"),
+        }
+    }
+    fn describe() -> (u64, u64, Option<&'static str>) {
+        (TYPE_BYTES, LABEL_OPTIONAL, None)
+    }
+}
+
+/// The auxiliary input slots of a step record: every slot (an unused one
+/// is an empty message), so their positions are kept.
+impl ProtoField for [InputRef; MAX_AUX] {
+    fn put_field(&self, field: u32, _: usize, out: &mut Vec<u8>) {
+        for x in self {
+            put_len(out, field, |out| x.encode_body(out));
+        }
+    }
+    fn take_field(&mut self, w: Wire, nth: usize) -> Result<(), &'static str> {
+        let Wire::Len(b) = w else {
+            return Err("expected a message");
+        };
+        let slot = self
+            .get_mut(nth)
+            .ok_or("more slots than a step record holds")?;
+        *slot = InputRef::decode(b).map_err(|e| e.problem)?;
+        Ok(())
+    }
+    fn describe() -> (u64, u64, Option<&'static str>) {
+        (TYPE_MESSAGE, LABEL_REPEATED, Some(".flowbound.InputRef"))
+    }
+}
+
+/// A message type.
+pub trait ProtoMessage: Sized + Default {
+    /// Its name in [`PACKAGE`].
+    const NAME: &'static str;
+    /// Appends its fields.
+    fn encode_body(&self, out: &mut Vec<u8>);
+    /// Reads it back.
+    fn decode(bytes: &[u8]) -> Result<Self, ProtoError>;
+    /// Its fields as (name, number, type, label, type name).
+    fn fields() -> Vec<FieldDescriptor>;
+}
+
+/// One field of a message's descriptor.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldDescriptor {
+    /// Its name.
+    pub name: String,
+    /// Its number.
+    pub number: u32,
+    /// `FieldDescriptorProto.Type`.
+    pub ty: u64,
+    /// `FieldDescriptorProto.Label`.
+    pub label: u64,
+    /// The message type of a message field (`.flowbound.Header`).
+    pub type_name: Option<&'static str>,
+}
+
+/// A message field nested in another.
+macro_rules! message_field {
+    ($($t:ty),*) => {$(
+        impl ProtoField for $t {
+            fn put_field(&self, field: u32, _: usize, out: &mut Vec<u8>) {
+                put_len(out, field, |out| self.encode_body(out));
+            }
+            fn take_field(&mut self, w: Wire, _: usize) -> Result<(), &'static str> {
+                let Wire::Len(b) = w else {
+                    return Err("expected a message");
+                };
+                *self = <$t>::decode(b).map_err(|e| e.problem)?;
+                Ok(())
+            }
+            fn describe() -> (u64, u64, Option<&'static str>) {
+                (TYPE_MESSAGE, LABEL_OPTIONAL, Some(concat!(".flowbound.", stringify!($t))))
+            }
+        }
+    )*};
+}
+message_field!(Header, InputRef, ValveCommand);
+
+/// Where derived (viewer-only) fields are numbered from: a derived field
+/// `k` (its place among the type's derived fields for a machine of
+/// [`MAX_JOINTS`] joints) is number `DERIVED_FROM + k` for every machine.
+pub const DERIVED_FROM: u32 = 100;
+
+/// Declares the protobuf form of a struct from its field list; `joints`
+/// gives the joint count its per-joint arrays are written for, `extra` its
+/// derived fields (doubles, numbered from [`DERIVED_FROM`]).
+macro_rules! proto_message {
+    ($ty:ty, joints = $joints:expr, [$($field:ident),* $(,)?] $(, extra = $extra:expr)?) => {
+        impl ProtoMessage for $ty {
+            const NAME: &'static str = stringify!($ty);
+            fn encode_body(&self, out: &mut Vec<u8>) {
+                let joints_of: fn(&$ty) -> usize = $joints;
+                let joints = joints_of(self).min(MAX_JOINTS);
+                let mut number = 0u32;
+                $(
+                    number += 1;
+                    self.$field.put_field(number, joints, out);
+                )*
+                let _ = (number, joints);
+                $({
+                    let extra: fn(&$ty, &mut dyn FnMut(u32, &str, f64)) = $extra;
+                    extra(self, &mut |k, _, x| x.put_field(DERIVED_FROM + k, 0, out));
+                })?
+            }
+            fn decode(bytes: &[u8]) -> Result<Self, ProtoError> {
+                let err = |field, problem| ProtoError { message: stringify!($ty), field, problem };
+                let mut m = <$ty>::default();
+                let mut r = Reader::new(bytes);
+                // Occurrences so far of each field (repeated unpacked ones).
+                let mut seen = [0usize; 16];
+                while !r.done() {
+                    let (field, wire) = r.field().map_err(|(f, p)| err(f, p))?;
+                    let mut number = 0u32;
+                    // Derived fields, and fields of a later version, are
+                    // skipped as protobuf readers do.
+                    $(
+                        number += 1;
+                        if field == number {
+                            let k = field as usize;
+                            m.$field.take_field(wire, seen[k]).map_err(|p| err(field, p))?;
+                            seen[k] += 1;
+                        }
+                    )*
+                    let _ = number;
+                }
+                Ok(m)
+            }
+            fn fields() -> Vec<FieldDescriptor> {
+                let mut v = Vec::new();
+                $(
+                    let (ty, label, type_name) = describe_of(&<$ty>::default().$field);
+                    v.push(FieldDescriptor {
+                        name: stringify!($field).to_string(),
+                        number: v.len() as u32 + 1,
+                        ty,
+                        label,
+                        type_name,
+                    });
+                )*
+                $({
+                    // Every derived field a machine of the most joints has.
+                    let mut widest = <$ty>::default();
+                    widest.header.joint_count = MAX_JOINTS as u32;
+                    let extra: fn(&$ty, &mut dyn FnMut(u32, &str, f64)) = $extra;
+                    extra(&widest, &mut |k, name, _| {
+                        v.push(FieldDescriptor {
+                            name: name.to_string(),
+                            number: DERIVED_FROM + k,
+                            ty: TYPE_DOUBLE,
+                            label: LABEL_OPTIONAL,
+                            type_name: None,
+                        });
+                    });
+                })?
+                v
+            }
+        }
+    };
+}
+
+/// A field's descriptor from a value of it, so the macro needs no types.
+fn describe_of<T: ProtoField>(_: &T) -> (u64, u64, Option<&'static str>) {
+    T::describe()
+}
+
+fn joints_of_header(h: &Header) -> usize {
+    h.joint_count as usize
+}
+
+proto_message!(
+    Header,
+    joints = |_| 0,
+    [
+        seq,
+        tick,
+        published_ns,
+        source_frame_ns,
+        machine_hash,
+        joint_count,
+        reserved
+    ]
+);
+proto_message!(InputRef, joints = |_| 0, [seq, tick, published_ns]);
+proto_message!(
+    SensorFrame,
+    joints = |m| joints_of_header(&m.header),
+    [
+        header,
+        encoder_counts,
+        pressure_a_raw,
+        pressure_b_raw,
+        valid,
+        pump_flow_valid,
+        pump_flow_m3s
+    ]
+);
+proto_message!(
+    JointState,
+    joints = |m| joints_of_header(&m.header),
+    [
+        header,
+        q,
+        qd,
+        pressure_a_pa,
+        pressure_b_pa,
+        tcp,
+        pump_flow_m3s,
+        valid,
+        reserved
+    ],
+    extra = |m, put| put(0, "pump_flow_lpm", m3s_to_lpm(m.pump_flow_m3s))
+);
+proto_message!(
+    VelocityDemand,
+    joints = |m| joints_of_header(&m.header),
+    [header, qd_req, tcp_ref, tcp, s]
+);
+proto_message!(
+    PathProgress,
+    joints = |m| joints_of_header(&m.header),
+    [header, s, s_dot, complete, reserved]
+);
+proto_message!(
+    VelocityCommand,
+    joints = |m| joints_of_header(&m.header),
+    [header, qd_cmd, s_dot, s]
+);
+proto_message!(
+    FlowDiagnostics,
+    joints = |m| joints_of_header(&m.header),
+    [
+        header,
+        flow_req_m3s,
+        flow_req_total_m3s,
+        flow_cmd_total_m3s,
+        pump_limit_m3s,
+        s_dot,
+        safety_event,
+        reserved
+    ],
+    extra = |m, put| {
+        // Numbered as for the widest machine, so a field's number does not
+        // depend on the joint count; written for the machine's joints.
+        let joints = (m.header.joint_count as usize).min(MAX_JOINTS);
+        let k = MAX_JOINTS as u32;
+        for (i, f) in m.flow_req_m3s.iter().enumerate().take(joints) {
+            put(i as u32, PER_JOINT_REQ_LPM[i], m3s_to_lpm(*f));
+        }
+        for (i, f) in m.flow_req_m3s.iter().enumerate().take(joints) {
+            put(k + i as u32, PER_JOINT_CMD_LPM[i], m3s_to_lpm(*f * m.s_dot));
+        }
+        put(
+            2 * k,
+            "flow_req_total_lpm",
+            m3s_to_lpm(m.flow_req_total_m3s),
+        );
+        put(
+            2 * k + 1,
+            "flow_cmd_total_lpm",
+            m3s_to_lpm(m.flow_cmd_total_m3s),
+        );
+        put(2 * k + 2, "pump_limit_lpm", m3s_to_lpm(m.pump_limit_m3s));
+    }
+);
+proto_message!(
+    SupplyLimit,
+    joints = |m| joints_of_header(&m.header),
+    [header, limit_m3s],
+    extra = |m, put| put(0, "limit_lpm", m3s_to_lpm(m.limit_m3s))
+);
+proto_message!(
+    ValveCommand,
+    joints = |m| joints_of_header(&m.header),
+    [header, spool, valid, cause]
+);
+proto_message!(
+    StepRecord,
+    joints = |_| 0,
+    [
+        header,
+        stage,
+        call,
+        outcome,
+        trigger,
+        aux,
+        fault_injected,
+        input_fault
+    ]
+);
+proto_message!(
+    PlantTick,
+    joints = |_| 0,
+    [
+        header,
+        applied,
+        source,
+        in_time,
+        command_tick,
+        skipped_periods
+    ]
+);
+proto_message!(
+    CycleRef,
+    joints = |_| 0,
+    [
+        tick,
+        state_seq,
+        demand_seq,
+        progress_seq,
+        command_seq,
+        diagnostics_seq,
+        valve_seq
+    ]
+);
+
+/// A complete control cycle of a recording, by reference: the tick and the
+/// header sequence numbers of the six messages that form it (one trace
+/// row). The topic channels of a protobuf recording hold every message, the
+/// incomplete cycles' too; `/cycle` says which ones the recorder assembled
+/// into rows, so `flowbound report` rebuilds exactly those.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CycleRef {
+    /// The tick.
+    pub tick: u64,
+    /// The joint state's `header.seq`.
+    pub state_seq: u64,
+    /// The velocity demand's.
+    pub demand_seq: u64,
+    /// The path progress'.
+    pub progress_seq: u64,
+    /// The velocity command's.
+    pub command_seq: u64,
+    /// The flow diagnostics'.
+    pub diagnostics_seq: u64,
+    /// The valve command's.
+    pub valve_seq: u64,
+}
+
+impl CycleRef {
+    /// The reference to `c`.
+    pub fn of(c: &crate::channels::Cycle) -> Self {
+        CycleRef {
+            tick: c.state.header.tick,
+            state_seq: c.state.header.seq,
+            demand_seq: c.demand.header.seq,
+            progress_seq: c.progress.header.seq,
+            command_seq: c.command.header.seq,
+            diagnostics_seq: c.diagnostics.header.seq,
+            valve_seq: c.valve.header.seq,
+        }
+    }
+}
+
+/// A whole message as protobuf bytes, into `out` (cleared first).
+pub fn encode<T: ProtoMessage>(m: &T, out: &mut Vec<u8>) {
+    out.clear();
+    m.encode_body(out);
+}
+
+/// The type name of `T` in a schema (`flowbound.JointState`).
+pub fn type_name<T: ProtoMessage>() -> String {
+    format!("{PACKAGE}.{}", T::NAME)
+}
+
+fn descriptor_of<T: ProtoMessage>(out: &mut Vec<u8>) {
+    // DescriptorProto { name = 1; repeated FieldDescriptorProto field = 2; }
+    put_len(out, 4, |out| {
+        put_bytes(out, 1, T::NAME.as_bytes());
+        for f in T::fields() {
+            put_len(out, 2, |out| {
+                put_bytes(out, 1, f.name.as_bytes());
+                put_key(out, 3, VARINT);
+                put_varint(out, u64::from(f.number));
+                put_key(out, 4, VARINT);
+                put_varint(out, f.label);
+                put_key(out, 5, VARINT);
+                put_varint(out, f.ty);
+                if let Some(t) = f.type_name {
+                    put_bytes(out, 6, t.as_bytes());
+                }
+            });
+        }
+    });
+}
+
+/// The schema of every protobuf channel: a `FileDescriptorSet` of one file,
+/// `flowbound.proto` (proto3, package [`PACKAGE`]), with every message type;
+/// a channel's schema name picks its type.
+pub fn file_descriptor_set() -> Vec<u8> {
+    let mut out = Vec::new();
+    // FileDescriptorSet { repeated FileDescriptorProto file = 1; }
+    put_len(&mut out, 1, |out| {
+        // FileDescriptorProto { name = 1; package = 2; message_type = 4;
+        // syntax = 12; }
+        put_bytes(out, 1, b"flowbound.proto");
+        put_bytes(out, 2, PACKAGE.as_bytes());
+        descriptor_of::<Header>(out);
+        descriptor_of::<InputRef>(out);
+        descriptor_of::<SensorFrame>(out);
+        descriptor_of::<JointState>(out);
+        descriptor_of::<VelocityDemand>(out);
+        descriptor_of::<PathProgress>(out);
+        descriptor_of::<VelocityCommand>(out);
+        descriptor_of::<FlowDiagnostics>(out);
+        descriptor_of::<SupplyLimit>(out);
+        descriptor_of::<ValveCommand>(out);
+        descriptor_of::<StepRecord>(out);
+        descriptor_of::<PlantTick>(out);
+        descriptor_of::<CycleRef>(out);
+        put_bytes(out, 12, b"proto3");
+    });
+    out
+}
+
+/// A descriptor read back from [`file_descriptor_set`]'s bytes: each
+/// message type's name and its fields (name, number, type, label, type
+/// name). For tests and tools that check a recording's schema decodes what
+/// its messages hold, without trusting the encoder's own tables.
+pub fn read_descriptor_set(
+    bytes: &[u8],
+) -> Result<Vec<(String, Vec<FieldDescriptorRead>)>, ProtoError> {
+    let err = |field, problem| ProtoError {
+        message: "FileDescriptorSet",
+        field,
+        problem,
+    };
+    let mut messages = Vec::new();
+    let mut set = Reader::new(bytes);
+    while !set.done() {
+        let (n, w) = set.field().map_err(|(f, p)| err(f, p))?;
+        let (1, Wire::Len(file)) = (n, w) else {
+            continue;
+        };
+        let mut file = Reader::new(file);
+        while !file.done() {
+            let (n, w) = file.field().map_err(|(f, p)| err(f, p))?;
+            let (4, Wire::Len(msg)) = (n, w) else {
+                continue;
+            };
+            let mut name = String::new();
+            let mut fields = Vec::new();
+            let mut msg = Reader::new(msg);
+            while !msg.done() {
+                match msg.field().map_err(|(f, p)| err(f, p))? {
+                    (1, Wire::Len(b)) => name = String::from_utf8_lossy(b).into_owned(),
+                    (2, Wire::Len(b)) => {
+                        let mut f = FieldDescriptorRead::default();
+                        let mut r = Reader::new(b);
+                        while !r.done() {
+                            match r.field().map_err(|(f, p)| err(f, p))? {
+                                (1, Wire::Len(b)) => f.name = String::from_utf8_lossy(b).into(),
+                                (3, Wire::Varint(v)) => f.number = v as u32,
+                                (4, Wire::Varint(v)) => f.label = v,
+                                (5, Wire::Varint(v)) => f.ty = v,
+                                (6, Wire::Len(b)) => {
+                                    f.type_name = String::from_utf8_lossy(b).into()
+                                }
+                                _ => {}
+                            }
+                        }
+                        fields.push(f);
+                    }
+                    _ => {}
+                }
+            }
+            messages.push((name, fields));
+        }
+    }
+    Ok(messages)
+}
+
+/// A field as [`read_descriptor_set`] found it.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct FieldDescriptorRead {
+    /// Its name.
+    pub name: String,
+    /// Its number.
+    pub number: u32,
+    /// Its type.
+    pub ty: u64,
+    /// Its label.
+    pub label: u64,
+    /// Its message type, if any (empty otherwise).
+    pub type_name: String,
+}
+
+/// A decoded field value, driven by a descriptor only (see
+/// [`decode_with_descriptor`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value {
+    /// A double.
+    Double(f64),
+    /// An unsigned integer.
+    Uint(u64),
+    /// Bytes.
+    Bytes(Vec<u8>),
+    /// A nested message: its fields by name.
+    Message(Vec<(String, Vec<Value>)>),
+}
+
+/// Decodes `bytes` as message `name` of `descriptors` (from
+/// [`read_descriptor_set`]), knowing nothing of the flowbound types: each
+/// field by name with its values (a repeated field has several). What a
+/// generic protobuf reader such as Foxglove's would see.
+pub fn decode_with_descriptor(
+    descriptors: &[(String, Vec<FieldDescriptorRead>)],
+    name: &str,
+    bytes: &[u8],
+) -> Result<Vec<(String, Vec<Value>)>, ProtoError> {
+    let err = |field, problem| ProtoError {
+        message: "(by descriptor)",
+        field,
+        problem,
+    };
+    let (_, fields) = descriptors
+        .iter()
+        .find(|(n, _)| n == name)
+        .ok_or(err(0, "no such message type"))?;
+    let mut out: Vec<(String, Vec<Value>)> = fields
+        .iter()
+        .map(|f| (f.name.clone(), Vec::new()))
+        .collect();
+    let mut r = Reader::new(bytes);
+    while !r.done() {
+        let (n, w) = r.field().map_err(|(f, p)| err(f, p))?;
+        let Some(k) = fields.iter().position(|f| f.number == n) else {
+            continue;
+        };
+        let f = &fields[k];
+        let values = &mut out[k].1;
+        match (f.ty, w) {
+            (TYPE_DOUBLE, Wire::Fixed64(b)) => values.push(Value::Double(f64::from_bits(b))),
+            (TYPE_DOUBLE, Wire::Len(b)) => {
+                let mut p = Reader::new(b);
+                while !p.done() {
+                    values.push(Value::Double(
+                        f64::read_packed(&mut p).map_err(|e| err(n, e))?,
+                    ));
+                }
+            }
+            (TYPE_UINT64 | TYPE_UINT32, Wire::Varint(v)) => values.push(Value::Uint(v)),
+            (TYPE_UINT64 | TYPE_UINT32, Wire::Len(b)) => {
+                let mut p = Reader::new(b);
+                while !p.done() {
+                    values.push(Value::Uint(p.varint().map_err(|e| err(n, e))?));
+                }
+            }
+            (TYPE_BYTES, Wire::Len(b)) => values.push(Value::Bytes(b.to_vec())),
+            (TYPE_MESSAGE, Wire::Len(b)) => {
+                let inner = f.type_name.rsplit('.').next().unwrap_or_default();
+                values.push(Value::Message(decode_with_descriptor(
+                    descriptors,
+                    inner,
+                    b,
+                )?));
+            }
+            _ => return Err(err(n, "wire type does not match the descriptor")),
+        }
+    }
+    Ok(out)
+}
+
+/// The topic channels of a protobuf recording, in [`RawMessage`] order (the
+/// raw channels' order): topic and message type. Each holds every message of
+/// its topic, as the raw channels of a JSON recording do.
+pub const TOPICS: [(&str, &str); 10] = [
+    ("/sensor_frame", "SensorFrame"),
+    ("/joint_state", "JointState"),
+    ("/velocity_demand", "VelocityDemand"),
+    ("/path_progress", "PathProgress"),
+    ("/velocity_command", "VelocityCommand"),
+    ("/flow_diagnostics", "FlowDiagnostics"),
+    ("/supply_limit", "SupplyLimit"),
+    ("/valve_command", "ValveCommand"),
+    ("/step_record", "StepRecord"),
+    ("/plant_tick", "PlantTick"),
+];
+
+/// The complete cycles' channel.
+pub const CYCLE_TOPIC: &str = "/cycle";
+
+/// The channel metadata key that names the Rust type (and version) a topic
+/// channel was written from (`flowbound.JointState.v2`), so a reader can
+/// tell a recording of another message version.
+pub const TYPE_KEY: &str = "flowbound.type";
+
+/// `m` as protobuf bytes, into `out` (cleared first).
+pub fn encode_raw(m: &RawMessage, out: &mut Vec<u8>) {
+    match m {
+        RawMessage::Frame(m) => encode(m, out),
+        RawMessage::State(m) => encode(m, out),
+        RawMessage::Demand(m) => encode(m, out),
+        RawMessage::Progress(m) => encode(m, out),
+        RawMessage::Command(m) => encode(m, out),
+        RawMessage::Diagnostics(m) => encode(m, out),
+        RawMessage::Supply(m) => encode(m, out),
+        RawMessage::Valve(m) => encode(m, out),
+        RawMessage::Step(m) => encode(m, out),
+        RawMessage::Tick(m) => encode(m, out),
+    }
+}
+
+/// The message of topic channel `channel` (an index into [`TOPICS`]) from
+/// its protobuf bytes.
+pub fn decode_raw(channel: usize, bytes: &[u8]) -> Result<RawMessage, ProtoError> {
+    Ok(match channel {
+        0 => RawMessage::Frame(SensorFrame::decode(bytes)?),
+        1 => RawMessage::State(JointState::decode(bytes)?),
+        2 => RawMessage::Demand(VelocityDemand::decode(bytes)?),
+        3 => RawMessage::Progress(PathProgress::decode(bytes)?),
+        4 => RawMessage::Command(VelocityCommand::decode(bytes)?),
+        5 => RawMessage::Diagnostics(FlowDiagnostics::decode(bytes)?),
+        6 => RawMessage::Supply(SupplyLimit::decode(bytes)?),
+        7 => RawMessage::Valve(ValveCommand::decode(bytes)?),
+        8 => RawMessage::Step(StepRecord::decode(bytes)?),
+        9 => RawMessage::Tick(PlantTick::decode(bytes)?),
+        _ => {
+            return Err(ProtoError {
+                message: "(topic)",
+                field: 0,
+                problem: "no such topic channel",
+            });
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn round_trip<T: ProtoMessage + PartialEq + std::fmt::Debug + Copy>(m: T) -> Vec<u8> {
+        let mut b = Vec::new();
+        encode(&m, &mut b);
+        let back = T::decode(&b).unwrap();
+        assert_eq!(back, m);
+        b
+    }
+
+    #[test]
+    fn every_type_round_trips_bit_for_bit() {
+        let mut s = JointState::default();
+        s.header.seq = 7;
+        s.header.tick = 1 << 40;
+        s.header.published_ns = u64::MAX;
+        s.header.machine_hash = 0x69bd_07b0_8237_a8a8;
+        s.header.joint_count = 4;
+        s.q[..4].copy_from_slice(&[0.1 + 0.2, -0.0, 1e-300, -1.0 / 3.0]);
+        // A slot beyond the machine's joints that is not zero still reads back.
+        s.q[6] = 2.5;
+        s.qd[0] = f64::INFINITY;
+        s.tcp = [1.0, 2.0, 3.0];
+        s.valid = 1;
+        let b = round_trip(s);
+        // NaN payloads survive: compare bits.
+        let mut n = s;
+        n.pump_flow_m3s = f64::from_bits(0x7ff8_dead_beef_0001);
+        let mut bytes = Vec::new();
+        encode(&n, &mut bytes);
+        let back = JointState::decode(&bytes).unwrap();
+        assert_eq!(back.pump_flow_m3s.to_bits(), 0x7ff8_dead_beef_0001);
+        // Zero slots past the joints cost nothing: without slot 6, q is
+        // written for the four joints only (three doubles fewer).
+        let mut four = s;
+        four.q[6] = 0.0;
+        assert_eq!(round_trip(four).len() + 3 * 8, b.len());
+        assert!(b.len() < size_of::<JointState>(), "{} bytes", b.len());
+
+        let mut st = StepRecord {
+            stage: StepRecord::name_field("sensing"),
+            call: 2,
+            outcome: 3,
+            ..Default::default()
+        };
+        st.trigger.seq = 9;
+        st.aux[1].tick = 5; // slot 0 unused, slot 1 used: positions kept
+        st.aux[2].published_ns = 11;
+        round_trip(st);
+        let mut t = PlantTick::default();
+        t.applied.spool[2] = -0.5;
+        t.applied.header.joint_count = 3;
+        t.skipped_periods = 2;
+        round_trip(t);
+        let mut f = SensorFrame::default();
+        f.encoder_counts[7] = u32::MAX;
+        f.pressure_a_raw[0] = u16::MAX;
+        round_trip(f);
+        round_trip(VelocityDemand::default());
+        round_trip(PathProgress {
+            s: 1.5,
+            complete: 1,
+            ..Default::default()
+        });
+        round_trip(VelocityCommand::default());
+        round_trip(FlowDiagnostics::default());
+        round_trip(SupplyLimit::default());
+        round_trip(ValveCommand::default());
+        // Every raw message through the topic channels' functions.
+        for (k, m) in [
+            RawMessage::Step(st),
+            RawMessage::Tick(t),
+            RawMessage::Frame(f),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut b = Vec::new();
+            encode_raw(&m, &mut b);
+            assert_eq!(decode_raw(m.channel(), &b).unwrap(), m, "{k}");
+        }
+        // The topic channels are the raw ones', in the same order.
+        for (k, (topic, name)) in TOPICS.iter().enumerate() {
+            let (raw_topic, raw_type, _) = crate::raw::RAW_TOPICS[k];
+            assert_eq!(raw_topic, format!("/raw{topic}"));
+            assert!(
+                raw_type.starts_with(&format!("flowbound.{name}.v")),
+                "{raw_type}"
+            );
+        }
+        round_trip(CycleRef {
+            tick: 3,
+            valve_seq: 9,
+            ..Default::default()
+        });
+    }
+
+    #[test]
+    fn the_descriptor_alone_decodes_what_the_encoder_wrote() {
+        let set = read_descriptor_set(&file_descriptor_set()).unwrap();
+        let names: Vec<&str> = set.iter().map(|(n, _)| n.as_str()).collect();
+        assert!(names.contains(&"JointState") && names.contains(&"CycleRef"));
+        let mut d = FlowDiagnostics::default();
+        d.header.joint_count = 2;
+        d.header.tick = 42;
+        d.flow_req_m3s[..2].copy_from_slice(&[0.001, -0.002]);
+        d.s_dot = 0.5;
+        let mut b = Vec::new();
+        encode(&d, &mut b);
+        let fields = decode_with_descriptor(&set, "FlowDiagnostics", &b).unwrap();
+        let get = |name: &str| &fields.iter().find(|(n, _)| n == name).unwrap().1;
+        assert_eq!(
+            get("flow_req_m3s"),
+            &vec![Value::Double(0.001), Value::Double(-0.002)]
+        );
+        assert_eq!(get("s_dot"), &vec![Value::Double(0.5)]);
+        // The derived l/min fields, one per joint of the machine.
+        assert_eq!(
+            get("flow_req_2_lpm"),
+            &vec![Value::Double(-0.002 * 60_000.0)]
+        );
+        assert!(get("flow_req_3_lpm").is_empty());
+        let Value::Message(h) = &get("header")[0] else {
+            panic!("header is a message")
+        };
+        let tick = &h.iter().find(|(n, _)| n == "tick").unwrap().1;
+        assert_eq!(tick, &vec![Value::Uint(42)]);
+    }
+
+    #[test]
+    fn bad_bytes_are_errors_naming_the_field() {
+        let mut b = Vec::new();
+        encode(
+            &ValveCommand {
+                valid: 1,
+                ..Default::default()
+            },
+            &mut b,
+        );
+        // Field 3 (valid) as a double: wrong wire type.
+        let e = ValveCommand::decode(&[0x19, 0, 0, 0, 0, 0, 0, 0, 0]).unwrap_err();
+        assert_eq!((e.message, e.field), ("ValveCommand", 3));
+        assert!(ValveCommand::decode(&b[..b.len() - 1]).is_err() || b.len() == 2);
+        // Nine spool values where eight fit.
+        let mut nine = Vec::new();
+        put_len(&mut nine, 2, |out| {
+            for _ in 0..9 {
+                1.0f64.put(out);
+            }
+        });
+        assert_eq!(ValveCommand::decode(&nine).unwrap_err().field, 2);
+        // A u16 out of range.
+        let mut big = Vec::new();
+        put_len(&mut big, 3, |out| put_varint(out, 70_000));
+        assert!(SensorFrame::decode(&big).is_err());
+    }
+}
