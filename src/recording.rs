@@ -179,6 +179,11 @@ fn protobuf_rows(
             valves.get(&(t, c.valve_seq)),
         );
         let (Some(st), Some(de), Some(pr), Some(co), Some(di), Some(va)) = found else {
+            // A ring that dropped the run's first segments: the first
+            // cycles left may name messages that went with them.
+            if rec.missing_segments > 0 && rows.is_empty() {
+                continue;
+            }
             if rec.damage.is_none() {
                 return Err(RecordingError::Inconsistent {
                     path: path.to_path_buf(),
@@ -189,14 +194,19 @@ fn protobuf_rows(
             break;
         };
         rows.push(TraceRow::from_messages(dt_s, st, de, co, di, va));
-        completed |= pr.complete != 0;
+        // The trace ends with the path, as trace.csv does.
+        if pr.complete != 0 {
+            completed = true;
+            break;
+        }
     }
     Ok((rows, completed))
 }
 
-/// Rebuilds the run recorded in `path`.
+/// Rebuilds the run recorded in `path`: a run folder (every segment of its
+/// recording) or one `.mcap` file.
 pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
-    let rec = mcap_in::read(path)?;
+    let rec = mcap_in::read_run(path)?;
     let meta = rec.meta.clone().ok_or_else(|| RecordingError::NoMeta {
         path: path.to_path_buf(),
     })?;
@@ -277,7 +287,11 @@ pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
             &diagnostics[i],
             valve,
         ));
-        completed |= progress[i].complete != 0;
+        // The trace ends with the path, as trace.csv does.
+        if progress[i].complete != 0 {
+            completed = true;
+            break;
+        }
     }
     Ok(Rebuilt {
         meta,
@@ -309,21 +323,18 @@ pub struct ReportOutcome {
 }
 
 /// `flowbound report RUN_DIR|RUN.mcap`: `summary.json` and the plots,
-/// written beside the recording.
+/// written beside the recording (a run folder's: every segment of it).
 pub fn report(target: &Path) -> Result<ReportOutcome, RecordingError> {
-    let (dir, file) = if target.is_dir() {
-        (target.to_path_buf(), target.join("run.mcap"))
+    let dir = if target.is_dir() {
+        target.to_path_buf()
     } else {
-        (
-            target
-                .parent()
-                .filter(|p| !p.as_os_str().is_empty())
-                .map(Path::to_path_buf)
-                .unwrap_or_else(|| PathBuf::from(".")),
-            target.to_path_buf(),
-        )
+        target
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."))
     };
-    let run = rebuild(&file)?;
+    let run = rebuild(target)?;
     let boom = run.config.boom();
     let summary = simulate::summarize(&boom, mode_of(&run.meta), &run.rows, run.completed);
     let files = if run.rows.is_empty() {
@@ -370,7 +381,7 @@ pub fn replay(
     on_bound: &mut dyn FnMut(std::net::SocketAddr),
     stop: &dyn Fn() -> bool,
 ) -> Result<(ReplayStats, Option<Damage>), RecordingError> {
-    let rec = mcap_in::read(path)?;
+    let rec = mcap_in::read_run(path)?;
     // The viewers' channels; the raw ones are for resim, not for Foxglove.
     let viewable: Vec<(u16, &LiveChannel)> = rec
         .channels

@@ -74,6 +74,17 @@ pub enum ResimError {
         /// The file.
         path: PathBuf,
     },
+    /// The run's first segments were deleted (`[record] keep = "latest"`):
+    /// a replay needs the run from its start.
+    #[error(
+        "{path}: the run's first recording segment is gone (deleted to keep the latest [record] max_mb; the oldest left is {first}): resim replays a run from its start; record with [record] keep = \"first\" to keep it"
+    )]
+    StartGone {
+        /// The recording.
+        path: PathBuf,
+        /// The oldest segment left.
+        first: PathBuf,
+    },
     /// A raw channel of another type or size.
     #[error("{path}: channel {topic}: {problem}")]
     Foreign {
@@ -159,9 +170,32 @@ impl Inputs {
     /// JSON one.
     pub fn load(target: &Path) -> Result<Inputs, ResimError> {
         let path = recording_file(target);
-        // Only those channels, decoded straight from the chunks.
+        let (files, missing) = mcap_in::run_files(target);
+        if missing > 0 {
+            return Err(ResimError::StartGone {
+                path,
+                first: files.first().cloned().unwrap_or_default(),
+            });
+        }
         let mut inputs = Inputs::default();
+        let mut input_channels = 0;
+        for file in &files {
+            input_channels += inputs.load_segment(file)?;
+        }
+        // `simulate` writes the topics but no run's inputs.
+        if input_channels == 0 || (inputs.steps.is_empty() && inputs.ticks.is_empty()) {
+            return Err(ResimError::NoInputs { path });
+        }
+        Ok(inputs)
+    }
+
+    /// Adds the messages of one segment (a whole file); returns its input
+    /// channels.
+    fn load_segment(&mut self, path: &Path) -> Result<usize, ResimError> {
+        let path = path.to_path_buf();
+        // Only those channels, decoded straight from the chunks.
         let mut problem: Option<(String, String)> = None;
+        let inputs = self;
         let rec = mcap_in::visit(
             &path,
             &|c| c.encoding == RAW_ENCODING || proto_channel(c).is_some(),
@@ -202,6 +236,7 @@ impl Inputs {
             .meta
             .clone()
             .ok_or_else(|| ResimError::NoMeta { path: path.clone() })?;
+        inputs.meta.get_or_insert(meta);
         let mut input_channels = 0;
         for (id, ch) in &rec.channels {
             if ch.encoding == RAW_ENCODING {
@@ -233,12 +268,7 @@ impl Inputs {
                 problem,
             });
         }
-        // `simulate` writes the topics but no run's inputs.
-        if input_channels == 0 || (inputs.steps.is_empty() && inputs.ticks.is_empty()) {
-            return Err(ResimError::NoInputs { path });
-        }
-        inputs.meta = Some(meta);
-        Ok(inputs)
+        Ok(input_channels)
     }
 
     fn push(&mut self, m: RawMessage) {

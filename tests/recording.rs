@@ -475,3 +475,71 @@ fn viewers_that_come_and_go_leave_nothing_behind() {
     assert_eq!(r.shm_left, 0);
     crate::common::assert_resim_equal(&out);
 }
+
+/// A run longer than its recording's bound with `[record] keep =
+/// "latest"`: the recording goes on in segments, the oldest are deleted so
+/// the bulk files stay at `max_mb`; the run is not stopped, `report`
+/// rebuilds from what is left, and resim says clearly that the run's start
+/// is gone (exit 2).
+#[test]
+fn a_ring_of_segments_keeps_the_latest_max_mb() {
+    let _paired = crate::common::paired();
+    let dir = TempDir::new("ring");
+    let config = dir.join("ring.toml");
+    std::fs::write(
+        &config,
+        crate::common::default_config_with("max_mb = 1024.0", "max_mb = 16.0").replacen(
+            "segment_mb = 128.0",
+            "segment_mb = 1.0",
+            1,
+        ),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    let o = launch_cmd(
+        &out,
+        &[
+            // The unscaled path ends after 12.8 s (the CSV files with it,
+            // 10.6 MB); the recording goes on past it.
+            "--unscaled",
+            "--deployment",
+            "lockstep",
+            "--duration",
+            "24",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert!(r.recording_stopped.is_none(), "{:?}", r.recording_stopped);
+    let segments = flowbound_record::mcap_in::numbered_segments(&out);
+    assert!(segments.len() >= 2, "{segments:?}");
+    assert!(segments[0].0 > 1, "run.mcap was dropped: {segments:?}");
+    let bulk: u64 = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap())
+        .filter(|e| {
+            let n = e.file_name().into_string().unwrap();
+            n.ends_with(".mcap") || n.ends_with(".csv")
+        })
+        .map(|e| e.metadata().unwrap().len())
+        .sum();
+    // At most the bound and the segment being written when it was checked.
+    assert!(bulk <= 17_500_000, "{bulk} bytes");
+    // Each segment left is a whole file; the newest holds the event.
+    for (_, p) in &segments {
+        let rec = flowbound_record::mcap_in::read(p).unwrap();
+        assert!(rec.complete, "{}", p.display());
+    }
+    let all = flowbound_record::mcap_in::read_run(&out).unwrap();
+    assert_eq!(all.missing_segments, segments[0].0 - 1);
+    let o = run(&["report", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["resim", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("first recording segment is gone"), "{err}");
+}

@@ -289,8 +289,14 @@ impl Sinks {
     }
 }
 
-/// `trace.csv`, `valve_commands.csv` and `supply_limits.csv`.
+/// `trace.csv`, `valve_commands.csv` and `supply_limits.csv`: the path's
+/// run, up to the cycle that completes it. A run that goes on past its path
+/// (`--duration` longer than the path, a whole shift) keeps its later
+/// cycles in `run.mcap` only, so the CSV files, which the end of the run
+/// reads back whole for the summary and plots, stay the size of the path.
 pub struct FileSink {
+    /// The path has completed: nothing more is written.
+    done: bool,
     dt_s: f64,
     /// The machine's joints: the per-joint columns written.
     joints: usize,
@@ -311,6 +317,7 @@ impl FileSink {
     pub fn create(out: &Path, dt_s: f64, joints: usize) -> Result<Self, SinkError> {
         let spools: String = (1..=joints).map(|k| format!(",spool_{k}")).collect();
         Ok(FileSink {
+            done: false,
             dt_s,
             joints,
             trace: create(out.join("trace.csv"), &trace::header(joints))?,
@@ -328,8 +335,12 @@ impl FileSink {
 
 impl Sink for FileSink {
     fn write(&mut self, r: &Record) -> Result<(), SinkError> {
+        if self.done {
+            return Ok(());
+        }
         let (path, result) = match r {
             Record::Cycle(c) => {
+                self.done = c.progress.complete != 0;
                 let row = TraceRow {
                     // The file's columns, whatever a message claims.
                     joints: self.joints,
@@ -393,8 +404,9 @@ impl McapSink {
         boom: &Boom,
         meta: &RunMeta,
         encoding: flowbound_record::config::Encoding,
+        segment_bytes: Option<u64>,
     ) -> Result<Self, SinkError> {
-        McapRecorder::create(path, boom, meta, encoding)
+        McapRecorder::create_segmented(path, boom, meta, encoding, segment_bytes)
             .map(McapSink)
             .map_err(|e| SinkError {
                 path: e.path,

@@ -34,6 +34,31 @@ impl OnFull {
     }
 }
 
+/// What a run keeps once its recording reaches `max_mb`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Keep {
+    /// The start of the run: the recording stops there (`on_full` says
+    /// what the run does), and resim can replay it.
+    First,
+    /// The latest `max_mb` (the default): the oldest closed segment is
+    /// deleted for each new one, so a shift-long run always holds its last
+    /// minutes. Resim needs the run's start, so it cannot replay a run
+    /// whose first segment went; `report` and `replay` read what is left.
+    #[default]
+    Latest,
+}
+
+impl Keep {
+    /// Its name in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Keep::First => "first",
+            Keep::Latest => "latest",
+        }
+    }
+}
+
 /// How `run.mcap` encodes the stack's topics.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "snake_case")]
@@ -71,6 +96,11 @@ pub struct RecordConfig {
     pub on_full: OnFull,
     /// How `run.mcap` encodes the topics.
     pub encoding: Encoding,
+    /// The recording is written in segments of this size, MB: `run.mcap`,
+    /// then `run-2.mcap`, `run-3.mcap`, …, each a whole MCAP file.
+    pub segment_mb: f64,
+    /// What is kept at `max_mb`.
+    pub keep: Keep,
 }
 
 impl Default for RecordConfig {
@@ -80,6 +110,8 @@ impl Default for RecordConfig {
             reserve_mb: 4.0,
             on_full: OnFull::StopRecording,
             encoding: Encoding::Protobuf,
+            segment_mb: 128.0,
+            keep: Keep::Latest,
         }
     }
 }
@@ -94,6 +126,13 @@ impl RecordConfig {
     pub fn reserve_bytes(&self) -> u64 {
         (self.reserve_mb * 1e6) as u64
     }
+
+    /// The segment size in bytes: `segment_mb`, or a quarter of `max_mb`
+    /// if that is smaller, so a ring of the latest `max_mb` has segments to
+    /// drop (at most a quarter of it is lost at a time).
+    pub fn segment_bytes(&self) -> u64 {
+        (self.segment_mb.min(self.max_mb / 4.0) * 1e6) as u64
+    }
 }
 
 impl Section for RecordConfig {
@@ -105,6 +144,13 @@ impl Section for RecordConfig {
                 file,
                 "record.max_mb",
                 format!("must be a finite number > 0, got {}", self.max_mb),
+            ));
+        }
+        if !(self.segment_mb.is_finite() && self.segment_mb >= 1.0) {
+            return Err(ConfigError::new(
+                file,
+                "record.segment_mb",
+                format!("must be a finite number ≥ 1, got {}", self.segment_mb),
             ));
         }
         if !(self.reserve_mb.is_finite() && self.reserve_mb >= 0.0) {
@@ -143,6 +189,8 @@ mod tests {
             ("[record]\nreserve_mb = -1.0\n", "record.reserve_mb"),
             ("[record]\non_full = \"panic\"\n", "record.on_full"),
             ("[record]\nencoding = \"cbor\"\n", "record.encoding"),
+            ("[record]\nsegment_mb = 0.5\n", "record.segment_mb"),
+            ("[record]\nkeep = \"all\"\n", "record.keep"),
             ("[record]\nrotate = true\n", "record.rotate"),
         ] {
             let e = take(text).unwrap_err();

@@ -83,6 +83,10 @@ pub struct Recording {
     pub complete: bool,
     /// Where it stops being readable, if it does.
     pub damage: Option<Damage>,
+    /// Leading segments of the run that are gone (deleted to keep the
+    /// latest `[record] max_mb`): 0 when the recording holds the run's
+    /// start.
+    pub missing_segments: u32,
 }
 
 impl Recording {
@@ -101,6 +105,100 @@ impl Recording {
             .iter()
             .filter(move |m| Some(m.channel_id) == id)
     }
+}
+
+/// The recording segments of the run folder `dir`, in order: `run.mcap`,
+/// `run-2.mcap`, `run-3.mcap`, … (those present: a ring may have deleted
+/// the first ones), with each one's number.
+pub fn numbered_segments(dir: &Path) -> Vec<(u32, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<(u32, PathBuf)> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let n = if name == "run.mcap" {
+                1
+            } else {
+                name.strip_prefix("run-")?
+                    .strip_suffix(".mcap")?
+                    .parse::<u32>()
+                    .ok()
+                    .filter(|n| *n >= 2)?
+            };
+            Some((n, e.path()))
+        })
+        .collect();
+    found.sort();
+    found
+}
+
+/// [`numbered_segments`] without the numbers.
+pub fn segments(dir: &Path) -> Vec<PathBuf> {
+    numbered_segments(dir).into_iter().map(|(_, p)| p).collect()
+}
+
+/// The files of the recording `target` names, in order: a run folder's
+/// segments (its `run.mcap` alone if there are none, so the error names
+/// it), or the one file given; and how many leading segments are gone.
+pub fn run_files(target: &Path) -> (Vec<PathBuf>, u32) {
+    if !target.is_dir() {
+        return (vec![target.to_path_buf()], 0);
+    }
+    let found = numbered_segments(target);
+    match found.first() {
+        None => (vec![target.join("run.mcap")], 0),
+        Some((first, _)) => {
+            let missing = first - 1;
+            (found.into_iter().map(|(_, p)| p).collect(), missing)
+        }
+    }
+}
+
+/// Reads the recording `target` names (a run folder: every segment, as one
+/// recording; or one `.mcap` file). Channels are matched by topic across
+/// segments. Reading stops at the first damage.
+pub fn read_run(target: &Path) -> Result<Recording, ReadError> {
+    let (files, missing) = run_files(target);
+    let mut all = Recording {
+        missing_segments: missing,
+        ..Recording::default()
+    };
+    for (i, file) in files.iter().enumerate() {
+        let rec = read(file)?;
+        if i == 0 {
+            all.meta = rec.meta.clone();
+        }
+        // This segment's channel ids onto the first's, by topic.
+        let mut remap = BTreeMap::new();
+        for (id, ch) in &rec.channels {
+            let global = match all.channel_id(&ch.topic) {
+                Some(g) => g,
+                None => {
+                    let g = all.channels.keys().next_back().map_or(0, |k| k + 1);
+                    all.channels.insert(g, ch.clone());
+                    if let Some(t) = rec.channel_types.get(id) {
+                        all.channel_types.insert(g, t.clone());
+                    }
+                    g
+                }
+            };
+            remap.insert(*id, global);
+        }
+        all.messages
+            .extend(rec.messages.into_iter().filter_map(|mut m| {
+                m.channel_id = *remap.get(&m.channel_id)?;
+                Some(m)
+            }));
+        all.complete = rec.complete;
+        if rec.damage.is_some() {
+            all.damage = rec.damage;
+            all.complete = false;
+            break;
+        }
+    }
+    Ok(all)
 }
 
 /// Reads `path`. Damage is not an error: what was readable comes back with

@@ -22,6 +22,8 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use flowbound_model::config::Boom;
 use mcap::records::{MessageHeader, Metadata};
@@ -43,8 +45,19 @@ pub struct McapOutError {
 
 /// An MCAP file being written.
 pub struct McapRecorder {
+    /// The segment being written.
     path: PathBuf,
-    writer: mcap::Writer<BufWriter<File>>,
+    writer: mcap::Writer<Counted>,
+    /// Bytes written to the segment so far (the writer's own count).
+    written: Arc<AtomicU64>,
+    /// The first segment's path (`run.mcap`), whose name the next ones
+    /// take (`run-2.mcap`, `run-3.mcap`, …).
+    first: PathBuf,
+    /// Segments opened so far (1 while `run.mcap` is written).
+    segments: u32,
+    /// A segment is closed, and the next opened, from this size on.
+    segment_bytes: Option<u64>,
+    meta: RunMeta,
     ids: [u16; TOPICS.len()],
     counts: [u64; TOPICS.len()],
     raw_ids: [u16; RAW_TOPICS.len()],
@@ -108,107 +121,229 @@ const RAW_CHUNK_BYTES: usize = 128 * 1024;
 const CHUNK_BYTES: u64 = 256 * 1024;
 const PROTOBUF_CHUNK_BYTES: u64 = 1024 * 1024;
 
+/// A segment just opened: its writer and channel ids.
+struct Opened {
+    writer: mcap::Writer<Counted>,
+    ids: [u16; TOPICS.len()],
+    raw_ids: [u16; RAW_TOPICS.len()],
+    cycle_id: u16,
+}
+
+/// Creates `path` with the run's metadata and every channel.
+fn open_segment(
+    path: &Path,
+    meta: &RunMeta,
+    encoding: Encoding,
+    written: &Arc<AtomicU64>,
+) -> Result<Opened, McapOutError> {
+    let err = |source| McapOutError {
+        path: path.to_path_buf(),
+        source,
+    };
+    let file = File::create(path).map_err(|e| err(mcap::McapError::Io(e)))?;
+    let mut writer = mcap::WriteOptions::new()
+        .profile("")
+        .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
+        .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(match encoding {
+            Encoding::Json => CHUNK_BYTES,
+            Encoding::Protobuf => PROTOBUF_CHUNK_BYTES,
+        }))
+        // The fastest level, on this thread only: zstd's default worker
+        // threads would compete with the stages for the CPUs.
+        .compression_level(1)
+        .compression_threads(0)
+        .emit_message_indexes(encoding == Encoding::Json)
+        .create(Counted {
+            inner: BufWriter::new(file),
+            written: written.clone(),
+        })
+        .map_err(err)?;
+    writer
+        .write_metadata(&Metadata {
+            name: RunMeta::NAME.into(),
+            metadata: meta.to_map(),
+        })
+        .map_err(err)?;
+    let mut ids = [0u16; TOPICS.len()];
+    for (k, (slot, ch)) in ids.iter_mut().zip(channels()).enumerate() {
+        if encoding == Encoding::Protobuf && !derived(CH_ORDER[k]) {
+            continue;
+        }
+        let schema = writer
+            .add_schema(&ch.schema_name, &ch.schema_encoding, ch.schema.as_bytes())
+            .map_err(err)?;
+        *slot = writer
+            .add_channel(schema, &ch.topic, &ch.encoding, &BTreeMap::new())
+            .map_err(err)?;
+    }
+    let mut raw_ids = [0u16; RAW_TOPICS.len()];
+    let mut cycle_id = 0;
+    match encoding {
+        Encoding::Json => {
+            for (slot, (topic, type_name, size)) in raw_ids.iter_mut().zip(RAW_TOPICS) {
+                let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
+                let schema = writer
+                    .add_schema(type_name, RAW_ENCODING, layout.as_bytes())
+                    .map_err(err)?;
+                *slot = writer
+                    .add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
+                    .map_err(err)?;
+            }
+        }
+        Encoding::Protobuf => {
+            // One descriptor set holds every type; each channel's
+            // schema names its own.
+            let set = proto::file_descriptor_set();
+            let mut add = |topic: &str, name: &str, rust_type: Option<&str>| {
+                let schema = writer.add_schema(
+                    &format!("{}.{name}", proto::PACKAGE),
+                    proto::ENCODING,
+                    &set,
+                )?;
+                let meta = rust_type
+                    .map(|t| BTreeMap::from([(proto::TYPE_KEY.to_string(), t.to_string())]))
+                    .unwrap_or_default();
+                writer.add_channel(schema, topic, proto::ENCODING, &meta)
+            };
+            for (k, slot) in raw_ids.iter_mut().enumerate() {
+                let (topic, name) = proto::TOPICS[k];
+                *slot = add(topic, name, Some(RAW_TOPICS[k].1)).map_err(err)?;
+            }
+            cycle_id = add(proto::CYCLE_TOPIC, "CycleRef", None).map_err(err)?;
+        }
+    }
+    Ok(Opened {
+        writer,
+        ids,
+        raw_ids,
+        cycle_id,
+    })
+}
+
+/// The path of segment `n` (from 1) of the recording whose first segment is
+/// `first`: `run.mcap`, `run-2.mcap`, `run-3.mcap`, …
+pub fn segment_path(first: &Path, n: u32) -> PathBuf {
+    if n <= 1 {
+        return first.to_path_buf();
+    }
+    let stem = first.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
+    first.with_file_name(format!("{stem}-{n}.mcap"))
+}
+
+fn finish_writer(mut w: mcap::Writer<Counted>, path: &Path) -> Result<(), McapOutError> {
+    w.finish().map_err(|source| McapOutError {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(())
+}
+
+/// The file under the MCAP writer, counting the bytes that reach it.
+struct Counted {
+    inner: BufWriter<File>,
+    written: Arc<AtomicU64>,
+}
+
+impl std::io::Write for Counted {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.written.fetch_add(n as u64, Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl std::io::Seek for Counted {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.inner.seek(pos)
+    }
+}
+
 impl McapRecorder {
-    /// Creates `path` with every channel and the run's metadata.
+    /// Creates `path` with every channel and the run's metadata; one file,
+    /// however long the run.
     pub fn create(
         path: &Path,
         boom: &Boom,
         meta: &RunMeta,
         encoding: Encoding,
     ) -> Result<Self, McapOutError> {
-        let err = |source| McapOutError {
-            path: path.to_path_buf(),
-            source,
-        };
-        let file = File::create(path).map_err(|e| err(mcap::McapError::Io(e)))?;
-        let mut writer = mcap::WriteOptions::new()
-            .profile("")
-            .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
-            .compression(Some(mcap::Compression::Zstd))
-            .chunk_size(Some(match encoding {
-                Encoding::Json => CHUNK_BYTES,
-                Encoding::Protobuf => PROTOBUF_CHUNK_BYTES,
-            }))
-            // The fastest level, on this thread only: zstd's default worker
-            // threads would compete with the stages for the CPUs.
-            .compression_level(1)
-            .compression_threads(0)
-            .emit_message_indexes(encoding == Encoding::Json)
-            .create(BufWriter::new(file))
-            .map_err(err)?;
-        writer
-            .write_metadata(&Metadata {
-                name: RunMeta::NAME.into(),
-                metadata: meta.to_map(),
-            })
-            .map_err(err)?;
-        let mut ids = [0u16; TOPICS.len()];
-        for (k, (slot, ch)) in ids.iter_mut().zip(channels()).enumerate() {
-            if encoding == Encoding::Protobuf && !derived(CH_ORDER[k]) {
-                continue;
-            }
-            let schema = writer
-                .add_schema(&ch.schema_name, &ch.schema_encoding, ch.schema.as_bytes())
-                .map_err(err)?;
-            *slot = writer
-                .add_channel(schema, &ch.topic, &ch.encoding, &BTreeMap::new())
-                .map_err(err)?;
-        }
-        let mut raw_ids = [0u16; RAW_TOPICS.len()];
-        let mut cycle_id = 0;
-        match encoding {
-            Encoding::Json => {
-                for (slot, (topic, type_name, size)) in raw_ids.iter_mut().zip(RAW_TOPICS) {
-                    let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
-                    let schema = writer
-                        .add_schema(type_name, RAW_ENCODING, layout.as_bytes())
-                        .map_err(err)?;
-                    *slot = writer
-                        .add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
-                        .map_err(err)?;
-                }
-            }
-            Encoding::Protobuf => {
-                // One descriptor set holds every type; each channel's
-                // schema names its own.
-                let set = proto::file_descriptor_set();
-                let mut add = |topic: &str, name: &str, rust_type: Option<&str>| {
-                    let schema = writer.add_schema(
-                        &format!("{}.{name}", proto::PACKAGE),
-                        proto::ENCODING,
-                        &set,
-                    )?;
-                    let meta = rust_type
-                        .map(|t| BTreeMap::from([(proto::TYPE_KEY.to_string(), t.to_string())]))
-                        .unwrap_or_default();
-                    writer.add_channel(schema, topic, proto::ENCODING, &meta)
-                };
-                for (k, slot) in raw_ids.iter_mut().enumerate() {
-                    let (topic, name) = proto::TOPICS[k];
-                    *slot = add(topic, name, Some(RAW_TOPICS[k].1)).map_err(err)?;
-                }
-                cycle_id = add(proto::CYCLE_TOPIC, "CycleRef", None).map_err(err)?;
-            }
-        }
+        Self::create_segmented(path, boom, meta, encoding, None)
+    }
+
+    /// As [`create`](Self::create), closing the file once it holds about
+    /// `segment_bytes` and going on in the next segment (`run-2.mcap`
+    /// beside `run.mcap`, then `run-3.mcap`, …): each a whole MCAP file with
+    /// the metadata, schemas and channels, readable alone.
+    pub fn create_segmented(
+        path: &Path,
+        boom: &Boom,
+        meta: &RunMeta,
+        encoding: Encoding,
+        segment_bytes: Option<u64>,
+    ) -> Result<Self, McapOutError> {
+        let written = Arc::new(AtomicU64::new(0));
+        let opened = open_segment(path, meta, encoding, &written)?;
         Ok(McapRecorder {
             path: path.to_path_buf(),
-            writer,
-            ids,
+            writer: opened.writer,
+            written,
+            first: path.to_path_buf(),
+            segments: 1,
+            segment_bytes,
+            meta: meta.clone(),
+            ids: opened.ids,
             counts: [0; TOPICS.len()],
-            raw_ids,
+            raw_ids: opened.raw_ids,
             raw_counts: [0; RAW_TOPICS.len()],
             raw_pending: Vec::with_capacity(2 * RAW_CHUNK_BYTES / 64),
             raw_pending_bytes: 0,
             encoder: Encoder::new(boom),
             encoding,
-            cycle_id,
+            cycle_id: opened.cycle_id,
             cycle_count: 0,
             buf: Vec::with_capacity(1024),
         })
     }
 
+    /// The segments written so far, in order (`run.mcap` first).
+    pub fn segment_paths(&self) -> Vec<PathBuf> {
+        (1..=self.segments)
+            .map(|n| segment_path(&self.first, n))
+            .collect()
+    }
+
+    /// Closes the segment once it is full and opens the next. Called
+    /// between records, so a cycle's messages may straddle two segments
+    /// (a reader of the run reads them together).
+    fn rotate_if_full(&mut self) -> Result<(), McapOutError> {
+        let Some(limit) = self.segment_bytes else {
+            return Ok(());
+        };
+        if self.written.load(Ordering::Relaxed) < limit {
+            return Ok(());
+        }
+        self.write_raw_chunk()?;
+        let next = segment_path(&self.first, self.segments + 1);
+        let written = Arc::new(AtomicU64::new(0));
+        let opened = open_segment(&next, &self.meta, self.encoding, &written)?;
+        let old = std::mem::replace(&mut self.writer, opened.writer);
+        let old_path = std::mem::replace(&mut self.path, next);
+        finish_writer(old, &old_path)?;
+        self.written = written;
+        self.segments += 1;
+        self.ids = opened.ids;
+        self.raw_ids = opened.raw_ids;
+        self.cycle_id = opened.cycle_id;
+        Ok(())
+    }
+
     /// Writes the messages of `record`.
     pub fn write(&mut self, record: &Record) -> Result<(), McapOutError> {
+        self.rotate_if_full()?;
         if self.encoding == Encoding::Protobuf {
             return self.write_protobuf(record);
         }
@@ -367,10 +502,8 @@ impl McapRecorder {
     /// Writes the summary and closes the file.
     pub fn finish(mut self) -> Result<[u64; TOPICS.len()], McapOutError> {
         self.write_raw_chunk()?;
-        self.writer.finish().map_err(|source| McapOutError {
-            path: self.path.clone(),
-            source,
-        })?;
-        Ok(self.counts())
+        let counts = self.counts();
+        finish_writer(self.writer, &self.path)?;
+        Ok(counts)
     }
 }

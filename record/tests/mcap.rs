@@ -260,3 +260,78 @@ fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
     assert!(p * 2 < j, "protobuf {p} bytes, JSON {j}");
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+#[test]
+fn a_segmented_recording_is_whole_files_that_read_back_as_one() {
+    let d = dir("segments");
+    let single = d.join("single.mcap");
+    write(&single, Encoding::Protobuf);
+    let one = mcap_in::read(&single).unwrap();
+
+    let seg_dir = d.join("run");
+    std::fs::create_dir_all(&seg_dir).unwrap();
+    let first = seg_dir.join("run.mcap");
+    let config = Config::embedded_default();
+    let meta = RunMeta {
+        source: "test".into(),
+        mode: "scaled".into(),
+        deployment: "offline".into(),
+        config_toml: "# the embedded default\n".into(),
+        plant: "sim".into(),
+    };
+    let mut rec = McapRecorder::create_segmented(
+        &first,
+        &config.boom(),
+        &meta,
+        Encoding::Protobuf,
+        Some(100_000),
+    )
+    .unwrap();
+    for tick in 0..CYCLES {
+        let c = cycle(tick);
+        for m in [
+            RawMessage::State(c.state),
+            RawMessage::Demand(c.demand),
+            RawMessage::Progress(c.progress),
+            RawMessage::Command(c.command),
+            RawMessage::Diagnostics(c.diagnostics),
+            RawMessage::Valve(c.valve),
+        ] {
+            rec.write(&Record::Raw(m)).unwrap();
+        }
+        rec.write(&Record::Cycle(Box::new(c))).unwrap();
+        rec.write(&Record::Valve(c.valve)).unwrap();
+    }
+    let paths = rec.segment_paths();
+    rec.finish().unwrap();
+    assert!(paths.len() >= 3, "{paths:?}");
+    assert_eq!(paths[1], seg_dir.join("run-2.mcap"));
+    assert_eq!(mcap_in::segments(&seg_dir), paths);
+    // Each segment is a whole MCAP file: footer, metadata, every channel.
+    for p in &paths {
+        let r = mcap_in::read(p).unwrap();
+        assert!(
+            r.complete && r.damage.is_none(),
+            "{}: {:?}",
+            p.display(),
+            r.damage
+        );
+        assert_eq!(r.meta.as_ref().unwrap().mode, "scaled");
+        assert_eq!(r.channels.len(), one.channels.len());
+        assert!(!r.messages.is_empty());
+    }
+    // Read as a run folder, the segments are the one recording.
+    let all = mcap_in::read_run(&seg_dir).unwrap();
+    assert!(all.complete && all.missing_segments == 0);
+    for topic in ["/joint_state", "/cycle", "/valve_command"] {
+        let a: Vec<&[u8]> = all.topic(topic).map(|m| &m.data[..]).collect();
+        let b: Vec<&[u8]> = one.topic(topic).map(|m| &m.data[..]).collect();
+        assert_eq!(a, b, "{topic}");
+    }
+    // A ring that dropped the first segment says so.
+    std::fs::remove_file(&first).unwrap();
+    let rest = mcap_in::read_run(&seg_dir).unwrap();
+    assert_eq!(rest.missing_segments, 1);
+    assert!(rest.topic("/joint_state").count() < one.topic("/joint_state").count());
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -12,7 +12,7 @@ use flowbound_messages::{
 };
 use flowbound_model::config::Boom;
 use flowbound_record::channels::{Cycle, Record, RunMeta};
-use flowbound_record::config::{OnFull, RecordConfig};
+use flowbound_record::config::{Keep, OnFull, RecordConfig};
 use flowbound_record::events::{Event, Level};
 use flowbound_record::raw::RawMessage;
 use flowbound_rundir::RecordingStopped;
@@ -73,6 +73,8 @@ pub(super) struct Recorder {
     started: Instant,
     /// The recording stopped early: when and why.
     pub(super) stopped: Option<RecordingStopped>,
+    /// Segments deleted to keep the latest `max_mb`.
+    pub(super) dropped_segments: u64,
 }
 
 /// What the recorder took in over the run.
@@ -133,6 +135,7 @@ impl Recorder {
                     boom,
                     &meta,
                     opts.record_limits.encoding,
+                    Some(opts.record_limits.segment_bytes()),
                 )?),
                 SINK_CAPACITY,
             )?;
@@ -185,6 +188,7 @@ impl Recorder {
             out: out.to_path_buf(),
             started: Instant::now(),
             stopped: None,
+            dropped_segments: 0,
         })
     }
 
@@ -265,13 +269,49 @@ impl Recorder {
         Ok(())
     }
 
-    /// The bulk files' bytes so far.
+    /// The bulk files' bytes so far, every recording segment's included.
     fn recorded_bytes(&self) -> u64 {
+        let segments = recording_segments(&self.out);
         BULK_FILES
             .iter()
-            .filter_map(|f| std::fs::metadata(self.out.join(f)).ok())
+            .map(|f| self.out.join(f))
+            .chain(segments)
+            .filter_map(|f| std::fs::metadata(f).ok())
             .map(|m| m.len())
             .sum()
+    }
+
+    /// With `[record] keep = "latest"`: deletes the oldest closed
+    /// recording segments while the bulk files are at `max_mb`; `true` if
+    /// that brought them under it. The segment being written (the newest)
+    /// is never deleted.
+    fn drop_oldest_segments(&mut self) -> bool {
+        if self.limits.keep != Keep::Latest {
+            return false;
+        }
+        let mut segments = recording_segments(&self.out);
+        let mut bytes = self.recorded_bytes();
+        while bytes >= self.limits.max_bytes() && segments.len() > 1 {
+            let oldest = segments.remove(0);
+            let len = std::fs::metadata(&oldest).map(|m| m.len()).unwrap_or(0);
+            if std::fs::remove_file(&oldest).is_err() {
+                return false;
+            }
+            bytes = bytes.saturating_sub(len);
+            self.dropped_segments += 1;
+            if self.dropped_segments == 1 {
+                self.event(
+                    Level::Warning,
+                    "recorder",
+                    format!(
+                        "recording at [record] max_mb = {}: dropping the oldest segments from here on ({} first); the run's start is gone, so resim cannot replay it",
+                        self.limits.max_mb,
+                        oldest.display()
+                    ),
+                );
+            }
+        }
+        bytes < self.limits.max_bytes()
     }
 
     /// Stops the recording (closing its files, so what they hold stays
@@ -283,7 +323,10 @@ impl Recorder {
         if self.stopped.is_some() {
             return;
         }
-        let bytes = self.recorded_bytes();
+        let mut bytes = self.recorded_bytes();
+        if bytes >= self.limits.max_bytes() && self.drop_oldest_segments() {
+            bytes = self.recorded_bytes();
+        }
         let free = free_bytes(&self.out);
         let reason = if let Some(name) = self.sinks.failed_bulk() {
             format!("the {name} sink failed")
@@ -466,13 +509,14 @@ fn event(level: Level, name: &str, message: String) -> Record {
     })
 }
 
-/// The run's bulk files, whose sizes `[record] max_mb` bounds.
-const BULK_FILES: [&str; 4] = [
-    "run.mcap",
-    "trace.csv",
-    "valve_commands.csv",
-    "supply_limits.csv",
-];
+/// The run's bulk files besides the recording's segments, whose sizes
+/// `[record] max_mb` bounds with theirs.
+const BULK_FILES: [&str; 3] = ["trace.csv", "valve_commands.csv", "supply_limits.csv"];
+
+/// The recording's segments in `dir`, oldest first.
+fn recording_segments(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    flowbound_record::mcap_in::segments(dir)
+}
 
 /// Bytes free to an unprivileged writer on the filesystem of `dir`, if it
 /// can be asked.
