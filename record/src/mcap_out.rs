@@ -69,7 +69,6 @@ pub struct McapRecorder {
     encoding: Encoding,
     /// protobuf: the `/cycle` channel, and the encoding buffer.
     cycle_id: u16,
-    cycle_count: u64,
     buf: Vec<u8>,
 }
 
@@ -304,7 +303,6 @@ impl McapRecorder {
             encoder: Encoder::new(boom),
             encoding,
             cycle_id: opened.cycle_id,
-            cycle_count: 0,
             buf: Vec::with_capacity(1024),
         })
     }
@@ -396,9 +394,12 @@ impl McapRecorder {
                 let k = m.channel();
                 proto::encode_raw(m, &mut self.buf);
                 let t = m.published_ns();
+                // MCAP's sequence is optional; the message's own
+                // `header.seq` carries it, and a counter here costs 7 % of
+                // the file (it defeats the compressor's matches).
                 let header = MessageHeader {
                     channel_id: self.raw_ids[k],
-                    sequence: self.raw_counts[k] as u32,
+                    sequence: 0,
                     log_time: t,
                     publish_time: t,
                 };
@@ -413,14 +414,13 @@ impl McapRecorder {
                 let t = c.state.header.published_ns;
                 let header = MessageHeader {
                     channel_id: self.cycle_id,
-                    sequence: self.cycle_count as u32,
+                    sequence: 0,
                     log_time: t,
                     publish_time: t,
                 };
                 self.writer
                     .write_to_known_channel(&header, &self.buf)
                     .map_err(err)?;
-                self.cycle_count += 1;
             }
             _ => {}
         }
