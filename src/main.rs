@@ -451,16 +451,8 @@ fn simulate(
                 // Each message of the cycle as it is (the topic channels of
                 // a protobuf recording, the raw ones of a JSON one), then
                 // the cycle and its valve command for the viewers.
-                use flowbound_record::raw::RawMessage as M;
-                let messages = [
-                    M::State(c.state),
-                    M::Demand(c.demand),
-                    M::Progress(c.progress),
-                    M::Command(c.command),
-                    M::Diagnostics(c.diagnostics),
-                    M::Valve(c.valve),
-                ];
-                let wrote = messages
+                let wrote = c
+                    .messages()
                     .iter()
                     .try_for_each(|m| recorder.write(&Record::Raw(*m)))
                     .and_then(|()| recorder.write(&Record::Cycle(Box::new(*c))))

@@ -36,6 +36,22 @@ pub struct Cycle {
     pub valve: ValveCommand,
 }
 
+impl Cycle {
+    /// Its six messages as they travelled (for a writer that records every
+    /// message of a run, as the launcher's recorder does).
+    pub fn messages(&self) -> [crate::raw::RawMessage; 6] {
+        use crate::raw::RawMessage as M;
+        [
+            M::State(self.state),
+            M::Demand(self.demand),
+            M::Progress(self.progress),
+            M::Command(self.command),
+            M::Diagnostics(self.diagnostics),
+            M::Valve(self.valve),
+        ]
+    }
+}
+
 /// One thing the recorder's drain hands to its sinks.
 // A cycle is boxed: records travel in batches, and every record takes the
 // largest variant's room; six messages by value made each of the ten

@@ -353,82 +353,21 @@ impl McapRecorder {
             }
             return Ok(());
         }
-        let mut failed = None;
-        let (writer, ids, counts) = (&mut self.writer, &self.ids, &mut self.counts);
-        self.encoder
-            .encode(record, &mut |_, _| true, &mut |ch: Ch, t, payload| {
-                if failed.is_some() {
-                    return;
-                }
-                let k = ch as usize;
-                let header = MessageHeader {
-                    channel_id: ids[k],
-                    sequence: counts[k] as u32,
-                    log_time: t,
-                    publish_time: t,
-                };
-                match writer.write_to_known_channel(&header, payload) {
-                    Ok(()) => counts[k] += 1,
-                    Err(e) => failed = Some(e),
-                }
-            });
-        match failed {
-            None => Ok(()),
-            Some(source) => Err(McapOutError {
-                path: self.path.clone(),
-                source,
-            }),
-        }
+        self.write_viewers(record, &mut |_| true)
     }
 
-    /// A record of a protobuf recording: a message on its topic's channel,
-    /// a cycle as its reference on `/cycle`, and the derived channels.
-    fn write_protobuf(&mut self, record: &Record) -> Result<(), McapOutError> {
-        let path = &self.path;
-        let err = |source| McapOutError {
-            path: path.clone(),
-            source,
-        };
-        match record {
-            Record::Raw(m) => {
-                let k = m.channel();
-                proto::encode_raw(m, &mut self.buf);
-                let t = m.published_ns();
-                // MCAP's sequence is optional; the message's own
-                // `header.seq` carries it, and a counter here costs 7 % of
-                // the file (it defeats the compressor's matches).
-                let header = MessageHeader {
-                    channel_id: self.raw_ids[k],
-                    sequence: 0,
-                    log_time: t,
-                    publish_time: t,
-                };
-                self.writer
-                    .write_to_known_channel(&header, &self.buf)
-                    .map_err(err)?;
-                self.raw_counts[k] += 1;
-                return Ok(());
-            }
-            Record::Cycle(c) => {
-                proto::encode(&CycleRef::of(c), &mut self.buf);
-                let t = c.state.header.published_ns;
-                let header = MessageHeader {
-                    channel_id: self.cycle_id,
-                    sequence: 0,
-                    log_time: t,
-                    publish_time: t,
-                };
-                self.writer
-                    .write_to_known_channel(&header, &self.buf)
-                    .map_err(err)?;
-            }
-            _ => {}
-        }
+    /// Writes what the shared [`Encoder`] makes of `record` on the viewers'
+    /// channels `wanted` accepts.
+    fn write_viewers(
+        &mut self,
+        record: &Record,
+        wanted: &mut dyn FnMut(Ch) -> bool,
+    ) -> Result<(), McapOutError> {
         let mut failed = None;
         let (writer, ids, counts) = (&mut self.writer, &self.ids, &mut self.counts);
         self.encoder.encode(
             record,
-            &mut |ch, _| derived(ch),
+            &mut |ch, _| wanted(ch),
             &mut |ch: Ch, t, payload| {
                 if failed.is_some() {
                     return;
@@ -448,7 +387,48 @@ impl McapRecorder {
         );
         match failed {
             None => Ok(()),
-            Some(source) => Err(err(source)),
+            Some(source) => Err(McapOutError {
+                path: self.path.clone(),
+                source,
+            }),
+        }
+    }
+
+    /// A record of a protobuf recording: a message on its topic's channel,
+    /// a cycle as its reference on `/cycle`, and the derived channels.
+    fn write_protobuf(&mut self, record: &Record) -> Result<(), McapOutError> {
+        let (channel_id, t) = match record {
+            Record::Raw(m) => {
+                let k = m.channel();
+                proto::encode_raw(m, &mut self.buf);
+                self.raw_counts[k] += 1;
+                (self.raw_ids[k], m.published_ns())
+            }
+            Record::Cycle(c) => {
+                proto::encode(&CycleRef::of(c), &mut self.buf);
+                (self.cycle_id, c.state.header.published_ns)
+            }
+            _ => return self.write_viewers(record, &mut derived),
+        };
+        // MCAP's sequence is optional; the message's own `header.seq`
+        // carries it, and a counter here costs 7 % of the file (it defeats
+        // the compressor's matches).
+        let header = MessageHeader {
+            channel_id,
+            sequence: 0,
+            log_time: t,
+            publish_time: t,
+        };
+        self.writer
+            .write_to_known_channel(&header, &self.buf)
+            .map_err(|source| McapOutError {
+                path: self.path.clone(),
+                source,
+            })?;
+        match record {
+            // A cycle also feeds the scene, events and latency.
+            Record::Cycle(_) => self.write_viewers(record, &mut derived),
+            _ => Ok(()),
         }
     }
 

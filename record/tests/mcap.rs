@@ -41,25 +41,27 @@ fn cycle(tick: u64) -> Cycle {
 
 fn write(path: &std::path::Path, encoding: Encoding) -> [u64; TOPICS.len()] {
     let config = Config::embedded_default();
-    let meta = RunMeta {
+    let mut rec = McapRecorder::create(path, &config.boom(), &meta(), encoding).unwrap();
+    write_cycles(&mut rec);
+    rec.finish().unwrap()
+}
+
+fn meta() -> RunMeta {
+    RunMeta {
         source: "test".into(),
         mode: "scaled".into(),
         deployment: "offline".into(),
         config_toml: "# the embedded default\n".into(),
         plant: "sim".into(),
-    };
-    let mut rec = McapRecorder::create(path, &config.boom(), &meta, encoding).unwrap();
+    }
+}
+
+/// Writes the test run into `rec`.
+fn write_cycles(rec: &mut McapRecorder) {
     for tick in 0..CYCLES {
         let c = cycle(tick);
         // As the launcher does: every message as it came, then the cycle.
-        for m in [
-            RawMessage::State(c.state),
-            RawMessage::Demand(c.demand),
-            RawMessage::Progress(c.progress),
-            RawMessage::Command(c.command),
-            RawMessage::Diagnostics(c.diagnostics),
-            RawMessage::Valve(c.valve),
-        ] {
+        for m in c.messages() {
             rec.write(&Record::Raw(m)).unwrap();
         }
         rec.write(&Record::Cycle(Box::new(c))).unwrap();
@@ -73,7 +75,6 @@ fn write(path: &std::path::Path, encoding: Encoding) -> [u64; TOPICS.len()] {
             rec.write(&Record::Supply(s)).unwrap();
         }
     }
-    rec.finish().unwrap()
 }
 
 fn dir(name: &str) -> std::path::PathBuf {
@@ -272,36 +273,15 @@ fn a_segmented_recording_is_whole_files_that_read_back_as_one() {
     std::fs::create_dir_all(&seg_dir).unwrap();
     let first = seg_dir.join("run.mcap");
     let config = Config::embedded_default();
-    let meta = RunMeta {
-        source: "test".into(),
-        mode: "scaled".into(),
-        deployment: "offline".into(),
-        config_toml: "# the embedded default\n".into(),
-        plant: "sim".into(),
-    };
     let mut rec = McapRecorder::create_segmented(
         &first,
         &config.boom(),
-        &meta,
+        &meta(),
         Encoding::Protobuf,
         Some(100_000),
     )
     .unwrap();
-    for tick in 0..CYCLES {
-        let c = cycle(tick);
-        for m in [
-            RawMessage::State(c.state),
-            RawMessage::Demand(c.demand),
-            RawMessage::Progress(c.progress),
-            RawMessage::Command(c.command),
-            RawMessage::Diagnostics(c.diagnostics),
-            RawMessage::Valve(c.valve),
-        ] {
-            rec.write(&Record::Raw(m)).unwrap();
-        }
-        rec.write(&Record::Cycle(Box::new(c))).unwrap();
-        rec.write(&Record::Valve(c.valve)).unwrap();
-    }
+    write_cycles(&mut rec);
     let paths = rec.segment_paths();
     rec.finish().unwrap();
     assert!(paths.len() >= 3, "{paths:?}");
