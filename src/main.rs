@@ -443,6 +443,10 @@ fn simulate(
             config_toml: config_text.to_string(),
             plant: "sim".into(),
         };
+        // An earlier run's segments in this folder are not this one's.
+        for stale in flowbound_record::mcap_in::segments(&dir) {
+            let _ = std::fs::remove_file(stale);
+        }
         let mut recorder =
             McapRecorder::create(&dir.join("run.mcap"), &config.boom(), &meta, encoding)?;
         let mut failed = None;
@@ -686,6 +690,12 @@ fn report_cmd(target: &Path) -> ExitCode {
             println!("{}", report::side_by_side(&[&outcome.summary]));
             for f in &outcome.files {
                 println!("wrote {}", f.display());
+            }
+            if outcome.unresolved_cycles > 0 {
+                eprintln!(
+                    "flowbound: warning: {} cycle(s) left out: the recording lacks their messages (the recorder dropped them: see recorder_dropped in report.json)",
+                    outcome.unresolved_cycles
+                );
             }
             match outcome.damage {
                 None => ExitCode::SUCCESS,

@@ -101,6 +101,9 @@ pub struct Rebuilt {
     pub completed: bool,
     /// Where the file stopped being readable, if it did.
     pub damage: Option<Damage>,
+    /// Cycles `/cycle` names whose messages the recording lacks (its sink
+    /// dropped them), left out of the rows.
+    pub unresolved_cycles: usize,
 }
 
 fn decode_topic<T: JsonValue>(
@@ -158,7 +161,7 @@ fn protobuf_rows(
     rec: &Recording,
     path: &Path,
     dt_s: f64,
-) -> Result<(Vec<TraceRow>, bool), RecordingError> {
+) -> Result<(Vec<TraceRow>, bool, usize), RecordingError> {
     let cycles: Vec<CycleRef> = decode_proto(rec, path, proto::CYCLE_TOPIC)?;
     let states = by_tick_and_seq::<JointState>(rec, path, "/joint_state")?;
     let demands = by_tick_and_seq::<VelocityDemand>(rec, path, "/velocity_demand")?;
@@ -168,7 +171,8 @@ fn protobuf_rows(
     let valves = by_tick_and_seq::<ValveCommand>(rec, path, "/valve_command")?;
     let mut rows = Vec::with_capacity(cycles.len());
     let mut completed = false;
-    for (i, c) in cycles.iter().enumerate() {
+    let mut unresolved = 0usize;
+    for c in &cycles {
         let t = c.tick;
         let found = (
             states.get(&(t, c.state_seq)),
@@ -180,18 +184,14 @@ fn protobuf_rows(
         );
         let (Some(st), Some(de), Some(pr), Some(co), Some(di), Some(va)) = found else {
             // A ring that dropped the run's first segments: the first
-            // cycles left may name messages that went with them.
-            if rec.missing_segments > 0 && rows.is_empty() {
-                continue;
+            // cycles left may name messages that went with them; those
+            // are not counted.
+            if !(rec.missing_segments > 0 && rows.is_empty()) {
+                // A batch the recording's sink dropped (the launch's
+                // `recorder_dropped`): the cycle is left out and counted.
+                unresolved += 1;
             }
-            if rec.damage.is_none() {
-                return Err(RecordingError::Inconsistent {
-                    path: path.to_path_buf(),
-                    problem: format!("cycle {i} (tick {t}) names a message the file lacks"),
-                });
-            }
-            // Cut off before one of its messages: the readable part ends here.
-            break;
+            continue;
         };
         rows.push(TraceRow::from_messages(dt_s, st, de, co, di, va));
         // The trace ends with the path, as trace.csv does.
@@ -200,7 +200,7 @@ fn protobuf_rows(
             break;
         }
     }
-    Ok((rows, completed))
+    Ok((rows, completed, unresolved))
 }
 
 /// Rebuilds the run recorded in `path`: a run folder (every segment of its
@@ -218,13 +218,14 @@ pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
             })?;
     let dt_s = config.boom().dt_s;
     if rec.channel_id(proto::CYCLE_TOPIC).is_some() {
-        let (rows, completed) = protobuf_rows(&rec, path, dt_s)?;
+        let (rows, completed, unresolved_cycles) = protobuf_rows(&rec, path, dt_s)?;
         return Ok(Rebuilt {
             meta,
             config,
             rows,
             completed,
             damage: rec.damage,
+            unresolved_cycles,
         });
     }
     let states: Vec<JointState> = decode_topic(&rec, path, "/joint_state")?;
@@ -299,6 +300,7 @@ pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
         rows,
         completed,
         damage: rec.damage,
+        unresolved_cycles: 0,
     })
 }
 
@@ -320,6 +322,8 @@ pub struct ReportOutcome {
     pub files: Vec<PathBuf>,
     /// Where the recording stopped being readable, if it did.
     pub damage: Option<Damage>,
+    /// Cycles left out because the recording lacks their messages.
+    pub unresolved_cycles: usize,
 }
 
 /// `flowbound report RUN_DIR|RUN.mcap`: `summary.json` and the plots,
@@ -359,6 +363,7 @@ pub fn report(target: &Path) -> Result<ReportOutcome, RecordingError> {
         summary,
         files,
         damage: run.damage,
+        unresolved_cycles: run.unresolved_cycles,
     })
 }
 

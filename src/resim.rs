@@ -85,6 +85,14 @@ pub enum ResimError {
         /// The oldest segment left.
         first: PathBuf,
     },
+    /// A segment in the middle of the recording is missing.
+    #[error("{path}: recording segment {segment} is missing: resim needs every segment of the run")]
+    SegmentMissing {
+        /// The run folder.
+        path: PathBuf,
+        /// The missing segment's number.
+        segment: u32,
+    },
     /// A raw channel of another type or size.
     #[error("{path}: channel {topic}: {problem}")]
     Foreign {
@@ -170,16 +178,19 @@ impl Inputs {
     /// JSON one.
     pub fn load(target: &Path) -> Result<Inputs, ResimError> {
         let path = recording_file(target);
-        let (files, missing) = mcap_in::run_files(target);
-        if missing > 0 {
+        let found = mcap_in::run_files(target);
+        if found.missing_leading > 0 {
             return Err(ResimError::StartGone {
                 path,
-                first: files.first().cloned().unwrap_or_default(),
+                first: found.files.first().cloned().unwrap_or_default(),
             });
+        }
+        if let Some(n) = found.gap {
+            return Err(ResimError::SegmentMissing { path, segment: n });
         }
         let mut inputs = Inputs::default();
         let mut input_channels = 0;
-        for file in &files {
+        for file in &found.files {
             input_channels += inputs.load_segment(file)?;
         }
         // `simulate` writes the topics but no run's inputs.

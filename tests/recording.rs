@@ -529,17 +529,69 @@ fn a_ring_of_segments_keeps_the_latest_max_mb() {
         .sum();
     // At most the bound and the segment being written when it was checked.
     assert!(bulk <= 17_500_000, "{bulk} bytes");
-    // Each segment left is a whole file; the newest holds the event.
+    // Each segment left is a whole file.
     for (_, p) in &segments {
         let rec = flowbound_record::mcap_in::read(p).unwrap();
         assert!(rec.complete, "{}", p.display());
     }
     let all = flowbound_record::mcap_in::read_run(&out).unwrap();
     assert_eq!(all.missing_segments, segments[0].0 - 1);
+    let events: Vec<String> = all
+        .topic("/events")
+        .map(|m| String::from_utf8_lossy(&m.data).into_owned())
+        .collect();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.contains("dropping the oldest segments")),
+        "{events:?}"
+    );
+    // The trace is the path's (the CSV files end with it), and report
+    // rebuilds it from the segments left, past the dropped ones.
+    let rows = trace(&out).len();
+    assert!(rows > 12_000, "{rows} rows");
     let o = run(&["report", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = run(&["resim", out.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("first recording segment is gone"), "{err}");
+}
+
+/// `[record] encoding = "json"`: the complete cycles as JSON and the raw
+/// channels; the recording matches the CSV files, `report` rebuilds the
+/// summary exactly, and resim replays it bit for bit.
+#[test]
+fn a_json_recording_matches_its_csv_files_and_replays() {
+    let _paired = crate::common::paired();
+    let dir = TempDir::new("json-rec");
+    let config = dir.join("json.toml");
+    std::fs::write(
+        &config,
+        crate::common::default_config_with("encoding = \"protobuf\"", "encoding = \"json\""),
+    )
+    .unwrap();
+    let out = dir.join("run");
+    let o = launch_cmd(
+        &out,
+        &[
+            "--deployment",
+            "lockstep",
+            "--duration",
+            "3",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rec = flowbound_record::mcap_in::read(&out.join("run.mcap")).unwrap();
+    assert!(rec.channel_id("/raw/step_record").is_some());
+    assert!(
+        rec.channel_id(flowbound_record::proto::CYCLE_TOPIC)
+            .is_none()
+    );
+    assert_recording_matches(&out);
+    crate::common::assert_resim_equal(&out);
 }

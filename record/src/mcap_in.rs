@@ -139,34 +139,80 @@ pub fn segments(dir: &Path) -> Vec<PathBuf> {
     numbered_segments(dir).into_iter().map(|(_, p)| p).collect()
 }
 
+/// The files of a recording, as [`run_files`] finds them.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct RunFiles {
+    /// The files to read, in order.
+    pub files: Vec<PathBuf>,
+    /// Leading segments that are gone (a ring deleted them).
+    pub missing_leading: u32,
+    /// The first segment missing after the first one present, if any: the
+    /// files stop before it.
+    pub gap: Option<u32>,
+}
+
 /// The files of the recording `target` names, in order: a run folder's
 /// segments (its `run.mcap` alone if there are none, so the error names
-/// it), or the one file given; and how many leading segments are gone.
-pub fn run_files(target: &Path) -> (Vec<PathBuf>, u32) {
+/// it) up to the first gap, or the one file given.
+pub fn run_files(target: &Path) -> RunFiles {
     if !target.is_dir() {
-        return (vec![target.to_path_buf()], 0);
+        return RunFiles {
+            files: vec![target.to_path_buf()],
+            ..RunFiles::default()
+        };
     }
     let found = numbered_segments(target);
-    match found.first() {
-        None => (vec![target.join("run.mcap")], 0),
-        Some((first, _)) => {
-            let missing = first - 1;
-            (found.into_iter().map(|(_, p)| p).collect(), missing)
+    let Some((first, _)) = found.first() else {
+        return RunFiles {
+            files: vec![target.join("run.mcap")],
+            ..RunFiles::default()
+        };
+    };
+    let mut files = Vec::new();
+    let mut gap = None;
+    for (i, (n, p)) in found.iter().enumerate() {
+        if *n != first + i as u32 {
+            gap = Some(first + i as u32);
+            break;
         }
+        files.push(p.clone());
+    }
+    RunFiles {
+        files,
+        missing_leading: first - 1,
+        gap,
     }
 }
 
 /// Reads the recording `target` names (a run folder: every segment, as one
 /// recording; or one `.mcap` file). Channels are matched by topic across
-/// segments. Reading stops at the first damage.
+/// segments. Reading stops at the first damage: a damaged segment, a later
+/// segment that is not readable at all, or a missing one.
 pub fn read_run(target: &Path) -> Result<Recording, ReadError> {
-    let (files, missing) = run_files(target);
+    let found = run_files(target);
     let mut all = Recording {
-        missing_segments: missing,
+        missing_segments: found.missing_leading,
         ..Recording::default()
     };
-    for (i, file) in files.iter().enumerate() {
-        let rec = read(file)?;
+    for (i, file) in found.files.iter().enumerate() {
+        let rec = match read(file) {
+            Ok(rec) => rec,
+            // The first file must be one; a later one that is not (a
+            // launcher killed as it opened it) is where the run ends.
+            Err(e) if i > 0 => {
+                all.damage = Some(Damage {
+                    path: file.clone(),
+                    offset: 0,
+                    file_len: std::fs::metadata(file).map_or(0, |m| m.len()),
+                    problem: e.to_string(),
+                    messages_read: all.messages.len(),
+                    last_log_time_ns: all.messages.last().map_or(0, |m| m.log_time_ns),
+                });
+                all.complete = false;
+                break;
+            }
+            Err(e) => return Err(e),
+        };
         if i == 0 {
             all.meta = rec.meta.clone();
         }
@@ -197,6 +243,20 @@ pub fn read_run(target: &Path) -> Result<Recording, ReadError> {
             all.complete = false;
             break;
         }
+    }
+    if all.damage.is_none()
+        && let Some(n) = found.gap
+    {
+        let missing = target.join(format!("run-{n}.mcap"));
+        all.damage = Some(Damage {
+            path: missing,
+            offset: 0,
+            file_len: 0,
+            problem: format!("segment {n} is missing; the later segments are not read"),
+            messages_read: all.messages.len(),
+            last_log_time_ns: all.messages.last().map_or(0, |m| m.log_time_ns),
+        });
+        all.complete = false;
     }
     Ok(all)
 }

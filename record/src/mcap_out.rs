@@ -330,13 +330,14 @@ impl McapRecorder {
         let opened = open_segment(&next, &self.meta, self.encoding, &written)?;
         let old = std::mem::replace(&mut self.writer, opened.writer);
         let old_path = std::mem::replace(&mut self.path, next);
-        finish_writer(old, &old_path)?;
         self.written = written;
         self.segments += 1;
         self.ids = opened.ids;
         self.raw_ids = opened.raw_ids;
         self.cycle_id = opened.cycle_id;
-        Ok(())
+        // The new segment is whole before the old one is closed: a failure
+        // here leaves the recorder writing a valid file.
+        finish_writer(old, &old_path)
     }
 
     /// Writes the messages of `record`.

@@ -250,8 +250,9 @@ pub trait ProtoField: Sized {
     /// Appends the field as number `field`; `joints` is the message's joint
     /// count (how much of a per-joint array to write).
     fn put_field(&self, field: u32, joints: usize, out: &mut Vec<u8>);
-    /// Takes the `nth` (from 0) wire occurrence of the field.
-    fn take_field(&mut self, w: Wire, nth: usize) -> Result<(), &'static str>;
+    /// Takes one wire occurrence of the field, `nth` elements of it read
+    /// before (a repeated field); returns the elements read now in all.
+    fn take_field(&mut self, w: Wire, nth: usize) -> Result<usize, &'static str>;
     /// Its descriptor: (type, label, type name of a message field).
     fn describe() -> (u64, u64, Option<&'static str>);
 }
@@ -265,9 +266,9 @@ macro_rules! scalar_field {
                     self.put(out);
                 }
             }
-            fn take_field(&mut self, w: Wire, _: usize) -> Result<(), &'static str> {
+            fn take_field(&mut self, w: Wire, _: usize) -> Result<usize, &'static str> {
                 *self = <$t>::from_wire(w)?;
-                Ok(())
+                Ok(1)
             }
             fn describe() -> (u64, u64, Option<&'static str>) {
                 (<$t as ProtoScalar>::TYPE, LABEL_OPTIONAL, None)
@@ -293,13 +294,13 @@ impl<T: ProtoScalar, const N: usize> ProtoField for [T; N] {
             }
         });
     }
-    fn take_field(&mut self, w: Wire, nth: usize) -> Result<(), &'static str> {
+    fn take_field(&mut self, w: Wire, nth: usize) -> Result<usize, &'static str> {
         // Packed, as written; unpacked elements (one per occurrence) are
-        // read too, as protobuf readers must.
+        // read too, as protobuf readers must, each run appended.
         match w {
             Wire::Len(b) if T::WIRE != LEN => {
                 let mut r = Reader::new(b);
-                let mut i = 0;
+                let mut i = nth;
                 while !r.done() {
                     let slot = self
                         .get_mut(i)
@@ -307,14 +308,14 @@ impl<T: ProtoScalar, const N: usize> ProtoField for [T; N] {
                     *slot = T::read_packed(&mut r)?;
                     i += 1;
                 }
-                Ok(())
+                Ok(i)
             }
             other => {
                 let slot = self
                     .get_mut(nth)
                     .ok_or("more elements than the array holds")?;
                 *slot = T::from_wire(other)?;
-                Ok(())
+                Ok(nth + 1)
             }
         }
     }
@@ -331,12 +332,12 @@ impl ProtoField for [u8; STAGE_NAME_LEN] {
             put_bytes(out, field, &self[..n]);
         }
     }
-    fn take_field(&mut self, w: Wire, _: usize) -> Result<(), &'static str> {
+    fn take_field(&mut self, w: Wire, _: usize) -> Result<usize, &'static str> {
         match w {
             Wire::Len(b) if b.len() <= STAGE_NAME_LEN => {
                 *self = [0; STAGE_NAME_LEN];
                 self[..b.len()].copy_from_slice(b);
-                Ok(())
+                Ok(1)
             }
             Wire::Len(_) => Err("longer than a stage name"),
             _ => Err("expected bytes"),
@@ -355,7 +356,7 @@ impl ProtoField for [InputRef; MAX_AUX] {
             put_len(out, field, |out| x.encode_body(out));
         }
     }
-    fn take_field(&mut self, w: Wire, nth: usize) -> Result<(), &'static str> {
+    fn take_field(&mut self, w: Wire, nth: usize) -> Result<usize, &'static str> {
         let Wire::Len(b) = w else {
             return Err("expected a message");
         };
@@ -363,7 +364,7 @@ impl ProtoField for [InputRef; MAX_AUX] {
             .get_mut(nth)
             .ok_or("more slots than a step record holds")?;
         *slot = InputRef::decode(b).map_err(|e| e.problem)?;
-        Ok(())
+        Ok(nth + 1)
     }
     fn describe() -> (u64, u64, Option<&'static str>) {
         (TYPE_MESSAGE, LABEL_REPEATED, Some(".flowbound.InputRef"))
@@ -404,12 +405,12 @@ macro_rules! message_field {
             fn put_field(&self, field: u32, _: usize, out: &mut Vec<u8>) {
                 put_len(out, field, |out| self.encode_body(out));
             }
-            fn take_field(&mut self, w: Wire, _: usize) -> Result<(), &'static str> {
+            fn take_field(&mut self, w: Wire, _: usize) -> Result<usize, &'static str> {
                 let Wire::Len(b) = w else {
                     return Err("expected a message");
                 };
                 *self = <$t>::decode(b).map_err(|e| e.problem)?;
-                Ok(())
+                Ok(1)
             }
             fn describe() -> (u64, u64, Option<&'static str>) {
                 (TYPE_MESSAGE, LABEL_OPTIONAL, Some(concat!(".flowbound.", stringify!($t))))
@@ -432,6 +433,9 @@ macro_rules! proto_message {
         impl ProtoMessage for $ty {
             const NAME: &'static str = stringify!($ty);
             fn encode_body(&self, out: &mut Vec<u8>) {
+                // Every field of the struct is in the list: a field added
+                // to the struct and not here fails to compile.
+                let Self { $($field: _),* } = self;
                 let joints_of: fn(&$ty) -> usize = $joints;
                 let joints = joints_of(self).min(MAX_JOINTS);
                 let mut number = 0u32;
@@ -449,8 +453,9 @@ macro_rules! proto_message {
                 let err = |field, problem| ProtoError { message: stringify!($ty), field, problem };
                 let mut m = <$ty>::default();
                 let mut r = Reader::new(bytes);
-                // Occurrences so far of each field (repeated unpacked ones).
-                let mut seen = [0usize; 16];
+                // Elements read so far of each field (number 1..=count):
+                // a repeated field may come in several runs, each appended.
+                let mut seen = [0usize; { [$(stringify!($field)),*].len() + 1 }];
                 while !r.done() {
                     let (field, wire) = r.field().map_err(|(f, p)| err(f, p))?;
                     let mut number = 0u32;
@@ -460,8 +465,7 @@ macro_rules! proto_message {
                         number += 1;
                         if field == number {
                             let k = field as usize;
-                            m.$field.take_field(wire, seen[k]).map_err(|p| err(field, p))?;
-                            seen[k] += 1;
+                            seen[k] = m.$field.take_field(wire, seen[k]).map_err(|p| err(field, p))?;
                         }
                     )*
                     let _ = number;
@@ -850,6 +854,19 @@ pub fn decode_with_descriptor(
     name: &str,
     bytes: &[u8],
 ) -> Result<Vec<(String, Vec<Value>)>, ProtoError> {
+    decode_nested(descriptors, name, bytes, 0)
+}
+
+/// Nesting deeper than any flowbound type (a hostile input would otherwise
+/// recurse until the stack ends).
+const MAX_DEPTH: usize = 8;
+
+fn decode_nested(
+    descriptors: &[(String, Vec<FieldDescriptorRead>)],
+    name: &str,
+    bytes: &[u8],
+    depth: usize,
+) -> Result<Vec<(String, Vec<Value>)>, ProtoError> {
     let err = |field, problem| ProtoError {
         message: "(by descriptor)",
         field,
@@ -891,10 +908,14 @@ pub fn decode_with_descriptor(
             (TYPE_BYTES, Wire::Len(b)) => values.push(Value::Bytes(b.to_vec())),
             (TYPE_MESSAGE, Wire::Len(b)) => {
                 let inner = f.type_name.rsplit('.').next().unwrap_or_default();
-                values.push(Value::Message(decode_with_descriptor(
+                if depth >= MAX_DEPTH {
+                    return Err(err(n, "messages nested too deep"));
+                }
+                values.push(Value::Message(decode_nested(
                     descriptors,
                     inner,
                     b,
+                    depth + 1,
                 )?));
             }
             _ => return Err(err(n, "wire type does not match the descriptor")),
@@ -1120,6 +1141,15 @@ mod tests {
             }
         });
         assert_eq!(ValveCommand::decode(&nine).unwrap_err().field, 2);
+        // Two packed runs of one field append, as protobuf says.
+        let mut two = Vec::new();
+        for x in [1.0f64, 2.0] {
+            put_len(&mut two, 2, |out| x.put(out));
+        }
+        assert_eq!(
+            ValveCommand::decode(&two).unwrap().spool[..3],
+            [1.0, 2.0, 0.0]
+        );
         // A u16 out of range.
         let mut big = Vec::new();
         put_len(&mut big, 3, |out| put_varint(out, 70_000));

@@ -67,6 +67,11 @@ pub fn launch(
     for stale in [ZENOH_BRIDGE_REPORT, REMOTE_STOP_FILE] {
         let _ = std::fs::remove_file(out.join(stale));
     }
+    // An earlier run's recording segments would be read (and ringed) as
+    // this run's.
+    for stale in flowbound_record::mcap_in::segments(out) {
+        let _ = std::fs::remove_file(stale);
+    }
     let boom = config.boom();
     let layout_file = out.join(flowbound_record::layout::FILE);
     std::fs::write(

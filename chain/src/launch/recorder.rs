@@ -291,6 +291,17 @@ impl Recorder {
         }
         let mut segments = recording_segments(&self.out);
         let mut bytes = self.recorded_bytes();
+        // Only the closed segments can go: if the rest alone (the CSV
+        // files and the segment being written) reach the bound, dropping
+        // them would lose them for nothing.
+        let closed: u64 = segments[..segments.len().saturating_sub(1)]
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len())
+            .sum();
+        if bytes.saturating_sub(closed) >= self.limits.max_bytes() {
+            return false;
+        }
         while bytes >= self.limits.max_bytes() && segments.len() > 1 {
             let oldest = segments.remove(0);
             let len = std::fs::metadata(&oldest).map(|m| m.len()).unwrap_or(0);
