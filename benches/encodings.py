@@ -19,7 +19,7 @@ Medians over the pairs. `/dev/cpu_dma_latency` is held at 0 throughout.
 import argparse, json, os, shutil, statistics, subprocess, tempfile
 
 from deployments import cyclictest_late, cyclictest_start  # benches/deployments.py
-from stack import hold_cpu_dma_latency  # benches/stack.py
+from stack import ensure_cyclictest, hold_cpu_dma_latency  # benches/stack.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release", "flowbound")
@@ -63,6 +63,7 @@ def run(encoding, seconds, deployment="processes", rate_hz=None, cyclictest=Fals
 
 def main():
     guard = hold_cpu_dma_latency()
+    ensure_cyclictest()  # installs Debian's rt-tests if missing
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=10)

@@ -26,7 +26,7 @@ softirq time) to show where the time went.
 import argparse, json, os, re, shutil, statistics, subprocess, tempfile, time
 
 from deployments import cyclictest_late, cyclictest_start  # benches/deployments.py
-from stack import hold_cpu_dma_latency  # benches/stack.py
+from stack import ensure_cyclictest, hold_cpu_dma_latency  # benches/stack.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release", "flowbound")
@@ -96,6 +96,7 @@ def run_subject(subject, seconds, folder):
 
 def main():
     guard = hold_cpu_dma_latency()
+    ensure_cyclictest()  # installs Debian's rt-tests if missing
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=2, help="rounds (each: none, cpu, io)")
     ap.add_argument("--seconds", type=float, default=8)

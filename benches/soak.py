@@ -172,8 +172,13 @@ def main():
     report = json.load(open(os.path.join(out, "report.json")))
     cycles = report["cycles"]
     print(f"cycles {cycles}, missed deadlines {report['missed_deadlines']}, recording_stopped {report.get('recording_stopped')}")
+    missed = report["missed_deadlines"]
     for name, h in report["histograms"].items():
-        print(f"  histogram {name}: {h['count']} samples ({'every cycle' if h['count'] >= cycles else 'FEWER than the cycles'})")
+        # A stage's histograms count its calls that produced an output; a
+        # missed deadline may have none, so intact is: every cycle is either
+        # in the histogram or among the misses.
+        intact = h["count"] + missed >= cycles
+        print(f"  histogram {name}: {h['count']} samples + {missed} missed ≥ {cycles} cycles: {'intact' if intact else 'SAMPLES LOST'}")
     for f in sorted(os.listdir(out)):
         if f.endswith(".hlog"):
             print(f"  {f}: {os.path.getsize(os.path.join(out, f))} bytes")
