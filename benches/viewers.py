@@ -18,18 +18,11 @@ Medians over the pairs.
 """
 import argparse, base64, json, os, shutil, socket, statistics, struct, subprocess, tempfile, threading, time
 
+from recording import free_port  # benches/recording.py
 from stack import hold_cpu_dma_latency  # benches/stack.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release", "flowbound")
-
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class Conn:

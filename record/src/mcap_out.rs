@@ -74,39 +74,11 @@ pub struct McapRecorder {
 
 /// The viewers' channels a protobuf recording keeps as JSON: derived, a
 /// few messages a second.
+const DERIVED: [Ch; 4] = [Ch::Boom, Ch::Tf, Ch::Events, Ch::Latency];
+
 fn derived(ch: Ch) -> bool {
-    matches!(ch, Ch::Boom | Ch::Tf | Ch::Events | Ch::Latency)
+    DERIVED.contains(&ch)
 }
-
-/// The channels in [`TOPICS`] order.
-const CH_ORDER: [Ch; TOPICS.len()] = [
-    Ch::JointState,
-    Ch::VelocityDemand,
-    Ch::PathProgress,
-    Ch::VelocityCommand,
-    Ch::FlowDiagnostics,
-    Ch::ValveCommand,
-    Ch::SupplyLimit,
-    Ch::Boom,
-    Ch::Tf,
-    Ch::Events,
-    Ch::Latency,
-];
-
-/// The raw (and protobuf topic) channel of each viewers' channel.
-const RAW_OF_CH: [Option<usize>; TOPICS.len()] = [
-    Some(1),
-    Some(2),
-    Some(3),
-    Some(4),
-    Some(5),
-    Some(7),
-    Some(6),
-    None,
-    None,
-    None,
-    None,
-];
 
 /// Bytes of raw messages per raw chunk. The raw channels go in chunks of
 /// their own, so a reader of only the viewers' channels (or only the raw
@@ -166,7 +138,8 @@ fn open_segment(
         .map_err(err)?;
     let mut ids = [0u16; TOPICS.len()];
     for (k, (slot, ch)) in ids.iter_mut().zip(channels()).enumerate() {
-        if encoding == Encoding::Protobuf && !derived(CH_ORDER[k]) {
+        // The channel list is in `TOPICS` (and so `Ch`) order.
+        if encoding == Encoding::Protobuf && !DERIVED.iter().any(|c| *c as usize == k) {
             continue;
         }
         let schema = writer
@@ -471,9 +444,10 @@ impl McapRecorder {
     pub fn counts(&self) -> [u64; TOPICS.len()] {
         let mut counts = self.counts;
         if self.encoding == Encoding::Protobuf {
-            for (k, raw) in RAW_OF_CH.iter().enumerate() {
-                if let Some(r) = raw {
-                    counts[k] = self.raw_counts[*r];
+            // A viewers' channel's count is its topic channel's.
+            for (k, topic) in TOPICS.iter().enumerate() {
+                if let Some(r) = proto::TOPICS.iter().position(|(t, _)| t == topic) {
+                    counts[k] = self.raw_counts[r];
                 }
             }
         }
