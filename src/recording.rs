@@ -142,6 +142,27 @@ fn decode_proto<T: ProtoMessage>(
         .collect()
 }
 
+/// The complete cycles a protobuf recording names on `/cycle`, in order.
+fn cycle_refs(rec: &Recording, path: &Path) -> Result<Vec<CycleRef>, RecordingError> {
+    let schema = rec
+        .channel_id(proto::CYCLE_TOPIC)
+        .and_then(|id| rec.channels.get(&id))
+        .map(|c| c.schema_name.clone())
+        .unwrap_or_default();
+    let mut refs = Vec::new();
+    for (index, m) in rec.topic(proto::CYCLE_TOPIC).enumerate() {
+        proto::decode_cycle_message(&schema, &m.data, &mut refs).map_err(|source| {
+            RecordingError::DecodeProto {
+                path: path.to_path_buf(),
+                topic: proto::CYCLE_TOPIC.to_string(),
+                index,
+                source,
+            }
+        })?;
+    }
+    Ok(refs)
+}
+
 /// The messages of a protobuf topic by (tick, header seq), the key a
 /// [`CycleRef`] names them by.
 fn by_tick_and_seq<T: ProtoMessage + flowbound_messages::Topic>(
@@ -162,7 +183,7 @@ fn protobuf_rows(
     path: &Path,
     dt_s: f64,
 ) -> Result<(Vec<TraceRow>, bool, usize), RecordingError> {
-    let cycles: Vec<CycleRef> = decode_proto(rec, path, proto::CYCLE_TOPIC)?;
+    let cycles = cycle_refs(rec, path)?;
     let states = by_tick_and_seq::<JointState>(rec, path, "/joint_state")?;
     let demands = by_tick_and_seq::<VelocityDemand>(rec, path, "/velocity_demand")?;
     let progress = by_tick_and_seq::<PathProgress>(rec, path, "/path_progress")?;

@@ -215,9 +215,11 @@ impl Inputs {
                     return;
                 }
                 if let Some(k) = proto_channel(c) {
-                    match proto::decode_raw(k, data) {
-                        Ok(m) => inputs.push(m),
-                        Err(e) => problem = Some((c.topic.clone(), e.to_string())),
+                    let decoded = proto::decode_topic_message(k, &c.schema_name, data, &mut |m| {
+                        inputs.push(m)
+                    });
+                    if let Err(e) = decoded {
+                        problem = Some((c.topic.clone(), e.to_string()));
                     }
                     return;
                 }

@@ -70,6 +70,10 @@ pub struct McapRecorder {
     /// protobuf: the `/cycle` channel, and the encoding buffer.
     cycle_id: u16,
     buf: Vec<u8>,
+    /// protobuf: the step records and cycle references not yet written,
+    /// each written as one batch message ([`proto::StepBatch`]).
+    steps: proto::StepBatch,
+    cycles: proto::CycleBatch,
 }
 
 /// The viewers' channels a protobuf recording keeps as JSON: derived, a
@@ -180,9 +184,16 @@ fn open_segment(
             };
             for (k, slot) in raw_ids.iter_mut().enumerate() {
                 let (topic, name) = proto::TOPICS[k];
+                // Step records travel in batches (the type's version in
+                // the metadata is still the record's).
+                let name = if name == "StepRecord" {
+                    proto::STEP_BATCH
+                } else {
+                    name
+                };
                 *slot = add(topic, name, Some(RAW_TOPICS[k].1)).map_err(err)?;
             }
-            cycle_id = add(proto::CYCLE_TOPIC, "CycleRef", None).map_err(err)?;
+            cycle_id = add(proto::CYCLE_TOPIC, proto::CYCLE_BATCH, None).map_err(err)?;
         }
     }
     Ok(Opened {
@@ -276,7 +287,9 @@ impl McapRecorder {
             encoder: Encoder::new(boom),
             encoding,
             cycle_id: opened.cycle_id,
-            buf: Vec::with_capacity(1024),
+            buf: Vec::with_capacity(16 * 1024),
+            steps: proto::StepBatch::default(),
+            cycles: proto::CycleBatch::default(),
         })
     }
 
@@ -298,6 +311,8 @@ impl McapRecorder {
             return Ok(());
         }
         self.write_raw_chunk()?;
+        // A segment's batches are its own: each file reads whole alone.
+        self.write_batches()?;
         let next = segment_path(&self.first, self.segments + 1);
         let written = Arc::new(AtomicU64::new(0));
         let opened = open_segment(&next, &self.meta, self.encoding, &written)?;
@@ -371,19 +386,36 @@ impl McapRecorder {
     /// A record of a protobuf recording: a message on its topic's channel,
     /// a cycle as its reference on `/cycle`, and the derived channels.
     fn write_protobuf(&mut self, record: &Record) -> Result<(), McapOutError> {
-        let (channel_id, t) = match record {
+        match record {
+            Record::Raw(m @ RawMessage::Step(r)) => {
+                self.raw_counts[m.channel()] += 1;
+                self.steps.push(r);
+                if self.steps.is_full() {
+                    self.write_steps()?;
+                }
+                Ok(())
+            }
             Record::Raw(m) => {
                 let k = m.channel();
                 proto::encode_raw(m, &mut self.buf);
                 self.raw_counts[k] += 1;
-                (self.raw_ids[k], m.published_ns())
+                self.write_buf(self.raw_ids[k], m.published_ns())
             }
             Record::Cycle(c) => {
-                proto::encode(&CycleRef::of(c), &mut self.buf);
-                (self.cycle_id, c.state.header.published_ns)
+                self.cycles
+                    .push(&CycleRef::of(c), c.state.header.published_ns);
+                if self.cycles.is_full() {
+                    self.write_cycles()?;
+                }
+                // A cycle also feeds the scene, events and latency.
+                self.write_viewers(record, &mut derived)
             }
-            _ => return self.write_viewers(record, &mut derived),
-        };
+            _ => self.write_viewers(record, &mut derived),
+        }
+    }
+
+    /// Writes the encoding buffer as a message of `channel_id` at `t`.
+    fn write_buf(&mut self, channel_id: u16, t: u64) -> Result<(), McapOutError> {
         // MCAP's sequence is optional; the message's own `header.seq`
         // carries it, and a counter here costs 7 % of the file (it defeats
         // the compressor's matches).
@@ -398,12 +430,43 @@ impl McapRecorder {
             .map_err(|source| McapOutError {
                 path: self.path.clone(),
                 source,
-            })?;
-        match record {
-            // A cycle also feeds the scene, events and latency.
-            Record::Cycle(_) => self.write_viewers(record, &mut derived),
-            _ => Ok(()),
+            })
+    }
+
+    /// Writes the pending step records as one batch, logged at the last
+    /// one's publication time.
+    fn write_steps(&mut self) -> Result<(), McapOutError> {
+        if self.steps.is_empty() {
+            return Ok(());
         }
+        let t = self.steps.last_published_ns();
+        self.steps.encode(&mut self.buf);
+        let k = proto::TOPICS
+            .iter()
+            .position(|(_, name)| *name == "StepRecord")
+            .expect("a step record channel");
+        self.write_buf(self.raw_ids[k], t)
+    }
+
+    /// Writes the pending cycle references as one batch, logged at the
+    /// last one's time.
+    fn write_cycles(&mut self) -> Result<(), McapOutError> {
+        if self.cycles.is_empty() {
+            return Ok(());
+        }
+        let t = self.cycles.last_published_ns();
+        self.cycles.encode(&mut self.buf);
+        self.write_buf(self.cycle_id, t)
+    }
+
+    /// Writes whatever batches are pending (at a segment's end and the
+    /// recording's).
+    fn write_batches(&mut self) -> Result<(), McapOutError> {
+        if self.encoding != Encoding::Protobuf {
+            return Ok(());
+        }
+        self.write_steps()?;
+        self.write_cycles()
     }
 
     /// Ends the current chunk, writes the pending raw messages as a chunk of
@@ -457,6 +520,7 @@ impl McapRecorder {
     /// Writes the summary and closes the file.
     pub fn finish(mut self) -> Result<[u64; TOPICS.len()], McapOutError> {
         self.write_raw_chunk()?;
+        self.write_batches()?;
         let counts = self.counts();
         finish_writer(self.writer, &self.path)?;
         Ok(counts)

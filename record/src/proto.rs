@@ -27,8 +27,14 @@ use flowbound_messages::{
 };
 use flowbound_model::units::m3s_to_lpm;
 
-use crate::json::{PER_JOINT_CMD_LPM, PER_JOINT_REQ_LPM};
+use crate::json::PER_JOINT_CMD_LPM;
 use crate::raw::RawMessage;
+
+mod batch;
+use batch::unzigzag;
+pub use batch::{
+    BATCH, CYCLE_BATCH, CycleBatch, STEP_BATCH, StepBatch, decode_cycles, decode_steps,
+};
 
 /// The MCAP message and schema encoding of a protobuf channel.
 pub const ENCODING: &str = "protobuf";
@@ -56,10 +62,13 @@ const FIXED32: u8 = 5;
 
 /// Descriptor `FieldDescriptorProto.Type` values.
 const TYPE_DOUBLE: u64 = 1;
+const TYPE_FLOAT: u64 = 2;
 const TYPE_UINT64: u64 = 4;
+const TYPE_FIXED64: u64 = 6;
 const TYPE_MESSAGE: u64 = 11;
 const TYPE_BYTES: u64 = 12;
 const TYPE_UINT32: u64 = 13;
+const TYPE_SINT64: u64 = 18;
 /// `FieldDescriptorProto.Label`.
 const LABEL_OPTIONAL: u64 = 1;
 const LABEL_REPEATED: u64 = 3;
@@ -216,6 +225,31 @@ impl ProtoScalar for f64 {
     }
 }
 
+/// A derived (viewer-only) value: four bytes are plenty for a plot, and
+/// half a double's.
+impl ProtoScalar for f32 {
+    const TYPE: u64 = TYPE_FLOAT;
+    const WIRE: u8 = FIXED32;
+    fn is_zero(&self) -> bool {
+        self.to_bits() == 0
+    }
+    fn put(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_bits().to_le_bytes());
+    }
+    fn from_wire(w: Wire) -> Result<Self, &'static str> {
+        match w {
+            Wire::Fixed32(b) => Ok(f32::from_bits(b)),
+            _ => Err("expected a float"),
+        }
+    }
+    fn read_packed(r: &mut Reader) -> Result<Self, &'static str> {
+        let b = r.take(4)?;
+        Ok(f32::from_bits(u32::from_le_bytes(
+            b.try_into().expect("4 bytes"),
+        )))
+    }
+}
+
 macro_rules! proto_uint {
     ($t:ty, $ty:expr) => {
         impl ProtoScalar for $t {
@@ -276,7 +310,55 @@ macro_rules! scalar_field {
         }
     )*};
 }
-scalar_field!(f64, u64, u32, u16);
+scalar_field!(f64, f32, u64, u32, u16);
+
+/// A time in ns or a hash as `fixed64`: its eight bytes are the ones the
+/// MCAP record around it (log time) or another message (the referenced
+/// message's header) has, so the compressor finds them again, where a
+/// varint's would not be; 4 % of a recording.
+fn put_fixed64(v: u64, field: u32, out: &mut Vec<u8>) {
+    if v != 0 {
+        put_key(out, field, FIXED64);
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Reads a `fixed64` field, or the varint recordings before 2026-12-17
+/// wrote for it.
+fn take_fixed64(slot: &mut u64, w: Wire) -> Result<usize, &'static str> {
+    *slot = match w {
+        Wire::Fixed64(v) | Wire::Varint(v) => v,
+        _ => return Err("expected a fixed64"),
+    };
+    Ok(1)
+}
+
+/// The field's encoding: its type's, or `fixed64` for a field marked
+/// `: fixed` in a [`proto_message!`] list.
+macro_rules! put_as {
+    ($v:expr, $n:expr, $j:expr, $out:expr) => {
+        $v.put_field($n, $j, $out)
+    };
+    ($v:expr, $n:expr, $j:expr, $out:expr, fixed) => {
+        put_fixed64($v, $n, $out)
+    };
+}
+macro_rules! take_as {
+    ($slot:expr, $w:expr, $seen:expr) => {
+        $slot.take_field($w, $seen)
+    };
+    ($slot:expr, $w:expr, $seen:expr, fixed) => {
+        take_fixed64(&mut $slot, $w)
+    };
+}
+macro_rules! describe_as {
+    ($v:expr) => {
+        describe_of(&$v)
+    };
+    ($v:expr, fixed) => {
+        (TYPE_FIXED64, LABEL_OPTIONAL, None)
+    };
+}
 
 /// A packed array: the machine's joints of a per-joint array, every element
 /// of another, and further slots only where they are not zero.
@@ -427,9 +509,9 @@ pub const DERIVED_FROM: u32 = 100;
 
 /// Declares the protobuf form of a struct from its field list; `joints`
 /// gives the joint count its per-joint arrays are written for, `extra` its
-/// derived fields (doubles, numbered from [`DERIVED_FROM`]).
+/// derived fields (written as `float`s, numbered from [`DERIVED_FROM`]).
 macro_rules! proto_message {
-    ($ty:ty, joints = $joints:expr, [$($field:ident),* $(,)?] $(, extra = $extra:expr)?) => {
+    ($ty:ty, joints = $joints:expr, [$($field:ident $(: $kind:ident)?),* $(,)?] $(, extra = $extra:expr)?) => {
         impl ProtoMessage for $ty {
             const NAME: &'static str = stringify!($ty);
             fn encode_body(&self, out: &mut Vec<u8>) {
@@ -441,12 +523,12 @@ macro_rules! proto_message {
                 let mut number = 0u32;
                 $(
                     number += 1;
-                    self.$field.put_field(number, joints, out);
+                    put_as!(self.$field, number, joints, out $(, $kind)?);
                 )*
                 let _ = (number, joints);
                 $({
                     let extra: fn(&$ty, &mut dyn FnMut(u32, &str, f64)) = $extra;
-                    extra(self, &mut |k, _, x| x.put_field(DERIVED_FROM + k, 0, out));
+                    extra(self, &mut |k, _, x| (x as f32).put_field(DERIVED_FROM + k, 0, out));
                 })?
             }
             fn decode(bytes: &[u8]) -> Result<Self, ProtoError> {
@@ -465,7 +547,7 @@ macro_rules! proto_message {
                         number += 1;
                         if field == number {
                             let k = field as usize;
-                            seen[k] = m.$field.take_field(wire, seen[k]).map_err(|p| err(field, p))?;
+                            seen[k] = take_as!(m.$field, wire, seen[k] $(, $kind)?).map_err(|p| err(field, p))?;
                         }
                     )*
                     let _ = number;
@@ -475,7 +557,7 @@ macro_rules! proto_message {
             fn fields() -> Vec<FieldDescriptor> {
                 let mut v = Vec::new();
                 $(
-                    let (ty, label, type_name) = describe_of(&<$ty>::default().$field);
+                    let (ty, label, type_name) = describe_as!(<$ty>::default().$field $(, $kind)?);
                     v.push(FieldDescriptor {
                         name: stringify!($field).to_string(),
                         number: v.len() as u32 + 1,
@@ -493,7 +575,7 @@ macro_rules! proto_message {
                         v.push(FieldDescriptor {
                             name: name.to_string(),
                             number: DERIVED_FROM + k,
-                            ty: TYPE_DOUBLE,
+                            ty: TYPE_FLOAT,
                             label: LABEL_OPTIONAL,
                             type_name: None,
                         });
@@ -520,14 +602,14 @@ proto_message!(
     [
         seq,
         tick,
-        published_ns,
-        source_frame_ns,
-        machine_hash,
+        published_ns: fixed,
+        source_frame_ns: fixed,
+        machine_hash: fixed,
         joint_count,
         reserved
     ]
 );
-proto_message!(InputRef, joints = |_| 0, [seq, tick, published_ns]);
+proto_message!(InputRef, joints = |_| 0, [seq, tick, published_ns: fixed]);
 proto_message!(
     SensorFrame,
     joints = |m| joints_of_header(&m.header),
@@ -588,11 +670,11 @@ proto_message!(
     extra = |m, put| {
         // Numbered as for the widest machine, so a field's number does not
         // depend on the joint count; written for the machine's joints.
+        // Numbers 100.. (each joint's required flow in l/min) are no longer
+        // written: the layout does not plot them, and they cost 4 % of a
+        // recording (`flow_req_m3s` has them exactly).
         let joints = (m.header.joint_count as usize).min(MAX_JOINTS);
         let k = MAX_JOINTS as u32;
-        for (i, f) in m.flow_req_m3s.iter().enumerate().take(joints) {
-            put(i as u32, PER_JOINT_REQ_LPM[i], m3s_to_lpm(*f));
-        }
         for (i, f) in m.flow_req_m3s.iter().enumerate().take(joints) {
             put(k + i as u32, PER_JOINT_CMD_LPM[i], m3s_to_lpm(*f * m.s_dot));
         }
@@ -710,10 +792,14 @@ pub fn type_name<T: ProtoMessage>() -> String {
 }
 
 fn descriptor_of<T: ProtoMessage>(out: &mut Vec<u8>) {
+    descriptor_from(T::NAME, T::fields(), out)
+}
+
+fn descriptor_from(name: &str, fields: Vec<FieldDescriptor>, out: &mut Vec<u8>) {
     // DescriptorProto { name = 1; repeated FieldDescriptorProto field = 2; }
     put_len(out, 4, |out| {
-        put_bytes(out, 1, T::NAME.as_bytes());
-        for f in T::fields() {
+        put_bytes(out, 1, name.as_bytes());
+        for f in fields {
             put_len(out, 2, |out| {
                 put_bytes(out, 1, f.name.as_bytes());
                 put_key(out, 3, VARINT);
@@ -754,6 +840,8 @@ pub fn file_descriptor_set() -> Vec<u8> {
         descriptor_of::<StepRecord>(out);
         descriptor_of::<PlantTick>(out);
         descriptor_of::<CycleRef>(out);
+        descriptor_from(STEP_BATCH, batch::step_batch_fields(), out);
+        descriptor_from(CYCLE_BATCH, batch::cycle_batch_fields(), out);
         put_bytes(out, 12, b"proto3");
     });
     out
@@ -839,6 +927,8 @@ pub enum Value {
     Double(f64),
     /// An unsigned integer.
     Uint(u64),
+    /// A signed integer (`sint64`).
+    Int(i64),
     /// Bytes.
     Bytes(Vec<u8>),
     /// A nested message: its fields by name.
@@ -896,6 +986,14 @@ fn decode_nested(
                     values.push(Value::Double(
                         f64::read_packed(&mut p).map_err(|e| err(n, e))?,
                     ));
+                }
+            }
+            (TYPE_FLOAT, Wire::Fixed32(b)) => values.push(Value::Double(f32::from_bits(b).into())),
+            (TYPE_FIXED64, Wire::Fixed64(v)) => values.push(Value::Uint(v)),
+            (TYPE_SINT64, Wire::Len(b)) => {
+                let mut p = Reader::new(b);
+                while !p.done() {
+                    values.push(Value::Int(unzigzag(p.varint().map_err(|e| err(n, e))?)));
                 }
             }
             (TYPE_UINT64 | TYPE_UINT32, Wire::Varint(v)) => values.push(Value::Uint(v)),
@@ -986,6 +1084,49 @@ pub fn decode_raw(channel: usize, bytes: &[u8]) -> Result<RawMessage, ProtoError
             });
         }
     })
+}
+
+/// `true` when a channel's schema name (`flowbound.StepRecordBatch`) is
+/// the message type `name`.
+fn schema_is(schema_name: &str, name: &str) -> bool {
+    schema_name
+        .strip_prefix(PACKAGE)
+        .and_then(|s| s.strip_prefix('.'))
+        == Some(name)
+}
+
+/// The messages in one message of topic channel `channel` (an index into
+/// [`TOPICS`]) whose schema is `schema_name`, each to `out`: one, or the
+/// records of a batch ([`STEP_BATCH`]).
+pub fn decode_topic_message(
+    channel: usize,
+    schema_name: &str,
+    bytes: &[u8],
+    out: &mut dyn FnMut(RawMessage),
+) -> Result<(), ProtoError> {
+    if schema_is(schema_name, STEP_BATCH) {
+        let mut steps = Vec::with_capacity(BATCH);
+        decode_steps(bytes, &mut steps)?;
+        steps.into_iter().for_each(|r| out(RawMessage::Step(r)));
+        return Ok(());
+    }
+    out(decode_raw(channel, bytes)?);
+    Ok(())
+}
+
+/// The cycle references in one `/cycle` message whose schema is
+/// `schema_name`, appended to `out`: a batch ([`CYCLE_BATCH`]), or the one
+/// reference a recording made before the batches holds.
+pub fn decode_cycle_message(
+    schema_name: &str,
+    bytes: &[u8],
+    out: &mut Vec<CycleRef>,
+) -> Result<(), ProtoError> {
+    if schema_is(schema_name, CYCLE_BATCH) {
+        return decode_cycles(bytes, out);
+    }
+    out.push(CycleRef::decode(bytes)?);
+    Ok(())
 }
 
 #[cfg(test)]
@@ -1106,17 +1247,56 @@ mod tests {
             &vec![Value::Double(0.001), Value::Double(-0.002)]
         );
         assert_eq!(get("s_dot"), &vec![Value::Double(0.5)]);
-        // The derived l/min fields, one per joint of the machine.
+        // The derived l/min fields (floats), one per joint of the machine.
         assert_eq!(
-            get("flow_req_2_lpm"),
-            &vec![Value::Double(-0.002 * 60_000.0)]
+            get("flow_cmd_2_lpm"),
+            &vec![Value::Double(f64::from(
+                (-0.002f64 * 0.5 * 60_000.0) as f32
+            ))]
         );
-        assert!(get("flow_req_3_lpm").is_empty());
+        assert!(get("flow_cmd_3_lpm").is_empty());
+        assert!(
+            fields.iter().all(|(n, _)| n == "flow_req_total_lpm"
+                || !(n.starts_with("flow_req_") && n.ends_with("_lpm"))),
+            "each joint's required l/min is not written"
+        );
         let Value::Message(h) = &get("header")[0] else {
             panic!("header is a message")
         };
         let tick = &h.iter().find(|(n, _)| n == "tick").unwrap().1;
         assert_eq!(tick, &vec![Value::Uint(42)]);
+        // A batch too, with its columns named.
+        let mut batch = CycleBatch::default();
+        for t in 7..10 {
+            batch.push(
+                &CycleRef {
+                    tick: t,
+                    state_seq: t + 1,
+                    ..Default::default()
+                },
+                t,
+            );
+        }
+        batch.encode(&mut b);
+        let fields = decode_with_descriptor(&set, CYCLE_BATCH, &b).unwrap();
+        let get = |name: &str| &fields.iter().find(|(n, _)| n == name).unwrap().1;
+        assert_eq!(get("count"), &vec![Value::Uint(3)]);
+        assert_eq!(
+            get("tick_delta"),
+            &vec![Value::Int(7), Value::Int(1), Value::Int(1)]
+        );
+        assert_eq!(get("state_seq_minus_tick"), &vec![Value::Int(1); 3]);
+    }
+
+    #[test]
+    fn times_read_back_from_the_varints_of_older_recordings() {
+        // Header { seq = 1, published_ns = 300 } with field 3 a varint, as
+        // written before it was fixed64.
+        let h = Header::decode(&[0x08, 1, 0x18, 0xac, 0x02]).unwrap();
+        assert_eq!((h.seq, h.published_ns), (1, 300));
+        let mut b = Vec::new();
+        encode(&h, &mut b);
+        assert_eq!(b, [0x08, 1, 0x19, 0x2c, 1, 0, 0, 0, 0, 0, 0]);
     }
 
     #[test]

@@ -15,6 +15,15 @@ use flowbound_record::raw::RawMessage;
 
 const CYCLES: u64 = 3000;
 
+/// The cycle references of a protobuf recording's `/cycle` batches.
+fn cycle_refs(rec: &mcap_in::Recording) -> Vec<proto::CycleRef> {
+    let mut refs = Vec::new();
+    for m in rec.topic(proto::CYCLE_TOPIC) {
+        proto::decode_cycle_message("flowbound.CycleRefBatch", &m.data, &mut refs).unwrap();
+    }
+    refs
+}
+
 fn cycle(tick: u64) -> Cycle {
     let mut c = Cycle::default();
     let t = 5_000_000_000 + tick * 1_000_000;
@@ -207,7 +216,13 @@ fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
     assert!(rec.channels.values().all(|c| c.encoding != "flowbound.raw"));
     assert_eq!(rec.topic("/joint_state").count() as u64, CYCLES);
     assert_eq!(counts[0], CYCLES);
-    assert_eq!(rec.topic(proto::CYCLE_TOPIC).count() as u64, CYCLES);
+    // The cycles' batches: as many as they fill.
+    let refs = cycle_refs(&rec);
+    assert_eq!(refs.len() as u64, CYCLES);
+    assert_eq!(
+        rec.topic(proto::CYCLE_TOPIC).count() as u64,
+        CYCLES.div_ceil(proto::BATCH as u64)
+    );
     assert_eq!(rec.topic("/supply_limit").count(), 3);
     assert_eq!(rec.topic("/boom").count(), 75, "25 Hz");
     let ch = &rec.channels[&rec.channel_id("/flow_diagnostics").unwrap()];
@@ -248,8 +263,7 @@ fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
         assert_eq!(s, cycle(tick as u64).state);
         assert_eq!(m.log_time_ns, s.header.published_ns);
     }
-    let last = rec.topic(proto::CYCLE_TOPIC).last().unwrap();
-    let r = proto::CycleRef::decode(&last.data).unwrap();
+    let r = refs.last().unwrap();
     assert_eq!((r.tick, r.valve_seq), (CYCLES - 1, CYCLES));
     // Smaller than the JSON recording of the same run by far.
     let json_path = d.join("json.mcap");
@@ -303,11 +317,14 @@ fn a_segmented_recording_is_whole_files_that_read_back_as_one() {
     // Read as a run folder, the segments are the one recording.
     let all = mcap_in::read_run(&seg_dir).unwrap();
     assert!(all.complete && all.missing_segments == 0);
-    for topic in ["/joint_state", "/cycle", "/valve_command"] {
+    for topic in ["/joint_state", "/valve_command"] {
         let a: Vec<&[u8]> = all.topic(topic).map(|m| &m.data[..]).collect();
         let b: Vec<&[u8]> = one.topic(topic).map(|m| &m.data[..]).collect();
-        assert_eq!(a, b, "{topic}");
+        assert!(a == b, "{topic}");
     }
+    // A segment ends its batches: the same cycles, in more messages.
+    assert_eq!(cycle_refs(&all), cycle_refs(&one));
+    assert!(all.topic("/cycle").count() > one.topic("/cycle").count());
     // A ring that dropped the first segment says so.
     std::fs::remove_file(&first).unwrap();
     let rest = mcap_in::read_run(&seg_dir).unwrap();

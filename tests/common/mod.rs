@@ -263,11 +263,12 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
         }
     };
     if protobuf {
-        assert_eq!(
-            rec.topic(proto::CYCLE_TOPIC).count(),
-            rows,
-            "/cycle vs trace.csv"
-        );
+        let schema = &rec.channels[&rec.channel_id(proto::CYCLE_TOPIC).unwrap()].schema_name;
+        let mut refs = Vec::new();
+        for m in rec.topic(proto::CYCLE_TOPIC) {
+            proto::decode_cycle_message(schema, &m.data, &mut refs).expect("/cycle decodes");
+        }
+        assert_eq!(refs.len(), rows, "/cycle vs trace.csv");
     }
     for topic in [
         "/joint_state",
