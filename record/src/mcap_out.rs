@@ -6,8 +6,11 @@
 //! Two encodings ([`Encoding`]):
 //! - **protobuf** (the default): one channel per topic holding every
 //!   message once ([`proto`]), exact, which viewers and `flowbound resim`
-//!   read alike; `/cycle` names the complete cycles (the trace rows); the
-//!   scene, transforms, events and latency (a few per second) stay JSON.
+//!   read alike; `/cycle` names the complete cycles (the trace rows); step
+//!   records and cycle references go in batches of columns
+//!   ([`proto::StepBatch`], [`proto::CycleBatch`]), written when full, at a
+//!   segment's end and at the recording's; the scene, transforms, events
+//!   and latency (a few per second) stay JSON.
 //!   No message indexes: they cost 16 uncompressed bytes per message, a
 //!   quarter of the file, and readers find the messages from the chunk
 //!   index.

@@ -13,8 +13,12 @@
 //!
 //! Field lists are declared once per type ([`proto_message!`]); the encoder,
 //! the decoder and the descriptor come from the same list, numbered in
-//! order from 1, so they cannot disagree. Derived fields for viewers (flows
-//! in l/min) take numbers from 100 on and are not read back.
+//! order from 1, so they cannot disagree. Times in ns and the machine hash
+//! are `fixed64` (marked `: fixed` in the list): their eight bytes recur in
+//! the MCAP record and in the messages that refer to them, where the
+//! compressor finds them again. Derived fields for viewers (flows in l/min)
+//! are `float`s, take numbers from 100 on and are not read back. Step
+//! records and cycle references travel in batches ([`batch`]).
 //!
 //! Written by hand rather than with a protobuf code generator: the messages
 //! are the stack's own `#[repr(C)]` structs, and a generator's types would
