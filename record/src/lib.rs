@@ -13,7 +13,8 @@
 //! - [`json`]: the JSON encoding of every topic and its JSON schema (exact:
 //!   every float reads back to the same bits).
 //! - [`proto`]: the protobuf encoding of every topic, with its schema as a
-//!   `FileDescriptorSet` (the recording's default: exact and compact).
+//!   `FileDescriptorSet` (the recording's default: exact and compact; step
+//!   records and cycle references in batches of columns).
 //! - [`scene`]: the boom as Foxglove `SceneUpdate` / `FrameTransforms`.
 //! - [`events`]: `Log` entries derived from the messages (missed deadlines,
 //!   safe-state entries, limit changes) and from the launcher.

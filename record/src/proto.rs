@@ -206,53 +206,37 @@ pub trait ProtoScalar: Copy + Default {
     fn read_packed(r: &mut Reader) -> Result<Self, &'static str>;
 }
 
-impl ProtoScalar for f64 {
-    const TYPE: u64 = TYPE_DOUBLE;
-    const WIRE: u8 = FIXED64;
-    fn is_zero(&self) -> bool {
-        self.to_bits() == 0
-    }
-    fn put(&self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_bits().to_le_bytes());
-    }
-    fn from_wire(w: Wire) -> Result<Self, &'static str> {
-        match w {
-            Wire::Fixed64(b) => Ok(f64::from_bits(b)),
-            _ => Err("expected a double"),
+/// A float as its bits, little-endian: `double` (every bit of a value reads
+/// back) and `float` (the derived, viewer-only values: four bytes are
+/// plenty for a plot, and half a double's).
+macro_rules! proto_float {
+    ($t:ty, $bits:ty, $ty:expr, $wire:expr, $variant:ident, $what:expr) => {
+        impl ProtoScalar for $t {
+            const TYPE: u64 = $ty;
+            const WIRE: u8 = $wire;
+            fn is_zero(&self) -> bool {
+                self.to_bits() == 0
+            }
+            fn put(&self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_bits().to_le_bytes());
+            }
+            fn from_wire(w: Wire) -> Result<Self, &'static str> {
+                match w {
+                    Wire::$variant(b) => Ok(<$t>::from_bits(b)),
+                    _ => Err($what),
+                }
+            }
+            fn read_packed(r: &mut Reader) -> Result<Self, &'static str> {
+                let b = r.take(size_of::<$bits>())?;
+                Ok(<$t>::from_bits(<$bits>::from_le_bytes(
+                    b.try_into().expect("the float's bytes"),
+                )))
+            }
         }
-    }
-    fn read_packed(r: &mut Reader) -> Result<Self, &'static str> {
-        let b = r.take(8)?;
-        Ok(f64::from_bits(u64::from_le_bytes(
-            b.try_into().expect("8 bytes"),
-        )))
-    }
+    };
 }
-
-/// A derived (viewer-only) value: four bytes are plenty for a plot, and
-/// half a double's.
-impl ProtoScalar for f32 {
-    const TYPE: u64 = TYPE_FLOAT;
-    const WIRE: u8 = FIXED32;
-    fn is_zero(&self) -> bool {
-        self.to_bits() == 0
-    }
-    fn put(&self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&self.to_bits().to_le_bytes());
-    }
-    fn from_wire(w: Wire) -> Result<Self, &'static str> {
-        match w {
-            Wire::Fixed32(b) => Ok(f32::from_bits(b)),
-            _ => Err("expected a float"),
-        }
-    }
-    fn read_packed(r: &mut Reader) -> Result<Self, &'static str> {
-        let b = r.take(4)?;
-        Ok(f32::from_bits(u32::from_le_bytes(
-            b.try_into().expect("4 bytes"),
-        )))
-    }
-}
+proto_float!(f64, u64, TYPE_DOUBLE, FIXED64, Fixed64, "expected a double");
+proto_float!(f32, u32, TYPE_FLOAT, FIXED32, Fixed32, "expected a float");
 
 macro_rules! proto_uint {
     ($t:ty, $ty:expr) => {
