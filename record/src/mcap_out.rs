@@ -436,13 +436,13 @@ impl McapRecorder {
             })
     }
 
-    /// Writes the pending step records as one batch, logged at the last
-    /// one's publication time.
+    /// Writes the pending step records as one batch, logged at the latest
+    /// publication time among them.
     fn write_steps(&mut self) -> Result<(), McapOutError> {
         if self.steps.is_empty() {
             return Ok(());
         }
-        let t = self.steps.last_published_ns();
+        let t = self.steps.latest_published_ns();
         self.steps.encode(&mut self.buf);
         let k = proto::TOPICS
             .iter()
@@ -452,12 +452,12 @@ impl McapRecorder {
     }
 
     /// Writes the pending cycle references as one batch, logged at the
-    /// last one's time.
+    /// latest one's time.
     fn write_cycles(&mut self) -> Result<(), McapOutError> {
         if self.cycles.is_empty() {
             return Ok(());
         }
-        let t = self.cycles.last_published_ns();
+        let t = self.cycles.latest_published_ns();
         self.cycles.encode(&mut self.buf);
         self.write_buf(self.cycle_id, t)
     }

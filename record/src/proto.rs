@@ -1092,11 +1092,23 @@ pub fn decode_topic_message(
     bytes: &[u8],
     out: &mut dyn FnMut(RawMessage),
 ) -> Result<(), ProtoError> {
-    if schema_is(schema_name, STEP_BATCH) {
+    let (_, name) = TOPICS.get(channel).ok_or(ProtoError {
+        message: "(topic)",
+        field: 0,
+        problem: "no such topic channel",
+    })?;
+    if *name == "StepRecord" && schema_is(schema_name, STEP_BATCH) {
         let mut steps = Vec::with_capacity(BATCH);
         decode_steps(bytes, &mut steps)?;
         steps.into_iter().for_each(|r| out(RawMessage::Step(r)));
         return Ok(());
+    }
+    if !schema_is(schema_name, name) {
+        return Err(ProtoError {
+            message: "(topic)",
+            field: 0,
+            problem: "the channel's schema is not its topic's type",
+        });
     }
     out(decode_raw(channel, bytes)?);
     Ok(())
@@ -1112,6 +1124,13 @@ pub fn decode_cycle_message(
 ) -> Result<(), ProtoError> {
     if schema_is(schema_name, CYCLE_BATCH) {
         return decode_cycles(bytes, out);
+    }
+    if !schema_is(schema_name, CycleRef::NAME) {
+        return Err(ProtoError {
+            message: "(cycle)",
+            field: 0,
+            problem: "the channel's schema is neither CycleRefBatch nor CycleRef",
+        });
     }
     out.push(CycleRef::decode(bytes)?);
     Ok(())
@@ -1274,6 +1293,52 @@ mod tests {
             &vec![Value::Int(7), Value::Int(1), Value::Int(1)]
         );
         assert_eq!(get("state_seq_minus_tick"), &vec![Value::Int(1); 3]);
+    }
+
+    #[test]
+    fn readers_take_batches_and_the_single_records_of_older_recordings() {
+        let step = StepRecord {
+            header: Header {
+                seq: 4,
+                tick: 3,
+                published_ns: 1_000,
+                ..Default::default()
+            },
+            stage: StepRecord::name_field("ik"),
+            call: 1,
+            ..Default::default()
+        };
+        let k = TOPICS.iter().position(|(_, n)| *n == "StepRecord").unwrap();
+        let mut got = Vec::new();
+        // One record a message, as recordings before the batches hold.
+        let mut b = Vec::new();
+        encode(&step, &mut b);
+        decode_topic_message(k, "flowbound.StepRecord", &b, &mut |m| got.push(m)).unwrap();
+        // A batch of two.
+        let mut batch = StepBatch::default();
+        batch.push(&step);
+        batch.push(&step);
+        batch.encode(&mut b);
+        decode_topic_message(k, "flowbound.StepRecordBatch", &b, &mut |m| got.push(m)).unwrap();
+        assert_eq!(got, vec![RawMessage::Step(step); 3]);
+        // A schema that is not the channel's type is refused.
+        assert!(decode_topic_message(0, "flowbound.StepRecordBatch", &b, &mut |_| ()).is_err());
+        assert!(decode_topic_message(k, "flowbound.JointState", &b, &mut |_| ()).is_err());
+        // The same for /cycle.
+        let c = CycleRef {
+            tick: 9,
+            valve_seq: 10,
+            ..Default::default()
+        };
+        let mut refs = Vec::new();
+        encode(&c, &mut b);
+        decode_cycle_message("flowbound.CycleRef", &b, &mut refs).unwrap();
+        let mut batch = CycleBatch::default();
+        batch.push(&c, 1);
+        batch.encode(&mut b);
+        decode_cycle_message("flowbound.CycleRefBatch", &b, &mut refs).unwrap();
+        assert_eq!(refs, vec![c; 2]);
+        assert!(decode_cycle_message("flowbound.Header", &b, &mut refs).is_err());
     }
 
     #[test]

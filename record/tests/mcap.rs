@@ -3,7 +3,7 @@
 //! one by its schema alone, too), log times increase, and a cut or damaged
 //! file yields what precedes the damage and says where.
 
-use flowbound_messages::{JointState, SupplyLimit, ValveCommand};
+use flowbound_messages::{Header, InputRef, JointState, StepRecord, SupplyLimit, ValveCommand};
 use flowbound_model::config::Config;
 use flowbound_record::channels::{Cycle, Record, RunMeta, TOPICS};
 use flowbound_record::config::Encoding;
@@ -17,9 +17,12 @@ const CYCLES: u64 = 3000;
 
 /// The cycle references of a protobuf recording's `/cycle` batches.
 fn cycle_refs(rec: &mcap_in::Recording) -> Vec<proto::CycleRef> {
+    let id = rec.channel_id(proto::CYCLE_TOPIC).unwrap();
+    let schema = &rec.channels[&id].schema_name;
+    assert_eq!(schema, "flowbound.CycleRefBatch");
     let mut refs = Vec::new();
     for m in rec.topic(proto::CYCLE_TOPIC) {
-        proto::decode_cycle_message("flowbound.CycleRefBatch", &m.data, &mut refs).unwrap();
+        proto::decode_cycle_message(schema, &m.data, &mut refs).unwrap();
     }
     refs
 }
@@ -51,8 +54,52 @@ fn cycle(tick: u64) -> Cycle {
 fn write(path: &std::path::Path, encoding: Encoding) -> [u64; TOPICS.len()] {
     let config = Config::embedded_default();
     let mut rec = McapRecorder::create(path, &config.boom(), &meta(), encoding).unwrap();
-    write_cycles(&mut rec);
+    write_cycles(&mut rec, false);
     rec.finish().unwrap()
+}
+
+/// The step record of stage `k` (of four) in the cycle of `tick`.
+fn step(tick: u64, k: u64) -> StepRecord {
+    let t = 5_000_000_000 + tick * 1_000_000 + 3_000 * k;
+    StepRecord {
+        header: Header {
+            seq: tick + 1,
+            tick,
+            published_ns: t,
+            source_frame_ns: t,
+            ..Default::default()
+        },
+        stage: StepRecord::name_field(["sensing", "ik", "flow", "valve"][k as usize]),
+        call: 1,
+        outcome: 1,
+        trigger: InputRef {
+            seq: tick + 1,
+            tick,
+            published_ns: t - 1_000,
+        },
+        ..Default::default()
+    }
+}
+
+/// The step records of a protobuf recording, in order.
+fn steps_of(rec: &mcap_in::Recording) -> Vec<StepRecord> {
+    let id = rec.channel_id("/step_record").unwrap();
+    let schema = &rec.channels[&id].schema_name;
+    let k = proto::TOPICS
+        .iter()
+        .position(|(t, _)| *t == "/step_record")
+        .unwrap();
+    let mut steps = Vec::new();
+    for m in rec.topic("/step_record") {
+        proto::decode_topic_message(k, schema, &m.data, &mut |m| {
+            let RawMessage::Step(s) = m else {
+                panic!("not a step record")
+            };
+            steps.push(s)
+        })
+        .unwrap();
+    }
+    steps
 }
 
 fn meta() -> RunMeta {
@@ -65,10 +112,15 @@ fn meta() -> RunMeta {
     }
 }
 
-/// Writes the test run into `rec`.
-fn write_cycles(rec: &mut McapRecorder) {
+/// Writes the test run into `rec`, with four stages' step records a cycle
+/// if `steps`.
+fn write_cycles(rec: &mut McapRecorder, steps: bool) {
     for tick in 0..CYCLES {
         let c = cycle(tick);
+        for k in (0..4).filter(|_| steps) {
+            rec.write(&Record::Raw(RawMessage::Step(step(tick, k))))
+                .unwrap();
+        }
         // As the launcher does: every message as it came, then the cycle.
         for m in c.messages() {
             rec.write(&Record::Raw(m)).unwrap();
@@ -280,7 +332,11 @@ fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
 fn a_segmented_recording_is_whole_files_that_read_back_as_one() {
     let d = dir("segments");
     let single = d.join("single.mcap");
-    write(&single, Encoding::Protobuf);
+    let config = Config::embedded_default();
+    let mut rec =
+        McapRecorder::create(&single, &config.boom(), &meta(), Encoding::Protobuf).unwrap();
+    write_cycles(&mut rec, true);
+    rec.finish().unwrap();
     let one = mcap_in::read(&single).unwrap();
 
     let seg_dir = d.join("run");
@@ -295,7 +351,7 @@ fn a_segmented_recording_is_whole_files_that_read_back_as_one() {
         Some(100_000),
     )
     .unwrap();
-    write_cycles(&mut rec);
+    write_cycles(&mut rec, true);
     let paths = rec.segment_paths();
     rec.finish().unwrap();
     assert!(paths.len() >= 3, "{paths:?}");
@@ -320,11 +376,24 @@ fn a_segmented_recording_is_whole_files_that_read_back_as_one() {
     for topic in ["/joint_state", "/valve_command"] {
         let a: Vec<&[u8]> = all.topic(topic).map(|m| &m.data[..]).collect();
         let b: Vec<&[u8]> = one.topic(topic).map(|m| &m.data[..]).collect();
-        assert!(a == b, "{topic}");
+        assert!(a == b, "{topic}: {} messages against {}", a.len(), b.len());
     }
-    // A segment ends its batches: the same cycles, in more messages.
+    // A segment ends its batches: the same cycles and step records, in
+    // more messages, every one written.
     assert_eq!(cycle_refs(&all), cycle_refs(&one));
     assert!(all.topic("/cycle").count() > one.topic("/cycle").count());
+    let steps: Vec<StepRecord> = (0..CYCLES)
+        .flat_map(|t| (0..4).map(move |k| step(t, k)))
+        .collect();
+    assert!(steps_of(&one) == steps, "the single file's step records");
+    assert!(steps_of(&all) == steps, "the segments' step records");
+    // Each batch is logged at the latest time it holds.
+    for m in one.topic("/step_record") {
+        let mut batch = Vec::new();
+        proto::decode_steps(&m.data, &mut batch).unwrap();
+        let latest = batch.iter().map(|s| s.header.published_ns).max();
+        assert_eq!(Some(m.log_time_ns), latest);
+    }
     // A ring that dropped the first segment says so.
     std::fs::remove_file(&first).unwrap();
     let rest = mcap_in::read_run(&seg_dir).unwrap();

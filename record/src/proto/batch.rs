@@ -12,9 +12,11 @@
 //! compression. Exact: decoding gives back every bit.
 //!
 //! A batch is written when full, when its segment closes and when the
-//! recording ends; a launcher killed mid-run loses the batch it was
-//! filling (about 60 ms of step records at 1 kHz), as it loses the chunk
-//! being written.
+//! recording ends ([`McapRecorder::finish`](crate::mcap_out::McapRecorder::finish));
+//! a launcher killed mid-run loses the batches it was filling (about 60 ms
+//! of step records and a quarter of a second of cycles at 1 kHz), as it
+//! loses the chunk being written. A batch is logged at the latest
+//! publication time among its records.
 
 use super::*;
 
@@ -166,23 +168,28 @@ fn step_from_row(
         return Err(at(12, "more references than a step record holds"));
     }
     let reference = |k: usize| {
-        if present & (1 << k) == 0 {
-            return InputRef::default();
-        }
         let c = 13 + 3 * k;
-        InputRef {
+        if present & (1 << k) == 0 {
+            // The writer leaves an absent reference's columns 0.
+            return if row[c..c + 3].iter().all(|v| *v == 0) {
+                Ok(InputRef::default())
+            } else {
+                Err(at(c, "a value for a reference refs_present says is absent"))
+            };
+        }
+        Ok(InputRef {
             seq: undiff(row[c], header.seq),
             tick: undiff(row[c + 1], header.tick),
             published_ns: undiff(row[c + 2], header.published_ns),
-        }
+        })
     };
     Ok(StepRecord {
         header,
         stage: *stage,
         call: small(row[8]).map_err(|e| at(8, e))?,
         outcome: small(row[9]).map_err(|e| at(9, e))?,
-        trigger: reference(0),
-        aux: [reference(1), reference(2), reference(3)],
+        trigger: reference(0)?,
+        aux: [reference(1)?, reference(2)?, reference(3)?],
         fault_injected: small(row[10]).map_err(|e| at(10, e))?,
         input_fault: small(row[11]).map_err(|e| at(11, e))?,
     })
@@ -249,17 +256,24 @@ fn read_columns<const N: usize>(
     while !r.done() {
         let (field, wire) = r.field().map_err(|(f, p)| err(f, p))?;
         match (field, wire) {
+            // One count and one packed run per column, as the recorder
+            // writes them: a second would be another writer's batch.
+            (COUNT, _) if count.is_some() => return Err(err(field, "a second count")),
             (COUNT, Wire::Varint(n)) => count = Some(n),
             (COUNT, _) => return Err(err(field, "expected a varint")),
-            (f, w) if f >= first && ((f - first) as usize) < N => match w {
-                Wire::Len(b) => columns[(f - first) as usize] = Some(b),
-                _ => return Err(err(f, "expected a packed column")),
-            },
+            (f, w) if f >= first && ((f - first) as usize) < N => {
+                let slot = &mut columns[(f - first) as usize];
+                match w {
+                    _ if slot.is_some() => return Err(err(f, "a column in two runs")),
+                    Wire::Len(b) => *slot = Some(b),
+                    _ => return Err(err(f, "expected a packed column")),
+                }
+            }
             (f, w) => other(f, w).map_err(|p| err(f, p))?,
         }
     }
     let n = count.ok_or(err(COUNT, "no count"))?;
-    if n > BATCH as u64 * 64 {
+    if n > BATCH as u64 {
         return Err(err(COUNT, "more records than a batch holds"));
     }
     let mut rows = vec![[0i64; N]; n as usize];
@@ -282,6 +296,7 @@ fn read_columns<const N: usize>(
 #[derive(Debug)]
 pub struct StepBatch {
     last: StepRecord,
+    latest_published_ns: u64,
     names: Vec<[u8; STAGE_NAME_LEN]>,
     rows: Vec<StepRow>,
 }
@@ -290,6 +305,7 @@ impl Default for StepBatch {
     fn default() -> Self {
         StepBatch {
             last: StepRecord::default(),
+            latest_published_ns: 0,
             names: Vec::with_capacity(MAX_NAMES),
             rows: Vec::with_capacity(BATCH),
         }
@@ -309,6 +325,7 @@ impl StepBatch {
         };
         self.rows.push(step_row(r, &self.last, index));
         self.last = *r;
+        self.latest_published_ns = self.latest_published_ns.max(r.header.published_ns);
     }
 
     /// `true` when no other record fits.
@@ -321,9 +338,10 @@ impl StepBatch {
         self.rows.is_empty()
     }
 
-    /// The last record's publication time (the batch's log time).
-    pub fn last_published_ns(&self) -> u64 {
-        self.last.header.published_ns
+    /// The latest publication time among its records (the batch's log
+    /// time: the stages' records come per stage, not in time order).
+    pub fn latest_published_ns(&self) -> u64 {
+        self.latest_published_ns
     }
 
     /// The batch as a message, into `out` (cleared first); then empties it.
@@ -337,6 +355,7 @@ impl StepBatch {
         self.rows.clear();
         self.names.clear();
         self.last = StepRecord::default();
+        self.latest_published_ns = 0;
     }
 }
 
@@ -369,7 +388,7 @@ pub fn decode_steps(bytes: &[u8], out: &mut Vec<StepRecord>) -> Result<(), Proto
 #[derive(Debug)]
 pub struct CycleBatch {
     last: CycleRef,
-    last_published_ns: u64,
+    latest_published_ns: u64,
     rows: Vec<CycleRow>,
 }
 
@@ -377,7 +396,7 @@ impl Default for CycleBatch {
     fn default() -> Self {
         CycleBatch {
             last: CycleRef::default(),
-            last_published_ns: 0,
+            latest_published_ns: 0,
             rows: Vec::with_capacity(BATCH),
         }
     }
@@ -389,12 +408,13 @@ impl CycleBatch {
     pub fn push(&mut self, c: &CycleRef, published_ns: u64) {
         self.rows.push(cycle_row(c, &self.last));
         self.last = *c;
-        self.last_published_ns = published_ns;
+        self.latest_published_ns = self.latest_published_ns.max(published_ns);
     }
 
-    /// The last cycle's publication time (the batch's log time).
-    pub fn last_published_ns(&self) -> u64 {
-        self.last_published_ns
+    /// The latest publication time among its cycles (the batch's log
+    /// time).
+    pub fn latest_published_ns(&self) -> u64 {
+        self.latest_published_ns
     }
 
     /// `true` when no other reference fits.
@@ -413,7 +433,7 @@ impl CycleBatch {
         put_columns(out, CYCLE_FIRST, &self.rows);
         self.rows.clear();
         self.last = CycleRef::default();
-        self.last_published_ns = 0;
+        self.latest_published_ns = 0;
     }
 }
 
@@ -610,6 +630,28 @@ mod tests {
         }
         let e = decode_steps(&no_names, &mut out).unwrap_err();
         assert_eq!(e.field, STEP_FIRST + 7, "{e}");
+        // More records than a batch holds, and a second count.
+        let mut big = Vec::new();
+        put_key(&mut big, COUNT, VARINT);
+        put_varint(&mut big, BATCH as u64 + 1);
+        assert!(decode_cycles(&big, &mut Vec::new()).is_err());
+        let mut two = buf.clone();
+        two.extend_from_slice(&buf[..2]);
+        let e = decode_steps(&two, &mut out).unwrap_err();
+        assert_eq!((e.field, e.problem), (COUNT, "a second count"));
+        // A value for a reference refs_present says is absent.
+        let mut absent = StepBatch::default();
+        let mut r = step(1, "ik", false);
+        r.trigger = InputRef::default();
+        absent.push(&r);
+        absent.encode(&mut buf);
+        let mut column = Vec::new();
+        put_len(&mut column, STEP_FIRST + 13, |out| {
+            put_varint(out, zigzag(5))
+        });
+        buf.extend_from_slice(&column);
+        let e = decode_steps(&buf, &mut out).unwrap_err();
+        assert_eq!(e.field, STEP_FIRST + 13, "{e}");
         assert!(decode_cycles(b"", &mut Vec::new()).is_err(), "no count");
     }
 }
