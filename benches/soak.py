@@ -139,10 +139,12 @@ def main():
             continue  # a process ending as the run stops
         row["shm_files"] = shm_files(prefix)
         row["mcap_segments"], row["mcap_bytes"] = recording(out)
-        if launcher.poll() is None:
+        # A sample taken as the run stops (a stage gone, the launcher still
+        # writing its report) is the end, not the run.
+        if launcher.poll() is None and (not rows or len(row) >= len(rows[0])):
             rows.append(row)
     err = launcher.stderr.read()
-    keys = [k for k in rows[-1] if all(k in r for r in rows)]
+    keys = [k for k in rows[0] if all(k in r for r in rows)]
     with open(a.out + ".csv", "w", newline="") as f:
         wr = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         wr.writeheader()

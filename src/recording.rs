@@ -215,10 +215,14 @@ fn protobuf_rows(
             continue;
         };
         rows.push(TraceRow::from_messages(dt_s, st, de, co, di, va));
-        // The trace ends with the path, as trace.csv does.
+        // The trace ends with the path, as trace.csv does; but a ring that
+        // dropped the run's start keeps its latest cycles, whose path end
+        // (if any) is what remains of the run: all of them.
         if pr.complete != 0 {
             completed = true;
-            break;
+            if rec.missing_segments == 0 {
+                break;
+            }
         }
     }
     Ok((rows, completed, unresolved))

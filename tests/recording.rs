@@ -595,3 +595,75 @@ fn a_json_recording_matches_its_csv_files_and_replays() {
     assert_recording_matches(&out);
     crate::common::assert_resim_equal(&out);
 }
+
+/// A ring that dropped the run's start with the path's end in it (a shift
+/// of holding the end): `report` rebuilds the latest cycles it kept, rather
+/// than the one cycle after the completion (found by the 60-minute soak,
+/// whose `report` drew no TCP speed from one row and exited 2).
+#[test]
+fn report_reads_a_ring_that_dropped_the_path_end() {
+    use flowbound_record::channels::{Record, RunMeta};
+    use flowbound_record::config::Encoding;
+    use flowbound_record::mcap_out::McapRecorder;
+    let out = TempDir::new("ring-end");
+    let config = flowbound_model::config::Config::embedded_default();
+    let meta = RunMeta {
+        source: "launch".into(),
+        mode: "scaled".into(),
+        deployment: "processes".into(),
+        config_toml: flowbound_model::config::DEFAULT_TOML.into(),
+        plant: "sim".into(),
+    };
+    let mut rec = McapRecorder::create_segmented(
+        &out.join("run.mcap"),
+        &config.boom(),
+        &meta,
+        Encoding::Protobuf,
+        Some(400_000),
+    )
+    .unwrap();
+    let write = |rec: &mut McapRecorder, c: &flowbound_record::channels::Cycle| {
+        for m in c.messages() {
+            rec.write(&Record::Raw(m)).unwrap();
+        }
+        rec.write(&Record::Cycle(Box::new(*c))).unwrap();
+    };
+    let mut last = None;
+    flowbound::simulate::run_with(&config, flowbound_flow::Mode::Scaled, &mut |c| {
+        write(&mut rec, c);
+        last = Some(*c);
+    })
+    .unwrap();
+    // The end held for as many cycles again, every message one tick on.
+    let end = last.unwrap();
+    let path_end_segments = rec.segment_paths().len();
+    for k in 1..=12_000u64 {
+        let mut c = end;
+        for h in [
+            &mut c.state.header,
+            &mut c.demand.header,
+            &mut c.progress.header,
+            &mut c.command.header,
+            &mut c.diagnostics.header,
+            &mut c.valve.header,
+        ] {
+            h.tick += k;
+            h.seq += k;
+            h.published_ns += k * 1_000_000;
+            h.source_frame_ns += k * 1_000_000;
+        }
+        write(&mut rec, &c);
+    }
+    let segments = rec.segment_paths();
+    rec.finish().unwrap();
+    // The ring went past the path's end.
+    assert!(segments.len() > path_end_segments + 1, "{segments:?}");
+    for p in &segments[..path_end_segments] {
+        std::fs::remove_file(p).unwrap();
+    }
+    let rebuilt = flowbound::recording::rebuild(&out.0).unwrap();
+    assert!(rebuilt.completed);
+    assert!(rebuilt.rows.len() > 1000, "{} rows", rebuilt.rows.len());
+    let o = run(&["report", out.0.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
