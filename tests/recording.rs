@@ -634,19 +634,12 @@ fn report_reads_a_ring_that_dropped_the_path_end() {
         last = Some(*c);
     })
     .unwrap();
-    // The end held for as many cycles again, every message one tick on.
+    // The end held for 12 000 cycles more, each one tick on.
     let end = last.unwrap();
     let path_end_segments = rec.segment_paths().len();
     for k in 1..=12_000u64 {
         let mut c = end;
-        for h in [
-            &mut c.state.header,
-            &mut c.demand.header,
-            &mut c.progress.header,
-            &mut c.command.header,
-            &mut c.diagnostics.header,
-            &mut c.valve.header,
-        ] {
+        for h in c.headers_mut() {
             h.tick += k;
             h.seq += k;
             h.published_ns += k * 1_000_000;

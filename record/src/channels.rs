@@ -50,6 +50,19 @@ impl Cycle {
             M::Valve(self.valve),
         ]
     }
+
+    /// The headers of its six messages, in [`messages`](Self::messages)
+    /// order (for tools and tests that make cycles).
+    pub fn headers_mut(&mut self) -> [&mut flowbound_messages::Header; 6] {
+        [
+            &mut self.state.header,
+            &mut self.demand.header,
+            &mut self.progress.header,
+            &mut self.command.header,
+            &mut self.diagnostics.header,
+            &mut self.valve.header,
+        ]
+    }
 }
 
 /// One thing the recorder's drain hands to its sinks.

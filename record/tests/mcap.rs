@@ -30,14 +30,7 @@ fn cycle_refs(rec: &mcap_in::Recording) -> Vec<proto::CycleRef> {
 fn cycle(tick: u64) -> Cycle {
     let mut c = Cycle::default();
     let t = 5_000_000_000 + tick * 1_000_000;
-    for h in [
-        &mut c.state.header,
-        &mut c.demand.header,
-        &mut c.progress.header,
-        &mut c.command.header,
-        &mut c.diagnostics.header,
-        &mut c.valve.header,
-    ] {
+    for h in c.headers_mut() {
         h.tick = tick;
         h.seq = tick + 1;
         h.source_frame_ns = t;
