@@ -409,7 +409,7 @@ impl Topic for VelocityCommand {
 /// decision. Read by the recorder and the trace, never by a control stage.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.FlowDiagnostics.v3")]
+#[type_name("flowbound.FlowDiagnostics.v4")]
 pub struct FlowDiagnostics {
     /// Header, derived from the demand.
     pub header: Header,
@@ -430,6 +430,9 @@ pub struct FlowDiagnostics {
     pub safety_event: u32,
     /// Padding; always 0.
     pub reserved: u32,
+    /// The pump arbiter's grant in force ([`SupplyLimit::grant_seq`] of the
+    /// live limit enforced; 0 for none): the consumer's acknowledgement.
+    pub grant_seq: u64,
 }
 
 impl Topic for FlowDiagnostics {
@@ -454,16 +457,22 @@ impl Topic for FlowDiagnostics {
 /// enforces the smaller of the two.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.SupplyLimit.v2")]
+#[type_name("flowbound.SupplyLimit.v3")]
 pub struct SupplyLimit {
     /// Header, derived from the message the limit was computed from.
     pub header: Header,
     /// Flow the scaling may command in total, m³/s (≥ 0).
     pub limit_m3s: f64,
+    /// The pump arbiter's grant this limit forwards ([`PumpGrants::seq`]),
+    /// which the flow stage reports back as enforced; 0 for a limit from
+    /// anywhere else.
+    pub grant_seq: u64,
 }
 
 impl Topic for SupplyLimit {
     const SERVICE: &'static str = "flowbound/supply_limit";
+    // A pump share, a Zenoh bridge, an extra stage (a pressure guard), a spare.
+    const PUBLISHERS: usize = 4;
     fn header(&self) -> &Header {
         &self.header
     }
@@ -472,6 +481,83 @@ impl Topic for SupplyLimit {
     }
     fn is_finite(&self) -> bool {
         self.limit_m3s.is_finite()
+    }
+}
+
+/// Consumers one pump arbiter serves at most (`flowbound arbiter`).
+pub const MAX_PUMP_CONSUMERS: usize = 8;
+
+/// One consumer's report to the pump arbiter, each period: what its flow
+/// stage requires, and which grant it enforces. Travels on the pump's own
+/// iceoryx2 prefix (not a run's), which every consumer of the pump joins.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.PumpReport.v1")]
+pub struct PumpReport {
+    /// Header, derived from the consumer's flow diagnostics (its tick and
+    /// machine).
+    pub header: Header,
+    /// The consumer's key: the FNV-1a hash of its name in the arbiter's
+    /// `[[consumer]]` list.
+    pub consumer_key: u64,
+    /// The flow it requires at full speed, m³/s (the flow stage's `Q_r`).
+    pub required_m3s: f64,
+    /// The flow it commanded, m³/s.
+    pub commanded_m3s: f64,
+    /// The [`PumpGrants::seq`] of the grant its flow stage enforced; 0
+    /// before the first.
+    pub acked_seq: u64,
+}
+
+impl Topic for PumpReport {
+    const SERVICE: &'static str = "flowbound/pump/report";
+    // Every consumer of the pump, and a spare.
+    const PUBLISHERS: usize = MAX_PUMP_CONSUMERS + 1;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.required_m3s.is_finite() && self.commanded_m3s.is_finite()
+    }
+}
+
+/// The pump arbiter's decision for one period: every consumer's share of
+/// the supply (their sum in force never exceeds it).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.PumpGrants.v1")]
+pub struct PumpGrants {
+    /// Header; `tick` the arbiter's period.
+    pub header: Header,
+    /// The period's grant sequence number (from 1), which consumers
+    /// acknowledge in [`PumpReport::acked_seq`].
+    pub seq: u64,
+    /// The supply shared, m³/s.
+    pub supply_m3s: f64,
+    /// Each consumer's limit, m³/s, in `[[consumer]]` order.
+    pub limit_m3s: [f64; MAX_PUMP_CONSUMERS],
+    /// Each consumer's key (see [`PumpReport::consumer_key`]), in the same
+    /// order: how a consumer finds its limit.
+    pub consumer_key: [u64; MAX_PUMP_CONSUMERS],
+    /// Bit `i` set while consumer `i` reports within the timeout.
+    pub live: u32,
+    /// How many consumers the arbiter has.
+    pub consumers: u32,
+}
+
+impl Topic for PumpGrants {
+    const SERVICE: &'static str = "flowbound/pump/grants";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.supply_m3s.is_finite() && all_finite(&self.limit_m3s)
     }
 }
 
@@ -768,8 +854,8 @@ raw!(
     OperatorDemand = HEADER + 32 + 32 + 4 * 4,
     PathProgress = HEADER + 8 + 8 + 4 + 4,
     VelocityCommand = HEADER + J * 8 + 8 + 8,
-    FlowDiagnostics = HEADER + J * 8 + 4 * 8 + 4 + 4,
-    SupplyLimit = HEADER + 8,
+    FlowDiagnostics = HEADER + J * 8 + 4 * 8 + 4 + 4 + 8,
+    SupplyLimit = HEADER + 8 + 8,
     ValveCommand = HEADER + J * 8 + 4 + 4,
     StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
     PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8,
@@ -790,6 +876,8 @@ mod tests {
             size_of::<VelocityCommand>(),
             size_of::<FlowDiagnostics>(),
             size_of::<SupplyLimit>(),
+            size_of::<PumpReport>(),
+            size_of::<PumpGrants>(),
             size_of::<ValveCommand>(),
             size_of::<StepRecord>(),
             size_of::<PlantTick>(),

@@ -548,7 +548,8 @@ proto_message!(
         pump_limit_m3s,
         s_dot,
         safety_event,
-        reserved
+        reserved,
+        grant_seq
     ],
     extra = |m, put| {
         // Numbered as for the widest machine, so a field's number does not
@@ -577,7 +578,7 @@ proto_message!(
 proto_message!(
     SupplyLimit,
     joints = |m| joints_of_header(&m.header),
-    [header, limit_m3s],
+    [header, limit_m3s, grant_seq],
     extra = |m, put| put(0, "limit_lpm", m3s_to_lpm(m.limit_m3s))
 );
 proto_message!(

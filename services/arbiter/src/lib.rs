@@ -45,6 +45,12 @@
 //! A consumer that has never reported has committed nothing and gets
 //! nothing.
 //!
+//! # Where it runs
+//!
+//! [`config`] is the arbiter's file, [`share`] a stack's side of the pump
+//! (its report and its live limit); `flowbound arbiter` runs the decision
+//! each period and moves the messages.
+//!
 //! # Demand profiles
 //!
 //! A consumer without a flow stage (travel motors, a hammer) is a demand
@@ -52,12 +58,14 @@
 //! draw is `min(demand, grant)` and its grant is in force at once.
 #![deny(missing_docs)]
 
+pub mod config;
 pub mod profile;
+pub mod share;
 
 use thiserror::Error;
 
 /// Consumers one arbiter serves at most.
-pub const MAX_CONSUMERS: usize = 8;
+pub const MAX_CONSUMERS: usize = flowbound_messages::MAX_PUMP_CONSUMERS;
 
 /// How the supply is shared when it is short.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

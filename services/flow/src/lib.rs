@@ -86,6 +86,8 @@ pub struct FlowStage {
     /// last `SupplyLimit` message looked at.
     live_limit: Option<f64>,
     live_seen: u64,
+    /// The pump arbiter's grant the live limit forwards (0: none).
+    live_grant_seq: u64,
     /// `[scaling] mode = "lookahead"`: the planned curve and its state.
     lookahead: Option<Lookahead>,
     safety_events: u64,
@@ -107,6 +109,7 @@ impl FlowStage {
             s: 0.0,
             live_limit: None,
             live_seen: 0,
+            live_grant_seq: 0,
             lookahead: None,
             safety_events: 0,
         }
@@ -229,6 +232,7 @@ impl FlowStage {
             s_dot,
             safety_event: safety_event as u32,
             reserved: 0,
+            grant_seq: self.live_grant_seq,
         };
         // Integrate from the s the demand was computed at, so the path advances
         // exactly by what was commanded.
@@ -254,6 +258,7 @@ impl FlowStage {
             Some(InputFault::Mismatched)
         } else if latest.is_finite() && latest.limit_m3s >= 0.0 {
             self.live_limit = Some(latest.limit_m3s);
+            self.live_grant_seq = latest.grant_seq;
             None
         } else {
             Some(InputFault::NonFinite)
