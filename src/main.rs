@@ -88,6 +88,13 @@ enum Command {
         after_help = "Examples:\n  flowbound remote --run launch-XXXX limit 60\n  flowbound remote --run launch-XXXX stop --reason \"operator\""
     )]
     Remote(RemoteArgs),
+    /// Share one pump among several stacks (`[pump_share]`) and demand
+    /// profiles: each period every consumer's share of the supply, their
+    /// sum in force never above it. Runs until Ctrl-C or `--duration`.
+    #[command(
+        after_help = "Example (three terminals):\n  flowbound arbiter --config config/shared-pump.toml --out /tmp/pump\n  flowbound launch --config config/x88-shared.toml --out /tmp/x88\n  flowbound launch --config config/patu-shared.toml --out /tmp/patu\n\nThe output folder gets arbiter.csv (every period: each consumer's requirement,\ngrant, acknowledgement, liveness, draw) and arbiter.json (the summary)."
+    )]
+    Arbiter(ArbiterArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
     #[command(
         after_help = "Example:\n  flowbound print-config > my.toml && flowbound check-config my.toml"
@@ -127,13 +134,16 @@ fn stage_cmd(name: &str, args: &[std::ffi::OsString]) -> ExitCode {
     }
     match name {
         "zenoh-bridge" => flowbound_zenoh::cli::bridge_main_from(argv),
+        flowbound_chain::pump_share::PUMP_SHARE_STAGE => {
+            flowbound_chain::pump_share::share_main_from(argv)
+        }
         // The benchmarks' baseline: the transport alone, no stage logic.
         "bare-chain" => {
             flowbound_ipc::bare_chain::main_from(&["stage", "bare-chain"], args.to_vec())
         }
         other => {
             eprintln!(
-                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge, bare-chain)"
+                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge, pump-share, bare-chain)"
             );
             ExitCode::from(2)
         }
@@ -200,6 +210,23 @@ struct MonitorArgs {
     /// How long to wait for the run to appear, s.
     #[arg(long, default_value_t = 30.0)]
     wait: f64,
+}
+
+#[derive(clap::Args)]
+struct ArbiterArgs {
+    /// The arbiter's file: `[arbiter]` and its `[[consumer]]`s.
+    #[arg(long)]
+    config: PathBuf,
+    /// Output folder (default `runs/arbiter-NAME`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Stay SCHED_OTHER (by default the loop asks for SCHED_FIFO 80 and
+    /// runs on, with a warning, where the system refuses).
+    #[arg(long)]
+    no_rt: bool,
 }
 
 #[derive(clap::Args)]
@@ -997,6 +1024,70 @@ fn remote_cmd(args: &RemoteArgs) -> ExitCode {
     }
 }
 
+/// `flowbound arbiter`: exit 0 after a run, 2 for a bad file or option, 1
+/// when it could not run.
+fn arbiter_cmd(args: &ArbiterArgs) -> ExitCode {
+    use flowbound_arbiter::config::ArbiterConfig;
+    use flowbound_chain::arbiter::{ArbiterOptions, run};
+    let config = match ArbiterConfig::load(&args.config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("flowbound arbiter: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Some(d) = args.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        eprintln!("flowbound arbiter: --duration must be a number of seconds > 0, got {d}");
+        return ExitCode::from(2);
+    }
+    let opts = ArbiterOptions {
+        out: args
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("runs/arbiter-{}", config.arbiter.name))),
+        duration_s: args.duration,
+        fifo_priority: (!args.no_rt).then_some(80),
+    };
+    eprintln!(
+        "flowbound arbiter: pump `{}`, {} l/min shared {} among {} ({}); results in {}",
+        config.arbiter.name,
+        config.arbiter.supply_lpm,
+        match config.arbiter.policy {
+            flowbound_arbiter::config::PolicyName::Priority => "by priority",
+            flowbound_arbiter::config::PolicyName::Proportional => "proportionally",
+        },
+        config.consumers.len(),
+        config
+            .consumers
+            .iter()
+            .map(|c| c.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", "),
+        opts.out.display()
+    );
+    let stop = flowbound_runtime::signals::install();
+    match run(&config, &opts, &stop) {
+        Ok(s) => {
+            eprintln!(
+                "flowbound arbiter: {} periods ({} late), the most granted at once {:.1} l/min of {} (committed {:.1}); {} row(s) dropped",
+                s.periods,
+                s.late_periods,
+                s.max_granted_lpm,
+                s.supply_lpm,
+                s.max_committed_lpm,
+                s.rows_dropped
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("flowbound arbiter: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let config_path = match &cli.command {
@@ -1008,6 +1099,7 @@ fn main() -> ExitCode {
         Command::Report { target } => return report_cmd(target),
         Command::Monitor(args) => return monitor_cmd(args),
         Command::Remote(args) => return remote_cmd(args),
+        Command::Arbiter(args) => return arbiter_cmd(args),
         Command::Replay(args) => return replay_cmd(args),
         Command::Resim(args) => return resim_cmd(args),
         Command::Stage { name, args } => return stage_cmd(name, args),
@@ -1073,6 +1165,7 @@ fn main() -> ExitCode {
         | Command::Resim(_)
         | Command::Stage { .. }
         | Command::Monitor(_)
+        | Command::Arbiter(_)
         | Command::Remote(_) => Ok(()),
     };
     match result {

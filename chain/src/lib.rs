@@ -20,8 +20,12 @@
 //! - [`sinks`]: the recorder's file writer, fed over a bounded crossbeam
 //!   channel so file I/O never holds up the drain.
 //! - [`launch`]: the launcher and supervisor of a run.
+//! - [`arbiter`], [`pump_share`]: one pump shared by several stacks — the
+//!   arbiter's process (`flowbound arbiter`) and each stack's link to it
+//!   (`flowbound stage pump-share`).
 #![deny(missing_docs)]
 
+pub mod arbiter;
 pub mod bridge_io;
 mod builtin;
 pub mod chain;
@@ -29,6 +33,7 @@ pub mod deploy;
 pub mod launch;
 pub mod operator_io;
 pub mod plant_io;
+pub mod pump_share;
 pub mod sinks;
 pub mod stages;
 pub mod trace;

@@ -338,7 +338,8 @@ json_struct!(
         pump_limit_m3s,
         s_dot,
         safety_event,
-        reserved
+        reserved,
+        grant_seq
     ],
     extra = |m, put| {
         // One per joint of the machine (`header.joint_count`), numbered
@@ -358,7 +359,7 @@ json_struct!(
 json_struct!(
     SupplyLimit,
     "flowbound.SupplyLimit",
-    [header, limit_m3s],
+    [header, limit_m3s, grant_seq],
     extra = |m, put| put("limit_lpm", m3s_to_lpm(m.limit_m3s))
 );
 json_struct!(

@@ -642,6 +642,7 @@ fn forward_limit(
     let mut msg = SupplyLimit {
         header: Header::default(),
         limit_m3s: lpm_to_m3s(lpm),
+        grant_seq: 0,
     };
     // The bridge's own sends are not counted against a loop.
     supply_tx.send_derived(&mut msg, &source, &mut SendStats::default())?;

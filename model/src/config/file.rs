@@ -12,6 +12,7 @@ use super::joints::JointsConfig;
 use super::operator::OperatorConfig;
 use super::plant::{PlantConfig, PlantKind};
 use super::pump::PumpConfig;
+use super::pump_share::PumpShareConfig;
 use super::scaling::{ScalingConfig, ScalingMode};
 use super::sensors::SensorsConfig;
 use super::tool::ToolConfig;
@@ -62,6 +63,10 @@ pub struct Config {
     /// stack follows `[trajectory]`).
     #[serde(default)]
     pub operator: Option<OperatorConfig>,
+    /// This stack's share of a pump others draw from too, under a pump
+    /// arbiter (optional; none: the pump is the stack's alone).
+    #[serde(default)]
+    pub pump_share: Option<PumpShareConfig>,
 }
 
 impl Config {
@@ -73,7 +78,7 @@ impl Config {
 
     /// The sections this crate parses; a file's other sections belong to
     /// other crates.
-    pub const SECTIONS: [&'static str; 12] = [
+    pub const SECTIONS: [&'static str; 13] = [
         "control",
         "tool",
         "joints",
@@ -86,6 +91,7 @@ impl Config {
         "trajectory",
         "scaling",
         "operator",
+        "pump_share",
     ];
 
     /// Reads a configuration file and validates this crate's sections of it.
@@ -229,6 +235,9 @@ impl Config {
         self.validate_pressure_floor(&c)?;
         self.validate_trajectory(file)?;
         self.scaling.validate(&c)?;
+        if let Some(share) = &self.pump_share {
+            share.validate(self.control.rate_hz, &c)?;
+        }
         self.validate_operator(&c)
     }
 

@@ -14,7 +14,7 @@
 //! - `file`: [`Config`] as a whole — reading, the checks across sections,
 //!   the text handed on to a run;
 //! - `control`, `tool`, `valves`, `pump`, `ik`, `valve_control`,
-//!   `sensors`, `plant`, `scaling`, `operator`: the sections of those names;
+//!   `sensors`, `plant`, `scaling`, `operator`, `pump_share`: the sections of those names;
 //! - `joints`: `[joints]` and each joint (with its `sensor`), and
 //!   `motor`, `cylinder`: a joint's actuator;
 //! - `trajectory`: `[trajectory]` and its polygon, `waypoints`: the rows of
@@ -38,6 +38,7 @@ mod motor;
 mod operator;
 mod plant;
 mod pump;
+mod pump_share;
 mod scaling;
 mod sensors;
 mod tool;
@@ -66,6 +67,7 @@ pub use operator::{
 };
 pub use plant::{Obstacle, ObstacleConfig, ObstacleKind, PlantConfig, PlantKind};
 pub use pump::PumpConfig;
+pub use pump_share::{PumpShareConfig, check_pump_name};
 pub use scaling::{ScalingConfig, ScalingMode};
 pub use sensors::{SensorsConfig, StuckWithoutPressure};
 pub use tool::ToolConfig;

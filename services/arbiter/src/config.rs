@@ -22,6 +22,7 @@
 
 use std::path::{Path, PathBuf};
 
+use flowbound_model::config::check_pump_name;
 use flowbound_model::document::{ConfigError, Document};
 use flowbound_model::units::lpm_to_m3s;
 use serde::Deserialize;
@@ -207,26 +208,9 @@ impl ArbiterConfig {
     }
 }
 
-/// A pump or consumer name: 1 to 24 letters, digits, `-` or `_` (it goes
-/// into shared-memory file names).
+/// A pump's or consumer's name, checked as `[pump_share]` checks it.
 fn check_name(doc: &Document, key: &str, name: &str) -> Result<(), ConfigError> {
-    check_name_str(name).map_err(|p| doc.error(key, p))
-}
-
-/// The problem with `name` as a pump or consumer name, if any.
-pub fn check_name_str(name: &str) -> Result<(), String> {
-    let ok = !name.is_empty()
-        && name.len() <= 24
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-    if ok {
-        Ok(())
-    } else {
-        Err(format!(
-            "`{name}`: 1 to 24 letters, digits, `-` or `_` expected"
-        ))
-    }
+    check_pump_name(name).map_err(|p| doc.error(key, p))
 }
 
 /// A consumer's key in the pump's messages: the 64-bit FNV-1a hash of its

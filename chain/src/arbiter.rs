@@ -1,0 +1,457 @@
+//! `flowbound arbiter`: one pump shared by several consumers. Each period
+//! it takes the reports of the stacks that share the pump (`[pump_share]`,
+//! through their `pump-share` link), runs the arbiter's decision
+//! ([`flowbound_arbiter::Arbiter`]) with the demand profiles it serves
+//! itself, and publishes every consumer's grant on the pump's iceoryx2
+//! prefix.
+//!
+//! The loop allocates nothing and does no I/O: each period's row goes over
+//! a bounded crossbeam channel to a writer thread (`arbiter.csv`, and the
+//! consumers' comings and goings on stderr); a full channel drops the row
+//! and counts it rather than hold up the decision. When it stops it
+//! publishes a last grant of 0 to everyone, so no stack runs on a share the
+//! arbiter no longer keeps.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crossbeam::channel::{Receiver as ChannelRx, TrySendError, bounded};
+use flowbound_arbiter::config::{ArbiterConfig, pump_prefix};
+use flowbound_arbiter::{Arbiter, Grant, MAX_CONSUMERS, Report};
+use flowbound_ipc::{IpcConfig, IpcNode, Receiver, Sender};
+use flowbound_messages::{Header, PumpGrants, PumpReport};
+use flowbound_model::units::m3s_to_lpm;
+use flowbound_runtime::alloc::thread_allocations;
+use flowbound_runtime::rt::{RtRequest, monotonic_ns};
+use flowbound_runtime::signals::StopToken;
+use serde::Serialize;
+
+/// Rows queued for the writer at most (a second at 1 kHz).
+const ROW_QUEUE: usize = 1024;
+
+/// Reports the pump's service buffers between two periods.
+const REPORT_BUFFER: usize = 64;
+
+/// The arbiter's file of rows in the output folder.
+pub const ARBITER_CSV: &str = "arbiter.csv";
+/// Its summary in the output folder.
+pub const ARBITER_JSON: &str = "arbiter.json";
+
+/// Why the arbiter could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ArbiterRunError {
+    /// IPC failed.
+    #[error("{0}")]
+    Ipc(#[from] flowbound_ipc::IpcError),
+    /// The arbiter could not be built from its file.
+    #[error("{0}")]
+    Build(#[from] flowbound_arbiter::ArbiterError),
+    /// The output folder could not be written.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// How a run of the arbiter goes.
+#[derive(Debug, Clone)]
+pub struct ArbiterOptions {
+    /// Output folder (`arbiter.csv`, `arbiter.json`).
+    pub out: PathBuf,
+    /// Stop after this long (none: until a signal).
+    pub duration_s: Option<f64>,
+    /// SCHED_FIFO at this priority where the system allows.
+    pub fifo_priority: Option<i32>,
+}
+
+/// One consumer's account in the summary.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ConsumerSummary {
+    /// Its name.
+    pub name: String,
+    /// A demand profile (not a stack).
+    pub profile: bool,
+    /// Reports taken.
+    pub reports: u64,
+    /// Reports refused (not finite, or acknowledging a grant not sent).
+    pub refused: u64,
+    /// Periods it was live.
+    pub live_periods: u64,
+    /// Times it fell silent past the timeout.
+    pub timeouts: u64,
+    /// Its largest grant, l/min.
+    pub max_grant_lpm: f64,
+}
+
+/// What the run did (`arbiter.json`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ArbiterSummary {
+    /// The pump.
+    pub name: String,
+    /// The supply shared, l/min.
+    pub supply_lpm: f64,
+    /// Periods decided.
+    pub periods: u64,
+    /// Periods that started more than one period late.
+    pub late_periods: u64,
+    /// Reports from a consumer the file does not list.
+    pub unknown_reports: u64,
+    /// The largest sum of commitments (≤ the supply), l/min.
+    pub max_committed_lpm: f64,
+    /// The largest sum of grants published in one period, l/min.
+    pub max_granted_lpm: f64,
+    /// Rows the writer could not keep up with (dropped, not written).
+    pub rows_dropped: u64,
+    /// Heap allocations in the loop after its first period (transport
+    /// sends excluded: iceoryx2 makes one small temporary per loan).
+    pub steady_state_allocations: u64,
+    /// Real-time settings the system refused.
+    pub rt_warnings: Vec<String>,
+    /// Each consumer.
+    pub consumers: Vec<ConsumerSummary>,
+}
+
+/// One period, for the writer.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    t_s: f64,
+    mono_ns: u64,
+    seq: u64,
+    committed_m3s: f64,
+    required_m3s: [f64; MAX_CONSUMERS],
+    grant_m3s: [f64; MAX_CONSUMERS],
+    acked: [u64; MAX_CONSUMERS],
+    drawn_m3s: [f64; MAX_CONSUMERS],
+    live: u32,
+    /// Consumers that came (bit set) or went (bit set) this period.
+    came: u32,
+    went: u32,
+}
+
+/// What the loop knows of each consumer beyond the arbiter's own state.
+#[derive(Debug, Clone, Copy, Default)]
+struct Latest {
+    required_m3s: f64,
+    commanded_m3s: f64,
+    acked: u64,
+}
+
+/// Runs the arbiter of `config` until `stop` (or the duration).
+pub fn run(
+    config: &ArbiterConfig,
+    opts: &ArbiterOptions,
+    stop: &StopToken,
+) -> Result<ArbiterSummary, ArbiterRunError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ArbiterRunError::Io { path, source }
+    };
+    std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
+    let prefix = pump_prefix(&config.arbiter.name);
+    let ipc = IpcConfig::new(prefix.clone());
+    let _ = flowbound_ipc::clean_stale(&ipc);
+    let result = run_on(config, opts, stop, &ipc);
+    let _ = flowbound_ipc::remove_shm(&prefix);
+    let summary = result?;
+    let path = opts.out.join(ARBITER_JSON);
+    let json = serde_json::to_vec_pretty(&summary).expect("a summary serializes");
+    std::fs::write(&path, json).map_err(io(&path))?;
+    Ok(summary)
+}
+
+/// The loop's state: the decision, the profiles it serves, what it last
+/// heard from each consumer, the message it publishes, its account.
+struct Decider {
+    arbiter: Arbiter,
+    profiles: Vec<Option<flowbound_arbiter::profile::Profile>>,
+    keys: Vec<u64>,
+    latest: [Latest; MAX_CONSUMERS],
+    msg: PumpGrants,
+    was_live: u32,
+    summary: ArbiterSummary,
+}
+
+impl Decider {
+    fn new(config: &ArbiterConfig, rt_warnings: Vec<String>) -> Result<Self, ArbiterRunError> {
+        let priorities: Vec<u8> = config.consumers.iter().map(|c| c.priority).collect();
+        let arbiter = Arbiter::new(
+            config.supply_m3s(),
+            config.policy(),
+            config.timeout_ns(),
+            &priorities,
+        )?;
+        let keys: Vec<u64> = config.consumers.iter().map(|c| c.key).collect();
+        let mut msg = PumpGrants {
+            consumers: keys.len() as u32,
+            supply_m3s: arbiter.supply_m3s(),
+            ..Default::default()
+        };
+        msg.consumer_key[..keys.len()].copy_from_slice(&keys);
+        Ok(Decider {
+            arbiter,
+            profiles: config.consumers.iter().map(|c| c.profile.clone()).collect(),
+            keys,
+            latest: [Latest::default(); MAX_CONSUMERS],
+            msg,
+            was_live: 0,
+            summary: ArbiterSummary {
+                name: config.arbiter.name.clone(),
+                supply_lpm: config.arbiter.supply_lpm,
+                rt_warnings,
+                consumers: config
+                    .consumers
+                    .iter()
+                    .map(|c| ConsumerSummary {
+                        name: c.name.clone(),
+                        profile: c.profile.is_some(),
+                        ..Default::default()
+                    })
+                    .collect(),
+                ..Default::default()
+            },
+        })
+    }
+
+    /// Takes every report that came since the last period, and the
+    /// profiles' own at `t_s`.
+    fn take_reports(
+        &mut self,
+        reports: &mut Receiver<PumpReport>,
+        now: u64,
+        t_s: f64,
+    ) -> Result<(), ArbiterRunError> {
+        reports.drain(|r, _| {
+            let Some(i) = self.keys.iter().position(|&k| k == r.consumer_key) else {
+                self.summary.unknown_reports += 1;
+                return;
+            };
+            let report = Report {
+                required_m3s: r.required_m3s,
+                acked_seq: r.acked_seq,
+            };
+            let c = &mut self.summary.consumers[i];
+            match self.arbiter.report(i, now, report) {
+                Ok(()) => {
+                    c.reports += 1;
+                    self.latest[i] = Latest {
+                        required_m3s: r.required_m3s,
+                        commanded_m3s: r.commanded_m3s,
+                        acked: r.acked_seq,
+                    };
+                }
+                Err(_) => c.refused += 1,
+            }
+        })?;
+        for (i, p) in self.profiles.iter().enumerate() {
+            if let Some(p) = p {
+                let r = p.report(t_s);
+                // A profile's report is well-formed by construction.
+                let _ = self.arbiter.report(i, now, r);
+                self.latest[i].required_m3s = r.required_m3s;
+                self.latest[i].acked = r.acked_seq;
+            }
+        }
+        Ok(())
+    }
+
+    /// The period's decision at `now`: the grants into the message, the
+    /// profiles served, the row for the writer, the account kept.
+    fn decide(&mut self, now: u64, t_s: f64) -> Row {
+        let n = self.keys.len();
+        let mut grants = [Grant::default(); MAX_CONSUMERS];
+        grants[..n].copy_from_slice(self.arbiter.step(now));
+        let mut row = Row {
+            t_s,
+            mono_ns: now,
+            seq: grants[0].seq,
+            committed_m3s: self.arbiter.committed_m3s(),
+            required_m3s: [0.0; MAX_CONSUMERS],
+            grant_m3s: [0.0; MAX_CONSUMERS],
+            acked: [0; MAX_CONSUMERS],
+            drawn_m3s: [0.0; MAX_CONSUMERS],
+            live: 0,
+            came: 0,
+            went: 0,
+        };
+        let mut granted = 0.0;
+        for i in 0..n {
+            let g = grants[i];
+            row.required_m3s[i] = self.latest[i].required_m3s;
+            row.grant_m3s[i] = g.limit_m3s;
+            row.acked[i] = self.latest[i].acked;
+            row.drawn_m3s[i] = match &mut self.profiles[i] {
+                Some(p) => p.apply(t_s, g),
+                None => self.latest[i].commanded_m3s,
+            };
+            granted += g.limit_m3s;
+            self.msg.limit_m3s[i] = g.limit_m3s;
+            let c = &mut self.summary.consumers[i];
+            if self.arbiter.is_live(i) {
+                row.live |= 1 << i;
+                c.live_periods += 1;
+            }
+            c.max_grant_lpm = c.max_grant_lpm.max(m3s_to_lpm(g.limit_m3s));
+        }
+        row.came = row.live & !self.was_live;
+        row.went = self.was_live & !row.live;
+        for i in 0..n {
+            if row.went & (1 << i) != 0 {
+                self.summary.consumers[i].timeouts += 1;
+            }
+        }
+        self.was_live = row.live;
+        let s = &mut self.summary;
+        s.max_committed_lpm = s.max_committed_lpm.max(m3s_to_lpm(row.committed_m3s));
+        s.max_granted_lpm = s.max_granted_lpm.max(m3s_to_lpm(granted));
+        self.msg.seq = row.seq;
+        self.msg.live = row.live;
+        self.msg.header = Header {
+            seq: row.seq,
+            tick: s.periods,
+            published_ns: monotonic_ns(),
+            ..Default::default()
+        };
+        s.periods += 1;
+        row
+    }
+
+    /// The last message: every share 0.
+    fn last_message(&mut self) -> PumpGrants {
+        let mut m = self.msg;
+        m.limit_m3s = [0.0; MAX_CONSUMERS];
+        m.seq += 1;
+        m.live = 0;
+        m.header.seq = m.seq;
+        m.header.published_ns = monotonic_ns();
+        m
+    }
+}
+
+fn run_on(
+    config: &ArbiterConfig,
+    opts: &ArbiterOptions,
+    stop: &StopToken,
+    ipc: &IpcConfig,
+) -> Result<ArbiterSummary, ArbiterRunError> {
+    let node = IpcNode::new(ipc, "arbiter")?;
+    let mut reports: Receiver<PumpReport> = Receiver::polling(&node, REPORT_BUFFER)?;
+    let mut grants_tx: Sender<PumpGrants> = node.sender()?;
+    let (rows_tx, rows_rx) = bounded::<Row>(ROW_QUEUE);
+    let names: Vec<String> = config.consumers.iter().map(|c| c.name.clone()).collect();
+    let writer = spawn_writer(&opts.out.join(ARBITER_CSV), names, rows_rx)?;
+    let (rt_warnings, _rt) = flowbound_runtime::rt::apply(
+        &RtRequest {
+            fifo_priority: opts.fifo_priority,
+            lock_memory: opts.fifo_priority.is_some(),
+            ..Default::default()
+        }
+        .for_clock(),
+    );
+    for w in &rt_warnings {
+        eprintln!("flowbound arbiter: warning: {w}");
+    }
+    let mut d = Decider::new(config, rt_warnings)?;
+    let period_ns = config.period_ns();
+    let start_ns = monotonic_ns();
+    let end_ns = opts
+        .duration_s
+        .map(|s| start_ns + (s * 1e9) as u64)
+        .unwrap_or(u64::MAX);
+    let mut allocations_from: Option<u64> = None;
+    let mut transport_allocations = 0;
+    let mut next_ns = start_ns;
+    while !stop.is_requested() && next_ns < end_ns {
+        flowbound_runtime::rt::sleep_until(next_ns, stop);
+        let now = monotonic_ns();
+        if now > next_ns + period_ns {
+            d.summary.late_periods += 1;
+        }
+        let t_s = (now - start_ns) as f64 * 1e-9;
+        d.take_reports(&mut reports, now, t_s)?;
+        let row = d.decide(now, t_s);
+        let before = thread_allocations();
+        grants_tx.send(&d.msg)?;
+        transport_allocations += thread_allocations() - before;
+        if let Err(TrySendError::Full(_)) = rows_tx.try_send(row) {
+            d.summary.rows_dropped += 1;
+        }
+        // Counted from the end of the first period: start-up is allowed.
+        let from = *allocations_from.get_or_insert_with(|| {
+            transport_allocations = 0;
+            thread_allocations()
+        });
+        d.summary.steady_state_allocations = thread_allocations() - from - transport_allocations;
+        next_ns += period_ns;
+    }
+    grants_tx.send(&d.last_message())?;
+    drop(rows_tx);
+    let _ = writer.join();
+    Ok(d.summary)
+}
+
+/// The writer thread: `arbiter.csv` row by row, and each consumer's coming
+/// and going on stderr.
+fn spawn_writer(
+    path: &Path,
+    names: Vec<String>,
+    rows: ChannelRx<Row>,
+) -> Result<std::thread::JoinHandle<()>, ArbiterRunError> {
+    let file = std::fs::File::create(path).map_err(|source| ArbiterRunError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut w = std::io::BufWriter::new(file);
+    let mut header = String::from("t_s,mono_ns,seq,committed_lpm");
+    for n in &names {
+        for col in ["required_lpm", "grant_lpm", "acked", "live", "drawn_lpm"] {
+            header.push_str(&format!(",{n}_{col}"));
+        }
+    }
+    writeln!(w, "{header}").map_err(|source| ArbiterRunError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(std::thread::spawn(move || {
+        for r in rows {
+            let _ = write_row(&mut w, &r, &names);
+        }
+        let _ = w.flush();
+    }))
+}
+
+fn write_row(w: &mut impl Write, r: &Row, names: &[String]) -> std::io::Result<()> {
+    for (i, name) in names.iter().enumerate() {
+        if r.came & (1 << i) != 0 {
+            eprintln!("flowbound arbiter: {name} reports: it gets a share");
+        }
+        if r.went & (1 << i) != 0 {
+            eprintln!(
+                "flowbound arbiter: {name} silent past the timeout at {:.3} s: its share is 0 and goes to the others",
+                r.t_s
+            );
+        }
+    }
+    write!(
+        w,
+        "{:.6},{},{},{:.6}",
+        r.t_s,
+        r.mono_ns,
+        r.seq,
+        m3s_to_lpm(r.committed_m3s)
+    )?;
+    for i in 0..names.len() {
+        write!(
+            w,
+            ",{:.6},{:.6},{},{},{:.6}",
+            m3s_to_lpm(r.required_m3s[i]),
+            m3s_to_lpm(r.grant_m3s[i]),
+            r.acked[i],
+            (r.live >> i) & 1,
+            m3s_to_lpm(r.drawn_m3s[i])
+        )?;
+    }
+    writeln!(w)
+}
