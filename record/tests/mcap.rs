@@ -124,6 +124,7 @@ fn write_cycles(rec: &mut McapRecorder, steps: bool) {
             let s = SupplyLimit {
                 header: c.state.header,
                 limit_m3s: 0.0019,
+                grant_seq: tick,
             };
             rec.write(&Record::Raw(RawMessage::Supply(s))).unwrap();
             rec.write(&Record::Supply(s)).unwrap();

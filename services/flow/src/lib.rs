@@ -564,6 +564,7 @@ mod tests {
         let low = SupplyLimit {
             header: header(1),
             limit_m3s: configured / 4.0,
+            grant_seq: 0,
         };
         stage.step(&demand, &(state, low), &mut out);
         assert_eq!(out.2.pump_limit_m3s, configured / 4.0);
@@ -572,13 +573,18 @@ mod tests {
         let high = SupplyLimit {
             header: header(2),
             limit_m3s: configured * 3.0,
+            grant_seq: 7,
         };
+        assert_eq!(out.2.grant_seq, 0);
         stage.step(&demand, &(state, high), &mut out);
         assert_eq!(out.2.pump_limit_m3s, configured);
+        // The grant it forwards is acknowledged in the diagnostics.
+        assert_eq!(out.2.grant_seq, 7);
         // NaN: ignored, counted, the last good one (the high one) stays.
         let nan = SupplyLimit {
             header: header(3),
             limit_m3s: f64::NAN,
+            grant_seq: 0,
         };
         assert_eq!(
             stage.step(&demand, &(state, nan), &mut out),
@@ -589,6 +595,7 @@ mod tests {
         let neg = SupplyLimit {
             header: header(4),
             limit_m3s: -1.0,
+            grant_seq: 0,
         };
         assert!(matches!(
             stage.step(&demand, &(state, neg), &mut out),
@@ -601,6 +608,7 @@ mod tests {
                 ..header(5)
             },
             limit_m3s: configured / 8.0,
+            grant_seq: 0,
         };
         assert_eq!(
             stage.step(&demand, &(state, foreign), &mut out),
