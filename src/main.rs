@@ -1128,6 +1128,12 @@ fn main() -> ExitCode {
             );
             return ExitCode::from(2);
         }
+        Command::Simulate(_) if config.machine.pump_share.is_some() => {
+            eprintln!(
+                "flowbound simulate: the configuration has [pump_share] (a pump shared under an arbiter): run it with `flowbound launch` beside `flowbound arbiter`"
+            );
+            return ExitCode::from(2);
+        }
         Command::Simulate(args) => {
             simulate(args, &config.machine, config.record.encoding, &config_text)
         }

@@ -22,7 +22,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use flowbound_ipc::IpcConfig;
-use flowbound_model::config::{Boom, Config};
+use flowbound_model::config::Config;
 use flowbound_record::events::Level;
 use flowbound_runtime::cleanup;
 use flowbound_runtime::config::StackConfig;
@@ -97,7 +97,7 @@ pub fn launch(
     let _ = flowbound_ipc::clean_stale(&ipc);
     // The terminal for a keyboard operator, until the run ends.
     let keys = keys::KeyForwarder::for_run(config, out)?;
-    let result = run_stack(stack, config_text, &boom, &ipc, &config_file, opts, stop);
+    let result = run_stack(stack, config_text, config, &ipc, &config_file, opts, stop);
     drop(keys);
     for name in processes::ready_markers(stack) {
         let _ = std::fs::remove_file(ready_path(out, &name));
@@ -201,6 +201,7 @@ impl RunEnd {
 /// on a failure stops those already started.
 fn start_processes(
     stack: &StackConfig,
+    pump_share: bool,
     config_file: &Path,
     prefix: &str,
     opts: &LaunchOptions,
@@ -209,7 +210,7 @@ fn start_processes(
     let dir = processes::bin_dir(opts)?;
     let mut procs: Vec<Supervised> = Vec::new();
     // Downstream first; the clock (plant) last, once every stage is connected.
-    for unit in processes::units(stack, &dir, opts) {
+    for unit in processes::units(stack, pump_share, &dir, opts) {
         let started = processes::spawn(unit, config_file, prefix, opts).and_then(|mut p| {
             let ready = p.wait_ready(&opts.out, stop).map_err(|e| {
                 if p.status.and_then(|s| s.code()) == Some(2) {
@@ -305,16 +306,18 @@ fn supervise(
 fn run_stack(
     stack: &StackConfig,
     config_text: &str,
-    boom: &Boom,
+    config: &Config,
     ipc: &IpcConfig,
     config_file: &Path,
     opts: &LaunchOptions,
     stop: &StopToken,
 ) -> Result<LaunchReport, LaunchError> {
     let out = &opts.out;
+    let boom = &config.boom();
     processes::keep_off_rt_cpus(stack);
     let mut recorder = Recorder::new(ipc, config_text, boom, opts)?;
-    let mut procs = start_processes(stack, config_file, &ipc.prefix, opts, stop)?;
+    let shared = config.pump_share.is_some();
+    let mut procs = start_processes(stack, shared, config_file, &ipc.prefix, opts, stop)?;
     let started = Instant::now();
     let drain_cpu_start = crate::sinks::thread_cpu_s();
     let mut end = supervise(&mut recorder, &mut procs, opts, stop)?;

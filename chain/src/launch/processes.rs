@@ -11,6 +11,7 @@ use flowbound_runtime::supervise::{Supervised, supervisor_args};
 use super::options::{
     FLOWBOUND_BINARY, LaunchError, LaunchOptions, ZENOH_BRIDGE_NAME, ZENOH_BRIDGE_STAGE,
 };
+use crate::pump_share::PUMP_SHARE_STAGE;
 use crate::stages::{StageId, plant_stage};
 
 /// A process to start and supervise: a stage binary, the one-process stack,
@@ -49,13 +50,21 @@ pub(super) fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
 }
 
 /// The processes of `deployment`, in start order: the Zenoh bridge (so it
-/// is subscribed before the first frame), extra and downstream stages, the
-/// clock last, once every stage is connected.
-pub(super) fn units(stack: &StackConfig, dir: &Path, opts: &LaunchOptions) -> Vec<ProcessSpec> {
+/// is subscribed before the first frame), the link to the pump arbiter
+/// (with `[pump_share]`), extra and downstream stages, the clock last,
+/// once every stage is connected.
+pub(super) fn units(
+    stack: &StackConfig,
+    pump_share: bool,
+    dir: &Path,
+    opts: &LaunchOptions,
+) -> Vec<ProcessSpec> {
     let bridge = opts.zenoh.as_ref().map(|z| zenoh_unit(z, dir));
+    let share = pump_share.then(|| share_unit(dir));
     let extras = stack.stage.iter().map(|x| extra_unit(x, dir));
     bridge
         .into_iter()
+        .chain(share)
         .chain(extras)
         .chain(chain_units(dir, opts))
         .collect()
@@ -75,6 +84,20 @@ fn extra_unit(x: &ExtraStage, dir: &Path) -> ProcessSpec {
         args: vec!["--name".into(), x.name.clone()],
         stage_args: x.args.clone(),
         ready: vec![x.name.clone()],
+        fault: None,
+        control: true,
+    }
+}
+
+/// The link to the pump arbiter: a control stage (its death stops the run,
+/// as its grants then stop reaching the flow stage).
+fn share_unit(dir: &Path) -> ProcessSpec {
+    ProcessSpec {
+        name: PUMP_SHARE_STAGE.into(),
+        binary: dir.join(FLOWBOUND_BINARY),
+        args: stage_args(PUMP_SHARE_STAGE, Vec::new()),
+        stage_args: Vec::new(),
+        ready: vec![PUMP_SHARE_STAGE.into()],
         fault: None,
         control: true,
     }
@@ -253,13 +276,14 @@ pub(super) fn keep_off_rt_cpus(st: &StackConfig) {
 }
 
 /// The ready markers a run's processes may leave in the run folder: every
-/// built-in stage's, every extra stage's, the Zenoh bridge's.
+/// built-in stage's, every extra stage's, the pump link's, the Zenoh
+/// bridge's.
 pub(super) fn ready_markers(stack: &StackConfig) -> Vec<String> {
     StageId::ALL
         .iter()
         .map(|s| s.name().to_string())
         .chain(stack.stage.iter().map(|x| x.name.clone()))
-        .chain(std::iter::once(ZENOH_BRIDGE_NAME.to_string()))
+        .chain([PUMP_SHARE_STAGE, ZENOH_BRIDGE_NAME].map(String::from))
         .collect()
 }
 
@@ -305,7 +329,7 @@ mod tests {
         });
         let dir = Path::new("/bin-dir");
         let has_udp = |u: &ProcessSpec| u.args.iter().any(|a| a == "--udp-bind");
-        let procs = units(&config, dir, &opts(Deployment::Processes));
+        let procs = units(&config, false, dir, &opts(Deployment::Processes));
         let names: Vec<&str> = procs.iter().map(|u| u.name.as_str()).collect();
         assert_eq!(
             names,
@@ -319,8 +343,19 @@ mod tests {
                 .args
                 .starts_with(&["stage".into(), "udp-bridge".into()])
         );
-        let one = units(&config, dir, &opts(Deployment::Lockstep));
+        let one = units(&config, false, dir, &opts(Deployment::Lockstep));
         assert_eq!(one.len(), 3);
         assert!(has_udp(&one[2]) && !has_udp(&one[0]) && !has_udp(&one[1]));
+        // A shared pump: its link starts after the bridge, before the
+        // stages, in any deployment, and takes no UDP address.
+        let shared = units(&config, true, dir, &opts(Deployment::Lockstep));
+        assert_eq!(shared.len(), 4);
+        assert_eq!(shared[1].name, "pump-share");
+        assert!(shared[1].control && !has_udp(&shared[1]));
+        assert!(
+            shared[1]
+                .args
+                .starts_with(&["stage".into(), "pump-share".into()])
+        );
     }
 }

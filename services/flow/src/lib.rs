@@ -286,6 +286,10 @@ impl Stage for FlowStage {
             Mode::Scaled
         };
         let mut stage = FlowStage::new(&ctx.boom, mode);
+        if ctx.config.pump_share.is_some() {
+            // A shared pump: nothing until the arbiter's first grant comes.
+            stage.live_limit = Some(0.0);
+        }
         if ctx.config.operator.is_some() {
             // Operator mode: no path to complete; `s` counts the motion's
             // path time (the integral of the scale) and never ends it.
