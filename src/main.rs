@@ -307,6 +307,10 @@ struct LaunchArgs {
     /// stick file) or `evdev:DEVICE`.
     #[arg(long, value_name = "SOURCE")]
     operator: Option<String>,
+    /// Share the pump under arbiter PUMP as its consumer NAME (adds
+    /// `[pump_share]`; docs/supply.md): start `flowbound arbiter` first.
+    #[arg(long, value_name = "PUMP:NAME")]
+    pump_share: Option<String>,
     /// No status line.
     #[arg(long)]
     quiet: bool,
@@ -426,12 +430,18 @@ struct MachineSimArgs {
 fn load_config(
     path: Option<&Path>,
     operator: Option<&str>,
+    pump_share: Option<&str>,
 ) -> Result<(FileConfig, String), ConfigError> {
-    let (file_config, doc) = match operator {
-        None => FileConfig::load(path)?,
-        Some(source) => {
-            let (_, doc) = FileConfig::load(path)?;
-            let doc = with_operator(&doc, source)?;
+    let (file_config, doc) = match (operator, pump_share) {
+        (None, None) => FileConfig::load(path)?,
+        _ => {
+            let (_, mut doc) = FileConfig::load(path)?;
+            if let Some(source) = operator {
+                doc = with_operator(&doc, source)?;
+            }
+            if let Some(share) = pump_share {
+                doc = with_pump_share(&doc, share)?;
+            }
             (FileConfig::from_document(&doc)?, doc)
         }
     };
@@ -486,6 +496,33 @@ fn with_operator(
     };
     flowbound_model::document::Document::parse(
         &format!("{}\n[operator]\n{section}\n", doc.text()),
+        doc.file(),
+    )
+}
+
+/// `doc` with the `[pump_share]` section `--pump-share PUMP:NAME` asks
+/// for, checked as the file's own.
+fn with_pump_share(
+    doc: &flowbound_model::document::Document,
+    share: &str,
+) -> Result<flowbound_model::document::Document, ConfigError> {
+    let bad = |problem: String| ConfigError::new(doc.file(), "--pump-share".to_string(), problem);
+    if doc.has_section("pump_share") {
+        return Err(bad(
+            "the file has [pump_share] already: give it there or here, not both".into(),
+        ));
+    }
+    let Some((pump, consumer)) = share.split_once(':') else {
+        return Err(bad(format!("{share:?}: expected PUMP:NAME")));
+    };
+    for name in [pump, consumer] {
+        flowbound_model::config::check_pump_name(name).map_err(bad)?;
+    }
+    flowbound_model::document::Document::parse(
+        &format!(
+            "{}\n[pump_share]\narbiter = {pump:?}\nconsumer = {consumer:?}\n",
+            doc.text()
+        ),
         doc.file(),
     )
 }
@@ -1108,11 +1145,11 @@ fn main() -> ExitCode {
             return ExitCode::SUCCESS;
         }
     };
-    let operator = match &cli.command {
-        Command::Launch(a) => a.operator.as_deref(),
-        _ => None,
+    let (operator, pump_share) = match &cli.command {
+        Command::Launch(a) => (a.operator.as_deref(), a.pump_share.as_deref()),
+        _ => (None, None),
     };
-    let (config, config_text) = match load_config(config_path, operator) {
+    let (config, config_text) = match load_config(config_path, operator, pump_share) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("flowbound: {e}");

@@ -15,6 +15,7 @@ mod lookahead;
 mod machines;
 mod operator;
 mod path;
+mod pump_share;
 mod recording;
 mod resim;
 mod sensors;

@@ -105,9 +105,12 @@ pub struct ArbiterSummary {
     pub max_granted_lpm: f64,
     /// Rows the writer could not keep up with (dropped, not written).
     pub rows_dropped: u64,
-    /// Heap allocations in the loop after its first period (transport
-    /// sends excluded: iceoryx2 makes one small temporary per loan).
+    /// Heap allocations by the loop's own code after its first period.
     pub steady_state_allocations: u64,
+    /// Allocations inside iceoryx2 after the first period: one small
+    /// temporary per loaned sample, and its port bookkeeping as consumers
+    /// connect and go.
+    pub transport_allocations: u64,
     /// Real-time settings the system refused.
     pub rt_warnings: Vec<String>,
     /// Each consumer.
@@ -171,6 +174,9 @@ struct Decider {
     latest: [Latest; MAX_CONSUMERS],
     msg: PumpGrants,
     was_live: u32,
+    /// The reports of one period (the pump's service buffers no more).
+    inbox: Box<[PumpReport; REPORT_BUFFER]>,
+    inbox_len: usize,
     summary: ArbiterSummary,
 }
 
@@ -197,6 +203,8 @@ impl Decider {
             latest: [Latest::default(); MAX_CONSUMERS],
             msg,
             was_live: 0,
+            inbox: Box::new([PumpReport::default(); REPORT_BUFFER]),
+            inbox_len: 0,
             summary: ArbiterSummary {
                 name: config.arbiter.name.clone(),
                 supply_lpm: config.arbiter.supply_lpm,
@@ -215,18 +223,25 @@ impl Decider {
         })
     }
 
-    /// Takes every report that came since the last period, and the
-    /// profiles' own at `t_s`.
-    fn take_reports(
-        &mut self,
-        reports: &mut Receiver<PumpReport>,
-        now: u64,
-        t_s: f64,
-    ) -> Result<(), ArbiterRunError> {
+    /// Moves every report that came since the last period into the inbox
+    /// (the transport's part of taking them).
+    fn receive(&mut self, reports: &mut Receiver<PumpReport>) -> Result<(), ArbiterRunError> {
+        self.inbox_len = 0;
         reports.drain(|r, _| {
+            if self.inbox_len < REPORT_BUFFER {
+                self.inbox[self.inbox_len] = r;
+                self.inbox_len += 1;
+            }
+        })?;
+        Ok(())
+    }
+
+    /// Takes the inbox's reports, and the profiles' own at `t_s`.
+    fn take_reports(&mut self, now: u64, t_s: f64) {
+        for r in &self.inbox[..self.inbox_len] {
             let Some(i) = self.keys.iter().position(|&k| k == r.consumer_key) else {
                 self.summary.unknown_reports += 1;
-                return;
+                continue;
             };
             let report = Report {
                 required_m3s: r.required_m3s,
@@ -244,7 +259,7 @@ impl Decider {
                 }
                 Err(_) => c.refused += 1,
             }
-        })?;
+        }
         for (i, p) in self.profiles.iter().enumerate() {
             if let Some(p) = p {
                 let r = p.report(t_s);
@@ -254,7 +269,6 @@ impl Decider {
                 self.latest[i].acked = r.acked_seq;
             }
         }
-        Ok(())
     }
 
     /// The period's decision at `now`: the grants into the message, the
@@ -365,12 +379,21 @@ fn run_on(
     let mut next_ns = start_ns;
     while !stop.is_requested() && next_ns < end_ns {
         flowbound_runtime::rt::sleep_until(next_ns, stop);
+        // iceoryx2 allocates as ports connect and go (consumers come and
+        // go at any time) and per loaned sample: the transport's, counted
+        // apart from the loop's own.
+        let before = thread_allocations();
+        d.receive(&mut reports)?;
+        transport_allocations += thread_allocations() - before;
+        // The decision's time is after the reports it is made from: a
+        // profile served on an acknowledgement draws from then on, never
+        // before the acknowledged lowering was in force.
         let now = monotonic_ns();
         if now > next_ns + period_ns {
             d.summary.late_periods += 1;
         }
         let t_s = (now - start_ns) as f64 * 1e-9;
-        d.take_reports(&mut reports, now, t_s)?;
+        d.take_reports(now, t_s);
         let row = d.decide(now, t_s);
         let before = thread_allocations();
         grants_tx.send(&d.msg)?;
@@ -422,6 +445,8 @@ fn spawn_writer(
     }))
 }
 
+/// One row; flows as the shortest text that reads back to the same
+/// number, so a reader's sums are the arbiter's.
 fn write_row(w: &mut impl Write, r: &Row, names: &[String]) -> std::io::Result<()> {
     for (i, name) in names.iter().enumerate() {
         if r.came & (1 << i) != 0 {
@@ -436,7 +461,7 @@ fn write_row(w: &mut impl Write, r: &Row, names: &[String]) -> std::io::Result<(
     }
     write!(
         w,
-        "{:.6},{},{},{:.6}",
+        "{:.6},{},{},{}",
         r.t_s,
         r.mono_ns,
         r.seq,
@@ -445,7 +470,7 @@ fn write_row(w: &mut impl Write, r: &Row, names: &[String]) -> std::io::Result<(
     for i in 0..names.len() {
         write!(
             w,
-            ",{:.6},{:.6},{},{},{:.6}",
+            ",{},{},{},{},{}",
             m3s_to_lpm(r.required_m3s[i]),
             m3s_to_lpm(r.grant_m3s[i]),
             r.acked[i],

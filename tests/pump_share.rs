@@ -1,0 +1,235 @@
+//! One pump, several consumers: `flowbound arbiter` and two real stacks
+//! sharing its supply with a demand profile (travel motors), checked from
+//! what the stacks recorded and what the arbiter wrote — by a
+//! recomputation here, not through flowbound's model.
+
+use std::collections::BTreeMap;
+use std::process::{Child, Stdio};
+
+use crate::common::{
+    TempDir, assert_clean, assert_resim_equal, flowbound, launch_cmd, paired_launches, recorded_inputs, report,
+    run, wait_for,
+};
+
+const SUPPLY_LPM: f64 = 150.0;
+const TIMEOUT_MS: f64 = 100.0;
+const M3S_PER_LPM: f64 = 1e-3 / 60.0;
+
+/// A pump name no other test's arbiter has.
+fn pump_name() -> String {
+    format!("t{}", std::process::id() % 100_000)
+}
+
+fn start_arbiter(dir: &TempDir, name: &str) -> Child {
+    std::fs::write(dir.join("travel.csv"), "t_s,lpm\n0,80\n").unwrap();
+    let file = dir.join("pump.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "[arbiter]\nname = \"{name}\"\nsupply_lpm = {SUPPLY_LPM}\npolicy = \"proportional\"\n\
+             timeout_ms = {TIMEOUT_MS}\n\n[[consumer]]\nname = \"a\"\n\n[[consumer]]\nname = \"b\"\n\n\
+             [[consumer]]\nname = \"travel\"\nprofile = \"travel.csv\"\n"
+        ),
+    )
+    .unwrap();
+    flowbound()
+        .args(["arbiter", "--config", file.to_str().unwrap()])
+        .args(["--out", dir.join("pump").to_str().unwrap()])
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("flowbound arbiter starts")
+}
+
+/// arbiter.csv as columns by name.
+fn arbiter_rows(dir: &std::path::Path) -> Vec<BTreeMap<String, f64>> {
+    let text = std::fs::read_to_string(dir.join("arbiter.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    lines
+        .map(|l| {
+            header
+                .iter()
+                .zip(l.split(','))
+                .map(|(h, v)| (h.to_string(), v.parse::<f64>().unwrap()))
+                .collect()
+        })
+        .collect()
+}
+
+/// A stack's commanded total flow as a step function of CLOCK_MONOTONIC:
+/// each flow diagnostic's commanded flow from its publication on, until
+/// the next one, or for two periods at most (the plant's watchdog puts the
+/// valves to neutral after two periods without a command).
+fn commanded(dir: &std::path::Path) -> Vec<(u64, u64, f64)> {
+    let fds = recorded_inputs(dir).diagnostics;
+    let mut steps: Vec<(u64, u64, f64)> = Vec::new();
+    for (i, d) in fds.iter().enumerate() {
+        if d.header.is_warmup() {
+            continue;
+        }
+        let from = d.header.published_ns;
+        let next = fds.get(i + 1).map_or(u64::MAX, |n| n.header.published_ns);
+        steps.push((from, next.min(from + 2_000_000), d.flow_cmd_total_m3s));
+    }
+    steps
+}
+
+fn at(steps: &[(u64, u64, f64)], t: u64) -> f64 {
+    match steps.partition_point(|s| s.0 <= t) {
+        0 => 0.0,
+        k if t < steps[k - 1].1 => steps[k - 1].2,
+        _ => 0.0,
+    }
+}
+
+/// Two X88 stacks and a travel profile on one pump of 150 l/min; stack a
+/// stops after 3 s, b runs 6 s. At every instant either stack or the
+/// arbiter changed anything, the flows in force sum to at most the supply;
+/// a's share goes to 0 within the timeout after its last report and the
+/// others share the whole supply; each stack's recording replays equal;
+/// the arbiter's loop allocated nothing.
+#[test]
+fn two_stacks_and_a_profile_never_exceed_the_supply() {
+    let _g = paired_launches(2);
+    let dir = TempDir::new("pump-share");
+    let name = pump_name();
+    let mut arbiter = start_arbiter(&dir, &name);
+    let csv = dir.join("pump").join("arbiter.csv");
+    assert!(
+        wait_for(10.0, || csv.exists().then_some(())).is_some(),
+        "the arbiter started"
+    );
+    let (ra, rb) = (dir.join("a"), dir.join("b"));
+    let mut a = launch_cmd(&ra, &["--pump-share", &format!("{name}:a"), "--duration", "3"])
+        .spawn()
+        .unwrap();
+    let mut b = launch_cmd(&rb, &["--pump-share", &format!("{name}:b"), "--duration", "6"])
+        .spawn()
+        .unwrap();
+    let (sa, sb) = (a.wait().unwrap(), b.wait().unwrap());
+    // SAFETY: a signal to our own child.
+    unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
+    let out = arbiter.wait_with_output().unwrap();
+    let arbiter_err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(sa.success() && sb.success(), "launches: {sa} {sb}");
+    assert!(out.status.success(), "arbiter: {arbiter_err}");
+
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("pump/arbiter.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["steady_state_allocations"], 0, "{summary}");
+    assert_eq!(summary["unknown_reports"], 0, "{summary}");
+    assert!(summary["max_committed_lpm"].as_f64().unwrap() <= SUPPLY_LPM + 1e-9);
+
+    // The instants anything changed: every stack's command, every period.
+    let rows = arbiter_rows(&dir.join("pump"));
+    let (ca, cb) = (commanded(&ra), commanded(&rb));
+    let travel: Vec<(u64, u64, f64)> = rows
+        .windows(2)
+        .map(|w| {
+            (
+                w[0]["mono_ns"] as u64,
+                w[1]["mono_ns"] as u64,
+                w[0]["travel_drawn_lpm"] * M3S_PER_LPM,
+            )
+        })
+        .collect();
+    let mut instants: Vec<u64> = ca
+        .iter()
+        .chain(&cb)
+        .chain(&travel)
+        .map(|s| s.0)
+        .collect();
+    instants.sort_unstable();
+    let mut busiest = 0.0f64;
+    for &t in &instants {
+        let total = at(&ca, t) + at(&cb, t) + at(&travel, t);
+        busiest = busiest.max(total);
+        assert!(
+            total <= SUPPLY_LPM * M3S_PER_LPM * (1.0 + 1e-9),
+            "at {t} ns: a {:.9} + b {:.9} + travel {:.9} l/min > {SUPPLY_LPM}",
+            at(&ca, t) / M3S_PER_LPM,
+            at(&cb, t) / M3S_PER_LPM,
+            at(&travel, t) / M3S_PER_LPM
+        );
+    }
+    // Not vacuous: the pump was short (each X88 asks up to 120 l/min).
+    assert!(
+        busiest > 0.9 * SUPPLY_LPM * M3S_PER_LPM,
+        "busiest {}",
+        busiest / M3S_PER_LPM
+    );
+    for r in &rows {
+        let granted = r["a_grant_lpm"] + r["b_grant_lpm"] + r["travel_grant_lpm"];
+        assert!(granted <= SUPPLY_LPM + 1e-6, "{r:?}");
+    }
+
+    // a lost: nothing for it from its timeout on, all of it to the others.
+    let a_last = ca.last().unwrap().0;
+    let lost = a_last + ((TIMEOUT_MS + 5.0) * 1e6) as u64;
+    let after: Vec<_> = rows.iter().filter(|r| r["mono_ns"] as u64 > lost).collect();
+    assert!(after.len() > 100, "{} rows after a left", after.len());
+    let b_running = |r: &&&BTreeMap<String, f64>| r["b_live"] == 1.0;
+    for r in after.iter().filter(b_running) {
+        assert_eq!((r["a_live"], r["a_grant_lpm"]), (0.0, 0.0), "{r:?}");
+        // All of it to the others, but for the period a raise waits for
+        // the lowering it needs to be acknowledged.
+        let shared = r["b_grant_lpm"] + r["travel_grant_lpm"];
+        assert!(
+            (0.99 * SUPPLY_LPM..=SUPPLY_LPM + 1e-6).contains(&shared),
+            "{r:?}"
+        );
+    }
+    assert!(arbiter_err.contains("a silent past the timeout"), "{arbiter_err}");
+
+    for r in [&ra, &rb] {
+        let rep = report(r);
+        assert_clean(&rep);
+        for (stage, s) in &rep.stages {
+            assert_eq!(s.steady_state_allocations, 0, "{}: {stage}", r.display());
+        }
+        assert_resim_equal(r);
+        let share: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(r.join("pump-share.json")).unwrap())
+                .unwrap();
+        assert_eq!(share["lapsed_cycles"], 0, "{share}");
+        assert_eq!(share["not_listed_cycles"], 0, "{share}");
+    }
+}
+
+/// A stack sharing a pump no arbiter runs for fails at start-up, naming
+/// the pump; a consumer the arbiter does not list, naming the consumer.
+#[test]
+fn a_missing_arbiter_or_consumer_is_named() {
+    let _g = paired_launches(1);
+    let dir = TempDir::new("pump-missing");
+    let o = launch_cmd(&dir.join("r"), &["--pump-share", "nosuchpump:a"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("no pump arbiter `nosuchpump`"), "{err}");
+
+    let name = format!("{}m", pump_name());
+    let mut arbiter = start_arbiter(&dir, &name);
+    let csv = dir.join("pump").join("arbiter.csv");
+    assert!(wait_for(10.0, || csv.exists().then_some(())).is_some());
+    let o = launch_cmd(&dir.join("r2"), &["--pump-share", &format!("{name}:zz")])
+        .output()
+        .unwrap();
+    // SAFETY: a signal to our own child.
+    unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
+    let _ = arbiter.wait();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("has no consumer `zz`"), "{err}");
+
+    // Bad options and files: exit 2, naming what is wrong.
+    let o = run(&["launch", "--pump-share", "no-colon"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--pump-share"));
+    std::fs::write(dir.join("bad.toml"), "[arbiter]\nname = \"x\"\n").unwrap();
+    let o = run(&["arbiter", "--config", dir.join("bad.toml").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.toml"));
+}
