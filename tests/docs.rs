@@ -280,6 +280,7 @@ fn the_configuration_reference_documents_exactly_the_keys_of_each_section() {
         ("operator", struct_keys::<Probe<m::OperatorConfig>>()),
         ("operator.axes", struct_keys::<m::OperatorAxes>()),
         ("operator.axes.<j>", struct_keys::<m::AxisConfig>()),
+        ("pump_share", struct_keys::<Probe<m::PumpShareConfig>>()),
         (
             "stack",
             struct_keys::<flowbound_runtime::config::StackConfig>(),

@@ -7,8 +7,8 @@ use std::collections::BTreeMap;
 use std::process::{Child, Stdio};
 
 use crate::common::{
-    TempDir, assert_clean, assert_resim_equal, flowbound, launch_cmd, paired_launches, recorded_inputs, report,
-    run, wait_for,
+    TempDir, assert_clean, assert_resim_equal, flowbound, launch_cmd, paired_launches,
+    recorded_inputs, report, run, wait_for,
 };
 
 const SUPPLY_LPM: f64 = 150.0;
@@ -100,12 +100,18 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
         "the arbiter started"
     );
     let (ra, rb) = (dir.join("a"), dir.join("b"));
-    let mut a = launch_cmd(&ra, &["--pump-share", &format!("{name}:a"), "--duration", "3"])
-        .spawn()
-        .unwrap();
-    let mut b = launch_cmd(&rb, &["--pump-share", &format!("{name}:b"), "--duration", "6"])
-        .spawn()
-        .unwrap();
+    let mut a = launch_cmd(
+        &ra,
+        &["--pump-share", &format!("{name}:a"), "--duration", "3"],
+    )
+    .spawn()
+    .unwrap();
+    let mut b = launch_cmd(
+        &rb,
+        &["--pump-share", &format!("{name}:b"), "--duration", "6"],
+    )
+    .spawn()
+    .unwrap();
     let (sa, sb) = (a.wait().unwrap(), b.wait().unwrap());
     // SAFETY: a signal to our own child.
     unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
@@ -134,12 +140,7 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
             )
         })
         .collect();
-    let mut instants: Vec<u64> = ca
-        .iter()
-        .chain(&cb)
-        .chain(&travel)
-        .map(|s| s.0)
-        .collect();
+    let mut instants: Vec<u64> = ca.iter().chain(&cb).chain(&travel).map(|s| s.0).collect();
     instants.sort_unstable();
     let mut busiest = 0.0f64;
     for &t in &instants {
@@ -180,7 +181,10 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
             "{r:?}"
         );
     }
-    assert!(arbiter_err.contains("a silent past the timeout"), "{arbiter_err}");
+    assert!(
+        arbiter_err.contains("a silent past the timeout"),
+        "{arbiter_err}"
+    );
 
     for r in [&ra, &rb] {
         let rep = report(r);
@@ -224,12 +228,35 @@ fn a_missing_arbiter_or_consumer_is_named() {
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("has no consumer `zz`"), "{err}");
 
+    // The shipped file runs (nobody joins: the profile alone is served).
+    let root = env!("CARGO_MANIFEST_DIR");
+    let shipped = dir.join("shipped");
+    let o = run(&[
+        "arbiter",
+        "--config",
+        &format!("{root}/config/shared-pump.toml"),
+        "--out",
+        shipped.to_str().unwrap(),
+        "--duration",
+        "0.3",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped.join("arbiter.json")).unwrap())
+            .unwrap();
+    assert!(summary["periods"].as_u64().unwrap() > 100, "{summary}");
+    assert_eq!(summary["consumers"][2]["name"], "travel");
+
     // Bad options and files: exit 2, naming what is wrong.
     let o = run(&["launch", "--pump-share", "no-colon"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--pump-share"));
     std::fs::write(dir.join("bad.toml"), "[arbiter]\nname = \"x\"\n").unwrap();
-    let o = run(&["arbiter", "--config", dir.join("bad.toml").to_str().unwrap()]);
+    let o = run(&[
+        "arbiter",
+        "--config",
+        dir.join("bad.toml").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.toml"));
 }
