@@ -82,8 +82,8 @@ fn at(steps: &[(u64, u64, f64)], t: u64) -> f64 {
     }
 }
 
-/// Two X88 stacks and a travel profile on one pump of 150 l/min; stack a
-/// stops after 3 s, b runs 6 s. At every instant either stack or the
+/// Two X88 stacks (processes and lockstep) and a travel profile on one
+/// pump of 150 l/min; stack a stops after 3 s, b runs 6 s. At every instant either stack or the
 /// arbiter changed anything, the flows in force sum to at most the supply;
 /// a's share goes to 0 within the timeout after its last report and the
 /// others share the whole supply; each stack's recording replays equal;
@@ -106,12 +106,11 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
     )
     .spawn()
     .unwrap();
-    let mut b = launch_cmd(
-        &rb,
-        &["--pump-share", &format!("{name}:b"), "--duration", "6"],
-    )
-    .spawn()
-    .unwrap();
+    let share_b = format!("{name}:b");
+    let b_args = ["--pump-share", &share_b, "--duration", "6"];
+    let mut b = launch_cmd(&rb, &[&b_args[..], &["--deployment", "lockstep"]].concat())
+        .spawn()
+        .unwrap();
     let (sa, sb) = (a.wait().unwrap(), b.wait().unwrap());
     // SAFETY: a signal to our own child.
     unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
