@@ -93,7 +93,7 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
     let _g = paired_launches(2);
     let dir = TempDir::new("pump-share");
     let name = pump_name();
-    let mut arbiter = start_arbiter(&dir, &name);
+    let arbiter = start_arbiter(&dir, &name);
     let csv = dir.join("pump").join("arbiter.csv");
     assert!(
         wait_for(10.0, || csv.exists().then_some(())).is_some(),

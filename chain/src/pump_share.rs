@@ -63,18 +63,11 @@ pub fn share_main_from(argv: Vec<std::ffi::OsString>) -> std::process::ExitCode 
     let args = StageArgs::parse_from(argv);
     let stop = flowbound_runtime::runner::process_start(&args);
     let result = StageEnv::from_args(PUMP_SHARE_STAGE, &args, stop).and_then(|env| run(&env));
-    let name = format!("flowbound-{PUMP_SHARE_STAGE}");
-    match result {
-        Ok(_) => std::process::ExitCode::SUCCESS,
-        Err(StageError::Config(e)) => {
-            eprintln!("{name}: {e}");
-            std::process::ExitCode::from(2)
-        }
-        Err(e) => {
-            eprintln!("{name}: {e}");
-            std::process::ExitCode::from(1)
-        }
-    }
+    // Its own report is pump-share.json; the exit code is a stage's.
+    flowbound_runtime::runner::exit_code(
+        &format!("flowbound-{PUMP_SHARE_STAGE}"),
+        result.map(|_| flowbound_runtime::runner::StageReport::default()),
+    )
 }
 
 /// The link's ports.
