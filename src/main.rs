@@ -137,13 +137,14 @@ fn stage_cmd(name: &str, args: &[std::ffi::OsString]) -> ExitCode {
         flowbound_chain::pump_share::PUMP_SHARE_STAGE => {
             flowbound_chain::pump_share::share_main_from(argv)
         }
+        flowbound_zenoh::pump::PUMP_BRIDGE_STAGE => flowbound_zenoh::pump::consumer_main_from(argv),
         // The benchmarks' baseline: the transport alone, no stage logic.
         "bare-chain" => {
             flowbound_ipc::bare_chain::main_from(&["stage", "bare-chain"], args.to_vec())
         }
         other => {
             eprintln!(
-                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge, pump-share, bare-chain)"
+                "flowbound stage: no stage `{other}` (plant, udp-bridge, can-bridge, sensing, ik, flow, valve, stack, zenoh-bridge, pump-share, pump-bridge, bare-chain)"
             );
             ExitCode::from(2)
         }
@@ -1104,8 +1105,21 @@ fn arbiter_cmd(args: &ArbiterArgs) -> ExitCode {
             .join(", "),
         opts.out.display()
     );
+    if let Some(problem) = config
+        .arbiter
+        .listen
+        .iter()
+        .find_map(|ep| flowbound_zenoh::config::check_endpoint(ep).err())
+    {
+        eprintln!(
+            "flowbound arbiter: {}: arbiter.listen: {problem}",
+            config.file
+        );
+        return ExitCode::from(2);
+    }
+    let beside = (!config.arbiter.listen.is_empty()).then(|| zenoh_end(&config));
     let stop = flowbound_runtime::signals::install();
-    match run(&config, &opts, &stop) {
+    match run(&config, &opts, &stop, beside) {
         Ok(s) => {
             eprintln!(
                 "flowbound arbiter: {} periods ({} late), the most granted at once {:.1} l/min of {} (committed {:.1}); {} row(s) dropped",
@@ -1123,6 +1137,34 @@ fn arbiter_cmd(args: &ArbiterArgs) -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// The arbiter's Zenoh end (`[arbiter] listen`): consumers on other
+/// computers' reports in, the grants out, beside the loop.
+fn zenoh_end(
+    config: &flowbound_arbiter::config::ArbiterConfig,
+) -> flowbound_chain::arbiter::Beside {
+    use flowbound_zenoh::pump::{End, run};
+    let name = config.arbiter.name.clone();
+    let network = flowbound_zenoh::session::Network {
+        mode: flowbound_zenoh::config::ZenohMode::Peer,
+        connect: Vec::new(),
+        listen: config.arbiter.listen.clone(),
+        multicast_scouting: false,
+    };
+    eprintln!(
+        "flowbound arbiter: consumers on other computers join at {}",
+        network.listen.join(", ")
+    );
+    Box::new(move |done| {
+        std::thread::spawn(move || {
+            let prefix = flowbound_arbiter::config::pump_prefix(&name);
+            let stopped = || done.load(std::sync::atomic::Ordering::Relaxed);
+            run(End::Arbiter, &name, &prefix, &network, &stopped)
+                .map(|c| serde_json::to_value(c).expect("counts serialize"))
+                .map_err(|e| e.to_string())
+        })
+    })
 }
 
 fn main() -> ExitCode {

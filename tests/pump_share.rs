@@ -4,11 +4,12 @@
 //! recomputation here, not through flowbound's model.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 use std::process::{Child, Stdio};
 
 use crate::common::{
-    TempDir, assert_clean, assert_resim_equal, flowbound, launch_cmd, paired_launches,
-    recorded_inputs, report, run, wait_for,
+    TempDir, assert_clean, assert_resim_equal, flowbound, free_endpoint, launch_cmd,
+    paired_launches, recorded_inputs, report, run, wait_for,
 };
 
 const SUPPLY_LPM: f64 = 150.0;
@@ -20,24 +21,86 @@ fn pump_name() -> String {
     format!("t{}", std::process::id() % 100_000)
 }
 
-fn start_arbiter(dir: &TempDir, name: &str) -> Child {
+/// Starts the arbiter of pump `name` (consumers `a`, `b` and a travel
+/// profile of 80 l/min; listening on `listen` for consumers elsewhere, if
+/// given) and waits until it runs.
+fn start_arbiter(dir: &TempDir, name: &str, listen: Option<&str>) -> Child {
     std::fs::write(dir.join("travel.csv"), "t_s,lpm\n0,80\n").unwrap();
     let file = dir.join("pump.toml");
+    let listen = listen.map_or(String::new(), |ep| format!("listen = [\"{ep}\"]\n"));
     std::fs::write(
         &file,
         format!(
             "[arbiter]\nname = \"{name}\"\nsupply_lpm = {SUPPLY_LPM}\npolicy = \"proportional\"\n\
-             timeout_ms = {TIMEOUT_MS}\n\n[[consumer]]\nname = \"a\"\n\n[[consumer]]\nname = \"b\"\n\n\
+             timeout_ms = {TIMEOUT_MS}\n{listen}\n[[consumer]]\nname = \"a\"\n\n[[consumer]]\nname = \"b\"\n\n\
              [[consumer]]\nname = \"travel\"\nprofile = \"travel.csv\"\n"
         ),
     )
     .unwrap();
-    flowbound()
+    let child = flowbound()
         .args(["arbiter", "--config", file.to_str().unwrap()])
         .args(["--out", dir.join("pump").to_str().unwrap()])
         .stderr(Stdio::piped())
         .spawn()
-        .expect("flowbound arbiter starts")
+        .expect("flowbound arbiter starts");
+    let csv = dir.join("pump").join("arbiter.csv");
+    assert!(
+        wait_for(10.0, || csv.exists().then_some(())).is_some(),
+        "the arbiter started"
+    );
+    child
+}
+
+/// Stops the arbiter; its stderr.
+fn stop_arbiter(arbiter: Child) -> String {
+    // SAFETY: a signal to our own child.
+    unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
+    let out = arbiter.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "arbiter: {err}");
+    err
+}
+
+/// Asserts that the flows in force of stacks `a` and `b` (their recorded
+/// commands) and the travel profile (the arbiter's rows) sum to at most
+/// the supply at every instant any of them changed, and that the grants
+/// do in every row; returns the busiest sum, l/min.
+fn assert_within_supply(ra: &Path, rb: &Path, rows: &[BTreeMap<String, f64>]) -> f64 {
+    let (ca, cb) = (commanded(ra), commanded(rb));
+    let travel: Vec<(u64, u64, f64)> = rows
+        .windows(2)
+        .map(|w| {
+            (
+                w[0]["mono_ns"] as u64,
+                w[1]["mono_ns"] as u64,
+                w[0]["travel_drawn_lpm"] * M3S_PER_LPM,
+            )
+        })
+        .collect();
+    let mut instants: Vec<u64> = ca.iter().chain(&cb).chain(&travel).map(|s| s.0).collect();
+    instants.sort_unstable();
+    let mut busiest = 0.0f64;
+    for &t in &instants {
+        let total = at(&ca, t) + at(&cb, t) + at(&travel, t);
+        busiest = busiest.max(total);
+        assert!(
+            total <= SUPPLY_LPM * M3S_PER_LPM * (1.0 + 1e-9),
+            "at {t} ns: a {:.9} + b {:.9} + travel {:.9} l/min > {SUPPLY_LPM}",
+            at(&ca, t) / M3S_PER_LPM,
+            at(&cb, t) / M3S_PER_LPM,
+            at(&travel, t) / M3S_PER_LPM
+        );
+    }
+    for r in rows {
+        let granted = r["a_grant_lpm"] + r["b_grant_lpm"] + r["travel_grant_lpm"];
+        assert!(granted <= SUPPLY_LPM + 1e-6, "{r:?}");
+    }
+    busiest / M3S_PER_LPM
+}
+
+/// The summary a run folder's JSON file holds.
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 /// arbiter.csv as columns by name.
@@ -93,12 +156,7 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
     let _g = paired_launches(2);
     let dir = TempDir::new("pump-share");
     let name = pump_name();
-    let arbiter = start_arbiter(&dir, &name);
-    let csv = dir.join("pump").join("arbiter.csv");
-    assert!(
-        wait_for(10.0, || csv.exists().then_some(())).is_some(),
-        "the arbiter started"
-    );
+    let arbiter = start_arbiter(&dir, &name, None);
     let (ra, rb) = (dir.join("a"), dir.join("b"));
     let mut a = launch_cmd(
         &ra,
@@ -112,60 +170,20 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
         .spawn()
         .unwrap();
     let (sa, sb) = (a.wait().unwrap(), b.wait().unwrap());
-    // SAFETY: a signal to our own child.
-    unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
-    let out = arbiter.wait_with_output().unwrap();
-    let arbiter_err = String::from_utf8_lossy(&out.stderr).to_string();
+    let arbiter_err = stop_arbiter(arbiter);
     assert!(sa.success() && sb.success(), "launches: {sa} {sb}");
-    assert!(out.status.success(), "arbiter: {arbiter_err}");
 
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("pump/arbiter.json")).unwrap())
-            .unwrap();
+    let summary = json(&dir.join("pump/arbiter.json"));
     assert_eq!(summary["steady_state_allocations"], 0, "{summary}");
     assert_eq!(summary["unknown_reports"], 0, "{summary}");
     assert!(summary["max_committed_lpm"].as_f64().unwrap() <= SUPPLY_LPM + 1e-9);
-
-    // The instants anything changed: every stack's command, every period.
     let rows = arbiter_rows(&dir.join("pump"));
-    let (ca, cb) = (commanded(&ra), commanded(&rb));
-    let travel: Vec<(u64, u64, f64)> = rows
-        .windows(2)
-        .map(|w| {
-            (
-                w[0]["mono_ns"] as u64,
-                w[1]["mono_ns"] as u64,
-                w[0]["travel_drawn_lpm"] * M3S_PER_LPM,
-            )
-        })
-        .collect();
-    let mut instants: Vec<u64> = ca.iter().chain(&cb).chain(&travel).map(|s| s.0).collect();
-    instants.sort_unstable();
-    let mut busiest = 0.0f64;
-    for &t in &instants {
-        let total = at(&ca, t) + at(&cb, t) + at(&travel, t);
-        busiest = busiest.max(total);
-        assert!(
-            total <= SUPPLY_LPM * M3S_PER_LPM * (1.0 + 1e-9),
-            "at {t} ns: a {:.9} + b {:.9} + travel {:.9} l/min > {SUPPLY_LPM}",
-            at(&ca, t) / M3S_PER_LPM,
-            at(&cb, t) / M3S_PER_LPM,
-            at(&travel, t) / M3S_PER_LPM
-        );
-    }
+    let busiest = assert_within_supply(&ra, &rb, &rows);
     // Not vacuous: the pump was short (each X88 asks up to 120 l/min).
-    assert!(
-        busiest > 0.9 * SUPPLY_LPM * M3S_PER_LPM,
-        "busiest {}",
-        busiest / M3S_PER_LPM
-    );
-    for r in &rows {
-        let granted = r["a_grant_lpm"] + r["b_grant_lpm"] + r["travel_grant_lpm"];
-        assert!(granted <= SUPPLY_LPM + 1e-6, "{r:?}");
-    }
+    assert!(busiest > 0.9 * SUPPLY_LPM, "busiest {busiest}");
 
     // a lost: nothing for it from its timeout on, all of it to the others.
-    let a_last = ca.last().unwrap().0;
+    let a_last = commanded(&ra).last().unwrap().0;
     let lost = a_last + ((TIMEOUT_MS + 5.0) * 1e6) as u64;
     let after: Vec<_> = rows.iter().filter(|r| r["mono_ns"] as u64 > lost).collect();
     assert!(after.len() > 100, "{} rows after a left", after.len());
@@ -192,9 +210,7 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
             assert_eq!(s.steady_state_allocations, 0, "{}: {stage}", r.display());
         }
         assert_resim_equal(r);
-        let share: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(r.join("pump-share.json")).unwrap())
-                .unwrap();
+        let share = json(&r.join("pump-share.json"));
         assert_eq!(share["lapsed_cycles"], 0, "{share}");
         assert_eq!(share["not_listed_cycles"], 0, "{share}");
     }
@@ -214,15 +230,11 @@ fn a_missing_arbiter_or_consumer_is_named() {
     assert!(err.contains("no pump arbiter `nosuchpump`"), "{err}");
 
     let name = format!("{}m", pump_name());
-    let mut arbiter = start_arbiter(&dir, &name);
-    let csv = dir.join("pump").join("arbiter.csv");
-    assert!(wait_for(10.0, || csv.exists().then_some(())).is_some());
+    let arbiter = start_arbiter(&dir, &name, None);
     let o = launch_cmd(&dir.join("r2"), &["--pump-share", &format!("{name}:zz")])
         .output()
         .unwrap();
-    // SAFETY: a signal to our own child.
-    unsafe { libc::kill(arbiter.id() as i32, libc::SIGINT) };
-    let _ = arbiter.wait();
+    stop_arbiter(arbiter);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("has no consumer `zz`"), "{err}");
@@ -240,9 +252,7 @@ fn a_missing_arbiter_or_consumer_is_named() {
         "0.3",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(shipped.join("arbiter.json")).unwrap())
-            .unwrap();
+    let summary = json(&shipped.join("arbiter.json"));
     assert!(summary["periods"].as_u64().unwrap() > 100, "{summary}");
     assert_eq!(summary["consumers"][2]["name"], "travel");
 
@@ -258,4 +268,64 @@ fn a_missing_arbiter_or_consumer_is_named() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.toml"));
+}
+
+/// Stack b on "another computer": it reaches the arbiter over Zenoh (its
+/// own pump bridge, the arbiter's Zenoh end), a on shared memory. The sum
+/// holds at every instant as on one computer, the network's messages all
+/// well-formed, b's recording replays equal.
+#[test]
+fn a_stack_across_zenoh_shares_the_pump() {
+    let _g = paired_launches(2);
+    let dir = TempDir::new("pump-zenoh");
+    let name = format!("{}z", pump_name());
+    let endpoint = free_endpoint();
+    let arbiter = start_arbiter(&dir, &name, Some(&endpoint));
+    let b_config = dir.join("b.toml");
+    std::fs::write(
+        &b_config,
+        format!(
+            "{}\n[pump_share]\narbiter = \"{name}\"\nconsumer = \"b\"\nconnect = [\"{endpoint}\"]\n",
+            flowbound_model::config::DEFAULT_TOML
+        ),
+    )
+    .unwrap();
+    let (ra, rb) = (dir.join("a"), dir.join("b"));
+    let mut a = launch_cmd(
+        &ra,
+        &["--pump-share", &format!("{name}:a"), "--duration", "4"],
+    )
+    .spawn()
+    .unwrap();
+    let b = launch_cmd(
+        &rb,
+        &["--config", b_config.to_str().unwrap(), "--duration", "4"],
+    )
+    .output()
+    .unwrap();
+    let sa = a.wait().unwrap();
+    let arbiter_err = stop_arbiter(arbiter);
+    assert!(
+        sa.success() && b.status.success(),
+        "launches: {sa}, {}; arbiter: {arbiter_err}",
+        String::from_utf8_lossy(&b.stderr)
+    );
+    let rows = arbiter_rows(&dir.join("pump"));
+    let busiest = assert_within_supply(&ra, &rb, &rows);
+    assert!(busiest > 0.9 * SUPPLY_LPM, "busiest {busiest}");
+    // b was served over the network, every message of it well-formed.
+    let bridge = json(&rb.join("pump-bridge.json"));
+    assert!(bridge["sent"].as_u64().unwrap() > 1000, "{bridge}");
+    assert!(bridge["received"].as_u64().unwrap() > 1000, "{bridge}");
+    assert_eq!(
+        (&bridge["malformed"], &bridge["stale"]),
+        (&0.into(), &0.into())
+    );
+    let end = &json(&dir.join("pump/arbiter.json"))["beside"];
+    assert!(end["received"].as_u64().unwrap() > 1000, "{end}");
+    assert_eq!(end["malformed"], 0, "{end}");
+    let share = json(&rb.join("pump-share.json"));
+    assert_eq!(share["lapsed_cycles"], 0, "{share}");
+    assert!(share["limit_max_lpm"].as_f64().unwrap() > 20.0, "{share}");
+    assert_resim_equal(&rb);
 }

@@ -14,6 +14,8 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crossbeam::channel::{Receiver as ChannelRx, TrySendError, bounded};
 use flowbound_arbiter::config::{ArbiterConfig, pump_prefix};
@@ -115,6 +117,10 @@ pub struct ArbiterSummary {
     pub rt_warnings: Vec<String>,
     /// Each consumer.
     pub consumers: Vec<ConsumerSummary>,
+    /// What ran beside the loop reported (the Zenoh end's counts), or
+    /// why it failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub beside: Option<serde_json::Value>,
 }
 
 /// One period, for the writer.
@@ -142,11 +148,19 @@ struct Latest {
     acked: u64,
 }
 
-/// Runs the arbiter of `config` until `stop` (or the duration).
+/// Something run beside the loop on the pump's prefix until the loop is
+/// done (the Zenoh end for consumers on other computers): started with a
+/// flag that says the loop is done, joined for what it reports.
+pub type Beside =
+    Box<dyn FnOnce(Arc<AtomicBool>) -> std::thread::JoinHandle<Result<serde_json::Value, String>>>;
+
+/// Runs the arbiter of `config` until `stop` (or the duration), with
+/// `beside` (if any) running next to it.
 pub fn run(
     config: &ArbiterConfig,
     opts: &ArbiterOptions,
     stop: &StopToken,
+    beside: Option<Beside>,
 ) -> Result<ArbiterSummary, ArbiterRunError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
@@ -156,12 +170,33 @@ pub fn run(
     let prefix = pump_prefix(&config.arbiter.name);
     let ipc = IpcConfig::new(prefix.clone());
     let _ = flowbound_ipc::clean_stale(&ipc);
+    let done = Arc::new(AtomicBool::new(false));
+    let beside = beside.map(|start| start(done.clone()));
     let result = run_on(config, opts, stop, &ipc);
+    let beside = beside.map(|handle| {
+        // Long enough for the last grants to leave.
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        done.store(true, Ordering::Relaxed);
+        match handle.join() {
+            Ok(Ok(report)) => report,
+            Ok(Err(e)) => serde_json::Value::String(e),
+            Err(_) => serde_json::Value::String("panicked".into()),
+        }
+    });
     let _ = flowbound_ipc::remove_shm(&prefix);
-    let summary = result?;
+    let mut summary = result?;
+    summary.beside = beside;
+    finish(summary, opts)
+}
+
+/// Writes the summary.
+fn finish(
+    summary: ArbiterSummary,
+    opts: &ArbiterOptions,
+) -> Result<ArbiterSummary, ArbiterRunError> {
     let path = opts.out.join(ARBITER_JSON);
     let json = serde_json::to_vec_pretty(&summary).expect("a summary serializes");
-    std::fs::write(&path, json).map_err(io(&path))?;
+    std::fs::write(&path, json).map_err(|source| ArbiterRunError::Io { path, source })?;
     Ok(summary)
 }
 

@@ -5,7 +5,9 @@
 //! It joins two iceoryx2 prefixes: the run's, where it takes each cycle's
 //! [`FlowDiagnostics`] and publishes the stack's live [`SupplyLimit`], and
 //! the pump's ([`pump_prefix`]), where it sends the consumer's
-//! [`PumpReport`] and takes the arbiter's [`PumpGrants`]. What the messages
+//! [`PumpReport`] and takes the arbiter's [`PumpGrants`] — or, with the
+//! arbiter on another computer (`[pump_share] connect`), the run's own
+//! prefix again, where the run's pump bridge carries them over Zenoh. What the messages
 //! mean is [`flowbound_arbiter::share`]; this is the moving of them.
 //!
 //! Its death stops the run like a stage's (the launcher supervises it as
@@ -26,6 +28,8 @@ use serde::Serialize;
 /// The process's name (`flowbound stage pump-share`, its ready marker and
 /// report).
 pub const PUMP_SHARE_STAGE: &str = "pump-share";
+
+pub use flowbound_rundir::PUMP_BRIDGE_NAME as PUMP_BRIDGE_STAGE;
 
 /// How long it waits at start-up for the arbiter's first grants.
 const ARBITER_WAIT: Duration = Duration::from_secs(5);
@@ -90,10 +94,14 @@ pub fn run(env: &StageEnv) -> Result<ShareReport, StageError> {
         ));
     };
     let run_node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), PUMP_SHARE_STAGE)?;
-    let pump_node = IpcNode::new(
-        &IpcConfig::new(pump_prefix(&cfg.arbiter)),
-        &format!("share-{}", cfg.consumer),
-    )?;
+    // An arbiter on another computer is reached through the run's own
+    // pump bridge (`flowbound stage pump-bridge`), on the run's prefix.
+    let pump_ipc = if cfg.connect.is_empty() {
+        IpcConfig::new(pump_prefix(&cfg.arbiter))
+    } else {
+        IpcConfig::new(env.prefix.clone())
+    };
+    let pump_node = IpcNode::new(&pump_ipc, &format!("share-{}", cfg.consumer))?;
     let mut ports = Ports {
         diagnostics: run_node.receiver::<FlowDiagnostics>()?,
         limit: StampedSender::new(&run_node)?,

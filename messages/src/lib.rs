@@ -856,6 +856,8 @@ raw!(
     VelocityCommand = HEADER + J * 8 + 8 + 8,
     FlowDiagnostics = HEADER + J * 8 + 4 * 8 + 4 + 4 + 8,
     SupplyLimit = HEADER + 8 + 8,
+    PumpReport = HEADER + 8 + 8 + 8 + 8,
+    PumpGrants = HEADER + 8 + 8 + MAX_PUMP_CONSUMERS * 8 * 2 + 4 + 4,
     ValveCommand = HEADER + J * 8 + 4 + 4,
     StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
     PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8,

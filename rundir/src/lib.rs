@@ -26,6 +26,9 @@ pub const TRACE: &str = "trace.csv";
 pub const ZENOH_BRIDGE_REPORT: &str = "zenoh-bridge.json";
 /// The Zenoh bridge's name in the run (its ready marker, events, report).
 pub const ZENOH_BRIDGE_NAME: &str = "zenoh";
+/// The run's end of the Zenoh link to a pump arbiter on another computer
+/// (`flowbound stage pump-bridge`): its ready marker and `pump-bridge.json`.
+pub const PUMP_BRIDGE_NAME: &str = "pump-bridge";
 /// Where the Zenoh bridge leaves a remote stop request's reason for the
 /// launcher's report (the request itself reaches the launcher as SIGINT).
 pub const REMOTE_STOP_FILE: &str = "remote-stop.json";

@@ -19,6 +19,9 @@
 //!   supervised by the launcher, off the control path.
 //! - [`monitor`]: `flowbound monitor`, a terminal view of a run over Zenoh.
 //! - [`remote`]: `flowbound remote`, sending a supply limit or a stop.
+//! - [`pump`]: one pump across computers, the pump arbiter's messages over
+//!   Zenoh (its end in `flowbound arbiter`, a stack's `flowbound stage
+//!   pump-bridge`).
 #![deny(missing_docs)]
 
 pub mod bridge;
@@ -27,6 +30,7 @@ pub mod config;
 pub mod guard;
 pub mod keys;
 pub mod monitor;
+pub mod pump;
 pub mod remote;
 pub mod session;
 pub mod status;

@@ -201,7 +201,7 @@ impl RunEnd {
 /// on a failure stops those already started.
 fn start_processes(
     stack: &StackConfig,
-    pump_share: bool,
+    pump_share: Option<&flowbound_model::config::PumpShareConfig>,
     config_file: &Path,
     prefix: &str,
     opts: &LaunchOptions,
@@ -316,8 +316,8 @@ fn run_stack(
     let boom = &config.boom();
     processes::keep_off_rt_cpus(stack);
     let mut recorder = Recorder::new(ipc, config_text, boom, opts)?;
-    let shared = config.pump_share.is_some();
-    let mut procs = start_processes(stack, shared, config_file, &ipc.prefix, opts, stop)?;
+    let share = config.pump_share.as_ref();
+    let mut procs = start_processes(stack, share, config_file, &ipc.prefix, opts, stop)?;
     let started = Instant::now();
     let drain_cpu_start = crate::sinks::thread_cpu_s();
     let mut end = supervise(&mut recorder, &mut procs, opts, stop)?;

@@ -11,8 +11,9 @@ use flowbound_runtime::supervise::{Supervised, supervisor_args};
 use super::options::{
     FLOWBOUND_BINARY, LaunchError, LaunchOptions, ZENOH_BRIDGE_NAME, ZENOH_BRIDGE_STAGE,
 };
-use crate::pump_share::PUMP_SHARE_STAGE;
+use crate::pump_share::{PUMP_BRIDGE_STAGE, PUMP_SHARE_STAGE};
 use crate::stages::{StageId, plant_stage};
+use flowbound_model::config::PumpShareConfig;
 
 /// A process to start and supervise: a stage binary, the one-process stack,
 /// or an extra stage.
@@ -55,12 +56,17 @@ pub(super) fn bin_dir(opts: &LaunchOptions) -> Result<PathBuf, LaunchError> {
 /// once every stage is connected.
 pub(super) fn units(
     stack: &StackConfig,
-    pump_share: bool,
+    pump_share: Option<&PumpShareConfig>,
     dir: &Path,
     opts: &LaunchOptions,
 ) -> Vec<ProcessSpec> {
     let bridge = opts.zenoh.as_ref().map(|z| zenoh_unit(z, dir));
-    let share = pump_share.then(|| share_unit(dir));
+    // With the arbiter on another computer, the run's end of the Zenoh
+    // link starts first: the link waits for the grants it brings.
+    let share = pump_share.into_iter().flat_map(|p| {
+        let remote = (!p.connect.is_empty()).then(|| pump_unit(PUMP_BRIDGE_STAGE, dir));
+        remote.into_iter().chain([pump_unit(PUMP_SHARE_STAGE, dir)])
+    });
     let extras = stack.stage.iter().map(|x| extra_unit(x, dir));
     bridge
         .into_iter()
@@ -89,15 +95,16 @@ fn extra_unit(x: &ExtraStage, dir: &Path) -> ProcessSpec {
     }
 }
 
-/// The link to the pump arbiter: a control stage (its death stops the run,
-/// as its grants then stop reaching the flow stage).
-fn share_unit(dir: &Path) -> ProcessSpec {
+/// The link to the pump arbiter, or its Zenoh end (`stage`): control
+/// processes (the death of either stops the run, as the grants then stop
+/// reaching the flow stage).
+fn pump_unit(stage: &str, dir: &Path) -> ProcessSpec {
     ProcessSpec {
-        name: PUMP_SHARE_STAGE.into(),
+        name: stage.into(),
         binary: dir.join(FLOWBOUND_BINARY),
-        args: stage_args(PUMP_SHARE_STAGE, Vec::new()),
+        args: stage_args(stage, Vec::new()),
         stage_args: Vec::new(),
-        ready: vec![PUMP_SHARE_STAGE.into()],
+        ready: vec![stage.into()],
         fault: None,
         control: true,
     }
@@ -283,7 +290,7 @@ pub(super) fn ready_markers(stack: &StackConfig) -> Vec<String> {
         .iter()
         .map(|s| s.name().to_string())
         .chain(stack.stage.iter().map(|x| x.name.clone()))
-        .chain([PUMP_SHARE_STAGE, ZENOH_BRIDGE_NAME].map(String::from))
+        .chain([PUMP_SHARE_STAGE, PUMP_BRIDGE_STAGE, ZENOH_BRIDGE_NAME].map(String::from))
         .collect()
 }
 
@@ -329,7 +336,7 @@ mod tests {
         });
         let dir = Path::new("/bin-dir");
         let has_udp = |u: &ProcessSpec| u.args.iter().any(|a| a == "--udp-bind");
-        let procs = units(&config, false, dir, &opts(Deployment::Processes));
+        let procs = units(&config, None, dir, &opts(Deployment::Processes));
         let names: Vec<&str> = procs.iter().map(|u| u.name.as_str()).collect();
         assert_eq!(
             names,
@@ -343,12 +350,18 @@ mod tests {
                 .args
                 .starts_with(&["stage".into(), "udp-bridge".into()])
         );
-        let one = units(&config, false, dir, &opts(Deployment::Lockstep));
+        let one = units(&config, None, dir, &opts(Deployment::Lockstep));
         assert_eq!(one.len(), 3);
         assert!(has_udp(&one[2]) && !has_udp(&one[0]) && !has_udp(&one[1]));
         // A shared pump: its link starts after the bridge, before the
         // stages, in any deployment, and takes no UDP address.
-        let shared = units(&config, true, dir, &opts(Deployment::Lockstep));
+        let mut share = PumpShareConfig {
+            arbiter: "rig".into(),
+            consumer: "a".into(),
+            timeout_ms: 50.0,
+            connect: vec![],
+        };
+        let shared = units(&config, Some(&share), dir, &opts(Deployment::Lockstep));
         assert_eq!(shared.len(), 4);
         assert_eq!(shared[1].name, "pump-share");
         assert!(shared[1].control && !has_udp(&shared[1]));
@@ -357,5 +370,10 @@ mod tests {
                 .args
                 .starts_with(&["stage".into(), "pump-share".into()])
         );
+        // The arbiter elsewhere: the run's Zenoh end first, then the link.
+        share.connect = vec!["tcp/10.0.0.2:7450".into()];
+        let remote = units(&config, Some(&share), dir, &opts(Deployment::Lockstep));
+        let names: Vec<&str> = remote.iter().map(|u| u.name.as_str()).collect();
+        assert_eq!(names[..3], ["zenoh", "pump-bridge", "pump-share"]);
     }
 }

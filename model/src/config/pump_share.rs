@@ -22,6 +22,11 @@ pub struct PumpShareConfig {
     /// (default 50; the arbiter's `timeout_ms` must be longer).
     #[serde(default = "default_timeout_ms")]
     pub timeout_ms: f64,
+    /// The arbiter is on another computer: Zenoh endpoints of it
+    /// (`tcp/HOST:PORT`, its `[arbiter] listen`); empty (the default): on
+    /// this one, over shared memory.
+    #[serde(default)]
+    pub connect: Vec<String>,
 }
 
 fn default_timeout_ms() -> f64 {
@@ -40,6 +45,14 @@ impl PumpShareConfig {
             check_pump_name(name).map_err(|p| c.err(key, p))?;
         }
         c.positive("pump_share.timeout_ms", self.timeout_ms)?;
+        for ep in &self.connect {
+            if !ep.starts_with("tcp/") {
+                return Err(c.err(
+                    "pump_share.connect",
+                    format!("`{ep}` is not a TCP endpoint (`tcp/HOST:PORT`)"),
+                ));
+            }
+        }
         let two_periods_ms = 2000.0 / rate_hz;
         if self.timeout_ms < two_periods_ms {
             return Err(c.err(

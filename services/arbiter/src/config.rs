@@ -56,6 +56,10 @@ pub struct ArbiterSection {
     /// A consumer silent this long gets nothing, ms (default 100).
     #[serde(default = "default_timeout_ms")]
     pub timeout_ms: f64,
+    /// Zenoh endpoints to listen on for consumers on other computers
+    /// (`tcp/HOST:PORT`); empty (the default): this computer's only.
+    #[serde(default)]
+    pub listen: Vec<String>,
 }
 
 fn default_period_ms() -> f64 {
