@@ -13,7 +13,7 @@ use flowbound::simulate::{self, mode_name};
 use flowbound_flow::Mode;
 use flowbound_model::config::{Config, ConfigError, DEFAULT_NAME, DEFAULT_TOML, PlantKind};
 use flowbound_runtime::config::Deployment;
-use flowbound_zenoh::config::{ZENOH_DEFAULT_LISTEN, ZenohConfig};
+use flowbound_zenoh::config::ZENOH_DEFAULT_LISTEN;
 
 /// Flow-bounded trajectory scaling for hydraulic manipulators.
 #[derive(Parser)]
@@ -83,9 +83,10 @@ enum Command {
     )]
     Monitor(MonitorArgs),
     /// Send a run a lower supply limit or a stop request over Zenoh (the
-    /// bridge's guarded inputs).
+    /// bridge's guarded inputs), or drive it as a remote operator station
+    /// (`--operator`, for `[operator] source = "zenoh"`).
     #[command(
-        after_help = "Examples:\n  flowbound remote --run launch-XXXX limit 60\n  flowbound remote --run launch-XXXX stop --reason \"operator\""
+        after_help = "Examples:\n  flowbound remote --run launch-XXXX limit 60\n  flowbound remote --run launch-XXXX stop --reason \"operator\"\n  flowbound remote --run launch-XXXX --operator file:stick.csv --rate-hz 50"
     )]
     Remote(RemoteArgs),
     /// Check a configuration file and exit (0 valid, 2 invalid).
@@ -211,9 +212,18 @@ struct RemoteArgs {
     /// (Repeat for more than one.)
     #[arg(long, value_name = "ENDPOINT", default_value = ZENOH_DEFAULT_LISTEN)]
     connect: Vec<String>,
+    /// Be a remote operator station instead: stream stick samples from
+    /// SOURCE, `file:PATH` (a stick CSV, as `[operator] source = "file"`
+    /// reads, its times from the station's start).
+    #[arg(long, value_name = "SOURCE", conflicts_with = "what")]
+    operator: Option<String>,
+    /// The operator station's samples per second (its stick's rate; keep
+    /// it well above 1000 / `[operator] timeout_ms`).
+    #[arg(long, default_value_t = 50.0, requires = "operator")]
+    rate_hz: f64,
     /// What to send.
     #[command(subcommand)]
-    what: RemoteCommand,
+    what: Option<RemoteCommand>,
 }
 
 #[derive(Subcommand)]
@@ -277,7 +287,8 @@ struct LaunchArgs {
     unscaled: bool,
     /// Operator mode from SOURCE instead of the path (adds `[operator]`
     /// with its defaults; docs/operator.md): `keyboard`, `file:PATH` (a
-    /// stick file) or `evdev:DEVICE`.
+    /// stick file), `evdev:DEVICE` or `zenoh` (a remote operator station,
+    /// `flowbound remote --operator`; starts the Zenoh bridge).
     #[arg(long, value_name = "SOURCE")]
     operator: Option<String>,
     /// No status line.
@@ -320,14 +331,22 @@ struct LaunchArgs {
 #[error("{0}")]
 struct UsageError(String);
 
-/// The Zenoh bridge of a launch, if any: `[zenoh]` and the command line.
+/// The Zenoh bridge of a launch, if any: `[zenoh]` and the command line;
+/// always with a remote operator station (`[operator] source = "zenoh"`),
+/// whose samples only the bridge brings in.
 fn zenoh_launch(
     args: &LaunchArgs,
-    zenoh: &ZenohConfig,
+    config: &FileConfig,
     out: &Path,
 ) -> Result<Option<flowbound_chain::launch::ZenohLaunch>, UsageError> {
     use flowbound_zenoh::config::check_endpoint;
-    if !(zenoh.enabled || args.zenoh.is_some() || args.zenoh_listen.is_some()) {
+    let zenoh = &config.zenoh;
+    let station = config
+        .machine
+        .operator
+        .as_ref()
+        .is_some_and(|o| o.source == flowbound_model::config::OperatorSource::Zenoh);
+    if !(zenoh.enabled || station || args.zenoh.is_some() || args.zenoh_listen.is_some()) {
         return Ok(None);
     }
     let connect = args.zenoh.clone().unwrap_or_default();
@@ -451,9 +470,10 @@ fn with_operator(
             )
         }
         Some(("evdev", device)) => format!("source = \"evdev\"\ndevice = {}", quoted(device)),
+        None if source == "zenoh" => "source = \"zenoh\"".to_string(),
         _ => {
             return Err(bad(format!(
-                "{source:?}: expected keyboard, file:PATH or evdev:DEVICE"
+                "{source:?}: expected keyboard, file:PATH, evdev:DEVICE or zenoh"
             )));
         }
     };
@@ -617,7 +637,7 @@ fn launch_options(
         }
     };
     let out = args.out.clone().unwrap_or_else(|| default_out("launch"));
-    let zenoh = zenoh_launch(args, &config.zenoh, &out)?;
+    let zenoh = zenoh_launch(args, config, &out)?;
     if let Some(z) = &zenoh {
         println!("Zenoh: this run is flowbound/{}/…", z.run_name);
     }
@@ -945,11 +965,43 @@ fn monitor_cmd(args: &MonitorArgs) -> ExitCode {
     }
 }
 
+/// The stick file of `flowbound remote --operator file:PATH`, read and
+/// checked before connecting; the rate checked too.
+fn station_file(
+    source: &str,
+    rate_hz: f64,
+) -> Result<flowbound_operator::file::StickFile, flowbound_zenoh::ZenohError> {
+    use flowbound_zenoh::ZenohError;
+    if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= 1000.0) {
+        return Err(ZenohError::Usage(format!(
+            "--rate-hz must be > 0 and ≤ 1000, got {rate_hz}"
+        )));
+    }
+    let Some(("file", path)) = source.split_once(':') else {
+        return Err(ZenohError::Usage(format!(
+            "--operator {source:?}: expected file:PATH (a stick CSV)"
+        )));
+    };
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ZenohError::Usage(format!("--operator {path}: {e}")))?;
+    flowbound_operator::file::StickFile::parse(&text)
+        .map_err(|e| ZenohError::Usage(format!("--operator {path}: {e}")))
+}
+
 fn remote_cmd(args: &RemoteArgs) -> ExitCode {
     use flowbound_zenoh::ZenohError;
     use flowbound_zenoh::remote::Remote;
     let run = || -> Result<String, ZenohError> {
-        if let RemoteCommand::Limit { lpm, .. } = &args.what {
+        let station = match &args.operator {
+            Some(source) => Some(station_file(source, args.rate_hz)?),
+            None if args.what.is_none() => {
+                return Err(ZenohError::Usage(
+                    "say what to send: `limit LPM`, `stop`, or `--operator SOURCE`".into(),
+                ));
+            }
+            None => None,
+        };
+        if let Some(RemoteCommand::Limit { lpm, .. }) = &args.what {
             if !(lpm.is_finite() && *lpm >= 0.0) {
                 return Err(ZenohError::Usage(format!(
                     "the limit must be a finite number ≥ 0 l/min, got {lpm}"
@@ -963,15 +1015,26 @@ fn remote_cmd(args: &RemoteArgs) -> ExitCode {
                 args.run, args.connect
             )));
         }
-        let what = match &args.what {
-            RemoteCommand::Limit { lpm, source } => {
+        let what = match (&args.what, station) {
+            (_, Some(file)) => {
+                eprintln!(
+                    "flowbound remote: streaming the stick to run `{}` at {} Hz for {:.1} s",
+                    args.run,
+                    args.rate_hz,
+                    file.end_s()
+                );
+                let sent = remote.stream_stick_file(&file, args.rate_hz, &|| false)?;
+                format!("{sent} stick samples")
+            }
+            (Some(RemoteCommand::Limit { lpm, source }), None) => {
                 remote.send_limit(*lpm, source.as_deref())?;
                 format!("supply limit {lpm} l/min")
             }
-            RemoteCommand::Stop { reason } => {
+            (Some(RemoteCommand::Stop { reason }), None) => {
                 remote.send_stop(reason.as_deref())?;
                 "stop request".to_string()
             }
+            (None, None) => unreachable!("checked above"),
         };
         // Let the message leave before the session closes.
         std::thread::sleep(std::time::Duration::from_millis(200));

@@ -109,7 +109,7 @@ pub fn open_plant_io(
     Ok(match &config.operator {
         Some(op) => Box::new(crate::operator_io::WithOperator::new(
             io,
-            crate::operator_io::OperatorInput::open(op, env.ctx.boom.dt_s, &env.out)?,
+            crate::operator_io::OperatorInput::open(op, env)?,
         )),
         None => io,
     })

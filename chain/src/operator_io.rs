@@ -12,13 +12,17 @@
 //! tests); and the terminal (`source = "keyboard"`): the launcher, which
 //! holds the terminal, puts it in raw mode and forwards its bytes into the
 //! run folder's FIFO [`KEYS_FIFO`], which the clock reads without blocking
-//! each period (keys held move the tool). The Zenoh source is not wired
-//! yet: a configuration asking for it is refused at start-up.
+//! each period (keys held move the tool); and a remote operator station
+//! (`source = "zenoh"`): the Zenoh bridge forwards the station's samples
+//! its guard accepted as [`OperatorStick`]s, and the clock takes the newest
+//! each period without waiting. A station gone silent is a stick gone
+//! silent: the gate's timeout stops the demand.
 
 use std::io::Read;
 use std::os::unix::fs::OpenOptionsExt;
 
-use flowbound_messages::{OperatorDemand, SensorFrame, ValveCommand};
+use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
+use flowbound_messages::{OperatorDemand, OperatorStick, SensorFrame, Topic, ValveCommand};
 use flowbound_model::config::{OperatorConfig, OperatorFrame, OperatorSource};
 use flowbound_operator::demand::Operator;
 use flowbound_operator::evdev::{AbsAxis, DeviceMap, EvdevDecoder};
@@ -58,6 +62,11 @@ enum Source {
         decoder: EvdevDecoder,
         buf: Box<[u8; EVDEV_READ]>,
     },
+    Zenoh {
+        sticks: Receiver<OperatorStick>,
+        machine_hash: u64,
+        _node: IpcNode,
+    },
 }
 
 /// The operator: its source and what its samples become.
@@ -74,11 +83,16 @@ fn setup(e: String) -> StageError {
 }
 
 impl OperatorInput {
-    /// The operator of `[operator]` at control period `dt_s`, of the run
-    /// in folder `out` (where the keyboard's FIFO is): the source opened,
-    /// the stick built. A source that cannot be opened is a start-up error
-    /// naming it.
-    pub fn open(op: &OperatorConfig, dt_s: f64, out: &std::path::Path) -> Result<Self, StageError> {
+    /// The operator of `[operator]` for the stage of `env` (its control
+    /// period; its run folder, where the keyboard's FIFO is; its iceoryx2
+    /// prefix, where the bridge forwards a remote station's samples): the
+    /// source opened, the stick built. A source that cannot be opened is a
+    /// start-up error naming it.
+    pub fn open(
+        op: &OperatorConfig,
+        env: &flowbound_runtime::runner::StageEnv,
+    ) -> Result<Self, StageError> {
+        let (dt_s, out) = (env.ctx.boom.dt_s, env.out.as_path());
         let axes = op.axes.get();
         let shapes: [AxisShape; AXIS_COUNT] = std::array::from_fn(|i| AxisShape {
             dead_band: axes[i].dead_band,
@@ -138,11 +152,17 @@ impl OperatorInput {
                     buf: Box::new([0; KEYS_READ]),
                 }
             }
-            other => {
-                return Err(setup(format!(
-                    "operator.source = \"{}\" is not available in this build yet (use \"file\", \"evdev\" or \"keyboard\")",
-                    other.name()
-                )));
+            OperatorSource::Zenoh => {
+                let ipc = |e: flowbound_ipc::IpcError| {
+                    setup(format!("operator: the remote station's samples: {e}"))
+                };
+                let node =
+                    IpcNode::new(&IpcConfig::new(env.prefix.clone()), "operator").map_err(ipc)?;
+                Source::Zenoh {
+                    sticks: Receiver::polling(&node, 1).map_err(ipc)?,
+                    machine_hash: env.ctx.boom.machine_hash,
+                    _node: node,
+                }
             }
         };
         // Re-arming (stick centred since the enable) where the enable is a
@@ -195,6 +215,21 @@ impl OperatorInput {
                 }
                 keyboard.sample(now_s)
             }
+            // The newest the bridge forwarded since the last period, never
+            // waiting; one for another machine, or not finite, is none.
+            Source::Zenoh {
+                sticks,
+                machine_hash,
+                ..
+            } => match sticks.latest() {
+                Ok(Some(m)) if m.header.machine_hash == *machine_hash && m.is_finite() => {
+                    Some(StickSample {
+                        axes: m.axes,
+                        enable: m.enable != 0,
+                    })
+                }
+                _ => None,
+            },
         }
     }
 
@@ -221,6 +256,7 @@ impl OperatorInput {
                 OperatorFrame::Boom => 1,
             },
             reserved: 0,
+            input_age_s: d.input_age_s.unwrap_or(0.0),
         };
     }
 }

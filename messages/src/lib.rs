@@ -309,7 +309,7 @@ impl Topic for VelocityDemand {
 /// sensor frame; the inverse kinematics takes the latest.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.OperatorDemand.v1")]
+#[type_name("flowbound.OperatorDemand.v2")]
 pub struct OperatorDemand {
     /// Header; `tick` the tick it is for.
     pub header: Header,
@@ -327,8 +327,14 @@ pub struct OperatorDemand {
     pub gate: u32,
     /// The demand's frame: 0 base, 1 the boom's own.
     pub frame: u32,
-    /// Padding to a multiple of 8 bytes; always 0.
+    /// Padding; always 0.
     pub reserved: u32,
+    /// How long ago the operator's latest input arrived, s, on the ticks'
+    /// clock (0: in this very period; 0 with `gate` 1 before any came).
+    /// The link's health at a glance: a stick or station streaming at
+    /// rate r shows a sawtooth up to 1/r; the demand stops past the
+    /// timeout (v2: new).
+    pub input_age_s: f64,
 }
 
 impl Topic for OperatorDemand {
@@ -340,7 +346,7 @@ impl Topic for OperatorDemand {
         &mut self.header
     }
     fn is_finite(&self) -> bool {
-        all_finite(&self.velocity) && all_finite(&self.axes)
+        all_finite(&self.velocity) && all_finite(&self.axes) && self.input_age_s.is_finite()
     }
 }
 
@@ -446,6 +452,46 @@ impl Topic for FlowDiagnostics {
             && self.flow_cmd_total_m3s.is_finite()
             && self.pump_limit_m3s.is_finite()
             && self.s_dot.is_finite()
+    }
+}
+
+/// A remote operator station's stick sample (`[operator] source =
+/// "zenoh"`), forwarded into the stack by the Zenoh bridge once its guard
+/// has accepted it (strict form, deflections finite and in −1…1, the
+/// station's sequence number above every one accepted before, within the
+/// rate limit). The clock takes the newest each period without waiting,
+/// as it reads any stick; the demand it makes of it is what is recorded
+/// (`/raw/operator_demand`), so this message itself never has to be.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.OperatorStick.v1")]
+pub struct OperatorStick {
+    /// Header: `tick` the newest sensor frame's when the bridge forwarded
+    /// it, `published_ns`/`source_frame_ns` when the bridge received it.
+    pub header: Header,
+    /// Deflection per axis, x, y, z and the tool, −1…1.
+    pub axes: [f64; 4],
+    /// The station's sequence number (strictly increasing).
+    pub station_seq: u64,
+    /// The station's own clock when it sent the sample, s (informative:
+    /// the station's clock is not the run's; the timeout is the clock's).
+    pub station_time_s: f64,
+    /// 1 while the station's enable (deadman) is held.
+    pub enable: u32,
+    /// Padding to a multiple of 8 bytes; always 0.
+    pub reserved: u32,
+}
+
+impl Topic for OperatorStick {
+    const SERVICE: &'static str = "flowbound/operator_stick";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        all_finite(&self.axes) && self.station_time_s.is_finite()
     }
 }
 
@@ -765,7 +811,8 @@ raw!(
     SensorFrame = HEADER + J * 4 + J * 2 + J * 2 + 4 + 4 + 8 + J * 8 + 4 + 4,
     JointState = HEADER + 4 * J * 8 + 24 + 8 + J * 8 + 4 * 4,
     VelocityDemand = HEADER + J * 8 + 24 + 24 + 8 + 24 + 4 + 4,
-    OperatorDemand = HEADER + 32 + 32 + 4 * 4,
+    OperatorDemand = HEADER + 32 + 32 + 4 * 4 + 8,
+    OperatorStick = HEADER + 32 + 8 + 8 + 4 + 4,
     PathProgress = HEADER + 8 + 8 + 4 + 4,
     VelocityCommand = HEADER + J * 8 + 8 + 8,
     FlowDiagnostics = HEADER + J * 8 + 4 * 8 + 4 + 4,
@@ -786,6 +833,7 @@ mod tests {
             size_of::<JointState>(),
             size_of::<VelocityDemand>(),
             size_of::<OperatorDemand>(),
+            size_of::<OperatorStick>(),
             size_of::<PathProgress>(),
             size_of::<VelocityCommand>(),
             size_of::<FlowDiagnostics>(),
@@ -832,6 +880,8 @@ mod tests {
             SensorFrame::SERVICE,
             JointState::SERVICE,
             VelocityDemand::SERVICE,
+            OperatorDemand::SERVICE,
+            OperatorStick::SERVICE,
             PathProgress::SERVICE,
             VelocityCommand::SERVICE,
             FlowDiagnostics::SERVICE,

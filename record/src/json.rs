@@ -315,7 +315,16 @@ json_struct!(
 json_struct!(
     OperatorDemand,
     "flowbound.OperatorDemand",
-    [header, velocity, axes, enable, gate, frame, reserved]
+    [
+        header,
+        velocity,
+        axes,
+        enable,
+        gate,
+        frame,
+        reserved,
+        input_age_s
+    ]
 );
 json_struct!(
     PathProgress,

@@ -525,7 +525,16 @@ proto_message!(
 proto_message!(
     OperatorDemand,
     joints = |_| 0,
-    [header, velocity, axes, enable, gate, frame, reserved]
+    [
+        header,
+        velocity,
+        axes,
+        enable,
+        gate,
+        frame,
+        reserved,
+        input_age_s
+    ]
 );
 proto_message!(
     PathProgress,

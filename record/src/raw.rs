@@ -106,7 +106,7 @@ pub const RAW_TOPICS: [(&str, &str, usize); 11] = [
     ),
     (
         "/raw/operator_demand",
-        "flowbound.OperatorDemand.v1",
+        "flowbound.OperatorDemand.v2",
         size_of::<OperatorDemand>(),
     ),
 ];

@@ -334,6 +334,9 @@ pub struct BridgeReport {
     pub limits_forwarded: u64,
     /// The last one, l/min.
     pub last_remote_limit_lpm: Option<f64>,
+    /// Operator stick samples forwarded into the stack.
+    #[serde(default)]
+    pub sticks_forwarded: u64,
     /// Whether a remote stop request was delivered to the launcher.
     pub stop_requested: bool,
     /// Missed deadlines seen from the headers.
@@ -367,17 +370,33 @@ pub struct InputCounts {
     pub above_pump_limit: u64,
     /// Dropped: over the rate limit.
     pub rate_limited: u64,
+    /// Operator stick samples accepted and forwarded to the stack.
+    #[serde(default)]
+    pub sticks_accepted: u64,
+    /// Dropped: a stick deflection outside −1…1.
+    #[serde(default)]
+    pub out_of_range: u64,
+    /// Dropped: a stick sample whose sequence number is not above every
+    /// one accepted before (stale, duplicated or reordered).
+    #[serde(default)]
+    pub out_of_sequence: u64,
 }
 
 impl InputCounts {
     /// Messages dropped, for any reason.
     pub fn rejected(&self) -> u64 {
-        self.malformed + self.non_finite + self.negative + self.above_pump_limit + self.rate_limited
+        self.malformed
+            + self.non_finite
+            + self.negative
+            + self.above_pump_limit
+            + self.rate_limited
+            + self.out_of_range
+            + self.out_of_sequence
     }
 
     /// Messages looked at.
     pub fn received(&self) -> u64 {
-        self.limits_accepted + self.stops_accepted + self.rejected()
+        self.limits_accepted + self.stops_accepted + self.sticks_accepted + self.rejected()
     }
 }
 

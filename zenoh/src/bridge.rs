@@ -8,7 +8,10 @@
 //! - if it dies, the launcher reports it and the control loop goes on;
 //! - what it forwards into the stack is a [`SupplyLimit`] the flow stage
 //!   already treats as "lower only, finite, non-negative", after the
-//!   [`crate::guard`] has checked it, and a stop request, delivered to the
+//!   [`crate::guard`] has checked it; a remote operator station's stick
+//!   samples, as [`OperatorStick`]s the clock takes the newest of each
+//!   period (`[operator] source = "zenoh"`), after the guard has checked
+//!   their form, range and sequence; and a stop request, delivered to the
 //!   launcher as the SIGINT Ctrl-C would send.
 //!
 //! Each 1 kHz topic is published at `[zenoh] publish_hz` (its latest
@@ -23,8 +26,8 @@ use crate::config::ZenohConfig;
 use crossbeam::channel::{self, RecvTimeoutError};
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
-    FlowDiagnostics, Header, JointState, PathProgress, SensorFrame, SupplyLimit, Topic,
-    ValveCommand, VelocityCommand, VelocityDemand,
+    FlowDiagnostics, Header, JointState, OperatorStick, PathProgress, SensorFrame, SupplyLimit,
+    Topic, ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::Config;
 use flowbound_model::units::{lpm_to_m3s, m3s_to_lpm};
@@ -36,7 +39,7 @@ use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
 
 use crate::ZenohError;
-use crate::guard::{InputCounts, InputGuard};
+use crate::guard::{InputCounts, InputGuard, RemoteStick};
 use crate::keys;
 use crate::session::Network;
 use crate::status::{DeadlineTracker, RunState, Status, TopicLatency, finite};
@@ -87,8 +90,17 @@ pub fn configured_limit_lpm(config: &Config) -> f64 {
 
 /// A remote input that passed the guard.
 enum Remote {
-    Limit { lpm: f64, received_ns: u64 },
-    Stop { reason: Option<String> },
+    Limit {
+        lpm: f64,
+        received_ns: u64,
+    },
+    Stick {
+        stick: RemoteStick,
+        received_ns: u64,
+    },
+    Stop {
+        reason: Option<String>,
+    },
 }
 
 /// One published topic: its publisher and its decimation state.
@@ -351,6 +363,7 @@ pub fn run(
     let session = net.open()?;
     let node = IpcNode::new(&IpcConfig::new(opts.prefix.clone()), "zenoh-bridge")?;
     let mut supply_tx = StampedSender::<SupplyLimit>::new(&node)?;
+    let mut stick_tx = StampedSender::<OperatorStick>::new(&node)?;
     let mut taps = StackTopics::open(&node, &session, run_name, &z.topics)?;
     let mut status_out = (z.topics.iter().any(|t| t == keys::STATUS))
         .then(|| declare(&session, run_name, keys::STATUS))
@@ -358,7 +371,9 @@ pub fn run(
 
     // Remote input: checked and counted on Zenoh's thread, forwarded here.
     let configured_lpm = configured_limit_lpm(config);
-    let remote = RemoteInput::open(&session, run_name, configured_lpm, z.max_input_rate_hz)?;
+    let guard =
+        InputGuard::new(configured_lpm, z.max_input_rate_hz).with_stick_rate(z.max_stick_rate_hz);
+    let remote = RemoteInput::open(&session, run_name, guard)?;
     // Declared last: a client that sees the token knows the inputs are live.
     let alive = declare_alive(&session, run_name)?;
 
@@ -396,7 +411,8 @@ pub fn run(
             .min(next_status)
             .saturating_duration_since(Instant::now())
             .min(poll);
-        if remote.handle_next(wait, opts, machine, &mut taps, &mut supply_tx, &mut report)? {
+        let inlets = (&mut supply_tx, &mut stick_tx);
+        if remote.handle_next(wait, opts, machine, &mut taps, inlets, &mut report)? {
             continue;
         }
         taps.drain(true, every, &mut text)?;
@@ -422,27 +438,31 @@ pub fn run(
     finish_report(report, ended, started, cpu_start, &opts.out)
 }
 
-/// The remote inputs (a supply limit, a stop request): checked and counted
+/// The bridge's senders into the stack: supply limits, stick samples.
+type Inlets<'a> = (
+    &'a mut StampedSender<SupplyLimit>,
+    &'a mut StampedSender<OperatorStick>,
+);
+
+/// The remote inputs (a supply limit, a stick, a stop request): checked and counted
 /// by the guard on Zenoh's thread, and what passes brought to the bridge
 /// loop. The subscriptions live as long as this.
 struct RemoteInput {
     // Fields drop in order: Zenoh's callbacks go before the channel and the
     // guard they feed.
-    _subscriptions: [zenoh::pubsub::Subscriber<()>; 2],
+    _subscriptions: [zenoh::pubsub::Subscriber<()>; 3],
     rx: channel::Receiver<Remote>,
     guard: Arc<Mutex<InputGuard>>,
 }
 
 impl RemoteInput {
-    /// Subscribes to the run's remote inputs, limits checked against
-    /// `configured_lpm` and the rate against `max_rate_hz`.
+    /// Subscribes to the run's remote inputs, checked by `guard`.
     fn open(
         session: &zenoh::Session,
         run_name: &str,
-        configured_lpm: f64,
-        max_rate_hz: f64,
+        guard: InputGuard,
     ) -> Result<Self, ZenohError> {
-        let guard = Arc::new(Mutex::new(InputGuard::new(configured_lpm, max_rate_hz)));
+        let guard = Arc::new(Mutex::new(guard));
         // Room for a whole burst the rate limit lets through (one second's worth).
         let (tx, rx) = channel::bounded::<Remote>(1024);
         let subscriptions = subscribe_remote_input(session, run_name, &guard, tx)?;
@@ -459,20 +479,35 @@ impl RemoteInput {
     }
 
     /// Waits up to `wait` for a remote input that passed the guard and acts on
-    /// it: a supply limit into the stack for `machine`, a stop request to the
-    /// launcher. Whether one came (the loop then goes round again at once).
+    /// it: a supply limit or a stick sample into the stack for `machine`, a
+    /// stop request to the launcher. Whether one came (the loop then goes
+    /// round again at once).
     fn handle_next(
         &self,
         wait: Duration,
         opts: &BridgeOptions,
         machine: (u64, u32),
         taps: &mut StackTopics,
-        supply_tx: &mut StampedSender<SupplyLimit>,
+        (supply_tx, stick_tx): Inlets,
         report: &mut BridgeReport,
     ) -> Result<bool, ZenohError> {
         match self.rx.recv_timeout(wait) {
             Ok(Remote::Limit { lpm, received_ns }) => {
                 forward_limit(lpm, received_ns, machine, taps, supply_tx, report)?;
+                Ok(true)
+            }
+            Ok(Remote::Stick { stick, received_ns }) => {
+                let source = source_header(received_ns, machine, taps)?;
+                let mut msg = OperatorStick {
+                    header: Header::default(),
+                    axes: stick.axes,
+                    station_seq: stick.seq,
+                    station_time_s: stick.t_s,
+                    enable: u32::from(stick.enable),
+                    reserved: 0,
+                };
+                stick_tx.send_derived(&mut msg, &source, &mut SendStats::default())?;
+                report.sticks_forwarded += 1;
                 Ok(true)
             }
             Ok(Remote::Stop { reason }) => {
@@ -573,7 +608,7 @@ fn finish_report(
     Ok(report)
 }
 
-/// The remote inputs' subscriptions (a supply limit, a stop request):
+/// The remote inputs' subscriptions (a supply limit, a stick, a stop request):
 /// each sample is checked and counted by `guard` on Zenoh's thread, and
 /// what passes goes to `input_tx` for the bridge loop.
 fn subscribe_remote_input(
@@ -581,7 +616,7 @@ fn subscribe_remote_input(
     run_name: &str,
     guard: &Arc<Mutex<InputGuard>>,
     input_tx: channel::Sender<Remote>,
-) -> Result<[zenoh::pubsub::Subscriber<()>; 2], ZenohError> {
+) -> Result<[zenoh::pubsub::Subscriber<()>; 3], ZenohError> {
     let subscribe = |topic: &str, on: Box<OnSample>| {
         let key = keys::key(run_name, topic);
         session
@@ -605,6 +640,19 @@ fn subscribe_remote_input(
             }
         }),
     )?;
+    let (g, tx) = (guard.clone(), input_tx.clone());
+    let stick = subscribe(
+        keys::OPERATOR_STICK,
+        Box::new(move |payload, now| {
+            let r = g.lock().expect("guard").stick(payload, now);
+            if let Ok(stick) = r {
+                let _ = tx.try_send(Remote::Stick {
+                    stick,
+                    received_ns: now,
+                });
+            }
+        }),
+    )?;
     let (g, tx) = (guard.clone(), input_tx);
     let stop = subscribe(
         keys::STOP,
@@ -615,7 +663,27 @@ fn subscribe_remote_input(
             }
         }),
     )?;
-    Ok([limit, stop])
+    Ok([limit, stick, stop])
+}
+
+/// The header a remote input forwarded into the stack derives from: the
+/// tick of the newest frame now, the time it was received, for `machine`
+/// (its hash and joint count: the stack's, or the stages ignore it).
+fn source_header(
+    received_ns: u64,
+    (machine_hash, joint_count): (u64, u32),
+    taps: &mut StackTopics,
+) -> Result<Header, ZenohError> {
+    taps.drain_frames()?;
+    Ok(Header {
+        seq: 0,
+        tick: taps.deadlines.newest_tick().unwrap_or(0),
+        published_ns: received_ns,
+        source_frame_ns: received_ns,
+        machine_hash,
+        joint_count,
+        reserved: 0,
+    })
 }
 
 /// Forwards a remote supply limit into the stack, in force from the tick
@@ -624,21 +692,12 @@ fn subscribe_remote_input(
 fn forward_limit(
     lpm: f64,
     received_ns: u64,
-    (machine_hash, joint_count): (u64, u32),
+    machine: (u64, u32),
     taps: &mut StackTopics,
     supply_tx: &mut StampedSender<SupplyLimit>,
     report: &mut BridgeReport,
 ) -> Result<(), ZenohError> {
-    taps.drain_frames()?;
-    let source = Header {
-        seq: 0,
-        tick: taps.deadlines.newest_tick().unwrap_or(0),
-        published_ns: received_ns,
-        source_frame_ns: received_ns,
-        machine_hash,
-        joint_count,
-        reserved: 0,
-    };
+    let source = source_header(received_ns, machine, taps)?;
     let mut msg = SupplyLimit {
         header: Header::default(),
         limit_m3s: lpm_to_m3s(lpm),

@@ -59,6 +59,10 @@ pub struct ZenohConfig {
     /// Most remote input messages (`supply_limit` and `stop` together)
     /// accepted per second; more are counted and dropped.
     pub max_input_rate_hz: f64,
+    /// Most operator stick samples (`operator_stick`, a remote operator
+    /// station's stream) accepted per second; more are counted and
+    /// dropped. A rate of its own: a station streams tens a second.
+    pub max_stick_rate_hz: f64,
 }
 
 impl Default for ZenohConfig {
@@ -82,6 +86,7 @@ impl Default for ZenohConfig {
             .collect(),
             publish_hz: 50.0,
             max_input_rate_hz: 10.0,
+            max_stick_rate_hz: 200.0,
         }
     }
 }
@@ -156,6 +161,15 @@ impl ZenohConfig {
             return e(
                 "max_input_rate_hz",
                 format!("must be > 0 and ≤ 1000, got {}", self.max_input_rate_hz),
+            );
+        }
+        if !(self.max_stick_rate_hz.is_finite()
+            && self.max_stick_rate_hz > 0.0
+            && self.max_stick_rate_hz <= 1000.0)
+        {
+            return e(
+                "max_stick_rate_hz",
+                format!("must be > 0 and ≤ 1000, got {}", self.max_stick_rate_hz),
             );
         }
         Ok(())
@@ -284,6 +298,12 @@ mod tests {
         assert_eq!(e.key, "zenoh.publish_hz");
         let e = with("max_input_rate_hz = 10.0", "max_input_rate_hz = 0.0").unwrap_err();
         assert_eq!(e.key, "zenoh.max_input_rate_hz");
+        let e = with(
+            "publish_hz = 50.0",
+            "publish_hz = 50.0\nmax_stick_rate_hz = 1e4",
+        )
+        .unwrap_err();
+        assert_eq!(e.key, "zenoh.max_stick_rate_hz");
         let e = with("publish_hz = 50.0", "publish_hz = 50.0\nport = 1").unwrap_err();
         assert_eq!(e.key, "zenoh.port");
         assert!(e.line.is_some());

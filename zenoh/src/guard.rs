@@ -4,6 +4,13 @@
 //! message ends up counted exactly once, as accepted or under the first
 //! check it failed.
 //!
+//! A remote operator station's stick samples pass the same way: strict
+//! form, every deflection finite and in −1…1, the station's sequence
+//! number above every one accepted before (a stale, duplicated or
+//! reordered sample is dropped: the stick never goes back in time), and a
+//! rate limit of their own. What the guard cannot see — a station gone
+//! silent — the operator's timeout on the clock stops.
+//!
 //! It lowers nothing itself: the flow stage enforces the smaller of the
 //! configured schedule and the live limit, so an accepted remote limit can
 //! only ever lower the supply, never raise it.
@@ -25,8 +32,14 @@ pub enum Rejection {
     /// A limit above the configured pump limit (it could not lower anything;
     /// a sender asking for more flow than configured is confused or hostile).
     AbovePumpLimit,
-    /// Valid, but more messages than `[zenoh] max_input_rate_hz` allows.
+    /// Valid, but more messages than `[zenoh] max_input_rate_hz` (a stick:
+    /// `max_stick_rate_hz`) allows.
     RateLimited,
+    /// A stick deflection outside −1…1.
+    OutOfRange,
+    /// A stick sample whose sequence number is not above every one
+    /// accepted before.
+    OutOfSequence,
 }
 
 pub use flowbound_rundir::InputCounts;
@@ -39,6 +52,8 @@ fn count(counts: &mut InputCounts, r: Rejection) {
         Rejection::Negative => &mut counts.negative,
         Rejection::AbovePumpLimit => &mut counts.above_pump_limit,
         Rejection::RateLimited => &mut counts.rate_limited,
+        Rejection::OutOfRange => &mut counts.out_of_range,
+        Rejection::OutOfSequence => &mut counts.out_of_sequence,
     } += 1;
 }
 
@@ -104,6 +119,65 @@ struct StopPayload {
     reason: Option<String>,
 }
 
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StickPayload {
+    seq: u64,
+    t_s: Number,
+    axes: [Number; 4],
+    enable: bool,
+}
+
+/// A remote station's stick sample as the guard accepted it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RemoteStick {
+    /// The station's sequence number.
+    pub seq: u64,
+    /// The station's clock when it sent the sample, s.
+    pub t_s: f64,
+    /// Deflection per axis (x, y, z, tool), −1…1.
+    pub axes: [f64; 4],
+    /// The enable (deadman) is held.
+    pub enable: bool,
+}
+
+/// A number of a payload, finite or why not.
+fn finite_number(n: Number) -> Result<f64, Rejection> {
+    let v = match n {
+        Number::Finite(v) => v,
+        Number::Text(t) => match t.as_str() {
+            "NaN" | "Infinity" | "-Infinity" => return Err(Rejection::NonFinite),
+            _ => return Err(Rejection::Malformed),
+        },
+    };
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(Rejection::NonFinite)
+    }
+}
+
+/// Parses an `operator_stick` payload, checking its form and values (not
+/// the sequence or the rate).
+pub fn parse_stick(payload: &[u8]) -> Result<RemoteStick, Rejection> {
+    object_sized(payload)?;
+    let p: StickPayload = serde_json::from_slice(payload).map_err(|_| Rejection::Malformed)?;
+    let t_s = finite_number(p.t_s)?;
+    let mut axes = [0.0; 4];
+    for (a, n) in axes.iter_mut().zip(p.axes) {
+        *a = finite_number(n)?;
+    }
+    if axes.iter().any(|a| !(-1.0..=1.0).contains(a)) {
+        return Err(Rejection::OutOfRange);
+    }
+    Ok(RemoteStick {
+        seq: p.seq,
+        t_s,
+        axes,
+        enable: p.enable,
+    })
+}
+
 /// Whether `payload` is at most [`MAX_PAYLOAD`] bytes of a JSON object.
 /// (serde would also read a struct from an array: `[60]` is no limit.)
 fn object_sized(payload: &[u8]) -> Result<(), Rejection> {
@@ -119,16 +193,7 @@ fn object_sized(payload: &[u8]) -> Result<(), Rejection> {
 pub fn parse_limit_lpm(payload: &[u8]) -> Result<f64, Rejection> {
     object_sized(payload)?;
     let p: LimitPayload = serde_json::from_slice(payload).map_err(|_| Rejection::Malformed)?;
-    let v = match p.limit_lpm {
-        Number::Finite(v) => v,
-        Number::Text(t) => match t.as_str() {
-            "NaN" | "Infinity" | "-Infinity" => return Err(Rejection::NonFinite),
-            _ => return Err(Rejection::Malformed),
-        },
-    };
-    if !v.is_finite() {
-        return Err(Rejection::NonFinite);
-    }
+    let v = finite_number(p.limit_lpm)?;
     if v < 0.0 {
         return Err(Rejection::Negative);
     }
@@ -148,8 +213,14 @@ pub fn parse_stop(payload: &[u8]) -> Result<Option<String>, Rejection> {
 pub struct InputGuard {
     max_limit_lpm: f64,
     limiter: RateLimiter,
+    stick_limiter: RateLimiter,
+    last_stick_seq: Option<u64>,
     counts: InputCounts,
 }
+
+/// Stick samples accepted per second unless told otherwise
+/// ([`InputGuard::with_stick_rate`]).
+pub const DEFAULT_STICK_RATE_HZ: f64 = 200.0;
 
 impl InputGuard {
     /// `max_limit_lpm`: the configured pump limit (its schedule's largest
@@ -158,8 +229,41 @@ impl InputGuard {
         InputGuard {
             max_limit_lpm,
             limiter: RateLimiter::new(rate_hz),
+            stick_limiter: RateLimiter::new(DEFAULT_STICK_RATE_HZ),
+            last_stick_seq: None,
             counts: InputCounts::default(),
         }
+    }
+
+    /// The guard with stick samples limited to `rate_hz` (`[zenoh]
+    /// max_stick_rate_hz`).
+    pub fn with_stick_rate(mut self, rate_hz: f64) -> Self {
+        self.stick_limiter = RateLimiter::new(rate_hz);
+        self
+    }
+
+    /// An `operator_stick` message received at `now_ns`: the sample to
+    /// forward, or why it was dropped. Counted either way. The sequence is
+    /// checked before the rate, so a stale sample spends no token; only an
+    /// accepted one moves the sequence on.
+    pub fn stick(&mut self, payload: &[u8], now_ns: u64) -> Result<RemoteStick, Rejection> {
+        let r = parse_stick(payload).and_then(|s| {
+            if self.last_stick_seq.is_some_and(|last| s.seq <= last) {
+                Err(Rejection::OutOfSequence)
+            } else if !self.stick_limiter.allow(now_ns) {
+                Err(Rejection::RateLimited)
+            } else {
+                Ok(s)
+            }
+        });
+        match &r {
+            Ok(s) => {
+                self.last_stick_seq = Some(s.seq);
+                self.counts.sticks_accepted += 1;
+            }
+            Err(e) => count(&mut self.counts, *e),
+        }
+        r
     }
 
     /// A `supply_limit` message received at `now_ns`: the limit to forward,
@@ -290,6 +394,70 @@ mod tests {
         assert_eq!(c.above_pump_limit, 1);
         assert_eq!(c.malformed, 1);
         assert_eq!(c.rate_limited, 91 + 1);
+    }
+
+    #[test]
+    fn stick_samples_are_parsed_strictly_and_must_move_forward() {
+        let p = |seq: u64, x: &str, enable: bool| {
+            format!(
+                r#"{{"seq": {seq}, "t_s": 1.5, "axes": [{x}, 0, -1, 0.25], "enable": {enable}}}"#
+            )
+        };
+        let s = parse_stick(p(1, "0.5", true).as_bytes()).unwrap();
+        assert_eq!(s.axes, [0.5, 0.0, -1.0, 0.25]);
+        assert!(s.enable && s.seq == 1 && s.t_s == 1.5);
+        for bad in [
+            br#"{"seq": 1, "t_s": 0, "axes": [0, 0, 0], "enable": true}"#.as_slice(),
+            br#"{"seq": 1, "t_s": 0, "axes": [0, 0, 0, 0, 0], "enable": true}"#,
+            br#"{"seq": -1, "t_s": 0, "axes": [0, 0, 0, 0], "enable": true}"#,
+            br#"{"seq": 1, "t_s": 0, "axes": [0, 0, 0, 0], "enable": 1}"#,
+            br#"{"seq": 1, "axes": [0, 0, 0, 0], "enable": true}"#,
+            br#"{"seq": 1, "t_s": 0, "axes": [0, 0, 0, 0], "enable": true, "x": 1}"#,
+            br#"[1, 0, [0, 0, 0, 0], true]"#,
+        ] {
+            assert_eq!(
+                parse_stick(bad),
+                Err(Rejection::Malformed),
+                "{}",
+                String::from_utf8_lossy(bad)
+            );
+        }
+        assert_eq!(
+            parse_stick(p(1, "\"NaN\"", true).as_bytes()),
+            Err(Rejection::NonFinite)
+        );
+        assert_eq!(
+            parse_stick(p(1, "1.0001", true).as_bytes()),
+            Err(Rejection::OutOfRange)
+        );
+        let mut g = InputGuard::new(120.0, 10.0).with_stick_rate(50.0);
+        assert!(g.stick(p(5, "0", true).as_bytes(), 0).is_ok());
+        // Stale, duplicated: dropped, and the sequence stays at 5.
+        assert_eq!(
+            g.stick(p(5, "0", true).as_bytes(), MS),
+            Err(Rejection::OutOfSequence)
+        );
+        assert_eq!(
+            g.stick(p(3, "0", true).as_bytes(), MS),
+            Err(Rejection::OutOfSequence)
+        );
+        assert!(g.stick(p(7, "0", true).as_bytes(), 2 * MS).is_ok());
+        // Reordered: 6 after 7 is dropped.
+        assert_eq!(
+            g.stick(p(6, "0", true).as_bytes(), 3 * MS),
+            Err(Rejection::OutOfSequence)
+        );
+        // Its own rate: 50 a second (48 tokens left), not the limits' 10.
+        let ok = (8..108)
+            .filter(|&i| g.stick(p(i, "0", true).as_bytes(), 4 * MS).is_ok())
+            .count();
+        assert_eq!(ok, 48);
+        assert_eq!(g.supply_limit(br#"{"limit_lpm": 50}"#, 4 * MS), Ok(50.0));
+        let c = g.counts();
+        assert_eq!(c.sticks_accepted, 50);
+        assert_eq!(c.out_of_sequence, 3);
+        assert_eq!(c.rate_limited, 52);
+        assert_eq!(c.received(), 2 + 3 + 100 + 1);
     }
 
     #[test]

@@ -9,6 +9,7 @@
 //! | `status` | out, 1 Hz | [`crate::status::Status`] |
 //! | `supply_limit` | in | `{"limit_lpm": 90.0}` (optional `"source": "…"`) |
 //! | `stop` | in | `{}` or `{"reason": "…"}` |
+//! | `operator_stick` | in, a stream | `{"seq": 17, "t_s": 12.34, "axes": [x, y, z, tool], "enable": true}` (deflections −1…1; `seq` strictly increasing; `t_s` the station's clock) |
 //! | `alive` | liveliness token | – (gone when the bridge is) |
 
 /// The first chunk of every key.
@@ -17,6 +18,8 @@ pub const ROOT: &str = "flowbound";
 pub const SUPPLY_LIMIT: &str = "supply_limit";
 /// Remote stop request, in.
 pub const STOP: &str = "stop";
+/// A remote operator station's stick samples, in.
+pub const OPERATOR_STICK: &str = "operator_stick";
 /// The run's status, out, once a second.
 pub const STATUS: &str = "status";
 /// The bridge's liveliness token.
@@ -61,6 +64,25 @@ pub fn supply_limit_payload(limit_lpm: f64, source: Option<&str>) -> String {
     out
 }
 
+/// The payload of a remote operator station's stick sample: sequence
+/// number `seq`, the station's clock `t_s`, deflections `axes` (x, y, z,
+/// tool), the enable.
+pub fn stick_payload(seq: u64, t_s: f64, axes: &[f64; 4], enable: bool) -> String {
+    let mut out = format!("{{\"seq\":{seq},\"t_s\":");
+    flowbound_record::json::write_f64(t_s, &mut out);
+    out.push_str(",\"axes\":[");
+    for (i, a) in axes.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        flowbound_record::json::write_f64(*a, &mut out);
+    }
+    out.push_str("],\"enable\":");
+    out.push_str(if enable { "true" } else { "false" });
+    out.push('}');
+    out
+}
+
 /// The payload of a remote stop request.
 pub fn stop_payload(reason: Option<&str>) -> String {
     match reason {
@@ -84,6 +106,12 @@ mod tests {
         assert_eq!(k, "flowbound/x88-site/status");
         assert_eq!(run_of(&k), Some("x88-site"));
         assert_eq!(run_of("other/x/status"), None);
+        let p = stick_payload(3, 0.25, &[0.5, -1.0, 0.0, 0.125], true);
+        let s = crate::guard::parse_stick(p.as_bytes()).unwrap();
+        assert_eq!(
+            (s.seq, s.t_s, s.axes, s.enable),
+            (3, 0.25, [0.5, -1.0, 0.0, 0.125], true)
+        );
         for t in crate::config::ZENOH_TOPICS {
             assert!(!schema_title(t).is_empty(), "{t}");
         }

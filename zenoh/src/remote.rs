@@ -1,6 +1,8 @@
 //! `flowbound remote`: the operator's side of the guarded inputs — send a
-//! supply limit or a stop request to a run over Zenoh. Also what the tests
-//! use to talk to a bridge like any remote station would.
+//! supply limit or a stop request to a run over Zenoh, or be a remote
+//! operator station streaming stick samples (`[operator] source =
+//! "zenoh"`). Also what the tests use to talk to a bridge like any remote
+//! station would.
 
 use std::time::{Duration, Instant};
 
@@ -70,6 +72,62 @@ impl Remote {
         )
     }
 
+    /// Sends one stick sample: sequence number `seq` (above every one the
+    /// run accepted before, or it is dropped), the station's clock `t_s`,
+    /// the deflections (x, y, z, tool; −1…1), the enable. Express and never
+    /// blocking: a stream wants its newest sample through, and a sample a
+    /// congested network drops is replaced by the next one (the run's
+    /// timeout covers a longer gap).
+    pub fn send_stick(
+        &self,
+        seq: u64,
+        t_s: f64,
+        axes: &[f64; 4],
+        enable: bool,
+    ) -> Result<(), ZenohError> {
+        self.session
+            .put(
+                keys::key(&self.run, keys::OPERATOR_STICK),
+                keys::stick_payload(seq, t_s, axes, enable).into_bytes(),
+            )
+            .congestion_control(CongestionControl::Drop)
+            .express(true)
+            .wait()
+            .map_err(|e| ZenohError::zenoh(&format!("sending to {}", keys::OPERATOR_STICK), e))
+    }
+
+    /// Streams `file` as a stick would: the row held at each moment since
+    /// the start, `rate_hz` samples a second, from the first row to the
+    /// last (then the stream ends, and the run's operator timeout stops
+    /// the motion, as for a file on the machine), or until `stop()` says
+    /// so. The sequence starts at the wall clock's µs since the Unix epoch,
+    /// so a restarted station continues above the one before. Returns how
+    /// many samples were sent.
+    pub fn stream_stick_file(
+        &self,
+        file: &flowbound_operator::file::StickFile,
+        rate_hz: f64,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<u64, ZenohError> {
+        let period = Duration::from_secs_f64(1.0 / rate_hz);
+        let first_seq = first_sequence_number();
+        let start = Instant::now();
+        let mut sent = 0u64;
+        loop {
+            let t_s = start.elapsed().as_secs_f64();
+            if t_s > file.end_s() || stop() {
+                return Ok(sent);
+            }
+            let s = file.held_at(t_s);
+            self.send_stick(first_seq + sent, t_s, &s.axes, s.enable)?;
+            sent += 1;
+            // Paced from the start, so the rate holds on average however
+            // late one wake-up is.
+            let next = start + period.mul_f64(sent as f64);
+            std::thread::sleep(next.saturating_duration_since(Instant::now()));
+        }
+    }
+
     /// Asks the run to stop.
     pub fn send_stop(&self, reason: Option<&str>) -> Result<(), ZenohError> {
         self.send_raw(keys::STOP, keys::stop_payload(reason).as_bytes())
@@ -84,4 +142,13 @@ impl Remote {
     pub fn close(self) {
         let _ = self.session.close().wait();
     }
+}
+
+/// A station's first sequence number: µs since the Unix epoch, so each
+/// station started later begins above every number an earlier one sent
+/// (one per sample, far fewer than a million a second).
+fn first_sequence_number() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_micros() as u64)
 }

@@ -18,6 +18,8 @@ pub struct Demand {
     pub gate: Gate,
     /// The gate's change this period, for the run's events.
     pub transition: Option<Transition>,
+    /// How long ago the latest input arrived, s (`None`: none has yet).
+    pub input_age_s: Option<f64>,
 }
 
 /// The operator's input state. No allocation.
@@ -59,6 +61,7 @@ impl Operator {
             velocity,
             gate,
             transition,
+            input_age_s: self.deadman.input_age_s(now_s),
         }
     }
 }
@@ -122,6 +125,9 @@ mod tests {
         assert!(at(3.05).velocity[2] > 0.0);
         assert_eq!(at(3.2).gate, Gate::Stopped(Stopped::TimedOut));
         assert_eq!(at(3.2).velocity, [0.0; AXIS_COUNT]);
+        assert_eq!(at(3.0).input_age_s, Some(0.0));
+        assert!((at(3.2).input_age_s.unwrap() - 0.2).abs() < 1e-9);
+        assert_eq!(rows[0].1.input_age_s, Some(0.0), "the file's first row");
         let transitions = rows.iter().filter(|(_, d)| d.transition.is_some()).count();
         assert_eq!(
             transitions, 5,

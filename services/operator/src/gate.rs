@@ -117,6 +117,12 @@ impl Deadman {
         (next, changed)
     }
 
+    /// How long before `now_s` the latest input arrived, s (`None`: none
+    /// has yet).
+    pub fn input_age_s(&self, now_s: f64) -> Option<f64> {
+        self.last_input_s.map(|t| now_s - t)
+    }
+
     /// The gate now.
     pub fn state(&self) -> Gate {
         self.state
