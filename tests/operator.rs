@@ -107,37 +107,40 @@ fn a_stick_file_drives_the_boom_within_the_flow_bound_in_every_deployment() {
     }
 }
 
+/// The pump and every valve side within its limit, no joint past its
+/// range (the slow-down stops it short), on `row`.
+fn assert_limits_kept(config: &Config, at: &str, row: &TraceRow) {
+    let boom = config.boom();
+    assert!(
+        row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9),
+        "{at}"
+    );
+    for k in 0..boom.joint_count {
+        let flow = row.flow_req_lpm[k] * row.s_dot;
+        let limit = if flow >= 0.0 {
+            boom.valve_a_limit_m3s[k]
+        } else {
+            boom.valve_b_limit_m3s[k]
+        };
+        assert!(
+            flow.abs() <= m3s_to_lpm(limit) * (1.0 + 1e-9),
+            "{at}: joint {k}"
+        );
+        assert!(
+            row.q[k] >= boom.q_min[k] - 1e-3 && row.q[k] <= boom.q_max[k] + 1e-3,
+            "{at}: q{k}"
+        );
+    }
+}
+
 /// What one run's trace says: the limits, the direction, the deadman, the
 /// timeout and the joint limit.
 fn assert_operator_run(config: &Config, deployment: &str, rows: &[TraceRow]) {
-    let boom = config.boom();
-    let n = boom.joint_count;
     assert!(rows.len() > 12_000, "{deployment}: {} rows", rows.len());
     let mut driven = 0;
     for row in rows {
         let at = format!("{deployment} tick {}", row.tick);
-        // The pump and every valve side within its limit.
-        assert!(
-            row.flow_cmd_total_lpm <= row.pump_limit_lpm * (1.0 + 1e-9),
-            "{at}"
-        );
-        for k in 0..n {
-            let flow = row.flow_req_lpm[k] * row.s_dot;
-            let limit = if flow >= 0.0 {
-                boom.valve_a_limit_m3s[k]
-            } else {
-                boom.valve_b_limit_m3s[k]
-            };
-            assert!(
-                flow.abs() <= m3s_to_lpm(limit) * (1.0 + 1e-9),
-                "{at}: joint {k}"
-            );
-            // Never past a joint limit (the slow-down stops it short).
-            assert!(
-                row.q[k] >= boom.q_min[k] - 1e-3 && row.q[k] <= boom.q_max[k] + 1e-3,
-                "{at}: q{k}"
-            );
-        }
+        assert_limits_kept(config, &at, row);
         let op = DVec3::from_array(row.op_velocity.expect("operator columns"));
         if !row.op_enable {
             // Nothing moves without the enable and a fresh input.
@@ -323,4 +326,190 @@ fn a_stick_file_drives_every_shipped_machine_within_its_limits() {
         assert_clean(&report(&out));
         assert_resim_equal(&out);
     }
+}
+
+/// The remote station's stick: the enable held from its start, the stick
+/// centred, then out along x at full deflection, centred for 60 ms every
+/// 2 s (so a stall of the host long enough to time the input out re-arms
+/// at the next centring instead of ending the test's motion), to 30 s: the
+/// station is killed long before.
+fn station_stick() -> String {
+    let mut text = String::from("t_s,x,y,z,tool,enable\n0.0,0,0,0,0,1\n0.3,1,0,0,0,1\n");
+    for k in 1..15 {
+        let t = 2.0 * f64::from(k);
+        text += &format!("{t},0,0,0,0,1\n{:.2},1,0,0,0,1\n", t + 0.06);
+    }
+    text + "30.0,1,0,0,0,1\n"
+}
+
+/// `[operator] source = "zenoh"`: a remote operator station (`flowbound
+/// remote --operator file:…`, the real binary, a process of its own)
+/// streams a stick to the run's bridge at 50 Hz and drives the tip out
+/// along x; the station is killed mid-motion, and from the recording: the
+/// demand is zero at most `timeout_ms` + one period after the last sample
+/// that arrived, the boom stops, the events say why; the pump and valve
+/// limits hold on every row; resim replays the run bit for bit. The
+/// station's samples came only through the bridge's guard, which counted
+/// each (its report).
+#[test]
+fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
+    use std::io::BufRead;
+    let _paired = paired_launches(1);
+    let dir = TempDir::new("operator-zenoh");
+    let stick = dir.join("station.csv");
+    std::fs::write(&stick, station_stick()).unwrap();
+    const TIMEOUT_MS: u64 = 200;
+    let text = default_config_with("mode = \"pointwise\"", "mode = \"pointwise\"")
+        + &format!("\n[operator]\nsource = \"zenoh\"\ntimeout_ms = {TIMEOUT_MS}\n");
+    let cfg = dir.join("station.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let out = dir.join("run");
+    let endpoint = crate::common::free_endpoint();
+    let launch = crate::common::launch_cmd(
+        &out,
+        &["--config", cfg.to_str().unwrap(), "--duration", "9"],
+    )
+    .args(["--zenoh-listen", &endpoint])
+    .stdout(std::process::Stdio::null())
+    .stderr(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    let mut station = flowbound()
+        .args(["remote", "--run", "run", "--connect", &endpoint])
+        .args(["--operator", &format!("file:{}", stick.display())])
+        .args(["--rate-hz", "50"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The station says when it has found the bridge and streams.
+    let mut line = String::new();
+    std::io::BufReader::new(station.stderr.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.contains("streaming"), "the station: {line}");
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    // The station lost: no goodbye, no release.
+    station.kill().unwrap();
+    let killed_ns = flowbound_sys::clock::monotonic_ns();
+    station.wait().unwrap();
+    let o = launch.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    assert_clean(&r);
+    assert_eq!(r.stages["plant"].steady_state_allocations, 0);
+    let bridge = r.zenoh_bridge.as_ref().expect("the bridge's report");
+    assert!(bridge.sticks_forwarded > 50, "{bridge:?}");
+    assert_eq!(bridge.remote_input.sticks_accepted, bridge.sticks_forwarded);
+    assert_eq!(bridge.remote_input.rejected(), 0, "{bridge:?}");
+
+    let config = Config::embedded_default();
+    let dt_s = config.boom().dt_s;
+    let rows = trace(&out);
+    let ops: Vec<_> = crate::common::recorded_inputs(&out)
+        .operators
+        .into_iter()
+        .filter(|m| !m.header.is_warmup())
+        .collect();
+    // In tick order (a host stall may skip periods: their ticks are gone).
+    assert!(ops.windows(2).all(|w| w[1].header.tick > w[0].header.tick));
+    eprintln!(
+        "operator demands: {} over ticks {}..={}",
+        ops.len(),
+        ops[0].header.tick,
+        ops.last().unwrap().header.tick
+    );
+    // Driven: out along x, only slower, within every limit.
+    let mut driven = 0;
+    for row in &rows {
+        let at = format!("tick {}", row.tick);
+        assert_limits_kept(&config, &at, row);
+        let op = DVec3::from_array(row.op_velocity.expect("operator columns"));
+        if !row.op_enable {
+            assert_eq!(op, DVec3::ZERO, "{at}");
+            assert!(row.qd_cmd.iter().all(|&v| v == 0.0), "{at}");
+            continue;
+        }
+        assert!(op.x >= 0.0 && op.y == 0.0 && op.z == 0.0, "{at}: {op}");
+        let cmd = commanded_tip_velocity(&config, row);
+        if op.length() > 0.02 && cmd.length() > 1e-4 && row.state_valid {
+            let cos = cmd.dot(op) / (cmd.length() * op.length());
+            assert!(cos > 1.0 - 1e-6, "{at}: cos {cos}, {cmd} for {op}");
+            assert!(cmd.length() <= op.length() * (1.0 + 1e-6), "{at}");
+            driven += 1;
+        }
+    }
+    assert!(driven > 1000, "{driven} rows driven");
+    // The loss: the last stop is the timeout's, mid-motion.
+    let stop = ops
+        .iter()
+        .rposition(|m| m.gate == 4)
+        .and_then(|i| ops[..=i].iter().rposition(|m| m.gate != 4).map(|j| j + 1))
+        .expect("the input timed out");
+    let before = &ops[stop - 1];
+    assert_eq!(before.gate, 0, "moving until the loss: {before:?}");
+    assert!(before.velocity[0] > 0.05, "mid-motion: {before:?}");
+    // The last sample that arrived, and how soon after it the demand was
+    // zero: more than the timeout (a timeout, not a release), at most the
+    // timeout and one period.
+    let last = ops[..stop]
+        .iter()
+        .rposition(|m| m.input_age_s == 0.0)
+        .expect("samples arrived");
+    let periods = ops[stop].header.tick - ops[last].header.tick;
+    let timeout_periods = (TIMEOUT_MS as f64 * 1e-3 / dt_s).round() as u64;
+    assert!(
+        periods > timeout_periods && periods <= timeout_periods + 1,
+        "stopped {periods} periods after the last sample (timeout {timeout_periods})"
+    );
+    // That last sample was the killed station's: none came after, and the
+    // clock took it in no later than a second after the kill.
+    assert!(
+        ops[stop..]
+            .iter()
+            .all(|m| m.input_age_s > 0.0 && m.gate == 4)
+    );
+    assert!(ops[stop..].iter().all(|m| m.velocity == [0.0; 4]));
+    let taken_ns = ops[last].header.published_ns;
+    eprintln!(
+        "station: {} samples forwarded; last taken at tick {} ({:.0} ms after the kill), stopped at tick {} ({periods} periods later)",
+        bridge.sticks_forwarded,
+        ops[last].header.tick,
+        (taken_ns as f64 - killed_ns as f64) * 1e-6,
+        ops[stop].header.tick
+    );
+    assert!(
+        taken_ns < killed_ns + 1_000_000_000,
+        "the last sample taken {} ms after the kill",
+        (taken_ns as f64 - killed_ns as f64) * 1e-6
+    );
+    // The boom stops: nothing commanded from the stop on, and the tip at
+    // rest once the spools have closed.
+    let stop_tick = ops[stop].header.tick;
+    let at_stop = rows.iter().position(|r| r.tick == stop_tick).unwrap();
+    assert!(
+        rows[at_stop..]
+            .iter()
+            .all(|r| r.qd_cmd.iter().all(|&v| v == 0.0))
+    );
+    let settled = &rows[at_stop + 300..];
+    let drift = DVec3::from_array(settled.last().unwrap().tcp) - DVec3::from_array(settled[0].tcp);
+    assert!(
+        drift.length() < 0.005,
+        "the tip moved {drift} after the stop"
+    );
+    let moved = DVec3::from_array(rows[at_stop].tcp) - DVec3::from_array(rows[0].tcp);
+    assert!(
+        moved.x > 0.1 && moved.x / moved.length() > 0.99,
+        "the tip went out along x: {moved}"
+    );
+    let ev = events(&out).join("\n");
+    assert!(ev.contains("operator drives"), "{ev}");
+    assert!(
+        ev.contains(&format!(
+            "operator stopped at tick {stop_tick}: input older than the timeout"
+        )),
+        "{ev}"
+    );
+    assert_resim_equal(&out);
 }

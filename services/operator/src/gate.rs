@@ -11,6 +11,9 @@
 
 use crate::{AXIS_COUNT, StickSample};
 
+/// Below this, s, two times count as equal (tick × period rounds).
+const AGE_EPSILON_S: f64 = 1e-9;
+
 /// Why the demand is stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
@@ -101,7 +104,11 @@ impl Deadman {
         };
         let next = match self.last_input_s {
             None => Gate::Stopped(Stopped::NoInput),
-            Some(t) if now_s - t > self.timeout_s => Gate::Stopped(Stopped::TimedOut),
+            // Older than the timeout by more than the rounding of tick
+            // times (so a timeout of k periods stops at k + 1 on any tick).
+            Some(t) if now_s - t > self.timeout_s + AGE_EPSILON_S => {
+                Gate::Stopped(Stopped::TimedOut)
+            }
             Some(_) if !held.enable => Gate::Stopped(Stopped::Released),
             Some(_) if self.armed || centred(held) => Gate::Moving,
             Some(_) => Gate::Stopped(Stopped::NotCentred),
