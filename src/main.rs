@@ -1102,6 +1102,13 @@ fn main() -> ExitCode {
         Command::Simulate(args) => {
             simulate(args, &config.machine, config.record.encoding, &config_text)
         }
+        Command::Plan(_) if config.machine.operator.is_some() => {
+            // The plan is a path's; an operator's stick gives none.
+            eprintln!(
+                "flowbound plan: the configuration has [operator] (operator mode): there is no path to plan; remove [operator] to plan its [trajectory]"
+            );
+            return ExitCode::from(2);
+        }
         Command::Launch(args) => match launch(args, &config, &config_text) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::from(1),

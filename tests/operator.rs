@@ -328,6 +328,16 @@ fn a_stick_file_drives_every_shipped_machine_within_its_limits() {
     }
 }
 
+/// `text` without its section `[name]` (up to the next section).
+fn without_section(text: &str, name: &str) -> String {
+    let head = format!("\n[{name}]\n");
+    let start = 1 + text.find(&head).expect("the section");
+    let end = text[start + 1..]
+        .find("\n[")
+        .map_or(text.len(), |e| start + 2 + e);
+    format!("{}{}", &text[..start], &text[end..])
+}
+
 /// The remote station's stick: the enable held from its start, the stick
 /// centred, then out along x at full deflection, centred for 60 ms every
 /// 2 s (so a stall of the host long enough to time the input out re-arms
@@ -359,7 +369,8 @@ fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
     let stick = dir.join("station.csv");
     std::fs::write(&stick, station_stick()).unwrap();
     const TIMEOUT_MS: u64 = 200;
-    let text = default_config_with("mode = \"pointwise\"", "mode = \"pointwise\"")
+    // No `[trajectory]`: operator mode needs none, the boom starts at home.
+    let text = without_section(flowbound_model::config::DEFAULT_TOML, "trajectory")
         + &format!("\n[operator]\nsource = \"zenoh\"\ntimeout_ms = {TIMEOUT_MS}\n");
     let cfg = dir.join("station.toml");
     std::fs::write(&cfg, text).unwrap();
@@ -497,6 +508,13 @@ fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
     assert!(
         drift.length() < 0.005,
         "the tip moved {drift} after the stop"
+    );
+    // From its home pose (no path: the start is home).
+    let q0 = &rows[0].q[..config.boom().joint_count];
+    let home = &config.boom().q_home[..q0.len()];
+    assert!(
+        q0.iter().zip(home).all(|(q, h)| (q - h).abs() < 0.01),
+        "started at {q0:?}, home {home:?}"
     );
     let moved = DVec3::from_array(rows[at_stop].tcp) - DVec3::from_array(rows[0].tcp);
     assert!(

@@ -53,7 +53,10 @@ pub struct Config {
     pub sensors: SensorsConfig,
     /// Simulated plant parameters (ignored by real I/O).
     pub plant: PlantConfig,
-    /// The path: a polygon, waypoints or taught joint poses.
+    /// The path: a polygon, waypoints or taught joint poses. Required but
+    /// in operator mode (`[operator]`), where a file without it starts the
+    /// boom at its home pose ([`TrajectoryConfig`]'s `at_home`).
+    #[serde(default)]
     pub trajectory: TrajectoryConfig,
     /// How `s_dot` is chosen (optional; default: the paper's pointwise rule).
     #[serde(default)]
@@ -104,6 +107,16 @@ impl Config {
     pub fn from_document(doc: &Document) -> Result<Self, ConfigError> {
         let (text, file) = (doc.text(), doc.file());
         let mut config: Config = doc.sections_as()?;
+        if !doc.has_section("trajectory") {
+            if config.operator.is_none() {
+                return Err(err(
+                    file,
+                    "trajectory",
+                    "missing: the path the tool follows (or `[operator]` for boom-tip control, which needs none)",
+                ));
+            }
+            config.trajectory = TrajectoryConfig::at_home(&config.joints);
+        }
         config.read_waypoint_file(text, file)?;
         if let Some(op) = &mut config.operator {
             op.resolve_file(|name| resolve_absolute(file, name));

@@ -786,4 +786,25 @@ mod tests {
             "{e}"
         );
     }
+
+    /// `[operator]` needs no `[trajectory]`: the boom starts at its home
+    /// pose. A path run without one is an error naming the key.
+    #[test]
+    fn the_trajectory_is_optional_in_operator_mode_only() {
+        use crate::config::{Config, DEFAULT_TOML};
+        let start = 1 + DEFAULT_TOML.find("\n[trajectory]").expect("[trajectory]");
+        let end = DEFAULT_TOML[start + 1..]
+            .find("\n[")
+            .map_or(DEFAULT_TOML.len(), |e| start + 1 + e + 1);
+        let without = format!("{}{}", &DEFAULT_TOML[..start], &DEFAULT_TOML[end..]);
+        assert!(!without.contains("\n[trajectory]"));
+        let e = Config::from_toml_str(&without, "p.toml").unwrap_err();
+        assert_eq!(e.key, "trajectory", "{e}");
+        assert!(e.problem.contains("[operator]"), "{e}");
+        let text = without + "\n[operator]\nsource = \"keyboard\"\n";
+        let config = Config::from_toml_str(&text, "o.toml").unwrap();
+        let boom = config.boom();
+        assert_eq!(boom.path.start_pose(), Some(boom.q_home));
+        assert!(boom.path.end_s() > 0.0);
+    }
 }

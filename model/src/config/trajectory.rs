@@ -43,7 +43,7 @@ impl TrajectoryKind {
 }
 
 /// `[trajectory]`: the path, a polygon, waypoints or taught joint poses.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, PartialEq, Default)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryConfig {
     /// `polygon` (default), `waypoints` or `joints`.
@@ -106,6 +106,34 @@ pub type SourceLine = (String, usize);
 pub const WAYPOINT_COLUMNS: [&str; 3] = ["x_m", "y_m", "z_m"];
 
 impl TrajectoryConfig {
+    /// The path of an operator-mode run whose file gives none (`[operator]`
+    /// without `[trajectory]`): the boom at rest at its home pose (each
+    /// joint's `home_deg` / `home_m`), a joint path of that one pose held
+    /// for `HOLD_S`. The boom starts there, as it would at a path's start;
+    /// the operator's stick moves it from there (the path is never
+    /// followed).
+    pub(super) fn at_home(joints: &JointsConfig) -> Self {
+        /// How long the rest path lasts, s (any positive time: operator
+        /// mode runs for `--duration`, or until stopped).
+        const HOLD_S: f64 = 1.0;
+        let home: std::collections::BTreeMap<String, f64> = joints
+            .pose_columns()
+            .into_iter()
+            .zip(joints.list())
+            .map(|(column, j)| (column, j.limits().2))
+            .collect();
+        let row = |duration_s: f64| WaypointConfig {
+            duration_s,
+            dwell_s: 0.0,
+            coordinates: home.clone(),
+        };
+        TrajectoryConfig {
+            kind: TrajectoryKind::Joints,
+            waypoints: vec![row(0.0), row(HOLD_S)],
+            ..TrajectoryConfig::default()
+        }
+    }
+
     /// The waypoints for a tool-space path.
     pub fn waypoint_list(&self) -> Vec<Waypoint> {
         self.waypoints
