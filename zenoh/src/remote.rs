@@ -112,6 +112,7 @@ impl Remote {
         let period = Duration::from_secs_f64(1.0 / rate_hz);
         let first_seq = first_sequence_number();
         let start = Instant::now();
+        let mut next = start;
         let mut sent = 0u64;
         loop {
             let t_s = start.elapsed().as_secs_f64();
@@ -121,10 +122,12 @@ impl Remote {
             let s = file.held_at(t_s);
             self.send_stick(first_seq + sent, t_s, &s.axes, s.enable)?;
             sent += 1;
-            // Paced from the start, so the rate holds on average however
-            // late one wake-up is.
-            let next = start + period.mul_f64(sent as f64);
-            std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            // Paced: a late wake-up sends at once and goes on from there,
+            // never a burst of stale samples to catch up.
+            next += period;
+            let now = Instant::now();
+            next = next.max(now);
+            std::thread::sleep(next - now);
         }
     }
 
