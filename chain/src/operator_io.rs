@@ -63,9 +63,10 @@ enum Source {
         buf: Box<[u8; EVDEV_READ]>,
     },
     Zenoh {
-        sticks: Receiver<OperatorStick>,
+        // Boxed: the ports are large beside the other sources.
+        sticks: Box<Receiver<OperatorStick>>,
         machine_hash: u64,
-        _node: IpcNode,
+        _node: Box<IpcNode>,
     },
 }
 
@@ -159,9 +160,9 @@ impl OperatorInput {
                 let node =
                     IpcNode::new(&IpcConfig::new(env.prefix.clone()), "operator").map_err(ipc)?;
                 Source::Zenoh {
-                    sticks: Receiver::polling(&node, 1).map_err(ipc)?,
+                    sticks: Box::new(Receiver::polling(&node, 1).map_err(ipc)?),
                     machine_hash: env.ctx.boom.machine_hash,
-                    _node: node,
+                    _node: Box::new(node),
                 }
             }
         };
