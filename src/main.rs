@@ -707,9 +707,10 @@ fn print_launch_summary(report: &flowbound_chain::launch::LaunchReport, operator
         let published: u64 = b.published.values().sum();
         let input = &b.remote_input;
         println!(
-            "Zenoh bridge: {published} messages published; remote input: {} limits and {} stops accepted, {} dropped; {:.1} % of one core",
+            "Zenoh bridge: {published} messages published; remote input: {} limits, {} stops and {} stick samples accepted, {} dropped; {:.1} % of one core",
             input.limits_accepted,
             input.stops_accepted,
+            input.sticks_accepted,
             input.rejected(),
             b.cpu_percent_of_one_core
         );

@@ -339,17 +339,18 @@ fn without_section(text: &str, name: &str) -> String {
 }
 
 /// The remote station's stick: the enable held from its start, the stick
-/// centred, then out along x at full deflection, centred for 60 ms every
+/// centred, then out along x at full deflection and the tool at half (the
+/// X88's tilt turns, the tip held to x), centred for 60 ms every
 /// 2 s (so a stall of the host long enough to time the input out re-arms
 /// at the next centring instead of ending the test's motion), to 30 s: the
 /// station is killed long before.
 fn station_stick() -> String {
-    let mut text = String::from("t_s,x,y,z,tool,enable\n0.0,0,0,0,0,1\n0.3,1,0,0,0,1\n");
+    let mut text = String::from("t_s,x,y,z,tool,enable\n0.0,0,0,0,0,1\n0.3,1,0,0,0.5,1\n");
     for k in 1..15 {
         let t = 2.0 * f64::from(k);
-        text += &format!("{t},0,0,0,0,1\n{:.2},1,0,0,0,1\n", t + 0.06);
+        text += &format!("{t},0,0,0,0,1\n{:.2},1,0,0,0.5,1\n", t + 0.06);
     }
-    text + "30.0,1,0,0,0,1\n"
+    text + "30.0,1,0,0,0.5,1\n"
 }
 
 /// `[operator] source = "zenoh"`: a remote operator station (`flowbound
@@ -517,6 +518,12 @@ fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
         "started at {q0:?}, home {home:?}"
     );
     let moved = DVec3::from_array(rows[at_stop].tcp) - DVec3::from_array(rows[0].tcp);
+    // The tool axis turned the tool joint (the tilt), up, while the tip
+    // went where the stick pushed it (above: parallel on every row).
+    let tool = config.boom().joint_count - 1;
+    let turned = rows[at_stop].q[tool] - rows[0].q[tool];
+    assert!(turned > 0.1, "the tool joint turned {turned} rad");
+    eprintln!("the tip moved {moved} m, the tool joint turned {turned:.3} rad");
     assert!(
         moved.x > 0.1 && moved.x / moved.length() > 0.99,
         "the tip went out along x: {moved}"

@@ -14,6 +14,16 @@
 //! distance decays like `e^(−gain·t)`; with `gain · dt < 1` a period
 //! never steps past it), and motion away from it is free.
 //!
+//! The tool axis, where the machine has a redundant joint: its rate moves
+//! the tool joint (the last, nearest the tool) at that rate while the
+//! other joints hold the tip still — the null space of the tip's Jacobian
+//! — added to the tip's joint velocities before the slow-down and the flow
+//! scaling, which scale the sum as one vector: the tip still moves the way
+//! the operator pushed (the added motion moves it nowhere), and the tool
+//! turns at the same fraction of its demand. A machine whose tool joint
+//! cannot move without moving the tip (no redundancy, or a pose where it
+//! is lost) ignores the tool axis.
+//!
 //! The demand's frame: `base` is the machine's base frame (x, y
 //! horizontal, z up); `boom` turns x and y with the boom's heading, the
 //! direction from the base axis to the tool tip seen from above — x out
@@ -34,6 +44,13 @@ pub const GATE_HELD: u32 = 5;
 /// [`VelocityDemand::operator_gate`] when the operator's demand is older
 /// than the timeout (the clock stopped publishing it) or none came.
 pub const GATE_STALE: u32 = 4;
+
+/// The least part of the tool joint's own motion that must survive the
+/// projection onto the tip's null space for the tool axis to drive it
+/// (`n[tool]` of [`IkStage::tool_motion`], 0…1): below it, turning the
+/// tool with the tip held would take the other joints far faster than the
+/// tool itself.
+pub const MIN_TOOL_FREEDOM: f64 = 0.05;
 
 /// How the stage runs in operator mode.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -150,14 +167,15 @@ impl IkStage {
         let tcp = DVec3::from_array(state.tcp);
         let (v, gate) = match (usable, demand.gate) {
             (true, 0) => {
-                let [x, y, z, _tool] = demand.velocity;
-                (to_base(DVec3::new(x, y, z), mode.frame, tcp), 0)
+                let [x, y, z, tool] = demand.velocity;
+                ((to_base(DVec3::new(x, y, z), mode.frame, tcp), tool), 0)
             }
-            (true, g) => (DVec3::ZERO, g),
-            (false, _) => (DVec3::ZERO, GATE_STALE),
+            (true, g) => ((DVec3::ZERO, 0.0), g),
+            (false, _) => ((DVec3::ZERO, 0.0), GATE_STALE),
         };
+        let (v, tool_rate) = v;
         let qd_req = if gate == 0 {
-            self.tip_velocities(&state.q, v, mode.gain)
+            self.tip_and_tool_velocities(&state.q, v, tool_rate, mode.gain)
         } else {
             [0.0; MAX_JOINTS]
         };
@@ -180,9 +198,52 @@ impl IkStage {
     /// ([`limit_factor`] with `gain`, 1/s; [`DEFAULT_LIMIT_SLOWDOWN_PER_S`]
     /// unless configured). No allocation.
     pub fn tip_velocities(&self, q: &[f64; MAX_JOINTS], v: DVec3, gain: f64) -> [f64; MAX_JOINTS] {
-        let qd = self.joint_velocities(q, v);
+        self.tip_and_tool_velocities(q, v, 0.0, gain)
+    }
+
+    /// [`IkStage::tip_velocities`] with the tool joint turning at
+    /// `tool_rate` (rad/s, m/s for a prismatic one) where it can without
+    /// moving the tip ([`IkStage::tool_motion`]); the sum slowed as one
+    /// vector. No allocation.
+    pub fn tip_and_tool_velocities(
+        &self,
+        q: &[f64; MAX_JOINTS],
+        v: DVec3,
+        tool_rate: f64,
+        gain: f64,
+    ) -> [f64; MAX_JOINTS] {
+        let mut qd = self.joint_velocities(q, v);
+        if tool_rate != 0.0 {
+            let n = self.tool_motion(q);
+            for (x, n) in qd.iter_mut().zip(n) {
+                *x += n * tool_rate;
+            }
+        }
         let k = limit_factor(q, &qd, &self.q_min, &self.q_max, self.joints, gain);
         qd.map(|x| x * k)
+    }
+
+    /// The joint velocities that turn the tool joint (the last) at 1 (rad/s
+    /// or m/s) with the tip held still: its unit motion projected onto the
+    /// null space of the tip's Jacobian, `n = e − J⁺ J e`, scaled so its
+    /// tool component is 1. Zero where that motion is mostly lost (below
+    /// [`MIN_TOOL_FREEDOM`] of it survives the projection): no redundant
+    /// joint, or a pose where the tool joint alone moves the tip. No
+    /// allocation.
+    pub fn tool_motion(&self, q: &[f64; MAX_JOINTS]) -> [f64; MAX_JOINTS] {
+        let Some(tool) = self.joints.checked_sub(1) else {
+            return [0.0; MAX_JOINTS];
+        };
+        let jac = self.chain.jacobian(q);
+        let column = DVec3::new(jac[(0, tool)], jac[(1, tool)], jac[(2, tool)]);
+        let through_tip = crate::weighted_pinv_solve(&jac, &[1.0; MAX_JOINTS], column);
+        let mut n: [f64; MAX_JOINTS] = std::array::from_fn(|i| -through_tip[i]);
+        n[tool] += 1.0;
+        if n[tool] < MIN_TOOL_FREEDOM {
+            return [0.0; MAX_JOINTS];
+        }
+        let scale = n[tool];
+        n.map(|x| x / scale)
     }
 }
 
@@ -318,5 +379,47 @@ mod tests {
         q[1] = -1.2;
         qd[1] = -0.1;
         assert_eq!(limit_factor(&q, &qd, &lo, &hi, 2, 4.0), 0.0, "past a limit");
+    }
+
+    /// The tool axis turns the tool joint at its rate with the tip held
+    /// still (the X88's tilt is redundant for the tip's position); with a
+    /// tip demand too, the tip still moves exactly as without it.
+    #[test]
+    fn the_tool_axis_turns_the_tool_joint_and_leaves_the_tip_alone() {
+        let config = Config::embedded_default();
+        let boom = config.boom();
+        let ik = IkStage::new(&boom, &config.ik);
+        let tool = boom.joint_count - 1;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let mut turned = 0;
+        for _ in 0..500 {
+            let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
+                if i < boom.joint_count {
+                    let span = boom.q_max[i] - boom.q_min[i];
+                    rng.random_range(boom.q_min[i] + 0.2 * span..boom.q_max[i] - 0.2 * span)
+                } else {
+                    0.0
+                }
+            });
+            let n = ik.tool_motion(&q);
+            if n == [0.0; MAX_JOINTS] {
+                continue;
+            }
+            turned += 1;
+            assert!((n[tool] - 1.0).abs() < 1e-12);
+            let jac = ik.chain.jacobian(&q);
+            let tip = |qd: &[f64; MAX_JOINTS]| {
+                let m = jac * nalgebra::SVector::<f64, MAX_JOINTS>::from_fn(|i, _| qd[i]);
+                DVec3::new(m[0], m[1], m[2])
+            };
+            assert!(tip(&n).length() < 1e-9, "the tip moved {}", tip(&n));
+            // Away from the limits: no slow-down, so the sum is exact.
+            let v = DVec3::new(0.1, -0.05, 0.2);
+            let with = ik.tip_and_tool_velocities(&q, v, 0.2, 1e9);
+            let without = ik.tip_velocities(&q, v, 1e9);
+            assert!((tip(&with) - tip(&without)).length() < 1e-9);
+            assert!((with[tool] - without[tool] - 0.2).abs() < 1e-9);
+        }
+        assert!(turned > 450, "{turned} of 500 poses turned the tool");
     }
 }
