@@ -215,7 +215,7 @@ struct RemoteArgs {
     /// Be a remote operator station instead: stream stick samples from
     /// SOURCE, `file:PATH` (a stick CSV, as `[operator] source = "file"`
     /// reads, its times from the station's start).
-    #[arg(long, value_name = "SOURCE", conflicts_with = "what")]
+    #[arg(long, value_name = "SOURCE")]
     operator: Option<String>,
     /// The operator station's samples per second (its stick's rate; keep
     /// it well above 1000 / `[operator] timeout_ms`).
@@ -994,6 +994,11 @@ fn remote_cmd(args: &RemoteArgs) -> ExitCode {
     use flowbound_zenoh::remote::Remote;
     let run = || -> Result<String, ZenohError> {
         let station = match &args.operator {
+            Some(_) if args.what.is_some() => {
+                return Err(ZenohError::Usage(
+                    "--operator streams a stick: not with `limit` or `stop`".into(),
+                ));
+            }
             Some(source) => Some(station_file(source, args.rate_hz)?),
             None if args.what.is_none() => {
                 return Err(ZenohError::Usage(

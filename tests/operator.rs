@@ -5,7 +5,9 @@
 //! the pump exceed their limits; nothing moves without the enable, nor
 //! after a release or once the input is older than the timeout; a joint
 //! pushed into its limit stops at it; and resim replays each run bit for
-//! bit from the recorded operator demands.
+//! bit from the recorded operator demands. A remote operator station over
+//! Zenoh (`flowbound remote --operator`) drives the tip and turns the tool,
+//! and its loss stops the boom within the timeout.
 
 use flowbound::trace::TraceRow;
 use flowbound_model::Config;

@@ -15,8 +15,9 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use crate::common::{
-    TempDir, assert_clean, assert_equal_before, find_processes, free_endpoint, launch_cmd, paired,
-    reference_rows, report, short_path_config, short_path_file, trace, wait_for,
+    TempDir, assert_clean, assert_equal_before, find_processes, flowbound, free_endpoint,
+    launch_cmd, paired, reference_rows, report, short_path_config, short_path_file, trace,
+    wait_for,
 };
 use flowbound_messages::{JointState, PathProgress};
 use flowbound_record::json;
@@ -521,6 +522,37 @@ fn bad_zenoh_settings_exit_2_naming_the_flag_or_key() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    // A remote operator station: a source it cannot stream, a bad stick
+    // file, a bad rate, or a stick and a limit at once.
+    let stick = dir.join("stick.csv");
+    std::fs::write(&stick, "t_s,x,enable\n0,1.5,1\n").unwrap();
+    let file = format!("file:{}", stick.display());
+    for (args, says) in [
+        (vec!["--operator", "keyboard"], "expected file:PATH"),
+        (
+            vec!["--operator", file.as_str()],
+            "line 2: x 1.5 is outside",
+        ),
+        (
+            vec!["--operator", "file:/nonexistent.csv"],
+            "/nonexistent.csv",
+        ),
+        (
+            vec!["--operator", file.as_str(), "--rate-hz", "0"],
+            "--rate-hz",
+        ),
+        (vec!["--operator", file.as_str(), "stop"], "not with"),
+        (vec![], "say what to send"),
+    ] {
+        let o = flowbound()
+            .args(["remote", "--run", "x"])
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
     let o = crate::common::run(&[
         "monitor",
         "--connect",

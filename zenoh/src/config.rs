@@ -298,11 +298,7 @@ mod tests {
         assert_eq!(e.key, "zenoh.publish_hz");
         let e = with("max_input_rate_hz = 10.0", "max_input_rate_hz = 0.0").unwrap_err();
         assert_eq!(e.key, "zenoh.max_input_rate_hz");
-        let e = with(
-            "publish_hz = 50.0",
-            "publish_hz = 50.0\nmax_stick_rate_hz = 1e4",
-        )
-        .unwrap_err();
+        let e = with("max_stick_rate_hz = 200.0", "max_stick_rate_hz = 1e4").unwrap_err();
         assert_eq!(e.key, "zenoh.max_stick_rate_hz");
         let e = with("publish_hz = 50.0", "publish_hz = 50.0\nport = 1").unwrap_err();
         assert_eq!(e.key, "zenoh.port");
