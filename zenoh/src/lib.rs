@@ -2,9 +2,10 @@
 //!
 //! The real-time loop stays on the boom's computer; the people around it —
 //! an operator station, a site supervisor sharing the power pack, a fleet
-//! dashboard — see the run over Zenoh and may send two things back in: a
-//! lower supply limit and a stop request. Both are validated, counted and
-//! rate-limited here before anything reaches the stack.
+//! dashboard — see the run over Zenoh and may send three things back in: a
+//! lower supply limit, a stop request, and (an operator station, `[operator]
+//! source = "zenoh"`) a stream of stick samples. Each is validated, counted
+//! and rate-limited here before anything reaches the stack.
 //!
 //! - [`config`]: `[zenoh]`, the configuration section the bridge owns.
 //! - [`keys`]: the key expressions (`flowbound/<run name>/<topic>`) and the
@@ -18,7 +19,8 @@
 //! - [`bridge`]: the bridge process (`flowbound-zenoh-bridge`), started and
 //!   supervised by the launcher, off the control path.
 //! - [`monitor`]: `flowbound monitor`, a terminal view of a run over Zenoh.
-//! - [`remote`]: `flowbound remote`, sending a supply limit or a stop.
+//! - [`remote`]: `flowbound remote`, sending a supply limit or a stop, or
+//!   streaming a stick file as a remote operator station.
 #![deny(missing_docs)]
 
 pub mod bridge;
