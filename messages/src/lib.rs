@@ -107,7 +107,7 @@ fn all_finite(values: &[f64]) -> bool {
 /// sensors report, quantized as they report it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.SensorFrame.v3")]
+#[type_name("flowbound.SensorFrame.v4")]
 pub struct SensorFrame {
     /// Header; `tick` counts plant periods from 0.
     pub header: Header,
@@ -133,8 +133,11 @@ pub struct SensorFrame {
     /// valve (0 where the machine's valves report no flow, as the
     /// simulator's and the UDP link's do not).
     pub valve_flow_valid: u32,
-    /// Padding to a multiple of 8 bytes; always 0.
-    pub reserved: u32,
+    /// The engine driving the pump ([`EngineState`] code: 0 none
+    /// reported, 1 running, 2 stalled).
+    pub engine_state: u32,
+    /// The engine's speed, rad/s (0 where `engine_state` is 0).
+    pub engine_speed_rad_s: f64,
 }
 
 impl Topic for SensorFrame {
@@ -146,14 +149,29 @@ impl Topic for SensorFrame {
         &mut self.header
     }
     fn is_finite(&self) -> bool {
-        self.pump_flow_m3s.is_finite() && all_finite(&self.valve_flow_m3s)
+        self.pump_flow_m3s.is_finite()
+            && all_finite(&self.valve_flow_m3s)
+            && self.engine_speed_rad_s.is_finite()
     }
+}
+
+/// The engine driving the pump, as a [`SensorFrame`] reports it (J1939
+/// EEC1 on a real machine, the simulator's engine otherwise).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum EngineState {
+    /// No engine reported (no `[pump.engine]`, or a bus without one).
+    None = 0,
+    /// Running.
+    Running = 1,
+    /// Stalled: it stopped under load, the pump gives nothing.
+    Stalled = 2,
 }
 
 /// Joint-space state estimated from a sensor frame.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.JointState.v4")]
+#[type_name("flowbound.JointState.v5")]
 pub struct JointState {
     /// Header, derived from the sensor frame.
     pub header: Header,
@@ -188,6 +206,12 @@ pub struct JointState {
     /// Bit `k`: `valve_flow_m3s[k]` is the valve's estimate (the frame's
     /// `valve_flow_valid`).
     pub valve_flow_valid: u32,
+    /// The engine's speed, rad/s, copied from the frame.
+    pub engine_speed_rad_s: f64,
+    /// The engine's [`EngineState`] code, copied from the frame.
+    pub engine_state: u32,
+    /// Padding; always 0.
+    pub reserved: u32,
 }
 
 /// Why a [`JointState`] is invalid: its `invalid_reason`.
@@ -254,6 +278,7 @@ impl Topic for JointState {
             && all_finite(&self.tcp)
             && self.pump_flow_m3s.is_finite()
             && all_finite(&self.valve_flow_m3s)
+            && self.engine_speed_rad_s.is_finite()
     }
 }
 
@@ -409,7 +434,7 @@ impl Topic for VelocityCommand {
 /// decision. Read by the recorder and the trace, never by a control stage.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.FlowDiagnostics.v3")]
+#[type_name("flowbound.FlowDiagnostics.v4")]
 pub struct FlowDiagnostics {
     /// Header, derived from the demand.
     pub header: Header,
@@ -425,11 +450,23 @@ pub struct FlowDiagnostics {
     pub pump_limit_m3s: f64,
     /// Scaling factor, in [0, `max_speed_factor`].
     pub s_dot: f64,
+    /// The supply bound the scaling enforced, m³/s: the smallest of
+    /// `pump_limit_m3s` and, with `[pump] bound = "supply"`, the power and
+    /// pressure bounds at `pump_pressure_pa`.
+    pub supply_m3s: f64,
+    /// The load-sensing pump pressure of the cycle, Pa: the highest
+    /// pressure of the chambers the moving actuators feed, plus the LS
+    /// margin (measured, not commanded: it follows the load, not `s_dot`).
+    pub pump_pressure_pa: f64,
+    /// The shaft power the commanded flow takes at that pressure, W:
+    /// `flow_cmd_total · pump_pressure / η`.
+    pub pump_power_w: f64,
     /// 1 when the measured-state bound forced a deceleration beyond
     /// `max_path_accel` this cycle (look-ahead scaling only).
     pub safety_event: u32,
-    /// Padding; always 0.
-    pub reserved: u32,
+    /// Which bound `supply_m3s` is: 0 flow, 1 power, 2 pressure, 3 share
+    /// (a live limit; `flowbound_model::supply::BoundKind`).
+    pub supply_bound: u32,
 }
 
 impl Topic for FlowDiagnostics {
@@ -446,6 +483,9 @@ impl Topic for FlowDiagnostics {
             && self.flow_cmd_total_m3s.is_finite()
             && self.pump_limit_m3s.is_finite()
             && self.s_dot.is_finite()
+            && self.supply_m3s.is_finite()
+            && self.pump_pressure_pa.is_finite()
+            && self.pump_power_w.is_finite()
     }
 }
 
@@ -762,13 +802,13 @@ const HEADER: usize = 48;
 const J: usize = MAX_JOINTS;
 raw!(
     Header = HEADER,
-    SensorFrame = HEADER + J * 4 + J * 2 + J * 2 + 4 + 4 + 8 + J * 8 + 4 + 4,
-    JointState = HEADER + 4 * J * 8 + 24 + 8 + J * 8 + 4 * 4,
+    SensorFrame = HEADER + J * 4 + J * 2 + J * 2 + 4 + 4 + 8 + J * 8 + 4 + 4 + 8,
+    JointState = HEADER + 4 * J * 8 + 24 + 8 + J * 8 + 4 * 4 + 8 + 4 + 4,
     VelocityDemand = HEADER + J * 8 + 24 + 24 + 8 + 24 + 4 + 4,
     OperatorDemand = HEADER + 32 + 32 + 4 * 4,
     PathProgress = HEADER + 8 + 8 + 4 + 4,
     VelocityCommand = HEADER + J * 8 + 8 + 8,
-    FlowDiagnostics = HEADER + J * 8 + 4 * 8 + 4 + 4,
+    FlowDiagnostics = HEADER + J * 8 + 7 * 8 + 4 + 4,
     SupplyLimit = HEADER + 8,
     ValveCommand = HEADER + J * 8 + 4 + 4,
     StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,

@@ -22,6 +22,7 @@
 //! - [`sensors`]: encoder and pressure-transducer quantization.
 //! - [`schedule`]: the (optionally time-varying) pump flow limit.
 //! - [`slots`]: per-joint arrays of the messages' fixed capacity.
+//! - [`supply`]: the supply's flow, power and pressure bounds, and the engine.
 #![deny(missing_docs)]
 
 pub mod chain;
@@ -32,6 +33,7 @@ pub mod kinematics;
 pub mod schedule;
 pub mod sensors;
 pub mod slots;
+pub mod supply;
 pub mod trajectory;
 pub mod units;
 

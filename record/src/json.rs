@@ -19,7 +19,7 @@ use flowbound_messages::{
     FlowDiagnostics, Header, JointState, MAX_JOINTS, OperatorDemand, PathProgress, SensorFrame,
     SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
 };
-use flowbound_model::units::m3s_to_lpm;
+use flowbound_model::units::{m3s_to_lpm, pa_to_bar};
 use serde_json::Value;
 
 /// A message that does not decode as its topic's JSON.
@@ -286,7 +286,10 @@ json_struct!(
         valid,
         stalled,
         invalid_reason,
-        valve_flow_valid
+        valve_flow_valid,
+        engine_speed_rad_s,
+        engine_state,
+        reserved
     ],
     extra = |m, put| {
         put("pump_flow_lpm", m3s_to_lpm(m.pump_flow_m3s));
@@ -338,7 +341,10 @@ json_struct!(
         pump_limit_m3s,
         s_dot,
         safety_event,
-        reserved
+        supply_bound,
+        supply_m3s,
+        pump_pressure_pa,
+        pump_power_w
     ],
     extra = |m, put| {
         // One per joint of the machine (`header.joint_count`), numbered
@@ -353,6 +359,9 @@ json_struct!(
         put("flow_req_total_lpm", m3s_to_lpm(m.flow_req_total_m3s));
         put("flow_cmd_total_lpm", m3s_to_lpm(m.flow_cmd_total_m3s));
         put("pump_limit_lpm", m3s_to_lpm(m.pump_limit_m3s));
+        put("supply_lpm", m3s_to_lpm(m.supply_m3s));
+        put("pump_pressure_bar", pa_to_bar(m.pump_pressure_pa));
+        put("pump_power_kw", m.pump_power_w * 1e-3);
     }
 );
 json_struct!(
@@ -374,7 +383,8 @@ json_struct!(
         pump_flow_m3s,
         valve_flow_m3s,
         valve_flow_valid,
-        reserved
+        engine_state,
+        engine_speed_rad_s
     ]
 );
 json_struct!(

@@ -29,7 +29,7 @@ use flowbound_messages::{
     PathProgress, PlantTick, STAGE_NAME_LEN, SensorFrame, StepRecord, SupplyLimit, ValveCommand,
     VelocityCommand, VelocityDemand,
 };
-use flowbound_model::units::m3s_to_lpm;
+use flowbound_model::units::{m3s_to_lpm, pa_to_bar};
 
 use crate::json::PER_JOINT_CMD_LPM;
 use crate::raw::RawMessage;
@@ -474,7 +474,10 @@ proto_message!(
         pump_flow_m3s,
         valve_flow_m3s: sparse,
         valve_flow_valid,
-        reserved
+        // Number 10, `reserved` (always 0) until SensorFrame.v4: an
+        // older recording reads as "no engine reported".
+        engine_state,
+        engine_speed_rad_s
     ]
 );
 proto_message!(
@@ -494,7 +497,10 @@ proto_message!(
         valve_flow_valid,
         stalled,
         invalid_reason,
-        valve_flow_m3s: sparse
+        valve_flow_m3s: sparse,
+        engine_speed_rad_s,
+        engine_state,
+        reserved
     ],
     extra = |m, put| {
         put(0, "pump_flow_lpm", m3s_to_lpm(m.pump_flow_m3s));
@@ -548,7 +554,12 @@ proto_message!(
         pump_limit_m3s,
         s_dot,
         safety_event,
-        reserved
+        // Number 8, `reserved` (always 0) until FlowDiagnostics.v4: an
+        // older recording reads as bound by flow, as it was.
+        supply_bound,
+        supply_m3s,
+        pump_pressure_pa,
+        pump_power_w
     ],
     extra = |m, put| {
         // Numbered as for the widest machine, so a field's number does not
@@ -572,6 +583,9 @@ proto_message!(
             m3s_to_lpm(m.flow_cmd_total_m3s),
         );
         put(2 * k + 2, "pump_limit_lpm", m3s_to_lpm(m.pump_limit_m3s));
+        put(2 * k + 3, "supply_lpm", m3s_to_lpm(m.supply_m3s));
+        put(2 * k + 4, "pump_pressure_bar", pa_to_bar(m.pump_pressure_pa));
+        put(2 * k + 5, "pump_power_kw", m.pump_power_w * 1e-3);
     }
 );
 proto_message!(

@@ -56,12 +56,12 @@ pub enum RawMessage {
 pub const RAW_TOPICS: [(&str, &str, usize); 11] = [
     (
         "/raw/sensor_frame",
-        "flowbound.SensorFrame.v3",
+        "flowbound.SensorFrame.v4",
         size_of::<SensorFrame>(),
     ),
     (
         "/raw/joint_state",
-        "flowbound.JointState.v4",
+        "flowbound.JointState.v5",
         size_of::<JointState>(),
     ),
     (
@@ -81,7 +81,7 @@ pub const RAW_TOPICS: [(&str, &str, usize); 11] = [
     ),
     (
         "/raw/flow_diagnostics",
-        "flowbound.FlowDiagnostics.v3",
+        "flowbound.FlowDiagnostics.v4",
         size_of::<FlowDiagnostics>(),
     ),
     (

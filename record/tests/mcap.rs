@@ -280,7 +280,7 @@ fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
         ("protobuf", "protobuf", "flowbound.FlowDiagnostics")
     );
     let id = rec.channel_id("/joint_state").unwrap();
-    assert_eq!(rec.channel_types[&id], "flowbound.JointState.v4");
+    assert_eq!(rec.channel_types[&id], "flowbound.JointState.v5");
     // The schema as a generic reader has it (base64 over the WebSocket, the
     // binary FileDescriptorSet in the file) decodes the messages.
     let set = base64::engine::general_purpose::STANDARD

@@ -13,6 +13,7 @@ use crate::hydraulics::{Actuator, Cylinder, Linkage};
 use crate::schedule::PumpSchedule;
 use crate::sensors::Encoder;
 use crate::slots::{MAX_JOINTS, per_joint};
+use crate::supply::Supply;
 use crate::trajectory::Path as TrajectoryPath;
 use crate::units::{bar_to_pa, lpm_to_m3s};
 use glam::DVec3;
@@ -65,6 +66,8 @@ pub struct Boom {
     pub ls_margin_pa: f64,
     /// Relief pressure, Pa.
     pub max_pressure_pa: f64,
+    /// The supply's bounds (flow, power, pressure) and the engine.
+    pub supply: Supply,
     /// The path.
     pub path: TrajectoryPath,
     /// What the simulated tool tip cannot enter, in the base frame, and
@@ -117,6 +120,7 @@ impl Config {
             supply_m3s: lpm_to_m3s(self.pump.supply_lpm),
             ls_margin_pa: bar_to_pa(self.pump.ls_margin_bar),
             max_pressure_pa: bar_to_pa(self.pump.max_pressure_bar),
+            supply: self.pump.supply(),
             path: self.trajectory.path(&self.joints, chain),
             obstacle: self.plant.obstacle_si(),
         };

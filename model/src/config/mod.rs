@@ -65,7 +65,7 @@ pub use operator::{
     OperatorSource,
 };
 pub use plant::{Obstacle, ObstacleConfig, ObstacleKind, PlantConfig, PlantKind};
-pub use pump::PumpConfig;
+pub use pump::{EngineConfig, PumpConfig};
 pub use scaling::{ScalingConfig, ScalingMode};
 pub use sensors::{SensorsConfig, StuckWithoutPressure};
 pub use tool::ToolConfig;

@@ -17,6 +17,21 @@
 //! `s_dot ← min(s_dot, Q_p / Q_r, 1)` (0.4, total 120 l/min). Divisions are
 //! guarded: an actuator with no flow imposes no limit, and `Q_r ≈ 0` (rests,
 //! segment ends) leaves `s_dot = 1`.
+//!
+//! # The supply bound
+//!
+//! `Q_p` is not one configured number but the supply's bound at this
+//! cycle's measured load-sensing pressure ([`Supply::bound`]): the smallest
+//! of the flow bound (the configured limit or schedule, displacement ×
+//! speed), a live share (`SupplyLimit`: today a pressure guard or a site
+//! supervisor, later an arbiter's per-consumer limit — it arrives the same
+//! way and is reported as `share`), the power bound `P·η / p` and the
+//! cut-off's destroke. The pressure is the highest load pressure of the
+//! chambers the moving actuators feed plus the LS margin: it depends on the
+//! load, not on `s_dot`, so at the measured pressure the power bound is a
+//! flow bound and Algorithm 1 scales against it unchanged. (A faster motion
+//! does not raise the static load pressure; the pressure a faster motion
+//! causes shows up in the next cycle's measurement.)
 #![deny(missing_docs)]
 
 use flowbound_messages::{
@@ -26,6 +41,7 @@ use flowbound_messages::{
 use flowbound_model::config::{Boom, ScalingMode};
 use flowbound_model::hydraulics::{Actuator, pump_flows};
 use flowbound_model::schedule::PumpSchedule;
+use flowbound_model::supply::{Supply, SupplyBound};
 use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
 
 mod epsilon;
@@ -78,6 +94,7 @@ pub struct FlowStage {
     a_limits: [f64; MAX_JOINTS],
     b_limits: [f64; MAX_JOINTS],
     pump_limit: PumpSchedule,
+    supply: Supply,
     dt_s: f64,
     end_s: f64,
     mode: Mode,
@@ -101,6 +118,7 @@ impl FlowStage {
             a_limits: boom.valve_a_limit_m3s,
             b_limits: boom.valve_b_limit_m3s,
             pump_limit: boom.pump_limit.clone(),
+            supply: boom.supply.clone(),
             dt_s: boom.dt_s,
             end_s: boom.path.end_s(),
             mode,
@@ -135,14 +153,16 @@ impl FlowStage {
         self.live_limit
     }
 
-    /// The pump limit in force for `demand`'s tick: the configured
-    /// schedule's, lowered by the live supply limit if one came, m³/s.
-    fn pump_limit_at(&self, demand: &VelocityDemand) -> f64 {
+    /// The supply bound for `demand`'s tick at pump pressure `p_pa`, and
+    /// the flow part of it (the configured schedule's limit lowered by the
+    /// live supply limit if one came, `pump_limit_m3s`), m³/s.
+    fn supply_at(&self, demand: &VelocityDemand, p_pa: f64) -> (SupplyBound, f64) {
         let scheduled = self.pump_limit.at(demand.header.tick as f64 * self.dt_s);
-        match self.live_limit {
+        let flow = match self.live_limit {
             Some(live) => scheduled.min(live),
             None => scheduled,
-        }
+        };
+        (self.supply.bound(scheduled, self.live_limit, p_pa), flow)
     }
 
     /// The cycle of an invalid frame: the path holds where it is (`s_dot =
@@ -156,7 +176,8 @@ impl FlowStage {
         progress: &mut PathProgress,
         diagnostics: &mut FlowDiagnostics,
     ) {
-        let pump_limit = self.pump_limit_at(demand);
+        // The state is invalid: no pressure to bound by; nothing moves.
+        let (supply, pump_limit) = self.supply_at(demand, 0.0);
         if let Some(la) = self.lookahead.as_mut() {
             la.stopped();
         }
@@ -168,6 +189,8 @@ impl FlowStage {
         };
         *diagnostics = FlowDiagnostics {
             pump_limit_m3s: pump_limit,
+            supply_m3s: supply.limit_m3s,
+            supply_bound: supply.kind as u32,
             ..Default::default()
         };
         self.s = demand.s.min(self.end_s);
@@ -182,9 +205,11 @@ impl FlowStage {
 
     /// One cycle: `state` and `demand` of the same tick in, the limited
     /// velocities, the path progress and the flows behind them out (headers
-    /// left for the runtime to stamp). The pump limit is the smaller of the
-    /// configured schedule and the live supply limit. Pure apart from the
-    /// stage's own `s`; no allocation.
+    /// left for the runtime to stamp). The pump limit is the supply bound at
+    /// the state's load-sensing pressure (the module's doc): the configured
+    /// schedule, the live supply limit and, with `[pump] bound = "supply"`,
+    /// the power and the cut-off. Pure apart from the stage's own `s`; no
+    /// allocation.
     pub fn compute(
         &mut self,
         state: &JointState,
@@ -193,8 +218,16 @@ impl FlowStage {
         progress: &mut PathProgress,
         diagnostics: &mut FlowDiagnostics,
     ) {
-        let pump_limit = self.pump_limit_at(demand);
         let flows = pump_flows(&self.actuators, self.joints, &state.q, &demand.qd_req);
+        let pressure = self.supply.ls_pressure_pa(
+            &flows,
+            &state.pressure_a_pa,
+            &state.pressure_b_pa,
+            self.joints,
+            FLOW_EPSILON_M3S,
+        );
+        let (supply, flow_limit) = self.supply_at(demand, pressure);
+        let pump_limit = supply.limit_m3s;
         let mut safety_event = false;
         let (s_dot, required) = match (self.mode, self.lookahead.as_mut()) {
             (Mode::Scaled, Some(la)) => {
@@ -225,10 +258,13 @@ impl FlowStage {
             flow_req_m3s: flows,
             flow_req_total_m3s: required,
             flow_cmd_total_m3s: required * s_dot,
-            pump_limit_m3s: pump_limit,
+            pump_limit_m3s: flow_limit,
             s_dot,
+            supply_m3s: supply.limit_m3s,
+            pump_pressure_pa: pressure,
+            pump_power_w: self.supply.shaft_power_w(required * s_dot, pressure),
             safety_event: safety_event as u32,
-            reserved: 0,
+            supply_bound: supply.kind as u32,
         };
         // Integrate from the s the demand was computed at, so the path advances
         // exactly by what was commanded.
@@ -480,6 +516,79 @@ mod tests {
     /// The lift joint alone at `qd`, rad/s.
     fn lift(qd: f64) -> [f64; MAX_JOINTS] {
         flowbound_model::per_joint(&[0.0, qd], 0.0)
+    }
+
+    /// A stage on the X88 with a 30 kW drive (η 0.85), a cut-off at
+    /// 200 bar, and the lift loaded to `lift_bar` on its A side.
+    fn supplied(lift_bar: f64) -> (FlowStage, JointState, VelocityDemand) {
+        use flowbound_model::supply::Cutoff;
+        use flowbound_model::units::bar_to_pa;
+        let mut boom = flowbound_model::Config::embedded_default().boom();
+        boom.supply.drive_power_w = Some(30e3);
+        boom.supply.efficiency = 0.85;
+        boom.supply.cutoff = Some(Cutoff {
+            cutoff_pa: bar_to_pa(200.0),
+            band_pa: bar_to_pa(10.0),
+        });
+        let stage = FlowStage::new(&boom, Mode::Scaled);
+        let mut state = JointState {
+            q: boom.q_home,
+            ..Default::default()
+        };
+        state.pressure_a_pa[1] = bar_to_pa(lift_bar);
+        state.pressure_b_pa[1] = bar_to_pa(5.0);
+        let demand = VelocityDemand {
+            qd_req: lift(0.5),
+            s: 1.0,
+            ..Default::default()
+        };
+        (stage, state, demand)
+    }
+
+    #[test]
+    fn the_power_bound_keeps_flow_times_pressure_within_the_drives_power() {
+        use flowbound_model::supply::BoundKind;
+        let (mut stage, state, demand) = supplied(150.0);
+        let (mut cmd, mut prog) = (VelocityCommand::default(), PathProgress::default());
+        let mut diag = FlowDiagnostics::default();
+        stage.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
+        // 150 bar + the 20 bar margin: 30 kW · 0.85 / 170 bar = 90 l/min.
+        assert_eq!(diag.pump_pressure_pa, 170e5);
+        assert_eq!(diag.supply_bound, BoundKind::Power as u32);
+        assert!((m3s_to_lpm(diag.supply_m3s) - 90.0).abs() < 1e-9);
+        assert!(cmd.s_dot > 0.0 && cmd.s_dot < 1.0);
+        assert!(diag.flow_cmd_total_m3s * diag.pump_pressure_pa <= 30e3 * 0.85 * (1.0 + 1e-12));
+        assert!(diag.pump_power_w <= 30e3 * (1.0 + 1e-12));
+        // The configured limit is still reported as the flow part.
+        assert_eq!(diag.pump_limit_m3s, lpm_to_m3s(120.0));
+        // Lowering the boom feeds the B side at 5 bar: the flow bound.
+        let down = VelocityDemand {
+            qd_req: lift(-0.5),
+            ..demand
+        };
+        stage.compute(&state, &down, &mut cmd, &mut prog, &mut diag);
+        assert_eq!(diag.pump_pressure_pa, 25e5);
+        assert_eq!(diag.supply_bound, BoundKind::Flow as u32);
+        // The flow-only bound: power reported, not enforced.
+        let (mut flow_only, state, demand) = supplied(150.0);
+        flow_only.supply.mode = flowbound_model::supply::BoundMode::Flow;
+        flow_only.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
+        assert_eq!(diag.supply_bound, BoundKind::Flow as u32);
+        assert!(diag.pump_power_w > 30e3, "{}", diag.pump_power_w);
+    }
+
+    #[test]
+    fn at_the_cut_off_nothing_moves() {
+        use flowbound_model::supply::BoundKind;
+        // 185 bar + 20 = 205 bar, above the 200 bar cut-off.
+        let (mut stage, state, demand) = supplied(185.0);
+        let (mut cmd, mut prog) = (VelocityCommand::default(), PathProgress::default());
+        let mut diag = FlowDiagnostics::default();
+        stage.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
+        assert_eq!(diag.supply_bound, BoundKind::Pressure as u32);
+        assert_eq!((diag.supply_m3s, cmd.s_dot, diag.flow_cmd_total_m3s), (0.0, 0.0, 0.0));
+        assert_eq!(cmd.qd_cmd, [0.0; MAX_JOINTS]);
+        assert_eq!(prog.s, demand.s);
     }
 
     fn policy_inputs() -> (FlowStage, VelocityDemand, JointState) {
