@@ -538,6 +538,11 @@ fn simulate(
     let summaries: Vec<_> = runs.iter().map(|r| &r.summary).collect();
     println!("{}", report::side_by_side(&summaries));
     println!("results in {}", out.display());
+    if let Some(t) = runs.iter().find_map(|r| r.summary.supply.engine_stalled_at_s) {
+        anyhow::bail!(
+            "the engine stalled at {t:.3} s: the pump gave no flow after it and the path did not complete"
+        );
+    }
     if runs.iter().any(|r| !r.summary.completed) {
         anyhow::bail!(
             "a run did not complete the path within {}× its nominal time",
@@ -563,6 +568,7 @@ fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Re
         .with_context(|| format!("reading {}", trace_path.display()))?;
     let rows = flowbound::trace::parse_csv(&text)
         .map_err(|e| anyhow::anyhow!("{}: {e}", trace_path.display()))?;
+    let mut supply_line = None;
     if !rows.is_empty() {
         let boom = config.boom();
         let mode = if args.unscaled {
@@ -572,6 +578,7 @@ fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Re
         };
         let summary = simulate::summarize(&boom, mode, &rows, report.completed);
         report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
+        supply_line = report::supply_line(&summary.supply);
     }
     let misses = flowbound::plots::Misses {
         missed: report.missed_deadlines,
@@ -584,6 +591,9 @@ fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Re
         Some(misses),
     )?;
     print_launch_summary(&report, config.operator.is_some());
+    if let Some(line) = supply_line {
+        println!("{line}");
+    }
     println!("results in {}", opts.out.display());
     if let Some(f) = &report.failure {
         eprintln!("flowbound: launch failed: {f}");

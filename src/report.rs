@@ -78,6 +78,23 @@ pub fn write_summary_and_plots(
     Ok(files)
 }
 
+/// The supply's line of a launch summary (none where the machine models
+/// only a flow limit): the peak power and pressure, and the engine.
+pub fn supply_line(s: &crate::simulate::SupplySummary) -> Option<String> {
+    if !s.modelled {
+        return None;
+    }
+    let engine = match (s.engine_stalled_at_s, s.min_engine_rpm) {
+        (Some(t), _) => format!("  ENGINE STALLED at {t:.3} s: the pump gave no flow after it"),
+        (None, Some(rpm)) => format!("  engine min {rpm:.0} rpm, no stall"),
+        (None, None) => String::new(),
+    };
+    Some(format!(
+        "supply: peak pump power {:.1} kW commanded, {:.1} kW delivered  peak pressure {:.1} bar{engine}",
+        s.peak_power_kw, s.peak_delivered_power_kw, s.peak_pressure_bar
+    ))
+}
+
 /// The side-by-side table of runs, one column per run.
 pub fn side_by_side(summaries: &[&Summary]) -> String {
     let mut out = String::new();
@@ -112,6 +129,22 @@ pub fn side_by_side(summaries: &[&Summary]) -> String {
     line("max tracking error (mm)", &|s| {
         format!("{:.1}", s.max_err_mm)
     });
+    if summaries.iter().any(|s| s.supply.modelled) {
+        line("peak pump power, commanded (kW)", &|s| {
+            format!("{:.1}", s.supply.peak_power_kw)
+        });
+        line("peak pump power, delivered (kW)", &|s| {
+            format!("{:.1}", s.supply.peak_delivered_power_kw)
+        });
+        line("peak pump pressure (bar)", &|s| {
+            format!("{:.1}", s.supply.peak_pressure_bar)
+        });
+        line("engine", &|s| match (s.supply.engine_stalled_at_s, s.supply.min_engine_rpm) {
+            (Some(t), _) => format!("STALLED {t:.3} s"),
+            (None, Some(rpm)) => format!("min {rpm:.0} rpm"),
+            (None, None) => "-".into(),
+        });
+    }
     let n = summaries
         .iter()
         .map(|s| s.segments.len())

@@ -21,6 +21,11 @@ use flowbound_record::channels::Cycle;
 /// A run stops without completing after this many times the nominal path time.
 pub const TIMEOUT_FACTOR: f64 = 4.0;
 
+/// A run whose engine stalled stops this long after the stall, s: enough
+/// for the trace to show the boom standing; a stalled engine does not
+/// restart.
+pub const AFTER_STALL_S: f64 = 1.0;
+
 /// Errors setting up a simulation.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -182,6 +187,65 @@ pub struct Summary {
     pub safety_events: usize,
     /// Per segment.
     pub segments: Vec<SegmentSummary>,
+    /// The supply: the power drawn and the engine (docs/supply.md).
+    pub supply: SupplySummary,
+}
+
+/// The supply side of a run, from its rows.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SupplySummary {
+    /// The machine models more than a flow limit (`[pump]`'s power,
+    /// displacement, cut-off or engine keys): the reports show this part.
+    pub modelled: bool,
+    /// Largest shaft power the commanded flow takes at the measured pump
+    /// pressure, kW, over valid rows.
+    pub peak_power_kw: f64,
+    /// Largest power of the delivered pump flow at that pressure
+    /// (`pump_flow · p / η`), kW, over valid rows.
+    pub peak_delivered_power_kw: f64,
+    /// Largest load-sensing pump pressure, bar, over valid rows.
+    pub peak_pressure_bar: f64,
+    /// Rows whose enforced bound was each of `flow`, `power`, `pressure`,
+    /// `share`.
+    pub bound_rows: std::collections::BTreeMap<String, u64>,
+    /// When the engine stalled (the first row that says so), s; none if it
+    /// did not (or there is none).
+    pub engine_stalled_at_s: Option<f64>,
+    /// Lowest engine speed while it ran, rpm (none without an engine).
+    pub min_engine_rpm: Option<f64>,
+}
+
+/// The supply side of `rows` on `boom`.
+pub fn summarize_supply(boom: &Boom, rows: &[TraceRow]) -> SupplySummary {
+    use flowbound_model::supply::BoundKind;
+    let s = &boom.supply;
+    let valid = || rows.iter().filter(|r| r.state_valid);
+    let max = |f: &dyn Fn(&TraceRow) -> f64| valid().map(f).fold(0.0, f64::max);
+    let mut bound_rows = std::collections::BTreeMap::new();
+    for r in rows {
+        let name = BoundKind::from_code(r.supply_bound).map_or("unknown", BoundKind::name);
+        *bound_rows.entry(name.to_string()).or_insert(0) += 1;
+    }
+    let running = || rows.iter().filter(|r| r.engine_state == 1);
+    SupplySummary {
+        modelled: s.drive_power_w.is_some()
+            || s.displacement_m3.is_some()
+            || s.cutoff.is_some()
+            || s.engine.is_some(),
+        peak_power_kw: max(&|r| r.pump_power_kw),
+        peak_delivered_power_kw: max(&|r| {
+            flowbound_model::units::lpm_to_m3s(r.pump_flow_lpm)
+                * flowbound_model::units::bar_to_pa(r.pump_pressure_bar)
+                / s.efficiency
+                * 1e-3
+        }),
+        peak_pressure_bar: max(&|r| r.pump_pressure_bar),
+        bound_rows,
+        engine_stalled_at_s: rows.iter().find(|r| r.engine_state == 2).map(|r| r.t_s),
+        min_engine_rpm: running()
+            .map(|r| r.engine_rpm)
+            .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.min(x)))),
+    }
 }
 
 /// A finished run: every row and the summary.
@@ -259,6 +323,7 @@ pub fn summarize(boom: &Boom, mode: Mode, rows: &[TraceRow], completed: bool) ->
                 max_err_mm: err[k],
             })
             .collect(),
+        supply: summarize_supply(boom, rows),
     }
 }
 
@@ -292,12 +357,20 @@ pub fn run_with(
     let max_cycles = (boom.path.end_s() * TIMEOUT_FACTOR / boom.dt_s).ceil() as usize;
     let mut rows = Vec::with_capacity(max_cycles.min(1 << 22));
     let mut completed = false;
+    let after_stall = (AFTER_STALL_S / boom.dt_s).round() as u64;
     while rows.len() < max_cycles {
         let (row, done) = sim.step();
         on_cycle(&sim.last_cycle());
         rows.push(row);
         if done {
             completed = true;
+            break;
+        }
+        if sim
+            .plant()
+            .engine_stalled_at()
+            .is_some_and(|t| row.tick >= t + after_stall)
+        {
             break;
         }
     }

@@ -12,6 +12,9 @@
 //! (`state_valid` 0 and `state_reason`); summaries and reports take their
 //! maxima over the valid rows and count the others apart. A joint standing
 //! still while commanded for a measured reason (a stall) is in `stalled`.
+//! The supply's columns come last: the bound the scaling enforced and which
+//! one it was, the load-sensing pressure, the power the commanded flow
+//! takes, and the engine (docs/supply.md).
 
 use std::io::{self, Write};
 
@@ -19,7 +22,11 @@ use flowbound_messages::{
     FlowDiagnostics, InvalidReason, JointState, MAX_JOINTS, ValveCommand, VelocityCommand,
     VelocityDemand,
 };
-use flowbound_model::units::m3s_to_lpm;
+use flowbound_model::supply::BoundKind;
+use flowbound_model::units::{m3s_to_lpm, pa_to_bar};
+
+/// rpm per rad/s.
+const RPM_PER_RAD_S: f64 = 60.0 / std::f64::consts::TAU;
 
 /// One control cycle. Angles rad, joint velocities rad/s, positions m, flows l/min.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -83,6 +90,19 @@ pub struct TraceRow {
     /// Operator mode: the operator drives (the enable held, the input
     /// fresh); `false` in path mode.
     pub op_enable: bool,
+    /// The supply bound the scaling enforced, l/min.
+    pub supply_lpm: f64,
+    /// Which bound that was ([`BoundKind`] code).
+    pub supply_bound: u32,
+    /// The load-sensing pump pressure the bound was taken at, bar.
+    pub pump_pressure_bar: f64,
+    /// The shaft power the commanded flow takes at that pressure, kW.
+    pub pump_power_kw: f64,
+    /// The engine's state (`EngineState` code: 0 none, 1 running, 2
+    /// stalled): none writes empty fields.
+    pub engine_state: u32,
+    /// The engine's speed, rpm.
+    pub engine_rpm: f64,
 }
 
 impl TraceRow {
@@ -128,6 +148,12 @@ impl TraceRow {
             }),
             op_velocity: (demand.operator_mode != 0).then_some(demand.operator_velocity),
             op_enable: demand.operator_mode != 0 && demand.operator_gate == 0,
+            supply_lpm: m3s_to_lpm(diagnostics.supply_m3s),
+            supply_bound: diagnostics.supply_bound,
+            pump_pressure_bar: pa_to_bar(diagnostics.pump_pressure_pa),
+            pump_power_kw: diagnostics.pump_power_w * 1e-3,
+            engine_state: state.engine_state,
+            engine_rpm: state.engine_speed_rad_s * RPM_PER_RAD_S,
         }
     }
 
@@ -203,8 +229,32 @@ impl TraceRow {
             }
             None => w.write_all(b",,,,")?,
         }
+        put(w, self.supply_lpm)?;
+        w.write_all(b",")?;
+        match BoundKind::from_code(self.supply_bound) {
+            Some(k) => w.write_all(k.name().as_bytes())?,
+            None => write!(w, "code_{}", self.supply_bound)?,
+        }
+        put(w, self.pump_pressure_bar)?;
+        put(w, self.pump_power_kw)?;
+        match engine_state_name(self.engine_state) {
+            Some("") => w.write_all(b",,")?,
+            Some(name) => {
+                put(w, self.engine_rpm)?;
+                write!(w, ",{name}")?;
+            }
+            None => {
+                put(w, self.engine_rpm)?;
+                write!(w, ",code_{}", self.engine_state)?;
+            }
+        }
         writeln!(w)
     }
+}
+
+/// The trace's name of an engine state code (`""` for none reported).
+fn engine_state_name(code: u32) -> Option<&'static str> {
+    ["", "running", "stalled"].get(code as usize).copied()
 }
 
 /// The CSV header line matching [`TraceRow::write_csv`] for a machine of
@@ -234,6 +284,17 @@ pub fn header(joints: usize) -> String {
     cols.extend(["safety_event", "state_valid", "state_reason", "stalled"].map(String::from));
     cols.extend((1..=joints).map(|i| format!("valve_flow_{i}")));
     cols.extend(["op_vx", "op_vy", "op_vz", "op_enable"].map(String::from));
+    cols.extend(
+        [
+            "supply_lpm",
+            "supply_bound",
+            "pump_pressure_bar",
+            "pump_power_kw",
+            "engine_rpm",
+            "engine_state",
+        ]
+        .map(String::from),
+    );
     cols.join(",")
 }
 
@@ -320,9 +381,31 @@ pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
                 }
             },
             op_enable: f.get(b + 18 + 2 * j).is_some_and(|v| *v == "1"),
+            supply_lpm: num(b + 19 + 2 * j)?,
+            supply_bound: code_of(
+                f.get(b + 20 + 2 * j).copied(),
+                &|c| BoundKind::from_code(c).map(BoundKind::name),
+            )
+            .ok_or(format!("row {n}: supply_bound"))?,
+            pump_pressure_bar: num(b + 21 + 2 * j)?,
+            pump_power_kw: num(b + 22 + 2 * j)?,
+            engine_rpm: match f.get(b + 23 + 2 * j).copied() {
+                Some("") | None => 0.0,
+                Some(_) => num(b + 23 + 2 * j)?,
+            },
+            engine_state: code_of(f.get(b + 24 + 2 * j).copied(), &engine_state_name)
+                .ok_or(format!("row {n}: engine_state"))?,
         });
     }
     Ok(rows)
+}
+
+/// The code whose name (by `name_of`) is `field`, or `code_<n>`'s `n`.
+fn code_of(field: Option<&str>, name_of: &dyn Fn(u32) -> Option<&'static str>) -> Option<u32> {
+    let field = field?;
+    (0..8)
+        .find(|&c| name_of(c) == Some(field))
+        .or_else(|| field.strip_prefix("code_").and_then(|c| c.parse().ok()))
 }
 
 #[cfg(test)]
@@ -388,7 +471,10 @@ mod tests {
         write_header(&mut buf, 4).unwrap();
         invalid.write_csv(&mut buf).unwrap();
         let text = String::from_utf8(buf).unwrap();
-        assert!(text.ends_with(",0,0,stuck,258,-3.25,,0.0,,,,,\n"), "{text}");
+        assert!(
+            text.ends_with(",0,0,stuck,258,-3.25,,0.0,,,,,,0.0,flow,0.0,0.0,,\n"),
+            "{text}"
+        );
         // Operator mode's columns read back.
         let op = TraceRow {
             op_velocity: Some([0.25, -0.5, 0.0]),
@@ -399,7 +485,31 @@ mod tests {
         write_header(&mut buf, 4).unwrap();
         op.write_csv(&mut buf).unwrap();
         let op_text = String::from_utf8(buf).unwrap();
-        assert!(op_text.ends_with(",0.25,-0.5,0.0,1\n"), "{op_text}");
+        assert!(op_text.contains(",0.25,-0.5,0.0,1,"), "{op_text}");
+        // The supply's columns and the engine read back.
+        let supplied = TraceRow {
+            supply_lpm: 90.5,
+            supply_bound: BoundKind::Power as u32,
+            pump_pressure_bar: 170.25,
+            pump_power_kw: 30.0,
+            engine_state: 2,
+            engine_rpm: 0.0,
+            ..row
+        };
+        let mut buf = Vec::new();
+        write_header(&mut buf, 4).unwrap();
+        supplied.write_csv(&mut buf).unwrap();
+        let supplied_text = String::from_utf8(buf).unwrap();
+        assert!(
+            supplied_text.ends_with(",90.5,power,170.25,30.0,0.0,stalled\n"),
+            "{supplied_text}"
+        );
+        let back = parse_csv(&supplied_text).unwrap()[0];
+        assert_eq!(
+            (back.supply_lpm, back.supply_bound, back.engine_state),
+            (90.5, 1, 2)
+        );
+        assert_eq!((back.pump_pressure_bar, back.pump_power_kw), (170.25, 30.0));
         let op_back = parse_csv(&op_text).unwrap();
         assert_eq!(
             (op_back[0].op_velocity, op_back[0].op_enable),

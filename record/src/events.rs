@@ -70,6 +70,8 @@ pub struct EventDetector {
     stalled: u32,
     stalled_since: [u64; flowbound_messages::MAX_JOINTS],
     complete: bool,
+    /// The engine has been reported stalled.
+    engine_stalled: bool,
 }
 
 impl EventDetector {
@@ -85,6 +87,7 @@ impl EventDetector {
             stalled: 0,
             stalled_since: [0; flowbound_messages::MAX_JOINTS],
             complete: false,
+            engine_stalled: false,
         }
     }
 
@@ -145,6 +148,17 @@ impl EventDetector {
             );
         }
         self.safety_event = safety;
+        let engine_stalled = c.state.engine_state == flowbound_messages::EngineState::Stalled as u32;
+        if engine_stalled && !self.engine_stalled {
+            push(
+                Level::Error,
+                "engine",
+                format!(
+                    "the engine stalled at tick {tick}: the pump gives no flow, the boom stops"
+                ),
+            );
+        }
+        self.engine_stalled = engine_stalled;
         let invalid = c.state.valid == 0;
         if invalid != self.invalid_state {
             push(

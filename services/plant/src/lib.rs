@@ -18,15 +18,28 @@
 //! on an obstacle ([`contact`]) once the contact force has raised it there.
 //! Chamber readings never exceed the relief pressure. Sensors are quantized like the real
 //! ones (14-bit encoders, 12-bit pressures). Everything is deterministic.
+//!
+//! The supply ([`flowbound_model::supply`]): with a pressure cut-off the
+//! pump destrokes over its band below it (its flow scaled down at the
+//! load-sensing pressure, none at the cut-off) and never exceeds it. With
+//! `[pump.engine]` a diesel drives the pump: its speed is a state, the pump
+//! delivers at most displacement × speed × η_vol, and takes the torque
+//! `p·V / (2π η_mech)` (`V` the displacement it strokes to) against the
+//! governed torque at the engine's speed. A load above the curve lugs the
+//! speed down, and the pump's flow with it; below the stall speed the
+//! engine stops for good: an event ([`PlantSim::engine_stalled_at`]), the
+//! pump gives nothing, the boom stops, and every frame says so
+//! (`engine_state`).
 #![deny(missing_docs)]
 
 pub mod contact;
 
-use flowbound_messages::{Header, MAX_JOINTS, SensorFrame, ValveCommand};
+use flowbound_messages::{EngineState, Header, MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::chain::{Chain, JointKind};
 use flowbound_model::config::{Boom, Config, Obstacle};
 use flowbound_model::hydraulics::{Actuator, divide_flow};
 use flowbound_model::sensors::{Encoder, PressureSensor};
+use flowbound_model::supply::Supply;
 use flowbound_model::units::bar_to_pa;
 use glam::DVec3;
 
@@ -62,6 +75,14 @@ pub struct PlantSim {
     spool: [f64; MAX_JOINTS],
     delivered: [f64; MAX_JOINTS],
     pump_pressure_pa: f64,
+    /// The supply's model (cut-off, displacement, engine).
+    supply_model: Supply,
+    /// The engine's speed, rad/s (0 without an engine, or stalled).
+    engine_speed_rad_s: f64,
+    /// The tick at which the engine stalled, if it has.
+    engine_stall_tick: Option<u64>,
+    /// The pump's shaft power in the last step, W (with an engine).
+    shaft_power_w: f64,
     tick: u64,
     seq: u64,
 }
@@ -96,6 +117,11 @@ impl PlantSim {
             spool: [0.0; MAX_JOINTS],
             delivered: [0.0; MAX_JOINTS],
             pump_pressure_pa: 0.0,
+            // An engine starts governed at no load: high idle.
+            engine_speed_rad_s: boom.supply.engine.as_ref().map_or(0.0, |e| e.high_idle_rad_s),
+            supply_model: boom.supply.clone(),
+            engine_stall_tick: None,
+            shaft_power_w: 0.0,
             tick: 0,
             seq: 0,
         }
@@ -134,6 +160,81 @@ impl PlantSim {
     /// Pump pressure in the last step, Pa.
     pub fn pump_pressure_pa(&self) -> f64 {
         self.pump_pressure_pa
+    }
+
+    /// The engine's speed, rad/s (0 without one, or stalled).
+    pub fn engine_speed_rad_s(&self) -> f64 {
+        self.engine_speed_rad_s
+    }
+
+    /// The tick at whose step the engine stalled, if it has.
+    pub fn engine_stalled_at(&self) -> Option<u64> {
+        self.engine_stall_tick
+    }
+
+    /// The pump's shaft power in the last step, W (0 without an engine).
+    pub fn shaft_power_w(&self) -> f64 {
+        self.shaft_power_w
+    }
+
+    /// The engine's state for the frame.
+    fn engine_state(&self) -> EngineState {
+        match (&self.supply_model.engine, self.engine_stall_tick) {
+            (None, _) => EngineState::None,
+            (Some(_), None) => EngineState::Running,
+            (Some(_), Some(_)) => EngineState::Stalled,
+        }
+    }
+
+    /// The flow the pump can give this step and the highest pressure it
+    /// reaches: `supply_lpm`, at most displacement × the engine's speed
+    /// (nothing stalled), destroked by the cut-off at the load-sensing
+    /// pressure `demand` and `load` ask for; the relief or the cut-off.
+    fn available_supply(&self, demand: &[f64], load: &[f64]) -> (f64, f64) {
+        let model = &self.supply_model;
+        let mut supply = self.supply;
+        if model.engine.is_some() {
+            supply = match self.engine_stall_tick {
+                Some(_) => 0.0,
+                None => model
+                    .displaced_flow_m3s(self.engine_speed_rad_s)
+                    .map_or(supply, |q| supply.min(q)),
+            };
+        }
+        let Some(cutoff) = model.cutoff else {
+            return (supply, self.max_pressure);
+        };
+        let max_load = (0..demand.len())
+            .filter(|&i| demand[i] > 0.0)
+            .map(|i| load[i])
+            .fold(0.0, f64::max);
+        let ls = (max_load + self.margin).min(self.max_pressure);
+        (
+            supply * model.destroke(ls),
+            self.max_pressure.min(cutoff.cutoff_pa),
+        )
+    }
+
+    /// Advances the engine one step against the pump delivering `flow` at
+    /// `pressure`: the governed torque less the pump's accelerates it; below
+    /// the stall speed it stops.
+    fn advance_engine(&mut self, flow: f64, pressure: f64) {
+        let Some(engine) = &self.supply_model.engine else {
+            return;
+        };
+        if self.engine_stall_tick.is_some() {
+            self.shaft_power_w = 0.0;
+            return;
+        }
+        let speed = self.engine_speed_rad_s;
+        let load = self.supply_model.pump_torque_nm(flow, pressure, speed);
+        self.shaft_power_w = load * speed;
+        let accel = (engine.governed_torque(speed) - load) / engine.inertia_kgm2;
+        self.engine_speed_rad_s = speed + accel * self.dt_s;
+        if self.engine_speed_rad_s < engine.stall_rad_s {
+            self.engine_speed_rad_s = 0.0;
+            self.engine_stall_tick = Some(self.tick);
+        }
     }
 
     /// Gravity force each actuator must push to hold the pose, N
@@ -277,6 +378,8 @@ impl PlantSim {
             valid: 1,
             pump_flow_valid: 1,
             pump_flow_m3s: self.delivered.iter().map(|f| f.abs()).sum(),
+            engine_state: self.engine_state() as u32,
+            engine_speed_rad_s: self.engine_speed_rad_s,
             // The simulated valves report no flow of their own, as plain
             // proportional valves do not.
             ..SensorFrame::default()
@@ -311,15 +414,17 @@ impl PlantSim {
         }
         let mut magnitude = [0.0; MAX_JOINTS];
         let n = self.joints;
+        let (supply, max_pressure) = self.available_supply(&demand[..n], &load[..n]);
         self.pump_pressure_pa = divide_flow(
             &demand[..n],
             &load[..n],
-            self.supply,
+            supply,
             self.margin,
             self.compensator,
-            self.max_pressure,
+            max_pressure,
             &mut magnitude[..n],
         );
+        self.advance_engine(magnitude[..n].iter().sum(), self.pump_pressure_pa);
         for i in 0..self.joints {
             let flow = magnitude[i] * self.spool[i].signum();
             self.delivered[i] = flow;

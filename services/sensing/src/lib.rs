@@ -180,6 +180,9 @@ impl SensingStage {
             stalled: findings.stalled_relief | findings.stalled_flow << 8,
             invalid_reason: 0,
             valve_flow_valid: frame.valve_flow_valid & joint_bits(n),
+            engine_speed_rad_s: frame.engine_speed_rad_s,
+            engine_state: frame.engine_state,
+            reserved: 0,
         };
         self.last_valid = *out;
         findings
