@@ -152,8 +152,8 @@ pub struct Supply {
     /// Pump displacement, m³/rev (`None`: the flow bound is the configured
     /// limit alone).
     pub displacement_m3: Option<f64>,
-    /// The pump shaft speed the flow bound assumes, rad/s: `speed_rpm`, or
-    /// the engine's rated speed.
+    /// The pump shaft speed the flow bound assumes where none is measured,
+    /// rad/s: `speed_rpm`, or the engine's rated speed.
     pub speed_rad_s: Option<f64>,
     /// The pressure cut-off, if any.
     pub cutoff: Option<Cutoff>,
@@ -236,12 +236,20 @@ impl Supply {
     }
 
     /// The flow available at pressure `p_pa` given the configured limit
-    /// (`configured_m3s`: `limit_lpm` or the schedule's) and a live share
-    /// (`share_m3s`), and which bound set it. In [`BoundMode::Flow`] only
+    /// (`configured_m3s`: `limit_lpm` or the schedule's), a live share
+    /// (`share_m3s`) and the measured shaft speed (`speed_rad_s`: an
+    /// engine's, 0 when stalled; `None`: the configured speed), and which
+    /// bound set it. In [`BoundMode::Flow`] only
     /// the flow and share bounds apply. Ties keep the earlier of flow,
     /// share, power, pressure. Without supply keys and share the result is
     /// `configured_m3s` exactly. Allocation-free.
-    pub fn bound(&self, configured_m3s: f64, share_m3s: Option<f64>, p_pa: f64) -> SupplyBound {
+    pub fn bound(
+        &self,
+        configured_m3s: f64,
+        share_m3s: Option<f64>,
+        speed_rad_s: Option<f64>,
+        p_pa: f64,
+    ) -> SupplyBound {
         let mut b = SupplyBound {
             limit_m3s: configured_m3s,
             kind: BoundKind::Flow,
@@ -251,7 +259,8 @@ impl Supply {
                 *b = SupplyBound { limit_m3s: q, kind };
             }
         };
-        if let Some(q) = self.speed_rad_s.and_then(|w| self.displaced_flow_m3s(w)) {
+        let speed = speed_rad_s.or(self.speed_rad_s);
+        if let Some(q) = speed.and_then(|w| self.displaced_flow_m3s(w)) {
             lower(&mut b, q, BoundKind::Flow);
         }
         if let Some(share) = share_m3s {
@@ -334,7 +343,7 @@ mod tests {
         let q = lpm_to_m3s(120.0);
         for p in [0.0, 1e6, 2e7, 1e9] {
             assert_eq!(
-                s.bound(q, None, p),
+                s.bound(q, None, None, p),
                 SupplyBound {
                     limit_m3s: q,
                     kind: BoundKind::Flow
@@ -343,9 +352,9 @@ mod tests {
         }
         // A live limit below it is the share, bit for bit the old min().
         let live = q / 3.0;
-        assert_eq!(s.bound(q, Some(live), 1e7).limit_m3s, q.min(live));
-        assert_eq!(s.bound(q, Some(live), 1e7).kind, BoundKind::Share);
-        assert_eq!(s.bound(q, Some(q * 2.0), 1e7).kind, BoundKind::Flow);
+        assert_eq!(s.bound(q, Some(live), None, 1e7).limit_m3s, q.min(live));
+        assert_eq!(s.bound(q, Some(live), None, 1e7).kind, BoundKind::Share);
+        assert_eq!(s.bound(q, Some(q * 2.0), None, 1e7).kind, BoundKind::Flow);
     }
 
     #[test]
@@ -353,11 +362,11 @@ mod tests {
         let s = supply();
         let limit = lpm_to_m3s(500.0);
         // Displacement × speed × η_vol: 85 cm³ · 2200 rpm · 0.95 = 177.65 l/min.
-        let low = s.bound(limit, None, bar_to_pa(20.0));
+        let low = s.bound(limit, None, None, bar_to_pa(20.0));
         assert_eq!(low.kind, BoundKind::Flow);
         assert!((low.limit_m3s - lpm_to_m3s(177.65)).abs() < 1e-12);
         // At 150 bar: 30 kW · 0.85 / 150 bar = 102 l/min.
-        let mid = s.bound(limit, None, bar_to_pa(150.0));
+        let mid = s.bound(limit, None, None, bar_to_pa(150.0));
         assert_eq!(mid.kind, BoundKind::Power);
         assert!((mid.limit_m3s - lpm_to_m3s(102.0)).abs() < 1e-12);
         // Power × pressure is P·η.
@@ -365,22 +374,27 @@ mod tests {
         assert!((s.shaft_power_w(mid.limit_m3s, bar_to_pa(150.0)) - 30e3).abs() < 1e-9);
         // In the band: 195 bar leaves half the stroke (88.8 l/min) against
         // 78.5 l/min of power; at 199 bar a tenth.
-        assert_eq!(s.bound(limit, None, bar_to_pa(195.0)).kind, BoundKind::Power);
-        let band = s.bound(limit, None, bar_to_pa(199.0));
+        assert_eq!(s.bound(limit, None, None, bar_to_pa(195.0)).kind, BoundKind::Power);
+        let band = s.bound(limit, None, None, bar_to_pa(199.0));
         assert_eq!(band.kind, BoundKind::Pressure);
         assert!((band.limit_m3s - lpm_to_m3s(17.765)).abs() < 1e-9);
         // At and above the cut-off: nothing.
         for p in [200.0, 205.0, 210.0] {
-            let b = s.bound(limit, None, bar_to_pa(p));
+            let b = s.bound(limit, None, None, bar_to_pa(p));
             assert_eq!((b.limit_m3s, b.kind), (0.0, BoundKind::Pressure));
         }
+        // A measured speed replaces the configured one; a stalled engine
+        // gives nothing.
+        let half = s.bound(limit, None, Some(1100.0 / 60.0 * std::f64::consts::TAU), 0.0);
+        assert!((half.limit_m3s - lpm_to_m3s(88.825)).abs() < 1e-12);
+        assert_eq!(s.bound(limit, None, Some(0.0), 0.0).limit_m3s, 0.0);
         // The flow-only mode ignores power and pressure.
         let flow = Supply {
             mode: BoundMode::Flow,
             ..supply()
         };
         assert_eq!(
-            flow.bound(limit, None, bar_to_pa(205.0)).kind,
+            flow.bound(limit, None, None, bar_to_pa(205.0)).kind,
             BoundKind::Flow
         );
     }

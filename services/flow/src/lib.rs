@@ -23,7 +23,8 @@
 //! `Q_p` is not one configured number but the supply's bound at this
 //! cycle's measured load-sensing pressure ([`Supply::bound`]): the smallest
 //! of the flow bound (the configured limit or schedule, displacement ×
-//! speed), a live share (`SupplyLimit`: today a pressure guard or a site
+//! speed: the engine's as the frame reports it, none once it stalled, else
+//! the configured speed), a live share (`SupplyLimit`: today a pressure guard or a site
 //! supervisor, later an arbiter's per-consumer limit — it arrives the same
 //! way and is reported as `share`), the power bound `P·η / p` and the
 //! cut-off's destroke. The pressure is the highest load pressure of the
@@ -156,13 +157,27 @@ impl FlowStage {
     /// The supply bound for `demand`'s tick at pump pressure `p_pa`, and
     /// the flow part of it (the configured schedule's limit lowered by the
     /// live supply limit if one came, `pump_limit_m3s`), m³/s.
-    fn supply_at(&self, demand: &VelocityDemand, p_pa: f64) -> (SupplyBound, f64) {
+    fn supply_at(
+        &self,
+        demand: &VelocityDemand,
+        state: &JointState,
+        p_pa: f64,
+    ) -> (SupplyBound, f64) {
         let scheduled = self.pump_limit.at(demand.header.tick as f64 * self.dt_s);
         let flow = match self.live_limit {
             Some(live) => scheduled.min(live),
             None => scheduled,
         };
-        (self.supply.bound(scheduled, self.live_limit, p_pa), flow)
+        // The engine's measured speed where the frame reports one.
+        let speed = match state.engine_state {
+            0 => None,
+            1 => Some(state.engine_speed_rad_s),
+            _ => Some(0.0),
+        };
+        (
+            self.supply.bound(scheduled, self.live_limit, speed, p_pa),
+            flow,
+        )
     }
 
     /// The cycle of an invalid frame: the path holds where it is (`s_dot =
@@ -177,7 +192,7 @@ impl FlowStage {
         diagnostics: &mut FlowDiagnostics,
     ) {
         // The state is invalid: no pressure to bound by; nothing moves.
-        let (supply, pump_limit) = self.supply_at(demand, 0.0);
+        let (supply, pump_limit) = self.supply_at(demand, &JointState::default(), 0.0);
         if let Some(la) = self.lookahead.as_mut() {
             la.stopped();
         }
@@ -226,7 +241,7 @@ impl FlowStage {
             self.joints,
             FLOW_EPSILON_M3S,
         );
-        let (supply, flow_limit) = self.supply_at(demand, pressure);
+        let (supply, flow_limit) = self.supply_at(demand, state, pressure);
         let pump_limit = supply.limit_m3s;
         let mut safety_event = false;
         let (s_dot, required) = match (self.mode, self.lookahead.as_mut()) {

@@ -139,6 +139,8 @@ impl SensingStage {
         };
         let pressure_a_pa = pressure(&frame.pressure_a_raw);
         let pressure_b_pa = pressure(&frame.pressure_b_raw);
+        self.plausibility
+            .set_engine(frame.engine_state, frame.engine_speed_rad_s);
         let findings = self.plausibility.check(
             frame.header.tick,
             &frame.encoder_counts,

@@ -155,6 +155,8 @@ struct Circuit {
     relief_pa: f64,
     /// A chamber within this of a pressure is at it, Pa.
     stall_margin_pa: f64,
+    /// The pump's displacement after η_vol, m³/rev (`None`: not modelled).
+    displacement_m3: Option<f64>,
 }
 
 impl Circuit {
@@ -207,6 +209,9 @@ pub struct Plausibility {
     /// … of them since the last explained one.
     unexplained: [u32; MAX_JOINTS],
     stuck: [bool; MAX_JOINTS],
+    /// The flow the pump can give now, m³/s: the supply, less where the
+    /// frame reports a lugging or stalled engine.
+    available_m3s: f64,
     found: [[u64; 3]; MAX_JOINTS],
     stalls: [[u64; 2]; MAX_JOINTS],
 }
@@ -245,7 +250,11 @@ impl Plausibility {
                 compensator_pa,
                 relief_pa: boom.max_pressure_pa,
                 stall_margin_pa: bar_to_pa(sensors.stall_pressure_margin_bar),
+                displacement_m3: boom
+                    .supply
+                    .displaced_flow_m3s(std::f64::consts::TAU),
             },
+            available_m3s: boom.supply_m3s,
             last_good: None,
             last_counts: None,
             still: [0; MAX_JOINTS],
@@ -272,13 +281,13 @@ impl Plausibility {
         for i in 0..n {
             (demand[i], load[i]) = c.demand(i, spool[i], pressures);
         }
-        let short = demand[..n].iter().sum::<f64>() > c.supply_m3s;
+        let short = demand[..n].iter().sum::<f64>() > self.available_m3s;
         let mut delivered = [0.0; MAX_JOINTS];
         if short && self.check_pressure {
             divide_flow(
                 &demand[..n],
                 &load[..n],
-                c.supply_m3s,
+                self.available_m3s,
                 c.ls_margin_pa,
                 c.compensator_pa,
                 c.relief_pa,
@@ -295,6 +304,20 @@ impl Plausibility {
             }
         }
         (relief, flow)
+    }
+
+    /// Takes the engine a frame reports (`EngineState` code, speed in
+    /// rad/s): a stalled engine gives no flow, a lugging one displacement ×
+    /// its speed, so a joint standing still for it is starved, not stuck.
+    pub fn set_engine(&mut self, state: u32, speed_rad_s: f64) {
+        let c = &self.circuit;
+        self.available_m3s = match state {
+            2 => 0.0,
+            1 => c
+                .displacement_m3
+                .map_or(c.supply_m3s, |d| c.supply_m3s.min(d * speed_rad_s / std::f64::consts::TAU)),
+            _ => c.supply_m3s,
+        };
     }
 
     /// Checks one valid frame of tick `tick`: its counts, their angles `q`,
