@@ -293,3 +293,83 @@ impl EngineConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{machine_with, with};
+    use crate::supply::BoundMode;
+
+    /// `config/x88-engine.toml` with one line replaced: the error's key.
+    fn key_of(replace: &str, by: &str) -> String {
+        let e = machine_with("x88-engine", replace, by)
+            .err()
+            .unwrap_or_else(|| panic!("{replace} → {by} is accepted"));
+        assert!(e.file.ends_with("x88-engine.toml"), "{e}");
+        e.key
+    }
+
+    #[test]
+    fn the_engine_machine_parses_into_its_supply() {
+        let c = machine_with("x88-engine", "bound = \"supply\"", "bound = \"supply\"").unwrap();
+        let s = c.boom().supply;
+        assert_eq!(s.mode, BoundMode::Supply);
+        assert_eq!(s.drive_power_w, Some(19.7e3));
+        assert_eq!((s.efficiency, s.volumetric_efficiency), (0.85, 0.95));
+        let e = s.engine.as_ref().unwrap();
+        // 95 N·m at 2200 rpm: 21.9 kW; the drive is 90 % of it.
+        assert!((e.rated_power_w() * 0.9 - 19.7e3).abs() < 0.01 * 19.7e3);
+        assert_eq!(s.speed_rad_s, Some(e.rated_rad_s));
+        assert!((s.cutoff.unwrap().cutoff_pa - 200e5).abs() < 1e-6);
+        let flow = machine_with("x88-engine", "bound = \"supply\"", "bound = \"flow\"").unwrap();
+        assert_eq!(flow.boom().supply.mode, BoundMode::Flow);
+        // A plain [pump]: no supply model, the flow limit alone.
+        let plain = with("max_pressure_bar = 210.0", "max_pressure_bar = 210.0").unwrap();
+        let s = plain.boom().supply;
+        assert_eq!((s.drive_power_w, s.displacement_m3, s.cutoff), (None, None, None));
+        assert!(s.engine.is_none());
+    }
+
+    #[test]
+    fn each_supply_key_is_checked_and_named() {
+        let cases: &[(&str, &str, &str)] = &[
+            ("drive_power_kw = 19.7", "drive_power_kw = -1.0", "pump.drive_power_kw"),
+            ("efficiency = 0.85", "efficiency = 1.2", "pump.efficiency"),
+            ("efficiency = 0.85", "", "pump.efficiency"),
+            (
+                "volumetric_efficiency = 0.95\ndisplacement",
+                "volumetric_efficiency = 0.8\ndisplacement",
+                "pump.volumetric_efficiency",
+            ),
+            ("displacement_cm3 = 85.0", "displacement_cm3 = 0.0", "pump.displacement_cm3"),
+            ("displacement_cm3 = 85.0", "", "pump.displacement_cm3"),
+            ("cutoff_bar = 200.0", "cutoff_bar = 250.0", "pump.cutoff_bar"),
+            ("cutoff_band_bar = 10.0", "cutoff_band_bar = 300.0", "pump.cutoff_band_bar"),
+            ("cutoff_bar = 200.0", "", "pump.cutoff_band_bar"),
+            ("bound = \"supply\"", "bound = \"power\"", "pump.bound"),
+            ("rated_rpm = 2200.0", "rated_rpm = 600.0", "pump.engine.stall_rpm"),
+            ("stall_rpm = 700.0", "stall_rpm = nan", "pump.engine.stall_rpm"),
+            ("inertia_kgm2 = 0.8", "inertia_kgm2 = 0.0", "pump.engine.inertia_kgm2"),
+            ("droop = 0.08", "droop = -0.1", "pump.engine.droop"),
+            ("rated_rpm = 2200.0", "rated_rpm = 2200.0\nidle_rpm = 800.0", "pump.engine.idle_rpm"),
+        ];
+        for (replace, by, key) in cases {
+            assert_eq!(key_of(replace, by), *key, "{replace} → {by}");
+        }
+        let curve = "torque_curve = [[800.0, 85.0], [1500.0, 102.0], [2200.0, 95.0]]";
+        for bad in [
+            "torque_curve = [[800.0, 85.0]]",
+            "torque_curve = [[800.0, 85.0], [700.0, 102.0]]",
+            "torque_curve = [[800.0, 85.0], [1500.0, 0.0]]",
+        ] {
+            assert_eq!(key_of(curve, bad), "pump.engine.torque_curve", "{bad}");
+        }
+        // A displacement without a speed or an engine.
+        let e = with(
+            "max_pressure_bar = 210.0",
+            "max_pressure_bar = 210.0\ndisplacement_cm3 = 85.0",
+        )
+        .unwrap_err();
+        assert_eq!(e.key, "pump.speed_rpm");
+        assert!(e.problem.contains("needs a speed"), "{e}");
+    }
+}

@@ -570,6 +570,85 @@ mod tests {
         assert!(plant.spool_openings()[1].abs() < 1e-9);
     }
 
+    /// `config/x88-engine.toml`, `replace` replaced by `by`, at home.
+    fn engine_plant(replace: &str, by: &str) -> PlantSim {
+        let path = format!("{}/../../config/x88-engine.toml", env!("CARGO_MANIFEST_DIR"));
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains(replace));
+        let config = Config::from_toml_str(&text.replacen(replace, by, 1), &path).unwrap();
+        let boom = config.boom();
+        PlantSim::new(&config, &boom, boom.q_home)
+    }
+
+    fn lift_open(u: f64) -> ValveCommand {
+        ValveCommand {
+            spool: slots(&[0.0, u], 0.0),
+            valid: 1,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_heavy_lift_lugs_the_engine_to_a_stall_and_the_boom_stops() {
+        let mut plant = engine_plant("x", "x");
+        let idle = plant.engine_speed_rad_s();
+        let frame = plant.frame();
+        assert_eq!(frame.engine_state, EngineState::Running as u32);
+        // Full lift: 130 l/min at the lift's load takes more than the
+        // engine's 21.9 kW.
+        let mut stalled_at = None;
+        for k in 0..5000 {
+            let frame = plant.step(&lift_open(1.0));
+            if frame.engine_state == EngineState::Stalled as u32 {
+                stalled_at = Some(k);
+                break;
+            }
+            assert!(plant.engine_speed_rad_s() <= idle);
+        }
+        let k = stalled_at.expect("the engine stalls");
+        assert_eq!(plant.engine_stalled_at(), Some(k as u64));
+        assert_eq!(plant.engine_speed_rad_s(), 0.0);
+        // Stopped for good: no flow, the boom stands.
+        let q = plant.q();
+        for _ in 0..100 {
+            let frame = plant.step(&lift_open(1.0));
+            assert_eq!(frame.pump_flow_m3s, 0.0);
+            assert_eq!(frame.engine_state, EngineState::Stalled as u32);
+        }
+        assert_eq!(plant.q(), q);
+        // A light lift (a third of the section's flow) does not stall it:
+        // the governor holds it near rated speed.
+        let mut plant = engine_plant("x", "x");
+        for _ in 0..5000 {
+            plant.step(&lift_open(0.5));
+        }
+        assert_eq!(plant.engine_stalled_at(), None);
+        let rpm = plant.engine_speed_rad_s() * 60.0 / std::f64::consts::TAU;
+        assert!(rpm > 2200.0 && rpm < 2376.0, "{rpm} rpm");
+        assert!(plant.shaft_power_w() > 1e3 && plant.shaft_power_w() < 21.9e3);
+    }
+
+    #[test]
+    fn at_the_cut_off_the_pump_gives_nothing() {
+        // The lift's load at home + the margin is above a 50 bar cut-off.
+        let mut plant = engine_plant("cutoff_bar = 200.0", "cutoff_bar = 50.0");
+        let (pa, _) = plant.chamber_pressures(&plant.holding_forces());
+        assert!(pa[1] + bar_to_pa(20.0) > bar_to_pa(50.0), "{}", pa[1]);
+        let q = plant.q();
+        for _ in 0..500 {
+            let frame = plant.step(&lift_open(1.0));
+            assert_eq!(frame.pump_flow_m3s, 0.0);
+        }
+        assert_eq!(plant.q(), q);
+        assert!(plant.pump_pressure_pa() <= bar_to_pa(50.0));
+        // Lowering feeds the light B side: it flows.
+        plant.step(&lift_open(-1.0));
+        for _ in 0..200 {
+            plant.step(&lift_open(-1.0));
+        }
+        assert!(plant.frame().pump_flow_m3s > 0.0);
+    }
+
     #[test]
     fn lift_is_the_most_loaded() {
         let c = Config::embedded_default();
