@@ -267,6 +267,7 @@ fn the_configuration_reference_documents_exactly_the_keys_of_each_section() {
         ),
         ("valves", struct_keys::<Probe<m::ValvesConfig>>()),
         ("pump", struct_keys::<Probe<m::PumpConfig>>()),
+        ("pump.engine", struct_keys::<Probe<m::EngineConfig>>()),
         ("ik", struct_keys::<Probe<m::IkConfig>>()),
         (
             "valve_control",

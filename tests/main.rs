@@ -20,6 +20,7 @@ mod resim;
 mod sensors;
 mod simulate;
 mod stall;
+mod supply;
 mod toy_chain;
 mod udp;
 mod unprivileged;
