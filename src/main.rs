@@ -538,7 +538,10 @@ fn simulate(
     let summaries: Vec<_> = runs.iter().map(|r| &r.summary).collect();
     println!("{}", report::side_by_side(&summaries));
     println!("results in {}", out.display());
-    if let Some(t) = runs.iter().find_map(|r| r.summary.supply.engine_stalled_at_s) {
+    if let Some(t) = runs
+        .iter()
+        .find_map(|r| r.summary.supply.engine_stalled_at_s)
+    {
         anyhow::bail!(
             "the engine stalled at {t:.3} s: the pump gave no flow after it and the path did not complete"
         );

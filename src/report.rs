@@ -139,11 +139,14 @@ pub fn side_by_side(summaries: &[&Summary]) -> String {
         line("peak pump pressure (bar)", &|s| {
             format!("{:.1}", s.supply.peak_pressure_bar)
         });
-        line("engine", &|s| match (s.supply.engine_stalled_at_s, s.supply.min_engine_rpm) {
-            (Some(t), _) => format!("STALLED {t:.3} s"),
-            (None, Some(rpm)) => format!("min {rpm:.0} rpm"),
-            (None, None) => "-".into(),
-        });
+        line(
+            "engine",
+            &|s| match (s.supply.engine_stalled_at_s, s.supply.min_engine_rpm) {
+                (Some(t), _) => format!("STALLED {t:.3} s"),
+                (None, Some(rpm)) => format!("min {rpm:.0} rpm"),
+                (None, None) => "-".into(),
+            },
+        );
     }
     let n = summaries
         .iter()

@@ -9,7 +9,9 @@ use std::collections::HashMap;
 
 use flowbound_messages::{FlowDiagnostics, JointState};
 
-use crate::common::{TempDir, events, run, trace};
+use crate::common::{
+    TempDir, assert_recording_matches, events, launch, paired_launches, run, run_at_once, trace,
+};
 
 /// The engine machine's file.
 fn engine_file() -> String {
@@ -173,7 +175,8 @@ fn check(dir: &std::path::Path, file: &File, capacity_m3s: f64) -> Checked {
 fn capacity_m3s(text: &str) -> f64 {
     let v: toml::Value = toml::from_str(text).unwrap();
     let pump = &v["pump"];
-    pump["displacement_cm3"].as_float().unwrap() * 1e-6
+    pump["displacement_cm3"].as_float().unwrap()
+        * 1e-6
         * pump["engine"]["rated_rpm"].as_float().unwrap()
         / 60.0
         * pump["volumetric_efficiency"].as_float().unwrap()
@@ -223,9 +226,15 @@ fn the_supply_bound_keeps_the_engine_running_and_the_flow_bound_stalls_it() {
     assert_eq!(c.stalled_at, None);
     let rows = trace(&supply);
     assert!(rows.iter().all(|r| r.engine_state == 1));
-    let min_rpm = rows.iter().map(|r| r.engine_rpm).fold(f64::INFINITY, f64::min);
+    let min_rpm = rows
+        .iter()
+        .map(|r| r.engine_rpm)
+        .fold(f64::INFINITY, f64::min);
     assert!(min_rpm > file.stall_rpm, "{min_rpm} rpm");
-    assert!(rows.iter().any(|r| r.supply_bound == 1), "the power bound is used");
+    assert!(
+        rows.iter().any(|r| r.supply_bound == 1),
+        "the power bound is used"
+    );
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(supply.join("summary.json")).unwrap())
             .unwrap();
@@ -254,14 +263,18 @@ fn the_supply_bound_keeps_the_engine_running_and_the_flow_bound_stalls_it() {
     assert!(rows[first + 1..].iter().all(|r| r.pump_flow_lpm == 0.0));
     assert_eq!(rows[first].tick, stall);
     let q = rows[first + 1].q;
-    assert!(rows[first + 1..].iter().all(|r| r.q == q), "the boom stands");
+    assert!(
+        rows[first + 1..].iter().all(|r| r.q == q),
+        "the boom stands"
+    );
     let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(flow.join("summary.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(flow.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["completed"], false);
     assert!(summary["supply"]["engine_stalled_at_s"].as_f64().is_some());
     assert!(
-        events(&flow).iter().any(|e| e.contains("the engine stalled")),
+        events(&flow)
+            .iter()
+            .any(|e| e.contains("the engine stalled")),
         "an event"
     );
 }
@@ -270,9 +283,11 @@ fn the_supply_bound_keeps_the_engine_running_and_the_flow_bound_stalls_it() {
 fn at_the_cut_off_no_flow_is_commanded() {
     // A cut-off the shipped path's lift reaches: 100 bar (its load plus the
     // margin is above it in the second segment).
-    let text = std::fs::read_to_string(engine_file())
-        .unwrap()
-        .replacen("cutoff_bar = 200.0", "cutoff_bar = 100.0", 1);
+    let text = std::fs::read_to_string(engine_file()).unwrap().replacen(
+        "cutoff_bar = 200.0",
+        "cutoff_bar = 100.0",
+        1,
+    );
     let file = read_file(&text);
     assert_eq!(file.cutoff_pa, 100e5);
     let dir = TempDir::new("supply-cutoff");
@@ -284,5 +299,74 @@ fn at_the_cut_off_no_flow_is_commanded() {
     assert_eq!(c.flow_at_cutoff, 0, "flow commanded at the cut-off");
     assert_eq!(c.over_band, 0, "flow above the destroke in the band");
     let rows = trace(&out);
-    assert!(rows.iter().any(|r| r.supply_bound == 2), "the pressure bound is used");
+    assert!(
+        rows.iter().any(|r| r.supply_bound == 2),
+        "the pressure bound is used"
+    );
+}
+
+/// The real stack on the engine machine, two launches at once: the supply
+/// bound's first 10 s (through the heavy lift of segment 2) keep every
+/// row's commanded power within the drive and the engine running; the flow
+/// bound stalls it, and the launch ends a second after the stall by itself.
+#[test]
+fn launched_the_supply_bound_holds_and_the_flow_bound_stalls_the_engine() {
+    let _paired = paired_launches(2);
+    let text = std::fs::read_to_string(engine_file()).unwrap();
+    let file = read_file(&text);
+    let dir = TempDir::new("supply-launch");
+    let flow_text = text.replacen("bound = \"supply\"", "bound = \"flow\"", 1);
+    let runs = run_at_once(
+        2,
+        [("supply", text.clone(), true), ("flow", flow_text, false)].map(|(name, text, timed)| {
+            let config = dir.join(&format!("{name}.toml"));
+            std::fs::write(&config, text).unwrap();
+            let out = dir.join(name);
+            move || {
+                let mut args = vec!["--config".to_string(), config.display().to_string()];
+                if timed {
+                    args.extend(["--duration".into(), "10".into()]);
+                }
+                let args: Vec<&str> = args.iter().map(String::as_str).collect();
+                let o = launch(&out, &args);
+                (name, out, o)
+            }
+        }),
+    );
+    for (name, out, o) in runs {
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.code().is_some(), "{name}: {stderr}");
+        assert_recording_matches(&out);
+        let c = check(&out, &file, capacity_m3s(&text));
+        let rows = trace(&out);
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap())
+                .unwrap();
+        if name == "supply" {
+            assert!(o.status.success(), "{stderr}");
+            assert!(c.max_power_ratio <= 1.0 + 1e-9, "{}", c.max_power_ratio);
+            assert!(
+                rows.iter().any(|r| r.supply_bound == 1),
+                "the power bound is used"
+            );
+            assert_eq!(c.stalled_at, None);
+            assert!(rows.iter().all(|r| r.engine_state == 1));
+        } else {
+            assert!(c.max_power_ratio > 1.1, "{}", c.max_power_ratio);
+            let stall = c.stalled_at.expect("the engine stalled");
+            assert_eq!(c.flow_after_stall, 0);
+            // Ended by itself: a second of the stopped boom after the stall.
+            let last = rows.last().unwrap().tick;
+            assert!(
+                last >= stall + 1000 && last < stall + 3000,
+                "{stall} → {last}"
+            );
+            assert!(summary["supply"]["engine_stalled_at_s"].as_f64().is_some());
+            assert!(
+                events(&out)
+                    .iter()
+                    .any(|e| e.contains("the engine stalled"))
+            );
+        }
+    }
 }

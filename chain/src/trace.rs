@@ -382,10 +382,9 @@ pub fn parse_csv(text: &str) -> Result<Vec<TraceRow>, String> {
             },
             op_enable: f.get(b + 18 + 2 * j).is_some_and(|v| *v == "1"),
             supply_lpm: num(b + 19 + 2 * j)?,
-            supply_bound: code_of(
-                f.get(b + 20 + 2 * j).copied(),
-                &|c| BoundKind::from_code(c).map(BoundKind::name),
-            )
+            supply_bound: code_of(f.get(b + 20 + 2 * j).copied(), &|c| {
+                BoundKind::from_code(c).map(BoundKind::name)
+            })
             .ok_or(format!("row {n}: supply_bound"))?,
             pump_pressure_bar: num(b + 21 + 2 * j)?,
             pump_power_kw: num(b + 22 + 2 * j)?,

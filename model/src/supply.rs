@@ -374,7 +374,10 @@ mod tests {
         assert!((s.shaft_power_w(mid.limit_m3s, bar_to_pa(150.0)) - 30e3).abs() < 1e-9);
         // In the band: 195 bar leaves half the stroke (88.8 l/min) against
         // 78.5 l/min of power; at 199 bar a tenth.
-        assert_eq!(s.bound(limit, None, None, bar_to_pa(195.0)).kind, BoundKind::Power);
+        assert_eq!(
+            s.bound(limit, None, None, bar_to_pa(195.0)).kind,
+            BoundKind::Power
+        );
         let band = s.bound(limit, None, None, bar_to_pa(199.0));
         assert_eq!(band.kind, BoundKind::Pressure);
         assert!((band.limit_m3s - lpm_to_m3s(17.765)).abs() < 1e-9);
@@ -385,7 +388,12 @@ mod tests {
         }
         // A measured speed replaces the configured one; a stalled engine
         // gives nothing.
-        let half = s.bound(limit, None, Some(1100.0 / 60.0 * std::f64::consts::TAU), 0.0);
+        let half = s.bound(
+            limit,
+            None,
+            Some(1100.0 / 60.0 * std::f64::consts::TAU),
+            0.0,
+        );
         assert!((half.limit_m3s - lpm_to_m3s(88.825)).abs() < 1e-12);
         assert_eq!(s.bound(limit, None, Some(0.0), 0.0).limit_m3s, 0.0);
         // The flow-only mode ignores power and pressure.
@@ -438,13 +446,20 @@ mod tests {
             high_idle_rad_s: rpm(2376.0),
             stall_rad_s: rpm(600.0),
             inertia_kgm2: 1.0,
-            torque_curve: vec![(rpm(1000.0), 140.0), (rpm(1600.0), 160.0), (rpm(2200.0), 130.0)],
+            torque_curve: vec![
+                (rpm(1000.0), 140.0),
+                (rpm(1600.0), 160.0),
+                (rpm(2200.0), 130.0),
+            ],
         };
         assert_eq!(e.full_load_torque(rpm(500.0)), 140.0);
         assert!((e.full_load_torque(rpm(1300.0)) - 150.0).abs() < 1e-9);
         assert_eq!(e.full_load_torque(rpm(3000.0)), 130.0);
         assert_eq!(e.governed_torque(rpm(2376.0)), 0.0);
-        assert_eq!(e.governed_torque(rpm(2000.0)), e.full_load_torque(rpm(2000.0)));
+        assert_eq!(
+            e.governed_torque(rpm(2000.0)),
+            e.full_load_torque(rpm(2000.0))
+        );
         assert!((e.governed_torque(rpm(2288.0)) - 65.0).abs() < 1e-9);
         assert!((e.rated_power_w() - 130.0 * rpm(2200.0)).abs() < 1e-9);
     }

@@ -148,7 +148,8 @@ impl EventDetector {
             );
         }
         self.safety_event = safety;
-        let engine_stalled = c.state.engine_state == flowbound_messages::EngineState::Stalled as u32;
+        let engine_stalled =
+            c.state.engine_state == flowbound_messages::EngineState::Stalled as u32;
         if engine_stalled && !self.engine_stalled {
             push(
                 Level::Error,

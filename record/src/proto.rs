@@ -584,7 +584,11 @@ proto_message!(
         );
         put(2 * k + 2, "pump_limit_lpm", m3s_to_lpm(m.pump_limit_m3s));
         put(2 * k + 3, "supply_lpm", m3s_to_lpm(m.supply_m3s));
-        put(2 * k + 4, "pump_pressure_bar", pa_to_bar(m.pump_pressure_pa));
+        put(
+            2 * k + 4,
+            "pump_pressure_bar",
+            pa_to_bar(m.pump_pressure_pa),
+        );
         put(2 * k + 5, "pump_power_kw", m.pump_power_w * 1e-3);
     }
 );

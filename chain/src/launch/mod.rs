@@ -294,7 +294,9 @@ fn supervise(
             Some(d) => recorder
                 .path_started
                 .is_some_and(|t| t.elapsed().as_secs_f64() >= d),
-            None => recorder.complete_tick.is_some(),
+            // A stalled engine does not restart: a second of the stopped
+            // boom recorded, then the run ends (as `simulate`'s does).
+            None => recorder.complete_tick.is_some() || recorder.engine_stalled_for(1.0),
         };
         if done {
             return Ok(end);

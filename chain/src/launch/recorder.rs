@@ -65,6 +65,8 @@ pub(super) struct Recorder {
     rows: u64,
     next_tick: u64,
     pub(super) complete_tick: Option<u64>,
+    /// The first tick whose joint state says the engine stalled.
+    pub(super) engine_stall_tick: Option<u64>,
     peak_cmd_lpm: f64,
     max_err_mm: f64,
     invalid_rows: flowbound_rundir::InvalidRows,
@@ -193,6 +195,7 @@ impl Recorder {
             rows: 0,
             next_tick: 0,
             complete_tick: None,
+            engine_stall_tick: None,
             peak_cmd_lpm: 0.0,
             max_err_mm: 0.0,
             invalid_rows: Default::default(),
@@ -500,8 +503,17 @@ impl Recorder {
             if pr.complete != 0 && self.complete_tick.is_none() {
                 self.complete_tick = Some(tick);
             }
+            if st.engine_state == flowbound_messages::EngineState::Stalled as u32 {
+                self.engine_stall_tick.get_or_insert(tick);
+            }
         }
         Ok(())
+    }
+
+    /// The engine stalled at least `secs` of recorded cycles ago.
+    pub(super) fn engine_stalled_for(&self, secs: f64) -> bool {
+        self.engine_stall_tick
+            .is_some_and(|t| self.next_tick as f64 >= t as f64 + secs / self.dt_s)
     }
 
     /// Something the launcher saw, for `/events`.

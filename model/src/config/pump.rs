@@ -161,7 +161,10 @@ impl PumpConfig {
             if cut > self.max_pressure_bar {
                 return Err(c.err(
                     "pump.cutoff_bar",
-                    format!("must be ≤ pump.max_pressure_bar ({}), got {cut}", self.max_pressure_bar),
+                    format!(
+                        "must be ≤ pump.max_pressure_bar ({}), got {cut}",
+                        self.max_pressure_bar
+                    ),
                 ));
             }
             let band = self.cutoff_band_bar.unwrap_or(DEFAULT_CUTOFF_BAND_BAR);
@@ -247,7 +250,10 @@ impl EngineConfig {
         if self.stall_rpm >= self.rated_rpm {
             return Err(c.err(
                 "pump.engine.stall_rpm",
-                format!("must be below rated_rpm ({}), got {}", self.rated_rpm, self.stall_rpm),
+                format!(
+                    "must be below rated_rpm ({}), got {}",
+                    self.rated_rpm, self.stall_rpm
+                ),
             ));
         }
         if let Some(d) = self.droop {
@@ -270,7 +276,10 @@ impl EngineConfig {
             if i > 0 && *rpm <= curve[i - 1][0] {
                 return Err(c.err(
                     "pump.engine.torque_curve",
-                    format!("point {i}: speeds must increase strictly ({rpm} after {})", curve[i - 1][0]),
+                    format!(
+                        "point {i}: speeds must increase strictly ({rpm} after {})",
+                        curve[i - 1][0]
+                    ),
                 ));
             }
         }
@@ -325,14 +334,21 @@ mod tests {
         // A plain [pump]: no supply model, the flow limit alone.
         let plain = with("max_pressure_bar = 210.0", "max_pressure_bar = 210.0").unwrap();
         let s = plain.boom().supply;
-        assert_eq!((s.drive_power_w, s.displacement_m3, s.cutoff), (None, None, None));
+        assert_eq!(
+            (s.drive_power_w, s.displacement_m3, s.cutoff),
+            (None, None, None)
+        );
         assert!(s.engine.is_none());
     }
 
     #[test]
     fn each_supply_key_is_checked_and_named() {
         let cases: &[(&str, &str, &str)] = &[
-            ("drive_power_kw = 19.7", "drive_power_kw = -1.0", "pump.drive_power_kw"),
+            (
+                "drive_power_kw = 19.7",
+                "drive_power_kw = -1.0",
+                "pump.drive_power_kw",
+            ),
             ("efficiency = 0.85", "efficiency = 1.2", "pump.efficiency"),
             ("efficiency = 0.85", "", "pump.efficiency"),
             (
@@ -340,17 +356,45 @@ mod tests {
                 "volumetric_efficiency = 0.8\ndisplacement",
                 "pump.volumetric_efficiency",
             ),
-            ("displacement_cm3 = 85.0", "displacement_cm3 = 0.0", "pump.displacement_cm3"),
+            (
+                "displacement_cm3 = 85.0",
+                "displacement_cm3 = 0.0",
+                "pump.displacement_cm3",
+            ),
             ("displacement_cm3 = 85.0", "", "pump.displacement_cm3"),
-            ("cutoff_bar = 200.0", "cutoff_bar = 250.0", "pump.cutoff_bar"),
-            ("cutoff_band_bar = 10.0", "cutoff_band_bar = 300.0", "pump.cutoff_band_bar"),
+            (
+                "cutoff_bar = 200.0",
+                "cutoff_bar = 250.0",
+                "pump.cutoff_bar",
+            ),
+            (
+                "cutoff_band_bar = 10.0",
+                "cutoff_band_bar = 300.0",
+                "pump.cutoff_band_bar",
+            ),
             ("cutoff_bar = 200.0", "", "pump.cutoff_band_bar"),
             ("bound = \"supply\"", "bound = \"power\"", "pump.bound"),
-            ("rated_rpm = 2200.0", "rated_rpm = 600.0", "pump.engine.stall_rpm"),
-            ("stall_rpm = 700.0", "stall_rpm = nan", "pump.engine.stall_rpm"),
-            ("inertia_kgm2 = 0.8", "inertia_kgm2 = 0.0", "pump.engine.inertia_kgm2"),
+            (
+                "rated_rpm = 2200.0",
+                "rated_rpm = 600.0",
+                "pump.engine.stall_rpm",
+            ),
+            (
+                "stall_rpm = 700.0",
+                "stall_rpm = nan",
+                "pump.engine.stall_rpm",
+            ),
+            (
+                "inertia_kgm2 = 0.8",
+                "inertia_kgm2 = 0.0",
+                "pump.engine.inertia_kgm2",
+            ),
             ("droop = 0.08", "droop = -0.1", "pump.engine.droop"),
-            ("rated_rpm = 2200.0", "rated_rpm = 2200.0\nidle_rpm = 800.0", "pump.engine.idle_rpm"),
+            (
+                "rated_rpm = 2200.0",
+                "rated_rpm = 2200.0\nidle_rpm = 800.0",
+                "pump.engine.idle_rpm",
+            ),
         ];
         for (replace, by, key) in cases {
             assert_eq!(key_of(replace, by), *key, "{replace} → {by}");

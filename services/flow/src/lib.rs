@@ -601,7 +601,10 @@ mod tests {
         let mut diag = FlowDiagnostics::default();
         stage.compute(&state, &demand, &mut cmd, &mut prog, &mut diag);
         assert_eq!(diag.supply_bound, BoundKind::Pressure as u32);
-        assert_eq!((diag.supply_m3s, cmd.s_dot, diag.flow_cmd_total_m3s), (0.0, 0.0, 0.0));
+        assert_eq!(
+            (diag.supply_m3s, cmd.s_dot, diag.flow_cmd_total_m3s),
+            (0.0, 0.0, 0.0)
+        );
         assert_eq!(cmd.qd_cmd, [0.0; MAX_JOINTS]);
         assert_eq!(prog.s, demand.s);
     }

@@ -118,7 +118,11 @@ impl PlantSim {
             delivered: [0.0; MAX_JOINTS],
             pump_pressure_pa: 0.0,
             // An engine starts governed at no load: high idle.
-            engine_speed_rad_s: boom.supply.engine.as_ref().map_or(0.0, |e| e.high_idle_rad_s),
+            engine_speed_rad_s: boom
+                .supply
+                .engine
+                .as_ref()
+                .map_or(0.0, |e| e.high_idle_rad_s),
             supply_model: boom.supply.clone(),
             engine_stall_tick: None,
             shaft_power_w: 0.0,
@@ -572,7 +576,10 @@ mod tests {
 
     /// `config/x88-engine.toml`, `replace` replaced by `by`, at home.
     fn engine_plant(replace: &str, by: &str) -> PlantSim {
-        let path = format!("{}/../../config/x88-engine.toml", env!("CARGO_MANIFEST_DIR"));
+        let path = format!(
+            "{}/../../config/x88-engine.toml",
+            env!("CARGO_MANIFEST_DIR")
+        );
         let text = std::fs::read_to_string(&path).unwrap();
         assert!(text.contains(replace));
         let config = Config::from_toml_str(&text.replacen(replace, by, 1), &path).unwrap();

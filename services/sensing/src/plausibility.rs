@@ -250,9 +250,7 @@ impl Plausibility {
                 compensator_pa,
                 relief_pa: boom.max_pressure_pa,
                 stall_margin_pa: bar_to_pa(sensors.stall_pressure_margin_bar),
-                displacement_m3: boom
-                    .supply
-                    .displaced_flow_m3s(std::f64::consts::TAU),
+                displacement_m3: boom.supply.displaced_flow_m3s(std::f64::consts::TAU),
             },
             available_m3s: boom.supply_m3s,
             last_good: None,
@@ -313,9 +311,9 @@ impl Plausibility {
         let c = &self.circuit;
         self.available_m3s = match state {
             2 => 0.0,
-            1 => c
-                .displacement_m3
-                .map_or(c.supply_m3s, |d| c.supply_m3s.min(d * speed_rad_s / std::f64::consts::TAU)),
+            1 => c.displacement_m3.map_or(c.supply_m3s, |d| {
+                c.supply_m3s.min(d * speed_rad_s / std::f64::consts::TAU)
+            }),
             _ => c.supply_m3s,
         };
     }
