@@ -445,8 +445,9 @@ pub struct FlowDiagnostics {
     pub flow_req_total_m3s: f64,
     /// Total flow after scaling, `s_dot · flow_req_total`, m³/s.
     pub flow_cmd_total_m3s: f64,
-    /// The pump limit the scaling enforced this cycle, m³/s: the smaller of
-    /// the configured schedule and the latest [`SupplyLimit`].
+    /// The flow limit of the cycle, m³/s: the smaller of the configured
+    /// schedule and the latest [`SupplyLimit`]. The scaling enforced
+    /// `supply_m3s`, at most this.
     pub pump_limit_m3s: f64,
     /// Scaling factor, in [0, `max_speed_factor`].
     pub s_dot: f64,
