@@ -501,7 +501,7 @@ fn a_ring_of_segments_keeps_the_latest_max_mb() {
     assert!(text.contains("max_mb = 1024.0") && text.contains("segment_mb = 128.0"));
     std::fs::write(
         &config,
-        text.replacen("max_mb = 1024.0", "max_mb = 5.0", 1)
+        text.replacen("max_mb = 1024.0", "max_mb = 6.0", 1)
             .replacen("segment_mb = 128.0", "segment_mb = 1.0", 1),
     )
     .unwrap();
@@ -510,8 +510,9 @@ fn a_ring_of_segments_keeps_the_latest_max_mb() {
         &out,
         &[
             // The short path unscaled ends after 4.8 s (the CSV files with
-            // it, 2.8 MB); the recording goes on past it, 0.24 MB a second:
-            // at 12 s the oldest of its 1 MB segments is gone, two are left.
+            // it, 3.1 MB with the supply's columns); the recording goes on
+            // past it, 0.24 MB a second: at 12 s the oldest of its 1 MB
+            // segments is gone, two are left.
             "--unscaled",
             "--deployment",
             "lockstep",
@@ -539,7 +540,7 @@ fn a_ring_of_segments_keeps_the_latest_max_mb() {
         .map(|e| e.metadata().unwrap().len())
         .sum();
     // At most the bound and the segment being written when it was checked.
-    assert!(bulk <= 6_500_000, "{bulk} bytes");
+    assert!(bulk <= 7_500_000, "{bulk} bytes");
     // Each segment left is a whole file.
     for (_, p) in &segments {
         let rec = flowbound_record::mcap_in::read(p).unwrap();
