@@ -66,7 +66,7 @@ pub use operator::{
     OperatorSource,
 };
 pub use plant::{Obstacle, ObstacleConfig, ObstacleKind, PlantConfig, PlantKind};
-pub use pump::PumpConfig;
+pub use pump::{EngineConfig, PumpConfig};
 pub use pump_share::{PumpShareConfig, check_pump_name};
 pub use scaling::{ScalingConfig, ScalingMode};
 pub use sensors::{SensorsConfig, StuckWithoutPressure};

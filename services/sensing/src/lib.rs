@@ -139,6 +139,8 @@ impl SensingStage {
         };
         let pressure_a_pa = pressure(&frame.pressure_a_raw);
         let pressure_b_pa = pressure(&frame.pressure_b_raw);
+        self.plausibility
+            .set_engine(frame.engine_state, frame.engine_speed_rad_s);
         let findings = self.plausibility.check(
             frame.header.tick,
             &frame.encoder_counts,
@@ -180,6 +182,9 @@ impl SensingStage {
             stalled: findings.stalled_relief | findings.stalled_flow << 8,
             invalid_reason: 0,
             valve_flow_valid: frame.valve_flow_valid & joint_bits(n),
+            engine_speed_rad_s: frame.engine_speed_rad_s,
+            engine_state: frame.engine_state,
+            reserved: 0,
         };
         self.last_valid = *out;
         findings
