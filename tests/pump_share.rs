@@ -228,6 +228,11 @@ fn a_missing_arbiter_or_consumer_is_named() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("no pump arbiter `nosuchpump`"), "{err}");
+    // Nothing left behind on the pump's prefix.
+    assert_eq!(
+        flowbound_ipc::list_shm("fbpump_nosuchpump_").unwrap(),
+        Vec::<std::path::PathBuf>::new()
+    );
 
     let name = format!("{}m", pump_name());
     let arbiter = start_arbiter(&dir, &name, None);

@@ -111,7 +111,18 @@ pub fn run(env: &StageEnv) -> Result<ShareReport, StageError> {
         _pump: pump_node,
     };
     let key = consumer_key(&cfg.consumer);
-    let mut grants = wait_for_arbiter(&mut ports.grants, &cfg.arbiter, env)?;
+    let mut grants = match wait_for_arbiter(&mut ports.grants, &cfg.arbiter, env) {
+        Ok(g) => g,
+        Err(e) => {
+            // No arbiter: nobody else owns the pump's prefix, and what this
+            // link made there would be left behind.
+            drop(ports);
+            if cfg.connect.is_empty() {
+                let _ = flowbound_ipc::remove_shm(&pump_prefix(&cfg.arbiter));
+            }
+            return Err(e);
+        }
+    };
     if !grants.consumer_key[..grants.consumers as usize].contains(&key) {
         return Err(StageError::Setup(format!(
             "pump arbiter `{}` has no consumer `{}` (pump_share.consumer): add it to the arbiter's [[consumer]] list",
