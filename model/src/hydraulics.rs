@@ -270,6 +270,17 @@ pub fn pump_flows(
 /// Bisection iterations for the pump pressure: 2^-60 of the bracket.
 const PRESSURE_ITERATIONS: usize = 60;
 
+/// The pressure a load-sensing pump sets for sections asking for `demand`
+/// (≥ 0) against `load` (Pa): the highest load of a section with demand,
+/// plus `margin`, at most `max_pressure`.
+pub fn ls_pressure(demand: &[f64], load: &[f64], margin: f64, max_pressure: f64) -> f64 {
+    let max_load = (0..demand.len())
+        .filter(|&i| demand[i] > 0.0)
+        .map(|i| load[i])
+        .fold(0.0, f64::max);
+    (max_load + margin).min(max_pressure)
+}
+
 /// Flow division among pre-compensated sections of a saturating pump: the
 /// simulator's valve model, and sensing's estimate of which section a
 /// saturated pump starves (from the measured load pressures).
@@ -297,11 +308,7 @@ pub fn divide_flow(
         }
         total
     };
-    let max_load = (0..demand.len())
-        .filter(|&i| demand[i] > 0.0)
-        .map(|i| load[i])
-        .fold(0.0, f64::max);
-    let unsaturated = (max_load + margin).min(max_pressure);
+    let unsaturated = ls_pressure(demand, load, margin, max_pressure);
     if flows_at(unsaturated, delivered) <= supply {
         return unsaturated;
     }

@@ -37,7 +37,7 @@ pub mod contact;
 use flowbound_messages::{EngineState, Header, MAX_JOINTS, SensorFrame, ValveCommand};
 use flowbound_model::chain::{Chain, JointKind};
 use flowbound_model::config::{Boom, Config, Obstacle};
-use flowbound_model::hydraulics::{Actuator, divide_flow};
+use flowbound_model::hydraulics::{Actuator, divide_flow, ls_pressure};
 use flowbound_model::sensors::{Encoder, PressureSensor};
 use flowbound_model::supply::Supply;
 use flowbound_model::units::bar_to_pa;
@@ -208,11 +208,7 @@ impl PlantSim {
         let Some(cutoff) = model.cutoff else {
             return (supply, self.max_pressure);
         };
-        let max_load = (0..demand.len())
-            .filter(|&i| demand[i] > 0.0)
-            .map(|i| load[i])
-            .fold(0.0, f64::max);
-        let ls = (max_load + self.margin).min(self.max_pressure);
+        let ls = ls_pressure(demand, load, self.margin, self.max_pressure);
         (
             supply * model.destroke(ls),
             self.max_pressure.min(cutoff.cutoff_pa),

@@ -155,8 +155,9 @@ struct Circuit {
     relief_pa: f64,
     /// A chamber within this of a pressure is at it, Pa.
     stall_margin_pa: f64,
-    /// The pump's displacement after η_vol, m³/rev (`None`: not modelled).
-    displacement_m3: Option<f64>,
+    /// The flow the pump delivers per revolution (displacement × η_vol),
+    /// m³ (`None`: no displacement configured).
+    flow_per_rev_m3: Option<f64>,
 }
 
 impl Circuit {
@@ -250,7 +251,7 @@ impl Plausibility {
                 compensator_pa,
                 relief_pa: boom.max_pressure_pa,
                 stall_margin_pa: bar_to_pa(sensors.stall_pressure_margin_bar),
-                displacement_m3: boom.supply.displaced_flow_m3s(std::f64::consts::TAU),
+                flow_per_rev_m3: boom.supply.displaced_flow_m3s(std::f64::consts::TAU),
             },
             available_m3s: boom.supply_m3s,
             last_good: None,
@@ -311,7 +312,7 @@ impl Plausibility {
         let c = &self.circuit;
         self.available_m3s = match state {
             2 => 0.0,
-            1 => c.displacement_m3.map_or(c.supply_m3s, |d| {
+            1 => c.flow_per_rev_m3.map_or(c.supply_m3s, |d| {
                 c.supply_m3s.min(d * speed_rad_s / std::f64::consts::TAU)
             }),
             _ => c.supply_m3s,
