@@ -370,3 +370,29 @@ fn launched_the_supply_bound_holds_and_the_flow_bound_stalls_the_engine() {
         }
     }
 }
+
+/// The supply's bounds, the engine and its stall add no allocation to the
+/// cycle: the flow-only engine machine stepped through its stall.
+#[test]
+fn no_allocation_in_the_cycle_of_an_engine_that_lugs_and_stalls() {
+    use flowbound::simulate::Lockstep;
+    let text = std::fs::read_to_string(engine_file()).unwrap().replacen(
+        "bound = \"supply\"",
+        "bound = \"flow\"",
+        1,
+    );
+    let c = flowbound_model::Config::from_toml_str(&text, "engine-flow.toml").unwrap();
+    let mut sim = Lockstep::new(&c, flowbound_flow::Mode::Scaled).unwrap();
+    for _ in 0..100 {
+        sim.step();
+    }
+    let before = flowbound_sys::alloc::thread_allocations();
+    for _ in 0..10_000 {
+        std::hint::black_box(sim.step());
+    }
+    assert_eq!(flowbound_sys::alloc::thread_allocations() - before, 0);
+    assert!(
+        sim.plant().engine_stalled_at().is_some(),
+        "the steps went through the stall"
+    );
+}
