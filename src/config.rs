@@ -96,9 +96,10 @@ mod tests {
         let doc = Document::parse(DEFAULT_TOML, DEFAULT_NAME).unwrap();
         let mut listed: Vec<&str> = doc.sections().iter().map(String::as_str).collect();
         let mut known = sections();
-        // `[operator]` switches the machine from its path to a stick: the
-        // default shows it as a comment only.
-        known.retain(|s| *s != "operator");
+        // `[operator]` switches the machine from its path to a stick, and
+        // `[pump_share]` makes it one consumer of a shared pump: the
+        // default shows them as comments only.
+        known.retain(|s| *s != "operator" && *s != "pump_share");
         listed.sort_unstable();
         known.sort_unstable();
         assert_eq!(listed, known, "x88.toml has every section");
