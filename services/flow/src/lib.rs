@@ -36,8 +36,8 @@
 #![deny(missing_docs)]
 
 use flowbound_messages::{
-    FlowDiagnostics, JointState, MAX_JOINTS, PathProgress, SupplyLimit, Topic, VelocityCommand,
-    VelocityDemand,
+    EngineState, FlowDiagnostics, JointState, MAX_JOINTS, PathProgress, SupplyLimit, Topic,
+    VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Boom, ScalingMode};
 use flowbound_model::hydraulics::{Actuator, pump_flows};
@@ -170,8 +170,8 @@ impl FlowStage {
         };
         // The engine's measured speed where the frame reports one.
         let speed = match state.engine_state {
-            0 => None,
-            1 => Some(state.engine_speed_rad_s),
+            s if s == EngineState::None as u32 => None,
+            s if s == EngineState::Running as u32 => Some(state.engine_speed_rad_s),
             _ => Some(0.0),
         };
         (
