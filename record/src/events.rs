@@ -148,18 +148,7 @@ impl EventDetector {
             );
         }
         self.safety_event = safety;
-        let engine_stalled =
-            c.state.engine_state == flowbound_messages::EngineState::Stalled as u32;
-        if engine_stalled && !self.engine_stalled {
-            push(
-                Level::Error,
-                "engine",
-                format!(
-                    "the engine stalled at tick {tick}: the pump gives no flow, the boom stops"
-                ),
-            );
-        }
-        self.engine_stalled = engine_stalled;
+        self.engine_event(c.state.engine_state, tick, &mut push);
         let invalid = c.state.valid == 0;
         if invalid != self.invalid_state {
             push(
@@ -189,6 +178,21 @@ impl EventDetector {
             );
             self.complete = true;
         }
+    }
+
+    /// The event of the engine's stall (`EngineState` code `state`), once.
+    fn engine_event(&mut self, state: u32, tick: u64, push: &mut impl FnMut(Level, &str, String)) {
+        let stalled = state == flowbound_messages::EngineState::Stalled as u32;
+        if stalled && !self.engine_stalled {
+            push(
+                Level::Error,
+                "engine",
+                format!(
+                    "the engine stalled at tick {tick}: the pump gives no flow, the boom stops"
+                ),
+            );
+        }
+        self.engine_stalled = stalled;
     }
 
     /// Events of joints that began or ceased to stand still while
