@@ -1249,6 +1249,23 @@ fn zenoh_end(
     })
 }
 
+/// Why `simulate` cannot run `machine`, if it cannot: it follows the path
+/// in virtual time, alone.
+fn simulate_refusal(machine: &flowbound_model::config::Config) -> Option<&'static str> {
+    if machine.operator.is_some() {
+        // An operator's stick is a live input.
+        Some(
+            "the configuration has [operator] (operator mode): run it with `flowbound launch`, which reads the stick each period",
+        )
+    } else if machine.pump_share.is_some() {
+        Some(
+            "the configuration has [pump_share] (a pump shared under an arbiter): run it with `flowbound launch` beside `flowbound arbiter`",
+        )
+    } else {
+        None
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let config_path = match &cli.command {
@@ -1280,21 +1297,13 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if let Command::Simulate(_) = &cli.command
+        && let Some(why) = simulate_refusal(&config.machine)
+    {
+        eprintln!("flowbound simulate: {why}");
+        return ExitCode::from(2);
+    }
     let result = match &cli.command {
-        Command::Simulate(_) if config.machine.operator.is_some() => {
-            // The offline simulation follows the path in virtual time; an
-            // operator's stick is a live input.
-            eprintln!(
-                "flowbound simulate: the configuration has [operator] (operator mode): run it with `flowbound launch`, which reads the stick each period"
-            );
-            return ExitCode::from(2);
-        }
-        Command::Simulate(_) if config.machine.pump_share.is_some() => {
-            eprintln!(
-                "flowbound simulate: the configuration has [pump_share] (a pump shared under an arbiter): run it with `flowbound launch` beside `flowbound arbiter`"
-            );
-            return ExitCode::from(2);
-        }
         Command::Simulate(args) => {
             simulate(args, &config.machine, config.record.encoding, &config_text)
         }
