@@ -95,6 +95,32 @@ fn assert_within_supply(ra: &Path, rb: &Path, rows: &[BTreeMap<String, f64>]) ->
         let granted = r["a_grant_lpm"] + r["b_grant_lpm"] + r["travel_grant_lpm"];
         assert!(granted <= SUPPLY_LPM + 1e-6, "{r:?}");
     }
+    // The limits the stacks' flow stages enforced, and the profile's grant
+    // (in force at once), likewise.
+    let (la, lb) = (
+        recorded_steps(ra, |d| d.pump_limit_m3s),
+        recorded_steps(rb, |d| d.pump_limit_m3s),
+    );
+    let travel_limit: Vec<(u64, u64, f64)> = rows
+        .windows(2)
+        .map(|w| {
+            (
+                w[0]["mono_ns"] as u64,
+                w[1]["mono_ns"] as u64,
+                w[0]["travel_grant_lpm"] * M3S_PER_LPM,
+            )
+        })
+        .collect();
+    for &t in &instants {
+        let total = at(&la, t) + at(&lb, t) + at(&travel_limit, t);
+        assert!(
+            total <= SUPPLY_LPM * M3S_PER_LPM * (1.0 + 1e-9),
+            "limits in force at {t} ns: a {:.9} + b {:.9} + travel {:.9} l/min > {SUPPLY_LPM}",
+            at(&la, t) / M3S_PER_LPM,
+            at(&lb, t) / M3S_PER_LPM,
+            at(&travel_limit, t) / M3S_PER_LPM
+        );
+    }
     busiest / M3S_PER_LPM
 }
 
@@ -124,6 +150,15 @@ fn arbiter_rows(dir: &std::path::Path) -> Vec<BTreeMap<String, f64>> {
 /// the next one, or for two periods at most (the plant's watchdog puts the
 /// valves to neutral after two periods without a command).
 fn commanded(dir: &std::path::Path) -> Vec<(u64, u64, f64)> {
+    recorded_steps(dir, |d| d.flow_cmd_total_m3s)
+}
+
+/// A recorded flow-diagnostics value of a stack as a step function of
+/// CLOCK_MONOTONIC, as [`commanded`].
+fn recorded_steps(
+    dir: &std::path::Path,
+    value: fn(&flowbound_messages::FlowDiagnostics) -> f64,
+) -> Vec<(u64, u64, f64)> {
     let fds = recorded_inputs(dir).diagnostics;
     let mut steps: Vec<(u64, u64, f64)> = Vec::new();
     for (i, d) in fds.iter().enumerate() {
@@ -132,7 +167,7 @@ fn commanded(dir: &std::path::Path) -> Vec<(u64, u64, f64)> {
         }
         let from = d.header.published_ns;
         let next = fds.get(i + 1).map_or(u64::MAX, |n| n.header.published_ns);
-        steps.push((from, next.min(from + 2_000_000), d.flow_cmd_total_m3s));
+        steps.push((from, next.min(from + 2_000_000), value(d)));
     }
     steps
 }
@@ -182,14 +217,19 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
     // Not vacuous: the pump was short (each X88 asks up to 120 l/min).
     assert!(busiest > 0.9 * SUPPLY_LPM, "busiest {busiest}");
 
-    // a lost: nothing for it from its timeout on, all of it to the others.
+    // a lost: nothing for it from its timeout on; all of it to the others
+    // once a's own share must have lapsed (its lapse, 50 ms, twice).
     let a_last = commanded(&ra).last().unwrap().0;
-    let lost = a_last + ((TIMEOUT_MS + 5.0) * 1e6) as u64;
-    let after: Vec<_> = rows.iter().filter(|r| r["mono_ns"] as u64 > lost).collect();
-    assert!(after.len() > 100, "{} rows after a left", after.len());
-    let b_running = |r: &&&BTreeMap<String, f64>| r["b_live"] == 1.0;
-    for r in after.iter().filter(b_running) {
+    let ms = |t: f64| (t * 1e6) as u64;
+    let silent = a_last + ms(TIMEOUT_MS + 5.0);
+    let released = a_last + ms(TIMEOUT_MS + 2.0 * 50.0 + 5.0);
+    let b_running = |r: &&BTreeMap<String, f64>| r["b_live"] == 1.0;
+    let after = |t: u64| rows.iter().filter(move |r| r["mono_ns"] as u64 > t);
+    for r in after(silent).filter(b_running) {
         assert_eq!((r["a_live"], r["a_grant_lpm"]), (0.0, 0.0), "{r:?}");
+    }
+    assert!(after(released).count() > 100, "rows after a left");
+    for r in after(released).filter(b_running) {
         // All of it to the others, but for the period a raise waits for
         // the lowering it needs to be acknowledged.
         let shared = r["b_grant_lpm"] + r["travel_grant_lpm"];

@@ -209,9 +209,8 @@ struct Decider {
     latest: [Latest; MAX_CONSUMERS],
     msg: PumpGrants,
     was_live: u32,
-    /// The reports of one period (the pump's service buffers no more).
-    inbox: Box<[PumpReport; REPORT_BUFFER]>,
-    inbox_len: usize,
+    /// Each consumer's newest report of the period, if one came.
+    inbox: [Option<PumpReport>; MAX_CONSUMERS],
     summary: ArbiterSummary,
 }
 
@@ -225,9 +224,15 @@ impl Decider {
             &priorities,
         )?;
         let keys: Vec<u64> = config.consumers.iter().map(|c| c.key).collect();
+        let instance = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(1, |d| d.as_nanos() as u64);
         let mut msg = PumpGrants {
             consumers: keys.len() as u32,
             supply_m3s: arbiter.supply_m3s(),
+            instance,
+            period_ns: config.period_ns(),
+            timeout_ns: config.timeout_ns(),
             ..Default::default()
         };
         msg.consumer_key[..keys.len()].copy_from_slice(&keys);
@@ -238,8 +243,7 @@ impl Decider {
             latest: [Latest::default(); MAX_CONSUMERS],
             msg,
             was_live: 0,
-            inbox: Box::new([PumpReport::default(); REPORT_BUFFER]),
-            inbox_len: 0,
+            inbox: [None; MAX_CONSUMERS],
             summary: ArbiterSummary {
                 name: config.arbiter.name.clone(),
                 supply_lpm: config.arbiter.supply_lpm,
@@ -258,29 +262,27 @@ impl Decider {
         })
     }
 
-    /// Moves every report that came since the last period into the inbox
-    /// (the transport's part of taking them).
+    /// Takes every report that came since the last period, keeping each
+    /// consumer's newest (the transport's part of taking them).
     fn receive(&mut self, reports: &mut Receiver<PumpReport>) -> Result<(), ArbiterRunError> {
-        self.inbox_len = 0;
-        reports.drain(|r, _| {
-            if self.inbox_len < REPORT_BUFFER {
-                self.inbox[self.inbox_len] = r;
-                self.inbox_len += 1;
-            }
-        })?;
+        self.inbox = [None; MAX_CONSUMERS];
+        reports.drain(
+            |r, _| match self.keys.iter().position(|&k| k == r.consumer_key) {
+                Some(i) => self.inbox[i] = Some(r),
+                None => self.summary.unknown_reports += 1,
+            },
+        )?;
         Ok(())
     }
 
     /// Takes the inbox's reports, and the profiles' own at `t_s`.
     fn take_reports(&mut self, now: u64, t_s: f64) {
-        for r in &self.inbox[..self.inbox_len] {
-            let Some(i) = self.keys.iter().position(|&k| k == r.consumer_key) else {
-                self.summary.unknown_reports += 1;
-                continue;
-            };
+        for (i, r) in self.inbox.iter().enumerate() {
+            let Some(r) = r else { continue };
             let report = Report {
                 required_m3s: r.required_m3s,
                 acked_seq: r.acked_seq,
+                lapse_ns: r.lapse_ns,
             };
             let c = &mut self.summary.consumers[i];
             match self.arbiter.report(i, now, report) {

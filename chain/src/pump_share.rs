@@ -123,14 +123,25 @@ pub fn run(env: &StageEnv) -> Result<ShareReport, StageError> {
             return Err(e);
         }
     };
-    if !grants.consumer_key[..grants.consumers as usize].contains(&key) {
+    let listed = (grants.consumers as usize).min(grants.consumer_key.len());
+    if !grants.consumer_key[..listed].contains(&key) {
         return Err(StageError::Setup(format!(
             "pump arbiter `{}` has no consumer `{}` (pump_share.consumer): add it to the arbiter's [[consumer]] list",
             cfg.arbiter, cfg.consumer
         )));
     }
+    let lapse_ns = (cfg.timeout_ms * 1e6) as u64;
+    if lapse_ns < 3 * grants.period_ns || lapse_ns > grants.timeout_ns {
+        return Err(StageError::Setup(format!(
+            "pump_share.timeout_ms = {} does not fit pump arbiter `{}`: it must be at least three of its periods ({} ms) and at most its timeout ({} ms), or the share lapses between grants or outlasts a restart",
+            cfg.timeout_ms,
+            cfg.arbiter,
+            3.0 * grants.period_ns as f64 * 1e-6,
+            grants.timeout_ns as f64 * 1e-6
+        )));
+    }
     let rate_hz = env.ctx.config.control.rate_hz;
-    let mut share = Share::new(key, cfg.timeout_cycles(rate_hz));
+    let mut share = Share::new(key, cfg.timeout_cycles(rate_hz), lapse_ns);
     let (warnings, _rt) = flowbound_runtime::rt::apply(&env.rt);
     if !env.rt_quiet {
         for w in &warnings {

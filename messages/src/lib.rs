@@ -554,6 +554,12 @@ pub struct SupplyLimit {
     /// which the flow stage reports back as enforced; 0 for a limit from
     /// anywhere else.
     pub grant_seq: u64,
+    /// 1: a shared pump's grant (from the stack's `pump-share` link), which
+    /// the flow stage keeps apart from every other live limit and lapses
+    /// when it is not refreshed; 0: any other live limit.
+    pub share: u32,
+    /// Padding; always 0.
+    pub reserved: u32,
 }
 
 impl Topic for SupplyLimit {
@@ -594,6 +600,10 @@ pub struct PumpReport {
     /// The [`PumpGrants::seq`] of the grant its flow stage enforced; 0
     /// before the first.
     pub acked_seq: u64,
+    /// How long after its last grant the stack's share lapses to 0, ns
+    /// (`pump_share.timeout_ms`): how long the arbiter must still count a
+    /// consumer that fell silent as drawing.
+    pub lapse_ns: u64,
 }
 
 impl Topic for PumpReport {
@@ -633,10 +643,22 @@ pub struct PumpGrants {
     pub live: u32,
     /// How many consumers the arbiter has.
     pub consumers: u32,
+    /// This arbiter's run (its start time, ns): a restarted arbiter counts
+    /// `seq` from 1 again, and a consumer that sees a new instance starts
+    /// over.
+    pub instance: u64,
+    /// The arbiter's decision period, ns.
+    pub period_ns: u64,
+    /// How long the arbiter waits for a silent consumer, and grants
+    /// nothing after it starts, ns (a consumer's share must lapse sooner).
+    pub timeout_ns: u64,
 }
 
 impl Topic for PumpGrants {
     const SERVICE: &'static str = "flowbound/pump/grants";
+    // One arbiter per pump (or per computer's end of its Zenoh link): a
+    // second one of the same name cannot publish.
+    const PUBLISHERS: usize = 1;
     fn header(&self) -> &Header {
         &self.header
     }
@@ -943,9 +965,9 @@ raw!(
     PathProgress = HEADER + 8 + 8 + 4 + 4,
     VelocityCommand = HEADER + J * 8 + 8 + 8,
     FlowDiagnostics = HEADER + J * 8 + 7 * 8 + 4 + 4 + 8,
-    SupplyLimit = HEADER + 8 + 8,
-    PumpReport = HEADER + 8 + 8 + 8 + 8,
-    PumpGrants = HEADER + 8 + 8 + MAX_PUMP_CONSUMERS * 8 * 2 + 4 + 4,
+    SupplyLimit = HEADER + 8 + 8 + 4 + 4,
+    PumpReport = HEADER + 8 + 8 + 8 + 8 + 8,
+    PumpGrants = HEADER + 8 + 8 + MAX_PUMP_CONSUMERS * 8 * 2 + 4 + 4 + 8 + 8 + 8,
     ValveCommand = HEADER + J * 8 + 4 + 4,
     StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
     PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8,

@@ -377,7 +377,7 @@ json_struct!(
 json_struct!(
     SupplyLimit,
     "flowbound.SupplyLimit",
-    [header, limit_m3s, grant_seq],
+    [header, limit_m3s, grant_seq, share, reserved],
     extra = |m, put| put("limit_lpm", m3s_to_lpm(m.limit_m3s))
 );
 json_struct!(

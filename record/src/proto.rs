@@ -605,7 +605,7 @@ proto_message!(
 proto_message!(
     SupplyLimit,
     joints = |m| joints_of_header(&m.header),
-    [header, limit_m3s, grant_seq],
+    [header, limit_m3s, grant_seq, share, reserved],
     extra = |m, put| put(0, "limit_lpm", m3s_to_lpm(m.limit_m3s))
 );
 proto_message!(

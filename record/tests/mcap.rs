@@ -125,6 +125,8 @@ fn write_cycles(rec: &mut McapRecorder, steps: bool) {
                 header: c.state.header,
                 limit_m3s: 0.0019,
                 grant_seq: tick,
+                share: 1,
+                reserved: 0,
             };
             rec.write(&Record::Raw(RawMessage::Supply(s))).unwrap();
             rec.write(&Record::Supply(s)).unwrap();

@@ -702,6 +702,8 @@ fn forward_limit(
         header: Header::default(),
         limit_m3s: lpm_to_m3s(lpm),
         grant_seq: 0,
+        share: 0,
+        reserved: 0,
     };
     // The bridge's own sends are not counted against a loop.
     supply_tx.send_derived(&mut msg, &source, &mut SendStats::default())?;

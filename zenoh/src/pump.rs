@@ -138,18 +138,19 @@ pub fn run(
 /// What the loop needs of an incoming message beyond its check: grants
 /// are taken newest only.
 trait Incoming: Copy + Send + 'static {
-    /// A sequence number that must increase, if the type has one.
-    fn seq(&self) -> Option<u64>;
+    /// The sender's run and a sequence number that must increase within
+    /// it, if the type has them.
+    fn seq(&self) -> Option<(u64, u64)>;
 }
 
 impl Incoming for PumpGrants {
-    fn seq(&self) -> Option<u64> {
-        Some(self.seq)
+    fn seq(&self) -> Option<(u64, u64)> {
+        Some((self.instance, self.seq))
     }
 }
 
 impl Incoming for PumpReport {
-    fn seq(&self) -> Option<u64> {
+    fn seq(&self) -> Option<(u64, u64)> {
         None
     }
 }
@@ -190,15 +191,16 @@ where
         .wait()
         .map_err(|e| ZenohError::zenoh(&format!("subscribing to {}", keys.1), e))?;
     let mut c = PumpBridgeCounts::default();
-    let mut newest = 0u64;
+    // A restarted arbiter (a new instance) counts from 1 again.
+    let mut newest = (0u64, 0u64);
     while !stop() {
         while let Ok(m) = rx.try_recv() {
-            if let Some(seq) = m.seq() {
-                if seq <= newest {
+            if let Some((instance, seq)) = m.seq() {
+                if instance == newest.0 && seq <= newest.1 {
                     c.stale += 1;
                     continue;
                 }
-                newest = seq;
+                newest = (instance, seq);
             }
             local_tx.send(&m)?;
             c.received += 1;

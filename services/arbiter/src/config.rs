@@ -162,7 +162,12 @@ impl ArbiterConfig {
             }
         };
         positive("arbiter.supply_lpm", a.supply_lpm)?;
-        positive("arbiter.period_ms", a.period_ms)?;
+        if !(a.period_ms.is_finite() && a.period_ms >= 0.1) {
+            return Err(doc.error(
+                "arbiter.period_ms",
+                format!("must be a number ≥ 0.1, got {}", a.period_ms),
+            ));
+        }
         positive("arbiter.timeout_ms", a.timeout_ms)?;
         if a.timeout_ms < 2.0 * a.period_ms {
             return Err(doc.error(

@@ -37,13 +37,17 @@
 //!
 //! # A consumer that stops reporting
 //!
-//! A consumer whose last report is older than the timeout gets nothing, and
-//! its commitment is released to the others: it is taken to have stopped.
-//! That is safe only if the consumer also stops drawing when it stops
-//! hearing the arbiter — its own grant must expire sooner than the
-//! arbiter's timeout (docs/supply.md says how the stacks are configured).
-//! A consumer that has never reported has committed nothing and gets
-//! nothing.
+//! A consumer whose last report is older than the timeout gets nothing.
+//! Its commitment is released to the others only later, once it must have
+//! stopped drawing: its reports say how long after its last grant its
+//! share lapses by itself ([`Report::lapse_ns`]), and the arbiter waits the
+//! timeout and twice that lapse after its last report. A consumer that has
+//! never reported has committed nothing and gets nothing.
+//!
+//! # A restarted arbiter
+//!
+//! For its first `timeout` an arbiter grants nothing to anyone: a consumer
+//! may still hold a grant of the arbiter before it, until that lapses.
 //!
 //! # Where it runs
 //!
@@ -84,6 +88,8 @@ pub struct Report {
     /// The sequence number of the grant it is enforcing ([`Grant::seq`]);
     /// 0 before its first.
     pub acked_seq: u64,
+    /// How long after its last grant its share lapses by itself, ns.
+    pub lapse_ns: u64,
 }
 
 /// One consumer's grant for a period.
@@ -187,16 +193,19 @@ impl Sent {
 struct Consumer {
     priority: u8,
     required_m3s: f64,
+    lapse_ns: u64,
     last_report_ns: Option<u64>,
     granted_m3s: f64,
     sent: Sent,
     live: bool,
+    /// Silent, but perhaps still drawing what it was sent.
+    held: bool,
 }
 
 impl Consumer {
     /// The flow it may be drawing now or soon (see the module's docs).
     fn commitment(&self) -> f64 {
-        if self.live {
+        if self.live || self.held {
             self.granted_m3s.max(self.sent.max())
         } else {
             0.0
@@ -217,6 +226,9 @@ pub struct Arbiter {
     targets: [f64; MAX_CONSUMERS],
     grants: [Grant; MAX_CONSUMERS],
     seq: u64,
+    /// Nothing is granted before this (a restart's hold), ns.
+    start_hold_until_ns: Option<u64>,
+    start_hold_ns: u64,
 }
 
 impl Arbiter {
@@ -253,7 +265,16 @@ impl Arbiter {
             targets: [0.0; MAX_CONSUMERS],
             grants: [Grant::default(); MAX_CONSUMERS],
             seq: 0,
+            start_hold_until_ns: None,
+            start_hold_ns: timeout_ns,
         })
+    }
+
+    /// Grants nothing for `hold_ns` from the first step (by default the
+    /// timeout: see the module's docs).
+    pub fn with_start_hold(mut self, hold_ns: u64) -> Self {
+        self.start_hold_ns = hold_ns;
+        self
     }
 
     /// The supply shared, m³/s.
@@ -280,6 +301,7 @@ impl Arbiter {
         }
         let c = &mut self.consumers[i];
         c.required_m3s = r.required_m3s;
+        c.lapse_ns = r.lapse_ns;
         c.sent.ack(r.acked_seq);
         c.last_report_ns = Some(now_ns);
         Ok(())
@@ -304,21 +326,27 @@ impl Arbiter {
     pub fn step(&mut self, now_ns: u64) -> &[Grant] {
         let n = self.count;
         self.seq += 1;
+        let hold_until = *self
+            .start_hold_until_ns
+            .get_or_insert(now_ns.saturating_add(self.start_hold_ns));
         for c in &mut self.consumers[..n] {
-            c.live = c
-                .last_report_ns
-                .is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
+            let silent_for = c.last_report_ns.map(|t| now_ns.saturating_sub(t));
+            c.live = silent_for.is_some_and(|d| d <= self.timeout_ns);
+            c.held = !c.live && silent_for.is_some_and(|d| d <= self.timeout_ns + 2 * c.lapse_ns);
             if !c.live {
-                // Taken to have stopped, its own grant lapsed: it owns
-                // nothing any more.
                 c.granted_m3s = 0.0;
+            }
+            if !c.live && !c.held {
+                // Its own share has lapsed by now: it owns nothing.
                 c.sent = Sent::default();
             }
         }
         self.targets = [0.0; MAX_CONSUMERS];
-        match self.policy {
-            Policy::Priority => self.priority_targets(),
-            Policy::Proportional => self.proportional_targets(),
+        if now_ns >= hold_until {
+            match self.policy {
+                Policy::Priority => self.priority_targets(),
+                Policy::Proportional => self.proportional_targets(),
+            }
         }
         self.apply_targets();
         let seq = self.seq;

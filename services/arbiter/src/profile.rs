@@ -77,6 +77,8 @@ impl Profile {
         Report {
             required_m3s: self.demand_m3s(t_s),
             acked_seq: self.granted.seq,
+            // Its grant is in force at once and nowhere else.
+            lapse_ns: 0,
         }
     }
 

@@ -7,9 +7,12 @@
 //! A grant lapses: when no new grants have come for `timeout` cycles (the
 //! arbiter died, or this consumer was dropped from its list), the stack's
 //! limit becomes 0 at once — the boom stops rather than draw flow the
-//! arbiter may have given to someone else. The arbiter's own timeout for a
-//! silent consumer must be longer (docs/supply.md), so a consumer it
-//! releases has already stopped.
+//! arbiter may have given to someone else. The grant in force is sent again
+//! every [`REFRESH_CYCLES`] even when it does not change, because the flow
+//! stage lapses it too when it is not refreshed: a link that hangs stops
+//! the boom as one that dies does. The report tells the arbiter the lapse
+//! time, which it waits out before it gives a silent consumer's share to
+//! the others.
 //!
 //! Pure: the stage that runs it moves the messages.
 
@@ -28,27 +31,37 @@ pub enum ShareState {
     Lapsed,
 }
 
+/// The grant in force is forwarded again after this many cycles even when
+/// it has not changed.
+pub const REFRESH_CYCLES: u64 = 10;
+
 /// One consumer's share of a pump.
 #[derive(Debug, Clone)]
 pub struct Share {
     key: u64,
     timeout_cycles: u64,
+    lapse_ns: u64,
+    instance: u64,
     newest_seq: u64,
     cycles_since_new: u64,
     forwarded: Option<(f64, u64)>,
+    cycles_since_forward: u64,
     state: ShareState,
 }
 
 impl Share {
     /// The share of consumer `key`, lapsing after `timeout_cycles` cycles
-    /// without a new grant.
-    pub fn new(key: u64, timeout_cycles: u64) -> Self {
+    /// (`lapse_ns`) without a new grant.
+    pub fn new(key: u64, timeout_cycles: u64, lapse_ns: u64) -> Self {
         Share {
             key,
             timeout_cycles: timeout_cycles.max(1),
+            lapse_ns,
+            instance: 0,
             newest_seq: 0,
             cycles_since_new: 0,
             forwarded: None,
+            cycles_since_forward: 0,
             state: ShareState::Waiting,
         }
     }
@@ -66,12 +79,18 @@ impl Share {
             required_m3s: fd.flow_req_total_m3s,
             commanded_m3s: fd.flow_cmd_total_m3s,
             acked_seq: fd.grant_seq,
+            lapse_ns: self.lapse_ns,
         }
     }
 
     /// One cycle with the newest grants received (`seq` 0: none yet): the
     /// live limit to publish, if it changed. The caller stamps its header.
     pub fn cycle(&mut self, grants: &PumpGrants) -> Option<SupplyLimit> {
+        if grants.instance != self.instance {
+            // A restarted arbiter counts from 1 again.
+            self.instance = grants.instance;
+            self.newest_seq = 0;
+        }
         let fresh = grants.seq > self.newest_seq;
         if fresh {
             self.newest_seq = grants.seq;
@@ -94,17 +113,22 @@ impl Share {
             self.state = ShareState::NotListed;
             (0.0, 0)
         };
-        // A new grant of the same limit is not forwarded: the one in force
-        // acknowledges it as well (the arbiter's commitment is the largest
-        // grant since the one acknowledged, and this one is no larger).
-        if self.forwarded.is_some_and(|(l, _)| l == limit) {
+        // An unchanged limit goes again only every few cycles: between two,
+        // the one in force is acknowledged, which keeps the arbiter's count
+        // of this consumer at the largest grant since (conservative).
+        self.cycles_since_forward += 1;
+        let unchanged = self.forwarded.is_some_and(|(l, _)| l == limit);
+        if unchanged && self.cycles_since_forward < REFRESH_CYCLES {
             return None;
         }
         self.forwarded = Some((limit, seq));
+        self.cycles_since_forward = 0;
         Some(SupplyLimit {
             header: Default::default(),
             limit_m3s: limit,
             grant_seq: seq,
+            share: 1,
+            reserved: 0,
         })
     }
 }
@@ -126,16 +150,23 @@ mod tests {
 
     #[test]
     fn waits_follows_and_lapses() {
-        let mut s = Share::new(7, 3);
+        let mut s = Share::new(7, 3, 3_000_000);
         // Nothing yet: 0 at once.
         let first = s.cycle(&PumpGrants::default()).unwrap();
-        assert_eq!((first.limit_m3s, first.grant_seq), (0.0, 0));
+        assert_eq!((first.limit_m3s, first.grant_seq, first.share), (0.0, 0, 1));
         assert_eq!(s.state(), ShareState::Waiting);
         assert!(s.cycle(&PumpGrants::default()).is_none());
-        // A grant: forwarded with its seq; the same limit again is not.
+        // A grant: forwarded with its seq; the same limit again only after
+        // REFRESH_CYCLES.
         let l = s.cycle(&grants(1, &[3, 7], &[0.5, 0.25])).unwrap();
         assert_eq!((l.limit_m3s, l.grant_seq), (0.25, 1));
-        assert!(s.cycle(&grants(2, &[3, 7], &[0.5, 0.25])).is_none());
+        for k in 2..1 + REFRESH_CYCLES {
+            assert!(s.cycle(&grants(k, &[3, 7], &[0.5, 0.25])).is_none());
+        }
+        let again = s.cycle(&grants(1 + REFRESH_CYCLES, &[3, 7], &[0.5, 0.25]));
+        assert_eq!(again.unwrap().grant_seq, 1 + REFRESH_CYCLES);
+        let mut s = Share::new(7, 3, 3_000_000);
+        s.cycle(&grants(1, &[3, 7], &[0.5, 0.25])).unwrap();
         let l = s.cycle(&grants(3, &[3, 7], &[0.5, 0.1])).unwrap();
         assert_eq!((l.limit_m3s, l.grant_seq), (0.1, 3));
         // The arbiter falls silent: three cycles of grace, then 0.
@@ -150,11 +181,17 @@ mod tests {
         // It comes back.
         let l = s.cycle(&grants(9, &[3, 7], &[0.5, 0.2])).unwrap();
         assert_eq!((l.limit_m3s, l.grant_seq), (0.2, 9));
+        // Restarted: a new instance counts from 1 again, and is followed.
+        let mut restarted = grants(1, &[3, 7], &[0.5, 0.05]);
+        restarted.instance = 99;
+        let l = s.cycle(&restarted).unwrap();
+        assert_eq!((l.limit_m3s, l.grant_seq), (0.05, 1));
+        assert_eq!(s.state(), ShareState::Granted);
     }
 
     #[test]
     fn a_consumer_not_listed_gets_nothing() {
-        let mut s = Share::new(8, 3);
+        let mut s = Share::new(8, 3, 3_000_000);
         s.cycle(&grants(1, &[8], &[0.3])).unwrap();
         let l = s.cycle(&grants(2, &[3, 7], &[0.5, 0.25])).unwrap();
         assert_eq!(l.limit_m3s, 0.0);
@@ -163,7 +200,7 @@ mod tests {
 
     #[test]
     fn the_report_carries_the_flows_and_the_acknowledgement() {
-        let s = Share::new(5, 3);
+        let s = Share::new(5, 3, 3_000_000);
         let fd = FlowDiagnostics {
             flow_req_total_m3s: 0.002,
             flow_cmd_total_m3s: 0.001,
@@ -175,5 +212,6 @@ mod tests {
             (r.consumer_key, r.required_m3s, r.commanded_m3s, r.acked_seq),
             (5, 0.002, 0.001, 42)
         );
+        assert_eq!(r.lapse_ns, 3_000_000);
     }
 }

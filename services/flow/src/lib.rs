@@ -86,6 +86,26 @@ pub enum Mode {
     Unscaled,
 }
 
+/// A shared pump's grant as the flow stage holds it: in force while the
+/// message that brought it is at most `lapse_ticks` old (its link refreshes
+/// it every few cycles), 0 otherwise, and 0 before the first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ShareSlot {
+    lapse_ticks: u64,
+    /// The grant: its limit, its sequence number, the tick of the message.
+    grant: Option<(f64, u64, u64)>,
+}
+
+impl ShareSlot {
+    /// The grant in force at `tick`: its limit and sequence number.
+    fn at(&self, tick: u64) -> (f64, u64) {
+        match self.grant {
+            Some((limit, seq, t)) if tick.saturating_sub(t) <= self.lapse_ticks => (limit, seq),
+            _ => (0.0, 0),
+        }
+    }
+}
+
 /// The flow stage's state and parameters.
 #[derive(Debug, Clone)]
 pub struct FlowStage {
@@ -104,8 +124,9 @@ pub struct FlowStage {
     /// last `SupplyLimit` message looked at.
     live_limit: Option<f64>,
     live_seen: u64,
-    /// The pump arbiter's grant the live limit forwards (0: none).
-    live_grant_seq: u64,
+    /// `[pump_share]`: the pump arbiter's grant, apart from any other live
+    /// limit (a newer pressure-guard limit must not replace it).
+    share: Option<ShareSlot>,
     /// `[scaling] mode = "lookahead"`: the planned curve and its state.
     lookahead: Option<Lookahead>,
     safety_events: u64,
@@ -128,7 +149,7 @@ impl FlowStage {
             s: 0.0,
             live_limit: None,
             live_seen: 0,
-            live_grant_seq: 0,
+            share: None,
             lookahead: None,
             safety_events: 0,
         }
@@ -157,6 +178,19 @@ impl FlowStage {
         self.live_limit
     }
 
+    /// The live limit at `tick`: the latest other live limit and, on a
+    /// shared pump, the arbiter's grant in force, the smaller; and the
+    /// grant's sequence number (0: none).
+    fn live_at(&self, tick: u64) -> (Option<f64>, u64) {
+        match &self.share {
+            None => (self.live_limit, 0),
+            Some(slot) => {
+                let (grant, seq) = slot.at(tick);
+                (Some(self.live_limit.map_or(grant, |l| l.min(grant))), seq)
+            }
+        }
+    }
+
     /// The supply bound for `demand`'s tick at pump pressure `p_pa`, and
     /// the flow part of it (the configured schedule's limit lowered by the
     /// live supply limit if one came, `pump_limit_m3s`), m³/s.
@@ -167,7 +201,8 @@ impl FlowStage {
         p_pa: f64,
     ) -> (SupplyBound, f64) {
         let scheduled = self.pump_limit.at(demand.header.tick as f64 * self.dt_s);
-        let flow = match self.live_limit {
+        let (live, _) = self.live_at(demand.header.tick);
+        let flow = match live {
             Some(live) => scheduled.min(live),
             None => scheduled,
         };
@@ -177,10 +212,7 @@ impl FlowStage {
             s if s == EngineState::Running as u32 => Some(state.engine_speed_rad_s),
             _ => Some(0.0),
         };
-        (
-            self.supply.bound(scheduled, self.live_limit, speed, p_pa),
-            flow,
-        )
+        (self.supply.bound(scheduled, live, speed, p_pa), flow)
     }
 
     /// The cycle of an invalid frame: the path holds where it is (`s_dot =
@@ -209,6 +241,7 @@ impl FlowStage {
             pump_limit_m3s: pump_limit,
             supply_m3s: supply.limit_m3s,
             supply_bound: supply.kind as u32,
+            grant_seq: self.live_at(demand.header.tick).1,
             ..Default::default()
         };
         self.s = demand.s.min(self.end_s);
@@ -283,7 +316,7 @@ impl FlowStage {
             pump_power_w: self.supply.shaft_power_w(required * s_dot, pressure),
             safety_event: safety_event as u32,
             supply_bound: supply.kind as u32,
-            grant_seq: self.live_grant_seq,
+            grant_seq: self.live_at(demand.header.tick).1,
         };
         // Integrate from the s the demand was computed at, so the path advances
         // exactly by what was commanded.
@@ -308,8 +341,14 @@ impl FlowStage {
         if !latest.header.is_for(self.machine_hash) {
             Some(InputFault::Mismatched)
         } else if latest.is_finite() && latest.limit_m3s >= 0.0 {
-            self.live_limit = Some(latest.limit_m3s);
-            self.live_grant_seq = latest.grant_seq;
+            match (latest.share, &mut self.share) {
+                (0, _) => self.live_limit = Some(latest.limit_m3s),
+                (_, Some(slot)) => {
+                    slot.grant = Some((latest.limit_m3s, latest.grant_seq, latest.header.tick));
+                }
+                // A share for a stack that shares no pump: not its limit.
+                (_, None) => return Some(InputFault::Mismatched),
+            }
             None
         } else {
             Some(InputFault::NonFinite)
@@ -337,9 +376,13 @@ impl Stage for FlowStage {
             Mode::Scaled
         };
         let mut stage = FlowStage::new(&ctx.boom, mode);
-        if ctx.config.pump_share.is_some() {
-            // A shared pump: nothing until the arbiter's first grant comes.
-            stage.live_limit = Some(0.0);
+        if let Some(share) = &ctx.config.pump_share {
+            // A shared pump: nothing until the arbiter's first grant comes,
+            // nothing once grants stop coming.
+            stage.share = Some(ShareSlot {
+                lapse_ticks: share.timeout_cycles(ctx.config.control.rate_hz),
+                grant: None,
+            });
         }
         if ctx.config.operator.is_some() {
             // Operator mode: no path to complete; `s` counts the motion's
@@ -680,6 +723,68 @@ mod tests {
         );
     }
 
+    /// A shared pump: nothing before the first grant; the grant kept apart
+    /// from another live limit (a newer one does not replace it, the
+    /// smaller is enforced); acknowledged; 0 once it is not refreshed.
+    #[test]
+    fn a_pump_share_is_its_own_limit_and_lapses() {
+        let (mut stage, mut demand, mut state) = policy_inputs();
+        stage.share = Some(ShareSlot {
+            lapse_ticks: 3,
+            grant: None,
+        });
+        let mut out: <FlowStage as Stage>::Outputs = Default::default();
+        let configured = stage.pump_limit.at(0.0);
+        let machine = stage.machine_hash;
+        let limit = |seq, tick, limit_m3s, share, grant_seq| SupplyLimit {
+            header: flowbound_messages::Header {
+                seq,
+                tick,
+                machine_hash: machine,
+                ..Default::default()
+            },
+            limit_m3s,
+            grant_seq,
+            share,
+            reserved: 0,
+        };
+        let mut at = |tick: u64, l: SupplyLimit, out: &mut <FlowStage as Stage>::Outputs| {
+            demand.header.tick = tick;
+            state.header.tick = tick;
+            stage.step(&demand, &(state, l), out);
+        };
+        at(5, SupplyLimit::default(), &mut out);
+        assert_eq!((out.2.pump_limit_m3s, out.2.flow_cmd_total_m3s), (0.0, 0.0));
+        at(6, limit(1, 6, configured / 2.0, 1, 11), &mut out);
+        assert_eq!(
+            (out.2.pump_limit_m3s, out.2.grant_seq),
+            (configured / 2.0, 11)
+        );
+        // A pressure guard's newer, higher limit: the grant still binds.
+        at(7, limit(2, 7, configured, 0, 0), &mut out);
+        assert_eq!(
+            (out.2.pump_limit_m3s, out.2.grant_seq),
+            (configured / 2.0, 11)
+        );
+        // And a lower one binds in turn.
+        at(8, limit(3, 8, configured / 8.0, 0, 0), &mut out);
+        assert_eq!(out.2.pump_limit_m3s, configured / 8.0);
+        // The grant's message 3 ticks old still holds; 4: lapsed to 0.
+        at(9, limit(3, 8, configured / 8.0, 0, 0), &mut out);
+        assert_eq!(out.2.grant_seq, 11);
+        at(10, limit(3, 8, configured / 8.0, 0, 0), &mut out);
+        assert_eq!((out.2.pump_limit_m3s, out.2.grant_seq), (0.0, 0));
+        assert_eq!(out.2.flow_cmd_total_m3s, 0.0);
+        // A share on a stack that shares no pump is refused.
+        stage.share = None;
+        demand.header.tick = 11;
+        state.header.tick = 11;
+        assert_eq!(
+            stage.step(&demand, &(state, limit(4, 11, 0.0, 1, 12)), &mut out),
+            Outcome::PublishDespite(demand.header, InputFault::Mismatched)
+        );
+    }
+
     #[test]
     fn live_supply_limit_lowers_never_raises_and_bad_ones_are_ignored() {
         let (mut stage, demand, state) = policy_inputs();
@@ -696,6 +801,8 @@ mod tests {
             header: header(1),
             limit_m3s: configured / 4.0,
             grant_seq: 0,
+            share: 0,
+            reserved: 0,
         };
         stage.step(&demand, &(state, low), &mut out);
         assert_eq!(out.2.pump_limit_m3s, configured / 4.0);
@@ -704,18 +811,19 @@ mod tests {
         let high = SupplyLimit {
             header: header(2),
             limit_m3s: configured * 3.0,
-            grant_seq: 7,
+            grant_seq: 0,
+            share: 0,
+            reserved: 0,
         };
-        assert_eq!(out.2.grant_seq, 0);
         stage.step(&demand, &(state, high), &mut out);
         assert_eq!(out.2.pump_limit_m3s, configured);
-        // The grant it forwards is acknowledged in the diagnostics.
-        assert_eq!(out.2.grant_seq, 7);
         // NaN: ignored, counted, the last good one (the high one) stays.
         let nan = SupplyLimit {
             header: header(3),
             limit_m3s: f64::NAN,
             grant_seq: 0,
+            share: 0,
+            reserved: 0,
         };
         assert_eq!(
             stage.step(&demand, &(state, nan), &mut out),
@@ -727,6 +835,8 @@ mod tests {
             header: header(4),
             limit_m3s: -1.0,
             grant_seq: 0,
+            share: 0,
+            reserved: 0,
         };
         assert!(matches!(
             stage.step(&demand, &(state, neg), &mut out),
@@ -740,6 +850,8 @@ mod tests {
             },
             limit_m3s: configured / 8.0,
             grant_seq: 0,
+            share: 0,
+            reserved: 0,
         };
         assert_eq!(
             stage.step(&demand, &(state, foreign), &mut out),
