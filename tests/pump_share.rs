@@ -279,10 +279,29 @@ fn a_missing_arbiter_or_consumer_is_named() {
     let o = launch_cmd(&dir.join("r2"), &["--pump-share", &format!("{name}:zz")])
         .output()
         .unwrap();
+    // A lapse longer than the arbiter's timeout would outlast a restart.
+    let slow = dir.join("slow.toml");
+    std::fs::write(
+        &slow,
+        format!(
+            "{}\n[pump_share]\narbiter = \"{name}\"\nconsumer = \"a\"\ntimeout_ms = 500\n",
+            flowbound_model::config::DEFAULT_TOML
+        ),
+    )
+    .unwrap();
+    let o2 = launch_cmd(&dir.join("r3"), &["--config", slow.to_str().unwrap()])
+        .output()
+        .unwrap();
     stop_arbiter(arbiter);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("has no consumer `zz`"), "{err}");
+    let err = String::from_utf8_lossy(&o2.stderr);
+    assert!(!o2.status.success(), "{err}");
+    assert!(
+        err.contains("pump_share.timeout_ms = 500 does not fit"),
+        "{err}"
+    );
 
     // The shipped file runs (nobody joins: the profile alone is served).
     let root = env!("CARGO_MANIFEST_DIR");

@@ -21,6 +21,7 @@ use flowbound_arbiter::config::{consumer_key, pump_prefix};
 use flowbound_arbiter::share::{Share, ShareState};
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver, Sender};
 use flowbound_messages::{FlowDiagnostics, PumpGrants, PumpReport, SupplyLimit};
+use flowbound_model::config::PumpShareConfig;
 use flowbound_runtime::ports::{SendStats, StampedSender};
 use flowbound_runtime::runner::{StageArgs, StageEnv, StageError, ready_path};
 use serde::Serialize;
@@ -123,23 +124,8 @@ pub fn run(env: &StageEnv) -> Result<ShareReport, StageError> {
             return Err(e);
         }
     };
-    let listed = (grants.consumers as usize).min(grants.consumer_key.len());
-    if !grants.consumer_key[..listed].contains(&key) {
-        return Err(StageError::Setup(format!(
-            "pump arbiter `{}` has no consumer `{}` (pump_share.consumer): add it to the arbiter's [[consumer]] list",
-            cfg.arbiter, cfg.consumer
-        )));
-    }
+    check_fit(&grants, &cfg, key)?;
     let lapse_ns = (cfg.timeout_ms * 1e6) as u64;
-    if lapse_ns < 3 * grants.period_ns || lapse_ns > grants.timeout_ns {
-        return Err(StageError::Setup(format!(
-            "pump_share.timeout_ms = {} does not fit pump arbiter `{}`: it must be at least three of its periods ({} ms) and at most its timeout ({} ms), or the share lapses between grants or outlasts a restart",
-            cfg.timeout_ms,
-            cfg.arbiter,
-            3.0 * grants.period_ns as f64 * 1e-6,
-            grants.timeout_ns as f64 * 1e-6
-        )));
-    }
     let rate_hz = env.ctx.config.control.rate_hz;
     let mut share = Share::new(key, cfg.timeout_cycles(rate_hz), lapse_ns);
     let (warnings, _rt) = flowbound_runtime::rt::apply(&env.rt);
@@ -196,6 +182,29 @@ pub fn run(env: &StageEnv) -> Result<ShareReport, StageError> {
     let json = serde_json::to_vec_pretty(&report).expect("a report serializes");
     std::fs::write(&path, json).map_err(|source| StageError::Io { path, source })?;
     Ok(report)
+}
+
+/// The arbiter lists this consumer, and the share's lapse fits its period
+/// and timeout; otherwise an error naming the key.
+fn check_fit(grants: &PumpGrants, cfg: &PumpShareConfig, key: u64) -> Result<(), StageError> {
+    let listed = (grants.consumers as usize).min(grants.consumer_key.len());
+    if !grants.consumer_key[..listed].contains(&key) {
+        return Err(StageError::Setup(format!(
+            "pump arbiter `{}` has no consumer `{}` (pump_share.consumer): add it to the arbiter's [[consumer]] list",
+            cfg.arbiter, cfg.consumer
+        )));
+    }
+    let lapse_ns = (cfg.timeout_ms * 1e6) as u64;
+    if lapse_ns < 3 * grants.period_ns || lapse_ns > grants.timeout_ns {
+        return Err(StageError::Setup(format!(
+            "pump_share.timeout_ms = {} does not fit pump arbiter `{}`: it must be at least three of its periods ({} ms) and at most its timeout ({} ms), or the share lapses between grants or outlasts a restart",
+            cfg.timeout_ms,
+            cfg.arbiter,
+            3.0 * grants.period_ns as f64 * 1e-6,
+            grants.timeout_ns as f64 * 1e-6
+        )));
+    }
+    Ok(())
 }
 
 /// The arbiter's first grants, or an error naming the pump after
