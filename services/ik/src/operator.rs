@@ -268,6 +268,18 @@ mod tests {
 
     /// Scaled by Algorithm 1, the tip still moves where the operator
     /// pushed, and within every valve and pump limit.
+    /// A random pose of `boom` in the middle 60 % of every joint's range.
+    fn random_pose(boom: &flowbound_model::config::Boom, rng: &mut impl Rng) -> [f64; MAX_JOINTS] {
+        std::array::from_fn(|i| {
+            if i < boom.joint_count {
+                let span = boom.q_max[i] - boom.q_min[i];
+                rng.random_range(boom.q_min[i] + 0.2 * span..boom.q_max[i] - 0.2 * span)
+            } else {
+                0.0
+            }
+        })
+    }
+
     #[test]
     fn scaled_tip_motion_keeps_the_direction_within_the_limits() {
         let config = Config::embedded_default();
@@ -276,15 +288,8 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
         let mut checked = 0;
         for _ in 0..2_000 {
-            let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
-                if i < boom.joint_count {
-                    // Away from the limits: the slow-down is tested below.
-                    let span = boom.q_max[i] - boom.q_min[i];
-                    rng.random_range(boom.q_min[i] + 0.2 * span..boom.q_max[i] - 0.2 * span)
-                } else {
-                    0.0
-                }
-            });
+            // Away from the limits: the slow-down is tested below.
+            let q = random_pose(&boom, &mut rng);
             let v = DVec3::new(
                 rng.random_range(-0.5..0.5),
                 rng.random_range(-0.5..0.5),
@@ -393,14 +398,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let mut turned = 0;
         for _ in 0..500 {
-            let q: [f64; MAX_JOINTS] = std::array::from_fn(|i| {
-                if i < boom.joint_count {
-                    let span = boom.q_max[i] - boom.q_min[i];
-                    rng.random_range(boom.q_min[i] + 0.2 * span..boom.q_max[i] - 0.2 * span)
-                } else {
-                    0.0
-                }
-            });
+            let q = random_pose(&boom, &mut rng);
             let n = ik.tool_motion(&q);
             if n == [0.0; MAX_JOINTS] {
                 continue;
