@@ -16,13 +16,13 @@
 use flowbound_flow::{FlowStage, Mode};
 use flowbound_ik::IkStage;
 use flowbound_messages::{
-    FlowDiagnostics, JointState, OperatorDemand, PathProgress, SensorFrame, StepRecord,
+    FlowDiagnostics, JointState, Keyframe, OperatorDemand, PathProgress, SensorFrame, StepRecord,
     SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_runtime::lockstep::InlineStage;
 use flowbound_sensing::SensingStage;
 use flowbound_stage::fault::{Fault, Injector};
-use flowbound_stage::{BuildError, StageContext};
+use flowbound_stage::{BuildError, StageContext, StateError};
 use flowbound_valve::ValveStage;
 
 use crate::builtin::StageId;
@@ -125,6 +125,27 @@ impl Chain {
     pub fn stop(&mut self, now_ns: u64) -> Option<ValveCommand> {
         let aux = (self.sensing.out.0,);
         self.valve.stop(&aux, now_ns).then_some(self.valve.out.0)
+    }
+
+    /// Each stage's keyframe after the latest cycle, sensing to valve (all
+    /// but the headers). No allocation.
+    pub fn keyframes(&self, out: &mut [Keyframe; 4]) -> Result<(), StateError> {
+        self.sensing.keyframe(&mut out[0])?;
+        self.ik.keyframe(&mut out[1])?;
+        self.flow.keyframe(&mut out[2])?;
+        self.valve.keyframe(&mut out[3])
+    }
+
+    /// Restores every stage from its keyframe (sensing to valve), and the
+    /// chain's live inputs from the slots the stages saw.
+    pub fn restore(&mut self, kfs: &[Keyframe; 4]) -> Result<(), StateError> {
+        self.sensing.restore(&kfs[0])?;
+        self.ik.restore(&kfs[1])?;
+        self.flow.restore(&kfs[2])?;
+        self.valve.restore(&kfs[3])?;
+        self.supply = self.flow.aux().1;
+        self.operator = self.ik.aux().1;
+        Ok(())
     }
 
     /// The step records of the latest cycle, sensing to valve.

@@ -913,6 +913,88 @@ impl Topic for PlantTick {
     }
 }
 
+/// Bytes of a stage's state one [`Keyframe`] holds.
+pub const KEYFRAME_BYTES: usize = 4096;
+
+/// A stage's whole state after one of its calls, every `[record]
+/// keyframe_s`: what its `step` carries from call to call, the latest
+/// value in each auxiliary slot and its last outputs — so `flowbound
+/// resim` can replay a recording from here on, without the run's start.
+/// The clock writes one for the simulated plant too (stage `plant`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.Keyframe.v1")]
+pub struct Keyframe {
+    /// Header: `seq` counts the publisher's keyframes; `tick` is the tick
+    /// of the call after which it was taken (the plant: of the period that
+    /// ended).
+    pub header: Header,
+    /// The stage's name in the run, NUL-padded (`plant` for the plant).
+    pub stage: [u8; STAGE_NAME_LEN],
+    /// The stage's calls so far (its step records' `seq`; the plant: its
+    /// plant ticks').
+    pub calls: u64,
+    /// Messages published so far on each of its outputs (their stampers'
+    /// counts), in the stage's output order.
+    pub out_seqs: [u64; 3],
+    /// Bytes of `state` in use.
+    pub len: u32,
+    /// The state's layout: [`KEYFRAME_FORMAT`].
+    pub format: u32,
+    /// The state: the stage's own (its `save_state`), then its auxiliary
+    /// slots and its outputs as their bytes.
+    pub state: [u8; KEYFRAME_BYTES],
+}
+
+/// The layout of [`Keyframe::state`] this flowbound writes.
+pub const KEYFRAME_FORMAT: u32 = 1;
+
+impl Default for Keyframe {
+    fn default() -> Self {
+        Keyframe {
+            header: Header::default(),
+            stage: [0; STAGE_NAME_LEN],
+            calls: 0,
+            out_seqs: [0; 3],
+            len: 0,
+            format: KEYFRAME_FORMAT,
+            state: [0; KEYFRAME_BYTES],
+        }
+    }
+}
+
+impl Keyframe {
+    /// The stage name.
+    pub fn stage_name(&self) -> &str {
+        let n = self
+            .stage
+            .iter()
+            .position(|b| *b == 0)
+            .unwrap_or(STAGE_NAME_LEN);
+        std::str::from_utf8(&self.stage[..n]).unwrap_or("")
+    }
+
+    /// The state bytes in use.
+    pub fn state_bytes(&self) -> &[u8] {
+        &self.state[..(self.len as usize).min(KEYFRAME_BYTES)]
+    }
+}
+
+impl Topic for Keyframe {
+    const SERVICE: &'static str = "flowbound/keyframe";
+    // Every stage and the clock write one.
+    const PUBLISHERS: usize = 12;
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        true
+    }
+}
+
 /// A message as raw bytes, for recordings that must read back bit for bit.
 ///
 /// # Safety
@@ -971,6 +1053,7 @@ raw!(
     ValveCommand = HEADER + J * 8 + 4 + 4,
     StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
     PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8,
+    Keyframe = HEADER + STAGE_NAME_LEN + 8 + 24 + 4 + 4 + KEYFRAME_BYTES,
 );
 
 #[cfg(test)]
@@ -994,6 +1077,7 @@ mod tests {
             size_of::<ValveCommand>(),
             size_of::<StepRecord>(),
             size_of::<PlantTick>(),
+            size_of::<Keyframe>(),
         ] {
             assert_eq!(size % 8, 0, "size {size}");
         }
@@ -1042,6 +1126,7 @@ mod tests {
             ValveCommand::SERVICE,
             StepRecord::SERVICE,
             PlantTick::SERVICE,
+            Keyframe::SERVICE,
         ];
         for (i, a) in names.iter().enumerate() {
             for b in &names[i + 1..] {

@@ -10,11 +10,15 @@
 //! chain of inline stages in virtual time; this loop drives one on the real clock.
 
 use flowbound_ipc::{IpcConfig, IpcNode};
+use flowbound_messages::Keyframe;
 use flowbound_messages::{
     Header, OperatorDemand, SensorFrame, StepCall, StepRecord, Topic, ValveCommand, WARMUP_TICK,
 };
 use flowbound_stage::fault::{self, Injector};
-use flowbound_stage::{BuildError, Outcome, Stage, StageContext, StampAll, Stamper, StepLog};
+use flowbound_stage::state::{StateError, read_keyframe, write_keyframe};
+use flowbound_stage::{
+    BuildError, Outcome, Stage, StageContext, StampAll, Stamper, StepLog, stamper_counts,
+};
 
 use crate::clock::monotonic_ns;
 use crate::plant_io::PlantIo;
@@ -40,6 +44,8 @@ pub struct InlineStage<S: Stage> {
     /// The record of the latest call (what the lockstep deployment
     /// republishes for the recording).
     pub step: StepRecord,
+    /// The auxiliary inputs of the latest call (a keyframe's).
+    aux: S::Aux,
 }
 
 impl<S: Stage> InlineStage<S>
@@ -59,13 +65,47 @@ where
             fault: None,
             log: StepLog::new(S::NAME),
             step: StepRecord::default(),
+            aux: S::Aux::default(),
         })
+    }
+
+    /// The auxiliary inputs of its latest call.
+    pub fn aux(&self) -> &S::Aux {
+        &self.aux
+    }
+
+    /// Writes the stage's keyframe after its latest call into `kf` (all
+    /// but the header). No allocation.
+    pub fn keyframe(&self, kf: &mut Keyframe) -> Result<(), StateError> {
+        write_keyframe(
+            kf,
+            StepRecord::name_field(S::NAME),
+            &self.stage,
+            &self.aux,
+            &self.out,
+            self.log.calls(),
+            stamper_counts(&self.stampers),
+        )
+    }
+
+    /// Restores the stage from `kf`: it goes on as the stage that wrote it
+    /// would, numbering its records and outputs from there.
+    pub fn restore(&mut self, kf: &Keyframe) -> Result<(), StateError> {
+        let (aux, out) = read_keyframe(kf, &mut self.stage)?;
+        self.aux = aux;
+        self.out = out;
+        self.log.resume(kf.calls);
+        for (s, n) in self.stampers.iter_mut().zip(kf.out_seqs) {
+            s.resume(n);
+        }
+        Ok(())
     }
 
     /// Runs the stage on `input` (or on its absence), stamps what it
     /// publishes at `now_ns`, counts faults. `true` if it published. No
     /// allocation.
     pub fn run(&mut self, input: Option<&S::Trigger>, aux: &S::Aux, now_ns: u64) -> bool {
+        self.aux = *aux;
         let mut injected = 0;
         let (outcome, call) = match input {
             Some(m) => match self.fault.as_mut() {
@@ -111,6 +151,7 @@ where
     /// stamped at `now_ns`; `true` if it gave one. Its step record of the
     /// stop is then in `step`.
     pub fn stop(&mut self, aux: &S::Aux, now_ns: u64) -> bool {
+        self.aux = *aux;
         let last = self.stage.on_stop(&mut self.out);
         let outcome = last.map(Outcome::Publish);
         self.step = self

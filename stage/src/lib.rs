@@ -18,9 +18,11 @@
 #![deny(missing_docs)]
 
 pub mod fault;
+pub mod state;
 
 use flowbound_messages::{Header, InputRef, MAX_AUX, StepCall, StepRecord, Topic};
 use flowbound_model::config::{Boom, Config};
+pub use state::{Persist, StateError, StateReader, StateWriter};
 
 /// Why an input was not used as it came.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -164,10 +166,10 @@ pub trait Stage: Sized {
     /// The latest values of the other topics it reads: a tuple of topic
     /// types, `()` for none. Before the first message of a topic arrives its
     /// slot holds `Default::default()` (header `seq` 0, "never written").
-    type Aux: Copy + Default + AuxRefs;
+    type Aux: Copy + Default + AuxRefs + Persist;
     /// What it writes each cycle: a tuple of topic types, all published
     /// together when the outcome says so.
-    type Outputs: Copy + Default;
+    type Outputs: Copy + Default + Persist;
 
     /// Builds the stage (allocation allowed).
     fn build(ctx: &StageContext) -> Result<Self, BuildError>;
@@ -193,6 +195,25 @@ pub trait Stage: Sized {
     fn on_stop(&mut self, out: &mut Self::Outputs) -> Option<Header> {
         let _ = out;
         None
+    }
+
+    /// Writes the state `step` carries from call to call — filters,
+    /// integrators, the path parameter, the last good input — for a
+    /// keyframe ([`state`]): what a stage built from the same configuration
+    /// needs, with [`Stage::restore_state`], to go on exactly as this one
+    /// would. What the configuration fixes is not saved. By default
+    /// nothing: a stage with state must say what it is (a test restores
+    /// every built-in stage mid-run and compares the rest bit for bit). No
+    /// allocation.
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        let _ = w;
+    }
+
+    /// Reads back what [`Stage::save_state`] wrote, into a stage just built
+    /// from the same configuration.
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        let _ = r;
+        Ok(())
     }
 
     /// The stage's own counters for its report, by name (e.g. sensing's
@@ -258,6 +279,16 @@ impl StepLog {
             name: StepRecord::name_field(name),
             stamper: Stamper::default(),
         }
+    }
+
+    /// The calls recorded so far.
+    pub fn calls(&self) -> u64 {
+        self.stamper.count()
+    }
+
+    /// Goes on from a keyframe taken after `calls` calls.
+    pub fn resume(&mut self, calls: u64) {
+        self.stamper.resume(calls);
     }
 
     /// The record of one call at `now_ns`: `trigger` is the trigger's header
@@ -348,6 +379,11 @@ impl Stamper {
     pub fn count(&self) -> u64 {
         self.seq
     }
+
+    /// Goes on numbering after `count` messages (restored from a keyframe).
+    pub fn resume(&mut self, count: u64) {
+        self.seq = count;
+    }
 }
 
 /// A tuple of output messages, stamped together.
@@ -356,6 +392,15 @@ pub trait StampAll {
     const LEN: usize;
     /// Stamps every message with its own stamper (`stampers.len() >= LEN`).
     fn stamp_all(&mut self, stampers: &mut [Stamper], source: &Header, now_ns: u64);
+}
+
+/// The counts of up to three output stampers, for a keyframe.
+pub fn stamper_counts(stampers: &[Stamper]) -> [u64; 3] {
+    let mut c = [0; 3];
+    for (c, s) in c.iter_mut().zip(stampers) {
+        *c = s.count();
+    }
+    c
 }
 
 impl StampAll for () {
