@@ -183,6 +183,10 @@ struct ResimArgs {
     /// Replay only this stage (plant, sensing, ik, flow, valve).
     #[arg(long)]
     stage: Option<String>,
+    /// Start from each stage's first keyframe at or after this time of the
+    /// path: seconds, or with a unit (90s, 50m, 1.5h).
+    #[arg(long, value_parser = flowbound::resim::parse_time)]
+    from: Option<f64>,
 }
 
 #[derive(clap::Args)]
@@ -881,6 +885,7 @@ fn resim_cmd(args: &ResimArgs) -> ExitCode {
     let opts = flowbound::resim::ResimOptions {
         config: args.config.clone(),
         stage: args.stage.clone(),
+        from_s: args.from,
     };
     let start = std::time::Instant::now();
     match flowbound::resim::resim(&args.target, &opts) {

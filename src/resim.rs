@@ -23,6 +23,10 @@
 //! Extra stages (`[[stack.stage]]`) are not replayed: their outputs (e.g. a
 //! live `SupplyLimit`) are inputs here, like the sensor frames.
 
+mod keyframes;
+
+pub use keyframes::{Start, parse_time};
+
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 use std::path::{Path, PathBuf};
@@ -31,9 +35,9 @@ use flowbound_chain::plant_io::SimIo;
 use flowbound_flow::FlowStage;
 use flowbound_ik::IkStage;
 use flowbound_messages::{
-    AppliedSource, FlowDiagnostics, InputRef, JointState, MAX_AUX, OperatorDemand, PathProgress,
-    PlantTick, Raw, SensorFrame, StepCall, StepRecord, SupplyLimit, Topic, ValveCommand,
-    VelocityCommand, VelocityDemand,
+    AppliedSource, FlowDiagnostics, InputRef, JointState, Keyframe, MAX_AUX, OperatorDemand,
+    PathProgress, PlantTick, Raw, SensorFrame, StepCall, StepRecord, SupplyLimit, Topic,
+    ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::{Config, ConfigError};
 use flowbound_model::document::Document;
@@ -41,11 +45,12 @@ use flowbound_record::channels::RunMeta;
 use flowbound_record::json::{self, JsonValue};
 use flowbound_record::mcap_in::{self, Damage, ReadError};
 use flowbound_record::proto;
-use flowbound_record::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
+use flowbound_record::raw::{KEYFRAME_TOPIC, KEYFRAME_TYPE, RAW_ENCODING, RAW_TOPICS, RawMessage};
 use flowbound_runtime::config::StackConfig;
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_sensing::SensingStage;
 use flowbound_stage::fault::{self, Corruptible};
+use flowbound_stage::state::{StateReader, read_keyframe};
 use flowbound_stage::{Outcome, Stage, StageContext, StampAll, Stamper};
 use flowbound_valve::ValveStage;
 
@@ -74,10 +79,10 @@ pub enum ResimError {
         /// The file.
         path: PathBuf,
     },
-    /// The run's first segments were deleted (`[record] keep = "latest"`):
-    /// a replay needs the run from its start.
+    /// The run's first segments were deleted (`[record] keep = "latest"`)
+    /// and what is left holds no keyframe to start from.
     #[error(
-        "{path}: the run's first recording segment is gone (deleted to keep the latest [record] max_mb; the oldest left is {first}): resim replays a run from its start; record with [record] keep = \"first\" to keep it"
+        "{path}: the run's first recording segment is gone (deleted to keep the latest [record] max_mb; the oldest left is {first}) and what is left holds no keyframe (recorded by a flowbound without them): resim cannot start it; record with [record] keep = \"first\" to keep the start"
     )]
     StartGone {
         /// The recording.
@@ -109,6 +114,32 @@ pub enum ResimError {
     /// A stage or the plant cannot be built from the configuration.
     #[error("{0}")]
     Build(String),
+    /// No keyframe of a stage at or after the time asked for.
+    #[error(
+        "{path}: no keyframe of {stage} at or after {wanted_s:.3} s to start from (the recording holds {held}; [record] keyframe_s sets how often they are written)"
+    )]
+    NoKeyframe {
+        /// The recording.
+        path: PathBuf,
+        /// The stage.
+        stage: String,
+        /// The time asked for (or the first whole one), s of the path.
+        wanted_s: f64,
+        /// What the recording holds of that stage's keyframes.
+        held: String,
+    },
+    /// A keyframe that cannot be read.
+    #[error("{path}: the keyframe of {stage} at tick {tick}: {problem}")]
+    BadKeyframe {
+        /// The recording.
+        path: PathBuf,
+        /// The stage.
+        stage: String,
+        /// Its tick.
+        tick: u64,
+        /// What is wrong.
+        problem: String,
+    },
     /// `--stage` names no stage of the recording.
     #[error("--stage {0}: no such stage in the recording (stages: {1})")]
     NoStage(String, String),
@@ -141,6 +172,10 @@ pub struct Inputs {
     pub ticks: Vec<PlantTick>,
     /// The operator's demands (operator mode), per tick.
     pub operators: Vec<OperatorDemand>,
+    /// Every stage's keyframes, and the simulated plant's.
+    pub keyframes: Vec<Keyframe>,
+    /// The oldest segment left, when the ring deleted the run's first.
+    pub start_gone: Option<PathBuf>,
 }
 
 /// The recording of `target`: a run folder (its `run.mcap`) or a `.mcap` file.
@@ -181,12 +216,6 @@ impl Inputs {
     pub fn load(target: &Path) -> Result<Inputs, ResimError> {
         let path = recording_file(target);
         let found = mcap_in::run_files(target);
-        if found.missing_leading > 0 {
-            return Err(ResimError::StartGone {
-                path,
-                first: found.files.first().cloned().unwrap_or_default(),
-            });
-        }
         if let Some(n) = found.gap {
             return Err(ResimError::SegmentMissing { path, segment: n });
         }
@@ -194,6 +223,13 @@ impl Inputs {
         let mut input_channels = 0;
         for file in &found.files {
             input_channels += inputs.load_segment(file)?;
+        }
+        if found.missing_leading > 0 {
+            let first = found.files.first().cloned().unwrap_or_default();
+            if inputs.keyframes.is_empty() {
+                return Err(ResimError::StartGone { path, first });
+            }
+            inputs.start_gone = Some(first);
         }
         // `simulate` writes the topics but no run's inputs.
         if input_channels == 0 || (inputs.steps.is_empty() && inputs.ticks.is_empty()) {
@@ -214,6 +250,22 @@ impl Inputs {
             &|c| c.encoding == RAW_ENCODING || proto_channel(c).is_some(),
             &mut |_, c, _, data| {
                 if problem.is_some() {
+                    return;
+                }
+                if c.topic == KEYFRAME_TOPIC {
+                    match Keyframe::from_bytes(data) {
+                        Some(k) => inputs.keyframes.push(k),
+                        None => {
+                            problem = Some((
+                                c.topic.clone(),
+                                format!(
+                                    "a message of {} bytes where {KEYFRAME_TYPE} holds {}",
+                                    data.len(),
+                                    size_of::<Keyframe>()
+                                ),
+                            ))
+                        }
+                    }
                     return;
                 }
                 if let Some(k) = proto_channel(c) {
@@ -254,7 +306,17 @@ impl Inputs {
         inputs.meta.get_or_insert(meta);
         let mut input_channels = 0;
         for (id, ch) in &rec.channels {
-            if ch.encoding == RAW_ENCODING {
+            if ch.topic == KEYFRAME_TOPIC {
+                if ch.schema_name != KEYFRAME_TYPE {
+                    problem.get_or_insert((
+                        ch.topic.clone(),
+                        format!(
+                            "type {} where this flowbound reads {KEYFRAME_TYPE}",
+                            ch.schema_name
+                        ),
+                    ));
+                }
+            } else if ch.encoding == RAW_ENCODING {
                 input_channels += 1;
                 if let Err(p) = raw_channel(ch) {
                     problem.get_or_insert((ch.topic.clone(), p));
@@ -350,7 +412,9 @@ pub trait Recorded: Topic + Raw + JsonValue {
     /// The messages of this type.
     fn all(inputs: &Inputs) -> &[Self];
     /// Its index.
-    fn index(ix: &Index) -> &TopicIndex<Self>;
+    fn index<'a, 'b>(ix: &'b Index<'a>) -> &'b TopicIndex<'a, Self>;
+    /// Adds a message (a keyframe's auxiliary slot) to the inputs.
+    fn push_to(self, inputs: &mut Inputs);
 }
 
 /// A fast hasher for header keys (a few integers, not attacker-chosen).
@@ -375,23 +439,22 @@ impl Hasher for KeyHasher {
 
 type KeyMap<K, V> = HashMap<K, V, BuildHasherDefault<KeyHasher>>;
 
-/// One topic's messages by reference and by (seq, tick).
+/// One topic's messages by reference and by (seq, tick), borrowed from
+/// the [`Inputs`] (a shift's recording holds millions of them).
 #[derive(Debug)]
-pub struct TopicIndex<T> {
-    by_ref: KeyMap<InputRef, T>,
-    by_seq: KeyMap<(u64, u64), T>,
+pub struct TopicIndex<'a, T> {
+    by_ref: KeyMap<InputRef, &'a T>,
+    by_seq: KeyMap<(u64, u64), &'a T>,
 }
 
-impl<T: Recorded> TopicIndex<T> {
-    fn new(inputs: &Inputs) -> Self {
+impl<'a, T: Recorded> TopicIndex<'a, T> {
+    fn new(inputs: &'a Inputs) -> Self {
         let n = T::all(inputs).len();
         let mut by_ref = KeyMap::with_capacity_and_hasher(n, Default::default());
         let mut by_seq = KeyMap::with_capacity_and_hasher(n, Default::default());
         for m in T::all(inputs) {
-            by_ref.insert(InputRef::of(m.header()), *m);
-            by_seq
-                .entry((m.header().seq, m.header().tick))
-                .or_insert(*m);
+            by_ref.insert(InputRef::of(m.header()), m);
+            by_seq.entry((m.header().seq, m.header().tick)).or_insert(m);
         }
         TopicIndex { by_ref, by_seq }
     }
@@ -401,16 +464,17 @@ macro_rules! recorded {
     ($($t:ty => $field:ident),* $(,)?) => {
         /// Every topic's index.
         #[derive(Debug)]
-        pub struct Index { $($field: TopicIndex<$t>,)* }
-        impl Index {
+        pub struct Index<'a> { $($field: TopicIndex<'a, $t>,)* }
+        impl<'a> Index<'a> {
             /// Indexes `inputs`.
-            pub fn new(inputs: &Inputs) -> Self {
+            pub fn new(inputs: &'a Inputs) -> Self {
                 Index { $($field: TopicIndex::new(inputs),)* }
             }
         }
         $(impl Recorded for $t {
             fn all(inputs: &Inputs) -> &[Self] { &inputs.$field }
-            fn index(ix: &Index) -> &TopicIndex<Self> { &ix.$field }
+            fn index<'a, 'b>(ix: &'b Index<'a>) -> &'b TopicIndex<'a, Self> { &ix.$field }
+            fn push_to(self, inputs: &mut Inputs) { inputs.$field.push(self) }
         })*
     };
 }
@@ -467,6 +531,8 @@ pub struct StageResim {
     pub first_mismatch: Option<Mismatch>,
     /// Not replayed (an extra stage): why.
     pub skipped: Option<String>,
+    /// Replayed from its keyframe of this tick (not from the run's start).
+    pub from_tick: Option<u64>,
 }
 
 impl StageResim {
@@ -478,6 +544,7 @@ impl StageResim {
             equal: 0,
             first_mismatch: None,
             skipped: None,
+            from_tick: None,
         }
     }
 
@@ -495,30 +562,49 @@ impl StageResim {
 pub trait AuxReplay: Sized {
     /// The tuple the call saw, or the reference that is not in the recording.
     fn lookup(refs: &[InputRef; MAX_AUX], ix: &Index) -> Result<Self, InputRef>;
+    /// Adds the slots' messages (a keyframe's) to `inputs`, where later
+    /// calls look them up: the message in a slot may be older than the
+    /// recording left by the ring.
+    fn push_to(self, inputs: &mut Inputs);
 }
 
 fn find<T: Recorded>(r: &InputRef, ix: &Index) -> Result<T, InputRef> {
     if r.is_none() {
         return Ok(T::default());
     }
-    T::index(ix).by_ref.get(r).copied().ok_or(*r)
+    T::index(ix).by_ref.get(r).map(|m| **m).ok_or(*r)
 }
 
 impl AuxReplay for () {
     fn lookup(_: &[InputRef; MAX_AUX], _: &Index) -> Result<Self, InputRef> {
         Ok(())
     }
+    fn push_to(self, _: &mut Inputs) {}
 }
 
 impl<A: Recorded> AuxReplay for (A,) {
     fn lookup(refs: &[InputRef; MAX_AUX], ix: &Index) -> Result<Self, InputRef> {
         Ok((find(&refs[0], ix)?,))
     }
+    fn push_to(self, inputs: &mut Inputs) {
+        push_slot(self.0, inputs);
+    }
 }
 
 impl<A: Recorded, B: Recorded> AuxReplay for (A, B) {
     fn lookup(refs: &[InputRef; MAX_AUX], ix: &Index) -> Result<Self, InputRef> {
         Ok((find(&refs[0], ix)?, find(&refs[1], ix)?))
+    }
+    fn push_to(self, inputs: &mut Inputs) {
+        push_slot(self.0, inputs);
+        push_slot(self.1, inputs);
+    }
+}
+
+/// A slot's message, unless the slot is empty (never written).
+fn push_slot<T: Recorded>(m: T, inputs: &mut Inputs) {
+    if m.header().seq != 0 {
+        m.push_to(inputs);
     }
 }
 
@@ -532,7 +618,7 @@ pub trait OutputsReplay: StampAll {
 /// Compares one replayed output with its recording (all but the publication time).
 fn compare_one<T: Recorded>(replayed: &T, ix: &Index, stage: &str) -> Result<(), Mismatch> {
     let h = *replayed.header();
-    let Some(recorded) = T::index(ix).by_seq.get(&(h.seq, h.tick)) else {
+    let Some(&recorded) = T::index(ix).by_seq.get(&(h.seq, h.tick)) else {
         return Err(Mismatch {
             stage: stage.to_string(),
             tick: h.tick,
@@ -656,7 +742,12 @@ fn missing_input(stage: &str, tick: u64, what: &InputRef) -> Mismatch {
 
 /// Replays stage `S`, called `name` in the run, from its step records
 /// (with the faults the tests injected, as they were injected).
-pub fn replay_stage<S>(ctx: &StageContext, name: &str, ix: &Index, inputs: &Inputs) -> StageResim
+pub fn replay_stage<S>(
+    ctx: &StageContext,
+    name: &str,
+    (ix, inputs): (&Index, &Inputs),
+    start: Option<&Keyframe>,
+) -> StageResim
 where
     S: Corruptible,
     S::Trigger: Recorded,
@@ -664,6 +755,7 @@ where
     S::Outputs: OutputsReplay,
 {
     let mut res = StageResim::new(name);
+    res.from_tick = start.map(|k| k.header.tick);
     let mut stage = match S::build(ctx) {
         Ok(s) => s,
         Err(e) => {
@@ -679,8 +771,29 @@ where
     };
     let mut stampers = [Stamper::default(); 3];
     let mut out = S::Outputs::default();
+    let mut calls = 0;
+    if let Some(kf) = start {
+        match read_keyframe(kf, &mut stage) {
+            Ok((_, restored)) => out = restored,
+            Err(e) => {
+                res.mismatch(Mismatch {
+                    stage: name.into(),
+                    tick: kf.header.tick,
+                    field: "keyframe".into(),
+                    recorded: format!("a state of {} bytes", kf.len),
+                    replayed: e.to_string(),
+                });
+                return res;
+            }
+        }
+        for (s, n) in stampers.iter_mut().zip(kf.out_seqs) {
+            s.resume(n);
+        }
+        calls = kf.calls;
+    }
     let mut input_faults = fault::InputReplay::default();
-    for (expected_seq, rec) in (1..).zip(inputs.steps_of(name)) {
+    let records = inputs.steps_of(name).into_iter();
+    for (expected_seq, rec) in (calls + 1..).zip(records.skip_while(|r| r.header.seq <= calls)) {
         let tick = rec.header.tick;
         if rec.header.seq != expected_seq {
             // The recorder lost records: the stage's state from here on
@@ -766,8 +879,13 @@ fn outcome_name(code: u32) -> &'static str {
 /// Replays the simulated plant: the model stepped with the recorded applied
 /// commands, each frame compared with the recorded one of its tick, and each
 /// applied command checked against the valve command it came from.
-pub fn replay_plant(config: &Config, inputs: &Inputs, ix: &Index) -> StageResim {
+pub fn replay_plant(
+    config: &Config,
+    (inputs, ix): (&Inputs, &Index),
+    start: Option<&Keyframe>,
+) -> StageResim {
     let mut res = StageResim::new("plant");
+    res.from_tick = start.map(|k| k.header.tick);
     let boom = config.boom();
     let mut io = match SimIo::new(config, &boom) {
         Ok(io) => io,
@@ -790,7 +908,7 @@ pub fn replay_plant(config: &Config, inputs: &Inputs, ix: &Index) -> StageResim 
         .valves
         .by_ref
         .values()
-        .map(|v| ((v.header.tick, v.header.seq), *v))
+        .map(|v| ((v.header.tick, v.header.seq), **v))
         .collect();
     let check = |res: &mut StageResim, tick: u64, replayed: &SensorFrame| {
         let Some(recorded) = frames.get(&tick) else {
@@ -809,9 +927,32 @@ pub fn replay_plant(config: &Config, inputs: &Inputs, ix: &Index) -> StageResim 
         }
         true
     };
-    let first = io.first_frame(0);
-    check(&mut res, 0, &first);
-    let ticks = inputs.plant_ticks();
+    let mut calls = 0;
+    match start {
+        None => {
+            let first = io.first_frame(0);
+            check(&mut res, 0, &first);
+        }
+        Some(kf) => {
+            let mut r = StateReader::new(kf.state_bytes());
+            if let Err(e) = io.restore_state(&mut r).and_then(|()| r.finish()) {
+                res.mismatch(Mismatch {
+                    stage: "plant".into(),
+                    tick: kf.header.tick,
+                    field: "keyframe".into(),
+                    recorded: format!("a state of {} bytes", kf.len),
+                    replayed: e.to_string(),
+                });
+                return res;
+            }
+            calls = kf.calls;
+        }
+    }
+    let ticks: Vec<PlantTick> = inputs
+        .plant_ticks()
+        .into_iter()
+        .skip_while(|t| t.header.seq <= calls)
+        .collect();
     for (i, t) in ticks.iter().enumerate() {
         res.steps += 1;
         let tick = t.header.tick;
@@ -873,6 +1014,9 @@ pub struct ResimOptions {
     pub config: Option<PathBuf>,
     /// Only this stage (`plant`, `sensing`, `ik`, `flow`, `valve`).
     pub stage: Option<String>,
+    /// Start from each stage's first keyframe at or after this time, s of
+    /// the path (`--from`).
+    pub from_s: Option<f64>,
 }
 
 /// The replay of a run.
@@ -886,6 +1030,12 @@ pub struct Resim {
     pub what_if: Option<PathBuf>,
     /// One entry per stage, plant first.
     pub stages: Vec<StageResim>,
+    /// Where the replay started, when not at the run's start.
+    pub start: Option<Start>,
+    /// The oldest segment left, when the ring deleted the run's first.
+    pub gone: Option<PathBuf>,
+    /// The control period, s.
+    pub dt_s: f64,
 }
 
 impl Resim {
@@ -907,6 +1057,21 @@ impl Resim {
                 None => String::new(),
             }
         );
+        if let Some(start) = &self.start {
+            s.push_str(&format!(
+                "from the keyframes at or after {:.3} s (tick {}){}: every stage from its own, the first at tick {}\n",
+                start.wanted_tick as f64 * self.dt_s,
+                start.wanted_tick,
+                match &self.gone {
+                    Some(first) => format!(
+                        ", the first whole second of what the ring left (it starts at {})",
+                        first.display()
+                    ),
+                    None => String::new(),
+                },
+                start.first_tick()
+            ));
+        }
         s.push_str(&format!(
             "{:<16} {:>9} {:>21}  first mismatch\n",
             "stage", "steps", "outputs equal"
@@ -947,7 +1112,7 @@ pub const BUILT_IN: [&str; 4] = ["sensing", "ik", "flow", "valve"];
 /// Replays the run recorded at `target`.
 pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
     let file = recording_file(target);
-    let inputs = Inputs::load(target)?;
+    let mut inputs = Inputs::load(target)?;
     let meta = inputs.meta.clone().expect("load checks the metadata");
     let doc = match &opts.config {
         Some(p) => Document::read(p)?,
@@ -967,14 +1132,25 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
         }
     }
     let wanted = |n: &str| opts.stage.as_deref().is_none_or(|w| w == n);
-    let ix = Index::new(&inputs);
     let mut ctx = StageContext::new(config.clone());
     ctx.unscaled = meta.mode == "unscaled";
     ctx.command_timeout_periods = command_timeout_periods;
+    let replayed: Vec<String> = (plant_sim.then(|| "plant".to_string()).into_iter())
+        .chain(BUILT_IN.iter().map(|n| n.to_string()))
+        .filter(|n| wanted(n) && (n == "plant" || names.contains(n)))
+        .collect();
+    let dt_s = config.boom().dt_s;
+    let start = keyframes::choose(&file, &inputs, opts.from_s, dt_s, &replayed)?;
+    if let Some(start) = &start {
+        seed_slots(&ctx, start, &mut inputs, &file)?;
+    }
+    let ix = Index::new(&inputs);
+    let kf = |n: &str| start.as_ref().and_then(|s| s.of(n));
+    let both = (&ix, &inputs);
     let mut stages = Vec::new();
     if wanted("plant") {
         if plant_sim {
-            stages.push(replay_plant(&config, &inputs, &ix));
+            stages.push(replay_plant(&config, (&inputs, &ix), kf("plant")));
         } else {
             let mut r = StageResim::new("plant");
             r.steps = inputs.ticks.len() as u64;
@@ -987,10 +1163,10 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
     }
     for name in BUILT_IN.iter().filter(|n| wanted(n)) {
         stages.push(match *name {
-            "sensing" => replay_stage::<SensingStage>(&ctx, name, &ix, &inputs),
-            "ik" => replay_stage::<IkStage>(&ctx, name, &ix, &inputs),
-            "flow" => replay_stage::<FlowStage>(&ctx, name, &ix, &inputs),
-            _ => replay_stage::<ValveStage>(&ctx, name, &ix, &inputs),
+            "sensing" => replay_stage::<SensingStage>(&ctx, name, both, kf(name)),
+            "ik" => replay_stage::<IkStage>(&ctx, name, both, kf(name)),
+            "flow" => replay_stage::<FlowStage>(&ctx, name, both, kf(name)),
+            _ => replay_stage::<ValveStage>(&ctx, name, both, kf(name)),
         });
     }
     for name in names.iter().filter(|n| !BUILT_IN.contains(&n.as_str())) {
@@ -1001,10 +1177,50 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
             stages.push(r);
         }
     }
+    let gone = inputs.start_gone.clone();
     Ok(Resim {
         file,
         meta,
         what_if: opts.config.clone(),
         stages,
+        start,
+        gone,
+        dt_s,
     })
+}
+
+/// Adds each built-in stage's keyframe slots to `inputs` (the messages its
+/// next calls may look up, older than what the ring left).
+fn seed_slots(
+    ctx: &StageContext,
+    start: &Start,
+    inputs: &mut Inputs,
+    file: &Path,
+) -> Result<(), ResimError> {
+    fn seed<S: Stage>(
+        ctx: &StageContext,
+        kf: Option<&Keyframe>,
+        inputs: &mut Inputs,
+        file: &Path,
+    ) -> Result<(), ResimError>
+    where
+        S::Aux: AuxReplay,
+    {
+        let Some(kf) = kf else {
+            return Ok(());
+        };
+        let mut stage = S::build(ctx).map_err(|e| ResimError::Build(e.to_string()))?;
+        let (aux, _) = read_keyframe(kf, &mut stage).map_err(|e| ResimError::BadKeyframe {
+            path: file.to_path_buf(),
+            stage: kf.stage_name().to_string(),
+            tick: kf.header.tick,
+            problem: e.to_string(),
+        })?;
+        aux.push_to(inputs);
+        Ok(())
+    }
+    seed::<SensingStage>(ctx, start.of("sensing"), inputs, file)?;
+    seed::<IkStage>(ctx, start.of("ik"), inputs, file)?;
+    seed::<FlowStage>(ctx, start.of("flow"), inputs, file)?;
+    seed::<ValveStage>(ctx, start.of("valve"), inputs, file)
 }

@@ -23,6 +23,7 @@ use flowbound_messages::{
 use flowbound_model::config::PlantKind;
 use flowbound_runtime::config::Deployment;
 use flowbound_runtime::deploy::{ThreadStage, run_threads};
+use flowbound_runtime::keyframe::Keyframes;
 use flowbound_runtime::lockstep::{LockstepChain, run_lockstep};
 use flowbound_runtime::ports::{SendStats, StampedSender};
 use flowbound_runtime::runner::{
@@ -183,6 +184,21 @@ impl LockstepChain for LockstepStack {
 
     fn publish(&mut self, send: &mut SendStats) -> Result<(), StageError> {
         self.outlets.publish(&self.chain, &self.published, send)
+    }
+
+    fn keyframes(
+        &mut self,
+        keyframes: &mut Keyframes,
+        tick: u64,
+        report: &mut StageReport,
+        send: &mut SendStats,
+    ) -> Result<(), StageError> {
+        let c = &self.chain;
+        keyframes.send(tick, |kf| c.sensing.keyframe(kf), report, send)?;
+        keyframes.send(tick, |kf| c.ik.keyframe(kf), report, send)?;
+        keyframes.send(tick, |kf| c.flow.keyframe(kf), report, send)?;
+        keyframes.send(tick, |kf| c.valve.keyframe(kf), report, send)?;
+        Ok(())
     }
 
     fn stop(&mut self, now_ns: u64, send: &mut SendStats) -> Result<(), StageError> {

@@ -381,7 +381,9 @@ impl Sink for FileSink {
                     m3s_to_lpm(m.limit_m3s)
                 ),
             ),
-            Record::Event(_) | Record::Latency(_) | Record::Raw(_) => return Ok(()),
+            Record::Event(_) | Record::Latency(_) | Record::Raw(_) | Record::Keyframe(_) => {
+                return Ok(());
+            }
         };
         result.map_err(|e| SinkError::io(path, e))
     }

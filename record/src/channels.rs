@@ -39,6 +39,9 @@ pub enum Record {
     Latency(LatencySummary),
     /// A message for the raw channels (resim); viewers and files ignore it.
     Raw(crate::raw::RawMessage),
+    /// A stage's keyframe (resim from the middle of a run); only the
+    /// recording keeps it.
+    Keyframe(Box<flowbound_messages::Keyframe>),
 }
 
 /// Which run a recording is of; stored as the MCAP metadata record
@@ -276,7 +279,7 @@ impl Encoder {
                 self.pending_events.clear();
                 self.emit_latency(s, wants, emit);
             }
-            Record::Raw(_) => return,
+            Record::Raw(_) | Record::Keyframe(_) => return,
         }
         for e in &self.pending_events {
             // The launcher's events are stamped when it sees them, which can

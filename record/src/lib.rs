@@ -30,7 +30,12 @@
 #![deny(missing_docs)]
 
 pub mod channels;
-pub mod config;
+/// `[record]`: what a run records and keeps (the section lives with the
+/// rest of the configuration, in `flowbound_model::config`, because the
+/// stages read its keyframe period too).
+pub mod config {
+    pub use flowbound_model::config::{Encoding, Keep, OnFull, RecordConfig};
+}
 mod cycle;
 pub mod events;
 pub mod json;

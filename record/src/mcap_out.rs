@@ -28,13 +28,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use flowbound_messages::Raw;
 use flowbound_model::config::Boom;
 use mcap::records::{MessageHeader, Metadata};
 
 use crate::channels::{Ch, Encoder, Record, RunMeta, TOPICS, channels};
 use crate::config::Encoding;
 use crate::proto::{self, CycleRef};
-use crate::raw::{RAW_ENCODING, RAW_TOPICS, RawMessage};
+use crate::raw::{KEYFRAME_TOPIC, KEYFRAME_TYPE, RAW_ENCODING, RAW_TOPICS, RawMessage};
 
 /// The recording could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -72,6 +73,8 @@ pub struct McapRecorder {
     encoding: Encoding,
     /// protobuf: the `/cycle` channel, and the encoding buffer.
     cycle_id: u16,
+    /// The keyframes' channel.
+    keyframe_id: u16,
     buf: Vec<u8>,
     /// protobuf: the step records and cycle references not yet written,
     /// each written as one batch message ([`proto::StepBatch`]).
@@ -105,6 +108,7 @@ struct Opened {
     ids: [u16; TOPICS.len()],
     raw_ids: [u16; RAW_TOPICS.len()],
     cycle_id: u16,
+    keyframe_id: u16,
 }
 
 /// Creates `path` with the run's metadata and every channel.
@@ -199,11 +203,22 @@ fn open_segment(
             cycle_id = add(proto::CYCLE_TOPIC, proto::CYCLE_BATCH, None).map_err(err)?;
         }
     }
+    let layout = format!(
+        "#[repr(C)] {KEYFRAME_TYPE}, {} bytes, little-endian",
+        size_of::<flowbound_messages::Keyframe>()
+    );
+    let schema = writer
+        .add_schema(KEYFRAME_TYPE, RAW_ENCODING, layout.as_bytes())
+        .map_err(err)?;
+    let keyframe_id = writer
+        .add_channel(schema, KEYFRAME_TOPIC, RAW_ENCODING, &BTreeMap::new())
+        .map_err(err)?;
     Ok(Opened {
         writer,
         ids,
         raw_ids,
         cycle_id,
+        keyframe_id,
     })
 }
 
@@ -290,6 +305,7 @@ impl McapRecorder {
             encoder: Encoder::new(boom),
             encoding,
             cycle_id: opened.cycle_id,
+            keyframe_id: opened.keyframe_id,
             buf: Vec::with_capacity(16 * 1024),
             steps: proto::StepBatch::default(),
             cycles: proto::CycleBatch::default(),
@@ -326,6 +342,7 @@ impl McapRecorder {
         self.ids = opened.ids;
         self.raw_ids = opened.raw_ids;
         self.cycle_id = opened.cycle_id;
+        self.keyframe_id = opened.keyframe_id;
         // The new segment is whole before the old one is closed: a failure
         // here leaves the recorder writing a valid file.
         finish_writer(old, &old_path)
@@ -334,6 +351,11 @@ impl McapRecorder {
     /// Writes the messages of `record`.
     pub fn write(&mut self, record: &Record) -> Result<(), McapOutError> {
         self.rotate_if_full()?;
+        if let Record::Keyframe(k) = record {
+            self.buf.clear();
+            self.buf.extend_from_slice(k.as_bytes());
+            return self.write_buf(self.keyframe_id, k.header.published_ns);
+        }
         if self.encoding == Encoding::Protobuf {
             return self.write_protobuf(record);
         }

@@ -111,6 +111,12 @@ pub const RAW_TOPICS: [(&str, &str, usize); 11] = [
     ),
 ];
 
+/// The keyframes' channel, in either encoding: each message a
+/// [`flowbound_messages::Keyframe`]'s bytes, as on the raw channels.
+pub const KEYFRAME_TOPIC: &str = "/keyframe";
+/// The keyframes' type (their schema's name).
+pub const KEYFRAME_TYPE: &str = "flowbound.Keyframe.v1";
+
 impl RawMessage {
     /// Index of its channel in [`RAW_TOPICS`].
     pub fn channel(&self) -> usize {

@@ -268,6 +268,12 @@ pub struct StageReport {
     /// The stage stopped because its supervisor (the launcher) died.
     #[serde(default)]
     pub supervisor_lost: bool,
+    /// Keyframes written (`[record] keyframe_s`).
+    #[serde(default)]
+    pub keyframes: u64,
+    /// Keyframes not written because the state did not fit one (must be 0).
+    #[serde(default)]
+    pub keyframe_errors: u64,
     /// Heap allocations by our code between the 100th cycle and the stop
     /// (must be 0): every allocation of the stage's thread, minus those made
     /// inside the transport's send.

@@ -24,6 +24,7 @@
 //! - The three deployments, for any chain: [`supervise`] keeps one process
 //!   per stage, [`deploy`] runs a thread per stage, [`lockstep`] calls the
 //!   stages in order on one real-time thread.
+//! - [`keyframe`]: when a loop writes its keyframe, and sending it.
 //! - [`cleanup`]: finds and removes what dead runs left in shared memory.
 #![deny(missing_docs)]
 
@@ -32,6 +33,7 @@ pub mod config;
 pub mod deploy;
 pub mod error;
 pub mod hist;
+pub mod keyframe;
 pub mod lockstep;
 pub mod plant_io;
 pub mod ports;

@@ -21,6 +21,7 @@ use flowbound_stage::{
 };
 
 use crate::clock::monotonic_ns;
+use crate::keyframe::Keyframes;
 use crate::plant_io::PlantIo;
 use crate::ports::{SendStats, StampedSender};
 use crate::runner::{
@@ -188,6 +189,18 @@ pub trait LockstepChain {
     /// Republishes what the latest cycle published, for the recorder and
     /// any extra stage (headers already stamped). No allocation.
     fn publish(&mut self, send: &mut SendStats) -> Result<(), StageError>;
+    /// Every stage's keyframe after the latest cycle (of `tick`), sent
+    /// with `keyframes.send`. By default none. No allocation.
+    fn keyframes(
+        &mut self,
+        keyframes: &mut Keyframes,
+        tick: u64,
+        report: &mut StageReport,
+        send: &mut SendStats,
+    ) -> Result<(), StageError> {
+        let _ = (keyframes, tick, report, send);
+        Ok(())
+    }
     /// The run is stopping: publishes the stages' last safe outputs.
     fn stop(&mut self, now_ns: u64, send: &mut SendStats) -> Result<(), StageError>;
     /// The stages' counters, in the stage-report format.
@@ -209,6 +222,8 @@ pub fn run_lockstep<C: LockstepChain>(
     let mut frames = StampedSender::<SensorFrame>::new(&node)?
         .with_machine(boom.machine_hash, boom.joint_count as u32);
     let ticks = StampedSender::new(&node)?;
+    let plant_keyframes = Keyframes::open(&node, env.keyframe_ticks)?;
+    let mut keyframes = Keyframes::open(&node, env.keyframe_ticks)?;
     let (warnings, _rt_guard) = apply_rt(env, &env.rt.for_clock());
     let mut names: Vec<&'static str> =
         vec!["loop_lateness", "end_to_end", hist_name("compute", "chain")];
@@ -236,7 +251,7 @@ pub fn run_lockstep<C: LockstepChain>(
         stack.overrun,
         period_ns,
         Watchdog::new(stack.command_timeout_periods, boom.machine_hash),
-        ticks,
+        (ticks, plant_keyframes),
         env.stop,
     );
     let mut frame = io.first_frame(monotonic_ns());
@@ -273,6 +288,9 @@ pub fn run_lockstep<C: LockstepChain>(
         period.deadline += period_ns;
         let got_in_time = done <= period.deadline;
         chain.publish(&mut meter.send)?;
+        if keyframes.due(tick) {
+            chain.keyframes(&mut keyframes, tick, &mut meter.report, &mut meter.send)?;
+        }
         meter.cycle();
         if !got_in_time {
             meter.report.missed_deadlines += 1;

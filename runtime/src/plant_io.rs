@@ -6,6 +6,8 @@
 
 use flowbound_messages::{Header, OperatorDemand, SensorFrame, ValveCommand};
 
+use flowbound_stage::state::{StateError, StateReader, StateWriter};
+
 use crate::hist::LatencyHistogram;
 
 /// The first stage's side toward the boom: the simulator or a real-I/O
@@ -54,6 +56,20 @@ pub trait PlantIo {
     /// neutral. By default the neutral command is forwarded like any other.
     fn safe_stop(&mut self, now_ns: u64) {
         self.command(&ValveCommand::neutral(Header::default()), now_ns, &mut []);
+    }
+    /// `true` for a simulator: its state is the plant's, written into a
+    /// keyframe every `[record] keyframe_s` ([`PlantIo::save_state`]).
+    /// Real I/O has none: its recorded frames are the replay's inputs.
+    fn has_state(&self) -> bool {
+        false
+    }
+    /// Writes the simulator's state (after the frame just produced). No
+    /// allocation.
+    fn save_state(&self, _w: &mut StateWriter<'_>) {}
+    /// Reads back what [`PlantIo::save_state`] wrote, into a plant just
+    /// built from the same configuration.
+    fn restore_state(&mut self, _r: &mut StateReader<'_>) -> Result<(), StateError> {
+        Ok(())
     }
     /// Counters for the report (drops, timeouts, …).
     fn counters(&self) -> Vec<(String, u64)> {

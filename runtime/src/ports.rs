@@ -95,6 +95,8 @@ pub trait OutPorts: StampAll + Copy + Default {
         source: &Header,
         stats: &mut SendStats,
     ) -> Result<(), IpcError>;
+    /// Messages published so far per topic (for a keyframe).
+    fn counts(tx: &Self::Tx) -> [u64; 3];
     /// Passes a warm-up tick on: an empty message per topic, derived from
     /// `source` (a warm-up header), numbered apart from the real outputs.
     fn publish_warmup(
@@ -171,6 +173,11 @@ impl<T: Port> StampedSender<T> {
         self.send_stamped(msg, stats)
     }
 
+    /// Messages stamped so far (the warm-up's not counted).
+    pub fn count(&self) -> u64 {
+        self.stamper.count()
+    }
+
     /// Sends a message whose header is already stamped (the lockstep chain
     /// stamps with the same [`Stamper`] before it republishes).
     pub fn send_stamped(&mut self, msg: &T, stats: &mut SendStats) -> Result<(), IpcError> {
@@ -195,6 +202,9 @@ impl<A: Port> OutPorts for (A,) {
     ) -> Result<(), IpcError> {
         tx.send_derived(&mut m.0, src, st)
     }
+    fn counts(tx: &Self::Tx) -> [u64; 3] {
+        [tx.count(), 0, 0]
+    }
     fn publish_warmup(tx: &mut Self::Tx, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
         tx.send_warmup(&mut A::default(), src, false, st)
     }
@@ -213,6 +223,9 @@ impl<A: Port, B: Port> OutPorts for (A, B) {
     ) -> Result<(), IpcError> {
         tx.0.send_derived(&mut m.0, src, st)?;
         tx.1.send_derived(&mut m.1, src, st)
+    }
+    fn counts(tx: &Self::Tx) -> [u64; 3] {
+        [tx.0.count(), tx.1.count(), 0]
     }
     fn publish_warmup(tx: &mut Self::Tx, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
         tx.0.send_warmup(&mut A::default(), src, false, st)?;
@@ -238,6 +251,9 @@ impl<A: Port, B: Port, C: Port> OutPorts for (A, B, C) {
         tx.0.send_derived(&mut m.0, src, st)?;
         tx.1.send_derived(&mut m.1, src, st)?;
         tx.2.send_derived(&mut m.2, src, st)
+    }
+    fn counts(tx: &Self::Tx) -> [u64; 3] {
+        [tx.0.count(), tx.1.count(), tx.2.count()]
     }
     fn publish_warmup(tx: &mut Self::Tx, src: &Header, st: &mut SendStats) -> Result<(), IpcError> {
         tx.0.send_warmup(&mut A::default(), src, false, st)?;

@@ -19,17 +19,19 @@ use std::time::{Duration, Instant};
 use crate::config::{Overrun, StackConfig};
 use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
 use flowbound_messages::{
-    AppliedSource, Header, OperatorDemand, PlantTick, SensorFrame, StepCall, StepRecord, Topic,
-    ValveCommand, WARMUP_TICK,
+    AppliedSource, Header, Keyframe, OperatorDemand, PlantTick, SensorFrame, StepCall, StepRecord,
+    Topic, ValveCommand, WARMUP_TICK,
 };
-use flowbound_model::config::{Config, DEFAULT_NAME, DEFAULT_TOML};
+use flowbound_model::config::{Config, DEFAULT_NAME, DEFAULT_TOML, RecordConfig};
 use flowbound_model::document::Document;
 use flowbound_stage::fault::{self, Corruptible, Fault, Injector};
+use flowbound_stage::state::{StateError, StateWriter, write_keyframe};
 use flowbound_stage::{InputFault, Outcome, Stage, StageContext, StepLog};
 
 use crate::alloc::thread_allocations;
 use crate::clock::monotonic_ns;
 use crate::hist::LatencyHistogram;
+use crate::keyframe::Keyframes;
 use crate::plant_io::PlantIo;
 use crate::ports::{AuxPorts, OutPorts, Port, SendStats, StampedSender};
 use crate::rt::{self, RtRequest};
@@ -104,6 +106,8 @@ pub struct StageEnv {
     pub fault: Option<Fault>,
     /// The stop request the stage's loop polls.
     pub stop: StopToken,
+    /// A keyframe every this many ticks (`[record] keyframe_s`).
+    pub keyframe_ticks: u64,
 }
 
 impl StageEnv {
@@ -120,10 +124,12 @@ impl StageEnv {
         };
         let config = Config::from_document(&doc)?;
         let stack: StackConfig = doc.take()?;
+        let record: RecordConfig = doc.take()?;
         let name = args
             .name
             .clone()
             .unwrap_or_else(|| default_name.to_string());
+        let keyframe_ticks = record.keyframe_ticks(1.0 / config.control.rate_hz);
         let mut ctx = StageContext::new(config);
         ctx.args = args.stage_args.clone();
         ctx.command_timeout_periods = stack.command_timeout_periods;
@@ -145,6 +151,7 @@ impl StageEnv {
                 })?),
             },
             stop,
+            keyframe_ticks,
         })
     }
 
@@ -461,6 +468,7 @@ where
     let mut aux_rx = S::Aux::open(&node)?;
     let mut tx = S::Outputs::open(&node)?;
     let mut steps = StampedSender::<StepRecord>::new(&node)?;
+    let mut keyframes = Keyframes::open(&node, env.keyframe_ticks)?;
     let mut log = StepLog::new(&env.name);
     let (warnings, _rt_guard) = apply_rt(env, &env.rt);
     let names = [
@@ -521,6 +529,14 @@ where
             monotonic_ns(),
         );
         steps.send_stamped(&record, &mut meter.send)?;
+        if let Some(t) = trigger.filter(|t| call == StepCall::Step && keyframes.due(t.tick)) {
+            let name = StepRecord::name_field(&env.name);
+            let counts = S::Outputs::counts(&tx);
+            let fill = |kf: &mut Keyframe| {
+                write_keyframe(kf, name, &stage, &aux, &out, log.calls(), counts)
+            };
+            keyframes.send(t.tick, fill, &mut meter.report, &mut meter.send)?;
+        }
     }
     meter.stop_counting();
     meter.report.stage_counters = stage.counters();
@@ -614,6 +630,8 @@ pub(crate) struct Period {
     pub(crate) watchdog: Watchdog,
     /// Where each period's decisions go (for the recording and resim).
     ticks: StampedSender<PlantTick>,
+    /// The plant's keyframes (a simulator's state; real I/O has none).
+    keyframes: Keyframes,
     /// Ends the wait for a deadline early.
     stop: StopToken,
 }
@@ -626,7 +644,7 @@ impl Period {
         overrun: Overrun,
         period_ns: u64,
         watchdog: Watchdog,
-        ticks: StampedSender<PlantTick>,
+        (ticks, keyframes): (StampedSender<PlantTick>, Keyframes),
         stop: StopToken,
     ) -> Self {
         Period {
@@ -636,6 +654,7 @@ impl Period {
             overrun,
             watchdog,
             ticks,
+            keyframes,
             stop,
         }
     }
@@ -689,10 +708,31 @@ impl Period {
         self.ticks
             .send_origin(&mut decided, self.tick, &mut meter.send)?;
         let frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[io_hists..]);
+        if io.has_state() && self.keyframes.due(self.tick) {
+            let calls = self.ticks.count();
+            let fill = |kf: &mut Keyframe| plant_keyframe(kf, &*io, calls);
+            self.keyframes
+                .send(self.tick, fill, &mut meter.report, &mut meter.send)?;
+        }
         self.tick += 1 + skipped;
         Ok(frame)
     }
 }
+
+/// The simulated plant's keyframe after `calls` periods (all but the header).
+fn plant_keyframe(kf: &mut Keyframe, io: &dyn PlantIo, calls: u64) -> Result<(), StateError> {
+    kf.stage = StepRecord::name_field(PLANT_KEYFRAME);
+    kf.calls = calls;
+    kf.out_seqs = [0; 3];
+    let mut w = StateWriter::new(&mut kf.state);
+    io.save_state(&mut w);
+    let len = w.finish()?;
+    kf.len = len as u32;
+    Ok(())
+}
+
+/// The stage name of the simulated plant's keyframes.
+pub const PLANT_KEYFRAME: &str = "plant";
 
 /// After waking for `deadline_ns` at `now_ns`: the whole periods lost to a
 /// stall, which `[stack] overrun = "skip"` skips (0 under `catch_up`).
@@ -716,6 +756,7 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
         .with_machine(boom.machine_hash, boom.joint_count as u32);
     let mut rx = node.receiver::<ValveCommand>()?;
     let ticks = StampedSender::<PlantTick>::new(&node)?;
+    let keyframes = Keyframes::open(&node, env.keyframe_ticks)?;
     let mut operator_tx = match io.has_operator() {
         true => Some(
             StampedSender::<OperatorDemand>::new(&node)?
@@ -753,7 +794,13 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
         }
     }
     handshake(io, (&mut tx, &mut rx), &mut meter, &mut watchdog, &env.stop)?;
-    let mut period = Period::new(stack.overrun, period_ns, watchdog, ticks, env.stop);
+    let mut period = Period::new(
+        stack.overrun,
+        period_ns,
+        watchdog,
+        (ticks, keyframes),
+        env.stop,
+    );
     let mut frame = SensorFrame::default();
     let mut first = true;
     while !env.stop.is_requested() {

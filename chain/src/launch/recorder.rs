@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
-    FlowDiagnostics, JointState, OperatorDemand, PathProgress, PlantTick, SensorFrame, StepRecord,
-    SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
+    FlowDiagnostics, JointState, Keyframe, OperatorDemand, PathProgress, PlantTick, SensorFrame,
+    StepRecord, SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
 };
 use flowbound_model::config::Boom;
 use flowbound_record::channels::{Cycle, Record, RunMeta};
@@ -49,6 +49,7 @@ pub(super) struct Recorder {
     operator_gate: Option<u32>,
     steps: Receiver<StepRecord>,
     ticks: Receiver<PlantTick>,
+    keyframes: Receiver<Keyframe>,
     /// When the first frame of the path (after the warm-up) was taken in.
     pub(super) path_started: Option<Instant>,
     /// Ticks of the path's first 100 ms, and the deadlines missed in them.
@@ -112,6 +113,10 @@ pub(super) struct Taken {
 
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
+
+/// Capacity of the keyframes' subscriber queue: every stage's and the
+/// plant's keyframes for several polls.
+const KEYFRAME_BUFFER: usize = 64;
 
 /// Batches a sink may fall behind by (the drain's polls: five seconds at
 /// 50 Hz) before the drain drops rather than waits.
@@ -184,6 +189,8 @@ impl Recorder {
             operator_gate: None,
             steps: Receiver::polling(&node, RECORDER_BUFFER)?,
             ticks: Receiver::polling(&node, RECORDER_BUFFER)?,
+            // A few per stage every `keyframe_s`; each is 4 kB.
+            keyframes: Receiver::polling(&node, KEYFRAME_BUFFER)?,
             path_started: None,
             early_ticks: (0.1 / dt_s).round() as u64,
             early_misses: 0,
@@ -267,6 +274,10 @@ impl Recorder {
                 *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
             }
         });
+        survive(r, &mut self.receive_errors, sinks)?;
+        let r = self
+            .keyframes
+            .drain(|m, _| sinks.send(Record::Keyframe(Box::new(m))));
         survive(r, &mut self.receive_errors, sinks)?;
         let supply_count = &mut self.supply_count;
         let gate = &mut self.operator_gate;

@@ -14,7 +14,7 @@
 //! - `file`: [`Config`] as a whole — reading, the checks across sections,
 //!   the text handed on to a run;
 //! - `control`, `tool`, `valves`, `pump`, `ik`, `valve_control`,
-//!   `sensors`, `plant`, `scaling`, `operator`, `pump_share`: the sections of those names;
+//!   `sensors`, `plant`, `scaling`, `operator`, `pump_share`, `record`: the sections of those names;
 //! - `joints`: `[joints]` and each joint (with its `sensor`), and
 //!   `motor`, `cylinder`: a joint's actuator;
 //! - `trajectory`: `[trajectory]` and its polygon, `waypoints`: the rows of
@@ -39,6 +39,7 @@ mod operator;
 mod plant;
 mod pump;
 mod pump_share;
+mod record;
 mod scaling;
 mod sensors;
 mod tool;
@@ -68,6 +69,7 @@ pub use operator::{
 pub use plant::{Obstacle, ObstacleConfig, ObstacleKind, PlantConfig, PlantKind};
 pub use pump::{EngineConfig, PumpConfig};
 pub use pump_share::{PumpShareConfig, check_pump_name};
+pub use record::{Encoding, Keep, OnFull, RecordConfig};
 pub use scaling::{ScalingConfig, ScalingMode};
 pub use sensors::{SensorsConfig, StuckWithoutPressure};
 pub use tool::ToolConfig;

@@ -10,7 +10,7 @@
 //! so, and the control loop goes on (`on_full = "stop_recording"`) or
 //! stops safely (`"stop_run"`: neutral valves, exit 1).
 
-use flowbound_model::document::{ConfigError, Section};
+use crate::document::{ConfigError, Section};
 use serde::Deserialize;
 
 /// What a run does when its recording cannot grow.
@@ -101,6 +101,11 @@ pub struct RecordConfig {
     pub segment_mb: f64,
     /// What is kept at `max_mb`.
     pub keep: Keep,
+    /// Every this many seconds each stage (and the simulated plant) writes
+    /// its whole state as a keyframe, from which `flowbound resim` replays
+    /// a recording: the latest minutes of a shift whose start the ring
+    /// dropped, or `resim --from T`.
+    pub keyframe_s: f64,
 }
 
 impl Default for RecordConfig {
@@ -112,6 +117,7 @@ impl Default for RecordConfig {
             encoding: Encoding::Protobuf,
             segment_mb: 128.0,
             keep: Keep::Latest,
+            keyframe_s: 10.0,
         }
     }
 }
@@ -120,6 +126,11 @@ impl RecordConfig {
     /// `max_mb` in bytes.
     pub fn max_bytes(&self) -> u64 {
         (self.max_mb * 1e6) as u64
+    }
+
+    /// The keyframe period in control periods of `dt_s` (at least 1).
+    pub fn keyframe_ticks(&self, dt_s: f64) -> u64 {
+        ((self.keyframe_s / dt_s).round() as u64).max(1)
     }
 
     /// `reserve_mb` in bytes.
@@ -153,6 +164,13 @@ impl Section for RecordConfig {
                 format!("must be a finite number ≥ 1, got {}", self.segment_mb),
             ));
         }
+        if !(self.keyframe_s.is_finite() && self.keyframe_s >= 0.01) {
+            return Err(ConfigError::new(
+                file,
+                "record.keyframe_s",
+                format!("must be a finite number ≥ 0.01, got {}", self.keyframe_s),
+            ));
+        }
         if !(self.reserve_mb.is_finite() && self.reserve_mb >= 0.0) {
             return Err(ConfigError::new(
                 file,
@@ -167,7 +185,7 @@ impl Section for RecordConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use flowbound_model::document::Document;
+    use crate::document::Document;
 
     #[test]
     fn absent_is_the_defaults_and_each_key_is_checked() {
@@ -191,6 +209,7 @@ mod tests {
             ("[record]\nencoding = \"cbor\"\n", "record.encoding"),
             ("[record]\nsegment_mb = 0.5\n", "record.segment_mb"),
             ("[record]\nkeep = \"all\"\n", "record.keep"),
+            ("[record]\nkeyframe_s = 0\n", "record.keyframe_s"),
             ("[record]\nrotate = true\n", "record.rotate"),
         ] {
             let e = take(text).unwrap_err();
