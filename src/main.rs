@@ -586,6 +586,8 @@ fn simulate(
             deployment: "offline".into(),
             config_toml: config_text.to_string(),
             plant: "sim".into(),
+            // Every message of its cycles, and no decisions to replay.
+            outputs: "all".into(),
         };
         // An earlier run's segments in this folder are not this one's.
         for stale in flowbound_record::mcap_in::segments(&dir) {

@@ -176,20 +176,74 @@ fn by_tick_and_seq<T: ProtoMessage + flowbound_messages::Topic>(
         .collect())
 }
 
+/// The messages a cycle names, by (tick, seq).
+struct CycleTopics {
+    states: BTreeMap<(u64, u64), JointState>,
+    demands: BTreeMap<(u64, u64), VelocityDemand>,
+    progress: BTreeMap<(u64, u64), PathProgress>,
+    commands: BTreeMap<(u64, u64), VelocityCommand>,
+    diagnostics: BTreeMap<(u64, u64), FlowDiagnostics>,
+    valves: BTreeMap<(u64, u64), ValveCommand>,
+}
+
+impl CycleTopics {
+    /// As the protobuf recording holds them.
+    fn recorded(rec: &Recording, path: &Path) -> Result<Self, RecordingError> {
+        Ok(CycleTopics {
+            states: by_tick_and_seq(rec, path, "/joint_state")?,
+            demands: by_tick_and_seq(rec, path, "/velocity_demand")?,
+            progress: by_tick_and_seq(rec, path, "/path_progress")?,
+            commands: by_tick_and_seq(rec, path, "/velocity_command")?,
+            diagnostics: by_tick_and_seq(rec, path, "/flow_diagnostics")?,
+            valves: by_tick_and_seq(rec, path, "/valve_command")?,
+        })
+    }
+
+    /// As a replay regenerates them from a recording of the decisions.
+    fn regenerated(path: &Path) -> Result<Self, RecordingError> {
+        let inputs = crate::resim::Inputs::load(path).map_err(|e| RecordingError::Inconsistent {
+            path: path.to_path_buf(),
+            problem: format!(
+                "the outputs are regenerated from the recorded decisions ([record] outputs = \"decisions\"), and the replay cannot: {e}"
+            ),
+        })?;
+        fn keyed<T: flowbound_messages::Topic>(v: Vec<T>) -> BTreeMap<(u64, u64), T> {
+            v.into_iter()
+                .map(|m| ((m.header().tick, m.header().seq), m))
+                .collect()
+        }
+        Ok(CycleTopics {
+            states: keyed(inputs.states),
+            demands: keyed(inputs.demands),
+            progress: keyed(inputs.progress),
+            commands: keyed(inputs.commands),
+            diagnostics: keyed(inputs.diagnostics),
+            valves: keyed(inputs.valves),
+        })
+    }
+}
+
 /// The trace rows of a protobuf recording: one per `/cycle` reference, from
-/// the messages it names.
+/// the messages it names (recorded, or regenerated from the decisions).
 fn protobuf_rows(
     rec: &Recording,
     path: &Path,
     dt_s: f64,
+    decisions: bool,
 ) -> Result<(Vec<TraceRow>, bool, usize), RecordingError> {
     let cycles = cycle_refs(rec, path)?;
-    let states = by_tick_and_seq::<JointState>(rec, path, "/joint_state")?;
-    let demands = by_tick_and_seq::<VelocityDemand>(rec, path, "/velocity_demand")?;
-    let progress = by_tick_and_seq::<PathProgress>(rec, path, "/path_progress")?;
-    let commands = by_tick_and_seq::<VelocityCommand>(rec, path, "/velocity_command")?;
-    let diagnostics = by_tick_and_seq::<FlowDiagnostics>(rec, path, "/flow_diagnostics")?;
-    let valves = by_tick_and_seq::<ValveCommand>(rec, path, "/valve_command")?;
+    let topics = match decisions {
+        true => CycleTopics::regenerated(path)?,
+        false => CycleTopics::recorded(rec, path)?,
+    };
+    let CycleTopics {
+        states,
+        demands,
+        progress,
+        commands,
+        diagnostics,
+        valves,
+    } = topics;
     let mut rows = Vec::with_capacity(cycles.len());
     let mut completed = false;
     let mut unresolved = 0usize;
@@ -243,7 +297,8 @@ pub fn rebuild(path: &Path) -> Result<Rebuilt, RecordingError> {
             })?;
     let dt_s = config.boom().dt_s;
     if rec.channel_id(proto::CYCLE_TOPIC).is_some() {
-        let (rows, completed, unresolved_cycles) = protobuf_rows(&rec, path, dt_s)?;
+        let decisions = meta.outputs == "decisions";
+        let (rows, completed, unresolved_cycles) = protobuf_rows(&rec, path, dt_s, decisions)?;
         return Ok(Rebuilt {
             meta,
             config,

@@ -405,15 +405,21 @@ impl McapSink {
         path: &Path,
         boom: &Boom,
         meta: &RunMeta,
-        encoding: flowbound_record::config::Encoding,
-        segment_bytes: Option<u64>,
+        (encoding, segment_bytes): (flowbound_record::config::Encoding, Option<u64>),
+        decisions: Option<flowbound_record::mcap_out::Decisions>,
     ) -> Result<Self, SinkError> {
-        McapRecorder::create_segmented(path, boom, meta, encoding, segment_bytes)
-            .map(McapSink)
+        let mut r = McapRecorder::create_segmented(path, boom, meta, encoding, segment_bytes)
             .map_err(|e| SinkError {
                 path: e.path,
                 message: e.source.to_string(),
-            })
+            })?;
+        if let Some(d) = decisions {
+            r.keep_decisions(d).map_err(|e| SinkError {
+                path: e.path,
+                message: e.source.to_string(),
+            })?;
+        }
+        Ok(McapSink(r))
     }
 }
 

@@ -804,7 +804,7 @@ impl StepCall {
 /// decision the host's timing made and `flowbound resim` can replay it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.StepRecord.v2")]
+#[type_name("flowbound.StepRecord.v3")]
 pub struct StepRecord {
     /// Header: `seq` counts the stage's calls; `tick` is the trigger's (or
     /// the published output's) tick.
@@ -829,6 +829,13 @@ pub struct StepRecord {
     /// 3 mismatched, 4 non-finite, 5 invalid, 6 implausible (the stage's
     /// `InputFault`).
     pub input_fault: u32,
+    /// The fingerprint of what the call published (`flowbound_stage::DigestAll`): 0
+    /// when it published nothing (or was recorded before StepRecord.v3).
+    /// A recording that leaves the outputs out (`[record] outputs =
+    /// "decisions"`) is checked against it.
+    pub outputs_digest: u32,
+    /// Always 0.
+    pub reserved: u32,
 }
 
 impl StepRecord {
@@ -884,7 +891,7 @@ pub enum AppliedSource {
 /// this is everything the host's timing decided on the plant side.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("flowbound.PlantTick.v2")]
+#[type_name("flowbound.PlantTick.v3")]
 pub struct PlantTick {
     /// Header: `tick` is the tick whose period ended.
     pub header: Header,
@@ -898,6 +905,11 @@ pub struct PlantTick {
     pub command_tick: u64,
     /// Whole periods skipped after this tick (a stall, `overrun = "skip"`).
     pub skipped_periods: u64,
+    /// The fingerprint of the frame the period produced (its values, not
+    /// its header: [`digest_frame`]); 0 when recorded before PlantTick.v3.
+    pub frame_digest: u32,
+    /// Always 0.
+    pub reserved: u32,
 }
 
 impl Topic for PlantTick {
@@ -911,6 +923,44 @@ impl Topic for PlantTick {
     fn is_finite(&self) -> bool {
         self.applied.is_finite()
     }
+}
+
+/// A 16-bit fingerprint of 8-byte words, 1–65535 (0 means "none"): what
+/// a recording keeps of the messages it leaves out, to check a replay
+/// against. Sixteen bits because it is written for every stage call (a
+/// replay that departs does so for call after call: the chance that it
+/// goes unseen for n calls is 2⁻¹⁶ⁿ). Not cryptographic: it finds a
+/// replay that departs, not a forgery.
+pub fn digest_words(seed: u32, words: impl IntoIterator<Item = u64>) -> u32 {
+    let mut h = 0x243f_6a88_85a3_08d3u64 ^ u64::from(seed);
+    for w in words {
+        h = (h ^ w).wrapping_mul(0x9e37_79b9_7f4a_7c15).rotate_left(31);
+    }
+    h ^= h >> 29;
+    h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    let d = ((h >> 48) ^ (h >> 16)) as u32 & 0xffff;
+    d.max(1)
+}
+
+fn words(bytes: &[u8]) -> impl Iterator<Item = u64> + '_ {
+    bytes
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+}
+
+/// The fingerprint of one published message, all but its publication time
+/// (the host's; every other header field follows from the inputs), chained
+/// onto `seed` (0 for the first of a call's outputs).
+pub fn digest_message<T: Raw>(seed: u32, m: &T) -> u32 {
+    let b = m.as_bytes();
+    // Header: seq, tick, published_ns (skipped), source_frame_ns, … .
+    digest_words(seed, words(&b[..16]).chain(words(&b[24..])))
+}
+
+/// The fingerprint of a sensor frame's values (its header is the host's:
+/// when it was published).
+pub fn digest_frame(f: &SensorFrame) -> u32 {
+    digest_words(0, words(&f.as_bytes()[size_of::<Header>()..]))
 }
 
 /// Bytes of a stage's state one [`Keyframe`] holds.
@@ -1051,8 +1101,8 @@ raw!(
     PumpReport = HEADER + 8 + 8 + 8 + 8 + 8,
     PumpGrants = HEADER + 8 + 8 + MAX_PUMP_CONSUMERS * 8 * 2 + 4 + 4 + 8 + 8 + 8,
     ValveCommand = HEADER + J * 8 + 4 + 4,
-    StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4,
-    PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8,
+    StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4 + 4 + 4,
+    PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8 + 4 + 4,
     Keyframe = HEADER + STAGE_NAME_LEN + 8 + 24 + 4 + 4 + KEYFRAME_BYTES,
 );
 

@@ -59,6 +59,10 @@ pub struct RunMeta {
     /// The plant I/O (`sim`, `udp`, `socketcan`; recordings from before it
     /// was kept read as `sim`).
     pub plant: String,
+    /// What the recording keeps of the stages' outputs (`[record]
+    /// outputs`): `decisions` (their digests, and the viewers' rate) or
+    /// `all` (recordings from before it was kept read as `all`).
+    pub outputs: String,
 }
 
 impl RunMeta {
@@ -73,6 +77,7 @@ impl RunMeta {
             ("deployment".to_string(), self.deployment.clone()),
             ("config".to_string(), self.config_toml.clone()),
             ("plant".to_string(), self.plant.clone()),
+            ("outputs".to_string(), self.outputs.clone()),
         ])
     }
 
@@ -84,6 +89,7 @@ impl RunMeta {
             deployment: m.get("deployment")?.clone(),
             config_toml: m.get("config")?.clone(),
             plant: m.get("plant").cloned().unwrap_or_else(|| "sim".into()),
+            outputs: m.get("outputs").cloned().unwrap_or_else(|| "all".into()),
         })
     }
 }
@@ -225,6 +231,13 @@ impl Encoder {
             pending_events: Vec::new(),
             last_event_ns: 0,
         }
+    }
+
+    /// Builds the scene (`/boom`, `/tf`) every `ticks` ticks, at least
+    /// every [`crate::scene::SCENE_PERIOD_TICKS`].
+    pub fn scene_every(&mut self, ticks: u64) {
+        self.scene
+            .set_period(ticks.max(crate::scene::SCENE_PERIOD_TICKS));
     }
 
     /// Encodes `record`. `wants(channel, log_time_ns)` is asked before any

@@ -34,7 +34,7 @@ pub mod channels;
 /// rest of the configuration, in `flowbound_model::config`, because the
 /// stages read its keyframe period too).
 pub mod config {
-    pub use flowbound_model::config::{Encoding, Keep, OnFull, RecordConfig};
+    pub use flowbound_model::config::{Encoding, Keep, OnFull, Outputs, RecordConfig};
 }
 mod cycle;
 pub mod events;

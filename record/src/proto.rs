@@ -39,7 +39,8 @@ mod wire;
 pub use crate::cycle::CycleRef;
 use batch::unzigzag;
 pub use batch::{
-    BATCH, CYCLE_BATCH, CycleBatch, STEP_BATCH, StepBatch, decode_cycles, decode_steps,
+    BATCH, CYCLE_BATCH, CycleBatch, FRAME_BATCH, FRAME_WORDS, STEP_BATCH, StepBatch, TICK_BATCH,
+    TICK_WORDS, WordBatch, decode_cycles, decode_steps, decode_words,
 };
 use wire::{
     FIXED32, FIXED64, LABEL_OPTIONAL, LABEL_REPEATED, LEN, TYPE_BYTES, TYPE_DOUBLE, TYPE_FIXED64,
@@ -624,7 +625,9 @@ proto_message!(
         trigger,
         aux,
         fault_injected,
-        input_fault
+        input_fault,
+        outputs_digest,
+        reserved
     ]
 );
 proto_message!(
@@ -636,7 +639,9 @@ proto_message!(
         source,
         in_time,
         command_tick,
-        skipped_periods
+        skipped_periods,
+        frame_digest,
+        reserved
     ]
 );
 proto_message!(
@@ -716,6 +721,8 @@ pub fn file_descriptor_set() -> Vec<u8> {
         descriptor_of::<CycleRef>(out);
         descriptor_from(STEP_BATCH, batch::step_batch_fields(), out);
         descriptor_from(CYCLE_BATCH, batch::cycle_batch_fields(), out);
+        descriptor_from(TICK_BATCH, batch::word_batch_fields(TICK_WORDS), out);
+        descriptor_from(FRAME_BATCH, batch::word_batch_fields(FRAME_WORDS), out);
         put_bytes(out, 12, b"proto3");
     });
     out
@@ -990,6 +997,18 @@ pub fn decode_topic_message(
         let mut steps = Vec::with_capacity(BATCH);
         decode_steps(bytes, &mut steps)?;
         steps.into_iter().for_each(|r| out(RawMessage::Step(r)));
+        return Ok(());
+    }
+    if *name == "PlantTick" && schema_is(schema_name, TICK_BATCH) {
+        let mut ticks = Vec::with_capacity(BATCH);
+        decode_words::<PlantTick, TICK_WORDS>(TICK_BATCH, bytes, &mut ticks)?;
+        ticks.into_iter().for_each(|t| out(RawMessage::Tick(t)));
+        return Ok(());
+    }
+    if *name == "SensorFrame" && schema_is(schema_name, FRAME_BATCH) {
+        let mut frames = Vec::with_capacity(BATCH);
+        decode_words::<SensorFrame, FRAME_WORDS>(FRAME_BATCH, bytes, &mut frames)?;
+        frames.into_iter().for_each(|f| out(RawMessage::Frame(f)));
         return Ok(());
     }
     if !schema_is(schema_name, name) {

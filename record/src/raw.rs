@@ -96,12 +96,12 @@ pub const RAW_TOPICS: [(&str, &str, usize); 11] = [
     ),
     (
         "/raw/step_record",
-        "flowbound.StepRecord.v2",
+        "flowbound.StepRecord.v3",
         size_of::<StepRecord>(),
     ),
     (
         "/raw/plant_tick",
-        "flowbound.PlantTick.v2",
+        "flowbound.PlantTick.v3",
         size_of::<PlantTick>(),
     ),
     (

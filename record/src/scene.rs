@@ -38,6 +38,8 @@ pub struct SceneBuilder {
     closed: bool,
     trail: VecDeque<DVec3>,
     next_tick: u64,
+    /// Ticks between two scenes.
+    period_ticks: u64,
 }
 
 /// Width of the link primitives, m.
@@ -69,7 +71,14 @@ impl SceneBuilder {
             closed: boom.path.closed(),
             trail: VecDeque::with_capacity(TRAIL_POINTS),
             next_tick: 0,
+            period_ticks: SCENE_PERIOD_TICKS,
         }
+    }
+
+    /// A scene every `ticks` ticks instead of [`SCENE_PERIOD_TICKS`] (a
+    /// recording of the decisions writes its viewers' channels slower).
+    pub fn set_period(&mut self, ticks: u64) {
+        self.period_ticks = ticks.max(1);
     }
 
     /// Whether a scene is due at `cycle`; if so, the tool tip joins the trail.
@@ -79,7 +88,7 @@ impl SceneBuilder {
         if tick < self.next_tick {
             return false;
         }
-        self.next_tick = tick - tick % SCENE_PERIOD_TICKS + SCENE_PERIOD_TICKS;
+        self.next_tick = tick - tick % self.period_ticks + self.period_ticks;
         if self.trail.len() == TRAIL_POINTS {
             self.trail.pop_front();
         }

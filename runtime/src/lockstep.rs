@@ -17,7 +17,7 @@ use flowbound_messages::{
 use flowbound_stage::fault::{self, Injector};
 use flowbound_stage::state::{StateError, read_keyframe, write_keyframe};
 use flowbound_stage::{
-    BuildError, Outcome, Stage, StageContext, StampAll, Stamper, StepLog, stamper_counts,
+    BuildError, DigestAll, Outcome, Stage, StageContext, StampAll, Stamper, StepLog, stamper_counts,
 };
 
 use crate::clock::monotonic_ns;
@@ -123,9 +123,11 @@ where
             None => (self.stage.on_missing(aux, &mut self.out), StepCall::Missing),
         };
         count_outcome(&mut self.report, &outcome);
+        let mut digest = 0;
         if let Some(source) = outcome.source() {
             injected |= fault::apply(self.fault.as_ref(), source.tick, &mut self.out);
             self.out.stamp_all(&mut self.stampers, &source, now_ns);
+            digest = self.out.digest();
             self.report.cycles += 1;
         }
         self.step = self.log.record(
@@ -136,6 +138,7 @@ where
             injected,
             now_ns,
         );
+        self.step.outputs_digest = digest;
         outcome.source().is_some()
     }
 
@@ -161,6 +164,7 @@ where
         match last {
             Some(source) => {
                 self.out.stamp_all(&mut self.stampers, &source, now_ns);
+                self.step.outputs_digest = self.out.digest();
                 self.report.final_safe_output = true;
                 true
             }

@@ -20,13 +20,13 @@ use crate::config::{Overrun, StackConfig};
 use flowbound_ipc::{IpcConfig, IpcError, IpcNode, Receiver};
 use flowbound_messages::{
     AppliedSource, Header, Keyframe, OperatorDemand, PlantTick, SensorFrame, StepCall, StepRecord,
-    Topic, ValveCommand, WARMUP_TICK,
+    Topic, ValveCommand, WARMUP_TICK, digest_frame,
 };
 use flowbound_model::config::{Config, DEFAULT_NAME, DEFAULT_TOML, RecordConfig};
 use flowbound_model::document::Document;
 use flowbound_stage::fault::{self, Corruptible, Fault, Injector};
 use flowbound_stage::state::{StateError, StateWriter, write_keyframe};
-use flowbound_stage::{InputFault, Outcome, Stage, StageContext, StepLog};
+use flowbound_stage::{DigestAll, InputFault, Outcome, Stage, StageContext, StepLog};
 
 use crate::alloc::thread_allocations;
 use crate::clock::monotonic_ns;
@@ -509,6 +509,7 @@ where
             Arrival::Missed => (stage.on_missing(&aux, &mut out), StepCall::Missing, None),
         };
         meter.count(&outcome);
+        let mut digest = 0;
         if let Some(source) = outcome.source() {
             if call == StepCall::Missing {
                 // The stage keeps acting without input: once a period.
@@ -517,10 +518,11 @@ where
             injected |= fault::apply(injector.as_ref(), source.tick, &mut out);
             meter.hists[hist_index::COMPUTE].record(monotonic_ns().saturating_sub(woke));
             S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
+            digest = out.digest();
             meter.cycle();
         }
         // After the outputs, so the record costs the next stage no latency.
-        let record = log.record(
+        let mut record = log.record(
             call,
             trigger.as_ref(),
             &aux,
@@ -528,6 +530,7 @@ where
             injected,
             monotonic_ns(),
         );
+        record.outputs_digest = digest;
         steps.send_stamped(&record, &mut meter.send)?;
         if let Some(t) = trigger.filter(|t| call == StepCall::Step && keyframes.due(t.tick)) {
             let name = StepRecord::name_field(&env.name);
@@ -546,7 +549,7 @@ where
         meter.report.final_safe_output = true;
     }
     let outcome = last.map(Outcome::Publish);
-    let record = log.record(
+    let mut record = log.record(
         StepCall::Stop,
         None,
         &aux,
@@ -554,6 +557,7 @@ where
         0,
         monotonic_ns(),
     );
+    record.outputs_digest = last.map_or(0, |_| out.digest());
     steps.send_stamped(&record, &mut meter.send)?;
     meter.finish(&env.out, &env.stop)
 }
@@ -697,17 +701,18 @@ impl Period {
             }
             meter.report.first_missed_tick.get_or_insert(self.tick);
         }
+        let frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[io_hists..]);
         let mut decided = PlantTick {
             applied: command,
             source: source as u32,
             in_time: got_in_time as u32,
             command_tick,
             skipped_periods: skipped,
+            frame_digest: digest_frame(&frame),
             ..Default::default()
         };
         self.ticks
             .send_origin(&mut decided, self.tick, &mut meter.send)?;
-        let frame = io.next_frame(&command, monotonic_ns(), &mut meter.hists[io_hists..]);
         if io.has_state() && self.keyframes.due(self.tick) {
             let calls = self.ticks.count();
             let fill = |kf: &mut Keyframe| plant_keyframe(kf, &*io, calls);

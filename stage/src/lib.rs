@@ -20,7 +20,9 @@
 pub mod fault;
 pub mod state;
 
-use flowbound_messages::{Header, InputRef, MAX_AUX, StepCall, StepRecord, Topic};
+use flowbound_messages::{
+    Header, InputRef, MAX_AUX, Raw, StepCall, StepRecord, Topic, digest_message,
+};
 use flowbound_model::config::{Boom, Config};
 pub use state::{Persist, StateError, StateReader, StateWriter};
 
@@ -169,7 +171,7 @@ pub trait Stage: Sized {
     type Aux: Copy + Default + AuxRefs + Persist;
     /// What it writes each cycle: a tuple of topic types, all published
     /// together when the outcome says so.
-    type Outputs: Copy + Default + Persist;
+    type Outputs: Copy + Default + Persist + DigestAll;
 
     /// Builds the stage (allocation allowed).
     fn build(ctx: &StageContext) -> Result<Self, BuildError>;
@@ -316,6 +318,8 @@ impl StepLog {
             aux: aux.refs(),
             fault_injected,
             input_fault: outcome.and_then(|o| o.fault()).map_or(0, InputFault::code),
+            outputs_digest: 0,
+            reserved: 0,
         };
         self.stamper.stamp_origin(&mut rec, tick, now_ns);
         rec
@@ -392,6 +396,39 @@ pub trait StampAll {
     const LEN: usize;
     /// Stamps every message with its own stamper (`stampers.len() >= LEN`).
     fn stamp_all(&mut self, stampers: &mut [Stamper], source: &Header, now_ns: u64);
+}
+
+/// A tuple of output messages, fingerprinted together: what a step
+/// record keeps of the outputs a recording leaves out.
+pub trait DigestAll {
+    /// The outputs' fingerprint (each message's but for its publication
+    /// time, chained in order); never 0.
+    fn digest(&self) -> u32;
+}
+
+impl DigestAll for () {
+    fn digest(&self) -> u32 {
+        flowbound_messages::digest_words(0, [])
+    }
+}
+
+impl<A: Topic + Raw> DigestAll for (A,) {
+    fn digest(&self) -> u32 {
+        digest_message(0, &self.0)
+    }
+}
+
+impl<A: Topic + Raw, B: Topic + Raw> DigestAll for (A, B) {
+    fn digest(&self) -> u32 {
+        digest_message(digest_message(0, &self.0), &self.1)
+    }
+}
+
+impl<A: Topic + Raw, B: Topic + Raw, C: Topic + Raw> DigestAll for (A, B, C) {
+    fn digest(&self) -> u32 {
+        let d = digest_message(digest_message(0, &self.0), &self.1);
+        digest_message(d, &self.2)
+    }
 }
 
 /// The counts of up to three output stampers, for a keyframe.

@@ -10,10 +10,11 @@ use flowbound_messages::{
     FlowDiagnostics, JointState, Keyframe, OperatorDemand, PathProgress, PlantTick, SensorFrame,
     StepRecord, SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
 };
-use flowbound_model::config::Boom;
+use flowbound_model::config::{Boom, PlantKind};
 use flowbound_record::channels::{Cycle, Record, RunMeta};
-use flowbound_record::config::{Keep, OnFull, RecordConfig};
+use flowbound_record::config::{Keep, OnFull, Outputs, RecordConfig};
 use flowbound_record::events::{Event, Level};
+use flowbound_record::mcap_out::Decisions;
 use flowbound_record::raw::RawMessage;
 use flowbound_rundir::RecordingStopped;
 use flowbound_stage::{InputFault, Outcome};
@@ -144,7 +145,12 @@ impl Recorder {
             deployment: opts.deployment.name().into(),
             config_toml: config_text.to_string(),
             plant: opts.plant.name().into(),
+            outputs: opts.record_limits.outputs.name().into(),
         };
+        let decisions = (opts.record_limits.outputs == Outputs::Decisions).then(|| Decisions {
+            viewer_every: opts.record_limits.viewer_every(1.0 / dt_s),
+            plant_sim: opts.plant == PlantKind::Sim,
+        });
         if opts.record {
             sinks.add_bulk(
                 "mcap",
@@ -152,8 +158,11 @@ impl Recorder {
                     &out.join("run.mcap"),
                     boom,
                     &meta,
-                    opts.record_limits.encoding,
-                    Some(opts.record_limits.segment_bytes()),
+                    (
+                        opts.record_limits.encoding,
+                        Some(opts.record_limits.segment_bytes()),
+                    ),
+                    decisions,
                 )?),
                 SINK_CAPACITY,
             )?;

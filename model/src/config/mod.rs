@@ -69,7 +69,7 @@ pub use operator::{
 pub use plant::{Obstacle, ObstacleConfig, ObstacleKind, PlantConfig, PlantKind};
 pub use pump::{EngineConfig, PumpConfig};
 pub use pump_share::{PumpShareConfig, check_pump_name};
-pub use record::{Encoding, Keep, OnFull, RecordConfig};
+pub use record::{Encoding, Keep, OnFull, Outputs, RecordConfig};
 pub use scaling::{ScalingConfig, ScalingMode};
 pub use sensors::{SensorsConfig, StuckWithoutPressure};
 pub use tool::ToolConfig;

@@ -83,6 +83,34 @@ impl Encoding {
     }
 }
 
+/// What a recording keeps of the stages' outputs.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Outputs {
+    /// What the host decided (the default): sensor frames (a simulated
+    /// plant's headers only: its values are regenerated), every step
+    /// record, the clock's decisions, live limits, operator inputs and
+    /// keyframes, each output as a digest; the outputs themselves at
+    /// `viewer_hz` for the viewers. `resim` and `report` regenerate the
+    /// rest; the host's publication times of what is left out are not
+    /// kept.
+    #[default]
+    Decisions,
+    /// Every message of every topic, as it came, with its times: for
+    /// field-level diffs and latency work.
+    All,
+}
+
+impl Outputs {
+    /// Its name in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Outputs::Decisions => "decisions",
+            Outputs::All => "all",
+        }
+    }
+}
+
 /// `[record]`.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -106,6 +134,11 @@ pub struct RecordConfig {
     /// a recording: the latest minutes of a shift whose start the ring
     /// dropped, or `resim --from T`.
     pub keyframe_s: f64,
+    /// What the recording keeps of the stages' outputs.
+    pub outputs: Outputs,
+    /// With `outputs = "decisions"`: the rate of the outputs kept for the
+    /// viewers (the plots, the 3D scene), Hz.
+    pub viewer_hz: f64,
 }
 
 impl Default for RecordConfig {
@@ -118,6 +151,8 @@ impl Default for RecordConfig {
             segment_mb: 128.0,
             keep: Keep::Latest,
             keyframe_s: 10.0,
+            outputs: Outputs::Decisions,
+            viewer_hz: 10.0,
         }
     }
 }
@@ -131,6 +166,15 @@ impl RecordConfig {
     /// The keyframe period in control periods of `dt_s` (at least 1).
     pub fn keyframe_ticks(&self, dt_s: f64) -> u64 {
         ((self.keyframe_s / dt_s).round() as u64).max(1)
+    }
+
+    /// With `outputs = "decisions"`: one tick in this many has its outputs
+    /// kept for the viewers (1: every one, as with `all`).
+    pub fn viewer_every(&self, rate_hz: f64) -> u64 {
+        match self.outputs {
+            Outputs::All => 1,
+            Outputs::Decisions => ((rate_hz / self.viewer_hz).round() as u64).max(1),
+        }
     }
 
     /// `reserve_mb` in bytes.
@@ -169,6 +213,13 @@ impl Section for RecordConfig {
                 file,
                 "record.keyframe_s",
                 format!("must be a finite number ≥ 0.01, got {}", self.keyframe_s),
+            ));
+        }
+        if !(self.viewer_hz.is_finite() && self.viewer_hz > 0.0) {
+            return Err(ConfigError::new(
+                file,
+                "record.viewer_hz",
+                format!("must be a finite number > 0, got {}", self.viewer_hz),
             ));
         }
         if !(self.reserve_mb.is_finite() && self.reserve_mb >= 0.0) {
@@ -210,6 +261,8 @@ mod tests {
             ("[record]\nsegment_mb = 0.5\n", "record.segment_mb"),
             ("[record]\nkeep = \"all\"\n", "record.keep"),
             ("[record]\nkeyframe_s = 0\n", "record.keyframe_s"),
+            ("[record]\nviewer_hz = 0\n", "record.viewer_hz"),
+            ("[record]\noutputs = \"some\"\n", "record.outputs"),
             ("[record]\nrotate = true\n", "record.rotate"),
         ] {
             let e = take(text).unwrap_err();

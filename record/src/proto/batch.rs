@@ -18,7 +18,7 @@
 //! loses the chunk being written. A batch is logged at the latest
 //! publication time among its records.
 
-use flowbound_messages::{Header, InputRef, MAX_AUX, STAGE_NAME_LEN, StepRecord};
+use flowbound_messages::{Header, InputRef, MAX_AUX, Raw, STAGE_NAME_LEN, StepRecord};
 
 use super::wire::{
     FieldDescriptor, LABEL_OPTIONAL, LABEL_REPEATED, ProtoError, Reader, TYPE_BYTES, TYPE_SINT64,
@@ -47,7 +47,7 @@ const _: () = assert!(MAX_AUX == 3, "STEP_COLUMNS names three aux slots");
 /// from the record before; `_minus_x`: from the record's own `x`; a
 /// reference's columns are 0 where `refs_present` (bit 0 the trigger, bit
 /// 1 + k aux slot k) says it refers to no message.
-const STEP_COLUMNS: [&str; 25] = [
+const STEP_COLUMNS: [&str; 27] = [
     "seq_delta",
     "tick_delta",
     "published_ns_delta",
@@ -73,6 +73,9 @@ const STEP_COLUMNS: [&str; 25] = [
     "aux3_seq_minus_seq",
     "aux3_tick_minus_tick",
     "aux3_published_ns_minus_published_ns",
+    // StepRecord.v3; an older batch reads as 0 (no digest).
+    "outputs_digest",
+    "tail_reserved",
 ];
 
 /// A cycle batch's columns, in field order from [`CYCLE_FIRST`].
@@ -145,6 +148,8 @@ fn step_row(r: &StepRecord, prev: &StepRecord, stage_index: usize) -> StepRow {
             row[at + 2] = diff(x.published_ns, h.published_ns);
         }
     }
+    row[25] = r.outputs_digest.into();
+    row[26] = r.reserved.into();
     row
 }
 
@@ -198,6 +203,8 @@ fn step_from_row(
         aux: [reference(1)?, reference(2)?, reference(3)?],
         fault_injected: small(row[10]).map_err(|e| at(10, e))?,
         input_fault: small(row[11]).map_err(|e| at(11, e))?,
+        outputs_digest: small(row[25]).map_err(|e| at(25, e))?,
+        reserved: small(row[26]).map_err(|e| at(26, e))?,
     })
 }
 
@@ -453,6 +460,118 @@ pub fn decode_cycles(bytes: &[u8], out: &mut Vec<CycleRef>) -> Result<(), ProtoE
     }
     Ok(())
 }
+
+/// A batch of whole messages of a `#[repr(C)]` type, column by column:
+/// column k is the message's 8-byte word k, as the difference from the
+/// record before (the first: from 0). A recording of the decisions
+/// (`[record] outputs = "decisions"`) writes its plant ticks and a
+/// simulated plant's frame headers so: what they leave in the message
+/// (sequence numbers, ticks, a digest, the frame's time) then costs a byte
+/// or two each, not a message record each. Exact: decoding gives back
+/// every byte.
+#[derive(Debug)]
+pub struct WordBatch<T: Raw, const W: usize> {
+    last: [u64; W],
+    latest_published_ns: u64,
+    rows: Vec<[i64; W]>,
+    _t: std::marker::PhantomData<T>,
+}
+
+/// The first column's field number in a [`WordBatch`].
+const WORD_FIRST: u32 = 2;
+
+impl<T: Raw, const W: usize> Default for WordBatch<T, W> {
+    fn default() -> Self {
+        assert_eq!(size_of::<T>(), 8 * W, "W is the message's words");
+        WordBatch {
+            last: [0; W],
+            latest_published_ns: 0,
+            rows: Vec::with_capacity(BATCH),
+            _t: std::marker::PhantomData,
+        }
+    }
+}
+
+fn words_of<T: Raw, const W: usize>(m: &T) -> [u64; W] {
+    let mut w = [0u64; W];
+    for (w, c) in w.iter_mut().zip(m.as_bytes().chunks_exact(8)) {
+        *w = u64::from_le_bytes(c.try_into().expect("8 bytes"));
+    }
+    w
+}
+
+impl<T: Raw, const W: usize> WordBatch<T, W> {
+    /// Adds `m`, published at `published_ns`.
+    pub fn push(&mut self, m: &T, published_ns: u64) {
+        let w = words_of::<T, W>(m);
+        let mut row = [0i64; W];
+        for k in 0..W {
+            row[k] = diff(w[k], self.last[k]);
+        }
+        self.rows.push(row);
+        self.last = w;
+        self.latest_published_ns = self.latest_published_ns.max(published_ns);
+    }
+
+    /// `true` when no other record fits.
+    pub fn is_full(&self) -> bool {
+        self.rows.len() >= BATCH
+    }
+
+    /// `true` when it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// The latest publication time among its records.
+    pub fn latest_published_ns(&self) -> u64 {
+        self.latest_published_ns
+    }
+
+    /// The batch as a message, into `out` (cleared first); then empties it.
+    pub fn encode(&mut self, out: &mut Vec<u8>) {
+        out.clear();
+        put_columns(out, WORD_FIRST, &self.rows);
+        self.rows.clear();
+        self.last = [0; W];
+        self.latest_published_ns = 0;
+    }
+}
+
+/// The messages of a [`WordBatch`] message named `name`, appended to `out`.
+pub fn decode_words<T: Raw, const W: usize>(
+    name: &'static str,
+    bytes: &[u8],
+    out: &mut Vec<T>,
+) -> Result<(), ProtoError> {
+    let rows: Vec<[i64; W]> = read_columns(name, bytes, WORD_FIRST, |_, _| Ok(()))?;
+    let mut last = [0u64; W];
+    let mut buf = vec![0u8; 8 * W];
+    for row in &rows {
+        for k in 0..W {
+            last[k] = undiff(row[k], last[k]);
+            buf[8 * k..8 * k + 8].copy_from_slice(&last[k].to_le_bytes());
+        }
+        out.push(T::from_bytes(&buf).expect("W words are the type's size"));
+    }
+    Ok(())
+}
+
+/// A word batch's fields, for the descriptor.
+pub(super) fn word_batch_fields(words: usize) -> Vec<FieldDescriptor> {
+    let names: Vec<String> = (0..words).map(|k| format!("word{k}_delta")).collect();
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    column_fields(WORD_FIRST, &names)
+}
+
+/// The plant ticks' batch type, and the frame headers'.
+pub const TICK_BATCH: &str = "PlantTickBatch";
+/// See [`TICK_BATCH`].
+pub const FRAME_BATCH: &str = "SensorFrameBatch";
+/// Words of a plant tick, and of a sensor frame.
+pub const TICK_WORDS: usize = size_of::<flowbound_messages::PlantTick>() / 8;
+/// See [`TICK_WORDS`].
+pub const FRAME_WORDS: usize = size_of::<flowbound_messages::SensorFrame>() / 8;
 
 fn column_fields(first: u32, names: &[&str]) -> Vec<FieldDescriptor> {
     let mut v = vec![FieldDescriptor {
