@@ -6,6 +6,7 @@ use flowbound_plant::PlantSim;
 use flowbound_runtime::hist::LatencyHistogram;
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_runtime::runner::StageError;
+use flowbound_stage::{StateError, StateReader, StateWriter};
 
 /// The simulated boom.
 pub struct SimIo {
@@ -25,6 +26,16 @@ impl SimIo {
     /// The simulator (for inspection).
     pub fn plant(&self) -> &PlantSim {
         &self.plant
+    }
+
+    /// Writes the simulator's state for a keyframe ([`PlantSim::save_state`]).
+    pub fn save_state(&self, w: &mut StateWriter<'_>) {
+        self.plant.save_state(w);
+    }
+
+    /// Restores the simulator from what [`SimIo::save_state`] wrote.
+    pub fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        self.plant.restore_state(r)
     }
 }
 

@@ -43,7 +43,9 @@ use flowbound_model::config::{Boom, ScalingMode};
 use flowbound_model::hydraulics::{Actuator, pump_flows};
 use flowbound_model::schedule::PumpSchedule;
 use flowbound_model::supply::{Supply, SupplyBound};
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
+use flowbound_stage::{
+    BuildError, InputFault, Outcome, Stage, StageContext, StateError, StateReader, StateWriter,
+};
 
 mod epsilon;
 pub mod lookahead;
@@ -406,6 +408,38 @@ impl Stage for FlowStage {
             boom.dt_s,
         );
         Ok(stage.with_lookahead(Lookahead::new(&curve, boom.dt_s, scaling, boom.dt_s)))
+    }
+
+    /// The path parameter, the live limit and the last one looked at, the
+    /// safety events so far; on a shared pump the grant in force, with the
+    /// look-ahead its previous `s_dot` (whether there is either is the
+    /// configuration's: a keyframe of another configuration is the wrong
+    /// length, and refused).
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.s);
+        w.put(&self.live_limit);
+        w.put(&self.live_seen);
+        w.put(&self.safety_events);
+        if let Some(slot) = &self.share {
+            w.put(&slot.grant);
+        }
+        if let Some(la) = &self.lookahead {
+            la.save_state(w);
+        }
+    }
+
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.s)?;
+        r.into(&mut self.live_limit)?;
+        r.into(&mut self.live_seen)?;
+        r.into(&mut self.safety_events)?;
+        if let Some(slot) = &mut self.share {
+            r.into(&mut slot.grant)?;
+        }
+        if let Some(la) = &mut self.lookahead {
+            la.restore_state(r)?;
+        }
+        Ok(())
     }
 
     fn step(

@@ -29,6 +29,7 @@ use flowbound_ik::IkStage;
 use flowbound_messages::{JointState, MAX_JOINTS, PathProgress, VelocityDemand};
 use flowbound_model::config::{Boom, IkConfig, ScalingConfig};
 use flowbound_model::hydraulics::pump_flows;
+use flowbound_stage::{StateError, StateReader, StateWriter};
 
 use crate::epsilon::FLOW_EPSILON_M3S;
 
@@ -253,6 +254,17 @@ impl Lookahead {
             best = best.min(reach - 2.0 * self.accel * s);
         }
         best.max(0.0).sqrt()
+    }
+
+    /// Writes what it carries from cycle to cycle (a keyframe's part): the
+    /// previous `s_dot`; the planned curve is the configuration's.
+    pub fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.previous);
+    }
+
+    /// Reads back what [`Lookahead::save_state`] wrote.
+    pub fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.previous)
     }
 
     /// The path stopped (the flow stage held it for an invalid frame): the

@@ -31,7 +31,9 @@ use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, IkConfig};
 use flowbound_model::kinematics::Jacobian;
 use flowbound_model::trajectory::Path;
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
+use flowbound_stage::{
+    BuildError, InputFault, Outcome, Stage, StageContext, StateError, StateReader, StateWriter,
+};
 use glam::DVec3;
 use nalgebra::{Matrix3, SVector, Vector3};
 
@@ -320,6 +322,18 @@ impl Stage for IkStage {
             Some(mode) => stage.with_operator(mode),
             None => stage,
         })
+    }
+
+    /// The last good path progress and the last progress message looked
+    /// at (operator mode holds nothing else: its demand is the input's).
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.progress);
+        w.put(&self.progress_seen);
+    }
+
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.progress)?;
+        r.into(&mut self.progress_seen)
     }
 
     fn step(

@@ -41,6 +41,7 @@ use flowbound_model::hydraulics::{Actuator, divide_flow, ls_pressure};
 use flowbound_model::sensors::{Encoder, PressureSensor};
 use flowbound_model::supply::Supply;
 use flowbound_model::units::bar_to_pa;
+use flowbound_stage::{StateError, StateReader, StateWriter};
 use glam::DVec3;
 
 /// Standard gravity, m/s².
@@ -129,6 +130,38 @@ impl PlantSim {
             tick: 0,
             seq: 0,
         }
+    }
+
+    /// Writes the simulated boom's state for a keyframe: the pose, the
+    /// spools, the last step's flows and pump pressure, the engine (speed,
+    /// stall, shaft power) and the tick and frame count. The obstacle's
+    /// contact is a function of the pose; the rest is the configuration's.
+    /// No allocation.
+    pub fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.q);
+        w.put(&self.spool);
+        w.put(&self.delivered);
+        w.put(&self.pump_pressure_pa);
+        w.put(&self.engine_speed_rad_s);
+        w.put(&self.engine_stall_tick);
+        w.put(&self.shaft_power_w);
+        w.put(&self.tick);
+        w.put(&self.seq);
+    }
+
+    /// Reads back what [`PlantSim::save_state`] wrote, into a simulator
+    /// built from the same configuration: it goes on as the one that wrote
+    /// it would.
+    pub fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.q)?;
+        r.into(&mut self.spool)?;
+        r.into(&mut self.delivered)?;
+        r.into(&mut self.pump_pressure_pa)?;
+        r.into(&mut self.engine_speed_rad_s)?;
+        r.into(&mut self.engine_stall_tick)?;
+        r.into(&mut self.shaft_power_w)?;
+        r.into(&mut self.tick)?;
+        r.into(&mut self.seq)
     }
 
     /// The true joint angles (not quantized).

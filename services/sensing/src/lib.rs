@@ -25,7 +25,9 @@ use flowbound_model::chain::Chain;
 use flowbound_model::config::{Boom, SensorsConfig};
 use flowbound_model::sensors::{Encoder, PressureSensor};
 use flowbound_stage::fault::FaultKind;
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
+use flowbound_stage::{
+    BuildError, InputFault, Outcome, Stage, StageContext, StateError, StateReader, StateWriter,
+};
 use plausibility::{Findings, Implausible, Plausibility, Stall};
 
 /// The sensing stage.
@@ -274,6 +276,23 @@ impl Stage for SensingStage {
         } else {
             Outcome::Publish(frame.header)
         }
+    }
+
+    /// The velocity filter (the previous angles and the estimate), the
+    /// last valid state an invalid one keeps, and the plausibility checks'
+    /// state and counters.
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.previous);
+        w.put(&self.qd);
+        w.put(&self.last_valid);
+        self.plausibility.save_state(w);
+    }
+
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.previous)?;
+        r.into(&mut self.qd)?;
+        r.into(&mut self.last_valid)?;
+        self.plausibility.restore_state(r)
     }
 
     fn counters(&self) -> Vec<(String, u64)> {

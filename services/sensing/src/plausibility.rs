@@ -52,6 +52,7 @@ use flowbound_model::config::{Boom, SensorsConfig, StuckWithoutPressure};
 use flowbound_model::hydraulics::divide_flow;
 use flowbound_model::sensors::PressureSensor;
 use flowbound_model::units::bar_to_pa;
+use flowbound_stage::{StateError, StateReader, StateWriter};
 
 /// Why a frame was implausible.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -412,6 +413,32 @@ impl Plausibility {
             self.last_good = Some((tick, *q));
         }
         out
+    }
+
+    /// Writes what the checks carry from frame to frame (a keyframe's
+    /// part): the last plausible frame, the last counts, the standing-still
+    /// counts and stuck flags, the pump's available flow and the counters.
+    pub fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.last_good);
+        w.put(&self.last_counts);
+        w.put(&self.still);
+        w.put(&self.unexplained);
+        w.put(&self.stuck);
+        w.put(&self.available_m3s);
+        w.put(&self.found);
+        w.put(&self.stalls);
+    }
+
+    /// Reads back what [`Plausibility::save_state`] wrote.
+    pub fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.last_good)?;
+        r.into(&mut self.last_counts)?;
+        r.into(&mut self.still)?;
+        r.into(&mut self.unexplained)?;
+        r.into(&mut self.stuck)?;
+        r.into(&mut self.available_m3s)?;
+        r.into(&mut self.found)?;
+        r.into(&mut self.stalls)
     }
 
     /// Implausible frames found so far, by joint and reason

@@ -28,7 +28,9 @@ use flowbound_messages::{Header, JointState, MAX_JOINTS, Topic, ValveCommand, Ve
 use flowbound_model::config::{Boom, ValveControlConfig};
 use flowbound_model::hydraulics::Actuator;
 use flowbound_model::units::deg_to_rad;
-use flowbound_stage::{BuildError, InputFault, Outcome, Stage, StageContext};
+use flowbound_stage::{
+    BuildError, InputFault, Outcome, Stage, StageContext, StateError, StateReader, StateWriter,
+};
 
 /// Dead-zone inversion: maps a normalized flow demand `u ∈ [−1, 1]` to the
 /// spool command that produces it through a valve with dead-zone `dz`.
@@ -190,6 +192,24 @@ impl Stage for ValveStage {
             ValveStage::new(&ctx.boom, &c.valve_control, c.valves.dead_zone)
                 .with_reset_after(ctx.command_timeout_periods as u64),
         )
+    }
+
+    /// The lead's last command and filtered rate, the joint reference, the
+    /// neutral periods in a row and the header the final neutral answers.
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        w.put(&self.qd_prev);
+        w.put(&self.qd_rate);
+        w.put(&self.q_ref);
+        w.put(&self.consecutive_neutral);
+        w.put(&self.last_source);
+    }
+
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        r.into(&mut self.qd_prev)?;
+        r.into(&mut self.qd_rate)?;
+        r.into(&mut self.q_ref)?;
+        r.into(&mut self.consecutive_neutral)?;
+        r.into(&mut self.last_source)
     }
 
     fn step(
