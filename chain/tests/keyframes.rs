@@ -47,8 +47,10 @@ enum Inputs {
     Faults,
 }
 
-/// The ticks of the failing sensors' frames ([`Inputs::Faults`]).
-const INVALID: std::ops::Range<u64> = 7000..7010;
+/// The ticks of the failing sensors' frames ([`Inputs::Faults`]): two
+/// invalid frames (the valve stage forgets its reference after two neutral
+/// periods: `command_timeout_periods`).
+const INVALID: std::ops::Range<u64> = 7000..7002;
 const JUMP: u64 = 9000;
 const STUCK: std::ops::Range<u64> = 1000..1600;
 
@@ -189,6 +191,26 @@ impl Sim {
             format!("{:?}", c.valve.stage),
             format!("{:?}", self.io.plant()),
         ]
+    }
+}
+
+/// Checks that `copy`'s stages and plant hold what `original`'s do, field
+/// by field; names the first that differs.
+fn same_fields(copy: &Sim, original: &Sim, at: &str) {
+    let names = ["sensing", "ik", "flow", "valve", "plant"];
+    for ((name, c), o) in names.iter().zip(copy.fields()).zip(original.fields()) {
+        if c == o {
+            continue;
+        }
+        let first = c.bytes().zip(o.bytes()).take_while(|(a, b)| a == b).count();
+        let from = first.saturating_sub(150);
+        let end = |s: &str| (first + 60).min(s.len());
+        panic!(
+            "{at}: the {name}'s state differs after …{}\n restored: {}…\n original: {}…",
+            &c[from..first],
+            &c[first..end(&c)],
+            &o[first..end(&o)]
+        );
     }
 }
 
@@ -348,12 +370,8 @@ fn restores_exactly(
         }
         if let Some(why) = points.here(&original, at) {
             let copy = original.restored(&ctx);
-            assert_eq!(
-                copy.fields(),
-                original.fields(),
-                "{name}: restored at tick {} ({why}): a field was not restored",
-                original.tick
-            );
+            let at = format!("{name}: restored at tick {} ({why})", original.tick);
+            same_fields(&copy, &original, &at);
             copies.push((original.tick, why, copy));
         }
         let stalled = original.io.plant().engine_stalled_at();
@@ -371,10 +389,10 @@ fn restores_exactly(
         );
     }
     for (from, why, copy) in &copies {
-        assert_eq!(
-            copy.fields(),
-            original.fields(),
-            "{name}: restored at tick {from} ({why}): the state at the end differs"
+        same_fields(
+            copy,
+            &original,
+            &format!("{name}: restored at tick {from} ({why}), at the end"),
         );
     }
     let (kfs, _, plant_len) = original.keyframes();
@@ -490,7 +508,7 @@ fn failing_sensors_restored_mid_fault_go_on_bit_for_bit() {
     // Inside the invalid frames, just after the jump; while an encoder
     // stands still (before it counts as stuck) and while stuck.
     let at = [
-        INVALID.start + 5,
+        INVALID.start + 1,
         JUMP + 1,
         STUCK.start + 100,
         STUCK.start + 300,
