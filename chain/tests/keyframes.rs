@@ -23,6 +23,7 @@ use flowbound_messages::{
 };
 use flowbound_model::Config;
 use flowbound_model::config::{PumpShareConfig, ScalingMode};
+use flowbound_model::supply::BoundMode;
 use flowbound_model::units::lpm_to_m3s;
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_stage::{Stage, StageContext, Stamper, StateReader, StateWriter};
@@ -181,6 +182,21 @@ impl Sim {
         sim
     }
 
+    /// What the run reports at its end: sensing's counters (implausible
+    /// frames and stalls by joint and reason) and the flow stage's safety
+    /// events; and what the stop publishes (the valve stage's final
+    /// neutral command and its step record). Stops the chain.
+    fn ending(&mut self) -> (Vec<(String, u64)>, u64, Vec<u8>) {
+        let c = &mut self.chain;
+        let counters = c.sensing.stage.counters();
+        let events = c.flow.stage.safety_events();
+        let now_ns = (self.tick as f64 * self.dt_s * 1e9) as u64;
+        let neutral = c.stop(now_ns).expect("the valve stage stops neutral");
+        let mut stop = neutral.as_bytes().to_vec();
+        stop.extend_from_slice(c.valve.step.as_bytes());
+        (counters, events, stop)
+    }
+
     /// Every field of every stage and of the plant, as `Debug` shows it.
     fn fields(&self) -> [String; 5] {
         let c = &self.chain;
@@ -328,6 +344,10 @@ impl Points {
             ("stalled", valid && state.stalled != 0),
             ("lugging", engine > 0.0 && engine < 0.99 * start),
             ("invalid", !valid),
+            (
+                "engine stalled",
+                sim.io.plant().engine_stalled_at().is_some(),
+            ),
         ];
         let (why, _) = found
             .into_iter()
@@ -389,12 +409,26 @@ fn restores_exactly(
         );
     }
     for (from, why, copy) in &copies {
-        same_fields(
-            copy,
-            &original,
-            &format!("{name}: restored at tick {from} ({why}), at the end"),
+        let at = format!("{name}: restored at tick {from} ({why}), at the end");
+        same_fields(copy, &original, &at);
+    }
+    report(name, &original, &copies);
+    let ending = original.ending();
+    for (from, why, copy) in &mut copies {
+        let (counters, events, stop) = copy.ending();
+        let at = format!("{name}: restored at tick {from} ({why})");
+        assert_eq!(counters, ending.0, "{at}: sensing's counters");
+        assert_eq!(events, ending.1, "{at}: the safety events");
+        assert!(
+            stop == ending.2,
+            "{at}: the stop's neutral command or record"
         );
     }
+    original
+}
+
+/// Says where a run was restored and how long its keyframes are.
+fn report(name: &str, original: &Sim, copies: &[(u64, &str, Sim)]) {
     let (kfs, _, plant_len) = original.keyframes();
     let lens: Vec<u32> = kfs.iter().map(|k| k.len).collect();
     eprintln!(
@@ -402,7 +436,6 @@ fn restores_exactly(
         original.tick,
         copies.iter().map(|c| (c.0, c.1)).collect::<Vec<_>>()
     );
-    original
 }
 
 fn config(name: &str) -> Config {
@@ -462,6 +495,22 @@ fn the_engine_restored_while_it_lugs_goes_on_bit_for_bit() {
 }
 
 #[test]
+fn the_engine_restored_after_it_stalled_goes_on_bit_for_bit() {
+    // The flow bound alone: the path lugs the engine down until it stalls.
+    let mut c = config("x88-engine.toml");
+    c.pump.bound = BoundMode::Flow;
+    let end = restores_exactly(
+        "x88-engine flow bound",
+        c,
+        Inputs::None,
+        40_000,
+        &AT,
+        &["lugging", "engine stalled"],
+    );
+    assert!(end.io.plant().engine_stalled_at().is_some());
+}
+
+#[test]
 fn the_breaker_restored_on_the_boulder_goes_on_bit_for_bit() {
     let c = config("x88-breaker.toml");
     restores_exactly(
@@ -477,12 +526,14 @@ fn the_breaker_restored_on_the_boulder_goes_on_bit_for_bit() {
 #[test]
 fn a_live_limit_and_a_shared_pump_restored_go_on_bit_for_bit() {
     let c = config("x88.toml");
+    // Also after the refused limit: it is not taken (nor counted) again.
+    let at = [AT[0], AT[1], 4500];
     restores_exactly(
         "x88 live limit",
         c,
         Inputs::LiveLimit,
         40_000,
-        &AT,
+        &at,
         &["limited"],
     );
     let mut c = config("x88.toml");
@@ -505,10 +556,11 @@ fn a_live_limit_and_a_shared_pump_restored_go_on_bit_for_bit() {
 
 #[test]
 fn failing_sensors_restored_mid_fault_go_on_bit_for_bit() {
-    // Inside the invalid frames, just after the jump; while an encoder
+    // Between the invalid frames, just before and after the jump; while an encoder
     // stands still (before it counts as stuck) and while stuck.
     let at = [
         INVALID.start + 1,
+        JUMP,
         JUMP + 1,
         STUCK.start + 100,
         STUCK.start + 300,
