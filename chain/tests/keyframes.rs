@@ -401,6 +401,9 @@ fn restores_exactly(
             break;
         }
     }
+    // And at the end: what only the stop or the report shows (the header
+    // the final neutral answers, the counters) is restored too.
+    copies.push((original.tick, "end", original.restored(&ctx)));
     let whys: Vec<&str> = copies.iter().map(|c| c.1).collect();
     for why in expect.iter().chain(&["fixed"]) {
         assert!(
