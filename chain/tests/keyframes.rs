@@ -260,7 +260,7 @@ fn inputs_at(
         Inputs::Share => {
             // Grants every 10 periods, none between 2600 and 2800 (lapsed
             // after 50 ms: the path stops), one pressure-guard limit.
-            let refresh = tick % 10 == 0 && !(2600..2800).contains(&tick);
+            let refresh = tick.is_multiple_of(10) && !(2600..2800).contains(&tick);
             let grant_lpm = if tick < 4000 { 110.0 } else { 60.0 };
             let limit = if tick == 5000 {
                 Some(SupplyLimit {
