@@ -6,14 +6,21 @@
 //! message and step record of every following cycle must be the same bit
 //! for bit, through the end of the path.
 //!
-//! Two checks catch a field a stage forgets to save: the restored stages
-//! and plant must equal the originals field by field (their `Debug`, which
-//! shows every field) right after the restore and at the end; and the
-//! outputs must not drift. The configurations cover what has state: the
-//! default (pointwise scaling), the look-ahead, operator mode (its demands
-//! driven here, as the clock would publish them), the engine that lugs and
-//! stalls, the breaker pressing on a boulder (stalls at relief), a live
-//! supply limit changing mid-run, and a shared pump's grants that lapse.
+//! Three checks catch a field a stage forgets to save: the outputs must
+//! not drift; at the end, what only the report and the stop show (sensing's
+//! counters, the safety events, the final neutral command and its record)
+//! must be the same, also for a copy restored at the very end; and the
+//! restored stages and plant must equal the originals field by field (their
+//! `Debug`, which shows every field) right after the restore and at the
+//! end — the one check that sees a field written before it is read each
+//! cycle (the flow stage's `s`, the plant's pump pressure), or read only
+//! when an input is missing (the ik's last progress). The configurations
+//! cover what has state: the default (pointwise scaling), the look-ahead,
+//! operator mode (its demands driven here, as the clock would publish
+//! them), the engine that lugs and, on the flow bound alone, stalls, the
+//! breaker pressing on a boulder (stalls at relief), a live supply limit
+//! changing mid-run (one refused), a shared pump's grants that lapse, and
+//! failing sensors (invalid frames, a jump, stuck encoders).
 
 use flowbound_chain::chain::Chain;
 use flowbound_chain::plant_io::SimIo;
@@ -26,7 +33,7 @@ use flowbound_model::config::{PumpShareConfig, ScalingMode};
 use flowbound_model::supply::BoundMode;
 use flowbound_model::units::lpm_to_m3s;
 use flowbound_runtime::plant_io::PlantIo;
-use flowbound_stage::{Stage, StageContext, Stamper, StateReader, StateWriter};
+use flowbound_stage::{Stage, StageContext, Stamper, StateError, StateReader, StateWriter};
 
 /// Bytes of the plant's state at most (its keyframe's buffer here).
 const PLANT_STATE_BYTES: usize = 1024;
@@ -585,4 +592,19 @@ fn failing_sensors_restored_mid_fault_go_on_bit_for_bit() {
             .sum();
         assert!(stuck > 0, "{counters:?}");
     }
+}
+
+#[test]
+fn a_keyframe_of_another_configuration_is_refused() {
+    // The flow stage's state holds the look-ahead's previous speed only
+    // where the configuration has a look-ahead: the lengths differ.
+    let mut lookahead = config("x88.toml");
+    lookahead.scaling.mode = ScalingMode::Lookahead;
+    let sim = Sim::new(&StageContext::new(lookahead));
+    let (kfs, _, _) = sim.keyframes();
+    let mut pointwise = Sim::new(&StageContext::new(config("x88.toml")));
+    assert_eq!(
+        pointwise.chain.restore(&kfs),
+        Err(StateError::Trailing { left: 8 })
+    );
 }
