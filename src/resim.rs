@@ -27,7 +27,7 @@ mod keyframes;
 mod replay;
 
 pub use keyframes::{Start, parse_time};
-use replay::{AuxReplay, Participant, PlantReplay, StageReplay};
+use replay::{AuxReplay, OutputsReplay, Participant, PlantReplay, StageReplay};
 pub use replay::{Pool, Recorded};
 
 use std::path::{Path, PathBuf};
@@ -773,18 +773,24 @@ fn seed_slots(
     ) -> Result<(), ResimError>
     where
         S::Aux: AuxReplay,
+        S::Outputs: OutputsReplay,
     {
         let Some(kf) = kf else {
             return Ok(());
         };
         let mut stage = S::build(ctx).map_err(|e| ResimError::Build(e.to_string()))?;
-        let (aux, _) = read_keyframe(kf, &mut stage).map_err(|e| ResimError::BadKeyframe {
+        let (aux, out) = read_keyframe(kf, &mut stage).map_err(|e| ResimError::BadKeyframe {
             path: file.to_path_buf(),
             stage: kf.stage_name().to_string(),
             tick: kf.header.tick,
             problem: e.to_string(),
         })?;
         aux.add_to(pool);
+        // The outputs of the call it followed, which the next stages read
+        // (their own keyframes are of the same tick).
+        if kf.out_seqs.iter().any(|n| *n > 0) {
+            out.add_to(pool, false);
+        }
         Ok(())
     }
     seed::<SensingStage>(ctx, start.of("sensing"), pool, file)?;

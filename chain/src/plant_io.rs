@@ -27,16 +27,6 @@ impl SimIo {
     pub fn plant(&self) -> &PlantSim {
         &self.plant
     }
-
-    /// Writes the simulator's state for a keyframe ([`PlantSim::save_state`]).
-    pub fn save_state(&self, w: &mut StateWriter<'_>) {
-        self.plant.save_state(w);
-    }
-
-    /// Restores the simulator from what [`SimIo::save_state`] wrote.
-    pub fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
-        self.plant.restore_state(r)
-    }
 }
 
 impl PlantIo for SimIo {
@@ -63,5 +53,15 @@ impl PlantIo for SimIo {
     }
     fn safe_stop(&mut self, _now_ns: u64) {
         // The simulated spools get neutral at the next step; there is none.
+    }
+    fn has_state(&self) -> bool {
+        true
+    }
+    /// The simulator's state for a keyframe ([`PlantSim::save_state`]).
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        self.plant.save_state(w);
+    }
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        self.plant.restore_state(r)
     }
 }

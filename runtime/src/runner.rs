@@ -715,7 +715,7 @@ impl Period {
             .send_origin(&mut decided, self.tick, &mut meter.send)?;
         if io.has_state() && self.keyframes.due(self.tick) {
             let calls = self.ticks.count();
-            let fill = |kf: &mut Keyframe| plant_keyframe(kf, &*io, calls);
+            let fill = |kf: &mut Keyframe| plant_keyframe(kf, &*io, calls, &frame);
             self.keyframes
                 .send(self.tick, fill, &mut meter.report, &mut meter.send)?;
         }
@@ -724,13 +724,21 @@ impl Period {
     }
 }
 
-/// The simulated plant's keyframe after `calls` periods (all but the header).
-fn plant_keyframe(kf: &mut Keyframe, io: &dyn PlantIo, calls: u64) -> Result<(), StateError> {
+/// The simulated plant's keyframe after `calls` periods (all but the
+/// header): its state, then the frame the period just produced (it goes
+/// out at the next period's start).
+fn plant_keyframe(
+    kf: &mut Keyframe,
+    io: &dyn PlantIo,
+    calls: u64,
+    frame: &SensorFrame,
+) -> Result<(), StateError> {
     kf.stage = StepRecord::name_field(PLANT_KEYFRAME);
     kf.calls = calls;
     kf.out_seqs = [0; 3];
     let mut w = StateWriter::new(&mut kf.state);
     io.save_state(&mut w);
+    w.message(frame);
     let len = w.finish()?;
     kf.len = len as u32;
     Ok(())

@@ -97,7 +97,7 @@ pub fn choose(
     dt_s: f64,
     stages: &[String],
 ) -> Result<Option<Start>, ResimError> {
-    if from_s.is_none() && inputs.start_gone.is_none() {
+    if stages.is_empty() || (from_s.is_none() && inputs.start_gone.is_none()) {
         return Ok(None);
     }
     let floor = match inputs.start_gone {
@@ -106,15 +106,36 @@ pub fn choose(
     };
     let asked = from_s.map_or(0, |s| (s / dt_s).round() as u64);
     let wanted_tick = asked.max(floor);
-    let mut by_stage = BTreeMap::new();
-    for stage in stages {
-        let mut own: Vec<&Keyframe> = inputs
+    let own = |stage: &str| {
+        let mut v: Vec<&Keyframe> = inputs
             .keyframes
             .iter()
             .filter(|k| k.stage_name() == stage)
             .collect();
-        own.sort_by_key(|k| k.header.tick);
-        match own.iter().find(|k| k.header.tick >= wanted_tick) {
+        v.sort_by_key(|k| k.header.tick);
+        v
+    };
+    // Every stage from a keyframe of the same tick, where there is one: a
+    // stage's first calls read what the others published just before
+    // theirs (a keyframe holds its stage's last outputs). A stage that
+    // missed the keyframe's tick took it a tick later; then the next one.
+    let common = own(&stages[0])
+        .iter()
+        .map(|k| k.header.tick)
+        .filter(|t| *t >= wanted_tick)
+        .find(|t| {
+            stages[1..]
+                .iter()
+                .all(|s| own(s).iter().any(|k| k.header.tick == *t))
+        });
+    let mut by_stage = BTreeMap::new();
+    for stage in stages {
+        let own = own(stage);
+        let first = match common {
+            Some(t) => own.iter().find(|k| k.header.tick == t),
+            None => own.iter().find(|k| k.header.tick >= wanted_tick),
+        };
+        match first {
             Some(k) => {
                 by_stage.insert(stage.clone(), **k);
             }

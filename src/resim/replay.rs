@@ -727,6 +727,8 @@ pub struct PlantReplay {
     applied_by_ref: bool,
     /// The frame of tick 0 is still to be produced.
     first: bool,
+    /// A keyframe's frame, to hand on first: (its tick, the frame).
+    restored: Option<(u64, SensorFrame)>,
 }
 
 impl PlantReplay {
@@ -753,6 +755,7 @@ impl PlantReplay {
             frame_values: !decisions,
             applied_by_ref: decisions,
             first: start.is_none(),
+            restored: None,
         };
         r.res.from_tick = start.map(|k| k.header.tick);
         let mut io = match SimIo::new(config, &config.boom()) {
@@ -765,15 +768,36 @@ impl PlantReplay {
         };
         if let Some(kf) = start {
             let mut rd = StateReader::new(kf.state_bytes());
-            if let Err(e) = io.restore_state(&mut rd).and_then(|()| rd.finish()) {
-                let m = r.mismatch(
-                    kf.header.tick,
-                    "keyframe",
-                    format!("a state of {} bytes", kf.len),
-                    e.to_string(),
-                );
-                r.res.mismatch(m);
-                return r;
+            let restored = io
+                .restore_state(&mut rd)
+                .and_then(|()| rd.message::<SensorFrame>())
+                .and_then(|f| rd.finish().map(|()| f));
+            // The frame the keyframe's period produced: of the tick after it.
+            let period = r.ticks.iter().find(|t| t.header.seq == kf.calls).copied();
+            match (restored, period) {
+                (Ok(f), Some(t)) => {
+                    r.restored = Some((t.header.tick + 1 + t.skipped_periods, f));
+                }
+                (Ok(_), None) => {
+                    let m = r.mismatch(
+                        kf.header.tick,
+                        "keyframe",
+                        format!("plant tick #{}", kf.calls),
+                        "not in the recording".into(),
+                    );
+                    r.res.mismatch(m);
+                    return r;
+                }
+                (Err(e), _) => {
+                    let m = r.mismatch(
+                        kf.header.tick,
+                        "keyframe",
+                        format!("a state of {} bytes", kf.len),
+                        e.to_string(),
+                    );
+                    r.res.mismatch(m);
+                    return r;
+                }
             }
             r.ticks.retain(|t| t.header.seq > kf.calls);
         }
@@ -878,6 +902,11 @@ impl Participant for PlantReplay {
             self.first = false;
             let f = self.io.as_mut().expect("checked").first_frame(0);
             self.frame(0, f, 0, pool);
+            return Advance::Stepped;
+        }
+        if let Some((tick, f)) = self.restored.take() {
+            let digest = digest_frame(&f);
+            self.frame(tick, f, digest, pool);
             return Advance::Stepped;
         }
         let Some(t) = self.ticks.get(self.next).copied() else {
