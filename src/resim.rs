@@ -556,12 +556,12 @@ impl Resim {
         );
         if let Some(start) = &self.start {
             s.push_str(&format!(
-                "from the keyframes at or after {:.3} s (tick {}){}: every stage from its own, the first at tick {}\n",
+                "from the keyframes at or after {:.3} s (tick {}{}): every stage from its own, the first at tick {}\n",
                 start.wanted_tick as f64 * self.dt_s,
                 start.wanted_tick,
                 match &self.gone {
                     Some(first) => format!(
-                        ", the first whole second of what the ring left (it starts at {})",
+                        ": a second into what the ring left, whose oldest segment is {}",
                         first.display()
                     ),
                     None => String::new(),
@@ -625,7 +625,12 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
         }
     }
     let wanted = |n: &str| opts.stage.as_deref().is_none_or(|w| w == n);
-    let run = Replayed::run(&file, &doc, inputs, opts.from_s, &wanted)?;
+    let gone = inputs.start_gone.clone();
+    let (inputs, from_s) = match (&opts.config, meta.outputs == "decisions") {
+        (Some(_), true) => what_if_base(&file, &meta, inputs, opts.from_s)?,
+        _ => (inputs, opts.from_s),
+    };
+    let run = Replayed::run(&file, &doc, inputs, from_s, &wanted)?;
     let mut stages = run.stages;
     for name in names.iter().filter(|n| !BUILT_IN.contains(&n.as_str())) {
         if wanted(name) {
@@ -641,9 +646,32 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
         what_if: opts.config.clone(),
         stages,
         start: run.start,
-        gone: run.pool.inputs.start_gone.clone(),
+        gone,
         dt_s: run.dt_s,
     })
+}
+
+/// What a what-if replays a recording of the decisions on: the run's own
+/// messages, regenerated through the recorded configuration, as if every
+/// output had been recorded — so each stage sees what it saw in the run,
+/// as with `outputs = "all"`, and the first departure is the stage's own.
+/// The what-if starts where the base did (the time returned).
+fn what_if_base(
+    file: &Path,
+    meta: &RunMeta,
+    inputs: Inputs,
+    from_s: Option<f64>,
+) -> Result<(Inputs, Option<f64>), ResimError> {
+    let recorded = Document::parse(&meta.config_toml, &file.display().to_string())?;
+    let run = Replayed::run(file, &recorded, inputs, from_s, &|_| true)?;
+    let from_s = run.start.as_ref().map(|s| s.first_tick() as f64 * run.dt_s);
+    let mut base = run.pool.inputs;
+    if let Some(m) = base.meta.as_mut() {
+        m.outputs = "all".into();
+    }
+    // Regenerated from there on: whole.
+    base.start_gone = None;
+    Ok((base, from_s))
 }
 
 /// A replay's results and every message it saw or regenerated.

@@ -46,7 +46,11 @@ fn pressure_guard_drives_the_pump_limit_live() {
     let _paired = crate::common::paired();
     let dir = TempDir::new("guard");
     // The short path, whole: the guard from the run's start to its end.
-    let config = guard_config(&dir, &crate::common::short_path_config());
+    // The causality checks below read when things were published.
+    let config = guard_config(
+        &dir,
+        &crate::common::all_outputs(&crate::common::short_path_config()),
+    );
     let out = dir.join("run");
     // --rt: the guard runs SCHED_FIFO beside the stages, as on a machine.
     let o = launch(&out, &["--config", config.to_str().unwrap(), "--rt"]);

@@ -193,14 +193,24 @@ fn two_stacks_and_a_profile_never_exceed_the_supply() {
     let name = pump_name();
     let arbiter = start_arbiter(&dir, &name, None);
     let (ra, rb) = (dir.join("a"), dir.join("b"));
+    // The sums are taken at the times things were published: recorded.
+    let all = crate::common::all_outputs_file(&dir);
+    let all = all.to_str().unwrap();
     let mut a = launch_cmd(
         &ra,
-        &["--pump-share", &format!("{name}:a"), "--duration", "3"],
+        &[
+            "--pump-share",
+            &format!("{name}:a"),
+            "--duration",
+            "3",
+            "--config",
+            all,
+        ],
     )
     .spawn()
     .unwrap();
     let share_b = format!("{name}:b");
-    let b_args = ["--pump-share", &share_b, "--duration", "6"];
+    let b_args = ["--pump-share", &share_b, "--duration", "6", "--config", all];
     let mut b = launch_cmd(&rb, &[&b_args[..], &["--deployment", "lockstep"]].concat())
         .spawn()
         .unwrap();
@@ -350,14 +360,22 @@ fn a_stack_across_zenoh_shares_the_pump() {
         &b_config,
         format!(
             "{}\n[pump_share]\narbiter = \"{name}\"\nconsumer = \"b\"\nconnect = [\"{endpoint}\"]\n",
-            flowbound_model::config::DEFAULT_TOML
+            crate::common::all_outputs(flowbound_model::config::DEFAULT_TOML)
         ),
     )
     .unwrap();
     let (ra, rb) = (dir.join("a"), dir.join("b"));
+    let all = crate::common::all_outputs_file(&dir);
     let mut a = launch_cmd(
         &ra,
-        &["--pump-share", &format!("{name}:a"), "--duration", "4"],
+        &[
+            "--pump-share",
+            &format!("{name}:a"),
+            "--duration",
+            "4",
+            "--config",
+            all.to_str().unwrap(),
+        ],
     )
     .spawn()
     .unwrap();

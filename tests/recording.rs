@@ -490,34 +490,43 @@ fn viewers_that_come_and_go_leave_nothing_behind() {
 /// A run longer than its recording's bound with `[record] keep =
 /// "latest"`: the recording goes on in segments, the oldest are deleted so
 /// the bulk files stay at `max_mb`; the run is not stopped, `report`
-/// rebuilds from what is left, and resim says clearly that the run's start
-/// is gone (exit 2).
+/// rebuilds from what is left, and resim replays what is left from its
+/// first keyframe, every digest equal — and from a later one (`--from`),
+/// and through another configuration (naming the first decision that
+/// differs); a time past the last keyframe is refused (exit 2).
 #[test]
-fn a_ring_of_segments_keeps_the_latest_max_mb() {
+fn a_ring_of_segments_keeps_the_latest_max_mb_and_replays_from_a_keyframe() {
     let _paired = crate::common::paired();
     let dir = TempDir::new("ring");
     let config = dir.join("ring.toml");
     let text = crate::common::short_path_config();
-    assert!(text.contains("max_mb = 1024.0") && text.contains("segment_mb = 128.0"));
-    std::fs::write(
-        &config,
-        text.replacen("max_mb = 1024.0", "max_mb = 6.0", 1)
-            .replacen("segment_mb = 128.0", "segment_mb = 1.0", 1),
-    )
-    .unwrap();
+    for key in [
+        "max_mb = 1024.0",
+        "segment_mb = 128.0",
+        "viewer_hz = 10.0",
+        "keyframe_s = 10.0",
+    ] {
+        assert!(text.contains(key), "{key}");
+    }
+    // The short path unscaled ends after 4.8 s, and the CSV files with it
+    // (3.1 MB); the recording goes on past it, 56 kB a second with the
+    // viewers' outputs at 100 Hz: from about 9 s on, the oldest of its
+    // 0.1 MB segments go, and the last 0.5 MB (9 s) are kept.
+    let ring = text
+        .replacen("max_mb = 1024.0", "max_mb = 3.6", 1)
+        .replacen("segment_mb = 128.0", "segment_mb = 0.1", 1)
+        .replacen("viewer_hz = 10.0", "viewer_hz = 100.0", 1)
+        .replacen("keyframe_s = 10.0", "keyframe_s = 1.0", 1);
+    std::fs::write(&config, &ring).unwrap();
     let out = dir.join("run");
     let o = launch_cmd(
         &out,
         &[
-            // The short path unscaled ends after 4.8 s (the CSV files with
-            // it, 3.1 MB with the supply's columns); the recording goes on
-            // past it, 0.24 MB a second: at 12 s the oldest of its 1 MB
-            // segments is gone, two are left.
             "--unscaled",
             "--deployment",
             "lockstep",
             "--duration",
-            "12",
+            "14",
             "--config",
             config.to_str().unwrap(),
         ],
@@ -540,7 +549,7 @@ fn a_ring_of_segments_keeps_the_latest_max_mb() {
         .map(|e| e.metadata().unwrap().len())
         .sum();
     // At most the bound and the segment being written when it was checked.
-    assert!(bulk <= 7_500_000, "{bulk} bytes");
+    assert!(bulk <= 3_750_000, "{bulk} bytes");
     // Each segment left is a whole file.
     for (_, p) in &segments {
         let rec = flowbound_record::mcap_in::read(p).unwrap();
@@ -548,26 +557,92 @@ fn a_ring_of_segments_keeps_the_latest_max_mb() {
     }
     let all = flowbound_record::mcap_in::read_run(&out).unwrap();
     assert_eq!(all.missing_segments, segments[0].0 - 1);
-    let events: Vec<String> = all
-        .topic("/events")
-        .map(|m| String::from_utf8_lossy(&m.data).into_owned())
-        .collect();
-    assert!(
-        events
-            .iter()
-            .any(|e| e.contains("dropping the oldest segments")),
-        "{events:?}"
-    );
-    // The trace is the path's (the CSV files end with it), and report
-    // rebuilds it from the segments left, past the dropped ones.
+    // The trace is the path's (the CSV files end with it).
     let rows = trace(&out).len();
     assert!(rows > 4_500, "{rows} rows");
     let o = run(&["report", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = run(&["resim", out.to_str().unwrap()]);
+    // What is left replays from its first keyframe after the first whole
+    // second, every stage and the plant equal.
+    let table = crate::common::assert_resim_equal(&out);
+    assert!(
+        table.contains("a second into what the ring left"),
+        "{table}"
+    );
+    let first_kept = all
+        .topic(flowbound_record::raw::KEYFRAME_TOPIC)
+        .map(|m| {
+            <flowbound_messages::Keyframe as flowbound_messages::Raw>::from_bytes(&m.data)
+                .unwrap()
+                .header
+                .tick
+        })
+        .min()
+        .unwrap();
+    let replayed_from = |t: &str| -> u64 {
+        let at = t.find("the first at tick ").expect("a start tick") + 18;
+        t[at..]
+            .split(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let from = replayed_from(&table);
+    assert!(
+        from >= first_kept && from <= first_kept + 2_000,
+        "{from} {first_kept}: {table}"
+    );
+    for stage in ["plant", "sensing", "ik", "flow", "valve"] {
+        let line = table.lines().find(|l| l.starts_with(stage)).unwrap();
+        let steps: u64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+        assert!(steps > 2_000, "{stage} replayed {steps} calls: {table}");
+    }
+    // From a later keyframe.
+    let later = format!("{}", (from + 3_000) as f64 / 1000.0);
+    let o = run(&["resim", out.to_str().unwrap(), "--from", &later]);
+    let t = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{t}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(replayed_from(&t) >= from + 3_000, "{t}");
+    // Past the last keyframe: refused, naming what there is.
+    let o = run(&["resim", out.to_str().unwrap(), "--from", "1h"]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("first recording segment is gone"), "{err}");
+    assert!(
+        err.contains("no keyframe of") && err.contains("keyframe(s) of it"),
+        "{err}"
+    );
+    let o = run(&["resim", out.to_str().unwrap(), "--from", "soon"]);
+    assert_eq!(o.status.code(), Some(2));
+    // Another configuration: the same decisions, the first departure named
+    // (the flow stage's, whose pump limit changed: the boom holds still
+    // past the path's end, but the limit is in every diagnostics), the
+    // stages before it equal.
+    let what_if = dir.join("what-if.toml");
+    assert!(ring.contains("limit_lpm = 120.0"));
+    std::fs::write(
+        &what_if,
+        ring.replacen("limit_lpm = 120.0", "limit_lpm = 100.0", 1),
+    )
+    .unwrap();
+    let o = run(&[
+        "resim",
+        out.to_str().unwrap(),
+        "--config",
+        what_if.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let t = String::from_utf8_lossy(&o.stdout);
+    let flow = t.lines().find(|l| l.starts_with("flow")).unwrap();
+    assert!(flow.contains("flow_diagnostics.pump_limit_m3s"), "{t}");
+    for stage in ["sensing", "ik"] {
+        let line = t.lines().find(|l| l.starts_with(stage)).unwrap();
+        assert!(line.ends_with(" -"), "{t}");
+    }
 }
 
 /// `[record] encoding = "json"`: the complete cycles as JSON and the raw
@@ -625,6 +700,7 @@ fn report_reads_a_ring_that_dropped_the_path_end() {
         deployment: "processes".into(),
         config_toml: flowbound_model::config::DEFAULT_TOML.into(),
         plant: "sim".into(),
+        outputs: "all".into(),
     };
     let mut rec = McapRecorder::create_segmented(
         &out.join("run.mcap"),

@@ -98,24 +98,10 @@ struct Checked {
 /// The joint states and diagnostics of the run in `dir`, from its
 /// recording's topic channels.
 fn recorded(dir: &std::path::Path) -> (Vec<JointState>, Vec<FlowDiagnostics>) {
-    use flowbound_record::{proto, raw::RawMessage};
-    let rec = flowbound_record::mcap_in::read(&dir.join("run.mcap")).expect("run.mcap reads");
-    let (mut states, mut diagnostics) = (Vec::new(), Vec::new());
-    for (k, (topic, _)) in proto::TOPICS.iter().enumerate() {
-        let Some(id) = rec.channel_id(topic) else {
-            continue;
-        };
-        let schema = rec.channels[&id].schema_name.clone();
-        for m in rec.topic(topic) {
-            proto::decode_topic_message(k, &schema, &m.data, &mut |r| match r {
-                RawMessage::State(s) => states.push(s),
-                RawMessage::Diagnostics(d) => diagnostics.push(d),
-                _ => {}
-            })
-            .unwrap();
-        }
-    }
-    (states, diagnostics)
+    // Every message of the run (a recording of the decisions, the default,
+    // has them regenerated).
+    let inputs = crate::common::recorded_inputs(dir);
+    (inputs.states, inputs.diagnostics)
 }
 
 /// Recomputes every cycle of the run in `dir` against `file`.

@@ -16,8 +16,7 @@ use std::time::Duration;
 
 use crate::common::{
     TempDir, assert_clean, assert_equal_before, find_processes, flowbound, free_endpoint,
-    launch_cmd, paired, reference_rows, report, short_path_config, short_path_file, trace,
-    wait_for,
+    launch_cmd, paired, reference_rows, report, short_path_config, trace, wait_for,
 };
 use flowbound_messages::{JointState, PathProgress};
 use flowbound_record::json;
@@ -56,7 +55,9 @@ impl Run {
     /// [`Run::start`] on the short path ([`short_path_config`]).
     fn start_short(tag: &str, extra: &[&str]) -> Run {
         let dir = TempDir::new(tag);
-        let config = short_path_file(&dir);
+        // The tests read when the bridge's messages were published.
+        let config = dir.join("short.toml");
+        std::fs::write(&config, crate::common::all_outputs(&short_path_config())).unwrap();
         let endpoint = free_endpoint();
         let mut args = vec![
             "--zenoh-listen",

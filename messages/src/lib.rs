@@ -764,6 +764,15 @@ impl InputRef {
     pub fn is_none(&self) -> bool {
         self.seq == 0
     }
+
+    /// Whether it names the message with `header`: the same sequence
+    /// number, tick and — where the reference keeps it (a recording of the
+    /// decisions leaves it out: 0) — publication time.
+    pub fn names(&self, header: &Header) -> bool {
+        self.seq == header.seq
+            && self.tick == header.tick
+            && (self.published_ns == 0 || self.published_ns == header.published_ns)
+    }
 }
 
 /// Most latest-value (auxiliary) inputs one stage may read.

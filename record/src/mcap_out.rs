@@ -592,7 +592,7 @@ impl McapRecorder {
         if self.steps.is_empty() {
             return Ok(());
         }
-        let t = self.steps.latest_published_ns().max(self.clock_ns);
+        let t = self.batch_time(self.steps.latest_published_ns());
         self.steps.encode(&mut self.buf);
         let k = proto::TOPICS
             .iter()
@@ -612,6 +612,15 @@ impl McapRecorder {
         self.write_buf(self.cycle_id, t)
     }
 
+    /// A batch's log time: the latest publication time it holds, or — its
+    /// records keep none (a decisions recording's) — the latest written.
+    fn batch_time(&self, latest_published_ns: u64) -> u64 {
+        match latest_published_ns {
+            0 => self.clock_ns,
+            t => t,
+        }
+    }
+
     /// Writes the pending plant ticks and frame headers of a decisions
     /// recording, each as one batch.
     fn write_words(&mut self) -> Result<(), McapOutError> {
@@ -627,7 +636,7 @@ impl McapRecorder {
             self.write_buf(self.raw_ids[channel("SensorFrame")], t)?;
         }
         if !self.ticks.is_empty() {
-            let t = self.ticks.latest_published_ns().max(self.clock_ns);
+            let t = self.batch_time(self.ticks.latest_published_ns());
             self.ticks.encode(&mut self.buf);
             self.write_buf(self.raw_ids[channel("PlantTick")], t)?;
         }

@@ -102,6 +102,7 @@ fn meta() -> RunMeta {
         deployment: "offline".into(),
         config_toml: "# the embedded default\n".into(),
         plant: "sim".into(),
+        outputs: "all".into(),
     }
 }
 
@@ -149,7 +150,7 @@ fn a_recording_reads_back_exactly() {
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
     assert_eq!(rec.meta.as_ref().unwrap().mode, "scaled");
     let raw = flowbound_record::raw::RAW_TOPICS.len();
-    assert_eq!(rec.channels.len(), TOPICS.len() + raw);
+    assert_eq!(rec.channels.len(), TOPICS.len() + raw + 1);
     for c in rec.channels.values().filter(|c| c.encoding == "json") {
         assert!(!c.schema.is_empty() && !c.schema_name.is_empty(), "{c:?}");
         let _: serde_json::Value = serde_json::from_str(&c.schema).unwrap();
@@ -260,8 +261,14 @@ fn a_protobuf_recording_holds_every_message_once_and_its_schema_decodes_it() {
     let rec = mcap_in::read(&path).unwrap();
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
     // Ten topic channels, /cycle, and the four derived JSON ones; no raw.
-    assert_eq!(rec.channels.len(), proto::TOPICS.len() + 1 + 4);
-    assert!(rec.channels.values().all(|c| c.encoding != "flowbound.raw"));
+    // … and the keyframes' (their bytes, in either encoding).
+    assert_eq!(rec.channels.len(), proto::TOPICS.len() + 1 + 4 + 1);
+    assert!(
+        rec.channels
+            .values()
+            .all(|c| c.encoding != "flowbound.raw"
+                || c.topic == flowbound_record::raw::KEYFRAME_TOPIC)
+    );
     assert_eq!(rec.topic("/joint_state").count() as u64, CYCLES);
     assert_eq!(counts[0], CYCLES);
     // The cycles' batches: as many as they fill.

@@ -65,6 +65,26 @@ pub fn short_path_config() -> String {
     .replacen("rest_time_s = 0.5", "rest_time_s = 0.2", 1)
 }
 
+/// `text` recording every message with its times (`[record] outputs =
+/// "all"`): for the tests that check when things were published, which a
+/// recording of the decisions does not keep.
+pub fn all_outputs(text: &str) -> String {
+    let from = "outputs = \"decisions\"";
+    assert!(
+        text.contains(from),
+        "the configuration names [record] outputs"
+    );
+    text.replacen(from, "outputs = \"all\"", 1)
+}
+
+/// The embedded default recording every message ([`all_outputs`]),
+/// written into `dir` as `all.toml`; its path.
+pub fn all_outputs_file(dir: &TempDir) -> PathBuf {
+    let path = dir.join("all.toml");
+    std::fs::write(&path, all_outputs(flowbound_model::config::DEFAULT_TOML)).unwrap();
+    path
+}
+
 /// [`short_path_config`] written into `dir` as `short.toml`; its path.
 pub fn short_path_file(dir: &TempDir) -> PathBuf {
     let path = dir.join("short.toml");
@@ -359,10 +379,11 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
     let rec = flowbound_record::mcap_in::read(&dir.join("run.mcap")).expect("run.mcap readable");
     assert!(rec.complete && rec.damage.is_none(), "{:?}", rec.damage);
     let protobuf = rec.channel_id(proto::CYCLE_TOPIC).is_some();
+    // Either: the keyframes' channel too.
     let expected_channels = if protobuf {
-        proto::TOPICS.len() + 1 + 4
+        proto::TOPICS.len() + 1 + 4 + 1
     } else {
-        flowbound_record::channels::TOPICS.len() + flowbound_record::raw::RAW_TOPICS.len()
+        flowbound_record::channels::TOPICS.len() + flowbound_record::raw::RAW_TOPICS.len() + 1
     };
     assert_eq!(rec.channels.len(), expected_channels);
     for c in rec.channels.values() {
@@ -385,10 +406,24 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
     }
     let rows = trace(dir).len();
     assert!(rows > 0);
+    // A recording of the decisions keeps the outputs for the viewers, one
+    // tick in `every` (and its scene no faster).
+    let meta = rec.meta.as_ref().expect("run metadata");
+    let record: flowbound_model::config::RecordConfig =
+        flowbound_model::document::Document::parse(&meta.config_toml, "recorded")
+            .unwrap()
+            .take()
+            .unwrap();
+    let config = flowbound_model::Config::from_toml_str(&meta.config_toml, "recorded").unwrap();
+    let rate_hz = 1.0 / config.boom().dt_s;
+    let every = match meta.outputs.as_str() {
+        "decisions" => record.viewer_every(rate_hz) as usize,
+        _ => 1,
+    };
     let at_least = |topic: &str, n: usize| {
         let k = rec.topic(topic).count();
         if protobuf {
-            assert!(k >= n, "{topic}: {k} messages for {n}");
+            assert!(k >= n / every, "{topic}: {k} messages for {n} / {every}");
         } else {
             assert_eq!(k, n, "{topic}");
         }
@@ -421,11 +456,17 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
     } else {
         0
     };
-    at_least("/supply_limit", supplies);
-    // ≥ 25 Hz of scene over the recorded span.
+    // Every live limit, whatever the recording keeps of the outputs.
+    let k = rec.topic("/supply_limit").count();
+    assert!(k >= supplies, "/supply_limit: {k} messages for {supplies}");
+    // ≥ 25 Hz of scene over the recorded span (the viewers' rate, if lower).
     let boom = rec.topic("/boom").count() as f64;
-    let span_s = rows as f64 * 1e-3;
-    assert!(boom >= 25.0 * span_s - 2.0, "{boom} scenes over {span_s} s");
+    let span_s = rows as f64 / rate_hz;
+    let scene_hz = (rate_hz / 40.0).min(rate_hz / every as f64);
+    assert!(
+        boom >= scene_hz * span_s - 2.0,
+        "{boom} scenes over {span_s} s"
+    );
     assert!(rec.topic("/tf").count() as f64 >= boom);
     assert!(rec.topic("/events").count() >= 1);
     assert!(rec.topic("/latency").count() as f64 >= span_s.floor());

@@ -201,11 +201,11 @@ impl Section for RecordConfig {
                 format!("must be a finite number > 0, got {}", self.max_mb),
             ));
         }
-        if !(self.segment_mb.is_finite() && self.segment_mb >= 1.0) {
+        if !(self.segment_mb.is_finite() && self.segment_mb >= 0.1) {
             return Err(ConfigError::new(
                 file,
                 "record.segment_mb",
-                format!("must be a finite number ≥ 1, got {}", self.segment_mb),
+                format!("must be a finite number ≥ 0.1, got {}", self.segment_mb),
             ));
         }
         if !(self.keyframe_s.is_finite() && self.keyframe_s >= 0.01) {
@@ -258,7 +258,7 @@ mod tests {
             ("[record]\nreserve_mb = -1.0\n", "record.reserve_mb"),
             ("[record]\non_full = \"panic\"\n", "record.on_full"),
             ("[record]\nencoding = \"cbor\"\n", "record.encoding"),
-            ("[record]\nsegment_mb = 0.5\n", "record.segment_mb"),
+            ("[record]\nsegment_mb = 0.05\n", "record.segment_mb"),
             ("[record]\nkeep = \"all\"\n", "record.keep"),
             ("[record]\nkeyframe_s = 0\n", "record.keyframe_s"),
             ("[record]\nviewer_hz = 0\n", "record.viewer_hz"),
