@@ -26,7 +26,7 @@ equal).
 import argparse, csv, json, os, re, shutil, subprocess, tempfile, time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-BIN = os.path.join(ROOT, "target", "release", "flowbound")
+BIN = os.environ.get("FLOWBOUND_BIN") or os.path.join(ROOT, "target", "release", "flowbound")
 
 
 def children(pid):
@@ -116,10 +116,15 @@ def main():
     ap.add_argument("--minutes", type=float, default=30)
     ap.add_argument("--every", type=float, default=5)
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "soak"))
+    ap.add_argument("--config", help="the run's configuration (default: the embedded one)")
+    ap.add_argument("--keep", help="keep the run folder here (default: a temporary one, removed)")
+    ap.add_argument("--resim-from", action="append", default=[],
+                    help="after the run, also `flowbound resim RUN --from T` (repeatable; `resim RUN` always)")
     a = ap.parse_args()
-    out = tempfile.mkdtemp(prefix="fb-soak-")
+    out = a.keep or tempfile.mkdtemp(prefix="fb-soak-")
     seconds = int(a.minutes * 60)
-    launcher = subprocess.Popen([BIN, "launch", "--quiet", "--rt", "--duration", str(seconds), "--out", out],
+    config = ["--config", a.config] if a.config else []
+    launcher = subprocess.Popen([BIN, "launch", "--quiet", "--rt", "--duration", str(seconds), "--out", out] + config,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     prefix = f"fbfb_{launcher.pid:x}_"
     t0 = time.monotonic()
@@ -186,9 +191,20 @@ def main():
             print(f"  {f}: {os.path.getsize(os.path.join(out, f))} bytes")
     r = subprocess.run([BIN, "report", out], capture_output=True, text=True)
     print(f"  flowbound report: exit {r.returncode}" + ("" if r.returncode == 0 else f": {r.stderr.strip()}"))
+    # The black box: what the ring kept replays from its first keyframe,
+    # and from any later one.
+    for extra in [[]] + [["--from", t] for t in a.resim_from]:
+        t0 = time.monotonic()
+        r = subprocess.run([BIN, "resim", out] + extra, capture_output=True, text=True)
+        took = time.monotonic() - t0
+        print(f"  flowbound resim {' '.join(extra) or '(from the first kept keyframe)'}: exit {r.returncode} in {took:.1f} s")
+        print("\n".join("    " + l for l in (r.stdout or r.stderr).strip().splitlines()))
     if err.strip():
         print("launcher stderr (last lines):\n" + "\n".join(err.strip().splitlines()[-5:]))
-    shutil.rmtree(out, ignore_errors=True)
+    if a.keep:
+        print(f"run folder kept: {out}")
+    else:
+        shutil.rmtree(out, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -121,7 +121,18 @@ fn report_histograms_and_no_allocation_in_the_loops() {
     let _paired = crate::common::paired();
     let dir = TempDir::new("report");
     let out = dir.join("run");
-    let o = launch(&out, &["--duration", "2"]);
+    // Keyframes every 0.1 s: each loop writes twenty of them in its
+    // steady state, and allocates nothing for them either.
+    let config = dir.join("keyframes.toml");
+    std::fs::write(
+        &config,
+        crate::common::default_config_with("keyframe_s = 10.0", "keyframe_s = 0.1"),
+    )
+    .unwrap();
+    let o = launch(
+        &out,
+        &["--duration", "2", "--config", config.to_str().unwrap()],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(
@@ -178,8 +189,21 @@ fn report_histograms_and_no_allocation_in_the_loops() {
             "stage {stage} allocated in its loop"
         );
         assert!(s.steady_state_sends > 500, "stage {stage} ran");
+        assert!(
+            s.keyframes >= 10,
+            "stage {stage}: {} keyframes",
+            s.keyframes
+        );
+        assert_eq!(s.keyframe_errors, 0, "stage {stage}");
     }
     assert_eq!(r.stages.len(), 5);
+    // From a keyframe a second in, the rest replays bit for bit.
+    let o = crate::common::run(&["resim", out.to_str().unwrap(), "--from", "1"]);
+    let t = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && t.contains("from the keyframes"),
+        "{t}"
+    );
 }
 
 #[test]

@@ -380,7 +380,7 @@ impl Recorder {
                     Level::Warning,
                     "recorder",
                     format!(
-                        "recording at [record] max_mb = {}: dropping the oldest segments from here on ({} first); the run's start is gone, so resim cannot replay it",
+                        "recording at [record] max_mb = {}: dropping the oldest segments from here on ({} first); the run's start is gone: resim replays what is left from its first keyframe",
                         self.limits.max_mb,
                         oldest.display()
                     ),

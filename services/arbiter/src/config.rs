@@ -244,7 +244,11 @@ mod tests {
     use super::*;
 
     fn load(text: &str) -> Result<ArbiterConfig, String> {
-        let dir = std::env::temp_dir().join(format!("fb-arb-{}", std::process::id()));
+        // A folder per call: the tests run at once, and one truncating the
+        // file another reads was a failure seen in CI.
+        static CALLS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let k = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = std::env::temp_dir().join(format!("fb-arb-{}-{k}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("travel.csv"), "t_s,lpm\n0,0\n1,50\n").unwrap();
         let doc = Document::parse(text, "pump.toml").map_err(|e| e.to_string())?;
