@@ -283,19 +283,7 @@ impl Inputs {
                     return;
                 }
                 if c.topic == KEYFRAME_TOPIC {
-                    match Keyframe::from_bytes(data) {
-                        Some(k) => inputs.keyframes.push(k),
-                        None => {
-                            problem = Some((
-                                c.topic.clone(),
-                                format!(
-                                    "a message of {} bytes where {KEYFRAME_TYPE} holds {}",
-                                    data.len(),
-                                    size_of::<Keyframe>()
-                                ),
-                            ))
-                        }
-                    }
+                    problem = inputs.push_keyframe(data).map(|p| (c.topic.clone(), p));
                     return;
                 }
                 if let Some(k) = proto_channel(c) {
@@ -376,6 +364,21 @@ impl Inputs {
             });
         }
         Ok(input_channels)
+    }
+
+    /// Adds a keyframe from its bytes, or says what is wrong with them.
+    fn push_keyframe(&mut self, data: &[u8]) -> Option<String> {
+        match Keyframe::from_bytes(data) {
+            Some(k) => {
+                self.keyframes.push(k);
+                None
+            }
+            None => Some(format!(
+                "a message of {} bytes where {KEYFRAME_TYPE} holds {}",
+                data.len(),
+                size_of::<Keyframe>()
+            )),
+        }
     }
 
     fn push(&mut self, m: RawMessage) {

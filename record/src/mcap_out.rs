@@ -105,9 +105,8 @@ pub struct Decisions {
 impl Decisions {
     /// `m` as the recording keeps it, or `None` if it is left out.
     pub fn keep(&self, m: &RawMessage) -> Option<RawMessage> {
-        let viewers = |h: &flowbound_messages::Header| {
-            !h.is_warmup() && h.tick.is_multiple_of(self.viewer_every)
-        };
+        let viewers =
+            |h: &flowbound_messages::Header| !h.is_warmup() && h.tick % self.viewer_every == 0;
         Some(match *m {
             RawMessage::State(x) if !viewers(&x.header) => return None,
             RawMessage::Demand(x) if !viewers(&x.header) => return None,
@@ -190,25 +189,7 @@ fn open_segment(
         path: path.to_path_buf(),
         source,
     };
-    let file = File::create(path).map_err(|e| err(mcap::McapError::Io(e)))?;
-    let mut writer = mcap::WriteOptions::new()
-        .profile("")
-        .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
-        .compression(Some(mcap::Compression::Zstd))
-        .chunk_size(Some(match encoding {
-            Encoding::Json => CHUNK_BYTES,
-            Encoding::Protobuf => PROTOBUF_CHUNK_BYTES,
-        }))
-        // The fastest level, on this thread only: zstd's default worker
-        // threads would compete with the stages for the CPUs.
-        .compression_level(1)
-        .compression_threads(0)
-        .emit_message_indexes(encoding == Encoding::Json)
-        .create(Counted {
-            inner: BufWriter::new(file),
-            written: written.clone(),
-        })
-        .map_err(err)?;
+    let mut writer = new_writer(path, encoding, written).map_err(err)?;
     writer
         .write_metadata(&Metadata {
             name: RunMeta::NAME.into(),
@@ -233,13 +214,7 @@ fn open_segment(
     match encoding {
         Encoding::Json => {
             for (slot, (topic, type_name, size)) in raw_ids.iter_mut().zip(RAW_TOPICS) {
-                let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
-                let schema = writer
-                    .add_schema(type_name, RAW_ENCODING, layout.as_bytes())
-                    .map_err(err)?;
-                *slot = writer
-                    .add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
-                    .map_err(err)?;
+                *slot = add_raw_channel(&mut writer, topic, type_name, size).map_err(err)?;
             }
         }
         Encoding::Protobuf => {
@@ -273,16 +248,13 @@ fn open_segment(
             cycle_id = add(proto::CYCLE_TOPIC, proto::CYCLE_BATCH, None).map_err(err)?;
         }
     }
-    let layout = format!(
-        "#[repr(C)] {KEYFRAME_TYPE}, {} bytes, little-endian",
-        size_of::<flowbound_messages::Keyframe>()
-    );
-    let schema = writer
-        .add_schema(KEYFRAME_TYPE, RAW_ENCODING, layout.as_bytes())
-        .map_err(err)?;
-    let keyframe_id = writer
-        .add_channel(schema, KEYFRAME_TOPIC, RAW_ENCODING, &BTreeMap::new())
-        .map_err(err)?;
+    let keyframe_id = add_raw_channel(
+        &mut writer,
+        KEYFRAME_TOPIC,
+        KEYFRAME_TYPE,
+        size_of::<flowbound_messages::Keyframe>(),
+    )
+    .map_err(err)?;
     Ok(Opened {
         writer,
         ids,
@@ -290,6 +262,45 @@ fn open_segment(
         cycle_id,
         keyframe_id,
     })
+}
+
+/// An MCAP writer creating `path`, counting its bytes into `written`.
+fn new_writer(
+    path: &Path,
+    encoding: Encoding,
+    written: &Arc<AtomicU64>,
+) -> Result<mcap::Writer<Counted>, mcap::McapError> {
+    let file = File::create(path).map_err(mcap::McapError::Io)?;
+    mcap::WriteOptions::new()
+        .profile("")
+        .library(concat!("flowbound-record/", env!("CARGO_PKG_VERSION")))
+        .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(match encoding {
+            Encoding::Json => CHUNK_BYTES,
+            Encoding::Protobuf => PROTOBUF_CHUNK_BYTES,
+        }))
+        // The fastest level, on this thread only: zstd's default worker
+        // threads would compete with the stages for the CPUs.
+        .compression_level(1)
+        .compression_threads(0)
+        .emit_message_indexes(encoding == Encoding::Json)
+        .create(Counted {
+            inner: BufWriter::new(file),
+            written: written.clone(),
+        })
+}
+
+/// Adds a channel of messages as their `#[repr(C)]` bytes, with a schema
+/// naming the type and its size.
+fn add_raw_channel(
+    writer: &mut mcap::Writer<Counted>,
+    topic: &str,
+    type_name: &str,
+    size: usize,
+) -> Result<u16, mcap::McapError> {
+    let layout = format!("#[repr(C)] {type_name}, {size} bytes, little-endian");
+    let schema = writer.add_schema(type_name, RAW_ENCODING, layout.as_bytes())?;
+    writer.add_channel(schema, topic, RAW_ENCODING, &BTreeMap::new())
 }
 
 /// The path of segment `n` (from 1) of the recording whose first segment is

@@ -543,23 +543,46 @@ where
     }
     meter.stop_counting();
     meter.report.stage_counters = stage.counters();
-    let last = stage.on_stop(&mut out);
+    stop_stage(
+        &mut stage,
+        (&mut tx, &mut out),
+        &aux,
+        (&mut log, &mut steps),
+        &mut meter,
+    )?;
+    meter.finish(&env.out, &env.stop)
+}
+
+/// The stage's last safe output at the stop (`on_stop`), if any, published
+/// and recorded.
+fn stop_stage<S>(
+    stage: &mut S,
+    (tx, out): (&mut <S::Outputs as OutPorts>::Tx, &mut S::Outputs),
+    aux: &S::Aux,
+    (log, steps): (&mut StepLog, &mut StampedSender<StepRecord>),
+    meter: &mut LoopStats,
+) -> Result<(), StageError>
+where
+    S: Stage,
+    S::Outputs: OutPorts,
+{
+    let last = stage.on_stop(out);
     if let Some(source) = last {
-        S::Outputs::publish(&mut tx, &mut out, &source, &mut meter.send)?;
+        S::Outputs::publish(tx, out, &source, &mut meter.send)?;
         meter.report.final_safe_output = true;
     }
     let outcome = last.map(Outcome::Publish);
     let mut record = log.record(
         StepCall::Stop,
         None,
-        &aux,
+        aux,
         outcome.as_ref(),
         0,
         monotonic_ns(),
     );
     record.outputs_digest = last.map_or(0, |_| out.digest());
     steps.send_stamped(&record, &mut meter.send)?;
-    meter.finish(&env.out, &env.stop)
+    Ok(())
 }
 
 /// The clock's watchdog and deadline bookkeeping, shared by the clock

@@ -112,6 +112,36 @@ pub(super) struct Taken {
     pub(super) live_addr: Option<std::net::SocketAddr>,
 }
 
+/// The run's `run.mcap`, its metadata, and what it keeps (`[record]
+/// outputs`).
+fn mcap_sink(
+    config_text: &str,
+    boom: &Boom,
+    opts: &LaunchOptions,
+) -> Result<McapSink, LaunchError> {
+    let meta = RunMeta {
+        source: "launch".into(),
+        mode: if opts.unscaled { "unscaled" } else { "scaled" }.into(),
+        deployment: opts.deployment.name().into(),
+        config_toml: config_text.to_string(),
+        plant: opts.plant.name().into(),
+        outputs: opts.record_limits.outputs.name().into(),
+    };
+    let limits = &opts.record_limits;
+    let decisions = (limits.outputs == Outputs::Decisions).then(|| Decisions {
+        viewer_every: limits.viewer_every(1.0 / boom.dt_s),
+        plant_sim: opts.plant == PlantKind::Sim,
+    });
+    let segments = (limits.encoding, Some(limits.segment_bytes()));
+    Ok(McapSink::create(
+        &opts.out.join("run.mcap"),
+        boom,
+        &meta,
+        segments,
+        decisions,
+    )?)
+}
+
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
 
@@ -139,31 +169,10 @@ impl Recorder {
             Box::new(FileSink::create(out, dt_s, boom.joint_count)?),
             SINK_CAPACITY,
         )?;
-        let meta = RunMeta {
-            source: "launch".into(),
-            mode: if opts.unscaled { "unscaled" } else { "scaled" }.into(),
-            deployment: opts.deployment.name().into(),
-            config_toml: config_text.to_string(),
-            plant: opts.plant.name().into(),
-            outputs: opts.record_limits.outputs.name().into(),
-        };
-        let decisions = (opts.record_limits.outputs == Outputs::Decisions).then(|| Decisions {
-            viewer_every: opts.record_limits.viewer_every(1.0 / dt_s),
-            plant_sim: opts.plant == PlantKind::Sim,
-        });
         if opts.record {
             sinks.add_bulk(
                 "mcap",
-                Box::new(McapSink::create(
-                    &out.join("run.mcap"),
-                    boom,
-                    &meta,
-                    (
-                        opts.record_limits.encoding,
-                        Some(opts.record_limits.segment_bytes()),
-                    ),
-                    decisions,
-                )?),
+                Box::new(mcap_sink(config_text, boom, opts)?),
                 SINK_CAPACITY,
             )?;
         }
@@ -238,6 +247,7 @@ impl Recorder {
         std::thread::sleep(pause);
         // Every message also goes to the raw channels, as it came: resim
         // replays from those. The warm-up's go there only.
+        self.drain_decisions()?;
         let (sinks, pending) = (&mut self.sinks, &mut self.pending);
         let (path_started, frame_times) = (&mut self.path_started, &mut self.frame_times);
         let r = self.frames.drain(|f, on_path| {
@@ -264,30 +274,6 @@ impl Recorder {
         into_rows!(commands, Command, command);
         into_rows!(diagnostics, Diagnostics, diagnostics);
         into_rows!(progress, Progress, progress);
-        // Step records and the clock's decisions: every one, warm-up included.
-        let (since, mut changes) = (&mut self.implausible_since, Vec::new());
-        let r = self.steps.drain(|m, _| {
-            sinks.send(Record::Raw(RawMessage::Step(m)));
-            if let Some(change) = implausible_change(since, &m) {
-                changes.push((m.stage_name().to_string(), change));
-            }
-        });
-        survive(r, &mut self.receive_errors, sinks)?;
-        for (stage, (level, message)) in changes {
-            sinks.send(event(level, &stage, message));
-        }
-        let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
-        let r = self.ticks.drain(|m, _| {
-            sinks.send(Record::Raw(RawMessage::Tick(m)));
-            if m.header.tick < early_ticks {
-                *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
-            }
-        });
-        survive(r, &mut self.receive_errors, sinks)?;
-        let r = self
-            .keyframes
-            .drain(|m, _| sinks.send(Record::Keyframe(Box::new(m))));
-        survive(r, &mut self.receive_errors, sinks)?;
         let supply_count = &mut self.supply_count;
         let gate = &mut self.operator_gate;
         let r = self.operators.drain(|m, _| {
@@ -332,6 +318,35 @@ impl Recorder {
         self.sinks.flush();
         self.bound_recording();
         Ok(())
+    }
+
+    /// Takes in the step records, the clock's decisions and the
+    /// keyframes: every one, warm-up included.
+    fn drain_decisions(&mut self) -> Result<(), LaunchError> {
+        let sinks = &mut self.sinks;
+        let (since, mut changes) = (&mut self.implausible_since, Vec::new());
+        let r = self.steps.drain(|m, _| {
+            sinks.send(Record::Raw(RawMessage::Step(m)));
+            if let Some(change) = implausible_change(since, &m) {
+                changes.push((m.stage_name().to_string(), change));
+            }
+        });
+        survive(r, &mut self.receive_errors, sinks)?;
+        for (stage, (level, message)) in changes {
+            sinks.send(event(level, &stage, message));
+        }
+        let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
+        let r = self.ticks.drain(|m, _| {
+            sinks.send(Record::Raw(RawMessage::Tick(m)));
+            if m.header.tick < early_ticks {
+                *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
+            }
+        });
+        survive(r, &mut self.receive_errors, sinks)?;
+        let r = self
+            .keyframes
+            .drain(|m, _| sinks.send(Record::Keyframe(Box::new(m))));
+        survive(r, &mut self.receive_errors, sinks)
     }
 
     /// The bulk files' bytes so far, every recording segment's included.
