@@ -124,6 +124,16 @@ pub enum ResimError {
         /// What the recording holds of that stage's keyframes.
         held: String,
     },
+    /// The keyframes start where the recording ends: nothing to replay.
+    #[error(
+        "{path}: nothing to replay after the keyframes at {from_s:.3} s: the recording ends there"
+    )]
+    NothingAfter {
+        /// The recording.
+        path: PathBuf,
+        /// Where the keyframes are, s of the path.
+        from_s: f64,
+    },
     /// A keyframe that cannot be read.
     #[error("{path}: the keyframe of {stage} at tick {tick}: {problem}")]
     BadKeyframe {
@@ -188,6 +198,21 @@ fn proto_channel(ch: &flowbound_record::live::LiveChannel) -> Option<usize> {
     (ch.encoding == proto::ENCODING)
         .then(|| proto::TOPICS.iter().position(|(t, _)| *t == ch.topic))
         .flatten()
+}
+
+/// Whether a protobuf channel written from type `written` reads as this
+/// flowbound's `current`: the same version, or one whose fields are those
+/// of `current` but for fields added after it, which read as 0
+/// (StepRecord.v2 and PlantTick.v2 lack only the digests and
+/// `shared_slots`: a recording of every output from before them replays,
+/// checked field by field).
+fn reads_as(written: &str, current: &str) -> bool {
+    written == current
+        || matches!(
+            (written, current),
+            ("flowbound.StepRecord.v2", "flowbound.StepRecord.v3")
+                | ("flowbound.PlantTick.v2", "flowbound.PlantTick.v3")
+        )
 }
 
 /// The index in [`RAW_TOPICS`] of a raw channel, or what is wrong with it.
@@ -344,7 +369,7 @@ impl Inputs {
                 // the fields mean what this flowbound's do.
                 input_channels += 1;
                 let written = rec.channel_types.get(id).map(String::as_str);
-                if written != Some(RAW_TOPICS[k].1) {
+                if !written.is_some_and(|w| reads_as(w, RAW_TOPICS[k].1)) {
                     problem.get_or_insert((
                         ch.topic.clone(),
                         format!(
@@ -536,6 +561,9 @@ pub struct Resim {
     pub gone: Option<PathBuf>,
     /// The control period, s.
     pub dt_s: f64,
+    /// A what-if on a recording of the decisions: where the recording
+    /// departs from its own configuration, if it does.
+    pub base_departs: Option<Mismatch>,
 }
 
 impl Resim {
@@ -595,6 +623,11 @@ impl Resim {
                 }
             ));
         }
+        if let Some(m) = &self.base_departs {
+            s.push_str(&format!(
+                "note: the recording does not replay equal through its own configuration ({m}): the departures above may be the recording's, not the what-if's\n"
+            ));
+        }
         s.push_str(if self.is_equal() {
             "every replayed output equals the recording, bit for bit\n"
         } else if self.what_if.is_some() {
@@ -629,9 +662,9 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
     }
     let wanted = |n: &str| opts.stage.as_deref().is_none_or(|w| w == n);
     let gone = inputs.start_gone.clone();
-    let (inputs, from_s) = match (&opts.config, meta.outputs == "decisions") {
+    let (inputs, from_s, base_departs) = match (&opts.config, meta.outputs == "decisions") {
         (Some(_), true) => what_if_base(&file, &meta, inputs, opts.from_s)?,
-        _ => (inputs, opts.from_s),
+        _ => (inputs, opts.from_s, None),
     };
     let run = Replayed::run(&file, &doc, inputs, from_s, &wanted)?;
     let mut stages = run.stages;
@@ -651,6 +684,7 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
         start: run.start,
         gone,
         dt_s: run.dt_s,
+        base_departs,
     })
 }
 
@@ -658,15 +692,17 @@ pub fn resim(target: &Path, opts: &ResimOptions) -> Result<Resim, ResimError> {
 /// messages, regenerated through the recorded configuration, as if every
 /// output had been recorded — so each stage sees what it saw in the run,
 /// as with `outputs = "all"`, and the first departure is the stage's own.
-/// The what-if starts where the base did (the time returned).
+/// The what-if starts where the base did (the time returned); the base's
+/// first departure, if it does not replay equal, is returned too.
 fn what_if_base(
     file: &Path,
     meta: &RunMeta,
     inputs: Inputs,
     from_s: Option<f64>,
-) -> Result<(Inputs, Option<f64>), ResimError> {
+) -> Result<(Inputs, Option<f64>, Option<Mismatch>), ResimError> {
     let recorded = Document::parse(&meta.config_toml, &file.display().to_string())?;
     let run = Replayed::run(file, &recorded, inputs, from_s, &|_| true)?;
+    let departs = run.stages.iter().find_map(|s| s.first_mismatch.clone());
     let from_s = run.start.as_ref().map(|s| s.first_tick() as f64 * run.dt_s);
     let mut base = run.pool.inputs;
     if let Some(m) = base.meta.as_mut() {
@@ -674,7 +710,7 @@ fn what_if_base(
     }
     // Regenerated from there on: whole.
     base.start_gone = None;
-    Ok((base, from_s))
+    Ok((base, from_s, departs))
 }
 
 /// A replay's results and every message it saw or regenerated.
@@ -761,6 +797,15 @@ impl Replayed {
             boxed.push(p);
         }
         replay::run(&mut boxed, &mut pool, reference.as_ref());
+        if let Some(s) = start
+            .as_ref()
+            .filter(|_| boxed.iter().all(|p| p.result().steps == 0))
+        {
+            return Err(ResimError::NothingAfter {
+                path: file.to_path_buf(),
+                from_s: s.first_tick() as f64 * dt_s,
+            });
+        }
         if decisions {
             pool.fill_applied();
         }

@@ -203,6 +203,10 @@ fn a_dead_extra_stage_stops_the_run_safely() {
     assert!(r.stages["valve"].final_safe_output);
     assert!(r.stages["plant"].final_command_neutral);
     assert!(find_processes(&[&out_s]).is_empty(), "every stage stopped");
+    // A recording of the decisions (the default) with the guard's live
+    // limits: their references keep their publication times (a topic of
+    // several publishers), and the run replays equal up to the kill.
+    crate::common::assert_resim_equal(&out);
 }
 
 #[test]

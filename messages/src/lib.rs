@@ -843,8 +843,11 @@ pub struct StepRecord {
     /// A recording that leaves the outputs out (`[record] outputs =
     /// "decisions"`) is checked against it.
     pub outputs_digest: u32,
-    /// Always 0.
-    pub reserved: u32,
+    /// Bit k: auxiliary slot k's topic admits several publishers (live
+    /// supply limits), so a reference to it keeps its publication time in
+    /// a recording of the decisions too: sequence number and tick alone
+    /// could name two publishers' messages.
+    pub shared_slots: u32,
 }
 
 impl StepRecord {

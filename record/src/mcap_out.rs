@@ -123,18 +123,23 @@ impl Decisions {
                 // published is the host's and changes no output.
                 r.header.published_ns = 0;
                 r.header.source_frame_ns = 0;
+                // A slot several publishers may write keeps it: there
+                // (seq, tick) could name two messages.
                 r.trigger.published_ns = 0;
-                for a in &mut r.aux {
-                    a.published_ns = 0;
+                for (k, a) in r.aux.iter_mut().enumerate() {
+                    if r.shared_slots & (1 << k) == 0 {
+                        a.published_ns = 0;
+                    }
                 }
                 RawMessage::Step(r)
             }
             RawMessage::Tick(mut t) => {
                 t.header.published_ns = 0;
                 t.header.source_frame_ns = 0;
-                let by_ref = t.source == AppliedSource::Fresh as u32
-                    || t.source == AppliedSource::Held as u32;
-                if by_ref {
+                // A fresh command is the valve stage's of that tick: named
+                // by (seq, tick). A held one (rare) is kept whole: a replay
+                // from a keyframe may not regenerate the command before.
+                if t.source == AppliedSource::Fresh as u32 {
                     // The valve command it names: seq and tick.
                     let h = t.applied.header;
                     t.applied = ValveCommand::default();

@@ -627,7 +627,7 @@ proto_message!(
         fault_injected,
         input_fault,
         outputs_digest,
-        reserved
+        shared_slots
     ]
 );
 proto_message!(

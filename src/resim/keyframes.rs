@@ -7,10 +7,11 @@
 //! first tick every topic still holds, so every input the replay looks up
 //! is in what is left.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 use std::path::Path;
 
-use flowbound_messages::{Keyframe, Topic};
+use flowbound_messages::{Keyframe, STAGE_NAME_LEN, Topic};
+use flowbound_stage::fault::FaultKind;
 
 use super::{Inputs, ResimError};
 
@@ -119,21 +120,33 @@ pub fn choose(
     // stage's first calls read what the others published just before
     // theirs (a keyframe holds its stage's last outputs). A stage that
     // missed the keyframe's tick took it a tick later; then the next one.
+    //
+    // Not one taken inside a test's input fault (`stuck@T1..T2`): the
+    // runtime holds the input it repeats, which no keyframe carries.
+    let faulted: HashSet<([u8; STAGE_NAME_LEN], u64)> = inputs
+        .steps
+        .iter()
+        .filter(|r| FaultKind::from_code(r.fault_injected).is_some_and(|k| k.is_input()))
+        .map(|r| (r.stage, r.header.seq))
+        .collect();
+    let clean = |k: &Keyframe| !faulted.contains(&(k.stage, k.calls));
     let common = own(&stages[0])
         .iter()
+        .filter(|k| k.header.tick >= wanted_tick && clean(k))
         .map(|k| k.header.tick)
-        .filter(|t| *t >= wanted_tick)
         .find(|t| {
             stages[1..]
                 .iter()
-                .all(|s| own(s).iter().any(|k| k.header.tick == *t))
+                .all(|s| own(s).iter().any(|k| k.header.tick == *t && clean(k)))
         });
     let mut by_stage = BTreeMap::new();
     for stage in stages {
         let own = own(stage);
         let first = match common {
             Some(t) => own.iter().find(|k| k.header.tick == t),
-            None => own.iter().find(|k| k.header.tick >= wanted_tick),
+            None => own
+                .iter()
+                .find(|k| k.header.tick >= wanted_tick && clean(k)),
         };
         match first {
             Some(k) => {

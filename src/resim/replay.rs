@@ -106,7 +106,16 @@ impl<T: Recorded> TopicIndex<T> {
     /// names from now on (a regenerated output over a recorded one).
     fn add(&mut self, all: &[T], at: u32, replace: bool) {
         let h = *all[at as usize].header();
-        self.by_ref.insert(InputRef::of(&h), at);
+        // A message regenerated without its publication time must not
+        // stand in for a recorded one of the same key (a what-if's).
+        match replace {
+            true => {
+                self.by_ref.insert(InputRef::of(&h), at);
+            }
+            false => {
+                self.by_ref.entry(InputRef::of(&h)).or_insert(at);
+            }
+        }
         let key = (h.seq, h.tick);
         let slot = match (self.by_seq.get(&key), replace) {
             (None, _) | (_, true) => Slot::One(at),
@@ -215,12 +224,11 @@ impl Pool {
     }
 
     /// Puts the valve commands back into the plant ticks that name them (a
-    /// decisions recording keeps the applied command by reference).
+    /// decisions recording keeps a fresh applied command by reference).
     pub fn fill_applied(&mut self) {
         let mut ticks = std::mem::take(&mut self.inputs.ticks);
         for t in &mut ticks {
-            let by_ref =
-                t.source == AppliedSource::Fresh as u32 || t.source == AppliedSource::Held as u32;
+            let by_ref = t.source == AppliedSource::Fresh as u32;
             let h = t.applied.header;
             if let Some(v) = by_ref
                 .then(|| self.by_seq::<ValveCommand>(h.seq, h.tick))
@@ -729,6 +737,9 @@ pub struct PlantReplay {
     first: bool,
     /// A keyframe's frame, to hand on first: (its tick, the frame).
     restored: Option<(u64, SensorFrame)>,
+    /// Every recorded header of tick 0: the clock offers frame 0 until the
+    /// chain answers it, each offer a message of its own.
+    offers: Vec<flowbound_messages::Header>,
 }
 
 impl PlantReplay {
@@ -743,8 +754,12 @@ impl PlantReplay {
         decisions: bool,
     ) -> Self {
         let mut frames = HashMap::new();
-        for f in &inputs.frames {
+        let mut offers = Vec::new();
+        for f in inputs.frames.iter().filter(|f| !f.header.is_warmup()) {
             frames.entry(f.header.tick).or_insert(*f);
+            if f.header.tick == 0 {
+                offers.push(f.header);
+            }
         }
         let mut r = PlantReplay {
             io: None,
@@ -756,6 +771,7 @@ impl PlantReplay {
             applied_by_ref: decisions,
             first: start.is_none(),
             restored: None,
+            offers,
         };
         r.res.from_tick = start.map(|k| k.header.tick);
         let mut io = match SimIo::new(config, &config.boom()) {
@@ -862,7 +878,7 @@ impl PlantReplay {
         }
         let h = t.applied.header;
         let found = pool.by_seq::<ValveCommand>(h.seq, h.tick).copied();
-        if self.applied_by_ref {
+        if self.applied_by_ref && t.source == AppliedSource::Fresh as u32 {
             // Recorded by reference: the valve stage's command it names.
             return found.ok_or(InputRef {
                 seq: h.seq,
@@ -871,7 +887,10 @@ impl PlantReplay {
             });
         }
         match found {
-            Some(v) if v.as_bytes() == t.applied.as_bytes() => {}
+            Some(v) if same(&t.applied, &v) => {}
+            // A held command recorded whole, from before the keyframe a
+            // decisions replay started at: nothing regenerated it.
+            None if self.applied_by_ref => {}
             found => {
                 let m = self.mismatch(
                     tick,
@@ -902,6 +921,12 @@ impl Participant for PlantReplay {
             self.first = false;
             let f = self.io.as_mut().expect("checked").first_frame(0);
             self.frame(0, f, 0, pool);
+            if !self.frame_values {
+                // The same frame, offered again (its values, each offer's header).
+                for h in self.offers.iter().skip(1) {
+                    pool.add(SensorFrame { header: *h, ..f }, true);
+                }
+            }
             return Advance::Stepped;
         }
         if let Some((tick, f)) = self.restored.take() {

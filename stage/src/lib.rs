@@ -231,6 +231,17 @@ pub trait Stage: Sized {
 pub trait AuxRefs {
     /// The message in each slot (all zero past the tuple's length).
     fn refs(&self) -> [InputRef; MAX_AUX];
+    /// Bit k: slot k's topic admits several publishers
+    /// ([`StepRecord::shared_slots`]).
+    fn shared_slots() -> u32 {
+        0
+    }
+}
+
+/// Whether a topic may have several publishers at once (more than one
+/// stage and its spare).
+fn shared<T: Topic>() -> u32 {
+    (T::PUBLISHERS > 2) as u32
 }
 
 impl AuxRefs for () {
@@ -245,6 +256,9 @@ impl<A: Topic> AuxRefs for (A,) {
         r[0] = InputRef::of(self.0.header());
         r
     }
+    fn shared_slots() -> u32 {
+        shared::<A>()
+    }
 }
 
 impl<A: Topic, B: Topic> AuxRefs for (A, B) {
@@ -253,6 +267,9 @@ impl<A: Topic, B: Topic> AuxRefs for (A, B) {
         r[0] = InputRef::of(self.0.header());
         r[1] = InputRef::of(self.1.header());
         r
+    }
+    fn shared_slots() -> u32 {
+        shared::<A>() | shared::<B>() << 1
     }
 }
 
@@ -263,6 +280,9 @@ impl<A: Topic, B: Topic, C: Topic> AuxRefs for (A, B, C) {
             InputRef::of(self.1.header()),
             InputRef::of(self.2.header()),
         ]
+    }
+    fn shared_slots() -> u32 {
+        shared::<A>() | shared::<B>() << 1 | shared::<C>() << 2
     }
 }
 
@@ -319,7 +339,7 @@ impl StepLog {
             fault_injected,
             input_fault: outcome.and_then(|o| o.fault()).map_or(0, InputFault::code),
             outputs_digest: 0,
-            reserved: 0,
+            shared_slots: A::shared_slots(),
         };
         self.stamper.stamp_origin(&mut rec, tick, now_ns);
         rec

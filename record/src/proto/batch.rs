@@ -75,7 +75,7 @@ const STEP_COLUMNS: [&str; 27] = [
     "aux3_published_ns_minus_published_ns",
     // StepRecord.v3; an older batch reads as 0 (no digest).
     "outputs_digest",
-    "tail_reserved",
+    "shared_slots",
 ];
 
 /// A cycle batch's columns, in field order from [`CYCLE_FIRST`].
@@ -149,7 +149,7 @@ fn step_row(r: &StepRecord, prev: &StepRecord, stage_index: usize) -> StepRow {
         }
     }
     row[25] = r.outputs_digest.into();
-    row[26] = r.reserved.into();
+    row[26] = r.shared_slots.into();
     row
 }
 
@@ -204,7 +204,7 @@ fn step_from_row(
         fault_injected: small(row[10]).map_err(|e| at(10, e))?,
         input_fault: small(row[11]).map_err(|e| at(11, e))?,
         outputs_digest: small(row[25]).map_err(|e| at(25, e))?,
-        reserved: small(row[26]).map_err(|e| at(26, e))?,
+        shared_slots: small(row[26]).map_err(|e| at(26, e))?,
     })
 }
 
