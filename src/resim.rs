@@ -790,12 +790,8 @@ impl Replayed {
             };
             parts.push((name.to_string(), part));
         }
-        let mut boxed: Vec<Box<dyn Participant>> = Vec::new();
-        let mut order = Vec::new();
-        for (n, p) in parts {
-            order.push(n);
-            boxed.push(p);
-        }
+        let (order, mut boxed): (Vec<String>, Vec<Box<dyn Participant>>) =
+            parts.into_iter().unzip();
         replay::run(&mut boxed, &mut pool, reference.as_ref());
         if let Some(s) = start
             .as_ref()
