@@ -15,6 +15,7 @@
 
 use flowbound_flow::FlowStage;
 use flowbound_ik::IkStage;
+use flowbound_ipc::handoff::Alarm;
 use flowbound_ipc::{IpcNode, Receiver, SUBSCRIBER_BUFFER};
 use flowbound_messages::{
     FlowDiagnostics, JointState, OperatorDemand, PathProgress, SensorFrame, StepRecord,
@@ -26,6 +27,7 @@ use flowbound_runtime::deploy::{ThreadStage, run_threads};
 use flowbound_runtime::keyframe::Keyframes;
 use flowbound_runtime::lockstep::{LockstepChain, run_lockstep};
 use flowbound_runtime::ports::{SendStats, StampedSender};
+use flowbound_runtime::rt::RtRequest;
 use flowbound_runtime::runner::{
     StageEnv, StageError, StageReport, exit_code, process_start, run_clock, run_corruptible_stage,
 };
@@ -72,6 +74,20 @@ fn run_chain_threads(
     args: &BuiltinArgs,
     stop: StopToken,
 ) -> Result<(), StageError> {
+    // Every hop of the chain is between two of these threads. They run one
+    // after another, so in real time, unless `[stack] cpus` places them,
+    // they share one CPU (the last this process may use): a hand-off then
+    // wakes a thread on its own CPU, without a cross-CPU interrupt
+    // (docs/benchmarks.md: 19 µs end to end against 57 µs spread out).
+    let shared_cpu = flowbound_runtime::rt::last_allowed_cpu();
+    let env_for = |id, args, stop| -> Result<StageEnv, StageError> {
+        let mut env = env_for(id, args, stop)?;
+        env.in_process = true;
+        if env.rt.fifo_priority.is_some() && env.stack.cpus.is_empty() {
+            env.rt.cpu = shared_cpu;
+        }
+        Ok(env)
+    };
     let stage = |id: StageId| -> Result<ThreadStage, StageError> {
         let env = env_for(id, args, stop)?;
         Ok(ThreadStage::new(id.name(), move || match id {
@@ -89,12 +105,31 @@ fn run_chain_threads(
         .map(stage)
         .collect::<Result<Vec<_>, _>>()?;
     let plant_env = env_for(StageId::Plant, args, stop)?;
+    start_alarm(&plant_env)?;
     let plant_args = args.clone();
     let clock = ThreadStage::new(StageId::Plant.name(), move || {
         let mut io = open_plant_io(kind, &plant_env, &plant_args)?;
         run_clock(&plant_env, io.as_mut())
     });
     run_threads(&args.stage.out, stages, clock, stop)
+}
+
+/// Starts the process's alarm thread ([`flowbound_ipc::handoff::Alarm`]),
+/// which keeps the stages' input deadlines so that no hop arms a kernel
+/// timer: at the clock's priority and on its CPU, since a deadline it rings
+/// late is a late `on_missing`. Its refusals are the clock's, reported there.
+fn start_alarm(clock: &StageEnv) -> Result<(), StageError> {
+    let rt = RtRequest {
+        lock_memory: false,
+        no_idle_latency: false,
+        ..clock.rt.for_clock()
+    };
+    Alarm::start(move || {
+        // Held for the thread's life, which is the process's.
+        std::mem::forget(flowbound_runtime::rt::apply(&rt).1);
+    })
+    .map(|_| ())
+    .map_err(StageError::from)
 }
 
 /// The senders the lockstep thread republishes on, one per topic.

@@ -363,8 +363,12 @@ impl Sink for FileSink {
                         "{},{},{},{}",
                         v.header.tick, v.header.seq, v.header.published_ns, v.valid
                     )?;
+                    // ryu, as trace.csv: the shortest text that reads back
+                    // as the same f32, at a fraction of `{:?}`'s cost.
+                    let mut buf = ryu::Buffer::new();
                     for s in &v.spool[..self.joints.min(v.spool.len())] {
-                        write!(w, ",{s:?}")?;
+                        w.write_all(b",")?;
+                        w.write_all(buf.format(*s).as_bytes())?;
                     }
                     writeln!(w)
                 })();

@@ -39,6 +39,12 @@
 //! The ports use `iceoryx2::service::ipc::Service`, whose ports are `!Send`:
 //! create a [`Sender`] or [`Receiver`] on the thread that uses it.
 //!
+//! The threads deployment makes its ports on nodes of
+//! [`IpcNode::in_process`]: there a receiver sleeps on the topic's futex
+//! doorbell ([`handoff`]) instead of an iceoryx2 event, and a sender rings it
+//! beside notifying any iceoryx2 listener (another process's). The messages
+//! still go through shared memory, for the recorder and any other process.
+//!
 //! # Example
 //!
 //! ```
@@ -80,6 +86,9 @@ pub use iceoryx2::config::Config;
 pub use iceoryx2::node::Node;
 
 pub mod bare_chain;
+pub mod handoff;
+
+use handoff::{Doorbell, doorbell};
 
 /// Most subscribers (and event listeners) one topic supports. `JointState`
 /// has three consumers (ik, flow, valve); the launcher may record everything.
@@ -428,6 +437,8 @@ type ServicePair<T> = (
 #[derive(Debug)]
 pub struct IpcNode {
     node: Node<ipc::Service>,
+    /// Its ports hand off through the process's doorbells ([`handoff`]).
+    in_process: bool,
 }
 
 impl IpcNode {
@@ -443,7 +454,34 @@ impl IpcNode {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| IpcError::NodeCreation(format!("{e:?}")))?;
-        Ok(IpcNode { node })
+        Ok(IpcNode {
+            node,
+            in_process: false,
+        })
+    }
+
+    /// As [`IpcNode::new`], for a stage whose upstream and downstream run
+    /// in this process (the threads deployment): its receivers wait on the
+    /// topics' doorbells, not on iceoryx2 events, and its senders ring them.
+    /// A receiver of it is woken only by senders of this process; a topic
+    /// written by another process is for polling ([`Receiver::latest`]).
+    pub fn in_process(config: &IpcConfig, name: &str) -> Result<Self, IpcError> {
+        let mut node = Self::new(config, name)?;
+        node.in_process = true;
+        Ok(node)
+    }
+
+    /// Whether its ports hand off in-process ([`IpcNode::in_process`]).
+    pub fn is_in_process(&self) -> bool {
+        self.in_process
+    }
+
+    /// The doorbell of `T` for this node's ports, if it hands off in-process.
+    fn doorbell<T: Topic>(&self) -> Result<Option<&'static Doorbell>, IpcError> {
+        match self.in_process {
+            true => doorbell(self.prefix(), T::SERVICE).map(Some),
+            false => Ok(None),
+        }
     }
 
     /// The underlying iceoryx2 node.
@@ -515,6 +553,8 @@ impl IpcNode {
 pub struct Sender<T: Topic + ZeroCopySend + Debug + 'static> {
     publisher: Publisher<ipc::Service, T, ()>,
     notifier: Notifier<ipc::Service>,
+    /// The in-process receivers' doorbell ([`IpcNode::in_process`]).
+    bell: Option<&'static Doorbell>,
     _pubsub: publish_subscribe::PortFactory<ipc::Service, T, ()>,
     _events: event::PortFactory<ipc::Service>,
     sent: u64,
@@ -550,6 +590,7 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Sender<T> {
         Ok(Sender {
             publisher,
             notifier,
+            bell: node.doorbell::<T>()?,
             _pubsub: pubsub,
             _events: events,
             sent: 0,
@@ -570,6 +611,9 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Sender<T> {
         let sample = sample.write_payload(*msg);
         sample.send().map_err(|e| send_err("send", &e))?;
         self.notifier.notify().map_err(|e| send_err("notify", &e))?;
+        if let Some(bell) = self.bell {
+            bell.ring();
+        }
         self.sent += 1;
         Ok(())
     }
@@ -584,8 +628,11 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Sender<T> {
 /// service [`Topic::SERVICE`], with latest-value semantics.
 pub struct Receiver<T: Topic + ZeroCopySend + Debug + 'static> {
     subscriber: Subscriber<ipc::Service, T, ()>,
-    /// `None` for a polling receiver (see [`Receiver::polling`]).
+    /// `None` for a polling receiver (see [`Receiver::polling`]) and for
+    /// one that waits on its doorbell.
     listener: Option<Listener<ipc::Service>>,
+    /// What it waits on in a node of [`IpcNode::in_process`].
+    bell: Option<&'static Doorbell>,
     _pubsub: publish_subscribe::PortFactory<ipc::Service, T, ()>,
     _events: event::PortFactory<ipc::Service>,
     fd: RawFd,
@@ -644,7 +691,11 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
             .buffer_size(buffer)
             .create()
             .map_err(|e| port_err("subscriber", format!("{e:?}")))?;
-        let listener = if with_events {
+        let bell = match with_events {
+            true => node.doorbell::<T>()?,
+            false => None,
+        };
+        let listener = if with_events && bell.is_none() {
             Some(
                 events
                     .listener_builder()
@@ -662,6 +713,7 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
         Ok(Receiver {
             subscriber,
             listener,
+            bell,
             _pubsub: pubsub,
             _events: events,
             fd,
@@ -739,6 +791,9 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
         deadline: Option<Instant>,
         mut take: impl FnMut(&mut Self) -> Result<Option<T>, IpcError>,
     ) -> Result<Option<T>, IpcError> {
+        if let Some(bell) = self.bell {
+            return self.wait_on_bell(bell, deadline, take);
+        }
         if self.listener.is_none() {
             return Err(IpcError::Wait(format!(
                 "{} is a polling receiver: it cannot wait",
@@ -763,6 +818,26 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
             }];
             poll(&mut fds, remaining)?;
             // Readable or timed out: loop, consume events, look for samples.
+        }
+    }
+
+    /// [`Receiver::wait_for`] on the doorbell: the rings read before each
+    /// look, so a message published after it ends the sleep at once.
+    fn wait_on_bell(
+        &mut self,
+        bell: &Doorbell,
+        deadline: Option<Instant>,
+        mut take: impl FnMut(&mut Self) -> Result<Option<T>, IpcError>,
+    ) -> Result<Option<T>, IpcError> {
+        loop {
+            let seen = bell.rings();
+            if let Some(msg) = take(self)? {
+                return Ok(Some(msg));
+            }
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                return Ok(None);
+            }
+            bell.sleep_until(seen, deadline)?;
         }
     }
 
@@ -832,7 +907,8 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
 
     /// The listener's file descriptor: readable when a notification is
     /// pending. For use in an external `poll`/`epoll` loop; after it becomes
-    /// readable call [`Receiver::latest`].
+    /// readable call [`Receiver::latest`]. -1 for a receiver that has no
+    /// listener (polling, or waiting on its doorbell).
     pub fn event_fd(&self) -> RawFd {
         self.fd
     }
@@ -919,6 +995,11 @@ pub fn wait_any(sources: &[&dyn Waitable], timeout: Duration) -> Result<bool, Ip
         slot.fd = source.event_fd();
     }
     let fds = &mut fds[..sources.len()];
+    if fds.iter().any(|f| f.fd < 0) {
+        return Err(IpcError::Wait(
+            "a source has no event listener (a polling or in-process receiver)".into(),
+        ));
+    }
     loop {
         let mut any = false;
         for source in sources {

@@ -7,6 +7,7 @@ mod common;
 
 mod config_file;
 mod cross_process;
+mod handoff;
 mod no_alloc;
 mod recorder;
 mod roundtrip;

@@ -33,9 +33,25 @@ const ROUNDS: u64 = 1000;
 
 #[test]
 fn hot_path_heap_use() {
+    heap_use(false);
+}
+
+/// The same on an in-process node (the threads deployment): the doorbell's
+/// ring and sleep, with the alarm thread keeping the deadlines, allocate
+/// nothing either.
+#[test]
+fn in_process_hot_path_heap_use() {
+    flowbound_ipc::handoff::Alarm::start(|| {}).unwrap();
+    heap_use(true);
+}
+
+fn heap_use(in_process: bool) {
     let prefix = TestPrefix::new("alloc");
     {
-        let node = IpcNode::new(&prefix.config, "alloc").unwrap();
+        let node = match in_process {
+            true => IpcNode::in_process(&prefix.config, "alloc").unwrap(),
+            false => IpcNode::new(&prefix.config, "alloc").unwrap(),
+        };
         let mut tx = node.sender::<JointState>().unwrap();
         let mut rx = node.receiver::<JointState>().unwrap();
         let mut msg = JointState::default();

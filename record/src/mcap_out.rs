@@ -103,17 +103,34 @@ pub struct Decisions {
 }
 
 impl Decisions {
-    /// `m` as the recording keeps it, or `None` if it is left out.
-    pub fn keep(&self, m: &RawMessage) -> Option<RawMessage> {
+    /// Whether the recording keeps anything of `m`: a stage's output only
+    /// on a viewer tick. The launcher asks before it queues a message for
+    /// the recording, so the outputs it would drop (all but one tick in
+    /// `viewer_every`) cost no copy.
+    pub fn keeps(&self, m: &RawMessage) -> bool {
         let viewers =
             |h: &flowbound_messages::Header| !h.is_warmup() && h.tick % self.viewer_every == 0;
+        match m {
+            RawMessage::State(x) => viewers(&x.header),
+            RawMessage::Demand(x) => viewers(&x.header),
+            RawMessage::Progress(x) => viewers(&x.header),
+            RawMessage::Command(x) => viewers(&x.header),
+            RawMessage::Diagnostics(x) => viewers(&x.header),
+            RawMessage::Valve(x) => viewers(&x.header),
+            RawMessage::Frame(_)
+            | RawMessage::Supply(_)
+            | RawMessage::Step(_)
+            | RawMessage::Tick(_)
+            | RawMessage::Operator(_) => true,
+        }
+    }
+
+    /// `m` as the recording keeps it, or `None` if it is left out.
+    pub fn keep(&self, m: &RawMessage) -> Option<RawMessage> {
+        if !self.keeps(m) {
+            return None;
+        }
         Some(match *m {
-            RawMessage::State(x) if !viewers(&x.header) => return None,
-            RawMessage::Demand(x) if !viewers(&x.header) => return None,
-            RawMessage::Progress(x) if !viewers(&x.header) => return None,
-            RawMessage::Command(x) if !viewers(&x.header) => return None,
-            RawMessage::Diagnostics(x) if !viewers(&x.header) => return None,
-            RawMessage::Valve(x) if !viewers(&x.header) => return None,
             RawMessage::Frame(f) if self.plant_sim => RawMessage::Frame(SensorFrame {
                 header: f.header,
                 ..Default::default()

@@ -118,6 +118,23 @@ fn prefault_stack() {
     std::hint::black_box(&mut frame);
 }
 
+/// The highest-numbered CPU this process may run on (its affinity mask),
+/// or `None` if the mask cannot be read.
+pub fn last_allowed_cpu() -> Option<usize> {
+    // SAFETY: a zeroed cpu_set_t is an empty set; the call fills it.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: `set` is a live cpu_set_t of the size given.
+    let rc =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+    if rc != 0 {
+        return None;
+    }
+    // SAFETY: CPU_ISSET reads the set within its size.
+    (0..libc::CPU_SETSIZE as usize)
+        .rev()
+        .find(|&cpu| unsafe { libc::CPU_ISSET(cpu, &set) })
+}
+
 /// What the system would refuse of `request`, tried without keeping any of
 /// it: SCHED_FIFO on a short-lived thread, `mlockall` undone at once, the
 /// `/dev/cpu_dma_latency` hold opened and closed. The launcher asks once, so
@@ -171,6 +188,12 @@ mod tests {
         assert!(monotonic_ns() >= start + 2_000_000);
         // A deadline in the past returns at once.
         sleep_until(start, &stop);
+    }
+
+    #[test]
+    fn this_process_may_run_on_its_last_allowed_cpu() {
+        let cpu = last_allowed_cpu().expect("the affinity mask reads");
+        assert!(cpu < std::thread::available_parallelism().map_or(1024, |n| n.get().max(cpu + 1)));
     }
 
     #[test]

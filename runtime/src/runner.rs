@@ -108,6 +108,10 @@ pub struct StageEnv {
     pub stop: StopToken,
     /// A keyframe every this many ticks (`[record] keyframe_s`).
     pub keyframe_ticks: u64,
+    /// Its upstream and downstream are threads of this process (the
+    /// threads deployment): its ports hand off through futex doorbells
+    /// ([`flowbound_ipc::handoff`]), not iceoryx2 events.
+    pub in_process: bool,
 }
 
 impl StageEnv {
@@ -152,7 +156,18 @@ impl StageEnv {
             },
             stop,
             keyframe_ticks,
+            in_process: false,
         })
+    }
+
+    /// The stage's iceoryx2 node, named `name`: in-process if
+    /// [`StageEnv::in_process`].
+    pub fn node(&self, name: &str) -> Result<IpcNode, IpcError> {
+        let config = IpcConfig::new(self.prefix.clone());
+        match self.in_process {
+            true => IpcNode::in_process(&config, name),
+            false => IpcNode::new(&config, name),
+        }
     }
 
     /// The input deadline of a downstream stage.
@@ -463,7 +478,7 @@ where
     S::Outputs: OutPorts,
 {
     let mut stage = S::build(&env.ctx)?;
-    let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), &env.name)?;
+    let node = env.node(&env.name)?;
     let mut input = Input::<S::Trigger>::new(&node, env.input_deadline())?;
     let mut aux_rx = S::Aux::open(&node)?;
     let mut tx = S::Outputs::open(&node)?;
@@ -786,7 +801,7 @@ pub(crate) fn periods_to_skip(
 
 /// The clock loop of the first stage, over any [`PlantIo`].
 pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, StageError> {
-    let node = IpcNode::new(&IpcConfig::new(env.prefix.clone()), &env.name)?;
+    let node = env.node(&env.name)?;
     let boom = &env.ctx.boom;
     let mut tx = StampedSender::<SensorFrame>::new(&node)?
         .with_machine(boom.machine_hash, boom.joint_count as u32);

@@ -34,6 +34,34 @@ struct PendingRow {
     progress: Option<PathProgress>,
 }
 
+/// When the latest frames were published, by tick: the last
+/// [`FrameTimes::TICKS`] of them, in a fixed ring, so a chain that stops
+/// answering grows nothing over a shift.
+struct FrameTimes {
+    slots: Box<[(u64, u64)]>,
+}
+
+impl FrameTimes {
+    /// Ticks kept: over a second at 10 kHz, many polls.
+    const TICKS: usize = 1 << 14;
+
+    fn new() -> Self {
+        FrameTimes {
+            slots: vec![(u64::MAX, 0); Self::TICKS].into_boxed_slice(),
+        }
+    }
+
+    fn insert(&mut self, tick: u64, published_ns: u64) {
+        self.slots[tick as usize % Self::TICKS] = (tick, published_ns);
+    }
+
+    /// The publication time of the frame of `tick`, if it is still kept.
+    fn get(&self, tick: u64) -> Option<u64> {
+        let (t, ns) = self.slots[tick as usize % Self::TICKS];
+        (t == tick).then_some(ns)
+    }
+}
+
 /// Records every message of the run in tick order.
 pub(super) struct Recorder {
     _node: IpcNode,
@@ -51,14 +79,18 @@ pub(super) struct Recorder {
     steps: Receiver<StepRecord>,
     ticks: Receiver<PlantTick>,
     keyframes: Receiver<Keyframe>,
+    /// Which messages go to the recording's raw channels.
+    raw: RawWanted,
     /// When the first frame of the path (after the warm-up) was taken in.
     pub(super) path_started: Option<Instant>,
     /// Ticks of the path's first 100 ms, and the deadlines missed in them.
     early_ticks: u64,
     early_misses: u64,
     supply_count: u64,
-    pending: BTreeMap<u64, PendingRow>,
-    frame_times: BTreeMap<u64, u64>,
+    /// Boxed: a B-tree moves its values as it splits and shrinks, and a
+    /// row's messages are a kilobyte.
+    pending: BTreeMap<u64, Box<PendingRow>>,
+    frame_times: FrameTimes,
     /// The sinks, each on its own thread.
     pub(super) sinks: Sinks,
     pub(super) live_dropped: Option<std::sync::Arc<std::sync::atomic::AtomicU64>>,
@@ -128,10 +160,7 @@ fn mcap_sink(
         outputs: opts.record_limits.outputs.name().into(),
     };
     let limits = &opts.record_limits;
-    let decisions = (limits.outputs == Outputs::Decisions).then(|| Decisions {
-        viewer_every: limits.viewer_every(1.0 / boom.dt_s),
-        plant_sim: opts.plant == PlantKind::Sim,
-    });
+    let decisions = decisions(boom, opts);
     let segments = (limits.encoding, Some(limits.segment_bytes()));
     Ok(McapSink::create(
         &opts.out.join("run.mcap"),
@@ -140,6 +169,48 @@ fn mcap_sink(
         segments,
         decisions,
     )?)
+}
+
+/// What the recording keeps with `[record] outputs = "decisions"`.
+fn decisions(boom: &Boom, opts: &LaunchOptions) -> Option<Decisions> {
+    let limits = &opts.record_limits;
+    (limits.outputs == Outputs::Decisions).then(|| Decisions {
+        viewer_every: limits.viewer_every(1.0 / boom.dt_s),
+        plant_sim: opts.plant == PlantKind::Sim,
+    })
+}
+
+/// Which raw messages the drain queues for the recording.
+#[derive(Debug, Clone, Copy)]
+enum RawWanted {
+    /// No recording (`--no-record`).
+    None,
+    /// Every one (`[record] outputs = "all"`).
+    All,
+    /// What the decisions keep.
+    Decisions(Decisions),
+}
+
+impl RawWanted {
+    fn new(boom: &Boom, opts: &LaunchOptions) -> Self {
+        match (opts.record, decisions(boom, opts)) {
+            (false, _) => RawWanted::None,
+            (true, None) => RawWanted::All,
+            (true, Some(d)) => RawWanted::Decisions(d),
+        }
+    }
+
+    /// Queues `m` in `sinks` if the recording keeps it.
+    fn send(self, sinks: &mut Sinks, m: RawMessage) {
+        let wanted = match self {
+            RawWanted::None => false,
+            RawWanted::All => true,
+            RawWanted::Decisions(d) => d.keeps(&m),
+        };
+        if wanted {
+            sinks.send(Record::Raw(m));
+        }
+    }
 }
 
 /// Capacity of the recorder's subscriber queues: a second of messages.
@@ -209,13 +280,14 @@ impl Recorder {
             ticks: Receiver::polling(&node, RECORDER_BUFFER)?,
             // A few per stage every `keyframe_s`; each is 4 kB.
             keyframes: Receiver::polling(&node, KEYFRAME_BUFFER)?,
+            raw: RawWanted::new(boom, opts),
             path_started: None,
             early_ticks: (0.1 / dt_s).round() as u64,
             early_misses: 0,
             supply_count: 0,
             _node: node,
             pending: BTreeMap::new(),
-            frame_times: BTreeMap::new(),
+            frame_times: FrameTimes::new(),
             dt_s,
             rows: 0,
             next_tick: 0,
@@ -248,10 +320,10 @@ impl Recorder {
         // Every message also goes to the raw channels, as it came: resim
         // replays from those. The warm-up's go there only.
         self.drain_decisions()?;
-        let (sinks, pending) = (&mut self.sinks, &mut self.pending);
+        let (sinks, pending, raw) = (&mut self.sinks, &mut self.pending, self.raw);
         let (path_started, frame_times) = (&mut self.path_started, &mut self.frame_times);
         let r = self.frames.drain(|f, on_path| {
-            sinks.send(Record::Raw(RawMessage::Frame(f)));
+            raw.send(sinks, RawMessage::Frame(f));
             if on_path {
                 path_started.get_or_insert_with(Instant::now);
                 frame_times.insert(f.header.tick, f.header.published_ns);
@@ -261,7 +333,7 @@ impl Recorder {
         macro_rules! into_rows {
             ($rx:ident, $raw:ident, $field:ident) => {
                 let r = self.$rx.drain(|m, on_path| {
-                    sinks.send(Record::Raw(RawMessage::$raw(m)));
+                    raw.send(sinks, RawMessage::$raw(m));
                     if on_path {
                         pending.entry(m.header.tick).or_default().$field = Some(m);
                     }
@@ -277,7 +349,7 @@ impl Recorder {
         let supply_count = &mut self.supply_count;
         let gate = &mut self.operator_gate;
         let r = self.operators.drain(|m, _| {
-            sinks.send(Record::Raw(RawMessage::Operator(m)));
+            raw.send(sinks, RawMessage::Operator(m));
             if *gate != Some(m.gate) {
                 *gate = Some(m.gate);
                 sinks.send(event(
@@ -293,7 +365,7 @@ impl Recorder {
         });
         survive(r, &mut self.receive_errors, sinks)?;
         let r = self.supplies.drain(|m, on_path| {
-            sinks.send(Record::Raw(RawMessage::Supply(m)));
+            raw.send(sinks, RawMessage::Supply(m));
             if on_path {
                 sinks.send(Record::Supply(m));
                 *supply_count += 1;
@@ -301,7 +373,7 @@ impl Recorder {
         });
         survive(r, &mut self.receive_errors, sinks)?;
         let r = self.valves.drain(|v, on_path| {
-            sinks.send(Record::Raw(RawMessage::Valve(v)));
+            raw.send(sinks, RawMessage::Valve(v));
             if on_path {
                 sinks.send(Record::Valve(v));
                 // A valid command completes a row, and so does a neutral
@@ -323,10 +395,10 @@ impl Recorder {
     /// Takes in the step records, the clock's decisions and the
     /// keyframes: every one, warm-up included.
     fn drain_decisions(&mut self) -> Result<(), LaunchError> {
-        let sinks = &mut self.sinks;
+        let (sinks, raw) = (&mut self.sinks, self.raw);
         let (since, mut changes) = (&mut self.implausible_since, Vec::new());
         let r = self.steps.drain(|m, _| {
-            sinks.send(Record::Raw(RawMessage::Step(m)));
+            raw.send(sinks, RawMessage::Step(m));
             if let Some(change) = implausible_change(since, &m) {
                 changes.push((m.stage_name().to_string(), change));
             }
@@ -337,7 +409,7 @@ impl Recorder {
         }
         let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
         let r = self.ticks.drain(|m, _| {
-            sinks.send(Record::Raw(RawMessage::Tick(m)));
+            raw.send(sinks, RawMessage::Tick(m));
             if m.header.tick < early_ticks {
                 *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
             }
@@ -508,12 +580,11 @@ impl Recorder {
                 part.valve.unwrap(),
                 part.progress.unwrap(),
             );
-            if let Some(next_frame) = self.frame_times.get(&(tick + 1))
-                && va.header.published_ns > *next_frame
+            if let Some(next_frame) = self.frame_times.get(tick + 1)
+                && va.header.published_ns > next_frame
             {
                 self.late_commands += 1;
             }
-            self.frame_times.retain(|t, _| *t + 2 > tick);
             if self.complete_tick.is_some() && !record_past_completion {
                 continue;
             }
