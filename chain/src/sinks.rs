@@ -305,8 +305,14 @@ pub struct FileSink {
     supplies: (PathBuf, BufWriter<File>),
 }
 
+/// Bytes each CSV file buffers between writes.
+const CSV_BUFFER_BYTES: usize = 1 << 20;
+
 fn create(path: PathBuf, header: &str) -> Result<(PathBuf, BufWriter<File>), SinkError> {
-    let mut w = BufWriter::new(File::create(&path).map_err(|e| SinkError::io(&path, e))?);
+    // A large buffer: at 10 kHz `trace.csv` grows 6 MB a second, and each
+    // write is a system call and a page-cache walk.
+    let file = File::create(&path).map_err(|e| SinkError::io(&path, e))?;
+    let mut w = BufWriter::with_capacity(CSV_BUFFER_BYTES, file);
     writeln!(w, "{header}").map_err(|e| SinkError::io(&path, e))?;
     Ok((path, w))
 }

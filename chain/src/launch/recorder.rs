@@ -23,15 +23,32 @@ use super::options::{LaunchError, LaunchOptions};
 use crate::sinks::{FileSink, LiveSink, McapSink, ProgressSink, Sinks};
 use crate::trace::TraceRow;
 
-/// Rows waiting for their last message, by tick.
+/// A row waiting for its last message: its cycle filled in place (and
+/// handed to the sinks as it is, no copy) and which parts have come.
 #[derive(Default)]
 struct PendingRow {
-    state: Option<JointState>,
-    demand: Option<VelocityDemand>,
-    command: Option<VelocityCommand>,
-    diagnostics: Option<FlowDiagnostics>,
-    valve: Option<ValveCommand>,
-    progress: Option<PathProgress>,
+    has: u8,
+    cycle: Box<Cycle>,
+}
+
+/// The parts of a [`PendingRow`], a bit each.
+mod part {
+    pub(super) const STATE: u8 = 1;
+    pub(super) const DEMAND: u8 = 2;
+    pub(super) const COMMAND: u8 = 4;
+    pub(super) const DIAGNOSTICS: u8 = 8;
+    pub(super) const VALVE: u8 = 16;
+    pub(super) const PROGRESS: u8 = 32;
+    /// Every part: the row is complete.
+    pub(super) const ALL: u8 = 63;
+    /// What a row a later one may overtake has: a cycle that ran.
+    pub(super) const RAN: u8 = STATE | VALVE | PROGRESS;
+}
+
+impl PendingRow {
+    fn has(&self, parts: u8) -> bool {
+        self.has & parts == parts
+    }
 }
 
 /// When the latest frames were published, by tick: the last
@@ -87,9 +104,7 @@ pub(super) struct Recorder {
     early_ticks: u64,
     early_misses: u64,
     supply_count: u64,
-    /// Boxed: a B-tree moves its values as it splits and shrinks, and a
-    /// row's messages are a kilobyte.
-    pending: BTreeMap<u64, Box<PendingRow>>,
+    pending: BTreeMap<u64, PendingRow>,
     frame_times: FrameTimes,
     /// The sinks, each on its own thread.
     pub(super) sinks: Sinks,
@@ -118,6 +133,8 @@ pub(super) struct Recorder {
     pub(super) stopped: Option<RecordingStopped>,
     /// Segments deleted to keep the latest `max_mb`.
     pub(super) dropped_segments: u64,
+    /// Polls so far.
+    polls: u64,
 }
 
 /// What the recorder took in over the run.
@@ -305,6 +322,7 @@ impl Recorder {
             started: Instant::now(),
             stopped: None,
             dropped_segments: 0,
+            polls: 0,
         })
     }
 
@@ -331,21 +349,23 @@ impl Recorder {
         });
         survive(r, &mut self.receive_errors, sinks)?;
         macro_rules! into_rows {
-            ($rx:ident, $raw:ident, $field:ident) => {
+            ($rx:ident, $raw:ident, $field:ident, $part:expr) => {
                 let r = self.$rx.drain(|m, on_path| {
                     raw.send(sinks, RawMessage::$raw(m));
                     if on_path {
-                        pending.entry(m.header.tick).or_default().$field = Some(m);
+                        let row = pending.entry(m.header.tick).or_default();
+                        row.cycle.$field = m;
+                        row.has |= $part;
                     }
                 });
                 survive(r, &mut self.receive_errors, sinks)?
             };
         }
-        into_rows!(states, State, state);
-        into_rows!(demands, Demand, demand);
-        into_rows!(commands, Command, command);
-        into_rows!(diagnostics, Diagnostics, diagnostics);
-        into_rows!(progress, Progress, progress);
+        into_rows!(states, State, state, part::STATE);
+        into_rows!(demands, Demand, demand, part::DEMAND);
+        into_rows!(commands, Command, command, part::COMMAND);
+        into_rows!(diagnostics, Diagnostics, diagnostics, part::DIAGNOSTICS);
+        into_rows!(progress, Progress, progress, part::PROGRESS);
         let supply_count = &mut self.supply_count;
         let gate = &mut self.operator_gate;
         let r = self.operators.drain(|m, _| {
@@ -381,14 +401,20 @@ impl Recorder {
                 // invalid (the row says so; see `emit`). A late neutral is
                 // the chain's miss.
                 if v.valid != 0 || v.cause == flowbound_messages::NEUTRAL_DECIDED {
-                    pending.entry(v.header.tick).or_default().valve = Some(v);
+                    let row = pending.entry(v.header.tick).or_default();
+                    row.cycle.valve = v;
+                    row.has |= part::VALVE;
                 }
             }
         });
         survive(r, &mut self.receive_errors, sinks)?;
         self.emit(record_past_completion)?;
         self.sinks.flush();
-        self.bound_recording();
+        // Every fifth poll (10 Hz): it lists the run folder.
+        self.polls += 1;
+        if self.polls % 5 == 1 {
+            self.bound_recording();
+        }
         Ok(())
     }
 
@@ -480,8 +506,8 @@ impl Recorder {
     /// Stops the recording (closing its files, so what they hold stays
     /// valid) if a bulk sink has failed, the files reached `max_mb`, or the
     /// disk has less than `reserve_mb` free; says so in an event, first,
-    /// where it can still be written. Called once per poll (50 Hz): two
-    /// `stat`s and a `statvfs`.
+    /// where it can still be written. Called every fifth poll (10 Hz): a
+    /// listing of the run folder, a `stat` per file and a `statvfs`.
     fn bound_recording(&mut self) {
         if self.stopped.is_some() {
             return;
@@ -544,19 +570,13 @@ impl Recorder {
     /// Writes complete rows in tick order; a tick that never completes (a
     /// missed message) is skipped once later ticks have completed.
     fn emit(&mut self, record_past_completion: bool) -> Result<(), LaunchError> {
-        while let Some((&tick, part)) = self.pending.iter().next() {
-            let complete = part.state.is_some()
-                && part.demand.is_some()
-                && part.command.is_some()
-                && part.diagnostics.is_some()
-                && part.valve.is_some()
-                && part.progress.is_some();
-            if !complete {
+        while let Some((&tick, row)) = self.pending.iter().next() {
+            if !row.has(part::ALL) {
                 // Give up on a tick only when two later ticks are complete.
                 let later_complete = self
                     .pending
                     .range(tick + 1..)
-                    .filter(|(_, q)| q.state.is_some() && q.valve.is_some() && q.progress.is_some())
+                    .filter(|(_, q)| q.has(part::RAN))
                     .count();
                 if later_complete < 2 {
                     break;
@@ -564,39 +584,31 @@ impl Recorder {
                 self.pending.remove(&tick);
                 continue;
             }
-            let part = self.pending.remove(&tick).expect("present");
-            if part.valve.is_some_and(|v| v.valid == 0)
-                && part.state.is_some_and(|st| st.valid != 0)
-            {
+            let cycle = self.pending.remove(&tick).expect("present").cycle;
+            if cycle.valve.valid == 0 && cycle.state.valid != 0 {
                 // Neutral on a valid state: a bad command was rejected
                 // (its values are not the boom's); no row, as for a miss.
                 continue;
             }
-            let (st, de, co, di, va, pr) = (
-                part.state.unwrap(),
-                part.demand.unwrap(),
-                part.command.unwrap(),
-                part.diagnostics.unwrap(),
-                part.valve.unwrap(),
-                part.progress.unwrap(),
-            );
             if let Some(next_frame) = self.frame_times.get(tick + 1)
-                && va.header.published_ns > next_frame
+                && cycle.valve.header.published_ns > next_frame
             {
                 self.late_commands += 1;
             }
             if self.complete_tick.is_some() && !record_past_completion {
                 continue;
             }
-            let row = TraceRow::from_messages(self.dt_s, &st, &de, &co, &di, &va);
-            self.sinks.send(Record::Cycle(Box::new(Cycle {
-                state: st,
-                demand: de,
-                progress: pr,
-                command: co,
-                diagnostics: di,
-                valve: va,
-            })));
+            let c = &cycle;
+            let row = TraceRow::from_messages(
+                self.dt_s,
+                &c.state,
+                &c.demand,
+                &c.command,
+                &c.diagnostics,
+                &c.valve,
+            );
+            let (path_complete, engine_state) = (c.progress.complete != 0, c.state.engine_state);
+            self.sinks.send(Record::Cycle(cycle));
             self.rows += 1;
             self.next_tick = tick + 1;
             self.peak_cmd_lpm = self.peak_cmd_lpm.max(row.flow_cmd_total_lpm);
@@ -606,10 +618,10 @@ impl Recorder {
                 self.invalid_rows.add(tick, &row.state_reason_name());
             }
             self.stalled_rows += (row.stalled != 0) as u64;
-            if pr.complete != 0 && self.complete_tick.is_none() {
+            if path_complete && self.complete_tick.is_none() {
                 self.complete_tick = Some(tick);
             }
-            if st.engine_state == flowbound_messages::EngineState::Stalled as u32 {
+            if engine_state == flowbound_messages::EngineState::Stalled as u32 {
                 self.engine_stall_tick.get_or_insert(tick);
             }
         }
