@@ -52,6 +52,11 @@ impl SinkError {
 pub trait Sink: Send + 'static {
     /// Takes one record.
     fn write(&mut self, record: &Record) -> Result<(), SinkError>;
+    /// The drain's batch (one poll, 50 a second) is written: a sink whose
+    /// files a user may read while the run goes on puts them on disk here.
+    fn batch_done(&mut self) -> Result<(), SinkError> {
+        Ok(())
+    }
     /// Flushes and closes, once everything queued has been written;
     /// returns the CPU time of any threads the sink ran itself, s (0 for
     /// most: the sink's own thread is measured by [`SinkThread`]).
@@ -92,9 +97,12 @@ fn run_sink(
     loop {
         crossbeam::select! {
             recv(records) -> b => match b {
-                Ok(b) => for r in b.iter() {
-                    sink.write(r)?;
-                },
+                Ok(b) => {
+                    for r in b.iter() {
+                        sink.write(r)?;
+                    }
+                    sink.batch_done()?;
+                }
                 Err(_) => break,
             },
             recv(stop) -> _ => {
@@ -309,8 +317,9 @@ pub struct FileSink {
 const CSV_BUFFER_BYTES: usize = 1 << 20;
 
 fn create(path: PathBuf, header: &str) -> Result<(PathBuf, BufWriter<File>), SinkError> {
-    // A large buffer: at 10 kHz `trace.csv` grows 6 MB a second, and each
-    // write is a system call and a page-cache walk.
+    // A large buffer, written out after each batch (`batch_done`): at
+    // 10 kHz `trace.csv` grows 6 MB a second, and each write is a system
+    // call and a page-cache walk.
     let file = File::create(&path).map_err(|e| SinkError::io(&path, e))?;
     let mut w = BufWriter::with_capacity(CSV_BUFFER_BYTES, file);
     writeln!(w, "{header}").map_err(|e| SinkError::io(&path, e))?;
@@ -398,10 +407,16 @@ impl Sink for FileSink {
         result.map_err(|e| SinkError::io(path, e))
     }
 
-    fn finish(mut self: Box<Self>) -> Result<f64, SinkError> {
+    fn batch_done(&mut self) -> Result<(), SinkError> {
+        // What a poll took in is on disk a poll later, whatever the rate.
         for (path, w) in [&mut self.trace, &mut self.valves, &mut self.supplies] {
             w.flush().map_err(|e| SinkError::io(path, e))?;
         }
+        Ok(())
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<f64, SinkError> {
+        self.batch_done()?;
         Ok(0.0)
     }
 }
