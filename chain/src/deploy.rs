@@ -18,10 +18,11 @@ use flowbound_ik::IkStage;
 use flowbound_ipc::handoff::Alarm;
 use flowbound_ipc::{IpcNode, Receiver, SUBSCRIBER_BUFFER};
 use flowbound_messages::{
-    FlowDiagnostics, JointState, OperatorDemand, PathProgress, SensorFrame, StepRecord,
-    SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
+    BUNDLE_STEPS, CycleBundle, FlowDiagnostics, Header, JointState, OperatorDemand, PathProgress,
+    SensorFrame, StepRecord, SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand, bundled,
 };
 use flowbound_model::config::PlantKind;
+use flowbound_runtime::clock::monotonic_ns;
 use flowbound_runtime::config::Deployment;
 use flowbound_runtime::deploy::{ThreadStage, run_threads};
 use flowbound_runtime::keyframe::Keyframes;
@@ -132,7 +133,9 @@ fn start_alarm(clock: &StageEnv) -> Result<(), StageError> {
     .map_err(StageError::from)
 }
 
-/// The senders the lockstep thread republishes on, one per topic.
+/// The senders the lockstep thread republishes on, one per output topic,
+/// and the bundle of each cycle for the recorder (which takes the chain's
+/// outputs and step records from it, one message a period).
 struct Republishers {
     state: StampedSender<JointState>,
     demand: StampedSender<VelocityDemand>,
@@ -140,7 +143,11 @@ struct Republishers {
     progress: StampedSender<PathProgress>,
     diagnostics: StampedSender<FlowDiagnostics>,
     valve: StampedSender<ValveCommand>,
-    steps: StampedSender<StepRecord>,
+    bundles: StampedSender<CycleBundle>,
+    /// The bundle being filled (2 kB: not on the stack each cycle).
+    bundle: Box<CycleBundle>,
+    /// Bundles sent.
+    bundle_seq: u64,
 }
 
 impl Republishers {
@@ -152,35 +159,73 @@ impl Republishers {
             progress: StampedSender::new(node)?,
             diagnostics: StampedSender::new(node)?,
             valve: StampedSender::new(node)?,
-            steps: StampedSender::new(node)?,
+            bundles: StampedSender::new(node)?,
+            bundle: Box::default(),
+            bundle_seq: 0,
         })
     }
 
-    /// Republishes what the chain published this cycle (headers already stamped).
+    /// Sends the bundle of the cycle of `tick`: the outputs in `published`
+    /// (already in it) and `steps`. No allocation.
+    fn send_bundle(
+        &mut self,
+        tick: u64,
+        published: u32,
+        steps: &[&StepRecord],
+        st: &mut SendStats,
+    ) -> Result<(), StageError> {
+        self.bundle_seq += 1;
+        let b = &mut *self.bundle;
+        b.header = Header {
+            seq: self.bundle_seq,
+            tick,
+            published_ns: monotonic_ns(),
+            ..b.header
+        };
+        b.published = published;
+        b.step_count = steps.len().min(BUNDLE_STEPS) as u32;
+        for (slot, step) in b.steps.iter_mut().zip(steps) {
+            *slot = **step;
+        }
+        self.bundles.send_stamped(b, st)?;
+        Ok(())
+    }
+
+    /// Republishes what the chain published in the cycle of `tick`
+    /// (headers already stamped), and its bundle.
     fn publish(
         &mut self,
+        tick: u64,
         chain: &Chain,
         published: &Published,
         st: &mut SendStats,
     ) -> Result<(), StageError> {
+        let mut parts = 0;
         if published.sensing {
             self.state.send_stamped(chain.state(), st)?;
+            self.bundle.state = *chain.state();
+            parts |= bundled::STATE;
         }
         if published.ik {
             self.demand.send_stamped(chain.demand(), st)?;
+            self.bundle.demand = *chain.demand();
+            parts |= bundled::DEMAND;
         }
         if published.flow {
             self.command.send_stamped(chain.command(), st)?;
             self.progress.send_stamped(chain.progress(), st)?;
             self.diagnostics.send_stamped(chain.diagnostics(), st)?;
+            self.bundle.command = *chain.command();
+            self.bundle.progress = *chain.progress();
+            self.bundle.diagnostics = *chain.diagnostics();
+            parts |= bundled::FLOW;
         }
         if published.valve {
             self.valve.send_stamped(chain.valve_command(), st)?;
+            self.bundle.valve = *chain.valve_command();
+            parts |= bundled::VALVE;
         }
-        for step in chain.steps() {
-            self.steps.send_stamped(step, st)?;
-        }
-        Ok(())
+        self.send_bundle(tick, parts, &chain.steps(), st)
     }
 }
 
@@ -189,6 +234,8 @@ impl Republishers {
 struct LockstepStack {
     chain: Chain,
     published: Published,
+    /// The tick of the latest cycle.
+    tick: u64,
     outlets: Republishers,
     supply_rx: Receiver<SupplyLimit>,
 }
@@ -214,11 +261,13 @@ impl LockstepChain for LockstepStack {
 
     fn cycle(&mut self, frame: &SensorFrame, now_ns: u64) -> Option<ValveCommand> {
         self.published = self.chain.cycle(frame, now_ns);
+        self.tick = frame.header.tick;
         self.published.valve.then_some(*self.chain.valve_command())
     }
 
     fn publish(&mut self, send: &mut SendStats) -> Result<(), StageError> {
-        self.outlets.publish(&self.chain, &self.published, send)
+        self.outlets
+            .publish(self.tick, &self.chain, &self.published, send)
     }
 
     fn keyframes(
@@ -237,13 +286,15 @@ impl LockstepChain for LockstepStack {
     }
 
     fn stop(&mut self, now_ns: u64, send: &mut SendStats) -> Result<(), StageError> {
+        let mut parts = 0;
+        let tick = self.tick;
         if let Some(neutral) = self.chain.stop(now_ns) {
             self.outlets.valve.send_stamped(&neutral, send)?;
+            self.outlets.bundle.valve = neutral;
+            parts = bundled::VALVE;
         }
-        self.outlets
-            .steps
-            .send_stamped(&self.chain.valve.step, send)?;
-        Ok(())
+        let step = &self.chain.valve.step;
+        self.outlets.send_bundle(tick, parts, &[step], send)
     }
 
     fn reports(&self) -> Vec<StageReport> {
@@ -275,6 +326,7 @@ pub fn run_chain_lockstep(
         Ok(LockstepStack {
             chain,
             published: Published::default(),
+            tick: 0,
             outlets: Republishers::new(node)?,
             supply_rx: Receiver::<SupplyLimit>::polling(node, SUBSCRIBER_BUFFER)?,
         })

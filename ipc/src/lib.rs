@@ -78,12 +78,15 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{
     CallbackProgression, FileDescriptorBased, FileName, NodeBuilder, NodeName, NodeState,
-    SemanticString, ServiceName, SignalHandlingMode, ZeroCopySend, ipc,
+    SemanticString, ServiceName, SignalHandlingMode, ipc,
 };
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 pub use iceoryx2::config::Config;
 pub use iceoryx2::node::Node;
+/// The bound of every message type a port carries (with
+/// [`flowbound_messages::Topic`]): for code generic over topics.
+pub use iceoryx2::prelude::ZeroCopySend;
 
 pub mod bare_chain;
 pub mod handoff;

@@ -937,6 +937,70 @@ impl Topic for PlantTick {
     }
 }
 
+/// Most stage calls one [`CycleBundle`] carries: the built-in chain's four.
+pub const BUNDLE_STEPS: usize = 4;
+
+/// Which of a [`CycleBundle`]'s outputs were published this cycle, a bit
+/// each (`CycleBundle::published`).
+pub mod bundled {
+    /// The joint state (sensing).
+    pub const STATE: u32 = 1;
+    /// The velocity demand (ik).
+    pub const DEMAND: u32 = 2;
+    /// The velocity command, path progress and diagnostics (flow).
+    pub const FLOW: u32 = 4;
+    /// The valve command (valve).
+    pub const VALVE: u32 = 8;
+}
+
+/// Everything the lockstep thread's chain published in one cycle, in one
+/// message for the launcher's recorder: at 10 kHz it then takes one message
+/// a period off the shared memory instead of eight (the outputs go out on
+/// their own topics too, for any other reader). Each part is exactly the
+/// message on its own topic, header included.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("flowbound.CycleBundle.v1")]
+pub struct CycleBundle {
+    /// Header: the cycle's tick.
+    pub header: Header,
+    /// Which outputs are in it ([`bundled`] bits).
+    pub published: u32,
+    /// Stage calls in `steps` (each call's record, in chain order).
+    pub step_count: u32,
+    /// The joint state, if [`bundled::STATE`].
+    pub state: JointState,
+    /// The velocity demand, if [`bundled::DEMAND`].
+    pub demand: VelocityDemand,
+    /// The velocity command, if [`bundled::FLOW`].
+    pub command: VelocityCommand,
+    /// The path progress, if [`bundled::FLOW`].
+    pub progress: PathProgress,
+    /// The flow diagnostics, if [`bundled::FLOW`].
+    pub diagnostics: FlowDiagnostics,
+    /// The valve command, if [`bundled::VALVE`].
+    pub valve: ValveCommand,
+    /// The stage calls' records, `step_count` of them.
+    pub steps: [StepRecord; BUNDLE_STEPS],
+}
+
+impl Topic for CycleBundle {
+    const SERVICE: &'static str = "flowbound/cycle_bundle";
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+    fn is_finite(&self) -> bool {
+        self.state.is_finite()
+            && self.demand.is_finite()
+            && self.command.is_finite()
+            && self.diagnostics.is_finite()
+            && self.valve.is_finite()
+    }
+}
+
 /// A 16-bit fingerprint of 8-byte words, 1–65535 (0 means "none"): what
 /// a recording keeps of the messages it leaves out, to check a replay
 /// against. Sixteen bits because it is written for every stage call (a
@@ -1116,6 +1180,16 @@ raw!(
     StepRecord = HEADER + STAGE_NAME_LEN + 4 + 4 + 24 + MAX_AUX * 24 + 4 + 4 + 4 + 4,
     PlantTick = HEADER + (HEADER + J * 8 + 4 + 4) + 4 + 4 + 8 + 8 + 4 + 4,
     Keyframe = HEADER + STAGE_NAME_LEN + 8 + 24 + 4 + 4 + KEYFRAME_BYTES,
+    CycleBundle = HEADER
+        + 4
+        + 4
+        + size_of::<JointState>()
+        + size_of::<VelocityDemand>()
+        + size_of::<VelocityCommand>()
+        + size_of::<PathProgress>()
+        + size_of::<FlowDiagnostics>()
+        + size_of::<ValveCommand>()
+        + BUNDLE_STEPS * size_of::<StepRecord>(),
 );
 
 #[cfg(test)]

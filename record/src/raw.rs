@@ -152,21 +152,26 @@ impl RawMessage {
         }
     }
 
+    /// Its header.
+    pub fn header(&self) -> &flowbound_messages::Header {
+        match self {
+            RawMessage::Frame(m) => m.header(),
+            RawMessage::State(m) => m.header(),
+            RawMessage::Demand(m) => m.header(),
+            RawMessage::Progress(m) => m.header(),
+            RawMessage::Command(m) => m.header(),
+            RawMessage::Diagnostics(m) => m.header(),
+            RawMessage::Supply(m) => m.header(),
+            RawMessage::Valve(m) => m.header(),
+            RawMessage::Step(m) => m.header(),
+            RawMessage::Tick(m) => m.header(),
+            RawMessage::Operator(m) => m.header(),
+        }
+    }
+
     /// Its publication time, ns (the log time of its MCAP message).
     pub fn published_ns(&self) -> u64 {
-        match self {
-            RawMessage::Frame(m) => m.header().published_ns,
-            RawMessage::State(m) => m.header().published_ns,
-            RawMessage::Demand(m) => m.header().published_ns,
-            RawMessage::Progress(m) => m.header().published_ns,
-            RawMessage::Command(m) => m.header().published_ns,
-            RawMessage::Diagnostics(m) => m.header().published_ns,
-            RawMessage::Supply(m) => m.header().published_ns,
-            RawMessage::Valve(m) => m.header().published_ns,
-            RawMessage::Step(m) => m.header().published_ns,
-            RawMessage::Tick(m) => m.header().published_ns,
-            RawMessage::Operator(m) => m.header().published_ns,
-        }
+        self.header().published_ns
     }
 
     /// The message of raw channel `channel` from its bytes; `None` for a

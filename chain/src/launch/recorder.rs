@@ -7,8 +7,9 @@ use std::time::{Duration, Instant};
 
 use flowbound_ipc::{IpcConfig, IpcNode, Receiver};
 use flowbound_messages::{
-    FlowDiagnostics, JointState, Keyframe, OperatorDemand, PathProgress, PlantTick, SensorFrame,
-    StepRecord, SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
+    BUNDLE_STEPS, CycleBundle, FlowDiagnostics, JointState, Keyframe, OperatorDemand, PathProgress,
+    PlantTick, SensorFrame, StepRecord, SupplyLimit, ValveCommand, VelocityCommand, VelocityDemand,
+    bundled,
 };
 use flowbound_model::config::{Boom, PlantKind};
 use flowbound_record::channels::{Cycle, Record, RunMeta};
@@ -17,6 +18,7 @@ use flowbound_record::events::{Event, Level};
 use flowbound_record::mcap_out::Decisions;
 use flowbound_record::raw::RawMessage;
 use flowbound_rundir::RecordingStopped;
+use flowbound_runtime::config::Deployment;
 use flowbound_stage::{InputFault, Outcome};
 
 use super::options::{LaunchError, LaunchOptions};
@@ -83,12 +85,17 @@ impl FrameTimes {
 pub(super) struct Recorder {
     _node: IpcNode,
     frames: Receiver<SensorFrame>,
-    states: Receiver<JointState>,
-    demands: Receiver<VelocityDemand>,
-    commands: Receiver<VelocityCommand>,
-    diagnostics: Receiver<FlowDiagnostics>,
-    valves: Receiver<ValveCommand>,
-    progress: Receiver<PathProgress>,
+    /// The chain's outputs, each on its topic; `None` in the lockstep
+    /// deployment, whose thread bundles them (`bundles`).
+    states: Option<Receiver<JointState>>,
+    demands: Option<Receiver<VelocityDemand>>,
+    commands: Option<Receiver<VelocityCommand>>,
+    diagnostics: Option<Receiver<FlowDiagnostics>>,
+    valves: Option<Receiver<ValveCommand>>,
+    progress: Option<Receiver<PathProgress>>,
+    /// The lockstep thread's cycles: its chain's outputs and step records,
+    /// one message a period.
+    bundles: Option<Receiver<CycleBundle>>,
     supplies: Receiver<SupplyLimit>,
     operators: Receiver<OperatorDemand>,
     /// The operator's last gate (operator mode), for its events.
@@ -230,6 +237,73 @@ impl RawWanted {
     }
 }
 
+/// A stage output taken in: to the recording, and (on the path) into its
+/// row. A valve command goes to `valve_commands.csv` too.
+fn take_output(
+    sinks: &mut Sinks,
+    raw: RawWanted,
+    pending: &mut BTreeMap<u64, PendingRow>,
+    m: RawMessage,
+    on_path: bool,
+) {
+    raw.send(sinks, m);
+    if !on_path {
+        return;
+    }
+    if let RawMessage::Valve(v) = m {
+        sinks.send(Record::Valve(v));
+        // A valid command completes a row, and so does a neutral one
+        // decided on this tick's frame, where the state was invalid (the
+        // row says so; see `emit`). A late neutral is the chain's miss.
+        if v.valid == 0 && v.cause != flowbound_messages::NEUTRAL_DECIDED {
+            return;
+        }
+    }
+    let row = pending.entry(m.header().tick).or_default();
+    let c = &mut row.cycle;
+    row.has |= match m {
+        RawMessage::State(x) => (c.state = x, part::STATE).1,
+        RawMessage::Demand(x) => (c.demand = x, part::DEMAND).1,
+        RawMessage::Command(x) => (c.command = x, part::COMMAND).1,
+        RawMessage::Diagnostics(x) => (c.diagnostics = x, part::DIAGNOSTICS).1,
+        RawMessage::Progress(x) => (c.progress = x, part::PROGRESS).1,
+        RawMessage::Valve(x) => (c.valve = x, part::VALVE).1,
+        // Not an output of the chain: no part of a row.
+        RawMessage::Frame(_)
+        | RawMessage::Supply(_)
+        | RawMessage::Step(_)
+        | RawMessage::Tick(_)
+        | RawMessage::Operator(_) => 0,
+    };
+}
+
+/// A polling receiver of output topic `T`, or `None` when the lockstep
+/// thread bundles the outputs (`bundled`).
+fn output_rx<T>(node: &IpcNode, bundled: bool) -> Result<Option<Receiver<T>>, LaunchError>
+where
+    T: flowbound_messages::Topic + flowbound_ipc::ZeroCopySend + std::fmt::Debug + 'static,
+{
+    Ok(match bundled {
+        true => None,
+        false => Some(Receiver::polling(node, RECORDER_BUFFER)?),
+    })
+}
+
+/// The outputs in a lockstep bundle, in the order of the chain.
+fn bundle_outputs(b: &CycleBundle) -> impl Iterator<Item = RawMessage> + '_ {
+    let has = |bit| b.published & bit != 0;
+    [
+        has(bundled::STATE).then_some(RawMessage::State(b.state)),
+        has(bundled::DEMAND).then_some(RawMessage::Demand(b.demand)),
+        has(bundled::FLOW).then_some(RawMessage::Command(b.command)),
+        has(bundled::FLOW).then_some(RawMessage::Progress(b.progress)),
+        has(bundled::FLOW).then_some(RawMessage::Diagnostics(b.diagnostics)),
+        has(bundled::VALVE).then_some(RawMessage::Valve(b.valve)),
+    ]
+    .into_iter()
+    .flatten()
+}
+
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
 
@@ -251,6 +325,7 @@ impl Recorder {
         let out = &opts.out;
         let dt_s = boom.dt_s;
         let node = IpcNode::new(ipc, "launcher")?;
+        let bundled = opts.deployment == Deployment::Lockstep;
         let mut sinks = Sinks::default();
         sinks.add_bulk(
             "files",
@@ -284,12 +359,16 @@ impl Recorder {
             live_dropped,
             live_addr,
             frames: Receiver::polling(&node, RECORDER_BUFFER)?,
-            states: Receiver::polling(&node, RECORDER_BUFFER)?,
-            demands: Receiver::polling(&node, RECORDER_BUFFER)?,
-            commands: Receiver::polling(&node, RECORDER_BUFFER)?,
-            diagnostics: Receiver::polling(&node, RECORDER_BUFFER)?,
-            valves: Receiver::polling(&node, RECORDER_BUFFER)?,
-            progress: Receiver::polling(&node, RECORDER_BUFFER)?,
+            states: output_rx(&node, bundled)?,
+            demands: output_rx(&node, bundled)?,
+            commands: output_rx(&node, bundled)?,
+            diagnostics: output_rx(&node, bundled)?,
+            valves: output_rx(&node, bundled)?,
+            progress: output_rx(&node, bundled)?,
+            bundles: match bundled {
+                true => Some(Receiver::polling(&node, RECORDER_BUFFER)?),
+                false => None,
+            },
             supplies: Receiver::polling(&node, RECORDER_BUFFER)?,
             operators: Receiver::polling(&node, RECORDER_BUFFER)?,
             operator_gate: None,
@@ -349,23 +428,20 @@ impl Recorder {
         });
         survive(r, &mut self.receive_errors, sinks)?;
         macro_rules! into_rows {
-            ($rx:ident, $raw:ident, $field:ident, $part:expr) => {
-                let r = self.$rx.drain(|m, on_path| {
-                    raw.send(sinks, RawMessage::$raw(m));
-                    if on_path {
-                        let row = pending.entry(m.header.tick).or_default();
-                        row.cycle.$field = m;
-                        row.has |= $part;
-                    }
-                });
-                survive(r, &mut self.receive_errors, sinks)?
+            ($rx:ident, $raw:ident) => {
+                if let Some(rx) = self.$rx.as_mut() {
+                    let r = rx.drain(|m, on_path| {
+                        take_output(sinks, raw, pending, RawMessage::$raw(m), on_path)
+                    });
+                    survive(r, &mut self.receive_errors, sinks)?
+                }
             };
         }
-        into_rows!(states, State, state, part::STATE);
-        into_rows!(demands, Demand, demand, part::DEMAND);
-        into_rows!(commands, Command, command, part::COMMAND);
-        into_rows!(diagnostics, Diagnostics, diagnostics, part::DIAGNOSTICS);
-        into_rows!(progress, Progress, progress, part::PROGRESS);
+        into_rows!(states, State);
+        into_rows!(demands, Demand);
+        into_rows!(commands, Command);
+        into_rows!(diagnostics, Diagnostics);
+        into_rows!(progress, Progress);
         let supply_count = &mut self.supply_count;
         let gate = &mut self.operator_gate;
         let r = self.operators.drain(|m, _| {
@@ -392,22 +468,7 @@ impl Recorder {
             }
         });
         survive(r, &mut self.receive_errors, sinks)?;
-        let r = self.valves.drain(|v, on_path| {
-            raw.send(sinks, RawMessage::Valve(v));
-            if on_path {
-                sinks.send(Record::Valve(v));
-                // A valid command completes a row, and so does a neutral
-                // one decided on this tick's frame, where the state was
-                // invalid (the row says so; see `emit`). A late neutral is
-                // the chain's miss.
-                if v.valid != 0 || v.cause == flowbound_messages::NEUTRAL_DECIDED {
-                    let row = pending.entry(v.header.tick).or_default();
-                    row.cycle.valve = v;
-                    row.has |= part::VALVE;
-                }
-            }
-        });
-        survive(r, &mut self.receive_errors, sinks)?;
+        into_rows!(valves, Valve);
         self.emit(record_past_completion)?;
         self.sinks.flush();
         // Every fifth poll (10 Hz): it lists the run folder.
@@ -421,15 +482,29 @@ impl Recorder {
     /// Takes in the step records, the clock's decisions and the
     /// keyframes: every one, warm-up included.
     fn drain_decisions(&mut self) -> Result<(), LaunchError> {
-        let (sinks, raw) = (&mut self.sinks, self.raw);
+        let (sinks, raw, pending) = (&mut self.sinks, self.raw, &mut self.pending);
         let (since, mut changes) = (&mut self.implausible_since, Vec::new());
-        let r = self.steps.drain(|m, _| {
+        let mut take_step = |sinks: &mut Sinks, m: StepRecord| {
             raw.send(sinks, RawMessage::Step(m));
             if let Some(change) = implausible_change(since, &m) {
                 changes.push((m.stage_name().to_string(), change));
             }
-        });
+        };
+        let r = self.steps.drain(|m, _| take_step(sinks, m));
         survive(r, &mut self.receive_errors, sinks)?;
+        if let Some(rx) = self.bundles.as_mut() {
+            // Each part as it would have come on its own topic.
+            let r = rx.drain(|b, _| {
+                for m in &b.steps[..(b.step_count as usize).min(BUNDLE_STEPS)] {
+                    take_step(sinks, *m);
+                }
+                for m in bundle_outputs(&b) {
+                    let on_path = !m.header().is_warmup();
+                    take_output(sinks, raw, pending, m, on_path);
+                }
+            });
+            survive(r, &mut self.receive_errors, sinks)?;
+        }
         for (stage, (level, message)) in changes {
             sinks.send(event(level, &stage, message));
         }
