@@ -404,7 +404,8 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
             c.topic
         );
     }
-    let rows = trace(dir).len();
+    let row_ticks: Vec<u64> = trace(dir).iter().map(|r| r.tick).collect();
+    let rows = row_ticks.len();
     assert!(rows > 0);
     // A recording of the decisions keeps the outputs for the viewers, one
     // tick in `every` (and its scene no faster).
@@ -420,12 +421,16 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
         "decisions" => record.viewer_every(rate_hz) as usize,
         _ => 1,
     };
-    let at_least = |topic: &str, n: usize| {
+    // At least the messages of the CSV rows' ticks — with decisions, of the
+    // viewer ticks among them (a tick the clock skipped after a stall has
+    // none, viewer tick or not).
+    let at_least = |topic: &str, ticks: &[u64]| {
         let k = rec.topic(topic).count();
         if protobuf {
-            assert!(k >= n / every, "{topic}: {k} messages for {n} / {every}");
+            let n = ticks.iter().filter(|t| **t % every as u64 == 0).count();
+            assert!(k >= n, "{topic}: {k} messages for {n} viewer ticks");
         } else {
-            assert_eq!(k, n, "{topic}");
+            assert_eq!(k, ticks.len(), "{topic}");
         }
     };
     if protobuf {
@@ -443,14 +448,17 @@ pub fn assert_recording_matches(dir: &std::path::Path) {
         "/velocity_command",
         "/flow_diagnostics",
     ] {
-        at_least(topic, rows);
+        at_least(topic, &row_ticks);
     }
-    let valves = if dir.join("valve_commands.csv").exists() {
-        csv_rows(dir, "valve_commands.csv")
-    } else {
-        rows
+    let valves = match std::fs::read_to_string(dir.join("valve_commands.csv")) {
+        Ok(text) => text
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .collect(),
+        Err(_) => row_ticks.clone(),
     };
-    at_least("/valve_command", valves);
+    at_least("/valve_command", &valves);
     let supplies = if dir.join("supply_limits.csv").exists() {
         csv_rows(dir, "supply_limits.csv")
     } else {
