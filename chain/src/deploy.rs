@@ -76,15 +76,18 @@ fn run_chain_threads(
     stop: StopToken,
 ) -> Result<(), StageError> {
     // Every hop of the chain is between two of these threads. They run one
-    // after another, so in real time, unless `[stack] cpus` places them,
-    // they share one CPU (the last this process may use): a hand-off then
-    // wakes a thread on its own CPU, without a cross-CPU interrupt
-    // (docs/benchmarks.md: 19 µs end to end against 57 µs spread out).
-    let shared_cpu = flowbound_runtime::rt::last_allowed_cpu();
+    // after another, so with SCHED_FIFO granted, unless `[stack] cpus`
+    // places them, they share one CPU (the last this process may use): a
+    // hand-off then wakes a thread on its own CPU, without a cross-CPU
+    // interrupt (docs/benchmarks.md: 19 µs end to end against 57 µs spread
+    // out). Without SCHED_FIFO they stay free to move, away from a busy CPU.
+    let plant_env = env_for(StageId::Plant, args, stop)?;
+    let fifo = fifo_granted(&plant_env);
+    let shared_cpu = flowbound_runtime::rt::last_allowed_cpu().filter(|_| fifo);
     let env_for = |id, args, stop| -> Result<StageEnv, StageError> {
         let mut env = env_for(id, args, stop)?;
         env.in_process = true;
-        if env.rt.fifo_priority.is_some() && env.stack.cpus.is_empty() {
+        if env.stack.cpus.is_empty() && shared_cpu.is_some() {
             env.rt.cpu = shared_cpu;
         }
         Ok(env)
@@ -106,7 +109,9 @@ fn run_chain_threads(
         .map(stage)
         .collect::<Result<Vec<_>, _>>()?;
     let plant_env = env_for(StageId::Plant, args, stop)?;
-    start_alarm(&plant_env)?;
+    if fifo {
+        start_alarm(&plant_env)?;
+    }
     let plant_args = args.clone();
     let clock = ThreadStage::new(StageId::Plant.name(), move || {
         let mut io = open_plant_io(kind, &plant_env, &plant_args)?;
@@ -115,10 +120,27 @@ fn run_chain_threads(
     run_threads(&args.stage.out, stages, clock, stop)
 }
 
+/// Whether the clock's SCHED_FIFO request (if real time is on) would be
+/// granted here: asked once on a short-lived thread ([`rt::probe`]).
+///
+/// [`rt::probe`]: flowbound_runtime::rt::probe
+fn fifo_granted(clock: &StageEnv) -> bool {
+    let Some(priority) = clock.rt.fifo_priority else {
+        return false;
+    };
+    let request = RtRequest {
+        fifo_priority: Some(priority),
+        ..RtRequest::default()
+    };
+    flowbound_runtime::rt::probe(&request).is_empty()
+}
+
 /// Starts the process's alarm thread ([`flowbound_ipc::handoff::Alarm`]),
 /// which keeps the stages' input deadlines so that no hop arms a kernel
 /// timer: at the clock's priority and on its CPU, since a deadline it rings
-/// late is a late `on_missing`. Its refusals are the clock's, reported there.
+/// late is a late `on_missing`. Only with SCHED_FIFO granted: an ordinary
+/// thread would put a second wake-up, and its scheduling delay, before each
+/// deadline; without it the stages' waits keep their futex timeouts.
 fn start_alarm(clock: &StageEnv) -> Result<(), StageError> {
     let rt = RtRequest {
         lock_memory: false,

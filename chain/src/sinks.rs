@@ -379,7 +379,7 @@ impl Sink for FileSink {
                         v.header.tick, v.header.seq, v.header.published_ns, v.valid
                     )?;
                     // ryu, as trace.csv: the shortest text that reads back
-                    // as the same f32, at a fraction of `{:?}`'s cost.
+                    // as the same f64, at a fraction of `{:?}`'s cost.
                     let mut buf = ryu::Buffer::new();
                     for s in &v.spool[..self.joints.min(v.spool.len())] {
                         w.write_all(b",")?;

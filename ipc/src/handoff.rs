@@ -100,13 +100,18 @@ impl Doorbell {
                 let r = futex_wait(&self.rings, seen, None);
                 // The only sleeper takes its deadline back; with others, a
                 // stale one costs at most one spurious ring.
-                if self.sleepers.load(Ordering::SeqCst) == 1 {
-                    let _ = self.deadline_ns.compare_exchange(
-                        at_ns,
-                        NEVER,
-                        Ordering::SeqCst,
-                        Ordering::SeqCst,
-                    );
+                if self.sleepers.load(Ordering::SeqCst) == 1
+                    && self
+                        .deadline_ns
+                        .compare_exchange(at_ns, NEVER, Ordering::SeqCst, Ordering::SeqCst)
+                        .is_ok()
+                    && self.sleepers.load(Ordering::SeqCst) > 1
+                {
+                    // Another came meanwhile and may have found this
+                    // deadline no later than its own (its `fetch_min` a
+                    // no-op): put it back, at worst waking it early once.
+                    self.deadline_ns.fetch_min(at_ns, Ordering::SeqCst);
+                    ALARM.wants(at_ns);
                 }
                 r
             }
@@ -230,19 +235,27 @@ impl Alarm {
         if ALARM.started.swap(true, Ordering::SeqCst) {
             return Ok(false);
         }
-        let ready = std::sync::Arc::new(AtomicBool::new(false));
-        let flag = ready.clone();
-        std::thread::Builder::new()
+        let (ready, is_ready) = std::sync::mpsc::channel::<()>();
+        let spawned = std::thread::Builder::new()
             .name("fb-alarm".into())
             .spawn(move || {
                 setup();
-                flag.store(true, Ordering::SeqCst);
+                let _ = ready.send(());
                 ALARM.run()
-            })
-            .map_err(|e| IpcError::Wait(format!("cannot start the alarm thread: {e}")))?;
-        // Sleepers rely on it from the first deadline they hand it.
-        while !ready.load(Ordering::SeqCst) {
-            std::thread::yield_now();
+            });
+        let failed = |why: String| {
+            ALARM.started.store(false, Ordering::SeqCst);
+            Err(IpcError::Wait(format!(
+                "cannot start the alarm thread: {why}"
+            )))
+        };
+        if let Err(e) = spawned {
+            return failed(e.to_string());
+        }
+        // Sleepers rely on it from the first deadline they hand it. A
+        // `setup` that panicked drops the sender: an error, not a hang.
+        if is_ready.recv().is_err() {
+            return failed("its set-up panicked".into());
         }
         RUNNING.store(true, Ordering::SeqCst);
         Ok(true)

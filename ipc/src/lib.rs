@@ -613,10 +613,12 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Sender<T> {
             .map_err(|e| send_err("loan", &e))?;
         let sample = sample.write_payload(*msg);
         sample.send().map_err(|e| send_err("send", &e))?;
-        self.notifier.notify().map_err(|e| send_err("notify", &e))?;
+        // The in-process readers first: a notify that fails (another
+        // process's listener) must not keep them from a published sample.
         if let Some(bell) = self.bell {
             bell.ring();
         }
+        self.notifier.notify().map_err(|e| send_err("notify", &e))?;
         self.sent += 1;
         Ok(())
     }
@@ -962,11 +964,19 @@ pub trait Waitable {
     /// Consumes pending notifications, then reports whether samples are
     /// waiting to be taken.
     fn poll_pending(&self) -> Result<bool, IpcError>;
+    /// It waits on an in-process doorbell, which no descriptor wakes.
+    fn in_process(&self) -> bool {
+        false
+    }
 }
 
 impl<T: Topic + ZeroCopySend + Debug + 'static> Waitable for Receiver<T> {
     fn event_fd(&self) -> RawFd {
         self.fd
+    }
+
+    fn in_process(&self) -> bool {
+        self.bell.is_some()
     }
 
     fn poll_pending(&self) -> Result<bool, IpcError> {
@@ -998,9 +1008,9 @@ pub fn wait_any(sources: &[&dyn Waitable], timeout: Duration) -> Result<bool, Ip
         slot.fd = source.event_fd();
     }
     let fds = &mut fds[..sources.len()];
-    if fds.iter().any(|f| f.fd < 0) {
+    if sources.iter().any(|s| s.in_process()) {
         return Err(IpcError::Wait(
-            "a source has no event listener (a polling or in-process receiver)".into(),
+            "an in-process receiver waits on its doorbell, not a descriptor".into(),
         ));
     }
     loop {

@@ -75,6 +75,59 @@ fn a_ring_wakes_a_sleeper_and_a_deadline_ends_its_sleep_with_and_without_the_ala
     }
 }
 
+/// Two sleepers on one doorbell: the first, rung, leaves as the second
+/// (with the later deadline) comes. The second still wakes at its own
+/// deadline. (The race `Doorbell::sleep_until` closes — the first taking
+/// back a deadline the second relied on — is a few instructions wide: these
+/// rounds check the behaviour and only rarely meet that window.)
+#[test]
+fn two_sleepers_on_one_doorbell_each_wake_at_their_deadline() {
+    Alarm::start(|| {}).unwrap();
+    for round in 0..100u64 {
+        let bell = doorbell("handoff-test-two", ["/t/p", "/t/q"][round as usize % 2]).unwrap();
+        let rung = bell.rings();
+        let late = std::thread::spawn(move || {
+            // Comes the moment the first sleeper is rung.
+            while bell.rings() == rung {
+                std::hint::spin_loop();
+            }
+            // As a receiver with nothing to take: asleep to its deadline,
+            // whatever rings (a stale deadline may ring it early once).
+            let start = Instant::now();
+            let deadline = start + Duration::from_millis(3);
+            while Instant::now() < deadline {
+                bell.sleep_until(bell.rings(), Some(deadline)).unwrap();
+            }
+            start.elapsed()
+        });
+        // Unsticks a lost deadline, so that the test fails rather than hangs.
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let unstick = {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let start = Instant::now();
+                while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                    if start.elapsed() > Duration::from_secs(2) {
+                        bell.ring();
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            })
+        };
+        let ringer = rings_after(bell, Duration::from_micros(300 + 13 * round));
+        sleep_once(bell, Some(Instant::now() + Duration::from_millis(2)));
+        ringer.join().unwrap();
+        let slept = late.join().unwrap();
+        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        unstick.join().unwrap();
+        assert!(
+            slept < Duration::from_secs(1),
+            "round {round}: the second sleeper's deadline was lost ({slept:?})"
+        );
+    }
+}
+
 #[test]
 fn a_ring_before_the_sleep_is_not_lost() {
     let bell = doorbell("handoff-test", "/t/b").unwrap();

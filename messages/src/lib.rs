@@ -992,12 +992,16 @@ impl Topic for CycleBundle {
     fn header_mut(&mut self) -> &mut Header {
         &mut self.header
     }
+    /// Every part it carries (the others may be stale) is finite.
     fn is_finite(&self) -> bool {
-        self.state.is_finite()
-            && self.demand.is_finite()
-            && self.command.is_finite()
-            && self.diagnostics.is_finite()
-            && self.valve.is_finite()
+        let carries = |bit| self.published & bit != 0;
+        (!carries(bundled::STATE) || self.state.is_finite())
+            && (!carries(bundled::DEMAND) || self.demand.is_finite())
+            && (!carries(bundled::FLOW)
+                || (self.command.is_finite()
+                    && self.progress.is_finite()
+                    && self.diagnostics.is_finite()))
+            && (!carries(bundled::VALVE) || self.valve.is_finite())
     }
 }
 

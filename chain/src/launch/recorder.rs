@@ -140,8 +140,8 @@ pub(super) struct Recorder {
     pub(super) stopped: Option<RecordingStopped>,
     /// Segments deleted to keep the latest `max_mb`.
     pub(super) dropped_segments: u64,
-    /// Polls so far.
-    polls: u64,
+    /// When the recording's bound was last checked.
+    bound_checked: Option<Instant>,
 }
 
 /// What the recorder took in over the run.
@@ -304,6 +304,9 @@ fn bundle_outputs(b: &CycleBundle) -> impl Iterator<Item = RawMessage> + '_ {
     .flatten()
 }
 
+/// How often the recording's bound is checked ([`Recorder::bound_recording`]).
+const BOUND_EVERY: Duration = Duration::from_millis(100);
+
 /// Capacity of the recorder's subscriber queues: a second of messages.
 const RECORDER_BUFFER: usize = 1024;
 
@@ -401,7 +404,7 @@ impl Recorder {
             started: Instant::now(),
             stopped: None,
             dropped_segments: 0,
-            polls: 0,
+            bound_checked: None,
         })
     }
 
@@ -471,9 +474,12 @@ impl Recorder {
         into_rows!(valves, Valve);
         self.emit(record_past_completion)?;
         self.sinks.flush();
-        // Every fifth poll (10 Hz): it lists the run folder.
-        self.polls += 1;
-        if self.polls % 5 == 1 {
+        // At most 10 Hz: it lists the run folder.
+        if self
+            .bound_checked
+            .is_none_or(|t| t.elapsed() >= BOUND_EVERY)
+        {
+            self.bound_checked = Some(Instant::now());
             self.bound_recording();
         }
         Ok(())
@@ -581,8 +587,9 @@ impl Recorder {
     /// Stops the recording (closing its files, so what they hold stays
     /// valid) if a bulk sink has failed, the files reached `max_mb`, or the
     /// disk has less than `reserve_mb` free; says so in an event, first,
-    /// where it can still be written. Called every fifth poll (10 Hz): a
-    /// listing of the run folder, a `stat` per file and a `statvfs`.
+    /// where it can still be written. Called at most every [`BOUND_EVERY`]
+    /// (10 Hz): a listing of the run folder, a `stat` per file and a
+    /// `statvfs`.
     fn bound_recording(&mut self) {
         if self.stopped.is_some() {
             return;
