@@ -359,14 +359,7 @@ impl Sink for FileSink {
                 let row = TraceRow {
                     // The file's columns, whatever a message claims.
                     joints: self.joints,
-                    ..TraceRow::from_messages(
-                        self.dt_s,
-                        &c.state,
-                        &c.demand,
-                        &c.command,
-                        &c.diagnostics,
-                        &c.valve,
-                    )
+                    ..TraceRow::from_cycle(self.dt_s, c)
                 };
                 (&self.trace.0, row.write_csv(&mut self.trace.1))
             }

@@ -106,6 +106,19 @@ pub struct TraceRow {
 }
 
 impl TraceRow {
+    /// The row of a recorded cycle: [`TraceRow::from_messages`] of its
+    /// messages.
+    pub fn from_cycle(dt_s: f64, c: &flowbound_record::channels::Cycle) -> Self {
+        Self::from_messages(
+            dt_s,
+            &c.state,
+            &c.demand,
+            &c.command,
+            &c.diagnostics,
+            &c.valve,
+        )
+    }
+
     /// The row of one cycle, from the messages that cycle produced.
     pub fn from_messages(
         dt_s: f64,

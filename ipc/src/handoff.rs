@@ -123,10 +123,7 @@ impl Doorbell {
 
 /// `FUTEX_WAIT` on `word` while it holds `seen`, at most `timeout`.
 fn futex_wait(word: &AtomicU32, seen: u32, timeout: Option<Duration>) -> Result<(), IpcError> {
-    let ts = timeout.map(|t| libc::timespec {
-        tv_sec: t.as_secs().min(libc::time_t::MAX as u64) as libc::time_t,
-        tv_nsec: t.subsec_nanos() as libc::c_long,
-    });
+    let ts = timeout.map(crate::timespec);
     let ts_ptr = ts
         .as_ref()
         .map_or(std::ptr::null(), |t| t as *const libc::timespec);

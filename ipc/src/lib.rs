@@ -919,13 +919,18 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
     }
 }
 
+/// `t` as a relative `timespec` (saturating).
+pub(crate) fn timespec(t: Duration) -> libc::timespec {
+    libc::timespec {
+        tv_sec: t.as_secs().min(libc::time_t::MAX as u64) as libc::time_t,
+        tv_nsec: t.subsec_nanos() as libc::c_long,
+    }
+}
+
 /// Polls `fds` for at most `timeout` (`None`: forever). Returns whether any
 /// descriptor became readable.
 fn poll(fds: &mut [libc::pollfd], timeout: Option<Duration>) -> Result<bool, IpcError> {
-    let ts = timeout.map(|t| libc::timespec {
-        tv_sec: t.as_secs().min(libc::time_t::MAX as u64) as libc::time_t,
-        tv_nsec: t.subsec_nanos() as libc::c_long,
-    });
+    let ts = timeout.map(timespec);
     let ts_ptr = ts
         .as_ref()
         .map_or(std::ptr::null(), |t| t as *const libc::timespec);

@@ -680,16 +680,9 @@ impl Recorder {
             if self.complete_tick.is_some() && !record_past_completion {
                 continue;
             }
-            let c = &cycle;
-            let row = TraceRow::from_messages(
-                self.dt_s,
-                &c.state,
-                &c.demand,
-                &c.command,
-                &c.diagnostics,
-                &c.valve,
-            );
-            let (path_complete, engine_state) = (c.progress.complete != 0, c.state.engine_state);
+            let row = TraceRow::from_cycle(self.dt_s, &cycle);
+            let (path_complete, engine_state) =
+                (cycle.progress.complete != 0, cycle.state.engine_state);
             self.sinks.send(Record::Cycle(cycle));
             self.rows += 1;
             self.next_tick = tick + 1;
