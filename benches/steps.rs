@@ -175,6 +175,38 @@ fn main() {
         );
     }
 
+    // A trace row to CSV, as the recorder's files sink writes one a period:
+    // through its line kept from row to row (a field equal to the last
+    // row's is not formatted again), and through a fresh line each row.
+    {
+        use flowbound_chain::trace::CsvLine;
+        let rows = run(&config, Mode::Scaled).unwrap().rows;
+        let mut out = Vec::with_capacity(1 << 12);
+        let mut line = CsvLine::new();
+        let mut k = 0;
+        let kept = report(
+            "trace row to CSV, line kept",
+            measure(200_000, || {
+                out.clear();
+                rows[k % rows.len()]
+                    .write_csv_with(&mut line, &mut out)
+                    .unwrap();
+                k += 1;
+                black_box(&out);
+            }),
+        );
+        let fresh = report(
+            "trace row to CSV, fresh line",
+            measure(50_000, || {
+                out.clear();
+                rows[k % rows.len()].write_csv(&mut out).unwrap();
+                k += 1;
+                black_box(&out);
+            }),
+        );
+        println!("{:<40} {:>19.2}", "  kept / fresh", kept / fresh);
+    }
+
     // The whole simulate run (scaled), against real time.
     let mut cycles = 0usize;
     let (median, min, max) = measure(3, || {

@@ -27,7 +27,7 @@ use flowbound_record::channels::{Ch, Encoder, Record, RunMeta, channels};
 use flowbound_record::live::LiveServer;
 use flowbound_record::mcap_out::McapRecorder;
 
-use crate::trace::{self, TraceRow};
+use crate::trace::{self, CsvLine, TraceRow};
 
 /// A sink failed.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -311,6 +311,10 @@ pub struct FileSink {
     trace: (PathBuf, BufWriter<File>),
     valves: (PathBuf, BufWriter<File>),
     supplies: (PathBuf, BufWriter<File>),
+    /// `trace.csv`'s line, kept from row to row (it remembers each field).
+    trace_line: Box<CsvLine>,
+    /// The valve and supply files' line.
+    line: Box<CsvLine>,
 }
 
 /// Bytes each CSV file buffers between writes.
@@ -344,6 +348,8 @@ impl FileSink {
                 out.join("supply_limits.csv"),
                 "tick,seq,published_ns,limit_lpm",
             )?,
+            trace_line: Box::default(),
+            line: Box::default(),
         })
     }
 }
@@ -361,38 +367,30 @@ impl Sink for FileSink {
                     joints: self.joints,
                     ..TraceRow::from_cycle(self.dt_s, c)
                 };
-                (&self.trace.0, row.write_csv(&mut self.trace.1))
+                (
+                    &self.trace.0,
+                    row.write_csv_with(&mut self.trace_line, &mut self.trace.1),
+                )
             }
             Record::Valve(v) => {
-                let w = &mut self.valves.1;
-                let result = (|| {
-                    write!(
-                        w,
-                        "{},{},{},{}",
-                        v.header.tick, v.header.seq, v.header.published_ns, v.valid
-                    )?;
-                    // ryu, as trace.csv: the shortest text that reads back
-                    // as the same f64, at a fraction of `{:?}`'s cost.
-                    let mut buf = ryu::Buffer::new();
-                    for s in &v.spool[..self.joints.min(v.spool.len())] {
-                        w.write_all(b",")?;
-                        w.write_all(buf.format(*s).as_bytes())?;
-                    }
-                    writeln!(w)
-                })();
-                (&self.valves.0, result)
+                let line = &mut self.line;
+                line.start(v.header.tick);
+                line.u64(v.header.seq);
+                line.u64(v.header.published_ns);
+                line.u64(v.valid as u64);
+                for s in &v.spool[..self.joints.min(v.spool.len())] {
+                    line.f64(*s);
+                }
+                (&self.valves.0, line.end(&mut self.valves.1))
             }
-            Record::Supply(m) => (
-                &self.supplies.0,
-                writeln!(
-                    self.supplies.1,
-                    "{},{},{},{:?}",
-                    m.header.tick,
-                    m.header.seq,
-                    m.header.published_ns,
-                    m3s_to_lpm(m.limit_m3s)
-                ),
-            ),
+            Record::Supply(m) => {
+                let line = &mut self.line;
+                line.start(m.header.tick);
+                line.u64(m.header.seq);
+                line.u64(m.header.published_ns);
+                line.f64(m3s_to_lpm(m.limit_m3s));
+                (&self.supplies.0, line.end(&mut self.supplies.1))
+            }
             Record::Event(_) | Record::Latency(_) | Record::Raw(_) | Record::Keyframe(_) => {
                 return Ok(());
             }

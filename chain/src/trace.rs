@@ -183,23 +183,24 @@ impl TraceRow {
     }
 
     /// Writes the row as one CSV line. Floats are the shortest text that
-    /// parses back to the same bits (ryu, as `{:?}` prints but faster: the
-    /// recorder writes a thousand rows a second), so a trace read back is
-    /// exact.
+    /// parses back to the same bits (zmij: as `{:?}` prints, but faster), so
+    /// a trace read back is exact. See [`CsvLine`]: at 10 kHz the recorder
+    /// writes ten thousand rows a second.
     pub fn write_csv<W: Write>(&self, w: &mut W) -> io::Result<()> {
-        let mut buf = ryu::Buffer::new();
-        let mut put = |w: &mut W, x: f64| {
-            w.write_all(b",")?;
-            w.write_all(buf.format(x).as_bytes())
-        };
-        write!(w, "{}", self.tick)?;
+        self.write_csv_with(&mut CsvLine::new(), w)
+    }
+
+    /// [`TraceRow::write_csv`] through `line`, kept from row to row: a
+    /// value equal to the last row's is not formatted again.
+    pub fn write_csv_with<W: Write>(&self, line: &mut CsvLine, w: &mut W) -> io::Result<()> {
+        line.start(self.tick);
         for x in [self.t_s, self.s, self.s_dot] {
-            put(w, x)?;
+            line.f64(x);
         }
         let n = self.joints.min(MAX_JOINTS);
         for group in [&self.q, &self.qd_req, &self.qd_cmd, &self.flow_req_lpm] {
             for v in &group[..n] {
-                put(w, *v)?;
+                line.f64(*v);
             }
         }
         for x in [
@@ -208,60 +209,201 @@ impl TraceRow {
             self.pump_limit_lpm,
             self.pump_flow_lpm,
         ] {
-            put(w, x)?;
+            line.f64(x);
         }
         for v in self.tcp.iter().chain(&self.reference) {
-            put(w, *v)?;
+            line.f64(*v);
         }
-        put(w, self.err_mm)?;
+        line.f64(self.err_mm);
         for v in &self.spool[..n] {
-            put(w, *v)?;
+            line.f64(*v);
         }
-        write!(w, ",{},{}", self.safety_event as u8, self.state_valid as u8)?;
-        w.write_all(b",")?;
+        line.u64(self.safety_event as u64);
+        line.u64(self.state_valid as u64);
+        line.comma();
         if !self.state_valid {
-            // Allocation-free: the recorder writes a row a period.
             match InvalidReason::from_code(self.state_reason) {
-                Some(r) => w.write_all(r.name().as_bytes())?,
-                None => write!(w, "code_{}", self.state_reason)?,
+                Some(r) => line.text(r.name()),
+                None => line.code(self.state_reason),
             }
         }
-        write!(w, ",{}", self.stalled)?;
+        line.u64(self.stalled as u64);
         for v in &self.valve_flow_lpm[..n] {
             match v {
-                Some(x) => put(w, *x)?,
-                None => w.write_all(b",")?,
+                Some(x) => line.f64(*x),
+                None => line.comma(),
             }
         }
         match self.op_velocity {
             Some(v) => {
                 for x in v {
-                    put(w, x)?;
+                    line.f64(x);
                 }
-                write!(w, ",{}", self.op_enable as u8)?;
+                line.u64(self.op_enable as u64);
             }
-            None => w.write_all(b",,,,")?,
+            None => line.text(",,,,"),
         }
-        put(w, self.supply_lpm)?;
-        w.write_all(b",")?;
+        line.f64(self.supply_lpm);
+        line.comma();
         match BoundKind::from_code(self.supply_bound) {
-            Some(k) => w.write_all(k.name().as_bytes())?,
-            None => write!(w, "code_{}", self.supply_bound)?,
+            Some(k) => line.text(k.name()),
+            None => line.code(self.supply_bound),
         }
-        put(w, self.pump_pressure_bar)?;
-        put(w, self.pump_power_kw)?;
+        line.f64(self.pump_pressure_bar);
+        line.f64(self.pump_power_kw);
         match engine_state_name(self.engine_state) {
-            Some("") => w.write_all(b",,")?,
+            Some("") => line.text(",,"),
             Some(name) => {
-                put(w, self.engine_rpm)?;
-                write!(w, ",{name}")?;
+                line.f64(self.engine_rpm);
+                line.comma();
+                line.text(name);
             }
             None => {
-                put(w, self.engine_rpm)?;
-                write!(w, ",code_{}", self.engine_state)?;
+                line.f64(self.engine_rpm);
+                line.comma();
+                line.code(self.engine_state);
             }
         }
-        writeln!(w)
+        line.end(w)
+    }
+}
+
+/// Bytes a [`CsvLine`] holds: a row of the widest machine (`MAX_JOINTS`
+/// joints: 77 fields of at most 25 bytes each) with room to spare.
+const CSV_LINE_BYTES: usize = 4096;
+
+/// Float fields a [`CsvLine`] remembers the text of: more than a trace
+/// row of the widest machine has (69).
+const CSV_CACHED_FLOATS: usize = 96;
+
+/// Room for the longest text zmij writes for an `f64` (24 bytes and an
+/// exponent's sign).
+const F64_SLOT_BYTES: usize = 32;
+
+/// One CSV line at a time, built in a buffer and written at once: floats
+/// through zmij (the shortest text that reads back to the same bits),
+/// integers through itoa, no `core::fmt` and no allocation. The trace and
+/// the valve and supply files use it.
+///
+/// Kept from line to line, it remembers the text of each float field, by
+/// position, and writes a value equal to the last line's (bit for bit)
+/// without formatting it again: in a 10 kHz trace more than half the
+/// fields repeat (the encoders' steps, the supply, the unused columns).
+pub struct CsvLine {
+    bytes: [u8; CSV_LINE_BYTES],
+    len: usize,
+    /// The float field the line is at.
+    field: usize,
+    floats: zmij::Buffer,
+    ints: itoa::Buffer,
+    last_bits: [u64; CSV_CACHED_FLOATS],
+    last_text: [[u8; F64_SLOT_BYTES]; CSV_CACHED_FLOATS],
+    /// The length of each field's last text; 0: none yet.
+    last_len: [u8; CSV_CACHED_FLOATS],
+}
+
+impl Default for CsvLine {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl CsvLine {
+    /// A line with nothing remembered.
+    pub fn new() -> Self {
+        CsvLine {
+            bytes: [0; CSV_LINE_BYTES],
+            len: 0,
+            field: 0,
+            floats: zmij::Buffer::new(),
+            ints: itoa::Buffer::new(),
+            last_bits: [0; CSV_CACHED_FLOATS],
+            last_text: [[0; F64_SLOT_BYTES]; CSV_CACHED_FLOATS],
+            last_len: [0; CSV_CACHED_FLOATS],
+        }
+    }
+
+    /// Appends `b`. A line that would overflow keeps what fits: none of
+    /// this crate's comes near (see [`CSV_LINE_BYTES`]).
+    fn push(&mut self, b: &[u8]) {
+        let n = b.len().min(CSV_LINE_BYTES - self.len);
+        self.bytes[self.len..self.len + n].copy_from_slice(&b[..n]);
+        self.len += n;
+    }
+
+    /// Starts a line whose first field is the integer `x`.
+    pub(crate) fn start(&mut self, x: u64) {
+        self.len = 0;
+        self.field = 0;
+        self.int(x);
+    }
+
+    fn int(&mut self, x: u64) {
+        let mut ints = std::mem::take(&mut self.ints);
+        self.push(ints.format(x).as_bytes());
+        self.ints = ints;
+    }
+
+    /// A comma: the next field starts (or an empty one ends).
+    pub(crate) fn comma(&mut self) {
+        self.push(b",");
+    }
+
+    /// Text appended as it is (a name, or the commas of empty fields).
+    pub(crate) fn text(&mut self, s: &str) {
+        self.push(s.as_bytes());
+    }
+
+    /// A field holding `x`: the shortest text that reads back to the same
+    /// bits (`NaN`, `inf`, `-inf` as Rust prints them).
+    pub(crate) fn f64(&mut self, x: f64) {
+        self.comma();
+        let (k, bits) = (self.field, x.to_bits());
+        self.field += 1;
+        if k >= CSV_CACHED_FLOATS {
+            let mut floats = std::mem::take(&mut self.floats);
+            self.push(floats.format(x).as_bytes());
+            self.floats = floats;
+            return;
+        }
+        if self.last_len[k] == 0 || self.last_bits[k] != bits {
+            let text = self.floats.format(x).as_bytes();
+            let n = text.len().min(F64_SLOT_BYTES);
+            self.last_text[k][..n].copy_from_slice(&text[..n]);
+            self.last_len[k] = n as u8;
+            self.last_bits[k] = bits;
+        }
+        let n = self.last_len[k] as usize;
+        match self.bytes.get_mut(self.len..self.len + F64_SLOT_BYTES) {
+            // The whole slot, a fixed-size copy (no call): only its first
+            // `n` bytes count, the next field writes over the rest.
+            Some(dst) => {
+                dst.copy_from_slice(&self.last_text[k]);
+                self.len += n;
+            }
+            None => {
+                let text = self.last_text[k];
+                self.push(&text[..n]);
+            }
+        }
+    }
+
+    /// A field holding the integer `x`.
+    pub(crate) fn u64(&mut self, x: u64) {
+        self.comma();
+        self.int(x);
+    }
+
+    /// `code_N`: a code this flowbound has no name for.
+    fn code(&mut self, x: u32) {
+        self.text("code_");
+        self.int(x as u64);
+    }
+
+    /// Ends the line and writes it to `w` in one call.
+    pub(crate) fn end<W: Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.push(b"\n");
+        w.write_all(&self.bytes[..self.len])
     }
 }
 
@@ -532,5 +674,89 @@ mod tests {
         assert_eq!((back[0].state_valid, back[0].stalled), (false, 258));
         // A header that is not a trace's.
         assert!(parse_csv("tick,t_s\n").is_err());
+    }
+
+    /// A line kept from row to row writes every row exactly as a fresh one
+    /// does: a repeated value is reused only when its bits are equal (0.0
+    /// and -0.0 differ, NaN is written as NaN), a changed one is formatted
+    /// again, and the field positions of rows of other shapes (an invalid
+    /// state, operator mode, an engine) do not mix up their texts.
+    #[test]
+    fn a_kept_line_writes_what_a_fresh_one_does() {
+        let base = TraceRow {
+            joints: 4,
+            tick: 1,
+            q: [0.5, -0.0, 1e16, f64::NAN, 0.0, 0.0, 0.0, 0.0],
+            spool: [0.25, 0.0, -0.25, 1e-7, 0.0, 0.0, 0.0, 0.0],
+            state_valid: true,
+            ..Default::default()
+        };
+        let rows = [
+            base,
+            base,
+            TraceRow {
+                tick: 2,
+                q: [0.5, 0.0, 1e16, f64::INFINITY, 0.0, 0.0, 0.0, 0.0],
+                ..base
+            },
+            TraceRow {
+                tick: 3,
+                state_valid: false,
+                state_reason: 99,
+                valve_flow_lpm: [Some(-0.0), None, Some(1.5), None, None, None, None, None],
+                ..base
+            },
+            TraceRow {
+                tick: 4,
+                op_velocity: Some([0.5, -0.0, 1e16]),
+                op_enable: true,
+                engine_state: 1,
+                engine_rpm: 1800.0,
+                ..base
+            },
+            TraceRow { tick: 5, ..base },
+        ];
+        let (mut kept, mut line) = (Vec::new(), CsvLine::new());
+        let mut fresh = Vec::new();
+        for r in &rows {
+            r.write_csv_with(&mut line, &mut kept).unwrap();
+            r.write_csv(&mut fresh).unwrap();
+        }
+        assert_eq!(
+            String::from_utf8(kept).unwrap(),
+            String::from_utf8(fresh.clone()).unwrap()
+        );
+        let text = String::from_utf8(fresh).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert!(
+            lines[1].starts_with("1,0.0,0.0,0.0,0.5,-0.0,1e+16,NaN,"),
+            "{}",
+            lines[1]
+        );
+        assert!(
+            lines[2].starts_with("2,0.0,0.0,0.0,0.5,0.0,1e+16,inf,"),
+            "{}",
+            lines[2]
+        );
+        assert!(
+            lines[3].contains(",0,0,code_99,0,-0.0,,1.5,,"),
+            "{}",
+            lines[3]
+        );
+        let mut csv = header(4);
+        csv.push('\n');
+        csv.push_str(&text);
+        let back = parse_csv(&csv).unwrap();
+        assert_eq!(back.len(), rows.len());
+        for (b, r) in back.iter().zip(&rows) {
+            assert_eq!(
+                b.q.map(f64::to_bits)[..3],
+                r.q.map(f64::to_bits)[..3],
+                "row {}",
+                r.tick
+            );
+            assert_eq!(b.spool, r.spool);
+            assert_eq!((b.op_velocity, b.engine_rpm), (r.op_velocity, r.engine_rpm));
+        }
     }
 }

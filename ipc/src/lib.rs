@@ -876,6 +876,24 @@ impl<T: Topic + ZeroCopySend + Debug + 'static> Receiver<T> {
         Ok(())
     }
 
+    /// [`Receiver::drain`] without copying: `f` reads each message where
+    /// the publisher wrote it, in shared memory, and the sample goes back
+    /// when `f` returns. For large messages a recorder takes only parts
+    /// of (the lockstep bundle). Never blocks; no allocation.
+    pub fn drain_ref(&mut self, mut f: impl FnMut(&T, bool)) -> Result<(), IpcError> {
+        self.consume_events()?;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| Self::recv_err("receive", &e))?
+        {
+            self.received += 1;
+            let m = sample.payload();
+            f(m, !m.header().is_warmup());
+        }
+        Ok(())
+    }
+
     /// [`Receiver::drain`] for the path's messages only.
     pub fn drain_path(&mut self, mut f: impl FnMut(T)) -> Result<(), IpcError> {
         self.drain(|m, on_path| {

@@ -225,14 +225,14 @@ impl RawWanted {
     }
 
     /// Queues `m` in `sinks` if the recording keeps it.
-    fn send(self, sinks: &mut Sinks, m: RawMessage) {
+    fn send(self, sinks: &mut Sinks, m: &RawMessage) {
         let wanted = match self {
             RawWanted::None => false,
             RawWanted::All => true,
-            RawWanted::Decisions(d) => d.keeps(&m),
+            RawWanted::Decisions(d) => d.keeps(m),
         };
         if wanted {
-            sinks.send(Record::Raw(m));
+            sinks.send(Record::Raw(*m));
         }
     }
 }
@@ -243,7 +243,7 @@ fn take_output(
     sinks: &mut Sinks,
     raw: RawWanted,
     pending: &mut BTreeMap<u64, PendingRow>,
-    m: RawMessage,
+    m: &RawMessage,
     on_path: bool,
 ) {
     raw.send(sinks, m);
@@ -251,7 +251,7 @@ fn take_output(
         return;
     }
     if let RawMessage::Valve(v) = m {
-        sinks.send(Record::Valve(v));
+        sinks.send(Record::Valve(*v));
         // A valid command completes a row, and so does a neutral one
         // decided on this tick's frame, where the state was invalid (the
         // row says so; see `emit`). A late neutral is the chain's miss.
@@ -262,12 +262,12 @@ fn take_output(
     let row = pending.entry(m.header().tick).or_default();
     let c = &mut row.cycle;
     row.has |= match m {
-        RawMessage::State(x) => (c.state = x, part::STATE).1,
-        RawMessage::Demand(x) => (c.demand = x, part::DEMAND).1,
-        RawMessage::Command(x) => (c.command = x, part::COMMAND).1,
-        RawMessage::Diagnostics(x) => (c.diagnostics = x, part::DIAGNOSTICS).1,
-        RawMessage::Progress(x) => (c.progress = x, part::PROGRESS).1,
-        RawMessage::Valve(x) => (c.valve = x, part::VALVE).1,
+        RawMessage::State(x) => (c.state = *x, part::STATE).1,
+        RawMessage::Demand(x) => (c.demand = *x, part::DEMAND).1,
+        RawMessage::Command(x) => (c.command = *x, part::COMMAND).1,
+        RawMessage::Diagnostics(x) => (c.diagnostics = *x, part::DIAGNOSTICS).1,
+        RawMessage::Progress(x) => (c.progress = *x, part::PROGRESS).1,
+        RawMessage::Valve(x) => (c.valve = *x, part::VALVE).1,
         // Not an output of the chain: no part of a row.
         RawMessage::Frame(_)
         | RawMessage::Supply(_)
@@ -289,19 +289,18 @@ where
     })
 }
 
-/// The outputs in a lockstep bundle, in the order of the chain.
+/// The outputs in a lockstep bundle, in the order of the chain, each made
+/// only when the iterator reaches it (not an array of all six first).
 fn bundle_outputs(b: &CycleBundle) -> impl Iterator<Item = RawMessage> + '_ {
     let has = |bit| b.published & bit != 0;
-    [
-        has(bundled::STATE).then_some(RawMessage::State(b.state)),
-        has(bundled::DEMAND).then_some(RawMessage::Demand(b.demand)),
-        has(bundled::FLOW).then_some(RawMessage::Command(b.command)),
-        has(bundled::FLOW).then_some(RawMessage::Progress(b.progress)),
-        has(bundled::FLOW).then_some(RawMessage::Diagnostics(b.diagnostics)),
-        has(bundled::VALVE).then_some(RawMessage::Valve(b.valve)),
-    ]
-    .into_iter()
-    .flatten()
+    (0..6).filter_map(move |k| match k {
+        0 => has(bundled::STATE).then_some(RawMessage::State(b.state)),
+        1 => has(bundled::DEMAND).then_some(RawMessage::Demand(b.demand)),
+        2 => has(bundled::FLOW).then_some(RawMessage::Command(b.command)),
+        3 => has(bundled::FLOW).then_some(RawMessage::Progress(b.progress)),
+        4 => has(bundled::FLOW).then_some(RawMessage::Diagnostics(b.diagnostics)),
+        _ => has(bundled::VALVE).then_some(RawMessage::Valve(b.valve)),
+    })
 }
 
 /// How often the recording's bound is checked ([`Recorder::bound_recording`]).
@@ -423,7 +422,7 @@ impl Recorder {
         let (sinks, pending, raw) = (&mut self.sinks, &mut self.pending, self.raw);
         let (path_started, frame_times) = (&mut self.path_started, &mut self.frame_times);
         let r = self.frames.drain(|f, on_path| {
-            raw.send(sinks, RawMessage::Frame(f));
+            raw.send(sinks, &RawMessage::Frame(f));
             if on_path {
                 path_started.get_or_insert_with(Instant::now);
                 frame_times.insert(f.header.tick, f.header.published_ns);
@@ -434,7 +433,7 @@ impl Recorder {
             ($rx:ident, $raw:ident) => {
                 if let Some(rx) = self.$rx.as_mut() {
                     let r = rx.drain(|m, on_path| {
-                        take_output(sinks, raw, pending, RawMessage::$raw(m), on_path)
+                        take_output(sinks, raw, pending, &RawMessage::$raw(m), on_path)
                     });
                     survive(r, &mut self.receive_errors, sinks)?
                 }
@@ -448,7 +447,7 @@ impl Recorder {
         let supply_count = &mut self.supply_count;
         let gate = &mut self.operator_gate;
         let r = self.operators.drain(|m, _| {
-            raw.send(sinks, RawMessage::Operator(m));
+            raw.send(sinks, &RawMessage::Operator(m));
             if *gate != Some(m.gate) {
                 *gate = Some(m.gate);
                 sinks.send(event(
@@ -464,7 +463,7 @@ impl Recorder {
         });
         survive(r, &mut self.receive_errors, sinks)?;
         let r = self.supplies.drain(|m, on_path| {
-            raw.send(sinks, RawMessage::Supply(m));
+            raw.send(sinks, &RawMessage::Supply(m));
             if on_path {
                 sinks.send(Record::Supply(m));
                 *supply_count += 1;
@@ -490,23 +489,24 @@ impl Recorder {
     fn drain_decisions(&mut self) -> Result<(), LaunchError> {
         let (sinks, raw, pending) = (&mut self.sinks, self.raw, &mut self.pending);
         let (since, mut changes) = (&mut self.implausible_since, Vec::new());
-        let mut take_step = |sinks: &mut Sinks, m: StepRecord| {
-            raw.send(sinks, RawMessage::Step(m));
-            if let Some(change) = implausible_change(since, &m) {
+        let mut take_step = |sinks: &mut Sinks, m: &StepRecord| {
+            raw.send(sinks, &RawMessage::Step(*m));
+            if let Some(change) = implausible_change(since, m) {
                 changes.push((m.stage_name().to_string(), change));
             }
         };
-        let r = self.steps.drain(|m, _| take_step(sinks, m));
+        let r = self.steps.drain(|m, _| take_step(sinks, &m));
         survive(r, &mut self.receive_errors, sinks)?;
         if let Some(rx) = self.bundles.as_mut() {
             // Each part as it would have come on its own topic.
-            let r = rx.drain(|b, _| {
+            // Read where the lockstep thread wrote it: a bundle is 2 kB.
+            let r = rx.drain_ref(|b, _| {
                 for m in &b.steps[..(b.step_count as usize).min(BUNDLE_STEPS)] {
-                    take_step(sinks, *m);
+                    take_step(sinks, m);
                 }
-                for m in bundle_outputs(&b) {
+                for m in bundle_outputs(b) {
                     let on_path = !m.header().is_warmup();
-                    take_output(sinks, raw, pending, m, on_path);
+                    take_output(sinks, raw, pending, &m, on_path);
                 }
             });
             survive(r, &mut self.receive_errors, sinks)?;
@@ -516,7 +516,7 @@ impl Recorder {
         }
         let (early_ticks, early_misses) = (self.early_ticks, &mut self.early_misses);
         let r = self.ticks.drain(|m, _| {
-            raw.send(sinks, RawMessage::Tick(m));
+            raw.send(sinks, &RawMessage::Tick(m));
             if m.header.tick < early_ticks {
                 *early_misses += (m.in_time == 0 || m.skipped_periods > 0) as u64;
             }
