@@ -4,7 +4,7 @@ recorder's CPU, the decisions against every message.
 
 Run from the repository root after `cargo build --release`:
 
-    python3 benches/blackbox.py [--pairs 3] [--seconds 20]
+    python3 benches/blackbox.py [--pairs 3] [--seconds 20] [--only 1k|10k]
 
 1. At 1 kHz (the default stack, processes deployment): pairs of
    `launch --rt --duration S`, `[record] outputs = "all"` and
@@ -78,11 +78,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=20)
+    ap.add_argument("--only", choices=["1k", "10k"], default=None, help="one block: 1 kHz or 10 kHz")
     a = ap.parse_args()
     hold = hold_cpu_dma_latency()  # held until the script exits
     print("| run | outputs = \"all\": median | \"decisions\": median | all / decisions (median of pairs) | budget |")
-    block("1 kHz, processes", a.pairs, a.seconds, "processes", None, 2.0, 2.0)
-    block("10 kHz, lockstep", a.pairs, a.seconds / 2, "lockstep", 10000, None, 5.0)
+    if a.only in (None, "1k"):
+        block("1 kHz, processes", a.pairs, a.seconds, "processes", None, 2.0, 2.0)
+    if a.only in (None, "10k"):
+        block("10 kHz, lockstep", a.pairs, a.seconds / 2, "lockstep", 10000, None, 5.0)
     del hold
 
 

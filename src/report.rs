@@ -41,8 +41,10 @@ pub fn write_trace(path: &Path, rows: &[trace::TraceRow]) -> Result<(), ReportEr
     let mut w = BufWriter::new(file);
     let joints = rows.first().map_or(0, |r| r.joints);
     trace::write_header(&mut w, joints).map_err(io_err(path))?;
+    let mut line = trace::CsvLine::new();
     for row in rows {
-        row.write_csv(&mut w).map_err(io_err(path))?;
+        row.write_csv_with(&mut line, &mut w)
+            .map_err(io_err(path))?;
     }
     w.flush().map_err(io_err(path))
 }

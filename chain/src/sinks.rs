@@ -1,6 +1,7 @@
 //! The recorder's sinks. The launcher's drain loop reads the iceoryx2
-//! subscriptions (never a stage loop) and hands the records of each poll, as
-//! one shared batch, to each sink — the CSV files, `run.mcap`, the live
+//! subscriptions (never a stage loop) and hands the records it took in, as
+//! one shared batch ten times a second (every poll, 50 a second, for a live
+//! view), to each sink — the CSV files, `run.mcap`, the live
 //! Foxglove server, the progress line — over that sink's own bounded
 //! crossbeam channel. Each sink runs on its own thread, so a slow disk or a
 //! stalled viewer holds up only itself: when its channel is full, the batch
@@ -52,8 +53,9 @@ impl SinkError {
 pub trait Sink: Send + 'static {
     /// Takes one record.
     fn write(&mut self, record: &Record) -> Result<(), SinkError>;
-    /// The drain's batch (one poll, 50 a second) is written: a sink whose
-    /// files a user may read while the run goes on puts them on disk here.
+    /// The drain's batch (10 a second, or 50 with a live view) is written:
+    /// a sink whose files a user may read while the run goes on puts them
+    /// on disk here.
     fn batch_done(&mut self) -> Result<(), SinkError> {
         Ok(())
     }
@@ -74,7 +76,8 @@ pub struct SinkThread {
     dropped: u64,
 }
 
-/// The records of one poll of the drain, shared by every sink.
+/// The records of the drain's polls since its last hand-off, shared by
+/// every sink.
 pub type Batch = Arc<Vec<Record>>;
 
 /// CPU time of the calling thread, s.
@@ -275,11 +278,12 @@ impl Sinks {
         self.flush();
         let mut dropped = BTreeMap::new();
         let mut first_error = None;
-        let finished = self
-            .threads
+        let finished = std::mem::take(&mut self.threads)
             .into_iter()
             .map(|t| (t.name.clone(), t.finish()));
-        let stopped = self.stopped.into_iter().map(|(n, s)| (n, Ok(s)));
+        let stopped = std::mem::take(&mut self.stopped)
+            .into_iter()
+            .map(|(n, s)| (n, Ok(s)));
         for (name, result) in stopped.chain(finished) {
             match result {
                 Ok(stats) => {
@@ -294,6 +298,14 @@ impl Sinks {
             None => Ok(dropped),
             Some(e) => Err(e),
         }
+    }
+}
+
+impl Drop for Sinks {
+    /// Not finished (an error ended the run): what is pending still goes
+    /// to the sink threads, which write it out as their channels close.
+    fn drop(&mut self) {
+        self.flush();
     }
 }
 
@@ -399,7 +411,8 @@ impl Sink for FileSink {
     }
 
     fn batch_done(&mut self) -> Result<(), SinkError> {
-        // What a poll took in is on disk a poll later, whatever the rate.
+        // What a batch holds is on disk when the sink has written it,
+        // whatever the rate.
         for (path, w) in [&mut self.trace, &mut self.valves, &mut self.supplies] {
             w.flush().map_err(|e| SinkError::io(path, e))?;
         }

@@ -182,9 +182,9 @@ impl TraceRow {
         }
     }
 
-    /// Writes the row as one CSV line. Floats are the shortest text that
-    /// parses back to the same bits (zmij: as `{:?}` prints, but faster), so
-    /// a trace read back is exact. See [`CsvLine`]: at 10 kHz the recorder
+    /// Writes the row as one CSV line. Floats are the fewest digits that
+    /// parse back to the same bits (zmij, faster than `{:?}`), so a trace
+    /// read back is exact. See [`CsvLine`]: at 10 kHz the recorder
     /// writes ten thousand rows a second.
     pub fn write_csv<W: Write>(&self, w: &mut W) -> io::Result<()> {
         self.write_csv_with(&mut CsvLine::new(), w)
@@ -231,7 +231,7 @@ impl TraceRow {
         for v in &self.valve_flow_lpm[..n] {
             match v {
                 Some(x) => line.f64(*x),
-                None => line.comma(),
+                None => line.empty_f64(),
             }
         }
         match self.op_velocity {
@@ -241,7 +241,12 @@ impl TraceRow {
                 }
                 line.u64(self.op_enable as u64);
             }
-            None => line.text(",,,,"),
+            None => {
+                for _ in 0..3 {
+                    line.empty_f64();
+                }
+                line.comma();
+            }
         }
         line.f64(self.supply_lpm);
         line.comma();
@@ -252,7 +257,10 @@ impl TraceRow {
         line.f64(self.pump_pressure_bar);
         line.f64(self.pump_power_kw);
         match engine_state_name(self.engine_state) {
-            Some("") => line.text(",,"),
+            Some("") => {
+                line.empty_f64();
+                line.comma();
+            }
             Some(name) => {
                 line.f64(self.engine_rpm);
                 line.comma();
@@ -276,8 +284,8 @@ const CSV_LINE_BYTES: usize = 4096;
 /// row of the widest machine has (69).
 const CSV_CACHED_FLOATS: usize = 96;
 
-/// Room for the longest text zmij writes for an `f64` (24 bytes and an
-/// exponent's sign).
+/// Room for the longest text zmij writes for an `f64` (24 bytes, sign
+/// included: `-1.2345678901234567e-308`), a fixed-size copy.
 const F64_SLOT_BYTES: usize = 32;
 
 /// One CSV line at a time, built in a buffer and written at once: floats
@@ -292,6 +300,8 @@ const F64_SLOT_BYTES: usize = 32;
 pub struct CsvLine {
     bytes: [u8; CSV_LINE_BYTES],
     len: usize,
+    /// Something did not fit: the line is not written (see [`CsvLine::end`]).
+    overflow: bool,
     /// The float field the line is at.
     field: usize,
     floats: zmij::Buffer,
@@ -314,6 +324,7 @@ impl CsvLine {
         CsvLine {
             bytes: [0; CSV_LINE_BYTES],
             len: 0,
+            overflow: false,
             field: 0,
             floats: zmij::Buffer::new(),
             ints: itoa::Buffer::new(),
@@ -323,17 +334,19 @@ impl CsvLine {
         }
     }
 
-    /// Appends `b`. A line that would overflow keeps what fits: none of
-    /// this crate's comes near (see [`CSV_LINE_BYTES`]).
+    /// Appends `b`. None of this crate's lines comes near the buffer's
+    /// end (see [`CSV_LINE_BYTES`]); one that would is not written.
     fn push(&mut self, b: &[u8]) {
         let n = b.len().min(CSV_LINE_BYTES - self.len);
         self.bytes[self.len..self.len + n].copy_from_slice(&b[..n]);
         self.len += n;
+        self.overflow |= n < b.len();
     }
 
     /// Starts a line whose first field is the integer `x`.
     pub(crate) fn start(&mut self, x: u64) {
         self.len = 0;
+        self.overflow = false;
         self.field = 0;
         self.int(x);
     }
@@ -400,9 +413,23 @@ impl CsvLine {
         self.int(x as u64);
     }
 
-    /// Ends the line and writes it to `w` in one call.
+    /// A float field left empty (a value the row does not have): it keeps
+    /// its position, so the fields after it keep their remembered texts.
+    pub(crate) fn empty_f64(&mut self) {
+        self.comma();
+        self.field += 1;
+    }
+
+    /// Ends the line and writes it to `w` in one call; a line cut short
+    /// (longer than [`CSV_LINE_BYTES`]) is an error, never half a row.
     pub(crate) fn end<W: Write>(&mut self, w: &mut W) -> io::Result<()> {
         self.push(b"\n");
+        if self.overflow {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("a CSV line longer than {CSV_LINE_BYTES} bytes"),
+            ));
+        }
         w.write_all(&self.bytes[..self.len])
     }
 }
@@ -758,5 +785,23 @@ mod tests {
             assert_eq!(b.spool, r.spool);
             assert_eq!((b.op_velocity, b.engine_rpm), (r.op_velocity, r.engine_rpm));
         }
+    }
+
+    /// A line longer than the buffer is an error, not half a row.
+    #[test]
+    fn a_line_that_does_not_fit_is_refused_whole() {
+        let mut line = CsvLine::new();
+        line.start(1);
+        for k in 0..200 {
+            line.f64(-1.2345678901234567e-300 * (k + 1) as f64);
+        }
+        let mut out = Vec::new();
+        assert!(line.end(&mut out).is_err());
+        assert!(out.is_empty());
+        // The next line starts afresh.
+        line.start(2);
+        line.f64(0.5);
+        line.end(&mut out).unwrap();
+        assert_eq!(out, b"2,0.5\n");
     }
 }

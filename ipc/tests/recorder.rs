@@ -15,6 +15,49 @@ fn state(seq: u64) -> JointState {
     m
 }
 
+/// `drain_ref` hands every queued message in place, oldest first, with
+/// whether it is on the path, exactly as `drain` hands its copies.
+#[test]
+fn drain_ref_reads_every_message_in_place_as_drain_copies_them() {
+    let prefix = TestPrefix::new("rec-ref");
+    {
+        let node = IpcNode::new(&prefix.config, "rec").unwrap();
+        let mut tx = node.sender::<JointState>().unwrap();
+        let mut by_ref = Receiver::<JointState>::polling(&node, 256).unwrap();
+        let mut by_copy = Receiver::<JointState>::polling(&node, 256).unwrap();
+        for seq in 1..=200 {
+            let mut m = state(seq);
+            // The first ten are the warm-up's.
+            m.header.tick = match seq <= 10 {
+                true => flowbound_messages::WARMUP_TICK | seq,
+                false => seq - 10,
+            };
+            tx.send(&m).unwrap();
+        }
+        let mut seen = Vec::new();
+        by_ref
+            .drain_ref(|m, on_path| seen.push((m.header.seq, m.header.tick, m.q[1], on_path)))
+            .unwrap();
+        let mut copied = Vec::new();
+        by_copy
+            .drain(|m, on_path| copied.push((m.header.seq, m.header.tick, m.q[1], on_path)))
+            .unwrap();
+        assert_eq!(seen, copied);
+        assert_eq!(seen.len(), 200);
+        assert!(seen.iter().enumerate().all(|(k, s)| s.0 == k as u64 + 1));
+        assert_eq!(seen.iter().filter(|s| !s.3).count(), 10);
+        assert_eq!(by_ref.received(), 200);
+        // Nothing is left, and a later message comes alone.
+        let mut again = 0;
+        by_ref.drain_ref(|_, _| again += 1).unwrap();
+        assert_eq!(again, 0);
+        tx.send(&state(201)).unwrap();
+        by_ref.drain_ref(|m, _| again += m.header.seq).unwrap();
+        assert_eq!((again, by_ref.received()), (201, 201));
+    }
+    prefix.finish();
+}
+
 #[test]
 fn recorder_sees_every_message_in_order() {
     let prefix = TestPrefix::new("rec");

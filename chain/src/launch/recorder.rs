@@ -140,6 +140,11 @@ pub(super) struct Recorder {
     pub(super) stopped: Option<RecordingStopped>,
     /// Segments deleted to keep the latest `max_mb`.
     pub(super) dropped_segments: u64,
+    /// How often the sinks get what the drain took in ([`FLUSH_EVERY`],
+    /// or every poll for a live view).
+    flush_every: Duration,
+    /// When they last did.
+    flushed: Option<Instant>,
     /// When the recording's bound was last checked.
     bound_checked: Option<Instant>,
 }
@@ -303,19 +308,33 @@ fn bundle_outputs(b: &CycleBundle) -> impl Iterator<Item = RawMessage> + '_ {
     })
 }
 
+/// How often the drain hands what it took in to the sinks when no live
+/// view waits: each hand-off wakes every sink thread, and the files sink writes
+/// each file out. The drain still polls at 50 Hz (its queues hold a tenth
+/// of a second at 10 kHz); a live view gets every poll's.
+const FLUSH_EVERY: Duration = Duration::from_millis(100);
+
 /// How often the recording's bound is checked ([`Recorder::bound_recording`]).
 const BOUND_EVERY: Duration = Duration::from_millis(100);
 
-/// Capacity of the recorder's subscriber queues: a second of messages.
+/// Capacity of the recorder's subscriber queues: a second of messages at
+/// 1 kHz, many polls at 10 kHz.
 const RECORDER_BUFFER: usize = 1024;
 
 /// Capacity of the keyframes' subscriber queue: every stage's and the
 /// plant's keyframes for several polls.
 const KEYFRAME_BUFFER: usize = 64;
 
-/// Batches a sink may fall behind by (the drain's polls: five seconds at
-/// 50 Hz) before the drain drops rather than waits.
-const SINK_CAPACITY: usize = 256;
+/// How far a sink may fall behind before the drain drops its batches
+/// rather than waits.
+const SINK_BEHIND: Duration = Duration::from_secs(5);
+
+/// How many batches [`SINK_BEHIND`] is when the drain hands over every
+/// `flush_every` (at most every poll, 20 ms).
+fn sink_capacity(flush_every: Duration) -> usize {
+    let every = flush_every.max(Duration::from_millis(20));
+    (SINK_BEHIND.as_secs_f64() / every.as_secs_f64()).ceil() as usize
+}
 
 impl Recorder {
     pub(super) fn new(
@@ -328,17 +347,22 @@ impl Recorder {
         let dt_s = boom.dt_s;
         let node = IpcNode::new(ipc, "launcher")?;
         let bundled = opts.deployment == Deployment::Lockstep;
+        let flush_every = match opts.live {
+            Some(_) => Duration::ZERO,
+            None => FLUSH_EVERY,
+        };
+        let capacity = sink_capacity(flush_every);
         let mut sinks = Sinks::default();
         sinks.add_bulk(
             "files",
             Box::new(FileSink::create(out, dt_s, boom.joint_count)?),
-            SINK_CAPACITY,
+            capacity,
         )?;
         if opts.record {
             sinks.add_bulk(
                 "mcap",
                 Box::new(mcap_sink(config_text, boom, opts)?),
-                SINK_CAPACITY,
+                capacity,
             )?;
         }
         let mut live_addr = None;
@@ -351,10 +375,10 @@ impl Recorder {
             );
             live_addr = Some(bound);
             live_dropped = Some(live.dropped_counter());
-            sinks.add("live", Box::new(live), SINK_CAPACITY)?;
+            sinks.add("live", Box::new(live), capacity)?;
         }
         if opts.progress {
-            sinks.add("progress", Box::new(ProgressSink::new(boom)), SINK_CAPACITY)?;
+            sinks.add("progress", Box::new(ProgressSink::new(boom)), capacity)?;
         }
         Ok(Recorder {
             sinks,
@@ -403,13 +427,16 @@ impl Recorder {
             started: Instant::now(),
             stopped: None,
             dropped_segments: 0,
+            flush_every,
+            flushed: None,
             bound_checked: None,
         })
     }
 
     /// Sleeps `pause`, then takes in everything queued. The recorder polls
     /// instead of waiting on events, so the stages notify no socket of its
-    /// and it wakes 50 times a second, not 1000 (its queues hold a second).
+    /// and it wakes 50 times a second, not once a period (its queues hold
+    /// [`RECORDER_BUFFER`] messages: a second at 1 kHz, a tenth at 10 kHz).
     pub(super) fn poll(
         &mut self,
         pause: Duration,
@@ -472,7 +499,10 @@ impl Recorder {
         survive(r, &mut self.receive_errors, sinks)?;
         into_rows!(valves, Valve);
         self.emit(record_past_completion)?;
-        self.sinks.flush();
+        if self.flushed.is_none_or(|t| t.elapsed() >= self.flush_every) {
+            self.flushed = Some(Instant::now());
+            self.sinks.flush();
+        }
         // At most 10 Hz: it lists the run folder.
         if self
             .bound_checked
