@@ -1,7 +1,7 @@
 //! The recorder's sinks. The launcher's drain loop reads the iceoryx2
 //! subscriptions (never a stage loop) and hands the records it took in, as
-//! one shared batch ten times a second (every poll, 50 a second, for a live
-//! view), to each sink — the CSV files, `run.mcap`, the live
+//! one shared batch, to each sink (ten times a second, or each poll of 50 a
+//! second when there are many or a live view waits) — the CSV files, `run.mcap`, the live
 //! Foxglove server, the progress line — over that sink's own bounded
 //! crossbeam channel. Each sink runs on its own thread, so a slow disk or a
 //! stalled viewer holds up only itself: when its channel is full, the batch
@@ -53,7 +53,7 @@ impl SinkError {
 pub trait Sink: Send + 'static {
     /// Takes one record.
     fn write(&mut self, record: &Record) -> Result<(), SinkError>;
-    /// The drain's batch (10 a second, or 50 with a live view) is written:
+    /// The drain's batch (10 to 50 a second) is written:
     /// a sink whose files a user may read while the run goes on puts them
     /// on disk here.
     fn batch_done(&mut self) -> Result<(), SinkError> {
@@ -250,6 +250,11 @@ impl Sinks {
             self.stopped.insert(name, stats);
         }
         first
+    }
+
+    /// Records waiting for the next [`Sinks::flush`].
+    pub fn pending(&self) -> usize {
+        self.pending.len()
     }
 
     /// Adds `record` to the next batch.

@@ -141,7 +141,7 @@ pub(super) struct Recorder {
     /// Segments deleted to keep the latest `max_mb`.
     pub(super) dropped_segments: u64,
     /// How often the sinks get what the drain took in ([`FLUSH_EVERY`],
-    /// or every poll for a live view).
+    /// or every poll for a live view), at most ([`FLUSH_RECORDS`]).
     flush_every: Duration,
     /// When they last did.
     flushed: Option<Instant>,
@@ -309,10 +309,17 @@ fn bundle_outputs(b: &CycleBundle) -> impl Iterator<Item = RawMessage> + '_ {
 }
 
 /// How often the drain hands what it took in to the sinks when no live
-/// view waits: each hand-off wakes every sink thread, and the files sink writes
-/// each file out. The drain still polls at 50 Hz (its queues hold a tenth
-/// of a second at 10 kHz); a live view gets every poll's.
+/// view waits, at most: each hand-off wakes every sink thread, and the
+/// files sink writes each file out. The drain still polls at 50 Hz (its
+/// queues hold a tenth of a second at 10 kHz); a live view gets every
+/// poll's.
 const FLUSH_EVERY: Duration = Duration::from_millis(100);
+
+/// Records that make the drain hand its batch over at the end of a poll
+/// whatever the time (about 450 kB): a larger batch has left the caches
+/// by the time a sink reads it. At 10 kHz that is every poll; at 1 kHz
+/// about every 80 ms.
+const FLUSH_RECORDS: usize = 1024;
 
 /// How often the recording's bound is checked ([`Recorder::bound_recording`]).
 const BOUND_EVERY: Duration = Duration::from_millis(100);
@@ -325,16 +332,10 @@ const RECORDER_BUFFER: usize = 1024;
 /// plant's keyframes for several polls.
 const KEYFRAME_BUFFER: usize = 64;
 
-/// How far a sink may fall behind before the drain drops its batches
-/// rather than waits.
-const SINK_BEHIND: Duration = Duration::from_secs(5);
-
-/// How many batches [`SINK_BEHIND`] is when the drain hands over every
-/// `flush_every` (at most every poll, 20 ms).
-fn sink_capacity(flush_every: Duration) -> usize {
-    let every = flush_every.max(Duration::from_millis(20));
-    (SINK_BEHIND.as_secs_f64() / every.as_secs_f64()).ceil() as usize
-}
+/// Batches a sink may fall behind by (five seconds of the drain's polls at
+/// 50 Hz, the most often it hands them over) before the drain drops rather
+/// than waits.
+const SINK_CAPACITY: usize = 256;
 
 impl Recorder {
     pub(super) fn new(
@@ -351,18 +352,17 @@ impl Recorder {
             Some(_) => Duration::ZERO,
             None => FLUSH_EVERY,
         };
-        let capacity = sink_capacity(flush_every);
         let mut sinks = Sinks::default();
         sinks.add_bulk(
             "files",
             Box::new(FileSink::create(out, dt_s, boom.joint_count)?),
-            capacity,
+            SINK_CAPACITY,
         )?;
         if opts.record {
             sinks.add_bulk(
                 "mcap",
                 Box::new(mcap_sink(config_text, boom, opts)?),
-                capacity,
+                SINK_CAPACITY,
             )?;
         }
         let mut live_addr = None;
@@ -375,10 +375,10 @@ impl Recorder {
             );
             live_addr = Some(bound);
             live_dropped = Some(live.dropped_counter());
-            sinks.add("live", Box::new(live), capacity)?;
+            sinks.add("live", Box::new(live), SINK_CAPACITY)?;
         }
         if opts.progress {
-            sinks.add("progress", Box::new(ProgressSink::new(boom)), capacity)?;
+            sinks.add("progress", Box::new(ProgressSink::new(boom)), SINK_CAPACITY)?;
         }
         Ok(Recorder {
             sinks,
@@ -499,7 +499,9 @@ impl Recorder {
         survive(r, &mut self.receive_errors, sinks)?;
         into_rows!(valves, Valve);
         self.emit(record_past_completion)?;
-        if self.flushed.is_none_or(|t| t.elapsed() >= self.flush_every) {
+        if self.sinks.pending() >= FLUSH_RECORDS
+            || self.flushed.is_none_or(|t| t.elapsed() >= self.flush_every)
+        {
             self.flushed = Some(Instant::now());
             self.sinks.flush();
         }
