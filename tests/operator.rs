@@ -540,3 +540,88 @@ fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
     );
     assert_resim_equal(&out);
 }
+
+/// A shift in operator mode has no path end, so its CSV files would grow
+/// for the whole run and fill `[record] max_mb` with text, and the
+/// recording would stop with the shift's latest minutes lost. They end at
+/// `csv_mb` instead (a warning says so), and the recording's ring goes on
+/// turning: the run's last seconds are kept and replay bit for bit from
+/// the first keyframe left.
+#[test]
+fn an_operator_shift_ends_its_csv_files_and_keeps_its_recording_ring_turning() {
+    let _paired = crate::common::paired();
+    let dir = TempDir::new("op-ring");
+    let cfg = operator_config(&dir);
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    // The CSV files grow 0.65 MB a second; the recording 56 kB a second
+    // with the viewers' outputs at 100 Hz. So at 1 MB the CSV files end
+    // (about 1.5 s in), and from about 6 s on the oldest of the
+    // recording's 0.1 MB segments go, the latest 0.3 MB kept.
+    let ring = text
+        .replacen("max_mb = 1024.0", "max_mb = 1.3\ncsv_mb = 1.0", 1)
+        .replacen("segment_mb = 128.0", "segment_mb = 0.1", 1)
+        .replacen("viewer_hz = 10.0", "viewer_hz = 100.0", 1)
+        .replacen("keyframe_s = 10.0", "keyframe_s = 1.0", 1);
+    assert_ne!(ring, text);
+    std::fs::write(&cfg, &ring).unwrap();
+    let out = dir.join("run");
+    let o = flowbound()
+        .args([
+            "launch",
+            "--quiet",
+            "--deployment",
+            "lockstep",
+            "--duration",
+            "12",
+        ])
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("the CSV files reached [record] csv_mb = 1")
+            && stderr.contains("the recording goes on"),
+        "{stderr}"
+    );
+    let r = report(&out);
+    assert!(r.recording_stopped.is_none(), "{:?}", r.recording_stopped);
+    let size = |name: &str| std::fs::metadata(out.join(name)).map_or(0, |m| m.len());
+    let csv = size("trace.csv") + size("valve_commands.csv") + size("supply_limits.csv");
+    // The bound and the line that reached it.
+    assert!((1_000_000..1_001_000).contains(&csv), "{csv} bytes of CSV");
+    // Whole rows, from the start of the run.
+    let rows = trace(&out);
+    assert!(
+        rows.len() > 1_000 && rows[0].tick == 0,
+        "{} rows",
+        rows.len()
+    );
+    // The ring turned: run.mcap and more are gone, the rest whole.
+    let segments = flowbound_record::mcap_in::numbered_segments(&out);
+    assert!(segments.len() >= 2 && segments[0].0 > 2, "{segments:?}");
+    for (_, p) in &segments {
+        assert!(
+            flowbound_record::mcap_in::read(p).unwrap().complete,
+            "{}",
+            p.display()
+        );
+    }
+    // `report` rebuilds from what is left, and the ring holds the run's
+    // last seconds, replayed from its first keyframe.
+    let o = flowbound()
+        .args(["report", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = assert_resim_equal(&out);
+    assert!(
+        table.contains("a second into what the ring left"),
+        "{table}"
+    );
+}

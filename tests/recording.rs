@@ -509,11 +509,11 @@ fn a_ring_of_segments_keeps_the_latest_max_mb_and_replays_from_a_keyframe() {
         assert!(text.contains(key), "{key}");
     }
     // The short path unscaled ends after 4.8 s, and the CSV files with it
-    // (3.1 MB); the recording goes on past it, 56 kB a second with the
-    // viewers' outputs at 100 Hz: from about 9 s on, the oldest of its
-    // 0.1 MB segments go, and the last 0.5 MB (9 s) are kept.
+    // (3.1 MB: `csv_mb` lets them); the recording goes on past it, 56 kB a
+    // second with the viewers' outputs at 100 Hz: from about 9 s on, the
+    // oldest of its 0.1 MB segments go, and the last 0.5 MB (9 s) are kept.
     let ring = text
-        .replacen("max_mb = 1024.0", "max_mb = 3.6", 1)
+        .replacen("max_mb = 1024.0", "max_mb = 3.6\ncsv_mb = 3.6", 1)
         .replacen("segment_mb = 128.0", "segment_mb = 0.1", 1)
         .replacen("viewer_hz = 10.0", "viewer_hz = 100.0", 1)
         .replacen("keyframe_s = 10.0", "keyframe_s = 1.0", 1);

@@ -33,6 +33,7 @@ use flowbound_operator::{AXIS_COUNT, StickSample};
 use flowbound_runtime::hist::LatencyHistogram;
 use flowbound_runtime::plant_io::PlantIo;
 use flowbound_runtime::runner::StageError;
+use flowbound_stage::{StateError, StateReader, StateWriter};
 
 /// Bytes read from an evdev device per period at most (a burst of 170
 /// events; the rest waits for the next period).
@@ -311,6 +312,19 @@ impl PlantIo for WithOperator {
     }
     fn counters(&self) -> Vec<(String, u64)> {
         self.inner.counters()
+    }
+    // The plant's state for keyframes: without these an operator run's
+    // simulated boom wrote none, and what a ring left of a shift could not
+    // be replayed. The operator's own input needs none: resim takes the
+    // demands the recording holds.
+    fn has_state(&self) -> bool {
+        self.inner.has_state()
+    }
+    fn save_state(&self, w: &mut StateWriter<'_>) {
+        self.inner.save_state(w)
+    }
+    fn restore_state(&mut self, r: &mut StateReader<'_>) -> Result<(), StateError> {
+        self.inner.restore_state(r)
     }
     fn operator_demand(&mut self, tick: u64, out: &mut OperatorDemand) -> bool {
         self.operator.demand(tick, out);

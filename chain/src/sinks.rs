@@ -332,6 +332,11 @@ pub struct FileSink {
     trace_line: Box<CsvLine>,
     /// The valve and supply files' line.
     line: Box<CsvLine>,
+    /// Bytes the three files hold (headers included).
+    written: u64,
+    /// `[record] csv_mb`: at this many the files end (the line that
+    /// reaches it is the last).
+    max_bytes: u64,
 }
 
 /// Bytes each CSV file buffers between writes.
@@ -348,32 +353,34 @@ fn create(path: PathBuf, header: &str) -> Result<(PathBuf, BufWriter<File>), Sin
 }
 
 impl FileSink {
-    /// Creates the files in `out` for a machine of `joints` joints (errors
-    /// here, before anything runs).
-    pub fn create(out: &Path, dt_s: f64, joints: usize) -> Result<Self, SinkError> {
+    /// Creates the files in `out` for a machine of `joints` joints, to hold
+    /// `max_bytes` together (errors here, before anything runs).
+    pub fn create(out: &Path, dt_s: f64, joints: usize, max_bytes: u64) -> Result<Self, SinkError> {
         let spools: String = (1..=joints).map(|k| format!(",spool_{k}")).collect();
+        let headers = [
+            trace::header(joints),
+            format!("tick,seq,published_ns,valid{spools}"),
+            "tick,seq,published_ns,limit_lpm".to_string(),
+        ];
+        let written = headers.iter().map(|h| h.len() as u64 + 1).sum();
         Ok(FileSink {
             done: false,
             dt_s,
             joints,
-            trace: create(out.join("trace.csv"), &trace::header(joints))?,
-            valves: create(
-                out.join("valve_commands.csv"),
-                &format!("tick,seq,published_ns,valid{spools}"),
-            )?,
-            supplies: create(
-                out.join("supply_limits.csv"),
-                "tick,seq,published_ns,limit_lpm",
-            )?,
+            trace: create(out.join("trace.csv"), &headers[0])?,
+            valves: create(out.join("valve_commands.csv"), &headers[1])?,
+            supplies: create(out.join("supply_limits.csv"), &headers[2])?,
             trace_line: Box::default(),
             line: Box::default(),
+            written,
+            max_bytes,
         })
     }
 }
 
 impl Sink for FileSink {
     fn write(&mut self, r: &Record) -> Result<(), SinkError> {
-        if self.done {
+        if self.done || self.written >= self.max_bytes {
             return Ok(());
         }
         let (path, result) = match r {
@@ -412,7 +419,12 @@ impl Sink for FileSink {
                 return Ok(());
             }
         };
-        result.map_err(|e| SinkError::io(path, e))
+        result.map_err(|e| SinkError::io(path, e))?;
+        self.written += match r {
+            Record::Cycle(_) => self.trace_line.len(),
+            _ => self.line.len(),
+        } as u64;
+        Ok(())
     }
 
     fn batch_done(&mut self) -> Result<(), SinkError> {
@@ -678,7 +690,7 @@ mod tests {
         sinks
             .add(
                 "files",
-                Box::new(FileSink::create(&dir, 0.001, 4).unwrap()),
+                Box::new(FileSink::create(&dir, 0.001, 4, u64::MAX).unwrap()),
                 10_000,
             )
             .unwrap();
@@ -718,7 +730,7 @@ mod tests {
         sinks
             .add(
                 "files",
-                Box::new(FileSink::create(&dir, 0.001, 4).unwrap()),
+                Box::new(FileSink::create(&dir, 0.001, 4, u64::MAX).unwrap()),
                 1 << 17,
             )
             .unwrap();

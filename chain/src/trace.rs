@@ -357,6 +357,12 @@ impl CsvLine {
         self.ints = ints;
     }
 
+    /// Bytes in the line (after [`CsvLine::end`]: as written, the newline
+    /// included).
+    pub(crate) fn len(&self) -> usize {
+        self.len
+    }
+
     /// A comma: the next field starts (or an empty one ends).
     pub(crate) fn comma(&mut self) {
         self.push(b",");

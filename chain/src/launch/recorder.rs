@@ -147,6 +147,8 @@ pub(super) struct Recorder {
     flushed: Option<Instant>,
     /// When the recording's bound was last checked.
     bound_checked: Option<Instant>,
+    /// The CSV files reached `[record] csv_mb` and ended.
+    csv_ended: bool,
 }
 
 /// What the recorder took in over the run.
@@ -355,7 +357,12 @@ impl Recorder {
         let mut sinks = Sinks::default();
         sinks.add_bulk(
             "files",
-            Box::new(FileSink::create(out, dt_s, boom.joint_count)?),
+            Box::new(FileSink::create(
+                out,
+                dt_s,
+                boom.joint_count,
+                opts.record_limits.csv_bytes(),
+            )?),
             SINK_CAPACITY,
         )?;
         if opts.record {
@@ -430,6 +437,7 @@ impl Recorder {
             flush_every,
             flushed: None,
             bound_checked: None,
+            csv_ended: false,
         })
     }
 
@@ -560,6 +568,37 @@ impl Recorder {
         survive(r, &mut self.receive_errors, sinks)
     }
 
+    /// The CSV files' bytes so far.
+    fn csv_bytes(&self) -> u64 {
+        BULK_FILES
+            .iter()
+            .filter_map(|f| std::fs::metadata(self.out.join(f)).ok())
+            .map(|m| m.len())
+            .sum()
+    }
+
+    /// Says so once the CSV files reach `[record] csv_mb`, where the files
+    /// sink ends them (the recording goes on): a run with no path end
+    /// (operator mode, a whole shift) would otherwise fill `max_mb` with
+    /// text, and the recording's ring could drop nothing but its own
+    /// segments.
+    fn bound_csv(&mut self) {
+        if self.csv_ended {
+            return;
+        }
+        let bytes = self.csv_bytes();
+        if bytes < self.limits.csv_bytes() {
+            return;
+        }
+        self.csv_ended = true;
+        let message = format!(
+            "the CSV files reached [record] csv_mb = {} ({bytes} bytes): trace.csv, valve_commands.csv and supply_limits.csv end here; the recording goes on (flowbound report RUN rebuilds the rows from it)",
+            self.limits.csv_bytes() as f64 / 1e6
+        );
+        eprintln!("flowbound: warning: {message}");
+        self.event(Level::Warning, "recorder", message);
+    }
+
     /// The bulk files' bytes so far, every recording segment's included.
     fn recorded_bytes(&self) -> u64 {
         let segments = recording_segments(&self.out);
@@ -626,6 +665,7 @@ impl Recorder {
         if self.stopped.is_some() {
             return;
         }
+        self.bound_csv();
         let mut bytes = self.recorded_bytes();
         if bytes >= self.limits.max_bytes() && self.drop_oldest_segments() {
             bytes = self.recorded_bytes();

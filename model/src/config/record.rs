@@ -117,6 +117,12 @@ impl Outputs {
 pub struct RecordConfig {
     /// The bulk files of one run together may reach this, MB (10⁶ bytes).
     pub max_mb: f64,
+    /// The CSV files (`trace.csv`, `valve_commands.csv`,
+    /// `supply_limits.csv`) together may reach this, MB; then they end and
+    /// the recording goes on. `None`: a quarter of `max_mb`, so a run with
+    /// no path end (operator mode, a whole shift) keeps its recording's
+    /// ring turning instead of filling `max_mb` with text.
+    pub csv_mb: Option<f64>,
     /// The recording stops while the run's disk has less than this free,
     /// MB: room for the reports, histograms and plots.
     pub reserve_mb: f64,
@@ -145,6 +151,7 @@ impl Default for RecordConfig {
     fn default() -> Self {
         RecordConfig {
             max_mb: 1024.0,
+            csv_mb: None,
             reserve_mb: 4.0,
             on_full: OnFull::StopRecording,
             encoding: Encoding::Protobuf,
@@ -161,6 +168,11 @@ impl RecordConfig {
     /// `max_mb` in bytes.
     pub fn max_bytes(&self) -> u64 {
         (self.max_mb * 1e6) as u64
+    }
+
+    /// The CSV files' bound in bytes: `csv_mb`, or a quarter of `max_mb`.
+    pub fn csv_bytes(&self) -> u64 {
+        (self.csv_mb.unwrap_or(self.max_mb / 4.0) * 1e6) as u64
     }
 
     /// The keyframe period in control periods of `dt_s` (at least 1).
@@ -199,6 +211,18 @@ impl Section for RecordConfig {
                 file,
                 "record.max_mb",
                 format!("must be a finite number > 0, got {}", self.max_mb),
+            ));
+        }
+        if let Some(csv) = self.csv_mb
+            && !(csv.is_finite() && csv > 0.0 && csv <= self.max_mb)
+        {
+            return Err(ConfigError::new(
+                file,
+                "record.csv_mb",
+                format!(
+                    "must be a finite number > 0 and at most max_mb ({}), got {csv}",
+                    self.max_mb
+                ),
             ));
         }
         if !(self.segment_mb.is_finite() && self.segment_mb >= 0.1) {
@@ -253,8 +277,17 @@ mod tests {
             (r.max_bytes(), r.on_full, r.encoding),
             (5_000_000, OnFull::StopRun, Encoding::Json)
         );
+        // The CSV files' bound: a quarter of max_mb, or as given.
+        assert_eq!(
+            (r.csv_bytes(), RecordConfig::default().csv_bytes()),
+            (1_250_000, 256_000_000)
+        );
+        let r = take("[record]\nmax_mb = 8\ncsv_mb = 8\n").unwrap();
+        assert_eq!(r.csv_bytes(), 8_000_000);
         for (text, key) in [
             ("[record]\nmax_mb = 0.0\n", "record.max_mb"),
+            ("[record]\ncsv_mb = 0.0\n", "record.csv_mb"),
+            ("[record]\nmax_mb = 10.0\ncsv_mb = 11.0\n", "record.csv_mb"),
             ("[record]\nreserve_mb = -1.0\n", "record.reserve_mb"),
             ("[record]\non_full = \"panic\"\n", "record.on_full"),
             ("[record]\nencoding = \"cbor\"\n", "record.encoding"),
