@@ -1,8 +1,9 @@
 //! The recorder's sinks. The launcher's drain loop reads the iceoryx2
 //! subscriptions (never a stage loop) and hands the records it took in, as
 //! one shared batch, to each sink (ten times a second, or each poll of 50 a
-//! second when there are many or a live view waits) — the CSV files, `run.mcap`, the live
-//! Foxglove server, the progress line — over that sink's own bounded
+//! second when there are many or a live view waits) — the CSV files,
+//! `run.mcap`, the live Foxglove server, the progress line — over that
+//! sink's own bounded
 //! crossbeam channel. Each sink runs on its own thread, so a slow disk or a
 //! stalled viewer holds up only itself: when its channel is full, the batch
 //! that does not fit is dropped and its records counted for that sink
@@ -53,9 +54,8 @@ impl SinkError {
 pub trait Sink: Send + 'static {
     /// Takes one record.
     fn write(&mut self, record: &Record) -> Result<(), SinkError>;
-    /// The drain's batch (10 to 50 a second) is written:
-    /// a sink whose files a user may read while the run goes on puts them
-    /// on disk here.
+    /// The drain's batch (10 to 50 a second) is written: a sink whose
+    /// files a user may read while the run goes on puts them on disk here.
     fn batch_done(&mut self) -> Result<(), SinkError> {
         Ok(())
     }
