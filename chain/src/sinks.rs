@@ -3,8 +3,8 @@
 //! one shared batch, to each sink (ten times a second, or each poll of 50 a
 //! second when there are many or a live view waits) — the CSV files,
 //! `run.mcap`, the live Foxglove server, the progress line — over that
-//! sink's own bounded
-//! crossbeam channel. Each sink runs on its own thread, so a slow disk or a
+//! sink's own bounded crossbeam channel. Each sink runs on its own thread,
+//! so a slow disk or a
 //! stalled viewer holds up only itself: when its channel is full, the batch
 //! that does not fit is dropped and its records counted for that sink
 //! (`recorder_dropped` in `report.json`), and the drain, and with it the
