@@ -4,14 +4,13 @@
 //! second when there are many or a live view waits) — the CSV files,
 //! `run.mcap`, the live Foxglove server, the progress line — over that
 //! sink's own bounded crossbeam channel. Each sink runs on its own thread,
-//! so a slow disk or a
-//! stalled viewer holds up only itself: when its channel is full, the batch
-//! that does not fit is dropped and its records counted for that sink
-//! (`recorder_dropped` in `report.json`), and the drain, and with it the
-//! stages, never wait. Batches, not single records, because a wake-up per
-//! record would cost each sink thread two thousand context switches a
-//! second. Shutdown goes through `crossbeam::select!` on a second channel; a
-//! sink writes what is queued before it finishes.
+//! so a slow disk or a stalled viewer holds up only itself: when its
+//! channel is full, the batch that does not fit is dropped and its records
+//! counted for that sink (`recorder_dropped` in `report.json`), and the
+//! drain, and with it the stages, never wait. Batches, not single records,
+//! because a wake-up per record would cost each sink thread two thousand
+//! context switches a second. Shutdown goes through `crossbeam::select!` on
+//! a second channel; a sink writes what is queued before it finishes.
 
 use std::collections::BTreeMap;
 use std::fs::File;
