@@ -615,7 +615,8 @@ fn simulate(
             return Err(e.into());
         }
         recorder.finish()?;
-        report::write_run(&dir, &run, end_s)?;
+        let figures = report::write_run(&dir, &run, end_s)?;
+        report::warn_not_drawn(&figures, run.rows.len());
         runs.push(run);
     }
     if let [a, b] = runs.as_slice() {
@@ -671,7 +672,9 @@ fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Re
             Mode::Scaled
         };
         let summary = simulate::summarize(&boom, mode, &rows, report.completed);
-        report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
+        let figures =
+            report::write_summary_and_plots(&opts.out, &summary, &rows, boom.path.end_s())?;
+        report::warn_not_drawn(&figures, rows.len());
         supply_line = report::supply_line(&summary.supply);
     }
     let misses = flowbound::plots::Misses {
@@ -691,6 +694,14 @@ fn launch(args: &LaunchArgs, file: &FileConfig, config_text: &str) -> anyhow::Re
     println!("results in {}", opts.out.display());
     if let Some(f) = &report.failure {
         eprintln!("flowbound: launch failed: {f}");
+        return Ok(false);
+    }
+    if rows.is_empty() {
+        // The clock waits for the machine's first valid data: a run that
+        // ended before it came has no path to show.
+        eprintln!(
+            "flowbound: launch failed: the path never started: the run ended before the plant had valid data from the machine (is it on and sending to this address?)"
+        );
         return Ok(false);
     }
     Ok(true)

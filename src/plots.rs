@@ -104,8 +104,16 @@ pub enum PlotError {
     /// The embedded font could not be registered with plotters.
     #[error("cannot register the plot font: {0}")]
     Font(String),
-    /// Drawing or writing one figure failed (plotting backend error, or
-    /// nothing finite to draw).
+    /// A figure's curves hold no finite point (a trace of a few rows, or
+    /// of non-finite values only): it is not drawn.
+    #[error("not drawn {}: {what}", path.display())]
+    NothingToDraw {
+        /// The PNG file not drawn.
+        path: PathBuf,
+        /// What had no finite point.
+        what: &'static str,
+    },
+    /// Drawing or writing one figure failed (plotting backend error).
     #[error("cannot draw {}: {message}", path.display())]
     Draw {
         /// The PNG file being drawn.
@@ -115,8 +123,20 @@ pub enum PlotError {
     },
 }
 
-/// Writes the figures of one run into `dir` (created if missing) and returns
-/// their paths, in this order:
+/// The figures [`plot_run`] wrote, and those it left out.
+#[derive(Debug, Default)]
+pub struct Figures {
+    /// The files written, in [`plot_run`]'s order.
+    pub written: Vec<PathBuf>,
+    /// The figures not drawn because nothing in them was finite (a run of
+    /// one row has no speed), each with why. A file of
+    /// that name left from an earlier run is removed, so no figure of
+    /// another run stands beside this one's.
+    pub not_drawn: Vec<PlotError>,
+}
+
+/// Writes the figures of one run into `dir` (created if missing), in this
+/// order:
 ///
 /// 1. `flow.png`: total flow required at full speed (`s_dot = 1`), commanded
 ///    after scaling, delivered by the pump, and the pump limit, l/min.
@@ -129,14 +149,16 @@ pub enum PlotError {
 /// 5. `error.png`: tracking error, mm.
 ///
 /// Every figure is titled with `label`. `end_s` is the path parameter at the
-/// end of the path, s. Errors if `rows` is empty, `end_s` is not positive, or
-/// a file cannot be written.
+/// end of the path, s. A figure with no finite point is left out
+/// ([`Figures::not_drawn`]): a run that ended after a few rows still gets
+/// the others. Errors if `rows` is empty, `end_s` is not positive, or a
+/// file cannot be written.
 pub fn plot_run(
     dir: &Path,
     label: &str,
     rows: &[TraceRow],
     end_s: f64,
-) -> Result<Vec<PathBuf>, PlotError> {
+) -> Result<Figures, PlotError> {
     if rows.is_empty() {
         return Err(PlotError::Empty { what: "run" });
     }
@@ -144,13 +166,26 @@ pub fn plot_run(
         return Err(PlotError::InvalidEnd { end_s });
     }
     prepare(dir)?;
-    Ok(vec![
-        run_flow(dir, label, rows)?,
-        run_tcp_speed(dir, label, rows)?,
-        run_scaling(dir, label, rows, end_s)?,
-        run_path_yz(dir, label, rows)?,
-        run_error(dir, label, rows)?,
-    ])
+    let mut figures = Figures::default();
+    for drawn in [
+        run_flow(dir, label, rows),
+        run_tcp_speed(dir, label, rows),
+        run_scaling(dir, label, rows, end_s),
+        run_path_yz(dir, label, rows),
+        run_error(dir, label, rows),
+    ] {
+        match drawn {
+            Ok(path) => figures.written.push(path),
+            Err(e @ PlotError::NothingToDraw { .. }) => {
+                if let PlotError::NothingToDraw { path, .. } = &e {
+                    let _ = std::fs::remove_file(path);
+                }
+                figures.not_drawn.push(e);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(figures)
 }
 
 /// The total-flow figure: required, delivered, commanded and the limit.
@@ -1100,9 +1135,9 @@ fn time_plot(
     scale: YScale,
 ) -> Result<(), PlotError> {
     let Some(((x_lo, x_hi), (y_lo, y_hi))) = bounds(curves) else {
-        return Err(PlotError::Draw {
+        return Err(PlotError::NothingToDraw {
             path: path.to_path_buf(),
-            message: "no finite values to plot".into(),
+            what: "no finite values to plot",
         });
     };
     let (x_lo, x_hi) = nonempty(x_lo, x_hi, 1e-3);
@@ -1136,9 +1171,9 @@ fn time_plot(
 /// A figure of paths in the y–z plane, with equal scaling on both axes.
 fn side_plot(path: &Path, title: &str, view: SideView, curves: &[Curve]) -> Result<(), PlotError> {
     let Some(((y_lo, y_hi), (z_lo, z_hi))) = bounds(curves) else {
-        return Err(PlotError::Draw {
+        return Err(PlotError::NothingToDraw {
             path: path.to_path_buf(),
-            message: "no finite positions to plot".into(),
+            what: "no finite positions to plot",
         });
     };
     figure(path, |root| {
@@ -1374,9 +1409,9 @@ pub fn plot_latency(
         })
         .collect();
     let Some(((_, x_hi), (y_lo, y_hi))) = bounds(&curves) else {
-        return Err(PlotError::Draw {
+        return Err(PlotError::NothingToDraw {
             path: path.to_path_buf(),
-            message: "no finite values to plot".into(),
+            what: "no finite values to plot",
         });
     };
     let x_hi = x_hi.ceil().max(3.0);
@@ -1539,8 +1574,10 @@ mod tests {
         let dir = TempDir::new("run");
         let rows = trace(24_000, true);
         let t = std::time::Instant::now();
-        let paths = plot_run(&dir.0, "synthetic run", &rows, 24.0).unwrap();
+        let figures = plot_run(&dir.0, "synthetic run", &rows, 24.0).unwrap();
         eprintln!("plot_run: {:?}", t.elapsed());
+        assert!(figures.not_drawn.is_empty(), "{:?}", figures.not_drawn);
+        let paths = figures.written;
         assert_pngs(
             &paths,
             &dir.0,
@@ -1588,7 +1625,7 @@ mod tests {
         let (r, z) = SideView::RadiusHeight.project(turn([0.0, 4.5, -1.0]));
         assert!((r - 4.5).abs() < 1e-12 && z == -1.0);
         let dir = TempDir::new("slewing");
-        let paths = plot_run(&dir.0, "slewing run", &rows, 5.0).unwrap();
+        let paths = plot_run(&dir.0, "slewing run", &rows, 5.0).unwrap().written;
         assert_eq!(paths[3], dir.0.join("path_rz.png"));
         let paths = plot_comparison(&dir.0, &rows, &rows).unwrap();
         assert_eq!(paths[0], dir.0.join("comparison_path_rz.png"));
@@ -1626,6 +1663,17 @@ mod tests {
         // One row, all zeros: nothing to differentiate, zero spans everywhere.
         let one = [TraceRow::default()];
         let _ = plot_run(&dir.0, "one row", &one, 1.0);
+        // A run of one row (a launch stopped at its first frame): no speed,
+        // the rest drawn, and no tcp_speed.png of an earlier run left.
+        std::fs::write(dir.0.join("tcp_speed.png"), b"an earlier run's").unwrap();
+        let first = trace(1, true);
+        let figures = plot_run(&dir.0, "one row", &first, 1.0).unwrap();
+        assert_eq!(figures.written.len(), 4, "{:?}", figures.written);
+        match figures.not_drawn.as_slice() {
+            [PlotError::NothingToDraw { path, .. }] => assert!(path.ends_with("tcp_speed.png")),
+            other => panic!("expected tcp_speed.png alone not drawn, got {other:?}"),
+        }
+        assert!(!dir.0.join("tcp_speed.png").exists());
         let _ = plot_comparison(&dir.0, &one, &one);
         // Non-finite values in the middle of a trace break curves, not drawing.
         let mut rows = trace(500, false);
@@ -1639,16 +1687,20 @@ mod tests {
         }
         assert!(peak_note(&error_points(&rows), "mm", 1).is_some_and(|n| !n.contains("5000")));
         plot_run(&dir.0, "with gaps", &rows, 0.5).unwrap();
-        // All non-finite: an error naming the file, not a panic.
         let bad: Vec<TraceRow> = (0..10)
             .map(|_| TraceRow {
                 t_s: f64::NAN,
                 ..Default::default()
             })
             .collect();
-        match plot_run(&dir.0, "bad", &bad, 1.0) {
-            Err(PlotError::Draw { path, .. }) => assert!(path.ends_with("flow.png")),
-            other => panic!("expected a draw error, got {other:?}"),
+        // No finite time: every figure over time left out, each named; the
+        // path (positions at the origin) is still drawn.
+        let figures = plot_run(&dir.0, "bad", &bad, 1.0).unwrap();
+        assert_eq!(figures.written, [dir.0.join("path_yz.png")]);
+        assert_eq!(figures.not_drawn.len(), 4);
+        match &figures.not_drawn[0] {
+            PlotError::NothingToDraw { path, .. } => assert!(path.ends_with("flow.png")),
+            other => panic!("expected flow.png not drawn, got {other:?}"),
         }
     }
 

@@ -421,12 +421,13 @@ pub fn report(target: &Path) -> Result<ReportOutcome, RecordingError> {
     let run = rebuild(target)?;
     let boom = run.config.boom();
     let summary = simulate::summarize(&boom, mode_of(&run.meta), &run.rows, run.completed);
-    let files = if run.rows.is_empty() {
-        Vec::new()
+    let figures = if run.rows.is_empty() {
+        crate::plots::Figures::default()
     } else {
         report::write_summary_and_plots(&dir, &summary, &run.rows, boom.path.end_s())?
     };
-    let mut files = files;
+    report::warn_not_drawn(&figures, run.rows.len());
+    let mut files = figures.written;
     // A launch's folder: its latency figure, rebuilt from the `.hlog` files,
     // with the misses its report.json counted.
     let launch = LaunchReport::read(&dir).ok();

@@ -50,34 +50,38 @@ pub fn write_trace(path: &Path, rows: &[trace::TraceRow]) -> Result<(), ReportEr
 }
 
 /// Writes one run into `dir` (created if needed): `trace.csv`,
-/// `summary.json` and the PNG plots. Returns the files written.
-pub fn write_run(dir: &Path, run: &Run, end_s: f64) -> Result<Vec<PathBuf>, ReportError> {
+/// `summary.json` and the PNG plots. Returns the files written, and the
+/// figures left out ([`crate::plots::Figures`]).
+pub fn write_run(dir: &Path, run: &Run, end_s: f64) -> Result<crate::plots::Figures, ReportError> {
     fs::create_dir_all(dir).map_err(io_err(dir))?;
     let trace_path = dir.join("trace.csv");
     write_trace(&trace_path, &run.rows)?;
-    let mut files = vec![trace_path];
-    files.extend(write_summary_and_plots(
-        dir,
-        &run.summary,
-        &run.rows,
-        end_s,
-    )?);
-    Ok(files)
+    let mut figures = write_summary_and_plots(dir, &run.summary, &run.rows, end_s)?;
+    figures.written.insert(0, trace_path);
+    Ok(figures)
 }
 
-/// Writes `summary.json` and the PNG plots of `rows` into `dir`.
+/// Writes `summary.json` and the PNG plots of `rows` into `dir`: the files
+/// written (`summary.json` first), and the figures left out.
 pub fn write_summary_and_plots(
     dir: &Path,
     summary: &Summary,
     rows: &[trace::TraceRow],
     end_s: f64,
-) -> Result<Vec<PathBuf>, ReportError> {
+) -> Result<crate::plots::Figures, ReportError> {
     let summary_path = dir.join("summary.json");
     let json = serde_json::to_string_pretty(summary).expect("summary serializes");
     fs::write(&summary_path, json + "\n").map_err(io_err(&summary_path))?;
-    let mut files = vec![summary_path];
-    files.extend(crate::plots::plot_run(dir, &summary.mode, rows, end_s)?);
-    Ok(files)
+    let mut figures = crate::plots::plot_run(dir, &summary.mode, rows, end_s)?;
+    figures.written.insert(0, summary_path);
+    Ok(figures)
+}
+
+/// Warns on stderr of each figure left out (a run of one row).
+pub fn warn_not_drawn(figures: &crate::plots::Figures, rows: usize) {
+    for e in &figures.not_drawn {
+        eprintln!("flowbound: warning: {e} (the trace has {rows} row(s))");
+    }
 }
 
 /// The supply's line of a launch summary (none where the machine models

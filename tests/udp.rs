@@ -124,6 +124,87 @@ fn whole_loop_through_machine_sim_over_loopback() {
     check_completed_run(&out);
 }
 
+/// A machine that powers up after the stack: the clock says it waits, keeps
+/// the valves neutral meanwhile, and starts the path at the machine's first
+/// valid data, in the processes and the lockstep deployment alike. The run
+/// then completes as one whose machine was there first (before, frame 0
+/// went out invalid and the stack waited for good).
+#[test]
+fn a_machine_that_comes_up_after_the_stack_starts_the_path() {
+    use std::io::BufRead;
+    // Checked by the run's own report and resim: other such runs may share the host.
+    let _paired = crate::common::paired();
+    let dir = TempDir::new("udp-late-machine");
+    let config = short_path_file(&dir);
+    let config = config.to_str().unwrap();
+    for (deployment, bind, peer) in [
+        ("processes", "127.0.0.1:7340", "127.0.0.1:7341"),
+        ("lockstep", "127.0.0.1:7342", "127.0.0.1:7343"),
+    ] {
+        let out = dir.join(deployment);
+        let mut launch = udp_launch(bind, peer)
+            .args(["--deployment", deployment, "--config", config])
+            .args(["--out", out.to_str().unwrap()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        // The machine comes once the stack has said it waits for it.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let stderr = launch.stderr.take().unwrap();
+        let lines = std::thread::spawn(move || {
+            let mut all = String::new();
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
+                if line.contains("waiting for the machine") {
+                    let _ = tx.send(());
+                }
+                all.push_str(&line);
+                all.push('\n');
+            }
+            all
+        });
+        if rx
+            .recv_timeout(std::time::Duration::from_secs(120))
+            .is_err()
+        {
+            stop(launch);
+            panic!(
+                "{deployment}: no notice of the wait: {}",
+                lines.join().unwrap()
+            );
+        }
+        let sim = machine_sim_with(peer, bind, "120", &["--config", config]);
+        let ended = crate::common::wait_for(180.0, || launch.try_wait().unwrap());
+        let status = match ended {
+            Some(s) => s,
+            None => {
+                stop(launch);
+                stop(sim);
+                panic!(
+                    "{deployment}: the path did not start: {}",
+                    lines.join().unwrap()
+                );
+            }
+        };
+        stop(sim);
+        let stderr = lines.join().unwrap();
+        assert!(status.success(), "{deployment}: {stderr}");
+        assert!(
+            stderr.contains("the machine answered after"),
+            "{deployment}: {stderr}"
+        );
+        let r = check_completed_run(&out);
+        assert_eq!(r.deployment, deployment);
+        // Frame 0 is the machine's data, not the wait's.
+        let rows = crate::common::trace(&out);
+        assert_eq!(rows[0].tick, 0);
+        assert!(rows[0].state_valid, "{deployment}: {:?}", rows[0]);
+    }
+}
+
 #[test]
 fn link_drop_goes_neutral_and_recovers() {
     // Checked in recorded commands and the bridge's counts, with a second's

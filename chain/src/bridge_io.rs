@@ -144,7 +144,10 @@ impl UdpIo {
         }
     }
 
-    fn frame(&mut self, now_ns: u64) -> SensorFrame {
+    /// The period's frame: the last datagram's within the timeout, else
+    /// invalid. `count`: an invalid one goes out and is counted (not while
+    /// the clock waits for the machine's first data: those never go out).
+    fn frame(&mut self, now_ns: u64, count: bool) -> SensorFrame {
         let fresh = self
             .last_valid_ns
             .is_some_and(|t| now_ns.saturating_sub(t) <= self.timeout_ns);
@@ -152,7 +155,7 @@ impl UdpIo {
             // Sample and hold within the timeout: the remote's clock is not ours.
             (true, Some(frame)) => frame,
             _ => {
-                self.invalid_frames += 1;
+                self.invalid_frames += count as u64;
                 // The machine may come back restarted, counting from 1 again.
                 self.receiver.reset_sequence();
                 SensorFrame {
@@ -180,7 +183,7 @@ impl PlantIo for UdpIo {
         if self.last.is_none() {
             self.send(&ValveCommand::neutral(Header::default()));
         }
-        self.frame(now_ns)
+        self.frame(now_ns, false)
     }
 
     fn command(&mut self, command: &ValveCommand, now_ns: u64, _hists: &mut [LatencyHistogram]) {
@@ -460,7 +463,7 @@ impl Link for UdpIo {
     }
     fn read_frame(&mut self, now_ns: u64, hists: &mut [LatencyHistogram]) -> SensorFrame {
         self.drain(now_ns, hists);
-        self.frame(now_ns)
+        self.frame(now_ns, true)
     }
 }
 

@@ -250,7 +250,10 @@ pub fn run_lockstep<C: LockstepChain>(
     hold_at_rest(warmup, period_ns, io, &mut frames, &env.stop)?;
     meter.report.warmup_periods = warmup;
     meter.report.warmup_settled = true;
-    // The path's first period starts now, after the warm-up.
+    // The path's frame 0 is the machine's first valid data, as in the
+    // processes' handshake; its first period starts then.
+    let mut frame =
+        crate::runner::await_machine(io, &env.name, period_ns, &env.stop).unwrap_or_default();
     let mut period = Period::new(
         stack.overrun,
         period_ns,
@@ -258,7 +261,6 @@ pub fn run_lockstep<C: LockstepChain>(
         (ticks, plant_keyframes),
         env.stop,
     );
-    let mut frame = io.first_frame(monotonic_ns());
     while !env.stop.is_requested() {
         let start = monotonic_ns();
         let tick = period.tick;

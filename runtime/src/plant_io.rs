@@ -17,7 +17,9 @@ pub trait PlantIo {
     fn histogram_names(&self) -> &'static [&'static str] {
         &[]
     }
-    /// The frame of tick 0, before any command.
+    /// The frame of tick 0, before any command. The clock asks once a
+    /// period until it is valid (a machine that is not up yet): a bridge
+    /// keeps the valves neutral meanwhile. No allocation.
     fn first_frame(&mut self, now_ns: u64) -> SensorFrame;
     /// A frame of the warm-up before the path: the boom held at rest. By
     /// default the machine is sent neutral and read, as every period. No

@@ -844,7 +844,14 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
             );
         }
     }
-    handshake(io, (&mut tx, &mut rx), &mut meter, &mut watchdog, &env.stop)?;
+    handshake(
+        io,
+        (&mut tx, &mut rx),
+        &mut meter,
+        &mut watchdog,
+        (&env.name, period_ns),
+        &env.stop,
+    )?;
     let mut period = Period::new(
         stack.overrun,
         period_ns,
@@ -903,12 +910,6 @@ pub(crate) fn usable_command(cmd: &ValveCommand, tick: u64, machine_hash: u64) -
         && (cmd.valid != 0 || cmd.is_decided_neutral())
 }
 
-/// The handshake's test: a valid command for frame 0 (the chain is
-/// connected and the machine answers), not a neutral one.
-fn valid_command(cmd: &ValveCommand, tick: u64, machine_hash: u64) -> bool {
-    cmd.valid != 0 && usable_command(cmd, tick, machine_hash)
-}
-
 /// Takes in a usable command for `tick` at `now_ns`: its end-to-end
 /// latency, the I/O's forward to the machine, the watchdog's record.
 // Called every cycle from loops instantiated in other crates.
@@ -927,25 +928,75 @@ pub(crate) fn take_command(
     watchdog.accept(*cmd, tick);
 }
 
-/// Start-up handshake: offers frame 0 until its valve command comes back,
+/// How long the clock waits for the machine's first valid data before it
+/// says so on stderr (once; it goes on waiting).
+const MACHINE_WAIT_NOTICE: Duration = Duration::from_secs(1);
+
+/// Before the path's first frame: reads the plant's first frame once a
+/// period until it is valid, and returns it (`None` if `stop` came first).
+/// A real machine that powers up after the stack, or whose first
+/// datagrams were lost, is picked up when its data arrives: the stages take
+/// each tick once, so an invalid frame 0 sent ahead of it would have been
+/// the path's first frame for good. Meanwhile a bridge keeps the valves
+/// neutral (its `first_frame` sends neutral while the data is missing).
+/// `name` is the clock's, for the notice.
+pub(crate) fn await_machine(
+    io: &mut dyn PlantIo,
+    name: &str,
+    period_ns: u64,
+    stop: &StopToken,
+) -> Option<SensorFrame> {
+    let asked = Instant::now();
+    let mut told = false;
+    loop {
+        let frame = io.first_frame(monotonic_ns());
+        if frame.valid != 0 {
+            if told {
+                eprintln!(
+                    "flowbound-{name}: the machine answered after {:.1} s: the path starts",
+                    asked.elapsed().as_secs_f64()
+                );
+            }
+            return Some(frame);
+        }
+        if stop.is_requested() {
+            return None;
+        }
+        if !told && asked.elapsed() >= MACHINE_WAIT_NOTICE {
+            told = true;
+            eprintln!(
+                "flowbound-{name}: waiting for the machine: no valid data from it yet (valves held neutral); the path starts when it comes"
+            );
+        }
+        io.wait_tick(monotonic_ns() + period_ns, stop);
+    }
+}
+
+/// Start-up handshake: once the machine's data is valid
+/// ([`await_machine`]), offers frame 0 until its valve command comes back,
 /// so the clock starts only once the whole chain is connected. Stages
-/// ignore a repeated tick, so offering it twice changes nothing.
+/// ignore a repeated tick, so offering it twice changes nothing. The
+/// command may be the valve stage's decided neutral (an implausible first
+/// frame): the clock then runs on, as the lockstep thread does, and the
+/// valve stage keeps the valves neutral until the frames are plausible.
 fn handshake(
     io: &mut dyn PlantIo,
     (tx, rx): (&mut StampedSender<SensorFrame>, &mut Receiver<ValveCommand>),
     meter: &mut LoopStats,
     watchdog: &mut Watchdog,
+    (name, period_ns): (&str, u64),
     stop: &StopToken,
 ) -> Result<(), StageError> {
     let mut send = SendStats::default();
     while !stop.is_requested() {
-        // A bridge's first frame stays invalid until the machine answers.
-        let mut frame = io.first_frame(monotonic_ns());
+        let Some(mut frame) = await_machine(io, name, period_ns, stop) else {
+            break;
+        };
         tx.send_origin(&mut frame, 0, &mut send)?;
         let until = Instant::now() + Duration::from_millis(100);
         loop {
             match rx.wait_until(until) {
-                Ok(Some(cmd)) if valid_command(&cmd, 0, watchdog.machine_hash) => {
+                Ok(Some(cmd)) if usable_command(&cmd, 0, watchdog.machine_hash) => {
                     take_command(
                         &cmd,
                         0,
@@ -1190,12 +1241,10 @@ mod tests {
         let mut open = decided;
         open.spool[1] = 0.3;
         assert!(!usable_command(&open, 7, m));
-        // The handshake wants a valid command.
-        assert!(!valid_command(&decided, 7, m));
         let valid = ValveCommand { valid: 1, ..open };
-        assert!(usable_command(&valid, 7, m) && valid_command(&valid, 7, m));
+        assert!(usable_command(&valid, 7, m));
         // Another machine's command is never applied.
-        assert!(!usable_command(&valid, 7, m + 1) && !valid_command(&valid, 7, m + 1));
+        assert!(!usable_command(&valid, 7, m + 1));
     }
 
     #[test]
