@@ -9,8 +9,11 @@ Run from the repository root after `cargo build --release`:
 1. At 1 kHz (the default stack, processes deployment): pairs of
    `launch --rt --duration S`, `[record] outputs = "all"` and
    `"decisions"` (the default), the order alternating from pair to pair.
-   Per run: `run.mcap` bytes per minute of run (every segment), and the
-   recorder's CPU (`recorder_cpu_percent_of_one_core`).
+   Per run: `run.mcap` bytes per minute of run (every segment), the same
+   without each segment's summary section (schemas, channels, indexes:
+   paid once per 128 MB segment, so about once an hour of a shift), and
+   the recorder's CPU (`recorder_cpu_percent_of_one_core`). The 1 kHz
+   block also prints what an 8-hour shift of decisions comes to.
 2. At 10 kHz, lockstep (`rate_hz = 10000`), the same pairs.
 
 Prints each run, then medians over the pairs and the per-pair ratios'
@@ -38,6 +41,18 @@ def config(outputs, rate_hz=None):
     return path
 
 
+def summary_bytes(path):
+    """The bytes of an MCAP file's summary section (schemas, channels,
+    statistics, indexes), from its footer: a segment pays them once, so a
+    20 s run scaled to a minute counts them three times and a shift's
+    128 MB segment about once an hour."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        f.seek(size - 8 - 20)
+        summary_start = int.from_bytes(f.read(8), "little")
+    return 0 if summary_start == 0 else size - summary_start
+
+
 def run(outputs, seconds, deployment="processes", rate_hz=None):
     cfg = config(outputs, rate_hz)
     out = tempfile.mkdtemp(prefix="fb-bb-")
@@ -45,9 +60,12 @@ def run(outputs, seconds, deployment="processes", rate_hz=None):
                     "--config", cfg, "--out", out], check=True, capture_output=True)
     with open(os.path.join(out, "report.json")) as f:
         r = json.load(f)
-    mcap = sum(os.path.getsize(os.path.join(out, e)) for e in os.listdir(out) if e.endswith(".mcap"))
+    segments = [os.path.join(out, e) for e in os.listdir(out) if e.endswith(".mcap")]
+    mcap = sum(os.path.getsize(p) for p in segments)
+    summary = sum(summary_bytes(p) for p in segments)
     minutes = r["cycles"] / (rate_hz or 1000.0) / 60.0
-    res = {"mb_per_min": mcap / 1e6 / minutes, "cpu": r["recorder_cpu_percent_of_one_core"],
+    res = {"mb_per_min": mcap / 1e6 / minutes, "steady_mb_per_min": (mcap - summary) / 1e6 / minutes,
+           "summary_mb": summary / 1e6 / len(segments), "cpu": r["recorder_cpu_percent_of_one_core"],
            "missed": r["missed_deadlines"], "cycles": r["cycles"]}
     shutil.rmtree(out, ignore_errors=True)
     os.remove(cfg)
@@ -61,17 +79,26 @@ def block(name, pairs, seconds, deployment, rate_hz, budget_mb, budget_cpu):
         for o in order:
             r = run(o, seconds, deployment, rate_hz)
             runs[o].append(r)
-            print(f"  {name} pair {k + 1} {o:9}: {r['mb_per_min']:7.2f} MB/min, recorder {r['cpu']:5.2f} % of a core, "
+            print(f"  {name} pair {k + 1} {o:9}: {r['mb_per_min']:7.2f} MB/min ({r['steady_mb_per_min']:.2f} without "
+                  f"the segment's {r['summary_mb']:.3f} MB summary), recorder {r['cpu']:5.2f} % of a core, "
                   f"{r['missed']} missed of {r['cycles']}", flush=True)
-    med = {o: {m: statistics.median(r[m] for r in v) for m in ("mb_per_min", "cpu")} for o, v in runs.items()}
+    keys = ("mb_per_min", "steady_mb_per_min", "summary_mb", "cpu")
+    med = {o: {m: statistics.median(r[m] for r in v) for m in keys} for o, v in runs.items()}
+    d = med["decisions"]
+    # A shift: the steady bytes, and one summary per 128 MB segment.
+    shift_mb = d["steady_mb_per_min"] * 480
+    shift_mb += d["summary_mb"] * -(-shift_mb // 128)
+    print(f"  {name}: decisions, an 8-hour shift: {shift_mb:.0f} MB ({d['steady_mb_per_min']:.3f} MB a minute "
+          f"steady, {d['summary_mb']:.3f} MB of summary per 128 MB segment)")
     ratio = statistics.median(a["mb_per_min"] / d["mb_per_min"] for a, d in zip(runs["all"], runs["decisions"]))
     cpu_ratio = statistics.median(a["cpu"] / d["cpu"] for a, d in zip(runs["all"], runs["decisions"]))
+    # The bytes budget is a shift's: judged on the steady minute.
     print(f"| {name} | {med['all']['mb_per_min']:.2f} MB/min, {med['all']['cpu']:.2f} % | "
-          f"{med['decisions']['mb_per_min']:.2f} MB/min, {med['decisions']['cpu']:.2f} % | "
+          f"{d['mb_per_min']:.2f} MB/min ({d['steady_mb_per_min']:.2f} steady), {d['cpu']:.2f} % | "
           f"bytes {ratio:.1f}×, CPU {cpu_ratio:.1f}× | "
-          + (f"≤ {budget_mb} MB/min: {'met' if med['decisions']['mb_per_min'] <= budget_mb else 'NOT met'}; "
+          + (f"≤ {budget_mb} MB/min steady: {'met' if d['steady_mb_per_min'] <= budget_mb else 'NOT met'}; "
              if budget_mb else "")
-          + f"≤ {budget_cpu} %: {'met' if med['decisions']['cpu'] <= budget_cpu else 'NOT met'} |")
+          + f"≤ {budget_cpu} %: {'met' if d['cpu'] <= budget_cpu else 'NOT met'} |")
 
 
 def main():
