@@ -114,7 +114,7 @@ def main():
             ratios.append(s["p99_ns"] / b["p99_ns"])
             print(f"  pair {i+1}: bare p50 {us(b['p50_ns'])} p99 {us(b['p99_ns'])} µs | "
                   f"processes p50 {us(s['p50_ns'])} p99 {us(s['p99_ns'])} µs | p99 ratio {ratios[-1]:.2f}")
-        print(f"  median p99 ratio processes/bare: {statistics.median(ratios):.2f} (target ≤ 1.0)")
+        print(f"  median p99 ratio processes/bare: {statistics.median(ratios):.2f} (issue 33: ≤ 1.2)")
 
     if a.only in (None, "2"):
         print("== 2. threads vs processes, 1 kHz, end-to-end")
