@@ -12,8 +12,8 @@ Run from the repository root after `cargo build --release`:
    Per run: `run.mcap` bytes per minute of run (every segment), the same
    without each segment's summary section (schemas, channels, indexes:
    paid once per 128 MB segment, so about once an hour of a shift), and
-   the recorder's CPU (`recorder_cpu_percent_of_one_core`). The 1 kHz
-   block also prints what an 8-hour shift of decisions comes to.
+   the recorder's CPU (`recorder_cpu_percent_of_one_core`), and what an
+   8-hour shift of decisions comes to.
 2. At 10 kHz, lockstep (`rate_hz = 10000`), the same pairs.
 
 Prints each run, then medians over the pairs and the per-pair ratios'
@@ -48,8 +48,11 @@ def summary_bytes(path):
     128 MB segment about once an hour."""
     size = os.path.getsize(path)
     with open(path, "rb") as f:
-        f.seek(size - 8 - 20)
-        summary_start = int.from_bytes(f.read(8), "little")
+        f.seek(size - 8 - 20 - 9)
+        footer = f.read(9 + 20 + 8)
+    # Footer: opcode 0x02, length 20, summary_start, summary_offset_start, crc; then the magic.
+    assert footer[0] == 0x02 and footer[-8:] == b"\x89MCAP0\r\n", f"{path}: no MCAP footer"
+    summary_start = int.from_bytes(footer[9:17], "little")
     return 0 if summary_start == 0 else size - summary_start
 
 
@@ -61,6 +64,7 @@ def run(outputs, seconds, deployment="processes", rate_hz=None):
     with open(os.path.join(out, "report.json")) as f:
         r = json.load(f)
     segments = [os.path.join(out, e) for e in os.listdir(out) if e.endswith(".mcap")]
+    assert segments, f"{out}: no recording"
     mcap = sum(os.path.getsize(p) for p in segments)
     summary = sum(summary_bytes(p) for p in segments)
     minutes = r["cycles"] / (rate_hz or 1000.0) / 60.0

@@ -865,6 +865,13 @@ fn plan(args: &PlanArgs, config: &Config) -> anyhow::Result<()> {
 /// `flowbound report`: exit 0, or 2 with what was readable reported.
 fn report_cmd(target: &Path) -> ExitCode {
     match flowbound::recording::report(target) {
+        Ok(outcome) if outcome.summary.cycles == 0 => {
+            eprintln!(
+                "flowbound: {}: no cycle of the path to report: the path never started (the launch ended before the machine's first valid data, or in the warm-up)",
+                target.display()
+            );
+            ExitCode::from(1)
+        }
         Ok(outcome) => {
             println!("{}", report::side_by_side(&[&outcome.summary]));
             for f in &outcome.files {

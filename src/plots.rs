@@ -178,6 +178,7 @@ pub fn plot_run(
             Ok(path) => figures.written.push(path),
             Err(e @ PlotError::NothingToDraw { .. }) => {
                 if let PlotError::NothingToDraw { path, .. } = &e {
+                    // No figure of an earlier run beside this one's.
                     let _ = std::fs::remove_file(path);
                 }
                 figures.not_drawn.push(e);

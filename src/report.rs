@@ -197,6 +197,10 @@ pub fn write_latency(
             .unwrap_or_default();
         hists.push((name, flowbound_runtime::hist::read_hlog(f)?));
     }
+    // A run whose path never started recorded no latency: no figure.
+    if hists.iter().all(|(_, h)| h.is_empty()) {
+        return Ok(None);
+    }
     let path = dir.join("latency.png");
     crate::plots::plot_latency(&path, title, &hists, period_s, misses)?;
     Ok(Some(path))

@@ -124,6 +124,76 @@ fn whole_loop_through_machine_sim_over_loopback() {
     check_completed_run(&out);
 }
 
+/// Starts `cmd` (a launch) and returns once it said on stderr that it waits
+/// for the machine (or fails the test after two minutes): the child, and
+/// its whole stderr once it ends.
+fn launch_until_it_waits(
+    mut cmd: std::process::Command,
+    what: &str,
+) -> (Child, std::thread::JoinHandle<String>) {
+    use std::io::BufRead;
+    let mut launch = cmd
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stderr = launch.stderr.take().unwrap();
+    let lines = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains("waiting for the machine") {
+                let _ = tx.send(());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    if rx
+        .recv_timeout(std::time::Duration::from_secs(120))
+        .is_err()
+    {
+        stop(launch);
+        panic!("{what}: no notice of the wait: {}", lines.join().unwrap());
+    }
+    (launch, lines)
+}
+
+/// No machine at all, and the launch stopped (SIGINT) while it waits: it
+/// says the path never started and exits 1, every stage stopped and its
+/// shared memory gone; `report` on the folder says the same, not a table
+/// of -inf peaks.
+#[test]
+fn a_launch_stopped_while_it_waits_for_the_machine_says_the_path_never_started() {
+    let _paired = crate::common::paired();
+    let dir = TempDir::new("udp-no-machine");
+    let out = dir.join("run");
+    let mut cmd = udp_launch("127.0.0.1:7344", "127.0.0.1:7345");
+    cmd.args(["--duration", "5", "--out", out.to_str().unwrap()]);
+    let (mut launch, lines) = launch_until_it_waits(cmd, "no machine");
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(launch.id() as i32, libc::SIGINT) };
+    let status = launch.wait().unwrap();
+    let stderr = lines.join().unwrap();
+    assert_eq!(status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("the path never started"), "{stderr}");
+    assert!(!stderr.contains("cannot"), "{stderr}");
+    let r = report(&out);
+    assert_eq!((r.cycles, r.trace_rows, r.shm_left), (0, 0, 0), "{r:?}");
+    assert!(shm_left(&r.prefix).is_empty());
+    let o = crate::common::run(&["report", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("the path never started"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
 /// A machine that powers up after the stack: the clock says it waits, keeps
 /// the valves neutral meanwhile, and starts the path at the machine's first
 /// valid data, in the processes and the lockstep deployment alike. The run
@@ -131,7 +201,6 @@ fn whole_loop_through_machine_sim_over_loopback() {
 /// went out invalid and the stack waited for good).
 #[test]
 fn a_machine_that_comes_up_after_the_stack_starts_the_path() {
-    use std::io::BufRead;
     // Checked by the run's own report and resim: other such runs may share the host.
     let _paired = crate::common::paired();
     let dir = TempDir::new("udp-late-machine");
@@ -142,40 +211,11 @@ fn a_machine_that_comes_up_after_the_stack_starts_the_path() {
         ("lockstep", "127.0.0.1:7342", "127.0.0.1:7343"),
     ] {
         let out = dir.join(deployment);
-        let mut launch = udp_launch(bind, peer)
-            .args(["--deployment", deployment, "--config", config])
-            .args(["--out", out.to_str().unwrap()])
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut cmd = udp_launch(bind, peer);
+        cmd.args(["--deployment", deployment, "--config", config])
+            .args(["--out", out.to_str().unwrap()]);
         // The machine comes once the stack has said it waits for it.
-        let (tx, rx) = std::sync::mpsc::channel();
-        let stderr = launch.stderr.take().unwrap();
-        let lines = std::thread::spawn(move || {
-            let mut all = String::new();
-            for line in std::io::BufReader::new(stderr)
-                .lines()
-                .map_while(Result::ok)
-            {
-                if line.contains("waiting for the machine") {
-                    let _ = tx.send(());
-                }
-                all.push_str(&line);
-                all.push('\n');
-            }
-            all
-        });
-        if rx
-            .recv_timeout(std::time::Duration::from_secs(120))
-            .is_err()
-        {
-            stop(launch);
-            panic!(
-                "{deployment}: no notice of the wait: {}",
-                lines.join().unwrap()
-            );
-        }
+        let (mut launch, lines) = launch_until_it_waits(cmd, deployment);
         let sim = machine_sim_with(peer, bind, "120", &["--config", config]);
         let ended = crate::common::wait_for(180.0, || launch.try_wait().unwrap());
         let status = match ended {

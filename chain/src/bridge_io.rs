@@ -155,7 +155,7 @@ impl UdpIo {
             // Sample and hold within the timeout: the remote's clock is not ours.
             (true, Some(frame)) => frame,
             _ => {
-                self.invalid_frames += count as u64;
+                self.invalid_frames += u64::from(count);
                 // The machine may come back restarted, counting from 1 again.
                 self.receiver.reset_sequence();
                 SensorFrame {
@@ -179,11 +179,13 @@ impl PlantIo for UdpIo {
                 self.last_valid_ns = Some(now_ns);
             }
         }
-        // Until the machine answers, keep it neutral.
-        if self.last.is_none() {
+        // Until the machine's data is valid, keep it neutral (it may have
+        // answered once and gone quiet since).
+        let frame = self.frame(now_ns, false);
+        if frame.valid == 0 {
             self.send(&ValveCommand::neutral(Header::default()));
         }
-        self.frame(now_ns, false)
+        frame
     }
 
     fn command(&mut self, command: &ValveCommand, now_ns: u64, _hists: &mut [LatencyHistogram]) {

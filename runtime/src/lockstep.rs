@@ -247,6 +247,8 @@ pub fn run_lockstep<C: LockstepChain>(
         std::fs::write(&path, b"").map_err(|source| StageError::Io { path, source })?;
     }
     let warmup = stack.warmup_periods as u64;
+    // At rest on the machine's data, as in the processes' warm-up.
+    crate::runner::await_machine(io, &env.name, period_ns, &env.stop);
     hold_at_rest(warmup, period_ns, io, &mut frames, &env.stop)?;
     meter.report.warmup_periods = warmup;
     meter.report.warmup_settled = true;

@@ -826,6 +826,9 @@ pub fn run_clock(env: &StageEnv, io: &mut dyn PlantIo) -> Result<StageReport, St
     let guard_ns = 30_000.min(period_ns / 4);
     let mut watchdog = Watchdog::new(stack.command_timeout_periods, boom.machine_hash);
     mark_ready(&env.out, &env.name)?;
+    // The warm-up on the machine's data, so the chain is warm at frame 0
+    // however long the machine took to come up.
+    await_machine(io, &env.name, period_ns, &env.stop);
     if stack.warmup_periods > 0 {
         let w = warm_up(
             stack.warmup_periods as u64,
@@ -973,7 +976,7 @@ pub(crate) fn await_machine(
 }
 
 /// Start-up handshake: once the machine's data is valid
-/// ([`await_machine`]), offers frame 0 until its valve command comes back,
+/// ([`await_machine`]: again, in case it went quiet in the warm-up), offers frame 0 until its valve command comes back,
 /// so the clock starts only once the whole chain is connected. Stages
 /// ignore a repeated tick, so offering it twice changes nothing. The
 /// command may be the valve stage's decided neutral (an implausible first
