@@ -402,7 +402,10 @@ fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
         .read_line(&mut line)
         .unwrap();
     assert!(line.contains("streaming"), "the station: {line}");
-    std::thread::sleep(std::time::Duration::from_millis(2500));
+    // Two seconds of driving from when the path runs: under load the
+    // stack's warm-up may end after the station has begun to stream.
+    crate::common::wait_until_recorded(&out, 500);
+    std::thread::sleep(std::time::Duration::from_millis(2000));
     // The station lost: no goodbye, no release.
     station.kill().unwrap();
     let killed_ns = flowbound_sys::clock::monotonic_ns();
@@ -453,6 +456,7 @@ fn a_remote_station_drives_the_tip_and_its_loss_stops_the_boom() {
             driven += 1;
         }
     }
+    eprintln!("{driven} rows driven");
     assert!(driven > 1000, "{driven} rows driven");
     // The loss: the last stop is the timeout's, mid-motion.
     let stop = ops
