@@ -861,13 +861,15 @@ impl StepRecord {
 
     /// The stage name.
     pub fn stage_name(&self) -> &str {
-        let n = self
-            .stage
-            .iter()
-            .position(|b| *b == 0)
-            .unwrap_or(STAGE_NAME_LEN);
-        std::str::from_utf8(&self.stage[..n]).unwrap_or("")
+        name_of_field(&self.stage)
     }
+}
+
+/// The name in a fixed field ([`StepRecord::name_field`]): up to its first
+/// NUL, "" if that is not UTF-8.
+fn name_of_field(field: &[u8; STAGE_NAME_LEN]) -> &str {
+    let n = field.iter().position(|b| *b == 0).unwrap_or(STAGE_NAME_LEN);
+    std::str::from_utf8(&field[..n]).unwrap_or("")
 }
 
 impl Topic for StepRecord {
@@ -1096,12 +1098,7 @@ impl Default for Keyframe {
 impl Keyframe {
     /// The stage name.
     pub fn stage_name(&self) -> &str {
-        let n = self
-            .stage
-            .iter()
-            .position(|b| *b == 0)
-            .unwrap_or(STAGE_NAME_LEN);
-        std::str::from_utf8(&self.stage[..n]).unwrap_or("")
+        name_of_field(&self.stage)
     }
 
     /// The state bytes in use.
