@@ -976,9 +976,10 @@ pub(crate) fn await_machine(
 }
 
 /// Start-up handshake: once the machine's data is valid
-/// ([`await_machine`]: again, in case it went quiet in the warm-up), offers frame 0 until its valve command comes back,
-/// so the clock starts only once the whole chain is connected. Stages
-/// ignore a repeated tick, so offering it twice changes nothing. The
+/// ([`await_machine`], again, in case it went quiet in the warm-up),
+/// offers frame 0 until its valve command comes back, so the clock starts
+/// only once the whole chain is connected. Stages ignore a repeated tick,
+/// so offering it twice changes nothing. The
 /// command may be the valve stage's decided neutral (an implausible first
 /// frame): the clock then runs on, as the lockstep thread does, and the
 /// valve stage keeps the valves neutral until the frames are plausible.
