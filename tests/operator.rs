@@ -569,23 +569,17 @@ fn an_operator_shift_ends_its_csv_files_and_keeps_its_recording_ring_turning() {
     assert_ne!(ring, text);
     std::fs::write(&cfg, &ring).unwrap();
     let out = dir.join("run");
-    let o = flowbound()
-        .args([
-            "launch",
-            "--quiet",
+    let o = crate::common::launch(
+        &out,
+        &[
             "--deployment",
             "lockstep",
             "--duration",
             "12",
-        ])
-        .args([
             "--config",
             cfg.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+        ],
+    );
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     assert!(
